@@ -1,0 +1,38 @@
+"""The one interface every goal model offers to the tools, the evaluation and the daemon.
+
+A predictor turns a partial hand trajectory into a posterior over a goal set, sample by sample.
+Offline estimators (``intentd.tools``) learn one with scikit-learn's contract: ``fit(...)`` returns
+the estimator, learnt attributes end in ``_``, and ``predict_proba`` is the method below.
+"""
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from intentd.protocol.dataset import Episode, GoalSet
+
+
+@runtime_checkable
+class GoalPredictor(Protocol):
+    kind: str  # model-file kind: "inverse-lqr", "grid", "medirl", or a baseline's name
+
+    def predict_proba(
+        self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Posterior over ``goals`` after each hand sample of ``episode``.
+
+        Returns an array of shape (len(episode.t), len(goals.ids)); row i is
+        P(g | hand samples 0..i), each row sums to one. ``prior`` is None (the model's own
+        prior), a (G,) vector, or a (T, G) array of per-sample priors (the gaze prior of
+        Mitra eq. 1 evaluated at each hand sample's time), fused by Bayes (Mitra eq. 2).
+        """
+        ...
+
+
+def normalise_log(logp: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Probabilities from unnormalised log-probabilities, stably (log-sum-exp)."""
+    m = np.max(logp, axis=axis, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    p = np.exp(logp - m)
+    return p / np.sum(p, axis=axis, keepdims=True)
