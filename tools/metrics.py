@@ -1,0 +1,267 @@
+"""Measures of goal prediction, as the two seed papers report them; pure numpy, no I/O.
+
+Conventions shared by every function here:
+
+- ``proba`` is an (N, L) array: row n is one episode's posterior over a label space of L goal ids
+  (the union of the goal sets scored; a goal outside an episode's goal set has probability 0).
+  Each row sums to one.
+- ``y_true`` is an (N,) integer array: the column of each episode's true goal.
+- The MAP goal is the arg max of a row (Gaurav eq. 16). When several goals share the maximum the
+  prediction is shared among them: each tied goal is predicted with weight 1/k. This is the
+  expectation under a uniformly random tie-break, so a uniform posterior scores the chance rate
+  1/G instead of rewarding whichever goal happens to come first in the file.
+
+Sources: Gaurav & Ziebart 2019, section 4.7, Tables 1-2, Fig. 3 (accuracy, macro precision and
+recall, log loss of the true goal, against the fraction of the trajectory); Mitra et al., section 4
+(accuracy, average accuracy, sensitivity); Brier 1950 (Brier score); Guo et al. 2017, "On
+calibration of modern neural networks" (expected calibration error).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: Relative tolerance under which two posterior entries count as tied for the maximum.
+TIE_RTOL = 1e-9
+#: Probabilities are clipped below at this value before taking logs (as scikit-learn's log_loss
+#: did before 1.5): a predictor that gives the true goal exactly 0 costs -log(1e-15) = 34.5 nats.
+LOG_LOSS_EPS = 1e-15
+
+
+def _check(proba: np.ndarray, y_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    proba = np.asarray(proba, dtype=float)
+    y_true = np.asarray(y_true)
+    if proba.ndim != 2:
+        raise ValueError(f"proba must be (N, L), got shape {proba.shape}")
+    if y_true.shape != (proba.shape[0],):
+        raise ValueError(f"y_true must be ({proba.shape[0]},), got shape {y_true.shape}")
+    if not np.issubdtype(y_true.dtype, np.integer):
+        raise ValueError(f"y_true must hold integer column indices, got dtype {y_true.dtype}")
+    if proba.shape[0] and (y_true.min() < 0 or y_true.max() >= proba.shape[1]):
+        raise ValueError(f"y_true indices must lie in [0, {proba.shape[1]})")
+    if not np.all(np.isfinite(proba)) or np.any(proba < 0):
+        raise ValueError("proba must be finite and non-negative")
+    if not np.allclose(proba.sum(axis=1), 1.0, atol=1e-6):
+        raise ValueError("each row of proba must sum to one")
+    return proba, y_true
+
+
+def map_weights(proba: np.ndarray) -> np.ndarray:
+    """(N, L) prediction weights: 1/k on each of the k goals tied for the row maximum, else 0.
+
+    The MAP goal of Gaurav eq. 16, with ties shared (module docstring). Rows sum to one.
+    """
+    proba = np.asarray(proba, dtype=float)
+    top = proba.max(axis=1, keepdims=True)
+    tied = proba >= top * (1.0 - TIE_RTOL)
+    return tied / tied.sum(axis=1, keepdims=True)
+
+
+def correct_credit(proba: np.ndarray, y_true: np.ndarray) -> np.ndarray:
+    """(N,) credit of each MAP prediction: 1 if the true goal is the unique maximum, 1/k if it is
+    one of k tied maxima, 0 otherwise."""
+    proba, y_true = _check(proba, y_true)
+    return map_weights(proba)[np.arange(len(y_true)), y_true]
+
+
+def accuracy(proba: np.ndarray, y_true: np.ndarray) -> float:
+    """Fraction of episodes whose MAP goal is the true goal (Gaurav Tables 1-2; Mitra section 4:
+    "the percentage of correct target prediction among all predictions"), ties shared."""
+    return float(np.mean(correct_credit(proba, y_true)))
+
+
+def confusion_matrix(proba: np.ndarray, y_true: np.ndarray) -> np.ndarray:
+    """(L, L) expected confusion counts: C[i, j] = summed weight of predicting j when i is true."""
+    proba, y_true = _check(proba, y_true)
+    weights = map_weights(proba)
+    counts = np.zeros((proba.shape[1], proba.shape[1]))
+    np.add.at(counts, y_true, weights)  # row y_true[n] += weights[n]
+    return counts
+
+
+def macro_precision(
+    proba: np.ndarray, y_true: np.ndarray, labels: np.ndarray | None = None, *, undefined: str = "zero"
+) -> float:
+    """Unweighted mean over goals of precision_j = C[j, j] / sum_i C[i, j] (Gaurav Tables 1-2).
+
+    ``labels`` are the columns averaged over; by default the goals that are true for at least one
+    episode or predicted for at least one (scikit-learn's default label set).
+
+    A goal never predicted has an undefined precision (0/0). ``undefined="zero"`` counts it as 0,
+    scikit-learn's ``zero_division=0``; ``undefined="exclude"`` averages over the predicted goals
+    only. The seed appears to count it as 0: in its Table 1 every macro recall below 100% is exactly
+    half the accuracy and every macro precision is 50.0, which is what scikit-learn's macro average
+    gives over a binary correct/incorrect labelling with the undefined terms counted as 0. This
+    module scores the goals themselves, as Table 1's caption describes, and defaults to "zero".
+    Returns NaN when no goal is left to average over.
+    """
+    if undefined not in ("zero", "exclude"):
+        raise ValueError(f"undefined must be 'zero' or 'exclude', got {undefined!r}")
+    counts = confusion_matrix(proba, y_true)
+    labels = _labels(counts, labels)
+    predicted = counts.sum(axis=0)[labels]
+    hits = np.diag(counts)[labels]
+    defined = predicted > 0
+    precision = np.divide(hits, predicted, out=np.zeros_like(hits), where=defined)
+    if undefined == "exclude":
+        precision = precision[defined]
+    return float(np.mean(precision)) if precision.size else float("nan")
+
+
+def macro_recall(proba: np.ndarray, y_true: np.ndarray, labels: np.ndarray | None = None) -> float:
+    """Unweighted mean over goals of recall_i = C[i, i] / sum_j C[i, j] (Gaurav Tables 1-2).
+
+    Goals that are never true have an undefined recall and are left out (only goals with at least
+    one true episode are averaged, whatever ``labels`` says). NaN when there are no episodes.
+    """
+    counts = confusion_matrix(proba, y_true)
+    labels = _labels(counts, labels)
+    truths = counts.sum(axis=1)[labels]
+    keep = truths > 0
+    if not np.any(keep):
+        return float("nan")
+    return float(np.mean(np.diag(counts)[labels][keep] / truths[keep]))
+
+
+def _labels(counts: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
+    if labels is None:
+        return np.flatnonzero((counts.sum(axis=0) > 0) | (counts.sum(axis=1) > 0))
+    return np.asarray(labels, dtype=int)
+
+
+def true_goal_probability(proba: np.ndarray, y_true: np.ndarray) -> np.ndarray:
+    """(N,) posterior probability of each episode's true goal, P(g* | s_1:t) (Gaurav eq. 4)."""
+    proba, y_true = _check(proba, y_true)
+    return proba[np.arange(len(y_true)), y_true]
+
+
+def mean_true_probability(proba: np.ndarray, y_true: np.ndarray) -> float:
+    """Mean of P(g* | s_1:t) over episodes (the "average probability for the true goal" of
+    Gaurav section 1)."""
+    return float(np.mean(true_goal_probability(proba, y_true)))
+
+
+def log_loss(proba: np.ndarray, y_true: np.ndarray, eps: float = LOG_LOSS_EPS) -> float:
+    """Mean of -log P(g* | s_1:t) in nats, the "logarithmic loss for true goal probability" of
+    Gaurav section 4.7 / Fig. 3a,d. Probabilities are clipped below at ``eps`` (LOG_LOSS_EPS)."""
+    return float(np.mean(-np.log(np.maximum(true_goal_probability(proba, y_true), eps))))
+
+
+def brier_score(proba: np.ndarray, y_true: np.ndarray) -> float:
+    """Multi-class Brier score (Brier 1950): mean over episodes of sum_j (p_j - [j = g*])^2.
+
+    0 for a perfect predictor, 1 - 1/G for a uniform one over G goals, 2 for a confident wrong one.
+    """
+    proba, y_true = _check(proba, y_true)
+    onehot = np.zeros_like(proba)
+    onehot[np.arange(len(y_true)), y_true] = 1.0
+    return float(np.mean(np.sum((proba - onehot) ** 2, axis=1)))
+
+
+def expected_calibration_error(proba: np.ndarray, y_true: np.ndarray, n_bins: int = 10) -> float:
+    """Expected calibration error of the MAP confidence (Guo et al. 2017, eq. 3).
+
+    Confidence c_n = max_j p_nj, correctness a_n = ``correct_credit``; the confidences are cut
+    into ``n_bins`` equal-width bins (0, 1/B], (1/B, 2/B], ... (the first bin also holds 0) and
+
+        ECE = sum_b |B_b| / N * |mean_{n in B_b} a_n - mean_{n in B_b} c_n|.
+    """
+    if n_bins < 1:
+        raise ValueError("n_bins must be at least 1")
+    credit = correct_credit(proba, y_true)
+    confidence = np.asarray(proba, dtype=float).max(axis=1)
+    n = len(credit)
+    if n == 0:
+        return float("nan")
+    bins = np.clip(np.ceil(confidence * n_bins).astype(int) - 1, 0, n_bins - 1)
+    size = np.bincount(bins, minlength=n_bins)
+    gap = np.bincount(bins, weights=credit - confidence, minlength=n_bins)  # sum of (a - c) per bin
+    return float(np.sum(np.abs(gap)) / n)  # sum_b |B_b|/N |mean(a - c)| = sum_b |sum(a - c)| / N
+
+
+def average_accuracy(fractions: np.ndarray, accuracies: np.ndarray) -> np.ndarray:
+    """Mitra's average accuracy: at each fraction, the mean of the accuracies from that fraction to
+    the end of the task (Mitra section 4, "Average accuracy at a particular instant is the mean of
+    accuracies obtained from that time to the end of the task").
+
+    ``fractions`` must be increasing and should end at 1; the mean is taken over the grid given, so
+    pass a fine grid (e.g. every 1%) for a value that does not depend on the grid.
+    """
+    fractions = np.asarray(fractions, dtype=float)
+    accuracies = np.asarray(accuracies, dtype=float)
+    if fractions.shape != accuracies.shape or fractions.ndim != 1:
+        raise ValueError("fractions and accuracies must be equal-length vectors")
+    if np.any(np.diff(fractions) <= 0):
+        raise ValueError("fractions must be strictly increasing")
+    tail_sums = np.cumsum(accuracies[::-1])[::-1]
+    return tail_sums / np.arange(len(accuracies), 0, -1)
+
+
+def sensitivity(credit: np.ndarray) -> np.ndarray:
+    """Mitra's sensitivity: the accuracy at each fraction of the total time (Mitra section 4).
+
+    ``credit`` is (N, F): the correctness credit of episode n at fraction f. Returns (F,).
+    """
+    credit = np.asarray(credit, dtype=float)
+    if credit.ndim != 2:
+        raise ValueError("credit must be (N, F)")
+    return credit.mean(axis=0)
+
+
+def fraction_rows(t: np.ndarray, fractions: np.ndarray) -> np.ndarray:
+    """Index of the last sample with t <= t_0 + f (t_last - t_0), for each fraction f.
+
+    The posterior row a method has produced once it has seen that fraction of the episode's time.
+    A sample within 1e-9 of the duration past the cut-off still counts as seen, so that a sample
+    lying on the cut-off in exact arithmetic is not lost to rounding (10.4 - 10 > 0.4 in floats).
+    """
+    t = np.asarray(t, dtype=float)
+    elapsed = t - t[0]
+    cutoffs = np.asarray(fractions, dtype=float) * elapsed[-1] * (1.0 + 1e-9)
+    return np.searchsorted(elapsed, cutoffs, side="right") - 1
+
+
+def lead_time(t: np.ndarray, proba: np.ndarray, true_index: int) -> float:
+    """Seconds before the episode's end from which the MAP goal is right and stays right.
+
+    ``proba`` is the (T, G) posterior after each sample at times ``t``. With i the first sample of
+    the final run of samples whose unique MAP goal is the true goal (a tie is not right), the lead
+    time is t_last - t_i; it is 0 when the last sample is wrong (the prediction is never ahead of
+    the end). An episode right from its first sample scores its whole duration.
+    """
+    t = np.asarray(t, dtype=float)
+    proba = np.asarray(proba, dtype=float)
+    if proba.ndim != 2 or proba.shape[0] != t.shape[0]:
+        raise ValueError(f"proba must be ({t.shape[0]}, G), got {proba.shape}")
+    right = map_weights(proba)[:, true_index] == 1.0
+    wrong = np.flatnonzero(~right)
+    if wrong.size == 0:
+        return float(t[-1] - t[0])
+    if wrong[-1] == len(t) - 1:
+        return 0.0
+    return float(t[-1] - t[wrong[-1] + 1])
+
+
+#: The measures computed per method and fraction, in report order.
+MEASURES = (
+    "accuracy",
+    "macro_precision",
+    "macro_recall",
+    "log_loss",
+    "brier",
+    "ece",
+    "mean_p_true",
+    "average_accuracy",
+)
+
+
+def score_fraction(proba: np.ndarray, y_true: np.ndarray) -> dict[str, float]:
+    """Every per-fraction measure except average accuracy (which needs the whole curve)."""
+    return {
+        "accuracy": accuracy(proba, y_true),
+        "macro_precision": macro_precision(proba, y_true),
+        "macro_recall": macro_recall(proba, y_true),
+        "log_loss": log_loss(proba, y_true),
+        "brier": brier_score(proba, y_true),
+        "ece": expected_calibration_error(proba, y_true),
+        "mean_p_true": mean_true_probability(proba, y_true),
+    }
