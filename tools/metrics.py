@@ -48,11 +48,12 @@ def _check(proba: np.ndarray, y_true: np.ndarray) -> tuple[np.ndarray, np.ndarra
 def map_weights(proba: np.ndarray) -> np.ndarray:
     """(N, L) prediction weights: 1/k on each of the k goals tied for the row maximum, else 0.
 
-    The MAP goal of Gaurav eq. 16, with ties shared (module docstring). Rows sum to one.
+    The MAP goal of Gaurav eq. 16, with ties shared (module docstring). Rows sum to one. Works on
+    any finite scores, not only probabilities (the tolerance is relative to the maximum's size).
     """
     proba = np.asarray(proba, dtype=float)
     top = proba.max(axis=1, keepdims=True)
-    tied = proba >= top * (1.0 - TIE_RTOL)
+    tied = proba >= top - TIE_RTOL * np.abs(top)
     return tied / tied.sum(axis=1, keepdims=True)
 
 
