@@ -1,0 +1,103 @@
+"""The inverse-LQR goal model as a predictor: parameters, horizon, prior and smoothing together.
+
+This is what a model file of kind ``inverse-lqr`` holds and what the daemon serves. Prediction
+for an episode runs exactly the per-sample path of the daemon: ``HandTrack`` (resample, smooth,
+states) feeding a ``GoalPosterior``; row i of ``predict_proba`` is the posterior once hand sample i
+has arrived.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from intentd.daemon.estimation import HandTrack, Smoothing, track_episode
+from intentd.daemon.model.lqr import InverseLQR, dynamics
+from intentd.daemon.model.posterior import GoalPosterior, Horizon, Prior
+from intentd.protocol.dataset import Episode, GoalSet
+
+KIND = "inverse-lqr"
+
+
+@dataclass
+class InverseLQRPredictor:
+    """A trained inverse-LQR goal model (a ``GoalPredictor``)."""
+
+    lqr: InverseLQR
+    horizon: Horizon
+    prior: Prior = Prior()
+    smoothing: Smoothing = Smoothing()
+    training: dict = field(default_factory=dict)
+    kind: str = KIND
+
+    @property
+    def dt(self) -> float:
+        return self.lqr.dt
+
+    def with_settings(self, *, horizon: Horizon | None = None, prior: Prior | None = None,
+                      smoothing: Smoothing | None = None) -> "InverseLQRPredictor":
+        """A copy with other run-time settings (same parameters and cache)."""
+        return replace(self, horizon=horizon or self.horizon, prior=prior or self.prior,
+                       smoothing=smoothing or self.smoothing)
+
+    def new_posterior(self, goal_positions: np.ndarray, length: int | None = None) -> GoalPosterior:
+        return GoalPosterior(self.lqr, goal_positions, self.horizon, self.prior, length=length)
+
+    def new_track(self) -> HandTrack:
+        return HandTrack(self.dt, self.smoothing)
+
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
+        """Posterior after each hand sample (GoalPredictor protocol). With horizon ``known`` the
+        length is the episode's own number of grid states."""
+        _, states, due = track_episode(episode.t, episode.hand, self.dt, self.smoothing)
+        length = max(2, len(states)) if self.horizon.mode == "known" else None
+        post = self.new_posterior(goals.positions, length=length)
+        G = len(goals.ids)
+        out = np.empty((len(episode.t), G))
+        if prior is not None:
+            prior = np.asarray(prior, dtype=float)
+            per_sample = prior.ndim == 2
+        fed = 0
+        for i in range(len(episode.t)):
+            while fed < due[i]:
+                post.update(states[fed])
+                fed += 1
+            if prior is not None:
+                post.set_prior(prior[i] if per_sample else prior)
+            out[i] = post.probabilities
+        return out
+
+    # -- model file v1 -------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        A, B = dynamics(self.dt)
+        return {
+            "format": "intentd-model",
+            "version": 1,
+            "kind": KIND,
+            "dt": self.dt,
+            "A": A,
+            "B": B,
+            "M": self.lqr.M,
+            "Mf": self.lqr.Mf,
+            "horizon": self.horizon.to_dict(),
+            "prior": self.prior.to_dict(),
+            "smoothing": self.smoothing.to_dict(),
+            "training": self.training,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "InverseLQRPredictor":
+        """From a parsed model file (matrices as arrays or nested lists); explains what is wrong."""
+        if d.get("kind") != KIND:
+            raise ValueError(f"not an inverse-lqr model (kind {d.get('kind')!r})")
+        dt = float(d["dt"])
+        A, B = dynamics(dt)
+        for name, ref in (("A", A), ("B", B)):
+            got = np.asarray(d[name], dtype=float)
+            if got.shape != ref.shape or not np.allclose(got, ref, rtol=1e-12, atol=1e-12):
+                raise ValueError(f"{name}: does not match the dynamics of dt={dt} (x = [p, v, a, 1], u = next velocity)")
+        horizon = Horizon.from_dict(d.get("horizon", {}))
+        k_max = max(horizon.lengths) if horizon.lengths else 120
+        lqr = InverseLQR(np.asarray(d["M"], dtype=float), np.asarray(d["Mf"], dtype=float), dt, k_max=k_max)
+        return cls(lqr=lqr, horizon=horizon, prior=Prior.from_dict(d.get("prior", {})),
+                   smoothing=Smoothing.from_dict(d.get("smoothing")), training=dict(d.get("training", {})))

@@ -1,0 +1,303 @@
+"""The incremental goal posterior of the inverse-LQR model, and its forecast.
+
+    log P(g | s_{1:n}) = log prior(g) + log sum_h P(h) P(s_{1:n} | g, h) - (normaliser over g)
+                                                              (Gaurav eq. 4 and 12; Mitra eq. 2)
+
+``h`` ranges over horizon hypotheses (total lengths T_h, in grid states). Each new state adds one
+``log pi_{T_h-1-tau}(u_tau | z_tau)`` term per (goal, hypothesis): O(G x H) vectorised work in log
+space, the policy-product form of Gaurav eq. 12. The prior is applied when the posterior is read, so
+the likelihood accumulated so far is never touched by a prior change (a new gaze prior costs nothing).
+
+Horizon modes (how the unknown duration of a reach is handled):
+
+- ``known``: one hypothesis, the true length (the seed's evaluation setting; needs ``length``);
+- ``hypotheses``: lengths T_h with a prior learnt from training durations, marginalised; a
+  hypothesis dies (probability 0) once the reach has outlasted it;
+- ``stationary``: the horizon-free policy of the discrete algebraic Riccati equation.
+
+Priors: ``uniform``; ``distance`` (Gaurav eq. 17, ``prior(g) ∝ exp(-beta ||p_t - g||)`` at the current
+position); and an external vector (the gaze prior, Mitra eq. 1) set with ``set_prior``; the log prior
+is the sum of the model's and the external one. An overconfidence floor mixes the result with a
+uniform share: ``p <- (1 - floor) p + floor / G``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from intentd.daemon.model.lqr import LOG_PI, N_ACTION, InverseLQR
+
+HORIZON_MODES = ("known", "hypotheses", "stationary")
+
+
+@dataclass(frozen=True)
+class Horizon:
+    """How the posterior treats the unknown length of a reach (lengths in grid states)."""
+
+    mode: str = "hypotheses"
+    lengths: tuple[int, ...] = ()
+    log_prior: tuple[float, ...] = ()
+
+    def __post_init__(self):
+        if self.mode not in HORIZON_MODES:
+            raise ValueError(f"horizon mode must be one of {HORIZON_MODES}, got {self.mode!r}")
+        if self.mode == "hypotheses":
+            if not self.lengths or len(self.lengths) != len(self.log_prior):
+                raise ValueError("hypotheses need lengths and a log prior of the same size")
+            if min(self.lengths) < 2:
+                raise ValueError("horizon lengths must be at least 2 states")
+            if not np.all(np.isfinite(self.log_prior)):
+                raise ValueError("horizon log prior must be finite")
+
+    @classmethod
+    def from_durations(cls, lengths_seen, n_hypotheses: int = 24, spread: float = 3.0) -> "Horizon":
+        """Hypotheses from training lengths: a log-normal fit, ``n_hypotheses`` lengths evenly spaced
+        in log length over mean +- ``spread`` standard deviations, each with the fitted probability
+        mass of its cell (normalised)."""
+        logT = np.log(np.asarray(lengths_seen, dtype=float))
+        mu, sigma = float(np.mean(logT)), max(float(np.std(logT)), 0.05)
+        grid = np.unique(np.maximum(2, np.round(np.exp(np.linspace(mu - spread * sigma, mu + spread * sigma,
+                                                                   n_hypotheses))).astype(int)))
+        edges = np.log(np.concatenate([[grid[0] - 0.5], (grid[1:] + grid[:-1]) / 2, [grid[-1] + 0.5]]))
+        from scipy.stats import norm  # offline only
+
+        mass = np.diff(norm.cdf(edges, mu, sigma))
+        mass = np.maximum(mass, 1e-12)
+        return cls(mode="hypotheses", lengths=tuple(int(x) for x in grid),
+                   log_prior=tuple(float(x) for x in np.log(mass / mass.sum())))
+
+    def to_dict(self) -> dict:
+        d = {"mode": self.mode}
+        if self.lengths:
+            d["lengths"] = list(self.lengths)
+            d["log_prior"] = list(self.log_prior)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Horizon":
+        return cls(mode=d.get("mode", "hypotheses"), lengths=tuple(int(x) for x in d.get("lengths", ())),
+                   log_prior=tuple(float(x) for x in d.get("log_prior", ())))
+
+
+@dataclass(frozen=True)
+class Prior:
+    """The model's own goal prior: ``uniform`` or ``distance`` (Gaurav eq. 17, ``beta`` in 1/m)."""
+
+    kind: str = "uniform"
+    beta: float = 0.0
+    floor: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in ("uniform", "distance"):
+            raise ValueError(f"prior must be 'uniform' or 'distance', got {self.kind!r}")
+        if not (self.beta >= 0 and np.isfinite(self.beta)):
+            raise ValueError("distance prior beta must be finite and >= 0")
+        if not 0 <= self.floor < 1:
+            raise ValueError("probability floor must be in [0, 1)")
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "beta": self.beta, "floor": self.floor}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Prior":
+        return cls(kind=d.get("kind", "uniform"), beta=float(d.get("beta", 0.0)), floor=float(d.get("floor", 0.0)))
+
+
+@dataclass
+class Forecast:
+    """Per-goal mean future hand path at the model's ``dt`` (G, S, 3), optional covariances
+    (G, S, 3, 3), and the posterior-weighted mixture (S, 3). Row 0 is the current position."""
+
+    means: np.ndarray
+    mixture: np.ndarray
+    cov: np.ndarray | None = None
+    steps_to_go: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+
+
+class GoalPosterior:
+    """P(goal | hand states so far), updated one model-grid state at a time."""
+
+    def __init__(self, lqr: InverseLQR, goal_positions: np.ndarray, horizon: Horizon = Horizon("stationary"),
+                 prior: Prior = Prior(), length: int | None = None):
+        self.lqr = lqr
+        self.horizon = horizon
+        self.prior = prior
+        self._const = -0.5 * N_ACTION * LOG_PI
+        if horizon.mode == "hypotheses":
+            self._cache = lqr.cache(max(horizon.lengths))
+        else:
+            self._cache = lqr.cache()
+        self._external_log_prior: np.ndarray | None = None
+        self.reset(goal_positions, length=length)
+
+    # -- life cycle -------------------------------------------------------------------------
+    def reset(self, goal_positions: np.ndarray | None = None, length: int | None = None) -> None:
+        """Start a new reach (optionally with a new goal set; the cached matrices are reused)."""
+        if goal_positions is not None:
+            goals = np.ascontiguousarray(np.asarray(goal_positions, dtype=float).reshape(-1, 3))
+            if len(goals) == 0:
+                raise ValueError("a goal set needs at least one goal")
+            if self._external_log_prior is not None and len(self._external_log_prior) != len(goals):
+                self._external_log_prior = None
+            self.goals = goals
+        G = len(self.goals)
+        mode = self.horizon.mode
+        if mode == "known":
+            if length is None or length < 2:
+                raise ValueError("horizon mode 'known' needs the reach length (>= 2 states)")
+            self._lengths = np.array([int(length)])
+            self._log_h = np.zeros(1)
+            self._cache = self.lqr.cache(int(length))
+        elif mode == "hypotheses":
+            self._lengths = np.asarray(self.horizon.lengths, dtype=int)
+            self._log_h = np.asarray(self.horizon.log_prior, dtype=float)
+        else:
+            self._lengths = np.zeros(1, dtype=int)
+            self._log_h = np.zeros(1)
+        self._loglik = np.zeros((len(self._lengths), G))
+        self._x_prev: np.ndarray | None = None
+        self.steps = 0  # states seen
+        self.exhausted = False  # the reach outlasted every horizon hypothesis: evidence is held
+        self._position = None
+        self._dirty = True
+
+    def set_prior(self, prior: np.ndarray | None) -> None:
+        """External prior over the current goals (e.g. the gaze prior), or None to drop it."""
+        if prior is None:
+            self._external_log_prior = None
+        else:
+            prior = np.asarray(prior, dtype=float)
+            if prior.shape != (len(self.goals),) or np.any(prior < 0) or not np.all(np.isfinite(prior)):
+                raise ValueError("external prior must be a finite non-negative vector, one entry per goal")
+            with np.errstate(divide="ignore"):
+                self._external_log_prior = np.log(prior / prior.sum())
+        self._dirty = True
+
+    # -- evidence -----------------------------------------------------------------------------
+    def update(self, x: np.ndarray) -> np.ndarray:
+        """Add one grid state ``x = [p, v, a, 1]``; returns the posterior (G,)."""
+        x = np.asarray(x, dtype=float)
+        if self._x_prev is not None and not self.exhausted:
+            self._add_step(self._x_prev, x[3:6])
+        self._x_prev = x
+        self._position = x[0:3]
+        self.steps += 1
+        self._dirty = True
+        return self.probabilities
+
+    def _add_step(self, x_prev: np.ndarray, u: np.ndarray) -> None:
+        tau = self.steps - 1  # index of the transition being added
+        if self.horizon.mode == "stationary":
+            st = self.lqr.stationary
+            r = u + st.K @ x_prev - self.goals @ st.K_goal.T  # u + K z with z = x - x_g
+            quad = np.einsum("gi,ij,gj->g", r, st.Huu, r)
+            self._loglik[0] += -quad + 0.5 * st.logdet_Huu + self._const
+            return
+        k = self._lengths - 1 - tau  # time-to-go of x_prev under each hypothesis
+        alive = k >= 1
+        if not np.any(alive):
+            self.exhausted = True
+            return
+        c = self._cache
+        ka = np.where(alive, k, 1)
+        Kx = c.K[ka] @ x_prev  # (H, 3)
+        r = (u + Kx)[:, None, :] - self.goals @ c.K_goal[ka].transpose(0, 2, 1)  # (H, G, 3)
+        quad = np.sum((r @ c.Huu[ka]) * r, axis=-1)  # (H, G)
+        step = -quad + (0.5 * c.logdet_Huu[ka] + self._const)[:, None]
+        self._loglik += np.where(alive[:, None], step, -np.inf)
+
+    # -- reading --------------------------------------------------------------------------------
+    def _model_log_prior(self) -> np.ndarray | float:
+        if self.prior.kind == "distance" and self._position is not None and self.prior.beta > 0:
+            d = np.sqrt(np.sum((self.goals - self._position) ** 2, axis=1))
+            return -self.prior.beta * d
+        return 0.0
+
+    @property
+    def log_likelihood(self) -> np.ndarray:
+        """``log sum_h P(h) P(s | g, h)`` per goal (G,)."""
+        a = self._loglik + self._log_h[:, None]
+        m = np.max(a, axis=0)
+        m_safe = np.where(np.isfinite(m), m, 0.0)
+        with np.errstate(divide="ignore"):
+            return m_safe + np.log(np.sum(np.exp(a - m_safe), axis=0))
+
+    def _compute(self) -> np.ndarray:
+        logp = self.log_likelihood + self._model_log_prior()
+        if self._external_log_prior is not None:
+            logp = logp + self._external_log_prior
+        m = np.max(logp)
+        if not np.isfinite(m):  # every goal impossible (a zero external prior everywhere)
+            logp = np.zeros_like(logp)
+            m = 0.0
+        p = np.exp(logp - m)
+        p /= p.sum()
+        if self.prior.floor > 0:
+            p = (1.0 - self.prior.floor) * p + self.prior.floor / len(p)
+        return p
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        if self._dirty:
+            self._p_current_post = self._compute()
+            self._dirty = False
+        return self._p_current_post
+
+    @property
+    def log_probabilities(self) -> np.ndarray:
+        with np.errstate(divide="ignore"):
+            return np.log(self.probabilities)
+
+    # -- forecast ---------------------------------------------------------------------------------
+    def steps_to_go(self) -> np.ndarray:
+        """Per goal, the remaining steps under its most probable horizon hypothesis (G,)."""
+        G = len(self.goals)
+        if self.horizon.mode == "stationary":
+            return np.full(G, -1)
+        a = self._loglik + self._log_h[:, None]
+        best = np.argmax(a, axis=0)
+        return np.maximum(self._lengths[best] - self.steps, 0)
+
+    def forecast(self, steps: int = 30, with_cov: bool = False) -> Forecast:
+        """Mean future path per goal from the current state, ``z <- (A - B K_k) z`` down the
+        remaining time-to-go (stationary: the DARE gain), back in world coordinates by adding
+        ``x_g``; covariance ``S <- Acl S Acl^T + B Su B^T``. Paths hold still once time-to-go is 0."""
+        if self._x_prev is None:
+            raise ValueError("no state yet")
+        G = len(self.goals)
+        z = np.repeat(self._x_prev[None, :], G, axis=0)
+        z[:, 0:3] -= self.goals
+        means = np.empty((G, steps + 1, 3))
+        means[:, 0] = self._x_prev[0:3]
+        cov = np.zeros((G, steps + 1, 3, 3)) if with_cov else None
+        S = np.zeros((G, z.shape[1], z.shape[1])) if with_cov else None
+        togo = self.steps_to_go()
+        B = self.lqr.B
+        if self.horizon.mode == "stationary":
+            st = self.lqr.stationary
+            Acl = self.lqr.A - B @ st.K
+            Su = np.linalg.inv(2.0 * st.Huu)
+            BSB = B @ Su @ B.T
+            for j in range(1, steps + 1):
+                z = z @ Acl.T
+                means[:, j] = z[:, 0:3] + self.goals
+                if with_cov:
+                    S = Acl @ S @ Acl.T + BSB
+                    cov[:, j] = S[:, 0:3, 0:3]
+        else:
+            c = self.lqr.cache(int(togo.max()) if len(togo) else 1)
+            BSB = B[None] @ c.Su @ B.T[None]  # (k, n, n)
+            for j in range(1, steps + 1):
+                k = togo - (j - 1)
+                moving = k >= 1
+                kk = np.where(moving, k, 1)
+                z_next = np.einsum("gij,gj->gi", c.Acl[kk], z)
+                z = np.where(moving[:, None], z_next, z)
+                means[:, j] = z[:, 0:3] + self.goals
+                if with_cov:
+                    S_next = c.Acl[kk] @ S @ c.Acl[kk].transpose(0, 2, 1) + BSB[kk]
+                    S = np.where(moving[:, None, None], S_next, S)
+                    cov[:, j] = S[:, 0:3, 0:3]
+        mixture = np.einsum("g,gsi->si", self.probabilities, means)
+        return Forecast(means=means, mixture=mixture, cov=cov, steps_to_go=togo)

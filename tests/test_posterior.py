@@ -1,0 +1,137 @@
+"""Incremental goal posterior: Bayes over goals and horizon hypotheses, priors, forecast."""
+import numpy as np
+import pytest
+
+from conftest import random_psd
+from intentd.daemon.estimation import states_from_positions
+from intentd.daemon.model.likelihood import loglik_value_difference
+from intentd.daemon.model.lqr import InverseLQR, goal_states
+from intentd.daemon.model.posterior import GoalPosterior, Horizon, Prior
+
+DT = 1 / 30
+GOALS = np.array([[0.3, 0.5, 0.0], [-0.2, 0.45, 0.05], [0.05, 0.6, -0.1], [0.0, 0.9, 0.0]])
+
+
+@pytest.fixture
+def lqr(rng):
+    return InverseLQR(random_psd(rng, 13, 0.5), random_psd(rng, 10, 2.0), DT, k_max=40)
+
+
+def reach(rng, T, goal):
+    s = np.linspace(0, 1, T)[:, None]
+    mj = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+    return states_from_positions(mj * goal + rng.normal(scale=0.003, size=(T, 3)), DT)
+
+
+def softmax(x):
+    p = np.exp(x - x.max())
+    return p / p.sum()
+
+
+def test_known_horizon_equals_batch_value_difference(rng, lqr):
+    X = reach(rng, 14, GOALS[1])
+    post = GoalPosterior(lqr, GOALS, Horizon("known"), length=len(X))
+    cache = lqr.cache()
+    for n in range(1, len(X) + 1):
+        p = post.update(X[n - 1])
+        np.testing.assert_allclose(p.sum(), 1.0, rtol=1e-12)
+        if n == 1:
+            np.testing.assert_allclose(p, 0.25)
+            continue
+        ll = np.array([loglik_value_difference(cache, lqr.M, X, g, len(X), n) for g in GOALS])
+        np.testing.assert_allclose(post.log_likelihood, ll, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(p, softmax(ll), rtol=1e-9, atol=1e-12)
+
+
+def test_hypotheses_marginalise_and_die(rng, lqr):
+    X = reach(rng, 12, GOALS[0])
+    lengths = (6, 10, 12, 20)
+    log_h = np.log(np.array([0.1, 0.3, 0.4, 0.2]))
+    post = GoalPosterior(lqr, GOALS, Horizon("hypotheses", lengths, tuple(log_h)))
+    cache = lqr.cache()
+    for n in range(1, len(X) + 1):
+        post.update(X[n - 1])
+    terms = []
+    for T, lh in zip(lengths, log_h):
+        if T < len(X):
+            continue  # the reach outlasted this hypothesis
+        terms.append(lh + np.array([loglik_value_difference(cache, lqr.M, X, g, T, len(X)) for g in GOALS]))
+    ref = np.logaddexp.reduce(np.array(terms), axis=0)
+    np.testing.assert_allclose(post.log_likelihood, ref, rtol=1e-11, atol=1e-9)
+    np.testing.assert_allclose(post.probabilities, softmax(ref), rtol=1e-9)
+
+
+def test_exhausted_hypotheses_hold_the_evidence(rng, lqr):
+    X = reach(rng, 10, GOALS[0])
+    post = GoalPosterior(lqr, GOALS, Horizon("hypotheses", (4, 5), (np.log(0.5), np.log(0.5))))
+    for x in X[:5]:
+        post.update(x)
+    held = post.probabilities.copy()
+    for x in X[5:]:
+        post.update(x)
+    assert post.exhausted
+    np.testing.assert_allclose(post.probabilities, held)
+
+
+def test_stationary_mode_uses_the_dare_gain(rng, lqr):
+    X = reach(rng, 9, GOALS[2])
+    post = GoalPosterior(lqr, GOALS, Horizon("stationary"))
+    for x in X:
+        post.update(x)
+    st = lqr.stationary
+    ref = np.zeros(len(GOALS))
+    for gi, g in enumerate(GOALS):
+        z = X - goal_states(g)[0]
+        for tau in range(len(X) - 1):
+            r = X[tau + 1, 3:6] + st.K @ z[tau]
+            ref[gi] += -r @ st.Huu @ r + 0.5 * st.logdet_Huu - 1.5 * np.log(np.pi)
+    np.testing.assert_allclose(post.log_likelihood, ref, rtol=1e-11)
+
+
+def test_priors_and_floor(rng, lqr):
+    X = reach(rng, 10, GOALS[0])
+    base = GoalPosterior(lqr, GOALS, Horizon("known"), length=10)
+    dist = GoalPosterior(lqr, GOALS, Horizon("known"), Prior("distance", beta=4.0), length=10)
+    floored = GoalPosterior(lqr, GOALS, Horizon("known"), Prior("uniform", floor=0.2), length=10)
+    for x in X[:6]:
+        base.update(x), dist.update(x), floored.update(x)
+    d = np.linalg.norm(GOALS - X[5, :3], axis=1)
+    np.testing.assert_allclose(dist.probabilities, softmax(base.log_likelihood - 4.0 * d), rtol=1e-9)
+    np.testing.assert_allclose(floored.probabilities, 0.8 * base.probabilities + 0.05, rtol=1e-12)
+    assert floored.probabilities.min() >= 0.05 - 1e-15
+    ext = np.array([0.7, 0.1, 0.1, 0.1])
+    base.set_prior(ext)
+    np.testing.assert_allclose(base.probabilities, softmax(base.log_likelihood + np.log(ext)), rtol=1e-9)
+    base.set_prior(None)
+    np.testing.assert_allclose(base.probabilities, softmax(base.log_likelihood), rtol=1e-9)
+    with pytest.raises(ValueError):
+        base.set_prior(np.array([1.0, -1.0, 0.0, 0.0]))
+
+
+def test_goal_set_change_reuses_the_cache(rng, lqr):
+    post = GoalPosterior(lqr, GOALS, Horizon("known"), length=8)
+    cache_before = lqr.cache()
+    post.reset(GOALS[:2], length=8)
+    assert lqr.cache() is cache_before
+    assert post.update(np.r_[np.zeros(9), 1.0]).shape == (2,)
+
+
+def test_forecast_mean_converges_to_the_goal(rng):
+    M = random_psd(rng, 13, 0.5)
+    Mf = np.zeros((10, 10))
+    Mf[:3, :3] = 1e5 * np.eye(3)  # a stiff final cost: the mean path must end at the goal
+    Mf[3:9, 3:9] = 1e2 * np.eye(6)
+    lqr = InverseLQR(M, Mf, DT, k_max=40)
+    X = reach(rng, 25, GOALS[3])
+    post = GoalPosterior(lqr, GOALS, Horizon("known"), length=30)
+    for x in X[:10]:
+        post.update(x)
+    fc = post.forecast(steps=25, with_cov=True)
+    assert fc.means.shape == (4, 26, 3) and fc.mixture.shape == (26, 3)
+    np.testing.assert_allclose(fc.means[:, 0], np.broadcast_to(X[9, :3], (4, 3)))
+    np.testing.assert_array_equal(fc.steps_to_go, 20)
+    np.testing.assert_allclose(fc.means[:, -1], GOALS, atol=5e-3)  # from 0.3-0.9 m away
+    np.testing.assert_allclose(fc.mixture, np.einsum("g,gsi->si", post.probabilities, fc.means))
+    # covariance grows from zero and stays symmetric PSD
+    assert np.all(fc.cov[:, 0] == 0)
+    assert np.all(np.linalg.eigvalsh(fc.cov[:, 5]) >= -1e-12)
