@@ -1,0 +1,458 @@
+"""Handover behaviour: meet the predicted hand, take the block, put it at the predicted target.
+
+Mitra et al. (section 2 and the experiment design): "the robot moves to the predicted hand
+trajectory for takeover and delivers the block to the predicted target by the user". Here:
+
+* **Takeover point** (:func:`choose_takeover`, pure). The MAP goal's forecast is a path
+  ``f_1..f_S`` with the hand due at ``t_k = t_pred + k dt``. With the robot's estimated time to get
+  to each point ``r_k`` (:meth:`Robot.time_to_reach`, inf outside the workspace), the takeover point
+  is the earliest ``k`` with ``now + r_k + margin <= t_k``: the first place the robot can be
+  waiting before the hand arrives. If there is none, the reachable point the hand reaches last
+  (where the reach ends) is taken and the plan is marked late.
+* **Re-planning** (:func:`needs_replan`, pure), on a new confident prediction: when the MAP goal
+  switches, or the current takeover point is more than ``replan_tolerance`` from the newly
+  predicted path (it has moved off the path), or the plan has become late while the new choice is
+  on time.
+* **Phases** (:class:`HandoverBehaviour`): ``idle`` until the MAP probability reaches
+  ``threshold`` (default 0.8); ``approach`` the takeover point; ``wait`` there; the hand inside
+  ``capture_radius`` of the gripper (in approach or wait) means the block is taken: ``carry`` it to
+  above the target, ``deliver`` (lower, release, let it settle), ``done``. ``missed`` when the hand
+  comes to rest (speed below ``still_speed`` for ``still_time``) or the reach is declared over
+  without a capture. The delivery target is the MAP goal at the moment of capture (after the
+  hand lets go its motion says nothing more about the goal).
+* **Waiting baseline** (``mode="wait"``): no prediction; wait for the hand to come to rest, go to
+  it, take the block, deliver it to the goal nearest the resting hand.
+
+Per episode (:func:`run_episode`, :func:`compare_with_baseline`): handover success, time from reach
+onset to handover, the goal the block physically landed at (nearest goal within
+``delivery_radius`` of its final position), correct delivery, and the time saved against the
+waiting baseline on the same hand trajectory.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from intentd.sim_bridge.robot import Robot
+
+PHASES = ("idle", "approach", "wait", "carry", "deliver", "done", "missed")
+
+
+@dataclass(frozen=True)
+class HandoverPrediction:
+    """The part of a prediction the behaviour uses.
+
+    ``means[g, k]`` is goal g's forecast hand position at ``t + (k + 1) dt`` (the model's grid).
+    """
+
+    t: float
+    goal_ids: tuple[str, ...]
+    probabilities: np.ndarray  # (G,), sums to one
+    means: np.ndarray  # (G, S, 3)
+    dt: float
+    mixture: np.ndarray | None = None  # (S, 3)
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.probabilities, dtype=float)
+        means = np.asarray(self.means, dtype=float)
+        G = len(self.goal_ids)
+        if p.shape != (G,) or means.ndim != 3 or means.shape[0] != G or means.shape[2] != 3:
+            raise ValueError(
+                f"prediction shapes disagree: {G} goals, probabilities {p.shape}, means {means.shape}"
+            )
+        if not np.isclose(p.sum(), 1.0, atol=1e-6) or np.any(p < 0):
+            raise ValueError(f"probabilities must be non-negative and sum to one (sum {p.sum():.6g})")
+        if not self.dt > 0:
+            raise ValueError(f"forecast dt must be positive, got {self.dt}")
+        object.__setattr__(self, "probabilities", p)
+        object.__setattr__(self, "means", means)
+
+    @property
+    def map_index(self) -> int:
+        return int(np.argmax(self.probabilities))
+
+    @property
+    def map_goal(self) -> str:
+        return self.goal_ids[self.map_index]
+
+    @property
+    def confidence(self) -> float:
+        return float(self.probabilities[self.map_index])
+
+    def forecast_times(self) -> np.ndarray:
+        """(S,) absolute times of the forecast points."""
+        return self.t + self.dt * np.arange(1, self.means.shape[1] + 1)
+
+
+@dataclass(frozen=True)
+class TakeoverChoice:
+    index: int  # forecast step
+    point: np.ndarray  # (3,)
+    hand_time: float  # absolute time the hand is due there
+    robot_time: float  # absolute time the robot is estimated to be there
+    on_time: bool  # robot_time + margin <= hand_time
+
+
+def choose_takeover(
+    path: np.ndarray, hand_times: np.ndarray, robot_times: np.ndarray, margin: float
+) -> TakeoverChoice | None:
+    """The earliest path point the robot reaches ``margin`` before the hand (pure, vectorised).
+
+    ``path`` (S, 3), ``hand_times`` (S,) absolute, ``robot_times`` (S,) absolute (inf when
+    unreachable). Falls back to the reachable point the hand reaches last (``on_time=False``);
+    returns None when no point is reachable.
+    """
+    path = np.asarray(path, dtype=float)
+    hand_times = np.asarray(hand_times, dtype=float)
+    robot_times = np.asarray(robot_times, dtype=float)
+    if path.ndim != 2 or path.shape[1] != 3 or hand_times.shape != (len(path),) or robot_times.shape != hand_times.shape:
+        raise ValueError(f"shapes disagree: path {path.shape}, hand {hand_times.shape}, robot {robot_times.shape}")
+    on_time = robot_times + margin <= hand_times
+    if np.any(on_time):
+        k = int(np.argmax(on_time))
+    else:
+        reachable = np.flatnonzero(np.isfinite(robot_times))
+        if reachable.size == 0:
+            return None
+        k = int(reachable[-1])
+    return TakeoverChoice(
+        index=k,
+        point=path[k].copy(),
+        hand_time=float(hand_times[k]),
+        robot_time=float(robot_times[k]),
+        on_time=bool(on_time[k]),
+    )
+
+
+def distance_to_path(point: np.ndarray, path: np.ndarray) -> float:
+    """Distance from ``point`` (3,) to the polyline ``path`` (S, 3), vectorised over segments."""
+    path = np.asarray(path, dtype=float)
+    point = np.asarray(point, dtype=float)
+    if len(path) == 1:
+        return float(np.linalg.norm(point - path[0]))
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    denom = np.einsum("ij,ij->i", ab, ab)
+    s = np.clip(np.einsum("ij,ij->i", point - a, ab) / np.where(denom > 0, denom, 1.0), 0.0, 1.0)
+    nearest = a + s[:, None] * ab
+    return float(np.min(np.linalg.norm(point - nearest, axis=1)))
+
+
+def needs_replan(
+    current_goal: str | None,
+    current: TakeoverChoice | None,
+    new_goal: str,
+    new: TakeoverChoice | None,
+    new_path: np.ndarray,
+    tolerance: float,
+) -> bool:
+    """Whether a new confident prediction should replace the current plan (rules in the module doc)."""
+    if new is None:
+        return False
+    if current is None or current_goal != new_goal:
+        return True
+    if distance_to_path(current.point, new_path) > tolerance:
+        return True
+    return (not current.on_time) and new.on_time and float(np.linalg.norm(new.point - current.point)) > tolerance
+
+
+@dataclass
+class HandoverConfig:
+    threshold: float = 0.8  # MAP probability that starts the approach
+    margin: float = 0.15  # s the robot should be waiting before the hand arrives
+    replan_tolerance: float = 0.03  # m
+    capture_radius: float = 0.05  # m, hand to gripper
+    arrive_tolerance: float = 0.01  # m, gripper to takeover point: approach -> wait
+    still_speed: float = 0.03  # m/s, the hand counts as at rest below this
+    still_time: float = 0.25  # s at rest before the baseline moves / the predictive robot gives up
+    carry_height: float = 0.12  # m above the target while carrying
+    place_clearance: float = 0.008  # m between block and table when released
+    settle_time: float = 0.3  # s after release before done
+    delivery_radius: float = 0.06  # m, block final position to goal for a delivery to count
+    speed_smoothing: float = 0.3  # EMA weight of the newest hand speed estimate
+
+
+@dataclass
+class HandoverEvent:
+    t: float
+    kind: str  # phase name entered, or "replan", "grasp", "release", "clamped"
+    detail: dict = field(default_factory=dict)
+
+
+class HandoverBehaviour:
+    """The handover state machine around a :class:`Robot` (one tick per control period).
+
+    ``mode="predict"`` follows predictions, ``mode="wait"`` is the waiting baseline. Call
+    :meth:`start_reach` at reach onset, then :meth:`tick` every control period with the hand
+    position and the newest prediction (or None when nothing new arrived).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        goal_ids: Sequence[str],
+        goal_positions: np.ndarray,
+        config: HandoverConfig | None = None,
+        mode: str = "predict",
+    ) -> None:
+        if mode not in ("predict", "wait"):
+            raise ValueError(f"mode must be 'predict' or 'wait', got {mode!r}")
+        self.robot = robot
+        self.config = config or HandoverConfig()
+        self.mode = mode
+        self.set_goals(goal_ids, goal_positions)
+        self.start_reach(0.0)
+
+    def set_goals(self, goal_ids: Sequence[str], goal_positions: np.ndarray) -> None:
+        positions = np.asarray(goal_positions, dtype=float)
+        if positions.shape != (len(goal_ids), 3) or len(goal_ids) == 0:
+            raise ValueError(f"{len(goal_ids)} goal ids but positions of shape {positions.shape}")
+        self.goal_ids = tuple(goal_ids)
+        self.goal_positions = positions
+
+    def start_reach(self, t: float, hand_xyz: np.ndarray | None = None) -> None:
+        """Reset for a new reach starting at time ``t`` from ``hand_xyz`` (the robot keeps its pose)."""
+        self._onset_hand = None if hand_xyz is None else np.asarray(hand_xyz, dtype=float).copy()
+        self.phase = "idle"
+        self.t_onset = float(t)
+        self.t_grasp: float | None = None
+        self.t_release: float | None = None
+        self.plan: TakeoverChoice | None = None
+        self.plan_goal: str | None = None
+        self.delivery_goal: str | None = None
+        self.events: list[HandoverEvent] = []
+        self.replans = 0
+        self._last_hand: tuple[float, np.ndarray] | None = None
+        self._hand_speed = np.inf
+        self._still_since: float | None = None
+        self._hand_stopped_at: np.ndarray | None = None
+        self._target = self.robot.setpoint.copy()
+        self._last_prediction: HandoverPrediction | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def _enter(self, phase: str, t: float, **detail) -> None:
+        self.phase = phase
+        self.events.append(HandoverEvent(t, phase, detail))
+
+    def _update_hand(self, t: float, hand: np.ndarray) -> None:
+        if self._last_hand is not None:
+            t0, p0 = self._last_hand
+            if t > t0:
+                speed = float(np.linalg.norm(hand - p0) / (t - t0))
+                w = self.config.speed_smoothing
+                self._hand_speed = speed if not np.isfinite(self._hand_speed) else (1 - w) * self._hand_speed + w * speed
+        self._last_hand = (t, hand.copy())
+        if self._hand_speed < self.config.still_speed:
+            if self._still_since is None:
+                self._still_since = t
+        else:
+            self._still_since = None
+
+    def hand_at_rest(self, t: float) -> bool:
+        return self._still_since is not None and t - self._still_since >= self.config.still_time
+
+    def _plan_from(self, prediction: HandoverPrediction, now: float) -> tuple[str, TakeoverChoice | None, np.ndarray]:
+        g = prediction.map_index
+        path = prediction.means[g]
+        robot_times = now + np.asarray(self.robot.time_to_reach(path))
+        choice = choose_takeover(path, prediction.forecast_times(), robot_times, self.config.margin)
+        return prediction.goal_ids[g], choice, path
+
+    def _consider(self, prediction: HandoverPrediction, now: float) -> None:
+        if prediction.confidence < self.config.threshold:
+            return
+        goal, choice, path = self._plan_from(prediction, now)
+        if choice is None:
+            return
+        if needs_replan(self.plan_goal, self.plan, goal, choice, path, self.config.replan_tolerance):
+            first = self.plan is None
+            self.plan, self.plan_goal = choice, goal
+            if not first:
+                self.replans += 1
+                self.events.append(HandoverEvent(now, "replan", {"goal": goal, "point": choice.point.tolist()}))
+            if self.phase in ("idle", "wait") or first:
+                self._enter("approach", now, goal=goal, point=choice.point.tolist(), on_time=choice.on_time)
+            self._target = choice.point.copy()
+
+    def _goal_position(self, goal: str) -> np.ndarray:
+        return self.goal_positions[self.goal_ids.index(goal)]
+
+    def _nearest_goal(self, xyz: np.ndarray) -> tuple[str, float]:
+        d = np.linalg.norm(self.goal_positions - xyz, axis=1)
+        k = int(np.argmin(d))
+        return self.goal_ids[k], float(d[k])
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self, now: float, hand_xyz: np.ndarray | None, prediction: HandoverPrediction | None = None):
+        """Advance one control period: update the state machine, then step the robot once."""
+        cfg = self.config
+        robot = self.robot
+        if hand_xyz is not None:
+            hand = np.asarray(hand_xyz, dtype=float)
+            self._update_hand(now, hand)
+            if robot.has_scene:
+                robot.set_hand(hand)
+        else:
+            hand = None if self._last_hand is None else self._last_hand[1]
+        if prediction is not None:
+            self._last_prediction = prediction
+
+        if self.phase in ("idle", "approach", "wait"):
+            if self.mode == "predict" and prediction is not None:
+                self._consider(prediction, now)
+            elif self.mode == "wait" and self.phase == "idle" and hand is not None and self.hand_at_rest(now):
+                self._hand_stopped_at = hand.copy()
+                self.plan = TakeoverChoice(-1, hand.copy(), now, now + float(robot.time_to_reach(hand)), True)
+                self.plan_goal = self._nearest_goal(hand)[0]
+                self._target = hand.copy()
+                self._enter("approach", now, goal=self.plan_goal, point=hand.tolist(), on_time=True)
+
+            gripper = robot.gripper_position()
+            if self.phase in ("approach", "wait") and hand is not None and np.linalg.norm(hand - gripper) <= cfg.capture_radius:
+                robot.grasp()
+                self.t_grasp = now
+                if self.mode == "predict":
+                    self.delivery_goal = self._last_prediction.map_goal if self._last_prediction else self.plan_goal
+                else:
+                    self.delivery_goal = self._nearest_goal(hand)[0]
+                self.events.append(HandoverEvent(now, "grasp", {"hand": hand.tolist()}))
+                self._enter("carry", now, goal=self.delivery_goal)
+                above = self._goal_position(self.delivery_goal) + [0.0, 0.0, cfg.carry_height]
+                self._target = robot.workspace.clamp(above - self._block_offset())[0]
+            elif self.phase == "approach" and np.linalg.norm(gripper - self._target) <= cfg.arrive_tolerance:
+                self._enter("wait", now, point=self._target.tolist())
+            elif self.mode == "predict" and hand is not None and self.hand_at_rest(now) and self._moved_since_onset(hand):
+                self._enter("missed", now, hand=hand.tolist())
+
+        elif self.phase == "carry":
+            if np.linalg.norm(robot.gripper_position() - self._target) <= cfg.arrive_tolerance:
+                # Lower until the block (not the gripper) is place_clearance above the goal,
+                # as far as the workspace floor allows.
+                place = self._goal_position(self.delivery_goal) + [0.0, 0.0, robot.block_half_size + cfg.place_clearance]
+                self._target = robot.workspace.clamp(place - self._block_offset())[0]
+                self._enter("deliver", now, goal=self.delivery_goal)
+        elif self.phase == "deliver":
+            if self.t_release is None and np.linalg.norm(robot.gripper_position() - self._target) <= cfg.arrive_tolerance:
+                robot.release()
+                self.t_release = now
+                self.events.append(HandoverEvent(now, "release", {"block": robot.block_position().tolist()}))
+                self._target = self._target + np.array([0.0, 0.0, cfg.carry_height])
+            elif self.t_release is not None and now - self.t_release >= cfg.settle_time:
+                goal, dist = self._nearest_goal(robot.block_position())
+                self._enter("done", now, delivered=goal if dist <= cfg.delivery_radius else None)
+
+        report = robot.step_to(self._target)
+        if report.clamped and (not self.events or self.events[-1].kind != "clamped"):
+            self.events.append(HandoverEvent(now, "clamped", {"requested": report.requested.tolist()}))
+        return report
+
+    def _block_offset(self) -> np.ndarray:
+        """Block centre relative to the gripper site (fixed while it is welded to the gripper)."""
+        return self.robot.block_position() - self.robot.gripper_position()
+
+    def _moved_since_onset(self, hand: np.ndarray) -> bool:
+        """The hand has left its onset position (a hand resting before the reach is not a miss)."""
+        if self._onset_hand is None:
+            return True
+        return float(np.linalg.norm(hand - self._onset_hand)) > 0.05
+
+    @property
+    def target(self) -> np.ndarray:
+        """The gripper target of the current phase."""
+        return self._target.copy()
+
+    @property
+    def finished(self) -> bool:
+        return self.phase in ("done", "missed")
+
+
+@dataclass
+class EpisodeResult:
+    mode: str
+    success: bool  # the block was taken from the hand
+    handover_time: float | None  # s from reach onset to the grasp
+    delivered_goal: str | None  # goal the block landed at (within delivery_radius)
+    correct_delivery: bool
+    final_phase: str
+    replans: int
+    events: list[HandoverEvent]
+    block_position: np.ndarray
+
+
+def hand_at(t: float, times: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """Hand position at ``t`` by linear interpolation of the samples (held at both ends)."""
+    return np.array([np.interp(t, times, positions[:, i]) for i in range(3)])
+
+
+PredictionSource = Callable[[float, np.ndarray], HandoverPrediction | None]
+
+
+def run_episode(
+    robot: Robot,
+    times: np.ndarray,
+    hand: np.ndarray,
+    goal_ids: Sequence[str],
+    goal_positions: np.ndarray,
+    true_goal: str,
+    *,
+    mode: str = "predict",
+    predictions: PredictionSource | None = None,
+    config: HandoverConfig | None = None,
+    tail: float = 4.0,
+) -> EpisodeResult:
+    """Simulate one reach: the hand follows ``times``/``hand`` (held at the end), the robot ticks.
+
+    ``predictions(t, hand_so_far)`` returns a new prediction or None (only used in "predict"
+    mode). The robot starts from its home pose with the block in the hand. The run ends when the
+    behaviour is done or missed, or ``tail`` seconds after the last hand sample.
+    """
+    times = np.asarray(times, dtype=float)
+    hand = np.asarray(hand, dtype=float)
+    robot.reset(hand_xyz=hand[0])
+    behaviour = HandoverBehaviour(robot, goal_ids, goal_positions, config, mode=mode)
+    behaviour.start_reach(float(times[0]), hand[0])
+    dt = robot.control_dt
+    t = float(times[0])
+    end = float(times[-1]) + tail
+    while t <= end and not behaviour.finished:
+        seen = hand[times <= t]
+        hand_now = hand_at(t, times, hand)
+        pred = predictions(t, seen) if (predictions is not None and mode == "predict") else None
+        behaviour.tick(t, hand_now, pred)
+        t += dt
+    delivered = None
+    if behaviour.phase == "done":
+        delivered = behaviour.events[-1].detail.get("delivered")
+    return EpisodeResult(
+        mode=mode,
+        success=behaviour.t_grasp is not None,
+        handover_time=None if behaviour.t_grasp is None else behaviour.t_grasp - float(times[0]),
+        delivered_goal=delivered,
+        correct_delivery=delivered == true_goal,
+        final_phase=behaviour.phase,
+        replans=behaviour.replans,
+        events=list(behaviour.events),
+        block_position=robot.block_position(),
+    )
+
+
+def compare_with_baseline(
+    robot: Robot,
+    times: np.ndarray,
+    hand: np.ndarray,
+    goal_ids: Sequence[str],
+    goal_positions: np.ndarray,
+    true_goal: str,
+    predictions: PredictionSource,
+    config: HandoverConfig | None = None,
+) -> dict:
+    """Predictive run and waiting-baseline run on the same reach; ``time_saved`` = baseline - predictive."""
+    pred = run_episode(robot, times, hand, goal_ids, goal_positions, true_goal, mode="predict",
+                       predictions=predictions, config=config)
+    base = run_episode(robot, times, hand, goal_ids, goal_positions, true_goal, mode="wait", config=config)
+    saved = None
+    if pred.handover_time is not None and base.handover_time is not None:
+        saved = base.handover_time - pred.handover_time
+    return {"predict": pred, "wait": base, "time_saved": saved}

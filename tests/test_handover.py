@@ -1,0 +1,219 @@
+"""Handover behaviour: the pure takeover choice and the state machine on the real MuJoCo arm."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from intentd.sim_bridge.handover import (
+    HandoverBehaviour,
+    HandoverConfig,
+    HandoverPrediction,
+    TakeoverChoice,
+    choose_takeover,
+    compare_with_baseline,
+    distance_to_path,
+    needs_replan,
+    run_episode,
+)
+from intentd.sim_bridge.robot import Robot
+
+GOALS = ("yellow", "black", "red", "green")
+# Mitra's geometry: {yellow, green} 1.15 m and {black, red} 0.95 m from the user, symmetric.
+POSITIONS = np.array([[-0.45, 1.06, 0.0], [-0.30, 0.90, 0.0], [0.30, 0.90, 0.0], [0.45, 1.06, 0.0]])
+REST = np.array([0.0, 0.20, 0.10])
+FORECAST_DT = 1 / 30
+FORECAST_STEPS = 40
+REACH_TIME = 1.6
+
+
+def reach(goal: int, t: np.ndarray, duration: float = REACH_TIME) -> np.ndarray:
+    """A minimum-jerk reach from rest to just above a goal, lifted over the table."""
+    s = np.clip(t / duration, 0.0, 1.0)[:, None]
+    s = 10 * s**3 - 15 * s**4 + 6 * s**5
+    p = REST + (POSITIONS[goal] + [0, 0, 0.03] - REST) * s
+    p[:, 2] += 0.12 * np.sin(np.pi * s[:, 0])
+    return p
+
+
+def hand_samples(goal: int) -> tuple[np.ndarray, np.ndarray]:
+    times = np.arange(0.0, REACH_TIME + 1e-9, 1 / 30)
+    return times, reach(goal, times)
+
+
+def scripted_predictions(times: np.ndarray, belief):
+    """One prediction per new hand sample; ``belief(progress) -> (G,)`` probabilities.
+
+    Each goal's forecast is the minimum-jerk reach to that goal (for the true goal, the real future).
+    """
+    state = {"last": -1}
+
+    def source(t: float, seen: np.ndarray):
+        k = len(seen) - 1
+        if k < 0 or k == state["last"]:
+            return None
+        state["last"] = k
+        t_k = times[k]
+        future = t_k + FORECAST_DT * np.arange(1, FORECAST_STEPS + 1)
+        means = np.stack([reach(g, future) for g in range(len(GOALS))])
+        return HandoverPrediction(t=t_k, goal_ids=GOALS, probabilities=belief(t_k / REACH_TIME), means=means,
+                                  dt=FORECAST_DT)
+
+    return source
+
+
+def confident_in(goal: int, by: float = 0.15):
+    def belief(progress: float) -> np.ndarray:
+        p = min(0.97, 0.25 + 0.75 * progress / by)
+        probs = np.full(len(GOALS), (1 - p) / (len(GOALS) - 1))
+        probs[goal] = p
+        return probs
+
+    return belief
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return Robot.load()
+
+
+# ---------------------------------------------------------------- pure functions
+
+
+def test_choose_takeover_earliest_on_time_point() -> None:
+    path = np.stack([np.linspace(0, 1, 11), np.zeros(11), np.zeros(11)], axis=1)
+    hand_times = np.linspace(0.1, 1.1, 11)
+    robot_times = np.full(11, 0.6)  # the robot needs 0.6 s anywhere
+    c = choose_takeover(path, hand_times, robot_times, margin=0.15)
+    # first k with 0.6 + 0.15 <= 0.1 + 0.1 k  ->  k = 7 (0.8 >= 0.75)
+    assert c.index == 7 and c.on_time
+    np.testing.assert_allclose(c.point, [0.7, 0, 0])
+    assert c.hand_time == pytest.approx(0.8) and c.robot_time == pytest.approx(0.6)
+    # A larger margin moves the point later along the path.
+    assert choose_takeover(path, hand_times, robot_times, margin=0.35).index == 9
+
+
+def test_choose_takeover_skips_unreachable_and_falls_back_late() -> None:
+    path = np.stack([np.linspace(0, 1, 5), np.zeros(5), np.zeros(5)], axis=1)
+    hand_times = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
+    robot_times = np.array([0.0, np.inf, 0.1, 2.0, 3.0])
+    c = choose_takeover(path, hand_times, robot_times, margin=0.15)
+    assert c.index == 2 and c.on_time  # index 0 fails the margin, index 1 is unreachable
+    late = choose_takeover(path, hand_times, np.array([5.0, 5.0, 5.0, 5.0, np.inf]), margin=0.15)
+    assert late.index == 3 and not late.on_time  # the last reachable point
+    assert choose_takeover(path, hand_times, np.full(5, np.inf), margin=0.0) is None
+    with pytest.raises(ValueError, match="shapes disagree"):
+        choose_takeover(path, hand_times[:3], robot_times, 0.1)
+
+
+def test_distance_to_path() -> None:
+    path = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 1.0, 0]])
+    assert distance_to_path(np.array([0.5, 0.3, 0]), path) == pytest.approx(0.3)
+    assert distance_to_path(np.array([1.4, 0.5, 0]), path) == pytest.approx(0.4)
+    assert distance_to_path(np.array([-1.0, 0, 0]), path) == pytest.approx(1.0)
+    assert distance_to_path(np.array([0.0, 0, 2.0]), path[:1]) == pytest.approx(2.0)
+
+
+def test_needs_replan_rules() -> None:
+    path = np.stack([np.linspace(0, 1, 11), np.zeros(11), np.zeros(11)], axis=1)
+    here = TakeoverChoice(5, path[5], 1.0, 0.5, True)
+    moved_on_path = TakeoverChoice(6, path[6], 1.1, 0.6, True)
+    assert needs_replan(None, None, "red", here, path, 0.03)
+    assert not needs_replan("red", here, "red", moved_on_path, path, 0.03)  # still on the path
+    assert needs_replan("red", here, "green", moved_on_path, path, 0.03)  # MAP switch
+    shifted = path + [0, 0.1, 0]
+    assert needs_replan("red", here, "red", TakeoverChoice(5, shifted[5], 1.0, 0.5, True), shifted, 0.03)
+    late = TakeoverChoice(5, path[5], 1.0, 0.95, False)
+    assert needs_replan("red", late, "red", TakeoverChoice(9, path[9], 1.4, 1.0, True), path, 0.03)
+    assert not needs_replan("red", here, "red", None, path, 0.03)
+
+
+def test_prediction_validation() -> None:
+    means = np.zeros((4, 5, 3))
+    with pytest.raises(ValueError, match="sum to one"):
+        HandoverPrediction(0.0, GOALS, np.array([0.5, 0.5, 0.5, 0.5]), means, FORECAST_DT)
+    with pytest.raises(ValueError, match="shapes disagree"):
+        HandoverPrediction(0.0, GOALS, np.full(4, 0.25), np.zeros((3, 5, 3)), FORECAST_DT)
+    with pytest.raises(ValueError, match="dt must be positive"):
+        HandoverPrediction(0.0, GOALS, np.full(4, 0.25), means, 0.0)
+    p = HandoverPrediction(2.0, GOALS, np.array([0.1, 0.1, 0.7, 0.1]), means, 0.1)
+    assert p.map_goal == "red" and p.confidence == pytest.approx(0.7)
+    np.testing.assert_allclose(p.forecast_times(), [2.1, 2.2, 2.3, 2.4, 2.5])
+
+
+# ---------------------------------------------------------------- the state machine on MuJoCo
+
+
+def test_predictive_handover_beats_the_waiting_baseline(robot: Robot) -> None:
+    true = GOALS.index("red")
+    times, hand = hand_samples(true)
+    res = compare_with_baseline(robot, times, hand, GOALS, POSITIONS, "red",
+                                scripted_predictions(times, confident_in(true)))
+    pred, base = res["predict"], res["wait"]
+    phases = [e.kind for e in pred.events if e.kind in ("approach", "wait", "carry", "deliver", "done")]
+    assert phases == ["approach", "wait", "carry", "deliver", "done"]
+    assert pred.success and pred.correct_delivery and pred.delivered_goal == "red"
+    assert base.success and base.correct_delivery
+    # The robot met the hand before the reach ended; the baseline only after it came to rest.
+    assert pred.handover_time < REACH_TIME < base.handover_time
+    assert res["time_saved"] == pytest.approx(base.handover_time - pred.handover_time)
+    assert res["time_saved"] > 0.5
+    # The block physically lies on the table at the red target.
+    assert np.linalg.norm(pred.block_position[:2] - POSITIONS[true][:2]) < 0.06
+    assert pred.block_position[2] == pytest.approx(robot.block_half_size, abs=3e-3)
+
+
+def test_takeover_point_lies_on_the_predicted_path(robot: Robot) -> None:
+    true = GOALS.index("black")
+    times, hand = hand_samples(true)
+    res = run_episode(robot, times, hand, GOALS, POSITIONS, "black", predictions=scripted_predictions(times, confident_in(true)))
+    approach = next(e for e in res.events if e.kind == "approach")
+    point = np.array(approach.detail["point"])
+    assert approach.detail["goal"] == "black"
+    assert distance_to_path(point, hand) < 0.01
+    grasp = next(e for e in res.events if e.kind == "grasp")
+    assert np.linalg.norm(np.array(grasp.detail["hand"]) - point) < HandoverConfig().capture_radius + 0.01
+    assert res.correct_delivery
+
+
+def test_map_switch_replans_and_delivers_to_the_new_goal(robot: Robot) -> None:
+    true = GOALS.index("red")
+    times, hand = hand_samples(true)
+
+    def belief(progress: float) -> np.ndarray:  # confidently green first, red from 40% on
+        goal = GOALS.index("green") if progress < 0.4 else true
+        return confident_in(goal, by=0.1)(progress)
+
+    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(times, belief))
+    approaches = [e.detail["goal"] for e in res.events if e.kind == "approach"]
+    assert approaches[0] == "green"
+    assert res.replans >= 1 and any(e.kind == "replan" and e.detail["goal"] == "red" for e in res.events)
+    assert res.success and res.delivered_goal == "red" and res.correct_delivery
+
+
+def test_low_confidence_never_moves_and_misses(robot: Robot) -> None:
+    true = GOALS.index("red")
+    times, hand = hand_samples(true)
+    unsure = lambda progress: np.array([0.1, 0.1, 0.7, 0.1])  # below the 0.8 threshold
+    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(times, unsure))
+    assert not any(e.kind == "approach" for e in res.events)
+    assert res.final_phase == "missed" and not res.success and not res.correct_delivery
+    # With a lower threshold the same predictions are enough.
+    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(times, unsure),
+                      config=HandoverConfig(threshold=0.6))
+    assert res.success and res.correct_delivery
+
+
+def test_wrong_confident_prediction_misses_the_hand(robot: Robot) -> None:
+    true = GOALS.index("red")
+    times, hand = hand_samples(true)
+    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red",
+                      predictions=scripted_predictions(times, confident_in(GOALS.index("yellow"))))
+    assert res.final_phase == "missed" and not res.success
+    assert res.handover_time is None
+
+
+def test_behaviour_rejects_bad_configuration(robot: Robot) -> None:
+    with pytest.raises(ValueError, match="mode"):
+        HandoverBehaviour(robot, GOALS, POSITIONS, mode="teleport")
+    with pytest.raises(ValueError, match="positions of shape"):
+        HandoverBehaviour(robot, GOALS, POSITIONS[:2])
