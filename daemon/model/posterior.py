@@ -155,12 +155,33 @@ class GoalPosterior:
         else:
             self._lengths = np.zeros(1, dtype=int)
             self._log_h = np.zeros(1)
+        if mode != "stationary" and getattr(self, "_tau_for", None) != tuple(self._lengths):
+            self._index_by_step()
+        if mode == "stationary":
+            st = self.lqr.stationary
+            self._goal_gain = self.goals @ st.K_goal.T  # K x_g per goal, fixed for the goal set
         self._loglik = np.zeros((len(self._lengths), G))
         self._x_prev: np.ndarray | None = None
         self.steps = 0  # states seen
         self.exhausted = False  # the reach outlasted every horizon hypothesis: evidence is held
         self._position = None
         self._dirty = True
+
+    def _index_by_step(self) -> None:
+        """Policy matrices of every hypothesis stacked by step ``tau`` (time-to-go
+        ``T_h - 1 - tau``), so an update slices instead of gathering. Dead hypotheses
+        (time-to-go < 1) get a log-normaliser of -inf."""
+        c = self._cache
+        L = self._lengths
+        n_steps = int(L.max()) - 1
+        k = L[None, :] - 1 - np.arange(n_steps)[:, None]  # (steps, H)
+        alive = k >= 1
+        ka = np.where(alive, k, 1)
+        self._K_by_step = np.ascontiguousarray(c.K[ka])  # (steps, H, 3, 10)
+        self._KgT_by_step = np.ascontiguousarray(c.K_goal[ka].transpose(0, 1, 3, 2))  # (steps, H, 3, 3)
+        self._Huu_by_step = np.ascontiguousarray(c.Huu[ka])
+        self._norm_by_step = np.where(alive, 0.5 * c.logdet_Huu[ka] + self._const, -np.inf)[:, :, None]
+        self._tau_for = tuple(L)
 
     def set_prior(self, prior: np.ndarray | None) -> None:
         """External prior over the current goals (e.g. the gaze prior), or None to drop it."""
@@ -187,25 +208,19 @@ class GoalPosterior:
         return self.probabilities
 
     def _add_step(self, x_prev: np.ndarray, u: np.ndarray) -> None:
+        """One ``log pi_k(u | z)`` per (hypothesis, goal), with ``K z = K x - K[:, :3] g``."""
         tau = self.steps - 1  # index of the transition being added
         if self.horizon.mode == "stationary":
             st = self.lqr.stationary
-            r = u + st.K @ x_prev - self.goals @ st.K_goal.T  # u + K z with z = x - x_g
-            quad = np.einsum("gi,ij,gj->g", r, st.Huu, r)
-            self._loglik[0] += -quad + 0.5 * st.logdet_Huu + self._const
+            r = (u + st.K @ x_prev) - self._goal_gain  # (G, 3)
+            self._loglik[0] -= np.sum((r @ st.Huu) * r, axis=1)
+            self._loglik[0] += 0.5 * st.logdet_Huu + self._const
             return
-        k = self._lengths - 1 - tau  # time-to-go of x_prev under each hypothesis
-        alive = k >= 1
-        if not np.any(alive):
+        if tau >= len(self._K_by_step):
             self.exhausted = True
             return
-        c = self._cache
-        ka = np.where(alive, k, 1)
-        Kx = c.K[ka] @ x_prev  # (H, 3)
-        r = (u + Kx)[:, None, :] - self.goals @ c.K_goal[ka].transpose(0, 2, 1)  # (H, G, 3)
-        quad = np.sum((r @ c.Huu[ka]) * r, axis=-1)  # (H, G)
-        step = -quad + (0.5 * c.logdet_Huu[ka] + self._const)[:, None]
-        self._loglik += np.where(alive[:, None], step, -np.inf)
+        r = (self._K_by_step[tau] @ x_prev + u)[:, None, :] - self.goals @ self._KgT_by_step[tau]  # (H, G, 3)
+        self._loglik += self._norm_by_step[tau] - np.sum((r @ self._Huu_by_step[tau]) * r, axis=2)
 
     # -- reading --------------------------------------------------------------------------------
     def _model_log_prior(self) -> np.ndarray | float:
@@ -224,15 +239,18 @@ class GoalPosterior:
             return m_safe + np.log(np.sum(np.exp(a - m_safe), axis=0))
 
     def _compute(self) -> np.ndarray:
-        logp = self.log_likelihood + self._model_log_prior()
-        if self._external_log_prior is not None:
-            logp = logp + self._external_log_prior
-        m = np.max(logp)
-        if not np.isfinite(m):  # every goal impossible (a zero external prior everywhere)
-            logp = np.zeros_like(logp)
-            m = 0.0
-        p = np.exp(logp - m)
-        p /= p.sum()
+        a = self._loglik + self._log_h[:, None] if len(self._log_h) > 1 else self._loglik
+        a = np.exp(a - a.max()).sum(axis=0)  # sum over hypotheses, scaled by a common constant
+        if self._external_log_prior is not None or self.prior.kind == "distance":
+            logp = np.log(a) + self._model_log_prior()
+            if self._external_log_prior is not None:
+                logp = logp + self._external_log_prior
+            m = np.max(logp)
+            if not np.isfinite(m):  # every goal impossible (a zero external prior everywhere)
+                logp = np.zeros_like(logp)
+                m = 0.0
+            a = np.exp(logp - m)
+        p = a / a.sum()
         if self.prior.floor > 0:
             p = (1.0 - self.prior.floor) * p + self.prior.floor / len(p)
         return p

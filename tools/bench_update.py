@@ -1,0 +1,129 @@
+"""``intentd bench update``: the cost of one posterior update against recomputation from scratch.
+
+For each goal count G and horizon mode, reaches are fed state by state to ``GoalPosterior.update``
+(the daemon's per-sample path: one O(G x H) vectorised step) and, in the same run on the same
+states, to a from-scratch recomputation of every goal's (and hypothesis') log-likelihood of the
+whole prefix (what a non-incremental implementation pays, growing with the reach). Percentiles are
+over individual updates; the ratio column is recomputation p50 / update p50.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
+from intentd.daemon.model.loader import default_model_path, load_model
+from intentd.daemon.model.lqr import log_policy
+from intentd.daemon.model.posterior import Horizon
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default=None, help="inverse-lqr model file (default: the shipped model)")
+    parser.add_argument("--goals", default="4,10,100,1000", help="goal counts to measure")
+    parser.add_argument("--modes", default="known,hypotheses,stationary", help="horizon modes to measure")
+    parser.add_argument("--reaches", type=int, default=40, help="reaches per configuration")
+    parser.add_argument("--length", type=int, default=30, help="states per reach")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", default=None, help="write the results as JSON to this path")
+
+
+def synthetic_reaches(rng, n: int, length: int, dt: float) -> list[np.ndarray]:
+    from intentd.daemon.estimation import states_from_positions
+
+    out = []
+    for _ in range(n):
+        goal = np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.3, 0.6), 0.0])
+        s = np.linspace(0, 1, length)[:, None]
+        p = (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5) * goal + rng.normal(scale=0.002, size=(length, 3))
+        out.append(states_from_positions(p, dt))
+    return out
+
+
+def recompute_from_scratch(post, X: np.ndarray, n: int) -> np.ndarray:
+    """Log-likelihood of the first n states for every goal and hypothesis, recomputed (G,)."""
+    lqr, goals = post.lqr, post.goals
+    z = X[:n - 1, None, :] - np.pad(goals, ((0, 0), (0, 7)))[None]  # (n-1, G, 10)
+    u = np.broadcast_to(X[1:n, None, 3:6], z.shape[:2] + (3,))
+    tau = np.arange(n - 1)
+    if post.horizon.mode == "stationary":
+        st = lqr.stationary
+        r = u + z @ st.K.T
+        return np.sum(-np.einsum("tgi,ij,tgj->tg", r, st.Huu, r) + 0.5 * st.logdet_Huu, axis=0)
+    lengths = post._lengths
+    k = lengths[:, None] - 1 - tau[None, :]  # (H, n-1)
+    alive = np.all(k >= 1, axis=1)
+    c = lqr.cache()
+    ll = np.stack([np.sum(log_policy(c, np.broadcast_to(k[h][:, None], z.shape[:2]), z, u), axis=0)
+                   if alive[h] else np.full(len(goals), -np.inf) for h in range(len(lengths))])
+    a = ll + post._log_h[:, None]
+    m = np.max(a, axis=0)
+    return m + np.log(np.sum(np.exp(a - m), axis=0))
+
+
+def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndarray], rng) -> dict:
+    goals = np.column_stack([rng.uniform(-0.4, 0.4, G), rng.uniform(0.3, 0.7, G), rng.uniform(-0.1, 0.1, G)])
+    length = len(reaches[0])
+    if mode == "known":
+        horizon = Horizon("known")
+    elif mode == "hypotheses":
+        horizon = model.horizon if model.horizon.mode == "hypotheses" else Horizon.from_durations([length] * 5)
+    else:
+        horizon = Horizon("stationary")
+    m = model.with_settings(horizon=horizon)
+    post = m.new_posterior(goals, length=length if mode == "known" else None)
+    upd, rec = [], []
+    max_err = 0.0
+    for X in reaches:
+        post.reset(length=length if mode == "known" else None)
+        for n in range(1, len(X) + 1):
+            t0 = time.perf_counter_ns()
+            post.update(X[n - 1])
+            p = post.probabilities
+            t1 = time.perf_counter_ns()
+            upd.append(t1 - t0)
+            if n >= 2:
+                t2 = time.perf_counter_ns()
+                ll = recompute_from_scratch(post, X, n)
+                q = np.exp(ll - ll.max())
+                q /= q.sum()
+                t3 = time.perf_counter_ns()
+                rec.append(t3 - t2)
+                max_err = max(max_err, float(np.max(np.abs(q - p))))
+    u = np.array(upd[len(upd) // 10:]) / 1e3  # drop warm-up
+    r = np.array(rec[len(rec) // 10:]) / 1e3
+    return {"G": G, "mode": mode, "H": int(len(post._lengths)), "update_p50_us": float(np.percentile(u, 50)),
+            "update_p99_us": float(np.percentile(u, 99)), "recompute_p50_us": float(np.percentile(r, 50)),
+            "recompute_p99_us": float(np.percentile(r, 99)), "ratio_p50": float(np.percentile(r, 50) / np.percentile(u, 50)),
+            "max_abs_diff": max_err}
+
+
+def run(args: argparse.Namespace) -> int:
+    model = load_model(args.model or default_model_path())
+    if model.kind != "inverse-lqr":
+        raise SystemExit("bench update measures inverse-lqr models")
+    rng = np.random.default_rng(args.seed)
+    reaches = synthetic_reaches(rng, args.reaches, args.length, model.dt)
+    rows = []
+    print(f"{'G':>5} {'mode':>11} {'H':>3} {'update p50':>11} {'p99':>9} {'recompute p50':>14} {'p99':>10} "
+          f"{'ratio':>7} {'max |dp|':>9}")
+    for G in (int(x) for x in args.goals.split(",")):
+        for mode in args.modes.split(","):
+            row = measure(model, G, mode, reaches, rng)
+            rows.append(row)
+            print(f"{G:5d} {mode:>11} {row['H']:3d} {row['update_p50_us']:9.1f}us {row['update_p99_us']:7.1f}us "
+                  f"{row['recompute_p50_us']:12.1f}us {row['recompute_p99_us']:8.1f}us {row['ratio_p50']:6.1f}x "
+                  f"{row['max_abs_diff']:9.1e}", flush=True)
+    by = {(r["G"], r["mode"]): r for r in rows}
+    for mode in args.modes.split(","):
+        if (10, mode) in by and (1000, mode) in by:
+            print(f"G=1000 / G=10 update p99 ({mode}): "
+                  f"{by[(1000, mode)]['update_p99_us'] / by[(10, mode)]['update_p99_us']:.1f}x")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"benchmark": "update", "reaches": args.reaches, "length": args.length, "rows": rows}, f, indent=1)
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 0

@@ -1,0 +1,95 @@
+"""``intentd predict``: per-sample goal posteriors of a model on a v1 dataset, as CSV.
+
+One row per hand sample per goal: ``episode,t,fraction,goal,probability`` with
+``fraction = (t - t_first) / (t_last - t_first)``. The posterior answering a sample has seen every
+hand sample up to it (the daemon's per-sample path, run offline).
+
+``--horizon known --smoothing none --prior uniform`` on a dataset sampled exactly at the model's
+``dt`` gives exactly the posterior of the inverse-LQR equations (first sample: v = a = 0): the
+setting an independent check of the mathematics uses.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+
+import numpy as np
+
+from intentd.daemon.model.loader import default_model_path, load_model
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default=None, help="model file (default: the shipped handover model)")
+    parser.add_argument("--data", required=True, help="v1 dataset directory")
+    parser.add_argument("--out", required=True, help="CSV file to write ('-' for standard output)")
+    parser.add_argument("--episodes", choices=("train", "valid", "test", "all"), default="test",
+                        help="which split to predict (default test; all = every episode)")
+    parser.add_argument("--prior", choices=("model", "uniform", "distance"), default="model",
+                        help="goal prior (inverse-lqr): the model's own, uniform, or distance (Gaurav eq. 17)")
+    parser.add_argument("--beta", type=float, default=None, help="distance-prior coefficient in 1/m "
+                        "(default: the model's)")
+    parser.add_argument("--horizon", choices=("model", "known", "hypotheses", "stationary"), default="model",
+                        help="reach-length handling (inverse-lqr): the model's, or known = each episode's own length")
+    parser.add_argument("--smoothing", choices=("model", "default", "none"), default="model",
+                        help="hand smoothing (inverse-lqr): the model's, the default One Euro filter, or none")
+
+
+def configured_model(args: argparse.Namespace):
+    """The model with the run-time settings of ``args`` applied (inverse-lqr only)."""
+    model = load_model(args.model or default_model_path())
+    overrides = (args.prior != "model", args.horizon != "model", args.smoothing != "model", args.beta is not None)
+    if model.kind != "inverse-lqr":
+        if any(overrides):
+            raise SystemExit(f"--prior/--beta/--horizon/--smoothing apply to inverse-lqr models, not {model.kind}")
+        return model
+    from intentd.daemon.estimation import NO_SMOOTHING, Smoothing
+    from intentd.daemon.model.posterior import Horizon, Prior
+
+    horizon = None
+    if args.horizon in ("known", "stationary"):
+        horizon = Horizon(mode=args.horizon)
+    elif args.horizon == "hypotheses":
+        if model.horizon.mode != "hypotheses":
+            raise SystemExit("--horizon hypotheses: this model has no horizon hypotheses")
+        horizon = model.horizon
+    prior = model.prior
+    if args.prior != "model" or args.beta is not None:
+        kind = prior.kind if args.prior == "model" else args.prior
+        beta = args.beta if args.beta is not None else prior.beta
+        if kind == "distance" and beta <= 0:
+            raise SystemExit("--prior distance needs --beta > 0 (this model has none fitted)")
+        prior = Prior(kind=kind, beta=beta, floor=prior.floor)
+    smoothing = {"model": None, "default": Smoothing(), "none": NO_SMOOTHING}[args.smoothing]
+    return model.with_settings(horizon=horizon, prior=prior, smoothing=smoothing)
+
+
+def run(args: argparse.Namespace) -> int:
+    from intentd.protocol.dataset import read_dataset
+
+    dataset = read_dataset(args.data)
+    model = configured_model(args)
+    episodes = dataset.split(args.episodes)
+    if not episodes:
+        raise SystemExit(f"no episodes in split {args.episodes!r}")
+    out = sys.stdout if args.out == "-" else open(args.out, "w", newline="")
+    try:
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(["episode", "t", "fraction", "goal", "probability"])
+        for i, ep in enumerate(episodes):
+            goals = dataset.goal_sets[ep.goal_set]
+            P = model.predict_proba(ep, goals)
+            span = ep.t[-1] - ep.t[0]
+            frac = (ep.t - ep.t[0]) / span if span > 0 else np.ones_like(ep.t)
+            for j in range(len(ep.t)):
+                for g, gid in enumerate(goals.ids):
+                    writer.writerow([ep.episode, repr(float(ep.t[j])), repr(float(frac[j])), gid,
+                                     repr(float(P[j, g]))])
+            if args.out != "-" and (i + 1) % 50 == 0:
+                print(f"  {i + 1}/{len(episodes)} episodes", file=sys.stderr, flush=True)
+    finally:
+        if out is not sys.stdout:
+            out.close()
+    if args.out != "-":
+        print(f"wrote {args.out}: {len(episodes)} episodes", file=sys.stderr)
+    return 0

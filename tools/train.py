@@ -1,0 +1,336 @@
+"""``intentd train``: learn the inverse-LQR goal model from a v1 dataset (Gaurav & Ziebart 2019, 4.3).
+
+Objectives: ``trajectory`` (maximum trajectory likelihood, Gaurav eq. 7-8), ``goal`` (maximum goal
+likelihood over observed fractions, Theorem 3.2 / Algorithm 1) and ``both`` (trajectory first, then
+goal likelihood initialised from it, which guarantees a start no worse than trajectory likelihood:
+Gaurav 3.1 and 4.3). Gradients are exact and full-batch (``daemon.model.likelihood``); steps are
+Adam with L1 regularisation (Gaurav 4.3: "adaptive learning rate and L1 regularization").
+
+Parameterisation keeps the model well-posed throughout: with ``s`` the typical magnitude of each
+entry of ``w = [u; z]`` (from the training data), ``M = S^-1 L L^T S^-1 + eps I`` and
+``Mf = Sz^-1 Lf Lf^T Sz^-1`` with ``S = diag(s)`` and lower-triangular factors, so M is positive
+definite (its action block too) and Mf positive semi-definite by construction; Adam moves ``L``,
+``Lf``. The L1 penalty acts on the scale-free ``L L^T`` and ``Lf Lf^T``. Early stopping keeps the
+parameters of the best validation goal log-likelihood (``valid`` split; training episodes when none).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from intentd.daemon.estimation import Smoothing, track_episode
+from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
+from intentd.daemon.model.likelihood import ReachBatch, goal_objective, trajectory_objective
+from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamics, soft_riccati
+from intentd.daemon.model.posterior import Horizon, Prior
+from intentd.protocol.dataset import Dataset, Episode
+
+DEFAULT_DT = 1.0 / 30.0
+DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+EPS_M = 1e-6
+
+
+@dataclass
+class TrainOptions:
+    objective: str = "both"
+    dt: float = DEFAULT_DT
+    fractions: tuple[float, ...] = DEFAULT_FRACTIONS
+    steps_trajectory: int = 300
+    steps_goal: int = 300
+    lr: float = 0.03
+    l1: float = 1e-4
+    validate_every: int = 10
+    seed: int = 0
+    smoothing: Smoothing = field(default_factory=Smoothing)
+    horizon_mode: str = "hypotheses"
+    prior: str = "uniform"  # "uniform" | "distance" (beta fitted on the training set)
+    floor: float = 0.0
+    progress: bool = True
+
+
+def episode_states(episodes: list[Episode], dt: float, smoothing: Smoothing) -> list[np.ndarray]:
+    return [track_episode(e.t, e.hand, dt, smoothing)[1] for e in episodes]
+
+
+def make_batch(dataset: Dataset, episodes: list[Episode], dt: float, smoothing: Smoothing) -> ReachBatch:
+    states = episode_states(episodes, dt, smoothing)
+    goals = [dataset.goal_sets[e.goal_set].positions for e in episodes]
+    true = [dataset.goal_sets[e.goal_set].index(e.goal) for e in episodes]
+    return ReachBatch.build(states, goals, true)
+
+
+def data_scales(batch: ReachBatch) -> np.ndarray:
+    """Typical magnitude of each entry of w = [u; z] over the training set (RMS, floored)."""
+    z = []
+    for e in range(batch.n_episodes):
+        o, T = batch.offset[e], batch.length[e]
+        x = batch.states[o:o + T].copy()
+        x[:, :3] -= batch.goals[e, batch.true_goal[e]]
+        z.append(x)
+    z = np.concatenate(z)
+    s_z = np.sqrt(np.mean(z ** 2, axis=0))
+    s_z = np.maximum(s_z, 1e-3)
+    s_z[N_STATE - 1] = 1.0
+    return np.concatenate([s_z[3:6], s_z])
+
+
+class Parameters:
+    """``M = S^-1 L L^T S^-1 + eps I``, ``Mf = Sz^-1 Lf Lf^T Sz^-1`` (lower-triangular L, Lf)."""
+
+    def __init__(self, scales: np.ndarray, L: np.ndarray, Lf: np.ndarray):
+        self.s = scales
+        self.L = np.tril(L)
+        self.Lf = np.tril(Lf)
+
+    @classmethod
+    def initial(cls, scales: np.ndarray) -> "Parameters":
+        # Unit cost on every normalised entry of w, and a final cost on position error: a
+        # smooth, goal-directed start from which trajectory likelihood (concave in M) climbs.
+        L = np.eye(N_W)
+        Lf = np.zeros((N_STATE, N_STATE))
+        Lf[:3, :3] = np.sqrt(10.0) * np.eye(3)
+        Lf[3:9, 3:9] = np.eye(6)
+        return cls(scales, L, Lf)
+
+    @property
+    def M_tilde(self):
+        return self.L @ self.L.T
+
+    @property
+    def Mf_tilde(self):
+        return self.Lf @ self.Lf.T
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        si = 1.0 / self.s
+        M = si[:, None] * self.M_tilde * si[None, :] + EPS_M * np.eye(N_W)
+        szi = si[N_ACTION:]
+        Mf = szi[:, None] * self.Mf_tilde * szi[None, :]
+        return (M + M.T) / 2, (Mf + Mf.T) / 2
+
+    def chain(self, dM: np.ndarray, dMf: np.ndarray, l1: float) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient of ``J - l1 (|L L^T|_1 + |Lf Lf^T|_1)`` with respect to (L, Lf)."""
+        si = 1.0 / self.s
+        szi = si[N_ACTION:]
+        G = si[:, None] * dM * si[None, :] - l1 * np.sign(self.M_tilde)
+        Gf = szi[:, None] * dMf * szi[None, :] - l1 * np.sign(self.Mf_tilde)
+        G = (G + G.T) / 2
+        Gf = (Gf + Gf.T) / 2
+        return np.tril(2.0 * G @ self.L), np.tril(2.0 * Gf @ self.Lf)
+
+
+class Adam:
+    """Adam ascent (Kingma & Ba 2015) on a list of arrays."""
+
+    def __init__(self, shapes, lr: float, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8):
+        self.lr, self.b1, self.b2, self.eps = lr, b1, b2, eps
+        self.m = [np.zeros(s) for s in shapes]
+        self.v = [np.zeros(s) for s in shapes]
+        self.t = 0
+
+    def step(self, params: list[np.ndarray], grads: list[np.ndarray]) -> list[np.ndarray]:
+        self.t += 1
+        out = []
+        for i, (p, g) in enumerate(zip(params, grads)):
+            self.m[i] = self.b1 * self.m[i] + (1 - self.b1) * g
+            self.v[i] = self.b2 * self.v[i] + (1 - self.b2) * g * g
+            mh = self.m[i] / (1 - self.b1 ** self.t)
+            vh = self.v[i] / (1 - self.b2 ** self.t)
+            out.append(p + self.lr * mh / (np.sqrt(vh) + self.eps))
+        return out
+
+
+def _evaluate(params: Parameters, batch: ReachBatch, objective: str, fractions, k_max: int, dt: float,
+              with_grad: bool):
+    M, Mf = params.matrices()
+    A, B = dynamics(dt)
+    cache = soft_riccati(A, B, M, Mf, k_max)
+    if objective == "trajectory":
+        val, dM, dMf = trajectory_objective(cache, M, batch, with_grad)
+    else:
+        val, dM, dMf, _ = goal_objective(cache, M, batch, fractions, with_grad)
+    return val, dM, dMf
+
+
+def _log(progress: bool, msg: str) -> None:
+    if progress:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def optimise(params: Parameters, train: ReachBatch, valid: ReachBatch, objective: str, steps: int,
+             opts: TrainOptions, history: list) -> Parameters:
+    """Adam on one objective; returns the parameters with the best validation goal log-likelihood."""
+    k_max = int(max(train.length.max(), valid.length.max()))
+    adam = Adam([params.L.shape, params.Lf.shape], opts.lr)
+    best = (-np.inf, params)
+    t0 = time.perf_counter()
+    for step in range(steps + 1):
+        if step % opts.validate_every == 0 or step == steps:
+            v, _, _ = _evaluate(params, valid, "goal", opts.fractions, k_max, opts.dt, False)
+            if v > best[0]:
+                best = (v, params)
+        if step == steps:
+            break
+        val, dM, dMf = _evaluate(params, train, objective, opts.fractions, k_max, opts.dt, True)
+        gL, gLf = params.chain(dM, dMf, opts.l1)
+        L, Lf = adam.step([params.L, params.Lf], [gL, gLf])
+        history.append({"objective": objective, "step": step, "train": val})
+        params = Parameters(params.s, L, Lf)
+        if step % 25 == 0:
+            _log(opts.progress, f"  {objective:>10} step {step:4d}/{steps}  train {val: .5f}  "
+                                f"best valid goal log-lik {best[0]: .5f}  ({time.perf_counter() - t0:.1f} s)")
+    return best[1]
+
+
+def fit_beta(params: Parameters, batch: ReachBatch, opts: TrainOptions) -> float:
+    """The distance-prior coefficient (Gaurav eq. 17) maximising the training goal log-likelihood."""
+    from scipy.optimize import minimize_scalar
+
+    M, Mf = params.matrices()
+    A, B = dynamics(opts.dt)
+    cache = soft_riccati(A, B, M, Mf, int(batch.length.max()))
+    n_obs = batch.observed_counts(opts.fractions)
+    last = batch.states[batch.offset[:, None] + n_obs - 1][..., :3]  # (E, F, 3)
+    dist = np.linalg.norm(last[:, :, None, :] - batch.goals[:, None, :, :], axis=-1)
+
+    def neg(beta):
+        return -goal_objective(cache, M, batch, opts.fractions, False, log_prior=-beta * dist)[0]
+
+    res = minimize_scalar(neg, bounds=(0.0, 50.0), method="bounded", options={"xatol": 1e-3})
+    return float(res.x)
+
+
+def fit_inverse_lqr(train_episodes: list[Episode], dataset: Dataset, objective: str = "both", seed: int = 0,
+                    valid_episodes: list[Episode] | None = None, **options) -> InverseLQRPredictor:
+    """Train an inverse-LQR predictor (scikit-learn style factory used by ``intentd eval``)."""
+    opts = TrainOptions(objective=objective, seed=seed, **options)
+    return train_inverse_lqr(dataset, train_episodes, valid_episodes or train_episodes, opts)
+
+
+def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: list[Episode],
+                      opts: TrainOptions) -> InverseLQRPredictor:
+    if opts.objective not in ("trajectory", "goal", "both"):
+        raise ValueError(f"objective must be trajectory, goal or both, got {opts.objective!r}")
+    t_start = time.perf_counter()
+    train = make_batch(dataset, train_eps, opts.dt, opts.smoothing)
+    valid = make_batch(dataset, valid_eps, opts.dt, opts.smoothing)
+    _log(opts.progress, f"training on {train.n_episodes} episodes, validating on {valid.n_episodes} "
+                        f"(dt {opts.dt:.4f} s, objective {opts.objective})")
+    params = Parameters.initial(data_scales(train))
+    history: list = []
+    losses = {}
+    if opts.objective in ("trajectory", "both"):
+        params = optimise(params, train, valid, "trajectory", opts.steps_trajectory, opts, history)
+        losses["trajectory_start_goal_loglik"] = _evaluate(params, train, "goal", opts.fractions,
+                                                           int(train.length.max()), opts.dt, False)[0]
+    if opts.objective in ("goal", "both"):
+        start = params
+        params = optimise(params, train, valid, "goal", opts.steps_goal, opts, history)
+        k = int(train.length.max())
+        if (_evaluate(params, train, "goal", opts.fractions, k, opts.dt, False)[0]
+                < _evaluate(start, train, "goal", opts.fractions, k, opts.dt, False)[0]):
+            params = start  # never end worse than the trajectory-likelihood start (Gaurav 3.1)
+    k = int(max(train.length.max(), valid.length.max()))
+    losses["train_trajectory_loglik"] = _evaluate(params, train, "trajectory", opts.fractions, k, opts.dt, False)[0]
+    losses["train_goal_loglik"] = _evaluate(params, train, "goal", opts.fractions, k, opts.dt, False)[0]
+    losses["valid_goal_loglik"] = _evaluate(params, valid, "goal", opts.fractions, k, opts.dt, False)[0]
+    beta = fit_beta(params, train, opts) if opts.prior == "distance" else 0.0
+    M, Mf = params.matrices()
+    if opts.horizon_mode == "hypotheses":
+        horizon = Horizon.from_durations(train.length)
+    else:
+        horizon = Horizon(mode=opts.horizon_mode)
+    k_max = max(horizon.lengths) if horizon.lengths else k
+    seconds = time.perf_counter() - t_start
+    from intentd.protocol.dataset import dataset_hash
+
+    training = {
+        "objective": opts.objective,
+        "dataset": dataset.name,
+        "dataset_hash": dataset_hash(dataset),
+        "episodes": {"train": train.n_episodes, "valid": valid.n_episodes},
+        "steps": {"trajectory": opts.steps_trajectory if opts.objective != "goal" else 0,
+                  "goal": opts.steps_goal if opts.objective != "trajectory" else 0},
+        "fractions": list(opts.fractions),
+        "lr": opts.lr,
+        "l1": opts.l1,
+        "final_losses": losses,
+        "seed": opts.seed,
+        "seconds": round(seconds, 2),
+    }
+    _log(opts.progress, f"done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items()))
+    return InverseLQRPredictor(lqr=InverseLQR(M, Mf, opts.dt, k_max=k_max), horizon=horizon,
+                               prior=Prior(kind=opts.prior, beta=beta, floor=opts.floor),
+                               smoothing=opts.smoothing, training=training)
+
+
+def split_for_training(dataset: Dataset) -> tuple[list[Episode], list[Episode]]:
+    """The ``train`` episodes (all when no episode has a split) and the ``valid`` ones (the
+    training episodes again when there are none)."""
+    train = dataset.split("train") or list(dataset.episodes)
+    valid = dataset.split("valid") or train
+    return train, valid
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="v1 dataset directory")
+    parser.add_argument("--out", required=True, help="model file to write (JSON)")
+    parser.add_argument("--kind", choices=("inverse-lqr", "grid", "medirl"), default="inverse-lqr",
+                        help="model kind (default inverse-lqr)")
+    parser.add_argument("--objective", choices=("trajectory", "goal", "both"), default="both",
+                        help="training objective; both = trajectory likelihood, then goal likelihood from it")
+    parser.add_argument("--fractions", default=",".join(str(f) for f in DEFAULT_FRACTIONS),
+                        help="observed fractions used by the goal-likelihood objective")
+    parser.add_argument("--seed", type=int, default=0)
+    lqr = parser.add_argument_group("inverse-lqr options")
+    lqr.add_argument("--dt", type=float, default=DEFAULT_DT, help="model step in seconds (default 1/30)")
+    lqr.add_argument("--steps-trajectory", type=int, default=TrainOptions.steps_trajectory)
+    lqr.add_argument("--steps-goal", type=int, default=TrainOptions.steps_goal)
+    lqr.add_argument("--lr", type=float, default=TrainOptions.lr, help="Adam step size")
+    lqr.add_argument("--l1", type=float, default=TrainOptions.l1, help="L1 weight on the normalised M and Mf")
+    lqr.add_argument("--horizon", choices=("hypotheses", "stationary", "known"), default="hypotheses",
+                     help="how the served model treats the unknown reach length")
+    lqr.add_argument("--prior", choices=("uniform", "distance"), default="uniform")
+    lqr.add_argument("--floor", type=float, default=0.0, help="uniform share mixed into every posterior")
+    lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
+    lqr.add_argument("--quiet", action="store_true", help="no progress output")
+    try:
+        from intentd.tools.train_grid import add_grid_arguments
+    except ImportError:  # the grid models are optional
+        return
+    add_grid_arguments(parser.add_argument_group("grid / medirl options"))
+
+
+def parse_fractions(text: str) -> tuple[float, ...]:
+    fr = tuple(float(x) for x in text.split(",") if x.strip())
+    if not fr or any(not 0 < f <= 1 for f in fr):
+        raise SystemExit("--fractions: comma-separated numbers in (0, 1]")
+    return fr
+
+
+def run(args: argparse.Namespace) -> int:
+    from intentd.protocol.dataset import read_dataset
+    from intentd.protocol.modelfile import write_model_file
+
+    dataset = read_dataset(args.data)
+    if args.kind in ("grid", "medirl"):
+        from intentd.tools.train_grid import train_grid
+
+        model = train_grid(dataset, args.kind, args)
+        write_model_file(args.out, model)
+        print(f"wrote {args.out}")
+        return 0
+    train_eps, valid_eps = split_for_training(dataset)
+    opts = TrainOptions(objective=args.objective, dt=args.dt, fractions=parse_fractions(args.fractions),
+                        steps_trajectory=args.steps_trajectory, steps_goal=args.steps_goal, lr=args.lr,
+                        l1=args.l1, seed=args.seed,
+                        smoothing=Smoothing() if args.smoothing == "default" else Smoothing(filter="none"),
+                        horizon_mode=args.horizon, prior=args.prior, floor=args.floor, progress=not args.quiet)
+    model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
+    write_model_file(args.out, model.to_dict())
+    print(json.dumps({"out": args.out, **model.training["final_losses"], "seconds": model.training["seconds"]}))
+    return 0
