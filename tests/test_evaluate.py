@@ -1,0 +1,203 @@
+"""`intentd eval` end to end on datasets written to disk: JSON shape, Markdown table, PNG plots,
+progress on stderr, unavailable and failing methods reported, the causality check, bad input."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from intentd.protocol.dataset import Dataset, Episode, GoalSet, write_dataset
+from intentd.tools import evaluate as ev
+from intentd.tools import metrics
+from intentd.tools.cli import main
+
+GOALS = GoalSet("table", ("a", "b", "c"), np.array([[0.5, -0.3, 0.1], [0.6, 0.0, 0.1], [0.5, 0.3, 0.1]]))
+BASELINES = ["nearest_goal", "direction", "logistic_regression", "markov"]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def toy_dataset(seed: int, n: int, *, gaze: bool = False, split: str = "", name: str = "toy") -> Dataset:
+    """Minimum-jerk reaches at 30 Hz to one of three goals; gaze (60 Hz) rests near the start for
+    0.2 s, then fixates the true goal."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for i in range(n):
+        goal = i % 3
+        t = np.arange(0.0, rng.uniform(0.8, 1.2), 1 / 30) + rng.uniform(0, 3)
+        s = (t - t[0]) / (t[-1] - t[0])
+        start = rng.normal(0, 0.01, 3)
+        end = GOALS.positions[goal] + rng.normal(0, 0.005, 3) - 0.02
+        hand = start + (10 * s**3 - 15 * s**4 + 6 * s**5)[:, None] * (end - start) + rng.normal(0, 0.003, (len(t), 3))
+        e = Episode(f"{name}{i}", "table", GOALS.ids[goal], t, hand, subject=f"s{i % 2}", split=split)
+        if gaze:
+            e.gaze_t = np.arange(t[0], t[-1], 1 / 60)
+            looking_at = np.where((e.gaze_t - t[0] < 0.2)[:, None], start, GOALS.positions[goal])
+            e.gaze = looking_at + rng.normal(0, 0.002, (len(e.gaze_t), 3))
+        episodes.append(e)
+    return Dataset(name, {"table": GOALS}, episodes)
+
+
+@pytest.fixture(scope="module")
+def dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    write_dataset(toy_dataset(0, 18, name="train"), root / "train")
+    write_dataset(toy_dataset(1, 9, name="test"), root / "test")
+    return root
+
+
+def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(["eval", *argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_eval_writes_json_report_and_plots(dirs, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    code, stdout, stderr = run_cli(
+        capsys, "--train", str(dirs / "train"), "--test", str(dirs / "test"), "--methods", *BASELINES,
+        "--json", str(out / "eval.json"), "--report", str(out / "report.md"), "--plots", str(out / "plots"),
+    )
+    assert code == 0, stderr
+    assert "eval: nearest_goal: fitting on 18 episodes" in stderr  # progress on stderr
+    doc = json.loads((out / "eval.json").read_text())
+    assert doc["dataset"] == "test" and doc["fractions"] == [0.2, 0.4, 0.6, 0.8, 1.0]
+    assert list(doc["methods"]) == BASELINES and list(doc["lead_time_s"]) == BASELINES
+    for name in BASELINES:
+        scores = doc["methods"][name]
+        assert set(scores) == set(metrics.MEASURES)
+        assert all(len(v) == 5 for v in scores.values())
+        assert scores["accuracy"][-1] == 1.0  # separable reaches: right at the end
+        assert scores["log_loss"][-1] < scores["log_loss"][0] or scores["log_loss"][0] == 0
+        assert 0 <= doc["lead_time_s"][name]["p10"] <= doc["lead_time_s"][name]["median"]
+        assert doc["checks"][name]["causality_max_abs_diff"] == 0.0
+    assert doc["unavailable"] == {} and doc["failed"] == {}
+
+    report = (out / "report.md").read_text()
+    assert "| Method | Measure | 20% | 40% | 60% | 80% | 100% |" in report
+    assert "| nearest_goal | Accuracy (%) |" in report and "| 100.0 |" in report
+    links = [line[line.index("](") + 2 : -1] for line in report.splitlines() if line.startswith("![")]
+    assert len(links) == 3  # log loss, accuracy, one episode's posterior
+    for link in links:
+        png = (out / link).resolve()
+        assert png.read_bytes()[:8] == PNG_MAGIC, link
+    assert stdout.count("\n") == len(BASELINES)
+
+
+def test_split_mode_and_gaze_methods(tmp_path, capsys):
+    train = toy_dataset(2, 12, gaze=True, split="train", name="tr").episodes
+    valid = toy_dataset(3, 3, gaze=True, split="valid", name="va").episodes
+    test = toy_dataset(4, 6, gaze=True, split="test", name="te").episodes
+    write_dataset(Dataset("gazy", {"table": GOALS}, train + valid + test), tmp_path / "data")
+    code, _, stderr = run_cli(
+        capsys, "--data", str(tmp_path / "data"), "--split", "--methods", "gaze_only,nearest_goal",
+        "--fractions", "0.5,1", "--json", str(tmp_path / "e.json"),
+    )
+    assert code == 0, stderr
+    doc = json.loads((tmp_path / "e.json").read_text())
+    assert doc["episodes"] == {"train": 15, "test": 6}
+    # the gaze fixates the true goal from 0.2 s on: by half the reach the AFD prior has it
+    assert doc["methods"]["gaze_only"]["accuracy"] == [1.0, 1.0]
+
+
+def test_unavailable_methods_are_reported_not_dropped(dirs, tmp_path, capsys):
+    code, stdout, stderr = run_cli(
+        capsys, "--train", str(dirs / "train"), "--test", str(dirs / "test"),
+        "--methods", "nearest_goal", "gaze_only", "--json", str(tmp_path / "e.json"), "--report", str(tmp_path / "r.md"),
+    )
+    assert code == 0
+    doc = json.loads((tmp_path / "e.json").read_text())
+    assert list(doc["methods"]) == ["nearest_goal"]
+    assert "gaze" in doc["unavailable"]["gaze_only"]
+    assert "`gaze_only`: unavailable" in (tmp_path / "r.md").read_text()
+    assert "gaze_only: unavailable" in stderr and "gaze_only" in stdout
+
+
+class _Leaky:
+    """Cheats: every row shows the true goal of the whole episode's last sample."""
+
+    kind = "leaky"
+
+    def predict_proba(self, episode, goals, *, prior=None):
+        final = np.linalg.norm(goals.positions - episode.hand[-1], axis=1)
+        p = np.zeros((len(episode.t), len(goals.ids)))
+        p[:, np.argmin(final)] = 1.0
+        return p
+
+
+class _Broken:
+    kind = "broken"
+
+    def predict_proba(self, episode, goals, *, prior=None):
+        return np.ones((len(episode.t), len(goals.ids)))  # rows do not sum to one
+
+
+def test_causality_check_catches_a_predictor_that_sees_the_future_and_failures_are_kept_apart():
+    train, test = toy_dataset(0, 6), toy_dataset(1, 6)
+    registry = {
+        "leaky": ev.Method("leaky", lambda *_: _Leaky(), "sees the future"),
+        "broken": ev.Method("broken", lambda *_: _Broken(), "not a distribution"),
+        "nearest_goal": ev.METHODS["nearest_goal"],
+    }
+    result = ev.evaluate(train, train.episodes, test, test.episodes, list(registry), registry=registry)
+    assert result.scores["leaky"].causality_gap == 1.0
+    # the table is computed on cut episodes, so the cheat gains nothing at 20%...
+    leaky, honest = result.scores["leaky"].measures, result.scores["nearest_goal"].measures
+    assert leaky["accuracy"][0] == pytest.approx(honest["accuracy"][0])
+    # ...while its whole-episode rows (lead time) show the future: right from the first sample
+    durations = [e.duration for e in test.episodes]
+    np.testing.assert_allclose(result.scores["leaky"].lead_times_s, durations)
+    assert "not probability distributions" in result.failed["broken"]
+    assert "posterior rows change when later samples are removed" in ev.markdown_report(result, {})
+
+
+def test_average_accuracy_and_lead_time_follow_the_metric_definitions():
+    train, test = toy_dataset(0, 9), toy_dataset(5, 9)
+    result = ev.evaluate(train, train.episodes, test, test.episodes, ["direction"], fractions=(0.1, 0.5, 1.0),
+                         keep_posteriors=tuple(e.episode for e in test.episodes))
+    s = result.scores["direction"]
+    fine_mean_from_half = float(np.mean(s.sensitivity[ev.FINE_FRACTIONS >= 0.5]))
+    assert s.measures["average_accuracy"][1] == pytest.approx(fine_mean_from_half)
+    assert s.measures["average_accuracy"][2] == pytest.approx(s.measures["accuracy"][2])
+    for k, e in enumerate(test.episodes):
+        posterior = s.posteriors[e.episode]
+        assert s.lead_times_s[k] == metrics.lead_time(e.t, posterior, GOALS.index(e.goal))
+    assert s.sensitivity[0] == pytest.approx(1 / 3)  # no movement yet: a three-way tie
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--data", "{train}"], "--data needs --split"),
+        (["--train", "{train}", "--test", "{train}"], "same dataset"),
+        (["--train", "{train}", "--test", "{test}", "--methods", "psychic"], "unknown methods"),
+        (["--train", "{train}", "--test", "{test}", "--fractions", "0.5,0.2"], "strictly increasing"),
+        (["--train", "{train}", "--test", "{test}", "--fractions", "0,1"], "(0, 1]"),
+        (["--train", "{train}", "--test", "{missing}"], "not a dataset directory"),
+        (["--train", "{train}", "--test", "{test}", "--plot-episode", "nope"], "not a test episode"),
+    ],
+)
+def test_bad_input_gets_a_clear_error(dirs, tmp_path, capsys, argv, message):
+    paths = {"train": dirs / "train", "test": dirs / "test", "missing": tmp_path / "missing"}
+    code, _, stderr = run_cli(capsys, *[a.format(**paths) for a in argv], "--json", str(tmp_path / "x.json"))
+    assert code == 2
+    assert message in stderr
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_a_corrupt_dataset_is_reported_with_its_file(dirs, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    write_dataset(toy_dataset(1, 3), broken)
+    hand = broken / "hand.csv"
+    hand.write_text(hand.read_text().replace("\n", "\nnot,a,number,at,all\n", 1))
+    code, _, stderr = run_cli(capsys, "--train", str(dirs / "train"), "--test", str(broken))
+    assert code == 2 and "hand.csv" in stderr
+
+
+def test_help_lists_the_methods(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["eval", "--help"])
+    assert exit_info.value.code == 0
+    assert "goal_likelihood+gaze" in capsys.readouterr().out

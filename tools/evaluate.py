@@ -1,0 +1,587 @@
+"""``intentd eval``: train every selected method, score it on held-out episodes, write JSON, a
+Markdown report and PNG plots.
+
+Protocol (both seeds): at fraction f of an episode's time a method sees the hand (and gaze)
+samples with t <= t_first + f (t_last - t_first); its posterior then is the row of the last such
+hand sample. The per-fraction scores are computed from a call on the episode cut at that time, so
+no method can see the future even by accident; one more call on the whole episode gives the
+per-sample posterior for the lead time, the 1%-step accuracy curve and the plots, and the largest
+difference between the two at the fractions is reported as a causality check (it must be 0).
+
+Methods are a registry of small factories ``fit(train_episodes, dataset, seed) -> GoalPredictor``.
+Factories for models built elsewhere import them when called: a method whose code is missing is
+reported as unavailable with the reason, and a method that raises is reported as failed; neither
+stops the others.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from intentd.daemon.model.predictor import GoalPredictor
+from intentd.protocol.dataset import Dataset, Episode, GoalSet
+from intentd.tools import metrics
+from intentd.tools.baselines import BASELINES, fuse_prior
+
+DEFAULT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
+#: The accuracy curve (Mitra's sensitivity) and the average accuracy use this grid of fractions.
+FINE_FRACTIONS = np.arange(101) / 100.0  # exact: 20 / 100 is the double nearest 0.2
+
+
+class MethodUnavailable(RuntimeError):
+    """The code a method needs is not installed (yet), or the data lacks what it needs."""
+
+
+@dataclass(frozen=True)
+class Method:
+    """A named way to get a trained ``GoalPredictor`` from training episodes."""
+
+    name: str
+    fit: Callable[[list[Episode], Dataset, int], GoalPredictor]
+    description: str
+    needs_gaze: bool = False
+
+
+# ---------------------------------------------------------------------------------------------
+# Gaze predictors (Mitra eq. 1, 2) around the gaze pipeline of ``intentd.daemon.gaze``
+
+
+def _gaze_prior_function():
+    try:
+        from intentd.daemon.gaze import gaze_prior_at
+    except ImportError as exc:
+        raise MethodUnavailable(f"needs intentd.daemon.gaze.gaze_prior_at ({exc})") from exc
+    return gaze_prior_at
+
+
+def episode_gaze_prior(episode: Episode, goals: GoalSet, **options) -> np.ndarray:
+    """(T, G) gaze prior (Mitra eq. 1, AFD with a uniform floor) available at each hand sample."""
+    if episode.gaze_t is None or episode.gaze is None or len(episode.gaze_t) == 0:
+        raise ValueError(f"episode {episode.episode!r} has no gaze samples")
+    gaze_prior_at = _gaze_prior_function()
+    return gaze_prior_at(episode.t, episode.gaze_t, episode.gaze, goals.positions, **options)
+
+
+class GazeOnlyPredictor:
+    """Goal posterior from gaze alone: the AFD prior itself (Mitra section 3, "Eye")."""
+
+    kind = "gaze_only"
+
+    def __init__(self, **gaze_options):
+        self.gaze_options = gaze_options
+
+    def fit(self, episodes: list[Episode], dataset: Dataset):
+        _gaze_prior_function()  # fail at fit time, not on the first test episode
+        self.n_train_episodes_ = len(episodes)  # nothing to learn: the AFD prior has no parameters
+        return self
+
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
+        gaze = episode_gaze_prior(episode, goals, **self.gaze_options)
+        return fuse_prior(np.log(gaze), prior)
+
+
+class GazeFusedPredictor:
+    """A hand model with the gaze prior fused in by Bayes at every sample (Mitra eq. 2)."""
+
+    def __init__(self, hand_model: GoalPredictor, **gaze_options):
+        self.hand_model = hand_model
+        self.gaze_options = gaze_options
+        self.kind = f"{getattr(hand_model, 'kind', 'model')}+gaze"
+
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
+        gaze = episode_gaze_prior(episode, goals, **self.gaze_options)
+        if prior is not None:  # an outside prior multiplies in as well
+            gaze = fuse_prior(np.log(gaze), prior)
+        return self.hand_model.predict_proba(episode, goals, prior=gaze)
+
+
+# ---------------------------------------------------------------------------------------------
+# The registry
+
+
+def _baseline(name: str):
+    def fit(train: list[Episode], dataset: Dataset, seed: int) -> GoalPredictor:
+        estimator = BASELINES[name]()
+        if "random_state" in estimator.get_params():
+            estimator.set_params(random_state=seed)
+        return estimator.fit(train, dataset)
+
+    return fit
+
+
+def _inverse_lqr(objective: str):
+    def fit(train: list[Episode], dataset: Dataset, seed: int) -> GoalPredictor:
+        try:
+            from intentd.tools.train import fit_inverse_lqr
+        except ImportError as exc:
+            raise MethodUnavailable(f"needs intentd.tools.train.fit_inverse_lqr ({exc})") from exc
+        return fit_inverse_lqr(train, dataset, objective=objective, seed=seed)
+
+    return fit
+
+
+def _gaze_only(train: list[Episode], dataset: Dataset, seed: int) -> GoalPredictor:
+    return GazeOnlyPredictor().fit(train, dataset)
+
+
+def _goal_likelihood_gaze(train: list[Episode], dataset: Dataset, seed: int) -> GoalPredictor:
+    _gaze_prior_function()  # report a missing gaze pipeline before spending time on training
+    return GazeFusedPredictor(_inverse_lqr("both")(train, dataset, seed))
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("nearest_goal", _baseline("nearest_goal"), "nearest goal, hard, ties shared (Gaurav 4.6)"),
+        Method("direction", _baseline("direction"), "cosine of displacement to goal direction, fitted softmax"),
+        Method("logistic_regression", _baseline("logistic_regression"), "conditional logit on kinematics (Gaurav ref. [8])"),
+        Method("markov", _baseline("markov"), "goal-conditioned Markov model, pseudo-counts (Gaurav 2.2)"),
+        Method("trajectory_likelihood", _inverse_lqr("trajectory"), "inverse LQR, trajectory likelihood (Gaurav eq. 8)"),
+        Method(
+            "goal_likelihood",
+            _inverse_lqr("both"),
+            "inverse LQR, goal likelihood from the trajectory optimum (Gaurav Thm 3.2, 4.3)",
+        ),
+        Method("gaze_only", _gaze_only, "AFD gaze prior alone (Mitra eq. 1)", needs_gaze=True),
+        Method(
+            "goal_likelihood+gaze",
+            _goal_likelihood_gaze,
+            "goal-likelihood inverse LQR fused with the gaze prior (Mitra eq. 2)",
+            needs_gaze=True,
+        ),
+    )
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Scoring
+
+
+@dataclass
+class MethodScores:
+    """Everything measured for one method on the test episodes."""
+
+    name: str
+    measures: dict[str, list[float]]  # measure -> one value per fraction
+    lead_times_s: np.ndarray  # (N,) per test episode
+    sensitivity: np.ndarray  # accuracy at FINE_FRACTIONS
+    causality_gap: float  # max |posterior from the cut episode - row of the whole-episode call|
+    fit_seconds: float
+    predict_seconds: float
+    posteriors: dict[str, np.ndarray] = field(default_factory=dict)  # episode id -> (T, G)
+
+
+@dataclass
+class Evaluation:
+    train_name: str
+    test_name: str
+    fractions: list[float]
+    n_train: int
+    n_test: int
+    seed: int
+    scores: dict[str, MethodScores] = field(default_factory=dict)
+    unavailable: dict[str, str] = field(default_factory=dict)
+    failed: dict[str, str] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        """The JSON document of ``intentd eval --json`` (NaN written as null)."""
+        doc = {
+            "dataset": self.test_name,
+            "train_dataset": self.train_name,
+            "episodes": {"train": self.n_train, "test": self.n_test},
+            "seed": self.seed,
+            "fractions": list(self.fractions),
+            "methods": {n: s.measures for n, s in self.scores.items()},
+            "lead_time_s": {n: lead_time_summary(s.lead_times_s) for n, s in self.scores.items()},
+            "sensitivity": {"fractions": FINE_FRACTIONS.tolist()}
+            | {n: s.sensitivity.tolist() for n, s in self.scores.items()},
+            "checks": {n: {"causality_max_abs_diff": s.causality_gap} for n, s in self.scores.items()},
+            "timing_s": {n: {"fit": s.fit_seconds, "predict": s.predict_seconds} for n, s in self.scores.items()},
+            "unavailable": dict(self.unavailable),
+            "failed": dict(self.failed),
+        }
+        return _json_safe(doc)
+
+
+def lead_time_summary(lead_times: np.ndarray) -> dict[str, float]:
+    """Median and 10th percentile (the pessimistic tail) of per-episode lead times, seconds."""
+    lead_times = np.asarray(lead_times, dtype=float)
+    if lead_times.size == 0:
+        return {"median": float("nan"), "p10": float("nan"), "mean": float("nan"), "n": 0}
+    return {
+        "median": float(np.median(lead_times)),
+        "p10": float(np.percentile(lead_times, 10)),
+        "mean": float(np.mean(lead_times)),
+        "n": int(lead_times.size),
+    }
+
+
+def _json_safe(value):
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def cut_episode(episode: Episode, t_end: float) -> Episode:
+    """The episode as seen up to time ``t_end``: hand and gaze samples with t <= t_end."""
+    n = int(np.searchsorted(episode.t, t_end, side="right"))
+    gaze_t = gaze = None
+    if episode.gaze_t is not None and episode.gaze is not None:
+        m = int(np.searchsorted(episode.gaze_t, t_end, side="right"))
+        gaze_t, gaze = episode.gaze_t[:m], episode.gaze[:m]
+    return Episode(
+        episode.episode, episode.goal_set, episode.goal, episode.t[:n], episode.hand[:n],
+        subject=episode.subject, split=episode.split, gaze_t=gaze_t, gaze=gaze,
+    )
+
+
+def _checked(proba, episode: Episode, goals: GoalSet, name: str) -> np.ndarray:
+    proba = np.asarray(proba, dtype=float)
+    expected = (len(episode.t), len(goals.ids))
+    if proba.shape != expected:
+        raise ValueError(f"{name} returned shape {proba.shape} for episode {episode.episode!r}, expected {expected}")
+    if not np.all(np.isfinite(proba)) or np.any(proba < 0) or not np.allclose(proba.sum(axis=1), 1.0, atol=1e-6):
+        raise ValueError(f"{name} returned rows that are not probability distributions (episode {episode.episode!r})")
+    return proba
+
+
+def label_space(dataset: Dataset, episodes: list[Episode]) -> tuple[list[str], list[np.ndarray]]:
+    """Goal ids scored (first-seen order over the episodes' goal sets) and, per episode, the
+    columns its goal set's goals occupy. Macro averages run over goal ids."""
+    labels: dict[str, int] = {}
+    columns = []
+    for e in episodes:
+        goals = dataset.goals_of(e)
+        columns.append(np.array([labels.setdefault(g, len(labels)) for g in goals.ids]))
+    return list(labels), columns
+
+
+def score_method(
+    name: str,
+    predictor: GoalPredictor,
+    test: Dataset,
+    episodes: list[Episode],
+    fractions: np.ndarray,
+    keep_posteriors: tuple[str, ...] = (),
+) -> MethodScores:
+    """Score one trained predictor on ``episodes`` at ``fractions`` (module docstring)."""
+    labels, columns = label_space(test, episodes)
+    n, n_labels = len(episodes), len(labels)
+    at_fraction = np.zeros((len(fractions), n, n_labels))
+    y_true = np.empty(n, dtype=int)
+    fine_credit = np.empty((n, len(FINE_FRACTIONS)))
+    lead_times = np.empty(n)
+    gap = 0.0
+    kept = {}
+    started = time.perf_counter()
+    for k, e in enumerate(episodes):
+        goals = test.goals_of(e)
+        true = goals.index(e.goal)
+        y_true[k] = columns[k][true]
+        full = _checked(predictor.predict_proba(e, goals), e, goals, name)
+        cut_times = e.t[0] + fractions * (e.t[-1] - e.t[0])
+        rows = metrics.fraction_rows(e.t, fractions)
+        for f, (t_end, row) in enumerate(zip(cut_times, rows)):
+            seen = cut_episode(e, max(t_end, e.t[row]))  # the sample on the cut-off stays in
+            last = _checked(predictor.predict_proba(seen, goals), seen, goals, name)[-1]
+            gap = max(gap, float(np.max(np.abs(last - full[row]))))
+            at_fraction[f, k, columns[k]] = last
+        fine_credit[k] = metrics.map_weights(full[metrics.fraction_rows(e.t, FINE_FRACTIONS)])[:, true]
+        lead_times[k] = metrics.lead_time(e.t, full, true)
+        if e.episode in keep_posteriors:
+            kept[e.episode] = full
+    seconds = time.perf_counter() - started
+
+    measures: dict[str, list[float]] = {m: [] for m in metrics.MEASURES}
+    for f in range(len(fractions)):
+        for measure, value in metrics.score_fraction(at_fraction[f], y_true).items():
+            measures[measure].append(value)
+    sensitivity = metrics.sensitivity(fine_credit)
+    grid = np.union1d(FINE_FRACTIONS, fractions)  # the average from exactly each reported fraction
+    curve = np.interp(grid, FINE_FRACTIONS, sensitivity)
+    fine_at = {float(g): a for g, a in zip(grid, metrics.average_accuracy(grid, curve))}
+    # the accuracy at a grid point between 1% steps is interpolated; at the reported fractions it
+    # is the measured one
+    measures["average_accuracy"] = [float(fine_at[float(f)]) for f in fractions]
+    return MethodScores(name, measures, lead_times, sensitivity, gap, 0.0, seconds, kept)
+
+
+def evaluate(
+    train: Dataset,
+    train_episodes: list[Episode],
+    test: Dataset,
+    test_episodes: list[Episode],
+    methods: list[str],
+    fractions=DEFAULT_FRACTIONS,
+    seed: int = 0,
+    registry: dict[str, Method] | None = None,
+    keep_posteriors: tuple[str, ...] = (),
+    log: Callable[[str], None] = lambda line: None,
+) -> Evaluation:
+    """Fit each method on ``train_episodes`` and score it on ``test_episodes``."""
+    registry = METHODS if registry is None else registry
+    fractions = check_fractions(fractions)
+    if not train_episodes:
+        raise ValueError("no training episodes")
+    if not test_episodes:
+        raise ValueError("no test episodes")
+    unknown = [m for m in methods if m not in registry]
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; known: {', '.join(registry)}")
+    result = Evaluation(train.name, test.name, fractions.tolist(), len(train_episodes), len(test_episodes), seed)
+    has_gaze = all(e.gaze_t is not None and len(e.gaze_t) > 0 for e in test_episodes)
+    for name in methods:
+        method = registry[name]
+        if method.needs_gaze and not has_gaze:
+            result.unavailable[name] = "needs gaze, and some test episodes have none"
+            log(f"eval: {name}: unavailable: {result.unavailable[name]}")
+            continue
+        log(f"eval: {name}: fitting on {len(train_episodes)} episodes")
+        started = time.perf_counter()
+        try:
+            predictor = method.fit(train_episodes, train, seed)
+            fit_seconds = time.perf_counter() - started
+            log(f"eval: {name}: fitted in {fit_seconds:.1f} s; scoring {len(test_episodes)} episodes")
+            scores = score_method(name, predictor, test, test_episodes, fractions, keep_posteriors)
+        except MethodUnavailable as exc:
+            result.unavailable[name] = str(exc)
+            log(f"eval: {name}: unavailable: {exc}")
+            continue
+        except ImportError as exc:
+            result.unavailable[name] = f"{type(exc).__name__}: {exc}"
+            log(f"eval: {name}: unavailable: {result.unavailable[name]}")
+            continue
+        except Exception as exc:  # one broken method must not lose the others' results
+            result.failed[name] = f"{type(exc).__name__}: {exc}"
+            log(f"eval: {name}: FAILED: {result.failed[name]}")
+            continue
+        scores.fit_seconds = fit_seconds
+        result.scores[name] = scores
+        acc = ", ".join(f"{f:g}: {a:.3f}" for f, a in zip(fractions, scores.measures["accuracy"]))
+        log(f"eval: {name}: scored in {scores.predict_seconds:.1f} s; accuracy {acc}")
+        if scores.causality_gap > 1e-9:
+            log(f"eval: {name}: WARNING posterior rows depend on later samples (max diff {scores.causality_gap:.3g})")
+    return result
+
+
+def check_fractions(fractions) -> np.ndarray:
+    values = np.asarray([float(f) for f in fractions])
+    if values.size == 0 or not np.all(np.isfinite(values)) or np.any(values <= 0) or np.any(values > 1):
+        raise ValueError(f"fractions must lie in (0, 1], got {fractions}")
+    if np.any(np.diff(values) <= 0):
+        raise ValueError(f"fractions must be strictly increasing, got {fractions}")
+    return values
+
+
+# ---------------------------------------------------------------------------------------------
+# Markdown report
+
+PERCENT = {"accuracy", "macro_precision", "macro_recall", "average_accuracy"}
+TITLES = {
+    "accuracy": "Accuracy (%)",
+    "macro_precision": "Macro prec. (%)",
+    "macro_recall": "Macro recall (%)",
+    "log_loss": "Log loss (nats)",
+    "brier": "Brier",
+    "ece": "ECE (10 bins)",
+    "mean_p_true": "Mean P(true)",
+    "average_accuracy": "Average acc. (%)",
+}
+
+
+def _cell(measure: str, value: float) -> str:
+    if value is None or not math.isfinite(value):
+        return "-"
+    return f"{100 * value:.1f}" if measure in PERCENT else f"{value:.3f}"
+
+
+def markdown_report(result: Evaluation, plots: dict[str, str]) -> str:
+    """The seed-style table (methods x measures x fractions), lead times, checks and plot links."""
+    heads = " | ".join(f"{round(100 * f):d}%" for f in result.fractions)
+    lines = [
+        f"# Goal prediction on {result.test_name}",
+        "",
+        f"Trained on {result.n_train} episodes of `{result.train_name}`, scored on {result.n_test} "
+        f"held-out episodes of `{result.test_name}` (seed {result.seed}). At fraction f a method sees "
+        "the samples with t <= t_first + f (t_last - t_first).",
+        "",
+        f"| Method | Measure | {heads} |",
+        "|---|---|" + "---|" * len(result.fractions),
+    ]
+    for name, s in result.scores.items():
+        for i, measure in enumerate(metrics.MEASURES):
+            cells = " | ".join(_cell(measure, v) for v in s.measures[measure])
+            lines.append(f"| {name if i == 0 else ''} | {TITLES[measure]} | {cells} |")
+    lines += [
+        "",
+        "## Lead time",
+        "",
+        "Seconds before the end of the reach from which the MAP goal is right and stays right "
+        "(0 when it is wrong at the end).",
+        "",
+        "| Method | Median (s) | 10th percentile (s) | Mean (s) | Fit (s) | Predict (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, s in result.scores.items():
+        lt = lead_time_summary(s.lead_times_s)
+        lines.append(
+            f"| {name} | {lt['median']:.3f} | {lt['p10']:.3f} | {lt['mean']:.3f} | {s.fit_seconds:.1f} | {s.predict_seconds:.1f} |"
+        )
+    if result.unavailable or result.failed:
+        lines += ["", "## Methods not scored", ""]
+        lines += [f"- `{n}`: unavailable: {why}" for n, why in result.unavailable.items()]
+        lines += [f"- `{n}`: failed: {why}" for n, why in result.failed.items()]
+    leaky = [n for n, s in result.scores.items() if s.causality_gap > 1e-9]
+    lines += ["", "## Checks", ""]
+    if leaky:
+        lines += [
+            f"- `{n}`: posterior rows change when later samples are removed (max difference "
+            f"{result.scores[n].causality_gap:.3g}); table uses the cut episodes, lead times the whole ones."
+            for n in leaky
+        ]
+    else:
+        lines.append("- Every scored method's posterior rows depend only on the samples up to them.")
+    if plots:
+        lines += ["", "## Plots", ""]
+        lines += [f"![{title}]({path})" for title, path in plots.items()]
+    lines += [
+        "",
+        "## Definitions",
+        "",
+        "- Accuracy: the MAP goal (Gaurav eq. 16) is the true goal; a k-way tie for the maximum "
+        "counts 1/k. Sensitivity (Mitra) is this accuracy against the fraction of time; average "
+        "accuracy (Mitra) is its mean from that fraction to the end, on a 1% grid.",
+        "- Macro precision / recall over goal ids (Gaurav Tables 1-2); a goal never predicted has "
+        "precision 0; goals never true are left out of the recall.",
+        "- Log loss: mean -log P(true goal), probabilities clipped at 1e-15 (Gaurav Fig. 3). "
+        "Brier: sum over goals of squared error (0 best, 2 worst). ECE: 10 equal-width confidence bins.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    data = parser.add_argument_group("data (either --train and --test, or --data with --split)")
+    data.add_argument("--train", metavar="DIR", help="v1 dataset to train on (all its episodes)")
+    data.add_argument("--test", metavar="DIR", help="v1 dataset to score on (all its episodes)")
+    data.add_argument("--data", metavar="DIR", help="one v1 dataset, split by its episodes' split column")
+    data.add_argument(
+        "--split", action="store_true",
+        help="with --data: train on the 'train' and 'valid' episodes, score on the 'test' ones",
+    )
+    parser.add_argument(
+        "--methods", nargs="+", default=list(METHODS), metavar="NAME",
+        help=f"methods to score, names or comma lists (default: all): {', '.join(METHODS)}",
+    )
+    parser.add_argument(
+        "--fractions", default=",".join(f"{f:g}" for f in DEFAULT_FRACTIONS),
+        help="comma-separated fractions of each episode's time (default %(default)s)",
+    )
+    parser.add_argument("--json", metavar="OUT.json", help="write the measures as JSON")
+    parser.add_argument("--report", metavar="OUT.md", help="write the Markdown report")
+    parser.add_argument("--plots", metavar="DIR", help="write PNG plots into this directory")
+    parser.add_argument("--plot-episode", metavar="ID", help="test episode whose posterior is plotted (default: the first)")
+    parser.add_argument("--seed", type=int, default=0, help="seed passed to every method's training (default 0)")
+
+
+def _load(args) -> tuple[Dataset, list[Episode], Dataset, list[Episode]]:
+    from intentd.protocol.dataset import read_dataset
+
+    if args.data:
+        if args.train or args.test:
+            raise ValueError("give either --data DIR --split, or --train DIR --test DIR, not both")
+        if not args.split:
+            raise ValueError("--data needs --split (train on its train/valid episodes, score on its test ones)")
+        dataset = read_dataset(args.data)
+        train, test = dataset.split("train", "valid"), dataset.split("test")
+        if not train:
+            raise ValueError(f"{args.data}: no episodes in the 'train' or 'valid' split")
+        if not test:
+            raise ValueError(f"{args.data}: no episodes in the 'test' split")
+        return dataset, train, dataset, test
+    if not (args.train and args.test):
+        raise ValueError("give --train DIR and --test DIR, or --data DIR --split")
+    if args.split:
+        raise ValueError("--split goes with --data DIR")
+    if Path(args.train).resolve() == Path(args.test).resolve():
+        raise ValueError("--train and --test name the same dataset: use --data DIR --split")
+    train, test = read_dataset(args.train), read_dataset(args.test)
+    return train, list(train.episodes), test, list(test.episodes)
+
+
+def _method_names(raw: list[str]) -> list[str]:
+    names = [n.strip() for item in raw for n in item.split(",") if n.strip()]
+    unknown = [n for n in names if n not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; known: {', '.join(METHODS)}")
+    return list(dict.fromkeys(names))
+
+
+def run(args) -> int:
+    def log(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    try:
+        methods = _method_names(args.methods)
+        fractions = check_fractions(f for f in str(args.fractions).split(",") if f.strip())
+        train, train_episodes, test, test_episodes = _load(args)
+    except (ValueError, OSError) as exc:  # DatasetError is a ValueError listing every problem
+        log(f"intentd eval: error: {exc}")
+        return 2
+    episode_ids = [e.episode for e in test_episodes]
+    plot_episode = args.plot_episode or episode_ids[0]
+    if plot_episode not in episode_ids:
+        log(f"intentd eval: error: --plot-episode {plot_episode!r} is not a test episode")
+        return 2
+    log(f"eval: train {train.name} ({len(train_episodes)} episodes), test {test.name} ({len(test_episodes)} episodes)")
+    result = evaluate(
+        train, train_episodes, test, test_episodes, methods, fractions, args.seed,
+        keep_posteriors=(plot_episode,), log=log,
+    )
+    plots: dict[str, str] = {}
+    if args.plots and result.scores:
+        from intentd.tools import plots as plotting
+
+        written = plotting.write_all(result, test, plot_episode, Path(args.plots))
+        base = Path(args.report).resolve().parent if args.report else Path.cwd()
+        plots = {title: _relative(path, base) for title, path in written.items()}
+        for path in written.values():
+            log(f"eval: wrote {path}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n")
+        log(f"eval: wrote {args.json}")
+    if args.report:
+        Path(args.report).write_text(markdown_report(result, plots))
+        log(f"eval: wrote {args.report}")
+    for name, s in result.scores.items():
+        print(f"{name:24s} " + "  ".join(f"{100 * a:5.1f}" for a in s.measures["accuracy"]))
+    for name, why in {**result.unavailable, **result.failed}.items():
+        print(f"{name:24s} not scored: {why}")
+    if not result.scores:
+        log("intentd eval: no method could be scored")
+        return 1
+    return 1 if result.failed else 0
+
+
+def _relative(path: Path, base: Path) -> str:
+    import os
+
+    return Path(os.path.relpath(Path(path).resolve(), base)).as_posix()

@@ -1,0 +1,111 @@
+"""PNG plots of an evaluation: measures against the fraction of the reach, and one episode's
+posterior over time per method (as in Gaurav Fig. 3a and 3b-c).
+
+Figures are drawn with matplotlib's object interface on the Agg canvas (``Figure`` +
+``FigureCanvasAgg``): no pyplot, no global state, no display needed.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from intentd.protocol.dataset import Dataset
+
+DPI = 110
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=DPI, format="png")
+    return path
+
+
+def plot_measure(fractions, values: dict[str, list[float]], ylabel: str, path: Path, *, percent: bool = False,
+                 curves: dict[str, tuple[np.ndarray, np.ndarray]] | None = None, title: str = "") -> Path:
+    """One line per method of a measure against the fraction of the reach (markers at the
+    scored fractions; ``curves`` adds a fine line per method, e.g. the 1% accuracy curve)."""
+    fig = Figure(figsize=(6.4, 4.0))
+    ax = fig.add_subplot()
+    scale = 100.0 if percent else 1.0
+    for i, (name, ys) in enumerate(values.items()):
+        colour = f"C{i % 10}"
+        ys = np.array([np.nan if v is None else v for v in ys], dtype=float) * scale
+        if curves and name in curves:
+            xs, fine = curves[name]
+            ax.plot(100 * np.asarray(xs), scale * np.asarray(fine), color=colour, lw=1.0, alpha=0.6)
+            ax.plot(100 * np.asarray(fractions), ys, "o", color=colour, label=name)
+        else:
+            ax.plot(100 * np.asarray(fractions), ys, "o-", color=colour, label=name)
+    ax.set_xlabel("fraction of the reach observed (%)")
+    ax.set_ylabel(ylabel)
+    ax.set_xlim(0, 100)
+    if title:
+        ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_posteriors(t: np.ndarray, posteriors: dict[str, np.ndarray], goal_ids: tuple[str, ...], true_goal: str,
+                    path: Path, title: str = "") -> Path:
+    """One panel per method: P(g | s_1:t) of every goal against time, the true goal drawn thick."""
+    n = len(posteriors)
+    cols = 1 if n < 3 else 2
+    rows = math.ceil(n / cols)
+    fig = Figure(figsize=(6.0 * cols, 2.4 * rows + 0.6))
+    seconds = np.asarray(t) - t[0]
+    for k, (name, proba) in enumerate(posteriors.items()):
+        ax = fig.add_subplot(rows, cols, k + 1)
+        for j, goal in enumerate(goal_ids):
+            thick = goal == true_goal
+            ax.plot(seconds, proba[:, j], color=f"C{j % 10}", lw=2.5 if thick else 1.0,
+                    label=f"{goal} (true)" if thick else goal)
+        ax.set_title(name, fontsize=9)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_ylabel("P(goal)")
+        ax.grid(alpha=0.3)
+        if k >= n - cols:
+            ax.set_xlabel("time since reach onset (s)")
+        if k == 0:
+            ax.legend(fontsize=7, ncol=min(len(goal_ids), 5))
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def write_all(result, test: Dataset, episode_id: str, directory: Path) -> dict[str, Path]:
+    """The evaluation's plots into ``directory``; returns {title: path}."""
+    directory = Path(directory)
+    fractions = result.fractions
+    from intentd.tools.evaluate import FINE_FRACTIONS
+
+    written = {
+        "Log loss against fraction": plot_measure(
+            fractions, {n: s.measures["log_loss"] for n, s in result.scores.items()},
+            "log loss of the true goal (nats)", directory / "log_loss.png",
+            title="Log loss of the true goal (cf. Gaurav Fig. 3a)",
+        ),
+        "Accuracy against fraction": plot_measure(
+            fractions, {n: s.measures["accuracy"] for n, s in result.scores.items()},
+            "accuracy (%)", directory / "accuracy.png", percent=True,
+            curves={n: (FINE_FRACTIONS, s.sensitivity) for n, s in result.scores.items()},
+            title="Accuracy / sensitivity (lines: 1% grid)",
+        ),
+    }
+    posteriors = {n: s.posteriors[episode_id] for n, s in result.scores.items() if episode_id in s.posteriors}
+    if posteriors:
+        episode = next(e for e in test.episodes if e.episode == episode_id)
+        goals = test.goals_of(episode)
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in episode_id)
+        written[f"Posterior over time, episode {episode_id}"] = plot_posteriors(
+            episode.t, posteriors, goals.ids, episode.goal, directory / f"posterior_{safe}.png",
+            title=f"episode {episode_id}, true goal {episode.goal} (cf. Gaurav Fig. 3b-c)",
+        )
+    return written
