@@ -33,11 +33,13 @@ back to the same values, hash alike.
 from __future__ import annotations
 
 import csv
+import gc
 import hashlib
 import io
 import json
 import os
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -404,9 +406,26 @@ def _group_samples(
     return times, positions
 
 
+@contextmanager
+def _collector_paused():
+    """Pause the cyclic garbage collector: parsing makes ~10^6 acyclic lists and tuples, and the
+    collector's passes over them cost as much as the parsing itself."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
 def read_dataset(path: str | os.PathLike) -> Dataset:
     """Read and validate a v1 dataset directory; raise `DatasetError` listing every problem."""
-    directory = Path(path)
+    with _collector_paused():
+        return _read_dataset(Path(path))
+
+
+def _read_dataset(directory: Path) -> Dataset:
     if not directory.is_dir():
         raise DatasetError([Problem(str(directory), 0, "", "not a dataset directory")], directory)
     problems: list[Problem] = []
