@@ -137,6 +137,9 @@ class Problem:
         return f"{self.file}:{self.line}: {self.column}: {self.message}"
 
 
+MAX_PROBLEMS_SHOWN = 500  # in the message; `.problems` always holds every one
+
+
 class DatasetError(ValueError):
     """A dataset that cannot be read (or written) as it is; `.problems` lists every problem."""
 
@@ -145,7 +148,10 @@ class DatasetError(ValueError):
         self.path = None if path is None else str(path)
         where = f" in {self.path}" if self.path else ""
         head = f"{len(self.problems)} problem{'s' if len(self.problems) != 1 else ''}{where}:"
-        super().__init__("\n".join([head, *(str(p) for p in self.problems)]))
+        shown = [str(p) for p in self.problems[:MAX_PROBLEMS_SHOWN]]
+        if len(self.problems) > MAX_PROBLEMS_SHOWN:
+            shown.append(f"... and {len(self.problems) - MAX_PROBLEMS_SHOWN} more (all in .problems)")
+        super().__init__("\n".join([head, *shown]))
 
 
 # --------------------------------------------------------------------------------------
@@ -500,6 +506,8 @@ def _check_for_writing(dataset: Dataset) -> None:
     def bad(file: str, column: str, message: str) -> None:
         problems.append(Problem(file, 0, column, message))
 
+    if not isinstance(dataset.name, str) or not isinstance(dataset.description, str) or not isinstance(dataset.source, str):
+        bad(DATASET_JSON, "name", "name, description and source must be strings")
     if dataset.units != "m":
         bad(DATASET_JSON, "units", f"expected 'm', found {dataset.units!r}")
     for key in dataset.extra:

@@ -307,3 +307,15 @@ def test_every_problem_is_reported(tmp_path):
     assert text.splitlines()[0].startswith(f"{len(expected)} problems in ")
     for p in problems:
         assert f"{p.file}:{p.line}: {p.column}: {p.message}" in text
+
+
+def test_message_is_capped_but_problems_are_complete(tmp_path):
+    from intentd.protocol.dataset import MAX_PROBLEMS_SHOWN
+
+    rows = "".join(f"e1,{i},x,0,0\n" for i in range(MAX_PROBLEMS_SHOWN + 20))
+    problems = problems_of(make(tmp_path, hand_csv="episode,t,x,y,z\ne2,0,0,0,0\n" + rows))
+    assert len(problems) == MAX_PROBLEMS_SHOWN + 20
+    with pytest.raises(DatasetError) as caught:
+        read_dataset(tmp_path / "ds")
+    lines = str(caught.value).splitlines()
+    assert len(lines) == MAX_PROBLEMS_SHOWN + 2 and lines[-1] == "... and 20 more (all in .problems)"

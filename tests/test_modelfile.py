@@ -52,8 +52,9 @@ def inverse_lqr_model(seed: int = 0) -> dict:
         "prior": {"kind": "distance", "beta": 2.5},
         "smoothing": {"window": 5},
         "training": {
-            "objective": "goal-likelihood", "dataset": {"name": "synthetic handover", "hash": "ab" * 32},
-            "steps": 400, "final_loss": {"train": 0.123456789012345678, "valid": 1e-17}, "seed": 7,
+            "objective": "goal", "dataset": "synthetic handover", "dataset_hash": "ab" * 32,
+            "steps": {"trajectory": 300, "goal": 100}, "final_losses": {"train": 0.123456789012345678, "valid": 1e-17},
+            "seed": 7,
         },
     }
 
@@ -92,7 +93,7 @@ def test_round_trip_is_exact(tmp_path):
     assert back["dt"] == model["dt"] and type(back["dt"]) is float
     for name in ("horizon", "prior", "smoothing", "training"):
         assert back[name] == model[name]
-    assert back["training"]["final_loss"]["train"] == 0.123456789012345678
+    assert back["training"]["final_losses"]["train"] == 0.123456789012345678
     # The text is canonical: writing what was read gives the same bytes.
     assert model_to_json(back) == path.read_text()
 
@@ -295,8 +296,8 @@ def test_writer_refuses_invalid_models(tmp_path):
     with pytest.raises(ModelFileError, match="Mf: not positive semi-definite"):
         write_model_file(tmp_path / "bad.json", model)
     model = inverse_lqr_model()
-    model["training"]["final_loss"]["train"] = float("nan")
-    with pytest.raises(ModelFileError, match="training.final_loss.train: non-finite number"):
+    model["training"]["final_losses"]["train"] = float("nan")
+    with pytest.raises(ModelFileError, match="training.final_losses.train: non-finite number"):
         write_model_file(tmp_path / "bad.json", model)
     model = {"format": "intentd-model", "version": 1, "kind": "grid", "fn": print}
     with pytest.raises(ModelFileError, match="fn: cannot store a builtin_function_or_method"):
