@@ -21,7 +21,7 @@ Hand (30 Hz tracker, positions in metres)
   position jitter (a MediaPipe-like hand tracker after the affine camera-to-workspace map).
   An episode runs from movement onset (its first sample, at the rest position) to arrival
   (its last sample, the first one at or after the end of the reach).
-- Times are on a per-subject session clock (episodes a few seconds apart), as a recording
+- Times are on a per-subject recording clock (episodes a few seconds apart), as a recording
   would have them.
 
 Gaze (120 Hz, 3D gaze points in the same frame)
@@ -349,7 +349,7 @@ def synthesise(scene: str, episodes: int, subjects: int, seed: int,
     n_goals = len(goal_sets[train_set].ids)
     blocks = int(math.ceil(episodes / n_goals))
     goal_order = np.concatenate([rng.permutation(n_goals) for _ in range(blocks)])[:episodes]
-    clock = rng.uniform(1.0, 3.0, subjects)  # each subject's session clock
+    clock = rng.uniform(1.0, 3.0, subjects)  # each subject's recording clock
     rest = np.asarray(definition.rest, dtype=float)
     width = len(str(episodes))
 
