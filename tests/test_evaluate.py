@@ -137,8 +137,8 @@ class _Broken:
 def test_causality_check_catches_a_predictor_that_sees_the_future_and_failures_are_kept_apart():
     train, test = toy_dataset(0, 6), toy_dataset(1, 6)
     registry = {
-        "leaky": ev.Method("leaky", lambda *_: _Leaky(), "sees the future"),
-        "broken": ev.Method("broken", lambda *_: _Broken(), "not a distribution"),
+        "leaky": ev.Method("leaky", lambda *_, **__: _Leaky(), "sees the future"),
+        "broken": ev.Method("broken", lambda *_, **__: _Broken(), "not a distribution"),
         "nearest_goal": ev.METHODS["nearest_goal"],
     }
     result = ev.evaluate(train, train.episodes, test, test.episodes, list(registry), registry=registry)
@@ -151,6 +151,21 @@ def test_causality_check_catches_a_predictor_that_sees_the_future_and_failures_a
     np.testing.assert_allclose(result.scores["leaky"].lead_times_s, durations)
     assert "not probability distributions" in result.failed["broken"]
     assert "posterior rows change when later samples are removed" in ev.markdown_report(result, {})
+
+
+def test_validation_episodes_reach_the_factories():
+    train, valid, test = toy_dataset(0, 6), toy_dataset(6, 3), toy_dataset(1, 3)
+    seen = {}
+
+    def fit(train_episodes, dataset, seed, valid_episodes=None):
+        seen.update(train=len(train_episodes), valid=len(valid_episodes), seed=seed)
+        return ev.METHODS["nearest_goal"].fit(train_episodes, dataset, seed, valid_episodes=valid_episodes)
+
+    registry = {"probe": ev.Method("probe", fit, "records its input")}
+    result = ev.evaluate(train, train.episodes, test, test.episodes, ["probe"], seed=7,
+                         valid_episodes=valid.episodes, registry=registry)
+    assert seen == {"train": 6, "valid": 3, "seed": 7}
+    assert result.n_train == 9 and list(result.scores) == ["probe"]
 
 
 def test_average_accuracy_and_lead_time_follow_the_metric_definitions():

@@ -8,7 +8,8 @@ no method can see the future even by accident; one more call on the whole episod
 per-sample posterior for the lead time, the 1%-step accuracy curve and the plots, and the largest
 difference between the two at the fractions is reported as a causality check (it must be 0).
 
-Methods are a registry of small factories ``fit(train_episodes, dataset, seed) -> GoalPredictor``.
+Methods are a registry of small factories ``fit(train_episodes, dataset, seed) -> GoalPredictor``
+(plus the validation episodes, by keyword, when ``--split`` provides them).
 Factories for models built elsewhere import them when called: a method whose code is missing is
 reported as unavailable with the reason, and a method that raises is reported as failed; neither
 stops the others.
@@ -42,10 +43,14 @@ class MethodUnavailable(RuntimeError):
 
 @dataclass(frozen=True)
 class Method:
-    """A named way to get a trained ``GoalPredictor`` from training episodes."""
+    """A named way to get a trained ``GoalPredictor`` from training episodes.
+
+    ``fit(train_episodes, dataset, seed, valid_episodes=None)``: models with early stopping keep
+    the validation episodes for it; the others train on both.
+    """
 
     name: str
-    fit: Callable[[list[Episode], Dataset, int], GoalPredictor]
+    fit: Callable[..., GoalPredictor]
     description: str
     needs_gaze: bool = False
 
@@ -108,33 +113,48 @@ class GazeFusedPredictor:
 
 
 def _baseline(name: str):
-    def fit(train: list[Episode], dataset: Dataset, seed: int) -> GoalPredictor:
+    def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
+        # nothing to select on held-out data: the validation episodes are training data too
         estimator = BASELINES[name]()
         if "random_state" in estimator.get_params():
             estimator.set_params(random_state=seed)
-        return estimator.fit(train, dataset)
+        return estimator.fit(list(train) + list(valid_episodes or []), dataset)
 
     return fit
 
 
 def _inverse_lqr(objective: str):
-    def fit(train: list[Episode], dataset: Dataset, seed: int) -> GoalPredictor:
+    def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
         try:
             from intentd.tools.train import fit_inverse_lqr
         except ImportError as exc:
             raise MethodUnavailable(f"needs intentd.tools.train.fit_inverse_lqr ({exc})") from exc
-        return fit_inverse_lqr(train, dataset, objective=objective, seed=seed)
+        return fit_inverse_lqr(train, dataset, objective=objective, seed=seed, valid_episodes=valid_episodes or None)
 
     return fit
 
 
-def _gaze_only(train: list[Episode], dataset: Dataset, seed: int) -> GoalPredictor:
-    return GazeOnlyPredictor().fit(train, dataset)
+def _grid(kind: str, objective: str = "both"):
+    def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
+        try:
+            from intentd.tools.train_grid import fit_grid
+        except ImportError as exc:
+            raise MethodUnavailable(f"needs intentd.tools.train_grid.fit_grid ({exc})") from exc
+        return fit_grid(train, dataset, kind=kind, objective=objective, seed=seed, valid_episodes=valid_episodes or None)
+
+    return fit
 
 
-def _goal_likelihood_gaze(train: list[Episode], dataset: Dataset, seed: int) -> GoalPredictor:
-    _gaze_prior_function()  # report a missing gaze pipeline before spending time on training
-    return GazeFusedPredictor(_inverse_lqr("both")(train, dataset, seed))
+def _gaze_only(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
+    return GazeOnlyPredictor().fit(list(train) + list(valid_episodes or []), dataset)
+
+
+def _with_gaze(hand_fit):
+    def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
+        _gaze_prior_function()  # report a missing gaze pipeline before spending time on training
+        return GazeFusedPredictor(hand_fit(train, dataset, seed, valid_episodes=valid_episodes))
+
+    return fit
 
 
 METHODS: dict[str, Method] = {
@@ -153,10 +173,14 @@ METHODS: dict[str, Method] = {
         Method("gaze_only", _gaze_only, "AFD gaze prior alone (Mitra eq. 1)", needs_gaze=True),
         Method(
             "goal_likelihood+gaze",
-            _goal_likelihood_gaze,
+            _with_gaze(_inverse_lqr("both")),
             "goal-likelihood inverse LQR fused with the gaze prior (Mitra eq. 2)",
             needs_gaze=True,
         ),
+        Method("grid", _grid("grid"), "grid MaxEnt IRL, linear reward, goal likelihood (Gaurav Thm 3.2)"),
+        Method("medirl", _grid("medirl"), "deep MaxEnt IRL, MLP reward (Mitra 2.1)"),
+        Method("medirl+gaze", _with_gaze(_grid("medirl")), "MEDIRL fused with the gaze prior (Mitra eq. 2)",
+               needs_gaze=True),
     )
 }
 
@@ -328,11 +352,12 @@ def evaluate(
     methods: list[str],
     fractions=DEFAULT_FRACTIONS,
     seed: int = 0,
+    valid_episodes: list[Episode] | None = None,
     registry: dict[str, Method] | None = None,
     keep_posteriors: tuple[str, ...] = (),
     log: Callable[[str], None] = lambda line: None,
 ) -> Evaluation:
-    """Fit each method on ``train_episodes`` and score it on ``test_episodes``."""
+    """Fit each method on ``train_episodes`` (and ``valid_episodes``) and score it on ``test_episodes``."""
     registry = METHODS if registry is None else registry
     fractions = check_fractions(fractions)
     if not train_episodes:
@@ -342,7 +367,9 @@ def evaluate(
     unknown = [m for m in methods if m not in registry]
     if unknown:
         raise ValueError(f"unknown methods {unknown}; known: {', '.join(registry)}")
-    result = Evaluation(train.name, test.name, fractions.tolist(), len(train_episodes), len(test_episodes), seed)
+    valid_episodes = list(valid_episodes or [])
+    n_train = len(train_episodes) + len(valid_episodes)
+    result = Evaluation(train.name, test.name, fractions.tolist(), n_train, len(test_episodes), seed)
     has_gaze = all(e.gaze_t is not None and len(e.gaze_t) > 0 for e in test_episodes)
     for name in methods:
         method = registry[name]
@@ -350,10 +377,10 @@ def evaluate(
             result.unavailable[name] = "needs gaze, and some test episodes have none"
             log(f"eval: {name}: unavailable: {result.unavailable[name]}")
             continue
-        log(f"eval: {name}: fitting on {len(train_episodes)} episodes")
+        log(f"eval: {name}: fitting on {n_train} episodes")
         started = time.perf_counter()
         try:
-            predictor = method.fit(train_episodes, train, seed)
+            predictor = method.fit(train_episodes, train, seed, valid_episodes=valid_episodes)
             fit_seconds = time.perf_counter() - started
             log(f"eval: {name}: fitted in {fit_seconds:.1f} s; scoring {len(test_episodes)} episodes")
             scores = score_method(name, predictor, test, test_episodes, fractions, keep_posteriors)
@@ -485,7 +512,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument("--data", metavar="DIR", help="one v1 dataset, split by its episodes' split column")
     data.add_argument(
         "--split", action="store_true",
-        help="with --data: train on the 'train' and 'valid' episodes, score on the 'test' ones",
+        help="with --data: train on the 'train' episodes (models with early stopping validate on the "
+        "'valid' ones, the others train on them too), score on the 'test' ones",
     )
     parser.add_argument(
         "--methods", nargs="+", default=list(METHODS), metavar="NAME",
@@ -502,7 +530,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed passed to every method's training (default 0)")
 
 
-def _load(args) -> tuple[Dataset, list[Episode], Dataset, list[Episode]]:
+def _load(args) -> tuple[Dataset, list[Episode], list[Episode], Dataset, list[Episode]]:
+    """(training dataset, its train episodes, its valid episodes, test dataset, test episodes)."""
     from intentd.protocol.dataset import read_dataset
 
     if args.data:
@@ -511,12 +540,12 @@ def _load(args) -> tuple[Dataset, list[Episode], Dataset, list[Episode]]:
         if not args.split:
             raise ValueError("--data needs --split (train on its train/valid episodes, score on its test ones)")
         dataset = read_dataset(args.data)
-        train, test = dataset.split("train", "valid"), dataset.split("test")
+        train, valid, test = dataset.split("train"), dataset.split("valid"), dataset.split("test")
         if not train:
-            raise ValueError(f"{args.data}: no episodes in the 'train' or 'valid' split")
+            raise ValueError(f"{args.data}: no episodes in the 'train' split")
         if not test:
             raise ValueError(f"{args.data}: no episodes in the 'test' split")
-        return dataset, train, dataset, test
+        return dataset, train, valid, dataset, test
     if not (args.train and args.test):
         raise ValueError("give --train DIR and --test DIR, or --data DIR --split")
     if args.split:
@@ -524,7 +553,7 @@ def _load(args) -> tuple[Dataset, list[Episode], Dataset, list[Episode]]:
     if Path(args.train).resolve() == Path(args.test).resolve():
         raise ValueError("--train and --test name the same dataset: use --data DIR --split")
     train, test = read_dataset(args.train), read_dataset(args.test)
-    return train, list(train.episodes), test, list(test.episodes)
+    return train, list(train.episodes), [], test, list(test.episodes)
 
 
 def _method_names(raw: list[str]) -> list[str]:
@@ -542,7 +571,7 @@ def run(args) -> int:
     try:
         methods = _method_names(args.methods)
         fractions = check_fractions(f for f in str(args.fractions).split(",") if f.strip())
-        train, train_episodes, test, test_episodes = _load(args)
+        train, train_episodes, valid_episodes, test, test_episodes = _load(args)
     except (ValueError, OSError) as exc:  # DatasetError is a ValueError listing every problem
         log(f"intentd eval: error: {exc}")
         return 2
@@ -551,9 +580,10 @@ def run(args) -> int:
     if plot_episode not in episode_ids:
         log(f"intentd eval: error: --plot-episode {plot_episode!r} is not a test episode")
         return 2
-    log(f"eval: train {train.name} ({len(train_episodes)} episodes), test {test.name} ({len(test_episodes)} episodes)")
+    log(f"eval: train {train.name} ({len(train_episodes)} train + {len(valid_episodes)} valid episodes), "
+        f"test {test.name} ({len(test_episodes)} episodes)")
     result = evaluate(
-        train, train_episodes, test, test_episodes, methods, fractions, args.seed,
+        train, train_episodes, test, test_episodes, methods, fractions, args.seed, valid_episodes,
         keep_posteriors=(plot_episode,), log=log,
     )
     plots: dict[str, str] = {}
