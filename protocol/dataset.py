@@ -357,12 +357,16 @@ def _read_goals(directory: Path, problems: list[Problem]) -> dict[str, GoalSet] 
 def _group_samples(
     directory: Path,
     file: str,
-    known: dict[str, int],
+    known: dict[str, int] | None,
     problems: list[Problem],
     *,
     gaze: bool,
 ) -> tuple[list[np.ndarray | None], list[np.ndarray | None]] | None:
-    """Per-episode (times, positions) of hand.csv or gaze.csv, in the order of `known`."""
+    """Per-episode (times, positions) of hand.csv or gaze.csv, in the order of `known`.
+
+    With ``known`` None (episodes.csv unusable) the rows are still checked, grouped by the ids
+    they name, but no episode can be called unknown.
+    """
     table = _read_table(directory, file, SAMPLES_COLUMNS, problems, required=not gaze)
     if table is None:
         return None
@@ -374,6 +378,10 @@ def _group_samples(
     if gaze:  # one missing coordinate makes the whole sample invalid
         xyz[np.isnan(xyz).any(axis=1)] = np.nan
 
+    if known is None:
+        known = {}
+        for e in ids:
+            known.setdefault(e, len(known))
     codes = np.fromiter((known.get(e, -1) for e in ids), dtype=np.int64, count=len(ids))
     unknown: dict[str, list[int]] = {}
     for i in np.flatnonzero(codes < 0):
@@ -466,9 +474,10 @@ def _read_dataset(directory: Path) -> Dataset:
                 known[name] = len(records)
                 records.append((name, goal_set, goal, subject, split, line))
 
-    hand = _group_samples(directory, HAND_CSV, known, problems, gaze=False) if episodes_table is not None else None
-    gaze = _group_samples(directory, GAZE_CSV, known, problems, gaze=True) if episodes_table is not None else None
-    if hand is not None:
+    usable = known if episodes_table is not None else None
+    hand = _group_samples(directory, HAND_CSV, usable, problems, gaze=False)
+    gaze = _group_samples(directory, GAZE_CSV, usable, problems, gaze=True)
+    if hand is not None and episodes_table is not None:
         for code, record in enumerate(records):
             if hand[0][code] is None:
                 problems.append(Problem(EPISODES_CSV, record[5], "episode", f"episode {record[0]!r} has no hand samples in {HAND_CSV}"))

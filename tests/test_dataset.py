@@ -319,3 +319,9 @@ def test_message_is_capped_but_problems_are_complete(tmp_path):
         read_dataset(tmp_path / "ds")
     lines = str(caught.value).splitlines()
     assert len(lines) == MAX_PROBLEMS_SHOWN + 2 and lines[-1] == "... and 20 more (all in .problems)"
+
+
+def test_samples_are_checked_even_without_usable_episodes(tmp_path):
+    directory = make(tmp_path, episodes_csv=None, hand_csv=HAND.replace("e2,0.1,0.2", "e2,-1.0,oops"))
+    found = {(p.file, p.line, p.column) for p in problems_of(directory)}
+    assert found == {("episodes.csv", 0, ""), ("hand.csv", 5, "t"), ("hand.csv", 5, "x")}
