@@ -67,7 +67,6 @@ class Kinematics:
         to_goal = targets[None, :, :] - hand[:, None, :]  # (T, G, 3)
         distance = np.linalg.norm(to_goal, axis=2)  # (T, G)
         self.distance = distance / self.scale
-        self.distance_gap = self.distance - self.distance.min(axis=1, keepdims=True)
         self.progress = (self.start_distance[None, :] - distance) / self.scale
         self.remaining = distance / np.maximum(self.start_distance[None, :], _TINY)
 
@@ -249,7 +248,7 @@ FEATURE_NAMES = (
     "cos_velocity",  # cos angle(v_t, g - p_t)
     "cos_velocity_x_speed",  # ... weighted by speed relative to the peak so far
     "distance",  # ||g - p_t|| / scale
-    "distance_gap",  # ||g - p_t|| / scale minus the nearest goal's
+    "log_remaining",  # log(||g - p_t|| / ||g - p_0||), floored at log 0.02: sharp near the goal
     "progress",  # (||g - p_0|| - ||g - p_t||) / scale
     "amplitude_mismatch",  # | 2 v_peak t_peak / 1.875 - ||g - p_0|| | / scale  (minimum jerk)
 )
@@ -271,7 +270,7 @@ def kinematic_features(kin: Kinematics) -> np.ndarray:
             kin.cos_velocity,
             kin.cos_velocity * relative_speed[:, None],
             kin.distance,
-            kin.distance_gap,
+            np.log(np.maximum(kin.remaining, 0.02)),
             kin.progress,
             mismatch,
         ],
