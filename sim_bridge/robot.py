@@ -451,6 +451,20 @@ class Robot:
             raise RuntimeError("robot loaded without the handover scene")
         return self.data.xpos[self._block].copy()
 
+    def respawn_block(self, hand_xyz: np.ndarray) -> None:
+        """Put a fresh block in the person's hand (the next reach); the arm keeps its state."""
+        if not self.has_scene:
+            raise RuntimeError("robot loaded without the handover scene")
+        self.release()
+        hand = np.asarray(hand_xyz, dtype=float)
+        self.set_hand(hand)
+        jnt = self.model.body_jntadr[self._block]
+        qadr, dadr = self.model.jnt_qposadr[jnt], self.model.jnt_dofadr[jnt]
+        self.data.qpos[qadr : qadr + 7] = np.r_[hand, 1.0, 0.0, 0.0, 0.0]
+        self.data.qvel[dadr : dadr + 6] = 0.0
+        self._weld_to(self._weld_hand, self._hand, self._block)
+        mujoco.mj_forward(self.model, self.data)
+
     def grasp(self) -> None:
         """Take the block: weld it to the gripper where it is, and the hand lets go."""
         if not self.has_scene:

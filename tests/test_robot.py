@@ -229,3 +229,16 @@ def test_geoms_and_body_poses(robot: Robot) -> None:
 def test_home_posture_is_inside_the_workspace(robot: Robot) -> None:
     p = robot.forward_kinematics(HOME_Q)[0]
     assert robot.workspace.contains(p[None])[0]
+
+
+def test_respawn_block_puts_a_new_block_in_the_hand(fresh: Robot) -> None:
+    fresh.grasp()
+    for _ in range(50):
+        fresh.step_to(np.array([0.2, 0.8, 0.2]))
+    hand = np.array([-0.1, 0.3, 0.12])
+    fresh.respawn_block(hand)
+    assert not fresh.holding
+    for _ in range(50):
+        fresh.set_hand(hand + [0.0, 0.1, 0.0])
+        fresh.hold()
+    np.testing.assert_allclose(fresh.block_position(), hand + [0.0, 0.1, 0.0], atol=2e-3)

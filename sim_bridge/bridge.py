@@ -1,0 +1,318 @@
+"""``intentd sim robot``: the MuJoCo robot that meets the predicted hand, over Zenoh.
+
+One robot serves one subject (``--subject``, or the first subject heard from). The control loop
+runs at ``--rate`` Hz (default 100; MuJoCo steps at 500 Hz inside each tick) and, in its own
+thread, drains three Zenoh FIFO channels without blocking (no callback threads, no GIL
+contention with the loop):
+
+    {prefix}/{subject}/goals        GoalSetMsg  -> the behaviour's goal ids and positions
+    {prefix}/{subject}/hand         HandSample  -> the person's hand (``reach="start"`` restarts)
+    {prefix}/{subject}/prediction   Prediction  -> the newest one with a forecast drives the plan
+
+and publishes
+
+    {prefix}/{subject}/robot/state  RobotState  at ``--state-rate`` Hz (joints, holding, phase,
+                                                takeover point)
+    {prefix}/{subject}/robot/event  RobotEvent  plan, replan, takeover, deliver, miss
+
+Times: the behaviour runs on the sender's clock. ``now`` is the newest hand sample's ``t`` plus
+the wall time elapsed since it arrived, so predictions (stamped with their hand sample's ``t``)
+and the robot share one time axis.
+
+Bad input (undecodable payloads, predictions without a forecast, hand samples before any goal set)
+is counted and reported once per reason on stderr; nothing stops the loop. ``--record PATH``
+writes a rerun recording of the run (:mod:`intentd.sim_bridge.recorder`).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from collections import Counter
+
+import numpy as np
+import zenoh
+
+from intentd.protocol import keys
+from intentd.protocol import messages as msgs
+from intentd.sim_bridge.handover import HandoverBehaviour, HandoverConfig, HandoverPrediction
+from intentd.sim_bridge.robot import Robot
+
+EVENT_NAMES = {"approach": "plan", "replan": "replan", "grasp": "takeover", "done": "deliver", "missed": "miss"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
+    parser.add_argument("--subject", default=None, help="the subject to serve (default: the first one heard)")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on (repeatable)")
+    parser.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer)")
+    parser.add_argument("--scouting", action="store_true",
+                        help="enable multicast scouting (off by default: explicit endpoints only)")
+    parser.add_argument("--rate", type=float, default=100.0, help="control rate in Hz (default: %(default)s)")
+    parser.add_argument("--state-rate", type=float, default=30.0, help="robot/state rate in Hz (default: %(default)s)")
+    parser.add_argument("--threshold", type=float, default=0.8,
+                        help="MAP probability that starts the approach (default: %(default)s)")
+    parser.add_argument("--margin", type=float, default=0.15,
+                        help="seconds the robot should wait at the takeover point (default: %(default)s)")
+    parser.add_argument("--capture-radius", type=float, default=0.05,
+                        help="hand-to-gripper distance that hands the block over, m (default: %(default)s)")
+    parser.add_argument("--baseline", action="store_true",
+                        help="ignore predictions: wait for the hand to stop, then go to it")
+    parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: run until stopped)")
+    parser.add_argument("--record", default=None, metavar="PATH.rrd", help="write a rerun recording")
+    parser.add_argument("--rerun-connect", default=None, metavar="URL",
+                        help="stream to a rerun viewer at this gRPC URL (e.g. rerun+http://127.0.0.1:9876/proxy)")
+
+
+def zenoh_config(mode: str, connect: list[str], listen: list[str], scouting: bool) -> zenoh.Config:
+    """A session configuration with explicit endpoints and no shared memory."""
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": mode,
+        "connect": {"endpoints": list(connect)},
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": bool(scouting)}},
+        "transport": {"shared_memory": {"enabled": False}},
+    }))
+
+
+def to_handover_prediction(message: msgs.Prediction) -> HandoverPrediction | None:
+    """The behaviour's view of a protocol Prediction (None without a forecast)."""
+    fc = message.forecast
+    if fc is None:
+        return None
+    return HandoverPrediction(t=message.t, goal_ids=tuple(message.ids), probabilities=np.asarray(message.prob),
+                              means=np.asarray(fc.mean), dt=fc.dt, mixture=np.asarray(fc.mixture))
+
+
+class RobotBridge:
+    """The loop's state: one robot, one behaviour, the subject it serves and the counters."""
+
+    def __init__(self, session: zenoh.Session, args: argparse.Namespace, robot: Robot | None = None) -> None:
+        self.session = session
+        self.args = args
+        self.prefix = keys.validate_prefix(args.prefix)
+        self.subject: str | None = None if args.subject is None else keys.validate_subject(args.subject)
+        self.robot = robot or Robot.load(control_dt=1.0 / args.rate)
+        self.home = self.robot.gripper_position()
+        self.config = HandoverConfig(threshold=args.threshold, margin=args.margin, capture_radius=args.capture_radius)
+        self.behaviour: HandoverBehaviour | None = None
+        self.problems: Counter = Counter()
+        self.seq = 0
+        self.events_sent = 0
+        self.last_hand: np.ndarray | None = None
+        self.last_hand_t: float | None = None
+        self.last_hand_wall = 0.0
+        self.reported_events = 0
+        self.reach_started = False
+        self.recorder = None
+        if args.record or args.rerun_connect:
+            from intentd.sim_bridge.recorder import Recorder
+
+            self.recorder = Recorder("intentd-robot", path=args.record, connect=args.rerun_connect)
+        sub = lambda kind: session.declare_subscriber(keys.subject_selector(self.prefix, kind),
+                                                      zenoh.handlers.FifoChannel(1024))
+        self.goals_sub, self.hand_sub, self.pred_sub = sub("goals"), sub("hand"), sub("prediction")
+        self.publishers: dict[str, tuple] = {}
+
+    # ------------------------------------------------------------------ input
+    def problem(self, reason: str) -> None:
+        if self.problems[reason] == 0:
+            print(f"intentd sim robot: ignoring input: {reason} (reported once, counted)", file=sys.stderr)
+        self.problems[reason] += 1
+
+    def _subject_of(self, sample: zenoh.Sample, kind: str) -> str | None:
+        subject = keys.parse_subject(self.prefix, str(sample.key_expr), kind)
+        if subject is None:
+            self.problem(f"unexpected key {sample.key_expr}")
+            return None
+        if self.subject is None:
+            self.subject = subject
+            print(f"intentd sim robot: serving subject {subject!r}", file=sys.stderr)
+        return subject if subject == self.subject else None
+
+    def drain(self) -> HandoverPrediction | None:
+        """Everything that arrived since the last tick; returns the newest usable prediction."""
+        while (sample := self.goals_sub.try_recv()) is not None:
+            if self._subject_of(sample, "goals") is None:
+                continue
+            goals = msgs.decode_goal_set(sample.payload.to_bytes())
+            if isinstance(goals, msgs.DecodeError):
+                self.problem(f"goal set: {goals.reason}")
+                continue
+            self._set_goals(goals.ids, np.asarray(goals.positions, dtype=float))
+        while (sample := self.hand_sub.try_recv()) is not None:
+            if self._subject_of(sample, "hand") is None:
+                continue
+            hand = msgs.decode_hand(sample.payload.to_bytes())
+            if isinstance(hand, msgs.DecodeError):
+                self.problem(f"hand sample: {hand.reason}")
+                continue
+            point = np.asarray(hand.point, dtype=float)
+            if self.behaviour is None:
+                self.problem("hand sample before any goal set")
+            elif hand.reach == "start" or not self.reach_started:
+                # A new reach: a fresh block in the hand (a tracker without onset marks gets one
+                # reach starting at its first sample).
+                self.reach_started = True
+                self.robot.respawn_block(point)
+                self.behaviour.start_reach(hand.t, point)
+                self.reported_events = 0
+                if self.recorder is not None:
+                    self.recorder.reset_trail()
+            self.last_hand, self.last_hand_t, self.last_hand_wall = point, hand.t, time.perf_counter()
+            if self.recorder is not None:
+                self.recorder.set_time(hand.t)
+                self.recorder.log_hand(point)
+        newest = None
+        while (sample := self.pred_sub.try_recv()) is not None:
+            if self._subject_of(sample, "prediction") is None:
+                continue
+            message = msgs.decode_prediction(sample.payload.to_bytes())
+            if isinstance(message, msgs.DecodeError):
+                self.problem(f"prediction: {message.reason}")
+                continue
+            if self.recorder is not None:
+                self.recorder.log_prediction_message(message)
+            view = to_handover_prediction(message)
+            if view is None:
+                self.problem("prediction without a forecast")
+                continue
+            if self.behaviour is not None and tuple(view.goal_ids) != self.behaviour.goal_ids:
+                self.problem("prediction for goals other than the announced goal set")
+                continue
+            newest = view
+        return newest
+
+    def _set_goals(self, ids, positions: np.ndarray) -> None:
+        if self.behaviour is None:
+            self.behaviour = HandoverBehaviour(self.robot, ids, positions, self.config,
+                                               mode="wait" if self.args.baseline else "predict")
+        else:
+            self.behaviour.set_goals(ids, positions)
+        if self.recorder is not None:
+            self.recorder.log_goals(ids, positions)
+
+    # ------------------------------------------------------------------ output
+    def _publisher(self, kind: str):
+        if kind not in self.publishers:
+            key = keys.robot_state_key(self.prefix, self.subject) if kind == "state" else keys.robot_event_key(
+                self.prefix, self.subject)
+            congestion = zenoh.CongestionControl.DROP if kind == "state" else zenoh.CongestionControl.BLOCK
+            self.publishers[kind] = self.session.declare_publisher(key, encoding=msgs.ENCODING,
+                                                                   congestion_control=congestion)
+        return self.publishers[kind]
+
+    def _next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    def publish_state(self, now: float) -> None:
+        b = self.behaviour
+        takeover = None if b is None or b.plan is None or b.phase not in ("approach", "wait") else b.plan.point
+        state = msgs.RobotState(t=now, seq=self._next_seq(), joints=tuple(self.robot.q().tolist()),
+                                gripper=0.0 if self.robot.holding else 1.0, holding=self.robot.holding,
+                                phase=b.phase if b is not None else "idle",
+                                takeover=None if takeover is None else tuple(takeover.tolist()))
+        self._publisher("state").put(msgs.encode_robot_state(state))
+
+    def publish_events(self, now: float) -> None:
+        b = self.behaviour
+        for event in b.events[self.reported_events:]:
+            name = EVENT_NAMES.get(event.kind)
+            if name is None:
+                continue
+            d = event.detail
+            if name in ("plan", "replan"):
+                goal, p, when = d["goal"], d["point"], b.plan.hand_time if b.plan else event.t
+            elif name == "takeover":
+                goal, p, when = b.delivery_goal or b.plan_goal, d["hand"], event.t
+            elif name == "deliver":
+                goal, p, when = d.get("delivered") or b.delivery_goal, self.robot.block_position().tolist(), event.t
+            else:
+                goal, p, when = b.plan_goal or "none", d["hand"], event.t
+            message = msgs.RobotEvent(t=max(0.0, now), seq=self._next_seq(), event=name, goal=goal, p=tuple(p),
+                                      time=max(0.0, when))
+            self._publisher("event").put(msgs.encode_robot_event(message))
+            self.events_sent += 1
+            if self.recorder is not None:
+                self.recorder.log_event(f"{name} {goal} at t={when:.3f}")
+        self.reported_events = len(b.events)
+
+    # ------------------------------------------------------------------ the loop
+    def now(self) -> float:
+        if self.last_hand_t is None:
+            return 0.0
+        return self.last_hand_t + (time.perf_counter() - self.last_hand_wall)
+
+    def tick(self, tick: int) -> None:
+        prediction = self.drain()
+        b = self.behaviour
+        if b is None or self.last_hand is None:
+            self.robot.hold()
+            return
+        now = self.now()
+        if b.finished or not self.reach_started:
+            self.robot.step_to(self.home)  # between reaches: go home and wait for the next one
+        else:
+            b.tick(now, self.last_hand, prediction)
+        self.publish_events(now)
+        if self.recorder is not None and tick % 3 == 0:
+            self.recorder.set_time(now, tick)
+            self.recorder.log_robot(self.robot)
+            self.recorder.log_takeover(b.plan.point if (b.plan is not None and b.phase in ("approach", "wait")) else None)
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.rate <= 0 or args.state_rate <= 0:
+        print("intentd sim robot: --rate and --state-rate must be positive", file=sys.stderr)
+        return 2
+    try:
+        keys.validate_prefix(args.prefix)
+        if args.subject is not None:
+            keys.validate_subject(args.subject)
+    except keys.InvalidName as error:
+        print(f"intentd sim robot: {error}", file=sys.stderr)
+        return 2
+    stop = {"now": False}
+
+    def on_signal(signum, frame):  # finish the tick, close the session, exit 0
+        stop["now"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    period = 1.0 / args.rate
+    state_every = max(1, int(round(args.rate / args.state_rate)))
+    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting))
+    bridge = None
+    try:
+        bridge = RobotBridge(session, args)
+        print("intentd sim robot: ready", file=sys.stderr, flush=True)
+        start = time.perf_counter()
+        tick = 0
+        while not stop["now"]:
+            bridge.tick(tick)
+            if bridge.behaviour is not None and bridge.subject is not None and tick % state_every == 0:
+                bridge.publish_state(bridge.now())
+            tick += 1
+            if args.duration and time.perf_counter() - start >= args.duration:
+                break
+            # Fixed-rate pacing against the start time, so late ticks do not accumulate drift.
+            delay = start + tick * period - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        if bridge.problems:
+            print(f"intentd sim robot: ignored input: {dict(bridge.problems)}", file=sys.stderr)
+        return 0
+    finally:
+        if bridge is not None:
+            bridge.close()
+        session.close()
