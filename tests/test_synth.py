@@ -96,7 +96,7 @@ def test_durations_are_human(handover, pointing):
         assert durations.min() > 0.45 and durations.max() < 2.0
         low, high = np.percentile(durations, [5, 95])
         assert 0.55 < low and high < 1.45
-        # Fitts: far targets take longer than near ones, on average.
+    # Fitts: far targets take longer than near ones, on average.
     far = [e.duration for e in handover.episodes if e.goal in ("yellow", "green")]
     near = [e.duration for e in handover.episodes if e.goal in ("black", "red")]
     assert np.mean(far) > np.mean(near)
@@ -118,8 +118,8 @@ def test_paths_are_curved(handover):
         chord = e.hand[-1, :2] - e.hand[0, :2]
         normal = np.array([-chord[1], chord[0]]) / np.linalg.norm(chord)
         lateral.append(np.max(np.abs((e.hand[:, :2] - e.hand[0, :2]) @ normal)))
-        # and lifted over the table
     assert np.mean(lateral) > 0.015
+    # and lifted over the table
     lift = [np.max(e.hand[:, 2] - np.linspace(e.hand[0, 2], e.hand[-1, 2], len(e.t))) for e in handover.episodes]
     assert np.mean(lift) > 0.02
 
