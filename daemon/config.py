@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from intentd.protocol import keys
+
 __all__ = [
     "ConfigError",
     "DaemonSettings",
@@ -111,7 +113,8 @@ class PosteriorSettings:
     intent_switch_hazard: float = 0.0
     use_gaze: bool = True
     forecast: bool = True
-    forecast_steps: int = 0
+    forecast_steps: int = 30
+    forecast_covariance: bool = False
 
 
 @dataclass(frozen=True)
@@ -127,11 +130,11 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "daemon.forecast_reserve_ms": (_non_negative, ">= 0"),
     "daemon.status_period_s": (_positive, "a positive number of seconds"),
     "daemon.queue_capacity": (_positive, "a positive integer"),
-    "daemon.max_subjects": (_positive, "a positive integer"),
+    "daemon.max_subjects": (lambda v: 1 <= v <= 10_000, "an integer in 1..10000"),
     "daemon.latency_window": (_positive, "a positive integer"),
     "daemon.log_level": (lambda v: v in LOG_LEVELS, f"one of {', '.join(LOG_LEVELS)}"),
-    "daemon.id": (lambda v: _is_chunk(v), "a non-empty key chunk without / * $ ? #"),
-    "daemon.prefix": (lambda v: _is_prefix(v), "non-empty key chunks separated by /, without * $ ? #"),
+    "daemon.id": (lambda v: _is_chunk(v), "one key chunk: no * $ ? # /, whitespace or leading @"),
+    "daemon.prefix": (lambda v: _is_prefix(v), "key chunks separated by /, none with * $ ? #, whitespace or leading @"),
     "zenoh.mode": (lambda v: v in MODES, "'peer' or 'client'"),
     "input.max_abs_coordinate": (_positive, "a positive number of metres"),
     "input.clock_jump_s": (_positive, "a positive number of seconds"),
@@ -144,7 +147,7 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "reach.end_hold_s": (_non_negative, ">= 0 seconds"),
     "reach.speed_window_s": (_positive, "a positive number of seconds"),
     "posterior.intent_switch_hazard": (lambda v: 0.0 <= v < 1.0, "a probability in [0, 1)"),
-    "posterior.forecast_steps": (_non_negative, "an integer >= 0 (0 = the model's horizon)"),
+    "posterior.forecast_steps": (lambda v: 1 <= v <= 1000, "an integer in 1..1000 (model steps)"),
 }
 
 _SECTIONS = {
@@ -157,11 +160,15 @@ _SECTIONS = {
 
 
 def _is_chunk(v: str) -> bool:
-    return bool(v) and not any(c in v for c in "/*$?#") and v.strip() == v
+    return keys.is_valid_name(v)
 
 
 def _is_prefix(v: str) -> bool:
-    return bool(v) and all(_is_chunk(c) for c in v.split("/"))
+    try:
+        keys.validate_prefix(v)
+    except keys.InvalidName:
+        return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -247,7 +254,7 @@ def parse_goal_set(name: str, table: Any, key: str | None = None) -> GoalSetConf
     """One ``[goal_sets.NAME]`` table: ``ids`` (unique strings) and ``positions`` (G x 3, finite)."""
     key = key or f"goal_sets.{name}"
     if not _is_chunk(name):
-        raise ConfigError(key, "goal set name must be a non-empty string without / * $ ? #")
+        raise ConfigError(key, "goal set name must be one key chunk (no * $ ? # /, whitespace or leading @)")
     if not isinstance(table, dict):
         raise ConfigError(key, "must be a table with ids and positions")
     unknown = set(table) - {"ids", "positions"}

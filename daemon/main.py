@@ -1,0 +1,181 @@
+"""``intentd run``: the prediction daemon over Zenoh.
+
+    intentd run --config /etc/intentd/intentd.toml
+    intentd run --print-default-config > intentd.toml
+
+Configuration: the TOML file (every key documented in the default file), then flags, which win.
+The Zenoh session comes from ``[zenoh]`` or a Zenoh JSON5 file (``--zenoh-config`` or the
+``ZENOH_CONFIG`` environment variable). Exit codes: 0 after a clean stop (SIGTERM, SIGINT),
+2 for an invalid configuration or model (the message names the key or the file), 1 when the Zenoh
+session cannot be opened.
+
+Signals: SIGTERM and SIGINT stop the loop at once (the session is closed on the way out); SIGHUP
+reloads the configuration file and the model, keeping the running ones if the new ones are
+invalid. Keys that shape the session (``daemon.prefix``, ``daemon.id``, ``daemon.queue_capacity``,
+``[zenoh]``) need a restart and are kept at their running values on reload.
+
+Under systemd (``Type=notify``): ``READY=1`` once subscribed, ``WATCHDOG=1`` from the loop at half
+``WATCHDOG_USEC``, ``STATUS=`` lines, ``RELOADING=1`` around a reload, ``STOPPING=1`` on the way out.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from intentd.daemon.config import Config, ConfigError, apply_overrides, default_config_text, load_config
+
+log = logging.getLogger("intentd.daemon")
+
+# flag attribute -> dotted configuration key
+FLAG_KEYS = {
+    "prefix": "daemon.prefix",
+    "model": "daemon.model",
+    "daemon_id": "daemon.id",
+    "budget_ms": "daemon.budget_ms",
+    "publish_every_tick": "daemon.publish_every_tick",
+    "status_period_s": "daemon.status_period_s",
+    "log_level": "daemon.log_level",
+    "mode": "zenoh.mode",
+    "listen": "zenoh.listen",
+    "connect": "zenoh.connect",
+    "zenoh_config": "zenoh.config_file",
+    "intent_switch_hazard": "posterior.intent_switch_hazard",
+}
+RESTART_ONLY = ("prefix", "id", "queue_capacity")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="PATH", help="TOML configuration file (default: the built-in defaults)")
+    parser.add_argument("--print-default-config", action="store_true",
+                        help="print the documented default configuration and exit")
+    parser.add_argument("--check-config", action="store_true",
+                        help="validate the configuration and the model, then exit (0 valid, 2 invalid)")
+    parser.add_argument("--prefix", help="key prefix of every topic (daemon.prefix)")
+    parser.add_argument("--model", metavar="PATH", help="model file (daemon.model; default: the packaged model)")
+    parser.add_argument("--daemon-id", help="this daemon's id in its status, errors and liveliness keys")
+    parser.add_argument("--budget-ms", type=float, help="per-sample latency budget in ms (daemon.budget_ms)")
+    parser.add_argument("--publish-every-tick", action="store_const", const=True, default=None,
+                        help="also publish every subject's prediction at every tick")
+    parser.add_argument("--status-period-s", type=float, help="status put period in seconds")
+    parser.add_argument("--intent-switch-hazard", type=float, metavar="H",
+                        help="per-step goal-switch probability (0 = off)")
+    parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    parser.add_argument("--mode", choices=("peer", "client"), help="Zenoh session mode")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the file's)")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help="Zenoh connect endpoint, e.g. a router's tcp/10.0.0.2:7447 (repeatable)")
+    parser.add_argument("--zenoh-config", metavar="PATH",
+                        help="Zenoh JSON5 configuration used instead of [zenoh] (also: ZENOH_CONFIG)")
+
+
+def build_config(args: argparse.Namespace) -> Config:
+    cfg = load_config(args.config)
+    return apply_overrides(cfg, {key: getattr(args, attr, None) for attr, key in FLAG_KEYS.items()})
+
+
+def load_daemon_model(cfg: Config):
+    """The model named by ``daemon.model`` (or the packaged one); raises ValueError with the file."""
+    from intentd.daemon.model.loader import default_model_path, load_model
+
+    path = Path(cfg.daemon.model) if cfg.daemon.model else default_model_path()
+    try:
+        model = load_model(path)
+    except (OSError, ValueError) as exc:  # ModelFileError is a ValueError
+        raise ValueError(f"model {path}: {exc}") from None
+    for needed in ("new_posterior", "new_track", "dt"):
+        if not hasattr(model, needed):
+            raise ValueError(f"model {path}: kind {getattr(model, 'kind', '?')!r} cannot be served incrementally")
+    return model, str(path)
+
+
+def _keep_session_settings(new: Config, running: Config) -> Config:
+    """Reload cannot move the session: keep its keys, warn about changes."""
+    kept = {k: getattr(running.daemon, k) for k in RESTART_ONLY}
+    changed = [f"daemon.{k}" for k in RESTART_ONLY if getattr(new.daemon, k) != kept[k]]
+    if new.zenoh != running.zenoh:
+        changed.append("zenoh")
+    if changed:
+        log.warning("reload: %s change(s) need a restart; running values kept", ", ".join(changed))
+    return dataclasses.replace(new, daemon=dataclasses.replace(new.daemon, **kept), zenoh=running.zenoh)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.print_default_config:
+        sys.stdout.write(default_config_text())
+        return 0
+    from intentd.daemon.systemd import Notifier, Watchdog, configure_logging, watchdog_period
+
+    configure_logging(args.log_level or "info")
+    try:
+        cfg = build_config(args)
+    except ConfigError as exc:
+        log.error("invalid configuration: %s", exc)
+        return 2
+    configure_logging(cfg.daemon.log_level)
+    try:
+        model, model_path = load_daemon_model(cfg)
+    except ValueError as exc:
+        log.error("invalid model: %s", exc)
+        return 2
+    if args.check_config:
+        log.info("configuration and model are valid")
+        return 0
+
+    import zenoh
+
+    from intentd.daemon.runtime import Loop, Runtime
+    from intentd.daemon.zenoh_io import Inbox, ZenohIO
+
+    # the Zenoh receive thread needs the GIL to enqueue a sample: hand it over sooner than 5 ms
+    sys.setswitchinterval(0.0005)
+    notifier = Notifier()
+    watchdog = Watchdog(notifier, watchdog_period())
+    inbox = Inbox(cfg.daemon.queue_capacity)
+    io = ZenohIO(cfg, inbox)
+    runtime = Runtime(cfg, model, io, model_path=model_path)
+    loop = Loop(runtime, inbox, watchdog, notifier)
+
+    def reload() -> None:
+        notifier.reloading()
+        try:
+            new_cfg = _keep_session_settings(build_config(args), runtime.cfg)
+            new_model, new_path = load_daemon_model(new_cfg)
+        except (ConfigError, ValueError) as exc:
+            log.error("reload refused, running configuration and model kept: %s", exc)
+            notifier.ready(f"reload refused: {exc}")
+            return
+        configure_logging(new_cfg.daemon.log_level)
+        runtime.reconfigure(new_cfg, new_model, new_path)
+        log.info("reloaded configuration %s and model %s", new_cfg.source or "(defaults)", new_path)
+        notifier.ready(f"reloaded; model {new_path}")
+
+    loop.on_reload = reload
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+    signal.signal(signal.SIGTERM, lambda *_: loop.request_stop())
+    signal.signal(signal.SIGINT, lambda *_: loop.request_stop())
+    signal.signal(signal.SIGHUP, lambda *_: loop.request_reload())
+    try:
+        try:
+            io.open()
+        except zenoh.ZError as exc:
+            log.error("cannot open the Zenoh session: %s", exc)
+            return 1
+        runtime.publish_status()
+        notifier.ready(f"serving {cfg.daemon.prefix}/*/hand with model {model_path}")
+        log.info("ready: prefix %s, daemon %s, model %s (dt %.4g s), budget %.3g ms%s",
+                 cfg.daemon.prefix, cfg.daemon.id, model_path, model.dt, cfg.daemon.budget_ms,
+                 f", watchdog every {watchdog.interval_s:.3g} s" if watchdog.enabled else "")
+        loop.run()
+        log.info("stopping")
+    finally:
+        notifier.stopping()
+        io.close()
+        notifier.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

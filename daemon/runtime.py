@@ -1,0 +1,817 @@
+"""The daemon's runtime: per-subject tracks and beliefs, the fixed-rate loop, budgets, counters.
+
+The way of one hand sample: bytes from ``zenoh_io`` -> ``protocol.messages.decode_hand`` ->
+:class:`Runtime` routes it to the subject's :class:`Subject` -> ``HandTrack`` turns it into states
+on the model grid -> ``GoalPosterior.update`` per state -> the forecast, if the budget allows ->
+``encode_prediction`` -> out through the :class:`Outbox` (``zenoh_io`` in the daemon).
+
+Per subject, exactly what ``intentd predict`` does for an episode: at reach onset
+``track.reset(); posterior.reset()``; for each hand sample ``for (t_k, x) in track.push(t, p):
+posterior.update(x)``; the prediction answering that sample carries ``posterior.probabilities``.
+
+Rules for input (each outcome is counted; refusals also reported on the errors key):
+
+- a payload that does not decode is refused with the decoder's reason (``malformed``);
+- sample times (the sender's clock) must increase per subject and modality: a sample not after
+  the previous one is dropped (``out-of-order``) -- unless it is earlier by more than
+  ``clock_jump_s``, or later by more than ``clock_jump_s``: the sender's clock jumped, so the
+  subject's track and belief restart from that sample (``clock-jump``, the sample is kept);
+- a sequence number above the previous one plus one counts the missing numbers as ``gaps``; a
+  sequence number that goes back while the time goes forward is a sender restart (no gap);
+- staleness uses the daemon's monotonic clock: no hand sample for ``stale_hand_s`` ends the reach
+  (the belief resets: the hand is at rest or lost); gaze older than ``stale_gaze_s`` stops counting
+  (the gaze prior returns to uniform).
+
+Budget (per sample, from its arrival in the inbox): after the posterior update, the forecast is
+computed only if at least ``forecast_reserve_ms`` of ``budget_ms`` remains; the posterior itself is
+never skipped. A sample answered after its budget is an overrun (counted, and flagged in the
+prediction).
+
+Intent-switch hazard ``h`` (off by default): a person may change their mind. With per-step
+switching probability ``h`` to a uniformly chosen goal the goal is a hidden Markov chain, and the
+forward filter over goals is
+
+    b_t(g) ∝ l_t(g) [(1 - h) b_{t-1}(g) + h / G],     l_t(g) = P(s_t | s_{1:t-1}, g)
+
+(an HMM forward step on top of Gaurav eq. 12's per-step policy likelihood; ``l_t`` is taken as the
+increment of the posterior's horizon-marginal log likelihood, exact for the stationary horizon and
+an approximation under horizon hypotheses, whose horizon belief is not reset at a switch). The
+goal prior (Gaurav eq. 17 / Mitra eq. 1) is applied at readout as in the posterior:
+``p(g) ∝ prior(g) b_t(g)`` (Mitra eq. 2). With ``h = 0`` the posterior's own probabilities are used
+unchanged. Without the hazard a likelihood ratio accumulated early can make a goal practically
+impossible for the rest of the reach; with it no goal falls below ``h/G`` before the evidence of
+the current step, so a wrong early belief can recover.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from intentd.daemon.config import Config, GoalSetConfig
+from intentd.daemon.reach import ReachDetector
+from intentd.daemon.zenoh_io import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, STATUS_QUERY, Inbox, InboxItem
+from intentd.protocol import keys
+from intentd.protocol import messages as m
+
+__all__ = ["Outbox", "Runtime", "Subject", "LatencyRing", "IntentSwitchFilter", "Loop", "REFUSALS"]
+
+log = logging.getLogger("intentd.runtime")
+
+# runtime refusal reasons (besides the decoder's REASONS); all are reason codes [a-z0-9-]
+REFUSALS = {
+    "invalid-key": "the key is not {prefix}/{subject}/{kind} with a valid subject",
+    "out-of-order": "sample time not after the subject's previous one (dropped)",
+    "too-many-subjects": "daemon.max_subjects subjects are tracked already",
+    "no-goal-set": "the subject has no goal set yet (no default, none received)",
+    "goal-set-name": "the goal set's name differs from the one in its key",
+    "gaze-invalid": "the gaze sample cannot be used (see detail)",
+}
+# not refusals, reported in the errors map too: the input was used, but something was off
+NOTICES = ("clock-jump", "forecast-invalid")
+
+MAX_ERROR_REPORTS_PER_S = 100  # a flood of bad input is counted in full but reported sparsely
+MAX_TEXT = 1000
+
+
+class Outbox(Protocol):
+    """Where the runtime's output goes (``ZenohIO`` in the daemon)."""
+
+    def publish_prediction(self, subject: str, payload: bytes) -> None: ...
+    def publish_status(self, payload: bytes) -> None: ...
+    def publish_error(self, payload: bytes) -> None: ...
+    def reply(self, query, key: str, payload: bytes | None, error: bytes | None = None) -> None: ...
+    def forget_subject(self, subject: str) -> None: ...
+
+
+class LatencyRing:
+    """The last ``size`` latencies (us) in a fixed-size ring; percentiles over what it holds."""
+
+    def __init__(self, size: int):
+        self._values = np.zeros(int(size))
+        self._n = 0
+
+    def add(self, value_us: float) -> None:
+        self._values[self._n % len(self._values)] = value_us
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, len(self._values))
+
+    def percentiles(self) -> dict[str, float]:
+        held = self._values[: len(self)]
+        if not len(held):
+            return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+        p50, p99 = np.percentile(held, [50, 99])
+        return {"p50": float(p50), "p99": float(p99), "max": float(held.max())}
+
+
+class IntentSwitchFilter:
+    """Forward filter over goals with a per-step switching hazard (module docstring):
+    ``b_t(g) ∝ l_t(g) [(1 - h) b_{t-1}(g) + h / G]`` in log space."""
+
+    def __init__(self, hazard: float, n_goals: int):
+        if not 0.0 <= hazard < 1.0:
+            raise ValueError("hazard must be in [0, 1)")
+        self.hazard = float(hazard)
+        self.reset(n_goals)
+
+    def reset(self, n_goals: int) -> None:
+        self.log_b = np.full(n_goals, -math.log(n_goals))
+        self._prev_loglik: np.ndarray | None = None
+
+    def step(self, loglik: np.ndarray) -> None:
+        """One grid state absorbed; ``loglik`` is the posterior's log likelihood per goal so far."""
+        if self._prev_loglik is None:
+            increment = loglik
+        else:
+            with np.errstate(invalid="ignore"):
+                increment = loglik - self._prev_loglik
+            increment = np.where(np.isfinite(increment), increment, np.where(np.isneginf(loglik), -np.inf, 0.0))
+        self._prev_loglik = loglik.copy()
+        b = np.exp(self.log_b)
+        mixed = (1.0 - self.hazard) * b + self.hazard / len(b)  # the switching step
+        with np.errstate(divide="ignore"):
+            log_b = np.log(mixed) + increment
+        top = np.max(log_b)
+        if not np.isfinite(top):  # no goal explains the step: keep the mixed belief
+            log_b = np.log(mixed)
+            top = np.max(log_b)
+        log_b -= top + math.log(np.sum(np.exp(log_b - top)))
+        self.log_b = log_b
+
+    def probabilities(self, log_prior: np.ndarray | float, floor: float = 0.0) -> np.ndarray:
+        """``p(g) ∝ prior(g) b_t(g)`` (Mitra eq. 2), then the posterior's uniform floor."""
+        logp = self.log_b + log_prior
+        top = np.max(logp)
+        if not np.isfinite(top):
+            logp = self.log_b
+            top = np.max(logp)
+        p = np.exp(logp - top)
+        p /= p.sum()
+        if floor > 0:
+            p = (1.0 - floor) * p + floor / len(p)
+        return p
+
+
+@dataclass
+class GoalSetState:
+    name: str
+    ids: tuple[str, ...]
+    positions: np.ndarray  # (G, 3)
+
+    @classmethod
+    def of(cls, g: GoalSetConfig | m.GoalSetMsg) -> "GoalSetState":
+        positions = np.array(g.positions, dtype=float)
+        return cls(g.name, tuple(g.ids), positions)
+
+
+@dataclass
+class ModalityClock:
+    """Ordering state of one input stream of one subject."""
+
+    last_t: float | None = None
+    last_seq: int | None = None
+    last_arrival: float = -math.inf
+
+    def reset(self) -> None:
+        self.last_t = None
+        self.last_seq = None
+
+
+@dataclass
+class Subject:
+    """Everything the daemon knows about one person."""
+
+    name: str
+    goal_set: GoalSetState | None
+    own_goal_set: bool  # from {prefix}/{subject}/goals (else a named or configured set)
+    track: object  # HandTrack
+    posterior: object  # GoalPosterior | None (None until a goal set is known)
+    detector: ReachDetector
+    gaze: object | None = None  # GazePrior
+    switch: IntentSwitchFilter | None = None
+    reaching: bool = False
+    hand: ModalityClock = field(default_factory=ModalityClock)
+    gaze_clock: ModalityClock = field(default_factory=ModalityClock)
+    gaze_fresh: bool = False
+    states: list = field(default_factory=list)  # grid states of the current reach (for replays)
+    rest: deque = field(default_factory=lambda: deque(maxlen=256))  # (t, p, seq) before onset
+    samples_in_reach: int = 0
+    last_sample: tuple[float, int] | None = None  # (t, seq) of the last hand sample absorbed
+    last_prob: np.ndarray | None = None
+    last_forecast: m.Forecast | None = None
+    last_proc_us: float = 0.0
+    last_overrun: bool = False
+    last_input: float = -math.inf
+
+
+class Runtime:
+    """All per-subject state and the handling of every input; no I/O of its own (see ``Outbox``)."""
+
+    def __init__(self, cfg: Config, model, outbox: Outbox, *, model_path: str = "",
+                 clock=time.perf_counter, wall=time.time):
+        self.outbox = outbox
+        self.clock = clock
+        self.wall = wall
+        self.started = clock()
+        self.subjects: dict[str, Subject] = {}
+        self.named_goal_sets: dict[str, GoalSetState] = {}
+        self.latency: LatencyRing
+        self._configure(cfg, model, model_path)
+        # counters (Status fields, then runtime extras)
+        self.samples = 0
+        self.predictions = 0
+        self.malformed = 0
+        self.overruns = 0
+        self.gaps = 0
+        self.out_of_order = 0
+        self.errors: dict[str, int] = {}
+        self.extra = {"accepted": 0, "refused": 0, "forecasts": 0, "forecasts_skipped": 0, "reaches": 0,
+                      "rest_resets": 0, "stale_gaze": 0, "goal_set_changes": 0, "queries": 0,
+                      "ticks": 0, "late_ticks": 0, "reloads": 0, "forgotten_subjects": 0}
+        self.inbox_drops = lambda: 0  # set by the loop owner (Inbox.dropped)
+        self._status_seq = 0
+        self._error_seq = 0
+        self._error_counts: dict[tuple[str, str], int] = {}
+        self._report_window = (0.0, 0)
+        self._last_status = -math.inf
+
+    # -- configuration ---------------------------------------------------------------------------
+    def _configure(self, cfg: Config, model, model_path: str) -> None:
+        self.cfg = cfg
+        self.model = model
+        self.model_path = model_path
+        self.prefix = cfg.daemon.prefix
+        self.budget_s = cfg.daemon.budget_ms / 1e3
+        self.forecast_deadline_s = (cfg.daemon.budget_ms - cfg.daemon.forecast_reserve_ms) / 1e3
+        if not hasattr(self, "forecast_cost_s"):
+            self.forecast_cost_s = 0.0  # running mean of the forecast's measured cost
+        self.config_goal_sets = {n: GoalSetState.of(g) for n, g in cfg.goal_sets.items()}
+        if not hasattr(self, "latency") or len(self.latency._values) != cfg.daemon.latency_window:
+            self.latency = LatencyRing(cfg.daemon.latency_window)
+
+    def reconfigure(self, cfg: Config, model, model_path: str = "") -> None:
+        """Adopt a reloaded configuration and model; every subject restarts its belief."""
+        self._configure(cfg, model, model_path)
+        for name, subject in list(self.subjects.items()):
+            goal_set = subject.goal_set if subject.own_goal_set else self._shared_goal_set(subject.goal_set)
+            self.subjects[name] = self._new_subject(name, goal_set, subject.own_goal_set)
+        self.extra["reloads"] += 1
+
+    def _shared_goal_set(self, current: GoalSetState | None) -> GoalSetState | None:
+        if current is not None:
+            found = self.named_goal_sets.get(current.name) or self.config_goal_sets.get(current.name)
+            if found is not None:
+                return found
+        return self.config_goal_sets.get(self.cfg.daemon.default_goal_set)
+
+    # -- subjects --------------------------------------------------------------------------------
+    def _new_subject(self, name: str, goal_set: GoalSetState | None, own: bool) -> Subject:
+        post = self.model.new_posterior(goal_set.positions) if goal_set is not None else None
+        subject = Subject(name=name, goal_set=goal_set, own_goal_set=own, track=self.model.new_track(),
+                          posterior=post, detector=ReachDetector.from_settings(self.cfg.reach))
+        subject.last_input = self.clock()
+        self._attach_goal_helpers(subject)
+        return subject
+
+    def _attach_goal_helpers(self, subject: Subject) -> None:
+        G = len(subject.goal_set.ids) if subject.goal_set is not None else 0
+        hazard = self.cfg.posterior.intent_switch_hazard
+        subject.switch = IntentSwitchFilter(hazard, G) if hazard > 0 and G else None
+        subject.gaze = None
+        subject.gaze_fresh = False
+        if G and self.cfg.posterior.use_gaze:
+            try:
+                from intentd.daemon.gaze import GazePrior
+            except ImportError:  # gaze model not installed: gaze is validated and counted only
+                return
+            subject.gaze = GazePrior(subject.goal_set.positions, stale_after_s=self.cfg.input.stale_gaze_s)
+
+    def _subject(self, name: str, key: str) -> Subject | None:
+        subject = self.subjects.get(name)
+        if subject is None:
+            if len(self.subjects) >= self.cfg.daemon.max_subjects:
+                self._refuse("too-many-subjects", key, None, f"{len(self.subjects)} subjects tracked")
+                return None
+            subject = self._new_subject(name, self._shared_goal_set(None), own=False)
+            self.subjects[name] = subject
+        return subject
+
+    # -- errors ----------------------------------------------------------------------------------
+    def _count(self, reason: str) -> None:
+        self.errors[reason] = self.errors.get(reason, 0) + 1
+
+    def _refuse(self, reason: str, key: str, field_name: str | None, detail: str, *, malformed: bool = False) -> None:
+        """An input not used: counted by reason and reported (rate-limited) on the errors key."""
+        self._count(reason)
+        self.extra["refused"] += 1
+        if malformed:
+            self.malformed += 1
+        elif reason == "out-of-order":
+            self.out_of_order += 1
+        self._report(reason, key, field_name, detail)
+
+    def _report(self, reason: str, key: str, field_name: str | None, detail: str) -> None:
+        counted = (reason, key[:200])
+        if counted not in self._error_counts and len(self._error_counts) > 4096:
+            self._error_counts.clear()  # bounded memory under a flood of distinct keys
+        self._error_counts[counted] = self._error_counts.get(counted, 0) + 1
+        now = self.clock()
+        window_start, sent = self._report_window
+        if now - window_start >= 1.0:
+            window_start, sent = now, 0
+        if sent >= MAX_ERROR_REPORTS_PER_S:
+            self._report_window = (window_start, sent)
+            return
+        self._report_window = (window_start, sent + 1)
+        self._error_seq += 1
+        try:
+            report = m.ErrorReport(t=self._wall(), seq=self._error_seq, reason=reason,
+                                   field=_short_ident(field_name), key=_safe_text(key),
+                                   detail=_safe_text(detail), count=self._error_counts[counted])
+            self.outbox.publish_error(m.encode_error(report))
+        except m.MessageError as exc:  # never lose the count over a report that cannot be built
+            log.debug("error report not sent: %s", exc)
+
+    def _wall(self) -> float:
+        return min(max(self.wall(), 0.0), m.MAX_TIME_S)
+
+    # -- input -----------------------------------------------------------------------------------
+    def handle(self, item: InboxItem) -> None:
+        """One inbox item, whatever it holds; never raises for bad input."""
+        if item.kind == HAND:
+            self.on_hand(item.key, item.payload, item.arrived)
+        elif item.kind == GAZE:
+            self.on_gaze(item.key, item.payload, item.arrived)
+        elif item.kind == GOALS:
+            self.on_subject_goals(item.key, item.payload)
+        elif item.kind == GOAL_SET:
+            self.on_named_goal_set(item.key, item.payload)
+        elif item.kind == BELIEF_QUERY:
+            self.on_belief_query(item.payload)
+        elif item.kind == STATUS_QUERY:
+            self.on_status_query(item.payload)
+
+    def _ordered(self, clock: ModalityClock, t: float, seq: int, key: str) -> str | None:
+        """Apply the ordering rules; returns None (refused), "ok" or "restart" (clock jump)."""
+        jump = self.cfg.input.clock_jump_s
+        if clock.last_t is not None:
+            step = t - clock.last_t
+            if step > jump or step < -jump:
+                self._count("clock-jump")
+                self._report("clock-jump", key, "t", f"t jumped by {step:.6g} s: track restarted")
+                clock.last_t, clock.last_seq = t, seq
+                return "restart"
+            if step <= 0:
+                self._refuse("out-of-order", key, "t", f"t={t!r} is not after {clock.last_t!r}")
+                return None
+            if clock.last_seq is not None and seq > clock.last_seq + 1:
+                self.gaps += seq - clock.last_seq - 1
+        clock.last_t, clock.last_seq = t, seq
+        return "ok"
+
+    def on_hand(self, key: str, data: bytes, arrived: float) -> None:
+        self.samples += 1
+        name = keys.parse_subject(self.prefix, key, "hand")
+        if name is None:
+            self._refuse("invalid-key", key, None, "not a {prefix}/{subject}/hand key")
+            return
+        msg = m.decode_hand(data)
+        if isinstance(msg, m.DecodeError):
+            self._refuse(msg.reason, key, msg.field, msg.message, malformed=True)
+            return
+        subject = self._subject(name, key)
+        if subject is None:
+            return
+        if subject.posterior is None:
+            self._refuse("no-goal-set", key, None, "no goal set for this subject")
+            return
+        order = self._ordered(subject.hand, msg.t, msg.seq, key)
+        if order is None:
+            return
+        self.extra["accepted"] += 1
+        subject.last_input = subject.hand.last_arrival = arrived
+        if order == "restart":
+            self._end_reach(subject, publish=subject.reaching)
+            subject.detector.reset()
+            subject.rest.clear()
+        point = np.asarray(msg.point, dtype=float)
+        try:
+            event = subject.detector.update(msg.t, point, msg.reach)
+        except ValueError as exc:  # the detector refuses nothing the decoder admits; belt and braces
+            log.warning("reach detector: %s", exc)
+            event = None
+        if event is not None and event.kind == "start":
+            self._start_reach(subject)
+            if not event.forced:  # replay the samples since the onset the detector dated
+                for t_r, p_r, seq_r in subject.rest:
+                    if t_r >= event.t:
+                        self._absorb(subject, t_r, p_r, seq_r)
+            subject.rest.clear()
+        if subject.reaching:
+            self._absorb(subject, msg.t, point, msg.seq)
+            self._answer(subject, arrived)
+            if event is not None and event.kind == "end":
+                self._end_reach(subject, publish=True)
+        else:
+            subject.rest.append((msg.t, point, msg.seq))
+
+    def _start_reach(self, subject: Subject) -> None:
+        subject.track.reset()
+        subject.posterior.reset()
+        subject.states.clear()
+        subject.samples_in_reach = 0
+        if subject.switch is not None:
+            subject.switch.reset(len(subject.goal_set.ids))
+        subject.reaching = True
+        self.extra["reaches"] += 1
+
+    def _end_reach(self, subject: Subject, publish: bool) -> None:
+        was = subject.reaching
+        subject.reaching = False
+        subject.track.reset()
+        subject.states.clear()
+        subject.samples_in_reach = 0
+        subject.last_forecast = None
+        if subject.posterior is not None:
+            subject.posterior.reset()
+            if subject.switch is not None:
+                subject.switch.reset(len(subject.goal_set.ids))
+            subject.last_prob = None
+            if was and publish and subject.last_sample is not None:
+                self._publish(subject, state="idle")
+
+    def _absorb(self, subject: Subject, t: float, point: np.ndarray, seq: int) -> None:
+        """Resample, smooth, differentiate (HandTrack) and update the posterior per grid state."""
+        post = subject.posterior
+        self._apply_gaze_prior(subject, t)
+        for _, x in subject.track.push(t, point):
+            post.update(x)
+            subject.states.append(x)
+            if subject.switch is not None:
+                subject.switch.step(post.log_likelihood)
+        subject.samples_in_reach += 1
+        subject.last_sample = (t, seq)
+
+    def _apply_gaze_prior(self, subject: Subject, t: float) -> None:
+        post = subject.posterior
+        if subject.gaze is not None and subject.gaze_fresh:
+            post.set_prior(subject.gaze.prior(max(t, subject.gaze_clock.last_t or t)))
+        else:
+            post.set_prior(None)
+
+    def _probabilities(self, subject: Subject) -> np.ndarray:
+        post = subject.posterior
+        if subject.switch is None:
+            return post.probabilities
+        return subject.switch.probabilities(self._log_prior(subject), post.prior.floor)
+
+    def _log_prior(self, subject: Subject) -> np.ndarray:
+        """The posterior's goal prior, recomputed from its public settings: Gaurav eq. 17
+        ``-beta ||p_t - g||`` for the distance prior, plus the external (gaze) prior, Mitra eq. 2."""
+        post = subject.posterior
+        G = len(post.goals)
+        log_prior = np.zeros(G)
+        if post.prior.kind == "distance" and post.prior.beta > 0 and subject.states:
+            d = np.sqrt(np.sum((post.goals - subject.states[-1][0:3]) ** 2, axis=1))
+            log_prior -= post.prior.beta * d
+        if subject.gaze is not None and subject.gaze_fresh and subject.gaze_clock.last_t is not None:
+            with np.errstate(divide="ignore"):
+                log_prior += np.log(subject.gaze.prior(subject.gaze_clock.last_t))
+        return log_prior
+
+    def _answer(self, subject: Subject, arrived: float) -> None:
+        """Forecast if the budget allows, then publish the prediction answering the last sample."""
+        prob = self._probabilities(subject)
+        subject.last_prob = prob
+        subject.last_forecast = None
+        if self.cfg.posterior.forecast and subject.posterior.steps > 0:
+            # measured before the forecast: what is left of the budget must hold the forecast's
+            # expected cost (a running mean of its measured cost) and the reserve for publishing
+            start = self.clock()
+            if start - arrived + self.forecast_cost_s <= self.forecast_deadline_s:
+                subject.last_forecast = self._forecast(subject, prob)
+                cost = self.clock() - start
+                self.forecast_cost_s += 0.1 * (cost - self.forecast_cost_s)
+                self.extra["forecasts"] += 1
+            else:
+                self.extra["forecasts_skipped"] += 1
+        self._publish(subject, state="reaching", arrived=arrived)
+
+    def _forecast(self, subject: Subject, prob: np.ndarray) -> m.Forecast | None:
+        steps = self.cfg.posterior.forecast_steps
+        fc = subject.posterior.forecast(steps=steps, with_cov=self.cfg.posterior.forecast_covariance)
+        mixture = fc.mixture if subject.switch is None else np.einsum("g,gsi->si", prob, fc.means)
+        try:
+            cov = None if fc.cov is None else 0.5 * (fc.cov + np.swapaxes(fc.cov, -1, -2))
+            return m.Forecast(dt=self.model.dt, mean=fc.means, mixture=mixture, cov=cov)
+        except m.MessageError as exc:  # e.g. a diverging path beyond the position bound
+            self._count("forecast-invalid")
+            log.debug("forecast dropped: %s", exc)
+            return None
+
+    def _publish(self, subject: Subject, state: str, arrived: float | None = None) -> None:
+        t, seq = subject.last_sample
+        if state == "idle" or subject.last_prob is None:
+            G = len(subject.goal_set.ids)
+            prob = np.full(G, 1.0 / G)
+        else:
+            prob = subject.last_prob
+        if arrived is not None:
+            proc_s = self.clock() - arrived
+            overrun = proc_s > self.budget_s
+            subject.last_proc_us, subject.last_overrun = proc_s * 1e6, overrun
+        try:
+            msg = self._prediction(m.Prediction, subject, prob, state)
+            payload = m.encode_prediction(msg)
+        except m.MessageError as exc:
+            self._count("internal-error")
+            log.error("prediction for %s not encodable: %s", subject.name, exc)
+            return
+        self.outbox.publish_prediction(subject.name, payload)
+        self.predictions += 1
+        if arrived is not None:
+            # latency and overrun are measured at publication, the end of the sample's way
+            proc_s = self.clock() - arrived
+            self.latency.add(proc_s * 1e6)
+            if proc_s > self.budget_s:
+                self.overruns += 1
+
+    def _prediction(self, cls, subject: Subject, prob: np.ndarray, state: str, **extra):
+        t, seq = subject.last_sample
+        ids = subject.goal_set.ids
+        best = int(np.argmax(prob))
+        return cls(t=t, seq=seq, subject=subject.name, goal_set=subject.goal_set.name, ids=ids,
+                   prob=prob, map=ids[best], entropy=m.entropy_nats(prob), state=state,
+                   forecast=subject.last_forecast if state == "reaching" else None,
+                   proc_us=min(subject.last_proc_us, m.MAX_PROC_US), overrun=subject.last_overrun,
+                   stamp=self._wall(), **extra)
+
+    # -- gaze --------------------------------------------------------------------------------------
+    def on_gaze(self, key: str, data: bytes, arrived: float) -> None:
+        self.samples += 1
+        name = keys.parse_subject(self.prefix, key, "gaze")
+        if name is None:
+            self._refuse("invalid-key", key, None, "not a {prefix}/{subject}/gaze key")
+            return
+        msg = m.decode_gaze(data)
+        if isinstance(msg, m.DecodeError):
+            self._refuse(msg.reason, key, msg.field, msg.message, malformed=True)
+            return
+        subject = self._subject(name, key)
+        if subject is None:
+            return
+        order = self._ordered(subject.gaze_clock, msg.t, msg.seq, key)
+        if order is None:
+            return
+        if order == "restart" and subject.gaze is not None:
+            subject.gaze.reset()
+        subject.last_input = arrived
+        if subject.gaze is None:  # no goal set or no gaze model: validated and counted only
+            self.extra["accepted"] += 1
+            return
+        point = self._gaze_point(msg, subject.goal_set.positions)
+        try:
+            subject.gaze.push(msg.t, point)
+        except ValueError as exc:
+            self._refuse("gaze-invalid", key, None, str(exc))
+            return
+        self.extra["accepted"] += 1
+        if msg.valid:
+            subject.gaze_clock.last_arrival = arrived
+            subject.gaze_fresh = True
+
+    @staticmethod
+    def _gaze_point(msg: m.GazeSample, goals: np.ndarray) -> np.ndarray:
+        """The 3D gaze point: ``p`` when sent; for a bare ray, the point of the ray closest to the
+        goal set's centroid (``o + max(0, d.(c - o)) d``); NaN for an invalid sample (a blink)."""
+        if not msg.valid:
+            return np.full(3, np.nan)
+        if msg.p is not None:
+            return np.asarray(msg.p, dtype=float)
+        o, d = np.asarray(msg.origin), np.asarray(msg.dir)
+        return o + max(0.0, float(d @ (goals.mean(axis=0) - o))) * d
+
+    # -- goal sets -----------------------------------------------------------------------------------
+    def on_subject_goals(self, key: str, data: bytes) -> None:
+        self.samples += 1
+        name = keys.parse_subject(self.prefix, key, "goals")
+        if name is None:
+            self._refuse("invalid-key", key, None, "not a {prefix}/{subject}/goals key")
+            return
+        msg = m.decode_goal_set(data)
+        if isinstance(msg, m.DecodeError):
+            self._refuse(msg.reason, key, msg.field, msg.message, malformed=True)
+            return
+        subject = self._subject(name, key)
+        if subject is None:
+            return
+        self.extra["accepted"] += 1
+        self._change_goal_set(subject, GoalSetState.of(msg), own=True)
+
+    def on_named_goal_set(self, key: str, data: bytes) -> None:
+        self.samples += 1
+        name = keys.parse_goal_set(self.prefix, key)
+        if name is None:
+            self._refuse("invalid-key", key, None, "not a {prefix}/goals/{name} key")
+            return
+        msg = m.decode_goal_set(data)
+        if isinstance(msg, m.DecodeError):
+            self._refuse(msg.reason, key, msg.field, msg.message, malformed=True)
+            return
+        if msg.name != name:
+            self._refuse("goal-set-name", key, "name", f"message names {msg.name!r}, key names {name!r}")
+            return
+        self.extra["accepted"] += 1
+        state = GoalSetState.of(msg)
+        self.named_goal_sets[name] = state
+        for subject in self.subjects.values():
+            current = subject.goal_set
+            if not subject.own_goal_set and (current is None or current.name == name):
+                self._change_goal_set(subject, state, own=False)
+
+    def _change_goal_set(self, subject: Subject, goal_set: GoalSetState, own: bool) -> None:
+        """Take a new goal set at once. Mid-reach, the reach's grid states are replayed into the
+        posterior over the new goals (the Riccati cache is shared, so this is G x K small work)."""
+        self.extra["goal_set_changes"] += 1
+        subject.goal_set, subject.own_goal_set = goal_set, own
+        if subject.posterior is None:
+            subject.posterior = self.model.new_posterior(goal_set.positions)
+        else:
+            subject.posterior.reset(goal_positions=goal_set.positions)
+        self._attach_goal_helpers(subject)
+        subject.last_forecast = None
+        if subject.reaching and subject.states:
+            post = subject.posterior
+            post.set_prior(None)
+            for x in subject.states:
+                post.update(x)
+                if subject.switch is not None:
+                    subject.switch.step(post.log_likelihood)
+            subject.last_prob = self._probabilities(subject)
+            self._publish(subject, state="reaching")
+        else:
+            subject.last_prob = None
+
+    # -- queries -------------------------------------------------------------------------------------
+    def belief(self, name: str) -> m.Belief | None:
+        subject = self.subjects.get(name)
+        if subject is None or subject.goal_set is None or subject.last_sample is None:
+            return None
+        if subject.reaching and subject.last_prob is not None:
+            prob, state = subject.last_prob, "reaching"
+        else:
+            G = len(subject.goal_set.ids)
+            prob, state = np.full(G, 1.0 / G), "idle"
+        log_prob = np.log(np.maximum(prob, 1e-300))
+        return self._prediction(m.Belief, subject, prob, state, steps=subject.samples_in_reach if state == "reaching" else 0,
+                                log_prob=log_prob)
+
+    def on_belief_query(self, query) -> None:
+        self.extra["queries"] += 1
+        key = str(query.key_expr)
+        name = keys.parse_subject(self.prefix, key, "belief")
+        belief = self.belief(name) if name is not None else None
+        if belief is None:
+            self.outbox.reply(query, key, None, error=b"unknown subject or no hand sample yet: " + key.encode()[:200])
+            return
+        self.outbox.reply(query, keys.belief_key(self.prefix, name), m.encode_belief(belief))
+
+    def on_status_query(self, query) -> None:
+        self.extra["queries"] += 1
+        self.outbox.reply(query, keys.status_key(self.prefix, self.cfg.daemon.id), m.encode_status(self.status()))
+
+    def status(self) -> m.Status:
+        self._status_seq += 1
+        model_info: dict = {"kind": getattr(self.model, "kind", "?"), "dt": float(self.model.dt),
+                            "path": _safe_text(self.model_path),
+                            "horizon": getattr(getattr(self.model, "horizon", None), "mode", "?"),
+                            "budget_ms": self.cfg.daemon.budget_ms,
+                            "intent_switch_hazard": self.cfg.posterior.intent_switch_hazard}
+        model_info.update({f"runtime.{k}": v for k, v in self.extra.items()})
+        errors = dict(sorted(self.errors.items(), key=lambda kv: -kv[1])[: m.MAX_MAP_ENTRIES])
+        return m.Status(t=self._wall(), seq=self._status_seq, daemon=self.cfg.daemon.id,
+                        uptime_s=max(0.0, self.clock() - self.started), samples=self.samples,
+                        predictions=self.predictions, malformed=self.malformed, overruns=self.overruns,
+                        drops=self.inbox_drops(), gaps=self.gaps, out_of_order=self.out_of_order,
+                        errors=errors, subjects=tuple(sorted(self.subjects)),
+                        latency_us=self.latency.percentiles(), model=model_info)
+
+    def status_line(self) -> str:
+        """One line for systemd's STATUS=."""
+        reaching = sum(s.reaching for s in self.subjects.values())
+        return (f"{len(self.subjects)} subjects ({reaching} reaching), {self.samples} samples, "
+                f"{self.predictions} predictions, {self.malformed} malformed, {self.overruns} overruns, "
+                f"{self.inbox_drops()} drops")
+
+    def publish_status(self) -> None:
+        self.outbox.publish_status(m.encode_status(self.status()))
+
+    # -- the tick ------------------------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        """Fixed-rate work: staleness, forgetting, optional per-tick predictions, the status."""
+        self.extra["ticks"] += 1
+        stale_hand, stale_gaze = self.cfg.input.stale_hand_s, self.cfg.input.stale_gaze_s
+        forget = self.cfg.input.forget_subject_s
+        for name, subject in list(self.subjects.items()):
+            if now - subject.last_input > forget:
+                del self.subjects[name]
+                self.outbox.forget_subject(name)
+                self.extra["forgotten_subjects"] += 1
+                continue
+            if subject.reaching and now - subject.hand.last_arrival > stale_hand:
+                self._end_reach(subject, publish=True)
+                subject.detector.reset()
+                self.extra["rest_resets"] += 1
+            if subject.gaze_fresh and now - subject.gaze_clock.last_arrival > stale_gaze:
+                subject.gaze_fresh = False  # the gaze prior is uniform again from the next sample
+                self.extra["stale_gaze"] += 1
+            if self.cfg.daemon.publish_every_tick and subject.reaching and subject.last_prob is not None:
+                self._publish(subject, state="reaching")
+        if now - self._last_status >= self.cfg.daemon.status_period_s:
+            self._last_status = now
+            self.publish_status()
+
+
+class Loop:
+    """The fixed-rate control loop: sleeps on the inbox until input or the next tick (``dt``), drains
+    the inbox, runs ``Runtime.tick`` and pings the watchdog -- all in the calling thread."""
+
+    MAX_BATCH = 512  # inputs handled between two checks of the tick under a flood
+
+    def __init__(self, runtime: Runtime, inbox: Inbox, watchdog=None, notifier=None, clock=time.perf_counter):
+        self.runtime = runtime
+        self.notifier = notifier
+        self._status_line_at = -math.inf
+        self.inbox = inbox
+        self.watchdog = watchdog
+        self.clock = clock
+        self.stop_requested = False
+        self.reload_requested = False
+        self.on_reload = None  # callable run in the loop thread when reload_requested
+        runtime.inbox_drops = lambda: sum(inbox.dropped.values())
+
+    def request_stop(self) -> None:
+        self.stop_requested = True
+        self.inbox.wake()
+
+    def request_reload(self) -> None:
+        self.reload_requested = True
+        self.inbox.wake()
+
+    def run(self) -> None:
+        runtime, inbox = self.runtime, self.inbox
+        next_tick = self.clock()
+        while not self.stop_requested:
+            now = self.clock()
+            if now >= next_tick:
+                runtime.tick(now)
+                if self.watchdog is not None:
+                    self.watchdog.tick()
+                if self.notifier is not None and now - self._status_line_at >= max(1.0, runtime.cfg.daemon.status_period_s):
+                    self._status_line_at = now
+                    self.notifier.status(runtime.status_line())
+                dt = runtime.model.dt
+                next_tick += dt
+                if next_tick < now:  # fell behind by more than a tick: do not burst to catch up
+                    runtime.extra["late_ticks"] += 1
+                    next_tick = now + dt
+            if self.reload_requested:
+                self.reload_requested = False
+                if self.on_reload is not None:
+                    self.on_reload()
+            inbox.wait(next_tick - self.clock())
+            for _ in range(self.MAX_BATCH):
+                item = inbox.pop()
+                if item is None:
+                    break
+                try:
+                    runtime.handle(item)
+                except Exception:  # a bug must not kill the daemon: count it, log it, go on
+                    runtime._count("internal-error")
+                    log.exception("handling %s on %s", item.kind, item.key)
+                    if item.kind in (BELIEF_QUERY, STATUS_QUERY):
+                        try:
+                            item.payload.drop()
+                        except Exception:
+                            pass
+
+
+def _safe_text(text: str) -> str:
+    text = str(text)
+    if len(text.encode("utf-8", "replace")) > MAX_TEXT:
+        text = text.encode("utf-8", "replace")[:MAX_TEXT].decode("utf-8", "ignore")
+    return text.encode("utf-8", "replace").decode("utf-8")
+
+
+def _short_ident(name: str | None) -> str | None:
+    if not name:
+        return None
+    name = "".join(c for c in name if c.isprintable())[:60]
+    return name or None

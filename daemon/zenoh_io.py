@@ -1,0 +1,206 @@
+"""The daemon's only Zenoh code: session, subscribers, publishers, queryables, liveliness.
+
+Receiving never blocks Zenoh and never runs daemon work on a Zenoh thread. Each subscriber and
+queryable has a tiny callback that runs directly on the Zenoh receive thread (``indirect=False``:
+no extra Python thread) and only appends ``(kind, key, payload, arrival time)`` to a bounded
+:class:`Inbox`; the control loop drains the inbox in its own thread. Why a bounded deque rather
+than ``handlers.RingChannel`` drained with ``try_recv``: a ring channel overwrites silently, so
+drops could not be counted, and it cannot be waited on with a timeout, so the loop would have to
+poll (adding up to a poll period to every sample's latency). The inbox counts every refused
+item per kind, and its event wakes the loop the moment a sample arrives.
+
+Outgoing: predictions go through one ``zenoh.ext`` advanced publisher per subject with a cache of
+the last sample, so a late subscriber that asks for history (``declare_advanced_subscriber`` with
+``HistoryConfig(detect_late_publishers=True)``) gets the last prediction; plain subscribers see
+ordinary puts. The belief queryable answers the same question for anyone (``session.get``).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import zenoh
+import zenoh.ext
+
+from intentd.daemon.config import Config, zenoh_config_file, zenoh_config_json5
+from intentd.protocol import keys
+
+__all__ = ["Inbox", "InboxItem", "ZenohIO", "open_session", "session_config"]
+
+log = logging.getLogger("intentd.zenoh")
+
+MSGPACK = "application/msgpack"
+
+# input kinds of the inbox
+HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY = "hand", "gaze", "goals", "goal_set", "belief_q", "status_q"
+KINDS = (HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY)
+
+
+@dataclass(slots=True)
+class InboxItem:
+    kind: str
+    key: str
+    payload: object  # bytes for samples, a zenoh.Query for queries
+    arrived: float  # time.perf_counter() at receipt
+
+
+class Inbox:
+    """Bounded multi-producer, single-consumer queue with a wake-up event and drop counters.
+
+    ``put`` is called from Zenoh threads; ``drain`` from the loop. ``deque.append`` and
+    ``popleft`` are atomic in CPython, so the only lock is the event's.
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = int(capacity)
+        self._items: deque[InboxItem] = deque()
+        self.event = threading.Event()
+        self.dropped = {k: 0 for k in KINDS}
+
+    def put(self, kind: str, key: str, payload) -> bool:
+        if len(self._items) >= self.capacity:
+            self.dropped[kind] += 1
+            if isinstance(payload, zenoh.Query):
+                payload.drop()  # finalise it, or the querier waits for its timeout
+            return False
+        self._items.append(InboxItem(kind, key, payload, time.perf_counter()))
+        self.event.set()
+        return True
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def wait(self, timeout: float) -> None:
+        """Sleep until an item arrives, ``wake()`` is called, or ``timeout`` seconds pass."""
+        if not self._items and timeout > 0:
+            self.event.wait(timeout)
+        self.event.clear()
+
+    def wake(self) -> None:
+        self.event.set()
+
+    def pop(self) -> InboxItem | None:
+        try:
+            return self._items.popleft()
+        except IndexError:
+            return None
+
+
+def session_config(cfg: Config) -> zenoh.Config:
+    """The session's configuration: a JSON5 file when one is named, else ``[zenoh]``."""
+    path = zenoh_config_file(cfg.zenoh)
+    if path:
+        return zenoh.Config.from_file(path)
+    return zenoh.Config.from_json5(zenoh_config_json5(cfg.zenoh))
+
+
+def open_session(cfg: Config) -> zenoh.Session:
+    return zenoh.open(session_config(cfg))
+
+
+class ZenohIO:
+    """Declarations of one daemon on one session. ``close()`` undeclares everything (idempotent)."""
+
+    def __init__(self, cfg: Config, inbox: Inbox):
+        self.prefix = cfg.daemon.prefix
+        self.daemon_id = cfg.daemon.id
+        self.cfg = cfg
+        self.inbox = inbox
+        self.session: zenoh.Session | None = None
+        self._declared: list = []
+        self._predictions: dict[str, object] = {}
+        self.publish_errors = 0
+
+    # -- life cycle ---------------------------------------------------------------------------
+    def open(self) -> None:
+        self.session = open_session(self.cfg)
+        s, p = self.session, self.prefix
+        inbox = self.inbox
+
+        def subscriber(selector: str, kind: str):
+            def on_sample(sample: zenoh.Sample, kind=kind):
+                inbox.put(kind, str(sample.key_expr), sample.payload.to_bytes())
+
+            return s.declare_subscriber(selector, zenoh.handlers.Callback(on_sample, indirect=False))
+
+        def queryable(selector: str, kind: str):
+            def on_query(query: zenoh.Query, kind=kind):
+                inbox.put(kind, str(query.key_expr), query)
+
+            return s.declare_queryable(selector, zenoh.handlers.Callback(on_query, indirect=False))
+
+        self._status_pub = s.declare_publisher(keys.status_key(p, self.daemon_id), encoding=MSGPACK)
+        self._errors_pub = s.declare_publisher(keys.errors_key(p, self.daemon_id), encoding=MSGPACK,
+                                               congestion_control=zenoh.CongestionControl.DROP)
+        self._declared += [
+            subscriber(keys.hand_selector(p), HAND),
+            subscriber(keys.gaze_selector(p), GAZE),
+            subscriber(keys.goals_selector(p), GOALS),
+            subscriber(keys.goal_set_selector(p), GOAL_SET),
+            queryable(keys.belief_selector(p), BELIEF_QUERY),
+            queryable(keys.status_key(p, self.daemon_id), STATUS_QUERY),
+            s.liveliness().declare_token(keys.alive_key(p, self.daemon_id)),
+            self._status_pub,
+            self._errors_pub,
+        ]
+        log.info("zenoh session %s: subscribed under %s/*, liveliness %s", s.zid(), p,
+                 keys.alive_key(p, self.daemon_id))
+
+    def close(self) -> None:
+        session, self.session = self.session, None
+        if session is None:
+            return
+        # closing the session undeclares every entity and stops the callbacks
+        try:
+            session.close()
+        except zenoh.ZError as exc:  # already closing: nothing else to do
+            log.debug("session close: %s", exc)
+        self._declared.clear()
+        self._predictions.clear()
+
+    # -- out ----------------------------------------------------------------------------------
+    def _prediction_publisher(self, subject: str):
+        pub = self._predictions.get(subject)
+        if pub is None:
+            pub = zenoh.ext.declare_advanced_publisher(
+                self.session, keys.prediction_key(self.prefix, subject), encoding=MSGPACK,
+                congestion_control=zenoh.CongestionControl.DROP,  # latest-value stream
+                cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
+            self._predictions[subject] = pub
+        return pub
+
+    def forget_subject(self, subject: str) -> None:
+        pub = self._predictions.pop(subject, None)
+        if pub is not None:
+            pub.undeclare()
+
+    def _put(self, pub, payload: bytes) -> None:
+        try:
+            pub.put(payload)
+        except zenoh.ZError as exc:
+            self.publish_errors += 1
+            log.warning("put on %s failed: %s", pub.key_expr, exc)
+
+    def publish_prediction(self, subject: str, payload: bytes) -> None:
+        self._put(self._prediction_publisher(subject), payload)
+
+    def publish_status(self, payload: bytes) -> None:
+        self._put(self._status_pub, payload)
+
+    def publish_error(self, payload: bytes) -> None:
+        self._put(self._errors_pub, payload)
+
+    def reply(self, query: zenoh.Query, key: str, payload: bytes | None, error: bytes | None = None) -> None:
+        """Answer and finalise a query (``error`` sends a reply error instead)."""
+        try:
+            if error is not None:
+                query.reply_err(error)
+            else:
+                query.reply(key, payload, encoding=MSGPACK)
+        except zenoh.ZError as exc:
+            log.warning("reply on %s failed: %s", key, exc)
+        finally:
+            query.drop()

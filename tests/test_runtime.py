@@ -1,0 +1,402 @@
+"""The runtime in-process: real model, real codec, outputs collected from its outbox.
+
+The daemon-level behaviour over Zenoh is in test_daemon_e2e.py; here the rules themselves are
+checked sample by sample: equality with the offline path, goal-set changes, ordering, clock
+jumps, gaps, budgets, staleness, reach detection, the intent-switch hazard and the counters.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import pytest
+
+from intentd.daemon.config import load_config, parse_config
+from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
+from intentd.daemon.model.lqr import InverseLQR
+from intentd.daemon.model.posterior import Horizon
+from intentd.daemon.runtime import IntentSwitchFilter, LatencyRing, Loop, Runtime
+from intentd.daemon.zenoh_io import GAZE, GOAL_SET, GOALS, HAND, Inbox, InboxItem
+from intentd.protocol import messages as m
+from intentd.protocol.dataset import Episode, GoalSet
+
+DT = 1 / 60
+GOALS3 = np.array([[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]])
+
+
+def random_model(seed: int = 0, dt: float = DT) -> InverseLQRPredictor:
+    """A well-posed inverse-LQR model from random PSD M, Mf (Muu positive definite)."""
+    rng = np.random.default_rng(seed)
+    F = rng.normal(size=(13, 13)) * 0.3
+    H = rng.normal(size=(10, 10)) * 0.3
+    M = F @ F.T + 0.5 * np.eye(13)
+    Mf = H @ H.T + np.eye(10)
+    lengths = (40, 80, 120)
+    horizon = Horizon("hypotheses", lengths, tuple(np.log(np.full(3, 1 / 3))))
+    return InverseLQRPredictor(lqr=InverseLQR(M, Mf, dt, k_max=max(lengths)), horizon=horizon)
+
+
+def reach_episode(goal, t0=10.0, rate=90.0, duration=0.9, seed=1, start=(0.1, 0.0, 0.2)):
+    """A minimum-jerk reach with tracker jitter and jittered sample times."""
+    rng = np.random.default_rng(seed)
+    n = int(duration * rate)
+    t = t0 + np.arange(n) / rate + rng.uniform(-0.002, 0.002, n)
+    t[0] = t0
+    s = np.clip((t - t0) / duration, 0, 1)[:, None]
+    start = np.asarray(start)
+    p = start + (np.asarray(goal) - start) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    return t, p + rng.normal(0, 0.001, p.shape)
+
+
+class Collect:
+    """An outbox that keeps what the runtime sends."""
+
+    def __init__(self):
+        self.predictions: list[tuple[str, m.Prediction]] = []
+        self.errors: list[m.ErrorReport] = []
+        self.statuses: list[m.Status] = []
+        self.replies: list = []
+        self.forgotten: list[str] = []
+
+    def publish_prediction(self, subject, payload):
+        msg = m.decode_prediction(payload)
+        assert not isinstance(msg, m.DecodeError), msg
+        self.predictions.append((subject, msg))
+
+    def publish_status(self, payload):
+        self.statuses.append(m.decode_status(payload))
+
+    def publish_error(self, payload):
+        self.errors.append(m.decode_error(payload))
+
+    def reply(self, query, key, payload, error=None):
+        self.replies.append((key, payload, error))
+
+    def forget_subject(self, subject):
+        self.forgotten.append(subject)
+
+    def probs(self, subject, state="reaching"):
+        return np.array([p.prob for s, p in self.predictions if s == subject and p.state == state])
+
+
+def hand(t, p, seq, reach=None) -> bytes:
+    return m.encode_hand(m.HandSample(t=float(t), seq=seq, p=tuple(map(float, p)), reach=reach))
+
+
+def feed(rt, subject, t, p, seq0=0, markers=True, prefix="intentd"):
+    for i in range(len(t)):
+        rt.handle(InboxItem(HAND, f"{prefix}/{subject}/hand",
+                            hand(t[i], p[i], seq0 + i, "start" if markers and i == 0 else None), time.perf_counter()))
+
+
+def offline(model, t, p, goals):
+    """The `intentd predict` loop: reset, push every sample, record the posterior."""
+    track, post = model.new_track(), model.new_posterior(goals)
+    track.reset()
+    post.reset()
+    rows = []
+    for i in range(len(t)):
+        for _, x in track.push(float(t[i]), p[i]):
+            post.update(x)
+        rows.append(post.probabilities.copy())
+    return np.array(rows)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return random_model()
+
+
+def runtime(model, **sections):
+    cfg = load_config()
+    for section, values in sections.items():
+        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **values)})
+    out = Collect()
+    return Runtime(cfg, model, out), out
+
+
+def test_predictions_equal_the_offline_path(model):
+    rt, out = runtime(model)
+    episodes = [reach_episode(GOALS3[g], t0=10.0 + 5 * k, seed=k) for k, g in enumerate([0, 2, 1])]
+    for k, (t, p) in enumerate(episodes):
+        feed(rt, "alice", t, p, seq0=1000 * k)
+    got = out.probs("alice")
+    want = np.concatenate([offline(model, t, p, GOALS3) for t, p in episodes])
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.sum(axis=1), 1.0, atol=1e-12)
+    # and the predictor's own predict_proba (the GoalPredictor protocol) agrees
+    t, p = episodes[0]
+    ep = Episode("e", "table", "left", t, p)
+    np.testing.assert_allclose(got[: len(t)], model.predict_proba(ep, GoalSet("table", ("a", "b", "c"), GOALS3)),
+                               atol=1e-9, rtol=0)
+    preds = [p for _, p in out.predictions if p.state == "reaching"]
+    assert all(p.ids == ("left", "centre", "right") and p.goal_set == "table" for p in preds)
+    assert preds[0].seq == 0 and preds[len(t)].seq == 1000
+    assert all(p.map == p.ids[int(np.argmax(p.prob))] for p in preds)
+    assert rt.predictions == len(out.predictions) and rt.extra["reaches"] == 3
+
+
+def test_forecast_is_published_and_starts_at_the_hand(model):
+    rt, out = runtime(model, daemon={"budget_ms": 1000.0})
+    t, p = reach_episode(GOALS3[0])
+    feed(rt, "a", t, p)
+    last = [p for _, p in out.predictions if p.state == "reaching"][-1]
+    fc = last.forecast
+    assert fc is not None and fc.mean.shape == (3, 31, 3) and fc.dt == pytest.approx(DT)
+    np.testing.assert_allclose(fc.mixture, np.einsum("g,gsi->si", last.prob, fc.mean), atol=1e-9)
+    assert rt.extra["forecasts_skipped"] == 0 and rt.overruns == 0
+
+
+def test_short_budget_skips_the_forecast_never_the_posterior(model):
+    rt, out = runtime(model, daemon={"budget_ms": 0.002, "forecast_reserve_ms": 0.001})
+    t, p = reach_episode(GOALS3[1])
+    feed(rt, "a", t, p)
+    preds = [p for _, p in out.predictions if p.state == "reaching"]
+    assert all(p.forecast is None for p in preds)
+    assert rt.extra["forecasts_skipped"] == len(t) - 0 and rt.extra["forecasts"] == 0
+    assert rt.overruns == len(t) and all(p.overrun for p in preds)
+    np.testing.assert_allclose(out.probs("a"), offline(model, t, p, GOALS3), atol=1e-9, rtol=0)
+
+
+def test_goal_set_change_mid_reach_takes_effect_at_once(model):
+    rt, out = runtime(model)
+    t, p = reach_episode(GOALS3[0])
+    new = np.array([[0.4, 0.3, 0.1], [0.6, -0.1, 0.0]])
+    half = len(t) // 2
+    feed(rt, "bob", t[:half], p[:half])
+    msg = m.GoalSetMsg(t=1.0, seq=0, name="shelf", ids=("top", "bottom"), positions=new)
+    rt.handle(InboxItem(GOALS, "intentd/bob/goals", m.encode_goal_set(msg), time.perf_counter()))
+    answered = out.predictions[-1][1]  # the change publishes the belief over the new goals
+    assert answered.ids == ("top", "bottom") and answered.goal_set == "shelf"
+    for i in range(half, len(t)):
+        rt.handle(InboxItem(HAND, "intentd/bob/hand", hand(t[i], p[i], i), time.perf_counter()))
+    after = np.array([p.prob for _, p in out.predictions if p.goal_set == "shelf"])
+    want = offline(model, t, p, new)[half - 1:]  # the whole reach, replayed over the new goals
+    np.testing.assert_allclose(after, want, atol=1e-9, rtol=0)
+    assert rt.extra["goal_set_changes"] == 1
+
+
+def test_named_goal_set_update_moves_subjects_on_it(model):
+    rt, out = runtime(model)
+    t, p = reach_episode(GOALS3[0])
+    feed(rt, "c", t[:10], p[:10])
+    moved = GOALS3 + 0.05
+    msg = m.GoalSetMsg(t=1.0, seq=0, name="table", ids=("left", "centre", "right"), positions=moved)
+    rt.handle(InboxItem(GOAL_SET, "intentd/goals/table", m.encode_goal_set(msg), time.perf_counter()))
+    np.testing.assert_allclose(rt.subjects["c"].posterior.goals, moved)
+    wrong = m.GoalSetMsg(t=1.0, seq=1, name="other", ids=("x",), positions=[[0, 0, 0]])
+    rt.handle(InboxItem(GOAL_SET, "intentd/goals/table", m.encode_goal_set(wrong), time.perf_counter()))
+    assert rt.errors["goal-set-name"] == 1
+
+
+def test_out_of_order_gaps_and_clock_jumps(model):
+    rt, out = runtime(model)
+    t, p = reach_episode(GOALS3[2])
+    key = "intentd/d/hand"
+    send = lambda i, tt, seq, reach=None: rt.handle(InboxItem(HAND, key, hand(tt, p[i], seq, reach), time.perf_counter()))
+    send(0, t[0], 0, "start")
+    send(1, t[1], 1)
+    send(2, t[2], 5)  # seq 2..4 missing
+    assert rt.gaps == 3
+    send(3, t[1], 6)  # earlier than the previous sample: dropped
+    send(3, t[2], 7)  # equal: dropped
+    assert rt.out_of_order == 2 and rt.errors["out-of-order"] == 2
+    assert out.errors[-1].reason == "out-of-order" and out.errors[-1].count == 2
+    n = len(out.probs("d"))
+    send(4, t[2] + 100.0, 8)  # the sender's clock jumped forward: restart, sample kept
+    assert rt.errors["clock-jump"] == 1
+    assert rt.subjects["d"].track.steps == 0 and not rt.subjects["d"].reaching
+    send(5, t[2] - 5.0, 9, "start")  # and back: restart again
+    assert rt.errors["clock-jump"] == 2 and rt.subjects["d"].reaching
+    assert len(out.probs("d")) == n + 1
+    assert rt.samples == 7 and rt.extra["accepted"] + rt.extra["refused"] == rt.samples
+
+
+def test_malformed_input_is_counted_by_reason_and_reported(model):
+    rt, out = runtime(model)
+    bad = [
+        b"\xc1garbage",
+        m.msgpack.packb({"v": 1, "kind": "hand", "t": 1.0, "seq": 0, "p": [float("nan"), 0.0, 0.0]}),
+        m.msgpack.packb({"v": 1, "kind": "hand", "t": 1.0, "seq": 0, "p": [1e9, 0.0, 0.0]}),
+        m.msgpack.packb({"v": 1, "kind": "hand", "t": 1.0, "seq": 0, "p": "here"}),
+        m.msgpack.packb({"v": 1, "kind": "gaze", "t": 1.0, "seq": 0, "valid": True}),
+        m.msgpack.packb([1, 2, 3]),
+    ]
+    for payload in bad:
+        rt.handle(InboxItem(HAND, "intentd/e/hand", payload, time.perf_counter()))
+    assert rt.malformed == len(bad)
+    assert rt.errors == {"malformed-msgpack": 1, "not-finite": 1, "out-of-range": 1, "bad-type": 2, "wrong-kind": 1}
+    assert [e.reason for e in out.errors] == ["malformed-msgpack", "not-finite", "out-of-range", "bad-type",
+                                               "wrong-kind", "bad-type"]
+    assert all(e.key == "intentd/e/hand" for e in out.errors)
+    rt.handle(InboxItem(HAND, "intentd/goals/hand", hand(1.0, (0, 0, 0), 0), time.perf_counter()))
+    assert rt.errors["invalid-key"] == 1
+    # the stream goes on
+    t, p = reach_episode(GOALS3[0])
+    feed(rt, "e", t, p)
+    assert len(out.probs("e")) == len(t)
+    status = rt.status()
+    assert status.samples == len(bad) + 1 + len(t) and status.malformed == len(bad)
+    assert status.model["runtime.accepted"] + status.model["runtime.refused"] == status.samples
+
+
+def test_too_many_subjects_are_refused(model):
+    rt, out = runtime(model, daemon={"max_subjects": 2})
+    for name in ("a", "b", "c"):
+        rt.handle(InboxItem(HAND, f"intentd/{name}/hand", hand(1.0, (0, 0, 0), 0, "start"), time.perf_counter()))
+    assert sorted(rt.subjects) == ["a", "b"] and rt.errors["too-many-subjects"] == 1
+
+
+def test_speed_detection_segments_an_unmarked_stream(model):
+    rt, out = runtime(model)
+    rate = 90.0
+    rest1 = np.arange(0, 0.5, 1 / rate)
+    t_reach, p_reach = reach_episode(GOALS3[0], t0=0.5, rate=rate, seed=3)
+    t_reach, p_reach = t_reach[1:], p_reach[1:]
+    rest2 = t_reach[-1] + np.arange(1, 60) / rate
+    start = np.array([0.1, 0.0, 0.2])
+    t = np.concatenate([rest1, t_reach, rest2])
+    p = np.concatenate([np.tile(start, (len(rest1), 1)), p_reach, np.tile(p_reach[-1], (len(rest2), 1))])
+    feed(rt, "f", t, p, markers=False)
+    states = [p.state for _, p in out.predictions]
+    assert states[0] == "reaching" and states[-1] == "idle" and states.count("idle") == 1
+    assert rt.extra["reaches"] == 1
+    first = out.predictions[0][1]
+    assert 0.5 <= first.t < 0.7  # onset confirmed shortly after the motion began
+    assert not rt.subjects["f"].reaching
+
+
+def test_stale_hand_resets_and_stale_gaze_returns_prior_to_uniform(model):
+    rt, out = runtime(model)
+    t, p = reach_episode(GOALS3[0])
+    feed(rt, "g", t[:20], p[:20])
+    gaze = m.GazeSample(t=float(t[19]), seq=0, valid=True, p=tuple(GOALS3[0]))
+    rt.handle(InboxItem(GAZE, "intentd/g/gaze", m.encode_gaze(gaze), time.perf_counter()))
+    subject = rt.subjects["g"]
+    assert subject.gaze_fresh
+    now = time.perf_counter()
+    rt.tick(now + 0.3)  # gaze stale after 0.5 s, hand after 0.5 s: nothing yet
+    assert subject.reaching and subject.gaze_fresh
+    rt.tick(now + 0.6)
+    assert not subject.reaching and not subject.gaze_fresh
+    assert out.predictions[-1][1].state == "idle"
+    assert rt.extra["rest_resets"] == 1 and rt.extra["stale_gaze"] == 1
+    assert out.statuses, "the tick puts the status"
+    rt.tick(now + 31.0)
+    assert "g" not in rt.subjects and out.forgotten == ["g"]
+
+
+def test_gaze_prior_shifts_the_posterior(model):
+    with_gaze, out_g = runtime(model)
+    without, out_n = runtime(model)
+    t, p = reach_episode(GOALS3[1])
+    for rt in (with_gaze, without):
+        rt.handle(InboxItem(HAND, "intentd/h/hand", hand(t[0], p[0], 0, "start"), time.perf_counter()))
+    # 0.4 s of steady gaze on the left goal: a fixation in the AFD prior (Mitra eq. 1)
+    for k, tg in enumerate(np.arange(t[0], t[0] + 0.4, 1 / 30)):
+        g = m.GazeSample(t=float(tg), seq=k, valid=True, p=tuple(GOALS3[0]))
+        with_gaze.handle(InboxItem(GAZE, "intentd/h/gaze", m.encode_gaze(g), time.perf_counter()))
+    for rt in (with_gaze, without):
+        for i in range(1, 30):
+            rt.handle(InboxItem(HAND, "intentd/h/hand", hand(t[i] + 0.4, p[i], i), time.perf_counter()))
+    pg, pn = out_g.probs("h")[-1], out_n.probs("h")[-1]
+    assert pg[0] > pn[0]
+    np.testing.assert_allclose(pg.sum(), 1.0)
+
+
+def test_intent_switch_filter_is_the_posterior_without_hazard_and_recovers_with_it():
+    rng = np.random.default_rng(5)
+    steps = rng.normal(0, 1, size=(50, 4))
+    loglik = np.cumsum(steps, axis=0)
+    zero = IntentSwitchFilter(0.0, 4)
+    for row in loglik:
+        zero.step(row)
+    want = np.exp(loglik[-1] - loglik[-1].max())
+    np.testing.assert_allclose(zero.probabilities(0.0), want / want.sum(), atol=1e-12)
+    # evidence for goal 0 for 40 steps, then for goal 3: with a hazard goal 3 wins back quickly
+    incr = np.where(np.arange(4) == 0, 0.0, -1.0)[None].repeat(40, 0)
+    incr = np.vstack([incr, np.where(np.arange(4) == 3, 0.0, -1.0)[None].repeat(10, 0)])
+    ll = np.cumsum(incr, axis=0)
+    hazard, none = IntentSwitchFilter(0.05, 4), IntentSwitchFilter(0.0, 4)
+    for row in ll:
+        hazard.step(row)
+        none.step(row)
+        assert np.all(hazard.probabilities(0.0) >= 0) and math.isclose(hazard.probabilities(0.0).sum(), 1.0)
+    assert np.argmax(hazard.probabilities(0.0)) == 3
+    assert np.argmax(none.probabilities(0.0)) == 0
+    with pytest.raises(ValueError):
+        IntentSwitchFilter(1.0, 3)
+
+
+def test_hazard_in_the_runtime_keeps_probabilities_valid(model):
+    t, p = reach_episode(GOALS3[2])
+    want = offline(model, t, p, GOALS3)
+    for hazard in (1e-6, 0.02):
+        rt, out = runtime(model, posterior={"intent_switch_hazard": hazard})
+        feed(rt, "k", t, p)
+        probs = out.probs("k")
+        np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-9)
+        assert probs.min() > 0  # no goal is ever ruled out
+    # a tiny hazard agrees with the posterior wherever it is not already near-certain
+    rt, out = runtime(model, posterior={"intent_switch_hazard": 1e-9})
+    feed(rt, "k", t, p)
+    assert np.array_equal(out.probs("k").argmax(axis=1), want.argmax(axis=1))
+
+
+def test_belief_and_status(model):
+    rt, out = runtime(model)
+    assert rt.belief("nobody") is None
+    t, p = reach_episode(GOALS3[0])
+    feed(rt, "b", t, p)
+    belief = rt.belief("b")
+    last = [p for _, p in out.predictions][-1]
+    np.testing.assert_allclose(belief.prob, last.prob)
+    np.testing.assert_allclose(np.exp(belief.log_prob), belief.prob, atol=1e-12)
+    assert belief.steps == len(t) and belief.seq == last.seq and belief.state == "reaching"
+    status = rt.status()
+    assert status.subjects == ("b",) and status.predictions == len(t) and status.samples == len(t)
+    assert status.latency_us["p50"] > 0
+    assert m.decode_status(m.encode_status(status)) == status
+
+
+def test_latency_ring_is_fixed_size():
+    ring = LatencyRing(4)
+    for v in [100, 1, 2, 3, 4]:
+        ring.add(v)
+    assert len(ring) == 4
+    assert ring.percentiles()["max"] == 4.0  # 100 fell out of the window
+    assert LatencyRing(3).percentiles() == {"p50": 0.0, "p99": 0.0, "max": 0.0}
+
+
+def test_loop_drains_the_inbox_ticks_and_stops(model):
+    rt, out = runtime(model, daemon={"status_period_s": 0.05})
+    inbox = Inbox(capacity=8)
+    loop = Loop(rt, inbox)
+    t, p = reach_episode(GOALS3[0])
+    for i in range(12):  # 4 more than the inbox holds: dropped and counted
+        inbox.put(HAND, "intentd/l/hand", hand(t[i], p[i], i, "start" if i == 0 else None))
+    assert sum(inbox.dropped.values()) == 4
+    ticks = []
+    original = rt.tick
+
+    def tick(now):
+        original(now)
+        ticks.append(now)
+        if len(ticks) == 6:
+            loop.request_stop()
+
+    rt.tick = tick
+    loop.run()
+    assert len(out.probs("l")) == 8 and len(ticks) == 6
+    assert rt.status().drops == 4
+
+
+def test_config_goal_set_absent_refuses_hand_samples(model):
+    cfg = parse_config({"daemon": {"default_goal_set": ""}})
+    out = Collect()
+    rt = Runtime(cfg, model, out)
+    rt.handle(InboxItem(HAND, "intentd/n/hand", hand(1.0, (0, 0, 0), 0, "start"), time.perf_counter()))
+    assert rt.errors == {"no-goal-set": 1} and out.errors[0].reason == "no-goal-set"
