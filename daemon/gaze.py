@@ -518,26 +518,143 @@ class GazePrior:
 def gaze_prior_at(times, gaze_t, gaze, targets, *, gaze_origin=None, **options) -> np.ndarray:
     """Gaze prior available at each of ``times`` (e.g. hand-sample times): (len(times), G).
 
-    Row i uses only the gaze samples with ``gaze_t <= times[i]``: exactly a ``GazePrior`` fed the
-    gaze stream in time order and asked ``prior(times[i])`` once every sample up to that time is
-    in, which is what the daemon computes live. ``options`` go to ``GazePrior``. ``times`` may come
-    in any order; ``gaze_t`` must increase strictly.
+    Row i uses only the gaze samples with ``gaze_t <= times[i]``: the value a ``GazePrior`` fed
+    the gaze stream in time order gives for ``prior(times[i])`` once every sample up to that time
+    is in, which is what the daemon computes live. ``options`` go to ``GazePrior``. ``times`` may
+    come in any order; ``gaze_t`` must increase strictly.
+
+    I-VT is computed in closed form over the arrays (``_ivt_prior_batch``: runs from vectorised
+    velocities, per-run cumulative sums, per-query ranges), equal to the streaming accumulator up to
+    rounding of sums; I-DT, whose window history is inherently sequential, replays the accumulator.
     """
     times = np.asarray(times, dtype=float)
     gaze_t = np.asarray(gaze_t, dtype=float)
     if times.ndim != 1 or gaze_t.ndim != 1:
         raise ValueError("times and gaze_t must be one-dimensional")
+    if not np.all(np.isfinite(gaze_t)) or np.any(np.diff(gaze_t) <= 0):
+        raise ValueError("gaze sample times must be finite and increase strictly")
+    if not np.all(np.isfinite(times)):
+        raise ValueError("query times must be finite")
     gaze = _as_points("gaze", gaze, len(gaze_t))
     origins = None if gaze_origin is None else _as_points("gaze_origin", gaze_origin, len(gaze_t))
-    accumulator = GazePrior(targets, **options)
+    accumulator = GazePrior(targets, **options)  # validates every option
+    if accumulator.detector.method == "ivt":
+        return _ivt_prior_batch(times, gaze_t, gaze, origins, accumulator)
+    return _replay_prior(times, gaze_t, gaze, origins, accumulator)
+
+
+def _replay_prior(times, gaze_t, gaze, origins, accumulator: GazePrior) -> np.ndarray:
+    """The streaming accumulator over the gaze stream, asked at each query time in time order."""
     out = np.empty((len(times), len(accumulator.targets)))
     order = np.argsort(times, kind="stable")
-    # number of gaze samples available at each query time (t <= time)
-    available = np.searchsorted(gaze_t, times[order], side="right")
+    available = np.searchsorted(gaze_t, times[order], side="right")  # samples with t <= query
     pushed = 0
     for query, n_available in zip(order, available):
         for j in range(pushed, n_available):  # each gaze sample is pushed once, in time order
             accumulator.push(gaze_t[j], gaze[j], None if origins is None else origins[j])
         pushed = max(pushed, n_available)
         out[query] = accumulator.prior(times[query])
+    return out
+
+
+def _ivt_prior_batch(times, gaze_t, gaze, origins, accumulator: GazePrior) -> np.ndarray:
+    """I-VT gaze prior at every query, vectorised; the same rules as the streaming path.
+
+    Valid samples k-1, k belong to one run unless t_k - t_{k-1} > max_gap or their velocity
+    reaches the threshold (``FixationDetector``). At query time tau with m valid samples so far,
+    the run holding valid sample m-1 is the one in progress (truncated at m-1); earlier runs of at
+    least ``min_duration_s`` are the completed fixations, those ending at or after tau - horizon
+    count; the run in progress counts if ``include_current`` or if the stream already closed it
+    (a later sample, invalid, more than max_gap after it). Then Mitra eq. 1 with the floor.
+    """
+    detector = accumulator.detector
+    n_targets = len(accumulator.targets)
+    uniform = np.full(n_targets, 1.0 / n_targets)
+    out = np.tile(uniform, (len(times), 1))
+    valid = np.all(np.isfinite(gaze), axis=1)
+    if origins is not None:
+        valid &= np.all(np.isfinite(origins), axis=1)
+        if np.any(np.linalg.norm(gaze - origins, axis=1)[valid] == 0.0):
+            raise ValueError("gaze point coincides with the eye origin: no gaze direction")
+    tv, pv = gaze_t[valid], gaze[valid]
+    ov = origins[valid] if origins is not None else None
+    m_valid = len(tv)
+    if m_valid == 0:
+        return out
+    # run boundaries between consecutive valid samples
+    dt = np.diff(tv)
+    if ov is not None:
+        dirs = _unit(pv - ov)
+        velocity = _angle_deg(dirs[:-1], dirs[1:]) / dt
+        threshold = detector.velocity_threshold_deg_s
+    else:
+        velocity = np.linalg.norm(np.diff(pv, axis=0), axis=1) / dt
+        threshold = detector.speed_threshold_m_s
+    starts = np.concatenate([[True], (dt > detector.max_gap_s) | (velocity >= threshold)])
+    run_of = np.cumsum(starts) - 1  # run index of each valid sample
+    run_start = np.flatnonzero(starts)  # first valid index of each run
+    run_last = np.append(run_start[1:] - 1, m_valid - 1)
+    zero = np.zeros((1, 3))
+    point_sum = np.concatenate([zero, np.cumsum(pv, axis=0)])  # point_sum[k] = sum of pv[:k]
+    origin_sum = np.concatenate([zero, np.cumsum(ov, axis=0)]) if ov is not None else None
+
+    def stats(first: np.ndarray, last: np.ndarray):
+        """Duration, centroid and mean origin of valid samples first..last (inclusive)."""
+        count = (last - first + 1)[:, None]
+        centroid = (point_sum[last + 1] - point_sum[first]) / count
+        origin = (origin_sum[last + 1] - origin_sum[first]) / count if origin_sum is not None else None
+        return tv[last] - tv[first], centroid, origin
+
+    def assign(centroid, origin):
+        return assign_targets(centroid, accumulator.targets, origins=origin,
+                              radius_m=accumulator.radius_m, max_angle_deg=accumulator.max_angle_deg)
+
+    min_duration = detector.min_duration_s - _DURATION_TOL_S
+    run_duration, run_centroid, run_origin = stats(run_start, run_last)
+    is_fixation = run_duration >= min_duration
+    fixation_runs = np.flatnonzero(is_fixation)
+    fixation_end = tv[run_last[fixation_runs]]
+    fixation_target = assign(run_centroid[fixation_runs], None if run_origin is None else run_origin[fixation_runs])
+    one_hot = (fixation_target[:, None] == np.arange(n_targets)) & (fixation_target[:, None] >= 0)
+    zero_row = np.zeros((1, n_targets))
+    duration_cum = np.concatenate([zero_row, np.cumsum(one_hot * run_duration[fixation_runs, None], axis=0)])
+    count_cum = np.concatenate([zero_row, np.cumsum(one_hot, axis=0)])
+
+    # per query: valid samples so far, staleness, the run in progress
+    m = np.searchsorted(tv, times, side="right")
+    live = m > 0
+    last = np.maximum(m - 1, 0)
+    live &= times - tv[last] <= accumulator.stale_after_s
+    q = np.flatnonzero(live)
+    if len(q) == 0:
+        return out
+    tau, last = times[q], last[q]
+    current_run = run_of[last]
+    # completed fixations: runs before the current one, ending within the horizon
+    hi = np.searchsorted(fixation_runs, current_run, side="left")
+    lo = np.minimum(np.searchsorted(fixation_end, tau - accumulator.horizon_s, side="left"), hi)
+    total = duration_cum[hi] - duration_cum[lo]
+    count = count_cum[hi] - count_cum[lo]
+    # the run in progress, truncated at the last valid sample so far
+    current_duration, current_centroid, current_origin = stats(run_start[current_run], last)
+    if accumulator.include_current:
+        counted = np.ones(len(q), dtype=bool)
+    else:  # closed by a later (invalid) sample more than max_gap after it, all samples <= tau
+        latest_any = gaze_t[np.searchsorted(gaze_t, tau, side="right") - 1]
+        counted = latest_any - tv[last] > detector.max_gap_s
+    counted &= (current_duration >= min_duration) & (tv[last] >= tau - accumulator.horizon_s)
+    current_target = assign(current_centroid, current_origin)
+    counted &= current_target >= 0
+    rows = np.flatnonzero(counted)
+    total[rows, current_target[rows]] += current_duration[rows]
+    count[rows, current_target[rows]] += 1
+    # Mitra eq. 1: AFD_g = total duration on g / number of fixations on g; p = AFD / sum AFD, floored
+    afd = np.divide(total, count, out=np.zeros_like(total), where=count > 0)
+    afd_sum = afd.sum(axis=1, keepdims=True)
+    informed = afd_sum[:, 0] > 0
+    eps = accumulator.eps
+    prior = np.tile(uniform, (len(q), 1))
+    prior[informed] = (1.0 - eps) * afd[informed] / afd_sum[informed] + eps * uniform
+    assert np.allclose(prior.sum(axis=1), 1.0)
+    out[q] = prior
     return out

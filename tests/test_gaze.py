@@ -251,13 +251,20 @@ def random_trace(seed, n=240):
 
 @pytest.mark.parametrize("method", ["ivt", "idt"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_gaze_prior_at_equals_streaming_and_is_causal(method, seed):
+@pytest.mark.parametrize("include_current", [True, False])
+@pytest.mark.parametrize("with_origin", [False, True])
+@pytest.mark.parametrize("horizon_s, stale_after_s", [(3.0, 0.4), (0.3, 1.0)])
+def test_gaze_prior_at_equals_streaming_and_is_causal(method, seed, include_current, with_origin, horizon_s,
+                                                      stale_after_s):
     gaze_t, gaze = random_trace(seed)
-    hand_t = np.sort(np.random.default_rng(100 + seed).uniform(-0.5, gaze_t[-1] + 2.0, 90))
+    rng = np.random.default_rng(100 + seed)
+    # eye origins: a head drifting slowly about the origin (angles then differ from positions)
+    origins = 0.05 * np.sin(gaze_t[:, None] * [0.5, 0.7, 0.3]) if with_origin else None
+    hand_t = np.sort(rng.uniform(-0.5, gaze_t[-1] + 2.0, 90))
     hand_t[10] = gaze_t[50]  # a query exactly at a gaze sample time sees that sample
     hand_t.sort()
-    options = dict(method=method, horizon_s=3.0, stale_after_s=0.4)
-    batch = gaze_prior_at(hand_t, gaze_t, gaze, TARGETS, **options)
+    options = dict(method=method, horizon_s=horizon_s, stale_after_s=stale_after_s, include_current=include_current)
+    batch = gaze_prior_at(hand_t, gaze_t, gaze, TARGETS, gaze_origin=origins, **options)
     assert batch.shape == (90, 4) and np.allclose(batch.sum(axis=1), 1.0)
     assert np.all(batch >= 0.1 / 4 - 1e-12)  # the floor
     # the streaming accumulator, fed sample by sample and asked at each hand time
@@ -265,21 +272,24 @@ def test_gaze_prior_at_equals_streaming_and_is_causal(method, seed):
     rows, j = [], 0
     for time in hand_t:
         while j < len(gaze_t) and gaze_t[j] <= time:
-            streaming.push(gaze_t[j], gaze[j])
+            streaming.push(gaze_t[j], gaze[j], None if origins is None else origins[j])
             j += 1
         rows.append(streaming.prior(time))
-    assert np.array_equal(batch, np.array(rows))
-    assert not np.allclose(batch, 0.25)  # the trace does move the prior
+    # I-VT batch is computed independently in closed form: equal up to rounding of sums
+    assert np.allclose(batch, np.array(rows), rtol=0, atol=1e-12)
+    assert len({tuple(np.round(r, 9)) for r in batch}) >= 3  # the trace does move the prior
     # causal: scrambling the gaze after hand_t[k] leaves rows 0..k unchanged
     k = 45
     later = gaze_t > hand_t[k]
     scrambled = gaze.copy()
-    scrambled[later] = np.random.default_rng(7).uniform(-1, 1, (later.sum(), 3))
-    again = gaze_prior_at(hand_t, gaze_t, scrambled, TARGETS, **options)
+    scrambled[later] = rng.uniform(-1, 1, (later.sum(), 3))
+    again = gaze_prior_at(hand_t, gaze_t, scrambled, TARGETS, gaze_origin=origins, **options)
     assert np.array_equal(again[: k + 1], batch[: k + 1])
     # query order does not matter
     shuffled = np.random.default_rng(3).permutation(len(hand_t))
-    assert np.array_equal(gaze_prior_at(hand_t[shuffled], gaze_t, gaze, TARGETS, **options), batch[shuffled])
+    assert np.array_equal(
+        gaze_prior_at(hand_t[shuffled], gaze_t, gaze, TARGETS, gaze_origin=origins, **options), batch[shuffled]
+    )
 
 
 def test_gaze_prior_at_with_eye_origins_uses_angles():
