@@ -343,7 +343,8 @@ def test_import_jov_bad_input_is_reported_and_nothing_written(tmp_path, capsys):
 def test_real_jov_session():
     dataset, report = import_jov.build_dataset(JOV_ROOT, participants={"10"})
     assert len(dataset.episodes) == 50 and report.skipped_trials == {}
-    assert report.sessions == 16 and report.sessions_without_trackers == []  # participant 10 has its trackers
+    assert report.sessions == 16 and report.sessions_not_selected == 15
+    assert report.sessions_without_trackers == []  # participant 10 has its trackers
     goals = dataset.goal_sets["K01"]
     assert len(goals.ids) == 10
     ends = [np.linalg.norm(e.hand[-1] - goals.positions[goals.index(e.goal)]) for e in dataset.episodes]

@@ -68,6 +68,7 @@ class ImportReport:
     """What was read and what was left out, and why."""
 
     sessions: int = 0
+    sessions_not_selected: int = 0  # left out by the participants filter
     sessions_without_trackers: list[str] = field(default_factory=list)
     trials: int = 0
     skipped_trials: Counter = field(default_factory=Counter)  # reason -> count
@@ -75,6 +76,8 @@ class ImportReport:
 
     def lines(self) -> list[str]:
         out = [f"{self.sessions} session(s) of the mode found"]
+        if self.sessions_not_selected:
+            out.append(f"left out {self.sessions_not_selected} session(s) of participants not selected")
         if self.sessions_without_trackers:
             out.append(
                 f"skipped {len(self.sessions_without_trackers)} of {self.sessions} session(s): no trackers/ folder "
@@ -286,6 +289,7 @@ def build_dataset(
     episodes: list[Episode] = []
     for session in sessions:
         if participants is not None and session.parent.name not in participants:
+            report.sessions_not_selected += 1
             continue
         if not (session / "trackers").is_dir():
             report.sessions_without_trackers.append(str(session.relative_to(root)))
