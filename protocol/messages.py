@@ -605,8 +605,8 @@ class Forecast(_Message):
     ARRAY_MAP_FIELDS: ClassVar[frozenset[str]] = frozenset({"mean", "cov", "mixture"})
     dt: float
     mean: np.ndarray
-    mixture: np.ndarray
     cov: np.ndarray | None = None
+    mixture: np.ndarray
 
     __eq__ = _array_eq
     __hash__ = None  # type: ignore[assignment]

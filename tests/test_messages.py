@@ -461,3 +461,59 @@ def test_a_hand_sample_crosses_zenoh_and_is_routed_by_its_key(tmp_path):
         assert keys.parse_subject("intentd", str(received.key_expr), "hand") == "alice"
         assert str(received.encoding) == m.ENCODING
         assert m.decode_hand(received.payload.to_bytes()) == sample
+
+
+def test_protocol_md_client_snippet_runs_against_a_responder(tmp_path):
+    """The PROTOCOL.md client (zenoh and msgpack only) in its own process, answered by a stand-in
+    daemon that decodes each hand sample and publishes a prediction with a forecast."""
+    import re
+    import subprocess
+    import sys
+    import threading
+    from pathlib import Path
+
+    zenoh = pytest.importorskip("zenoh")
+    text = (Path(__file__).resolve().parents[1] / "protocol" / "PROTOCOL.md").read_text()
+    snippet = re.search(r"<!-- snippet client -->\s*```python\n(.*?)```", text, re.S)[1]
+    socket = f"unixsock-stream/{tmp_path / 'd.sock'}"
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
+    cfg.insert_json5("listen/endpoints", f'["{socket}"]')
+    stop = threading.Event()
+    refusals = []
+
+    with zenoh.open(cfg) as session:
+        hands = session.declare_subscriber(keys.hand_selector("intentd"), zenoh.handlers.FifoChannel(256))
+        out = session.declare_publisher(keys.prediction_key("intentd", "alice"), encoding=m.ENCODING)
+
+        def respond():
+            while not stop.is_set():
+                sample = hands.try_recv()
+                if sample is None:
+                    time.sleep(0.002)
+                    continue
+                hand = m.decode_hand(sample.payload.to_bytes())
+                if isinstance(hand, m.DecodeError):
+                    refusals.append(hand)
+                    continue
+                deadline = time.monotonic() + 10
+                while not out.matching_status.matching and time.monotonic() < deadline:
+                    time.sleep(0.005)
+                pred = make_prediction(G=3, S=5, t=hand.t, seq=hand.seq)
+                out.put(m.encode_prediction(pred))
+
+        responder = threading.Thread(target=respond, daemon=True)
+        responder.start()
+        try:
+            run = subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, timeout=60,
+                                 env={"INTENTD_ZENOH": socket, "PATH": "/usr/bin:/bin"})
+        finally:
+            stop.set()
+            responder.join(timeout=5)
+    assert run.returncode == 0, run.stderr
+    assert refusals == []
+    lines = run.stdout.strip().splitlines()
+    assert lines[-1] == "30 predictions", run.stdout
+    assert lines[0].startswith("seq 0: reaching map=") and "forecast (5, 3)" in lines[0]
