@@ -152,7 +152,10 @@ def _type_name(value: object) -> str:
 def _real(value: object, field: str, lo: float = -math.inf, hi: float = math.inf) -> float:
     if not _is_number(value):
         raise MessageError("bad-type", field, f"expected a number, got {_type_name(value)}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # a Python int beyond float64 (msgpack cannot carry one)
+        raise MessageError("out-of-range", field, "too large for a float64") from None
     if not math.isfinite(x):
         raise MessageError("not-finite", field, f"{x} is not finite")
     if not lo <= x <= hi:

@@ -166,7 +166,7 @@ def test_parsers_reject_the_wrong_shape():
 name_chars = st.characters(codec="utf-8", exclude_categories=("Cs",))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True, database=None)
 @given(st.text(name_chars, min_size=0, max_size=70))
 def test_validator_agrees_with_zenoh_and_round_trips(name):
     """Every name we accept is a key chunk Zenoh accepts verbatim, and parses back to itself."""

@@ -169,6 +169,14 @@ def test_constructors_refuse_what_decoders_refuse():
     assert isinstance(error.value, ValueError)
     with pytest.raises(m.MessageError, match="missing-field"):
         m.HandSample(t=0.0, seq=0)
+    with pytest.raises(m.MessageError, match="out-of-range"):
+        m.HandSample(t=10**400, seq=0, p=(0, 0, 0))
+    with pytest.raises(m.MessageError, match="bad-type"):
+        m.HandSample(t=np.bool_(True), seq=0, p=(0, 0, 0))
+    # numpy scalars and arrays are welcome on the Python side and come out as plain floats
+    sample = m.HandSample(t=np.float32(1.5), seq=np.int64(2), p=np.array([0.1, 0.2, 0.3]))
+    assert type(sample.t) is float and type(sample.seq) is int and type(sample.p[0]) is float
+    assert m.decode_hand(m.encode_hand(sample)) == sample
     with pytest.raises(TypeError):
         m.encode_hand(m.GazeSample(t=0.0, seq=0, valid=False))
 
