@@ -1,0 +1,611 @@
+"""Grid MDP of the workspace plane, soft value iteration, MaxEnt policy, visitation, likelihoods.
+
+The hand is an agent on a uniform grid laid over the workspace plane (Mitra et al., section 2.1:
+a 60 x 60 cm workspace as a 30 x 30 grid, five forward actions *up, left, right, up-left,
+up-right*, "up" pointing away from the user). Transitions are deterministic: action ``a`` from cell
+``s`` lands in ``next_state[s, a]``; a move off the grid is not allowed.
+
+Finite horizon, time-to-go indexing
+-----------------------------------
+Values are indexed by time-to-go ``k`` (steps left), as the continuous model of this project is:
+the agent must enter the goal's absorbing region within ``k`` steps. For one goal G with state
+reward ``r_G(s)`` (received on arrival in ``s``) the soft Bellman recursion (Mitra eq. 5-7, in
+log space) is
+
+    V_0(s)   = 0 if s is in the goal region, else -inf
+    Q_k(s,a) = r_G(s') + V_{k-1}(s'),          s' = next_state[s, a]            (Mitra eq. 7)
+    V_k(s)   = logsumexp_a Q_k(s, a)  for s outside the goal region, 0 inside  (Mitra eq. 6)
+    pi_k(a|s) = exp(Q_k(s, a) - V_k(s))                                         (Mitra eq. 5)
+
+The goal region is absorbing: the walk ends on entering it, so its value stays 0 at every
+time-to-go. ``V_k(s) = log sum over admissible paths from s of exp(sum of rewards)``, the
+partition function of Ziebart's MaxEnt model (Gaurav eq. 6) restricted to paths that reach G in at
+most k steps. Mitra's "higher reward at the goal state" becomes, with a finite horizon, this hard
+terminal condition: every admissible path enters the goal region exactly once, so any finite
+boost would add the same constant to every path and cancel in the policy.
+
+A state from which the goal cannot be reached in ``k`` steps has ``V_k = -inf`` (for example a
+row beyond the goal's row under forward-only actions). Everything is computed with a
+``logsumexp`` that maps an all ``-inf`` row to ``-inf`` without producing NaN, so rewards of
+-1e4 and horizons of hundreds of steps are exact in float64. Policy rows are zero at absorbing and
+dead states and sum to one everywhere else.
+
+Likelihood of a partial path (Mitra eq. 8)
+------------------------------------------
+A path ``c_0, ..., c_m`` observed from its start (time-to-go ``K`` at ``c_0``) has
+
+    log p(c_{0:m} | G) = sum_{j<m} log pi_{K-j}(a_j | c_j)                      (policy product)
+                       = sum_{i=1..m} r_G(c_i) + V_{K-m}(c_m) - V_K(c_0)         (value difference)
+
+The second form is Mitra eq. 8 and is exact because transitions are deterministic; it presumes
+every step is admissible (the first form returns -inf for an inadmissible step).
+
+Visitation and gradients (Mitra eq. 4, Gaurav Lemma 2.2, Lemma 3.1, Theorem 3.2)
+---------------------------------------------------------------------------------
+``d V_k(s) / d r_G(x)`` is the expected number of arrivals in ``x`` of a walk started in ``s``
+at time-to-go ``k`` (the absorbing entry counted once), so the gradient of a log-likelihood with
+respect to the reward map is "empirical minus expected visitation". :func:`expected_arrivals`
+propagates signed source masses forward in one pass over time, which evaluates every such
+expectation of a whole training set at once in O(G |S| |A| K).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Named action sets as (d_lateral, d_forward) cell offsets; "up" is +forward (away from the user).
+ACTION_SETS: dict[str, tuple[tuple[str, int, int], ...]] = {
+    "mitra5": (("up", 0, 1), ("left", -1, 0), ("right", 1, 0), ("up-left", -1, 1), ("up-right", 1, 1)),
+    "four": (("up", 0, 1), ("left", -1, 0), ("right", 1, 0), ("down", 0, -1)),
+    "king8": (
+        ("up", 0, 1), ("left", -1, 0), ("right", 1, 0), ("up-left", -1, 1), ("up-right", 1, 1),
+        ("down", 0, -1), ("down-left", -1, -1), ("down-right", 1, -1),
+    ),
+}
+
+_AXES = {"x": np.array([1.0, 0.0, 0.0]), "y": np.array([0.0, 1.0, 0.0]), "z": np.array([0.0, 0.0, 1.0])}
+
+
+def logsumexp(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    """``log sum exp`` along ``axis``; an all ``-inf`` slice gives ``-inf`` (never NaN)."""
+    m = np.max(x, axis=axis, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore", under="ignore"):
+        out = np.log(np.sum(np.exp(x - m), axis=axis)) + np.squeeze(m, axis=axis)
+    return out
+
+
+def _unit(v: np.ndarray, what: str) -> np.ndarray:
+    v = np.asarray(v, dtype=float).reshape(3)
+    n = float(np.linalg.norm(v))
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f"{what} must be a finite non-zero 3-vector, got {v.tolist()}")
+    return v / n
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """A uniform grid over a plane of the workspace.
+
+    Cell ``(i, j)`` (``i`` lateral index, ``j`` forward index) covers plane coordinates
+    ``[i*du, (i+1)*du) x [j*dv, (j+1)*dv)`` measured from ``origin`` along ``lateral`` and
+    ``forward``; its state index is ``s = j * n_lateral + i``. Positions are projected onto the
+    plane; a projection outside the grid is clamped to the nearest border cell.
+    """
+
+    origin: np.ndarray  # (3,) world position of the grid corner (lateral 0, forward 0)
+    lateral: np.ndarray  # (3,) unit vector, "right"
+    forward: np.ndarray  # (3,) unit vector, "up" = away from the user
+    shape: tuple[int, int]  # (n_lateral, n_forward)
+    extent: tuple[float, float]  # metres along (lateral, forward)
+    action_set: str = "mitra5"
+    actions: tuple[tuple[str, int, int], ...] = field(default=ACTION_SETS["mitra5"])
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "origin", np.asarray(self.origin, dtype=float).reshape(3))
+        object.__setattr__(self, "lateral", _unit(self.lateral, "lateral axis"))
+        object.__setattr__(self, "forward", _unit(self.forward, "forward axis"))
+        if abs(float(self.lateral @ self.forward)) > 1e-9:
+            raise ValueError("lateral and forward axes must be orthogonal")
+        nu, nv = (int(n) for n in self.shape)
+        if nu < 2 or nv < 2:
+            raise ValueError(f"grid shape must be at least 2 x 2, got {self.shape}")
+        object.__setattr__(self, "shape", (nu, nv))
+        wu, wv = (float(w) for w in self.extent)
+        if not (np.isfinite(wu) and np.isfinite(wv) and wu > 0 and wv > 0):
+            raise ValueError(f"grid extent must be positive, got {self.extent}")
+        object.__setattr__(self, "extent", (wu, wv))
+        if self.action_set not in ACTION_SETS:
+            raise ValueError(f"unknown action set {self.action_set!r}; choose one of {sorted(ACTION_SETS)}")
+        object.__setattr__(self, "actions", ACTION_SETS[self.action_set])
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_data(
+        cls,
+        points: np.ndarray,
+        displacement: np.ndarray,
+        *,
+        resolution: tuple[int, int] = (30, 30),
+        extent: tuple[float, float] | None = (0.6, 0.6),
+        plane: str = "xy",
+        forward: str = "auto",
+        action_set: str = "mitra5",
+    ) -> "GridSpec":
+        """Lay a grid over ``points`` (hand samples and goals, (N, 3)).
+
+        ``plane`` names two world axes spanning the workspace plane. ``forward`` is ``"auto"``
+        (the in-plane direction of ``displacement``, the mean start-to-end vector of the reaches)
+        or a signed world axis such as ``"+y"``. ``extent`` in metres (Mitra: 0.6 x 0.6), or None
+        to fit the bounding box of ``points`` with a one-cell margin. The grid is centred on the
+        bounding box of ``points``.
+        """
+        if len(plane) != 2 or plane[0] == plane[1] or any(c not in _AXES for c in plane):
+            raise ValueError(f"plane must name two distinct world axes such as 'xy', got {plane!r}")
+        e1, e2 = _AXES[plane[0]], _AXES[plane[1]]
+        normal = np.cross(e1, e2)
+        if forward == "auto":
+            d = np.asarray(displacement, dtype=float).reshape(3)
+            d = d - (d @ normal) * normal
+            if np.linalg.norm(d) < 1e-9:
+                raise ValueError("cannot infer the forward direction: reaches have no in-plane displacement")
+            fwd = d / np.linalg.norm(d)
+        else:
+            if len(forward) != 2 or forward[0] not in "+-" or forward[1] not in plane:
+                raise ValueError(f"forward must be 'auto' or a signed in-plane axis like '+{plane[1]}', got {forward!r}")
+            fwd = _AXES[forward[1]] * (1.0 if forward[0] == "+" else -1.0)
+        lateral = np.cross(fwd, normal)  # right-handed: facing forward with the normal up
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("points must be finite")
+        cu, cv = pts @ lateral, pts @ fwd
+        lo = np.array([cu.min(), cv.min()])
+        hi = np.array([cu.max(), cv.max()])
+        nu, nv = (int(n) for n in resolution)
+        if extent is None:
+            span = np.maximum(hi - lo, 1e-3)
+            size = span / (np.array([nu, nv]) - 2.0)  # one cell of margin either side
+            ext = size * np.array([nu, nv])
+        else:
+            ext = np.asarray(extent, dtype=float)
+        corner = (lo + hi) / 2.0 - ext / 2.0
+        mean_normal = float(np.mean(pts @ normal))
+        origin = corner[0] * lateral + corner[1] * fwd + mean_normal * normal
+        return cls(origin, lateral, fwd, (nu, nv), (float(ext[0]), float(ext[1])), action_set)
+
+    def to_dict(self) -> dict:
+        return {
+            "origin": self.origin.tolist(),
+            "lateral": self.lateral.tolist(),
+            "forward": self.forward.tolist(),
+            "shape": list(self.shape),
+            "extent": list(self.extent),
+            "actions": self.action_set,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GridSpec":
+        if not isinstance(d, dict):
+            raise ValueError("grid: expected an object")
+        missing = {"origin", "lateral", "forward", "shape", "extent", "actions"} - set(d)
+        if missing:
+            raise ValueError(f"grid: missing keys {sorted(missing)}")
+        for key in ("origin", "lateral", "forward"):
+            v = d[key]
+            if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+                raise ValueError(f"grid.{key}: expected a list of 3 numbers")
+        if not (isinstance(d["shape"], list) and len(d["shape"]) == 2 and all(isinstance(n, int) and not isinstance(n, bool) for n in d["shape"])):
+            raise ValueError("grid.shape: expected [n_lateral, n_forward] integers")
+        if not (isinstance(d["extent"], list) and len(d["extent"]) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in d["extent"])):
+            raise ValueError("grid.extent: expected [metres, metres]")
+        if not isinstance(d["actions"], str):
+            raise ValueError("grid.actions: expected an action-set name")
+        try:
+            return cls(np.array(d["origin"], float), np.array(d["lateral"], float), np.array(d["forward"], float),
+                       tuple(d["shape"]), tuple(d["extent"]), d["actions"])
+        except ValueError as exc:
+            raise ValueError(f"grid: {exc}") from None
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def n_states(self) -> int:
+        return self.shape[0] * self.shape[1]
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.actions)
+
+    @property
+    def cell_size(self) -> tuple[float, float]:
+        return (self.extent[0] / self.shape[0], self.extent[1] / self.shape[1])
+
+    @property
+    def forward_only(self) -> bool:
+        """True when no action moves backward (towards the user), as in Mitra's action set."""
+        return all(dv >= 0 for _, _, dv in self.actions)
+
+    @property
+    def action_offsets(self) -> np.ndarray:
+        return np.array([(du, dv) for _, du, dv in self.actions], dtype=int)
+
+    def plane_coords(self, positions: np.ndarray) -> np.ndarray:
+        """(N, 2) coordinates in metres along (lateral, forward) from the grid corner."""
+        p = np.asarray(positions, dtype=float).reshape(-1, 3) - self.origin
+        return np.stack([p @ self.lateral, p @ self.forward], axis=1)
+
+    def cell_indices(self, positions: np.ndarray) -> np.ndarray:
+        """(N, 2) integer (lateral, forward) cell indices, clamped to the grid."""
+        uv = self.plane_coords(positions)
+        idx = np.floor(uv / np.array(self.cell_size)).astype(int)
+        return np.clip(idx, 0, np.array(self.shape) - 1)
+
+    def to_states(self, positions: np.ndarray) -> np.ndarray:
+        ij = self.cell_indices(positions)
+        return ij[:, 1] * self.shape[0] + ij[:, 0]
+
+    def state_ij(self, states: np.ndarray) -> np.ndarray:
+        s = np.asarray(states, dtype=int)
+        return np.stack([s % self.shape[0], s // self.shape[0]], axis=-1)
+
+    def centres_uv(self) -> np.ndarray:
+        """(S, 2) plane coordinates of the cell centres, in state order."""
+        du, dv = self.cell_size
+        i, j = np.meshgrid(np.arange(self.shape[0]), np.arange(self.shape[1]), indexing="xy")
+        return np.stack([(i.ravel() + 0.5) * du, (j.ravel() + 0.5) * dv], axis=1)
+
+    def centres(self, states: np.ndarray | None = None) -> np.ndarray:
+        """World positions (on the plane) of cell centres, (S, 3) or for the given states."""
+        uv = self.centres_uv() if states is None else self.centres_uv()[np.asarray(states, dtype=int)]
+        return self.origin + uv[:, :1] * self.lateral + uv[:, 1:] * self.forward
+
+    def transitions(self) -> tuple[np.ndarray, np.ndarray]:
+        """``next_state`` (S, A) and ``valid`` (S, A); an invalid move stays put and is masked."""
+        nu, nv = self.shape
+        ij = self.state_ij(np.arange(self.n_states))  # (S, 2)
+        target = ij[:, None, :] + self.action_offsets[None, :, :]  # (S, A, 2)
+        valid = (target[..., 0] >= 0) & (target[..., 0] < nu) & (target[..., 1] >= 0) & (target[..., 1] < nv)
+        nxt = target[..., 1] * nu + target[..., 0]
+        nxt = np.where(valid, nxt, np.arange(self.n_states)[:, None])
+        return nxt, valid
+
+    def goal_mask(self, goal_positions: np.ndarray, radius: float = 1.0) -> np.ndarray:
+        """(G, S) absorbing goal regions: cells whose centre lies within ``radius`` cells of the
+        goal's projection, always including the goal's own (clamped) cell."""
+        uv_goal = self.plane_coords(goal_positions)  # (G, 2)
+        size = np.array(self.cell_size)
+        d = (self.centres_uv()[None, :, :] - uv_goal[:, None, :]) / size
+        mask = np.sum(d * d, axis=-1) <= radius * radius
+        mask[np.arange(len(uv_goal)), self.to_states(goal_positions)] = True
+        return mask
+
+
+# ---------------------------------------------------------------------- paths of cells
+def fill_steps(spec: GridSpec, start: tuple[int, int], target: tuple[int, int]) -> list[tuple[int, int]]:
+    """Allowed actions leading from cell ``start`` towards cell ``target`` (both (i, j)).
+
+    Rule: repeatedly take the allowed action that brings the cell nearest (Euclidean, in cells) to
+    the target, ties to the first action of the set; stop at the target. Each step must strictly
+    reduce the distance; when none does (a target behind a forward-only agent) the remaining
+    jump is dropped, the documented fallback. Returns ``[(state, action), ...]``.
+    """
+    nu, nv = spec.shape
+    offsets = spec.action_offsets
+    i, j = start
+    ti, tj = target
+    steps: list[tuple[int, int]] = []
+    while (i, j) != (ti, tj):
+        ni, nj = i + offsets[:, 0], j + offsets[:, 1]
+        ok = (ni >= 0) & (ni < nu) & (nj >= 0) & (nj < nv)
+        dist = np.where(ok, (ni - ti) ** 2 + (nj - tj) ** 2, np.iinfo(np.int64).max)
+        a = int(np.argmin(dist))
+        if dist[a] >= (i - ti) ** 2 + (j - tj) ** 2:
+            break
+        steps.append((j * nu + i, a))
+        i, j = int(ni[a]), int(nj[a])
+    return steps
+
+
+@dataclass
+class CellPath:
+    """A hand trajectory as a cell walk: ``states`` c_0..c_m, ``actions`` a_0..a_{m-1}, and for
+    every hand sample the number of steps taken once that sample was seen (``steps_at``, (T,))."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    steps_at: np.ndarray
+
+
+class CellTracker:
+    """Incremental positions -> cell walk, the one implementation of the trajectory rule.
+
+    Rule: the sample's cell is the clamped cell of its projection; under a forward-only action
+    set its forward index is replaced by the largest reached so far (backward motion is hand
+    jitter the agent cannot express); consecutive duplicates are collapsed; a jump to a
+    non-adjacent cell is filled by :func:`fill_steps`.
+    """
+
+    def __init__(self, spec: GridSpec):
+        self.spec = spec
+        self.reset()
+
+    def reset(self) -> None:
+        self.cell: tuple[int, int] | None = None
+        self.max_forward = -1
+
+    def push(self, position: np.ndarray) -> list[tuple[int, int]]:
+        """Steps ``[(state, action), ...]`` caused by one new hand sample (empty if none)."""
+        i, j = (int(x) for x in self.spec.cell_indices(np.asarray(position, dtype=float).reshape(1, 3))[0])
+        if self.spec.forward_only:
+            self.max_forward = max(self.max_forward, j)
+            j = self.max_forward
+        if self.cell is None:
+            self.cell = (i, j)
+            return []
+        steps = fill_steps(self.spec, self.cell, (i, j))
+        if steps:
+            nu = self.spec.shape[0]
+            s, a = steps[-1]
+            du, dv = self.spec.action_offsets[a]
+            self.cell = (s % nu + int(du), s // nu + int(dv))
+        return steps
+
+    @property
+    def state(self) -> int | None:
+        return None if self.cell is None else self.cell[1] * self.spec.shape[0] + self.cell[0]
+
+
+def trajectory_to_cells(spec: GridSpec, positions: np.ndarray) -> CellPath:
+    """The cell walk of a whole trajectory (see :class:`CellTracker` for the rule)."""
+    positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    if len(positions) == 0:
+        raise ValueError("a trajectory needs at least one sample")
+    tracker = CellTracker(spec)
+    ij = spec.cell_indices(positions)
+    if spec.forward_only:
+        ij[:, 1] = np.maximum.accumulate(ij[:, 1])
+    # only samples that change cell can cause steps: the others need no call to the tracker
+    change = np.flatnonzero(np.any(ij[1:] != ij[:-1], axis=1)) + 1
+    tracker.push(positions[0])
+    walk: list[int] = [tracker.state]
+    actions: list[int] = []
+    steps_at = np.zeros(len(positions), dtype=int)
+    for n in change:
+        steps = tracker.push(positions[n])
+        if steps:
+            actions.extend(a for _, a in steps)
+            walk.extend([s for s, _ in steps[1:]] + [tracker.state])
+        steps_at[n] = len(actions)
+    steps_at = np.maximum.accumulate(steps_at)
+    return CellPath(np.array(walk, dtype=int), np.array(actions, dtype=int), steps_at)
+
+
+# ---------------------------------------------------------------------- soft value iteration
+def soft_value_iteration(
+    rewards: np.ndarray, goal_mask: np.ndarray, next_state: np.ndarray, valid: np.ndarray, horizon: int
+) -> np.ndarray:
+    """Soft values ``V[k, g, s]`` for time-to-go k = 0..horizon (Mitra eq. 6-7, log space).
+
+    ``rewards`` (G, S) state rewards on arrival; ``goal_mask`` (G, S) absorbing regions;
+    ``next_state``/``valid`` (S, A) from :meth:`GridSpec.transitions`. Vectorised over goals,
+    states and actions: one gather and one ``logsumexp`` per time step.
+    """
+    rewards = np.asarray(rewards, dtype=float)
+    G, S = rewards.shape
+    if goal_mask.shape != (G, S):
+        raise ValueError(f"goal_mask must be {(G, S)}, got {goal_mask.shape}")
+    if not np.all(np.isfinite(rewards)):
+        raise ValueError("rewards must be finite")
+    if horizon < 1:
+        raise ValueError("horizon must be at least 1")
+    V = np.empty((horizon + 1, G, S))
+    V[0] = np.where(goal_mask, 0.0, -np.inf)
+    r_next = rewards[:, next_state]  # (G, S, A), fixed over k
+    invalid = ~valid[None, :, :]
+    for k in range(1, horizon + 1):
+        Q = r_next + V[k - 1][:, next_state]  # Mitra eq. 7
+        Q[:, invalid[0]] = -np.inf
+        V[k] = np.where(goal_mask, 0.0, logsumexp(Q, axis=-1))  # Mitra eq. 6, absorbing goal
+    return V
+
+
+def log_policy(
+    V: np.ndarray, rewards: np.ndarray, goal_mask: np.ndarray, next_state: np.ndarray, valid: np.ndarray
+) -> np.ndarray:
+    """``log pi[k, g, s, a]`` for k = 0..K (Mitra eq. 5); ``-inf`` where an action is not
+    admissible; rows of absorbing and dead states are all ``-inf`` (k = 0 is all ``-inf``)."""
+    K = V.shape[0] - 1
+    G, S = rewards.shape
+    A = next_state.shape[1]
+    out = np.full((K + 1, G, S, A), -np.inf)
+    r_next = rewards[:, next_state]
+    dead = ~np.isfinite(V) | goal_mask[None]  # (K+1, G, S)
+    with np.errstate(invalid="ignore"):
+        for k in range(1, K + 1):
+            Q = r_next + V[k - 1][:, next_state]
+            Q[:, ~valid] = -np.inf
+            lp = Q - V[k][:, :, None]
+            lp[dead[k]] = -np.inf
+            out[k] = lp
+    return out
+
+
+def policy(V: np.ndarray, rewards: np.ndarray, goal_mask: np.ndarray, next_state: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """MaxEnt policy ``pi[k, g, s, a] = exp(Q_k - V_k)`` (Mitra eq. 5).
+
+    Probabilities below 1e-300 are set to 0: subnormal floats would make every later product
+    (visitation, back-propagation) orders of magnitude slower for no measurable change."""
+    lp = log_policy(V, rewards, goal_mask, next_state, valid)
+    with np.errstate(under="ignore"):
+        pi = np.exp(lp)
+    pi[lp < -690.0] = 0.0
+    return pi
+
+
+def expected_arrivals(
+    pi: np.ndarray, next_state: np.ndarray, sources: np.ndarray, goal_mask: np.ndarray
+) -> np.ndarray:
+    """Expected arrival counts (G, S) of walks released by signed ``sources`` (K+1, G, S).
+
+    A mass ``w`` placed at step ``t`` in state ``s`` starts a walk at time-to-go ``K - t`` that
+    follows ``pi`` until it is absorbed; each later arrival in ``x`` adds ``w`` to ``out[g, x]``
+    (the absorbing entry counts once). By linearity one forward pass serves any signed sum of
+    starts, which is what the gradients of Mitra eq. 4 and Gaurav Theorem 3.2 need.
+    """
+    K = pi.shape[0] - 1
+    G, S, A = pi.shape[1:]
+    flat_next = (np.arange(G)[:, None, None] * S + next_state[None, :, :]).ravel()
+    D = np.zeros((G, S))
+    counts = np.zeros((G, S))
+    for t in range(K):
+        D = D + sources[t]
+        flow = D[:, :, None] * pi[K - t]  # (G, S, A); absorbed and dead rows carry nothing
+        arrived = np.bincount(flat_next, weights=flow.ravel(), minlength=G * S).reshape(G, S)
+        counts += arrived
+        D = np.where(goal_mask, 0.0, arrived)
+    return counts
+
+
+def occupancy(pi: np.ndarray, next_state: np.ndarray, start: np.ndarray, goal_mask: np.ndarray) -> np.ndarray:
+    """State distribution ``D[t, g, s]`` for t = 0..K of walks from ``start`` (G, S) at time-to-go
+    K, absorbed mass staying in its goal cell; each step of a feasible start sums to one, so the
+    total visitation equals K + 1 (the horizon plus the start)."""
+    K = pi.shape[0] - 1
+    G, S, A = pi.shape[1:]
+    flat_next = (np.arange(G)[:, None, None] * S + next_state[None, :, :]).ravel()
+    out = np.zeros((K + 1, G, S))
+    moving = np.where(goal_mask, 0.0, start)
+    absorbed = np.where(goal_mask, start, 0.0)
+    out[0] = start
+    for t in range(K):
+        flow = moving[:, :, None] * pi[K - t]
+        arrived = np.bincount(flat_next, weights=flow.ravel(), minlength=G * S).reshape(G, S)
+        absorbed = absorbed + np.where(goal_mask, arrived, 0.0)
+        moving = np.where(goal_mask, 0.0, arrived)
+        out[t + 1] = moving + absorbed
+    return out
+
+
+def path_loglik_policy(logpi: np.ndarray, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """(G,) ``sum_j log pi_{K-j}(a_j | c_j)`` for a walk observed from its start (policy product,
+    Mitra eq. 8 first form); time-to-go is clamped at 1 beyond the horizon."""
+    K = logpi.shape[0] - 1
+    m = len(actions)
+    k = np.maximum(K - np.arange(m), 1)
+    return logpi[k, :, np.asarray(states[:m], dtype=int), np.asarray(actions, dtype=int)].sum(axis=0)
+
+
+def path_loglik_value(V: np.ndarray, rewards: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """(G,) ``sum_{i>=1} r_G(c_i) + V_{K-m}(c_m) - V_K(c_0)`` (Mitra eq. 8, value difference).
+
+    Exact for admissible walks of at most K steps under deterministic transitions; a walk that
+    enters the goal region before its last cell is impossible (``-inf``), as in the product form."""
+    K = V.shape[0] - 1
+    states = np.asarray(states, dtype=int)
+    m = len(states) - 1
+    if m > K:
+        raise ValueError(f"walk of {m} steps exceeds the horizon {K}")
+    goal_mask = V[0] == 0.0  # absorbing regions, where V_0 = 0
+    with np.errstate(invalid="ignore"):
+        out = rewards[:, states[1:]].sum(axis=1) + V[K - m, :, states[-1]] - V[K, :, states[0]]
+    passes_goal = goal_mask[:, states[:-1]].any(axis=1)  # the walk would have ended earlier
+    return np.where(np.isnan(out) | passes_goal, -np.inf, out)
+
+
+# ---------------------------------------------------------------------- objectives and gradients
+def walk_logliks(V: np.ndarray, rewards: np.ndarray, walks: list[np.ndarray], steps: np.ndarray) -> np.ndarray:
+    """(N, G) ``log p(c_{0:m_n} | g)`` of the first ``steps[n]`` steps of each walk, every goal
+    at once (Mitra eq. 8, value difference; Gaurav Lemma 3.1's ``-cost + log Z_t - log Z_1``).
+    ``-inf`` where the prefix cannot reach goal g in time or passes through g's absorbing region
+    before its last cell. Requires ``steps <= K``."""
+    K = V.shape[0] - 1
+    steps = np.asarray(steps, dtype=int)
+    if np.any(steps > K):
+        raise ValueError(f"a walk prefix exceeds the horizon {K}")
+    lengths = steps + 1
+    cells = np.concatenate([np.asarray(w[: m + 1], dtype=int) for w, m in zip(walks, steps)])
+    first = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    r = rewards[:, cells]  # (G, L)
+    r[:, first] = 0.0  # the start's reward is not collected (sum from i = 1, Mitra eq. 8)
+    summed = np.add.reduceat(r, first, axis=1)  # (G, N)
+    c0, cm = cells[first], cells[first + steps]
+    with np.errstate(invalid="ignore"):
+        ll = summed.T + V[K - steps, :, cm] - V[K, :, c0]
+    inside = (V[0][:, cells] == 0.0).astype(float)  # in goal g's absorbing region
+    inside[:, first + steps] = 0.0
+    passes_goal = np.add.reduceat(inside, first, axis=1).T > 0  # entered before its last cell
+    return np.where(np.isnan(ll) | passes_goal, -np.inf, ll)
+
+
+def loglik_gradient(
+    pi: np.ndarray, goal_mask: np.ndarray, next_state: np.ndarray, walks: list[np.ndarray],
+    steps: np.ndarray, weights: np.ndarray,
+) -> np.ndarray:
+    """(G, S) gradient with respect to ``rewards`` of ``sum_{n,g} weights[n, g] log p(c_{0:m_n} | g)``.
+
+    Gaurav Lemma 3.1 with visitation counts as features: empirical arrivals of the prefix, plus
+    expected arrivals from its last state (time-to-go ``K - m``), minus expected arrivals from
+    its start (time-to-go ``K``). All expectations share one forward pass (:func:`expected_arrivals`).
+    """
+    K = pi.shape[0] - 1
+    G, S = goal_mask.shape
+    steps = np.asarray(steps, dtype=int)
+    weights = np.asarray(weights, dtype=float)
+    lengths = steps + 1
+    cells = np.concatenate([np.asarray(w[: m + 1], dtype=int) for w, m in zip(walks, steps)])
+    walk_id = np.repeat(np.arange(len(walks)), lengths)
+    first = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    collected = np.ones(len(cells), bool)
+    collected[first] = False
+    emp_idx = (np.arange(G)[:, None] * S + cells[None, collected]).ravel()
+    emp = np.bincount(emp_idx, weights=weights[walk_id[collected]].T.ravel(), minlength=G * S).reshape(G, S)
+    sources = np.zeros((K + 1, G, S))
+    g_idx = np.arange(G)[None, :]
+    np.add.at(sources, (steps[:, None], g_idx, cells[first + steps][:, None]), weights)
+    np.add.at(sources, (np.zeros_like(steps)[:, None], g_idx, cells[first][:, None]), -weights)
+    grad = emp + expected_arrivals(pi, next_state, sources, goal_mask)
+    grad[np.abs(grad) < 1e-300] = 0.0  # no subnormals into back-propagation (see `policy`)
+    return grad
+
+
+def trajectory_objective(
+    rewards: np.ndarray, goal_mask: np.ndarray, next_state: np.ndarray, valid: np.ndarray, horizon: int,
+    walks: list[np.ndarray], goal_index: np.ndarray,
+) -> tuple[float, np.ndarray]:
+    """Mean trajectory log-likelihood of complete walks under their own goal and its gradient
+    (G, S) with respect to the reward map: empirical minus expected state visitation
+    (Mitra eq. 4, Gaurav eq. 8)."""
+    V = soft_value_iteration(rewards, goal_mask, next_state, valid, horizon)
+    pi = policy(V, rewards, goal_mask, next_state, valid)
+    steps = np.array([len(w) - 1 for w in walks])
+    N, G = len(walks), rewards.shape[0]
+    onehot = np.zeros((N, G))
+    onehot[np.arange(N), goal_index] = 1.0 / N
+    ll = walk_logliks(V, rewards, walks, steps)[np.arange(N), goal_index]
+    grad = loglik_gradient(pi, goal_mask, next_state, walks, steps, onehot)
+    return float(np.mean(ll)), grad
+
+
+def goal_objective(
+    rewards: np.ndarray, goal_mask: np.ndarray, next_state: np.ndarray, valid: np.ndarray, horizon: int,
+    walks: list[np.ndarray], steps: np.ndarray, goal_index: np.ndarray, log_prior: np.ndarray | None = None,
+) -> tuple[float, np.ndarray]:
+    """Mean goal log-likelihood ``log P(g* | c_{0:m})`` of walk prefixes and its gradient (G, S)
+    with respect to the reward map (Gaurav Theorem 3.2 / Algorithm 1 with visitation counts in
+    place of features): weights ``onehot(g*) - P(g | c_{0:m})`` on each goal's Lemma 3.1 term.
+    Posterior by Bayes (Gaurav eq. 4, Mitra eq. 2) with ``log_prior`` (G,) (uniform if None)."""
+    V = soft_value_iteration(rewards, goal_mask, next_state, valid, horizon)
+    pi = policy(V, rewards, goal_mask, next_state, valid)
+    N, G = len(walks), rewards.shape[0]
+    ll = walk_logliks(V, rewards, walks, steps)
+    if log_prior is not None:
+        ll = ll + np.asarray(log_prior, float)[None, :]
+    log_post = ll - logsumexp(ll, axis=1)[:, None]
+    true_lp = log_post[np.arange(N), goal_index]
+    if not np.all(np.isfinite(true_lp)):
+        raise ValueError("a training prefix cannot reach its own goal within the horizon")
+    post = np.exp(log_post)
+    weights = -post
+    weights[np.arange(N), goal_index] += 1.0
+    grad = loglik_gradient(pi, goal_mask, next_state, walks, steps, weights / N)
+    return float(np.mean(true_lp)), grad

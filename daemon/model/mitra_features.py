@@ -1,0 +1,193 @@
+"""State features of Mitra et al., section 2.2, on the cells of a :class:`~.grid.GridSpec`.
+
+Four features per goal G and cell s, each normalised to [0, 1] with the training range:
+
+- ``distance`` (Mitra eq. 9): ``f_d(s) = exp(-(d(s) - d_shortest) / ell)``. ``d(s)`` is the length
+  of the shortest path from the start through s to the goal, ``|s - start| + |G - s|``, and
+  ``d_shortest = |G - start|`` the straight line, so ``d(s) - d_shortest >= 0`` is the detour of a
+  path through s: 0 on the segment, growing on ellipses around it. ``ell`` (metres) sets the
+  scale Mitra's unit-free exponent leaves open. ``start`` is the mean start of the training
+  reaches (Mitra's users start every reach from one rest position); it is part of the model, so
+  value functions depend only on the goal set and can be cached per goal set.
+- ``velocity`` (Mitra eq. 10-11): ``f_v(s) = -(v_des(X_G(s)) - v(s))^2`` with the desired speed a
+  quadratic in the distance X to the end point (fitted on the training reaches; linear and cubic
+  fits are reported beside it, as in Mitra's Table 1).
+- ``acceleration`` and ``jerk``: squared magnitudes at the state.
+
+The grid state carries no velocity. Construction used here: a cell's kinematic quantities are
+their *expectations over the training samples observed in that cell* (kernel-smoothed over
+neighbouring cells, shrunk towards the global mean where data are sparse). The velocity feature
+then needs only the first two moments of the speed per cell, because
+``E[(v_des - v)^2] = v_des^2 - 2 v_des E[v] + E[v^2]``, and ``v_des`` depends on the goal only
+through X_G(s): the feature of any new goal set follows in closed form from five (S,) maps that
+the model file stores. It scores how well the speeds people actually have in a cell agree with
+the speed they would have there if they were heading for G.
+
+Kinematics are taken in the grid plane (the projection the MDP sees), from positions smoothed by
+a Gaussian kernel in time, differentiated with the true sample times (``numpy.gradient``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from intentd.daemon.model.grid import GridSpec
+
+FEATURE_NAMES = ("distance", "velocity", "acceleration", "jerk")
+MOMENT_NAMES = ("count", "speed", "speed2", "acc2", "jerk2")
+
+
+def smooth_positions(t: np.ndarray, positions: np.ndarray, bandwidth: float) -> np.ndarray:
+    """Nadaraya-Watson Gaussian smoothing in time (bandwidth in seconds; 0 = no smoothing)."""
+    t = np.asarray(t, dtype=float)
+    p = np.asarray(positions, dtype=float)
+    if bandwidth <= 0 or len(t) < 3:
+        return p.copy()
+    w = np.exp(-0.5 * ((t[:, None] - t[None, :]) / bandwidth) ** 2)
+    return (w @ p) / w.sum(axis=1, keepdims=True)
+
+
+def kinematics(t: np.ndarray, uv: np.ndarray, bandwidth: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Speed, squared acceleration and squared jerk (T,) of plane positions ``uv`` (T, 2)."""
+    t = np.asarray(t, dtype=float)
+    if len(t) < 2:
+        z = np.zeros(len(t))
+        return z, z.copy(), z.copy()
+    p = smooth_positions(t, uv, bandwidth)
+    v = np.gradient(p, t, axis=0)
+    a = np.gradient(v, t, axis=0)
+    j = np.gradient(a, t, axis=0)
+    return np.linalg.norm(v, axis=1), np.sum(a * a, axis=1), np.sum(j * j, axis=1)
+
+
+# ---------------------------------------------------------------------- desired speed (eq. 10)
+def fit_velocity_profile(
+    distances: list[np.ndarray], speeds: list[np.ndarray], degrees: tuple[int, ...] = (1, 2, 3)
+) -> dict:
+    """Polynomial fits of speed against distance to the end point (Mitra eq. 10, Table 1).
+
+    Per degree: ``coef`` (highest power first), ``r2`` and ``rmse_cm_s`` of one pooled fit over
+    all training samples (the fit the features use), and ``average_r2`` / ``average_rmse_cm_s``
+    of a separate fit per reach, averaged over reaches (Mitra's "average R^2" and "average
+    error"). ``coef`` at the top level is the pooled quadratic: eq. 10's a, b, c.
+    """
+    X = np.concatenate([np.asarray(d, float) for d in distances])
+    v = np.concatenate([np.asarray(s, float) for s in speeds])
+    if len(X) < max(degrees) + 1:
+        raise ValueError(f"need at least {max(degrees) + 1} samples to fit a speed profile, got {len(X)}")
+
+    def r2_rmse(c, x, y):
+        res = y - np.polyval(c, x)
+        ss_tot = float(np.sum((y - y.mean()) ** 2))
+        return (1.0 - float(np.sum(res**2)) / ss_tot if ss_tot > 0 else None), 100.0 * float(np.sqrt(np.mean(res**2)))
+
+    table = {}
+    for deg in degrees:
+        c = np.polyfit(X, v, deg)
+        r2, rmse = r2_rmse(c, X, v)
+        per = [r2_rmse(np.polyfit(d, s, deg), np.asarray(d, float), np.asarray(s, float))
+               for d, s in zip(distances, speeds) if len(s) > deg + 1]
+        per_r2 = [p[0] for p in per if p[0] is not None]
+        table[{1: "linear", 2: "quadratic", 3: "cubic"}.get(deg, f"degree{deg}")] = {
+            "degree": deg,
+            "coef": c.tolist(),
+            "r2": r2,
+            "rmse_cm_s": rmse,
+            "average_r2": float(np.mean(per_r2)) if per_r2 else None,
+            "average_rmse_cm_s": float(np.mean([p[1] for p in per])) if per else None,
+        }
+    coef = table["quadratic"]["coef"] if "quadratic" in table else table[next(iter(table))]["coef"]
+    return {"coef": coef, "table": table, "samples": int(len(X))}
+
+
+def desired_speed(coef: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """``v_des = a X^2 + b X + c`` (Mitra eq. 10), floored at 0 where the fit extrapolates below."""
+    return np.maximum(np.polyval(np.asarray(coef, float), distance), 0.0)
+
+
+# ---------------------------------------------------------------------- per-cell expectations
+def _gaussian_matrix(n: int, sigma: float) -> np.ndarray:
+    if sigma <= 0:
+        return np.eye(n)
+    i = np.arange(n)
+    return np.exp(-0.5 * ((i[:, None] - i[None, :]) / sigma) ** 2)
+
+
+def cell_moments(
+    spec: GridSpec,
+    states: np.ndarray,
+    speed: np.ndarray,
+    acc2: np.ndarray,
+    jerk2: np.ndarray,
+    *,
+    smoothing: float = 1.5,
+    prior_count: float = 1.0,
+) -> np.ndarray:
+    """(5, S) per-cell maps: smoothed sample count and the expectations E[v], E[v^2], E[|a|^2],
+    E[|j|^2] over the training samples in each cell.
+
+    Sums are smoothed by a separable Gaussian kernel of ``smoothing`` cells, then every mean is
+    shrunk towards the global mean with ``prior_count`` pseudo-samples: a cell no reach visited
+    gets the global mean instead of an undefined value.
+    """
+    S = spec.n_states
+    nu, nv = spec.shape
+    states = np.asarray(states, dtype=int)
+    values = np.stack([np.ones(len(states)), speed, np.asarray(speed) ** 2, acc2, jerk2])  # (5, N)
+    sums = np.stack([np.bincount(states, weights=row, minlength=S) for row in values])  # (5, S)
+    ku, kv = _gaussian_matrix(nu, smoothing), _gaussian_matrix(nv, smoothing)
+    grid = sums.reshape(5, nv, nu)  # state s = j * nu + i
+    smoothed = np.einsum("ab,nbc,dc->nad", kv, grid, ku).reshape(5, S)
+    global_mean = values[1:].mean(axis=1)  # (4,)
+    count = smoothed[0]
+    means = (smoothed[1:] + prior_count * global_mean[:, None]) / (count + prior_count)
+    return np.vstack([count, means])
+
+
+# ---------------------------------------------------------------------- feature maps
+def raw_features(
+    spec: GridSpec,
+    moments: np.ndarray,
+    velocity_coef: np.ndarray,
+    start: np.ndarray,
+    goals: np.ndarray,
+    path_scale: float,
+) -> np.ndarray:
+    """(G, S, 4) unnormalised features [f_d, f_v, f_a, f_j] of every cell for every goal.
+
+    ``start`` (3,) and ``goals`` (G, 3) are world positions (projected on the plane here).
+    """
+    centres = spec.centres_uv()  # (S, 2)
+    start_uv = spec.plane_coords(np.asarray(start, float).reshape(1, 3))[0]
+    goal_uv = spec.plane_coords(np.asarray(goals, float).reshape(-1, 3))  # (G, 2)
+    to_goal = np.linalg.norm(centres[None, :, :] - goal_uv[:, None, :], axis=-1)  # X_G(s), (G, S)
+    from_start = np.linalg.norm(centres - start_uv, axis=-1)  # (S,)
+    straight = np.linalg.norm(goal_uv - start_uv, axis=-1)  # (G,)
+    detour = from_start[None, :] + to_goal - straight[:, None]
+    f_d = np.exp(-detour / path_scale)  # Mitra eq. 9
+    v_des = desired_speed(velocity_coef, to_goal)  # Mitra eq. 10
+    _, ev, ev2, ea2, ej2 = moments
+    f_v = -(v_des**2 - 2.0 * v_des * ev[None, :] + ev2[None, :])  # Mitra eq. 11, in expectation
+    G = len(goal_uv)
+    f_a = np.broadcast_to(ea2, (G, spec.n_states))
+    f_j = np.broadcast_to(ej2, (G, spec.n_states))
+    return np.stack([f_d, f_v, f_a, f_j], axis=-1)
+
+
+@dataclass
+class FeatureScaler:
+    """Min-max normalisation to [0, 1] with the training range (Mitra section 2.2: "All the
+    features were normalized to (0,1)"); values outside the training range are clipped."""
+
+    low: np.ndarray
+    high: np.ndarray
+
+    @classmethod
+    def fit(cls, features: np.ndarray) -> "FeatureScaler":
+        f = np.asarray(features, float).reshape(-1, features.shape[-1])
+        return cls(f.min(axis=0), f.max(axis=0))
+
+    def transform(self, features: np.ndarray) -> np.ndarray:
+        span = np.where(self.high > self.low, self.high - self.low, 1.0)
+        return np.clip((features - self.low) / span, 0.0, 1.0)
