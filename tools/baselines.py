@@ -85,7 +85,8 @@ class Kinematics:
         self.peak_speed = np.maximum.accumulate(self.speed)
         steps = np.linalg.norm(np.diff(hand, axis=0), axis=1)
         self.path_length = np.concatenate([[0.0], np.cumsum(steps)]) / self.scale
-        # minimum-jerk reach: peak speed 1.875 A / D at D / 2, so amplitude A = 2 v_peak t_peak / 1.875
+        # minimum-jerk reach (Flash & Hogan 1985): peak speed 1.875 A / D at t = D / 2, so the
+        # amplitude implied by the peak so far is A = 2 v_peak t_peak / 1.875
         peak_index = _running_argmax(self.speed)
         self.amplitude_from_peak = 2.0 * self.peak_speed * self.elapsed[peak_index] / 1.875
 

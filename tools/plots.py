@@ -26,9 +26,12 @@ def _save(fig: Figure, path: Path) -> Path:
 
 
 def plot_measure(fractions, values: dict[str, list[float]], ylabel: str, path: Path, *, percent: bool = False,
-                 curves: dict[str, tuple[np.ndarray, np.ndarray]] | None = None, title: str = "") -> Path:
+                 curves: dict[str, tuple[np.ndarray, np.ndarray]] | None = None, title: str = "",
+                 symlog: float = 0.0) -> Path:
     """One line per method of a measure against the fraction of the reach (markers at the
-    scored fractions; ``curves`` adds a fine line per method, e.g. the 1% accuracy curve)."""
+    scored fractions; ``curves`` adds a fine line per method, e.g. the 1% accuracy curve).
+    ``symlog`` > 0: a y axis linear below that value and logarithmic above, so that a hard
+    predictor's 34.5-nat misses do not flatten everyone else's curve."""
     fig = Figure(figsize=(6.4, 4.0))
     ax = fig.add_subplot()
     scale = 100.0 if percent else 1.0
@@ -41,6 +44,8 @@ def plot_measure(fractions, values: dict[str, list[float]], ylabel: str, path: P
             ax.plot(100 * np.asarray(fractions), ys, "o", color=colour, label=name)
         else:
             ax.plot(100 * np.asarray(fractions), ys, "o-", color=colour, label=name)
+    if symlog > 0:
+        ax.set_yscale("symlog", linthresh=symlog)
     ax.set_xlabel("fraction of the reach observed (%)")
     ax.set_ylabel(ylabel)
     ax.set_xlim(0, 100)
@@ -90,7 +95,7 @@ def write_all(result, test: Dataset, episode_id: str, directory: Path) -> dict[s
         "Log loss against fraction": plot_measure(
             fractions, {n: s.measures["log_loss"] for n, s in result.scores.items()},
             "log loss of the true goal (nats)", directory / "log_loss.png",
-            title="Log loss of the true goal (cf. Gaurav Fig. 3a)",
+            title="Log loss of the true goal (cf. Gaurav Fig. 3a)", symlog=0.1,
         ),
         "Accuracy against fraction": plot_measure(
             fractions, {n: s.measures["accuracy"] for n, s in result.scores.items()},
