@@ -28,6 +28,11 @@ Thresholds (defaults, all overridable):
 * ``max_gap_s = 0.075`` s: two consecutive *valid* samples further apart than this end a
   fixation (invalid samples, blinks or dropped frames in between); shorter gaps are bridged.
   It must exceed the sample interval (rates above 13.3 Hz for the default).
+
+The linear thresholds assume a viewing distance near 1 m (Mitra's targets at 0.95-1.15 m). For
+raw 90-120 Hz 3D gaze hit points at 1-3 m, as in VR, average to about 30 Hz first
+(``average_frames=3`` or ``4``) and scale the speed threshold with distance (30 deg/s at 2 m is
+1.05 m/s); frame-to-frame noise of raw hit points alone can exceed 0.5 m/s.
 """
 from __future__ import annotations
 
@@ -442,6 +447,10 @@ class GazePrior:
       eyes closed, or no sample yet) the prior is uniform: an old gaze must not steer the robot.
     * ``eps`` is the uniform floor of ``afd_prior``. ``radius_m`` / ``max_angle_deg`` as for
       ``assign_targets`` (angle when the samples carry eye origins).
+    * ``average_frames`` (default 1, off): average each block of that many consecutive raw samples
+      first, as ``downsample_average`` does (Mitra Sec. 4: 120 Hz -> 30 Hz with 4); the block
+      enters the detector at its last frame's time. Raw 90-120 Hz 3D gaze points are noisy enough
+      that their frame-to-frame speed alone can exceed an I-VT threshold.
 
     ``now`` should be at or after the last pushed sample; ``gaze_prior_at`` is the batch form.
     """
@@ -457,6 +466,7 @@ class GazePrior:
         horizon_s: float = 5.0,
         stale_after_s: float = 1.0,
         include_current: bool = True,
+        average_frames: int = 1,
         **thresholds,
     ):
         targets = np.asarray(targets, dtype=float)
@@ -473,12 +483,18 @@ class GazePrior:
         self.horizon_s = float(horizon_s)
         self.stale_after_s = float(stale_after_s)
         self.include_current = bool(include_current)
+        if int(average_frames) != average_frames or average_frames < 1:
+            raise ValueError(f"average_frames must be a positive integer, got {average_frames!r}")
+        self.average_frames = int(average_frames)
         self.detector = FixationDetector(method, **thresholds)
         self.reset()
 
     def reset(self) -> None:
         """Forget all gaze (a new person, or a new task)."""
         self.detector.reset()
+        self._block: list[np.ndarray] = []  # raw rows [t, point, origin] awaiting averaging
+        self._block_has_origin: bool | None = None
+        self._last_raw_t: float | None = None
         self._ends = np.zeros(0)
         self._durations = np.zeros(0)
         self._target = np.zeros(0, dtype=int)
@@ -492,6 +508,11 @@ class GazePrior:
 
     def push(self, t: float, point, origin=None) -> list[Fixation]:
         """Feed one gaze sample; returns the fixations it completed."""
+        if self.average_frames > 1:
+            block = self._average(t, point, origin)
+            if block is None:
+                return []
+            t, point, origin = block
         fixations = self.detector.push(t, point, origin)
         if fixations:
             keep = self._ends >= float(t) - self.horizon_s  # forget what can never count again
@@ -499,6 +520,32 @@ class GazePrior:
             self._durations = np.concatenate([self._durations[keep], [f.duration for f in fixations]])
             self._target = np.concatenate([self._target[keep], self._assign(fixations)])
         return fixations
+
+    def _average(self, t, point, origin):
+        """Collect raw samples; every ``average_frames`` of them, their block as (t, point, origin)."""
+        t = float(t)
+        point = np.asarray(point, dtype=float)
+        if point.shape != (3,):
+            raise ValueError(f"gaze point must have shape (3,), got {point.shape}")
+        if not np.isfinite(t) or (self._last_raw_t is not None and t <= self._last_raw_t):
+            raise ValueError(f"sample times must be finite and increase strictly: {t!r} after {self._last_raw_t!r}")
+        has_origin = origin is not None
+        if self._block_has_origin is not None and has_origin != self._block_has_origin:
+            raise ValueError("gaze samples must all carry an eye origin or none do")
+        if has_origin:
+            origin = np.asarray(origin, dtype=float)
+            if origin.shape != (3,):
+                raise ValueError(f"eye origin must have shape (3,), got {origin.shape}")
+        self._block_has_origin = has_origin
+        self._last_raw_t = t
+        self._block.append(np.concatenate([[t], point, origin if has_origin else []]))
+        if len(self._block) < self.average_frames:
+            return None
+        rows = np.array(self._block)
+        self._block = []
+        # the batch function itself, so that streaming and batch average bit for bit
+        block_t, block_mean = downsample_average(rows[:, 0], rows[:, 1:], self.average_frames)
+        return block_t[0], block_mean[0, :3], block_mean[0, 3:] if has_origin else None
 
     def prior(self, now: float) -> np.ndarray:
         """p(g) at time ``now`` (G,), sums to one."""
@@ -538,6 +585,11 @@ def gaze_prior_at(times, gaze_t, gaze, targets, *, gaze_origin=None, **options) 
     gaze = _as_points("gaze", gaze, len(gaze_t))
     origins = None if gaze_origin is None else _as_points("gaze_origin", gaze_origin, len(gaze_t))
     accumulator = GazePrior(targets, **options)  # validates every option
+    if accumulator.average_frames > 1:  # blocks of raw frames, exactly as GazePrior.push forms them
+        stacked = gaze if origins is None else np.hstack([gaze, origins])
+        gaze_t, stacked = downsample_average(gaze_t, stacked, accumulator.average_frames)
+        gaze, origins = stacked[:, :3], (None if origins is None else stacked[:, 3:])
+        accumulator.average_frames = 1
     if accumulator.detector.method == "ivt":
         return _ivt_prior_batch(times, gaze_t, gaze, origins, accumulator)
     return _replay_prior(times, gaze_t, gaze, origins, accumulator)

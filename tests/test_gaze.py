@@ -1,6 +1,8 @@
 """Fixation detection, target assignment and the AFD gaze prior (Mitra eq. 1) on hand-built traces."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -232,20 +234,23 @@ def test_gaze_prior_streaming_current_horizon_staleness_reset():
     prior.push(0.0, TARGETS[0])  # after reset time may start again
 
 
-def random_trace(seed, n=240):
-    """Fixations on random targets with saccades, blinks, noise and unassigned glances."""
+def random_trace(seed, n=240, rate=RATE):
+    """Fixations on random targets with saccades, blinks, noise and unassigned glances.
+
+    Segment lengths scale with ``rate`` so that durations stay those of a 30 Hz trace."""
     rng = np.random.default_rng(seed)
+    k = max(1, round(rate / RATE))
     segments = []
     while sum(s[-1] for s in segments) < n:
         point = TARGETS[rng.integers(len(TARGETS))] if rng.random() < 0.8 else rng.uniform(-1, 1, 3)
         if segments:
-            segments.append(("sac", int(rng.integers(1, 3))))
-        segments.append(("fix", point, int(rng.integers(1, 20))))
+            segments.append(("sac", k * int(rng.integers(1, 3))))
+        segments.append(("fix", point, k * int(rng.integers(1, 20))))
         if rng.random() < 0.3:
-            segments.append(("nan", int(rng.integers(1, 8))))
-            segments.append(("fix", point, int(rng.integers(1, 10))))
-    t, points, _ = build_trace(segments, noise=0.002, seed=seed)
-    t = t + rng.uniform(0, 0.004, len(t))  # jittered clock, still increasing
+            segments.append(("nan", k * int(rng.integers(1, 8))))
+            segments.append(("fix", point, k * int(rng.integers(1, 10))))
+    t, points, _ = build_trace(segments, rate=rate, noise=0.002, seed=seed)
+    t = t + rng.uniform(0, 0.004 / k, len(t))  # jittered clock, still increasing
     return t, points
 
 
@@ -301,3 +306,70 @@ def test_gaze_prior_at_with_eye_origins_uses_angles():
     by_radius = gaze_prior_at([t[-1]], t, far, TARGETS)
     assert np.allclose(by_radius, 0.25)
     assert by_angle[0, 0] > by_angle[0, 1] > 0.025 and by_angle[0, 3] == pytest.approx(0.025)
+
+
+def test_four_frame_averaging_rescues_ivt_on_noisy_120hz_gaze():
+    # Mitra's setting: 120 Hz gaze; 3 mm noise per axis makes frame-to-frame speed ~0.9 m/s
+    segments = [("fix", TARGETS[0], 60), ("sac", 4), ("fix", TARGETS[1], 36), ("sac", 4), ("fix", TARGETS[2], 48)]
+    t, points, truth = build_trace(segments, rate=120.0, noise=0.003, seed=5)
+    raw = detect_fixations(t, points)
+    tb, pb = downsample_average(t, points, factor=4)
+    averaged = detect_fixations(tb, pb)
+    assert len(raw) < 3  # the raw stream is one long "saccade"
+    assert len(averaged) == 3
+    for fixation, (_, _, point) in zip(averaged, truth):
+        assert np.linalg.norm(fixation.centroid - point) < 0.005
+
+
+@pytest.mark.parametrize("method", ["ivt", "idt"])
+@pytest.mark.parametrize("with_origin", [False, True])
+def test_streaming_averaging_equals_batch(method, with_origin):
+    gaze_t, gaze = random_trace(11, n=960, rate=120.0)
+    origins = 0.05 * np.sin(gaze_t[:, None] * [0.5, 0.7, 0.3]) if with_origin else None
+    hand_t = np.sort(np.random.default_rng(4).uniform(0.0, gaze_t[-1] + 0.5, 70))
+    options = dict(method=method, average_frames=4, horizon_s=3.0)
+    batch = gaze_prior_at(hand_t, gaze_t, gaze, TARGETS, gaze_origin=origins, **options)
+    streaming = GazePrior(TARGETS, **options)
+    rows, j = [], 0
+    for time in hand_t:
+        while j < len(gaze_t) and gaze_t[j] <= time:
+            streaming.push(gaze_t[j], gaze[j], None if origins is None else origins[j])
+            j += 1
+        rows.append(streaming.prior(time))
+    assert np.allclose(batch, np.array(rows), rtol=0, atol=1e-12)
+    assert len({tuple(np.round(r, 9)) for r in batch}) >= 3
+    # a block enters only once its fourth frame is in
+    prior = GazePrior(TARGETS, average_frames=4)
+    for i in range(3):
+        prior.push(i / 120.0, TARGETS[0])
+    assert prior.detector.last_valid_t is None
+    prior.push(3 / 120.0, TARGETS[0])
+    assert prior.detector.last_valid_t == 3 / 120.0
+    with pytest.raises(ValueError, match="increase strictly"):
+        prior.push(3 / 120.0, TARGETS[0])
+    with pytest.raises(ValueError, match="average_frames"):
+        GazePrior(TARGETS, average_frames=0)
+
+
+JOV_SESSION = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "jov2023-vr-objects"
+
+
+@pytest.mark.skipif(not (JOV_SESSION / "data" / "kitchen_cube" / "10" / "S002" / "trackers").is_dir(),
+                    reason=f"real data absent: {JOV_SESSION} (see shared/data/README.md)")
+def test_real_vr_gaze_points_at_the_target():
+    # 50 recorded VR trials (10 candidate targets): at the release the gaze prior's argmax is the
+    # true target far above chance (0.1) once 90 Hz hit points are averaged to 30 Hz
+    from intentd.tools.import_jov import build_dataset
+
+    dataset, _ = build_dataset(JOV_SESSION, participants={"10"})
+    options = dict(average_frames=3, speed_threshold_m_s=1.0, radius_m=0.3)
+    hits, raw_hits = [], []
+    for episode in dataset.episodes:
+        goals = dataset.goals_of(episode)
+        truth = goals.index(episode.goal)
+        for store, opts in ((hits, options), (raw_hits, {})):
+            p = gaze_prior_at(episode.t, episode.gaze_t, episode.gaze, goals.positions, **opts)
+            assert np.allclose(p.sum(axis=1), 1.0)
+            store.append(np.argmax(p[-1]) == truth and np.ptp(p[-1]) > 0)
+    assert np.mean(hits) >= 0.7  # measured 0.84
+    assert np.mean(raw_hits) < np.mean(hits)  # raw 90 Hz points break I-VT fixations apart (0.32)
