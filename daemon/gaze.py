@@ -183,11 +183,11 @@ class FixationDetector:
         ``origin`` the eye position for angular velocity / dispersion (None: linear).
         """
         t = float(t)
-        point = np.asarray(point, dtype=float)
+        point = np.array(point, dtype=float)  # a copy: the caller may reuse its buffer
         if point.shape != (3,):
             raise ValueError(f"gaze point must have shape (3,), got {point.shape}")
         if origin is not None:
-            origin = np.asarray(origin, dtype=float)
+            origin = np.array(origin, dtype=float)
             if origin.shape != (3,):
                 raise ValueError(f"eye origin must have shape (3,), got {origin.shape}")
         if not np.isfinite(t):

@@ -373,3 +373,17 @@ def test_real_vr_gaze_points_at_the_target():
             store.append(np.argmax(p[-1]) == truth and np.ptp(p[-1]) > 0)
     assert np.mean(hits) >= 0.7  # measured 0.84
     assert np.mean(raw_hits) < np.mean(hits)  # raw 90 Hz points break I-VT fixations apart (0.32)
+
+
+def test_detector_copies_samples_so_a_reused_buffer_is_safe():
+    # a caller (e.g. a message decoder) refills one buffer per sample: the jump from A to B must
+    # still be seen as a saccade
+    detector = FixationDetector("ivt")
+    buffer = np.empty(3)
+    fixations = []
+    for i in range(10):
+        buffer[:] = TARGETS[0] if i < 5 else TARGETS[1]
+        fixations += detector.push(i / RATE, buffer)
+    fixations += detector.flush()
+    assert [f.n_samples for f in fixations] == [5, 5]
+    assert np.allclose(fixations[0].centroid, TARGETS[0]) and np.allclose(fixations[1].centroid, TARGETS[1])
