@@ -59,7 +59,7 @@ def recompute_from_scratch(post, X: np.ndarray, n: int) -> np.ndarray:
     c = lqr.cache()
     ll = np.stack([np.sum(log_policy(c, np.broadcast_to(k[h][:, None], z.shape[:2]), z, u), axis=0)
                    if alive[h] else np.full(len(goals), -np.inf) for h in range(len(lengths))])
-    a = ll + post._log_h[:, None]
+    a = ll + post._log_h
     m = np.max(a, axis=0)
     return m + np.log(np.sum(np.exp(a - m), axis=0))
 

@@ -25,13 +25,15 @@ import numpy as np
 
 from intentd.daemon.estimation import Smoothing, track_episode
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
-from intentd.daemon.model.likelihood import ReachBatch, goal_objective, trajectory_objective
+from intentd.daemon.model.likelihood import (
+    ReachBatch, goal_objective, goal_objective_hypotheses, trajectory_objective,
+)
 from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamics, soft_riccati
 from intentd.daemon.model.posterior import Horizon, Prior
 from intentd.protocol.dataset import Dataset, Episode
 
 DEFAULT_DT = 1.0 / 30.0
-DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8)
 EPS_M = 1e-6
 
 
@@ -45,11 +47,13 @@ class TrainOptions:
     lr: float = 0.03
     l1: float = 1e-4
     validate_every: int = 10
+    batch_size: int = 256  # episodes per goal-likelihood step
     seed: int = 0
     smoothing: Smoothing = field(default_factory=Smoothing)
     horizon_mode: str = "hypotheses"
     prior: str = "uniform"  # "uniform" | "distance" (beta fitted on the training set)
     floor: float = 0.0
+    duration_model: bool = True  # per-goal horizon prior from a Fitts-like fit of duration on distance
     progress: bool = True
 
 
@@ -144,14 +148,33 @@ class Adam:
         return out
 
 
+def horizon_log_prior(horizon: Horizon, batch: ReachBatch) -> np.ndarray:
+    """log P(T_h | g) for every training episode and goal, (E, Gmax, H)."""
+    first = batch.states[batch.offset, :3]
+    if horizon.duration_model is None:
+        return np.broadcast_to(np.asarray(horizon.log_prior), batch.goals.shape[:2] + (len(horizon.lengths),))
+    d = np.linalg.norm(batch.goals - first[:, None, :], axis=2)  # (E, Gmax)
+    lp = horizon.goal_log_prior(d.ravel())  # (H, E*Gmax)
+    return lp.T.reshape(d.shape + (len(horizon.lengths),))
+
+
 def _evaluate(params: Parameters, batch: ReachBatch, objective: str, fractions, k_max: int, dt: float,
-              with_grad: bool):
+              with_grad: bool, horizon: Horizon | None = None):
+    """One objective (and gradient) at ``params``. ``goal`` with a hypotheses ``horizon`` is the goal
+    likelihood marginalised over reach lengths, as the served posterior computes it."""
     M, Mf = params.matrices()
     A, B = dynamics(dt)
-    cache = soft_riccati(A, B, M, Mf, k_max)
     if objective == "trajectory":
+        cache = soft_riccati(A, B, M, Mf, k_max)
         val, dM, dMf = trajectory_objective(cache, M, batch, with_grad)
+    elif horizon is not None and horizon.mode == "hypotheses":
+        cache = soft_riccati(A, B, M, Mf, max(k_max, max(horizon.lengths)))
+        if "log_h" not in batch.terms:
+            batch.terms["log_h"] = horizon_log_prior(horizon, batch)
+        val, dM, dMf, _ = goal_objective_hypotheses(cache, M, batch, fractions, np.asarray(horizon.lengths),
+                                                    batch.terms["log_h"], with_grad)
     else:
+        cache = soft_riccati(A, B, M, Mf, k_max)
         val, dM, dMf, _ = goal_objective(cache, M, batch, fractions, with_grad)
     return val, dM, dMf
 
@@ -162,20 +185,29 @@ def _log(progress: bool, msg: str) -> None:
 
 
 def optimise(params: Parameters, train: ReachBatch, valid: ReachBatch, objective: str, steps: int,
-             opts: TrainOptions, history: list) -> Parameters:
+             opts: TrainOptions, history: list, horizon: Horizon | None = None) -> Parameters:
     """Adam on one objective; returns the parameters with the best validation goal log-likelihood."""
     k_max = int(max(train.length.max(), valid.length.max()))
     adam = Adam([params.L.shape, params.Lf.shape], opts.lr)
     best = (-np.inf, params)
     t0 = time.perf_counter()
+    # Fixed mini-batch shards (a seeded partition), visited in turn: the stochastic steps of
+    # Gaurav 4.3 at a fraction of the full-batch cost, with their SampleTerms built once each.
+    n_shards = max(1, int(np.ceil(train.n_episodes / opts.batch_size))) if objective == "goal" else 1
+    if n_shards > 1:
+        order = np.random.default_rng(opts.seed).permutation(train.n_episodes)
+        shards = [train.subset(np.sort(part)) for part in np.array_split(order, n_shards)]
+    else:
+        shards = [train]
     for step in range(steps + 1):
         if step % opts.validate_every == 0 or step == steps:
-            v, _, _ = _evaluate(params, valid, "goal", opts.fractions, k_max, opts.dt, False)
+            v, _, _ = _evaluate(params, valid, "goal", opts.fractions, k_max, opts.dt, False, horizon)
             if v > best[0]:
                 best = (v, params)
         if step == steps:
             break
-        val, dM, dMf = _evaluate(params, train, objective, opts.fractions, k_max, opts.dt, True)
+        val, dM, dMf = _evaluate(params, shards[step % n_shards], objective, opts.fractions, k_max, opts.dt,
+                                 True, horizon)
         gL, gLf = params.chain(dM, dMf, opts.l1)
         L, Lf = adam.step([params.L, params.Lf], [gL, gLf])
         history.append({"objective": objective, "step": step, "train": val})
@@ -220,30 +252,36 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     valid = make_batch(dataset, valid_eps, opts.dt, opts.smoothing)
     _log(opts.progress, f"training on {train.n_episodes} episodes, validating on {valid.n_episodes} "
                         f"(dt {opts.dt:.4f} s, objective {opts.objective})")
+    if opts.horizon_mode == "hypotheses":
+        first = train.states[train.offset, :3]
+        distances = np.linalg.norm(first - train.goals[np.arange(train.n_episodes), train.true_goal], axis=1)
+        horizon = Horizon.from_durations(train.length, distances=distances if opts.duration_model else None)
+    else:
+        horizon = Horizon(mode=opts.horizon_mode)
+    # The goal objective is the one the served model answers: marginalised over horizon hypotheses
+    # when it has them; the seed's known length otherwise (a stationary model is scored as known).
+    goal_horizon = horizon if horizon.mode == "hypotheses" else None
+    k = int(max(train.length.max(), valid.length.max()))
+
+    def goal_loglik(p: Parameters, batch: ReachBatch) -> float:
+        return _evaluate(p, batch, "goal", opts.fractions, k, opts.dt, False, goal_horizon)[0]
+
     params = Parameters.initial(data_scales(train))
     history: list = []
     losses = {}
     if opts.objective in ("trajectory", "both"):
-        params = optimise(params, train, valid, "trajectory", opts.steps_trajectory, opts, history)
-        losses["trajectory_start_goal_loglik"] = _evaluate(params, train, "goal", opts.fractions,
-                                                           int(train.length.max()), opts.dt, False)[0]
+        params = optimise(params, train, valid, "trajectory", opts.steps_trajectory, opts, history, goal_horizon)
+        losses["trajectory_start_goal_loglik"] = goal_loglik(params, train)
     if opts.objective in ("goal", "both"):
         start = params
-        params = optimise(params, train, valid, "goal", opts.steps_goal, opts, history)
-        k = int(train.length.max())
-        if (_evaluate(params, train, "goal", opts.fractions, k, opts.dt, False)[0]
-                < _evaluate(start, train, "goal", opts.fractions, k, opts.dt, False)[0]):
+        params = optimise(params, train, valid, "goal", opts.steps_goal, opts, history, goal_horizon)
+        if goal_loglik(params, train) < goal_loglik(start, train):
             params = start  # never end worse than the trajectory-likelihood start (Gaurav 3.1)
-    k = int(max(train.length.max(), valid.length.max()))
     losses["train_trajectory_loglik"] = _evaluate(params, train, "trajectory", opts.fractions, k, opts.dt, False)[0]
-    losses["train_goal_loglik"] = _evaluate(params, train, "goal", opts.fractions, k, opts.dt, False)[0]
-    losses["valid_goal_loglik"] = _evaluate(params, valid, "goal", opts.fractions, k, opts.dt, False)[0]
+    losses["train_goal_loglik"] = goal_loglik(params, train)
+    losses["valid_goal_loglik"] = goal_loglik(params, valid)
     beta = fit_beta(params, train, opts) if opts.prior == "distance" else 0.0
     M, Mf = params.matrices()
-    if opts.horizon_mode == "hypotheses":
-        horizon = Horizon.from_durations(train.length)
-    else:
-        horizon = Horizon(mode=opts.horizon_mode)
     k_max = max(horizon.lengths) if horizon.lengths else k
     seconds = time.perf_counter() - t_start
     from intentd.protocol.dataset import dataset_hash
@@ -291,6 +329,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--steps-trajectory", type=int, default=TrainOptions.steps_trajectory)
     lqr.add_argument("--steps-goal", type=int, default=TrainOptions.steps_goal)
     lqr.add_argument("--lr", type=float, default=TrainOptions.lr, help="Adam step size")
+    lqr.add_argument("--batch-size", type=int, default=TrainOptions.batch_size,
+                     help="episodes per goal-likelihood step (fixed seeded shards)")
     lqr.add_argument("--l1", type=float, default=TrainOptions.l1, help="L1 weight on the normalised M and Mf")
     lqr.add_argument("--horizon", choices=("hypotheses", "stationary", "known"), default="hypotheses",
                      help="how the served model treats the unknown reach length")
@@ -327,7 +367,7 @@ def run(args: argparse.Namespace) -> int:
     train_eps, valid_eps = split_for_training(dataset)
     opts = TrainOptions(objective=args.objective, dt=args.dt, fractions=parse_fractions(args.fractions),
                         steps_trajectory=args.steps_trajectory, steps_goal=args.steps_goal, lr=args.lr,
-                        l1=args.l1, seed=args.seed,
+                        l1=args.l1, seed=args.seed, batch_size=args.batch_size,
                         smoothing=Smoothing() if args.smoothing == "default" else Smoothing(filter="none"),
                         horizon_mode=args.horizon, prior=args.prior, floor=args.floor, progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)

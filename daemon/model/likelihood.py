@@ -29,7 +29,7 @@ pass of 10x10 products, not one per triple.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -86,30 +86,8 @@ def accumulate_expected_features(cache: RiccatiCache, k: np.ndarray, z: np.ndarr
 
     ``k`` (N,) ints in [0, k_max], ``z`` (N, 10), ``weight`` (N,). Returns (13x13, 10x10).
     """
-    k = np.asarray(k, dtype=int)
-    k_top = int(k.max()) if len(k) else 0
-    Z = np.zeros((k_top + 1, N_STATE, N_STATE))
-    np.add.at(Z, k, weight[:, None, None] * z[:, :, None] * z[:, None, :])
-    s_inj = np.bincount(k, weights=weight, minlength=k_top + 1)
-    B = cache.B
-    Y = np.zeros((N_STATE, N_STATE))
-    s = 0.0
-    Euu = np.zeros((N_ACTION, N_ACTION))
-    Euz = np.zeros((N_ACTION, N_STATE))
-    Ezz = np.zeros((N_STATE, N_STATE))
-    for kk in range(k_top, 0, -1):
-        Y += Z[kk]
-        s += s_inj[kk]
-        K, Su = cache.K[kk], cache.Su[kk]
-        KY = K @ Y
-        Euu += KY @ K.T + s * Su
-        Euz -= KY
-        Ezz += Y
-        Acl = cache.Acl[kk]
-        Y = Acl @ Y @ Acl.T + s * (B @ Su @ B.T)
-    Y += Z[0]
-    E = np.block([[Euu, Euz], [Euz.T, Ezz]])
-    return E, Y
+    weight = np.asarray(weight, dtype=float)
+    return accumulate_second_moments(cache, k, weight[:, None, None] * z[:, :, None] * z[:, None, :], weight)
 
 
 @dataclass
@@ -131,6 +109,7 @@ class ReachBatch:
     goals: np.ndarray
     goal_mask: np.ndarray
     true_goal: np.ndarray
+    terms: dict = field(default_factory=dict, repr=False)  # SampleTerms per objective, built once
 
     @classmethod
     def build(cls, episodes_states: list[np.ndarray], goals: list[np.ndarray], true_goal: list[int]) -> "ReachBatch":
@@ -158,6 +137,12 @@ class ReachBatch:
     def n_episodes(self) -> int:
         return len(self.length)
 
+    def subset(self, episodes: np.ndarray) -> "ReachBatch":
+        """A batch of some of the episodes (for mini-batch shards)."""
+        states = [self.states[self.offset[e]:self.offset[e] + self.length[e]] for e in episodes]
+        goals = [self.goals[e][self.goal_mask[e]] for e in episodes]
+        return ReachBatch.build(states, goals, list(self.true_goal[episodes]))
+
     def observed_counts(self, fractions) -> np.ndarray:
         """States observed at each fraction of each episode's duration: ``floor(f (T-1)) + 1``,
         at least 2 (one transition), shape (E, F)."""
@@ -173,42 +158,121 @@ def _shifted_goal_w(goals: np.ndarray) -> np.ndarray:
     return e
 
 
-def batch_logliks(cache: RiccatiCache, M: np.ndarray, batch: ReachBatch, episode: np.ndarray,
-                  n_obs: np.ndarray, goals: np.ndarray, T: np.ndarray):
-    """Value-difference log-likelihoods for samples (episode e_i, observed n_i states, goal g_i,
-    assumed length T_i): returns ``(loglik (N,), parts)`` with the pieces the gradient reuses."""
-    o = batch.offset[episode]
-    idx = o + n_obs - 1
-    S2 = batch.prefix_ww[idx]
-    S1 = batch.prefix_w[idx]
-    eg = _shifted_goal_w(goals)
-    m_transitions = (n_obs - 1).astype(float)
-    Meg = eg @ M
-    cost = (np.einsum("ij,nij->n", M, S2) - 2.0 * np.einsum("ni,ni->n", Meg, S1)
-            + m_transitions * np.einsum("ni,ni->n", Meg, eg))
-    xg = np.zeros((len(goals), N_STATE))
-    xg[:, :3] = goals
-    z0 = batch.states[o] - xg
-    zl = batch.states[idx] - xg
-    k0 = T - 1
-    kl = T - n_obs
-    ll = -cost + value(cache, kl, zl) - value(cache, k0, z0)
-    return ll, (idx, S1, eg, m_transitions, z0, zl, k0, kl)
+@dataclass
+class SampleTerms:
+    """Everything about samples (episode e_i, n_i observed states, goal g_i, assumed length T_i)
+    that does not depend on the parameters, computed once and reused by every training step."""
+
+    rows: np.ndarray  # prefix row of each sample (N,)
+    ww: np.ndarray  # sum of w0 w0^T over observed transitions, flattened (N, 169)
+    w: np.ndarray  # sum of w0 (N, 13)
+    eg: np.ndarray  # [0; x_g] (N, 13)
+    transitions: np.ndarray  # n_i - 1 (N,)
+    z0: np.ndarray
+    zl: np.ndarray  # first and last observed goal-relative states (N, 10)
+    zz0: np.ndarray
+    zzl: np.ndarray  # their outer products, flattened (N, 100)
+    k0: np.ndarray
+    kl: np.ndarray  # their time-to-go T-1 and T-n (N,)
+    injection: tuple = field(default=(), repr=False)  # starts sorted by time-to-go, for the one pass
+
+    def __post_init__(self):
+        k = np.concatenate([self.kl, self.k0])
+        order = np.argsort(k, kind="stable")
+        ks = k[order]
+        starts = np.nonzero(np.r_[True, ks[1:] != ks[:-1]])[0]
+        zz = np.concatenate([self.zzl, self.zz0])[order]
+        self.injection = (order, ks[starts], starts, zz, k)
+
+    @classmethod
+    def build(cls, batch: "ReachBatch", episode: np.ndarray, n_obs: np.ndarray, goals: np.ndarray,
+              T: np.ndarray) -> "SampleTerms":
+        o = batch.offset[episode]
+        rows = o + n_obs - 1
+        xg = np.zeros((len(goals), N_STATE))
+        xg[:, :3] = goals
+        z0 = batch.states[o] - xg
+        zl = batch.states[rows] - xg
+        return cls(rows=rows, ww=batch.prefix_ww[rows].reshape(len(rows), -1), w=batch.prefix_w[rows],
+                   eg=_shifted_goal_w(goals), transitions=(n_obs - 1).astype(float), z0=z0, zl=zl,
+                   zz0=(z0[:, :, None] * z0[:, None, :]).reshape(len(z0), -1),
+                   zzl=(zl[:, :, None] * zl[:, None, :]).reshape(len(zl), -1), k0=T - 1, kl=T - n_obs)
 
 
-def batch_gradient(cache: RiccatiCache, batch: ReachBatch, parts, coef: np.ndarray):
-    """``sum_i coef_i * d log P_i / d(M, Mf)`` for the samples of ``batch_logliks`` (Lemma 3.1)."""
-    idx, S1, eg, m_transitions, z0, zl, k0, kl = parts
-    w_rows = np.bincount(idx, weights=coef, minlength=len(batch.prefix_ww))
+def terms_logliks(cache: RiccatiCache, M: np.ndarray, t: SampleTerms) -> np.ndarray:
+    """Value-difference log-likelihoods (Gaurav eq. 12) of the samples, (N,):
+    ``-tr(M F_obs) - z_l^T P_{T-n} z_l + c_{T-n} + z_0^T P_{T-1} z_0 - c_{T-1}``."""
+    Meg = t.eg @ M
+    cost = t.ww @ M.ravel() - 2.0 * np.sum(Meg * t.w, axis=1) + t.transitions * np.sum(Meg * t.eg, axis=1)
+    P = cache.P.reshape(len(cache.P), -1)
+    v_last = -np.sum(t.zzl * P[t.kl], axis=1) + cache.c[t.kl]
+    v_first = -np.sum(t.zz0 * P[t.k0], axis=1) + cache.c[t.k0]
+    return -cost + v_last - v_first
+
+
+def terms_gradient(cache: RiccatiCache, batch: "ReachBatch", t: SampleTerms, coef: np.ndarray):
+    """``sum_i coef_i * d log P_i / d(M, Mf)`` (Lemma 3.1), one pass for all expectations."""
+    w_rows = np.bincount(t.rows, weights=coef, minlength=len(batch.prefix_ww))
     used = np.nonzero(w_rows)[0]
     F = np.tensordot(w_rows[used], batch.prefix_ww[used], axes=1)
-    cross = np.einsum("n,ni,nj->ij", coef, S1, eg)
-    F = F - cross - cross.T + np.einsum("n,ni,nj->ij", coef * m_transitions, eg, eg)
-    k = np.concatenate([kl, k0])
-    z = np.concatenate([zl, z0])
+    cross = (coef[:, None] * t.w).T @ t.eg
+    F = F - cross - cross.T + ((coef * t.transitions)[:, None] * t.eg).T @ t.eg
+    order, k_unique, starts, zz_sorted, k = t.injection
     w = np.concatenate([-coef, coef])
-    E, Ef = accumulate_expected_features(cache, k, z, w)
+    Z = np.add.reduceat(w[order][:, None] * zz_sorted, starts, axis=0).reshape(-1, N_STATE, N_STATE)
+    E, Ef = _one_pass(cache, k_unique, Z, np.bincount(k, weights=w))
     return -F + E, Ef
+
+
+def accumulate_second_moments(cache: RiccatiCache, k: np.ndarray, weighted_zz: np.ndarray, weight: np.ndarray):
+    """The one-pass accumulation of ``accumulate_expected_features`` from weighted second moments
+    ``w_i z_i z_i^T`` (N, 10, 10) injected at time-to-go ``k_i``."""
+    k = np.asarray(k, dtype=int)
+    if not len(k):
+        return np.zeros((N_W, N_W)), np.zeros((N_STATE, N_STATE))
+    order = np.argsort(k, kind="stable")
+    ks = k[order]
+    starts = np.nonzero(np.r_[True, ks[1:] != ks[:-1]])[0]
+    Z = np.add.reduceat(weighted_zz[order], starts, axis=0)
+    return _one_pass(cache, ks[starts], Z, np.bincount(k, weights=weight))
+
+
+def _one_pass(cache: RiccatiCache, k_unique: np.ndarray, Z_unique: np.ndarray, s_inj: np.ndarray):
+    """Forward in time (down in time-to-go) from the largest injection: see the module docstring."""
+    k_top = int(k_unique[-1])
+    Z = np.zeros((k_top + 1, N_STATE, N_STATE))
+    Z[k_unique] = Z_unique
+    s_inj = np.pad(s_inj, (0, k_top + 1 - len(s_inj)))
+    B = cache.B
+    Y = np.zeros((N_STATE, N_STATE))
+    s = 0.0
+    Euu = np.zeros((N_ACTION, N_ACTION))
+    Euz = np.zeros((N_ACTION, N_STATE))
+    Ezz = np.zeros((N_STATE, N_STATE))
+    for kk in range(k_top, 0, -1):
+        Y += Z[kk]
+        s += s_inj[kk]
+        K, Su = cache.K[kk], cache.Su[kk]
+        KY = K @ Y
+        Euu += KY @ K.T + s * Su
+        Euz -= KY
+        Ezz += Y
+        Acl = cache.Acl[kk]
+        Y = Acl @ Y @ Acl.T + s * (B @ Su @ B.T)
+    Y += Z[0]
+    E = np.block([[Euu, Euz], [Euz.T, Ezz]])
+    return E, Y
+
+
+def batch_logliks(cache: RiccatiCache, M: np.ndarray, batch: "ReachBatch", episode: np.ndarray,
+                  n_obs: np.ndarray, goals: np.ndarray, T: np.ndarray):
+    """Log-likelihoods of samples built on the fly: ``(loglik (N,), terms)``."""
+    terms = SampleTerms.build(batch, episode, n_obs, goals, T)
+    return terms_logliks(cache, M, terms), terms
+
+
+def batch_gradient(cache: RiccatiCache, batch: "ReachBatch", terms: SampleTerms, coef: np.ndarray):
+    return terms_gradient(cache, batch, terms, coef)
 
 
 def softmax_masked(logits: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -223,12 +287,16 @@ def trajectory_objective(cache: RiccatiCache, M: np.ndarray, batch: ReachBatch, 
     (Gaurav eq. 8: expected minus observed features). Returns (value, dM, dMf)."""
     E = batch.n_episodes
     ep = np.arange(E)
-    goals = batch.goals[ep, batch.true_goal]
-    ll, parts = batch_logliks(cache, M, batch, ep, batch.length, goals, batch.length)
+    key = ("trajectory",)
+    if key not in batch.terms:
+        goals = batch.goals[ep, batch.true_goal]
+        batch.terms[key] = SampleTerms.build(batch, ep, batch.length, goals, batch.length)
+    terms = batch.terms[key]
+    ll = terms_logliks(cache, M, terms)
     val = float(np.mean(ll))
     if not with_grad:
         return val, None, None
-    dM, dMf = batch_gradient(cache, batch, parts, np.full(E, 1.0 / E))
+    dM, dMf = terms_gradient(cache, batch, terms, np.full(E, 1.0 / E))
     return val, dM, dMf
 
 
@@ -245,10 +313,13 @@ def goal_objective(cache: RiccatiCache, M: np.ndarray, batch: ReachBatch, fracti
     goals = np.broadcast_to(batch.goals[:, None, :, :], (E, F, G, 3)).reshape(-1, 3)
     mask = np.broadcast_to(batch.goal_mask[:, None, :], (E, F, G))
     keep = mask.ravel()
-    T = batch.length[ep]
+    key = ("goal", tuple(float(f) for f in fractions))
+    if key not in batch.terms:
+        T = batch.length[ep]
+        batch.terms[key] = SampleTerms.build(batch, ep[keep], n[keep], goals[keep], T[keep])
+    terms = batch.terms[key]
     ll_all = np.full(E * F * G, -np.inf)
-    ll, parts = batch_logliks(cache, M, batch, ep[keep], n[keep], goals[keep], T[keep])
-    ll_all[keep] = ll
+    ll_all[keep] = terms_logliks(cache, M, terms)
     logits = ll_all.reshape(E, F, G)
     if log_prior is not None:
         logits = logits + log_prior
@@ -261,5 +332,74 @@ def goal_objective(cache: RiccatiCache, M: np.ndarray, batch: ReachBatch, fracti
     onehot = np.zeros((E, F, G))
     onehot[np.arange(E), :, true] = 1.0
     coef = ((onehot - post) / (E * F)).ravel()[keep]
-    dM, dMf = batch_gradient(cache, batch, parts, coef)
+    dM, dMf = terms_gradient(cache, batch, terms, coef)
     return val, dM, dMf, post
+
+
+def goal_objective_hypotheses(cache: RiccatiCache, M: np.ndarray, batch: ReachBatch, fractions,
+                              lengths: np.ndarray, log_h: np.ndarray, with_grad: bool = True):
+    """Goal log-likelihood with the reach length unknown, as the served posterior sees it: the
+    likelihood of each goal is marginalised over horizon hypotheses ``T_h`` (``lengths``, (H,)) with
+    prior ``log_h`` (E, Gmax, H) (Gaurav Theorem 3.2 applied to ``log sum_h P(h|g) P(s|g,h)``):
+
+        d log P(g* | s) = sum_g (1[g = g*] - P(g | s)) sum_h P(h | g, s) d log P(s | g, h)
+
+    A hypothesis shorter than the observed prefix has probability zero. Returns
+    (value, dM, dMf, posteriors (E, F, Gmax))."""
+    n_obs = batch.observed_counts(fractions)
+    E, F = n_obs.shape
+    G = batch.goals.shape[1]
+    lengths = np.asarray(lengths, dtype=int)
+    ep = np.broadcast_to(np.arange(E)[:, None, None], (E, F, G)).ravel()
+    gi = np.broadcast_to(np.arange(G)[None, None, :], (E, F, G)).ravel()
+    n = np.broadcast_to(n_obs[:, :, None], (E, F, G)).ravel()
+    mask = np.broadcast_to(batch.goal_mask[:, None, :], (E, F, G))
+    keep = mask.ravel()
+    key = ("goal-hypotheses", tuple(float(f) for f in fractions))
+    if key not in batch.terms:
+        goals = np.broadcast_to(batch.goals[:, None, :, :], (E, F, G, 3)).reshape(-1, 3)
+        T = batch.length[ep]
+        batch.terms[key] = SampleTerms.build(batch, ep[keep], n[keep], goals[keep], T[keep])
+    t = batch.terms[key]
+    ep_k, g_k, n_k = ep[keep], gi[keep], n[keep]
+    Meg = t.eg @ M
+    cost = t.ww @ M.ravel() - 2.0 * np.sum(Meg * t.w, axis=1) + t.transitions * np.sum(Meg * t.eg, axis=1)
+    P = cache.P.reshape(len(cache.P), -1)
+    kl = lengths[None, :] - n_k[:, None]  # (N, H)
+    valid = kl >= 0
+    kl_safe = np.where(valid, kl, 0)
+    k0 = np.broadcast_to(lengths[None, :] - 1, kl.shape)
+    Vl = -np.take_along_axis(t.zzl @ P.T, kl_safe, axis=1) + cache.c[kl_safe]
+    V0 = -(t.zz0 @ P[lengths - 1].T) + cache.c[lengths - 1][None, :]
+    a = np.where(valid, (-cost)[:, None] + Vl - V0 + log_h[ep_k, g_k], -np.inf)  # (N, H)
+    amax = np.max(a, axis=1, keepdims=True)
+    amax = np.where(np.isfinite(amax), amax, 0.0)
+    w_h = np.exp(a - amax)
+    lse = amax[:, 0] + np.log(np.sum(w_h, axis=1))
+    ll_all = np.full(E * F * G, -np.inf)
+    ll_all[keep] = lse
+    post = softmax_masked(ll_all.reshape(E, F, G), mask)
+    true = batch.true_goal
+    val = float(np.mean(np.log(np.maximum(post[np.arange(E), :, true], 1e-300))))
+    if not with_grad:
+        return val, None, None, post
+    onehot = np.zeros((E, F, G))
+    onehot[np.arange(E), :, true] = 1.0
+    coef = ((onehot - post) / (E * F)).ravel()[keep]
+    with np.errstate(invalid="ignore"):
+        p_h = np.where(valid, w_h / np.sum(w_h, axis=1, keepdims=True), 0.0)
+    c_ih = coef[:, None] * p_h
+    w_rows = np.bincount(t.rows, weights=coef, minlength=len(batch.prefix_ww))
+    used = np.nonzero(w_rows)[0]
+    Fo = np.tensordot(w_rows[used], batch.prefix_ww[used], axes=1)
+    cross = (coef[:, None] * t.w).T @ t.eg
+    Fo = Fo - cross - cross.T + ((coef * t.transitions)[:, None] * t.eg).T @ t.eg
+    K1 = len(cache.P)
+    N = len(coef)
+    rows = np.repeat(np.arange(N), len(lengths))
+    Sl = np.bincount(rows * K1 + kl_safe.ravel(), weights=-c_ih.ravel(), minlength=N * K1).reshape(N, K1)
+    S0 = np.bincount(rows * K1 + k0.ravel(), weights=c_ih.ravel(), minlength=N * K1).reshape(N, K1)
+    Z = (Sl.T @ t.zzl + S0.T @ t.zz0).reshape(K1, N_STATE, N_STATE)
+    s_inj = Sl.sum(axis=0) + S0.sum(axis=0)
+    E_phi, Ef = _one_pass(cache, np.arange(K1), Z, s_inj)
+    return val, -Fo + E_phi, Ef, post

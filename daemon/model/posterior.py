@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.special import ndtr
 
 from intentd.daemon.model.lqr import LOG_PI, N_ACTION, InverseLQR
 
@@ -38,6 +39,10 @@ class Horizon:
     mode: str = "hypotheses"
     lengths: tuple[int, ...] = ()
     log_prior: tuple[float, ...] = ()
+    # Optional Fitts-like duration model: log T ~ Normal(a + b log D, sigma^2) with D the distance
+    # (m) from the reach's first position to the goal and T in grid states. When set, the
+    # hypotheses' prior is per goal (a farther goal takes longer), replacing ``log_prior``.
+    duration_model: tuple[float, float, float] | None = None
 
     def __post_init__(self):
         if self.mode not in HORIZON_MODES:
@@ -49,35 +54,60 @@ class Horizon:
                 raise ValueError("horizon lengths must be at least 2 states")
             if not np.all(np.isfinite(self.log_prior)):
                 raise ValueError("horizon log prior must be finite")
+            if self.duration_model is not None:
+                a, b, sigma = self.duration_model
+                if not (np.isfinite(a) and np.isfinite(b) and sigma > 0):
+                    raise ValueError("duration model needs finite a, b and sigma > 0")
+
+    def goal_log_prior(self, distances: np.ndarray) -> np.ndarray:
+        """log P(T_h | g) per hypothesis and goal (H, G) from the duration model (normalised over
+        h: each hypothesis gets the probability mass of its cell in log length)."""
+        a, b, sigma = self.duration_model
+        L = np.asarray(self.lengths, dtype=float)
+        edges = np.log(np.concatenate([[L[0] - 0.5], (L[1:] + L[:-1]) / 2, [L[-1] + 0.5]]))
+        mu = a + b * np.log(np.maximum(distances, 1e-3))  # (G,)
+        cdf = ndtr((edges[:, None] - mu[None, :]) / sigma)
+        mass = np.maximum(np.diff(cdf, axis=0), 1e-12)
+        return np.log(mass / mass.sum(axis=0, keepdims=True))
 
     @classmethod
-    def from_durations(cls, lengths_seen, n_hypotheses: int = 24, spread: float = 3.0) -> "Horizon":
+    def from_durations(cls, lengths_seen, n_hypotheses: int = 24, spread: float = 3.0,
+                       distances=None) -> "Horizon":
         """Hypotheses from training lengths: a log-normal fit, ``n_hypotheses`` lengths evenly spaced
         in log length over mean +- ``spread`` standard deviations, each with the fitted probability
-        mass of its cell (normalised)."""
+        mass of its cell (normalised). With ``distances`` (start-to-goal, m) also the duration model
+        ``log T = a + b log D`` by least squares (Fitts-like), its residual deviation as sigma."""
         logT = np.log(np.asarray(lengths_seen, dtype=float))
         mu, sigma = float(np.mean(logT)), max(float(np.std(logT)), 0.05)
+        duration_model = None
+        if distances is not None:
+            X = np.column_stack([np.ones_like(logT), np.log(np.maximum(np.asarray(distances, float), 1e-3))])
+            coef, *_ = np.linalg.lstsq(X, logT, rcond=None)
+            resid = float(np.std(logT - X @ coef))
+            duration_model = (float(coef[0]), float(coef[1]), max(resid, 0.03))
         grid = np.unique(np.maximum(2, np.round(np.exp(np.linspace(mu - spread * sigma, mu + spread * sigma,
                                                                    n_hypotheses))).astype(int)))
         edges = np.log(np.concatenate([[grid[0] - 0.5], (grid[1:] + grid[:-1]) / 2, [grid[-1] + 0.5]]))
-        from scipy.stats import norm  # offline only
-
-        mass = np.diff(norm.cdf(edges, mu, sigma))
+        mass = np.diff(ndtr((edges - mu) / sigma))
         mass = np.maximum(mass, 1e-12)
         return cls(mode="hypotheses", lengths=tuple(int(x) for x in grid),
-                   log_prior=tuple(float(x) for x in np.log(mass / mass.sum())))
+                   log_prior=tuple(float(x) for x in np.log(mass / mass.sum())), duration_model=duration_model)
 
     def to_dict(self) -> dict:
         d = {"mode": self.mode}
         if self.lengths:
             d["lengths"] = list(self.lengths)
             d["log_prior"] = list(self.log_prior)
+        if self.duration_model is not None:
+            d["duration_model"] = dict(zip(("a", "b", "sigma"), self.duration_model))
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Horizon":
+        dm = d.get("duration_model")
         return cls(mode=d.get("mode", "hypotheses"), lengths=tuple(int(x) for x in d.get("lengths", ())),
-                   log_prior=tuple(float(x) for x in d.get("log_prior", ())))
+                   log_prior=tuple(float(x) for x in d.get("log_prior", ())),
+                   duration_model=None if dm is None else (float(dm["a"]), float(dm["b"]), float(dm["sigma"])))
 
 
 @dataclass(frozen=True)
@@ -147,14 +177,14 @@ class GoalPosterior:
             if length is None or length < 2:
                 raise ValueError("horizon mode 'known' needs the reach length (>= 2 states)")
             self._lengths = np.array([int(length)])
-            self._log_h = np.zeros(1)
+            self._log_h = np.zeros((1, 1))
             self._cache = self.lqr.cache(int(length))
         elif mode == "hypotheses":
             self._lengths = np.asarray(self.horizon.lengths, dtype=int)
-            self._log_h = np.asarray(self.horizon.log_prior, dtype=float)
+            self._log_h = np.asarray(self.horizon.log_prior, dtype=float)[:, None]  # (H, 1) or (H, G)
         else:
             self._lengths = np.zeros(1, dtype=int)
-            self._log_h = np.zeros(1)
+            self._log_h = np.zeros((1, 1))
         if mode != "stationary" and getattr(self, "_tau_for", None) != tuple(self._lengths):
             self._index_by_step()
         if mode == "stationary":
@@ -199,6 +229,8 @@ class GoalPosterior:
     def update(self, x: np.ndarray) -> np.ndarray:
         """Add one grid state ``x = [p, v, a, 1]``; returns the posterior (G,)."""
         x = np.asarray(x, dtype=float)
+        if self._x_prev is None and self.horizon.mode == "hypotheses" and self.horizon.duration_model is not None:
+            self._log_h = self.horizon.goal_log_prior(np.linalg.norm(self.goals - x[0:3], axis=1))
         if self._x_prev is not None and not self.exhausted:
             self._add_step(self._x_prev, x[3:6])
         self._x_prev = x
@@ -232,14 +264,14 @@ class GoalPosterior:
     @property
     def log_likelihood(self) -> np.ndarray:
         """``log sum_h P(h) P(s | g, h)`` per goal (G,)."""
-        a = self._loglik + self._log_h[:, None]
+        a = self._loglik + self._log_h
         m = np.max(a, axis=0)
         m_safe = np.where(np.isfinite(m), m, 0.0)
         with np.errstate(divide="ignore"):
             return m_safe + np.log(np.sum(np.exp(a - m_safe), axis=0))
 
     def _compute(self) -> np.ndarray:
-        a = self._loglik + self._log_h[:, None] if len(self._log_h) > 1 else self._loglik
+        a = self._loglik + self._log_h if self._log_h.shape[0] > 1 else self._loglik
         a = np.exp(a - a.max()).sum(axis=0)  # sum over hypotheses, scaled by a common constant
         if self._external_log_prior is not None or self.prior.kind == "distance":
             logp = np.log(a) + self._model_log_prior()
@@ -273,7 +305,7 @@ class GoalPosterior:
         G = len(self.goals)
         if self.horizon.mode == "stationary":
             return np.full(G, -1)
-        a = self._loglik + self._log_h[:, None]
+        a = self._loglik + self._log_h
         best = np.argmax(a, axis=0)
         return np.maximum(self._lengths[best] - self.steps, 0)
 
