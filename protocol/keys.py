@@ -104,7 +104,6 @@ def validate_daemon_id(daemon_id: object) -> str:
     return _check(daemon_id, "daemon id")
 
 
-@lru_cache(maxsize=64)
 def validate_prefix(prefix: str) -> str:
     """Return ``prefix`` if it is 1..MAX_PREFIX_CHUNKS valid chunks joined by '/'.
 
@@ -112,6 +111,11 @@ def validate_prefix(prefix: str) -> str:
     """
     if not isinstance(prefix, str):
         raise InvalidName(f"prefix must be a str, got {type(prefix).__name__}")
+    return _validate_prefix(prefix)
+
+
+@lru_cache(maxsize=64)  # parsers validate the caller's prefix on every received key
+def _validate_prefix(prefix: str) -> str:
     if len(prefix.encode("utf-8", "surrogatepass")) > MAX_PREFIX_BYTES:
         raise InvalidName(f"prefix is longer than {MAX_PREFIX_BYTES} bytes")
     chunks = prefix.split("/")

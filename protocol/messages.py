@@ -35,6 +35,53 @@ import numpy as np
 
 from intentd.protocol import keys as _keys
 
+__all__ = [
+    "SCHEMA_VERSION",
+    "ENCODING",
+    "MAX_BYTES",
+    "REASONS",
+    "DecodeError",
+    "MessageError",
+    "tracked_point",
+    "tracked_points",
+    "entropy_nats",
+    "HandSample",
+    "GazeSample",
+    "GoalSetMsg",
+    "Forecast",
+    "Prediction",
+    "Belief",
+    "Status",
+    "ErrorReport",
+    "RobotState",
+    "RobotEvent",
+    "Message",
+    "MESSAGE_TYPES",
+    "DECODERS",
+    "decode_any",
+    "encode",
+    "to_dict",
+    "from_dict",
+    "encode_hand",
+    "decode_hand",
+    "encode_gaze",
+    "decode_gaze",
+    "encode_goal_set",
+    "decode_goal_set",
+    "encode_prediction",
+    "decode_prediction",
+    "encode_belief",
+    "decode_belief",
+    "encode_status",
+    "decode_status",
+    "encode_error",
+    "decode_error",
+    "encode_robot_state",
+    "decode_robot_state",
+    "encode_robot_event",
+    "decode_robot_event",
+]
+
 SCHEMA_VERSION = 1
 ENCODING = "application/msgpack"
 

@@ -125,6 +125,12 @@ def test_invalid_prefixes_are_refused(prefix):
         keys.hand_selector(prefix)
 
 
+def test_non_string_prefix_is_refused_clearly():
+    for prefix in (None, 3, ["intentd"], b"intentd"):
+        with pytest.raises(keys.InvalidName, match="must be a str"):
+            keys.validate_prefix(prefix)
+
+
 def test_unknown_kinds_are_a_programming_error():
     with pytest.raises(ValueError, match="unknown subject key kind"):
         keys.subject_key(P, "alice", "status")
