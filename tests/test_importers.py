@@ -121,6 +121,11 @@ def test_crafted_pickles_are_refused_without_running_code(tmp_path):
     # object arrays would need nested pickles: refused
     with pytest.raises(UnsafePickleError, match="plain numeric"):
         load_kinect_pickle(joblib_bytes([np.array([1, "a"], dtype=object)]))
+    # a shape whose byte count overflows 64 bits reads nothing and fails cleanly
+    huge = joblib_bytes([np.zeros((2, 3), np.float32)]).replace(b"K\x02K\x03\x86", b"\x8a\x08" + (2**62).to_bytes(8, "little") + b"K\x08\x86")
+    assert huge != joblib_bytes([np.zeros((2, 3), np.float32)])
+    with pytest.raises(pickle.UnpicklingError, match="larger than the file"):
+        load_kinect_pickle(huge)
     # a file cut inside an array
     fixture = kinect_fixture()
     stream = joblib_bytes(fixture)

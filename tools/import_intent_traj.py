@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import math
 import pickle
 import sys
 from pathlib import Path
@@ -90,6 +91,10 @@ class _RestrictedUnpickler(pickle._Unpickler):
 
     dispatch = dict(pickle._Unpickler.dispatch)
 
+    def __init__(self, file, file_size: int):
+        super().__init__(file)
+        self._file_size = file_size
+
     def find_class(self, module: str, name: str):
         try:
             return _ALLOWED[(module, name)]
@@ -122,7 +127,9 @@ class _RestrictedUnpickler(pickle._Unpickler):
             if len(padding) != 1 or padding[0] > _MAX_PADDING:
                 raise pickle.UnpicklingError("bad array alignment padding")
             self.read(padding[0])
-        size = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        size = math.prod(shape) * dtype.itemsize  # exact integers: a crafted shape cannot overflow
+        if size > self._file_size:
+            raise pickle.UnpicklingError(f"array of {size} bytes is larger than the file")
         data = self.read(size)
         if len(data) != size:
             raise pickle.UnpicklingError(f"file ends inside an array of {size} bytes")
@@ -140,7 +147,7 @@ def load_kinect_pickle(source) -> object:
     data = source if isinstance(source, (bytes, bytearray)) else Path(source).read_bytes()
     handle = io.BytesIO(data)
     try:
-        result = _RestrictedUnpickler(handle).load()
+        result = _RestrictedUnpickler(handle, len(data)).load()
     except pickle.UnpicklingError:
         raise
     except (EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError, MemoryError, OverflowError) as error:
