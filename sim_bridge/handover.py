@@ -4,7 +4,7 @@ Mitra et al. (section 2 and the experiment design): "the robot moves to the pred
 trajectory for takeover and delivers the block to the predicted target by the user". Here:
 
 * **Takeover point** (:func:`choose_takeover`, pure). The MAP goal's forecast is a path
-  ``f_1..f_S`` with the hand due at ``t_k = t_pred + k dt``. With the robot's estimated time to get
+  ``f_0..f_{S-1}`` (``f_0`` the current position) with the hand due at ``t_k = t_pred + k dt``. With the robot's estimated time to get
   to each point ``r_k`` (:meth:`Robot.time_to_reach`, inf outside the workspace), the takeover point
   is the earliest ``k`` with ``now + r_k + margin <= t_k``: the first place the robot can be
   waiting before the hand arrives. If there is none, the reachable point the hand reaches last
@@ -44,7 +44,8 @@ PHASES = ("idle", "approach", "wait", "carry", "deliver", "done", "missed")
 class HandoverPrediction:
     """The part of a prediction the behaviour uses.
 
-    ``means[g, k]`` is goal g's forecast hand position at ``t + (k + 1) dt`` (the model's grid).
+    ``means[g, k]`` is goal g's forecast hand position at ``t + k dt`` (the model's grid; row 0 is
+    the current position, as the daemon's forecast writes it).
     """
 
     t: float
@@ -82,8 +83,8 @@ class HandoverPrediction:
         return float(self.probabilities[self.map_index])
 
     def forecast_times(self) -> np.ndarray:
-        """(S,) absolute times of the forecast points."""
-        return self.t + self.dt * np.arange(1, self.means.shape[1] + 1)
+        """(S,) absolute times of the forecast points (row 0 at ``t``)."""
+        return self.t + self.dt * np.arange(self.means.shape[1])
 
 
 @dataclass(frozen=True)
@@ -386,7 +387,34 @@ def hand_at(t: float, times: np.ndarray, positions: np.ndarray) -> np.ndarray:
     return np.array([np.interp(t, times, positions[:, i]) for i in range(3)])
 
 
-PredictionSource = Callable[[float, np.ndarray], HandoverPrediction | None]
+# Called once per hand sample as it becomes visible: (index, t, position) -> a prediction or None.
+PredictionSource = Callable[[int, float, np.ndarray], HandoverPrediction | None]
+
+
+def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.ndarray,
+                           forecast_steps: int = 45) -> PredictionSource:
+    """Causal predictions from an inverse-LQR predictor, made the way the daemon makes them.
+
+    Per hand sample: ``track.push(t, p)`` gives the model-grid states due, each goes to
+    ``posterior.update`` (the per-goal likelihood terms of Gaurav eq. 12, fused by Bayes as in Mitra
+    eq. 2), then ``posterior.forecast`` gives the per-goal mean paths (row 0 the current position)
+    at the time of the newest grid state. A new source starts a new reach.
+    """
+    track = model.new_track()
+    posterior = model.new_posterior(np.asarray(goal_positions, dtype=float))
+    ids = tuple(goal_ids)
+
+    def source(index: int, t: float, position: np.ndarray) -> HandoverPrediction | None:
+        states = track.push(float(t), np.asarray(position, dtype=float))
+        for _, x in states:
+            posterior.update(x)
+        if not states or posterior.steps < 2:
+            return None
+        fc = posterior.forecast(steps=forecast_steps)
+        return HandoverPrediction(t=float(states[-1][0]), goal_ids=ids, probabilities=posterior.probabilities,
+                                  means=fc.means, dt=float(model.dt), mixture=fc.mixture)
+
+    return source
 
 
 def run_episode(
@@ -404,8 +432,8 @@ def run_episode(
 ) -> EpisodeResult:
     """Simulate one reach: the hand follows ``times``/``hand`` (held at the end), the robot ticks.
 
-    ``predictions(t, hand_so_far)`` returns a new prediction or None (only used in "predict"
-    mode). The robot starts from its home pose with the block in the hand. The run ends when the
+    ``predictions(index, t, position)`` is called for each hand sample when it becomes visible and
+    returns a new prediction or None (only used in "predict" mode). The robot starts from its home pose with the block in the hand. The run ends when the
     behaviour is done or missed, or ``tail`` seconds after the last hand sample.
     """
     times = np.asarray(times, dtype=float)
@@ -416,11 +444,14 @@ def run_episode(
     dt = robot.control_dt
     t = float(times[0])
     end = float(times[-1]) + tail
+    visible = 0  # hand samples seen so far
     while t <= end and not behaviour.finished:
-        seen = hand[times <= t]
-        hand_now = hand_at(t, times, hand)
-        pred = predictions(t, seen) if (predictions is not None and mode == "predict") else None
-        behaviour.tick(t, hand_now, pred)
+        pred = None
+        while visible < len(times) and times[visible] <= t + 1e-12:
+            if predictions is not None and mode == "predict":
+                pred = predictions(visible, float(times[visible]), hand[visible]) or pred
+            visible += 1
+        behaviour.tick(t, hand_at(t, times, hand), pred)
         t += dt
     delivered = None
     if behaviour.phase == "done":
@@ -456,3 +487,31 @@ def compare_with_baseline(
     if pred.handover_time is not None and base.handover_time is not None:
         saved = base.handover_time - pred.handover_time
     return {"predict": pred, "wait": base, "time_saved": saved}
+
+
+def evaluate_episodes(robot: Robot, episodes, goals_of, source_for, config: HandoverConfig | None = None) -> dict:
+    """Predictive behaviour against the waiting baseline over many reaches.
+
+    ``goals_of(episode) -> GoalSet``; ``source_for(episode, goals) -> PredictionSource`` (a fresh
+    one per episode). Returns the per-episode comparisons and a summary: success and correct
+    delivery rates of both behaviours, median handover times, and the median and mean time saved
+    over the episodes where both handed over.
+    """
+    results = []
+    for episode in episodes:
+        goals = goals_of(episode)
+        results.append(compare_with_baseline(robot, episode.t, episode.hand, goals.ids, goals.positions,
+                                             episode.goal, source_for(episode, goals), config))
+    summary: dict = {"episodes": len(results)}
+    for mode in ("predict", "wait"):
+        runs = [r[mode] for r in results]
+        times = [r.handover_time for r in runs if r.handover_time is not None]
+        summary[mode] = {
+            "success_rate": float(np.mean([r.success for r in runs])) if runs else float("nan"),
+            "correct_delivery_rate": float(np.mean([r.correct_delivery for r in runs])) if runs else float("nan"),
+            "median_handover_s": float(np.median(times)) if times else float("nan"),
+        }
+    saved = [r["time_saved"] for r in results if r["time_saved"] is not None]
+    summary["median_time_saved_s"] = float(np.median(saved)) if saved else float("nan")
+    summary["mean_time_saved_s"] = float(np.mean(saved)) if saved else float("nan")
+    return {"results": results, "summary": summary}

@@ -40,20 +40,13 @@ def hand_samples(goal: int) -> tuple[np.ndarray, np.ndarray]:
     return times, reach(goal, times)
 
 
-def scripted_predictions(times: np.ndarray, belief):
+def scripted_predictions(belief):
     """One prediction per new hand sample; ``belief(progress) -> (G,)`` probabilities.
 
     Each goal's forecast is the minimum-jerk reach to that goal (for the true goal, the real future).
     """
-    state = {"last": -1}
-
-    def source(t: float, seen: np.ndarray):
-        k = len(seen) - 1
-        if k < 0 or k == state["last"]:
-            return None
-        state["last"] = k
-        t_k = times[k]
-        future = t_k + FORECAST_DT * np.arange(1, FORECAST_STEPS + 1)
+    def source(k: int, t_k: float, position: np.ndarray):
+        future = t_k + FORECAST_DT * np.arange(FORECAST_STEPS)  # row 0: now
         means = np.stack([reach(g, future) for g in range(len(GOALS))])
         return HandoverPrediction(t=t_k, goal_ids=GOALS, probabilities=belief(t_k / REACH_TIME), means=means,
                                   dt=FORECAST_DT)
@@ -137,7 +130,7 @@ def test_prediction_validation() -> None:
         HandoverPrediction(0.0, GOALS, np.full(4, 0.25), means, 0.0)
     p = HandoverPrediction(2.0, GOALS, np.array([0.1, 0.1, 0.7, 0.1]), means, 0.1)
     assert p.map_goal == "red" and p.confidence == pytest.approx(0.7)
-    np.testing.assert_allclose(p.forecast_times(), [2.1, 2.2, 2.3, 2.4, 2.5])
+    np.testing.assert_allclose(p.forecast_times(), [2.0, 2.1, 2.2, 2.3, 2.4])
 
 
 # ---------------------------------------------------------------- the state machine on MuJoCo
@@ -147,7 +140,7 @@ def test_predictive_handover_beats_the_waiting_baseline(robot: Robot) -> None:
     true = GOALS.index("red")
     times, hand = hand_samples(true)
     res = compare_with_baseline(robot, times, hand, GOALS, POSITIONS, "red",
-                                scripted_predictions(times, confident_in(true)))
+                                scripted_predictions(confident_in(true)))
     pred, base = res["predict"], res["wait"]
     phases = [e.kind for e in pred.events if e.kind in ("approach", "wait", "carry", "deliver", "done")]
     assert phases == ["approach", "wait", "carry", "deliver", "done"]
@@ -165,7 +158,7 @@ def test_predictive_handover_beats_the_waiting_baseline(robot: Robot) -> None:
 def test_takeover_point_lies_on_the_predicted_path(robot: Robot) -> None:
     true = GOALS.index("black")
     times, hand = hand_samples(true)
-    res = run_episode(robot, times, hand, GOALS, POSITIONS, "black", predictions=scripted_predictions(times, confident_in(true)))
+    res = run_episode(robot, times, hand, GOALS, POSITIONS, "black", predictions=scripted_predictions(confident_in(true)))
     approach = next(e for e in res.events if e.kind == "approach")
     point = np.array(approach.detail["point"])
     assert approach.detail["goal"] == "black"
@@ -183,7 +176,7 @@ def test_map_switch_replans_and_delivers_to_the_new_goal(robot: Robot) -> None:
         goal = GOALS.index("green") if progress < 0.4 else true
         return confident_in(goal, by=0.1)(progress)
 
-    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(times, belief))
+    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(belief))
     approaches = [e.detail["goal"] for e in res.events if e.kind == "approach"]
     assert approaches[0] == "green"
     assert res.replans >= 1 and any(e.kind == "replan" and e.detail["goal"] == "red" for e in res.events)
@@ -194,11 +187,11 @@ def test_low_confidence_never_moves_and_misses(robot: Robot) -> None:
     true = GOALS.index("red")
     times, hand = hand_samples(true)
     unsure = lambda progress: np.array([0.1, 0.1, 0.7, 0.1])  # below the 0.8 threshold
-    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(times, unsure))
+    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(unsure))
     assert not any(e.kind == "approach" for e in res.events)
     assert res.final_phase == "missed" and not res.success and not res.correct_delivery
     # With a lower threshold the same predictions are enough.
-    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(times, unsure),
+    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(unsure),
                       config=HandoverConfig(threshold=0.6))
     assert res.success and res.correct_delivery
 
@@ -207,7 +200,7 @@ def test_wrong_confident_prediction_misses_the_hand(robot: Robot) -> None:
     true = GOALS.index("red")
     times, hand = hand_samples(true)
     res = run_episode(robot, times, hand, GOALS, POSITIONS, "red",
-                      predictions=scripted_predictions(times, confident_in(GOALS.index("yellow"))))
+                      predictions=scripted_predictions(confident_in(GOALS.index("yellow"))))
     assert res.final_phase == "missed" and not res.success
     assert res.handover_time is None
 
@@ -217,3 +210,58 @@ def test_behaviour_rejects_bad_configuration(robot: Robot) -> None:
         HandoverBehaviour(robot, GOALS, POSITIONS, mode="teleport")
     with pytest.raises(ValueError, match="positions of shape"):
         HandoverBehaviour(robot, GOALS, POSITIONS[:2])
+
+
+# ---------------------------------------------------------------- with a learnt model
+
+
+@pytest.fixture(scope="module")
+def learnt():
+    """A small inverse-LQR model trained on synthetic handover reaches (under a second)."""
+    from intentd.tools.synth import synthesise
+    from intentd.tools.train import fit_inverse_lqr, split_for_training
+
+    data = synthesise("handover", 60, 2, 1)
+    train, valid = split_for_training(data)
+    model = fit_inverse_lqr(train, data, objective="trajectory", seed=0, valid_episodes=valid,
+                            steps_trajectory=30, steps_goal=0, progress=False)
+    return data, model
+
+
+def test_model_predictions_equal_the_batch_posterior(learnt) -> None:
+    from intentd.sim_bridge.handover import predictions_from_model
+
+    data, model = learnt
+    episode = data.split("test")[0]
+    goals = data.goals_of(episode)
+    batch = model.predict_proba(episode, goals)
+    source = predictions_from_model(model, goals.ids, goals.positions, forecast_steps=20)
+    emitted = 0
+    for k, (t, p) in enumerate(zip(episode.t, episode.hand)):
+        prediction = source(k, t, p)
+        if prediction is None:
+            continue
+        emitted += 1
+        np.testing.assert_allclose(prediction.probabilities, batch[k], atol=1e-12)
+        assert prediction.means.shape == (len(goals.ids), 21, 3)
+        assert prediction.t <= t  # the newest model-grid state is not in the future
+        np.testing.assert_allclose(prediction.probabilities.sum(), 1.0)
+    assert emitted >= len(episode.t) // 2
+
+
+def test_evaluate_episodes_summary(learnt, robot: Robot) -> None:
+    from intentd.sim_bridge.handover import evaluate_episodes, predictions_from_model
+
+    data, model = learnt
+    episodes = data.split("test")[:3]
+    out = evaluate_episodes(robot, episodes, data.goals_of,
+                            lambda e, g: predictions_from_model(model, g.ids, g.positions))
+    summary = out["summary"]
+    assert summary["episodes"] == 3 and len(out["results"]) == 3
+    for mode in ("predict", "wait"):
+        runs = [r[mode] for r in out["results"]]
+        assert summary[mode]["success_rate"] == pytest.approx(np.mean([r.success for r in runs]))
+        assert summary[mode]["correct_delivery_rate"] == pytest.approx(np.mean([r.correct_delivery for r in runs]))
+    assert summary["wait"]["success_rate"] == 1.0  # the hand always comes to rest within reach
+    saved = [r["time_saved"] for r in out["results"] if r["time_saved"] is not None]
+    assert summary["median_time_saved_s"] == pytest.approx(np.median(saved))
