@@ -50,6 +50,7 @@ expectation of a whole training set at once in O(G |S| |A| K).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -119,6 +120,8 @@ class GridSpec:
         if self.action_set not in ACTION_SETS:
             raise ValueError(f"unknown action set {self.action_set!r}; choose one of {sorted(ACTION_SETS)}")
         object.__setattr__(self, "actions", ACTION_SETS[self.action_set])
+        object.__setattr__(self, "_scalars", (tuple(self.origin.tolist()), tuple(self.lateral.tolist()),
+                                              tuple(self.forward.tolist())))
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -226,19 +229,41 @@ class GridSpec:
         return all(dv >= 0 for _, _, dv in self.actions)
 
     @property
+    def offset_list(self) -> list[tuple[int, int]]:
+        return [(du, dv) for _, du, dv in self.actions]
+
+    @property
     def action_offsets(self) -> np.ndarray:
         return np.array([(du, dv) for _, du, dv in self.actions], dtype=int)
 
     def plane_coords(self, positions: np.ndarray) -> np.ndarray:
-        """(N, 2) coordinates in metres along (lateral, forward) from the grid corner."""
+        """(N, 2) coordinates in metres along (lateral, forward) from the grid corner.
+
+        Written as explicit products and sums (not a matrix product) so that it rounds exactly
+        as the scalar :meth:`cell_of` does: batch and incremental walks see the same cells."""
         p = np.asarray(positions, dtype=float).reshape(-1, 3) - self.origin
-        return np.stack([p @ self.lateral, p @ self.forward], axis=1)
+        lat, fwd = self.lateral, self.forward
+        u = p[:, 0] * lat[0] + p[:, 1] * lat[1] + p[:, 2] * lat[2]
+        v = p[:, 0] * fwd[0] + p[:, 1] * fwd[1] + p[:, 2] * fwd[2]
+        return np.stack([u, v], axis=1)
 
     def cell_indices(self, positions: np.ndarray) -> np.ndarray:
         """(N, 2) integer (lateral, forward) cell indices, clamped to the grid."""
         uv = self.plane_coords(positions)
         idx = np.floor(uv / np.array(self.cell_size)).astype(int)
         return np.clip(idx, 0, np.array(self.shape) - 1)
+
+    def cell_of(self, position) -> tuple[int, int]:
+        """The (i, j) cell of one position, in plain floats: the per-sample path, where numpy's
+        call overhead would cost more than the arithmetic (same rounding as :meth:`cell_indices`)."""
+        o, lat, fwd = self._scalars
+        d0, d1, d2 = float(position[0]) - o[0], float(position[1]) - o[1], float(position[2]) - o[2]
+        u = d0 * lat[0] + d1 * lat[1] + d2 * lat[2]
+        v = d0 * fwd[0] + d1 * fwd[1] + d2 * fwd[2]
+        du, dv = self.cell_size
+        i = min(max(math.floor(u / du), 0), self.shape[0] - 1)
+        j = min(max(math.floor(v / dv), 0), self.shape[1] - 1)
+        return i, j
 
     def to_states(self, positions: np.ndarray) -> np.ndarray:
         ij = self.cell_indices(positions)
@@ -288,21 +313,27 @@ def fill_steps(spec: GridSpec, start: tuple[int, int], target: tuple[int, int]) 
     the target, ties to the first action of the set; stop at the target. Each step must strictly
     reduce the distance; when none does (a target behind a forward-only agent) the remaining
     jump is dropped, the documented fallback. Returns ``[(state, action), ...]``.
-    """
+
+    Plain Python over the (at most eight) actions: this runs per hand sample, and a numpy call
+    costs more than the whole loop."""
     nu, nv = spec.shape
-    offsets = spec.action_offsets
+    offsets = spec.offset_list
     i, j = start
     ti, tj = target
     steps: list[tuple[int, int]] = []
     while (i, j) != (ti, tj):
-        ni, nj = i + offsets[:, 0], j + offsets[:, 1]
-        ok = (ni >= 0) & (ni < nu) & (nj >= 0) & (nj < nv)
-        dist = np.where(ok, (ni - ti) ** 2 + (nj - tj) ** 2, np.iinfo(np.int64).max)
-        a = int(np.argmin(dist))
-        if dist[a] >= (i - ti) ** 2 + (j - tj) ** 2:
+        here = (i - ti) ** 2 + (j - tj) ** 2
+        best, best_a = here, -1
+        for a, (du, dv) in enumerate(offsets):
+            ni, nj = i + du, j + dv
+            if 0 <= ni < nu and 0 <= nj < nv:
+                dist = (ni - ti) ** 2 + (nj - tj) ** 2
+                if dist < best:
+                    best, best_a = dist, a
+        if best_a < 0:
             break
-        steps.append((j * nu + i, a))
-        i, j = int(ni[a]), int(nj[a])
+        steps.append((j * nu + i, best_a))
+        i, j = i + offsets[best_a][0], j + offsets[best_a][1]
     return steps
 
 
@@ -327,6 +358,8 @@ class CellTracker:
 
     def __init__(self, spec: GridSpec):
         self.spec = spec
+        self._forward_only = spec.forward_only
+        self._offsets = spec.offset_list
         self.reset()
 
     def reset(self) -> None:
@@ -335,19 +368,21 @@ class CellTracker:
 
     def push(self, position: np.ndarray) -> list[tuple[int, int]]:
         """Steps ``[(state, action), ...]`` caused by one new hand sample (empty if none)."""
-        i, j = (int(x) for x in self.spec.cell_indices(np.asarray(position, dtype=float).reshape(1, 3))[0])
-        if self.spec.forward_only:
+        i, j = self.spec.cell_of(position)
+        if self._forward_only:
             self.max_forward = max(self.max_forward, j)
             j = self.max_forward
         if self.cell is None:
             self.cell = (i, j)
             return []
+        if (i, j) == self.cell:
+            return []
         steps = fill_steps(self.spec, self.cell, (i, j))
         if steps:
             nu = self.spec.shape[0]
             s, a = steps[-1]
-            du, dv = self.spec.action_offsets[a]
-            self.cell = (s % nu + int(du), s // nu + int(dv))
+            du, dv = self._offsets[a]
+            self.cell = (s % nu + du, s // nu + dv)
         return steps
 
     @property
@@ -400,12 +435,13 @@ def soft_value_iteration(
         raise ValueError("horizon must be at least 1")
     V = np.empty((horizon + 1, G, S))
     V[0] = np.where(goal_mask, 0.0, -np.inf)
-    r_next = rewards[:, next_state]  # (G, S, A), fixed over k
-    invalid = ~valid[None, :, :]
+    # action-major (G, A, S) layout: numpy reduces over a short middle axis far faster than
+    # over a short last one
+    next_t = np.ascontiguousarray(next_state.T)
+    r_next = rewards[:, next_t] + np.where(valid.T, 0.0, -np.inf)[None]  # fixed over k
     for k in range(1, horizon + 1):
-        Q = r_next + V[k - 1][:, next_state]  # Mitra eq. 7
-        Q[:, invalid[0]] = -np.inf
-        V[k] = np.where(goal_mask, 0.0, logsumexp(Q, axis=-1))  # Mitra eq. 6, absorbing goal
+        Q = r_next + V[k - 1][:, next_t]  # Mitra eq. 7
+        V[k] = np.where(goal_mask, 0.0, logsumexp(Q, axis=1))  # Mitra eq. 6, absorbing goal
     return V
 
 

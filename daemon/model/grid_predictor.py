@@ -1,0 +1,375 @@
+"""Grid MaxEnt IRL and MEDIRL goal predictors behind the :class:`GoalPredictor` protocol.
+
+A :class:`GridGoalModel` holds a grid (:mod:`.grid`), Mitra's feature ingredients
+(:mod:`.mitra_features`) and a reward (:mod:`.reward`): linear for kind ``"grid"``, the MLP for
+kind ``"medirl"``. For a goal set it computes the feature maps, the rewards ``r_G(s)``, soft value
+iteration and the policy once, and caches them by goal positions.
+
+Posterior (Mitra eq. 2, Gaurav eq. 4): after each hand sample,
+
+    log P(G | psi) = log p(G) + sum_j log pi~_{K-j}(a_j | c_j) - logsumexp over goals
+
+where the sum runs over the cell steps the samples so far produced (:class:`~.grid.CellTracker`)
+and ``pi~ = (1 - lapse) pi + lapse / |A(s)|`` mixes the MaxEnt policy (Mitra eq. 5) with a uniform
+choice among the moves allowed at ``s``. With ``lapse = 0`` the sum is exactly Mitra eq. 8; the
+lapse is the robustness a deployed model needs: hand jitter, a pass through another goal's
+absorbing region or an overshoot past the goal row makes a step impossible under the strict
+model (probability 0 for that goal, forever); with the lapse it costs ``log(lapse / |A|)``
+instead. Time-to-go starts at the model's horizon ``K`` and is clamped at 1 for walks longer
+than ``K``.
+"""
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+
+import numpy as np
+
+from intentd.daemon.model.grid import (
+    CellTracker,
+    GridSpec,
+    log_policy,
+    soft_value_iteration,
+    trajectory_to_cells,
+    goal_objective,
+    trajectory_objective,
+)
+from intentd.daemon.model.mitra_features import FEATURE_NAMES, MOMENT_NAMES, FeatureScaler, raw_features
+from intentd.daemon.model.predictor import normalise_log
+from intentd.daemon.model.reward import LinearReward, MLPReward, reward_from_dict
+from intentd.protocol.dataset import Episode, GoalSet
+
+FORMAT = "intentd-model"
+VERSION = 1
+KINDS = {"grid": "linear", "medirl": "mlp"}
+_CACHE_SIZE = 8
+
+
+def _goal_positions(goals) -> np.ndarray:
+    pos = goals.positions if isinstance(goals, GoalSet) else goals
+    pos = np.asarray(pos, dtype=float)
+    if pos.ndim != 2 or pos.shape[1] != 3 or len(pos) == 0:
+        raise ValueError(f"goals must be a GoalSet or a (G, 3) array, got shape {pos.shape}")
+    if not np.all(np.isfinite(pos)):
+        raise ValueError("goal positions must be finite")
+    return pos
+
+
+def _log_prior(prior, n_samples: int | None, n_goals: int) -> np.ndarray:
+    """(G,) or (T, G) log prior from None / (G,) / (T, G) non-negative weights (each row
+    normalised); a row of zeros is an error."""
+    if prior is None:
+        return np.full(n_goals, -math.log(n_goals))
+    p = np.asarray(prior, dtype=float)
+    if p.shape not in ((n_goals,), (n_samples, n_goals)):
+        raise ValueError(f"prior must have shape ({n_goals},) or ({n_samples}, {n_goals}), got {p.shape}")
+    if not np.all(np.isfinite(p)) or np.any(p < 0):
+        raise ValueError("prior must be finite and non-negative")
+    total = p.sum(axis=-1, keepdims=True)
+    if np.any(total <= 0):
+        raise ValueError("every prior row needs a positive entry")
+    with np.errstate(divide="ignore"):
+        return np.log(p / total)
+
+
+def _posterior(log_lik: np.ndarray, log_prior: np.ndarray) -> np.ndarray:
+    """Bayes (Mitra eq. 2). Where likelihood and prior exclude every goal (possible only with
+    lapse 0), the prior alone is returned rather than NaN."""
+    joint = log_lik + log_prior
+    if joint.ndim == 1:  # the per-sample path: as few numpy calls as possible
+        top = joint.max()
+        if top == -np.inf:
+            joint, top = log_prior, log_prior.max()
+        p = np.exp(joint - top)
+        return p / p.sum()
+    dead = ~np.any(np.isfinite(joint), axis=-1, keepdims=True)
+    joint = np.where(dead, np.broadcast_to(log_prior, joint.shape), joint)
+    return normalise_log(joint, axis=-1)
+
+
+class GridGoalModel:
+    """Goal predictor on a grid MDP with a learnt state reward (Mitra section 2; Gaurav 3.1)."""
+
+    def __init__(
+        self,
+        kind: str,
+        spec: GridSpec,
+        reward: LinearReward | MLPReward,
+        *,
+        start: np.ndarray,
+        moments: np.ndarray,
+        velocity: dict,
+        scaler: FeatureScaler,
+        path_scale: float = 0.1,
+        horizon: int = 60,
+        goal_radius: float = 1.0,
+        lapse: float = 0.01,
+        training: dict | None = None,
+    ):
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
+        if reward.kind != KINDS[kind]:
+            raise ValueError(f"kind {kind!r} needs a {KINDS[kind]} reward, got {reward.kind}")
+        if reward.n_features != len(FEATURE_NAMES):
+            raise ValueError(f"reward expects {reward.n_features} features, the model has {len(FEATURE_NAMES)}")
+        if not (0.0 <= lapse < 1.0):
+            raise ValueError(f"lapse must lie in [0, 1), got {lapse}")
+        if horizon < 1:
+            raise ValueError(f"horizon must be at least 1, got {horizon}")
+        if not path_scale > 0:
+            raise ValueError(f"path_scale must be positive, got {path_scale}")
+        if not goal_radius >= 0:
+            raise ValueError(f"goal_radius must be non-negative, got {goal_radius}")
+        self.kind = kind
+        self.spec = spec
+        self.reward = reward
+        self.start = np.asarray(start, dtype=float).reshape(3)
+        self.moments = np.asarray(moments, dtype=float)
+        if self.moments.shape != (len(MOMENT_NAMES), spec.n_states):
+            raise ValueError(f"moments must be {(len(MOMENT_NAMES), spec.n_states)}, got {self.moments.shape}")
+        self.velocity = velocity
+        self.velocity_coef = np.asarray(velocity["coef"], dtype=float)
+        self.scaler = scaler
+        self.path_scale = float(path_scale)
+        self.horizon = int(horizon)
+        self.goal_radius = float(goal_radius)
+        self.lapse = float(lapse)
+        self.training = dict(training or {})
+        self.next_state, self.valid = spec.transitions()
+        self._cache: OrderedDict[bytes, dict] = OrderedDict()
+
+    # ------------------------------------------------------------------ model maths
+    def features(self, goal_positions: np.ndarray) -> np.ndarray:
+        """(G, S, 4) normalised Mitra features (section 2.2) for a goal set."""
+        raw = raw_features(self.spec, self.moments, self.velocity_coef, self.start, goal_positions, self.path_scale)
+        return self.scaler.transform(raw)
+
+    def rewards(self, goal_positions: np.ndarray) -> np.ndarray:
+        """(G, S) goal-conditioned rewards ``r_G(s) = g(f_G(s), w)``."""
+        X = self.features(goal_positions)
+        G, S, d = X.shape
+        return self.reward(X.reshape(G * S, d)).reshape(G, S)
+
+    def goal_mask(self, goal_positions: np.ndarray) -> np.ndarray:
+        return self.spec.goal_mask(goal_positions, self.goal_radius)
+
+    def tables(self, goals) -> dict:
+        """Cached per goal set: values ``V`` (K+1, G, S) and the prediction log-policy
+        ``log pi~`` (K+1, G, S, A) with the lapse mixed in."""
+        pos = _goal_positions(goals)
+        key = pos.tobytes()
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        r = self.rewards(pos)
+        mask = self.goal_mask(pos)
+        V = soft_value_iteration(r, mask, self.next_state, self.valid, self.horizon)
+        lp = log_policy(V, r, mask, self.next_state, self.valid)
+        if self.lapse > 0:
+            n_valid = self.valid.sum(axis=1)  # (S,)
+            uniform = np.where(self.valid, 1.0 / n_valid[:, None], 0.0)
+            with np.errstate(divide="ignore"):
+                lp = np.log((1.0 - self.lapse) * np.exp(lp) + self.lapse * uniform[None, None])
+        entry = {"positions": pos, "rewards": r, "goal_mask": mask, "V": V, "log_policy": lp}
+        self._cache[key] = entry
+        if len(self._cache) > _CACHE_SIZE:
+            self._cache.popitem(last=False)
+        return entry
+
+    def step_logliks(self, log_pi: np.ndarray, states: np.ndarray, actions: np.ndarray, first_step: int = 0) -> np.ndarray:
+        """(n, G) log-likelihood terms of consecutive steps, the first being step ``first_step``."""
+        k = np.maximum(self.horizon - (first_step + np.arange(len(actions))), 1)
+        return log_pi[k, :, np.asarray(states, dtype=int), np.asarray(actions, dtype=int)]
+
+    # ------------------------------------------------------------------ GoalPredictor
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
+        """Posterior (T, G) after each hand sample (Mitra eq. 2 and 8); see the module docstring."""
+        hand = np.asarray(episode.hand, dtype=float)
+        if hand.ndim != 2 or hand.shape[1] != 3 or len(hand) == 0:
+            raise ValueError(f"episode {episode.episode!r}: hand must be (T, 3) with T >= 1, got {hand.shape}")
+        if not np.all(np.isfinite(hand)):
+            raise ValueError(f"episode {episode.episode!r}: hand positions must be finite")
+        tab = self.tables(goals)
+        G = tab["positions"].shape[0]
+        log_prior = _log_prior(prior, len(hand), G)
+        walk = trajectory_to_cells(self.spec, hand)
+        terms = self.step_logliks(tab["log_policy"], walk.states[:-1], walk.actions)  # (m, G)
+        cum = np.vstack([np.zeros((1, G)), np.cumsum(terms, axis=0)])  # (m+1, G)
+        return _posterior(cum[walk.steps_at], log_prior)
+
+    def new_posterior(self, goals, prior: np.ndarray | None = None) -> "GridPosterior":
+        return GridPosterior(self, goals, prior)
+
+    # ------------------------------------------------------------------ training hooks
+    def objective(self, goal_positions: np.ndarray, walks: list[np.ndarray], goal_index: np.ndarray,
+                  which: str, steps: np.ndarray | None = None) -> tuple[float, list[np.ndarray]]:
+        """Mean log-likelihood and its gradient with respect to the reward parameters.
+
+        ``which`` is ``"trajectory"`` (complete walks under their goal, Mitra eq. 4) or
+        ``"goal"`` (``log P(g* | prefix)`` of the prefixes of ``steps`` steps, Gaurav Theorem
+        3.2). The gradient with respect to the reward map is back-propagated into the reward
+        (Mitra eq. 4's ``dg/dw``). Uses the strict model (no lapse).
+        """
+        X = self.features(goal_positions)
+        G, S, d = X.shape
+        r_flat, cache = self.reward.forward(X.reshape(G * S, d))
+        r = r_flat.reshape(G, S)
+        mask = self.goal_mask(goal_positions)
+        if which == "trajectory":
+            value, dr = trajectory_objective(r, mask, self.next_state, self.valid, self.horizon, walks, goal_index)
+        elif which == "goal":
+            if steps is None:
+                raise ValueError("the goal objective needs prefix lengths")
+            value, dr = goal_objective(r, mask, self.next_state, self.valid, self.horizon, walks, steps, goal_index)
+        else:
+            raise ValueError(f"objective must be 'trajectory' or 'goal', got {which!r}")
+        return value, self.reward.backward(cache, dr.reshape(G * S))
+
+    def clear_cache(self) -> None:
+        self._cache.clear()
+
+    # ------------------------------------------------------------------ model file
+    def to_dict(self) -> dict:
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "kind": self.kind,
+            "grid": self.spec.to_dict(),
+            "horizon": self.horizon,
+            "goal_radius": self.goal_radius,
+            "lapse": self.lapse,
+            "reward": self.reward.to_dict(),
+            "features": {
+                "names": list(FEATURE_NAMES),
+                "start": self.start.tolist(),
+                "path_scale": self.path_scale,
+                "moments": {name: self.moments[i].tolist() for i, name in enumerate(MOMENT_NAMES)},
+                "low": self.scaler.low.tolist(),
+                "high": self.scaler.high.tolist(),
+            },
+            "velocity_fit": self.velocity,
+            "training": self.training,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GridGoalModel":
+        """Build from a parsed model file, checking every field; the error names what is wrong."""
+        if not isinstance(d, dict):
+            raise ValueError("model file: expected a JSON object")
+        if d.get("format") != FORMAT:
+            raise ValueError(f"model file: format must be {FORMAT!r}, got {d.get('format')!r}")
+        if d.get("version") != VERSION:
+            raise ValueError(f"model file: unsupported version {d.get('version')!r} (this reader knows {VERSION})")
+        kind = d.get("kind")
+        if kind not in KINDS:
+            raise ValueError(f"model file: kind must be one of {sorted(KINDS)}, got {kind!r}")
+        missing = {"grid", "horizon", "reward", "features", "velocity_fit"} - set(d)
+        if missing:
+            raise ValueError(f"model file: missing keys {sorted(missing)}")
+        spec = GridSpec.from_dict(d["grid"])
+
+        def number(key, value, lo=None, integer=False):
+            ok = isinstance(value, int) if integer else isinstance(value, (int, float))
+            if not ok or isinstance(value, bool) or not math.isfinite(value) or (lo is not None and value < lo):
+                raise ValueError(f"model file: {key} must be a finite {'integer' if integer else 'number'}"
+                                 + (f" >= {lo}" if lo is not None else "") + f", got {value!r}")
+            return value
+
+        horizon = number("horizon", d["horizon"], 1, integer=True)
+        goal_radius = number("goal_radius", d.get("goal_radius", 1.0), 0)
+        lapse = number("lapse", d.get("lapse", 0.0), 0)
+        if lapse >= 1:
+            raise ValueError(f"model file: lapse must be below 1, got {lapse}")
+        reward = reward_from_dict(d["reward"])
+        if reward.kind != KINDS[kind]:
+            raise ValueError(f"model file: kind {kind!r} needs a {KINDS[kind]} reward, got {reward.kind!r}")
+        f = d["features"]
+        if not isinstance(f, dict):
+            raise ValueError("model file: features must be an object")
+        if f.get("names") != list(FEATURE_NAMES):
+            raise ValueError(f"model file: features.names must be {list(FEATURE_NAMES)}, got {f.get('names')!r}")
+
+        def array(key, value, shape):
+            try:
+                arr = np.array(value, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"model file: {key} must be numbers of shape {list(shape)}") from None
+            if arr.shape != shape or not np.all(np.isfinite(arr)):
+                raise ValueError(f"model file: {key} must be finite numbers of shape {list(shape)}, got shape {list(arr.shape)}")
+            return arr
+
+        start = array("features.start", f.get("start"), (3,))
+        path_scale = number("features.path_scale", f.get("path_scale"), 1e-12)
+        m = f.get("moments")
+        if not isinstance(m, dict) or set(m) != set(MOMENT_NAMES):
+            raise ValueError(f"model file: features.moments must have exactly the keys {list(MOMENT_NAMES)}")
+        moments = np.stack([array(f"features.moments.{k}", m[k], (spec.n_states,)) for k in MOMENT_NAMES])
+        low = array("features.low", f.get("low"), (len(FEATURE_NAMES),))
+        high = array("features.high", f.get("high"), (len(FEATURE_NAMES),))
+        if np.any(high < low):
+            raise ValueError("model file: features.high must not be below features.low")
+        vel = d["velocity_fit"]
+        if not isinstance(vel, dict) or "coef" not in vel:
+            raise ValueError("model file: velocity_fit must be an object with 'coef'")
+        coef = np.array(vel["coef"], dtype=float) if isinstance(vel["coef"], list) else None
+        if coef is None or coef.ndim != 1 or len(coef) == 0 or not np.all(np.isfinite(coef)):
+            raise ValueError("model file: velocity_fit.coef must be a non-empty list of finite numbers")
+        training = d.get("training", {})
+        if not isinstance(training, dict):
+            raise ValueError("model file: training must be an object")
+        return cls(kind, spec, reward, start=start, moments=moments, velocity=vel, scaler=FeatureScaler(low, high),
+                   path_scale=float(path_scale), horizon=int(horizon), goal_radius=float(goal_radius),
+                   lapse=float(lapse), training=training)
+
+
+class GridPosterior:
+    """Incremental posterior for one reach: ``update(position)`` costs one cell lookup and, when
+    the hand enters a new cell, one (G,) log-policy term per cell step. Its outputs equal
+    :meth:`GridGoalModel.predict_proba` row by row."""
+
+    def __init__(self, model: GridGoalModel, goals, prior: np.ndarray | None = None):
+        self.model = model
+        self.reset(goals, prior)
+
+    def reset(self, goals=None, prior: np.ndarray | None = None) -> None:
+        """Start a new reach (optionally with a new goal set and prior)."""
+        if goals is not None:
+            self._tables = self.model.tables(goals)
+            self.n_goals = self._tables["positions"].shape[0]
+            self._log_prior = _log_prior(prior, None, self.n_goals)
+        elif prior is not None:
+            self._log_prior = _log_prior(prior, None, self.n_goals)
+        self._tracker = CellTracker(self.model.spec)
+        self.log_likelihood = np.zeros(self.n_goals)
+        self.steps = 0
+        self.probabilities = _posterior(self.log_likelihood, self._log_prior)
+
+    def set_prior(self, prior: np.ndarray | None) -> None:
+        self._log_prior = _log_prior(prior, None, self.n_goals)
+        self.probabilities = _posterior(self.log_likelihood, self._log_prior)
+
+    def update(self, position: np.ndarray, prior: np.ndarray | None = None) -> np.ndarray:
+        """Posterior (G,) after one more hand sample (3,); ``prior`` (G,) replaces the current one.
+
+        The common case, a sample in the cell already reached, costs a cell lookup and nothing
+        else; a new cell adds one (G,) row of the cached log-policy per cell step."""
+        if len(position) != 3 or not all(math.isfinite(x) for x in position):
+            raise ValueError(f"position must be a finite 3-vector, got {position!r}")
+        changed = False
+        if prior is not None:
+            self._log_prior = _log_prior(prior, None, self.n_goals)
+            changed = True
+        steps = self._tracker.push(position)
+        if steps:
+            log_pi = self._tables["log_policy"]
+            horizon = self.model.horizon
+            ll = self.log_likelihood
+            for s, a in steps:  # sequential sum, the same order as the batch cumulative sum
+                ll = ll + log_pi[max(horizon - self.steps, 1), :, s, a]
+                self.steps += 1
+            self.log_likelihood = ll
+            changed = True
+        if changed:
+            self.probabilities = _posterior(self.log_likelihood, self._log_prior)
+        return self.probabilities

@@ -1,0 +1,216 @@
+"""Grid / MEDIRL training (tools/train_grid.py) and the predictor it yields
+(daemon/model/grid_predictor.py), on the synthetic handover scene."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from intentd.daemon.model.grid_predictor import GridGoalModel
+from intentd.daemon.model.predictor import GoalPredictor
+from intentd.tools.train_grid import (
+    GridOptions,
+    add_grid_arguments,
+    build_batches,
+    evaluate,
+    fit_grid_model,
+    initial_model,
+    split_for_training,
+    train_grid,
+)
+
+synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic data generator")
+
+SMALL = dict(resolution=(12, 12), extent=None, hidden=(8, 8), steps_trajectory=12, steps_goal=12,
+             validate_every=3, progress=False)
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    return synth.synthesise("handover", 40, 4, 0)
+
+
+@pytest.fixture(scope="module")
+def trained(dataset):
+    train, valid = split_for_training(dataset)
+    return {kind: fit_grid_model(dataset, kind, train, valid, GridOptions(objective="both", **SMALL))
+            for kind in ("grid", "medirl")}
+
+
+def _perturbed(model: GridGoalModel, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    model.reward.params = [p + rng.normal(0, 0.3, p.shape) for p in model.reward.params]
+
+
+@pytest.mark.parametrize("kind", ["grid", "medirl"])
+@pytest.mark.parametrize("which", ["trajectory", "goal"])
+def test_objective_gradients_match_finite_differences(dataset, kind, which):
+    """Both objectives, through features, reward and value iteration, for both rewards."""
+    train, _ = split_for_training(dataset)
+    opts = GridOptions(**SMALL)
+    model = initial_model(kind, dataset, train[:12], opts)
+    _perturbed(model, 1)
+    batches, _ = build_batches(model, dataset, train[:12], opts.fractions)
+    value, grads = evaluate(model, batches, which)
+    assert np.isfinite(value)
+    rng = np.random.default_rng(2)
+    checked = 0
+    eps = 1e-6
+    for i, p in enumerate(model.reward.params):
+        for idx in [tuple(rng.integers(n) for n in p.shape) for _ in range(3)]:
+            old = p[idx]
+            p[idx] = old + eps
+            fp = evaluate(model, batches, which, with_grad=False)[0]
+            p[idx] = old - eps
+            fm = evaluate(model, batches, which, with_grad=False)[0]
+            p[idx] = old
+            fd = (fp - fm) / (2 * eps)
+            assert grads[i][idx] == pytest.approx(fd, rel=1e-4, abs=1e-7), (kind, which, i, idx)
+            checked += abs(fd) > 1e-6
+    assert checked >= 3  # the check is not vacuous
+
+
+def test_goal_likelihood_does_not_end_below_its_trajectory_start(trained):
+    for model in trained.values():
+        losses = model.training["final_losses"]
+        assert losses["train_goal_loglik"] >= losses["start_train_goal_loglik"] - 1e-12
+        assert model.training["objective"] == "both"
+        assert model.training["steps"] == {"trajectory": 12, "goal": 12}
+
+
+def test_goal_likelihood_improves_on_its_start_with_enough_steps(dataset):
+    train, valid = split_for_training(dataset)
+    model = fit_grid_model(dataset, "grid", train, [], GridOptions(objective="both", **{**SMALL, "steps_goal": 40}))
+    losses = model.training["final_losses"]
+    assert losses["train_goal_loglik"] > losses["start_train_goal_loglik"] + 1e-3
+
+
+def test_training_is_deterministic_for_a_seed(dataset):
+    train, valid = split_for_training(dataset)
+    opts = GridOptions(objective="trajectory", **SMALL)
+    a = fit_grid_model(dataset, "medirl", train, valid, opts).to_dict()
+    b = fit_grid_model(dataset, "medirl", train, valid, opts).to_dict()
+    a["training"].pop("seconds"), b["training"].pop("seconds")
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    c = fit_grid_model(dataset, "medirl", train, valid, GridOptions(objective="trajectory", **{**SMALL, "seed": 1}))
+    assert not np.array_equal(c.reward.params[0], fit_grid_model(dataset, "medirl", train, valid, opts).reward.params[0])
+
+
+def test_predictions_are_distributions_and_incremental_equals_batch(dataset, trained):
+    test = dataset.split("test")
+    for model in trained.values():
+        assert isinstance(model, GoalPredictor)
+        for e in test[:3]:
+            goals = dataset.goals_of(e)
+            P = model.predict_proba(e, goals)
+            assert P.shape == (len(e.t), len(goals.ids))
+            assert np.allclose(P.sum(axis=1), 1.0) and np.all(P >= 0)
+            post = model.new_posterior(goals)
+            rows = np.array([post.update(p) for p in e.hand])
+            assert np.allclose(rows, P, rtol=0, atol=1e-12)
+            assert post.steps > 0
+            post.reset()
+            assert np.allclose(post.update(e.hand[0]), P[0])
+
+
+def test_priors_fuse_by_bayes(dataset, trained):
+    model = trained["grid"]
+    e = dataset.split("test")[0]
+    goals = dataset.goals_of(e)
+    uniform = model.predict_proba(e, goals)
+    prior = np.array([0.1, 0.2, 0.3, 0.4])
+    fused = model.predict_proba(e, goals, prior=prior)
+    expect = uniform * prior
+    assert np.allclose(fused, expect / expect.sum(axis=1, keepdims=True))
+    rng = np.random.default_rng(0)
+    per_sample = rng.uniform(0.05, 1.0, (len(e.t), 4))
+    fused_t = model.predict_proba(e, goals, prior=per_sample)
+    expect = uniform * per_sample
+    assert np.allclose(fused_t, expect / expect.sum(axis=1, keepdims=True))
+    post = model.new_posterior(goals)
+    rows = np.array([post.update(p, prior=per_sample[i]) for i, p in enumerate(e.hand)])
+    assert np.allclose(rows, fused_t, atol=1e-12)
+    with pytest.raises(ValueError, match="prior"):
+        model.predict_proba(e, goals, prior=np.array([1.0, -1.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="prior"):
+        model.predict_proba(e, goals, prior=np.ones(3))
+
+
+def test_model_file_round_trip_through_the_loader(tmp_path, dataset, trained):
+    modelfile = pytest.importorskip("intentd.protocol.modelfile")
+    loader = pytest.importorskip("intentd.daemon.model.loader")
+    e = dataset.split("test")[0]
+    goals = dataset.goals_of(e)
+    for kind, model in trained.items():
+        path = tmp_path / f"{kind}.json"
+        modelfile.write_model_file(path, model.to_dict())
+        loaded = loader.load_model(path)
+        assert isinstance(loaded, GridGoalModel) and loaded.kind == kind
+        assert np.array_equal(loaded.predict_proba(e, goals), model.predict_proba(e, goals))
+
+
+def test_from_dict_explains_what_is_wrong(trained):
+    good = json.loads(json.dumps(trained["medirl"].to_dict()))
+    cases = [
+        ({**good, "kind": "grid"}, "needs a linear reward"),
+        ({**good, "version": 2}, "version"),
+        ({k: v for k, v in good.items() if k != "horizon"}, "missing keys"),
+        ({**good, "horizon": 0}, "horizon"),
+        ({**good, "lapse": 1.5}, "lapse"),
+        ({**good, "features": {**good["features"], "low": [0.0]}}, "features.low"),
+        ({**good, "features": {**good["features"], "moments": {**good["features"]["moments"], "speed": [1.0]}}},
+         "features.moments.speed"),
+        ({**good, "grid": {**good["grid"], "actions": "teleport"}}, "action set"),
+        ({**good, "velocity_fit": {"coef": "os.system('true')"}}, "velocity_fit.coef"),
+    ]
+    for bad, message in cases:
+        with pytest.raises(ValueError, match=message):
+            GridGoalModel.from_dict(bad)
+    assert GridGoalModel.from_dict(good).to_dict() == good
+
+
+def test_train_grid_hook_uses_the_shared_and_grid_options(dataset):
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--objective", default="both")
+    parser.add_argument("--fractions", default="0.3,0.6")
+    parser.add_argument("--seed", type=int, default=0)
+    add_grid_arguments(parser.add_argument_group("grid"))
+    args = parser.parse_args(["--objective", "trajectory", "--grid-resolution", "10x14", "--grid-extent", "auto",
+                              "--grid-steps-trajectory", "4", "--grid-hidden", "6"])
+    args.quiet = True
+    d = train_grid(dataset, "medirl", args)
+    assert d["format"] == "intentd-model" and d["version"] == 1 and d["kind"] == "medirl"
+    assert d["grid"]["shape"] == [10, 14]
+    assert d["reward"]["hidden"] == [6]
+    assert d["training"]["objective"] == "trajectory" and d["training"]["fractions"] == [0.3, 0.6]
+    assert d["training"]["dataset"] == dataset.name and d["training"]["seed"] == 0
+    assert set(d["velocity_fit"]["table"]) == {"linear", "quadratic", "cubic"}
+    help_text = parser.format_help()
+    assert all(opt.startswith("--grid-") for opt in parser._option_string_actions
+               if opt not in ("-h", "--help", "--objective", "--fractions", "--seed"))
+    assert "--grid-lapse" in help_text
+
+
+def test_cli_train_and_bench(tmp_path, dataset):
+    from intentd.protocol.dataset import write_dataset
+    from intentd.tools.cli import main
+
+    data = tmp_path / "data"
+    write_dataset(dataset, data)
+    out = tmp_path / "grid.json"
+    rc = main(["train", "--kind", "grid", "--data", str(data), "--out", str(out), "--quiet",
+               "--grid-resolution", "12x12", "--grid-extent", "auto", "--grid-steps-trajectory", "3",
+               "--grid-steps-goal", "3"])
+    assert rc == 0
+    model = GridGoalModel.from_dict(json.loads(out.read_text()))
+    assert model.kind == "grid"
+    report = tmp_path / "bench.json"
+    rc = main(["bench", "grid", "--json", str(report), "--size", "8x8", "--goals", "2", "--horizon", "10",
+               "--repeats", "1", "--samples", "20"])
+    assert rc == 0
+    bench = json.loads(report.read_text())
+    assert bench["value_iteration"]["max_abs_difference"] < 1e-9
+    assert bench["update"]["max_abs_difference"] < 1e-9
+    assert bench["value_iteration"]["ratio"] > 0

@@ -1,0 +1,251 @@
+"""``intentd bench grid``: cost of grid MaxEnt value iteration and of the per-sample posterior
+update, vectorised (``daemon.model.grid``, ``grid_predictor``) against a straightforward
+loop-based implementation written here, in the same run, on the same inputs.
+
+Default size is Mitra's: a 30 x 30 grid, five forward actions, four goals, horizon 60. The loop
+versions compute the same quantities state by state and goal by goal with ``math``; the run
+checks that both give the same numbers before it reports their times.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+
+from intentd.daemon.model.grid import GridSpec, soft_value_iteration
+from intentd.daemon.model.grid_predictor import GridGoalModel
+from intentd.daemon.model.mitra_features import FEATURE_NAMES, FeatureScaler, cell_moments, raw_features
+from intentd.daemon.model.reward import LinearReward
+
+
+# ---------------------------------------------------------------------- loop-based reference
+def loop_value_iteration(rewards: np.ndarray, goal_mask: np.ndarray, next_state: np.ndarray, valid: np.ndarray,
+                         horizon: int) -> list:
+    """Mitra eq. 6-7 with Python loops over time, goals, states and actions."""
+    G, S = rewards.shape
+    A = next_state.shape[1]
+    r = rewards.tolist()
+    mask = goal_mask.tolist()
+    nxt = next_state.tolist()
+    ok = valid.tolist()
+    V = [[[0.0 if mask[g][s] else -math.inf for s in range(S)] for g in range(G)]]
+    for _ in range(horizon):
+        prev = V[-1]
+        cur = []
+        for g in range(G):
+            row = []
+            for s in range(S):
+                if mask[g][s]:
+                    row.append(0.0)
+                    continue
+                q = [r[g][nxt[s][a]] + prev[g][nxt[s][a]] for a in range(A) if ok[s][a]]
+                m = max(q) if q else -math.inf
+                row.append(m + math.log(sum(math.exp(x - m) for x in q)) if m > -math.inf else -math.inf)
+            cur.append(row)
+        V.append(cur)
+    return V
+
+
+class LoopPosterior:
+    """The per-sample update of :class:`GridPosterior` written with loops: cell by floor of the
+    projection, forward clamp, greedy fill, one log-policy term per goal from V and r."""
+
+    def __init__(self, model: GridGoalModel, goals: np.ndarray):
+        tab = model.tables(goals)
+        self.V = tab["V"].tolist()
+        self.r = tab["rewards"].tolist()
+        self.mask = tab["goal_mask"].tolist()
+        self.spec = model.spec
+        self.nxt = model.next_state.tolist()
+        self.n_valid = model.valid.sum(axis=1).tolist()
+        self.K = model.horizon
+        self.lapse = model.lapse
+        self.G = len(goals)
+        self.origin = model.spec.origin.tolist()
+        self.lat = model.spec.lateral.tolist()
+        self.fwd = model.spec.forward.tolist()
+        self.size = model.spec.cell_size
+        self.offsets = [(du, dv) for _, du, dv in model.spec.actions]
+        self.reset()
+
+    def reset(self) -> None:
+        self.cell = None
+        self.max_j = -1
+        self.steps = 0
+        self.ll = [0.0] * self.G
+
+    def _cell(self, p) -> tuple[int, int]:
+        d = [p[0] - self.origin[0], p[1] - self.origin[1], p[2] - self.origin[2]]
+        u = d[0] * self.lat[0] + d[1] * self.lat[1] + d[2] * self.lat[2]
+        v = d[0] * self.fwd[0] + d[1] * self.fwd[1] + d[2] * self.fwd[2]
+        nu, nv = self.spec.shape
+        return min(max(int(math.floor(u / self.size[0])), 0), nu - 1), min(max(int(math.floor(v / self.size[1])), 0), nv - 1)
+
+    def update(self, p) -> list[float]:
+        nu, nv = self.spec.shape
+        i, j = self._cell(p)
+        self.max_j = max(self.max_j, j)
+        j = self.max_j
+        if self.cell is None:
+            self.cell = (i, j)
+        else:
+            ci, cj = self.cell
+            while (ci, cj) != (i, j):
+                here = (ci - i) ** 2 + (cj - j) ** 2
+                best, best_a = None, None
+                for a, (du, dv) in enumerate(self.offsets):
+                    ni, nj = ci + du, cj + dv
+                    if 0 <= ni < nu and 0 <= nj < nv:
+                        dist = (ni - i) ** 2 + (nj - j) ** 2
+                        if best is None or dist < best:
+                            best, best_a = dist, a
+                if best is None or best >= here:
+                    break
+                s = cj * nu + ci
+                s2 = self.nxt[s][best_a]
+                k = max(self.K - self.steps, 1)
+                for g in range(self.G):
+                    vk = self.V[k][g][s]
+                    if self.mask[g][s] or vk == -math.inf:
+                        pi = 0.0
+                    else:
+                        q = self.r[g][s2] + self.V[k - 1][g][s2]
+                        pi = math.exp(q - vk) if q > -math.inf else 0.0
+                    mixed = (1 - self.lapse) * pi + self.lapse / self.n_valid[s]
+                    self.ll[g] += math.log(mixed) if mixed > 0 else -math.inf
+                self.steps += 1
+                ci, cj = ci + self.offsets[best_a][0], cj + self.offsets[best_a][1]
+            self.cell = (ci, cj)
+        m = max(self.ll)
+        w = [math.exp(x - m) if m > -math.inf else 1.0 for x in self.ll]
+        total = sum(w)
+        return [x / total for x in w]
+
+
+# ---------------------------------------------------------------------- the bench
+def bench_model(size: tuple[int, int], goals: int, horizon: int, seed: int) -> tuple[GridGoalModel, np.ndarray, np.ndarray]:
+    """A model of the requested size with a fixed reward (costs do not depend on training)."""
+    rng = np.random.default_rng(seed)
+    spec = GridSpec(np.zeros(3), [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], size, (0.02 * size[0], 0.02 * size[1]))
+    wu, wv = spec.extent
+    goal_pos = np.column_stack([np.linspace(0.15, 0.85, goals) * wu, np.full(goals, 0.9 * wv), np.zeros(goals)])
+    start = np.array([0.5 * wu, 0.05 * wv, 0.0])
+    states = rng.integers(0, spec.n_states, 2000)
+    speed = rng.uniform(0.0, 1.0, 2000)
+    moments = cell_moments(spec, states, speed, speed**2, speed**3)
+    coef = np.array([-2.0, 1.5, 0.1])
+    scaler = FeatureScaler.fit(raw_features(spec, moments, coef, start, goal_pos, 0.1).reshape(-1, len(FEATURE_NAMES)))
+    reward = LinearReward(len(FEATURE_NAMES), theta=[1.5, 0.5, -0.3, -0.2], bias=-1.0)
+    model = GridGoalModel("grid", spec, reward, start=start, moments=moments, velocity={"coef": coef.tolist()},
+                          scaler=scaler, horizon=horizon)
+    t = np.linspace(0.0, 1.0, 60)
+    reach = start + (goal_pos[0] - start) * (10 * t**3 - 15 * t**4 + 6 * t**5)[:, None]
+    reach[:, :2] += rng.normal(0.0, 0.003, (60, 2))
+    return model, goal_pos, reach
+
+
+def _best_time(fn, repeats: int) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0) -> dict:
+    model, goal_pos, reach = bench_model(size, goals, horizon, seed)
+    r = model.rewards(goal_pos)
+    mask = model.goal_mask(goal_pos)
+    nxt, valid = model.next_state, model.valid
+
+    V = soft_value_iteration(r, mask, nxt, valid, horizon)
+    V_loop = np.array(loop_value_iteration(r, mask, nxt, valid, horizon))
+    same = np.isfinite(V) == np.isfinite(V_loop)
+    finite = np.isfinite(V)
+    vi_diff = float(np.max(np.abs(V[finite] - V_loop[finite]))) if same.all() else math.inf
+    t_vec = _best_time(lambda: soft_value_iteration(r, mask, nxt, valid, horizon), repeats)
+    t_loop = _best_time(lambda: loop_value_iteration(r, mask, nxt, valid, horizon), max(1, min(repeats, 2)))
+
+    # per-sample update: the reach replayed until `samples` updates are timed
+    post = model.new_posterior(goal_pos)
+    loop = LoopPosterior(model, goal_pos)
+    diff = 0.0
+    for p in reach:
+        diff = max(diff, float(np.max(np.abs(post.update(p) - np.array(loop.update(p))))))
+    n_reps = max(1, samples // len(reach))
+
+    def replay(update, reset):
+        for _ in range(n_reps):
+            reset()
+            for p in reach:
+                update(p)
+
+    t_post = _best_time(lambda: replay(post.update, post.reset), repeats) / (n_reps * len(reach))
+    t_loop_post = _best_time(lambda: replay(loop.update, loop.reset), repeats) / (n_reps * len(reach))
+    model.clear_cache()
+    t_tables = _best_time(lambda: (model.clear_cache(), model.tables(goal_pos)), repeats)
+    return {
+        "size": list(size), "actions": model.spec.n_actions, "goals": goals, "horizon": horizon,
+        "states": model.spec.n_states,
+        "value_iteration": {"vectorised_s": t_vec, "loop_s": t_loop, "ratio": t_loop / t_vec,
+                            "max_abs_difference": vi_diff},
+        "update": {"vectorised_us": 1e6 * t_post, "loop_us": 1e6 * t_loop_post, "ratio": t_loop_post / t_post,
+                   "max_abs_difference": diff, "samples": n_reps * len(reach), "cell_steps": post.steps},
+        "goal_set_tables_s": t_tables,
+    }
+
+
+def format_table(res: dict) -> str:
+    vi, up = res["value_iteration"], res["update"]
+    head = (f"grid {res['size'][0]}x{res['size'][1]} ({res['states']} states), {res['actions']} actions, "
+            f"{res['goals']} goals, horizon {res['horizon']}")
+    rows = [
+        ("soft value iteration", f"{1e3 * vi['vectorised_s']:.2f} ms", f"{1e3 * vi['loop_s']:.1f} ms",
+         f"{vi['ratio']:.0f}x", f"{vi['max_abs_difference']:.1e}"),
+        ("per-sample update", f"{up['vectorised_us']:.1f} us", f"{up['loop_us']:.1f} us",
+         f"{up['ratio']:.1f}x", f"{up['max_abs_difference']:.1e}"),
+    ]
+    widths = [22, 14, 14, 8, 10]
+    lines = [head, "",
+             "".join(h.ljust(w) for h, w in zip(("", "vectorised", "loops", "ratio", "max |diff|"), widths))]
+    lines += ["".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
+    lines.append(f"\nnew goal set (features, rewards, value iteration, policy table): "
+                 f"{1e3 * res['goal_set_tables_s']:.1f} ms")
+    return "\n".join(lines)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NxM, got {text!r}") from None
+    if a < 2 or b < 2:
+        raise argparse.ArgumentTypeError("grid sides must be at least 2")
+    return a, b
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--size", type=_size, default=(30, 30), help="grid cells, lateral x forward (default 30x30)")
+    parser.add_argument("--goals", type=int, default=4, help="number of goals (default 4)")
+    parser.add_argument("--horizon", type=int, default=60, help="value-iteration steps (default 60)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repetitions; the best is reported")
+    parser.add_argument("--samples", type=int, default=600, help="hand samples per timed update run")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.goals < 1 or args.horizon < 1 or args.repeats < 1 or args.samples < 1:
+        raise SystemExit("intentd bench grid: --goals, --horizon, --repeats and --samples must be positive")
+    res = run_bench(args.size, args.goals, args.horizon, args.repeats, args.samples, args.seed)
+    print(format_table(res))
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(res, fh, indent=2)
+            fh.write("\n")
+    ok = res["value_iteration"]["max_abs_difference"] < 1e-9 and res["update"]["max_abs_difference"] < 1e-9
+    return 0 if ok else 1

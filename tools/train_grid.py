@@ -1,0 +1,424 @@
+"""Training the grid MaxEnt IRL (kind ``grid``, linear reward) and MEDIRL (kind ``medirl``, MLP
+reward) goal models of :mod:`intentd.daemon.model.grid_predictor`.
+
+Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
+
+1. lay the grid over the training reaches and their goals (:meth:`GridSpec.from_data`);
+2. fit the desired-speed profile (Mitra eq. 10, Table 1) and the per-cell kinematic
+   expectations, then the feature range for normalisation (:mod:`mitra_features`);
+3. turn every reach into a cell walk ending in its goal's absorbing region: the walk is cut at
+   its first entry into that region, and a walk that stops short is completed to the goal cell by
+   the fill rule of :func:`fill_steps`; a reach that still cannot end in its goal (it overshoots
+   a forward-only grid) or needs more than the horizon is left out of training, and counted;
+4. maximise, with Adam (deterministic for a seed, full batch),
+   ``trajectory``: the trajectory log-likelihood, i.e. SVF matching (Mitra eq. 4, Gaurav eq. 8);
+   ``goal``: the goal log-likelihood of the prefixes at ``--fractions`` (Gaurav Theorem 3.2);
+   ``both``: trajectory first, then goal likelihood initialised from it (Gaurav 4.3), which never
+   ends with a lower training goal log-likelihood than its start (checked, else the start is kept),
+   each with a Gaussian prior ``-l2/2 |w|^2`` on the parameters (Mitra eq. 3's ``log P(w)``);
+5. early stopping: the parameters of the best validation score of the objective being optimised
+   (``valid`` split; the training reaches when there is none).
+
+Value functions are computed once per goal set and step; progress goes to stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from intentd.daemon.model.grid import ACTION_SETS, GridSpec, fill_steps, trajectory_to_cells
+from intentd.daemon.model.grid_predictor import GridGoalModel
+from intentd.daemon.model.mitra_features import (
+    FEATURE_NAMES,
+    FeatureScaler,
+    cell_moments,
+    fit_velocity_profile,
+    kinematics,
+    raw_features,
+)
+from intentd.daemon.model.reward import LinearReward, MLPReward
+from intentd.protocol.dataset import Dataset, Episode
+
+DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+DEFAULT_LR = {"grid": 0.05, "medirl": 0.003}
+
+
+@dataclass
+class GridOptions:
+    """Every option of grid training, with its default (``--grid-*`` on the command line)."""
+
+    objective: str = "both"
+    fractions: tuple[float, ...] = DEFAULT_FRACTIONS
+    seed: int = 0
+    resolution: tuple[int, int] = (30, 30)
+    extent: tuple[float, float] | None = (0.6, 0.6)  # None: fit the data's bounding box
+    plane: str = "xy"
+    forward: str = "auto"
+    actions: str = "mitra5"
+    horizon: int = 0  # 0: 1.25 x the longest training walk
+    goal_radius: float = 1.0
+    lapse: float = 0.01
+    path_scale: float = 0.1
+    cell_smoothing: float = 1.5
+    time_smoothing: float = 0.05
+    hidden: tuple[int, ...] = (128, 128, 128, 128)
+    steps_trajectory: int = 150
+    steps_goal: int = 150
+    lr: float = 0.0  # 0: the kind's default
+    l2: float = 1e-4
+    validate_every: int = 5
+    progress: bool = True
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "GridOptions":
+        d = cls()
+        get = lambda name, default: getattr(args, name, default)  # noqa: E731
+        fractions = get("fractions", d.fractions)
+        if isinstance(fractions, str):
+            fractions = tuple(float(x) for x in fractions.split(",") if x.strip())
+        return cls(
+            objective=get("objective", d.objective),
+            fractions=tuple(float(f) for f in fractions),
+            seed=int(get("seed", d.seed)),
+            resolution=_pair(get("grid_resolution", "30x30"), int, "--grid-resolution"),
+            extent=None if get("grid_extent", "0.6x0.6") == "auto" else _pair(get("grid_extent", "0.6x0.6"), float, "--grid-extent"),
+            plane=get("grid_plane", d.plane),
+            forward=get("grid_forward", d.forward),
+            actions=get("grid_actions", d.actions),
+            horizon=int(get("grid_horizon", d.horizon)),
+            goal_radius=float(get("grid_goal_radius", d.goal_radius)),
+            lapse=float(get("grid_lapse", d.lapse)),
+            path_scale=float(get("grid_path_scale", d.path_scale)),
+            cell_smoothing=float(get("grid_cell_smoothing", d.cell_smoothing)),
+            time_smoothing=float(get("grid_time_smoothing", d.time_smoothing)),
+            hidden=tuple(int(h) for h in str(get("grid_hidden", "128,128,128,128")).split(",") if h.strip()),
+            steps_trajectory=int(get("grid_steps_trajectory", d.steps_trajectory)),
+            steps_goal=int(get("grid_steps_goal", d.steps_goal)),
+            lr=float(get("grid_lr", d.lr)),
+            l2=float(get("grid_l2", d.l2)),
+            validate_every=int(get("grid_validate_every", d.validate_every)),
+            progress=not bool(get("quiet", False)),
+        )
+
+
+def _pair(text, kind, option: str):
+    if isinstance(text, (tuple, list)):
+        return tuple(kind(x) for x in text)
+    parts = str(text).lower().split("x")
+    try:
+        a, b = (kind(p) for p in parts)
+    except ValueError:
+        raise SystemExit(f"{option}: expected two numbers as AxB, got {text!r}") from None
+    if a <= 0 or b <= 0:
+        raise SystemExit(f"{option}: both numbers must be positive, got {text!r}")
+    return a, b
+
+
+def add_grid_arguments(parser) -> None:
+    """The ``--grid-*`` options (``--data``, ``--objective``, ``--out``, ``--seed`` and
+    ``--fractions`` are the shared options of ``intentd train``)."""
+    d = GridOptions()
+    add = parser.add_argument
+    add("--grid-resolution", default="30x30", help="cells along lateral x forward (default 30x30, Mitra)")
+    add("--grid-extent", default="0.6x0.6",
+        help="metres along lateral x forward (default 0.6x0.6, Mitra), or 'auto' to fit the data")
+    add("--grid-plane", default=d.plane, help="two world axes spanning the workspace plane (default xy)")
+    add("--grid-forward", default=d.forward,
+        help="'up' (away from the user): auto = mean reach direction, or a signed axis like +y")
+    add("--grid-actions", default=d.actions, choices=sorted(ACTION_SETS), help="action set (default mitra5)")
+    add("--grid-horizon", type=int, default=d.horizon, help="steps of value iteration (0 = 1.25 x longest walk)")
+    add("--grid-goal-radius", type=float, default=d.goal_radius, help="absorbing goal region radius in cells")
+    add("--grid-lapse", type=float, default=d.lapse, help="uniform share mixed into the served policy")
+    add("--grid-path-scale", type=float, default=d.path_scale, help="metres scale of the detour feature (Mitra eq. 9)")
+    add("--grid-cell-smoothing", type=float, default=d.cell_smoothing, help="kernel width in cells of per-cell kinematics")
+    add("--grid-time-smoothing", type=float, default=d.time_smoothing, help="seconds of position smoothing before differencing")
+    add("--grid-hidden", default="128,128,128,128", help="MLP hidden layer widths (medirl; Mitra: 4 x 128)")
+    add("--grid-steps-trajectory", type=int, default=d.steps_trajectory, help="Adam steps on trajectory likelihood")
+    add("--grid-steps-goal", type=int, default=d.steps_goal, help="Adam steps on goal likelihood")
+    add("--grid-lr", type=float, default=d.lr, help="Adam step size (0 = 0.05 for grid, 0.003 for medirl)")
+    add("--grid-l2", type=float, default=d.l2, help="Gaussian prior weight on the reward parameters")
+    add("--grid-validate-every", type=int, default=d.validate_every, help="steps between validation checks")
+
+
+def _fmt(x, digits: int = 3) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def _log(opts: GridOptions, msg: str) -> None:
+    if opts.progress:
+        print(msg, file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------- data preparation
+@dataclass
+class GoalSetBatch:
+    """The training walks of one goal set: complete walks for the trajectory objective and
+    prefixes (walk, steps) for the goal objective."""
+
+    name: str
+    positions: np.ndarray
+    walks: list[np.ndarray]
+    goal_index: np.ndarray
+    prefix_walks: list[np.ndarray] = field(default_factory=list)
+    prefix_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    prefix_goal: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+
+
+def training_walk(model: GridGoalModel, episode: Episode, goal_positions: np.ndarray, goal: int):
+    """(walk states, steps reached at each hand sample) ending in the goal's region, or None."""
+    path = trajectory_to_cells(model.spec, episode.hand)
+    mask = model.goal_mask(goal_positions)[goal]
+    walk = path.states
+    inside = np.flatnonzero(mask[walk])
+    if len(inside):
+        walk = walk[: inside[0] + 1]
+    else:
+        ij = model.spec.state_ij(walk[-1:])[0]
+        target = model.spec.state_ij(model.spec.to_states(goal_positions[goal:goal + 1]))[0]
+        extra = fill_steps(model.spec, (int(ij[0]), int(ij[1])), (int(target[0]), int(target[1])))
+        nxt, _ = model.spec.transitions()
+        states = list(walk)
+        for s, a in extra:
+            states.append(int(nxt[s, a]))
+        walk = np.array(states, dtype=int)
+        if not mask[walk[-1]]:
+            return None
+    return walk, np.minimum(path.steps_at, len(walk) - 1)
+
+
+def build_batches(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], fractions) -> tuple[list[GoalSetBatch], int]:
+    """Walks grouped by goal set; returns the batches and the number of reaches left out."""
+    groups: dict[str, GoalSetBatch] = {}
+    dropped = 0
+    for e in episodes:
+        goals = dataset.goals_of(e)
+        g = goals.index(e.goal)
+        tw = training_walk(model, e, goals.positions, g)
+        if tw is None or len(tw[0]) - 1 > model.horizon or len(tw[0]) < 2:
+            dropped += 1
+            continue
+        walk, steps_at = tw
+        b = groups.setdefault(e.goal_set, GoalSetBatch(e.goal_set, goals.positions, [], np.zeros(0, int)))
+        b.walks.append(walk)
+        b.goal_index = np.append(b.goal_index, g)
+        rows = np.round(np.asarray(fractions) * (len(e.t) - 1)).astype(int)
+        for m in steps_at[rows]:
+            if 0 < m < len(walk):
+                b.prefix_walks.append(walk)
+                b.prefix_steps = np.append(b.prefix_steps, int(m))
+                b.prefix_goal = np.append(b.prefix_goal, g)
+    return list(groups.values()), dropped
+
+
+def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: GridOptions) -> GridGoalModel:
+    """Grid, velocity profile, per-cell expectations and feature range from the training reaches,
+    with the initial reward (linear: zero weights, unit step cost; MLP: seeded He weights)."""
+    if kind not in ("grid", "medirl"):
+        raise ValueError(f"kind must be 'grid' or 'medirl', got {kind!r}")
+    if not episodes:
+        raise ValueError("no training episodes")
+    goal_sets = {e.goal_set: dataset.goals_of(e) for e in episodes}
+    points = np.vstack([e.hand for e in episodes] + [gs.positions for gs in goal_sets.values()])
+    displacement = np.mean([e.hand[-1] - e.hand[0] for e in episodes], axis=0)
+    spec = GridSpec.from_data(points, displacement, resolution=opts.resolution, extent=opts.extent,
+                              plane=opts.plane, forward=opts.forward, action_set=opts.actions)
+    uv_all = spec.plane_coords(points)
+    outside = np.mean((uv_all < 0).any(axis=1) | (uv_all >= np.array(spec.extent)).any(axis=1))
+    if outside > 0:
+        _log(opts, f"warning: {100 * outside:.1f}% of hand samples and goals fall outside the "
+                   f"{spec.extent[0]:.2f} x {spec.extent[1]:.2f} m grid and are clamped to its border "
+                   "(--grid-extent auto fits the data)")
+    dists, speeds, states, sp_all, acc_all, jerk_all = [], [], [], [], [], []
+    for e in episodes:
+        uv = spec.plane_coords(e.hand)
+        speed, acc2, jerk2 = kinematics(e.t, uv, opts.time_smoothing)
+        dists.append(np.linalg.norm(uv - uv[-1], axis=1))
+        speeds.append(speed)
+        states.append(spec.to_states(e.hand))
+        sp_all.append(speed), acc_all.append(acc2), jerk_all.append(jerk2)
+    velocity = fit_velocity_profile(dists, speeds)
+    moments = cell_moments(spec, np.concatenate(states), np.concatenate(sp_all), np.concatenate(acc_all),
+                           np.concatenate(jerk_all), smoothing=opts.cell_smoothing)
+    start = np.mean([e.hand[0] for e in episodes], axis=0)
+    raw = np.concatenate([raw_features(spec, moments, np.array(velocity["coef"]), start, gs.positions, opts.path_scale)
+                          .reshape(-1, len(FEATURE_NAMES)) for gs in goal_sets.values()])
+    scaler = FeatureScaler.fit(raw)
+    if kind == "grid":
+        reward = LinearReward(len(FEATURE_NAMES), bias=-1.0)
+    else:
+        reward = MLPReward(len(FEATURE_NAMES), opts.hidden, seed=opts.seed)
+    model = GridGoalModel(kind, spec, reward, start=start, moments=moments, velocity=velocity, scaler=scaler,
+                          path_scale=opts.path_scale, horizon=max(opts.horizon, 1), goal_radius=opts.goal_radius,
+                          lapse=opts.lapse)
+    if opts.horizon <= 0:  # from the walks themselves, so every training walk fits
+        model.horizon = 10 ** 6
+        lengths = []
+        for e in episodes:
+            goals = dataset.goals_of(e)
+            tw = training_walk(model, e, goals.positions, goals.index(e.goal))
+            if tw is not None:
+                lengths.append(len(tw[0]) - 1)
+        model.horizon = max(int(math.ceil(1.25 * max(lengths, default=spec.shape[1]))), 2)
+    return model
+
+
+# ---------------------------------------------------------------------- objectives and Adam
+def evaluate(model: GridGoalModel, batches: list[GoalSetBatch], which: str, l2: float = 0.0,
+             with_grad: bool = True) -> tuple[float, list[np.ndarray]]:
+    """Mean log-likelihood over every walk (or prefix) of every goal set, minus the l2 prior,
+    and its gradient with respect to the reward parameters."""
+    total_n = sum(len(b.walks) if which == "trajectory" else len(b.prefix_steps) for b in batches)
+    if total_n == 0:
+        raise ValueError(f"no usable training walks for the {which} objective")
+    value = 0.0
+    grads = [np.zeros_like(p) for p in model.reward.params]
+    for b in batches:
+        if which == "trajectory":
+            n = len(b.walks)
+            if n == 0:
+                continue
+            v, g = model.objective(b.positions, b.walks, b.goal_index, "trajectory")
+        else:
+            n = len(b.prefix_steps)
+            if n == 0:
+                continue
+            v, g = model.objective(b.positions, b.prefix_walks, b.prefix_goal, "goal", b.prefix_steps)
+        value += v * n / total_n
+        for acc, gi in zip(grads, g):
+            acc += gi * n / total_n
+    penalty = _penalty(model, l2)
+    grads = [g - l2 * p for g, p in zip(grads, model.reward.params)]
+    return value - penalty, grads
+
+
+def _penalty(model: GridGoalModel, l2: float) -> float:
+    return 0.5 * l2 * sum(float(np.sum(p * p)) for p in model.reward.params)
+
+
+class Adam:
+    """Adam ascent (Kingma & Ba 2015) on a list of arrays; deterministic."""
+
+    def __init__(self, params: list[np.ndarray], lr: float, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8):
+        self.lr, self.b1, self.b2, self.eps = lr, b1, b2, eps
+        self.m = [np.zeros_like(p) for p in params]
+        self.v = [np.zeros_like(p) for p in params]
+        self.t = 0
+
+    def step(self, params: list[np.ndarray], grads: list[np.ndarray]) -> list[np.ndarray]:
+        self.t += 1
+        out = []
+        for i, (p, g) in enumerate(zip(params, grads)):
+            self.m[i] = self.b1 * self.m[i] + (1 - self.b1) * g
+            self.v[i] = self.b2 * self.v[i] + (1 - self.b2) * g * g
+            mh = self.m[i] / (1 - self.b1**self.t)
+            vh = self.v[i] / (1 - self.b2**self.t)
+            out.append(p + self.lr * mh / (np.sqrt(vh) + self.eps))
+        return out
+
+
+def optimise(model: GridGoalModel, train: list[GoalSetBatch], valid: list[GoalSetBatch], which: str, steps: int,
+             opts: GridOptions, history: list, floor: float | None = None) -> list[np.ndarray]:
+    """Adam on one objective; returns the parameters with the best validation score of that
+    objective among the checkpoints whose training score is at least ``floor``."""
+    lr = opts.lr if opts.lr > 0 else DEFAULT_LR[model.kind]
+    adam = Adam(model.reward.params, lr)
+    best_score, best = -np.inf, [p.copy() for p in model.reward.params]
+    t0 = time.perf_counter()
+    for step in range(steps + 1):
+        train_value, grads = evaluate(model, train, which, opts.l2)
+        if not np.isfinite(train_value):
+            raise FloatingPointError(f"{which} objective became non-finite at step {step}")
+        if step % opts.validate_every == 0 or step == steps:
+            score = evaluate(model, valid, which)[0] if valid else train_value
+            unpenalised = train_value + _penalty(model, opts.l2)
+            if score > best_score and (floor is None or unpenalised >= floor):
+                best_score, best = score, [p.copy() for p in model.reward.params]
+        history.append({"objective": which, "step": step, "train": train_value})
+        if step % 25 == 0 or step == steps:
+            _log(opts, f"  {model.kind} {which:>10} step {step:4d}/{steps}  train {train_value: .5f}  "
+                       f"best valid {best_score: .5f}  ({time.perf_counter() - t0:.1f} s)")
+        if step == steps:
+            break
+        model.reward.params = adam.step(model.reward.params, grads)
+    model.reward.params = best
+    return best
+
+
+def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_eps: list[Episode],
+                   opts: GridOptions) -> GridGoalModel:
+    """Train a grid (linear reward) or MEDIRL (MLP reward) goal model; see the module docstring."""
+    if opts.objective not in ("trajectory", "goal", "both"):
+        raise ValueError(f"objective must be trajectory, goal or both, got {opts.objective!r}")
+    if not opts.fractions or any(not 0 < f <= 1 for f in opts.fractions):
+        raise ValueError("fractions must be numbers in (0, 1]")
+    t_start = time.perf_counter()
+    model = initial_model(kind, dataset, train_eps, opts)
+    train, dropped = build_batches(model, dataset, train_eps, opts.fractions)
+    valid, dropped_valid = build_batches(model, dataset, valid_eps, opts.fractions) if valid_eps else ([], 0)
+    n_train = sum(len(b.walks) for b in train)
+    _log(opts, f"{kind}: grid {model.spec.shape[0]}x{model.spec.shape[1]} over "
+               f"{model.spec.extent[0]:.2f}x{model.spec.extent[1]:.2f} m, horizon {model.horizon}, "
+               f"{n_train} training walks ({dropped} left out), "
+               f"{sum(len(b.walks) for b in valid)} validation walks ({dropped_valid} left out), objective {opts.objective}")
+    _log(opts, "  speed against distance to the end point (Mitra Table 1): per-reach fits averaged | pooled fit")
+    for name, row in model.velocity["table"].items():
+        _log(opts, f"  {name:>9}: average R^2 {_fmt(row['average_r2'])}, average error "
+                   f"{_fmt(row['average_rmse_cm_s'], 2)} cm/s | R^2 {_fmt(row['r2'])}, error {row['rmse_cm_s']:.2f} cm/s")
+    history: list = []
+    losses: dict[str, float] = {}
+    if opts.objective in ("trajectory", "both"):
+        optimise(model, train, valid, "trajectory", opts.steps_trajectory, opts, history)
+    if opts.objective in ("goal", "both"):
+        start_params = [p.copy() for p in model.reward.params]
+        start_goal = evaluate(model, train, "goal")[0]
+        losses["start_train_goal_loglik"] = start_goal
+        optimise(model, train, valid, "goal", opts.steps_goal, opts, history,
+                 floor=start_goal if opts.objective == "both" else None)
+        if opts.objective == "both" and evaluate(model, train, "goal")[0] < start_goal:
+            model.reward.params = start_params  # never end below the trajectory start (Gaurav 3.1)
+    losses["train_trajectory_loglik"] = evaluate(model, train, "trajectory")[0]
+    losses["train_goal_loglik"] = evaluate(model, train, "goal")[0]
+    if valid:
+        losses["valid_trajectory_loglik"] = evaluate(model, valid, "trajectory")[0]
+        losses["valid_goal_loglik"] = evaluate(model, valid, "goal")[0]
+    seconds = time.perf_counter() - t_start
+    model.training = {
+        "objective": opts.objective,
+        "dataset": dataset.name,
+        "episodes": {"train": n_train, "train_left_out": dropped, "valid": sum(len(b.walks) for b in valid)},
+        "steps": {"trajectory": opts.steps_trajectory if opts.objective != "goal" else 0,
+                  "goal": opts.steps_goal if opts.objective != "trajectory" else 0},
+        "fractions": list(opts.fractions),
+        "lr": opts.lr if opts.lr > 0 else DEFAULT_LR[kind],
+        "l2": opts.l2,
+        "final_losses": losses,
+        "seed": opts.seed,
+        "seconds": round(seconds, 2),
+    }
+    model.clear_cache()
+    _log(opts, f"{kind} done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items()))
+    return model
+
+
+def split_for_training(dataset: Dataset) -> tuple[list[Episode], list[Episode]]:
+    train = dataset.split("train") or list(dataset.episodes)
+    return train, dataset.split("valid")
+
+
+def train_grid(dataset: Dataset, kind: str, args: argparse.Namespace) -> dict:
+    """The model-file dict of a grid or MEDIRL model trained on ``dataset`` (``intentd train``)."""
+    opts = GridOptions.from_args(args)
+    train_eps, valid_eps = split_for_training(dataset)
+    return fit_grid_model(dataset, kind, train_eps, valid_eps, opts).to_dict()
+
+
+def fit_grid(train: list[Episode], dataset: Dataset, kind: str = "grid", objective: str = "both", seed: int = 0,
+             valid_episodes: list[Episode] | None = None, **options) -> GridGoalModel:
+    """Factory for ``intentd eval``: a trained :class:`GridGoalModel` (a ``GoalPredictor``)."""
+    opts = GridOptions(objective=objective, seed=seed, **options)
+    return fit_grid_model(dataset, kind, train, valid_episodes or [], opts)
