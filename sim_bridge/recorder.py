@@ -281,8 +281,8 @@ class Recorder:
         for name, p, q in zip(names, positions, quats):
             self.rec.log(f"world/robot/{part(name)}", rr.Transform3D(translation=p, quaternion=_xyzw(q)))
         if robot.has_scene:
-            block_q = robot.data.xquat[robot._block]
-            self.rec.log("world/block", rr.Transform3D(translation=robot.block_position(), quaternion=_xyzw(block_q)))
+            block_p, block_q = robot.block_pose()
+            self.rec.log("world/block", rr.Transform3D(translation=block_p, quaternion=_xyzw(block_q)))
 
     # ------------------------------------------------------------------ plots
     def log_probabilities(self, ids: Sequence[str], probabilities: np.ndarray) -> None:

@@ -22,10 +22,12 @@ Control, one tick of ``dt`` (default 10 ms, physics at the model's 2 ms: 5 subst
        e  = s - p(q)                              (position error of the gripper site)
        J  = d p / d q                             (3 x 6, pinocchio computeFrameJacobian,
                                                    LOCAL_WORLD_ALIGNED, linear rows)
-       dq = J^T (J J^T + lambda^2 I)^-1 e + (I - J^+ J) k_null (q_home - q)
+       dq = J^T (J J^T + lambda^2 I)^-1 e + (I - J^+ J) k_null (q_home - q),  J^+ = J^T (J J^T)^-1
        q  = clip(q + dq, q_min, q_max)            (joint limits by projection)
 
-   The null-space term keeps the three redundant degrees of freedom near a home posture.
+   The null-space term keeps the three redundant degrees of freedom near a home posture. The
+   3 x 3 inverses are closed-form (:func:`inverse_3x3`): ``np.linalg.solve`` costs ~9 us a call
+   here, more than the pinocchio Jacobian.
 4. The joint command goes to MuJoCo position servos (``kp (q_cmd - q) - kv qdot``) with two
    feed-forward terms in ``qfrc_applied`` at every physics substep:
    gravity compensation ``g(q)`` (pinocchio ``computeGeneralizedGravity``; it equals MuJoCo's
@@ -70,6 +72,18 @@ _GEOM_TYPES = {
 def arm_xml_path() -> Path:
     """Path of the shipped arm model (package data)."""
     return Path(str(resources.files("intentd.sim_bridge") / "assets" / ARM_XML))
+
+
+def inverse_3x3(m: np.ndarray) -> np.ndarray:
+    """Inverse of a 3 x 3 matrix by its adjugate, ``adj(M) / det(M)`` (no LAPACK call overhead)."""
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    co = (e * i - f * h, f * g - d * i, d * h - e * g)
+    det = a * co[0] + b * co[1] + c * co[2]
+    if det == 0.0:
+        raise np.linalg.LinAlgError("singular 3 x 3 matrix")
+    return np.array(
+        [[co[0], c * h - b * i, b * f - c * e], [co[1], a * i - c * g, c * d - a * f], [co[2], b * g - a * h, a * e - b * d]]
+    ) / det
 
 
 def trapezoid_time(distance: np.ndarray | float, v_max: float, a_max: float) -> np.ndarray:
@@ -324,21 +338,21 @@ class Robot:
         lam2 = lim.ik_damping**2
         eye3 = np.eye(3)
         err = np.inf
+        model, data, frame = self.pin_model, self.pin_data, self._frame
         for it in range(n + 1):
-            pin.framesForwardKinematics(self.pin_model, self.pin_data, q)
-            e = target - self.pin_data.oMf[self._frame].translation
-            err = float(np.linalg.norm(e))
+            # One kinematics pass gives the Jacobian and (with updateFramePlacement) the site pose.
+            J = pin.computeFrameJacobian(model, data, q, frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3]
+            e = target - pin.updateFramePlacement(model, data, frame).translation
+            err = float(np.sqrt(e @ e))
             if err < lim.ik_tol or it == n:
                 break
-            J = pin.computeFrameJacobian(
-                self.pin_model, self.pin_data, q, self._frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-            )[:3]
             JJt = J @ J.T
-            dq = J.T @ np.linalg.solve(JJt + lam2 * eye3, e)
-            # Null-space posture term: (I - J^+ J) k (q_home - q), J^+ = J^T (J J^T)^-1.
+            dq = J.T @ (inverse_3x3(JJt + lam2 * eye3) @ e)
+            # Null-space posture term (I - J^+ J) k (q_home - q) with J^+ = J^T (J J^T)^-1
+            # (a tiny ridge keeps it defined at singularities).
             posture = lim.ik_null_gain * (HOME_Q - q)
-            dq += posture - J.T @ np.linalg.solve(JJt + 1e-9 * eye3, J @ posture)
-            q = np.clip(q + dq, self.q_min, self.q_max)
+            dq += posture - J.T @ (inverse_3x3(JJt + 1e-9 * eye3) @ (J @ posture))
+            q = np.minimum(np.maximum(q + dq, self.q_min), self.q_max)
         return IKResult(q=q, iterations=it, error=err, converged=err < lim.ik_tol)
 
     # ------------------------------------------------------------------ control
@@ -464,6 +478,12 @@ class Robot:
         self.data.qvel[dadr : dadr + 6] = 0.0
         self._weld_to(self._weld_hand, self._hand, self._block)
         mujoco.mj_forward(self.model, self.data)
+
+    def block_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """The block's position (3,) and orientation (4,, w x y z) in the workspace frame."""
+        if not self.has_scene:
+            raise RuntimeError("robot loaded without the handover scene")
+        return self.data.xpos[self._block].copy(), self.data.xquat[self._block].copy()
 
     def grasp(self) -> None:
         """Take the block: weld it to the gripper where it is, and the hand lets go."""

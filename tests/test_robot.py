@@ -242,3 +242,14 @@ def test_respawn_block_puts_a_new_block_in_the_hand(fresh: Robot) -> None:
         fresh.set_hand(hand + [0.0, 0.1, 0.0])
         fresh.hold()
     np.testing.assert_allclose(fresh.block_position(), hand + [0.0, 0.1, 0.0], atol=2e-3)
+
+
+def test_inverse_3x3() -> None:
+    from intentd.sim_bridge.robot import inverse_3x3
+
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        M = rng.normal(size=(3, 3))
+        np.testing.assert_allclose(inverse_3x3(M) @ M, np.eye(3), atol=1e-9)
+    with pytest.raises(np.linalg.LinAlgError):
+        inverse_3x3(np.ones((3, 3)))
