@@ -886,8 +886,9 @@ class ErrorReport(_Message):
 
 @dataclass(frozen=True, kw_only=True)
 class RobotState(_Message):
-    """The robot bridge's state: ``joints`` (rad or m), ``gripper`` opening (m, 0..1),
-    ``holding`` an object, the behaviour ``phase``, and the planned ``takeover`` point (m)."""
+    """The robot bridge's state: ``joints`` (rad or m), normalised ``gripper`` opening (0 closed,
+    1 fully open), ``holding`` an object, the behaviour ``phase``, and the planned ``takeover``
+    point (m)."""
 
     KIND: ClassVar[str] = "robot-state"
     t: float
