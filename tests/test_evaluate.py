@@ -216,3 +216,18 @@ def test_help_lists_the_methods(capsys):
         main(["eval", "--help"])
     assert exit_info.value.code == 0
     assert "goal_likelihood+gaze" in capsys.readouterr().out
+
+
+def test_high_rate_gaze_is_averaged_to_30_hz_before_fixation_detection():
+    # 120 Hz gaze on the true goal with 1 cm noise per frame: frame-to-frame speed ~1.7 m/s is
+    # above the I-VT threshold, the 4-frame average (~0.2 m/s) is below it (Mitra section 4)
+    rng = np.random.default_rng(9)
+    e = toy_dataset(0, 1).episodes[0]
+    e.gaze_t = np.arange(e.t[0], e.t[-1], 1 / 120)
+    e.gaze = GOALS.positions[GOALS.index(e.goal)] + rng.normal(0, 0.01, (len(e.gaze_t), 3))
+    averaged = ev.episode_gaze_prior(e, GOALS)
+    raw = ev.episode_gaze_prior(e, GOALS, rate_hz=None)
+    assert np.argmax(averaged[-1]) == GOALS.index(e.goal) and averaged[-1].max() > 0.8
+    np.testing.assert_allclose(raw[-1], 1 / 3)  # no fixation survives the raw noise
+    cut = ev.cut_episode(e, e.t[len(e.t) // 2])
+    np.testing.assert_allclose(ev.episode_gaze_prior(cut, GOALS), averaged[: len(cut.t)])  # causal

@@ -59,20 +59,34 @@ class Method:
 # Gaze predictors (Mitra eq. 1, 2) around the gaze pipeline of ``intentd.daemon.gaze``
 
 
-def _gaze_prior_function():
+#: Gaze is averaged down to about this rate before fixation detection (Mitra section 4: 120 Hz
+#: gaze averaged over 4 frames to 30 Hz); raw high-rate tracker noise breaks velocity thresholds.
+GAZE_RATE_HZ = 30.0
+
+
+def _gaze_functions():
     try:
-        from intentd.daemon.gaze import gaze_prior_at
+        from intentd.daemon.gaze import downsample_average, gaze_prior_at
     except ImportError as exc:
         raise MethodUnavailable(f"needs intentd.daemon.gaze.gaze_prior_at ({exc})") from exc
-    return gaze_prior_at
+    return downsample_average, gaze_prior_at
 
 
-def episode_gaze_prior(episode: Episode, goals: GoalSet, **options) -> np.ndarray:
-    """(T, G) gaze prior (Mitra eq. 1, AFD with a uniform floor) available at each hand sample."""
+def episode_gaze_prior(episode: Episode, goals: GoalSet, *, rate_hz: float | None = GAZE_RATE_HZ, **options) -> np.ndarray:
+    """(T, G) gaze prior (Mitra eq. 1, AFD with a uniform floor) available at each hand sample.
+
+    The gaze is first averaged over blocks of round(gaze rate / ``rate_hz``) frames (none when
+    that is 1, or ``rate_hz`` is None); a block is dated by its last frame, so it stays causal.
+    """
     if episode.gaze_t is None or episode.gaze is None or len(episode.gaze_t) == 0:
         raise ValueError(f"episode {episode.episode!r} has no gaze samples")
-    gaze_prior_at = _gaze_prior_function()
-    return gaze_prior_at(episode.t, episode.gaze_t, episode.gaze, goals.positions, **options)
+    downsample_average, gaze_prior_at = _gaze_functions()
+    gaze_t, gaze = np.asarray(episode.gaze_t, dtype=float), np.asarray(episode.gaze, dtype=float)
+    if rate_hz and len(gaze_t) > 1:
+        factor = int(round(1.0 / (float(np.median(np.diff(gaze_t))) * rate_hz)))
+        if factor > 1:  # fewer frames than a block: no gaze yet, as in the whole-episode call
+            gaze_t, gaze = downsample_average(gaze_t, gaze, factor)
+    return gaze_prior_at(episode.t, gaze_t, gaze, goals.positions, **options)
 
 
 class GazeOnlyPredictor:
@@ -84,7 +98,7 @@ class GazeOnlyPredictor:
         self.gaze_options = gaze_options
 
     def fit(self, episodes: list[Episode], dataset: Dataset):
-        _gaze_prior_function()  # fail at fit time, not on the first test episode
+        _gaze_functions()  # fail at fit time, not on the first test episode
         self.n_train_episodes_ = len(episodes)  # nothing to learn: the AFD prior has no parameters
         return self
 
@@ -151,7 +165,7 @@ def _gaze_only(train: list[Episode], dataset: Dataset, seed: int, valid_episodes
 
 def _with_gaze(hand_fit):
     def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
-        _gaze_prior_function()  # report a missing gaze pipeline before spending time on training
+        _gaze_functions()  # report a missing gaze pipeline before spending time on training
         return GazeFusedPredictor(hand_fit(train, dataset, seed, valid_episodes=valid_episodes))
 
     return fit
