@@ -94,6 +94,30 @@ def test_protocol_md_examples_are_the_vectors():
             assert shown == case.get("decoded", {"error": case.get("error"), "field": case.get("field")})
 
 
+def test_protocol_md_documents_every_field_reason_and_key():
+    import dataclasses
+
+    from intentd.protocol import keys
+
+    text = PROTOCOL_MD.read_text()
+    sections = re.split(r"\n### 4\.\d+ ", text)
+    for kind, cls in m.MESSAGE_TYPES.items():
+        section = next(s for s in sections if s.startswith(f"`{kind}`"))
+        documented = section if cls is not m.Belief else section + next(s for s in sections if s.startswith("`prediction`"))
+        for f in dataclasses.fields(cls):
+            if f.name not in ("t", "seq"):
+                assert f"`{f.name}`" in documented, (kind, f.name)
+    for f in dataclasses.fields(m.Forecast):
+        assert f"| `{f.name}` |" in text, f.name
+    table = text.split("## 6.")[1].split("## 7.")[0]
+    for reason in set(m.REASONS) - {"internal-error"}:
+        assert f"| `{reason}` |" in table, reason
+    for kind in keys.SUBJECT_KINDS:
+        assert f"`{{prefix}}/{{subject}}/{kind}`" in text, kind
+    for kind in keys.DAEMON_KINDS:
+        assert f"`{{prefix}}/@daemon/{{daemon_id}}/{kind}`" in text, kind
+
+
 # --- vector sources -------------------------------------------------------------------------------
 
 
