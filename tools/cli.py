@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("intentd.tools.calibrate", "fit a camera-to-workspace affine map from point pairs"),
     "run": ("intentd.daemon.main", "run the prediction daemon over Zenoh"),
     "view": ("intentd.sim_bridge.view", "record the daemon's topics into a rerun recording"),
-    "demo": ("intentd.sim_bridge.demo", "the live handover demo: daemon, robot and simulated human"),
+    "demo": ("intentd.tools.demo_offline", "the main job end to end on embedded defaults"),
 }
 
 # command -> {sub-command: (module, help)}
