@@ -143,3 +143,34 @@ def test_lead_time_on_a_built_posterior():
     assert m.lead_time(t, np.array(rows_tie), true) == pytest.approx(1.0 - 0.8)
     assert m.lead_time(t, np.array([right_row] * 11), true) == pytest.approx(1.0)
     assert m.lead_time(t, np.array([right_row] * 10 + [wrong_row]), true) == 0.0
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.extra.numpy import arrays  # noqa: E402
+
+
+@st.composite
+def posteriors(draw):
+    n = draw(st.integers(1, 12))
+    g = draw(st.integers(1, 5))
+    raw = draw(arrays(float, (n, g), elements=st.floats(0, 1, allow_nan=False)))
+    raw = np.round(raw, 1) + 1e-3  # coarse values: ties happen often
+    y = draw(arrays(np.int64, n, elements=st.integers(0, g - 1)))
+    return raw / raw.sum(axis=1, keepdims=True), y
+
+
+@settings(max_examples=60, deadline=None)
+@given(posteriors(), st.randoms(use_true_random=False))
+def test_measures_are_bounded_and_do_not_depend_on_goal_order(case, rnd):
+    proba, y = case
+    scores = m.score_fraction(proba, y)
+    assert 0 <= scores["accuracy"] <= 1 and 0 <= scores["brier"] <= 2 and 0 <= scores["ece"] <= 1
+    assert scores["log_loss"] >= 0 and 0 <= scores["mean_p_true"] <= 1
+    np.testing.assert_allclose(m.map_weights(proba).sum(axis=1), 1.0)
+    order = list(range(proba.shape[1]))
+    rnd.shuffle(order)
+    relabel = np.argsort(order)  # new column of each old goal
+    permuted = m.score_fraction(proba[:, order], relabel[y])
+    for key, value in scores.items():
+        assert permuted[key] == pytest.approx(value, abs=1e-12), key
