@@ -351,9 +351,10 @@ def _from_array_map(value: Mapping, field: str, ndim: int) -> np.ndarray:
 
 
 def _array(
-    value: object, field: str, shape: tuple[int | None, ...], bound: float = math.inf
+    value: object, field: str, shape: tuple[int | None, ...], bound: float = math.inf, lower: float | None = None
 ) -> np.ndarray:
-    """A read-only float64 array of ``shape`` (None = any length >= 1), finite, |x| <= bound.
+    """A read-only float64 array of ``shape`` (None = any length >= 1), finite, within
+    [lower, bound] (``lower`` defaults to -bound).
 
     Accepts a numpy array (float64 is not copied), nested lists or tuples, or an array map.
     """
@@ -379,8 +380,9 @@ def _array(
         lo, hi = float(array.min()), float(array.max())
         if not (math.isfinite(lo) and math.isfinite(hi)):
             raise MessageError("not-finite", field, "holds NaN or infinity")
-        if lo < -bound or hi > bound:
-            raise MessageError("out-of-range", field, f"a component exceeds {bound} in magnitude")
+        low = -bound if lower is None else lower
+        if lo < low or hi > bound:
+            raise MessageError("out-of-range", field, f"a component lies outside [{low}, {bound}]")
     if array.flags.writeable:
         array = array.view()
         array.flags.writeable = False
@@ -730,9 +732,7 @@ class Prediction(_Message):
         _set(self, "goal_set", _key_name(self.goal_set, "goal_set", _keys.validate_goal_set))
         ids = _ids(self.ids, "ids")
         _set(self, "ids", ids)
-        prob = _array(self.prob, "prob", (len(ids),), 1.0)
-        if (prob < 0).any():
-            raise MessageError("out-of-range", "prob", "a probability is negative")
+        prob = _array(self.prob, "prob", (len(ids),), 1.0, lower=0.0)
         total = float(prob.sum())
         if abs(total - 1.0) > PROB_SUM_TOL:
             raise MessageError("bad-value", "prob", f"probabilities sum to {total!r}, not 1")
@@ -774,9 +774,7 @@ class Belief(Prediction):
     def __post_init__(self) -> None:
         super().__post_init__()
         _set(self, "steps", _uint(self.steps, "steps"))
-        log_prob = _array(self.log_prob, "log_prob", (len(self.ids),))
-        if (log_prob > LOG_PROB_TOL).any():
-            raise MessageError("out-of-range", "log_prob", "a log probability is positive")
+        log_prob = _array(self.log_prob, "log_prob", (len(self.ids),), LOG_PROB_TOL, lower=-math.inf)
         if np.abs(np.exp(log_prob) - self.prob).max() > LOG_PROB_TOL:
             raise MessageError("bad-value", "log_prob", "exp(log_prob) disagrees with prob")
         _set(self, "log_prob", log_prob)
