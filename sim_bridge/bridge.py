@@ -40,7 +40,9 @@ from intentd.protocol import messages as msgs
 from intentd.sim_bridge.handover import HandoverBehaviour, HandoverConfig, HandoverPrediction
 from intentd.sim_bridge.robot import Robot
 
-EVENT_NAMES = {"approach": "plan", "replan": "replan", "grasp": "takeover", "done": "deliver", "missed": "miss"}
+# behaviour event -> protocol RobotEvent.event (a fallback to the resting hand is a re-plan)
+EVENT_NAMES = {"approach": "plan", "replan": "replan", "recover": "replan", "grasp": "takeover", "done": "deliver",
+               "missed": "miss"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -16,10 +16,13 @@ trajectory for takeover and delivers the block to the predicted target by the us
 * **Phases** (:class:`HandoverBehaviour`): ``idle`` until the MAP probability reaches
   ``threshold`` (default 0.8); ``approach`` the takeover point; ``wait`` there; the hand inside
   ``capture_radius`` of the gripper (in approach or wait) means the block is taken: ``carry`` it to
-  above the target, ``deliver`` (lower, release, let it settle), ``done``. ``missed`` when the hand
-  comes to rest (speed below ``still_speed`` for ``still_time``) or the reach is declared over
-  without a capture. The delivery target is the MAP goal at the moment of capture (after the
-  hand lets go its motion says nothing more about the goal).
+  above the target, ``deliver`` (lower, release, let it settle), ``done``. When the hand comes to rest
+  (speed below ``still_speed`` for ``still_time``) uncaught, the robot falls back to the
+  baseline's move and goes to the resting hand (a ``recover`` event; ``recover=False`` turns this
+  off); ``missed`` when that is off, the hand rests out of reach, or ``recover_timeout`` passes.
+  The delivery target is the MAP goal at the moment of capture (after the hand lets go its
+  motion says nothing more about the goal), or, after a fallback, the goal nearest the resting
+  hand (the reach is over and its end point is the better evidence).
 * **Waiting baseline** (``mode="wait"``): no prediction; wait for the hand to come to rest, go to
   it, take the block, deliver it to the goal nearest the resting hand.
 
@@ -171,6 +174,8 @@ class HandoverConfig:
     carry_height: float = 0.12  # m above the target while carrying
     place_clearance: float = 0.008  # m between block and table when released
     settle_time: float = 0.3  # s after release before done
+    recover: bool = True  # predictive mode: go to the hand if it comes to rest uncaught
+    recover_timeout: float = 3.0  # s to reach the resting hand before the episode counts as missed
     delivery_radius: float = 0.06  # m, block final position to goal for a delivery to count
     speed_smoothing: float = 0.3  # EMA weight of the newest hand speed estimate
 
@@ -222,9 +227,12 @@ class HandoverBehaviour:
         self.t_release: float | None = None
         self.plan: TakeoverChoice | None = None
         self.plan_goal: str | None = None
-        self.delivery_goal: str | None = None
+        self.delivery_goal: str | None = None  # where the robot carries the block
+        self.delivered_goal: str | None = None  # where the block came to rest (set when done)
         self.events: list[HandoverEvent] = []
         self.replans = 0
+        self.recovering = False  # predictive mode gave up on the plan and goes to the resting hand
+        self._t_recover = 0.0
         self._last_hand: tuple[float, np.ndarray] | None = None
         self._hand_speed = np.inf
         self._still_since: float | None = None
@@ -301,32 +309,7 @@ class HandoverBehaviour:
             self._last_prediction = prediction
 
         if self.phase in ("idle", "approach", "wait"):
-            if self.mode == "predict" and prediction is not None:
-                self._consider(prediction, now)
-            elif self.mode == "wait" and self.phase == "idle" and hand is not None and self.hand_at_rest(now):
-                self._hand_stopped_at = hand.copy()
-                self.plan = TakeoverChoice(-1, hand.copy(), now, now + float(robot.time_to_reach(hand)), True)
-                self.plan_goal = self._nearest_goal(hand)[0]
-                self._target = hand.copy()
-                self._enter("approach", now, goal=self.plan_goal, point=hand.tolist(), on_time=True)
-
-            gripper = robot.gripper_position()
-            if self.phase in ("approach", "wait") and hand is not None and np.linalg.norm(hand - gripper) <= cfg.capture_radius:
-                robot.grasp()
-                self.t_grasp = now
-                if self.mode == "predict":
-                    self.delivery_goal = self._last_prediction.map_goal if self._last_prediction else self.plan_goal
-                else:
-                    self.delivery_goal = self._nearest_goal(hand)[0]
-                self.events.append(HandoverEvent(now, "grasp", {"hand": hand.tolist()}))
-                self._enter("carry", now, goal=self.delivery_goal)
-                above = self._goal_position(self.delivery_goal) + [0.0, 0.0, cfg.carry_height]
-                self._target = robot.workspace.clamp(above - self._block_offset())[0]
-            elif self.phase == "approach" and np.linalg.norm(gripper - self._target) <= cfg.arrive_tolerance:
-                self._enter("wait", now, point=self._target.tolist())
-            elif self.mode == "predict" and hand is not None and self.hand_at_rest(now) and self._moved_since_onset(hand):
-                self._enter("missed", now, hand=hand.tolist())
-
+            self._tick_meet(now, hand, prediction)
         elif self.phase == "carry":
             if np.linalg.norm(robot.gripper_position() - self._target) <= cfg.arrive_tolerance:
                 # Lower until the block (not the gripper) is place_clearance above the goal,
@@ -342,12 +325,61 @@ class HandoverBehaviour:
                 self._target = self._target + np.array([0.0, 0.0, cfg.carry_height])
             elif self.t_release is not None and now - self.t_release >= cfg.settle_time:
                 goal, dist = self._nearest_goal(robot.block_position())
-                self._enter("done", now, delivered=goal if dist <= cfg.delivery_radius else None)
+                self.delivered_goal = goal if dist <= cfg.delivery_radius else None
+                self._enter("done", now, delivered=self.delivered_goal)
 
         report = robot.step_to(self._target)
         if report.clamped and (not self.events or self.events[-1].kind != "clamped"):
             self.events.append(HandoverEvent(now, "clamped", {"requested": report.requested.tolist()}))
         return report
+
+    def _tick_meet(self, now: float, hand: np.ndarray | None, prediction: HandoverPrediction | None) -> None:
+        """idle / approach / wait: plan from predictions, capture the block, or fall back."""
+        cfg, robot = self.config, self.robot
+        if self.mode == "predict" and prediction is not None and not self.recovering:
+            self._consider(prediction, now)
+        if hand is None:
+            return
+        gripper = robot.gripper_position()
+        if self.phase in ("approach", "wait") and np.linalg.norm(hand - gripper) <= cfg.capture_radius:
+            robot.grasp()
+            self.t_grasp = now
+            if self.mode == "predict" and not self.recovering and self._last_prediction is not None:
+                self.delivery_goal = self._last_prediction.map_goal
+            else:  # the reach is over: where the hand came to rest is the best evidence
+                self.delivery_goal = self._nearest_goal(hand)[0]
+            self.events.append(HandoverEvent(now, "grasp", {"hand": hand.tolist()}))
+            self._enter("carry", now, goal=self.delivery_goal)
+            above = self._goal_position(self.delivery_goal) + [0.0, 0.0, cfg.carry_height]
+            self._target = robot.workspace.clamp(above - self._block_offset())[0]
+            return
+        if self.recovering:
+            self._target = hand.copy()  # follow the resting hand
+            if now - self._t_recover > cfg.recover_timeout:
+                self._enter("missed", now, hand=hand.tolist())
+            return
+        if self.phase == "approach" and np.linalg.norm(gripper - self._target) <= cfg.arrive_tolerance:
+            self._enter("wait", now, point=self._target.tolist())
+            return
+        at_rest = self.hand_at_rest(now) and self._moved_since_onset(hand)
+        if not at_rest or (self.mode == "wait" and self.phase != "idle"):
+            return
+        reachable = bool(robot.workspace.contains(hand[None])[0])
+        if self.mode == "predict" and (not cfg.recover or not reachable):
+            self._enter("missed", now, hand=hand.tolist())
+            return
+        # Go to the resting hand: the baseline's whole behaviour, the predictive one's fallback.
+        self._hand_stopped_at = hand.copy()
+        self.plan = TakeoverChoice(-1, hand.copy(), now, now + float(robot.time_to_reach(hand)), True)
+        self.plan_goal = self._nearest_goal(hand)[0]
+        self._target = hand.copy()
+        if self.mode == "predict":
+            self.recovering, self._t_recover = True, now
+            self.events.append(HandoverEvent(now, "recover", {"goal": self.plan_goal, "point": hand.tolist()}))
+        if self.phase == "idle":
+            self._enter("approach", now, goal=self.plan_goal, point=hand.tolist(), on_time=self.mode == "wait")
+        else:
+            self.phase = "approach"
 
     def _block_offset(self) -> np.ndarray:
         """Block centre relative to the gripper site (fixed while it is welded to the gripper)."""
@@ -378,6 +410,7 @@ class EpisodeResult:
     correct_delivery: bool
     final_phase: str
     replans: int
+    recovered: bool  # took the block only by going to the resting hand
     events: list[HandoverEvent]
     block_position: np.ndarray
 
@@ -453,9 +486,7 @@ def run_episode(
             visible += 1
         behaviour.tick(t, hand_at(t, times, hand), pred)
         t += dt
-    delivered = None
-    if behaviour.phase == "done":
-        delivered = behaviour.events[-1].detail.get("delivered")
+    delivered = behaviour.delivered_goal
     return EpisodeResult(
         mode=mode,
         success=behaviour.t_grasp is not None,
@@ -464,6 +495,7 @@ def run_episode(
         correct_delivery=delivered == true_goal,
         final_phase=behaviour.phase,
         replans=behaviour.replans,
+        recovered=behaviour.recovering and behaviour.t_grasp is not None,
         events=list(behaviour.events),
         block_position=robot.block_position(),
     )
@@ -493,8 +525,8 @@ def evaluate_episodes(robot: Robot, episodes, goals_of, source_for, config: Hand
     """Predictive behaviour against the waiting baseline over many reaches.
 
     ``goals_of(episode) -> GoalSet``; ``source_for(episode, goals) -> PredictionSource`` (a fresh
-    one per episode). Returns the per-episode comparisons and a summary: success and correct
-    delivery rates of both behaviours, median handover times, and the median and mean time saved
+    one per episode). Returns the per-episode comparisons and a summary: success, correct
+    delivery and fallback (``recovered``) rates of both behaviours, median handover times, and the median and mean time saved
     over the episodes where both handed over.
     """
     results = []
@@ -509,6 +541,7 @@ def evaluate_episodes(robot: Robot, episodes, goals_of, source_for, config: Hand
         summary[mode] = {
             "success_rate": float(np.mean([r.success for r in runs])) if runs else float("nan"),
             "correct_delivery_rate": float(np.mean([r.correct_delivery for r in runs])) if runs else float("nan"),
+            "recovered_rate": float(np.mean([r.recovered for r in runs])) if runs else float("nan"),
             "median_handover_s": float(np.median(times)) if times else float("nan"),
         }
     saved = [r["time_saved"] for r in results if r["time_saved"] is not None]

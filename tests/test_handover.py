@@ -183,26 +183,65 @@ def test_map_switch_replans_and_delivers_to_the_new_goal(robot: Robot) -> None:
     assert res.success and res.delivered_goal == "red" and res.correct_delivery
 
 
-def test_low_confidence_never_moves_and_misses(robot: Robot) -> None:
+def test_low_confidence_never_plans_and_falls_back_to_the_resting_hand(robot: Robot) -> None:
     true = GOALS.index("red")
     times, hand = hand_samples(true)
     unsure = lambda progress: np.array([0.1, 0.1, 0.7, 0.1])  # below the 0.8 threshold
-    res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(unsure))
-    assert not any(e.kind == "approach" for e in res.events)
-    assert res.final_phase == "missed" and not res.success and not res.correct_delivery
-    # With a lower threshold the same predictions are enough.
+    strict = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(unsure),
+                         config=HandoverConfig(recover=False))
+    assert not any(e.kind == "approach" for e in strict.events)
+    assert strict.final_phase == "missed" and not strict.success and not strict.correct_delivery
+    # By default the robot goes to the hand once it rests, as the baseline would.
+    fallback = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(unsure))
+    kinds = [e.kind for e in fallback.events]
+    assert kinds.index("recover") < kinds.index("approach") < kinds.index("grasp")
+    assert fallback.success and fallback.recovered and fallback.correct_delivery
+    assert fallback.handover_time > REACH_TIME  # only after the hand stopped
+    # With a lower threshold the same predictions are enough to meet the hand on its way.
     res = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=scripted_predictions(unsure),
                       config=HandoverConfig(threshold=0.6))
-    assert res.success and res.correct_delivery
+    assert res.success and res.correct_delivery and not res.recovered
+    assert res.handover_time < fallback.handover_time
 
 
-def test_wrong_confident_prediction_misses_the_hand(robot: Robot) -> None:
+def test_wrong_confident_prediction_misses_the_hand_then_recovers(robot: Robot) -> None:
     true = GOALS.index("red")
     times, hand = hand_samples(true)
+    wrong = scripted_predictions(confident_in(GOALS.index("yellow")))
+    strict = run_episode(robot, times, hand, GOALS, POSITIONS, "red", predictions=wrong,
+                         config=HandoverConfig(recover=False))
+    assert strict.final_phase == "missed" and not strict.success and strict.handover_time is None
+    assert next(e for e in strict.events if e.kind == "approach").detail["goal"] == "yellow"
     res = run_episode(robot, times, hand, GOALS, POSITIONS, "red",
                       predictions=scripted_predictions(confident_in(GOALS.index("yellow"))))
-    assert res.final_phase == "missed" and not res.success
-    assert res.handover_time is None
+    assert res.recovered and res.success
+    # After the fallback the block goes where the hand came to rest, not to the wrong prediction.
+    assert res.delivered_goal == "red" and res.correct_delivery
+
+
+def test_delivery_next_to_the_base_is_reported(robot: Robot) -> None:
+    """A goal right beside the base: the lift after the release is clamped (a ``clamped`` event
+    after ``done``), and the delivery is still read from where the block came to rest."""
+    near = np.array([[-0.2391, 1.1249, 0.05], [-0.12, 0.98, 0.05], [0.1975, 0.9292, 0.05], [0.2391, 1.1249, 0.05]])
+    t = np.arange(0.0, 1.2 + 1e-9, 1 / 30)
+    s = np.clip(t / 1.2, 0, 1)[:, None]
+    s = 10 * s**3 - 15 * s**4 + 6 * s**5
+    start = np.array([0.12, 0.45, 0.02])
+    hand = start + (near[1] - start) * s
+    hand[:, 2] += 0.1 * np.sin(np.pi * s[:, 0])
+
+    def source(k, t_k, position):
+        future = t_k + FORECAST_DT * np.arange(FORECAST_STEPS)
+        u = np.clip(future / 1.2, 0, 1)[:, None]
+        u = 10 * u**3 - 15 * u**4 + 6 * u**5
+        means = np.stack([start + (g - start) * u for g in near])
+        means[:, :, 2] += 0.1 * np.sin(np.pi * u[:, 0])
+        return HandoverPrediction(t_k, GOALS, confident_in(1, by=0.2)(t_k / 1.2), means, FORECAST_DT)
+
+    res = run_episode(robot, t, hand, GOALS, near, "black", predictions=source)
+    kinds = [e.kind for e in res.events]
+    assert "clamped" in kinds[kinds.index("release"):]
+    assert res.final_phase == "done" and res.delivered_goal == "black" and res.correct_delivery
 
 
 def test_behaviour_rejects_bad_configuration(robot: Robot) -> None:
