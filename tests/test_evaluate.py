@@ -72,6 +72,9 @@ def test_eval_writes_json_report_and_plots(dirs, tmp_path, capsys):
         assert scores["accuracy"][-1] == 1.0  # separable reaches: right at the end
         assert scores["log_loss"][-1] < scores["log_loss"][0] or scores["log_loss"][0] == 0
         assert 0 <= doc["lead_time_s"][name]["p10"] <= doc["lead_time_s"][name]["median"]
+        per_episode = doc["lead_time_per_episode_s"][name]
+        assert sorted(per_episode) == sorted(f"test{i}" for i in range(9))
+        assert doc["lead_time_s"][name]["median"] == pytest.approx(np.median(list(per_episode.values())))
         assert doc["checks"][name]["causality_max_abs_diff"] == 0.0
     assert doc["unavailable"] == {} and doc["failed"] == {}
 

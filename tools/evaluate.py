@@ -225,6 +225,7 @@ class Evaluation:
     n_train: int
     n_test: int
     seed: int
+    test_episode_ids: list[str] = field(default_factory=list)
     scores: dict[str, MethodScores] = field(default_factory=dict)
     unavailable: dict[str, str] = field(default_factory=dict)
     failed: dict[str, str] = field(default_factory=dict)
@@ -239,6 +240,9 @@ class Evaluation:
             "fractions": list(self.fractions),
             "methods": {n: s.measures for n, s in self.scores.items()},
             "lead_time_s": {n: lead_time_summary(s.lead_times_s) for n, s in self.scores.items()},
+            "lead_time_per_episode_s": {
+                n: dict(zip(self.test_episode_ids, s.lead_times_s.tolist())) for n, s in self.scores.items()
+            },
             "sensitivity": {"fractions": FINE_FRACTIONS.tolist()}
             | {n: s.sensitivity.tolist() for n, s in self.scores.items()},
             "checks": {n: {"causality_max_abs_diff": s.causality_gap} for n, s in self.scores.items()},
@@ -383,7 +387,8 @@ def evaluate(
         raise ValueError(f"unknown methods {unknown}; known: {', '.join(registry)}")
     valid_episodes = list(valid_episodes or [])
     n_train = len(train_episodes) + len(valid_episodes)
-    result = Evaluation(train.name, test.name, fractions.tolist(), n_train, len(test_episodes), seed)
+    result = Evaluation(train.name, test.name, fractions.tolist(), n_train, len(test_episodes), seed,
+                        [e.episode for e in test_episodes])
     has_gaze = all(e.gaze_t is not None and len(e.gaze_t) > 0 for e in test_episodes)
     for name in methods:
         method = registry[name]
