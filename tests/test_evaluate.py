@@ -234,3 +234,27 @@ def test_high_rate_gaze_is_averaged_to_30_hz_before_fixation_detection():
     np.testing.assert_allclose(raw[-1], 1 / 3)  # no fixation survives the raw noise
     cut = ev.cut_episode(e, e.t[len(e.t) // 2])
     np.testing.assert_allclose(ev.episode_gaze_prior(cut, GOALS), averaged[: len(cut.t)])  # causal
+
+
+def test_a_gaze_method_reuses_its_fitted_hand_model():
+    train, test = toy_dataset(0, 6, gaze=True), toy_dataset(1, 6, gaze=True)
+    calls = []
+
+    def fit(train_episodes, dataset, seed, valid_episodes=None):
+        calls.append(seed)
+        return ev.METHODS["markov"].fit(train_episodes, dataset, seed)
+
+    def fit_fused(*args, **kwargs):
+        return ev.GazeFusedPredictor(fit(*args, **kwargs))
+
+    registry = {
+        "hand": ev.Method("hand", fit, "a hand model"),
+        "hand+gaze": ev.Method("hand+gaze", fit_fused, "fused", needs_gaze=True, hand_method="hand"),
+    }
+    both = ev.evaluate(train, train.episodes, test, test.episodes, ["hand", "hand+gaze"], registry=registry)
+    assert calls == [0]
+    alone = ev.evaluate(train, train.episodes, test, test.episodes, ["hand+gaze"], registry=registry)
+    assert calls == [0, 0]  # without its hand method in the run, it trains its own
+    assert both.scores["hand+gaze"].measures == alone.scores["hand+gaze"].measures
+    # the gaze fixates the true goal from 0.2 s: fusing it can only help the log loss at 60%
+    assert both.scores["hand+gaze"].measures["log_loss"][2] <= both.scores["hand"].measures["log_loss"][2]

@@ -53,6 +53,7 @@ class Method:
     fit: Callable[..., GoalPredictor]
     description: str
     needs_gaze: bool = False
+    hand_method: str | None = None  # a "+gaze" method reuses this method's model when it was fitted
 
 
 # ---------------------------------------------------------------------------------------------
@@ -190,11 +191,12 @@ METHODS: dict[str, Method] = {
             _with_gaze(_inverse_lqr("both")),
             "goal-likelihood inverse LQR fused with the gaze prior (Mitra eq. 2)",
             needs_gaze=True,
+            hand_method="goal_likelihood",
         ),
         Method("grid", _grid("grid"), "grid MaxEnt IRL, linear reward, goal likelihood (Gaurav Thm 3.2)"),
         Method("medirl", _grid("medirl"), "deep MaxEnt IRL, MLP reward (Mitra 2.1)"),
         Method("medirl+gaze", _with_gaze(_grid("medirl")), "MEDIRL fused with the gaze prior (Mitra eq. 2)",
-               needs_gaze=True),
+               needs_gaze=True, hand_method="medirl"),
     )
 }
 
@@ -390,16 +392,22 @@ def evaluate(
     result = Evaluation(train.name, test.name, fractions.tolist(), n_train, len(test_episodes), seed,
                         [e.episode for e in test_episodes])
     has_gaze = all(e.gaze_t is not None and len(e.gaze_t) > 0 for e in test_episodes)
+    fitted: dict[str, GoalPredictor] = {}
     for name in methods:
         method = registry[name]
         if method.needs_gaze and not has_gaze:
             result.unavailable[name] = "needs gaze, and some test episodes have none"
             log(f"eval: {name}: unavailable: {result.unavailable[name]}")
             continue
-        log(f"eval: {name}: fitting on {n_train} episodes")
         started = time.perf_counter()
         try:
-            predictor = method.fit(train_episodes, train, seed, valid_episodes=valid_episodes)
+            if method.hand_method in fitted:  # same data, same seed: the same hand model
+                log(f"eval: {name}: the gaze prior fused with the fitted {method.hand_method} model")
+                predictor = GazeFusedPredictor(fitted[method.hand_method])
+            else:
+                log(f"eval: {name}: fitting on {n_train} episodes")
+                predictor = method.fit(train_episodes, train, seed, valid_episodes=valid_episodes)
+                fitted[name] = predictor
             fit_seconds = time.perf_counter() - started
             log(f"eval: {name}: fitted in {fit_seconds:.1f} s; scoring {len(test_episodes)} episodes")
             scores = score_method(name, predictor, test, test_episodes, fractions, keep_posteriors)
