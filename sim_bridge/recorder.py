@@ -160,6 +160,8 @@ class Recorder:
         self._overruns = 0
         self._goal_ids: tuple[str, ...] = ()
         self._goal_positions = np.zeros((0, 3))
+        self._map_goal: str | None = None
+        self._forecast_styled: set[str] = set()
         self._flush_interval = float(flush_interval)
         self._last_flush = time.monotonic()
         self._closed = False
@@ -207,13 +209,18 @@ class Recorder:
         positions = np.asarray(positions, dtype=float)
         if positions.shape != (len(ids), 3):
             raise ValueError(f"{len(ids)} goal ids but positions of shape {positions.shape}")
-        self._goal_ids, self._goal_positions = ids, positions
-        radii = np.full(len(ids), GOAL_RADIUS)
         if map_goal is None and probabilities is not None:
             map_goal = ids[int(np.argmax(probabilities))]
+        radii = np.full(len(ids), GOAL_RADIUS, dtype=np.float32)
         if map_goal is not None and map_goal in ids:
             radii[ids.index(map_goal)] = MAP_GOAL_RADIUS
-        self.rec.log("world/goals", rr.Points3D(positions, radii=radii, colors=goal_colours(ids), labels=list(ids)))
+        if ids != self._goal_ids or not np.array_equal(positions, self._goal_positions):
+            self._goal_ids, self._goal_positions = ids, positions
+            self.rec.log("world/goals", rr.Points3D(positions, radii=radii, colors=goal_colours(ids), labels=list(ids)))
+        elif map_goal != self._map_goal:
+            # Same goals, new MAP goal: a partial update of the radii (the rest is latest-at).
+            self.rec.log("world/goals", rr.Points3D.from_fields(radii=radii))
+        self._map_goal = map_goal
 
     def log_hand(self, p: Sequence[float]) -> None:
         """The hand point, and its trail every ``trail_every`` samples (a long strip is costly)."""
@@ -251,12 +258,21 @@ class Recorder:
         probabilities = np.asarray(probabilities, dtype=float)
         colours = goal_colours(ids)
         alpha = np.round(40 + 215 * np.clip(probabilities, 0, 1)).astype(np.uint8)
+        # Packed 0xRRGGBBAA colours convert fastest; line widths are static, logged once per entity.
+        packed = (colours[:, 0].astype(np.uint32) << 24) | (colours[:, 1].astype(np.uint32) << 16) \
+            | (colours[:, 2].astype(np.uint32) << 8) | alpha.astype(np.uint32)
         for g, goal in enumerate(ids):
-            rgba = np.r_[colours[g], alpha[g]].astype(np.uint8)
-            self.rec.log(f"world/forecast/{part(goal)}", rr.LineStrips3D([means[g]], radii=[0.003], colors=[rgba]))
+            path = f"world/forecast/{part(goal)}"
+            if path not in self._forecast_styled:
+                self.rec.log(path, rr.LineStrips3D.from_fields(radii=[0.003]), static=True)
+                self._forecast_styled.add(path)
+            self.rec.log(path, rr.LineStrips3D.from_fields(strips=means[g:g + 1], colors=packed[g:g + 1]))
         if mixture is not None:
-            self.rec.log("world/mixture", rr.LineStrips3D([np.asarray(mixture, float)], radii=[0.005],
-                                                          colors=[(255, 255, 255, 200)]))
+            if "world/mixture" not in self._forecast_styled:
+                self.rec.log("world/mixture", rr.LineStrips3D.from_fields(radii=[0.005], colors=[0xFFFFFFC8]),
+                             static=True)
+                self._forecast_styled.add("world/mixture")
+            self.rec.log("world/mixture", rr.LineStrips3D.from_fields(strips=np.asarray(mixture, float)[None]))
 
     def log_takeover(self, point: Sequence[float] | None) -> None:
         if point is None:
