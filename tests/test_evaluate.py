@@ -173,12 +173,19 @@ def test_validation_episodes_reach_the_factories():
 
 def test_average_accuracy_and_lead_time_follow_the_metric_definitions():
     train, test = toy_dataset(0, 9), toy_dataset(5, 9)
-    result = ev.evaluate(train, train.episodes, test, test.episodes, ["direction"], fractions=(0.1, 0.5, 1.0),
+    result = ev.evaluate(train, train.episodes, test, test.episodes, ["direction"], fractions=(0.1, 0.333, 0.5, 1.0),
                          keep_posteriors=tuple(e.episode for e in test.episodes))
     s = result.scores["direction"]
     fine_mean_from_half = float(np.mean(s.sensitivity[ev.FINE_FRACTIONS >= 0.5]))
-    assert s.measures["average_accuracy"][1] == pytest.approx(fine_mean_from_half)
-    assert s.measures["average_accuracy"][2] == pytest.approx(s.measures["accuracy"][2])
+    assert s.measures["average_accuracy"][2] == pytest.approx(fine_mean_from_half)
+    assert s.measures["average_accuracy"][3] == pytest.approx(s.measures["accuracy"][3])
+    # from a fraction off the 1% grid: the mean over that fraction and the grid points after it
+    grid = np.concatenate([[0.333], ev.FINE_FRACTIONS[ev.FINE_FRACTIONS > 0.333]])
+    credit = [
+        metrics.map_weights(s.posteriors[e.episode][metrics.fraction_rows(e.t, grid)])[:, GOALS.index(e.goal)]
+        for e in test.episodes
+    ]
+    assert s.measures["average_accuracy"][1] == pytest.approx(float(np.mean(credit)))
     for k, e in enumerate(test.episodes):
         posterior = s.posteriors[e.episode]
         assert s.lead_times_s[k] == metrics.lead_time(e.t, posterior, GOALS.index(e.goal))

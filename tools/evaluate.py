@@ -327,7 +327,8 @@ def score_method(
     n, n_labels = len(episodes), len(labels)
     at_fraction = np.zeros((len(fractions), n, n_labels))
     y_true = np.empty(n, dtype=int)
-    fine_credit = np.empty((n, len(FINE_FRACTIONS)))
+    grid = np.union1d(FINE_FRACTIONS, fractions)  # Mitra's average starts exactly at each fraction
+    grid_credit = np.empty((n, len(grid)))
     lead_times = np.empty(n)
     gap = 0.0
     kept = {}
@@ -344,7 +345,7 @@ def score_method(
             last = _checked(predictor.predict_proba(seen, goals), seen, goals, name)[-1]
             gap = max(gap, float(np.max(np.abs(last - full[row]))))
             at_fraction[f, k, columns[k]] = last
-        fine_credit[k] = metrics.map_weights(full[metrics.fraction_rows(e.t, FINE_FRACTIONS)])[:, true]
+        grid_credit[k] = metrics.map_weights(full[metrics.fraction_rows(e.t, grid)])[:, true]
         lead_times[k] = metrics.lead_time(e.t, full, true)
         if e.episode in keep_posteriors:
             kept[e.episode] = full
@@ -354,13 +355,10 @@ def score_method(
     for f in range(len(fractions)):
         for measure, value in metrics.score_fraction(at_fraction[f], y_true).items():
             measures[measure].append(value)
-    sensitivity = metrics.sensitivity(fine_credit)
-    grid = np.union1d(FINE_FRACTIONS, fractions)  # the average from exactly each reported fraction
-    curve = np.interp(grid, FINE_FRACTIONS, sensitivity)
-    fine_at = {float(g): a for g, a in zip(grid, metrics.average_accuracy(grid, curve))}
-    # the accuracy at a grid point between 1% steps is interpolated; at the reported fractions it
-    # is the measured one
-    measures["average_accuracy"] = [float(fine_at[float(f)]) for f in fractions]
+    grid_accuracy = metrics.sensitivity(grid_credit)
+    sensitivity = grid_accuracy[np.isin(grid, FINE_FRACTIONS)]
+    average = metrics.average_accuracy(grid, grid_accuracy)
+    measures["average_accuracy"] = average[np.searchsorted(grid, fractions)].tolist()
     return MethodScores(name, measures, lead_times, sensitivity, gap, 0.0, seconds, kept)
 
 
