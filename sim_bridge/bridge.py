@@ -19,6 +19,11 @@ Times: the behaviour runs on the sender's clock. ``now`` is the newest hand samp
 the wall time elapsed since it arrived, so predictions (stamped with their hand sample's ``t``)
 and the robot share one time axis.
 
+``--summary PATH`` also runs the waiting baseline on a second simulated arm fed the same hand
+samples and, at exit, writes per-reach handover times (from reach onset), deliveries and the time
+saved by prediction. A reach ends at the next onset: leave enough time between reaches (the
+baseline needs about 1 s after the hand stops) or the reach is cut short and counted as such.
+
 Bad input (undecodable payloads, predictions without a forecast, hand samples before any goal set)
 is counted and reported once per reason on stderr; nothing stops the loop. ``--record PATH``
 writes a rerun recording of the run (:mod:`intentd.sim_bridge.recorder`).
@@ -66,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baseline", action="store_true",
                         help="ignore predictions: wait for the hand to stop, then go to it")
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: run until stopped)")
+    parser.add_argument("--summary", default=None, metavar="PATH.json",
+                        help="run a shadow waiting-baseline robot on the same hand stream and write per-reach "
+                             "handover times, deliveries and the time saved to this JSON file at exit")
     parser.add_argument("--record", default=None, metavar="PATH.rrd", help="write a rerun recording")
     parser.add_argument("--rerun-connect", default=None, metavar="URL",
                         help="stream to a rerun viewer at this gRPC URL (e.g. rerun+http://127.0.0.1:9876/proxy)")
@@ -103,6 +111,10 @@ class RobotBridge:
         self.home = self.robot.gripper_position()
         self.config = HandoverConfig(threshold=args.threshold, margin=args.margin, capture_radius=args.capture_radius)
         self.behaviour: HandoverBehaviour | None = None
+        # The waiting baseline on its own simulated arm, fed the same hand samples (--summary).
+        self.shadow_robot = Robot.load(control_dt=1.0 / args.rate) if args.summary else None
+        self.shadow: HandoverBehaviour | None = None
+        self.reaches: list[dict] = []
         self.problems: Counter = Counter()
         self.seq = 0
         self.events_sent = 0
@@ -160,10 +172,14 @@ class RobotBridge:
             elif hand.reach == "start" or not self.reach_started:
                 # A new reach: a fresh block in the hand (a tracker without onset marks gets one
                 # reach starting at its first sample).
+                self._close_reach()
                 self.reach_started = True
                 self.robot.respawn_block(point)
                 self.behaviour.start_reach(hand.t, point)
                 self.reported_events = 0
+                if self.shadow is not None:
+                    self.shadow_robot.respawn_block(point)
+                    self.shadow.start_reach(hand.t, point)
                 if self.recorder is not None:
                     self.recorder.reset_trail()
             self.last_hand, self.last_hand_t, self.last_hand_wall = point, hand.t, time.perf_counter()
@@ -196,6 +212,11 @@ class RobotBridge:
                                                mode="wait" if self.args.baseline else "predict")
         else:
             self.behaviour.set_goals(ids, positions)
+        if self.shadow_robot is not None:
+            if self.shadow is None:
+                self.shadow = HandoverBehaviour(self.shadow_robot, ids, positions, self.config, mode="wait")
+            else:
+                self.shadow.set_goals(ids, positions)
         if self.recorder is not None:
             self.recorder.log_goals(ids, positions)
 
@@ -262,13 +283,51 @@ class RobotBridge:
             self.robot.step_to(self.home)  # between reaches: go home and wait for the next one
         else:
             b.tick(now, self.last_hand, prediction)
+        if self.shadow is not None:
+            if self.shadow.finished or not self.reach_started:
+                self.shadow_robot.step_to(self.home)
+            else:
+                self.shadow.tick(now, self.last_hand, None)
         self.publish_events(now)
         if self.recorder is not None and tick % 3 == 0:
             self.recorder.set_time(now, tick)
             self.recorder.log_robot(self.robot)
             self.recorder.log_takeover(b.plan.point if (b.plan is not None and b.phase in ("approach", "wait")) else None)
 
+    def _close_reach(self) -> None:
+        """Record the reach that is ending (at the next onset, or at exit) for --summary."""
+        if self.shadow is None or not self.reach_started:
+            return
+
+        def outcome(b: HandoverBehaviour) -> dict:
+            return {"success": b.t_grasp is not None,
+                    "handover_s": None if b.t_grasp is None else b.t_grasp - b.t_onset,
+                    "delivered": b.delivered_goal, "final_phase": b.phase,
+                    "recovered": bool(b.recovering and b.t_grasp is not None)}
+
+        record = {"onset": self.behaviour.t_onset, "predict": outcome(self.behaviour), "wait": outcome(self.shadow)}
+        p, w = record["predict"]["handover_s"], record["wait"]["handover_s"]
+        record["time_saved_s"] = None if p is None or w is None else w - p
+        self.reaches.append(record)
+
+    def summary(self) -> dict:
+        """Per-reach outcomes of the predictive robot and the shadow baseline, and their aggregates."""
+        out: dict = {"reaches": self.reaches}
+        for mode in ("predict", "wait"):
+            runs = [r[mode] for r in self.reaches]
+            times = [r["handover_s"] for r in runs if r["handover_s"] is not None]
+            out[mode] = {"success_rate": float(np.mean([r["success"] for r in runs])) if runs else None,
+                         "median_handover_s": float(np.median(times)) if times else None}
+        saved = [r["time_saved_s"] for r in self.reaches if r["time_saved_s"] is not None]
+        out["median_time_saved_s"] = float(np.median(saved)) if saved else None
+        return out
+
     def close(self) -> None:
+        if self.args.summary:
+            self._close_reach()
+            self.reach_started = False
+            with open(self.args.summary, "w", encoding="utf-8") as f:
+                json.dump(self.summary(), f, indent=1)
         if self.recorder is not None:
             self.recorder.close()
 

@@ -1,6 +1,7 @@
 """``intentd sim robot`` in its own process, driven over a real Zenoh unix-socket link."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -67,11 +68,11 @@ def bridge_process(tmp_path: Path):
     socket = f"unixsock-stream/{tmp_path / 'bridge.sock'}"
     proc = subprocess.Popen(
         [sys.executable, "-m", "intentd.tools.cli", "sim", "robot", "--listen", socket, "--subject", SUBJECT,
-         "--duration", "30", "--record", str(tmp_path / "robot.rrd")],
+         "--duration", "30", "--record", str(tmp_path / "robot.rrd"), "--summary", str(tmp_path / "summary.json")],
         stderr=subprocess.PIPE, text=True,
     )
     try:
-        yield socket, proc, tmp_path / "robot.rrd"
+        yield socket, proc, tmp_path
     finally:
         if proc.poll() is None:
             proc.terminate()
@@ -79,7 +80,7 @@ def bridge_process(tmp_path: Path):
 
 
 def test_bridge_meets_the_hand_over_zenoh(bridge_process) -> None:
-    socket, proc, record = bridge_process
+    socket, proc, out = bridge_process
     true = IDS.index("red")
     with zenoh.open(zenoh_config("peer", [socket], [], False)) as session:
         pub = {kind: session.declare_publisher(keys.subject_key("intentd", SUBJECT, kind), encoding=msgs.ENCODING,
@@ -110,6 +111,11 @@ def test_bridge_meets_the_hand_over_zenoh(bridge_process) -> None:
             return any(e.event in ("deliver", "miss") for e in events)
 
         wait_for(delivered, 15, "the deliver event")
+        # The tracker keeps reporting the resting hand while the shadow baseline goes to it.
+        for k in range(75):
+            sample = msgs.HandSample(t=T0 + REACH + (k + 1) * DT, seq=len(times) + k, p=tuple(hand[-1]))
+            pub["hand"].put(msgs.encode_hand(sample))
+            time.sleep(DT)
         states = []
         while (s := states_sub.try_recv()) is not None:
             states.append(msgs.decode_robot_state(s.payload.to_bytes()))
@@ -131,4 +137,14 @@ def test_bridge_meets_the_hand_over_zenoh(bridge_process) -> None:
     _, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
     assert "ignoring input" in err  # the malformed sample was reported, and the run went on
-    assert record.stat().st_size > 0
+    assert (out / "robot.rrd").stat().st_size > 0
+    summary = json.loads((out / "summary.json").read_text())
+    (reach_record,) = summary["reaches"]
+    assert reach_record["onset"] == pytest.approx(T0)
+    assert reach_record["predict"]["success"] and reach_record["predict"]["delivered"] == "red"
+    assert reach_record["wait"]["success"] and reach_record["wait"]["delivered"] == "red"
+    # Both arms ran on the same ticks and hand samples: prediction took the block first.
+    assert reach_record["time_saved_s"] == pytest.approx(
+        reach_record["wait"]["handover_s"] - reach_record["predict"]["handover_s"])
+    assert reach_record["time_saved_s"] > 0
+    assert summary["median_time_saved_s"] == pytest.approx(reach_record["time_saved_s"])
