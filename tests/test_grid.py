@@ -8,6 +8,7 @@ from intentd.daemon.model.grid import (
     ACTION_SETS,
     CellTracker,
     GridSpec,
+    causal_speeds,
     expected_arrivals,
     fill_steps,
     goal_objective,
@@ -336,3 +337,71 @@ def test_value_iteration_rejects_bad_input():
         soft_value_iteration(r, mask, nxt, valid, 0)
     assert set(ACTION_SETS) >= {"mitra5", "four", "king8"}
     assert [n for n, _, _ in ACTION_SETS["mitra5"]] == ["up", "left", "right", "up-left", "up-right"]
+
+
+# ---------------------------------------------------------------------- speed-binned states
+def binned_spec(nu=5, nv=4, edges=(0.2, 0.5)):
+    return GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (nu, nv), (0.02 * nu, 0.02 * nv), "mitra5", edges)
+
+
+def test_speed_binned_transitions_move_the_cell_and_change_the_bin_by_at_most_one():
+    spec = binned_spec()
+    C, B = spec.n_cells, spec.n_speeds
+    assert (B, spec.n_states, spec.n_actions) == (3, 3 * C, 15)
+    nxt, valid = spec.transitions()
+    cell_nxt, cell_valid = small_spec(5, 4).transitions()
+    for state in range(spec.n_states):
+        b, c = divmod(state, C)
+        for action in range(spec.n_actions):
+            move, change = divmod(action, 3)
+            change -= 1
+            ok = cell_valid[c, move] and 0 <= b + change < B
+            assert valid[state, action] == ok
+            if ok:
+                assert nxt[state, action] == (b + change) * C + cell_nxt[c, move]
+    goals = np.array([[0.05, 0.07, 0.0]])
+    mask = spec.goal_mask(goals, 0.0)
+    assert mask.shape == (1, spec.n_states) and mask.sum() == B  # absorbing at every speed
+
+
+def test_values_of_a_speed_binned_grid_equal_path_enumeration():
+    spec = binned_spec(3, 3, (0.3,))
+    nxt, valid = spec.transitions()
+    rng = np.random.default_rng(11)
+    r = -rng.uniform(0.1, 1.5, (2, spec.n_states))
+    mask = spec.goal_mask(np.array([[0.01, 0.05, 0.0], [0.05, 0.03, 0.0]]), 0.0)
+    V = soft_value_iteration(r, mask, nxt, valid, 4)
+    assert np.allclose(V[4], brute_force_values(spec, r, mask, 4), atol=1e-12)
+
+
+def test_causal_speed_and_binned_walks_are_the_same_batch_and_streaming():
+    spec = binned_spec(12, 12, (0.15, 0.3, 0.45))
+    nxt, valid = spec.transitions()
+    rng = np.random.default_rng(4)
+    t = np.cumsum(rng.uniform(0.025, 0.04, 40))
+    tau = (t - t[0]) / (t[-1] - t[0])
+    path = np.column_stack([0.05 + 0.1 * tau, 0.01 + 0.2 * (10 * tau**3 - 15 * tau**4 + 6 * tau**5), np.zeros(40)])
+    hand = path + rng.normal(0, 0.002, path.shape)
+    speeds = causal_speeds(spec, t, hand)
+    # uniform motion: exactly its speed once the window is full
+    line = np.column_stack([0.3 * t, 0.4 * t, np.zeros(40)])
+    assert np.allclose(causal_speeds(spec, t, line)[1:], 0.5)
+    walk = trajectory_to_cells(spec, hand, t)
+    assert np.all(valid[walk.states[:-1], walk.actions])
+    assert np.array_equal(nxt[walk.states[:-1], walk.actions], walk.states[1:])
+    bins = walk.states // spec.n_cells
+    assert np.all(np.abs(np.diff(bins)) <= 1)
+    assert bins.max() >= 2  # the walk does speed up
+    tracker = CellTracker(spec)
+    steps = [st for p, ti in zip(hand, t) for st in tracker.push(p, ti)]
+    assert [s for s, _ in steps] == walk.states[:-1].tolist()
+    assert [a for _, a in steps] == walk.actions.tolist()
+    # each step's bin moves towards the bin of the sample that caused it
+    sample_bins = spec.speed_bins(speeds)
+    for n in np.flatnonzero(np.diff(walk.steps_at)) + 1:
+        assert abs(sample_bins[n] - bins[walk.steps_at[n]]) <= abs(sample_bins[n] - bins[walk.steps_at[n - 1]])
+    with pytest.raises(ValueError, match="sample time"):
+        trajectory_to_cells(spec, hand)
+    with pytest.raises(ValueError, match="speed edges"):
+        binned_spec(edges=(0.5, 0.2))
+    assert GridSpec.from_dict(spec.to_dict()).speed_edges == spec.speed_edges

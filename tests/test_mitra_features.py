@@ -13,6 +13,7 @@ from intentd.daemon.model.mitra_features import (
     fit_velocity_profile,
     kinematics,
     raw_features,
+    speed_bin_moments,
 )
 
 
@@ -117,3 +118,28 @@ def test_scaler_maps_the_training_range_to_the_unit_interval():
     assert np.all(scaler.transform(F * 10) <= 1) and np.all(scaler.transform(F * 10) >= 0)
     flat = FeatureScaler(np.zeros(4), np.zeros(4)).transform(np.ones((2, 4)))  # constant feature
     assert np.all(np.isfinite(flat))
+
+
+def test_speed_binned_states_carry_their_own_speed_in_the_velocity_feature():
+    g = GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (6, 6), (0.12, 0.12), "mitra5", (0.2, 0.6))
+    speeds = np.array([0.1, 0.15, 0.3, 0.5, 0.9, 1.1])
+    bm = speed_bin_moments(g, speeds)
+    assert np.allclose(bm[0], [0.125, 0.4, 1.0])
+    assert np.allclose(bm[1], [(0.01 + 0.0225) / 2, (0.09 + 0.25) / 2, (0.81 + 1.21) / 2])
+    m = cell_moments(g, np.zeros(6, int), speeds, speeds, speeds)
+    coef = np.array([-2.0, 1.5, 0.2])
+    goals = np.array([[0.03, 0.11, 0.0]])
+    F = raw_features(g, m, coef, np.array([0.06, 0.01, 0.0]), goals, 0.1, bm)
+    assert F.shape == (1, 3 * 36, 4)
+    C = g.n_cells
+    X = np.linalg.norm(g.centres_uv() - g.plane_coords(goals)[0], axis=1)
+    vd = desired_speed(coef, X)
+    for b in range(3):
+        inside = speeds[g.speed_bins(speeds) == b]
+        expect = -np.mean((vd[:, None] - inside[None, :]) ** 2, axis=1)
+        assert np.allclose(F[0, b * C:(b + 1) * C, 1], expect)
+        assert np.array_equal(F[0, b * C:(b + 1) * C, [0, 2, 3]], F[0, :C, [0, 2, 3]])  # cell features tile
+    with pytest.raises(ValueError, match="bin moments"):
+        raw_features(g, m, coef, np.zeros(3), goals, 0.1)
+    empty = speed_bin_moments(g, np.array([0.1]))  # bins nobody reached fall back to the edges
+    assert np.allclose(empty[0], [0.1, 0.4, 0.6])

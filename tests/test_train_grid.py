@@ -35,8 +35,11 @@ def dataset():
 @pytest.fixture(scope="module")
 def trained(dataset):
     train, valid = split_for_training(dataset)
-    return {kind: fit_grid_model(dataset, kind, train, valid, GridOptions(objective="both", **SMALL))
-            for kind in ("grid", "medirl")}
+    models = {kind: fit_grid_model(dataset, kind, train, valid, GridOptions(objective="both", **SMALL))
+              for kind in ("grid", "medirl")}
+    models["grid-speed"] = fit_grid_model(dataset, "grid", train, valid,
+                                          GridOptions(objective="both", speed_bins=3, **SMALL))
+    return models
 
 
 def _perturbed(model: GridGoalModel, seed: int) -> None:
@@ -44,12 +47,12 @@ def _perturbed(model: GridGoalModel, seed: int) -> None:
     model.reward.params = [p + rng.normal(0, 0.3, p.shape) for p in model.reward.params]
 
 
-@pytest.mark.parametrize("kind", ["grid", "medirl"])
+@pytest.mark.parametrize("kind,speed_bins", [("grid", 1), ("medirl", 1), ("grid", 3)])
 @pytest.mark.parametrize("which", ["trajectory", "goal"])
-def test_objective_gradients_match_finite_differences(dataset, kind, which):
+def test_objective_gradients_match_finite_differences(dataset, kind, speed_bins, which):
     """Both objectives, through features, reward and value iteration, for both rewards."""
     train, _ = split_for_training(dataset)
-    opts = GridOptions(**SMALL)
+    opts = GridOptions(speed_bins=speed_bins, **SMALL)
     model = initial_model(kind, dataset, train[:12], opts)
     _perturbed(model, 1)
     batches, _ = build_batches(model, dataset, train[:12], opts.fractions)
@@ -78,6 +81,7 @@ def test_goal_likelihood_does_not_end_below_its_trajectory_start(trained):
         assert losses["train_goal_loglik"] >= losses["start_train_goal_loglik"] - 1e-12
         assert model.training["objective"] == "both"
         assert model.training["steps"] == {"trajectory": 12, "goal": 12}
+    assert trained["grid-speed"].spec.n_speeds == 3
 
 
 def test_goal_likelihood_improves_on_its_start_with_enough_steps(dataset):
@@ -108,11 +112,11 @@ def test_predictions_are_distributions_and_incremental_equals_batch(dataset, tra
             assert P.shape == (len(e.t), len(goals.ids))
             assert np.allclose(P.sum(axis=1), 1.0) and np.all(P >= 0)
             post = model.new_posterior(goals)
-            rows = np.array([post.update(p) for p in e.hand])
+            rows = np.array([post.update(p, t) for p, t in zip(e.hand, e.t)])
             assert np.allclose(rows, P, rtol=0, atol=1e-12)
             assert post.steps > 0
             post.reset()
-            assert np.allclose(post.update(e.hand[0]), P[0])
+            assert np.allclose(post.update(e.hand[0], e.t[0]), P[0])
 
 
 def test_priors_fuse_by_bayes(dataset, trained):
@@ -130,7 +134,7 @@ def test_priors_fuse_by_bayes(dataset, trained):
     expect = uniform * per_sample
     assert np.allclose(fused_t, expect / expect.sum(axis=1, keepdims=True))
     post = model.new_posterior(goals)
-    rows = np.array([post.update(p, prior=per_sample[i]) for i, p in enumerate(e.hand)])
+    rows = np.array([post.update(p, e.t[i], prior=per_sample[i]) for i, p in enumerate(e.hand)])
     assert np.allclose(rows, fused_t, atol=1e-12)
     with pytest.raises(ValueError, match="prior"):
         model.predict_proba(e, goals, prior=np.array([1.0, -1.0, 0.0, 0.0]))
@@ -147,7 +151,8 @@ def test_model_file_round_trip_through_the_loader(tmp_path, dataset, trained):
         path = tmp_path / f"{kind}.json"
         modelfile.write_model_file(path, model.to_dict())
         loaded = loader.load_model(path)
-        assert isinstance(loaded, GridGoalModel) and loaded.kind == kind
+        assert isinstance(loaded, GridGoalModel) and loaded.kind == model.kind
+        assert loaded.spec.speed_edges == model.spec.speed_edges
         assert np.array_equal(loaded.predict_proba(e, goals), model.predict_proba(e, goals))
 
 

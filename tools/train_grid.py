@@ -31,7 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from intentd.daemon.model.grid import ACTION_SETS, GridSpec, fill_steps, trajectory_to_cells
+import dataclasses
+
+from intentd.daemon.model.grid import ACTION_SETS, CellTracker, GridSpec, causal_speeds, trajectory_to_cells
 from intentd.daemon.model.grid_predictor import GridGoalModel
 from intentd.daemon.model.mitra_features import (
     FEATURE_NAMES,
@@ -40,6 +42,7 @@ from intentd.daemon.model.mitra_features import (
     fit_velocity_profile,
     kinematics,
     raw_features,
+    speed_bin_moments,
 )
 from intentd.daemon.model.reward import LinearReward, MLPReward
 from intentd.protocol.dataset import Dataset, Episode
@@ -60,6 +63,7 @@ class GridOptions:
     plane: str = "xy"
     forward: str = "auto"
     actions: str = "mitra5"
+    speed_bins: int = 1  # 1: the state is the cell (Mitra); B > 1: (cell, speed bin)
     horizon: int = 0  # 0: 1.25 x the longest training walk
     goal_radius: float = 1.0
     lapse: float = 0.01
@@ -90,6 +94,7 @@ class GridOptions:
             plane=get("grid_plane", d.plane),
             forward=get("grid_forward", d.forward),
             actions=get("grid_actions", d.actions),
+            speed_bins=int(get("grid_speed_bins", d.speed_bins)),
             horizon=int(get("grid_horizon", d.horizon)),
             goal_radius=float(get("grid_goal_radius", d.goal_radius)),
             lapse=float(get("grid_lapse", d.lapse)),
@@ -131,6 +136,8 @@ def add_grid_arguments(parser) -> None:
     add("--grid-forward", default=d.forward,
         help="'up' (away from the user): auto = mean reach direction, or a signed axis like +y")
     add("--grid-actions", default=d.actions, choices=sorted(ACTION_SETS), help="action set (default mitra5)")
+    add("--grid-speed-bins", type=int, default=d.speed_bins,
+        help="speed bins in the state (1 = cells only, as Mitra; more lets the reward see the hand's speed)")
     add("--grid-horizon", type=int, default=d.horizon, help="steps of value iteration (0 = 1.25 x longest walk)")
     add("--grid-goal-radius", type=float, default=d.goal_radius, help="absorbing goal region radius in cells")
     add("--grid-lapse", type=float, default=d.lapse, help="uniform share mixed into the served policy")
@@ -171,23 +178,21 @@ class GoalSetBatch:
 
 def training_walk(model: GridGoalModel, episode: Episode, goal_positions: np.ndarray, goal: int):
     """(walk states, steps reached at each hand sample) ending in the goal's region, or None."""
-    path = trajectory_to_cells(model.spec, episode.hand)
+    spec = model.spec
+    path = trajectory_to_cells(spec, episode.hand, episode.t)
     mask = model.goal_mask(goal_positions)[goal]
     walk = path.states
+    if not mask[walk].any():  # stopped short: complete it to the goal cell at its last speed
+        tracker = CellTracker(spec)
+        i, j = (int(x) for x in spec.state_ij(walk[-1:])[0])
+        tracker.cell, tracker.max_forward, tracker.bin = (i, j), j, int(walk[-1]) // spec.n_cells
+        gi, gj = (int(x) for x in spec.cell_indices(goal_positions[goal:goal + 1])[0])
+        extra = tracker.advance(gi, gj, tracker.bin)
+        walk = np.append(walk, [model.next_state[s, a] for s, a in extra]).astype(int)
     inside = np.flatnonzero(mask[walk])
-    if len(inside):
-        walk = walk[: inside[0] + 1]
-    else:
-        ij = model.spec.state_ij(walk[-1:])[0]
-        target = model.spec.state_ij(model.spec.to_states(goal_positions[goal:goal + 1]))[0]
-        extra = fill_steps(model.spec, (int(ij[0]), int(ij[1])), (int(target[0]), int(target[1])))
-        nxt, _ = model.spec.transitions()
-        states = list(walk)
-        for s, a in extra:
-            states.append(int(nxt[s, a]))
-        walk = np.array(states, dtype=int)
-        if not mask[walk[-1]]:
-            return None
+    if not len(inside):
+        return None
+    walk = walk[: inside[0] + 1]  # the walk ends on first entering the goal region
     return walk, np.minimum(path.steps_at, len(walk) - 1)
 
 
@@ -227,6 +232,12 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
     displacement = np.mean([e.hand[-1] - e.hand[0] for e in episodes], axis=0)
     spec = GridSpec.from_data(points, displacement, resolution=opts.resolution, extent=opts.extent,
                               plane=opts.plane, forward=opts.forward, action_set=opts.actions)
+    if opts.speed_bins < 1:
+        raise ValueError(f"speed bins must be at least 1, got {opts.speed_bins}")
+    state_speeds = np.concatenate([causal_speeds(spec, e.t, e.hand) for e in episodes])
+    if opts.speed_bins > 1:  # equal-count bins of the speeds the states will carry
+        edges = np.unique(np.quantile(state_speeds[state_speeds > 0], np.arange(1, opts.speed_bins) / opts.speed_bins))
+        spec = dataclasses.replace(spec, speed_edges=tuple(edges.tolist()))
     uv_all = spec.plane_coords(points)
     outside = np.mean((uv_all < 0).any(axis=1) | (uv_all >= np.array(spec.extent)).any(axis=1))
     if outside > 0:
@@ -245,15 +256,16 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
     moments = cell_moments(spec, np.concatenate(states), np.concatenate(sp_all), np.concatenate(acc_all),
                            np.concatenate(jerk_all), smoothing=opts.cell_smoothing)
     start = np.mean([e.hand[0] for e in episodes], axis=0)
-    raw = np.concatenate([raw_features(spec, moments, np.array(velocity["coef"]), start, gs.positions, opts.path_scale)
-                          .reshape(-1, len(FEATURE_NAMES)) for gs in goal_sets.values()])
+    bin_moments = speed_bin_moments(spec, state_speeds) if spec.n_speeds > 1 else None
+    raw = np.concatenate([raw_features(spec, moments, np.array(velocity["coef"]), start, gs.positions, opts.path_scale,
+                                       bin_moments).reshape(-1, len(FEATURE_NAMES)) for gs in goal_sets.values()])
     scaler = FeatureScaler.fit(raw)
     if kind == "grid":
         reward = LinearReward(len(FEATURE_NAMES), bias=-1.0)
     else:
         reward = MLPReward(len(FEATURE_NAMES), opts.hidden, seed=opts.seed)
     model = GridGoalModel(kind, spec, reward, start=start, moments=moments, velocity=velocity, scaler=scaler,
-                          path_scale=opts.path_scale, horizon=max(opts.horizon, 1), goal_radius=opts.goal_radius,
+                          bin_moments=bin_moments, path_scale=opts.path_scale, horizon=max(opts.horizon, 1), goal_radius=opts.goal_radius,
                           lapse=opts.lapse)
     if opts.horizon <= 0:  # from the walks themselves, so every training walk fits
         model.horizon = 10 ** 6

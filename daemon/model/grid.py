@@ -50,6 +50,7 @@ expectation of a whole training set at once in O(G |S| |A| K).
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -101,6 +102,7 @@ class GridSpec:
     shape: tuple[int, int]  # (n_lateral, n_forward)
     extent: tuple[float, float]  # metres along (lateral, forward)
     action_set: str = "mitra5"
+    speed_edges: tuple[float, ...] = ()  # inner edges (m/s) of the speed bins; () = cells only
     actions: tuple[tuple[str, int, int], ...] = field(default=ACTION_SETS["mitra5"])
 
     def __post_init__(self) -> None:
@@ -120,6 +122,10 @@ class GridSpec:
         if self.action_set not in ACTION_SETS:
             raise ValueError(f"unknown action set {self.action_set!r}; choose one of {sorted(ACTION_SETS)}")
         object.__setattr__(self, "actions", ACTION_SETS[self.action_set])
+        edges = tuple(float(e) for e in self.speed_edges)
+        if any(not math.isfinite(e) or e <= 0 for e in edges) or any(b <= a for a, b in zip(edges, edges[1:])):
+            raise ValueError(f"speed edges must be positive and increasing, got {list(edges)}")
+        object.__setattr__(self, "speed_edges", edges)
         object.__setattr__(self, "_scalars", (tuple(self.origin.tolist()), tuple(self.lateral.tolist()),
                                               tuple(self.forward.tolist())))
 
@@ -135,6 +141,7 @@ class GridSpec:
         plane: str = "xy",
         forward: str = "auto",
         action_set: str = "mitra5",
+        speed_edges: tuple[float, ...] = (),
     ) -> "GridSpec":
         """Lay a grid over ``points`` (hand samples and goals, (N, 3)).
 
@@ -175,7 +182,7 @@ class GridSpec:
         corner = (lo + hi) / 2.0 - ext / 2.0
         mean_normal = float(np.mean(pts @ normal))
         origin = corner[0] * lateral + corner[1] * fwd + mean_normal * normal
-        return cls(origin, lateral, fwd, (nu, nv), (float(ext[0]), float(ext[1])), action_set)
+        return cls(origin, lateral, fwd, (nu, nv), (float(ext[0]), float(ext[1])), action_set, speed_edges)
 
     def to_dict(self) -> dict:
         return {
@@ -185,6 +192,7 @@ class GridSpec:
             "shape": list(self.shape),
             "extent": list(self.extent),
             "actions": self.action_set,
+            "speed_edges": list(self.speed_edges),
         }
 
     @classmethod
@@ -204,20 +212,42 @@ class GridSpec:
             raise ValueError("grid.extent: expected [metres, metres]")
         if not isinstance(d["actions"], str):
             raise ValueError("grid.actions: expected an action-set name")
+        edges = d.get("speed_edges", [])
+        if not (isinstance(edges, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in edges)):
+            raise ValueError("grid.speed_edges: expected a list of numbers")
         try:
             return cls(np.array(d["origin"], float), np.array(d["lateral"], float), np.array(d["forward"], float),
-                       tuple(d["shape"]), tuple(d["extent"]), d["actions"])
+                       tuple(d["shape"]), tuple(d["extent"]), d["actions"], tuple(edges))
         except ValueError as exc:
             raise ValueError(f"grid: {exc}") from None
 
     # ------------------------------------------------------------------ geometry
     @property
-    def n_states(self) -> int:
+    def n_cells(self) -> int:
         return self.shape[0] * self.shape[1]
 
     @property
-    def n_actions(self) -> int:
+    def n_speeds(self) -> int:
+        """Speed bins of the state (1: the state is the cell alone, as in Mitra)."""
+        return len(self.speed_edges) + 1
+
+    @property
+    def n_states(self) -> int:
+        """MDP states: ``state = speed_bin * n_cells + cell``."""
+        return self.n_cells * self.n_speeds
+
+    @property
+    def n_moves(self) -> int:
         return len(self.actions)
+
+    @property
+    def n_actions(self) -> int:
+        """MDP actions: a move, and with speed bins also a bin change of -1, 0 or +1
+        (``action = move * 3 + change + 1``)."""
+        return self.n_moves * (3 if self.n_speeds > 1 else 1)
+
+    def speed_bins(self, speeds: np.ndarray) -> np.ndarray:
+        return np.searchsorted(np.asarray(self.speed_edges), np.asarray(speeds, dtype=float), side="right")
 
     @property
     def cell_size(self) -> tuple[float, float]:
@@ -253,56 +283,75 @@ class GridSpec:
         idx = np.floor(uv / np.array(self.cell_size)).astype(int)
         return np.clip(idx, 0, np.array(self.shape) - 1)
 
+    def uv_of(self, position) -> tuple[float, float]:
+        """Plane coordinates of one position in plain floats (same rounding as :meth:`plane_coords`)."""
+        o, lat, fwd = self._scalars
+        d0, d1, d2 = float(position[0]) - o[0], float(position[1]) - o[1], float(position[2]) - o[2]
+        return d0 * lat[0] + d1 * lat[1] + d2 * lat[2], d0 * fwd[0] + d1 * fwd[1] + d2 * fwd[2]
+
     def cell_of(self, position) -> tuple[int, int]:
         """The (i, j) cell of one position, in plain floats: the per-sample path, where numpy's
         call overhead would cost more than the arithmetic (same rounding as :meth:`cell_indices`)."""
-        o, lat, fwd = self._scalars
-        d0, d1, d2 = float(position[0]) - o[0], float(position[1]) - o[1], float(position[2]) - o[2]
-        u = d0 * lat[0] + d1 * lat[1] + d2 * lat[2]
-        v = d0 * fwd[0] + d1 * fwd[1] + d2 * fwd[2]
+        return self.cell_of_uv(*self.uv_of(position))
+
+    def cell_of_uv(self, u: float, v: float) -> tuple[int, int]:
         du, dv = self.cell_size
         i = min(max(math.floor(u / du), 0), self.shape[0] - 1)
         j = min(max(math.floor(v / dv), 0), self.shape[1] - 1)
         return i, j
 
     def to_states(self, positions: np.ndarray) -> np.ndarray:
+        """Cell index ``j * n_lateral + i`` of each position (the state at speed bin 0)."""
         ij = self.cell_indices(positions)
         return ij[:, 1] * self.shape[0] + ij[:, 0]
 
     def state_ij(self, states: np.ndarray) -> np.ndarray:
-        s = np.asarray(states, dtype=int)
+        """(lateral, forward) cell indices of states (any speed bin)."""
+        s = np.asarray(states, dtype=int) % self.n_cells
         return np.stack([s % self.shape[0], s // self.shape[0]], axis=-1)
 
     def centres_uv(self) -> np.ndarray:
-        """(S, 2) plane coordinates of the cell centres, in state order."""
+        """(C, 2) plane coordinates of the cell centres, in cell order."""
         du, dv = self.cell_size
         i, j = np.meshgrid(np.arange(self.shape[0]), np.arange(self.shape[1]), indexing="xy")
         return np.stack([(i.ravel() + 0.5) * du, (j.ravel() + 0.5) * dv], axis=1)
 
     def centres(self, states: np.ndarray | None = None) -> np.ndarray:
         """World positions (on the plane) of cell centres, (S, 3) or for the given states."""
-        uv = self.centres_uv() if states is None else self.centres_uv()[np.asarray(states, dtype=int)]
+        uv = self.centres_uv() if states is None else self.centres_uv()[np.asarray(states, dtype=int) % self.n_cells]
         return self.origin + uv[:, :1] * self.lateral + uv[:, 1:] * self.forward
 
     def transitions(self) -> tuple[np.ndarray, np.ndarray]:
-        """``next_state`` (S, A) and ``valid`` (S, A); an invalid move stays put and is masked."""
+        """``next_state`` (S, A) and ``valid`` (S, A); an invalid move stays put and is masked.
+
+        With speed bins, action ``move * 3 + change + 1`` makes the cell move and changes the
+        speed bin by ``change`` in {-1, 0, +1}, staying within the bins."""
         nu, nv = self.shape
-        ij = self.state_ij(np.arange(self.n_states))  # (S, 2)
-        target = ij[:, None, :] + self.action_offsets[None, :, :]  # (S, A, 2)
+        C, B = self.n_cells, self.n_speeds
+        ij = self.state_ij(np.arange(C))  # (C, 2)
+        target = ij[:, None, :] + self.action_offsets[None, :, :]  # (C, M, 2)
         valid = (target[..., 0] >= 0) & (target[..., 0] < nu) & (target[..., 1] >= 0) & (target[..., 1] < nv)
         nxt = target[..., 1] * nu + target[..., 0]
-        nxt = np.where(valid, nxt, np.arange(self.n_states)[:, None])
-        return nxt, valid
+        nxt = np.where(valid, nxt, np.arange(C)[:, None])
+        if B == 1:
+            return nxt, valid
+        new_bin = np.arange(B)[:, None] + np.array([-1, 0, 1])[None, :]  # (B, 3)
+        bin_ok = (new_bin >= 0) & (new_bin < B)
+        full_next = np.clip(new_bin, 0, B - 1)[:, None, None, :] * C + nxt[None, :, :, None]  # (B, C, M, 3)
+        full_valid = bin_ok[:, None, None, :] & valid[None, :, :, None]
+        states = np.arange(B * C).reshape(B, C)[:, :, None, None]
+        full_next = np.where(full_valid, full_next, states)
+        return full_next.reshape(B * C, -1), full_valid.reshape(B * C, -1)
 
     def goal_mask(self, goal_positions: np.ndarray, radius: float = 1.0) -> np.ndarray:
         """(G, S) absorbing goal regions: cells whose centre lies within ``radius`` cells of the
         goal's projection, always including the goal's own (clamped) cell."""
         uv_goal = self.plane_coords(goal_positions)  # (G, 2)
         size = np.array(self.cell_size)
-        d = (self.centres_uv()[None, :, :] - uv_goal[:, None, :]) / size
+        d = (self.centres_uv()[None, :, :] - uv_goal[:, None, :]) / size  # over cells
         mask = np.sum(d * d, axis=-1) <= radius * radius
         mask[np.arange(len(uv_goal)), self.to_states(goal_positions)] = True
-        return mask
+        return np.tile(mask, (1, self.n_speeds))  # the region is absorbing at every speed
 
 
 # ---------------------------------------------------------------------- paths of cells
@@ -337,9 +386,13 @@ def fill_steps(spec: GridSpec, start: tuple[int, int], target: tuple[int, int]) 
     return steps
 
 
+#: Seconds of past samples over which the causal speed of a speed-binned state is measured.
+SPEED_WINDOW = 0.1
+
+
 @dataclass
 class CellPath:
-    """A hand trajectory as a cell walk: ``states`` c_0..c_m, ``actions`` a_0..a_{m-1}, and for
+    """A hand trajectory as an MDP walk: ``states`` c_0..c_m, ``actions`` a_0..a_{m-1}, and for
     every hand sample the number of steps taken once that sample was seen (``steps_at``, (T,))."""
 
     states: np.ndarray
@@ -347,66 +400,133 @@ class CellPath:
     steps_at: np.ndarray
 
 
+def causal_speeds(spec: GridSpec, times: np.ndarray, positions: np.ndarray, window: float = SPEED_WINDOW) -> np.ndarray:
+    """(T,) in-plane speed of each sample from the displacement since the oldest sample at most
+    ``window`` seconds older (at least the previous sample); 0 for the first. Uses only the past,
+    so a streaming tracker computes exactly the same values (:class:`CellTracker`)."""
+    t = np.asarray(times, dtype=float)
+    uv = spec.plane_coords(positions)
+    n = len(t)
+    ref = np.minimum(np.searchsorted(t, t - window, side="left"), np.arange(n) - 1)
+    ref = np.maximum(ref, 0)
+    du, dv = uv[:, 0] - uv[ref, 0], uv[:, 1] - uv[ref, 1]
+    dt = t - t[ref]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        speed = np.where(dt > 0, np.sqrt(du * du + dv * dv) / dt, 0.0)
+    speed[0] = 0.0
+    return speed
+
+
 class CellTracker:
-    """Incremental positions -> cell walk, the one implementation of the trajectory rule.
+    """Incremental positions -> MDP walk, the one implementation of the trajectory rule.
 
     Rule: the sample's cell is the clamped cell of its projection; under a forward-only action
     set its forward index is replaced by the largest reached so far (backward motion is hand
     jitter the agent cannot express); consecutive duplicates are collapsed; a jump to a
-    non-adjacent cell is filled by :func:`fill_steps`.
+    non-adjacent cell is filled by :func:`fill_steps`. With speed bins, the sample's bin comes
+    from its causal speed (:func:`causal_speeds`); each cell step moves the walk's bin one bin
+    towards the bin of the sample that caused it (larger changes are spread over the following
+    steps); a speed change without a cell change waits for the next cell step.
     """
 
-    def __init__(self, spec: GridSpec):
+    def __init__(self, spec: GridSpec, window: float = SPEED_WINDOW):
         self.spec = spec
+        self.window = window
         self._forward_only = spec.forward_only
         self._offsets = spec.offset_list
+        self._binned = spec.n_speeds > 1
+        self._edges = list(spec.speed_edges)
         self.reset()
 
     def reset(self) -> None:
         self.cell: tuple[int, int] | None = None
         self.max_forward = -1
+        self.bin = 0
+        self._history: list[tuple[float, float, float]] = []
 
-    def push(self, position: np.ndarray) -> list[tuple[int, int]]:
-        """Steps ``[(state, action), ...]`` caused by one new hand sample (empty if none)."""
-        i, j = self.spec.cell_of(position)
+    def _speed_bin(self, t, u: float, v: float) -> int:
+        if t is None:
+            raise ValueError("a speed-binned grid needs sample times")
+        t = float(t)
+        hist = self._history
+        while len(hist) > 1 and hist[0][0] < t - self.window:
+            hist.pop(0)
+        if hist:
+            t0, u0, v0 = hist[0]
+            du, dv = u - u0, v - v0
+            speed = math.sqrt(du * du + dv * dv) / (t - t0) if t > t0 else 0.0
+        else:
+            speed = 0.0
+        hist.append((t, u, v))
+        return bisect.bisect_right(self._edges, speed)
+
+    def push(self, position, t: float | None = None) -> list[tuple[int, int]]:
+        """Steps ``[(state, action), ...]`` caused by one new hand sample at time ``t`` (empty if
+        none); ``t`` is needed only with speed bins."""
+        u, v = self.spec.uv_of(position)
+        i, j = self.spec.cell_of_uv(u, v)
+        target_bin = self._speed_bin(t, u, v) if self._binned else 0
+        return self.advance(i, j, target_bin)
+
+    def advance(self, i: int, j: int, target_bin: int = 0) -> list[tuple[int, int]]:
+        """Steps towards cell (i, j) and speed bin ``target_bin`` (the rule above)."""
         if self._forward_only:
             self.max_forward = max(self.max_forward, j)
             j = self.max_forward
         if self.cell is None:
             self.cell = (i, j)
+            self.bin = target_bin
             return []
         if (i, j) == self.cell:
             return []
-        steps = fill_steps(self.spec, self.cell, (i, j))
-        if steps:
-            nu = self.spec.shape[0]
-            s, a = steps[-1]
-            du, dv = self._offsets[a]
-            self.cell = (s % nu + du, s // nu + dv)
+        moves = fill_steps(self.spec, self.cell, (i, j))
+        if not moves:
+            return []
+        nu = self.spec.shape[0]
+        s, a = moves[-1]
+        du, dv = self._offsets[a]
+        self.cell = (s % nu + du, s // nu + dv)
+        if not self._binned:
+            return moves
+        C = self.spec.n_cells
+        steps = []
+        for cell, move in moves:
+            change = (target_bin > self.bin) - (target_bin < self.bin)
+            steps.append((self.bin * C + cell, move * 3 + change + 1))
+            self.bin += change
         return steps
 
     @property
     def state(self) -> int | None:
-        return None if self.cell is None else self.cell[1] * self.spec.shape[0] + self.cell[0]
+        if self.cell is None:
+            return None
+        return self.bin * self.spec.n_cells + self.cell[1] * self.spec.shape[0] + self.cell[0]
 
 
-def trajectory_to_cells(spec: GridSpec, positions: np.ndarray) -> CellPath:
-    """The cell walk of a whole trajectory (see :class:`CellTracker` for the rule)."""
+def trajectory_to_cells(spec: GridSpec, positions: np.ndarray, times: np.ndarray | None = None) -> CellPath:
+    """The MDP walk of a whole trajectory (see :class:`CellTracker` for the rule); ``times``
+    are needed only with speed bins."""
     positions = np.asarray(positions, dtype=float).reshape(-1, 3)
     if len(positions) == 0:
         raise ValueError("a trajectory needs at least one sample")
     tracker = CellTracker(spec)
     ij = spec.cell_indices(positions)
+    if spec.n_speeds > 1:
+        if times is None or len(times) != len(positions):
+            raise ValueError("a speed-binned grid needs one sample time per position")
+        bins = spec.speed_bins(causal_speeds(spec, times, positions, tracker.window))
+    else:
+        bins = np.zeros(len(positions), dtype=int)
     if spec.forward_only:
         ij[:, 1] = np.maximum.accumulate(ij[:, 1])
     # only samples that change cell can cause steps: the others need no call to the tracker
     change = np.flatnonzero(np.any(ij[1:] != ij[:-1], axis=1)) + 1
-    tracker.push(positions[0])
+    tracker.advance(int(ij[0, 0]), int(ij[0, 1]), int(bins[0]))
     walk: list[int] = [tracker.state]
     actions: list[int] = []
     steps_at = np.zeros(len(positions), dtype=int)
     for n in change:
-        steps = tracker.push(positions[n])
+        steps = tracker.advance(int(ij[n, 0]), int(ij[n, 1]), int(bins[n]))
         if steps:
             actions.extend(a for _, a in steps)
             walk.extend([s for s, _ in steps[1:]] + [tracker.state])

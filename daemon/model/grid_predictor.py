@@ -28,11 +28,10 @@ import numpy as np
 from intentd.daemon.model.grid import (
     CellTracker,
     GridSpec,
-    log_policy,
-    soft_value_iteration,
-    trajectory_to_cells,
     goal_objective,
+    soft_value_iteration,
     trajectory_objective,
+    trajectory_to_cells,
 )
 from intentd.daemon.model.mitra_features import FEATURE_NAMES, MOMENT_NAMES, FeatureScaler, raw_features
 from intentd.daemon.model.predictor import normalise_log
@@ -100,6 +99,7 @@ class GridGoalModel:
         moments: np.ndarray,
         velocity: dict,
         scaler: FeatureScaler,
+        bin_moments: np.ndarray | None = None,
         path_scale: float = 0.1,
         horizon: int = 60,
         goal_radius: float = 1.0,
@@ -125,8 +125,11 @@ class GridGoalModel:
         self.reward = reward
         self.start = np.asarray(start, dtype=float).reshape(3)
         self.moments = np.asarray(moments, dtype=float)
-        if self.moments.shape != (len(MOMENT_NAMES), spec.n_states):
-            raise ValueError(f"moments must be {(len(MOMENT_NAMES), spec.n_states)}, got {self.moments.shape}")
+        if self.moments.shape != (len(MOMENT_NAMES), spec.n_cells):
+            raise ValueError(f"moments must be {(len(MOMENT_NAMES), spec.n_cells)}, got {self.moments.shape}")
+        self.bin_moments = None if spec.n_speeds == 1 else np.asarray(bin_moments, dtype=float)
+        if self.bin_moments is not None and self.bin_moments.shape != (2, spec.n_speeds):
+            raise ValueError(f"bin_moments must be (2, {spec.n_speeds}), got {self.bin_moments.shape}")
         self.velocity = velocity
         self.velocity_coef = np.asarray(velocity["coef"], dtype=float)
         self.scaler = scaler
@@ -136,12 +139,14 @@ class GridGoalModel:
         self.lapse = float(lapse)
         self.training = dict(training or {})
         self.next_state, self.valid = spec.transitions()
+        self._n_valid = self.valid.sum(axis=1)
         self._cache: OrderedDict[bytes, dict] = OrderedDict()
 
     # ------------------------------------------------------------------ model maths
     def features(self, goal_positions: np.ndarray) -> np.ndarray:
         """(G, S, 4) normalised Mitra features (section 2.2) for a goal set."""
-        raw = raw_features(self.spec, self.moments, self.velocity_coef, self.start, goal_positions, self.path_scale)
+        raw = raw_features(self.spec, self.moments, self.velocity_coef, self.start, goal_positions, self.path_scale,
+                           self.bin_moments)
         return self.scaler.transform(raw)
 
     def rewards(self, goal_positions: np.ndarray) -> np.ndarray:
@@ -154,8 +159,8 @@ class GridGoalModel:
         return self.spec.goal_mask(goal_positions, self.goal_radius)
 
     def tables(self, goals) -> dict:
-        """Cached per goal set: values ``V`` (K+1, G, S) and the prediction log-policy
-        ``log pi~`` (K+1, G, S, A) with the lapse mixed in."""
+        """Cached per goal set: rewards (G, S), goal regions (G, S) and the values ``V``
+        (K+1, G, S); the policy of any step follows from them in O(G) (Mitra eq. 5)."""
         pos = _goal_positions(goals)
         key = pos.tobytes()
         hit = self._cache.get(key)
@@ -165,22 +170,43 @@ class GridGoalModel:
         r = self.rewards(pos)
         mask = self.goal_mask(pos)
         V = soft_value_iteration(r, mask, self.next_state, self.valid, self.horizon)
-        lp = log_policy(V, r, mask, self.next_state, self.valid)
-        if self.lapse > 0:
-            n_valid = self.valid.sum(axis=1)  # (S,)
-            uniform = np.where(self.valid, 1.0 / n_valid[:, None], 0.0)
-            with np.errstate(divide="ignore"):
-                lp = np.log((1.0 - self.lapse) * np.exp(lp) + self.lapse * uniform[None, None])
-        entry = {"positions": pos, "rewards": r, "goal_mask": mask, "V": V, "log_policy": lp}
+        entry = {"positions": pos, "rewards": r, "goal_mask": mask, "V": V}
         self._cache[key] = entry
         if len(self._cache) > _CACHE_SIZE:
             self._cache.popitem(last=False)
         return entry
 
-    def step_logliks(self, log_pi: np.ndarray, states: np.ndarray, actions: np.ndarray, first_step: int = 0) -> np.ndarray:
-        """(n, G) log-likelihood terms of consecutive steps, the first being step ``first_step``."""
-        k = np.maximum(self.horizon - (first_step + np.arange(len(actions))), 1)
-        return log_pi[k, :, np.asarray(states, dtype=int), np.asarray(actions, dtype=int)]
+    def step_logliks(self, tab: dict, states: np.ndarray, actions: np.ndarray, first_step: int = 0) -> np.ndarray:
+        """(n, G) ``log pi~_{K-j}(a_j | c_j)`` of consecutive steps, the first being step
+        ``first_step``: ``pi = exp(r(s') + V_{k-1}(s') - V_k(s))`` (Mitra eq. 5-7), 0 at
+        absorbing and dead states, mixed with the lapse (module docstring)."""
+        states = np.asarray(states, dtype=int)
+        actions = np.asarray(actions, dtype=int)
+        k = np.maximum(self.horizon - (first_step + np.arange(len(actions))), 1)[:, None]
+        nxt = self.next_state[states, actions][:, None]
+        s = states[:, None]
+        g = np.arange(tab["V"].shape[1])[None, :]
+        V, r = tab["V"], tab["rewards"]
+        v_here = V[k, g, s]
+        with np.errstate(invalid="ignore", under="ignore"):
+            log_pi = r[g, nxt] + V[k - 1, g, nxt] - v_here
+            pi = np.where(np.isfinite(v_here) & ~tab["goal_mask"][g, s], np.exp(log_pi), 0.0)
+        pi = np.where(np.isnan(pi), 0.0, pi)
+        with np.errstate(divide="ignore"):
+            return np.log((1.0 - self.lapse) * pi + self.lapse / self._n_valid[s])
+
+    def step_loglik(self, tab: dict, state: int, action: int, step: int) -> np.ndarray:
+        """(G,) the term of one step: :meth:`step_logliks` for a single step, with the fewest
+        numpy calls (the per-sample path)."""
+        k = max(self.horizon - step, 1)
+        nxt = int(self.next_state[state, action])
+        V = tab["V"]
+        v_here = V[k, :, state]
+        with np.errstate(invalid="ignore", under="ignore"):
+            pi = np.exp(tab["rewards"][:, nxt] + V[k - 1, :, nxt] - v_here)
+        pi[~np.isfinite(v_here) | tab["goal_mask"][:, state] | np.isnan(pi)] = 0.0
+        with np.errstate(divide="ignore"):
+            return np.log((1.0 - self.lapse) * pi + self.lapse / self._n_valid[state])
 
     # ------------------------------------------------------------------ GoalPredictor
     def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
@@ -193,8 +219,8 @@ class GridGoalModel:
         tab = self.tables(goals)
         G = tab["positions"].shape[0]
         log_prior = _log_prior(prior, len(hand), G)
-        walk = trajectory_to_cells(self.spec, hand)
-        terms = self.step_logliks(tab["log_policy"], walk.states[:-1], walk.actions)  # (m, G)
+        walk = trajectory_to_cells(self.spec, hand, episode.t)
+        terms = self.step_logliks(tab, walk.states[:-1], walk.actions)  # (m, G)
         cum = np.vstack([np.zeros((1, G)), np.cumsum(terms, axis=0)])  # (m+1, G)
         return _posterior(cum[walk.steps_at], log_prior)
 
@@ -245,6 +271,8 @@ class GridGoalModel:
                 "start": self.start.tolist(),
                 "path_scale": self.path_scale,
                 "moments": {name: self.moments[i].tolist() for i, name in enumerate(MOMENT_NAMES)},
+                "speed_bins": {} if self.bin_moments is None else
+                {"mean": self.bin_moments[0].tolist(), "mean2": self.bin_moments[1].tolist()},
                 "low": self.scaler.low.tolist(),
                 "high": self.scaler.high.tolist(),
             },
@@ -304,7 +332,17 @@ class GridGoalModel:
         m = f.get("moments")
         if not isinstance(m, dict) or set(m) != set(MOMENT_NAMES):
             raise ValueError(f"model file: features.moments must have exactly the keys {list(MOMENT_NAMES)}")
-        moments = np.stack([array(f"features.moments.{k}", m[k], (spec.n_states,)) for k in MOMENT_NAMES])
+        moments = np.stack([array(f"features.moments.{k}", m[k], (spec.n_cells,)) for k in MOMENT_NAMES])
+        bins = f.get("speed_bins", {})
+        if not isinstance(bins, dict):
+            raise ValueError("model file: features.speed_bins must be an object")
+        bin_moments = None
+        if spec.n_speeds > 1:
+            if set(bins) != {"mean", "mean2"}:
+                raise ValueError(f"model file: a grid with {spec.n_speeds} speed bins needs features.speed_bins "
+                                 "with 'mean' and 'mean2'")
+            bin_moments = np.stack([array(f"features.speed_bins.{k}", bins[k], (spec.n_speeds,))
+                                    for k in ("mean", "mean2")])
         low = array("features.low", f.get("low"), (len(FEATURE_NAMES),))
         high = array("features.high", f.get("high"), (len(FEATURE_NAMES),))
         if np.any(high < low):
@@ -319,6 +357,7 @@ class GridGoalModel:
         if not isinstance(training, dict):
             raise ValueError("model file: training must be an object")
         return cls(kind, spec, reward, start=start, moments=moments, velocity=vel, scaler=FeatureScaler(low, high),
+                   bin_moments=bin_moments,
                    path_scale=float(path_scale), horizon=int(horizon), goal_radius=float(goal_radius),
                    lapse=float(lapse), training=training)
 
@@ -349,24 +388,23 @@ class GridPosterior:
         self._log_prior = _log_prior(prior, None, self.n_goals)
         self.probabilities = _posterior(self.log_likelihood, self._log_prior)
 
-    def update(self, position: np.ndarray, prior: np.ndarray | None = None) -> np.ndarray:
-        """Posterior (G,) after one more hand sample (3,); ``prior`` (G,) replaces the current one.
+    def update(self, position, t: float | None = None, *, prior: np.ndarray | None = None) -> np.ndarray:
+        """Posterior (G,) after one more hand sample (3,) at time ``t`` (needed by speed-binned
+        grids); ``prior`` (G,) replaces the current one.
 
         The common case, a sample in the cell already reached, costs a cell lookup and nothing
-        else; a new cell adds one (G,) row of the cached log-policy per cell step."""
+        else; a new cell adds one (G,) log-policy term per cell step."""
         if len(position) != 3 or not all(math.isfinite(x) for x in position):
             raise ValueError(f"position must be a finite 3-vector, got {position!r}")
         changed = False
         if prior is not None:
             self._log_prior = _log_prior(prior, None, self.n_goals)
             changed = True
-        steps = self._tracker.push(position)
+        steps = self._tracker.push(position, t)
         if steps:
-            log_pi = self._tables["log_policy"]
-            horizon = self.model.horizon
             ll = self.log_likelihood
             for s, a in steps:  # sequential sum, the same order as the batch cumulative sum
-                ll = ll + log_pi[max(horizon - self.steps, 1), :, s, a]
+                ll = ll + self.model.step_loglik(self._tables, s, a, self.steps)
                 self.steps += 1
             self.log_likelihood = ll
             changed = True

@@ -124,14 +124,14 @@ def cell_moments(
     smoothing: float = 1.5,
     prior_count: float = 1.0,
 ) -> np.ndarray:
-    """(5, S) per-cell maps: smoothed sample count and the expectations E[v], E[v^2], E[|a|^2],
+    """(5, C) per-cell maps: smoothed sample count and the expectations E[v], E[v^2], E[|a|^2],
     E[|j|^2] over the training samples in each cell.
 
     Sums are smoothed by a separable Gaussian kernel of ``smoothing`` cells, then every mean is
     shrunk towards the global mean with ``prior_count`` pseudo-samples: a cell no reach visited
     gets the global mean instead of an undefined value.
     """
-    S = spec.n_states
+    S = spec.n_cells
     nu, nv = spec.shape
     states = np.asarray(states, dtype=int)
     values = np.stack([np.ones(len(states)), speed, np.asarray(speed) ** 2, acc2, jerk2])  # (5, N)
@@ -146,6 +146,21 @@ def cell_moments(
 
 
 # ---------------------------------------------------------------------- feature maps
+def speed_bin_moments(spec: GridSpec, speeds: np.ndarray) -> np.ndarray:
+    """(2, B) mean and mean square of the training speeds falling in each speed bin (a bin no
+    sample reached takes its edge midpoint, or the last edge for the open top bin)."""
+    speeds = np.asarray(speeds, dtype=float)
+    B = spec.n_speeds
+    bins = spec.speed_bins(speeds)
+    counts = np.bincount(bins, minlength=B)
+    edges = np.array([0.0, *spec.speed_edges])
+    fallback = np.append((edges[:-1] + edges[1:]) / 2, edges[-1]) if B > 1 else np.array([speeds.mean()])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        m1 = np.where(counts > 0, np.bincount(bins, speeds, B) / counts, fallback)
+        m2 = np.where(counts > 0, np.bincount(bins, speeds**2, B) / counts, fallback**2)
+    return np.vstack([m1, m2])
+
+
 def raw_features(
     spec: GridSpec,
     moments: np.ndarray,
@@ -153,10 +168,14 @@ def raw_features(
     start: np.ndarray,
     goals: np.ndarray,
     path_scale: float,
+    bin_moments: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(G, S, 4) unnormalised features [f_d, f_v, f_a, f_j] of every cell for every goal.
+    """(G, S, 4) unnormalised features [f_d, f_v, f_a, f_j] of every state for every goal.
 
-    ``start`` (3,) and ``goals`` (G, 3) are world positions (projected on the plane here).
+    ``start`` (3,) and ``goals`` (G, 3) are world positions (projected on the plane here). On a
+    cells-only grid the speed moments of f_v are the per-cell expectations ``moments``; with
+    speed bins they are the bin's own (``bin_moments``, (2, B)): the state then carries its
+    speed and f_v is eq. 11 at that speed. f_d, f_a and f_j depend on the cell only.
     """
     centres = spec.centres_uv()  # (S, 2)
     start_uv = spec.plane_coords(np.asarray(start, float).reshape(1, 3))[0]
@@ -166,13 +185,20 @@ def raw_features(
     straight = np.linalg.norm(goal_uv - start_uv, axis=-1)  # (G,)
     detour = from_start[None, :] + to_goal - straight[:, None]
     f_d = np.exp(-detour / path_scale)  # Mitra eq. 9
-    v_des = desired_speed(velocity_coef, to_goal)  # Mitra eq. 10
+    v_des = desired_speed(velocity_coef, to_goal)  # Mitra eq. 10, (G, C)
     _, ev, ev2, ea2, ej2 = moments
-    f_v = -(v_des**2 - 2.0 * v_des * ev[None, :] + ev2[None, :])  # Mitra eq. 11, in expectation
-    G = len(goal_uv)
-    f_a = np.broadcast_to(ea2, (G, spec.n_states))
-    f_j = np.broadcast_to(ej2, (G, spec.n_states))
-    return np.stack([f_d, f_v, f_a, f_j], axis=-1)
+    G, B = len(goal_uv), spec.n_speeds
+    if B == 1:
+        f_v = -(v_des**2 - 2.0 * v_des * ev[None, :] + ev2[None, :])  # Mitra eq. 11, in expectation
+    else:
+        if bin_moments is None or np.shape(bin_moments) != (2, B):
+            raise ValueError(f"a grid with {B} speed bins needs bin moments of shape (2, {B})")
+        m1, m2 = bin_moments
+        # (G, B, C) -> states ordered bin-major, as GridSpec numbers them
+        f_v = -(v_des[:, None, :] ** 2 - 2.0 * v_des[:, None, :] * m1[None, :, None] + m2[None, :, None])
+        f_v = f_v.reshape(G, B * spec.n_cells)
+    tile = lambda x: np.tile(np.broadcast_to(x, (G, spec.n_cells)), (1, B))  # noqa: E731
+    return np.stack([tile(f_d), f_v, tile(ea2), tile(ej2)], axis=-1)
 
 
 @dataclass
