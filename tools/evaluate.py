@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -637,6 +638,4 @@ def run(args) -> int:
 
 
 def _relative(path: Path, base: Path) -> str:
-    import os
-
     return Path(os.path.relpath(Path(path).resolve(), base)).as_posix()
