@@ -33,7 +33,7 @@ from intentd.daemon.model.posterior import Horizon, Prior
 from intentd.protocol.dataset import Dataset, Episode
 
 DEFAULT_DT = 1.0 / 30.0
-DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8)
+DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8, 1.0)
 EPS_M = 1e-6
 
 
