@@ -123,6 +123,7 @@ class RobotBridge:
         self.last_hand_wall = 0.0
         self.reported_events = 0
         self.reach_started = False
+        self.plan_published = False
         self.recorder = None
         if args.record or args.rerun_connect:
             from intentd.sim_bridge.recorder import Recorder
@@ -177,6 +178,7 @@ class RobotBridge:
                 self.robot.respawn_block(point)
                 self.behaviour.start_reach(hand.t, point)
                 self.reported_events = 0
+                self.plan_published = False
                 if self.shadow is not None:
                     self.shadow_robot.respawn_block(point)
                     self.shadow.start_reach(hand.t, point)
@@ -249,6 +251,14 @@ class RobotBridge:
             name = EVENT_NAMES.get(event.kind)
             if name is None:
                 continue
+            # One "plan" per reach; later approaches (after a re-plan or a fallback) are re-plans,
+            # already published by their own "replan" or "recover" event.
+            if name == "plan" and self.plan_published:
+                continue
+            if name == "replan" and not self.plan_published:
+                continue  # a fallback before any plan: the approach that follows is the plan
+            if name == "plan":
+                self.plan_published = True
             d = event.detail
             if name in ("plan", "replan"):
                 goal, p, when = d["goal"], d["point"], b.plan.hand_time if b.plan else event.t

@@ -183,7 +183,7 @@ class HandoverConfig:
 @dataclass
 class HandoverEvent:
     t: float
-    kind: str  # phase name entered, or "replan", "grasp", "release", "clamped"
+    kind: str  # phase name entered, or "replan", "recover", "grasp", "release", "clamped"
     detail: dict = field(default_factory=dict)
 
 
@@ -236,7 +236,6 @@ class HandoverBehaviour:
         self._last_hand: tuple[float, np.ndarray] | None = None
         self._hand_speed = np.inf
         self._still_since: float | None = None
-        self._hand_stopped_at: np.ndarray | None = None
         self._target = self.robot.setpoint.copy()
         self._last_prediction: HandoverPrediction | None = None
 
@@ -369,7 +368,6 @@ class HandoverBehaviour:
             self._enter("missed", now, hand=hand.tolist())
             return
         # Go to the resting hand: the baseline's whole behaviour, the predictive one's fallback.
-        self._hand_stopped_at = hand.copy()
         self.plan = TakeoverChoice(-1, hand.copy(), now, now + float(robot.time_to_reach(hand)), True)
         self.plan_goal = self._nearest_goal(hand)[0]
         self._target = hand.copy()
