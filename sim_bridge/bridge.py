@@ -159,6 +159,8 @@ class RobotBridge:
             if isinstance(goals, msgs.DecodeError):
                 self.problem(f"goal set: {goals.reason}")
                 continue
+            if self.recorder is not None:
+                self.recorder.set_time(goals.t)
             self._set_goals(goals.ids, np.asarray(goals.positions, dtype=float))
         while (sample := self.hand_sub.try_recv()) is not None:
             if self._subject_of(sample, "hand") is None:
@@ -183,6 +185,7 @@ class RobotBridge:
                     self.shadow_robot.respawn_block(point)
                     self.shadow.start_reach(hand.t, point)
                 if self.recorder is not None:
+                    self.recorder.set_time(hand.t)
                     self.recorder.reset_trail()
             self.last_hand, self.last_hand_t, self.last_hand_wall = point, hand.t, time.perf_counter()
             if self.recorder is not None:

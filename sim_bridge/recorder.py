@@ -165,8 +165,8 @@ class Recorder:
         self._flush_interval = float(flush_interval)
         self._last_flush = time.monotonic()
         self._closed = False
-        self.t = 0.0
-        self.tick = 0
+        # A time from the start: data logged with no time set would become static in rerun.
+        self.set_time(0.0, 0)
 
     # ------------------------------------------------------------------ time and housekeeping
     def set_time(self, t: float, tick: int | None = None) -> None:

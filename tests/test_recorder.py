@@ -185,3 +185,14 @@ def test_goal_colours_and_blueprint() -> None:
     assert tuple(colours[0]) == (220, 40, 40) and tuple(colours[2]) == (40, 170, 70)
     assert colours.dtype == np.uint8 and colours.shape == (3, 3)
     assert isinstance(default_blueprint(), rr.blueprint.Blueprint)
+
+
+def test_nothing_is_static_by_accident(tmp_path: Path) -> None:
+    """Logging before the first set_time lands at time 0, not in the static store."""
+    path = tmp_path / "early.rrd"
+    with Recorder(path=path) as rec:
+        rec.log_goals(IDS, POSITIONS)
+        rec.reset_trail()
+    goals = rows(path, "/world/goals", "Points3D:positions")
+    assert len(goals) == 1 and goals[0][0] == {"sample_time": 0, "tick": 0}
+    assert "static=True" not in [line for line in summary(path).splitlines() if line.startswith("/world/goals ")][0]
