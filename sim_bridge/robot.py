@@ -534,6 +534,7 @@ class Robot:
 def _add_handover_scene(spec: mujoco.MjSpec, block_half_size: float, block_mass: float) -> None:
     """Table, block, the person's hand (mocap) and the two welds, added around the arm."""
     world = spec.worldbody
+    world.add_light(pos=[0.0, 0.6, 2.5], dir=[0.0, 0.0, -1.0], diffuse=[0.8, 0.8, 0.8])  # for MuJoCo renders
     world.add_geom(
         name="table",
         type=mujoco.mjtGeom.mjGEOM_BOX,

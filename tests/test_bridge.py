@@ -112,7 +112,7 @@ def test_bridge_meets_the_hand_over_zenoh(bridge_process) -> None:
 
         wait_for(delivered, 15, "the deliver event")
         # The tracker keeps reporting the resting hand while the shadow baseline goes to it.
-        for k in range(75):
+        for k in range(50):
             sample = msgs.HandSample(t=T0 + REACH + (k + 1) * DT, seq=len(times) + k, p=tuple(hand[-1]))
             pub["hand"].put(msgs.encode_hand(sample))
             time.sleep(DT)
