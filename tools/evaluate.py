@@ -462,8 +462,9 @@ def _cell(measure: str, value: float) -> str:
     return f"{100 * value:.1f}" if measure in PERCENT else f"{value:.3f}"
 
 
-def markdown_report(result: Evaluation, plots: dict[str, str]) -> str:
+def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[str, Method] | None = None) -> str:
     """The seed-style table (methods x measures x fractions), lead times, checks and plot links."""
+    registry = METHODS if registry is None else registry
     heads = " | ".join(f"{round(100 * f):d}%" for f in result.fractions)
     lines = [
         f"# Goal prediction on {result.test_name}",
@@ -471,6 +472,10 @@ def markdown_report(result: Evaluation, plots: dict[str, str]) -> str:
         f"Trained on {result.n_train} episodes of `{result.train_name}`, scored on {result.n_test} "
         f"held-out episodes of `{result.test_name}` (seed {result.seed}). At fraction f a method sees "
         "the samples with t <= t_first + f (t_last - t_first).",
+        "",
+        "| Method | What it is |",
+        "|---|---|",
+        *[f"| {n} | {registry[n].description if n in registry else ''} |" for n in result.scores],
         "",
         f"| Method | Measure | {heads} |",
         "|---|---|" + "---|" * len(result.fractions),
