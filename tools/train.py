@@ -54,6 +54,7 @@ class TrainOptions:
     prior: str = "uniform"  # "uniform" | "distance" (beta fitted on the training set)
     floor: float = 0.0
     duration_model: bool = True  # per-goal horizon prior from a Fitts-like fit of duration on distance
+    hypotheses: int = 12  # horizon hypotheses (lengths) of the served model (24 measured no better)
     progress: bool = True
 
 
@@ -255,7 +256,8 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     if opts.horizon_mode == "hypotheses":
         first = train.states[train.offset, :3]
         distances = np.linalg.norm(first - train.goals[np.arange(train.n_episodes), train.true_goal], axis=1)
-        horizon = Horizon.from_durations(train.length, distances=distances if opts.duration_model else None)
+        horizon = Horizon.from_durations(train.length, n_hypotheses=opts.hypotheses,
+                                         distances=distances if opts.duration_model else None)
     else:
         horizon = Horizon(mode=opts.horizon_mode)
     # The goal objective is the one the served model answers: marginalised over horizon hypotheses
@@ -334,6 +336,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--l1", type=float, default=TrainOptions.l1, help="L1 weight on the normalised M and Mf")
     lqr.add_argument("--horizon", choices=("hypotheses", "stationary", "known"), default="hypotheses",
                      help="how the served model treats the unknown reach length")
+    lqr.add_argument("--hypotheses", type=int, default=TrainOptions.hypotheses,
+                     help="number of horizon hypotheses (reach lengths) with --horizon hypotheses")
     lqr.add_argument("--prior", choices=("uniform", "distance"), default="uniform")
     lqr.add_argument("--floor", type=float, default=0.0, help="uniform share mixed into every posterior")
     lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
@@ -369,7 +373,7 @@ def run(args: argparse.Namespace) -> int:
                         steps_trajectory=args.steps_trajectory, steps_goal=args.steps_goal, lr=args.lr,
                         l1=args.l1, seed=args.seed, batch_size=args.batch_size,
                         smoothing=Smoothing() if args.smoothing == "default" else Smoothing(filter="none"),
-                        horizon_mode=args.horizon, prior=args.prior, floor=args.floor, progress=not args.quiet)
+                        horizon_mode=args.horizon, hypotheses=args.hypotheses, prior=args.prior, floor=args.floor, progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     write_model_file(args.out, model.to_dict())
     print(json.dumps({"out": args.out, **model.training["final_losses"], "seconds": model.training["seconds"]}))

@@ -71,7 +71,7 @@ class Horizon:
         return np.log(mass / mass.sum(axis=0, keepdims=True))
 
     @classmethod
-    def from_durations(cls, lengths_seen, n_hypotheses: int = 24, spread: float = 3.0,
+    def from_durations(cls, lengths_seen, n_hypotheses: int = 12, spread: float = 3.0,
                        distances=None) -> "Horizon":
         """Hypotheses from training lengths: a log-normal fit, ``n_hypotheses`` lengths evenly spaced
         in log length over mean +- ``spread`` standard deviations, each with the fitted probability
