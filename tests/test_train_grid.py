@@ -84,6 +84,17 @@ def test_goal_likelihood_does_not_end_below_its_trajectory_start(trained):
     assert trained["grid-speed"].spec.n_speeds == 3
 
 
+def test_goal_likelihood_guarantee_holds_under_strong_shrinkage(dataset):
+    """A strong Gaussian prior makes the goal phase trade goal likelihood for small weights (with
+    no validation split, checkpoints are chosen by the penalised training score); the run must
+    still not end below its trajectory-likelihood start (Gaurav 3.1, 4.3)."""
+    train, _ = split_for_training(dataset)
+    opts = GridOptions(objective="both", **{**SMALL, "l2": 3.0, "validate_every": 1})
+    model = fit_grid_model(dataset, "grid", train, [], opts)
+    losses = model.training["final_losses"]
+    assert losses["train_goal_loglik"] >= losses["start_train_goal_loglik"] - 1e-12
+
+
 def test_goal_likelihood_improves_on_its_start_with_enough_steps(dataset):
     train, valid = split_for_training(dataset)
     model = fit_grid_model(dataset, "grid", train, [], GridOptions(objective="both", **{**SMALL, "steps_goal": 40}))

@@ -5,6 +5,10 @@ a 60 x 60 cm workspace as a 30 x 30 grid, five forward actions *up, left, right,
 up-right*, "up" pointing away from the user). Transitions are deterministic: action ``a`` from cell
 ``s`` lands in ``next_state[s, a]``; a move off the grid is not allowed.
 
+Optionally the state is (cell, speed bin), with actions (move, bin change in {-1, 0, +1}), so
+that a reward can depend on the hand's speed (:class:`GridSpec` ``speed_edges``); everything
+below is written for any finite state and action set with deterministic transitions.
+
 Finite horizon, time-to-go indexing
 -----------------------------------
 Values are indexed by time-to-go ``k`` (steps left), as the continuous model of this project is:

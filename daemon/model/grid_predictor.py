@@ -2,8 +2,10 @@
 
 A :class:`GridGoalModel` holds a grid (:mod:`.grid`), Mitra's feature ingredients
 (:mod:`.mitra_features`) and a reward (:mod:`.reward`): linear for kind ``"grid"``, the MLP for
-kind ``"medirl"``. For a goal set it computes the feature maps, the rewards ``r_G(s)``, soft value
-iteration and the policy once, and caches them by goal positions.
+kind ``"medirl"``. For a goal set it computes the feature maps, the rewards ``r_G(s)`` and soft
+value iteration once, and caches them by goal positions (a few goal sets, least recently used
+dropped); the policy of a step is then ``exp(r(s') + V_{k-1}(s') - V_k(s))``, O(G) per step,
+so no (K, G, S, A) policy table is kept.
 
 Posterior (Mitra eq. 2, Gaurav eq. 4): after each hand sample,
 

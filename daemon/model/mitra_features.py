@@ -23,6 +23,12 @@ through X_G(s): the feature of any new goal set follows in closed form from five
 the model file stores. It scores how well the speeds people actually have in a cell agree with
 the speed they would have there if they were heading for G.
 
+Alternatively the state itself carries the speed (a grid with speed bins, :class:`~.grid.GridSpec`
+``speed_edges``: state = (cell, speed bin), the hand's causal in-plane speed binned with
+equal-count bins of the training speeds). Then f_v is eq. 11 at the state's own speed, using the
+mean and mean square of the training speeds in its bin, and depends on the observed reach, not
+only on where it is; f_d, f_a and f_j stay per cell.
+
 Kinematics are taken in the grid plane (the projection the MDP sees), from positions smoothed by
 a Gaussian kernel in time, differentiated with the true sample times (``numpy.gradient``).
 """
