@@ -11,6 +11,7 @@ import pytest
 from intentd.daemon.model.grid_predictor import GridGoalModel
 from intentd.daemon.model.predictor import GoalPredictor
 from intentd.tools.train_grid import (
+    GridIRLEstimator,
     GridOptions,
     add_grid_arguments,
     build_batches,
@@ -230,3 +231,15 @@ def test_cli_train_and_bench(tmp_path, dataset):
     assert bench["value_iteration"]["max_abs_difference"] < 1e-9
     assert bench["update"]["max_abs_difference"] < 1e-9
     assert bench["value_iteration"]["ratio"] > 0
+
+
+def test_estimator_contract(dataset):
+    train, valid = split_for_training(dataset)
+    est = GridIRLEstimator(kind="grid", objective="trajectory", resolution=(12, 12), extent=None, steps_trajectory=4)
+    assert est.get_params()["steps_trajectory"] == 4
+    assert not hasattr(est, "model_")
+    assert est.fit(train, dataset, valid) is est
+    e = dataset.split("test")[0]
+    goals = dataset.goals_of(e)
+    assert np.array_equal(est.predict_proba(e, goals), est.model_.predict_proba(e, goals))
+    assert est.model_.training["steps"]["trajectory"] == 4

@@ -24,14 +24,14 @@ Value functions are computed once per goal set and step; progress goes to stderr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
-import dataclasses
+from sklearn.base import BaseEstimator
 
 from intentd.daemon.model.grid import ACTION_SETS, CellTracker, GridSpec, causal_speeds, trajectory_to_cells
 from intentd.daemon.model.grid_predictor import GridGoalModel
@@ -434,3 +434,37 @@ def fit_grid(train: list[Episode], dataset: Dataset, kind: str = "grid", objecti
     """Factory for ``intentd eval``: a trained :class:`GridGoalModel` (a ``GoalPredictor``)."""
     opts = GridOptions(objective=objective, seed=seed, **options)
     return fit_grid_model(dataset, kind, train, valid_episodes or [], opts)
+
+
+class GridIRLEstimator(BaseEstimator):
+    """scikit-learn style wrapper: ``fit(episodes, dataset)`` trains a :class:`GridGoalModel`
+    into ``model_`` and returns the estimator; ``predict_proba`` is the model's
+    (a ``GoalPredictor``). Options are those of :class:`GridOptions`; ``extent=None`` fits the
+    grid to the data."""
+
+    def __init__(self, kind: str = "grid", objective: str = "both", seed: int = 0,
+                 resolution: tuple[int, int] = (30, 30), extent: tuple[float, float] | None = (0.6, 0.6),
+                 speed_bins: int = 1, hidden: tuple[int, ...] = (128, 128, 128, 128),
+                 steps_trajectory: int = 150, steps_goal: int = 150, lr: float = 0.0, l2: float = 1e-4,
+                 lapse: float = 0.01, progress: bool = False):
+        self.kind = kind
+        self.objective = objective
+        self.seed = seed
+        self.resolution = resolution
+        self.extent = extent
+        self.speed_bins = speed_bins
+        self.hidden = hidden
+        self.steps_trajectory = steps_trajectory
+        self.steps_goal = steps_goal
+        self.lr = lr
+        self.l2 = l2
+        self.lapse = lapse
+        self.progress = progress
+
+    def fit(self, episodes: list[Episode], dataset: Dataset, valid_episodes: list[Episode] | None = None):
+        opts = GridOptions(**{k: v for k, v in self.get_params().items() if k != "kind"})
+        self.model_ = fit_grid_model(dataset, self.kind, list(episodes), list(valid_episodes or []), opts)
+        return self
+
+    def predict_proba(self, episode: Episode, goals, *, prior: np.ndarray | None = None) -> np.ndarray:
+        return self.model_.predict_proba(episode, goals, prior=prior)
