@@ -225,12 +225,14 @@ def test_cli_train_and_bench(tmp_path, dataset):
     assert model.kind == "grid"
     report = tmp_path / "bench.json"
     rc = main(["bench", "grid", "--json", str(report), "--size", "8x8", "--goals", "2", "--horizon", "10",
-               "--repeats", "1", "--samples", "20"])
+               "--repeats", "1", "--samples", "20", "--scaling", "3"])
     assert rc == 0
     bench = json.loads(report.read_text())
     assert bench["value_iteration"]["max_abs_difference"] < 1e-9
     assert bench["update"]["max_abs_difference"] < 1e-9
     assert bench["value_iteration"]["ratio"] > 0
+    assert [row["goals"] for row in bench["update_by_goals"]] == [3]
+    assert bench["update_by_goals"][0]["max_abs_difference"] < 1e-9
 
 
 def test_estimator_contract(dataset):

@@ -156,21 +156,8 @@ def _best_time(fn, repeats: int) -> float:
     return best
 
 
-def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0) -> dict:
-    model, goal_pos, reach = bench_model(size, goals, horizon, seed)
-    r = model.rewards(goal_pos)
-    mask = model.goal_mask(goal_pos)
-    nxt, valid = model.next_state, model.valid
-
-    V = soft_value_iteration(r, mask, nxt, valid, horizon)
-    V_loop = np.array(loop_value_iteration(r, mask, nxt, valid, horizon))
-    same = np.isfinite(V) == np.isfinite(V_loop)
-    finite = np.isfinite(V)
-    vi_diff = float(np.max(np.abs(V[finite] - V_loop[finite]))) if same.all() else math.inf
-    t_vec = _best_time(lambda: soft_value_iteration(r, mask, nxt, valid, horizon), repeats)
-    t_loop = _best_time(lambda: loop_value_iteration(r, mask, nxt, valid, horizon), max(1, min(repeats, 2)))
-
-    # per-sample update: the reach replayed until `samples` updates are timed
+def update_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, repeats: int, samples: int):
+    """Per-sample update time (s) of GridPosterior and of LoopPosterior, and their largest difference."""
     post = model.new_posterior(goal_pos)
     loop = LoopPosterior(model, goal_pos)
     diff = 0.0
@@ -185,7 +172,33 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
                 update(p)
 
     t_post = _best_time(lambda: replay(post.update, post.reset), repeats) / (n_reps * len(reach))
-    t_loop_post = _best_time(lambda: replay(loop.update, loop.reset), repeats) / (n_reps * len(reach))
+    t_loop = _best_time(lambda: replay(loop.update, loop.reset), repeats) / (n_reps * len(reach))
+    return t_post, t_loop, diff, n_reps * len(reach), post.steps
+
+
+def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0,
+              scaling: tuple[int, ...] = ()) -> dict:
+    model, goal_pos, reach = bench_model(size, goals, horizon, seed)
+    r = model.rewards(goal_pos)
+    mask = model.goal_mask(goal_pos)
+    nxt, valid = model.next_state, model.valid
+
+    V = soft_value_iteration(r, mask, nxt, valid, horizon)
+    V_loop = np.array(loop_value_iteration(r, mask, nxt, valid, horizon))
+    same = np.isfinite(V) == np.isfinite(V_loop)
+    finite = np.isfinite(V)
+    vi_diff = float(np.max(np.abs(V[finite] - V_loop[finite]))) if same.all() else math.inf
+    t_vec = _best_time(lambda: soft_value_iteration(r, mask, nxt, valid, horizon), repeats)
+    t_loop = _best_time(lambda: loop_value_iteration(r, mask, nxt, valid, horizon), max(1, min(repeats, 2)))
+
+    # per-sample update: the reach replayed until `samples` updates are timed
+    t_post, t_loop_post, diff, n_samples, n_steps = update_cost(model, goal_pos, reach, repeats, samples)
+    by_goals = []
+    for g in scaling:  # how the update cost grows with the number of goals
+        m_g, pos_g, reach_g = bench_model(size, g, horizon, seed)
+        tv, tl, d, _, _ = update_cost(m_g, pos_g, reach_g, repeats, samples)
+        by_goals.append({"goals": g, "vectorised_us": 1e6 * tv, "loop_us": 1e6 * tl, "ratio": tl / tv,
+                         "max_abs_difference": d})
     model.clear_cache()
     t_tables = _best_time(lambda: (model.clear_cache(), model.tables(goal_pos)), repeats)
     return {
@@ -194,7 +207,8 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
         "value_iteration": {"vectorised_s": t_vec, "loop_s": t_loop, "ratio": t_loop / t_vec,
                             "max_abs_difference": vi_diff},
         "update": {"vectorised_us": 1e6 * t_post, "loop_us": 1e6 * t_loop_post, "ratio": t_loop_post / t_post,
-                   "max_abs_difference": diff, "samples": n_reps * len(reach), "cell_steps": post.steps},
+                   "max_abs_difference": diff, "samples": n_samples, "cell_steps": n_steps},
+        "update_by_goals": by_goals,
         "goal_set_tables_s": t_tables,
     }
 
@@ -213,7 +227,11 @@ def format_table(res: dict) -> str:
     lines = [head, "",
              "".join(h.ljust(w) for h, w in zip(("", "vectorised", "loops", "ratio", "max |diff|"), widths))]
     lines += ["".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
-    lines.append(f"\nnew goal set (features, rewards, value iteration, policy table): "
+    for row in res.get("update_by_goals", []):
+        lines.append("".join(c.ljust(w) for c, w in zip(
+            (f"  update, {row['goals']} goals", f"{row['vectorised_us']:.1f} us", f"{row['loop_us']:.1f} us",
+             f"{row['ratio']:.1f}x", f"{row['max_abs_difference']:.1e}"), widths)))
+    lines.append(f"\nnew goal set (features, rewards, value iteration): "
                  f"{1e3 * res['goal_set_tables_s']:.1f} ms")
     return "\n".join(lines)
 
@@ -235,17 +253,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed repetitions; the best is reported")
     parser.add_argument("--samples", type=int, default=600, help="hand samples per timed update run")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scaling", default="", metavar="G,G,...",
+                        help="also time the update for these goal counts (e.g. 16,64)")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.goals < 1 or args.horizon < 1 or args.repeats < 1 or args.samples < 1:
         raise SystemExit("intentd bench grid: --goals, --horizon, --repeats and --samples must be positive")
-    res = run_bench(args.size, args.goals, args.horizon, args.repeats, args.samples, args.seed)
+    try:
+        scaling = tuple(int(g) for g in args.scaling.split(",") if g.strip())
+    except ValueError:
+        raise SystemExit(f"intentd bench grid: --scaling expects comma-separated integers, got {args.scaling!r}") from None
+    res = run_bench(args.size, args.goals, args.horizon, args.repeats, args.samples, args.seed, scaling)
     print(format_table(res))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(res, fh, indent=2)
             fh.write("\n")
-    ok = res["value_iteration"]["max_abs_difference"] < 1e-9 and res["update"]["max_abs_difference"] < 1e-9
+    ok = (res["value_iteration"]["max_abs_difference"] < 1e-9 and res["update"]["max_abs_difference"] < 1e-9
+          and all(row["max_abs_difference"] < 1e-9 for row in res["update_by_goals"]))
     return 0 if ok else 1

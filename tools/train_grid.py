@@ -348,7 +348,8 @@ def optimise(model: GridGoalModel, train: list[GoalSetBatch], valid: list[GoalSe
         if step % opts.validate_every == 0 or step == steps:
             score = evaluate(model, valid, which)[0] if valid else train_value
             unpenalised = train_value + _penalty(model, opts.l2)
-            if score > best_score and (floor is None or unpenalised >= floor):
+            # the start itself must qualify despite the rounding of (value - penalty) + penalty
+            if score > best_score and (floor is None or unpenalised >= floor - 1e-12 * (1.0 + abs(floor))):
                 best_score, best = score, [p.copy() for p in model.reward.params]
         history.append({"objective": which, "step": step, "train": train_value})
         if step % 25 == 0 or step == steps:
