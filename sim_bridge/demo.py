@@ -84,6 +84,8 @@ STOP_TIMEOUT_S = 10.0
 READY_TIMEOUT_S = 60.0  # a cold start on a loaded 2-core machine: imports, MuJoCo, the model
 STDERR_TAIL_LINES = 25
 ACCURACY_FRACTION = 0.5
+ROBOT_RATE_HZ = 100.0
+SETTLE_S = 1.0  # after the human's last sample and gap: the last events and states arrive
 
 
 class DemoError(RuntimeError):
@@ -352,26 +354,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the offline main job instead (synthesise, train, predict, accuracy table)")
     parser.add_argument("--data", default=None, metavar="DIR",
                         help="a v1 dataset to replay (default: freshly synthesised handover episodes)")
-    parser.add_argument("--split", default="test", help="split to replay: train, valid, test or all (default: %(default)s)")
-    parser.add_argument("--episodes", type=int, default=20, help="episodes to replay (default: %(default)s; 0: all)")
+    parser.add_argument("--split", default="test",
+                        help="split to replay: train, valid, test or all (default: %(default)s)")
+    parser.add_argument("--episodes", type=int, default=20,
+                        help="episodes to replay (default: %(default)s; 0: the whole split)")
     parser.add_argument("--seed", type=int, default=7,
-                        help="seed of the synthesised episodes (default: %(default)s; the shipped model was trained on 0)")
-    parser.add_argument("--model", default=None, metavar="PATH", help="model file for the daemon (default: the shipped one)")
+                        help="seed of the synthesised episodes (default: %(default)s; the shipped model saw seed 0)")
+    parser.add_argument("--model", default=None, metavar="PATH",
+                        help="model file for the daemon (default: the shipped one)")
     parser.add_argument("--speed", type=float, default=1.0,
-                        help="replay speed factor (default: %(default)s; handover figures assume 1)")
+                        help="replay speed factor (default: %(default)s; the handover figures assume 1)")
     parser.add_argument("--gap", type=float, default=2.5,
-                        help="seconds between episodes: the robot delivers and goes home (default: %(default)s)")
+                        help="seconds between episodes, for the robot to deliver and go home (default: %(default)s)")
     parser.add_argument("--no-gaze", action="store_true", help="replay hand samples only")
     parser.add_argument("--no-baseline", action="store_true", help="skip the simulated waiting baseline")
-    parser.add_argument("--budget-ms", type=float, default=None, help="the daemon's per-sample budget (default: its own)")
+    parser.add_argument("--budget-ms", type=float, default=None,
+                        help="the daemon's per-sample budget (default: its configuration's)")
     parser.add_argument("--transport", choices=("unix", "tcp"), default="unix",
                         help="loopback endpoints: unix sockets or free tcp/127.0.0.1 ports (default: %(default)s)")
     parser.add_argument("--rrd", default="out/demo.rrd", metavar="PATH", help="recording file (default: %(default)s)")
     viewer = parser.add_mutually_exclusive_group()
-    viewer.add_argument("--spawn", action="store_true", help="also show the run in a spawned rerun viewer (needs a display)")
+    viewer.add_argument("--spawn", action="store_true",
+                        help="also show the run in a spawned rerun viewer (needs a display)")
     viewer.add_argument("--connect", default=None, metavar="URL",
                         help="also stream to a rerun viewer at this gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy")
-    parser.add_argument("--json", default=None, metavar="PATH", help="write the summary (and per-episode rows) as JSON")
+    parser.add_argument("--json", default=None, metavar="PATH", help="write the summary and per-episode rows as JSON")
 
 
 def _offline(args: argparse.Namespace) -> int:
@@ -415,6 +422,33 @@ def _query_status(session: zenoh.Session, prefix: str, timeout: float = 2.0) -> 
     return None
 
 
+def child_commands(args: argparse.Namespace, prefix: str, ends: dict[str, str], data_dir: Path, count: int,
+                   config: HandoverConfig) -> dict[str, list[str]]:
+    """The daemon's, robot's and human's command lines: the full loopback mesh, one prefix."""
+    daemon = cli("run", "--prefix", prefix, "--daemon-id", DAEMON_ID, "--listen", ends["daemon"],
+                 "--connect", ends["view"])
+    if args.model:
+        daemon += ["--model", args.model]
+    if args.budget_ms is not None:
+        daemon += ["--budget-ms", str(args.budget_ms)]
+    robot = cli("sim", "robot", "--prefix", prefix, "--subject", SUBJECT, "--listen", ends["robot"],
+                "--connect", ends["view"], "--connect", ends["daemon"], "--rate", str(ROBOT_RATE_HZ),
+                "--threshold", str(config.threshold), "--margin", str(config.margin),
+                "--capture-radius", str(config.capture_radius))
+    human = cli("sim", "human", "--data", str(data_dir), "--episodes", args.split, "--limit", str(count),
+                "--speed", str(args.speed), "--gap", str(args.gap), "--subject", SUBJECT, "--prefix", prefix,
+                "--wait-subscribers", "20", *(["--no-gaze"] if args.no_gaze else []),
+                "--connect", ends["view"], "--connect", ends["daemon"], "--connect", ends["robot"])
+    return {"daemon": daemon, "robot": robot, "human": human}
+
+
+def _episode_line(i: int, r: dict) -> str:
+    took = f"takeover after {r['takeover_s']:.2f} s" if r["takeover_s"] is not None else "no takeover"
+    base = "" if r["baseline_takeover_s"] is None else f" (baseline {r['baseline_takeover_s']:.2f} s)"
+    return (f"episode {i} {r['episode']}: goal {r['goal']}, MAP at 50% {r['map_at_50']}, {took}, "
+            f"delivered to {r['delivered']}{base}")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.offline:
         return _offline(args)
@@ -424,10 +458,11 @@ def run(args: argparse.Namespace) -> int:
     wall0 = time.perf_counter()
     stop = {"signal": None}
 
-    def on_signal(signum, _frame):
+    def on_signal(signum, _frame):  # the loop below notices and stops everything in order
         stop["signal"] = signum
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    # short: unix socket paths are limited to 107 bytes
     workdir = Path(tempfile.mkdtemp(prefix="intentd-demo-", dir="/tmp" if os.path.isdir("/tmp") else None))
     children: list[Child] = []
     session = recorder = None
@@ -441,10 +476,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"intentd demo: no episodes in split {args.split!r}", file=sys.stderr)
             return 2
         _progress(f"{len(episodes)} episodes from {source}")
+        if args.speed != 1.0:
+            _progress(f"speed {args.speed:g}: the robot runs in real time, so its handover figures assume speed 1")
         prefix = f"intentd-demo/{uuid.uuid4().hex[:12]}"
         ends = endpoints(args.transport, workdir)
         config = HandoverConfig()
-        robot_rate = 100.0
 
         from intentd.sim_bridge.recorder import Recorder
 
@@ -458,26 +494,9 @@ def run(args: argparse.Namespace) -> int:
         recorder = Recorder("intentd-demo", path=args.rrd, connect=viewer_url)
         got = Collected()
         topics = TopicRecorder(session, prefix, recorder, subject=SUBJECT, listeners=[got], log=_progress)
-
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        daemon_argv = cli("run", "--prefix", prefix, "--daemon-id", DAEMON_ID, "--listen", ends["daemon"],
-                          "--connect", ends["view"], "--status-period-s", "1.0")
-        if args.model:
-            daemon_argv += ["--model", args.model]
-        if args.budget_ms is not None:
-            daemon_argv += ["--budget-ms", str(args.budget_ms)]
-        robot_argv = cli("sim", "robot", "--prefix", prefix, "--subject", SUBJECT, "--listen", ends["robot"],
-                         "--connect", ends["view"], "--connect", ends["daemon"], "--rate", str(robot_rate),
-                         "--threshold", str(config.threshold), "--margin", str(config.margin),
-                         "--capture-radius", str(config.capture_radius))
-        human_argv = cli("sim", "human", "--data", str(data_dir), "--episodes", args.split,
-                         "--limit", str(len(episodes)), "--speed", str(args.speed), "--gap", str(args.gap),
-                         "--subject", SUBJECT, "--prefix", prefix, "--wait-subscribers", "20",
-                         *(["--no-gaze"] if args.no_gaze else []),
-                         "--connect", ends["view"], "--connect", ends["daemon"], "--connect", ends["robot"])
-        daemon = Child("daemon", daemon_argv, workdir / "daemon.log")
-        robot = Child("robot", robot_argv, workdir / "robot.log")
-        human = Child("human", human_argv, workdir / "human.log")
+        commands = child_commands(args, prefix, ends, data_dir, len(episodes), config)
+        daemon, robot, human = (Child(name, argv, workdir / f"{name}.log") for name, argv in commands.items())
 
         def check(*alive: Child) -> None:
             if stop["signal"] is not None:
@@ -496,6 +515,21 @@ def run(args: argparse.Namespace) -> int:
                     raise DemoError(f"timed out after {timeout:.0f} s waiting for {what}")
                 time.sleep(0.05)
 
+        announced = [0]  # episodes whose onset has been reported
+
+        def pump(seconds: float | None, *alive: Child, until=None) -> None:
+            """Log what arrives while the children run (``until`` a child exits, or ``seconds``)."""
+            end = None if seconds is None else time.monotonic() + seconds
+            while (until is None or until.running()) and (end is None or time.monotonic() < end):
+                check(*alive)
+                if topics.poll() == 0:
+                    time.sleep(0.01)
+                while len(got.starts) > announced[0]:
+                    announced[0] += 1
+                    e = episodes[announced[0] - 1] if announced[0] <= len(episodes) else None
+                    _progress(f"episode {announced[0]}/{len(episodes)}"
+                              + (f" {e.episode} (goal {e.goal})" if e else ""))
+
         children.append(daemon)
         daemon.start(env)
         _progress(f"started the daemon, pid {daemon.pid} (prefix {prefix})")
@@ -504,8 +538,8 @@ def run(args: argparse.Namespace) -> int:
         children.append(robot)
         robot.start(env)
         _progress(f"started the robot bridge, pid {robot.pid}")
-        # The robot is the only subscriber of predictions besides this process's recorder: a
-        # publisher here matches once the robot's subscription has arrived.
+        # Nothing but the robot subscribes to predictions outside this process: a publisher here
+        # matches once the robot's subscription has arrived.
         probe = session.declare_publisher(keys.prediction_key(prefix, "probe"))
         wait_until(lambda: "ready" in robot.log_text() and probe.matching_status.matching,
                    READY_TIMEOUT_S, "the robot bridge's subscriptions", daemon, robot)
@@ -513,38 +547,23 @@ def run(args: argparse.Namespace) -> int:
         children.append(human)
         human.start(env)
         _progress(f"started the human, pid {human.pid}: replaying {len(episodes)} episodes at speed {args.speed:g}")
-        seen = 0
-        while human.running():
-            check(daemon, robot)
-            if topics.poll() == 0:
-                time.sleep(0.01)
-            while seen < len(got.starts):
-                seen += 1
-                e = episodes[seen - 1] if seen <= len(episodes) else None
-                _progress(f"episode {seen}/{len(episodes)}" + (f" {e.episode} (goal {e.goal})" if e else ""))
+        pump(None, daemon, robot, until=human)
         if human.proc.returncode != 0:
-            raise DemoError(f"human exited with status {human.proc.returncode}; its output ends:\n{human.tail()}")
-        # The human waited one gap after the last episode: the robot has delivered by now; let
-        # the last messages arrive.
-        settle = time.monotonic() + 1.0
-        while time.monotonic() < settle:
-            check(daemon, robot)
-            if topics.poll() == 0:
-                time.sleep(0.01)
+            raise DemoError(f"the human ({human.command}) exited with status {human.proc.returncode}; "
+                            f"its output ends:\n{human.tail()}")
+        pump(SETTLE_S, daemon, robot)
         status = _query_status(session, prefix)
         for child in reversed(children):
             child.stop()
         topics.poll()
+
         baseline = None
         if not args.no_baseline:
             _progress("simulating the waiting baseline on the same reaches")
-            baseline = baseline_takeovers(episodes, dataset, config, robot_rate)
+            baseline = baseline_takeovers(episodes, dataset, config, ROBOT_RATE_HZ)
         rows = score_episodes(episodes, dataset, got, config, baseline)
-        for i, r in enumerate(rows, 1):
-            _progress(f"episode {i} {r['episode']}: goal {r['goal']}, MAP at 50% {r['map_at_50']}, "
-                      + (f"takeover after {r['takeover_s']:.2f} s" if r["takeover_s"] is not None else "no takeover")
-                      + f", delivered to {r['delivered']}"
-                      + ("" if r["baseline_takeover_s"] is None else f" (baseline {r['baseline_takeover_s']:.2f} s)"))
+        for i, row in enumerate(rows, 1):
+            _progress(_episode_line(i, row))
         summary = summarise(rows, got, status, with_baseline=baseline is not None)
         summary.update(source=source, model=args.model or "shipped default (daemon/data/handover-inverse-lqr.json)",
                        speed=args.speed, rrd=str(args.rrd), prefix=prefix,
@@ -581,7 +600,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="intentd demo", description="the closed loop live: daemon, robot, human, recording")
+    parser = argparse.ArgumentParser(prog="intentd demo",
+                                     description="the closed loop live: daemon, robot, human and a recording")
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

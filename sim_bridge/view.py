@@ -41,7 +41,6 @@ import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -64,8 +63,8 @@ SUBJECT_TOPICS: dict[str, Callable] = {
     "robot/event": msgs.decode_robot_event,
 }
 
-# Listener: (kind, subject, message) for every decoded message, kind one of SUBJECT_TOPICS,
-# "goal_set" (subject None) or "error" (subject None).
+# Listener: (kind, subject, message) for every decoded message; kind is one of SUBJECT_TOPICS,
+# "goal_set" or "error" (these two with subject None).
 Listener = Callable[[str, "str | None", object], None]
 
 
@@ -308,7 +307,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="intentd view", description="record the daemon's topics into a rerun recording")
+    parser = argparse.ArgumentParser(prog="intentd view",
+                                     description="record the daemon's topics into a rerun recording")
     add_arguments(parser)
     return run(parser.parse_args(argv))
 

@@ -203,9 +203,10 @@ def test_score_episodes_ties_predictions_and_events_to_episodes(dataset) -> None
         k_half = sample_at_fraction(e.t, 0.5)
         for k in range(len(e.t)):
             t = onset + float(e.t[k] - e.t[0])
-            got("hand", SUBJECT, msgs.HandSample(t=t, seq=seq + k, p=(0.0, 0.5, 0.1), reach="start" if k == 0 else None))
-            # episode 0: right at 50 %; episode 1: the answer to the 50 % sample was dropped, the
-            # one before it is wrong... and the one after (not causal) would be right
+            got("hand", SUBJECT, msgs.HandSample(t=t, seq=seq + k, p=(0.0, 0.5, 0.1),
+                                                 reach="start" if k == 0 else None))
+            # episode 0: right at 50 %. Episode 1: the answer to the 50 % sample was dropped; the
+            # one before it is wrong, the ones after it (not causal) right
             if i == 0 or k != k_half:
                 winner = e.goal if (i == 0 or k > k_half) else next(g for g in ids if g != e.goal)
                 got("prediction", SUBJECT, _prediction(seq + k, t, ids, winner))
