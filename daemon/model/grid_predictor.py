@@ -19,6 +19,22 @@ absorbing region or an overshoot past the goal row makes a step impossible under
 model (probability 0 for that goal, forever); with the lapse it costs ``log(lapse / |A|)``
 instead. Time-to-go starts at the model's horizon ``K`` and is clamped at 1 for walks longer
 than ``K``.
+
+Model file (kinds ``grid`` and ``medirl``), beside the common header:
+
+| field          | content                                                                    |
+|----------------|----------------------------------------------------------------------------|
+| `grid`         | origin, lateral and forward unit vectors (3 each), shape [nu, nv], extent [m, m], action-set name, speed_edges (m/s; [] = cells only) |
+| `horizon`      | steps of soft value iteration K (integer >= 1)                             |
+| `goal_radius`  | absorbing goal region radius, in cells                                     |
+| `lapse`        | uniform share mixed into the served policy, in [0, 1)                      |
+| `reward`       | linear: theta (4), bias; mlp: hidden widths, weights and biases per layer  |
+| `features`     | names, start (3), path_scale, moments (5 per-cell maps), speed_bins (mean, mean2 per bin), low/high (4) |
+| `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report |
+| `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds |
+
+:meth:`GridGoalModel.from_dict` checks every field (types, shapes, finiteness, ranges) and names
+the one that is wrong; a model file is JSON only and nothing in it is ever executed.
 """
 from __future__ import annotations
 
