@@ -222,7 +222,7 @@ def landed_goal(p, goal_ids, goal_positions: np.ndarray, radius: float) -> str |
 
 
 def score_episodes(episodes: list[Episode], dataset: Dataset, got: Collected, config: HandoverConfig,
-                   baseline: list[float | None] | None = None) -> list[dict]:
+                   simulated: list[dict] | None = None) -> list[dict]:
     """Per-episode results (module docstring): accuracy at 50 %, handover from the robot's events."""
     results = []
     seq0 = 0
@@ -240,7 +240,7 @@ def score_episodes(episodes: list[Episode], dataset: Dataset, got: Collected, co
             "exact_sample_at_50": bool(answered and answered[-1] == seq0 + k),
             "correct_at_50": bool(at_half is not None and at_half.map == e.goal),
             "takeover_s": None, "delivered": None, "correct_delivery": False, "missed": False,
-            "baseline_takeover_s": None if baseline is None else baseline[i],
+            "baseline_takeover_s": None,
         }
         if onset is not None:
             following = [t for t in onsets[i + 1:] if t is not None]
@@ -254,6 +254,8 @@ def score_episodes(episodes: list[Episode], dataset: Dataset, got: Collected, co
             if deliver is not None:
                 row["delivered"] = landed_goal(deliver.p, goals.ids, goals.positions, config.delivery_radius)
                 row["correct_delivery"] = row["delivered"] == e.goal
+        if simulated is not None:
+            row.update(simulated[i])
         results.append(row)
         seq0 += len(e.t)
     return results
@@ -290,6 +292,12 @@ def summarise(rows: list[dict], got: Collected, status: msgs.Status | None, with
             "median_time_saved_s": median(saved),
             "mean_time_saved_s": float(np.mean(saved)) if saved else None,
         },
+        "simulated_predictive": None if not any("simulated_takeover_s" in r for r in rows) else {
+            "how": "the predictive robot simulated in-process with the same model, hand only: a check on the live loop",
+            "success_rate": rate([r.get("simulated_takeover_s") is not None for r in rows]),
+            "median_takeover_s": median([r["simulated_takeover_s"] for r in rows
+                                         if r.get("simulated_takeover_s") is not None]),
+        },
         "latency_us": {
             "status": None if status is None else {k: float(v) for k, v in status.latency_us.items()},
             "proc_us": percentiles(proc),
@@ -304,18 +312,29 @@ def summarise(rows: list[dict], got: Collected, status: msgs.Status | None, with
     return summary
 
 
-def baseline_takeovers(episodes: list[Episode], dataset: Dataset, config: HandoverConfig,
-                       control_rate: float) -> list[float | None]:
-    """Takeover time of the waiting baseline on each recorded reach (simulated, same arm and settings)."""
-    from intentd.sim_bridge.handover import run_episode
+def simulated_takeovers(episodes: list[Episode], dataset: Dataset, config: HandoverConfig, control_rate: float,
+                        model=None) -> list[dict]:
+    """Takeover times (s from onset, None without one) of simulated runs on each recorded reach.
+
+    ``baseline_takeover_s``: the waiting baseline. ``simulated_takeover_s`` (when ``model`` is
+    given): the predictive behaviour fed by ``model`` in-process, hand only
+    (:func:`intentd.sim_bridge.handover.predictions_from_model`), a check on the live loop.
+    Same arm, same handover settings, simulated time.
+    """
+    from intentd.sim_bridge.handover import predictions_from_model, run_episode
     from intentd.sim_bridge.robot import Robot
 
     robot = Robot.load(control_dt=1.0 / control_rate)
     out = []
     for e in episodes:
         goals = dataset.goals_of(e)
-        result = run_episode(robot, e.t, e.hand, goals.ids, goals.positions, e.goal, mode="wait", config=config)
-        out.append(result.handover_time)
+        row = {"baseline_takeover_s": run_episode(robot, e.t, e.hand, goals.ids, goals.positions, e.goal,
+                                                  mode="wait", config=config).handover_time}
+        if model is not None:
+            source = predictions_from_model(model, goals.ids, goals.positions)
+            row["simulated_takeover_s"] = run_episode(robot, e.t, e.hand, goals.ids, goals.positions, e.goal,
+                                                      mode="predict", predictions=source, config=config).handover_time
+        out.append(row)
     return out
 
 
@@ -339,6 +358,10 @@ def format_summary(s: dict) -> str:
             f"time saved against it         median {num(b['median_time_saved_s'], unit=' s')}, "
             f"mean {num(b['mean_time_saved_s'], unit=' s')} over {b['compared']} episodes",
         ]
+    sim = s.get("simulated_predictive")
+    if sim is not None:
+        lines.append(f"predictive robot, simulated    success {num(100 * sim['success_rate'], '{:.1f}', ' %')}, "
+                     f"median takeover {num(sim['median_takeover_s'], unit=' s')} (same model in-process, hand only)")
     st, pr = lat["status"], lat["proc_us"]
     lines.append("daemon latency (status)       " + (
         "n/a" if st is None else f"p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us, max {st['max']:.0f} us"))
@@ -557,14 +580,18 @@ def run(args: argparse.Namespace) -> int:
             child.stop()
         topics.poll()
 
-        baseline = None
+        simulated = None
         if not args.no_baseline:
-            _progress("simulating the waiting baseline on the same reaches")
-            baseline = baseline_takeovers(episodes, dataset, config, ROBOT_RATE_HZ)
-        rows = score_episodes(episodes, dataset, got, config, baseline)
+            from intentd.daemon.model.loader import load_model
+
+            _progress("simulating the waiting baseline (and the predictive robot) on the same reaches")
+            model = load_model(args.model)
+            simulated = simulated_takeovers(episodes, dataset, config, ROBOT_RATE_HZ,
+                                            model if getattr(model, "kind", "") == "inverse-lqr" else None)
+        rows = score_episodes(episodes, dataset, got, config, simulated)
         for i, row in enumerate(rows, 1):
             _progress(_episode_line(i, row))
-        summary = summarise(rows, got, status, with_baseline=baseline is not None)
+        summary = summarise(rows, got, status, with_baseline=simulated is not None)
         summary.update(source=source, model=args.model or "shipped default (daemon/data/handover-inverse-lqr.json)",
                        speed=args.speed, rrd=str(args.rrd), prefix=prefix,
                        children={c.name: c.pid for c in children}, wall_s=time.perf_counter() - wall0)

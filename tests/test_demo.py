@@ -21,7 +21,8 @@ import rerun as rr
 
 from intentd.protocol import messages as msgs
 from intentd.protocol.dataset import write_dataset
-from intentd.sim_bridge.demo import Collected, SUBJECT, landed_goal, sample_at_fraction, score_episodes
+from intentd.sim_bridge.demo import (Collected, SUBJECT, landed_goal, sample_at_fraction, score_episodes,
+                                     summarise)
 from intentd.sim_bridge.handover import HandoverConfig
 
 DEMO = [sys.executable, "-m", "intentd.sim_bridge.demo"]
@@ -72,6 +73,7 @@ def test_summary_counts_and_ranges(live_run, dataset) -> None:
         assert 0 < r["predictions"] <= r["samples"] == len(e.t)
         assert r["map_at_50"] in dataset.goals_of(e).ids
         assert r["baseline_takeover_s"] is not None and 0 < r["baseline_takeover_s"] < 10
+        assert "simulated_takeover_s" in r  # the in-process predictive run of the same model
         if r["takeover_s"] is not None:
             assert 0 < r["takeover_s"] < 10
     h = summary["handover"]
@@ -222,7 +224,8 @@ def test_score_episodes_ties_predictions_and_events_to_episodes(dataset) -> None
                                                 p=tuple(goal0 + [0.01, 0.0, -0.02]), time=onsets[0] + 2.0))
     got("robot/event", SUBJECT, msgs.RobotEvent(t=onsets[1] + 1.5, seq=4, event="miss", goal="none",
                                                 p=(0.1, 0.8, 0.2), time=onsets[1] + 1.5))
-    rows = score_episodes(episodes, dataset, got, HandoverConfig(), baseline=[1.5, None])
+    simulated = [{"baseline_takeover_s": 1.5, "simulated_takeover_s": 0.8}, {"baseline_takeover_s": None}]
+    rows = score_episodes(episodes, dataset, got, HandoverConfig(), simulated)
     assert [r["correct_at_50"] for r in rows] == [True, False]
     assert [r["exact_sample_at_50"] for r in rows] == [True, False]
     assert rows[0]["predictions"] == len(episodes[0].t) and rows[1]["predictions"] == len(episodes[1].t) - 1
@@ -230,3 +233,12 @@ def test_score_episodes_ties_predictions_and_events_to_episodes(dataset) -> None
     assert rows[0]["correct_delivery"] and not rows[0]["missed"]
     assert rows[1]["takeover_s"] is None and rows[1]["missed"] and not rows[1]["correct_delivery"]
     assert [r["baseline_takeover_s"] for r in rows] == [1.5, None]
+    summary = summarise(rows, got, None)
+    assert summary["accuracy_at_50"] == 0.5 and summary["episodes"] == 2
+    assert summary["handover"]["success_rate"] == 0.5 and summary["handover"]["correct_delivery_rate"] == 0.5
+    assert summary["handover"]["misses"] == 1 and summary["handover"]["median_takeover_s"] == pytest.approx(0.9)
+    assert summary["baseline"]["median_time_saved_s"] == pytest.approx(0.6) and summary["baseline"]["compared"] == 1
+    assert summary["simulated_predictive"]["success_rate"] == 0.5
+    assert summary["predictions"] == sum(len(e.t) for e in episodes) - 1
+    assert summary["predictions_published"] == summary["predictions"] + 2  # the idle re-publications
+    assert summary["latency_us"]["proc_us"]["p50"] == 100.0 and summary["latency_us"]["status"] is None
