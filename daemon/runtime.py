@@ -497,11 +497,13 @@ class Runtime:
             start = self.clock()
             if start - arrived + self.forecast_cost_s <= self.forecast_deadline_s:
                 subject.last_forecast = self._forecast(subject, prob)
-                cost = self.clock() - start
+                cost = min(self.clock() - start, self.budget_s)
                 self.forecast_cost_s += 0.1 * (cost - self.forecast_cost_s)
                 self.extra["forecasts"] += 1
             else:
                 self.extra["forecasts_skipped"] += 1
+                # forget a slow spell (a first call, a noisy neighbour) so forecasts resume
+                self.forecast_cost_s *= 0.98
         self._publish(subject, state="reaching", arrived=arrived)
 
     def _forecast(self, subject: Subject, prob: np.ndarray) -> m.Forecast | None:
@@ -771,7 +773,11 @@ class Loop:
         while not self.stop_requested:
             now = self.clock()
             if now >= next_tick:
-                runtime.tick(now)
+                try:
+                    runtime.tick(now)
+                except Exception:  # as for inputs: a bug is counted and logged, the loop goes on
+                    runtime._count("internal-error")
+                    log.exception("tick")
                 if self.watchdog is not None:
                     self.watchdog.tick()
                 if self.notifier is not None and now - self._status_line_at >= max(1.0, runtime.cfg.daemon.status_period_s):

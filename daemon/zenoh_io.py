@@ -113,6 +113,7 @@ class ZenohIO:
         self._declared: list = []
         self._predictions: dict[str, object] = {}
         self.publish_errors = 0
+        self.advanced = True  # advanced publishers with a cache for predictions (see module doc)
 
     # -- life cycle ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -165,10 +166,21 @@ class ZenohIO:
     def _prediction_publisher(self, subject: str):
         pub = self._predictions.get(subject)
         if pub is None:
-            pub = zenoh.ext.declare_advanced_publisher(
-                self.session, keys.prediction_key(self.prefix, subject), encoding=MSGPACK,
-                congestion_control=zenoh.CongestionControl.DROP,  # latest-value stream
-                cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
+            key = keys.prediction_key(self.prefix, subject)
+            if self.advanced:
+                try:
+                    pub = zenoh.ext.declare_advanced_publisher(
+                        self.session, key, encoding=MSGPACK,
+                        congestion_control=zenoh.CongestionControl.DROP,  # latest-value stream
+                        cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
+                except zenoh.ZError as exc:
+                    # e.g. a user's JSON5 file without timestamping: late joiners still have the
+                    # belief queryable
+                    log.warning("advanced publisher unavailable (%s); plain publishers from now on", exc)
+                    self.advanced = False
+            if pub is None:
+                pub = self.session.declare_publisher(key, encoding=MSGPACK,
+                                                     congestion_control=zenoh.CongestionControl.DROP)
             self._predictions[subject] = pub
         return pub
 

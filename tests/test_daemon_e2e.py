@@ -1,0 +1,323 @@
+"""`intentd run` in its own process over real Zenoh (unix sockets), driven from this process.
+
+The daemon gets a notify socket of the test's own, WATCHDOG_USEC and WATCHDOG_PID (its own PID);
+samples are published from a separate session; what comes back is decoded and compared with the
+offline path on the same model file.
+"""
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+import zenoh.ext
+
+from intentd.daemon.model.loader import load_model
+from intentd.protocol import keys
+from intentd.protocol import messages as m
+from intentd.tools.bench_zenoh import DaemonProcess, client_config, short_tempdir, write_random_model
+
+GOALS = np.array([[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]])
+PREFIX = "e2e"
+
+
+def reach(goal, t0, rate=90.0, duration=0.6, seed=0):
+    rng = np.random.default_rng(seed)
+    n = int(duration * rate)
+    t = t0 + np.arange(n) / rate + rng.uniform(-0.002, 0.002, n)
+    t[0] = t0
+    s = np.clip((t - t0) / duration, 0, 1)[:, None]
+    start = np.array([0.1, 0.0, 0.2])
+    return t, start + (goal - start) * (10 * s**3 - 15 * s**4 + 6 * s**5) + rng.normal(0, 0.001, (n, 3))
+
+
+def offline(model, t, p, goals):
+    track, post = model.new_track(), model.new_posterior(goals)
+    rows = []
+    for i in range(len(t)):
+        for _, x in track.push(float(t[i]), p[i]):
+            post.update(x)
+        rows.append(post.probabilities.copy())
+    return np.array(rows)
+
+
+class Client:
+    """A peer session connected to the daemon, collecting its predictions and error reports."""
+
+    def __init__(self, endpoint: str):
+        self.session = zenoh.open(client_config([endpoint]))
+        self.lock = threading.RLock()
+        self.predictions: list[m.Prediction] = []
+        self.errors: list[m.ErrorReport] = []
+        self.statuses: list[m.Status] = []
+
+        def keep(decoder, into):
+            def on_sample(sample):
+                msg = decoder(sample.payload.to_bytes())
+                assert not isinstance(msg, m.DecodeError), msg
+                with self.lock:
+                    into.append(msg)
+
+            return on_sample
+
+        self.subs = [
+            self.session.declare_subscriber(keys.prediction_selector(PREFIX), keep(m.decode_prediction, self.predictions)),
+            self.session.declare_subscriber(keys.errors_selector(PREFIX), keep(m.decode_error, self.errors)),
+            self.session.declare_subscriber(keys.status_selector(PREFIX), keep(m.decode_status, self.statuses)),
+        ]
+        self.pubs: dict[str, object] = {}
+
+    def publisher(self, key: str):
+        if key not in self.pubs:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            deadline = time.monotonic() + 10
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert pub.matching_status.matching, f"the daemon never subscribed to {key}"
+            self.pubs[key] = pub
+        return self.pubs[key]
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.publisher(key).put(payload)
+
+    def send_reach(self, subject: str, t, p, seq0: int = 0, markers: bool = True) -> None:
+        key = keys.hand_key(PREFIX, subject)
+        for i in range(len(t)):
+            sample = m.HandSample(t=float(t[i]), seq=seq0 + i, p=tuple(map(float, p[i])),
+                                  reach="start" if markers and i == 0 else None)
+            self.put(key, m.encode_hand(sample))
+
+    def query(self, key: str, timeout: float = 5.0):
+        replies = list(self.session.get(key, timeout=timeout))
+        return replies
+
+    def status(self) -> m.Status:
+        replies = self.query(keys.status_key(PREFIX, "d1"))
+        assert len(replies) == 1 and replies[0].ok is not None, replies
+        return m.decode_status(replies[0].ok.payload.to_bytes())
+
+    def wait(self, predicate, timeout: float = 15.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if predicate():
+                    return True
+            time.sleep(0.01)
+        with self.lock:
+            return predicate()
+
+    def of(self, subject: str, state: str = "reaching") -> list[m.Prediction]:
+        with self.lock:
+            return [p for p in self.predictions if p.subject == subject and p.state == state]
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@pytest.fixture(scope="module")
+def workdir():
+    path = short_tempdir("intentd-e2e-")
+    yield path
+    for child in sorted(path.rglob("*"), reverse=True):
+        child.unlink() if not child.is_dir() else child.rmdir()
+    path.rmdir()
+
+
+@pytest.fixture(scope="module")
+def model_file(workdir):
+    return write_random_model(workdir / "model.json", dt=1 / 60)
+
+
+def start_daemon(workdir: Path, model_path: Path, name: str, extra: list[str] = (), watchdog_usec=400_000):
+    endpoint = f"unixsock-stream/{workdir}/{name}.sock"
+    config = workdir / f"{name}.toml"
+    config.write_text(f'[daemon]\nmodel = "{model_path}"\nid = "d1"\nprefix = "{PREFIX}"\nstatus_period_s = 0.2\n'
+                      '[goal_sets.table]\nids = ["left", "centre", "right"]\n'
+                      "positions = [[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]]\n")
+    daemon = DaemonProcess(["--config", str(config), "--listen", endpoint, *extra], workdir, watchdog_usec=watchdog_usec)
+    daemon.wait_ready()
+    return daemon, endpoint, config
+
+
+@pytest.fixture(scope="module")
+def running(workdir, model_file):
+    daemon, endpoint, config = start_daemon(workdir, model_file, "main")
+    client = Client(endpoint)
+    try:
+        yield daemon, client
+    finally:
+        client.close()
+        daemon.stop()
+
+
+def test_ready_watchdog_and_status_lines(running):
+    daemon, client = running
+    assert daemon.notify.lines("READY=1")
+    assert daemon.notify.wait_for("WATCHDOG=1", count=2, timeout=10), daemon.log()
+    assert daemon.notify.wait_for("STATUS=", count=1, timeout=10)
+
+
+def test_predictions_equal_the_offline_path(running, model_file):
+    daemon, client = running
+    model = load_model(model_file)
+    episodes = [reach(GOALS[g], t0=100.0 + 10 * k, seed=k) for k, g in enumerate([0, 2])]
+    for k, (t, p) in enumerate(episodes):
+        client.send_reach("alice", t, p, seq0=1000 * k)
+    total = sum(len(t) for t, _ in episodes)
+    assert client.wait(lambda: len(client.of("alice")) >= total), daemon.log()
+    got = {(p.seq): p for p in client.of("alice")}
+    for k, (t, p) in enumerate(episodes):
+        want = offline(model, t, p, GOALS)
+        rows = np.array([got[1000 * k + i].prob for i in range(len(t))])
+        np.testing.assert_allclose(rows, want, rtol=0, atol=1e-9)
+    assert all(p.ids == ("left", "centre", "right") for p in got.values())
+
+
+def test_goal_set_change_mid_stream(running, model_file):
+    daemon, client = running
+    model = load_model(model_file)
+    t, p = reach(GOALS[1], t0=200.0, seed=7)
+    half = len(t) // 2
+    client.send_reach("carol", t[:half], p[:half])
+    assert client.wait(lambda: len(client.of("carol")) >= half)
+    shelf = np.array([[0.3, 0.3, 0.2], [0.6, 0.0, 0.1]])
+    change = m.GoalSetMsg(t=200.0, seq=0, name="shelf", ids=("top", "bottom"), positions=shelf)
+    client.put(keys.goals_key(PREFIX, "carol"), m.encode_goal_set(change))
+    key = keys.hand_key(PREFIX, "carol")
+    for i in range(half, len(t)):
+        client.put(key, m.encode_hand(m.HandSample(t=float(t[i]), seq=i, p=tuple(map(float, p[i])))))
+    assert client.wait(lambda: any(x.goal_set == "shelf" and x.seq == len(t) - 1 for x in client.of("carol")))
+    after = {x.seq: x for x in client.of("carol") if x.goal_set == "shelf"}
+    assert all(x.ids == ("top", "bottom") for x in after.values())
+    want = offline(model, t, p, shelf)
+    np.testing.assert_allclose([after[i].prob for i in range(half, len(t))], want[half:], atol=1e-9, rtol=0)
+
+
+def test_late_subscriber_gets_the_cached_prediction(running):
+    daemon, client = running
+    t, p = reach(GOALS[0], t0=300.0, seed=3)
+    client.send_reach("dave", t, p)
+    assert client.wait(lambda: len(client.of("dave")) >= len(t))
+    last = client.of("dave")[-1]
+    got: list[m.Prediction] = []
+    late = client.session  # a subscriber declared after the fact, asking for history
+    sub = zenoh.ext.declare_advanced_subscriber(
+        late, keys.prediction_key(PREFIX, "dave"),
+        lambda s: got.append(m.decode_prediction(s.payload.to_bytes())),
+        history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1))
+    try:
+        assert client.wait(lambda: len(got) >= 1, timeout=10)
+        # the cached sample: the last prediction (or, once the hand went stale, the idle one
+        # that followed it for the same sample)
+        assert got[0].seq == last.seq
+        with client.lock:
+            published = [x for x in client.predictions if x.subject == "dave" and x.seq == last.seq]
+        assert any(np.array_equal(got[0].prob, x.prob) and got[0].state == x.state for x in published)
+    finally:
+        sub.undeclare()
+
+
+def test_belief_and_status_queryables_and_liveliness(running):
+    daemon, client = running
+    t, p = reach(GOALS[2], t0=400.0, seed=4)
+    client.send_reach("erin", t, p)
+    assert client.wait(lambda: len(client.of("erin")) >= len(t))
+    replies = client.query(keys.belief_key(PREFIX, "erin"))
+    assert len(replies) == 1 and replies[0].ok is not None
+    belief = m.decode_belief(replies[0].ok.payload.to_bytes())
+    assert isinstance(belief, m.Belief)
+    last = client.of("erin")[-1]
+    assert belief.seq == last.seq and np.array_equal(belief.prob, last.prob)
+    assert belief.steps == len(t)
+    unknown = client.query(keys.belief_key(PREFIX, "nobody"))
+    assert len(unknown) == 1 and unknown[0].err is not None
+    status = client.status()
+    assert status.daemon == "d1" and "erin" in status.subjects and status.samples >= len(t)
+    assert client.wait(lambda: len(client.statuses) >= 1)  # the periodic put too
+    alive = list(client.session.liveliness().get(keys.alive_selector(PREFIX), timeout=5))
+    assert [str(r.ok.key_expr) for r in alive if r.ok is not None] == [keys.alive_key(PREFIX, "d1")]
+
+
+def test_bad_input_is_reported_and_the_stream_keeps_flowing(running):
+    daemon, client = running
+    before = client.status()
+    key = keys.hand_key(PREFIX, "frank")
+    client.put(key, b"\xc1\xc1 not msgpack")
+    client.put(key, m.msgpack.packb({"v": 1, "kind": "hand", "t": 1.0, "seq": 0, "p": [float("inf"), 0, 0]}))
+    client.put(keys.gaze_key(PREFIX, "frank"), b"")
+    assert client.wait(lambda: len([e for e in client.errors if e.key.startswith(f"{PREFIX}/frank")]) >= 3)
+    reasons = sorted(e.reason for e in client.errors if e.key.startswith(f"{PREFIX}/frank"))
+    assert reasons == ["malformed-msgpack", "malformed-msgpack", "not-finite"]
+    t, p = reach(GOALS[0], t0=500.0, seed=5)
+    client.send_reach("frank", t, p)
+    assert client.wait(lambda: len(client.of("frank")) >= len(t))
+    after = client.status()
+    assert after.malformed - before.malformed == 3
+    assert after.samples - before.samples == 3 + len(t)
+
+
+def test_sighup_with_a_corrupt_model_keeps_serving(workdir, model_file):
+    corrupt = workdir / "model-reload.json"
+    corrupt.write_bytes(model_file.read_bytes())
+    daemon, endpoint, config = start_daemon(workdir, corrupt, "reload", watchdog_usec=None)
+    client = Client(endpoint)
+    try:
+        corrupt.write_text('{"format": "intentd-model", "version": 1, "kind": "inverse-lqr", "dt": ')
+        daemon.signal(signal.SIGHUP)
+        assert daemon.notify.wait_for("RELOADING=1", timeout=10)
+        assert daemon.notify.wait_for("READY=1", count=2, timeout=10)
+        t, p = reach(GOALS[0], t0=600.0, seed=6)
+        client.send_reach("gina", t, p)
+        assert client.wait(lambda: len(client.of("gina")) >= len(t)), daemon.log()
+        assert "reload refused" in daemon.log()
+        # a valid model again: the reload is taken
+        corrupt.write_bytes(model_file.read_bytes())
+        daemon.signal(signal.SIGHUP)
+        assert daemon.notify.wait_for("READY=1", count=3, timeout=10)
+        assert client.wait(lambda: client.status().model["runtime.reloads"] == 1)
+    finally:
+        client.close()
+        rc = daemon.stop()
+    assert rc == 0
+
+
+def test_sigterm_stops_cleanly_with_stopping(workdir, model_file):
+    daemon, endpoint, config = start_daemon(workdir, model_file, "term")
+    daemon.signal(signal.SIGTERM)
+    rc = daemon.proc.wait(timeout=10)
+    assert rc == 0, daemon.log()
+    assert daemon.notify.wait_for("STOPPING=1", timeout=2)
+    daemon.stop()
+
+
+def test_invalid_config_exits_2_naming_the_key(workdir, model_file):
+    bad = workdir / "bad.toml"
+    bad.write_text("[daemon]\nbudget_ms = 'soon'\n")
+    daemon = DaemonProcess(["--config", str(bad)], workdir, watchdog_usec=None)
+    assert daemon.proc.wait(timeout=30) == 2
+    assert "daemon.budget_ms" in daemon.log()
+    daemon.stop()
+
+
+def test_client_mode_through_a_router(workdir, model_file):
+    router_ep = f"unixsock-stream/{workdir}/router.sock"
+    router = zenoh.open(client_config([], [router_ep], mode="router"))
+    daemon = None
+    try:
+        daemon, _, _ = start_daemon(workdir, model_file, "client-mode",
+                                    ["--mode", "client", "--connect", router_ep], watchdog_usec=None)
+        client = Client(router_ep)
+        try:
+            t, p = reach(GOALS[1], t0=700.0, seed=8)
+            client.send_reach("hank", t, p)
+            assert client.wait(lambda: len(client.of("hank")) >= len(t)), daemon.log()
+        finally:
+            client.close()
+    finally:
+        if daemon is not None:
+            assert daemon.stop() == 0
+        router.close()
