@@ -111,8 +111,8 @@ class Child:
 
     def start(self, env: dict) -> None:
         self._log = open(self.log_path, "wb")
-        # A session of its own: a terminal's Ctrl-C reaches this process only, which then stops
-        # the children in order (human, robot, daemon).
+        # A process session of its own (setsid): a terminal's Ctrl-C reaches this process only,
+        # which then stops the children in order (human, robot, daemon).
         self.proc = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env,
                                      stdin=subprocess.DEVNULL, start_new_session=True)
 
@@ -360,7 +360,7 @@ def format_summary(s: dict) -> str:
         ]
     sim = s.get("simulated_predictive")
     if sim is not None:
-        lines.append(f"predictive robot, simulated    success {num(100 * sim['success_rate'], '{:.1f}', ' %')}, "
+        lines.append(f"predictive robot, simulated   success {num(100 * sim['success_rate'], '{:.1f}', ' %')}, "
                      f"median takeover {num(sim['median_takeover_s'], unit=' s')} (same model in-process, hand only)")
     st, pr = lat["status"], lat["proc_us"]
     lines.append("daemon latency (status)       " + (

@@ -178,7 +178,7 @@ def test_view_command_records_and_stops_on_sigterm(tmp_path_factory, short_dir) 
     where = short_dir
     endpoint = f"unixsock-stream/{where / 'cli.sock'}"
     path = tmp_path_factory.mktemp("viewcli") / "cli.rrd"
-    proc = subprocess.Popen([sys.executable, "-m", "intentd.sim_bridge.view", "--prefix", PREFIX,
+    proc = subprocess.Popen([sys.executable, "-m", "intentd.tools.cli", "view", "--prefix", PREFIX,
                              "--listen", endpoint, "--rrd", str(path), "--duration", "60"],
                             stderr=subprocess.PIPE, text=True)
     try:
@@ -204,6 +204,6 @@ def test_view_command_records_and_stops_on_sigterm(tmp_path_factory, short_dir) 
 
 
 def test_view_refuses_a_bad_prefix() -> None:
-    proc = subprocess.run([sys.executable, "-m", "intentd.sim_bridge.view", "--prefix", "bad/*"],
+    proc = subprocess.run([sys.executable, "-m", "intentd.tools.cli", "view", "--prefix", "bad/*"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "intentd view:" in proc.stderr
