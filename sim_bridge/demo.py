@@ -22,6 +22,8 @@ cannot mix; every episode is sent as one subject (``demo``), the one the robot s
 Data: by default the shipped model (``daemon/data/handover-inverse-lqr.json``) on freshly
 synthesised handover episodes (``intentd synth`` with ``--seed``, a seed other than the model's
 training seed 0), their ``test`` split; ``--data DIR`` replays any v1 dataset (real ones too).
+The offline tools (``intentd.tools.synth``, and ``intentd.tools.demo_offline`` for ``--offline``)
+are imported only when used.
 
 Scoring, per replayed episode i (hand samples carry the human's sequence numbers, so every
 prediction is tied to the exact sample it answers):
@@ -38,6 +40,9 @@ prediction is tied to the exact sample it answers):
   recorded reach with the same arm model and handover settings
   (:func:`intentd.sim_bridge.handover.run_episode`, ``mode="wait"``); saved = baseline takeover time
   minus the live one, over the episodes where both handed over;
+* **the live loop against a simulation**: the predictive behaviour is also simulated in-process,
+  fed by the same model (hand only: :func:`intentd.sim_bridge.handover.predictions_from_model`);
+  its takeover times should agree with the live ones;
 * **daemon latency**: ``latency_us`` of the daemon's status queryable at the end (its recent
   window) and percentiles of the ``proc_us`` of the predictions received.
 
@@ -200,6 +205,7 @@ class Collected:
 
 # ---------------------------------------------------------------------- scoring
 def percentiles(values, qs=(50, 99)) -> dict[str, float] | None:
+    """``{"p50": ..., "p99": ..., "max": ...}`` of ``values`` (None when there are none)."""
     v = np.asarray(list(values), dtype=float)
     if v.size == 0:
         return None
@@ -262,6 +268,11 @@ def score_episodes(episodes: list[Episode], dataset: Dataset, got: Collected, co
 
 
 def summarise(rows: list[dict], got: Collected, status: msgs.Status | None, with_baseline: bool = True) -> dict:
+    """The run's figures from the per-episode rows, the predictions received and the daemon's status.
+
+    Rates are over every replayed episode (an episode without a takeover counts as a failure);
+    medians over the episodes that have the value; time saved over those where both handed over.
+    """
     n = len(rows)
     takeovers = [r["takeover_s"] for r in rows if r["takeover_s"] is not None]
     saved = [r["baseline_takeover_s"] - r["takeover_s"] for r in rows
