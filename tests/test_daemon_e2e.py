@@ -321,3 +321,23 @@ def test_client_mode_through_a_router(workdir, model_file):
         if daemon is not None:
             assert daemon.stop() == 0
         router.close()
+
+
+def test_zenoh_json5_file_replaces_the_session_settings(workdir, model_file):
+    endpoint = f"unixsock-stream/{workdir}/json5.sock"
+    zconf = workdir / "zenoh.json5"
+    # JSON5: comments and unquoted keys; no timestamping, so predictions fall back to plain puts
+    zconf.write_text("{ mode: 'peer', // a comment\n listen: { endpoints: ['" + endpoint + "'] },\n"
+                     " scouting: { multicast: { enabled: false } } }\n")
+    daemon, _, _ = start_daemon(workdir, model_file, "json5-ignored", ["--zenoh-config", str(zconf)],
+                                watchdog_usec=None)
+    client = Client(endpoint)
+    try:
+        t, p = reach(GOALS[2], t0=800.0, seed=9)
+        client.send_reach("ivy", t, p)
+        assert client.wait(lambda: len(client.of("ivy")) >= len(t)), daemon.log()
+        assert "plain publishers" in daemon.log()
+        assert not (workdir / "json5-ignored.sock").exists()  # the [zenoh] / --listen keys were not used
+    finally:
+        client.close()
+        assert daemon.stop() == 0
