@@ -131,8 +131,9 @@ def test_hand_refusals(change, reason, field):
 
 def test_seq_spans_uint64_and_nothing_more():
     assert m.decode_hand(pack(hand_wire(seq=2**64 - 1))).seq == 2**64 - 1
-    too_big = pack(hand_wire(seq=2**63))  # msgpack cannot carry more than uint64 at all
-    assert m.decode_hand(too_big).seq == 2**63
+    assert m.decode_hand(pack(hand_wire(seq=2**63))).seq == 2**63  # beyond int64 still fine
+    with pytest.raises(OverflowError):  # msgpack itself cannot carry more than uint64
+        pack(hand_wire(seq=2**64))
     with pytest.raises(m.MessageError, match="out-of-range"):
         m.HandSample(t=0.0, seq=2**64, p=(0, 0, 0))
 
@@ -444,7 +445,8 @@ def test_decode_any_dispatches_on_kind():
 
 
 def test_a_hand_sample_crosses_zenoh_and_is_routed_by_its_key(tmp_path):
-    zenoh = pytest.importorskip("zenoh")
+    import zenoh
+
     socket = f"unixsock-stream/{tmp_path / 'z.sock'}"
 
     def config(listen: bool):
@@ -480,7 +482,8 @@ def test_protocol_md_client_snippet_runs_against_a_responder(tmp_path):
     import threading
     from pathlib import Path
 
-    zenoh = pytest.importorskip("zenoh")
+    import zenoh
+
     text = (Path(__file__).resolve().parents[1] / "protocol" / "PROTOCOL.md").read_text()
     snippet = re.search(r"<!-- snippet client -->\s*```python\n(.*?)```", text, re.S)[1]
     socket = f"unixsock-stream/{tmp_path / 'd.sock'}"
