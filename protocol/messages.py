@@ -471,25 +471,25 @@ class _Message:
     def _from_wire(cls, obj: Mapping[str, Any]):
         """Build from a decoded map: nil equals absent, unknown keys are ignored."""
         kwargs = {}
-        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-            value = obj.get(f.name)
+        for name, required in _field_spec(cls):
+            value = obj.get(name)
             if value is not None:
-                kwargs[f.name] = value
-            elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise MessageError("missing-field", f.name, "required")
+                kwargs[name] = value
+            elif required:
+                raise MessageError("missing-field", name, "required")
         return cls(**kwargs)
 
     def _to_wire(self, dtype: str = "f8") -> dict:
         wire: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": self.KIND} if self.KIND else {}
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            value = getattr(self, f.name)
+        for name, _ in _field_spec(type(self)):
+            value = getattr(self, name)
             if value is None:
                 continue
             if isinstance(value, np.ndarray):
-                value = _array_map(value, dtype) if f.name in self.ARRAY_MAP_FIELDS else value.tolist()
+                value = _array_map(value, dtype) if name in self.ARRAY_MAP_FIELDS else value.tolist()
             elif isinstance(value, _Message):
                 value = value._to_wire(dtype)
-            wire[f.name] = value
+            wire[name] = value
         return wire
 
     def to_dict(self) -> dict:
@@ -503,6 +503,15 @@ class _Message:
             if value is not None:
                 wire[f.name] = value._to_wire_plain() if isinstance(value, _Message) else value
         return wire
+
+
+@lru_cache(maxsize=None)
+def _field_spec(cls: type) -> tuple[tuple[str, bool], ...]:
+    """(field name, required) of a message class, in wire order."""
+    return tuple(
+        (f.name, f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+        for f in dataclasses.fields(cls)
+    )
 
 
 def _plain(value: Any) -> Any:
