@@ -285,9 +285,10 @@ def test_sighup_with_a_corrupt_model_keeps_serving(workdir, model_file):
     assert rc == 0
 
 
-def test_sigterm_stops_cleanly_with_stopping(workdir, model_file):
-    daemon, endpoint, config = start_daemon(workdir, model_file, "term")
-    daemon.signal(signal.SIGTERM)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_and_sigint_stop_cleanly_with_stopping(workdir, model_file, sig):
+    daemon, endpoint, config = start_daemon(workdir, model_file, f"term{int(sig)}")
+    daemon.signal(sig)
     rc = daemon.proc.wait(timeout=10)
     assert rc == 0, daemon.log()
     assert daemon.notify.wait_for("STOPPING=1", timeout=2)
@@ -338,6 +339,31 @@ def test_zenoh_json5_file_replaces_the_session_settings(workdir, model_file):
         assert client.wait(lambda: len(client.of("ivy")) >= len(t)), daemon.log()
         assert "plain publishers" in daemon.log()
         assert not (workdir / "json5-ignored.sock").exists()  # the [zenoh] / --listen keys were not used
+    finally:
+        client.close()
+        assert daemon.stop() == 0
+
+
+def test_packaged_model_serves_predictions_equal_to_offline(workdir):
+    from intentd.daemon.model.loader import default_model_path
+
+    if not default_model_path().exists():
+        pytest.skip("no packaged default model in this tree")
+    endpoint = f"unixsock-stream/{workdir}/packaged.sock"
+    config = workdir / "packaged.toml"
+    config.write_text(f'[daemon]\nid = "d1"\nprefix = "{PREFIX}"\n'
+                      '[goal_sets.table]\nids = ["left", "centre", "right"]\n'
+                      "positions = [[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]]\n")
+    daemon = DaemonProcess(["--config", str(config), "--listen", endpoint], workdir, watchdog_usec=None)
+    daemon.wait_ready()
+    client = Client(endpoint)
+    try:
+        model = load_model(default_model_path())
+        t, p = reach(GOALS[0], t0=900.0, seed=10)
+        client.send_reach("jo", t, p)
+        assert client.wait(lambda: len(client.of("jo")) >= len(t)), daemon.log()
+        got = {x.seq: x.prob for x in client.of("jo")}
+        np.testing.assert_allclose([got[i] for i in range(len(t))], offline(model, t, p, GOALS), atol=1e-9, rtol=0)
     finally:
         client.close()
         assert daemon.stop() == 0

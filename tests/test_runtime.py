@@ -400,3 +400,21 @@ def test_config_goal_set_absent_refuses_hand_samples(model):
     rt = Runtime(cfg, model, out)
     rt.handle(InboxItem(HAND, "intentd/n/hand", hand(1.0, (0, 0, 0), 0, "start"), time.perf_counter()))
     assert rt.errors == {"no-goal-set": 1} and out.errors[0].reason == "no-goal-set"
+
+
+def test_publish_every_tick_repeats_the_current_belief(model):
+    rt, out = runtime(model, daemon={"publish_every_tick": True})
+    t, p = reach_episode(GOALS3[0])
+    feed(rt, "q", t[:10], p[:10])
+    n = len(out.predictions)
+    now = time.perf_counter()
+    rt.tick(now)
+    rt.tick(now + DT)
+    repeated = out.predictions[n:]
+    assert len(repeated) == 2 and all(x.seq == 9 and x.state == "reaching" for _, x in repeated)
+    np.testing.assert_array_equal(repeated[0][1].prob, out.predictions[n - 1][1].prob)
+    rt2, out2 = runtime(model)
+    feed(rt2, "q", t[:10], p[:10])
+    n2 = len(out2.predictions)
+    rt2.tick(time.perf_counter())
+    assert len(out2.predictions) == n2  # off by default

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -152,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
                     break
                 into[n_goals] = r["subjects"]
     print()
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"most subjects at {args.rate:g} Hz each (goal: 50 at G=10){' [forecasts off]' if args.no_forecast else ''}:")
     print(f"  {'G':<5} {'zero overruns, zero drops':>26} {'<= 1% overruns, zero drops':>28}")
     for n_goals in sizes:

@@ -366,6 +366,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=120.0, help="hand samples per second (default 120)")
     parser.add_argument("--samples", type=int, default=360, help="samples per round (default 360)")
     parser.add_argument("--rounds", type=int, default=4, help="rounds per server, alternating (default 4)")
+    parser.add_argument("--no-forecast", action="store_true", help="serve posteriors only (posterior.forecast = false)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
 
 
@@ -380,6 +381,9 @@ def run(args: argparse.Namespace) -> int:
     daemon_ep = f"unixsock-stream/{work}/daemon.sock"
     relay_ep = f"unixsock-stream/{work}/relay.sock"
     config = write_bench_config(work / "bench.toml", goals, model)
+    if args.no_forecast:
+        with open(config, "a") as f:
+            f.write("[posterior]\nforecast = false\n")
     daemon = DaemonProcess(["--config", str(config), "--listen", daemon_ep, "--prefix", "bench",
                             "--daemon-id", "bench"], work, watchdog_usec=None)
     relay = None
@@ -416,9 +420,11 @@ def run(args: argparse.Namespace) -> int:
     ratio = {"p50": d["p50"] / r["p50"], "p99": d["p99"] / r["p99"]}
     out = {"goals": args.goals, "rate_hz": args.rate, "samples_per_server": args.samples * args.rounds,
            "model": model, "relay_us": r, "daemon_us": d, "ratio": ratio,
-           "goal": {"p50": 1.2, "p99": 1.5}, "daemon_exit": rc}
+           "goal": {"p50": 1.2, "p99": 1.5}, "daemon_exit": rc, "forecast": not args.no_forecast,
+           "load_average": os.getloadavg()}
     print(f"sample put -> prediction receipt, G={args.goals}, {args.rate:g} Hz, "
-          f"{args.samples * args.rounds} samples each, separate processes, unix sockets")
+          f"{args.samples * args.rounds} samples each, separate processes, unix sockets, "
+          f"forecast {'off' if args.no_forecast else 'on'}, load average {os.getloadavg()[0]:.1f}")
     print(f"{'':8} {'n':>6} {'p50 us':>9} {'p99 us':>9} {'max us':>9} {'lost':>5}")
     for name, row in (("relay", r), ("daemon", d)):
         print(f"{name:8} {row['n']:>6} {row['p50']:>9.0f} {row['p99']:>9.0f} {row['max']:>9.0f} {row['lost']:>5}")
