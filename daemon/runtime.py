@@ -206,6 +206,8 @@ class Subject:
     last_sample: tuple[float, int] | None = None  # (t, seq) of the last hand sample absorbed
     last_prob: np.ndarray | None = None
     last_forecast: m.Forecast | None = None
+    # (posterior steps, means, cov) of the last forecast: the paths change only with a new grid state
+    forecast_cache: tuple | None = None
     last_proc_us: float = 0.0
     last_overrun: bool = False
     last_input: float = -math.inf
@@ -232,7 +234,7 @@ class Runtime:
         self.gaps = 0
         self.out_of_order = 0
         self.errors: dict[str, int] = {}
-        self.extra = {"accepted": 0, "refused": 0, "forecasts": 0, "forecasts_skipped": 0, "reaches": 0,
+        self.extra = {"accepted": 0, "refused": 0, "forecasts": 0, "forecasts_reused": 0, "forecasts_skipped": 0, "reaches": 0,
                       "rest_resets": 0, "stale_gaze": 0, "goal_set_changes": 0, "queries": 0,
                       "ticks": 0, "late_ticks": 0, "reloads": 0, "forgotten_subjects": 0}
         self.inbox_drops = lambda: 0  # set by the loop owner (Inbox.dropped)
@@ -423,6 +425,7 @@ class Runtime:
             subject.rest.append((msg.t, point, msg.seq))
 
     def _start_reach(self, subject: Subject) -> None:
+        subject.forecast_cache = None
         subject.track.reset()
         subject.posterior.reset()
         subject.states.clear()
@@ -439,6 +442,7 @@ class Runtime:
         subject.states.clear()
         subject.samples_in_reach = 0
         subject.last_forecast = None
+        subject.forecast_cache = None
         if subject.posterior is not None:
             subject.posterior.reset()
             if subject.switch is not None:
@@ -492,27 +496,39 @@ class Runtime:
         subject.last_prob = prob
         subject.last_forecast = None
         if self.cfg.posterior.forecast and subject.posterior.steps > 0:
-            # measured before the forecast: what is left of the budget must hold the forecast's
-            # expected cost (a running mean of its measured cost) and the reserve for publishing
-            start = self.clock()
-            if start - arrived + self.forecast_cost_s <= self.forecast_deadline_s:
-                subject.last_forecast = self._forecast(subject, prob)
-                cost = min(self.clock() - start, self.budget_s)
-                self.forecast_cost_s += 0.1 * (cost - self.forecast_cost_s)
-                self.extra["forecasts"] += 1
+            cache = subject.forecast_cache
+            if cache is not None and cache[0] == subject.posterior.steps:
+                # no new grid state since the last forecast: the same per-goal paths (they depend on
+                # the state and the horizon evidence only), re-weighted by the current posterior
+                subject.last_forecast = self._forecast_message(prob, cache[1], cache[2])
+                self.extra["forecasts_reused"] += 1
             else:
-                self.extra["forecasts_skipped"] += 1
-                # forget a slow spell (a first call, a noisy neighbour) so forecasts resume
-                self.forecast_cost_s *= 0.98
+                # measured before the forecast: what is left of the budget must hold the forecast's
+                # expected cost (a running mean of its measured cost) and the reserve for publishing
+                start = self.clock()
+                if start - arrived + self.forecast_cost_s <= self.forecast_deadline_s:
+                    subject.last_forecast = self._forecast(subject, prob)
+                    cost = min(self.clock() - start, self.budget_s)
+                    self.forecast_cost_s += 0.1 * (cost - self.forecast_cost_s)
+                    self.extra["forecasts"] += 1
+                else:
+                    self.extra["forecasts_skipped"] += 1
+                    # forget a slow spell (a first call, a noisy neighbour) so forecasts resume
+                    self.forecast_cost_s *= 0.98
         self._publish(subject, state="reaching", arrived=arrived)
 
     def _forecast(self, subject: Subject, prob: np.ndarray) -> m.Forecast | None:
         steps = self.cfg.posterior.forecast_steps
         fc = subject.posterior.forecast(steps=steps, with_cov=self.cfg.posterior.forecast_covariance)
-        mixture = fc.mixture if subject.switch is None else np.einsum("g,gsi->si", prob, fc.means)
+        cov = None if fc.cov is None else 0.5 * (fc.cov + np.swapaxes(fc.cov, -1, -2))
+        subject.forecast_cache = (subject.posterior.steps, fc.means, cov)
+        return self._forecast_message(prob, fc.means, cov)
+
+    def _forecast_message(self, prob: np.ndarray, means: np.ndarray, cov: np.ndarray | None) -> m.Forecast | None:
+        """The mixture path ``sum_g P(g) mean_g`` (as GoalPosterior.forecast) and the message."""
+        mixture = np.einsum("g,gsi->si", prob, means)
         try:
-            cov = None if fc.cov is None else 0.5 * (fc.cov + np.swapaxes(fc.cov, -1, -2))
-            return m.Forecast(dt=self.model.dt, mean=fc.means, mixture=mixture, cov=cov)
+            return m.Forecast(dt=self.model.dt, mean=means, mixture=mixture, cov=cov)
         except m.MessageError as exc:  # e.g. a diverging path beyond the position bound
             self._count("forecast-invalid")
             log.debug("forecast dropped: %s", exc)
@@ -649,6 +665,7 @@ class Runtime:
             subject.posterior.reset(goal_positions=goal_set.positions)
         self._attach_goal_helpers(subject)
         subject.last_forecast = None
+        subject.forecast_cache = None
         if subject.reaching and subject.states:
             post = subject.posterior
             post.set_prior(None)

@@ -418,3 +418,19 @@ def test_publish_every_tick_repeats_the_current_belief(model):
     n2 = len(out2.predictions)
     rt2.tick(time.perf_counter())
     assert len(out2.predictions) == n2  # off by default
+
+
+def test_forecast_reuse_between_grid_states_equals_a_fresh_forecast():
+    slow = random_model(seed=2, dt=1 / 30)  # 90 Hz samples: most add no grid state
+    rt, out = runtime(slow, daemon={"budget_ms": 1000.0})
+    t, p = reach_episode(GOALS3[1])
+    feed(rt, "r", t, p)
+    assert rt.extra["forecasts_reused"] > rt.extra["forecasts"] > 0
+    track, post = slow.new_track(), slow.new_posterior(GOALS3)
+    published = [x for _, x in out.predictions if x.state == "reaching"]
+    for i, pred in enumerate(published):
+        for _, x in track.push(float(t[i]), p[i]):
+            post.update(x)
+        fresh = post.forecast(steps=30)
+        np.testing.assert_allclose(pred.forecast.mean, fresh.means, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(pred.forecast.mixture, fresh.mixture, atol=1e-12, rtol=0)
