@@ -202,7 +202,7 @@ class TopicRecorder:
         return None
 
     def _log_prediction(self, subject: str, m: msgs.Prediction) -> None:
-        self.recorder.tick = self.tick  # log_prediction_message sets the time from the message
+        self._at(m.t)  # log_prediction_message keeps the recorder's tick and sets t again
         self.recorder.log_prediction_message(m, goal_positions=self._goal_positions(subject, m))
 
     def _mirror(self):
