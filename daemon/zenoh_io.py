@@ -12,7 +12,13 @@ item per kind, and its event wakes the loop the moment a sample arrives.
 Outgoing: predictions go through one ``zenoh.ext`` advanced publisher per subject with a cache of
 the last sample, so a late subscriber that asks for history (``declare_advanced_subscriber`` with
 ``HistoryConfig(detect_late_publishers=True)``) gets the last prediction; plain subscribers see
-ordinary puts. The belief queryable answers the same question for anyone (``session.get``).
+ordinary puts. The advanced publisher needs HLC timestamping, which the session configuration
+built from ``[zenoh]`` enables; with a user's JSON5 file that leaves it off, the daemon falls back to
+plain publishers (logged) and late joiners use the belief queryable (``session.get`` on
+``{prefix}/{subject}/belief``), which answers the same question for anyone.
+
+Congestion: predictions and error reports are latest-value streams (``CongestionControl.DROP``):
+a slow subscriber must never stall the loop.
 """
 from __future__ import annotations
 

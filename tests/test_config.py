@@ -129,3 +129,10 @@ def test_file_values_and_overrides(tmp_path):
 def test_parse_config_rejects_non_table():
     with pytest.raises(ConfigError):
         parse_config({"daemon": 3, "goal_sets": {}})
+
+
+def test_print_default_config_prints_the_shipped_file(capsys):
+    from intentd.tools.cli import main
+
+    assert main(["run", "--print-default-config"]) == 0
+    assert capsys.readouterr().out == default_config_text()
