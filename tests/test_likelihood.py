@@ -176,3 +176,50 @@ def test_goal_posterior_in_objective_is_bayes(setup):
         ll = np.array([loglik_value_difference(cache, M, X, g, len(X), n) for g in GOALS])
         p = np.exp(ll - ll.max())
         np.testing.assert_allclose(post[e, 0], p / p.sum(), rtol=1e-9, atol=1e-12)
+
+
+def test_goal_loglik_over_horizon_hypotheses_gradient(rng, setup):
+    """Goal likelihood marginalised over horizon hypotheses: FD gradient, and equal to the
+    known-horizon objective when the only hypothesis is each episode's own length."""
+    from intentd.daemon.model.likelihood import goal_objective_hypotheses
+
+    M, Mf, trajs = setup
+    A, B = dynamics(DT)
+    batch = _batch(trajs)
+    fractions = (0.3, 0.6, 1.0)
+    lengths = np.array([7, 9, 11, 14])
+    log_h = np.log(rng.dirichlet(np.ones(4), size=(batch.n_episodes, 3)))
+
+    def J(Mx, Mfx):
+        cache = soft_riccati(A, B, Mx, Mfx, 20)
+        return goal_objective_hypotheses(cache, Mx, batch, fractions, lengths, log_h, with_grad=False)[0]
+
+    cache = soft_riccati(A, B, M, Mf, 20)
+    val, dM, dMf, post = goal_objective_hypotheses(cache, M, batch, fractions, lengths, log_h)
+    np.testing.assert_allclose(post.sum(axis=-1), 1.0)
+    assert _fd_check(lambda X: J(X, Mf), dM, M, rng) <= 1e-4
+    assert _fd_check(lambda X: J(M, X), dMf, Mf, rng) <= 1e-4
+    # one hypothesis equal to the length: the known-horizon objective
+    single = ReachBatch.build(trajs[:1], [GOALS], [0])
+    v1, dM1, _, _ = goal_objective_hypotheses(cache, M, single, fractions, np.array([len(trajs[0])]),
+                                              np.zeros((1, 3, 1)))
+    v2, dM2, _, _ = goal_objective(cache, M, single, fractions)
+    assert v1 == pytest.approx(v2, rel=1e-10)
+    np.testing.assert_allclose(dM1, dM2, rtol=1e-8, atol=1e-10)
+
+
+def test_prefixes_longer_than_every_hypothesis_carry_no_evidence(rng, setup):
+    from intentd.daemon.model.likelihood import goal_objective_hypotheses
+
+    M, Mf, trajs = setup  # lengths 9, 12, 7, 10
+    A, B = dynamics(DT)
+    cache = soft_riccati(A, B, M, Mf, 20)
+    batch = _batch(trajs)
+    lengths = np.array([6, 8])  # shorter than some full reaches
+    log_h = np.zeros((4, 3, 2)) - np.log(2)
+    val, dM, dMf, post = goal_objective_hypotheses(cache, M, batch, (0.5, 1.0), lengths, log_h)
+    assert np.isfinite(val) and np.all(np.isfinite(dM)) and np.all(np.isfinite(dMf))
+    # the same value as scoring only the covered (episode, fraction) pairs
+    covered = batch.observed_counts((0.5, 1.0)) <= 8
+    logp = np.log(post[np.arange(4), :, batch.true_goal])
+    assert val == pytest.approx(logp[covered].mean(), rel=1e-12)

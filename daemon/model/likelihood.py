@@ -344,10 +344,14 @@ def goal_objective_hypotheses(cache: RiccatiCache, M: np.ndarray, batch: ReachBa
 
         d log P(g* | s) = sum_g (1[g = g*] - P(g | s)) sum_h P(h | g, s) d log P(s | g, h)
 
-    A hypothesis shorter than the observed prefix has probability zero. Returns
-    (value, dM, dMf, posteriors (E, F, Gmax))."""
+    A hypothesis shorter than the observed prefix has probability zero; an observed prefix longer
+    than every hypothesis carries no evidence (the served posterior holds its last value there) and
+    is left out. Returns (value, dM, dMf, posteriors (E, F, Gmax))."""
     n_obs = batch.observed_counts(fractions)
     E, F = n_obs.shape
+    covered = n_obs <= int(np.max(lengths))  # (E, F)
+    if not np.all(covered):
+        n_obs = np.where(covered, n_obs, 2)  # placeholder prefix, weight zero below
     G = batch.goals.shape[1]
     lengths = np.asarray(lengths, dtype=int)
     ep = np.broadcast_to(np.arange(E)[:, None, None], (E, F, G)).ravel()
@@ -355,7 +359,7 @@ def goal_objective_hypotheses(cache: RiccatiCache, M: np.ndarray, batch: ReachBa
     n = np.broadcast_to(n_obs[:, :, None], (E, F, G)).ravel()
     mask = np.broadcast_to(batch.goal_mask[:, None, :], (E, F, G))
     keep = mask.ravel()
-    key = ("goal-hypotheses", tuple(float(f) for f in fractions))
+    key = ("goal-hypotheses", tuple(float(f) for f in fractions), tuple(int(x) for x in lengths))
     if key not in batch.terms:
         goals = np.broadcast_to(batch.goals[:, None, :, :], (E, F, G, 3)).reshape(-1, 3)
         T = batch.length[ep]
@@ -380,12 +384,13 @@ def goal_objective_hypotheses(cache: RiccatiCache, M: np.ndarray, batch: ReachBa
     ll_all[keep] = lse
     post = softmax_masked(ll_all.reshape(E, F, G), mask)
     true = batch.true_goal
-    val = float(np.mean(np.log(np.maximum(post[np.arange(E), :, true], 1e-300))))
+    n_cov = max(int(covered.sum()), 1)
+    val = float(np.sum(np.where(covered, np.log(np.maximum(post[np.arange(E), :, true], 1e-300)), 0.0)) / n_cov)
     if not with_grad:
         return val, None, None, post
     onehot = np.zeros((E, F, G))
     onehot[np.arange(E), :, true] = 1.0
-    coef = ((onehot - post) / (E * F)).ravel()[keep]
+    coef = ((onehot - post) * covered[:, :, None] / n_cov).ravel()[keep]
     with np.errstate(invalid="ignore"):
         p_h = np.where(valid, w_h / np.sum(w_h, axis=1, keepdims=True), 0.0)
     c_ih = coef[:, None] * p_h

@@ -85,7 +85,9 @@ class Horizon:
             coef, *_ = np.linalg.lstsq(X, logT, rcond=None)
             resid = float(np.std(logT - X @ coef))
             duration_model = (float(coef[0]), float(coef[1]), max(resid, 0.03))
-        grid = np.unique(np.maximum(2, np.round(np.exp(np.linspace(mu - spread * sigma, mu + spread * sigma,
+        # the grid reaches the longest training reach, so no training reach outlasts every hypothesis
+        top = max(mu + spread * sigma, float(np.max(logT)) + 0.05)
+        grid = np.unique(np.maximum(2, np.round(np.exp(np.linspace(mu - spread * sigma, top,
                                                                    n_hypotheses))).astype(int)))
         edges = np.log(np.concatenate([[grid[0] - 0.5], (grid[1:] + grid[:-1]) / 2, [grid[-1] + 0.5]]))
         mass = np.diff(ndtr((edges - mu) / sigma))
