@@ -245,3 +245,23 @@ def test_estimator_contract(dataset):
     goals = dataset.goals_of(e)
     assert np.array_equal(est.predict_proba(e, goals), est.model_.predict_proba(e, goals))
     assert est.model_.training["steps"]["trajectory"] == 4
+
+
+def test_served_posterior_without_lapse_is_the_trained_likelihood(dataset, trained):
+    """With lapse 0 the predictor's policy product equals the value-difference likelihood the
+    objectives train (Mitra eq. 8), so what is trained is what is served."""
+    from intentd.daemon.model.grid import trajectory_to_cells, walk_logliks
+    from intentd.daemon.model.predictor import normalise_log
+
+    model = GridGoalModel.from_dict(trained["grid-speed"].to_dict())
+    model.lapse = 0.0
+    for e in dataset.split("test")[:3]:
+        goals = dataset.goals_of(e)
+        P = model.predict_proba(e, goals)
+        tab = model.tables(goals)
+        walk = trajectory_to_cells(model.spec, e.hand, e.t)
+        rows = [n for n in range(len(e.t)) if 0 < walk.steps_at[n] <= model.horizon]
+        ll = walk_logliks(tab["V"], tab["rewards"], [walk.states] * len(rows), walk.steps_at[rows])
+        finite = np.isfinite(ll).any(axis=1)
+        assert finite.any()
+        assert np.allclose(P[rows][finite], normalise_log(ll[finite]), atol=1e-10)
