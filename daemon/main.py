@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import logging
 import signal
 import sys
@@ -166,6 +167,10 @@ def run(args: argparse.Namespace) -> int:
             log.error("cannot open the Zenoh session: %s", exc)
             return 1
         runtime.publish_status()
+        # what exists now lives as long as the process: keep it out of the collector's way, so
+        # collections during serving stay short
+        gc.collect()
+        gc.freeze()
         notifier.ready(f"serving {cfg.daemon.prefix}/*/hand with model {model_path}")
         log.info("ready: prefix %s, daemon %s, model %s (dt %.4g s), budget %.3g ms%s",
                  cfg.daemon.prefix, cfg.daemon.id, model_path, model.dt, cfg.daemon.budget_ms,

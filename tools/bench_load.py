@@ -5,7 +5,8 @@ For each goal-set size G (default 4, 10, 100) the client streams S subjects at `
 (their samples spread evenly over the period, as independent trackers would be), for S = 1, 2, 4,
 ... up to ``--max-subjects``, ``--seconds`` per level. A level is *sustained* when the daemon's
 status shows zero overruns and zero drops over it and every sample was answered. The sweep of a G
-stops at its first unsustained level (bounded time). Each subject's stream is a reach restarted
+stops once a level drops or loses samples or overruns more than 5% of them (bounded time); a
+warm-up second before each sweep is not recorded. Each subject's stream is a reach restarted
 every second (``reach: "start"``), so beliefs stay within the model's horizon.
 
 Reported per level: client-measured put -> prediction latency p50/p99/max, the daemon's own
@@ -124,6 +125,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             daemon.wait_ready()
             session = zenoh.open(client_config([endpoint]))
+            # warm-up, not recorded: first calls grow caches and fill the interpreter's caches
+            _level(session, "load", 2, args.rate, 1.0, goals, t_base)
+            t_base += 11.0
             for subjects in [s for s in LEVELS if s <= args.max_subjects]:
                 row = _level(session, "load", subjects, args.rate, args.seconds, goals, t_base)
                 t_base += args.seconds + 10.0
