@@ -271,7 +271,9 @@ class Runtime:
             found = self.named_goal_sets.get(current.name) or self.config_goal_sets.get(current.name)
             if found is not None:
                 return found
-        return self.config_goal_sets.get(self.cfg.daemon.default_goal_set)
+        default = self.cfg.daemon.default_goal_set
+        # a named goal set received over Zenoh replaces the configured one of the same name
+        return self.named_goal_sets.get(default) or self.config_goal_sets.get(default)
 
     # -- subjects --------------------------------------------------------------------------------
     def _new_subject(self, name: str, goal_set: GoalSetState | None, own: bool) -> Subject:

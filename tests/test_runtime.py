@@ -187,6 +187,8 @@ def test_named_goal_set_update_moves_subjects_on_it(model):
     msg = m.GoalSetMsg(t=1.0, seq=0, name="table", ids=("left", "centre", "right"), positions=moved)
     rt.handle(InboxItem(GOAL_SET, "intentd/goals/table", m.encode_goal_set(msg), time.perf_counter()))
     np.testing.assert_allclose(rt.subjects["c"].posterior.goals, moved)
+    feed(rt, "newcomer", t[:3], p[:3])  # a subject that appears later gets the update too
+    np.testing.assert_allclose(rt.subjects["newcomer"].posterior.goals, moved)
     wrong = m.GoalSetMsg(t=1.0, seq=1, name="other", ids=("x",), positions=[[0, 0, 0]])
     rt.handle(InboxItem(GOAL_SET, "intentd/goals/table", m.encode_goal_set(wrong), time.perf_counter()))
     assert rt.errors["goal-set-name"] == 1
