@@ -281,10 +281,10 @@ class Runtime:
         subject = Subject(name=name, goal_set=goal_set, own_goal_set=own, track=self.model.new_track(),
                           posterior=post, detector=ReachDetector.from_settings(self.cfg.reach))
         subject.last_input = self.clock()
-        self._attach_goal_helpers(subject)
+        self._attach_goal_models(subject)
         return subject
 
-    def _attach_goal_helpers(self, subject: Subject) -> None:
+    def _attach_goal_models(self, subject: Subject) -> None:
         G = len(subject.goal_set.ids) if subject.goal_set is not None else 0
         hazard = self.cfg.posterior.intent_switch_hazard
         subject.switch = IntentSwitchFilter(hazard, G) if hazard > 0 and G else None
@@ -665,7 +665,7 @@ class Runtime:
             subject.posterior = self.model.new_posterior(goal_set.positions)
         else:
             subject.posterior.reset(goal_positions=goal_set.positions)
-        self._attach_goal_helpers(subject)
+        self._attach_goal_models(subject)
         subject.last_forecast = None
         subject.forecast_cache = None
         if subject.reaching and subject.states:

@@ -7,7 +7,7 @@ payloads at the same rate to both, alternating rounds (relay, daemon, relay, dae
 see the same machine noise, and measures put -> receipt of the answer for each sequence number.
 The ratio daemon / relay of p50 and p99 is the daemon's overhead over the transport alone.
 
-Also the helpers that tests and ``bench load`` share: a client session configuration, the daemon
+Also what tests and ``bench load`` share: a client session configuration, the daemon
 as a child process with its own sd_notify socket (``DaemonProcess``), and the relay.
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 MSGPACK = "application/msgpack"
 
 
-# --- shared helpers -----------------------------------------------------------------------------
+# --- shared pieces ------------------------------------------------------------------------------
 
 
 def client_config(connect: list[str], listen: list[str] | None = None, mode: str = "peer"):
