@@ -367,3 +367,18 @@ def test_packaged_model_serves_predictions_equal_to_offline(workdir):
     finally:
         client.close()
         assert daemon.stop() == 0
+
+
+def test_interleaved_subjects_keep_separate_beliefs(running, model_file):
+    daemon, client = running
+    model = load_model(model_file)
+    (ta, pa), (tb, pb) = reach(GOALS[0], t0=1000.0, seed=11), reach(GOALS[2], t0=2000.0, seed=12)
+    ka, kb = keys.hand_key(PREFIX, "ann"), keys.hand_key(PREFIX, "ben")
+    for i in range(len(ta)):
+        for key, t, p in ((ka, ta, pa), (kb, tb, pb)):
+            client.put(key, m.encode_hand(m.HandSample(t=float(t[i]), seq=i, p=tuple(map(float, p[i])),
+                                                       reach="start" if i == 0 else None)))
+    assert client.wait(lambda: len(client.of("ann")) >= len(ta) and len(client.of("ben")) >= len(tb))
+    for name, t, p in (("ann", ta, pa), ("ben", tb, pb)):
+        got = {x.seq: x.prob for x in client.of(name)}
+        np.testing.assert_allclose([got[i] for i in range(len(t))], offline(model, t, p, GOALS), atol=1e-9, rtol=0)
