@@ -260,8 +260,27 @@ def test_served_posterior_without_lapse_is_the_trained_likelihood(dataset, train
         P = model.predict_proba(e, goals)
         tab = model.tables(goals)
         walk = trajectory_to_cells(model.spec, e.hand, e.t)
-        rows = [n for n in range(len(e.t)) if 0 < walk.steps_at[n] <= model.horizon]
+        # up to the first entry into any goal region (after it, arrival is scored as settling)
+        entered = np.flatnonzero(tab["goal_mask"][:, walk.states].any(axis=0))
+        last = entered[0] if len(entered) else len(walk.states) - 1
+        rows = [n for n in range(len(e.t)) if 0 < walk.steps_at[n] <= min(model.horizon, last)]
         ll = walk_logliks(tab["V"], tab["rewards"], [walk.states] * len(rows), walk.steps_at[rows])
         finite = np.isfinite(ll).any(axis=1)
         assert finite.any()
         assert np.allclose(P[rows][finite], normalise_log(ll[finite]), atol=1e-10)
+
+
+def test_steps_after_arrival_are_scored_as_settling_motion(dataset, trained):
+    model = trained["grid"]
+    goals = dataset.goals_of(dataset.split("test")[0])
+    tab = model.tables(goals)
+    g = 1
+    inside = np.flatnonzero(tab["goal_mask"][g])
+    state = int(inside[0])
+    for a in np.flatnonzero(model.valid[state]):
+        term = model.step_loglik(tab, state, int(a), step=3)
+        batch = model.step_logliks(tab, [state], [int(a)], first_step=3)[0]
+        assert np.allclose(term, batch)
+        assert term[g] == pytest.approx(-np.log(model.valid[state].sum()))
+        others = [h for h in range(len(goals.ids)) if not tab["goal_mask"][h, state]]
+        assert all(term[h] < 0 for h in others)

@@ -107,14 +107,17 @@ class LoopPosterior:
                 s = cj * nu + ci
                 s2 = self.nxt[s][best_a]
                 k = max(self.K - self.steps, 1)
+                uniform = 1.0 / self.n_valid[s]
                 for g in range(self.G):
                     vk = self.V[k][g][s]
-                    if self.mask[g][s] or vk == -math.inf:
+                    if self.mask[g][s]:
+                        pi = uniform  # arrived: settling motion
+                    elif vk == -math.inf:
                         pi = 0.0
                     else:
                         q = self.r[g][s2] + self.V[k - 1][g][s2]
                         pi = math.exp(q - vk) if q > -math.inf else 0.0
-                    mixed = (1 - self.lapse) * pi + self.lapse / self.n_valid[s]
+                    mixed = (1 - self.lapse) * pi + self.lapse * uniform
                     self.ll[g] += math.log(mixed) if mixed > 0 else -math.inf
                 self.steps += 1
                 ci, cj = ci + self.offsets[best_a][0], cj + self.offsets[best_a][1]

@@ -13,12 +13,19 @@ Posterior (Mitra eq. 2, Gaurav eq. 4): after each hand sample,
 
 where the sum runs over the cell steps the samples so far produced (:class:`~.grid.CellTracker`)
 and ``pi~ = (1 - lapse) pi + lapse / |A(s)|`` mixes the MaxEnt policy (Mitra eq. 5) with a uniform
-choice among the moves allowed at ``s``. With ``lapse = 0`` the sum is exactly Mitra eq. 8; the
-lapse is the robustness a deployed model needs: hand jitter, a pass through another goal's
-absorbing region or an overshoot past the goal row makes a step impossible under the strict
-model (probability 0 for that goal, forever); with the lapse it costs ``log(lapse / |A|)``
-instead. Time-to-go starts at the model's horizon ``K`` and is clamped at 1 for walks longer
-than ``K``.
+choice among the moves allowed at ``s``. With ``lapse = 0`` the sum is exactly Mitra eq. 8 until
+the walk first enters a goal region; the lapse is the robustness a deployed model needs: hand
+jitter or an overshoot past the goal row makes a step impossible under the strict model
+(probability 0 for that goal, forever); with the lapse it costs ``log(lapse / |A|)`` instead.
+
+Once the walk is inside goal G's absorbing region the reach is over under G, and the model says
+nothing about what the hand does next; such steps are scored as undirected settling motion,
+uniform over the allowed moves (``log 1/|A(s)|`` under G). Without this, the step or two a hand
+makes on arriving would each cost G the lapse penalty and hand the posterior to a goal further
+along the same line; and a walk merely passing through G's region on its way elsewhere still
+loses to the goal it heads for, since directed moves score higher there than uniform ones.
+
+Time-to-go starts at the model's horizon ``K`` and is clamped at 1 for walks longer than ``K``.
 
 Model file (kinds ``grid`` and ``medirl``), beside the common header:
 
@@ -208,10 +215,12 @@ class GridGoalModel:
         v_here = V[k, g, s]
         with np.errstate(invalid="ignore", under="ignore"):
             log_pi = r[g, nxt] + V[k - 1, g, nxt] - v_here
-            pi = np.where(np.isfinite(v_here) & ~tab["goal_mask"][g, s], np.exp(log_pi), 0.0)
+            pi = np.where(np.isfinite(v_here), np.exp(log_pi), 0.0)
         pi = np.where(np.isnan(pi), 0.0, pi)
+        uniform = 1.0 / self._n_valid[s]
+        pi = np.where(tab["goal_mask"][g, s], uniform, pi)  # arrived: settling motion
         with np.errstate(divide="ignore"):
-            return np.log((1.0 - self.lapse) * pi + self.lapse / self._n_valid[s])
+            return np.log((1.0 - self.lapse) * pi + self.lapse * uniform)
 
     def step_loglik(self, tab: dict, state: int, action: int, step: int) -> np.ndarray:
         """(G,) the term of one step: :meth:`step_logliks` for a single step, with the fewest
@@ -222,9 +231,11 @@ class GridGoalModel:
         v_here = V[k, :, state]
         with np.errstate(invalid="ignore", under="ignore"):
             pi = np.exp(tab["rewards"][:, nxt] + V[k - 1, :, nxt] - v_here)
-        pi[~np.isfinite(v_here) | tab["goal_mask"][:, state] | np.isnan(pi)] = 0.0
+        pi[~np.isfinite(v_here) | np.isnan(pi)] = 0.0
+        uniform = 1.0 / self._n_valid[state]
+        pi[tab["goal_mask"][:, state]] = uniform  # arrived: settling motion
         with np.errstate(divide="ignore"):
-            return np.log((1.0 - self.lapse) * pi + self.lapse / self._n_valid[state])
+            return np.log((1.0 - self.lapse) * pi + self.lapse * uniform)
 
     # ------------------------------------------------------------------ GoalPredictor
     def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
