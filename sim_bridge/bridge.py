@@ -43,6 +43,7 @@ import zenoh
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
 from intentd.sim_bridge.handover import HandoverBehaviour, HandoverConfig, HandoverPrediction
+from intentd.sim_bridge.human import zenoh_config
 from intentd.sim_bridge.robot import Robot
 
 # behaviour event -> protocol RobotEvent.event (a fallback to the resting hand is a re-plan)
@@ -77,17 +78,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", default=None, metavar="PATH.rrd", help="write a rerun recording")
     parser.add_argument("--rerun-connect", default=None, metavar="URL",
                         help="stream to a rerun viewer at this gRPC URL (e.g. rerun+http://127.0.0.1:9876/proxy)")
-
-
-def zenoh_config(mode: str, connect: list[str], listen: list[str], scouting: bool) -> zenoh.Config:
-    """A session configuration with explicit endpoints and no shared memory."""
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": mode,
-        "connect": {"endpoints": list(connect)},
-        "listen": {"endpoints": list(listen)},
-        "scouting": {"multicast": {"enabled": bool(scouting)}},
-        "transport": {"shared_memory": {"enabled": False}},
-    }))
 
 
 def to_handover_prediction(message: msgs.Prediction) -> HandoverPrediction | None:

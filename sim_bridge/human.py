@@ -21,6 +21,7 @@ The subject is the episode's (or ``--subject``, which sends every episode as tha
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import time
@@ -105,9 +106,16 @@ def select_episodes(dataset: Dataset, split: str, limit: int = 0) -> list[Episod
 
 
 def zenoh_config(mode: str, connect: list[str], listen: list[str], scouting: bool) -> zenoh.Config:
-    from intentd.sim_bridge.bridge import zenoh_config as config
-
-    return config(mode, connect, listen, scouting)
+    """A session configuration with explicit endpoints, no shared memory, multicast scouting only
+    when asked for (shared by ``intentd sim human`` and ``intentd sim robot``; this module stays
+    free of the MuJoCo and pinocchio imports)."""
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": mode,
+        "connect": {"endpoints": list(connect)},
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": bool(scouting)}},
+        "transport": {"shared_memory": {"enabled": False}},
+    }))
 
 
 def run(args: argparse.Namespace) -> int:

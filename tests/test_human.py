@@ -12,7 +12,7 @@ import zenoh
 
 from intentd.protocol import messages as msgs
 from intentd.protocol.dataset import write_dataset
-from intentd.sim_bridge.bridge import zenoh_config
+from intentd.sim_bridge.human import zenoh_config
 from intentd.sim_bridge.human import episode_messages, episode_start, select_episodes
 from intentd.tools.synth import synthesise
 
