@@ -265,3 +265,22 @@ def test_a_gaze_method_reuses_its_fitted_hand_model():
     assert both.scores["hand+gaze"].measures == alone.scores["hand+gaze"].measures
     # the gaze fixates the true goal from 0.2 s: fusing it can only help the log loss at 60%
     assert both.scores["hand+gaze"].measures["log_loss"][2] <= both.scores["hand"].measures["log_loss"][2]
+
+
+KINECT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "intent-traj-kinect" / "human_kinect.pkl"
+
+
+@pytest.mark.skipif(not KINECT.exists(), reason="real data absent: ../shared/data/intent-traj-kinect/human_kinect.pkl")
+def test_baselines_on_real_kinect_reaches_of_another_person():
+    from intentd.tools.import_intent_traj import build_dataset, load_kinect_pickle
+
+    data = build_dataset(load_kinect_pickle(KINECT))
+    result = ev.evaluate(data, data.split("train"), data, data.split("test"), BASELINES,
+                         valid_episodes=data.split("valid"))
+    accuracy = {n: s.measures["accuracy"] for n, s in result.scores.items()}
+    assert accuracy["nearest_goal"][-1] >= 0.95  # a reach ends at its goal
+    assert accuracy["direction"][1] >= accuracy["nearest_goal"][1] + 0.2  # heading tells before position
+    for name, s in result.scores.items():
+        assert s.causality_gap == 0.0, name
+        assert accuracy[name][-1] >= 0.9, name
+        assert s.measures["log_loss"][2] < s.measures["log_loss"][0], name
