@@ -12,7 +12,8 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
    a forward-only grid) or needs more than the horizon is left out of training, and counted;
 4. maximise, with Adam (deterministic for a seed, full batch),
    ``trajectory``: the trajectory log-likelihood, i.e. SVF matching (Mitra eq. 4, Gaurav eq. 8);
-   ``goal``: the goal log-likelihood of the prefixes at ``--fractions`` (Gaurav Theorem 3.2);
+   ``goal``: the goal log-likelihood of the prefixes at ``--fractions`` (Gaurav Theorem 3.2),
+   from the initial reward;
    ``both``: trajectory first, then goal likelihood initialised from it (Gaurav 4.3), which never
    ends with a lower training goal log-likelihood than its start (checked, else the start is kept),
    each with a Gaussian prior ``-l2/2 |w|^2`` on the parameters (Mitra eq. 3's ``log P(w)``);
