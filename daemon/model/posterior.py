@@ -189,9 +189,9 @@ class GoalPosterior:
             self._log_h = np.zeros((1, 1))
         if mode != "stationary" and getattr(self, "_tau_for", None) != tuple(self._lengths):
             self._index_by_step()
-        if mode == "stationary":
-            st = self.lqr.stationary
-            self._goal_gain = self.goals @ st.K_goal.T  # K x_g per goal, fixed for the goal set
+            self._goals_for = None
+        if getattr(self, "_goals_for", None) is not self.goals:
+            self._index_goals()
         self._loglik = np.zeros((len(self._lengths), G))
         self._x_prev: np.ndarray | None = None
         self.steps = 0  # states seen
@@ -209,11 +209,28 @@ class GoalPosterior:
         k = L[None, :] - 1 - np.arange(n_steps)[:, None]  # (steps, H)
         alive = k >= 1
         ka = np.where(alive, k, 1)
-        self._K_by_step = np.ascontiguousarray(c.K[ka])  # (steps, H, 3, 10)
-        self._KgT_by_step = np.ascontiguousarray(c.K_goal[ka].transpose(0, 1, 3, 2))  # (steps, H, 3, 3)
-        self._Huu_by_step = np.ascontiguousarray(c.Huu[ka])
+        H = len(L)
+        Kg = c.K_goal[ka]  # (steps, H, 3, 3)
+        Huu = c.Huu[ka]
+        self._K_by_step = np.ascontiguousarray(c.K[ka].reshape(n_steps, H * 3, -1))  # one gemv per update
+        self._Huu_by_step = np.ascontiguousarray(Huu)
+        self._HK_by_step = np.ascontiguousarray(Huu @ Kg)  # Huu K_goal
+        self._KHK_by_step = np.ascontiguousarray(Kg.transpose(0, 1, 3, 2) @ Huu @ Kg)  # K_goal^T Huu K_goal
         self._norm_by_step = np.where(alive, 0.5 * c.logdet_Huu[ka] + self._const, -np.inf)[:, :, None]
         self._tau_for = tuple(L)
+
+    def _index_goals(self) -> None:
+        """Goal-only terms of the quadratic form, once per goal set:
+        ``(a - K g)^T H (a - K g) = a^T H a - 2 (a^T H K) g + g^T K^T H K g``."""
+        g = self.goals
+        if self.horizon.mode == "stationary":
+            st = self.lqr.stationary
+            HK = st.Huu @ st.K_goal
+            self._stat_HK = HK
+            self._stat_Qg = np.einsum("gi,ij,gj->g", g, st.K_goal.T @ HK, g)
+        else:
+            self._Qg_by_step = np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g, optimize=True)
+        self._goals_for = g
 
     def set_prior(self, prior: np.ndarray | None) -> None:
         """External prior over the current goals (e.g. the gaze prior), or None to drop it."""
@@ -242,19 +259,25 @@ class GoalPosterior:
         return self.probabilities
 
     def _add_step(self, x_prev: np.ndarray, u: np.ndarray) -> None:
-        """One ``log pi_k(u | z)`` per (hypothesis, goal), with ``K z = K x - K[:, :3] g``."""
+        """One ``log pi_k(u | z)`` per (hypothesis, goal). With ``a = u + K x`` (goal-free) and
+        ``K z = K x - K_goal g``, the residual is ``a - K_goal g`` and its quadratic form splits
+        into a goal-free part, one (H x 3)(3 x G) product and a per-goal-set constant."""
         tau = self.steps - 1  # index of the transition being added
         if self.horizon.mode == "stationary":
             st = self.lqr.stationary
-            r = (u + st.K @ x_prev) - self._goal_gain  # (G, 3)
-            self._loglik[0] -= np.sum((r @ st.Huu) * r, axis=1)
-            self._loglik[0] += 0.5 * st.logdet_Huu + self._const
+            a = u + st.K @ x_prev
+            quad = (a @ st.Huu @ a) - 2.0 * (self.goals @ (a @ self._stat_HK)) + self._stat_Qg
+            self._loglik[0] += (0.5 * st.logdet_Huu + self._const) - quad
             return
         if tau >= len(self._K_by_step):
             self.exhausted = True
             return
-        r = (self._K_by_step[tau] @ x_prev + u)[:, None, :] - self.goals @ self._KgT_by_step[tau]  # (H, G, 3)
-        self._loglik += self._norm_by_step[tau] - np.sum((r @ self._Huu_by_step[tau]) * r, axis=2)
+        H = self._loglik.shape[0]
+        a = (self._K_by_step[tau] @ x_prev).reshape(H, 3) + u  # (H, 3)
+        aH = np.einsum("hi,hij->hj", a, self._Huu_by_step[tau])
+        aHK = np.einsum("hi,hij->hj", a, self._HK_by_step[tau])
+        quad = np.einsum("hi,hi->h", aH, a)[:, None] - 2.0 * (aHK @ self.goals.T) + self._Qg_by_step[tau]
+        self._loglik += self._norm_by_step[tau] - quad
 
     # -- reading --------------------------------------------------------------------------------
     def _model_log_prior(self) -> np.ndarray | float:
@@ -274,7 +297,8 @@ class GoalPosterior:
 
     def _compute(self) -> np.ndarray:
         a = self._loglik + self._log_h if self._log_h.shape[0] > 1 else self._loglik
-        a = np.exp(a - a.max()).sum(axis=0)  # sum over hypotheses, scaled by a common constant
+        a = np.exp(a - a.max())
+        a = a.sum(axis=0) if a.shape[0] > 1 else a[0]  # sum over hypotheses, scaled by a common constant
         if self._external_log_prior is not None or self.prior.kind == "distance":
             logp = np.log(a) + self._model_log_prior()
             if self._external_log_prior is not None:
