@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -146,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
             if session is not None:
                 session.close()
             daemon.stop()
+    shutil.rmtree(work, ignore_errors=True)
     best, best_1pct = {}, {}
     for n_goals in sizes:
         rows = [r for r in results if r["goals"] == n_goals]

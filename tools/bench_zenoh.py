@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import shlex
+import shutil
 import signal
 import socket
 import subprocess
@@ -416,6 +417,7 @@ def run(args: argparse.Namespace) -> int:
         if relay is not None:
             relay.stop()
         rc = daemon.stop()
+        shutil.rmtree(work, ignore_errors=True)
     d, r = results["daemon"], results["relay"]
     ratio = {"p50": d["p50"] / r["p50"], "p99": d["p99"] / r["p99"]}
     out = {"goals": args.goals, "rate_hz": args.rate, "samples_per_server": args.samples * args.rounds,
