@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import CSS4_COLORS
 from matplotlib.figure import Figure
 
 from intentd.protocol.dataset import Dataset
@@ -65,11 +66,15 @@ def plot_posteriors(t: np.ndarray, posteriors: dict[str, np.ndarray], goal_ids: 
     rows = math.ceil(n / cols)
     fig = Figure(figsize=(6.0 * cols, 2.4 * rows + 0.6))
     seconds = np.asarray(t) - t[0]
+    # goals named after colours (Mitra's bowls: yellow, black, red, green) are drawn in them
+    named = all(g.lower() in CSS4_COLORS for g in goal_ids) and len({g.lower() for g in goal_ids}) == len(goal_ids)
+    readable = {"yellow": "goldenrod", "white": "silver"}  # pale colours vanish on white paper
+    colours = [readable.get(g.lower(), g.lower()) for g in goal_ids] if named else [f"C{j % 10}" for j in range(len(goal_ids))]
     for k, (name, proba) in enumerate(posteriors.items()):
         ax = fig.add_subplot(rows, cols, k + 1)
         for j, goal in enumerate(goal_ids):
             thick = goal == true_goal
-            ax.plot(seconds, proba[:, j], color=f"C{j % 10}", lw=2.5 if thick else 1.0,
+            ax.plot(seconds, proba[:, j], color=colours[j], lw=2.5 if thick else 1.0,
                     label=f"{goal} (true)" if thick else goal)
         ax.set_title(name, fontsize=9)
         ax.set_ylim(-0.02, 1.02)
