@@ -81,6 +81,7 @@ def test_eval_writes_json_report_and_plots(dirs, tmp_path, capsys):
     report = (out / "report.md").read_text()
     assert "| Method | Measure | 20% | 40% | 60% | 80% | 100% |" in report
     assert "| nearest_goal | Accuracy (%) |" in report and "| 100.0 |" in report
+    assert "|  | Accuracy 95% CI (%) |" in report and "| 100.0-100.0 |" in report
     links = [line[line.index("](") + 2 : -1] for line in report.splitlines() if line.startswith("![")]
     assert len(links) == 3  # log loss, accuracy, one episode's posterior
     for link in links:

@@ -32,6 +32,8 @@ def test_perfect_predictor_scores_best_on_every_measure():
         "brier": 0.0,
         "ece": 0.0,
         "mean_p_true": 1.0,
+        "accuracy_ci_low": 1.0,
+        "accuracy_ci_high": 1.0,
     }
 
 
@@ -111,6 +113,18 @@ def test_bad_input_is_refused_clearly():
         m.accuracy(np.array([[0.5, 0.5]]), np.array([0.0]))
     with pytest.raises(ValueError, match="finite"):
         m.accuracy(np.array([[np.nan, 0.5]]), np.array([0]))
+
+
+def test_bootstrap_interval_of_an_accuracy_matches_its_binomial_width():
+    credit = np.array([1.0] * 24 + [0.0] * 6)  # 80% of 30 episodes
+    low, high = m.bootstrap_interval(credit)
+    assert low < 0.8 < high
+    normal_width = 2 * 1.96 * np.sqrt(0.8 * 0.2 / 30)  # 0.286
+    assert abs((high - low) - normal_width) < 0.05
+    assert m.bootstrap_interval(credit) == (low, high)  # fixed seed: reproducible
+    assert m.bootstrap_interval(np.full(5, 0.25)) == (0.25, 0.25)
+    with pytest.raises(ValueError, match="non-empty"):
+        m.bootstrap_interval(np.array([]))
 
 
 def test_average_accuracy_is_the_mean_of_the_remaining_curve():

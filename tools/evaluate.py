@@ -443,7 +443,7 @@ def check_fractions(fractions) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Markdown report
 
-PERCENT = {"accuracy", "macro_precision", "macro_recall", "average_accuracy"}
+PERCENT = {"accuracy", "macro_precision", "macro_recall", "average_accuracy", "accuracy_ci_low", "accuracy_ci_high"}
 TITLES = {
     "accuracy": "Accuracy (%)",
     "macro_precision": "Macro prec. (%)",
@@ -453,6 +453,7 @@ TITLES = {
     "ece": "ECE (10 bins)",
     "mean_p_true": "Mean P(true)",
     "average_accuracy": "Average acc. (%)",
+    "accuracy_ci_low": "Accuracy 95% CI (%)",
 }
 
 
@@ -481,8 +482,13 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
         "|---|---|" + "---|" * len(result.fractions),
     ]
     for name, s in result.scores.items():
-        for i, measure in enumerate(metrics.MEASURES):
+        for i, measure in enumerate(m for m in metrics.MEASURES if m != "accuracy_ci_high"):
             cells = " | ".join(_cell(measure, v) for v in s.measures[measure])
+            if measure == "accuracy_ci_low":  # one row: low-high
+                cells = " | ".join(
+                    f"{_cell(measure, lo)}-{_cell(measure, hi)}"
+                    for lo, hi in zip(s.measures["accuracy_ci_low"], s.measures["accuracy_ci_high"])
+                )
             lines.append(f"| {name if i == 0 else ''} | {TITLES[measure]} | {cells} |")
     lines += [
         "",
@@ -527,6 +533,8 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
         "precision 0; goals never true are left out of the recall.",
         "- Log loss: mean -log P(true goal), probabilities clipped at 1e-15 (Gaurav Fig. 3). "
         "Brier: sum over goals of squared error (0 best, 2 worst). ECE: 10 equal-width confidence bins.",
+        "- Accuracy 95% CI: percentile bootstrap over test episodes (2000 resamples, fixed seed); "
+        "methods whose intervals overlap are not shown apart by this test set.",
         "",
     ]
     return "\n".join(lines)

@@ -208,6 +208,24 @@ def sensitivity(credit: np.ndarray) -> np.ndarray:
     return credit.mean(axis=0)
 
 
+def bootstrap_interval(values: np.ndarray, level: float = 0.95, n_resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of ``values`` over episodes (Efron & Tibshirani
+    1993, ch. 13): resample the N episodes with replacement ``n_resamples`` times, take the
+    (1 - level)/2 and (1 + level)/2 quantiles of the resampled means. Fixed ``seed``: the same
+    data always give the same interval. With 30 test episodes an accuracy of 0.8 has an interval
+    about 0.3 wide, which is what a difference between two methods must beat.
+    """
+    values = np.asarray(values, dtype=float)
+    if values.ndim != 1 or values.size == 0:
+        raise ValueError("values must be a non-empty vector")
+    if not 0 < level < 1:
+        raise ValueError("level must lie in (0, 1)")
+    rng = np.random.default_rng(seed)
+    means = values[rng.integers(0, values.size, (n_resamples, values.size))].mean(axis=1)
+    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(low), float(high)
+
+
 def fraction_rows(t: np.ndarray, fractions: np.ndarray) -> np.ndarray:
     """Index of the last sample with t <= t_0 + f (t_last - t_0), for each fraction f.
 
@@ -252,11 +270,14 @@ MEASURES = (
     "ece",
     "mean_p_true",
     "average_accuracy",
+    "accuracy_ci_low",
+    "accuracy_ci_high",
 )
 
 
 def score_fraction(proba: np.ndarray, y_true: np.ndarray) -> dict[str, float]:
     """Every per-fraction measure except average accuracy (which needs the whole curve)."""
+    low, high = bootstrap_interval(correct_credit(proba, y_true))
     return {
         "accuracy": accuracy(proba, y_true),
         "macro_precision": macro_precision(proba, y_true),
@@ -265,4 +286,6 @@ def score_fraction(proba: np.ndarray, y_true: np.ndarray) -> dict[str, float]:
         "brier": brier_score(proba, y_true),
         "ece": expected_calibration_error(proba, y_true),
         "mean_p_true": mean_true_probability(proba, y_true),
+        "accuracy_ci_low": low,
+        "accuracy_ci_high": high,
     }
