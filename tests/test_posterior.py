@@ -135,3 +135,34 @@ def test_forecast_mean_converges_to_the_goal(rng):
     # covariance grows from zero and stays symmetric PSD
     assert np.all(fc.cov[:, 0] == 0)
     assert np.all(np.linalg.eigvalsh(fc.cov[:, 5]) >= -1e-12)
+
+
+@pytest.mark.parametrize("mode", ["known", "hypotheses", "stationary"])
+def test_forecast_tables_equal_the_step_by_step_recursion(rng, lqr, mode):
+    """The tabulated forecast equals z <- Acl_k z, S <- Acl S Acl^T + B Su B^T stepped by hand."""
+    X = reach(rng, 16, GOALS[1])
+    horizon = {"known": Horizon("known"), "stationary": Horizon("stationary"),
+               "hypotheses": Horizon("hypotheses", (12, 18, 25), tuple(np.log([0.3, 0.4, 0.3])))}[mode]
+    post = GoalPosterior(lqr, GOALS, horizon, length=20 if mode == "known" else None)
+    for x in X[:7]:
+        post.update(x)
+    fc = post.forecast(steps=15, with_cov=True)
+    B = lqr.B
+    for gi, g in enumerate(GOALS):
+        z = X[6] - goal_states(g)[0]
+        S = np.zeros((10, 10))
+        for j in range(1, 16):
+            if mode == "stationary":
+                Acl = lqr.A - B @ lqr.stationary.K
+                BSB = B @ np.linalg.inv(2 * lqr.stationary.Huu) @ B.T
+            else:
+                k = fc.steps_to_go[gi] - (j - 1)
+                if k < 1:
+                    np.testing.assert_allclose(fc.means[gi, j], fc.means[gi, j - 1])
+                    continue
+                c = lqr.cache()
+                Acl, BSB = c.Acl[k], B @ c.Su[k] @ B.T
+            z = Acl @ z
+            S = Acl @ S @ Acl.T + BSB
+            np.testing.assert_allclose(fc.means[gi, j], z[:3] + g, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(fc.cov[gi, j], S[:3, :3], rtol=1e-9, atol=1e-14)

@@ -179,6 +179,35 @@ def stationary_policy(A: np.ndarray, B: np.ndarray, M: np.ndarray) -> Stationary
     return StationaryPolicy(P=P, K=K, Huu=H_uu, logdet_Huu=float(logdet), K_goal=K[:, POS].copy())
 
 
+@dataclass(frozen=True)
+class ForecastTables:
+    """Closed-loop transitions for forecasts: ``position[k, j]`` (3x10) maps a goal-relative state
+    at time-to-go ``k`` to its mean position j steps later (``Acl_{k-j+1} ... Acl_k``, holding once
+    time-to-go reaches 0), ``covariance[k, j]`` (3x3) the position covariance accumulated by then.
+    For the stationary policy the tables have one row, k = 0."""
+
+    position: np.ndarray  # (K, S+1, 3, 10)
+    covariance: np.ndarray  # (K, S+1, 3, 3)
+
+
+def forecast_tables(Acl: np.ndarray, BSB: np.ndarray, steps: int) -> ForecastTables:
+    """Tables for time-to-go 0..len(Acl)-1 from per-k closed-loop matrices ``Acl[k]`` and noise
+    ``BSB[k] = B Su_k B^T`` (index 0 unused). Recursion in k, vectorised over the steps j:
+    ``Psi[k, j] = Psi[k-1, j-1] Acl_k`` and ``C[k, j] = Psi[k-1, j-1] BSB_k Psi[k-1, j-1]^T + C[k-1, j-1]``."""
+    n = Acl.shape[-1]
+    K1 = len(Acl)
+    Psi = np.empty((K1, steps + 1, n, n))
+    C = np.zeros((K1, steps + 1, n, n))
+    Psi[0] = np.eye(n)
+    for k in range(1, K1):
+        Psi[k, 0] = np.eye(n)
+        prev = Psi[k - 1, :-1]
+        Psi[k, 1:] = prev @ Acl[k]
+        C[k, 1:] = prev @ BSB[k] @ prev.transpose(0, 2, 1) + C[k - 1, :-1]
+    return ForecastTables(position=np.ascontiguousarray(Psi[:, :, :3, :]),
+                          covariance=np.ascontiguousarray(C[:, :, :3, :3]))
+
+
 class InverseLQR:
     """Cost parameters (M, Mf) at a sample period ``dt``, with the soft Riccati cache.
 
@@ -196,6 +225,26 @@ class InverseLQR:
         self.A, self.B = dynamics(self.dt)
         self._cache = soft_riccati(self.A, self.B, self.M, self.Mf, max(1, int(k_max)))
         self._stationary: StationaryPolicy | None = None
+        self._tables: dict = {}
+
+    def forecast_tables(self, steps: int, stationary: bool = False, k_max: int = 1) -> ForecastTables:
+        """Forecast tables for ``steps`` steps, built once per (cache, steps) and kept."""
+        if stationary:
+            key = ("stationary", steps)
+            if key not in self._tables:
+                st = self.stationary
+                Acl = self.A - self.B @ st.K
+                BSB = self.B @ np.linalg.inv(2.0 * st.Huu) @ self.B.T
+                # a stationary path never reaches time-to-go 0: row k = steps moves at every step
+                t = forecast_tables(np.repeat(Acl[None], steps + 1, axis=0), np.repeat(BSB[None], steps + 1, axis=0),
+                                    steps)
+                self._tables[key] = ForecastTables(t.position[-1:], t.covariance[-1:])
+            return self._tables[key]
+        c = self.cache(k_max)
+        key = (c.k_max, steps)
+        if key not in self._tables:
+            self._tables[key] = forecast_tables(c.Acl, c.B[None] @ c.Su @ c.B.T[None], steps)
+        return self._tables[key]
 
     def cache(self, k_max: int | None = None) -> RiccatiCache:
         """The Riccati cache covering at least time-to-go ``k_max``."""

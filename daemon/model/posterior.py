@@ -338,42 +338,19 @@ class GoalPosterior:
     def forecast(self, steps: int = 30, with_cov: bool = False) -> Forecast:
         """Mean future path per goal from the current state, ``z <- (A - B K_k) z`` down the
         remaining time-to-go (stationary: the DARE gain), back in world coordinates by adding
-        ``x_g``; covariance ``S <- Acl S Acl^T + B Su B^T``. Paths hold still once time-to-go is 0."""
+        ``x_g``; covariance ``S <- Acl S Acl^T + B Su B^T``. Paths hold still once time-to-go is 0.
+
+        Both are linear in the current state, so they come from per-model tables of the
+        closed-loop transitions (``ForecastTables``): one gather and one product per call."""
         if self._x_prev is None:
             raise ValueError("no state yet")
-        G = len(self.goals)
-        z = np.repeat(self._x_prev[None, :], G, axis=0)
-        z[:, 0:3] -= self.goals
-        means = np.empty((G, steps + 1, 3))
-        means[:, 0] = self._x_prev[0:3]
-        cov = np.zeros((G, steps + 1, 3, 3)) if with_cov else None
-        S = np.zeros((G, z.shape[1], z.shape[1])) if with_cov else None
         togo = self.steps_to_go()
-        B = self.lqr.B
-        if self.horizon.mode == "stationary":
-            st = self.lqr.stationary
-            Acl = self.lqr.A - B @ st.K
-            Su = np.linalg.inv(2.0 * st.Huu)
-            BSB = B @ Su @ B.T
-            for j in range(1, steps + 1):
-                z = z @ Acl.T
-                means[:, j] = z[:, 0:3] + self.goals
-                if with_cov:
-                    S = Acl @ S @ Acl.T + BSB
-                    cov[:, j] = S[:, 0:3, 0:3]
-        else:
-            c = self.lqr.cache(int(togo.max()) if len(togo) else 1)
-            BSB = B[None] @ c.Su @ B.T[None]  # (k, n, n)
-            for j in range(1, steps + 1):
-                k = togo - (j - 1)
-                moving = k >= 1
-                kk = np.where(moving, k, 1)
-                z_next = np.einsum("gij,gj->gi", c.Acl[kk], z)
-                z = np.where(moving[:, None], z_next, z)
-                means[:, j] = z[:, 0:3] + self.goals
-                if with_cov:
-                    S_next = c.Acl[kk] @ S @ c.Acl[kk].transpose(0, 2, 1) + BSB[kk]
-                    S = np.where(moving[:, None, None], S_next, S)
-                    cov[:, j] = S[:, 0:3, 0:3]
+        tables = self.lqr.forecast_tables(steps, stationary=self.horizon.mode == "stationary",
+                                          k_max=int(togo.max()) if len(togo) else 1)
+        k = np.zeros(len(self.goals), dtype=int) if self.horizon.mode == "stationary" else togo
+        z = np.repeat(self._x_prev[None, :], len(self.goals), axis=0)
+        z[:, 0:3] -= self.goals
+        means = np.einsum("gsij,gj->gsi", tables.position[k], z) + self.goals[:, None, :]
+        cov = tables.covariance[k] if with_cov else None
         mixture = np.einsum("g,gsi->si", self.probabilities, means)
         return Forecast(means=means, mixture=mixture, cov=cov, steps_to_go=togo)
