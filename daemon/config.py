@@ -112,6 +112,7 @@ class ReachSettings:
 class PosteriorSettings:
     intent_switch_hazard: float = 0.0
     use_gaze: bool = True
+    gaze_average_frames: int = 4
     forecast: bool = True
     forecast_steps: int = 30
     forecast_covariance: bool = False
@@ -132,6 +133,7 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "daemon.queue_capacity": (_positive, "a positive integer"),
     "daemon.max_subjects": (lambda v: 1 <= v <= 10_000, "an integer in 1..10000"),
     "daemon.latency_window": (_positive, "a positive integer"),
+    "posterior.gaze_average_frames": (lambda v: 1 <= v <= 64, "an integer in 1..64"),
     "daemon.log_level": (lambda v: v in LOG_LEVELS, f"one of {', '.join(LOG_LEVELS)}"),
     "daemon.id": (lambda v: _is_chunk(v), "one key chunk: no * $ ? # /, whitespace or leading @"),
     "daemon.prefix": (lambda v: _is_prefix(v), "key chunks separated by /, none with * $ ? #, whitespace or leading @"),

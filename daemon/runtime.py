@@ -295,7 +295,8 @@ class Runtime:
                 from intentd.daemon.gaze import GazePrior
             except ImportError:  # gaze model not installed: gaze is validated and counted only
                 return
-            subject.gaze = GazePrior(subject.goal_set.positions, stale_after_s=self.cfg.input.stale_gaze_s)
+            subject.gaze = GazePrior(subject.goal_set.positions, stale_after_s=self.cfg.input.stale_gaze_s,
+                                     average_frames=self.cfg.posterior.gaze_average_frames)
 
     def _subject(self, name: str, key: str) -> Subject | None:
         subject = self.subjects.get(name)
@@ -479,18 +480,9 @@ class Runtime:
         return subject.switch.probabilities(self._log_prior(subject), post.prior.floor)
 
     def _log_prior(self, subject: Subject) -> np.ndarray:
-        """The posterior's goal prior, recomputed from its public settings: Gaurav eq. 17
-        ``-beta ||p_t - g||`` for the distance prior, plus the external (gaze) prior, Mitra eq. 2."""
-        post = subject.posterior
-        G = len(post.goals)
-        log_prior = np.zeros(G)
-        if post.prior.kind == "distance" and post.prior.beta > 0 and subject.states:
-            d = np.sqrt(np.sum((post.goals - subject.states[-1][0:3]) ** 2, axis=1))
-            log_prior -= post.prior.beta * d
-        if subject.gaze is not None and subject.gaze_fresh and subject.gaze_clock.last_t is not None:
-            with np.errstate(divide="ignore"):
-                log_prior += np.log(subject.gaze.prior(subject.gaze_clock.last_t))
-        return log_prior
+        """The posterior's goal prior (distance prior, Gaurav eq. 17, plus the gaze prior set on it,
+        Mitra eq. 2): the switch filter applies it at readout exactly as the posterior does."""
+        return subject.posterior.log_prior
 
     def _answer(self, subject: Subject, arrived: float) -> None:
         """Forecast if the budget allows, then publish the prediction answering the last sample."""

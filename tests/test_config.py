@@ -35,8 +35,8 @@ def test_default_file_lists_every_key_with_the_code_defaults():
             assert data[name][key] == value, f"{name}.{key}"
     cfg = load_config()
     assert cfg.daemon.default_goal_set == "table"
-    assert cfg.goal_sets["table"].ids == ("left", "centre", "right")
-    assert cfg.goal_sets["table"].positions.shape == (3, 3)
+    assert cfg.goal_sets["table"].ids == ("yellow", "black", "red", "green")
+    assert cfg.goal_sets["table"].positions.shape == (4, 3)
     assert not cfg.goal_sets["table"].positions.flags.writeable
 
 

@@ -166,3 +166,12 @@ def test_forecast_tables_equal_the_step_by_step_recursion(rng, lqr, mode):
             S = Acl @ S @ Acl.T + BSB
             np.testing.assert_allclose(fc.means[gi, j], z[:3] + g, rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(fc.cov[gi, j], S[:3, :3], rtol=1e-9, atol=1e-14)
+
+
+def test_log_prior_is_what_reading_applies(rng, lqr):
+    X = reach(rng, 8, GOALS[0])
+    post = GoalPosterior(lqr, GOALS, Horizon("known"), Prior("distance", beta=3.0), length=8)
+    for x in X[:5]:
+        post.update(x)
+    post.set_prior(np.array([0.4, 0.3, 0.2, 0.1]))
+    np.testing.assert_allclose(post.probabilities, softmax(post.log_likelihood + post.log_prior), rtol=1e-9)

@@ -109,8 +109,14 @@ def model():
     return random_model()
 
 
+TABLE_CONFIG = {"daemon": {"default_goal_set": "table"},
+                "goal_sets": {"table": {"ids": ["left", "centre", "right"], "positions": GOALS3.tolist()}}}
+
+
 def runtime(model, **sections):
-    cfg = load_config()
+    from intentd.daemon.config import parse_config
+
+    cfg = parse_config(TABLE_CONFIG)
     for section, values in sections.items():
         cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **values)})
     out = Collect()
@@ -292,8 +298,8 @@ def test_stale_hand_resets_and_stale_gaze_returns_prior_to_uniform(model):
 
 
 def test_gaze_prior_shifts_the_posterior(model):
-    with_gaze, out_g = runtime(model)
-    without, out_n = runtime(model)
+    with_gaze, out_g = runtime(model, posterior={"gaze_average_frames": 1})  # the gaze below is 30 Hz already
+    without, out_n = runtime(model, posterior={"gaze_average_frames": 1})
     t, p = reach_episode(GOALS3[1])
     for rt in (with_gaze, without):
         rt.handle(InboxItem(HAND, "intentd/h/hand", hand(t[0], p[0], 0, "start"), time.perf_counter()))

@@ -287,6 +287,15 @@ class GoalPosterior:
         return 0.0
 
     @property
+    def log_prior(self) -> np.ndarray:
+        """The goal log prior applied when the posterior is read (G,): the model's own (Gaurav
+        eq. 17 at the current position, or uniform: zeros) plus the external one (Mitra eq. 1)."""
+        lp = np.zeros(len(self.goals)) + self._model_log_prior()
+        if self._external_log_prior is not None:
+            lp = lp + self._external_log_prior
+        return lp
+
+    @property
     def log_likelihood(self) -> np.ndarray:
         """``log sum_h P(h) P(s | g, h)`` per goal (G,)."""
         a = self._loglik + self._log_h
