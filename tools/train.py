@@ -31,6 +31,7 @@ from intentd.daemon.model.likelihood import (
 from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamics, soft_riccati
 from intentd.daemon.model.posterior import Horizon, Prior
 from intentd.protocol.dataset import Dataset, Episode
+from intentd.tools.optim import Adam
 
 DEFAULT_DT = 1.0 / 30.0
 DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8, 1.0)
@@ -128,27 +129,6 @@ class Parameters:
         return np.tril(2.0 * G @ self.L), np.tril(2.0 * Gf @ self.Lf)
 
 
-class Adam:
-    """Adam ascent (Kingma & Ba 2015) on a list of arrays."""
-
-    def __init__(self, shapes, lr: float, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8):
-        self.lr, self.b1, self.b2, self.eps = lr, b1, b2, eps
-        self.m = [np.zeros(s) for s in shapes]
-        self.v = [np.zeros(s) for s in shapes]
-        self.t = 0
-
-    def step(self, params: list[np.ndarray], grads: list[np.ndarray]) -> list[np.ndarray]:
-        self.t += 1
-        out = []
-        for i, (p, g) in enumerate(zip(params, grads)):
-            self.m[i] = self.b1 * self.m[i] + (1 - self.b1) * g
-            self.v[i] = self.b2 * self.v[i] + (1 - self.b2) * g * g
-            mh = self.m[i] / (1 - self.b1 ** self.t)
-            vh = self.v[i] / (1 - self.b2 ** self.t)
-            out.append(p + self.lr * mh / (np.sqrt(vh) + self.eps))
-        return out
-
-
 def horizon_log_prior(horizon: Horizon, batch: ReachBatch) -> np.ndarray:
     """log P(T_h | g) for every training episode and goal, (E, Gmax, H)."""
     first = batch.states[batch.offset, :3]
@@ -189,7 +169,7 @@ def optimise(params: Parameters, train: ReachBatch, valid: ReachBatch, objective
              opts: TrainOptions, history: list, horizon: Horizon | None = None) -> Parameters:
     """Adam on one objective; returns the parameters with the best validation goal log-likelihood."""
     k_max = int(max(train.length.max(), valid.length.max()))
-    adam = Adam([params.L.shape, params.Lf.shape], opts.lr)
+    adam = Adam([params.L, params.Lf], opts.lr)
     best = (-np.inf, params)
     t0 = time.perf_counter()
     # Fixed mini-batch shards (a seeded partition), visited in turn: the stochastic steps of

@@ -47,6 +47,7 @@ from intentd.daemon.model.mitra_features import (
 )
 from intentd.daemon.model.reward import LinearReward, MLPReward
 from intentd.protocol.dataset import Dataset, Episode
+from intentd.tools.optim import Adam
 
 DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 DEFAULT_LR = {"grid": 0.05, "medirl": 0.003}
@@ -311,27 +312,6 @@ def evaluate(model: GridGoalModel, batches: list[GoalSetBatch], which: str, l2: 
 
 def _penalty(model: GridGoalModel, l2: float) -> float:
     return 0.5 * l2 * sum(float(np.sum(p * p)) for p in model.reward.params)
-
-
-class Adam:
-    """Adam ascent (Kingma & Ba 2015) on a list of arrays; deterministic."""
-
-    def __init__(self, params: list[np.ndarray], lr: float, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8):
-        self.lr, self.b1, self.b2, self.eps = lr, b1, b2, eps
-        self.m = [np.zeros_like(p) for p in params]
-        self.v = [np.zeros_like(p) for p in params]
-        self.t = 0
-
-    def step(self, params: list[np.ndarray], grads: list[np.ndarray]) -> list[np.ndarray]:
-        self.t += 1
-        out = []
-        for i, (p, g) in enumerate(zip(params, grads)):
-            self.m[i] = self.b1 * self.m[i] + (1 - self.b1) * g
-            self.v[i] = self.b2 * self.v[i] + (1 - self.b2) * g * g
-            mh = self.m[i] / (1 - self.b1**self.t)
-            vh = self.v[i] / (1 - self.b2**self.t)
-            out.append(p + self.lr * mh / (np.sqrt(vh) + self.eps))
-        return out
 
 
 def optimise(model: GridGoalModel, train: list[GoalSetBatch], valid: list[GoalSetBatch], which: str, steps: int,

@@ -30,8 +30,8 @@ def model_from_dict(d: dict):
 
             return GridGoalModel.from_dict(d)
     except (ValueError, KeyError, TypeError) as exc:
-        raise ModelFileError(f"{kind} model: {exc}") from exc
-    raise ModelFileError(f"unknown model kind {kind!r}")
+        raise ModelFileError(str(kind), str(exc)) from exc
+    raise ModelFileError("kind", f"unknown model kind {kind!r}")
 
 
 def load_model(path: str | Path | None = None):
