@@ -139,13 +139,14 @@ def _baseline(name: str):
     return fit
 
 
-def _inverse_lqr(objective: str):
+def _inverse_lqr(objective: str, **options):
     def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
         try:
             from intentd.tools.train import fit_inverse_lqr
         except ImportError as exc:
             raise MethodUnavailable(f"needs intentd.tools.train.fit_inverse_lqr ({exc})") from exc
-        return fit_inverse_lqr(train, dataset, objective=objective, seed=seed, valid_episodes=valid_episodes or None)
+        return fit_inverse_lqr(train, dataset, objective=objective, seed=seed, valid_episodes=valid_episodes or None,
+                               **options)
 
     return fit
 
@@ -185,6 +186,11 @@ METHODS: dict[str, Method] = {
             "goal_likelihood",
             _inverse_lqr("both"),
             "inverse LQR, goal likelihood from the trajectory optimum (Gaurav Thm 3.2, 4.3)",
+        ),
+        Method(
+            "goal_likelihood@stationary",
+            _inverse_lqr("both", horizon_mode="stationary"),
+            "goal likelihood served with the horizon-free DARE policy",
         ),
         Method("gaze_only", _gaze_only, "AFD gaze prior alone (Mitra eq. 1)", needs_gaze=True),
         Method(
