@@ -21,11 +21,11 @@ import rerun as rr
 
 from intentd.protocol import messages as msgs
 from intentd.protocol.dataset import write_dataset
-from intentd.sim_bridge.demo import (Collected, SUBJECT, landed_goal, sample_at_fraction, score_episodes,
+from intentd.tools.demo import (Collected, SUBJECT, landed_goal, sample_at_fraction, score_episodes,
                                      summarise)
 from intentd.sim_bridge.handover import HandoverConfig
 
-DEMO = [sys.executable, "-m", "intentd.sim_bridge.demo"]
+DEMO = [sys.executable, "-m", "intentd.tools.demo"]
 
 
 def alive(pid: int) -> bool:

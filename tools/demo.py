@@ -22,8 +22,8 @@ cannot mix; every episode is sent as one subject (``demo``), the one the robot s
 Data: by default the shipped model (``daemon/data/handover-inverse-lqr.json``) on freshly
 synthesised handover episodes (``intentd synth`` with ``--seed``, a seed other than the model's
 training seed 0), their ``test`` split; ``--data DIR`` replays any v1 dataset (real ones too).
-The offline tools (``intentd.tools.synth``, and ``intentd.tools.demo_offline`` for ``--offline``)
-are imported only when used.
+The offline tools (``intentd.tools.synth``, and ``intentd.tools.demo_offline`` for ``--offline``,
+its siblings in this package) are imported only when used.
 
 Scoring, per replayed episode i (hand samples carry the human's sequence numbers, so every
 prediction is tied to the exact sample it answers):
