@@ -77,6 +77,7 @@ NOTICES = ("clock-jump", "forecast-invalid")
 
 MAX_ERROR_REPORTS_PER_S = 100  # a flood of bad input is counted in full but reported sparsely
 MAX_TEXT = 1000
+MAX_KNOWN_KEYS = 4096  # memoised key -> subject entries per input kind
 
 
 class Outbox(Protocol):
@@ -206,8 +207,13 @@ class Subject:
     last_sample: tuple[float, int] | None = None  # (t, seq) of the last hand sample absorbed
     last_prob: np.ndarray | None = None
     last_forecast: m.Forecast | None = None
-    # (posterior steps, means, cov) of the last forecast: the paths change only with a new grid state
+    # (posterior steps, means, cov, validated Forecast or None) of the last forecast: the paths
+    # change only with a new grid state
     forecast_cache: tuple | None = None
+    # the goal set whose names and ids passed the validating Prediction constructor for this
+    # subject: from then on its predictions are built with Prediction.trusted
+    checked_goal_set: GoalSetState | None = None
+    external_prior: bool = False  # whether a gaze prior is set on the posterior (set_prior)
     last_proc_us: float = 0.0
     last_overrun: bool = False
     last_input: float = -math.inf
@@ -250,6 +256,8 @@ class Runtime:
         self.model = model
         self.model_path = model_path
         self.prefix = cfg.daemon.prefix
+        # key -> subject (or None) per input kind: parsing is a pure function of prefix and key
+        self._subject_of_key: dict[str, dict[str, str | None]] = {HAND: {}, GAZE: {}}
         self.budget_s = cfg.daemon.budget_ms / 1e3
         self.forecast_deadline_s = (cfg.daemon.budget_ms - cfg.daemon.forecast_reserve_ms) / 1e3
         if not hasattr(self, "forecast_cost_s"):
@@ -381,9 +389,21 @@ class Runtime:
         clock.last_t, clock.last_seq = t, seq
         return "ok"
 
+    def _subject_name(self, key: str, kind: str, chunk: str) -> str | None:
+        """``keys.parse_subject`` memoised per key (bounded: a flood of distinct keys clears it)."""
+        known = self._subject_of_key[kind]
+        try:
+            return known[key]
+        except KeyError:
+            pass
+        if len(known) >= MAX_KNOWN_KEYS:
+            known.clear()
+        name = known[key] = keys.parse_subject(self.prefix, key, chunk)
+        return name
+
     def on_hand(self, key: str, data: bytes, arrived: float) -> None:
         self.samples += 1
-        name = keys.parse_subject(self.prefix, key, "hand")
+        name = self._subject_name(key, HAND, "hand")
         if name is None:
             self._refuse("invalid-key", key, None, "not a {prefix}/{subject}/hand key")
             return
@@ -470,8 +490,12 @@ class Runtime:
         post = subject.posterior
         if subject.gaze is not None and subject.gaze_fresh:
             post.set_prior(subject.gaze.prior(max(t, subject.gaze_clock.last_t or t)))
-        else:
+            subject.external_prior = True
+        elif subject.external_prior:
+            # only when one is set: set_prior marks the posterior for recomputation, and without
+            # a new grid state or prior its probabilities are unchanged
             post.set_prior(None)
+            subject.external_prior = False
 
     def _probabilities(self, subject: Subject) -> np.ndarray:
         post = subject.posterior
@@ -494,7 +518,7 @@ class Runtime:
             if cache is not None and cache[0] == subject.posterior.steps:
                 # no new grid state since the last forecast: the same per-goal paths (they depend on
                 # the state and the horizon evidence only), re-weighted by the current posterior
-                subject.last_forecast = self._forecast_message(prob, cache[1], cache[2])
+                subject.last_forecast = self._reweighted_forecast(prob, cache)
                 self.extra["forecasts_reused"] += 1
             else:
                 # measured before the forecast: what is left of the budget must hold the forecast's
@@ -515,14 +539,28 @@ class Runtime:
         steps = self.cfg.posterior.forecast_steps
         fc = subject.posterior.forecast(steps=steps, with_cov=self.cfg.posterior.forecast_covariance)
         cov = None if fc.cov is None else 0.5 * (fc.cov + np.swapaxes(fc.cov, -1, -2))
-        subject.forecast_cache = (subject.posterior.steps, fc.means, cov)
-        return self._forecast_message(prob, fc.means, cov)
+        message = self._forecast_message(prob, fc.means, cov)
+        subject.forecast_cache = (subject.posterior.steps, fc.means, cov, message)
+        return message
+
+    def _reweighted_forecast(self, prob: np.ndarray, cache: tuple) -> m.Forecast | None:
+        """The cached forecast's paths with the mixture of the current posterior: only the mixture
+        is new, so only it is checked (``Forecast.reweighted``); a refused forecast is rebuilt and
+        refused (and counted) again, as a fresh one would be."""
+        _, means, cov, validated = cache
+        if validated is None:
+            return self._forecast_message(prob, means, cov)
+        try:
+            return validated.reweighted(_mixture(prob, validated.mean))
+        except m.MessageError as exc:
+            self._count("forecast-invalid")
+            log.debug("forecast dropped: %s", exc)
+            return None
 
     def _forecast_message(self, prob: np.ndarray, means: np.ndarray, cov: np.ndarray | None) -> m.Forecast | None:
         """The mixture path ``sum_g P(g) mean_g`` (as GoalPosterior.forecast) and the message."""
-        mixture = np.einsum("g,gsi->si", prob, means)
         try:
-            return m.Forecast(dt=self.model.dt, mean=means, mixture=mixture, cov=cov)
+            return m.Forecast(dt=self.model.dt, mean=means, mixture=_mixture(prob, means), cov=cov)
         except m.MessageError as exc:  # e.g. a diverging path beyond the position bound
             self._count("forecast-invalid")
             log.debug("forecast dropped: %s", exc)
@@ -540,8 +578,19 @@ class Runtime:
             overrun = proc_s > self.budget_s
             subject.last_proc_us, subject.last_overrun = proc_s * 1e6, overrun
         try:
-            msg = self._prediction(m.Prediction, subject, prob, state)
-            payload = m.encode_prediction(msg)
+            if subject.checked_goal_set is subject.goal_set:
+                # names and ids were checked with this goal set; t and seq come from a decoded
+                # sample; prob is checked, map and entropy derived from it (Prediction.trusted)
+                goal_set = subject.goal_set
+                msg = m.Prediction.trusted(
+                    t=t, seq=seq, subject=subject.name, goal_set=goal_set.name, ids=goal_set.ids, prob=prob,
+                    state=state, forecast=subject.last_forecast if state == "reaching" else None,
+                    proc_us=_proc_us(subject.last_proc_us), overrun=subject.last_overrun, stamp=self._wall())
+                payload = m.encode_prediction_fast(msg)
+            else:
+                msg = self._prediction(m.Prediction, subject, prob, state)
+                payload = m.encode_prediction(msg)
+                subject.checked_goal_set = subject.goal_set
         except m.MessageError as exc:
             self._count("internal-error")
             log.error("prediction for %s not encodable: %s", subject.name, exc)
@@ -562,13 +611,13 @@ class Runtime:
         return cls(t=t, seq=seq, subject=subject.name, goal_set=subject.goal_set.name, ids=ids,
                    prob=prob, map=ids[best], entropy=m.entropy_nats(prob), state=state,
                    forecast=subject.last_forecast if state == "reaching" else None,
-                   proc_us=min(subject.last_proc_us, m.MAX_PROC_US), overrun=subject.last_overrun,
+                   proc_us=_proc_us(subject.last_proc_us), overrun=subject.last_overrun,
                    stamp=self._wall(), **extra)
 
     # -- gaze --------------------------------------------------------------------------------------
     def on_gaze(self, key: str, data: bytes, arrived: float) -> None:
         self.samples += 1
-        name = keys.parse_subject(self.prefix, key, "gaze")
+        name = self._subject_name(key, GAZE, "gaze")
         if name is None:
             self._refuse("invalid-key", key, None, "not a {prefix}/{subject}/gaze key")
             return
@@ -663,6 +712,7 @@ class Runtime:
         if subject.reaching and subject.states:
             post = subject.posterior
             post.set_prior(None)
+            subject.external_prior = False
             for x in subject.states:
                 post.update(x)
                 if subject.switch is not None:
@@ -818,6 +868,17 @@ class Loop:
                             item.payload.drop()
                         except Exception:
                             pass
+
+
+def _mixture(prob: np.ndarray, means: np.ndarray) -> np.ndarray:
+    """The mixture path ``sum_g P(g) mean_g`` (S, 3) of per-goal paths (G, S, 3): one (G) x (G, 3S)
+    product."""
+    return (prob @ means.reshape(len(prob), -1)).reshape(means.shape[1], 3)
+
+
+def _proc_us(value: float) -> float:
+    """A processing time as the contract bounds it: [0, MAX_PROC_US] us."""
+    return min(max(value, 0.0), m.MAX_PROC_US)
 
 
 def _safe_text(text: str) -> str:

@@ -69,6 +69,7 @@ __all__ = [
     "encode_goal_set",
     "decode_goal_set",
     "encode_prediction",
+    "encode_prediction_fast",
     "decode_prediction",
     "encode_belief",
     "decode_belief",
@@ -691,6 +692,53 @@ class Forecast(_Message):
                 raise MessageError("bad-value", "forecast.cov", "a variance is negative")
             _set(self, "cov", cov)
 
+    def reweighted(self, mixture: np.ndarray) -> "Forecast":
+        """This forecast with another ``mixture``: the same per-goal paths re-weighted by a newer
+        posterior (``sum_g P(g) mean_g``).
+
+        ``dt``, ``mean`` and ``cov`` are this validated forecast's own read-only arrays, so they are
+        not checked again, and their encoded array maps (``encode_prediction_fast``) are computed
+        once and shared by every forecast re-weighted from this one. ``mixture``, the only new
+        value, is checked as the constructor checks it: shape (S, 3), finite, every component
+        within ``MAX_ABS_POSITION_M``; ``MessageError`` otherwise.
+        """
+        mixture = np.asarray(mixture, dtype=np.float64)
+        steps = self.mean.shape[1]
+        if mixture.shape != (steps, 3):
+            raise MessageError("bad-shape", "forecast.mixture", f"expected shape [{steps}, 3], got {list(mixture.shape)}")
+        largest = float(np.abs(mixture).max())
+        if not largest <= MAX_ABS_POSITION_M:  # NaN fails this comparison too
+            # the full check names the exact reason (not-finite or out-of-range)
+            _array(mixture, "forecast.mixture", (steps, 3), MAX_ABS_POSITION_M)
+        if mixture.flags.writeable:
+            mixture = mixture.view()
+            mixture.flags.writeable = False
+        shared = self.__dict__.get("_wire_parts")
+        if shared is None:
+            shared = {}
+            object.__setattr__(self, "_wire_parts", shared)
+        other = object.__new__(type(self))
+        other.__dict__.update(self.__dict__)  # dt, mean, cov and the shared encoded maps
+        other.__dict__["mixture"] = mixture
+        return other
+
+    def _fast_wire(self, dtype: str) -> dict:
+        """``_to_wire(dtype)``, with the array maps of ``mean`` and ``cov`` encoded once per forecast
+        (and per family of ``reweighted`` forecasts)."""
+        shared = self.__dict__.get("_wire_parts")
+        if shared is None:
+            shared = {}
+            object.__setattr__(self, "_wire_parts", shared)
+        maps = shared.get(dtype)
+        if maps is None:
+            maps = shared[dtype] = (_array_map(self.mean, dtype),
+                                    None if self.cov is None else _array_map(self.cov, dtype))
+        wire = {"dt": self.dt, "mean": maps[0]}
+        if maps[1] is not None:
+            wire["cov"] = maps[1]
+        wire["mixture"] = _array_map(self.mixture, dtype)
+        return wire
+
     @classmethod
     def _coerce(cls, value: object) -> "Forecast":
         if isinstance(value, Forecast):
@@ -768,6 +816,51 @@ class Prediction(_Message):
         _set(self, "proc_us", _real(self.proc_us, "proc_us", 0.0, MAX_PROC_US))
         _set(self, "overrun", _bool(self.overrun, "overrun"))
         _set(self, "stamp", _time(self.stamp, "stamp"))
+
+
+    @classmethod
+    def trusted(cls, *, t: float, seq: int, subject: str, goal_set: str, ids: tuple[str, ...], prob: np.ndarray,
+                state: str, forecast: Forecast | None = None, proc_us: float, overrun: bool,
+                stamp: float) -> "Prediction":
+        """A producer's own prediction, built with only the checks its values need.
+
+        For a producer whose inputs are validated already (the daemon): ``t`` and ``seq`` of a
+        decoded sample, ``subject``, ``goal_set`` and ``ids`` (a tuple) that have passed the
+        validating constructor once, ``state`` one of ``PREDICTION_STATES``, a validated
+        ``forecast`` with ``len(ids)`` paths (or None), ``proc_us`` in [0, MAX_PROC_US] and
+        ``stamp`` in [0, MAX_TIME_S]. Those are taken as given (scalars only converted to their
+        wire types). ``prob``, the one computed value, is checked as the constructor checks it
+        (``len(ids)`` finite values in [0, 1] summing to one within ``PROB_SUM_TOL``;
+        ``MessageError`` otherwise), and ``map`` (its first arg max) and ``entropy``
+        (``H(p) = -sum_g p_g log p_g`` in nats, ``0 log 0 = 0``) are derived from it, so they agree
+        with it by construction. The result equals the validated constructor's for the same fields
+        and this ``map`` and ``entropy``; ``entropy`` is ``entropy_nats(prob)`` up to rounding
+        (``-p . log p`` when every ``p_g > 0``).
+        """
+        if cls is not Prediction:
+            raise TypeError("trusted builds a Prediction only")
+        prob = np.asarray(prob, dtype=np.float64)
+        if prob.shape != (len(ids),):
+            _array(prob, "prob", (len(ids),), 1.0, lower=0.0)  # raises, naming the shape
+        best = int(prob.argmax())
+        lowest = float(prob.min())
+        total = float(prob.sum())
+        if not (lowest >= 0.0 and prob[best] <= 1.0 and abs(total - 1.0) <= PROB_SUM_TOL):  # NaN fails too
+            _array(prob, "prob", (len(ids),), 1.0, lower=0.0)  # not-finite or out-of-range, as the constructor
+            raise MessageError("bad-value", "prob", f"probabilities sum to {total!r}, not 1")
+        if lowest > 0.0:
+            entropy = float(-np.dot(prob, np.log(prob)))
+        else:
+            entropy = entropy_nats(prob)
+        if prob.flags.writeable:
+            prob = prob.view()
+            prob.flags.writeable = False
+        message = object.__new__(cls)
+        message.__dict__.update(
+            t=float(t), seq=int(seq), subject=subject, goal_set=goal_set, ids=ids, prob=prob, map=ids[best],
+            entropy=entropy, state=state, forecast=forecast, proc_us=float(proc_us), overrun=bool(overrun),
+            stamp=float(stamp))
+        return message
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -1083,6 +1176,30 @@ def encode_prediction(message: Prediction, *, dtype: str = "f8") -> bytes:
 
 def decode_prediction(data: bytes) -> Prediction | DecodeError:
     return _decode(Prediction, data)
+
+
+def encode_prediction_fast(message: Prediction, *, dtype: str = "f8") -> bytes:
+    """The same bytes as ``encode_prediction(message, dtype=dtype)``, built as one map without the
+    generic field walk; forecasts made by ``Forecast.reweighted`` share their encoded ``mean`` and
+    ``cov``. For the producer's per-sample path (with ``Prediction.trusted``)."""
+    if type(message) is not Prediction:
+        raise TypeError(f"expected a Prediction, got {type(message).__name__}")
+    if dtype not in ARRAY_DTYPES:
+        raise ValueError(f"dtype must be one of {list(ARRAY_DTYPES)}")
+    wire = {"v": SCHEMA_VERSION, "kind": Prediction.KIND, "t": message.t, "seq": message.seq,
+            "subject": message.subject, "goal_set": message.goal_set, "ids": message.ids,
+            "prob": message.prob.tolist(), "map": message.map, "entropy": message.entropy, "state": message.state}
+    if message.forecast is not None:
+        wire["forecast"] = message.forecast._fast_wire(dtype)
+    wire["proc_us"] = message.proc_us
+    wire["overrun"] = message.overrun
+    wire["stamp"] = message.stamp
+    payload = msgpack.packb(wire, use_bin_type=True)
+    if len(payload) > MAX_BYTES["prediction"]:
+        raise MessageError(
+            "too-large", None, f"{len(payload)} bytes; the limit for prediction is {MAX_BYTES['prediction']}"
+        )
+    return payload
 
 
 def encode_belief(message: Belief, *, dtype: str = "f8") -> bytes:

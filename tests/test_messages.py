@@ -528,3 +528,95 @@ def test_protocol_md_client_snippet_runs_against_a_responder(tmp_path):
     lines = run.stdout.strip().splitlines()
     assert lines[-1] == "30 predictions", run.stdout
     assert lines[0].startswith("seq 0: reaching map=") and "forecast (5, 3)" in lines[0]
+
+
+# --- the producer's fast path ---------------------------------------------------------------------
+
+
+def _fields(pred: m.Prediction) -> dict:
+    return dict(t=pred.t, seq=pred.seq, subject=pred.subject, goal_set=pred.goal_set, ids=pred.ids,
+                prob=pred.prob, state=pred.state, forecast=pred.forecast, proc_us=pred.proc_us,
+                overrun=pred.overrun, stamp=pred.stamp)
+
+
+@pytest.mark.parametrize("G, S, cov, seed", [(1, 1, False, 0), (4, 6, True, 1), (10, 30, False, 2), (37, 3, True, 3)])
+def test_fast_encoder_writes_the_bytes_of_the_validated_encoder(G, S, cov, seed):
+    pred = make_prediction(G=G, S=S, cov=cov, seed=seed)
+    for dtype in ("f8", "f4"):
+        assert m.encode_prediction_fast(pred, dtype=dtype) == m.encode_prediction(pred, dtype=dtype)
+    idle = make_prediction(G=G, S=S, seed=seed, forecast=None, state="idle")
+    assert m.encode_prediction_fast(idle) == m.encode_prediction(idle)
+    with pytest.raises(TypeError):
+        m.encode_prediction_fast(make_prediction(cls=m.Belief))  # a belief keeps its own encoder
+    with pytest.raises(ValueError):
+        m.encode_prediction_fast(pred, dtype="f2")
+
+
+def test_trusted_prediction_equals_the_validated_one_and_derives_map_and_entropy():
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        G = int(rng.integers(1, 12))
+        prob = rng.dirichlet(np.full(G, 0.3))
+        if seed % 4 == 0:
+            prob[rng.integers(G)] = 0.0  # exact zeros: 0 log 0 = 0
+            prob /= prob.sum()
+        pred = make_prediction(G=G, S=4, seed=seed, prob=prob, map=f"g{int(np.argmax(prob))}",
+                               entropy=m.entropy_nats(prob),
+                               forecast=m.Forecast(dt=0.05, mean=np.zeros((G, 4, 3)), mixture=np.zeros((4, 3))))
+        fast = m.Prediction.trusted(**_fields(pred))
+        assert fast.map == pred.map and abs(fast.entropy - m.entropy_nats(prob)) <= 1e-12
+        # every other field, arrays included, is the validated constructor's
+        assert type(fast) is m.Prediction and fast == dataclasses_replace(pred, entropy=fast.entropy)
+        assert not fast.prob.flags.writeable
+        assert m.decode_prediction(m.encode_prediction_fast(fast)) == fast
+        # the fast bytes are what the validated encoder writes for the same message
+        assert m.encode_prediction_fast(fast) == m.encode_prediction(m.Prediction(**{**_fields(fast),
+                                                                                      "map": fast.map,
+                                                                                      "entropy": fast.entropy}))
+
+
+@pytest.mark.parametrize("prob, reason", [
+    ([0.5, 0.5, 0.1], "bad-value"),  # sums to 1.1
+    ([0.6, 0.5, -0.1], "out-of-range"),
+    ([1.5, -0.5, 0.0], "out-of-range"),
+    ([0.5, 0.5, math.nan], "not-finite"),
+    ([0.5, math.inf, 0.0], "not-finite"),
+    ([0.5, 0.5], "bad-shape"),
+])
+def test_trusted_prediction_still_checks_the_probabilities(prob, reason):
+    fields = _fields(make_prediction(G=3, S=2, forecast=None))
+    with pytest.raises(m.MessageError) as error:
+        m.Prediction.trusted(**{**fields, "prob": np.array(prob)})
+    assert error.value.reason == reason and error.value.field == "prob"
+    with pytest.raises(m.MessageError) as validated:  # the same verdict as the constructor's
+        m.Prediction(**{**fields, "prob": np.array(prob), "map": "g0", "entropy": 0.0})
+    assert validated.value.reason == reason
+    with pytest.raises(TypeError):
+        m.Belief.trusted(**fields)
+
+
+def test_reweighted_forecast_shares_paths_and_checks_only_the_new_mixture():
+    pred = make_prediction(G=4, S=6, cov=True)
+    base = pred.forecast
+    prob = np.array([0.1, 0.2, 0.3, 0.4])
+    mixture = np.einsum("g,gsi->si", prob, base.mean)
+    again = base.reweighted(mixture)
+    assert again == m.Forecast(dt=base.dt, mean=base.mean, cov=base.cov, mixture=mixture)
+    assert again.mean is base.mean and again.cov is base.cov and not again.mixture.flags.writeable
+    # the encoded paths are shared, and the bytes are the validated encoder's
+    first = m.encode_prediction_fast(pred)
+    later = dataclasses_replace(pred, forecast=again)
+    assert m.encode_prediction_fast(later) == m.encode_prediction(later)
+    assert base.__dict__["_wire_parts"] is again.__dict__["_wire_parts"]
+    assert m.decode_prediction(first) == pred
+    for bad, reason in [(np.full((6, 3), 500.0), "out-of-range"), (np.full((6, 3), math.nan), "not-finite"),
+                        (np.zeros((5, 3)), "bad-shape")]:
+        with pytest.raises(m.MessageError) as error:
+            base.reweighted(bad)
+        assert error.value.reason == reason and error.value.field == "forecast.mixture"
+
+
+def dataclasses_replace(pred, **change):
+    import dataclasses
+
+    return dataclasses.replace(pred, **change)
