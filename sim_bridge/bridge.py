@@ -43,8 +43,8 @@ import zenoh
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
 from intentd.sim_bridge.handover import HandoverBehaviour, HandoverConfig, HandoverPrediction
-from intentd.sim_bridge.human import zenoh_config
 from intentd.sim_bridge.robot import Robot
+from intentd.sim_bridge.session import add_zenoh_arguments, config_from_args
 
 # behaviour event -> protocol RobotEvent.event (a fallback to the resting hand is a re-plan)
 EVENT_NAMES = {"approach": "plan", "replan": "replan", "recover": "replan", "grasp": "takeover", "done": "deliver",
@@ -54,13 +54,7 @@ EVENT_NAMES = {"approach": "plan", "replan": "replan", "recover": "replan", "gra
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
     parser.add_argument("--subject", default=None, help="the subject to serve (default: the first one heard)")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to listen on (repeatable)")
-    parser.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer)")
-    parser.add_argument("--scouting", action="store_true",
-                        help="enable multicast scouting (off by default: explicit endpoints only)")
+    add_zenoh_arguments(parser)
     parser.add_argument("--rate", type=float, default=100.0, help="control rate in Hz (default: %(default)s)")
     parser.add_argument("--state-rate", type=float, default=30.0, help="robot/state rate in Hz (default: %(default)s)")
     parser.add_argument("--threshold", type=float, default=0.8,
@@ -355,7 +349,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     period = 1.0 / args.rate
     state_every = max(1, int(round(args.rate / args.state_rate)))
-    session = zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting))
+    session = zenoh.open(config_from_args(args))
     bridge = None
     try:
         bridge = RobotBridge(session, args)

@@ -21,7 +21,6 @@ The subject is the episode's (or ``--subject``, which sends every episode as tha
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import time
@@ -33,6 +32,7 @@ import zenoh
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
 from intentd.protocol.dataset import Dataset, Episode, read_dataset
+from intentd.sim_bridge.session import add_zenoh_arguments, config_from_args
 
 DEFAULT_SUBJECT = "s01"
 
@@ -50,13 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--subject", default=None, help="publish every episode as this subject")
     parser.add_argument("--no-gaze", action="store_true", help="publish hand samples only")
     parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to listen on (repeatable)")
-    parser.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer)")
-    parser.add_argument("--scouting", action="store_true",
-                        help="enable multicast scouting (off by default: explicit endpoints only)")
+    add_zenoh_arguments(parser)
     parser.add_argument("--wait-subscribers", type=float, default=5.0, metavar="SECONDS",
                         help="wait up to this long for a hand subscriber before publishing (default: %(default)s)")
 
@@ -105,19 +99,6 @@ def select_episodes(dataset: Dataset, split: str, limit: int = 0) -> list[Episod
     return episodes[:limit] if limit > 0 else episodes
 
 
-def zenoh_config(mode: str, connect: list[str], listen: list[str], scouting: bool) -> zenoh.Config:
-    """A session configuration with explicit endpoints, no shared memory, multicast scouting only
-    when asked for (shared by ``intentd sim human`` and ``intentd sim robot``; this module stays
-    free of the MuJoCo and pinocchio imports)."""
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": mode,
-        "connect": {"endpoints": list(connect)},
-        "listen": {"endpoints": list(listen)},
-        "scouting": {"multicast": {"enabled": bool(scouting)}},
-        "transport": {"shared_memory": {"enabled": False}},
-    }))
-
-
 def run(args: argparse.Namespace) -> int:
     if args.speed <= 0 or args.gap < 0 or args.start_time < 0:
         print("intentd sim human: --speed must be positive, --gap and --start-time non-negative", file=sys.stderr)
@@ -138,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
 
-    with zenoh.open(zenoh_config(args.mode, args.connect, args.listen, args.scouting)) as session:
+    with zenoh.open(config_from_args(args)) as session:
         publishers: dict[tuple[str, str], zenoh.Publisher] = {}
 
         def publisher(subject: str, kind: str) -> zenoh.Publisher:

@@ -35,7 +35,6 @@ holds it, at the gripper while ``holding``, and where the ``deliver`` event says
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import time
@@ -48,6 +47,7 @@ import zenoh
 
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
+from intentd.sim_bridge.session import add_zenoh_arguments, config_from_args
 
 DEFAULT_RRD = "out/view.rrd"
 CHANNEL_CAPACITY = 8192  # per topic; a slow poll loses nothing below this backlog
@@ -66,17 +66,6 @@ SUBJECT_TOPICS: dict[str, Callable] = {
 # Listener: (kind, subject, message) for every decoded message; kind is one of SUBJECT_TOPICS,
 # "goal_set" or "error" (these two with subject None).
 Listener = Callable[[str, "str | None", object], None]
-
-
-def session_config(connect: list[str], listen: list[str], mode: str = "peer", scouting: bool = False) -> zenoh.Config:
-    """Explicit endpoints, multicast scouting off unless asked, no shared memory."""
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": mode,
-        "connect": {"endpoints": list(connect)},
-        "listen": {"endpoints": list(listen)},
-        "scouting": {"multicast": {"enabled": bool(scouting)}},
-        "transport": {"shared_memory": {"enabled": False}},
-    }))
 
 
 def ray_point(origin, direction, centre: np.ndarray) -> np.ndarray:
@@ -244,13 +233,7 @@ class TopicRecorder:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
     parser.add_argument("--subject", default=None, help="record only this subject (default: every subject)")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to listen on (repeatable)")
-    parser.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer)")
-    parser.add_argument("--scouting", action="store_true",
-                        help="enable multicast scouting (off by default: explicit endpoints only)")
+    add_zenoh_arguments(parser)
     sink = parser.add_mutually_exclusive_group()
     sink.add_argument("--rrd", default=None, metavar="PATH",
                       help=f"write the recording to this file (the default, {DEFAULT_RRD}, when no sink is given)")
@@ -278,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
     try:
-        session = zenoh.open(session_config(args.connect, args.listen, args.mode, args.scouting))
+        session = zenoh.open(config_from_args(args))
     except zenoh.ZError as error:
         print(f"intentd view: cannot open the Zenoh session: {error}", file=sys.stderr)
         return 1

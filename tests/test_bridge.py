@@ -13,7 +13,8 @@ import zenoh
 
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
-from intentd.sim_bridge.bridge import to_handover_prediction, zenoh_config
+from intentd.sim_bridge.bridge import to_handover_prediction
+from intentd.sim_bridge.session import session_config
 
 IDS = ("yellow", "black", "red", "green")
 POSITIONS = np.array([[-0.45, 1.06, 0.0], [-0.30, 0.90, 0.0], [0.30, 0.90, 0.0], [0.45, 1.06, 0.0]])
@@ -82,7 +83,7 @@ def bridge_process(tmp_path: Path):
 def test_bridge_meets_the_hand_over_zenoh(bridge_process) -> None:
     socket, proc, out = bridge_process
     true = IDS.index("red")
-    with zenoh.open(zenoh_config("peer", [socket], [], False)) as session:
+    with zenoh.open(session_config([socket], [])) as session:
         pub = {kind: session.declare_publisher(keys.subject_key("intentd", SUBJECT, kind), encoding=msgs.ENCODING,
                                                congestion_control=zenoh.CongestionControl.BLOCK)
                for kind in ("goals", "hand", "prediction")}

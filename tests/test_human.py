@@ -12,7 +12,7 @@ import zenoh
 
 from intentd.protocol import messages as msgs
 from intentd.protocol.dataset import write_dataset
-from intentd.sim_bridge.human import zenoh_config
+from intentd.sim_bridge.session import session_config
 from intentd.sim_bridge.human import episode_messages, episode_start, select_episodes
 from intentd.tools.synth import synthesise
 
@@ -50,7 +50,7 @@ def test_publishes_the_dataset_over_zenoh(tmp_path: Path, dataset) -> None:
     write_dataset(dataset, data)
     socket = f"unixsock-stream/{tmp_path / 'human.sock'}"
     received: dict[str, list] = {"goals": [], "hand": [], "gaze": []}
-    with zenoh.open(zenoh_config("peer", [], [socket], False)) as session:
+    with zenoh.open(session_config([], [socket])) as session:
         subs = {kind: session.declare_subscriber(f"intentd/*/{kind}", zenoh.handlers.FifoChannel(100_000))
                 for kind in received}
         proc = subprocess.Popen(

@@ -22,7 +22,8 @@ import zenoh
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
 from intentd.sim_bridge.recorder import MAP_GOAL_RADIUS, Recorder
-from intentd.sim_bridge.view import TopicRecorder, ray_point, session_config
+from intentd.sim_bridge.session import session_config
+from intentd.sim_bridge.view import TopicRecorder, ray_point
 
 PREFIX = "viewtest"
 SUBJECT = "alice"

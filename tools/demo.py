@@ -79,7 +79,8 @@ from intentd.protocol import messages as msgs
 from intentd.protocol.dataset import Dataset, Episode, read_dataset, write_dataset
 from intentd.sim_bridge.handover import HandoverConfig
 from intentd.sim_bridge.human import select_episodes
-from intentd.sim_bridge.view import TopicRecorder, session_config
+from intentd.sim_bridge.session import session_config
+from intentd.sim_bridge.view import TopicRecorder
 
 SUBJECT = "demo"
 DAEMON_ID = "demo"

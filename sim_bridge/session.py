@@ -1,0 +1,34 @@
+"""The Zenoh session of the simulation commands (``sim human``, ``sim robot``, ``view``): one set
+of command-line options and one configuration, explicit endpoints, multicast scouting only when
+asked for, no shared memory. Free of the MuJoCo and pinocchio imports."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import zenoh
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on (repeatable)")
+    parser.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer)")
+    parser.add_argument("--scouting", action="store_true",
+                        help="enable multicast scouting (off by default: explicit endpoints only)")
+
+
+def session_config(connect: list[str], listen: list[str], mode: str = "peer", scouting: bool = False) -> zenoh.Config:
+    """Explicit endpoints, multicast scouting off unless asked, no shared memory."""
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": mode,
+        "connect": {"endpoints": list(connect)},
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": bool(scouting)}},
+        "transport": {"shared_memory": {"enabled": False}},
+    }))
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    return session_config(args.connect, args.listen, args.mode, args.scouting)
