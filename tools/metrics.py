@@ -174,7 +174,6 @@ def expected_calibration_error(proba: np.ndarray, y_true: np.ndarray, n_bins: in
     if n == 0:
         return float("nan")
     bins = np.clip(np.ceil(confidence * n_bins).astype(int) - 1, 0, n_bins - 1)
-    size = np.bincount(bins, minlength=n_bins)
     gap = np.bincount(bins, weights=credit - confidence, minlength=n_bins)  # sum of (a - c) per bin
     return float(np.sum(np.abs(gap)) / n)  # sum_b |B_b|/N |mean(a - c)| = sum_b |sum(a - c)| / N
 

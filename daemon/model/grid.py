@@ -756,7 +756,7 @@ def goal_objective(
     Posterior by Bayes (Gaurav eq. 4, Mitra eq. 2) with ``log_prior`` (G,) (uniform if None)."""
     V = soft_value_iteration(rewards, goal_mask, next_state, valid, horizon)
     pi = policy(V, rewards, goal_mask, next_state, valid)
-    N, G = len(walks), rewards.shape[0]
+    N = len(walks)
     ll = walk_logliks(V, rewards, walks, steps)
     if log_prior is not None:
         ll = ll + np.asarray(log_prior, float)[None, :]
