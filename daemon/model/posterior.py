@@ -213,8 +213,8 @@ class GoalPosterior:
         Kg = c.K_goal[ka]  # (steps, H, 3, 3)
         Huu = c.Huu[ka]
         self._K_by_step = np.ascontiguousarray(c.K[ka].reshape(n_steps, H * 3, -1))  # one gemv per update
-        self._Huu_by_step = np.ascontiguousarray(Huu)
-        self._HK_by_step = np.ascontiguousarray(Huu @ Kg)  # Huu K_goal
+        # [Huu | -2 Huu K_goal]: one product gives a^T Huu and the goal-linear coefficients
+        self._Hcat_by_step = np.ascontiguousarray(np.concatenate([Huu, -2.0 * (Huu @ Kg)], axis=3))  # (steps, H, 3, 6)
         self._KHK_by_step = np.ascontiguousarray(Kg.transpose(0, 1, 3, 2) @ Huu @ Kg)  # K_goal^T Huu K_goal
         self._norm_by_step = np.where(alive, 0.5 * c.logdet_Huu[ka] + self._const, -np.inf)[:, :, None]
         self._tau_for = tuple(L)
@@ -229,7 +229,10 @@ class GoalPosterior:
             self._stat_HK = HK
             self._stat_Qg = np.einsum("gi,ij,gj->g", g, st.K_goal.T @ HK, g)
         else:
-            self._Qg_by_step = np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g, optimize=True)
+            # the normaliser minus the goal-only term, per step, hypothesis and goal
+            self._base_by_step = self._norm_by_step - np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g,
+                                                                optimize=True)
+            self._goals_T = np.ascontiguousarray(g.T)
         self._goals_for = g
 
     def set_prior(self, prior: np.ndarray | None) -> None:
@@ -274,10 +277,9 @@ class GoalPosterior:
             return
         H = self._loglik.shape[0]
         a = (self._K_by_step[tau] @ x_prev).reshape(H, 3) + u  # (H, 3)
-        aH = np.einsum("hi,hij->hj", a, self._Huu_by_step[tau])
-        aHK = np.einsum("hi,hij->hj", a, self._HK_by_step[tau])
-        quad = np.einsum("hi,hi->h", aH, a)[:, None] - 2.0 * (aHK @ self.goals.T) + self._Qg_by_step[tau]
-        self._loglik += self._norm_by_step[tau] - quad
+        aH = np.einsum("hi,hij->hj", a, self._Hcat_by_step[tau])  # [a^T Huu | -2 a^T Huu K_goal]
+        aHa = np.einsum("hi,hi->h", aH[:, :3], a)
+        self._loglik += self._base_by_step[tau] - aHa[:, None] - aH[:, 3:] @ self._goals_T
 
     # -- reading --------------------------------------------------------------------------------
     def _model_log_prior(self) -> np.ndarray | float:
@@ -305,9 +307,12 @@ class GoalPosterior:
             return m_safe + np.log(np.sum(np.exp(a - m_safe), axis=0))
 
     def _compute(self) -> np.ndarray:
-        a = self._loglik + self._log_h if self._log_h.shape[0] > 1 else self._loglik
-        a = np.exp(a - a.max())
-        a = a.sum(axis=0) if a.shape[0] > 1 else a[0]  # sum over hypotheses, scaled by a common constant
+        if self._log_h.shape[0] > 1:
+            a = self._loglik + self._log_h
+            a = np.exp(a - a.max()).sum(axis=0)  # sum over hypotheses, scaled by a common constant
+        else:
+            a = self._loglik[0]
+            a = np.exp(a - a.max())
         if self._external_log_prior is not None or self.prior.kind == "distance":
             logp = np.log(a) + self._model_log_prior()
             if self._external_log_prior is not None:
