@@ -91,21 +91,25 @@ class Outbox(Protocol):
 
 
 class LatencyRing:
-    """The last ``size`` latencies (us) in a fixed-size ring; percentiles over what it holds."""
+    """The last ``size`` latencies (us) in a fixed-size ring; percentiles over what it holds.
+
+    A plain list: ``add`` runs once per sample and is one list store, the conversion to an array
+    is paid by ``percentiles``, once per status."""
 
     def __init__(self, size: int):
-        self._values = np.zeros(int(size))
+        self.size = int(size)
+        self._values = [0.0] * self.size
         self._n = 0
 
     def add(self, value_us: float) -> None:
-        self._values[self._n % len(self._values)] = value_us
+        self._values[self._n % self.size] = value_us
         self._n += 1
 
     def __len__(self) -> int:
-        return min(self._n, len(self._values))
+        return min(self._n, self.size)
 
     def percentiles(self) -> dict[str, float]:
-        held = self._values[: len(self)]
+        held = np.array(self._values[: len(self)])
         if not len(held):
             return {"p50": 0.0, "p99": 0.0, "max": 0.0}
         p50, p99 = np.percentile(held, [50, 99])
@@ -263,7 +267,7 @@ class Runtime:
         if not hasattr(self, "forecast_cost_s"):
             self.forecast_cost_s = 0.0  # running mean of the forecast's measured cost
         self.config_goal_sets = {n: GoalSetState.of(g) for n, g in cfg.goal_sets.items()}
-        if not hasattr(self, "latency") or len(self.latency._values) != cfg.daemon.latency_window:
+        if not hasattr(self, "latency") or self.latency.size != cfg.daemon.latency_window:
             self.latency = LatencyRing(cfg.daemon.latency_window)
 
     def reconfigure(self, cfg: Config, model, model_path: str = "") -> None:

@@ -706,9 +706,11 @@ class Forecast(_Message):
         steps = self.mean.shape[1]
         if mixture.shape != (steps, 3):
             raise MessageError("bad-shape", "forecast.mixture", f"expected shape [{steps}, 3], got {list(mixture.shape)}")
-        largest = float(np.abs(mixture).max())
-        if not largest <= MAX_ABS_POSITION_M:  # NaN fails this comparison too
-            # the full check names the exact reason (not-finite or out-of-range)
+        flat = mixture.ravel()
+        # one product instead of abs and max: |x_i| <= ||x||_2, so ||x||_2^2 <= bound^2 bounds every
+        # component (a NaN or an infinity fails the comparison); only a path that spreads wider
+        # than the bound in total takes the componentwise check, which names the exact reason
+        if not float(flat @ flat) <= MAX_ABS_POSITION_M * MAX_ABS_POSITION_M:
             _array(mixture, "forecast.mixture", (steps, 3), MAX_ABS_POSITION_M)
         if mixture.flags.writeable:
             mixture = mixture.view()
@@ -736,7 +738,11 @@ class Forecast(_Message):
         wire = {"dt": self.dt, "mean": maps[0]}
         if maps[1] is not None:
             wire["cov"] = maps[1]
-        wire["mixture"] = _array_map(self.mixture, dtype)
+        mixture = self.mixture
+        if mixture.dtype == ARRAY_DTYPES[dtype]:  # tobytes writes C order: no contiguous copy needed
+            wire["mixture"] = {"dtype": dtype, "shape": list(mixture.shape), "data": mixture.tobytes()}
+        else:
+            wire["mixture"] = _array_map(mixture, dtype)
         return wire
 
     @classmethod
@@ -842,10 +848,12 @@ class Prediction(_Message):
         prob = np.asarray(prob, dtype=np.float64)
         if prob.shape != (len(ids),):
             _array(prob, "prob", (len(ids),), 1.0, lower=0.0)  # raises, naming the shape
-        best = int(prob.argmax())
-        lowest = float(prob.min())
-        total = float(prob.sum())
-        if not (lowest >= 0.0 and prob[best] <= 1.0 and abs(total - 1.0) <= PROB_SUM_TOL):  # NaN fails too
+        # the checks on the list the encoder writes anyway: C builtins, cheaper than numpy
+        # reductions for the few goals of a scene, and the same verdicts
+        values = prob.tolist()
+        lowest, highest, total = min(values), max(values), sum(values)
+        # a NaN or an infinity anywhere makes the sum fail (min and max alone may step over a NaN)
+        if not (lowest >= 0.0 and highest <= 1.0 and abs(total - 1.0) <= PROB_SUM_TOL):
             _array(prob, "prob", (len(ids),), 1.0, lower=0.0)  # not-finite or out-of-range, as the constructor
             raise MessageError("bad-value", "prob", f"probabilities sum to {total!r}, not 1")
         if lowest > 0.0:
@@ -857,9 +865,9 @@ class Prediction(_Message):
             prob.flags.writeable = False
         message = object.__new__(cls)
         message.__dict__.update(
-            t=float(t), seq=int(seq), subject=subject, goal_set=goal_set, ids=ids, prob=prob, map=ids[best],
-            entropy=entropy, state=state, forecast=forecast, proc_us=float(proc_us), overrun=bool(overrun),
-            stamp=float(stamp))
+            t=float(t), seq=int(seq), subject=subject, goal_set=goal_set, ids=ids, prob=prob,
+            map=ids[values.index(highest)], entropy=entropy, state=state, forecast=forecast,
+            proc_us=float(proc_us), overrun=bool(overrun), stamp=float(stamp), _prob_list=values)
         return message
 
 
@@ -1188,7 +1196,7 @@ def encode_prediction_fast(message: Prediction, *, dtype: str = "f8") -> bytes:
         raise ValueError(f"dtype must be one of {list(ARRAY_DTYPES)}")
     wire = {"v": SCHEMA_VERSION, "kind": Prediction.KIND, "t": message.t, "seq": message.seq,
             "subject": message.subject, "goal_set": message.goal_set, "ids": message.ids,
-            "prob": message.prob.tolist(), "map": message.map, "entropy": message.entropy, "state": message.state}
+            "prob": message.__dict__.get("_prob_list") or message.prob.tolist(), "map": message.map, "entropy": message.entropy, "state": message.state}
     if message.forecast is not None:
         wire["forecast"] = message.forecast._fast_wire(dtype)
     wire["proc_us"] = message.proc_us

@@ -609,7 +609,9 @@ def test_reweighted_forecast_shares_paths_and_checks_only_the_new_mixture():
     assert m.encode_prediction_fast(later) == m.encode_prediction(later)
     assert base.__dict__["_wire_parts"] is again.__dict__["_wire_parts"]
     assert m.decode_prediction(first) == pred
-    for bad, reason in [(np.full((6, 3), 500.0), "out-of-range"), (np.full((6, 3), math.nan), "not-finite"),
+    far = base.reweighted(np.full((6, 3), 99.0))  # spread wider than the bound in total, each within it
+    assert float(far.mixture.max()) == 99.0
+    for bad, reason in [(np.full((6, 3), 500.0), "out-of-range"), (np.eye(6, 3) * 100.5, "out-of-range"), (np.full((6, 3), math.nan), "not-finite"),
                         (np.zeros((5, 3)), "bad-shape")]:
         with pytest.raises(m.MessageError) as error:
             base.reweighted(bad)
