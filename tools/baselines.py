@@ -19,6 +19,7 @@ product meaningful.
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 import numpy as np
 from scipy.optimize import minimize_scalar
 from sklearn.base import BaseEstimator
@@ -147,7 +148,7 @@ def _check_fit_input(episodes: list[Episode], dataset: Dataset) -> None:
 # Softmax-over-a-score baselines with a fitted temperature
 
 
-class _TemperatureBaseline(BaseEstimator):
+class _TemperatureBaseline(BaseEstimator, ABC):
     """P(g | s_1:t) = softmax_g(score_g / tau), or tau = 0: the arg max with ties shared.
 
     ``temperature=None`` fits tau on the training data by minimising the mean log loss of the
@@ -159,8 +160,9 @@ class _TemperatureBaseline(BaseEstimator):
     def __init__(self, temperature: float | None = None):
         self.temperature = temperature
 
-    def _score(self, kin: Kinematics) -> np.ndarray:  # (T, G), higher = more likely
-        raise NotImplementedError
+    @abstractmethod
+    def _score(self, kin: Kinematics) -> np.ndarray:
+        """Per-sample score of every goal (T, G), higher = more likely; each baseline defines it."""
 
     def fit(self, episodes: list[Episode], dataset: Dataset):
         _check_fit_input(episodes, dataset)
