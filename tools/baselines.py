@@ -20,6 +20,7 @@ product meaningful.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+
 import numpy as np
 from scipy.optimize import minimize_scalar
 from sklearn.base import BaseEstimator
