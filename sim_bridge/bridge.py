@@ -44,7 +44,7 @@ from intentd.protocol import keys
 from intentd.protocol import messages as msgs
 from intentd.sim_bridge.handover import HandoverBehaviour, HandoverConfig, HandoverPrediction
 from intentd.sim_bridge.robot import Robot
-from intentd.sim_bridge.session import add_zenoh_arguments, config_from_args
+from intentd.sim_bridge.session import add_zenoh_arguments, config_from_args, names_error
 
 # behaviour event -> protocol RobotEvent.event (a fallback to the resting hand is a re-plan)
 EVENT_NAMES = {"approach": "plan", "replan": "replan", "recover": "replan", "grasp": "takeover", "done": "deliver",
@@ -333,13 +333,8 @@ def run(args: argparse.Namespace) -> int:
     if args.rate <= 0 or args.state_rate <= 0:
         print("intentd sim robot: --rate and --state-rate must be positive", file=sys.stderr)
         return 2
-    try:
-        keys.validate_prefix(args.prefix)
-        if args.subject is not None:
-            keys.validate_subject(args.subject)
-    except keys.InvalidName as error:
-        print(f"intentd sim robot: {error}", file=sys.stderr)
-        return 2
+    if (code := names_error(args, "sim robot")) is not None:
+        return code
     stop = {"now": False}
 
     def on_signal(signum, frame):  # finish the tick, close the session, exit 0

@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import zenoh
+
+from intentd.protocol import keys
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,3 +35,16 @@ def session_config(connect: list[str], listen: list[str], mode: str = "peer", sc
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     return session_config(args.connect, args.listen, args.mode, args.scouting)
+
+
+def names_error(args: argparse.Namespace, command: str) -> int | None:
+    """Exit code 2 with a message on stderr when ``--prefix`` or ``--subject`` is not a valid key
+    name (PROTOCOL.md section 2), else None."""
+    try:
+        keys.validate_prefix(args.prefix)
+        if getattr(args, "subject", None) is not None:
+            keys.validate_subject(args.subject)
+    except keys.InvalidName as error:
+        print(f"intentd {command}: {error}", file=sys.stderr)
+        return 2
+    return None

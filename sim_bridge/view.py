@@ -47,7 +47,7 @@ import zenoh
 
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
-from intentd.sim_bridge.session import add_zenoh_arguments, config_from_args
+from intentd.sim_bridge.session import add_zenoh_arguments, config_from_args, names_error
 
 DEFAULT_RRD = "out/view.rrd"
 CHANNEL_CAPACITY = 8192  # per topic; a slow poll loses nothing below this backlog
@@ -249,13 +249,8 @@ def run(args: argparse.Namespace) -> int:
     if args.duration < 0:
         print("intentd view: --duration must be non-negative", file=sys.stderr)
         return 2
-    try:
-        keys.validate_prefix(args.prefix)
-        if args.subject is not None:
-            keys.validate_subject(args.subject)
-    except keys.InvalidName as error:
-        print(f"intentd view: {error}", file=sys.stderr)
-        return 2
+    if (code := names_error(args, "view")) is not None:
+        return code
     rrd = args.rrd or (None if args.spawn or args.connect_viewer else DEFAULT_RRD)
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
