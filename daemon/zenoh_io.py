@@ -7,7 +7,7 @@ no extra Python thread) and only appends ``(kind, key, payload, arrival time)`` 
 than ``handlers.RingChannel`` drained with ``try_recv``: a ring channel overwrites silently, so
 drops could not be counted, and it cannot be waited on with a timeout, so the loop would have to
 poll (adding up to a poll period to every sample's latency). The inbox counts every refused
-item per kind, and its event wakes the loop the moment a sample arrives.
+item per kind, and its signal (a bare lock) wakes the loop the moment a sample arrives.
 
 Outgoing: predictions go through one ``zenoh.ext`` advanced publisher per subject with a cache of
 the last sample, so a late subscriber that asks for history (``declare_advanced_subscriber`` with
@@ -91,9 +91,11 @@ class Inbox:
             self._signal.acquire(blocking=False)  # consume a signal already given
 
     def wake(self) -> None:
+        if not self._signal.locked():  # signalled already (the loop is busy): nothing to do
+            return
         try:
             self._signal.release()
-        except RuntimeError:  # signalled already and not consumed yet
+        except RuntimeError:  # another thread signalled between the test and the release
             pass
 
     def pop(self) -> InboxItem | None:

@@ -442,3 +442,61 @@ def test_forecast_reuse_between_grid_states_equals_a_fresh_forecast():
         fresh = post.forecast(steps=30)
         np.testing.assert_allclose(pred.forecast.mean, fresh.means, atol=1e-12, rtol=0)
         np.testing.assert_allclose(pred.forecast.mixture, fresh.mixture, atol=1e-12, rtol=0)
+
+
+def test_inbox_signal_wakes_a_waiting_loop_and_is_consumed():
+    import threading
+
+    inbox = Inbox(capacity=4)
+    inbox.wake()
+    inbox.wake()  # a second signal before the first is consumed is one signal
+    inbox.wait(0.0)  # consumes it without sleeping
+    start = time.perf_counter()
+    inbox.wait(0.05)  # nothing signalled: sleeps the timeout out
+    assert time.perf_counter() - start >= 0.04
+    woke = []
+
+    def waiter():
+        inbox.wait(60.0)
+        woke.append(len(inbox))
+
+    thread = threading.Thread(target=waiter)
+    thread.start()
+    time.sleep(0.05)
+    assert inbox.put(HAND, "intentd/w/hand", b"x")
+    thread.join(timeout=30.0)
+    assert not thread.is_alive() and woke == [1]  # woken by the put, not by the 60 s timeout
+    assert inbox.pop().payload == b"x" and inbox.pop() is None
+
+
+def test_first_prediction_per_goal_set_is_validated_then_trusted_with_the_same_contract(model):
+    rt, out = runtime(model, daemon={"budget_ms": 1000.0})
+    t, p = reach_episode(GOALS3[0])
+    feed(rt, "v", t[:20], p[:20])
+    subject = rt.subjects["v"]
+    assert subject.checked_goal_set is subject.goal_set  # names and ids checked once
+    msg = m.GoalSetMsg(t=1.0, seq=0, name="pair", ids=("near", "far"), positions=GOALS3[:2])
+    rt.handle(InboxItem(GOALS, "intentd/v/goals", m.encode_goal_set(msg), time.perf_counter()))
+    assert subject.checked_goal_set is subject.goal_set and subject.goal_set.name == "pair"
+    for i in range(20, len(t)):
+        rt.handle(InboxItem(HAND, "intentd/v/hand", hand(t[i], p[i], i), time.perf_counter()))
+    preds = [x for _, x in out.predictions]  # every one decoded by the strict decoder (Collect)
+    assert {x.goal_set for x in preds} == {"table", "pair"}
+    for x in preds:
+        assert x.map == x.ids[int(np.argmax(x.prob))] and abs(x.entropy - m.entropy_nats(x.prob)) < 1e-12
+        assert x.forecast is None or x.forecast.mean.shape[0] == len(x.ids)
+    assert rt.errors.get("internal-error", 0) == 0
+
+
+def test_a_forecast_beyond_the_position_bound_is_dropped_at_every_reuse(model):
+    slow = random_model(seed=2, dt=1 / 30)
+    rt, out = runtime(slow, daemon={"budget_ms": 1000.0})
+    far = GOALS3 * 1000.0  # a hand at the 100 m bound heading for goals 400 m+ away: paths leave it
+    rt.config_goal_sets["table"] = type(rt.config_goal_sets["table"])("table", ("left", "centre", "right"), far)
+    t, p = reach_episode((99.9, 0.0, 0.05), start=(99.0, 0.0, 0.2))
+    feed(rt, "f", t, p)
+    preds = [x for _, x in out.predictions if x.state == "reaching"]
+    refused = rt.errors.get("forecast-invalid", 0)
+    # each refusal is one prediction without a forecast, reused grid states included
+    assert refused == sum(x.forecast is None for x in preds) and refused > rt.extra["forecasts"]
+    assert rt.extra["forecasts_reused"] > 0 and len(preds) == len(t) and refused < len(preds)

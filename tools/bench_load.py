@@ -10,7 +10,8 @@ warm-up second before each sweep is not recorded. Each subject's stream is a rea
 every second (``reach: "start"``), so beliefs stay within the model's horizon.
 
 Reported per level: client-measured put -> prediction latency p50/p99/max, the daemon's own
-processing latency p50/p99 (status), overruns, drops, forecasts skipped, samples lost.
+processing latency p50/p99 (status), overruns, drops, forecasts skipped, samples lost, and the
+daemon process's CPU time per sample (all its threads: Zenoh, callbacks, loop; Linux only).
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ from intentd.tools.bench_zenoh import (
     client_config,
     goal_ring,
     percentiles,
+    process_cpu_s,
     reach_samples,
     short_tempdir,
     write_bench_config,
@@ -58,7 +60,8 @@ def _status(session, prefix: str, daemon_id: str):
     return m.decode_status(replies[0].ok.payload.to_bytes())
 
 
-def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goals: np.ndarray, t_base: float) -> dict:
+def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goals: np.ndarray, t_base: float,
+           daemon_pid: int | None = None) -> dict:
     from intentd.protocol import messages as m
 
     names = [f"s{i}" for i in range(subjects)]
@@ -78,6 +81,7 @@ def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goa
                                       reach="start" if i == 0 else None)
                 payloads.append((name, k, m.encode_hand(sample)))
         before = _status(session, prefix, "bench")
+        cpu_before = process_cpu_s(daemon_pid) if daemon_pid else None
         total_rate = rate * subjects
         start = time.perf_counter()
         for j, (name, seq, payload) in enumerate(payloads):
@@ -90,6 +94,7 @@ def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goa
         while probe.lost() and time.monotonic() < deadline:
             time.sleep(0.05)
         after = _status(session, prefix, "bench")
+        cpu_after = process_cpu_s(daemon_pid) if daemon_pid else None
         lat = percentiles(probe.latencies_us())
     finally:
         probe.close()
@@ -97,12 +102,19 @@ def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goa
     drops = after.drops - before.drops
     skipped = after.model.get("runtime.forecasts_skipped", 0) - before.model.get("runtime.forecasts_skipped", 0)
     lost = probe.lost()
-    return {"subjects": subjects, "samples": len(payloads), "offered_hz": total_rate,
+    cpu_us = None
+    if cpu_before is not None and cpu_after is not None:  # all of the daemon: Zenoh threads, loop, I/O
+        cpu_us = (cpu_after - cpu_before) / len(payloads) * 1e6
+    return {"subjects": subjects, "samples": len(payloads), "offered_hz": total_rate, "daemon_cpu_us_per_sample": cpu_us,
             "achieved_send_hz": len(payloads) / send_s, "latency_us": lat,
             "daemon_latency_us": after.latency_us, "overruns": overruns, "drops": drops,
             "forecasts_skipped": skipped, "lost": lost, "overrun_rate": overruns / max(1, len(payloads)),
             "sustained": overruns == 0 and drops == 0 and lost == 0,
             "sustained_1pct": overruns <= 0.01 * len(payloads) and drops == 0 and lost == 0}
+
+
+def _cpu_text(value: float | None) -> str:
+    return "   ?" if value is None else f"{value:4.0f}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -130,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
             _level(session, "load", 2, args.rate, 1.0, goals, t_base)
             t_base += 11.0
             for subjects in [s for s in LEVELS if s <= args.max_subjects]:
-                row = _level(session, "load", subjects, args.rate, args.seconds, goals, t_base)
+                row = _level(session, "load", subjects, args.rate, args.seconds, goals, t_base, daemon.pid)
                 t_base += args.seconds + 10.0
                 row["goals"] = n_goals
                 results.append(row)
@@ -138,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"G={n_goals:<4} S={subjects:<4} p50 {lat['p50']:8.0f} us  p99 {lat['p99']:8.0f} us  "
                       f"overruns {row['overruns']:<5} drops {row['drops']:<5} lost {row['lost']:<5} "
                       f"forecasts skipped {row['forecasts_skipped']:<5} "
+                      f"daemon cpu {_cpu_text(row['daemon_cpu_us_per_sample'])} us/sample  "
                       f"{'ok' if row['sustained'] else ('ok at 1%' if row['sustained_1pct'] else 'NOT sustained')}",
                       flush=True)
                 # go on past the strict limit while the overrun rate stays small, to show the growth

@@ -5,7 +5,8 @@ its model, a G-goal set) and a bare Zenoh relay that decodes each hand sample an
 with no model (``python -m intentd.tools.bench_zenoh relay``). One client process publishes the same
 payloads at the same rate to both, alternating rounds (relay, daemon, relay, daemon, ...) so both
 see the same machine noise, and measures put -> receipt of the answer for each sequence number.
-The ratio daemon / relay of p50 and p99 is the daemon's overhead over the transport alone.
+The ratio daemon / relay of p50 and p99 is the daemon's overhead over the transport alone; the
+daemon's own share (inbox arrival to publication, from its status) is printed too.
 
 Also what tests and ``bench load`` share: a client session configuration, the daemon
 as a child process with its own sd_notify socket (``DaemonProcess``), and the relay.
@@ -351,6 +352,16 @@ def paced(n: int, rate: float):
         yield i
 
 
+def process_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``; None elsewhere)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def percentiles(lat_us: np.ndarray) -> dict:
     if not len(lat_us):
         return {"n": 0, "p50": float("nan"), "p99": float("nan"), "max": float("nan")}
@@ -374,6 +385,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
+    from intentd.protocol import keys
     from intentd.protocol import messages as m
 
     work = short_tempdir("intentd-e2e-")
@@ -411,6 +423,10 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(0.2)
         time.sleep(0.5)
         results = {name: percentiles(probe.latencies_us()) | {"lost": probe.lost()} for name, probe in probes.items()}
+        # the daemon's own share: arrival in its inbox -> prediction published (its status)
+        replies = list(session.get(keys.status_key("bench", "bench"), timeout=5))
+        status = m.decode_status(replies[0].ok.payload.to_bytes()) if replies and replies[0].ok is not None else None
+        internal = status.latency_us if isinstance(status, m.Status) else None
     finally:
         if session is not None:
             session.close()
@@ -423,6 +439,7 @@ def run(args: argparse.Namespace) -> int:
     out = {"goals": args.goals, "rate_hz": args.rate, "samples_per_server": args.samples * args.rounds,
            "model": model, "relay_us": r, "daemon_us": d, "ratio": ratio,
            "goal": {"p50": 1.2, "p99": 1.5}, "daemon_exit": rc, "forecast": not args.no_forecast,
+           "daemon_internal_us": internal,
            "load_average": os.getloadavg()}
     print(f"sample put -> prediction receipt, G={args.goals}, {args.rate:g} Hz, "
           f"{args.samples * args.rounds} samples each, separate processes, unix sockets, "
@@ -431,6 +448,9 @@ def run(args: argparse.Namespace) -> int:
     for name, row in (("relay", r), ("daemon", d)):
         print(f"{name:8} {row['n']:>6} {row['p50']:>9.0f} {row['p99']:>9.0f} {row['max']:>9.0f} {row['lost']:>5}")
     print(f"{'ratio':8} {'':>6} {ratio['p50']:>9.2f} {ratio['p99']:>9.2f}   (goal: p50 <= 1.2, p99 <= 1.5)")
+    if internal is not None:
+        print(f"daemon's own share (inbox arrival -> published, its status over the last samples): "
+              f"p50 {internal['p50']:.0f} us, p99 {internal['p99']:.0f} us")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
     return 0
