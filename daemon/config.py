@@ -97,6 +97,7 @@ class InputSettings:
     stale_hand_s: float = 0.5
     stale_gaze_s: float = 0.5
     forget_subject_s: float = 30.0
+    calibration: str = ""
 
 
 @dataclass(frozen=True)
@@ -311,6 +312,20 @@ def _check_whole(cfg: Config) -> None:
                           f"names no [goal_sets.NAME] table (have: {', '.join(cfg.goal_sets) or 'none'})")
     if cfg.zenoh.mode == "client" and not cfg.zenoh.connect and not cfg.zenoh.config_file:
         raise ConfigError("zenoh.connect", "client mode needs at least one router endpoint")
+    if cfg.input.calibration:
+        load_calibration(cfg)  # a bad file is a configuration error, caught before it is served
+
+
+def load_calibration(cfg: Config):
+    """The camera-to-workspace map of ``input.calibration`` (``intentd calibrate``), or None."""
+    if not cfg.input.calibration:
+        return None
+    from intentd.protocol.calibration import CalibrationError, read_calibration
+
+    try:
+        return read_calibration(cfg.input.calibration)
+    except (CalibrationError, OSError) as exc:
+        raise ConfigError("input.calibration", str(exc)) from exc
 
 
 def load_config(path: str | os.PathLike | None = None) -> Config:

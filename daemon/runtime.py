@@ -53,7 +53,7 @@ from typing import Protocol
 
 import numpy as np
 
-from intentd.daemon.config import Config, GoalSetConfig
+from intentd.daemon.config import Config, GoalSetConfig, load_calibration
 from intentd.daemon.reach import ReachDetector
 from intentd.daemon.zenoh_io import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, STATUS_QUERY, Inbox, InboxItem
 from intentd.protocol import keys
@@ -267,6 +267,7 @@ class Runtime:
         if not hasattr(self, "forecast_cost_s"):
             self.forecast_cost_s = 0.0  # running mean of the forecast's measured cost
         self.config_goal_sets = {n: GoalSetState.of(g) for n, g in cfg.goal_sets.items()}
+        self.calibration = load_calibration(cfg)  # validated when the configuration was loaded
         if not hasattr(self, "latency") or self.latency.size != cfg.daemon.latency_window:
             self.latency = LatencyRing(cfg.daemon.latency_window)
 
@@ -431,6 +432,8 @@ class Runtime:
             subject.detector.reset()
             subject.rest.clear()
         point = np.asarray(msg.point, dtype=float)
+        if self.calibration is not None:
+            point = self.calibration.apply(point)
         try:
             event = subject.detector.update(msg.t, point, msg.reach)
         except ValueError as exc:  # the detector refuses nothing the decoder admits; belt and braces
@@ -652,15 +655,21 @@ class Runtime:
             subject.gaze_clock.last_arrival = arrived
             subject.gaze_fresh = True
 
-    @staticmethod
-    def _gaze_point(msg: m.GazeSample, goals: np.ndarray) -> np.ndarray:
-        """The 3D gaze point: ``p`` when sent; for a bare ray, the point of the ray closest to the
-        goal set's centroid (``o + max(0, d.(c - o)) d``); NaN for an invalid sample (a blink)."""
+    def _gaze_point(self, msg: m.GazeSample, goals: np.ndarray) -> np.ndarray:
+        """The 3D gaze point in the workspace: ``p`` when sent; for a bare ray, the point of the ray
+        closest to the goal set's centroid (``o + max(0, d.(c - o)) d``); NaN for an invalid sample
+        (a blink). With a calibration, points map by ``A x + b`` and directions by ``A d``."""
         if not msg.valid:
             return np.full(3, np.nan)
+        cal = self.calibration
         if msg.p is not None:
-            return np.asarray(msg.p, dtype=float)
-        o, d = np.asarray(msg.origin), np.asarray(msg.dir)
+            p = np.asarray(msg.p, dtype=float)
+            return p if cal is None else cal.apply(p)
+        o, d = np.asarray(msg.origin, dtype=float), np.asarray(msg.dir, dtype=float)
+        if cal is not None:
+            o = cal.apply(o)
+            d = cal.A @ d
+            d = d / np.linalg.norm(d)
         return o + max(0.0, float(d @ (goals.mean(axis=0) - o))) * d
 
     # -- goal sets -----------------------------------------------------------------------------------

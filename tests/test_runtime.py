@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from intentd.daemon.config import load_config, parse_config
+from intentd.daemon.config import parse_config
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.model.lqr import InverseLQR
 from intentd.daemon.model.posterior import Horizon
@@ -500,3 +500,32 @@ def test_a_forecast_beyond_the_position_bound_is_dropped_at_every_reuse(model):
     # each refusal is one prediction without a forecast, reused grid states included
     assert refused == sum(x.forecast is None for x in preds) and refused > rt.extra["forecasts"]
     assert rt.extra["forecasts_reused"] > 0 and len(preds) == len(t) and refused < len(preds)
+
+
+def test_calibration_maps_camera_frame_input_to_the_workspace(model, tmp_path):
+    """Hand points published in a camera frame, with the camera-to-workspace map configured, give
+    the predictions of the same points published in the workspace frame."""
+    from intentd.protocol.calibration import AffineMap, write_calibration
+
+    c, s = np.cos(0.4), np.sin(0.4)
+    A = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) * 1.2
+    b = np.array([0.3, -0.1, 0.05])
+    path = tmp_path / "T.json"
+    write_calibration(AffineMap(A=A, b=b, rms_m=0.0, max_m=0.0, n=4), path)
+    plain, out_plain = runtime(model)
+    calibrated, out_cal = runtime(model, input={"calibration": str(path)})
+    t, p = reach_episode(GOALS3[2])
+    camera = (p - b) @ np.linalg.inv(A).T  # x_c such that A x_c + b = x_w
+    feed(plain, "a", t, p)
+    feed(calibrated, "a", t, camera)
+    np.testing.assert_allclose(out_cal.probs("a"), out_plain.probs("a"), rtol=0, atol=1e-9)
+    assert not np.allclose(camera, p)
+
+
+def test_a_bad_calibration_file_is_a_configuration_error(tmp_path):
+    from intentd.daemon.config import ConfigError, parse_config
+
+    bad = tmp_path / "T.json"
+    bad.write_text('{"format": "intentd-calibration", "version": 1, "A": [[1, 0], [0, 1]]}')
+    with pytest.raises(ConfigError, match="input.calibration"):
+        parse_config({**TABLE_CONFIG, "input": {"calibration": str(bad)}})
