@@ -36,15 +36,18 @@ def plot_measure(fractions, values: dict[str, list[float]], ylabel: str, path: P
     fig = Figure(figsize=(6.4, 4.0))
     ax = fig.add_subplot()
     scale = 100.0 if percent else 1.0
+    markers = "osD^v<>PX*"
     for i, (name, ys) in enumerate(values.items()):
-        colour = f"C{i % 10}"
+        # ten colours, then a second marker: more than ten methods stay distinguishable
+        colour, marker = f"C{i % 10}", markers[(i // 10) % len(markers)]
         ys = np.array([np.nan if v is None else v for v in ys], dtype=float) * scale
         if curves and name in curves:
             xs, fine = curves[name]
-            ax.plot(100 * np.asarray(xs), scale * np.asarray(fine), color=colour, lw=1.0, alpha=0.6)
-            ax.plot(100 * np.asarray(fractions), ys, "o", color=colour, label=name)
+            ax.plot(100 * np.asarray(xs), scale * np.asarray(fine), color=colour, lw=1.0, alpha=0.6,
+                    ls="-" if i < 10 else "--")
+            ax.plot(100 * np.asarray(fractions), ys, marker, color=colour, label=name)
         else:
-            ax.plot(100 * np.asarray(fractions), ys, "o-", color=colour, label=name)
+            ax.plot(100 * np.asarray(fractions), ys, marker + ("-" if i < 10 else "--"), color=colour, label=name)
     if symlog > 0:
         ax.set_yscale("symlog", linthresh=symlog)
     ax.set_xlabel("fraction of the reach observed (%)")
