@@ -37,14 +37,8 @@ def accuracy_table(dataset, episodes, predictors: dict, fractions=FRACTIONS) -> 
     return table
 
 
-def nearest_goal(e, gs) -> np.ndarray:
-    d = np.linalg.norm(e.hand[:, None, :] - gs.positions[None], axis=2)
-    P = np.zeros_like(d)
-    P[np.arange(len(d)), np.argmin(d, axis=1)] = 1.0
-    return P
-
-
-def print_table(table: dict[str, list[float]], fractions=FRACTIONS, out=sys.stdout) -> None:
+def print_table(table: dict[str, list[float]], fractions=FRACTIONS, out=None) -> None:
+    out = out or sys.stdout
     print(f"{'accuracy (%)':<28}" + "".join(f"{int(f * 100):>7d}%" for f in fractions), file=out)
     for name, row in table.items():
         print(f"{name:<28}" + "".join(f"{v:8.1f}" for v in row), file=out)
@@ -73,9 +67,12 @@ def run(args: argparse.Namespace) -> int:
         write_model_file(out / f"model-{objective}.json", model.to_dict())
         models[objective] = model
     print(f"[4/4] predicting {len(test)} held-out episodes", file=sys.stderr, flush=True)
+    from intentd.tools.baselines import NearestGoalBaseline
+
     shipped = load_model()
+    nearest = NearestGoalBaseline().fit(train, dataset)
     table = accuracy_table(dataset, test, {
-        "nearest goal": nearest_goal,
+        "nearest goal": nearest.predict_proba,
         "trajectory likelihood": models["trajectory"].predict_proba,
         "goal likelihood": models["both"].predict_proba,
         "shipped default model": shipped.predict_proba,
