@@ -406,19 +406,26 @@ class Runtime:
         name = known[key] = keys.parse_subject(self.prefix, key, chunk)
         return name
 
-    def on_hand(self, key: str, data: bytes, arrived: float) -> None:
+    def _admit(self, key: str, data: bytes, kind: str, chunk: str, decode):
+        """Count an input, parse its key, decode it and find its subject: ``(subject, msg)``, or
+        None once the refusal is counted and reported."""
         self.samples += 1
-        name = self._subject_name(key, HAND, "hand")
+        name = self._subject_name(key, kind, chunk)
         if name is None:
-            self._refuse("invalid-key", key, None, "not a {prefix}/{subject}/hand key")
-            return
-        msg = m.decode_hand(data)
+            self._refuse("invalid-key", key, None, f"not a {{prefix}}/{{subject}}/{chunk} key")
+            return None
+        msg = decode(data)
         if isinstance(msg, m.DecodeError):
             self._refuse(msg.reason, key, msg.field, msg.message, malformed=True)
-            return
+            return None
         subject = self._subject(name, key)
-        if subject is None:
+        return None if subject is None else (subject, msg)
+
+    def on_hand(self, key: str, data: bytes, arrived: float) -> None:
+        admitted = self._admit(key, data, HAND, "hand", m.decode_hand)
+        if admitted is None:
             return
+        subject, msg = admitted
         if subject.posterior is None:
             self._refuse("no-goal-set", key, None, "no goal set for this subject")
             return
@@ -623,18 +630,10 @@ class Runtime:
 
     # -- gaze --------------------------------------------------------------------------------------
     def on_gaze(self, key: str, data: bytes, arrived: float) -> None:
-        self.samples += 1
-        name = self._subject_name(key, GAZE, "gaze")
-        if name is None:
-            self._refuse("invalid-key", key, None, "not a {prefix}/{subject}/gaze key")
+        admitted = self._admit(key, data, GAZE, "gaze", m.decode_gaze)
+        if admitted is None:
             return
-        msg = m.decode_gaze(data)
-        if isinstance(msg, m.DecodeError):
-            self._refuse(msg.reason, key, msg.field, msg.message, malformed=True)
-            return
-        subject = self._subject(name, key)
-        if subject is None:
-            return
+        subject, msg = admitted
         order = self._ordered(subject.gaze_clock, msg.t, msg.seq, key)
         if order is None:
             return
