@@ -282,14 +282,3 @@ def run(args: argparse.Namespace) -> int:
                 recorder.close()
         finally:
             session.close()
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="intentd view",
-                                     description="record the daemon's topics into a rerun recording")
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

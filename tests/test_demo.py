@@ -25,7 +25,7 @@ from intentd.tools.demo import (Collected, SUBJECT, landed_goal, sample_at_fract
                                      summarise)
 from intentd.sim_bridge.handover import HandoverConfig
 
-DEMO = [sys.executable, "-m", "intentd.tools.demo"]
+DEMO = [sys.executable, "-m", "intentd.tools.cli", "demo"]
 
 
 def alive(pid: int) -> bool:
