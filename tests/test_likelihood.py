@@ -6,8 +6,8 @@ import pytest
 from conftest import random_psd
 from intentd.daemon.estimation import states_from_positions
 from intentd.daemon.model.likelihood import (
-    ReachBatch, accumulate_expected_features, batch_gradient, batch_logliks, expected_features, goal_objective,
-    loglik_policy_product, loglik_value_difference, trajectory_objective,
+    ReachBatch, accumulate_expected_features, batch_logliks, expected_features, goal_objective,
+    loglik_policy_product, loglik_value_difference, terms_gradient, trajectory_objective,
 )
 from intentd.daemon.model.lqr import dynamics, goal_states, soft_riccati
 
@@ -121,7 +121,7 @@ def test_trajectory_loglik_gradient_finite_differences(rng, setup, partial):
 
     cache = soft_riccati(A, B, M, Mf, 20)
     _, parts = batch_logliks(cache, M, batch, ep, n, goals, batch.length)
-    dM, dMf = batch_gradient(cache, batch, parts, np.ones(len(ep)))
+    dM, dMf = terms_gradient(cache, batch, parts, np.ones(len(ep)))
     assert _fd_check(lambda X: ll(X, Mf), dM, M, rng) <= 1e-4
     assert _fd_check(lambda X: ll(M, X), dMf, Mf, rng) <= 1e-4
 

@@ -210,13 +210,19 @@ def terms_logliks(cache: RiccatiCache, M: np.ndarray, t: SampleTerms) -> np.ndar
     return -cost + v_last - v_first
 
 
-def terms_gradient(cache: RiccatiCache, batch: "ReachBatch", t: SampleTerms, coef: np.ndarray):
-    """``sum_i coef_i * d log P_i / d(M, Mf)`` (Lemma 3.1), one pass for all expectations."""
+def observed_feature_sum(batch: "ReachBatch", t: SampleTerms, coef: np.ndarray) -> np.ndarray:
+    """``sum_i coef_i F_obs,i`` (Gaurav eq. 9) from the goal-free prefix sums: with
+    ``w = w0 - e_g``, ``sum w w^T = S2 - S1 e_g^T - e_g S1^T + n e_g e_g^T``."""
     w_rows = np.bincount(t.rows, weights=coef, minlength=len(batch.prefix_ww))
     used = np.nonzero(w_rows)[0]
     F = np.tensordot(w_rows[used], batch.prefix_ww[used], axes=1)
     cross = (coef[:, None] * t.w).T @ t.eg
-    F = F - cross - cross.T + ((coef * t.transitions)[:, None] * t.eg).T @ t.eg
+    return F - cross - cross.T + ((coef * t.transitions)[:, None] * t.eg).T @ t.eg
+
+
+def terms_gradient(cache: RiccatiCache, batch: "ReachBatch", t: SampleTerms, coef: np.ndarray):
+    """``sum_i coef_i * d log P_i / d(M, Mf)`` (Lemma 3.1), one pass for all expectations."""
+    F = observed_feature_sum(batch, t, coef)
     order, k_unique, starts, zz_sorted, k = t.injection
     w = np.concatenate([-coef, coef])
     Z = np.add.reduceat(w[order][:, None] * zz_sorted, starts, axis=0).reshape(-1, N_STATE, N_STATE)
@@ -269,10 +275,6 @@ def batch_logliks(cache: RiccatiCache, M: np.ndarray, batch: "ReachBatch", episo
     """Log-likelihoods of samples built on the fly: ``(loglik (N,), terms)``."""
     terms = SampleTerms.build(batch, episode, n_obs, goals, T)
     return terms_logliks(cache, M, terms), terms
-
-
-def batch_gradient(cache: RiccatiCache, batch: "ReachBatch", terms: SampleTerms, coef: np.ndarray):
-    return terms_gradient(cache, batch, terms, coef)
 
 
 def softmax_masked(logits: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -394,11 +396,7 @@ def goal_objective_hypotheses(cache: RiccatiCache, M: np.ndarray, batch: ReachBa
     with np.errstate(invalid="ignore"):
         p_h = np.where(valid, w_h / np.sum(w_h, axis=1, keepdims=True), 0.0)
     c_ih = coef[:, None] * p_h
-    w_rows = np.bincount(t.rows, weights=coef, minlength=len(batch.prefix_ww))
-    used = np.nonzero(w_rows)[0]
-    Fo = np.tensordot(w_rows[used], batch.prefix_ww[used], axes=1)
-    cross = (coef[:, None] * t.w).T @ t.eg
-    Fo = Fo - cross - cross.T + ((coef * t.transitions)[:, None] * t.eg).T @ t.eg
+    Fo = observed_feature_sum(batch, t, coef)
     K1 = len(cache.P)
     N = len(coef)
     rows = np.repeat(np.arange(N), len(lengths))
