@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import struct
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, ClassVar, Mapping, Sequence, Union
@@ -50,6 +51,7 @@ __all__ = [
     "GoalSetMsg",
     "Forecast",
     "Prediction",
+    "PredictionTemplate",
     "Belief",
     "Status",
     "ErrorReport",
@@ -1159,7 +1161,37 @@ def encode_hand(message: HandSample) -> bytes:
 
 
 def decode_hand(data: bytes) -> HandSample | DecodeError:
+    """A hand sample, or the reason it is refused. The common sample -- ``v``, ``kind``, ``t``,
+    ``seq``, ``p`` and perhaps ``reach``, as floats, an integer and a string -- is checked in a
+    few comparisons; anything else (landmarks, integers for floats, any doubt) takes the general
+    path, which gives the same sample or names the problem. Both give equal results (tested)."""
+    if type(data) is bytes and len(data) <= _HAND_FAST_MAX_BYTES:
+        try:
+            obj = msgpack.unpackb(data, raw=False, strict_map_key=False, use_list=True, ext_hook=_Ext)
+        except Exception:
+            obj = None
+        if type(obj) is dict and (obj.keys() == _HAND_FAST_KEYS or obj.keys() == _HAND_FAST_KEYS_REACH):
+            t, seq, p, reach = obj["t"], obj["seq"], obj["p"], obj.get("reach")
+            v = obj["v"]
+            if (type(v) is int and v == SCHEMA_VERSION and obj["kind"] == "hand"
+                    and type(t) is float and 0.0 <= t <= MAX_TIME_S
+                    and type(seq) is int and 0 <= seq <= MAX_SEQ
+                    and type(p) is list and len(p) == 3
+                    and (reach is None or (type(reach) is str and reach in HAND_REACH))):
+                x, y, z = p
+                bound = MAX_ABS_POSITION_M
+                if (type(x) is float and type(y) is float and type(z) is float
+                        and -bound <= x <= bound and -bound <= y <= bound and -bound <= z <= bound):
+                    sample = object.__new__(HandSample)
+                    sample.__dict__.update(t=t, seq=seq, p=(x, y, z), landmarks=None, conf=None, frame=None,
+                                           reach=reach)
+                    return sample
     return _decode(HandSample, data)
+
+
+_HAND_FAST_KEYS = frozenset(("v", "kind", "t", "seq", "p"))
+_HAND_FAST_KEYS_REACH = _HAND_FAST_KEYS | {"reach"}
+_HAND_FAST_MAX_BYTES = 256  # a sample with p is ~60 bytes; larger ones take the general path
 
 
 def encode_gaze(message: GazeSample) -> bytes:
@@ -1208,6 +1240,72 @@ def encode_prediction_fast(message: Prediction, *, dtype: str = "f8") -> bytes:
             "too-large", None, f"{len(payload)} bytes; the limit for prediction is {MAX_BYTES['prediction']}"
         )
     return payload
+
+
+class PredictionTemplate:
+    """A prediction encoded once, with its five per-sample fields left open.
+
+    A producer answers many samples with the same belief: ``subject``, ``goal_set``, ``ids``,
+    ``prob``, ``map``, ``entropy``, ``state`` and ``forecast`` change only when the belief does,
+    while ``t`` and ``seq`` (the sample answered), ``proc_us``, ``overrun`` and ``stamp`` change with
+    every sample. A msgpack map is its header followed by its key-value pairs in order, so the
+    payload is the constant bytes with the five values packed in between::
+
+        template = PredictionTemplate(prediction)
+        template.encode(t=..., seq=..., proc_us=..., overrun=..., stamp=...)
+            == encode_prediction(dataclasses.replace(prediction, t=..., seq=..., ...))
+
+    byte for byte (tested). ``encode`` checks its five values as the constructor would (ranges
+    and types, ``MessageError`` otherwise) at the cost of a few comparisons.
+    """
+
+    __slots__ = ("message", "_head", "_middle", "_size")
+
+    _F64 = struct.Struct(">Bd")  # msgpack float 64: 0xcb and the big-endian double
+
+    def __init__(self, message: Prediction, *, dtype: str = "f8"):
+        if type(message) is not Prediction:
+            raise TypeError(f"expected a Prediction, got {type(message).__name__}")
+        if dtype not in ARRAY_DTYPES:
+            raise ValueError(f"dtype must be one of {list(ARRAY_DTYPES)}")
+        self.message = message
+        pack = msgpack.Packer(use_bin_type=True).pack
+        middle = {"subject": message.subject, "goal_set": message.goal_set, "ids": message.ids,
+                  "prob": message.__dict__.get("_prob_list") or message.prob.tolist(), "map": message.map,
+                  "entropy": message.entropy, "state": message.state}
+        if message.forecast is not None:
+            middle["forecast"] = message.forecast._fast_wire(dtype)
+        header = msgpack.Packer().pack_map_header(len(middle) + 7)
+        self._head = header + pack("v") + pack(SCHEMA_VERSION) + pack("kind") + pack(Prediction.KIND) + pack("t")
+        self._middle = b"".join(pack(k) + pack(v) for k, v in middle.items()) + pack("proc_us")
+        # the longest payload: 9-byte floats, a 9-byte sequence number, a 1-byte bool
+        self._size = len(self._head) + len(self._middle) + 9 + 4 + 9 + 9 + 8 + 1 + 6 + 9
+        if self._size > MAX_BYTES["prediction"]:
+            raise MessageError(
+                "too-large", None, f"{self._size} bytes; the limit for prediction is {MAX_BYTES['prediction']}"
+            )
+
+    def encode(self, *, t: float, seq: int, proc_us: float, overrun: bool, stamp: float) -> bytes:
+        """The payload of this prediction answering sample ``(t, seq)`` (see the class doc)."""
+        # the common case in two comparisons (NaN fails them); anything else through the checks
+        if type(t) is not float or not 0.0 <= t <= MAX_TIME_S:
+            t = _time(t, "t")
+        if type(stamp) is not float or not 0.0 <= stamp <= MAX_TIME_S:
+            stamp = _time(stamp, "stamp")
+        if type(proc_us) is not float or not 0.0 <= proc_us <= MAX_PROC_US:
+            proc_us = _real(proc_us, "proc_us", 0.0, MAX_PROC_US)
+        if type(seq) is not int or not 0 <= seq <= MAX_SEQ:
+            seq = _uint(seq, "seq")
+        if type(overrun) is not bool:
+            overrun = _bool(overrun, "overrun")
+        f64 = self._F64.pack
+        return b"".join((self._head, f64(0xCB, t), _SEQ_KEY, msgpack.packb(seq), self._middle, f64(0xCB, proc_us),
+                         _OVERRUN_TRUE if overrun else _OVERRUN_FALSE, f64(0xCB, stamp)))
+
+
+_SEQ_KEY = msgpack.packb("seq")
+_OVERRUN_TRUE = msgpack.packb("overrun") + msgpack.packb(True) + msgpack.packb("stamp")
+_OVERRUN_FALSE = msgpack.packb("overrun") + msgpack.packb(False) + msgpack.packb("stamp")
 
 
 def encode_belief(message: Belief, *, dtype: str = "f8") -> bytes:

@@ -552,6 +552,42 @@ def test_fast_encoder_writes_the_bytes_of_the_validated_encoder(G, S, cov, seed)
         m.encode_prediction_fast(pred, dtype="f2")
 
 
+@pytest.mark.parametrize("G, S, cov, seed", [(1, 1, False, 0), (4, 6, True, 1), (10, 30, False, 2), (37, 3, True, 3)])
+def test_prediction_template_writes_the_bytes_of_the_validated_encoder(G, S, cov, seed):
+    """Answers built from one template equal the validated encoding of the same prediction with
+    the five per-sample fields replaced, byte for byte, over the edges of their ranges."""
+    import dataclasses
+
+    rng = np.random.default_rng(seed)
+    per_sample = [dict(t=0.0, seq=0, proc_us=0.0, overrun=False, stamp=0.0),
+                  dict(t=m.MAX_TIME_S, seq=m.MAX_SEQ, proc_us=m.MAX_PROC_US, overrun=True, stamp=m.MAX_TIME_S),
+                  dict(t=5, seq=127, proc_us=3, overrun=False, stamp=7),  # integers where floats go
+                  *[dict(t=float(rng.uniform(0, 1e6)), seq=int(rng.integers(0, 2**40)), proc_us=float(rng.uniform(0, 5e3)),
+                         overrun=bool(rng.integers(2)), stamp=float(rng.uniform(0, 2e9))) for _ in range(20)]]
+    for pred in (make_prediction(G=G, S=S, cov=cov, seed=seed),
+                 make_prediction(G=G, S=S, seed=seed, forecast=None, state="idle")):
+        for dtype in ("f8", "f4"):
+            template = m.PredictionTemplate(pred, dtype=dtype)
+            for fields in per_sample:
+                expected = m.encode_prediction(dataclasses.replace(pred, **fields), dtype=dtype)
+                assert template.encode(**fields) == expected
+
+
+@pytest.mark.parametrize("field, value, reason", [
+    ("t", math.nan, "not-finite"), ("t", -1.0, "out-of-range"), ("t", "1", "bad-type"),
+    ("stamp", math.inf, "not-finite"), ("proc_us", 2e9, "out-of-range"), ("seq", -1, "out-of-range"),
+    ("seq", 2**64, "out-of-range"), ("seq", 1.0, "bad-type"), ("seq", True, "bad-type"), ("overrun", 1, "bad-type"),
+])
+def test_prediction_template_checks_the_per_sample_fields(field, value, reason):
+    template = m.PredictionTemplate(make_prediction())
+    fields = dict(t=1.0, seq=1, proc_us=1.0, overrun=False, stamp=1.0) | {field: value}
+    with pytest.raises(m.MessageError) as err:
+        template.encode(**fields)
+    assert (err.value.reason, err.value.field) == (reason, field)
+    with pytest.raises(TypeError):
+        m.PredictionTemplate(make_prediction(cls=m.Belief))
+
+
 def test_trusted_prediction_equals_the_validated_one_and_derives_map_and_entropy():
     for seed in range(20):
         rng = np.random.default_rng(seed)

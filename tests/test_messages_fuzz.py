@@ -104,9 +104,9 @@ def paths(wire: dict, prefix=()) -> list[list[str]]:
     return found
 
 
-def right_header_random_fields(kind: str):
+def right_header_random_fields(kind: str, wire: dict | None = None):
     """Maps that pass the header check, each known field kept, dropped or replaced by anything."""
-    wire = VALID_WIRE[kind]
+    wire = VALID_WIRE[kind] if wire is None else wire
     fields = [key for key in wire if key not in ("v", "kind")]
     actions = st.lists(st.one_of(st.just("keep"), st.just(DROP), msgpack_objects),
                        min_size=len(fields), max_size=len(fields))
@@ -123,17 +123,17 @@ def right_header_random_fields(kind: str):
     return actions.map(build)
 
 
-def structural_mutation(kind: str):
+def structural_mutation(kind: str, wire: dict | None = None):
     """One field anywhere in the tree (array-map parts included) dropped or replaced by anything."""
-    wire = VALID_WIRE[kind]
+    wire = VALID_WIRE[kind] if wire is None else wire
     return st.tuples(st.sampled_from(paths(wire)), st.one_of(st.just(DROP), msgpack_objects)).map(
         lambda pv: msgpack.packb(mutate_wire(wire, *pv), use_bin_type=True)
     )
 
 
-def byte_mutation(kind: str):
+def byte_mutation(kind: str, message=None):
     """Flipped, inserted and deleted bytes in a valid payload."""
-    original = m.encode(VALID[kind])
+    original = m.encode(VALID[kind] if message is None else message)
 
     def apply(edits):
         data = bytearray(original)
@@ -187,3 +187,61 @@ def test_nan_payloads_never_pass():
             if isinstance(leaf, float) and path[-1] not in ("v",):
                 result = m.DECODERS[kind](msgpack.packb(mutate_wire(wire, path, math.nan)))
                 assert isinstance(result, m.DecodeError) and result.reason == "not-finite", (kind, path, result)
+
+
+# --- the hand decoder's fast path --------------------------------------------------------------
+
+# the shape the fast path takes (v, kind, t, seq, p, reach), and neighbours it must hand over
+FAST_HAND = m.HandSample(t=1.0, seq=1, p=(0.1, 0.2, 0.3), reach="start")
+FAST_HAND_WIRE = msgpack.unpackb(m.encode(FAST_HAND))
+near_numbers = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-(2**63), 2**64 - 1), st.booleans(), st.none(),
+    st.sampled_from([-0.0, 100.0, -100.0, 100.00000000000001, 1e11, 1e11 * (1 + 1e-16), 2.0**64, 5e-324]),
+)
+
+
+def fast_hand_neighbours():
+    """The fast path's shape with its numbers and reach replaced by near misses of every type."""
+    def build(values):
+        t, seq, x, y, z, reach, drop_reach = values
+        wire = dict(FAST_HAND_WIRE, t=t, seq=seq, p=[x, y, z], reach=reach)
+        if drop_reach:
+            del wire["reach"]
+        return msgpack.packb(wire, use_bin_type=True)
+
+    reach = st.one_of(st.sampled_from(["start", "end", "START", "", None]), st.binary(max_size=5), st.integers())
+    return st.tuples(near_numbers, near_numbers, near_numbers, near_numbers, near_numbers, reach,
+                     st.booleans()).map(build)
+
+
+def test_the_fast_hand_seed_takes_the_fast_path():
+    """A sample of the fast path's shape is built without the dataclass constructor (else the
+    equality test below compares the general path with itself)."""
+    data = m.encode(FAST_HAND)
+    calls = []
+    original = m.HandSample.__post_init__
+    m.HandSample.__post_init__ = lambda self: calls.append(1) or original(self)
+    try:
+        assert m.decode_hand(data) == FAST_HAND
+        assert calls == []
+        assert m._decode(m.HandSample, data) == FAST_HAND and calls == [1]
+    finally:
+        m.HandSample.__post_init__ = original
+
+
+def test_fast_hand_decoder_equals_the_general_one():
+    """Whatever the payload, ``decode_hand`` gives what the general decoder gives: the same
+    sample, or the same refusal (reason, field and message)."""
+
+    @FUZZ
+    @given(data=st.one_of(fast_hand_neighbours(), structural_mutation("hand", FAST_HAND_WIRE),
+                          right_header_random_fields("hand", FAST_HAND_WIRE), byte_mutation("hand", FAST_HAND),
+                          payloads("hand")))
+    def fuzz(data):
+        fast, general = m.decode_hand(data), m._decode(m.HandSample, data)
+        assert fast == general
+        assert type(fast) is type(general)
+        if isinstance(fast, m.HandSample):
+            assert all(type(c) is float for c in fast.p)
+
+    fuzz()
