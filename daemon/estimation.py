@@ -64,6 +64,20 @@ def _alpha(cutoff_hz: float, dt: float) -> float:
     return 1.0 / (1.0 + tau / dt)
 
 
+Vec3 = tuple[float, float, float]
+
+
+def _as_vec3(p) -> Vec3:
+    """A point as three Python floats (the daemon passes tuples already; tools pass array rows)."""
+    if type(p) is tuple and len(p) == 3:
+        return p
+    return tuple(np.asarray(p, dtype=float).reshape(3).tolist())
+
+
+# Steps 1-3 run once per hand sample on 3-vectors: scalar float arithmetic, where numpy would
+# spend a microsecond of call overhead on each of some twenty tiny operations.
+
+
 class OneEuroFilter:
     """Causal One Euro filter on 3D points sampled every ``dt`` (shared cutoff from the speed)."""
 
@@ -74,20 +88,27 @@ class OneEuroFilter:
         self.reset()
 
     def reset(self) -> None:
-        self._x: np.ndarray | None = None
-        self._dx = np.zeros(3)
+        self._x: Vec3 | None = None
+        self._dx: Vec3 = (0.0, 0.0, 0.0)
 
-    def step(self, p: np.ndarray) -> np.ndarray:
+    def step(self, p: Vec3) -> Vec3:
+        """``dx = (p - x) / dt`` low-passed at ``d_cutoff``; ``x <- a p + (1 - a) x`` with the
+        cutoff ``min_cutoff + beta |dx|`` (Casiez et al. 2012)."""
         if self._x is None:
-            self._x = np.array(p, dtype=float)
-            return self._x.copy()
-        s = self.settings
-        dx = (p - self._x) / self.dt
-        self._dx = self._alpha_d * dx + (1.0 - self._alpha_d) * self._dx
-        cutoff = s.min_cutoff_hz + s.beta * float(np.sqrt(self._dx @ self._dx))
-        a = _alpha(cutoff, self.dt)
-        self._x = a * p + (1.0 - a) * self._x
-        return self._x.copy()
+            self._x = p
+            return p
+        s, dt, ad = self.settings, self.dt, self._alpha_d
+        x0, x1, x2 = self._x
+        p0, p1, p2 = p
+        e0, e1, e2 = self._dx
+        e0 = ad * ((p0 - x0) / dt) + (1.0 - ad) * e0
+        e1 = ad * ((p1 - x1) / dt) + (1.0 - ad) * e1
+        e2 = ad * ((p2 - x2) / dt) + (1.0 - ad) * e2
+        self._dx = (e0, e1, e2)
+        a = _alpha(s.min_cutoff_hz + s.beta * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2), dt)
+        b = 1.0 - a
+        self._x = x = (a * p0 + b * x0, a * p1 + b * x1, a * p2 + b * x2)
+        return x
 
 
 class HandTrack:
@@ -109,9 +130,9 @@ class HandTrack:
         self._t0 = None
         self._k = 0  # next grid index due
         self._last_t = None
-        self._last_p = None
-        self._p_prev = None
-        self._v_prev = np.zeros(3)
+        self._last_p: Vec3 | None = None
+        self._p_prev: Vec3 | None = None
+        self._v_prev: Vec3 = (0.0, 0.0, 0.0)
         if self._filter is not None:
             self._filter.reset()
 
@@ -128,26 +149,24 @@ class HandTrack:
     def last_time(self) -> float | None:
         return self._last_t
 
-    def _state(self, p_raw: np.ndarray) -> np.ndarray:
+    def _state(self, p_raw: Vec3) -> np.ndarray:
+        """``x_k = [p_k, v_k, a_k, 1]`` with ``v_k = (p_k - p_{k-1}) / dt``, ``a_k = (v_k - v_{k-1}) / dt``
+        and ``v_0 = a_0 = 0``."""
         p = self._filter.step(p_raw) if self._filter is not None else p_raw
         if self._p_prev is None:
-            v = np.zeros(3)
-            a = np.zeros(3)
+            v = a = (0.0, 0.0, 0.0)
         else:
-            v = (p - self._p_prev) / self.dt
-            a = (v - self._v_prev) / self.dt
+            dt = self.dt
+            q, w = self._p_prev, self._v_prev
+            v = ((p[0] - q[0]) / dt, (p[1] - q[1]) / dt, (p[2] - q[2]) / dt)
+            a = ((v[0] - w[0]) / dt, (v[1] - w[1]) / dt, (v[2] - w[2]) / dt)
         self._p_prev = p
         self._v_prev = v
-        x = np.empty(N_STATE)
-        x[0:3] = p
-        x[3:6] = v
-        x[6:9] = a
-        x[9] = 1.0
-        return x
+        return np.array((*p, *v, *a, 1.0))
 
     def push(self, t: float, p) -> list[tuple[float, np.ndarray]]:
         """Add a sample; samples must come in increasing time (the caller drops the others)."""
-        p = np.asarray(p, dtype=float)
+        p = _as_vec3(p)
         out: list[tuple[float, np.ndarray]] = []
         if self._t0 is None:
             self._t0 = float(t)
@@ -157,14 +176,15 @@ class HandTrack:
             return out
         if not t > self._last_t:
             raise ValueError(f"sample time {t} is not after the previous one {self._last_t}")
-        t_prev, p_prev = self._last_t, self._last_p
+        t_prev, (q0, q1, q2) = self._last_t, self._last_p
+        p0, p1, p2 = p
         span = t - t_prev
         while True:
             tk = self._t0 + self._k * self.dt
             if tk > t:
                 break
             w = (tk - t_prev) / span
-            out.append((tk, self._state(p_prev + w * (p - p_prev))))
+            out.append((tk, self._state((q0 + w * (p0 - q0), q1 + w * (p1 - q1), q2 + w * (p2 - q2)))))
             self._k += 1
         self._last_t, self._last_p = float(t), p
         return out

@@ -24,6 +24,7 @@ so a replayed episode is one reach from its first sample to its last.
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -72,13 +73,13 @@ class ReachDetector:
         """Back to rest with no history (``forget_markers`` also returns to speed detection)."""
         self.state = REST
         self.speed = 0.0
-        self._window: deque[tuple[float, np.ndarray]] = deque()
+        self._window: deque[tuple[float, tuple[float, float, float]]] = deque()
         self._crossed_at: float | None = None  # time the current above/below-threshold run began
         self._onset_candidate: float | None = None
         if forget_markers:
             self.markers = False
 
-    def _speed(self, t: float, p: np.ndarray) -> float:
+    def _speed(self, t: float, p: tuple[float, float, float]) -> float:
         window = self._window
         window.append((t, p))
         # keep one sample at or before t - w, so the span covers the whole window
@@ -87,12 +88,14 @@ class ReachDetector:
         t0, p0 = window[0]
         if t <= t0:
             return 0.0
-        d = p - p0
-        return float(np.sqrt(d @ d)) / (t - t0)
+        # scalar arithmetic on a 3-vector: a few C calls where numpy would make a dozen
+        return math.dist(p, p0) / (t - t0)
 
     def update(self, t: float, p, marker: str | None = None) -> ReachEvent | None:
+        """One hand sample: time (s) and position (3 floats, m), with the sample's reach marker."""
         t = float(t)
-        p = np.asarray(p, dtype=float)
+        if type(p) is not tuple:
+            p = tuple(np.asarray(p, dtype=float).reshape(3).tolist())
         if marker is not None:
             if marker not in ("start", "end"):
                 raise ValueError(f"reach marker must be 'start' or 'end', got {marker!r}")

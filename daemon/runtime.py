@@ -217,6 +217,11 @@ class Subject:
     # the goal set whose names and ids passed the validating Prediction constructor for this
     # subject: from then on its predictions are built with Prediction.trusted
     checked_goal_set: GoalSetState | None = None
+    forecast_weights: list | None = None  # the posterior last_forecast's mixture was weighted with
+    # the encoded prediction of the current belief, and the (goal set, state, forecast, prob)
+    # it encodes: answers re-use it while those stay the same
+    template: m.PredictionTemplate | None = None
+    template_for: tuple | None = None
     external_prior: bool = False  # whether a gaze prior is set on the posterior (set_prior)
     last_proc_us: float = 0.0
     last_overrun: bool = False
@@ -244,7 +249,7 @@ class Runtime:
         self.gaps = 0
         self.out_of_order = 0
         self.errors: dict[str, int] = {}
-        self.extra = {"accepted": 0, "refused": 0, "forecasts": 0, "forecasts_reused": 0, "forecasts_skipped": 0, "reaches": 0,
+        self.extra = {"accepted": 0, "refused": 0, "forecasts": 0, "forecasts_reused": 0, "forecasts_skipped": 0, "answers_reused": 0, "reaches": 0,
                       "rest_resets": 0, "stale_gaze": 0, "goal_set_changes": 0, "queries": 0,
                       "ticks": 0, "late_ticks": 0, "reloads": 0, "forgotten_subjects": 0}
         self.inbox_drops = lambda: 0  # set by the loop owner (Inbox.dropped)
@@ -438,9 +443,9 @@ class Runtime:
             self._end_reach(subject, publish=subject.reaching)
             subject.detector.reset()
             subject.rest.clear()
-        point = np.asarray(msg.point, dtype=float)
+        point = msg.point  # three floats, validated by the decoder
         if self.calibration is not None:
-            point = self.calibration.apply(point)
+            point = tuple(self.calibration.apply(point).tolist())
         try:
             event = subject.detector.update(msg.t, point, msg.reach)
         except ValueError as exc:  # the detector refuses nothing the decoder admits; belt and braces
@@ -526,20 +531,27 @@ class Runtime:
         """Forecast if the budget allows, then publish the prediction answering the last sample."""
         prob = self._probabilities(subject)
         subject.last_prob = prob
-        subject.last_forecast = None
-        if self.cfg.posterior.forecast and subject.posterior.steps > 0:
+        weights = prob.tolist()
+        if not (self.cfg.posterior.forecast and subject.posterior.steps > 0):
+            subject.last_forecast = None
+        else:
             cache = subject.forecast_cache
             if cache is not None and cache[0] == subject.posterior.steps:
                 # no new grid state since the last forecast: the same per-goal paths (they depend on
-                # the state and the horizon evidence only), re-weighted by the current posterior
-                subject.last_forecast = self._reweighted_forecast(prob, cache)
+                # the state and the horizon evidence only), re-weighted by the current posterior --
+                # or, when the posterior has not moved either, the very same forecast
+                if subject.last_forecast is None or subject.forecast_weights != weights:
+                    subject.last_forecast = self._reweighted_forecast(prob, cache)
+                    subject.forecast_weights = weights
                 self.extra["forecasts_reused"] += 1
             else:
+                subject.last_forecast = None
                 # measured before the forecast: what is left of the budget must hold the forecast's
                 # expected cost (a running mean of its measured cost) and the reserve for publishing
                 start = self.clock()
                 if start - arrived + self.forecast_cost_s <= self.forecast_deadline_s:
                     subject.last_forecast = self._forecast(subject, prob)
+                    subject.forecast_weights = weights
                     cost = min(self.clock() - start, self.budget_s)
                     self.forecast_cost_s += 0.1 * (cost - self.forecast_cost_s)
                     self.extra["forecasts"] += 1
@@ -591,20 +603,31 @@ class Runtime:
             proc_s = self.clock() - arrived
             overrun = proc_s > self.budget_s
             subject.last_proc_us, subject.last_overrun = proc_s * 1e6, overrun
+        forecast = subject.last_forecast if state == "reaching" else None
+        goal_set = subject.goal_set
+        weights = prob.tolist()
         try:
-            if subject.checked_goal_set is subject.goal_set:
-                # names and ids were checked with this goal set; t and seq come from a decoded
-                # sample; prob is checked, map and entropy derived from it (Prediction.trusted)
-                goal_set = subject.goal_set
-                msg = m.Prediction.trusted(
-                    t=t, seq=seq, subject=subject.name, goal_set=goal_set.name, ids=goal_set.ids, prob=prob,
-                    state=state, forecast=subject.last_forecast if state == "reaching" else None,
-                    proc_us=_proc_us(subject.last_proc_us), overrun=subject.last_overrun, stamp=self._wall())
-                payload = m.encode_prediction_fast(msg)
+            template = subject.template
+            if (template is None or subject.template_for[0] is not goal_set or subject.template_for[1] != state
+                    or subject.template_for[2] is not forecast or subject.template_for[3] != weights):
+                # the belief moved: encode its fields once (PredictionTemplate); until it moves
+                # again, an answer costs the five per-sample fields only
+                if subject.checked_goal_set is goal_set:
+                    # names and ids were checked with this goal set; t and seq come from a decoded
+                    # sample; prob is checked, map and entropy derived from it (Prediction.trusted)
+                    msg = m.Prediction.trusted(
+                        t=t, seq=seq, subject=subject.name, goal_set=goal_set.name, ids=goal_set.ids, prob=prob,
+                        state=state, forecast=forecast, proc_us=_proc_us(subject.last_proc_us),
+                        overrun=subject.last_overrun, stamp=self._wall())
+                else:
+                    msg = self._prediction(m.Prediction, subject, prob, state)
+                    subject.checked_goal_set = goal_set
+                template = subject.template = m.PredictionTemplate(msg)
+                subject.template_for = (goal_set, state, forecast, weights)
             else:
-                msg = self._prediction(m.Prediction, subject, prob, state)
-                payload = m.encode_prediction(msg)
-                subject.checked_goal_set = subject.goal_set
+                self.extra["answers_reused"] += 1
+            payload = template.encode(t=t, seq=seq, proc_us=_proc_us(subject.last_proc_us),
+                                      overrun=subject.last_overrun, stamp=self._wall())
         except m.MessageError as exc:
             self._count("internal-error")
             log.error("prediction for %s not encodable: %s", subject.name, exc)

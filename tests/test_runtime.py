@@ -444,6 +444,35 @@ def test_forecast_reuse_between_grid_states_equals_a_fresh_forecast():
         np.testing.assert_allclose(pred.forecast.mixture, fresh.mixture, atol=1e-12, rtol=0)
 
 
+def test_answers_between_grid_states_reuse_the_encoded_belief_and_carry_their_own_sample():
+    """Samples that add no grid state leave the belief as it was: their answers come from the
+    belief's encoded template, and each is still the canonical encoding of a prediction of its
+    own sample (t, seq), equal in everything else to the previous answer."""
+    slow = random_model(seed=2, dt=1 / 30)  # 90 Hz samples: most add no grid state
+    rt, out = runtime(slow, daemon={"budget_ms": 1000.0})
+    raw = []
+    keep = out.publish_prediction
+    out.publish_prediction = lambda subject, payload: (raw.append(payload), keep(subject, payload))
+    t, p = reach_episode(GOALS3[2])
+    feed(rt, "w", t, p, seq0=500)
+    assert rt.extra["answers_reused"] > len(t) // 2
+    preds = [x for _, x in out.predictions]
+    assert [x.seq for x in preds] == list(range(500, 500 + len(t)))
+    np.testing.assert_array_equal([x.t for x in preds], t)
+    for payload, pred in zip(raw, preds):
+        assert m.encode_prediction(pred) == payload  # canonical bytes
+    from intentd.daemon.estimation import track_episode
+
+    _, _, due = track_episode(t, p, slow.dt)
+    same = [i for i in range(1, len(t)) if due[i] == due[i - 1]]
+    assert len(same) > len(t) // 2
+    for i in same:  # the same belief: only the per-sample fields differ
+        a, b = preds[i - 1], preds[i]
+        np.testing.assert_array_equal(a.prob, b.prob)
+        np.testing.assert_array_equal(a.forecast.mixture, b.forecast.mixture)
+        assert (a.map, a.entropy, a.state) == (b.map, b.entropy, b.state)
+
+
 def test_inbox_signal_wakes_a_waiting_loop_and_is_consumed():
     import threading
 
