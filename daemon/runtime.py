@@ -496,7 +496,8 @@ class Runtime:
     def _absorb(self, subject: Subject, t: float, point: np.ndarray, seq: int) -> None:
         """Resample, smooth, differentiate (HandTrack) and update the posterior per grid state."""
         post = subject.posterior
-        self._apply_gaze_prior(subject, t)
+        if subject.gaze_fresh or subject.external_prior:
+            self._apply_gaze_prior(subject, t)
         for _, x in subject.track.push(t, point):
             post.update(x)
             subject.states.append(x)
@@ -529,7 +530,7 @@ class Runtime:
 
     def _answer(self, subject: Subject, arrived: float) -> None:
         """Forecast if the budget allows, then publish the prediction answering the last sample."""
-        prob = self._probabilities(subject)
+        prob = subject.posterior.probabilities if subject.switch is None else self._probabilities(subject)
         subject.last_prob = prob
         weights = prob.tolist()
         if not (self.cfg.posterior.forecast and subject.posterior.steps > 0):
@@ -559,7 +560,7 @@ class Runtime:
                     self.extra["forecasts_skipped"] += 1
                     # forget a slow spell (a first call, a noisy neighbour) so forecasts resume
                     self.forecast_cost_s *= 0.98
-        self._publish(subject, state="reaching", arrived=arrived)
+        self._publish(subject, state="reaching", arrived=arrived, weights=weights)
 
     def _forecast(self, subject: Subject, prob: np.ndarray) -> m.Forecast | None:
         steps = self.cfg.posterior.forecast_steps
@@ -592,7 +593,10 @@ class Runtime:
             log.debug("forecast dropped: %s", exc)
             return None
 
-    def _publish(self, subject: Subject, state: str, arrived: float | None = None) -> None:
+    def _publish(self, subject: Subject, state: str, arrived: float | None = None,
+                 weights: list | None = None) -> None:
+        """Publish the subject's current belief answering its last sample (``weights``: the
+        belief's probabilities as a list, when the caller has them)."""
         t, seq = subject.last_sample
         if state == "idle" or subject.last_prob is None:
             G = len(subject.goal_set.ids)
@@ -605,7 +609,8 @@ class Runtime:
             subject.last_proc_us, subject.last_overrun = proc_s * 1e6, overrun
         forecast = subject.last_forecast if state == "reaching" else None
         goal_set = subject.goal_set
-        weights = prob.tolist()
+        if weights is None or prob is not subject.last_prob:
+            weights = prob.tolist()
         try:
             template = subject.template
             if (template is None or subject.template_for[0] is not goal_set or subject.template_for[1] != state

@@ -1299,10 +1299,26 @@ class PredictionTemplate:
         if type(overrun) is not bool:
             overrun = _bool(overrun, "overrun")
         f64 = self._F64.pack
-        return b"".join((self._head, f64(0xCB, t), _SEQ_KEY, msgpack.packb(seq), self._middle, f64(0xCB, proc_us),
+        return b"".join((self._head, f64(0xCB, t), _SEQ_KEY, _pack_uint(seq), self._middle, f64(0xCB, proc_us),
                          _OVERRUN_TRUE if overrun else _OVERRUN_FALSE, f64(0xCB, stamp)))
 
 
+def _pack_uint(n: int) -> bytes:
+    """msgpack's smallest encoding of an unsigned integer (as ``msgpack.packb(n)``), without the
+    packer object (and its buffer) that ``packb`` sets up on every call."""
+    if n < 0x80:
+        return _FIXINT[n]
+    if n <= 0xFF:
+        return _U8.pack(0xCC, n)
+    if n <= 0xFFFF:
+        return _U16.pack(0xCD, n)
+    if n <= 0xFFFFFFFF:
+        return _U32.pack(0xCE, n)
+    return _U64.pack(0xCF, n)
+
+
+_FIXINT = tuple(bytes((i,)) for i in range(0x80))
+_U8, _U16, _U32, _U64 = (struct.Struct(f">B{c}") for c in "BHIQ")
 _SEQ_KEY = msgpack.packb("seq")
 _OVERRUN_TRUE = msgpack.packb("overrun") + msgpack.packb(True) + msgpack.packb("stamp")
 _OVERRUN_FALSE = msgpack.packb("overrun") + msgpack.packb(False) + msgpack.packb("stamp")

@@ -562,6 +562,8 @@ def test_prediction_template_writes_the_bytes_of_the_validated_encoder(G, S, cov
     per_sample = [dict(t=0.0, seq=0, proc_us=0.0, overrun=False, stamp=0.0),
                   dict(t=m.MAX_TIME_S, seq=m.MAX_SEQ, proc_us=m.MAX_PROC_US, overrun=True, stamp=m.MAX_TIME_S),
                   dict(t=5, seq=127, proc_us=3, overrun=False, stamp=7),  # integers where floats go
+                  *[dict(t=1.0, seq=n, proc_us=1.0, overrun=False, stamp=1.0)  # each integer width's edges
+                    for n in (128, 255, 256, 2**16 - 1, 2**16, 2**32 - 1, 2**32)],
                   *[dict(t=float(rng.uniform(0, 1e6)), seq=int(rng.integers(0, 2**40)), proc_us=float(rng.uniform(0, 5e3)),
                          overrun=bool(rng.integers(2)), stamp=float(rng.uniform(0, 2e9))) for _ in range(20)]]
     for pred in (make_prediction(G=G, S=S, cov=cov, seed=seed),

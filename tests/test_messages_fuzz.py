@@ -209,7 +209,8 @@ def fast_hand_neighbours():
             del wire["reach"]
         return msgpack.packb(wire, use_bin_type=True)
 
-    reach = st.one_of(st.sampled_from(["start", "end", "START", "", None]), st.binary(max_size=5), st.integers())
+    reach = st.one_of(st.sampled_from(["start", "end", "START", "", None]), st.binary(max_size=5),
+                    st.integers(-(2**63), 2**64 - 1))
     return st.tuples(near_numbers, near_numbers, near_numbers, near_numbers, near_numbers, reach,
                      st.booleans()).map(build)
 
