@@ -11,7 +11,13 @@ every second (``reach: "start"``), so beliefs stay within the model's horizon.
 
 Reported per level: client-measured put -> prediction latency p50/p99/max, the daemon's own
 processing latency p50/p99 (status), overruns, drops, forecasts skipped, samples lost, and the
-daemon process's CPU time per sample (all its threads: Zenoh, callbacks, loop; Linux only).
+server process's CPU time per sample (all its threads: Zenoh, callbacks, loop; Linux only).
+
+Baseline, first (``--no-baseline`` skips it): the same client and levels against the bare relay
+and the queued relay of ``bench e2e``, which do no model work at all. They have no budget to
+overrun; a relay *keeps up* at a level when it answers every sample with a client p99 within
+``P99_KEEPS_UP_US``. The most subjects a relay keeps up with is what the transport, the Python
+binding and the client leave on this machine for any server, the daemon included.
 """
 from __future__ import annotations
 
@@ -37,7 +43,10 @@ from intentd.tools.bench_zenoh import (
     write_bench_config,
 )
 
-LEVELS = (1, 2, 4, 8, 16, 32, 50, 64, 100)
+LEVELS = (1, 2, 4, 8, 16, 24, 32, 40, 50, 64, 100)
+# a relay has no budget to overrun: it keeps up at a level when it answers every sample with a
+# client-measured p99 within this bound (its queue does not grow)
+P99_KEEPS_UP_US = 5000.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=2.0, help="duration of each level (default 2)")
     parser.add_argument("--max-subjects", type=int, default=64, help="largest level tried (default 64)")
     parser.add_argument("--no-forecast", action="store_true", help="serve posteriors only (posterior.forecast = false)")
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="skip the bare relays (the transport's own limit on this machine)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
 
 
@@ -61,15 +72,20 @@ def _status(session, prefix: str, daemon_id: str):
 
 
 def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goals: np.ndarray, t_base: float,
-           daemon_pid: int | None = None) -> dict:
+           server_pid: int | None = None, daemon_id: str | None = "bench") -> dict:
+    """One level: ``subjects`` streams at ``rate`` Hz for ``seconds``. ``daemon_id`` None: the server
+    is a relay (no status to read; it keeps up when it answers everything, p99 within P99_KEEPS_UP_US)."""
     from intentd.protocol import messages as m
 
     names = [f"s{i}" for i in range(subjects)]
     probe = LatencyProbe(session, prefix, names)
     try:
         if not probe.wait_matched():
-            raise RuntimeError("daemon did not subscribe")
-        _status(session, prefix, "bench")  # a round trip: the answer subscription has propagated
+            raise RuntimeError("server did not subscribe")
+        if daemon_id is not None:
+            _status(session, prefix, daemon_id)  # a round trip: the answer subscription has propagated
+        else:
+            time.sleep(0.3)
         per_subject = int(seconds * rate)
         reach_len = int(rate)  # one reach per second
         t, p = reach_samples(reach_len, rate, goals[0])
@@ -80,8 +96,8 @@ def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goa
                 sample = m.HandSample(t=t_base + k / rate + s * 1e-6, seq=k, p=tuple(p[i] + 0.01 * s),
                                       reach="start" if i == 0 else None)
                 payloads.append((name, k, m.encode_hand(sample)))
-        before = _status(session, prefix, "bench")
-        cpu_before = process_cpu_s(daemon_pid) if daemon_pid else None
+        before = _status(session, prefix, daemon_id) if daemon_id is not None else None
+        cpu_before = process_cpu_s(server_pid) if server_pid else None
         total_rate = rate * subjects
         start = time.perf_counter()
         for j, (name, seq, payload) in enumerate(payloads):
@@ -93,38 +109,96 @@ def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goa
         deadline = time.monotonic() + 5
         while probe.lost() and time.monotonic() < deadline:
             time.sleep(0.05)
-        after = _status(session, prefix, "bench")
-        cpu_after = process_cpu_s(daemon_pid) if daemon_pid else None
+        after = _status(session, prefix, daemon_id) if daemon_id is not None else None
+        cpu_after = process_cpu_s(server_pid) if server_pid else None
         lat = percentiles(probe.latencies_us())
     finally:
         probe.close()
+    lost = probe.lost()
+    cpu_us = None
+    if cpu_before is not None and cpu_after is not None:  # all of the server: Zenoh threads, loop, I/O
+        cpu_us = (cpu_after - cpu_before) / len(payloads) * 1e6
+    row = {"subjects": subjects, "samples": len(payloads), "offered_hz": total_rate, "server_cpu_us_per_sample": cpu_us,
+           "achieved_send_hz": len(payloads) / send_s, "latency_us": lat, "lost": lost}
+    if after is None:  # a relay
+        keeps_up = lost == 0 and lat["p99"] <= P99_KEEPS_UP_US
+        return row | {"overruns": None, "drops": None, "forecasts_skipped": None, "overrun_rate": 0.0,
+                      "sustained": keeps_up, "sustained_1pct": keeps_up}
     overruns = after.overruns - before.overruns
     drops = after.drops - before.drops
     skipped = after.model.get("runtime.forecasts_skipped", 0) - before.model.get("runtime.forecasts_skipped", 0)
-    lost = probe.lost()
-    cpu_us = None
-    if cpu_before is not None and cpu_after is not None:  # all of the daemon: Zenoh threads, loop, I/O
-        cpu_us = (cpu_after - cpu_before) / len(payloads) * 1e6
-    return {"subjects": subjects, "samples": len(payloads), "offered_hz": total_rate, "daemon_cpu_us_per_sample": cpu_us,
-            "achieved_send_hz": len(payloads) / send_s, "latency_us": lat,
-            "daemon_latency_us": after.latency_us, "overruns": overruns, "drops": drops,
-            "forecasts_skipped": skipped, "lost": lost, "overrun_rate": overruns / max(1, len(payloads)),
-            "sustained": overruns == 0 and drops == 0 and lost == 0,
-            "sustained_1pct": overruns <= 0.01 * len(payloads) and drops == 0 and lost == 0}
+    return row | {"daemon_latency_us": after.latency_us, "overruns": overruns, "drops": drops,
+                  "forecasts_skipped": skipped, "overrun_rate": overruns / max(1, len(payloads)),
+                  "sustained": overruns == 0 and drops == 0 and lost == 0,
+                  "sustained_1pct": overruns <= 0.01 * len(payloads) and drops == 0 and lost == 0}
 
 
 def _cpu_text(value: float | None) -> str:
     return "   ?" if value is None else f"{value:4.0f}"
 
 
+def _sweep(session, prefix: str, label: str, goals: np.ndarray, args, t_base: float, server_pid: int | None,
+           daemon_id: str | None) -> tuple[list[dict], float]:
+    """Levels 1, 2, 4, ... for one server until one drops, loses or overruns more than 5%."""
+    # warm-up, not recorded: first calls grow caches and fill the interpreter's caches
+    _level(session, prefix, 2, args.rate, 1.0, goals, t_base, daemon_id=daemon_id)
+    t_base += 11.0
+    rows = []
+    for subjects in [s for s in LEVELS if s <= args.max_subjects]:
+        row = _level(session, prefix, subjects, args.rate, args.seconds, goals, t_base, server_pid, daemon_id)
+        t_base += args.seconds + 10.0
+        row["server"] = label
+        rows.append(row)
+        lat = row["latency_us"]
+        verdict = "ok" if row["sustained"] else ("ok at 1%" if row["sustained_1pct"] else "NOT sustained")
+        if daemon_id is None:
+            counters = f"{'':55}lost {row['lost']:<5}"
+            verdict = "keeps up" if row["sustained"] else "falls behind"
+        else:
+            counters = (f"overruns {row['overruns']:<5} drops {row['drops']:<5} lost {row['lost']:<5} "
+                        f"forecasts skipped {row['forecasts_skipped']:<5}")
+        print(f"{label:<13} S={subjects:<4} p50 {lat['p50']:8.0f} us  p99 {lat['p99']:8.0f} us  {counters} "
+              f"cpu {_cpu_text(row['server_cpu_us_per_sample'])} us/sample  {verdict}", flush=True)
+        # go on past the strict limit while the overrun rate stays small, to show the growth
+        if row["lost"] or (row["drops"] or 0) or row["overrun_rate"] > 0.05 or (daemon_id is None and not row["sustained"]):
+            break
+    return rows, t_base
+
+
+def _best(rows: list[dict], key: str) -> int:
+    """The largest level below which every level was sustained."""
+    best = 0
+    for r in rows:
+        if not r[key]:
+            break
+        best = r["subjects"]
+    return best
+
+
 def run(args: argparse.Namespace) -> int:
     import zenoh
+
+    from intentd.tools.bench_zenoh import RelayProcess
 
     sizes = [int(g) for g in str(args.goals).split(",") if g.strip()]
     work = short_tempdir("intentd-load-")
     model = bench_model_path(work, args.model)
-    results = []
+    results: list[dict] = []
     t_base = 1000.0
+    # the transport's own limit on this machine: the same client against the bare relays
+    baselines = [] if args.no_baseline else [("relay", False), ("queued relay", True)]
+    for label, queued in baselines:
+        endpoint = f"unixsock-stream/{work}/{'queued' if queued else 'relay'}.sock"
+        relay = RelayProcess(work, endpoint, prefix="relay", queued=queued)
+        session = None
+        try:
+            session = zenoh.open(client_config([endpoint]))
+            rows, t_base = _sweep(session, "relay", label, goal_ring(10), args, t_base, relay.proc.pid, None)
+            results += rows
+        finally:
+            if session is not None:
+                session.close()
+            relay.stop()
     for n_goals in sizes:
         goals = goal_ring(n_goals)
         config = write_bench_config(work / f"load-{n_goals}.toml", goals, model)
@@ -138,48 +212,31 @@ def run(args: argparse.Namespace) -> int:
         try:
             daemon.wait_ready()
             session = zenoh.open(client_config([endpoint]))
-            # warm-up, not recorded: first calls grow caches and fill the interpreter's caches
-            _level(session, "load", 2, args.rate, 1.0, goals, t_base)
-            t_base += 11.0
-            for subjects in [s for s in LEVELS if s <= args.max_subjects]:
-                row = _level(session, "load", subjects, args.rate, args.seconds, goals, t_base, daemon.pid)
-                t_base += args.seconds + 10.0
+            rows, t_base = _sweep(session, "load", f"daemon G={n_goals}", goals, args, t_base, daemon.pid, "bench")
+            for row in rows:
                 row["goals"] = n_goals
-                results.append(row)
-                lat = row["latency_us"]
-                print(f"G={n_goals:<4} S={subjects:<4} p50 {lat['p50']:8.0f} us  p99 {lat['p99']:8.0f} us  "
-                      f"overruns {row['overruns']:<5} drops {row['drops']:<5} lost {row['lost']:<5} "
-                      f"forecasts skipped {row['forecasts_skipped']:<5} "
-                      f"daemon cpu {_cpu_text(row['daemon_cpu_us_per_sample'])} us/sample  "
-                      f"{'ok' if row['sustained'] else ('ok at 1%' if row['sustained_1pct'] else 'NOT sustained')}",
-                      flush=True)
-                # go on past the strict limit while the overrun rate stays small, to show the growth
-                if row["drops"] or row["lost"] or row["overrun_rate"] > 0.05:
-                    break
+            results += rows
         finally:
             if session is not None:
                 session.close()
             daemon.stop()
     shutil.rmtree(work, ignore_errors=True)
-    best, best_1pct = {}, {}
-    for n_goals in sizes:
-        rows = [r for r in results if r["goals"] == n_goals]
-        # the largest level below which every level was sustained
-        for key, into in (("sustained", best), ("sustained_1pct", best_1pct)):
-            into[n_goals] = 0
-            for r in rows:
-                if not r[key]:
-                    break
-                into[n_goals] = r["subjects"]
+    servers = [label for label, _ in baselines] + [f"daemon G={g}" for g in sizes]
+    best = {name: _best([r for r in results if r["server"] == name], "sustained") for name in servers}
+    best_1pct = {name: _best([r for r in results if r["server"] == name], "sustained_1pct") for name in servers}
     print()
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"most subjects at {args.rate:g} Hz each (goal: 50 at G=10){' [forecasts off]' if args.no_forecast else ''}:")
-    print(f"  {'G':<5} {'zero overruns, zero drops':>26} {'<= 1% overruns, zero drops':>28}")
-    for n_goals in sizes:
-        print(f"  {n_goals:<5} {best[n_goals]:>26} {best_1pct[n_goals]:>28}")
+    print(f"  {'server':<14} {'zero overruns, zero drops':>26} {'<= 1% overruns, zero drops':>28}")
+    for name in servers:
+        if name in dict(baselines):
+            print(f"  {name:<14} {best[name]:>26}   (keeps up: nothing lost, p99 <= {P99_KEEPS_UP_US / 1e3:g} ms)")
+        else:
+            print(f"  {name:<14} {best[name]:>26} {best_1pct[name]:>28}")
     if args.json:
         Path(args.json).write_text(json.dumps({"rate_hz": args.rate, "seconds_per_level": args.seconds,
                                                "forecast": not args.no_forecast, "model": model,
                                                "levels": results, "max_sustained": best,
-                                               "max_sustained_1pct_overruns": best_1pct}, indent=2))
+                                               "max_sustained_1pct_overruns": best_1pct,
+                                               "relay_keeps_up_p99_us": P99_KEEPS_UP_US}, indent=2))
     return 0

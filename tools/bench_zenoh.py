@@ -1,12 +1,16 @@
 """``intentd bench e2e``: hand-sample-to-prediction latency through the daemon, against a bare relay.
 
-Both servers run in their own processes on loopback unix sockets: the daemon (``intentd run``,
-its model, a G-goal set) and a bare Zenoh relay that decodes each hand sample and republishes it
-with no model (``python -m intentd.tools.bench_zenoh relay``). One client process publishes the same
-payloads at the same rate to both, alternating rounds (relay, daemon, relay, daemon, ...) so both
-see the same machine noise, and measures put -> receipt of the answer for each sequence number.
-The ratio daemon / relay of p50 and p99 is the daemon's overhead over the transport alone; the
-daemon's own share (inbox arrival to publication, from its status) is printed too.
+Three servers run in their own processes on loopback unix sockets: the daemon (``intentd run``,
+its model, a G-goal set); a bare Zenoh relay that decodes each hand sample in its subscriber
+callback and republishes it with no model (``python -m intentd.tools.bench_zenoh relay``); and
+the same relay ``--queued``, which first hands each sample from the Zenoh thread to a loop thread
+through the daemon's own ``Inbox`` (as the daemon must: it never works on a Zenoh thread). One
+client process publishes the same payloads at the same rate to each, alternating rounds (relay,
+queued relay, daemon, relay, ...) so all see the same machine noise, and measures put -> receipt
+of the answer for each sequence number. daemon / relay of p50 and p99 is the daemon's overhead
+over the transport alone (the goal is stated against it); daemon / queued relay is the model's
+own share, the hand-over being part of both. The daemon's own share (inbox arrival to
+publication, from its status) is printed too.
 
 Also what tests and ``bench load`` share: a client session configuration, the daemon
 as a child process with its own sd_notify socket (``DaemonProcess``), and the relay.
@@ -164,9 +168,15 @@ class DaemonProcess:
 
 
 def relay_main(argv: list[str]) -> int:
-    """The bare relay: decode each hand sample, republish its bytes on the prediction key."""
+    """The bare relay: decode each hand sample, republish its bytes on the prediction key.
+
+    ``--queued``: the same, through the daemon's own receiving path -- the subscriber's callback
+    puts the sample into an ``Inbox`` and a loop thread waits on it, pops, decodes and publishes --
+    so the relay pays the daemon's hand-over from the Zenoh thread to its loop, and nothing else.
+    """
     import zenoh
 
+    from intentd.daemon.zenoh_io import HAND, Inbox
     from intentd.protocol import keys
     from intentd.protocol.messages import DecodeError, decode_hand
 
@@ -174,17 +184,24 @@ def relay_main(argv: list[str]) -> int:
     parser.add_argument("--listen", required=True)
     parser.add_argument("--prefix", default="relay")
     parser.add_argument("--ready-file", required=True)
+    parser.add_argument("--queued", action="store_true", help="hand samples over to a loop thread first")
     args = parser.parse_args(argv)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    inbox = Inbox(4096)
+
+    def request_stop(*_):
+        stop.set()
+        inbox.wake()
+
+    signal.signal(signal.SIGTERM, request_stop)
+    signal.signal(signal.SIGINT, request_stop)
+    if args.queued:
+        sys.setswitchinterval(0.0005)  # as the daemon
     session = zenoh.open(client_config([], [args.listen]))
     try:
         publishers: dict[str, object] = {}
 
-        def on_hand(sample):
-            key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
+        def relay(key: str, payload: bytes) -> None:
             subject = keys.parse_subject(args.prefix, key, "hand")
             if subject is None or isinstance(decode_hand(payload), DecodeError):
                 return
@@ -194,20 +211,34 @@ def relay_main(argv: list[str]) -> int:
                     keys.prediction_key(args.prefix, subject), encoding=MSGPACK)
             pub.put(payload)
 
+        if args.queued:
+            def on_hand(sample):
+                inbox.put(HAND, str(sample.key_expr), sample.payload.to_bytes())
+        else:
+            def on_hand(sample):
+                relay(str(sample.key_expr), sample.payload.to_bytes())
+
         session.declare_subscriber(keys.hand_selector(args.prefix),
                                    zenoh.handlers.Callback(on_hand, indirect=False))
         Path(args.ready_file).write_text("ready")
-        stop.wait()
+        while not stop.is_set():
+            if not args.queued:
+                stop.wait()
+                break
+            inbox.wait(0.05)
+            while (item := inbox.pop()) is not None:
+                relay(item.key, item.payload)
     finally:
         session.close()
     return 0
 
 
 class RelayProcess:
-    def __init__(self, workdir: Path, endpoint: str, prefix: str = "relay"):
-        ready = Path(workdir) / "relay.ready"
+    def __init__(self, workdir: Path, endpoint: str, prefix: str = "relay", queued: bool = False):
+        ready = Path(workdir) / f"{prefix}.ready"
         self.proc = subprocess.Popen([sys.executable, "-m", "intentd.tools.bench_zenoh", "relay", "--listen", endpoint,
-                                      "--prefix", prefix, "--ready-file", str(ready)], start_new_session=True)
+                                      "--prefix", prefix, "--ready-file", str(ready), *(["--queued"] if queued else [])],
+                                     start_new_session=True)
         deadline = time.monotonic() + 30
         while not ready.exists():
             if self.proc.poll() is not None or time.monotonic() > deadline:
@@ -393,19 +424,22 @@ def run(args: argparse.Namespace) -> int:
     model = bench_model_path(work, args.model)
     daemon_ep = f"unixsock-stream/{work}/daemon.sock"
     relay_ep = f"unixsock-stream/{work}/relay.sock"
+    queued_ep = f"unixsock-stream/{work}/queued.sock"
     config = write_bench_config(work / "bench.toml", goals, model)
     if args.no_forecast:
         with open(config, "a") as f:
             f.write("[posterior]\nforecast = false\n")
     daemon = DaemonProcess(["--config", str(config), "--listen", daemon_ep, "--prefix", "bench",
                             "--daemon-id", "bench"], work, watchdog_usec=None)
-    relay = None
+    relays: list[RelayProcess] = []
     session = None
     try:
         daemon.wait_ready()
-        relay = RelayProcess(work, relay_ep)
-        session = zenoh.open(client_config([daemon_ep, relay_ep]))
-        probes = {"relay": LatencyProbe(session, "relay", ["s0"]), "daemon": LatencyProbe(session, "bench", ["s0"])}
+        relays.append(RelayProcess(work, relay_ep))
+        relays.append(RelayProcess(work, queued_ep, prefix="queued", queued=True))
+        session = zenoh.open(client_config([daemon_ep, relay_ep, queued_ep]))
+        probes = {name: LatencyProbe(session, prefix, ["s0"])
+                  for name, prefix in (("relay", "relay"), ("queued", "queued"), ("daemon", "bench"))}
         for name, probe in probes.items():
             if not probe.wait_matched():
                 raise RuntimeError(f"{name} did not subscribe")
@@ -413,10 +447,10 @@ def run(args: argparse.Namespace) -> int:
         t, p = reach_samples(args.samples, args.rate, goals[0])
         seq = 0
         for _ in range(args.rounds):
-            for name in ("relay", "daemon"):
+            for name in probes:
                 probe = probes[name]
                 for i in paced(args.samples, args.rate):
-                    msg = m.HandSample(t=float(t[i]) + seq / args.rate, seq=seq, p=tuple(p[i]),
+                    msg = m.HandSample(t=float(t[0]) + seq / args.rate, seq=seq, p=tuple(p[i]),  # sender clock at the rate
                                        reach="start" if i == 0 else None)
                     probe.put("s0", seq, m.encode_hand(msg))
                     seq += 1
@@ -430,24 +464,28 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if session is not None:
             session.close()
-        if relay is not None:
+        for relay in relays:
             relay.stop()
         rc = daemon.stop()
         shutil.rmtree(work, ignore_errors=True)
-    d, r = results["daemon"], results["relay"]
+    d, r, q = results["daemon"], results["relay"], results["queued"]
     ratio = {"p50": d["p50"] / r["p50"], "p99": d["p99"] / r["p99"]}
+    ratio_queued = {"p50": d["p50"] / q["p50"], "p99": d["p99"] / q["p99"]}
     out = {"goals": args.goals, "rate_hz": args.rate, "samples_per_server": args.samples * args.rounds,
-           "model": model, "relay_us": r, "daemon_us": d, "ratio": ratio,
+           "model": model, "relay_us": r, "queued_relay_us": q, "daemon_us": d, "ratio": ratio,
+           "ratio_to_queued_relay": ratio_queued,
            "goal": {"p50": 1.2, "p99": 1.5}, "daemon_exit": rc, "forecast": not args.no_forecast,
            "daemon_internal_us": internal,
            "load_average": os.getloadavg()}
     print(f"sample put -> prediction receipt, G={args.goals}, {args.rate:g} Hz, "
           f"{args.samples * args.rounds} samples each, separate processes, unix sockets, "
           f"forecast {'off' if args.no_forecast else 'on'}, load average {os.getloadavg()[0]:.1f}")
-    print(f"{'':8} {'n':>6} {'p50 us':>9} {'p99 us':>9} {'max us':>9} {'lost':>5}")
-    for name, row in (("relay", r), ("daemon", d)):
-        print(f"{name:8} {row['n']:>6} {row['p50']:>9.0f} {row['p99']:>9.0f} {row['max']:>9.0f} {row['lost']:>5}")
-    print(f"{'ratio':8} {'':>6} {ratio['p50']:>9.2f} {ratio['p99']:>9.2f}   (goal: p50 <= 1.2, p99 <= 1.5)")
+    print(f"{'':14} {'n':>6} {'p50 us':>9} {'p99 us':>9} {'max us':>9} {'lost':>5}")
+    for name, row in (("relay", r), ("queued relay", q), ("daemon", d)):
+        print(f"{name:14} {row['n']:>6} {row['p50']:>9.0f} {row['p99']:>9.0f} {row['max']:>9.0f} {row['lost']:>5}")
+    print(f"{'daemon/relay':14} {'':>6} {ratio['p50']:>9.2f} {ratio['p99']:>9.2f}   (goal: p50 <= 1.2, p99 <= 1.5)")
+    print(f"{'daemon/queued':14} {'':>6} {ratio_queued['p50']:>9.2f} {ratio_queued['p99']:>9.2f}   "
+          f"(the model's share: the queued relay hands samples to a loop thread as the daemon does)")
     if internal is not None:
         print(f"daemon's own share (inbox arrival -> published, its status over the last samples): "
               f"p50 {internal['p50']:.0f} us, p99 {internal['p99']:.0f} us")

@@ -1,0 +1,37 @@
+"""The Zenoh benchmarks run end to end on a few samples: every server answers every sample and the
+tables and JSON reports hold what the README quotes. (Their figures are not asserted: a benchmark
+prints numbers, a test checks that the machinery producing them works.)"""
+from __future__ import annotations
+
+import json
+
+from intentd.tools.cli import main
+
+
+def test_bench_e2e_measures_the_relay_the_queued_relay_and_the_daemon(tmp_path, capsys):
+    report = tmp_path / "e2e.json"
+    assert main(["bench", "e2e", "--samples", "40", "--rounds", "1", "--json", str(report)]) == 0
+    out = json.loads(report.read_text())
+    for server in ("relay_us", "queued_relay_us", "daemon_us"):
+        assert out[server]["n"] == 40 and out[server]["lost"] == 0, (server, out[server])
+    assert out["daemon_exit"] == 0
+    assert out["ratio"]["p50"] == out["daemon_us"]["p50"] / out["relay_us"]["p50"]
+    assert out["ratio_to_queued_relay"]["p50"] == out["daemon_us"]["p50"] / out["queued_relay_us"]["p50"]
+    printed = capsys.readouterr().out
+    assert "queued relay" in printed and "daemon/relay" in printed
+
+
+def test_bench_load_sweeps_the_relays_and_the_daemon(tmp_path, capsys):
+    report = tmp_path / "load.json"
+    assert main(["bench", "load", "--goals", "4", "--seconds", "0.25", "--max-subjects", "2",
+                 "--json", str(report)]) == 0
+    out = json.loads(report.read_text())
+    servers = {row["server"] for row in out["levels"]}
+    assert servers == {"relay", "queued relay", "daemon G=4"}
+    for row in out["levels"]:
+        assert row["samples"] == int(0.25 * 120) * row["subjects"]
+        assert row["latency_us"]["n"] + row["lost"] == row["samples"]
+        if row["server"].startswith("daemon"):
+            assert row["drops"] is not None and row["overruns"] is not None
+    assert set(out["max_sustained"]) == servers
+    assert "most subjects at 120 Hz" in capsys.readouterr().out
