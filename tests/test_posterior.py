@@ -137,16 +137,20 @@ def test_forecast_mean_converges_to_the_goal(rng):
     assert np.all(np.linalg.eigvalsh(fc.cov[:, 5]) >= -1e-12)
 
 
-@pytest.mark.parametrize("mode", ["known", "hypotheses", "stationary"])
+@pytest.mark.parametrize("mode", ["known", "hypotheses", "stationary", "durations"])
 def test_forecast_tables_equal_the_step_by_step_recursion(rng, lqr, mode):
-    """The tabulated forecast equals z <- Acl_k z, S <- Acl S Acl^T + B Su B^T stepped by hand."""
+    """The tabulated forecast equals z <- Acl_k z, S <- Acl S Acl^T + B Su B^T stepped by hand,
+    with one time-to-go for every goal and ("durations": a per-goal duration prior) with several."""
     X = reach(rng, 16, GOALS[1])
+    lengths, log_prior = (12, 18, 25), tuple(np.log([0.3, 0.4, 0.3]))
     horizon = {"known": Horizon("known"), "stationary": Horizon("stationary"),
-               "hypotheses": Horizon("hypotheses", (12, 18, 25), tuple(np.log([0.3, 0.4, 0.3])))}[mode]
+               "hypotheses": Horizon("hypotheses", lengths, log_prior),
+               "durations": Horizon("hypotheses", lengths, log_prior, duration_model=(3.2, 0.8, 0.05))}[mode]
     post = GoalPosterior(lqr, GOALS, horizon, length=20 if mode == "known" else None)
     for x in X[:7]:
         post.update(x)
     fc = post.forecast(steps=15, with_cov=True)
+    assert (len(set(fc.steps_to_go.tolist())) > 1) == (mode == "durations")  # both ways of the product
     B = lqr.B
     for gi, g in enumerate(GOALS):
         z = X[6] - goal_states(g)[0]

@@ -277,8 +277,10 @@ class GoalPosterior:
             return
         H = self._loglik.shape[0]
         a = (self._K_by_step[tau] @ x_prev).reshape(H, 3) + u  # (H, 3)
-        aH = np.einsum("hi,hij->hj", a, self._Hcat_by_step[tau])  # [a^T Huu | -2 a^T Huu K_goal]
-        aHa = np.einsum("hi,hi->h", aH[:, :3], a)
+        # [a^T Huu | -2 a^T Huu K_goal] per hypothesis: a stacked (1 x 3)(3 x 6) product (matmul
+        # is about twice as fast as the equivalent einsum at these sizes)
+        aH = (a[:, None, :] @ self._Hcat_by_step[tau])[:, 0, :]
+        aHa = (aH[:, :3] * a).sum(axis=1)
         self._loglik += self._base_by_step[tau] - aHa[:, None] - aH[:, 3:] @ self._goals_T
 
     # -- reading --------------------------------------------------------------------------------
@@ -361,10 +363,18 @@ class GoalPosterior:
         togo = self.steps_to_go()
         tables = self.lqr.forecast_tables(steps, stationary=self.horizon.mode == "stationary",
                                           k_max=int(togo.max()) if len(togo) else 1)
-        k = np.zeros(len(self.goals), dtype=int) if self.horizon.mode == "stationary" else togo
-        z = np.repeat(self._x_prev[None, :], len(self.goals), axis=0)
+        G = len(self.goals)
+        k = np.zeros(G, dtype=int) if self.horizon.mode == "stationary" else togo
+        z = np.repeat(self._x_prev[None, :], G, axis=0)
         z[:, 0:3] -= self.goals
-        means = np.einsum("gsij,gj->gsi", tables.position[k], z) + self.goals[:, None, :]
+        if G and (k == k[0]).all():
+            # one time-to-go for every goal (one hypothesis leads them all, or stationary): one
+            # (G x n)(n x 3S) product instead of a gather of G tables
+            table = tables.position[k[0]]  # (S, 3, n)
+            means = (z @ table.reshape(-1, table.shape[-1]).T).reshape(G, table.shape[0], 3)
+        else:
+            means = np.einsum("gsij,gj->gsi", tables.position[k], z)
+        means += self.goals[:, None, :]
         cov = tables.covariance[k] if with_cov else None
-        mixture = np.einsum("g,gsi->si", self.probabilities, means)
+        mixture = (self.probabilities @ means.reshape(G, -1)).reshape(means.shape[1], 3)
         return Forecast(means=means, mixture=mixture, cov=cov, steps_to_go=togo)
