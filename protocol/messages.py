@@ -1219,27 +1219,12 @@ def decode_prediction(data: bytes) -> Prediction | DecodeError:
 
 
 def encode_prediction_fast(message: Prediction, *, dtype: str = "f8") -> bytes:
-    """The same bytes as ``encode_prediction(message, dtype=dtype)``, built as one map without the
-    generic field walk; forecasts made by ``Forecast.reweighted`` share their encoded ``mean`` and
-    ``cov``. For the producer's per-sample path (with ``Prediction.trusted``)."""
-    if type(message) is not Prediction:
-        raise TypeError(f"expected a Prediction, got {type(message).__name__}")
-    if dtype not in ARRAY_DTYPES:
-        raise ValueError(f"dtype must be one of {list(ARRAY_DTYPES)}")
-    wire = {"v": SCHEMA_VERSION, "kind": Prediction.KIND, "t": message.t, "seq": message.seq,
-            "subject": message.subject, "goal_set": message.goal_set, "ids": message.ids,
-            "prob": message.__dict__.get("_prob_list") or message.prob.tolist(), "map": message.map, "entropy": message.entropy, "state": message.state}
-    if message.forecast is not None:
-        wire["forecast"] = message.forecast._fast_wire(dtype)
-    wire["proc_us"] = message.proc_us
-    wire["overrun"] = message.overrun
-    wire["stamp"] = message.stamp
-    payload = msgpack.packb(wire, use_bin_type=True)
-    if len(payload) > MAX_BYTES["prediction"]:
-        raise MessageError(
-            "too-large", None, f"{len(payload)} bytes; the limit for prediction is {MAX_BYTES['prediction']}"
-        )
-    return payload
+    """The same bytes as ``encode_prediction(message, dtype=dtype)``, built without the generic
+    field walk (through :class:`PredictionTemplate`); forecasts made by ``Forecast.reweighted``
+    share their encoded ``mean`` and ``cov``. For a producer's own predictions (with
+    ``Prediction.trusted``); one that answers many samples with one belief keeps the template."""
+    return PredictionTemplate(message, dtype=dtype).encode(
+        t=message.t, seq=message.seq, proc_us=message.proc_us, overrun=message.overrun, stamp=message.stamp)
 
 
 class PredictionTemplate:
@@ -1277,7 +1262,10 @@ class PredictionTemplate:
             middle["forecast"] = message.forecast._fast_wire(dtype)
         header = msgpack.Packer().pack_map_header(len(middle) + 7)
         self._head = header + pack("v") + pack(SCHEMA_VERSION) + pack("kind") + pack(Prediction.KIND) + pack("t")
-        self._middle = b"".join(pack(k) + pack(v) for k, v in middle.items()) + pack("proc_us")
+        # the middle pairs as one map, less its header: a fixmap (<= 15 entries) has a 1-byte one
+        pairs = pack(middle)
+        assert pairs[0] == 0x80 | len(middle)
+        self._middle = pairs[1:] + pack("proc_us")
         # the longest payload: 9-byte floats, a 9-byte sequence number, a 1-byte bool
         self._size = len(self._head) + len(self._middle) + 9 + 4 + 9 + 9 + 8 + 1 + 6 + 9
         if self._size > MAX_BYTES["prediction"]:
