@@ -81,11 +81,11 @@ def build_config(args: argparse.Namespace) -> Config:
 
 def load_daemon_model(cfg: Config):
     """The model named by ``daemon.model`` (or the packaged one); raises ValueError with the file."""
-    from intentd.daemon.model.loader import default_model_path, load_model
+    from intentd.daemon.model.loader import default_model_path, load_model, served_model
 
     path = Path(cfg.daemon.model) if cfg.daemon.model else default_model_path()
     try:
-        model = load_model(path)
+        model = served_model(load_model(path))
     except (OSError, ValueError) as exc:  # ModelFileError is a ValueError
         raise ValueError(f"model {path}: {exc}") from None
     for needed in ("new_posterior", "new_track", "dt"):

@@ -267,6 +267,8 @@ class Runtime:
         self.prefix = cfg.daemon.prefix
         # key -> subject (or None) per input kind: parsing is a pure function of prefix and key
         self._subject_of_key: dict[str, dict[str, str | None]] = {HAND: {}, GAZE: {}}
+        # a model without dynamics (grid, MEDIRL) serves posteriors only
+        self.forecasts = cfg.posterior.forecast and getattr(model, "forecasts", True)
         self.budget_s = cfg.daemon.budget_ms / 1e3
         self.forecast_deadline_s = (cfg.daemon.budget_ms - cfg.daemon.forecast_reserve_ms) / 1e3
         if not hasattr(self, "forecast_cost_s"):
@@ -533,7 +535,7 @@ class Runtime:
         prob = subject.posterior.probabilities if subject.switch is None else self._probabilities(subject)
         subject.last_prob = prob
         weights = prob.tolist()
-        if not (self.cfg.posterior.forecast and subject.posterior.steps > 0):
+        if not (self.forecasts and subject.posterior.steps > 0):
             subject.last_forecast = None
         else:
             cache = subject.forecast_cache

@@ -382,3 +382,42 @@ def test_interleaved_subjects_keep_separate_beliefs(running, model_file):
     for name, t, p in (("ann", ta, pa), ("ben", tb, pb)):
         got = {x.seq: x.prob for x in client.of(name)}
         np.testing.assert_allclose([got[i] for i in range(len(t))], offline(model, t, p, GOALS), atol=1e-9, rtol=0)
+
+
+def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir):
+    """``intentd run --model`` with a MEDIRL model: per-sample posteriors equal the predictor's own
+    ``predict_proba`` on the same episodes, without forecasts; the status names the kind."""
+    synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic data generator")
+    import dataclasses
+
+    from intentd.protocol.modelfile import write_model_file
+    from intentd.tools.train_grid import GridOptions, initial_model, split_for_training
+
+    dataset = synth.synthesise("handover", 12, 2, 0)
+    train, _ = split_for_training(dataset)
+    grid = initial_model("medirl", dataset, train, GridOptions(resolution=(12, 12), extent=None, hidden=(8, 8),
+                                                               progress=False))
+    path = workdir / "medirl.json"
+    write_model_file(path, grid.to_dict())
+    goal_set = dataset.goal_sets["handover"]
+    daemon, endpoint, _ = start_daemon(workdir, path, "grid")
+    client = Client(endpoint)
+    try:
+        msg = m.GoalSetMsg(t=1.0, seq=0, name="handover", ids=goal_set.ids, positions=goal_set.positions)
+        client.put(keys.goals_key(PREFIX, "gina"), m.encode_goal_set(msg))
+        assert client.wait(lambda: client.status().model.get("runtime.goal_set_changes", 0) >= 1), daemon.log()
+        episodes = [dataclasses.replace(e, t=e.t - e.t[0] + 100.0 + 5 * k) for k, e in enumerate(dataset.episodes[:3])]
+        for k, e in enumerate(episodes):
+            client.send_reach("gina", e.t, e.hand, seq0=1000 * k)
+        total = sum(len(e.t) for e in episodes)
+        assert client.wait(lambda: len(client.of("gina")) >= total), daemon.log()
+        got = {p.seq: p for p in client.of("gina")}
+        for k, e in enumerate(episodes):
+            rows = np.array([got[1000 * k + i].prob for i in range(len(e.t))])
+            np.testing.assert_allclose(rows, grid.predict_proba(e, goal_set), rtol=0, atol=1e-9)
+        assert all(p.forecast is None and p.ids == goal_set.ids for p in got.values())
+        status = client.status()
+        assert status.model["kind"] == "medirl" and status.errors.get("internal-error", 0) == 0
+    finally:
+        client.close()
+        assert daemon.stop() == 0

@@ -558,3 +558,45 @@ def test_a_bad_calibration_file_is_a_configuration_error(tmp_path):
     bad.write_text('{"format": "intentd-calibration", "version": 1, "A": [[1, 0], [0, 1]]}')
     with pytest.raises(ConfigError, match="input.calibration"):
         parse_config({**TABLE_CONFIG, "input": {"calibration": str(bad)}})
+
+
+def test_a_grid_model_is_served_per_sample_and_equals_predict_proba():
+    """A MEDIRL model through the same runtime: every hand sample is a state, the posterior equals
+    the predictor's own predict_proba row by row, and there is no forecast to publish."""
+    synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic data generator")
+    from intentd.daemon.model.loader import served_model
+    from intentd.tools.train_grid import GridOptions, initial_model, split_for_training
+
+    dataset = synth.synthesise("handover", 12, 2, 0)
+    train, _ = split_for_training(dataset)
+    grid = initial_model("medirl", dataset, train, GridOptions(resolution=(12, 12), extent=None, hidden=(8, 8),
+                                                               progress=False))
+    served = served_model(grid)
+    goal_set = dataset.goal_sets["handover"]
+    cfg = parse_config({"daemon": {"default_goal_set": "handover"},
+                        "goal_sets": {"handover": {"ids": list(goal_set.ids),
+                                                   "positions": goal_set.positions.tolist()}}})
+    out = Collect()
+    rt = Runtime(cfg, served, out)
+    assert not rt.forecasts and served.dt == pytest.approx(1 / 30)
+    for k, episode in enumerate(dataset.episodes[:4]):
+        episode = dataclasses.replace(episode, t=episode.t - episode.t[0] + 100.0 + 5 * k)  # one clock
+        before = len(out.predictions)
+        feed(rt, "g", episode.t, episode.hand, seq0=1000 * k)
+        got = np.array([p.prob for _, p in out.predictions[before:] if p.state == "reaching"])
+        np.testing.assert_allclose(got, grid.predict_proba(episode, goal_set), atol=1e-12, rtol=0)
+    preds = [p for _, p in out.predictions]
+    assert all(p.forecast is None for p in preds) and rt.extra["forecasts"] == 0
+    assert rt.errors.get("internal-error", 0) == 0
+    # a goal-set change mid-reach replays the reach's samples into the new goals' posterior
+    episode = dataset.episodes[5]
+    half = len(episode.t) // 2
+    feed(rt, "h", episode.t[:half], episode.hand[:half], seq0=9000)
+    pair = m.GoalSetMsg(t=1.0, seq=0, name="pair", ids=goal_set.ids[:2], positions=goal_set.positions[:2])
+    rt.handle(InboxItem(GOALS, "intentd/h/goals", m.encode_goal_set(pair), time.perf_counter()))
+    last = [p for s, p in out.predictions if s == "h"][-1]
+    from intentd.protocol.dataset import GoalSet as DatasetGoalSet
+    head = dataclasses.replace(episode, t=episode.t[:half], hand=episode.hand[:half])
+    want = grid.predict_proba(head, DatasetGoalSet("pair", pair.ids, np.asarray(pair.positions)))[-1]
+    assert last.goal_set == "pair"
+    np.testing.assert_allclose(last.prob, want, atol=1e-12, rtol=0)

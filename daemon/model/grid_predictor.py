@@ -440,3 +440,68 @@ class GridPosterior:
         if changed:
             self.probabilities = _posterior(self.log_likelihood, self._log_prior)
         return self.probabilities
+
+
+# --------------------------------------------------------------------------- served by the daemon
+
+
+class SampleTrack:
+    """The daemon's track for a grid model: every hand sample is a state, ``(t, position)``; the
+    walk over cells is the posterior's own (:class:`~.grid.CellTracker`), so a live posterior
+    sees exactly the samples ``predict_proba`` sees."""
+
+    steps = 0
+
+    def reset(self) -> None:
+        pass
+
+    def push(self, t: float, p) -> list[tuple[float, tuple[float, tuple]]]:
+        return [(t, (float(t), tuple(p)))]
+
+
+class ServedGridPosterior(GridPosterior):
+    """:class:`GridPosterior` behind the interface the daemon's runtime drives every model
+    through: ``update(state)`` with the ``(t, position)`` states of :class:`SampleTrack`,
+    ``reset(goal_positions=...)``, ``set_prior``, ``log_prior`` and ``prior.floor`` (none here).
+    There is no forecast: a grid model has no dynamics to roll out."""
+
+    class _NoFloor:
+        floor = 0.0
+
+    prior = _NoFloor()
+
+    def __init__(self, model: GridGoalModel, goal_positions):
+        super().__init__(model, goal_positions)
+
+    def reset(self, goal_positions=None, prior: np.ndarray | None = None) -> None:
+        super().reset(goals=goal_positions, prior=prior)
+
+    def update(self, state, t: float | None = None, *, prior: np.ndarray | None = None) -> np.ndarray:
+        t, position = state
+        return super().update(position, t, prior=prior)
+
+    @property
+    def log_prior(self) -> np.ndarray:
+        return self._log_prior
+
+
+class ServedGridModel:
+    """A grid or MEDIRL model as the daemon serves it (``intentd run --model``): a per-sample
+    posterior (Mitra eq. 2 and 8, equal to ``predict_proba`` row by row) and no forecast.
+
+    ``dt`` is the period of the daemon's fixed-rate loop (staleness checks, per-tick
+    publication): a grid model has no time step of its own, so the loop ticks at ``TICK_S``."""
+
+    TICK_S = 1.0 / 30.0
+    forecasts = False
+
+    def __init__(self, model: GridGoalModel):
+        self.model = model
+        self.kind = model.kind
+        self.dt = self.TICK_S
+
+    def new_track(self) -> SampleTrack:
+        return SampleTrack()
+
+    def new_posterior(self, goal_positions) -> ServedGridPosterior:
+        return ServedGridPosterior(self.model, goal_positions)
