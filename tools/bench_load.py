@@ -15,9 +15,10 @@ server process's CPU time per sample (all its threads: Zenoh, callbacks, loop; L
 
 Baseline, first (``--no-baseline`` skips it): the same client and levels against the bare relay
 and the queued relay of ``bench e2e``, which do no model work at all. They have no budget to
-overrun; a relay *keeps up* at a level when it answers every sample with a client p99 within
-``P99_KEEPS_UP_US``. The most subjects a relay keeps up with is what the transport, the Python
-binding and the client leave on this machine for any server, the daemon included.
+overrun; an answer later than ``RELAY_LATE_US`` at the client counts as a relay's overrun, and its
+levels are judged by the daemon's rules. The most subjects a relay sustains is what the
+transport, the Python binding and the client leave on this machine for any server, the daemon
+included.
 """
 from __future__ import annotations
 
@@ -44,9 +45,9 @@ from intentd.tools.bench_zenoh import (
 )
 
 LEVELS = (1, 2, 4, 8, 16, 24, 32, 40, 50, 64, 100)
-# a relay has no budget to overrun: it keeps up at a level when it answers every sample with a
-# client-measured p99 within this bound (its queue does not grow)
-P99_KEEPS_UP_US = 5000.0
+# a relay has no budget to overrun: an answer it gives later than this (put -> receipt, measured by
+# the client) counts as its overrun, so its levels are judged by the daemon's rules
+RELAY_LATE_US = 5000.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,7 +75,7 @@ def _status(session, prefix: str, daemon_id: str):
 def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goals: np.ndarray, t_base: float,
            server_pid: int | None = None, daemon_id: str | None = "bench") -> dict:
     """One level: ``subjects`` streams at ``rate`` Hz for ``seconds``. ``daemon_id`` None: the server
-    is a relay (no status to read; it keeps up when it answers everything, p99 within P99_KEEPS_UP_US)."""
+    is a relay (no status to read; answers later than ``RELAY_LATE_US`` count as its overruns)."""
     from intentd.protocol import messages as m
 
     names = [f"s{i}" for i in range(subjects)]
@@ -111,7 +112,8 @@ def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goa
             time.sleep(0.05)
         after = _status(session, prefix, daemon_id) if daemon_id is not None else None
         cpu_after = process_cpu_s(server_pid) if server_pid else None
-        lat = percentiles(probe.latencies_us())
+        latencies = probe.latencies_us()
+        lat = percentiles(latencies)
     finally:
         probe.close()
     lost = probe.lost()
@@ -121,9 +123,10 @@ def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goa
     row = {"subjects": subjects, "samples": len(payloads), "offered_hz": total_rate, "server_cpu_us_per_sample": cpu_us,
            "achieved_send_hz": len(payloads) / send_s, "latency_us": lat, "lost": lost}
     if after is None:  # a relay
-        keeps_up = lost == 0 and lat["p99"] <= P99_KEEPS_UP_US
-        return row | {"overruns": None, "drops": None, "forecasts_skipped": None, "overrun_rate": 0.0,
-                      "sustained": keeps_up, "sustained_1pct": keeps_up}
+        late = int((latencies > RELAY_LATE_US).sum())
+        return row | {"overruns": late, "drops": None, "forecasts_skipped": None,
+                      "overrun_rate": late / max(1, len(payloads)),
+                      "sustained": late == 0 and lost == 0, "sustained_1pct": late <= 0.01 * len(payloads) and lost == 0}
     overruns = after.overruns - before.overruns
     drops = after.drops - before.drops
     skipped = after.model.get("runtime.forecasts_skipped", 0) - before.model.get("runtime.forecasts_skipped", 0)
@@ -152,15 +155,14 @@ def _sweep(session, prefix: str, label: str, goals: np.ndarray, args, t_base: fl
         lat = row["latency_us"]
         verdict = "ok" if row["sustained"] else ("ok at 1%" if row["sustained_1pct"] else "NOT sustained")
         if daemon_id is None:
-            counters = f"{'':55}lost {row['lost']:<5}"
-            verdict = "keeps up" if row["sustained"] else "falls behind"
+            counters = f"late     {row['overruns']:<5} {'':32}lost {row['lost']:<5} {'':23}"
         else:
             counters = (f"overruns {row['overruns']:<5} drops {row['drops']:<5} lost {row['lost']:<5} "
                         f"forecasts skipped {row['forecasts_skipped']:<5}")
         print(f"{label:<13} S={subjects:<4} p50 {lat['p50']:8.0f} us  p99 {lat['p99']:8.0f} us  {counters} "
               f"cpu {_cpu_text(row['server_cpu_us_per_sample'])} us/sample  {verdict}", flush=True)
         # go on past the strict limit while the overrun rate stays small, to show the growth
-        if row["lost"] or (row["drops"] or 0) or row["overrun_rate"] > 0.05 or (daemon_id is None and not row["sustained"]):
+        if row["lost"] or (row["drops"] or 0) or row["overrun_rate"] > 0.05:
             break
     return rows, t_base
 
@@ -229,14 +231,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"most subjects at {args.rate:g} Hz each (goal: 50 at G=10){' [forecasts off]' if args.no_forecast else ''}:")
     print(f"  {'server':<14} {'zero overruns, zero drops':>26} {'<= 1% overruns, zero drops':>28}")
     for name in servers:
-        if name in dict(baselines):
-            print(f"  {name:<14} {best[name]:>26}   (keeps up: nothing lost, p99 <= {P99_KEEPS_UP_US / 1e3:g} ms)")
-        else:
-            print(f"  {name:<14} {best[name]:>26} {best_1pct[name]:>28}")
+        print(f"  {name:<14} {best[name]:>26} {best_1pct[name]:>28}")
+    if baselines:
+        print(f"  (a relay's overrun: an answer later than {RELAY_LATE_US / 1e3:g} ms at the client)")
     if args.json:
         Path(args.json).write_text(json.dumps({"rate_hz": args.rate, "seconds_per_level": args.seconds,
                                                "forecast": not args.no_forecast, "model": model,
                                                "levels": results, "max_sustained": best,
                                                "max_sustained_1pct_overruns": best_1pct,
-                                               "relay_keeps_up_p99_us": P99_KEEPS_UP_US}, indent=2))
+                                               "relay_late_us": RELAY_LATE_US}, indent=2))
     return 0
