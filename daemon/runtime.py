@@ -566,9 +566,9 @@ class Runtime:
 
     def _forecast(self, subject: Subject, prob: np.ndarray) -> m.Forecast | None:
         steps = self.cfg.posterior.forecast_steps
-        fc = subject.posterior.forecast(steps=steps, with_cov=self.cfg.posterior.forecast_covariance)
+        fc = subject.posterior.forecast(steps=steps, with_cov=self.cfg.posterior.forecast_covariance, weights=prob)
         cov = None if fc.cov is None else 0.5 * (fc.cov + np.swapaxes(fc.cov, -1, -2))
-        message = self._forecast_message(prob, fc.means, cov)
+        message = self._forecast_message(fc.means, fc.mixture, cov)
         subject.forecast_cache = (subject.posterior.steps, fc.means, cov, message)
         return message
 
@@ -578,7 +578,7 @@ class Runtime:
         refused (and counted) again, as a fresh one would be."""
         _, means, cov, validated = cache
         if validated is None:
-            return self._forecast_message(prob, means, cov)
+            return self._forecast_message(means, _mixture(prob, means), cov)
         try:
             return validated.reweighted(_mixture(prob, validated.mean))
         except m.MessageError as exc:
@@ -586,10 +586,10 @@ class Runtime:
             log.debug("forecast dropped: %s", exc)
             return None
 
-    def _forecast_message(self, prob: np.ndarray, means: np.ndarray, cov: np.ndarray | None) -> m.Forecast | None:
-        """The mixture path ``sum_g P(g) mean_g`` (as GoalPosterior.forecast) and the message."""
+    def _forecast_message(self, means: np.ndarray, mixture: np.ndarray, cov: np.ndarray | None) -> m.Forecast | None:
+        """The forecast message of per-goal paths and their mixture ``sum_g P(g) mean_g``."""
         try:
-            return m.Forecast(dt=self.model.dt, mean=means, mixture=_mixture(prob, means), cov=cov)
+            return m.Forecast(dt=self.model.dt, mean=means, mixture=mixture, cov=cov)
         except m.MessageError as exc:  # e.g. a diverging path beyond the position bound
             self._count("forecast-invalid")
             log.debug("forecast dropped: %s", exc)

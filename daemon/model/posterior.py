@@ -351,13 +351,14 @@ class GoalPosterior:
         best = np.argmax(a, axis=0)
         return np.maximum(self._lengths[best] - self.steps, 0)
 
-    def forecast(self, steps: int = 30, with_cov: bool = False) -> Forecast:
+    def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
         """Mean future path per goal from the current state, ``z <- (A - B K_k) z`` down the
         remaining time-to-go (stationary: the DARE gain), back in world coordinates by adding
         ``x_g``; covariance ``S <- Acl S Acl^T + B Su B^T``. Paths hold still once time-to-go is 0.
 
         Both are linear in the current state, so they come from per-model tables of the
-        closed-loop transitions (``ForecastTables``): one gather and one product per call."""
+        closed-loop transitions (``ForecastTables``): one gather and one product per call.
+        The mixture weighs the paths by ``weights`` (G,), by default this posterior's probabilities."""
         if self._x_prev is None:
             raise ValueError("no state yet")
         togo = self.steps_to_go()
@@ -376,5 +377,6 @@ class GoalPosterior:
             means = np.einsum("gsij,gj->gsi", tables.position[k], z)
         means += self.goals[:, None, :]
         cov = tables.covariance[k] if with_cov else None
-        mixture = (self.probabilities @ means.reshape(G, -1)).reshape(means.shape[1], 3)
+        weights = self.probabilities if weights is None else weights
+        mixture = (weights @ means.reshape(G, -1)).reshape(means.shape[1], 3)
         return Forecast(means=means, mixture=mixture, cov=cov, steps_to_go=togo)
