@@ -266,7 +266,7 @@ class Runtime:
         self.model_path = model_path
         self.prefix = cfg.daemon.prefix
         # key -> subject (or None) per input kind: parsing is a pure function of prefix and key
-        self._subject_of_key: dict[str, dict[str, str | None]] = {HAND: {}, GAZE: {}}
+        self._subject_of_key: dict[str, dict[str, str | None]] = {HAND: {}, GAZE: {}, GOALS: {}}
         # a model without dynamics (grid, MEDIRL) serves posteriors only
         self.forecasts = cfg.posterior.forecast and getattr(model, "forecasts", True)
         self.budget_s = cfg.daemon.budget_ms / 1e3
@@ -703,18 +703,10 @@ class Runtime:
 
     # -- goal sets -----------------------------------------------------------------------------------
     def on_subject_goals(self, key: str, data: bytes) -> None:
-        self.samples += 1
-        name = keys.parse_subject(self.prefix, key, "goals")
-        if name is None:
-            self._refuse("invalid-key", key, None, "not a {prefix}/{subject}/goals key")
+        admitted = self._admit(key, data, GOALS, "goals", m.decode_goal_set)
+        if admitted is None:
             return
-        msg = m.decode_goal_set(data)
-        if isinstance(msg, m.DecodeError):
-            self._refuse(msg.reason, key, msg.field, msg.message, malformed=True)
-            return
-        subject = self._subject(name, key)
-        if subject is None:
-            return
+        subject, msg = admitted
         self.extra["accepted"] += 1
         self._change_goal_set(subject, GoalSetState.of(msg), own=True)
 
