@@ -1244,7 +1244,7 @@ class PredictionTemplate:
     and types, ``MessageError`` otherwise) at the cost of a few comparisons.
     """
 
-    __slots__ = ("message", "_head", "_middle", "_size")
+    __slots__ = ("_head", "_middle")
 
     _F64 = struct.Struct(">Bd")  # msgpack float 64: 0xcb and the big-endian double
 
@@ -1253,7 +1253,6 @@ class PredictionTemplate:
             raise TypeError(f"expected a Prediction, got {type(message).__name__}")
         if dtype not in ARRAY_DTYPES:
             raise ValueError(f"dtype must be one of {list(ARRAY_DTYPES)}")
-        self.message = message
         pack = msgpack.Packer(use_bin_type=True).pack
         middle = {"subject": message.subject, "goal_set": message.goal_set, "ids": message.ids,
                   "prob": message.__dict__.get("_prob_list") or message.prob.tolist(), "map": message.map,
@@ -1266,11 +1265,10 @@ class PredictionTemplate:
         pairs = pack(middle)
         assert pairs[0] == 0x80 | len(middle)
         self._middle = pairs[1:] + pack("proc_us")
-        # the longest payload: 9-byte floats, a 9-byte sequence number, a 1-byte bool
-        self._size = len(self._head) + len(self._middle) + 9 + 4 + 9 + 9 + 8 + 1 + 6 + 9
-        if self._size > MAX_BYTES["prediction"]:
+        longest = len(self._head) + len(self._middle) + _PER_SAMPLE_MAX_BYTES
+        if longest > MAX_BYTES["prediction"]:
             raise MessageError(
-                "too-large", None, f"{self._size} bytes; the limit for prediction is {MAX_BYTES['prediction']}"
+                "too-large", None, f"{longest} bytes; the limit for prediction is {MAX_BYTES['prediction']}"
             )
 
     def encode(self, *, t: float, seq: int, proc_us: float, overrun: bool, stamp: float) -> bytes:
@@ -1310,6 +1308,9 @@ _U8, _U16, _U32, _U64 = (struct.Struct(f">B{c}") for c in "BHIQ")
 _SEQ_KEY = msgpack.packb("seq")
 _OVERRUN_TRUE = msgpack.packb("overrun") + msgpack.packb(True) + msgpack.packb("stamp")
 _OVERRUN_FALSE = msgpack.packb("overrun") + msgpack.packb(False) + msgpack.packb("stamp")
+# what encode adds at most: t, proc_us, stamp as 9-byte floats, seq in up to 9 bytes, the keys
+# "seq", "overrun", "stamp" and the bool
+_PER_SAMPLE_MAX_BYTES = 3 * 9 + 9 + len(_SEQ_KEY) + len(_OVERRUN_TRUE)
 
 
 def encode_belief(message: Belief, *, dtype: str = "f8") -> bytes:

@@ -59,6 +59,7 @@ from intentd.daemon.model.grid import (
     trajectory_to_cells,
 )
 from intentd.daemon.model.mitra_features import FEATURE_NAMES, MOMENT_NAMES, FeatureScaler, raw_features
+from intentd.daemon.model.posterior import Prior
 from intentd.daemon.model.predictor import normalise_log
 from intentd.daemon.model.reward import LinearReward, MLPReward, reward_from_dict
 from intentd.protocol.dataset import Episode, GoalSet
@@ -450,8 +451,6 @@ class SampleTrack:
     walk over cells is the posterior's own (:class:`~.grid.CellTracker`), so a live posterior
     sees exactly the samples ``predict_proba`` sees."""
 
-    steps = 0
-
     def reset(self) -> None:
         pass
 
@@ -462,16 +461,10 @@ class SampleTrack:
 class ServedGridPosterior(GridPosterior):
     """:class:`GridPosterior` behind the interface the daemon's runtime drives every model
     through: ``update(state)`` with the ``(t, position)`` states of :class:`SampleTrack`,
-    ``reset(goal_positions=...)``, ``set_prior``, ``log_prior`` and ``prior.floor`` (none here).
-    There is no forecast: a grid model has no dynamics to roll out."""
+    ``reset(goal_positions=...)``, ``set_prior``, ``log_prior`` and ``prior`` (the model's own
+    prior is uniform, with no floor). There is no forecast: a grid model has no dynamics to roll out."""
 
-    class _NoFloor:
-        floor = 0.0
-
-    prior = _NoFloor()
-
-    def __init__(self, model: GridGoalModel, goal_positions):
-        super().__init__(model, goal_positions)
+    prior = Prior()
 
     def reset(self, goal_positions=None, prior: np.ndarray | None = None) -> None:
         super().reset(goals=goal_positions, prior=prior)
