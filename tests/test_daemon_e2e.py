@@ -35,16 +35,6 @@ def reach(goal, t0, rate=90.0, duration=0.6, seed=0):
     return t, start + (goal - start) * (10 * s**3 - 15 * s**4 + 6 * s**5) + rng.normal(0, 0.001, (n, 3))
 
 
-def offline(model, t, p, goals):
-    track, post = model.new_track(), model.new_posterior(goals)
-    rows = []
-    for i in range(len(t)):
-        for _, x in track.push(float(t[i]), p[i]):
-            post.update(x)
-        rows.append(post.probabilities.copy())
-    return np.array(rows)
-
-
 class Client:
     """A peer session connected to the daemon, collecting its predictions and error reports."""
 
@@ -161,7 +151,7 @@ def test_ready_watchdog_and_status_lines(running):
     assert daemon.notify.wait_for("STATUS=", count=1, timeout=10)
 
 
-def test_predictions_equal_the_offline_path(running, model_file):
+def test_predictions_equal_the_offline_path(running, model_file, offline):
     daemon, client = running
     model = load_model(model_file)
     episodes = [reach(GOALS[g], t0=100.0 + 10 * k, seed=k) for k, g in enumerate([0, 2])]
@@ -177,7 +167,7 @@ def test_predictions_equal_the_offline_path(running, model_file):
     assert all(p.ids == ("left", "centre", "right") for p in got.values())
 
 
-def test_goal_set_change_mid_stream(running, model_file):
+def test_goal_set_change_mid_stream(running, model_file, offline):
     daemon, client = running
     model = load_model(model_file)
     t, p = reach(GOALS[1], t0=200.0, seed=7)
@@ -344,7 +334,7 @@ def test_zenoh_json5_file_replaces_the_session_settings(workdir, model_file):
         assert daemon.stop() == 0
 
 
-def test_packaged_model_serves_predictions_equal_to_offline(workdir):
+def test_packaged_model_serves_predictions_equal_to_offline(workdir, offline):
     from intentd.daemon.model.loader import default_model_path
 
     if not default_model_path().exists():
@@ -369,7 +359,7 @@ def test_packaged_model_serves_predictions_equal_to_offline(workdir):
         assert daemon.stop() == 0
 
 
-def test_interleaved_subjects_keep_separate_beliefs(running, model_file):
+def test_interleaved_subjects_keep_separate_beliefs(running, model_file, offline):
     daemon, client = running
     model = load_model(model_file)
     (ta, pa), (tb, pb) = reach(GOALS[0], t0=1000.0, seed=11), reach(GOALS[2], t0=2000.0, seed=12)
@@ -384,22 +374,16 @@ def test_interleaved_subjects_keep_separate_beliefs(running, model_file):
         np.testing.assert_allclose([got[i] for i in range(len(t))], offline(model, t, p, GOALS), atol=1e-9, rtol=0)
 
 
-def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir):
+def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir, small_medirl):
     """``intentd run --model`` with a MEDIRL model: per-sample posteriors equal the predictor's own
     ``predict_proba`` on the same episodes, without forecasts; the status names the kind."""
-    synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic data generator")
     import dataclasses
 
     from intentd.protocol.modelfile import write_model_file
-    from intentd.tools.train_grid import GridOptions, initial_model, split_for_training
 
-    dataset = synth.synthesise("handover", 12, 2, 0)
-    train, _ = split_for_training(dataset)
-    grid = initial_model("medirl", dataset, train, GridOptions(resolution=(12, 12), extent=None, hidden=(8, 8),
-                                                               progress=False))
+    dataset, goal_set, grid = small_medirl
     path = workdir / "medirl.json"
     write_model_file(path, grid.to_dict())
-    goal_set = dataset.goal_sets["handover"]
     daemon, endpoint, _ = start_daemon(workdir, path, "grid")
     client = Client(endpoint)
     try:

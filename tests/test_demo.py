@@ -110,26 +110,18 @@ def test_recording_has_the_world_and_plots_on_both_timelines(live_run, dataset) 
     assert "/world/hand " in summary_text
 
 
-def column(path: Path, entity: str, name: str) -> list:
-    values = []
-    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
-        if chunk.entity_path == entity:
-            batch = chunk.to_record_batch()
-            if name in batch.schema.names:
-                values += batch.column(name).to_pylist()
-    return values
 
 
-def test_recorded_values(live_run, dataset) -> None:
+def test_recorded_values(live_run, dataset, rrd_column) -> None:
     _, summary, _, path = live_run
     episodes = dataset.split("test")[:2]
-    hands = np.array([p[0] for p in column(path, "/world/hand", "Points3D:positions")])
+    hands = np.array([p[0] for p in rrd_column(path, "/world/hand", "Points3D:positions")])
     np.testing.assert_allclose(hands, np.concatenate([e.hand for e in episodes]), atol=1e-6)  # float32
     ids = dataset.goal_sets["handover"].ids
-    prob = np.array([[v[0] for v in column(path, f"/plots/probability/{g}", "Scalars:scalars")] for g in ids])
+    prob = np.array([[v[0] for v in rrd_column(path, f"/plots/probability/{g}", "Scalars:scalars")] for g in ids])
     assert prob.shape[1] == summary["predictions_published"]
     assert np.all((prob >= 0) & (prob <= 1)) and np.allclose(prob.sum(axis=0), 1.0, atol=1e-5)
-    texts = [t[0] for t in column(path, "/events", "TextLog:text")]
+    texts = [t[0] for t in rrd_column(path, "/events", "TextLog:text")]
     assert any(t.startswith(f"{SUBJECT}: plan ") for t in texts), texts
 
 

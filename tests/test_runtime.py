@@ -91,19 +91,6 @@ def feed(rt, subject, t, p, seq0=0, markers=True, prefix="intentd"):
                             hand(t[i], p[i], seq0 + i, "start" if markers and i == 0 else None), time.perf_counter()))
 
 
-def offline(model, t, p, goals):
-    """The `intentd predict` loop: reset, push every sample, record the posterior."""
-    track, post = model.new_track(), model.new_posterior(goals)
-    track.reset()
-    post.reset()
-    rows = []
-    for i in range(len(t)):
-        for _, x in track.push(float(t[i]), p[i]):
-            post.update(x)
-        rows.append(post.probabilities.copy())
-    return np.array(rows)
-
-
 @pytest.fixture(scope="module")
 def model():
     return random_model()
@@ -123,7 +110,7 @@ def runtime(model, **sections):
     return Runtime(cfg, model, out), out
 
 
-def test_predictions_equal_the_offline_path(model):
+def test_predictions_equal_the_offline_path(model, offline):
     rt, out = runtime(model)
     episodes = [reach_episode(GOALS3[g], t0=10.0 + 5 * k, seed=k) for k, g in enumerate([0, 2, 1])]
     for k, (t, p) in enumerate(episodes):
@@ -156,7 +143,7 @@ def test_forecast_is_published_and_starts_at_the_hand(model):
     assert rt.extra["forecasts_skipped"] == 0 and rt.overruns == 0
 
 
-def test_short_budget_skips_the_forecast_never_the_posterior(model):
+def test_short_budget_skips_the_forecast_never_the_posterior(model, offline):
     rt, out = runtime(model, daemon={"budget_ms": 0.002, "forecast_reserve_ms": 0.001})
     t, p = reach_episode(GOALS3[1])
     feed(rt, "a", t, p)
@@ -167,7 +154,7 @@ def test_short_budget_skips_the_forecast_never_the_posterior(model):
     np.testing.assert_allclose(out.probs("a"), offline(model, t, p, GOALS3), atol=1e-9, rtol=0)
 
 
-def test_goal_set_change_mid_reach_takes_effect_at_once(model):
+def test_goal_set_change_mid_reach_takes_effect_at_once(model, offline):
     rt, out = runtime(model)
     t, p = reach_episode(GOALS3[0])
     new = np.array([[0.4, 0.3, 0.1], [0.6, -0.1, 0.0]])
@@ -339,7 +326,7 @@ def test_intent_switch_filter_is_the_posterior_without_hazard_and_recovers_with_
         IntentSwitchFilter(1.0, 3)
 
 
-def test_hazard_in_the_runtime_keeps_probabilities_valid(model):
+def test_hazard_in_the_runtime_keeps_probabilities_valid(model, offline):
     t, p = reach_episode(GOALS3[2])
     want = offline(model, t, p, GOALS3)
     for hazard in (1e-6, 0.02):
@@ -560,19 +547,13 @@ def test_a_bad_calibration_file_is_a_configuration_error(tmp_path):
         parse_config({**TABLE_CONFIG, "input": {"calibration": str(bad)}})
 
 
-def test_a_grid_model_is_served_per_sample_and_equals_predict_proba():
+def test_a_grid_model_is_served_per_sample_and_equals_predict_proba(small_medirl):
     """A MEDIRL model through the same runtime: every hand sample is a state, the posterior equals
     the predictor's own predict_proba row by row, and there is no forecast to publish."""
-    synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic data generator")
     from intentd.daemon.model.loader import served_model
-    from intentd.tools.train_grid import GridOptions, initial_model, split_for_training
 
-    dataset = synth.synthesise("handover", 12, 2, 0)
-    train, _ = split_for_training(dataset)
-    grid = initial_model("medirl", dataset, train, GridOptions(resolution=(12, 12), extent=None, hidden=(8, 8),
-                                                               progress=False))
+    dataset, goal_set, grid = small_medirl
     served = served_model(grid)
-    goal_set = dataset.goal_sets["handover"]
     cfg = parse_config({"daemon": {"default_goal_set": "handover"},
                         "goal_sets": {"handover": {"ids": list(goal_set.ids),
                                                    "positions": goal_set.positions.tolist()}}})

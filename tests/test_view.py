@@ -92,14 +92,6 @@ def entities(path: Path) -> dict[str, set[str]]:
     return out
 
 
-def column(path: Path, entity: str, name: str) -> list:
-    values = []
-    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
-        if chunk.entity_path == entity:
-            batch = chunk.to_record_batch()
-            if name in batch.schema.names:
-                values += batch.column(name).to_pylist()
-    return values
 
 
 def test_ray_point_is_the_nearest_point_of_the_ray() -> None:
@@ -151,19 +143,19 @@ def test_recording_holds_the_entities_on_both_timelines(in_process_recording) ->
         assert found[entity] == {"sample_time", "tick"}, (entity, found[entity])
 
 
-def test_recorded_values_are_the_published_ones(in_process_recording) -> None:
+def test_recorded_values_are_the_published_ones(in_process_recording, rrd_column) -> None:
     path = in_process_recording[0]
-    hands = [p[0] for p in column(path, "/world/hand", "Points3D:positions")]
+    hands = [p[0] for p in rrd_column(path, "/world/hand", "Points3D:positions")]
     np.testing.assert_allclose(np.array(hands), HAND, atol=1e-6)  # float32 in the file
-    prob = [v[0] for goal in IDS for v in column(path, f"/plots/probability/{goal}", "Scalars:scalars")]
+    prob = [v[0] for goal in IDS for v in rrd_column(path, f"/plots/probability/{goal}", "Scalars:scalars")]
     np.testing.assert_allclose(prob, PROB, atol=1e-6)
-    assert column(path, "/plots/latency_us", "Scalars:scalars") == [[321.0]]
-    radii = column(path, "/world/goals", "Points3D:radii")[-1]
+    assert rrd_column(path, "/plots/latency_us", "Scalars:scalars") == [[321.0]]
+    radii = rrd_column(path, "/world/goals", "Points3D:radii")[-1]
     assert radii[IDS.index("red")] == pytest.approx(MAP_GOAL_RADIUS)  # the MAP goal drawn larger
-    gaze = column(path, "/world/gaze", "Points3D:positions")
+    gaze = rrd_column(path, "/world/gaze", "Points3D:positions")
     centre = POSITIONS.mean(axis=0)
     np.testing.assert_allclose(gaze[0][0], ray_point([0, 0.1, 0.5], [0, 0.6, -0.8], centre), atol=1e-6)
-    texts = column(path, "/events", "TextLog:text")
+    texts = rrd_column(path, "/events", "TextLog:text")
     assert texts == [["alice: takeover red at p=(0.180, 0.800, 0.150) time=1.090"]]
     # the mirrored arm is posed by the published joints (same forward kinematics as a fresh arm)
     from intentd.sim_bridge.robot import Robot
@@ -171,7 +163,7 @@ def test_recorded_values_are_the_published_ones(in_process_recording) -> None:
     robot = Robot.load()
     robot.reset(q=np.array(JOINTS))
     names, positions, _ = robot.body_poses()
-    logged = column(path, "/world/robot/gripper_body", "Transform3D:translation")
+    logged = rrd_column(path, "/world/robot/gripper_body", "Transform3D:translation")
     np.testing.assert_allclose(logged[-1][0], positions[names.index("gripper_body")], atol=1e-5)
 
 
