@@ -6,7 +6,7 @@ from conftest import random_psd
 from intentd.daemon.estimation import states_from_positions
 from intentd.daemon.model.likelihood import loglik_value_difference
 from intentd.daemon.model.lqr import InverseLQR, goal_states
-from intentd.daemon.model.posterior import GoalPosterior, Horizon, Prior
+from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, Prior
 
 DT = 1 / 30
 GOALS = np.array([[0.3, 0.5, 0.0], [-0.2, 0.45, 0.05], [0.05, 0.6, -0.1], [0.0, 0.9, 0.0]])
@@ -61,9 +61,10 @@ def test_hypotheses_marginalise_and_die(rng, lqr):
     np.testing.assert_allclose(post.probabilities, softmax(ref), rtol=1e-9)
 
 
-def test_exhausted_hypotheses_hold_the_evidence(rng, lqr):
+def test_exhausted_hypotheses_hold_the_evidence_under_the_hold_rule(rng, lqr):
     X = reach(rng, 10, GOALS[0])
-    post = GoalPosterior(lqr, GOALS, Horizon("hypotheses", (4, 5), (np.log(0.5), np.log(0.5))))
+    post = GoalPosterior(lqr, GOALS, Horizon("hypotheses", (4, 5), (np.log(0.5), np.log(0.5))),
+                         evidence=Evidence(tail="hold"))
     for x in X[:5]:
         post.update(x)
     held = post.probabilities.copy()
@@ -71,6 +72,69 @@ def test_exhausted_hypotheses_hold_the_evidence(rng, lqr):
         post.update(x)
     assert post.exhausted
     np.testing.assert_allclose(post.probabilities, held)
+
+
+def stationary_terms(lqr, X, g, start):
+    """Sum of log pi_inf(u_tau | z_tau) over transitions tau >= start (DARE policy)."""
+    st = lqr.stationary
+    z = X - goal_states(g)[0]
+    total = 0.0
+    for tau in range(start, len(X) - 1):
+        r = X[tau + 1, 3:6] + st.K @ z[tau]
+        total += -r @ st.Huu @ r + 0.5 * st.logdet_Huu - 1.5 * np.log(np.pi)
+    return total
+
+
+def test_a_reach_past_every_hypothesis_is_read_by_the_stationary_policy(rng, lqr):
+    """The default tail: after the longest hypothesis (5 states: 4 transitions) every further
+    transition adds the horizon-free policy's term to the surviving hypothesis."""
+    X = reach(rng, 10, GOALS[0])
+    post = GoalPosterior(lqr, GOALS, Horizon("hypotheses", (4, 5), (np.log(0.5), np.log(0.5))))
+    for x in X:
+        post.update(x)
+    assert post.exhausted
+    cache = lqr.cache()
+    ref = np.array([np.log(0.5) + loglik_value_difference(cache, lqr.M, X[:5], g, 5, 5)
+                    + stationary_terms(lqr, X, g, 4) for g in GOALS])
+    np.testing.assert_allclose(post.log_likelihood, ref, rtol=1e-11, atol=1e-9)
+
+
+def test_temperature_is_a_power_on_every_likelihood_term(rng, lqr):
+    X = reach(rng, 12, GOALS[0])
+    lengths, log_h = (6, 10, 12, 20), np.log(np.array([0.1, 0.3, 0.4, 0.2]))
+    exact = GoalPosterior(lqr, GOALS, Horizon("hypotheses", lengths, tuple(log_h)))
+    tempered = GoalPosterior(lqr, GOALS, Horizon("hypotheses", lengths, tuple(log_h)),
+                             evidence=Evidence(temperature=0.3))
+    for x in X:
+        exact.update(x), tempered.update(x)
+    cache = lqr.cache()
+    terms = [lh + 0.3 * np.array([loglik_value_difference(cache, lqr.M, X, g, T, len(X)) for g in GOALS])
+             for T, lh in zip(lengths, log_h) if T >= len(X)]
+    ref = np.logaddexp.reduce(np.array(terms), axis=0)
+    np.testing.assert_allclose(tempered.log_likelihood, ref, rtol=1e-11, atol=1e-9)
+    np.testing.assert_allclose(tempered.probabilities, softmax(ref), rtol=1e-9)
+    # tempering can only soften: the top goal is less certain than under the exact posterior
+    assert tempered.probabilities.max() < exact.probabilities.max()
+    with pytest.raises(ValueError):
+        Evidence(temperature=0.0)
+    with pytest.raises(ValueError):
+        Evidence(temperature=1.5)
+
+
+def test_log_probabilities_stay_finite_where_probabilities_underflow(rng, lqr):
+    """Far-apart goals drive some posteriors below the smallest double; the log posterior is the
+    exact log-sum-exp normalised evidence, finite and consistent with the probabilities."""
+    goals = np.array([[0.3, 0.5, 0.0], [30.0, -40.0, 10.0]])
+    X = reach(rng, 12, goals[0])
+    post = GoalPosterior(lqr, goals, Horizon("known"), length=len(X))
+    with np.errstate(divide="raise", invalid="raise"):  # no log(0) inside
+        for x in X:
+            post.update(x)
+        logp = post.log_probabilities
+    assert np.all(np.isfinite(logp)) and logp[1] < -745  # exp() of it is 0.0 in doubles
+    assert post.probabilities[1] == 0.0 and post.probabilities[0] == 1.0
+    ll = post.log_likelihood
+    np.testing.assert_allclose(logp, ll - np.logaddexp.reduce(ll), rtol=1e-12)
 
 
 def test_stationary_mode_uses_the_dare_gain(rng, lqr):

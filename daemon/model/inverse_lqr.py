@@ -13,7 +13,7 @@ import numpy as np
 
 from intentd.daemon.estimation import HandTrack, Smoothing, track_episode
 from intentd.daemon.model.lqr import InverseLQR, dynamics
-from intentd.daemon.model.posterior import GoalPosterior, Horizon, Prior
+from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, Prior
 from intentd.protocol.dataset import Episode, GoalSet
 
 KIND = "inverse-lqr"
@@ -29,19 +29,21 @@ class InverseLQRPredictor:
     smoothing: Smoothing = Smoothing()
     training: dict = field(default_factory=dict)
     kind: str = KIND
+    evidence: Evidence = Evidence()
 
     @property
     def dt(self) -> float:
         return self.lqr.dt
 
     def with_settings(self, *, horizon: Horizon | None = None, prior: Prior | None = None,
-                      smoothing: Smoothing | None = None) -> "InverseLQRPredictor":
+                      smoothing: Smoothing | None = None, evidence: Evidence | None = None) -> "InverseLQRPredictor":
         """A copy with other run-time settings (same parameters and cache)."""
         return replace(self, horizon=horizon or self.horizon, prior=prior or self.prior,
-                       smoothing=smoothing or self.smoothing)
+                       smoothing=smoothing or self.smoothing, evidence=evidence or self.evidence)
 
     def new_posterior(self, goal_positions: np.ndarray, length: int | None = None) -> GoalPosterior:
-        return GoalPosterior(self.lqr, goal_positions, self.horizon, self.prior, length=length)
+        return GoalPosterior(self.lqr, goal_positions, self.horizon, self.prior, length=length,
+                             evidence=self.evidence)
 
     def new_track(self) -> HandTrack:
         return HandTrack(self.dt, self.smoothing)
@@ -82,6 +84,7 @@ class InverseLQRPredictor:
             "horizon": self.horizon.to_dict(),
             "prior": self.prior.to_dict(),
             "smoothing": self.smoothing.to_dict(),
+            "evidence": self.evidence.to_dict(),
             "training": self.training,
         }
 
@@ -100,4 +103,5 @@ class InverseLQRPredictor:
         k_max = max(horizon.lengths) if horizon.lengths else 120
         lqr = InverseLQR(np.asarray(d["M"], dtype=float), np.asarray(d["Mf"], dtype=float), dt, k_max=k_max)
         return cls(lqr=lqr, horizon=horizon, prior=Prior.from_dict(d.get("prior", {})),
-                   smoothing=Smoothing.from_dict(d.get("smoothing")), training=dict(d.get("training", {})))
+                   smoothing=Smoothing.from_dict(d.get("smoothing")), training=dict(d.get("training", {})),
+                   evidence=Evidence.from_dict(d.get("evidence")))

@@ -15,6 +15,16 @@ Horizon modes (how the unknown duration of a reach is handled):
   hypothesis dies (probability 0) once the reach has outlasted it;
 - ``stationary``: the horizon-free policy of the discrete algebraic Riccati equation.
 
+Evidence (``Evidence``): a temperature ``tau`` in (0, 1] on the per-step log-likelihood terms, a
+power likelihood ``P(s | g, h)^tau`` (tempering; ``tau = 1`` is the seed's exact posterior), fitted on
+held-out people so that a model trained on one person is not overconfident on the next; and the
+``tail`` rule for a reach that outlasts every horizon hypothesis: ``stationary`` (default) scores
+the further steps with the horizon-free DARE policy, so the evidence keeps following the hand to
+where it stops; ``hold`` keeps the evidence as it was (``exhausted``).
+
+Everything from the evidence to the published probabilities stays in log space (log-sum-exp over
+hypotheses and goals), so no goal's probability underflows to an exact zero by arithmetic.
+
 Priors: ``uniform``; ``distance`` (Gaurav eq. 17, ``prior(g) ∝ exp(-beta ||p_t - g||)`` at the current
 position); and an external vector (the gaze prior, Mitra eq. 1) set with ``set_prior``; the log prior
 is the sum of the model's and the external one. An overconfidence floor mixes the result with a
@@ -30,6 +40,44 @@ from scipy.special import ndtr
 from intentd.daemon.model.lqr import LOG_PI, N_ACTION, InverseLQR
 
 HORIZON_MODES = ("known", "hypotheses", "stationary")
+TAIL_RULES = ("stationary", "hold")
+
+
+def log_sum_exp(a: np.ndarray, axis: int = 0) -> np.ndarray:
+    """``log sum exp a`` along ``axis``, exact for columns that are all ``-inf`` (they give -inf)."""
+    m = np.max(a, axis=axis)
+    m_safe = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore"):
+        return m_safe + np.log(np.sum(np.exp(a - np.expand_dims(m_safe, axis)), axis=axis))
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """How the hand's evidence enters the posterior (module docstring).
+
+    ``temperature``: tau in (0, 1], the power on every per-step likelihood term (1 = exact).
+    ``tail``: what a reach that has outlasted every horizon hypothesis adds, ``stationary`` (the
+    DARE policy's terms) or ``hold`` (nothing).
+    """
+
+    temperature: float = 1.0
+    tail: str = "stationary"
+
+    def __post_init__(self):
+        if not (np.isfinite(self.temperature) and 0.0 < self.temperature <= 1.0):
+            raise ValueError(f"evidence temperature must be in (0, 1], got {self.temperature!r}")
+        if self.tail not in TAIL_RULES:
+            raise ValueError(f"evidence tail must be one of {TAIL_RULES}, got {self.tail!r}")
+
+    def to_dict(self) -> dict:
+        return {"temperature": self.temperature, "tail": self.tail}
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "Evidence":
+        # a model file written before the section existed keeps its old behaviour exactly
+        if not d:
+            return cls(temperature=1.0, tail="hold")
+        return cls(temperature=float(d.get("temperature", 1.0)), tail=str(d.get("tail", "stationary")))
 
 
 @dataclass(frozen=True)
@@ -72,23 +120,35 @@ class Horizon:
 
     @classmethod
     def from_durations(cls, lengths_seen, n_hypotheses: int = 12, spread: float = 3.0,
-                       distances=None) -> "Horizon":
+                       distances=None, speed_range: float = 1.0) -> "Horizon":
         """Hypotheses from training lengths: a log-normal fit, ``n_hypotheses`` lengths evenly spaced
         in log length over mean +- ``spread`` standard deviations, each with the fitted probability
         mass of its cell (normalised). With ``distances`` (start-to-goal, m) also the duration model
-        ``log T = a + b log D`` by least squares (Fitts-like), its residual deviation as sigma."""
+        ``log T = a + b log D`` by least squares (Fitts-like), its residual deviation as sigma.
+
+        ``speed_range`` s >= 1 makes the hypotheses hold for people up to s times faster or slower
+        than anyone in training: the grid reaches from the shortest training length / s to the
+        longest x s, and both deviations widen by ``log(s) / 2`` in quadrature, so a person s times
+        faster than the training mean sits two deviations out instead of off the grid. Which
+        hypothesis fits is then read from the reach itself: the posterior over ``h`` is an online
+        estimate of the reach's time scale."""
+        if not speed_range >= 1.0:
+            raise ValueError(f"speed_range must be >= 1, got {speed_range!r}")
         logT = np.log(np.asarray(lengths_seen, dtype=float))
+        widen = (np.log(speed_range) / 2.0) ** 2
         mu, sigma = float(np.mean(logT)), max(float(np.std(logT)), 0.05)
+        sigma = float(np.sqrt(sigma ** 2 + widen))
         duration_model = None
         if distances is not None:
             X = np.column_stack([np.ones_like(logT), np.log(np.maximum(np.asarray(distances, float), 1e-3))])
             coef, *_ = np.linalg.lstsq(X, logT, rcond=None)
-            resid = float(np.std(logT - X @ coef))
-            duration_model = (float(coef[0]), float(coef[1]), max(resid, 0.03))
-        # the grid reaches the longest training reach, so no training reach outlasts every hypothesis
-        top = max(mu + spread * sigma, float(np.max(logT)) + 0.05)
-        grid = np.unique(np.maximum(2, np.round(np.exp(np.linspace(mu - spread * sigma, top,
-                                                                   n_hypotheses))).astype(int)))
+            resid = max(float(np.std(logT - X @ coef)), 0.03)
+            duration_model = (float(coef[0]), float(coef[1]), float(np.sqrt(resid ** 2 + widen)))
+        # the grid reaches the longest training reach (x speed_range), so no training reach
+        # outlasts every hypothesis
+        lo = min(mu - spread * sigma, float(np.min(logT)) - np.log(speed_range))
+        top = max(mu + spread * sigma, float(np.max(logT)) + np.log(speed_range) + 0.05)
+        grid = np.unique(np.maximum(2, np.round(np.exp(np.linspace(lo, top, n_hypotheses))).astype(int)))
         edges = np.log(np.concatenate([[grid[0] - 0.5], (grid[1:] + grid[:-1]) / 2, [grid[-1] + 0.5]]))
         mass = np.diff(ndtr((edges - mu) / sigma))
         mass = np.maximum(mass, 1e-12)
@@ -151,10 +211,11 @@ class GoalPosterior:
     """P(goal | hand states so far), updated one model-grid state at a time."""
 
     def __init__(self, lqr: InverseLQR, goal_positions: np.ndarray, horizon: Horizon = Horizon("stationary"),
-                 prior: Prior = Prior(), length: int | None = None):
+                 prior: Prior = Prior(), length: int | None = None, evidence: Evidence = Evidence()):
         self.lqr = lqr
         self.horizon = horizon
         self.prior = prior
+        self.evidence = evidence
         self._const = -0.5 * N_ACTION * LOG_PI
         if horizon.mode == "hypotheses":
             self._cache = lqr.cache(max(horizon.lengths))
@@ -195,7 +256,7 @@ class GoalPosterior:
         self._loglik = np.zeros((len(self._lengths), G))
         self._x_prev: np.ndarray | None = None
         self.steps = 0  # states seen
-        self.exhausted = False  # the reach outlasted every horizon hypothesis: evidence is held
+        self.exhausted = False  # the reach outlasted every horizon hypothesis (see Evidence.tail)
         self._position = None
         self._dirty = True
 
@@ -223,12 +284,12 @@ class GoalPosterior:
         """Goal-only terms of the quadratic form, once per goal set:
         ``(a - K g)^T H (a - K g) = a^T H a - 2 (a^T H K) g + g^T K^T H K g``."""
         g = self.goals
-        if self.horizon.mode == "stationary":
+        if self.horizon.mode == "stationary" or self.evidence.tail == "stationary":
             st = self.lqr.stationary
             HK = st.Huu @ st.K_goal
             self._stat_HK = HK
             self._stat_Qg = np.einsum("gi,ij,gj->g", g, st.K_goal.T @ HK, g)
-        else:
+        if self.horizon.mode != "stationary":
             # the normaliser minus the goal-only term, per step, hypothesis and goal
             self._base_by_step = self._norm_by_step - np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g,
                                                                 optimize=True)
@@ -253,7 +314,7 @@ class GoalPosterior:
         x = np.asarray(x, dtype=float)
         if self._x_prev is None and self.horizon.mode == "hypotheses" and self.horizon.duration_model is not None:
             self._log_h = self.horizon.goal_log_prior(np.linalg.norm(self.goals - x[0:3], axis=1))
-        if self._x_prev is not None and not self.exhausted:
+        if self._x_prev is not None and not (self.exhausted and self.evidence.tail == "hold"):
             self._add_step(self._x_prev, x[3:6])
         self._x_prev = x
         self._position = x[0:3]
@@ -261,19 +322,27 @@ class GoalPosterior:
         self._dirty = True
         return self.probabilities
 
+    def _stationary_terms(self, x_prev: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``log pi_inf(u | z)`` per goal (G,) under the DARE policy (Gaurav eq. 12 with k -> inf)."""
+        st = self.lqr.stationary
+        a = u + st.K @ x_prev
+        quad = (a @ st.Huu @ a) - 2.0 * (self.goals @ (a @ self._stat_HK)) + self._stat_Qg
+        return (0.5 * st.logdet_Huu + self._const) - quad
+
     def _add_step(self, x_prev: np.ndarray, u: np.ndarray) -> None:
         """One ``log pi_k(u | z)`` per (hypothesis, goal). With ``a = u + K x`` (goal-free) and
         ``K z = K x - K_goal g``, the residual is ``a - K_goal g`` and its quadratic form splits
         into a goal-free part, one (H x 3)(3 x G) product and a per-goal-set constant."""
         tau = self.steps - 1  # index of the transition being added
         if self.horizon.mode == "stationary":
-            st = self.lqr.stationary
-            a = u + st.K @ x_prev
-            quad = (a @ st.Huu @ a) - 2.0 * (self.goals @ (a @ self._stat_HK)) + self._stat_Qg
-            self._loglik[0] += (0.5 * st.logdet_Huu + self._const) - quad
+            self._loglik[0] += self._stationary_terms(x_prev, u)
             return
         if tau >= len(self._K_by_step):
             self.exhausted = True
+            if self.evidence.tail == "stationary":
+                # past every hypothesis' end: the horizon-free policy keeps reading where the hand
+                # goes (only the longest hypothesis is still finite; the dead ones stay -inf)
+                self._loglik += self._stationary_terms(x_prev, u)[None, :]
             return
         H = self._loglik.shape[0]
         a = (self._K_by_step[tau] @ x_prev).reshape(H, 3) + u  # (H, 3)
@@ -299,47 +368,45 @@ class GoalPosterior:
             lp = lp + self._external_log_prior
         return lp
 
+    def _tempered(self) -> np.ndarray:
+        """``tau log P(s | g, h) + log P(h | g)`` per hypothesis and goal (H, G)."""
+        tau = self.evidence.temperature
+        return (self._loglik if tau == 1.0 else tau * self._loglik) + self._log_h
+
     @property
     def log_likelihood(self) -> np.ndarray:
-        """``log sum_h P(h) P(s | g, h)`` per goal (G,)."""
-        a = self._loglik + self._log_h
-        m = np.max(a, axis=0)
-        m_safe = np.where(np.isfinite(m), m, 0.0)
-        with np.errstate(divide="ignore"):
-            return m_safe + np.log(np.sum(np.exp(a - m_safe), axis=0))
+        """``log sum_h P(h) P(s | g, h)^tau`` per goal (G,) (tau = 1: the exact evidence)."""
+        return log_sum_exp(self._tempered(), axis=0)
 
     def _compute(self) -> np.ndarray:
-        if self._log_h.shape[0] > 1:
-            a = self._loglik + self._log_h
-            a = np.exp(a - a.max()).sum(axis=0)  # sum over hypotheses, scaled by a common constant
-        else:
-            a = self._loglik[0]
-            a = np.exp(a - a.max())
-        if self._external_log_prior is not None or self.prior.kind == "distance":
-            logp = np.log(a) + self._model_log_prior()
-            if self._external_log_prior is not None:
-                logp = logp + self._external_log_prior
-            m = np.max(logp)
-            if not np.isfinite(m):  # every goal impossible (a zero external prior everywhere)
-                logp = np.zeros_like(logp)
-                m = 0.0
-            a = np.exp(logp - m)
-        p = a / a.sum()
+        """The log posterior (G,), normalised by log-sum-exp: Gaurav eq. 4 / Mitra eq. 2 in log space,
+        then the floor as a log-space mixture ``log((1 - f) p + f / G)``."""
+        logp = self.log_likelihood + self.log_prior
+        if not np.any(np.isfinite(logp)):  # every goal impossible (a zero external prior everywhere)
+            logp = np.zeros_like(logp)
+        logp = logp - log_sum_exp(logp)
         if self.prior.floor > 0:
-            p = (1.0 - self.prior.floor) * p + self.prior.floor / len(p)
-        return p
+            logp = np.logaddexp(np.log1p(-self.prior.floor) + logp, np.log(self.prior.floor / len(logp)))
+        return logp
+
+    def _refresh(self) -> None:
+        self._logp_current = self._compute()
+        self._p_current_post = np.exp(self._logp_current)
+        self._dirty = False
 
     @property
     def probabilities(self) -> np.ndarray:
         if self._dirty:
-            self._p_current_post = self._compute()
-            self._dirty = False
+            self._refresh()
         return self._p_current_post
 
     @property
     def log_probabilities(self) -> np.ndarray:
-        with np.errstate(divide="ignore"):
-            return np.log(self.probabilities)
+        """The log posterior itself (G,), not the log of the rounded probabilities: finite for every
+        goal whose likelihood and prior are, however small."""
+        if self._dirty:
+            self._refresh()
+        return self._logp_current
 
     # -- forecast ---------------------------------------------------------------------------------
     def steps_to_go(self) -> np.ndarray:
@@ -347,8 +414,7 @@ class GoalPosterior:
         G = len(self.goals)
         if self.horizon.mode == "stationary":
             return np.full(G, -1)
-        a = self._loglik + self._log_h
-        best = np.argmax(a, axis=0)
+        best = np.argmax(self._tempered(), axis=0)
         return np.maximum(self._lengths[best] - self.steps, 0)
 
     def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
