@@ -83,7 +83,9 @@ def test_eval_writes_json_report_and_plots(dirs, tmp_path, capsys):
     assert "| nearest_goal | Accuracy (%) |" in report and "| 100.0 |" in report
     assert "|  | Accuracy 95% CI (%) |" in report and "| 100.0-100.0 |" in report
     links = [line[line.index("](") + 2 : -1] for line in report.splitlines() if line.startswith("![")]
-    assert len(links) == 3  # log loss, accuracy, one episode's posterior
+    # log loss, accuracy, a reliability diagram per method, one episode's posterior
+    assert len(links) == 3 + len(BASELINES)
+    assert sum("reliability_" in link for link in links) == len(BASELINES)
     for link in links:
         png = (out / link).resolve()
         assert png.read_bytes()[:8] == PNG_MAGIC, link
@@ -285,3 +287,86 @@ def test_baselines_on_real_kinect_reaches_of_another_person():
         assert s.causality_gap == 0.0, name
         assert accuracy[name][-1] >= 0.9, name
         assert s.measures["log_loss"][2] < s.measures["log_loss"][0], name
+
+
+def four_subject_dataset(tmp_path) -> Path:
+    episodes = []
+    for k in range(4):  # four people, six reaches each
+        for e in toy_dataset(10 + k, 6, name=f"p{k}-").episodes:
+            e.subject = f"person{k}"
+            episodes.append(e)
+    write_dataset(Dataset("people", {"table": GOALS}, episodes), tmp_path / "people")
+    return tmp_path / "people"
+
+
+def test_cv_subject_folds_json_report_and_intervals(tmp_path, capsys):
+    data = four_subject_dataset(tmp_path)
+    code, stdout, stderr = run_cli(
+        capsys, "--data", str(data), "--cv", "subject", "--methods", "nearest_goal,direction",
+        "--json", str(tmp_path / "cv.json"), "--report", str(tmp_path / "cv.md"), "--plots", str(tmp_path / "plots"),
+    )
+    assert code == 0, stderr
+    doc = json.loads((tmp_path / "cv.json").read_text())
+    folds = doc["folds"]
+    assert folds["scheme"] == "leave-one-subject-out" and folds["k"] == 4
+    assert [f["test_subjects"] for f in folds["folds"]] == [[f"person{k}"] for k in range(4)]
+    for f in folds["folds"]:  # validation on a person of the training side, never the test one
+        assert len(f["valid_subjects"]) == 1 and f["valid_subjects"] != f["test_subjects"]
+        assert f["episodes"] == {"train": 18, "test": 6}
+    assert doc["episodes"]["test"] == 24  # every episode tested exactly once
+    assert len(doc["lead_time_per_episode_s"]["direction"]) == 24
+    for name in ("nearest_goal", "direction"):
+        per_fold = np.array([f["methods"][name]["accuracy"] for f in folds["folds"]])
+        np.testing.assert_allclose(doc["methods"][name]["accuracy"], per_fold.mean(axis=0))
+        lo, hi = (np.array(folds["ci95"][name]["accuracy"][k], dtype=float) for k in ("low", "high"))
+        assert np.all(lo <= per_fold.mean(axis=0) + 1e-12) and np.all(per_fold.mean(axis=0) <= hi + 1e-12)
+        # the reliability bins hold every test episode once per fraction
+        assert [sum(c) for c in doc["reliability"][name]["count"]] == [24] * 5
+    report = (tmp_path / "cv.md").read_text()
+    assert "## Folds (person-held-out)" in report and "| | mean |" in report
+    assert (tmp_path / "plots" / "reliability_direction.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_cv_trains_each_fold_without_its_test_subjects(tmp_path):
+    from intentd.protocol.dataset import read_dataset
+
+    seen = []
+
+    def spy(train, dataset, seed, valid_episodes=None):
+        seen.append(({e.subject for e in train}, {e.subject for e in valid_episodes or []}))
+        return ev.BASELINES["nearest_goal"]().fit(train, dataset)
+
+    registry = {"spy": ev.Method("spy", spy, "records what it was trained on")}
+    dataset = read_dataset(four_subject_dataset(tmp_path))
+    result = ev.cross_validate(dataset, ["spy"], (0.5, 1.0), registry=registry)
+    assert len(seen) == 4
+    for k, (train_subjects, valid_subjects) in enumerate(seen):
+        assert f"person{k}" not in train_subjects | valid_subjects
+        assert len(train_subjects) == 2 and len(valid_subjects) == 1
+    assert result.n_test == 24 and result.folds is not None
+
+
+def test_cv_needs_two_subjects_and_sane_folds(tmp_path, capsys):
+    one = toy_dataset(5, 6, name="solo")
+    for e in one.episodes:
+        e.subject = "only"
+    write_dataset(one, tmp_path / "solo")
+    code, _, stderr = run_cli(capsys, "--data", str(tmp_path / "solo"), "--cv", "subject", "--methods", "nearest_goal")
+    assert code == 2 and "at least two subjects" in stderr and "'only'" in stderr
+    people = four_subject_dataset(tmp_path)
+    code, _, stderr = run_cli(capsys, "--data", str(people), "--cv", "subject", "--folds", "5", "--methods", "nearest_goal")
+    assert code == 2 and "--folds must be between 2 and the number of subjects (4)" in stderr
+    code, _, stderr = run_cli(capsys, "--data", str(people), "--folds", "2", "--methods", "nearest_goal")
+    assert code == 2 and "--folds goes with --cv subject" in stderr
+    code, _, stderr = run_cli(capsys, "--data", str(people), "--cv", "subject", "--folds", "2",
+                              "--methods", "nearest_goal", "--json", str(tmp_path / "k2.json"))
+    assert code == 0, stderr
+    doc = json.loads((tmp_path / "k2.json").read_text())
+    assert [f["test_subjects"] for f in doc["folds"]["folds"]] == [["person0", "person2"], ["person1", "person3"]]
+
+
+def test_fold_interval_is_a_t_interval():
+    mean, lo, hi = ev.fold_interval([0.5, 0.7, 0.9])
+    assert mean == pytest.approx(0.7)
+    assert hi - mean == pytest.approx(4.303 * 0.2 / np.sqrt(3))  # t_{0.975, 2} s / sqrt(K)
+    assert ev.fold_interval([0.4]) == (0.4, 0.4, 0.4)

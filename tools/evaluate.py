@@ -224,6 +224,10 @@ class MethodScores:
     fit_seconds: float
     predict_seconds: float
     posteriors: dict[str, np.ndarray] = field(default_factory=dict)  # episode id -> (T, G)
+    # (F, N) per fraction and test episode: the MAP confidence and its correctness credit (the
+    # reliability diagram's points)
+    confidence: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    credit: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
 
 @dataclass
@@ -238,6 +242,7 @@ class Evaluation:
     scores: dict[str, MethodScores] = field(default_factory=dict)
     unavailable: dict[str, str] = field(default_factory=dict)
     failed: dict[str, str] = field(default_factory=dict)
+    folds: "CrossValidation | None" = None  # set when the measures are means over subject folds
 
     def to_json(self) -> dict:
         """The JSON document of ``intentd eval --json`` (NaN written as null)."""
@@ -256,23 +261,43 @@ class Evaluation:
             | {n: s.sensitivity.tolist() for n, s in self.scores.items()},
             "checks": {n: {"causality_max_abs_diff": s.causality_gap} for n, s in self.scores.items()},
             "timing_s": {n: {"fit": s.fit_seconds, "predict": s.predict_seconds} for n, s in self.scores.items()},
+            "reliability": {n: reliability_json(s) for n, s in self.scores.items()},
             "unavailable": dict(self.unavailable),
             "failed": dict(self.failed),
         }
+        if self.folds is not None:
+            doc["folds"] = self.folds.to_json()
         return _json_safe(doc)
 
 
 def lead_time_summary(lead_times: np.ndarray) -> dict[str, float]:
-    """Median and 10th percentile (the pessimistic tail) of per-episode lead times, seconds."""
+    """Median and 10th percentile (the pessimistic tail) of per-episode lead times, seconds, and
+    the share of reaches in which the true goal never becomes (and stays) the MAP goal with
+    probability >= ``metrics.LEAD_TIME_CONFIDENCE`` before the end (lead time 0)."""
     lead_times = np.asarray(lead_times, dtype=float)
     if lead_times.size == 0:
-        return {"median": float("nan"), "p10": float("nan"), "mean": float("nan"), "n": 0}
+        return {"median": float("nan"), "p10": float("nan"), "mean": float("nan"), "never": float("nan"),
+                "n": 0, "confidence": metrics.LEAD_TIME_CONFIDENCE}
     return {
         "median": float(np.median(lead_times)),
         "p10": float(np.percentile(lead_times, 10)),
         "mean": float(np.mean(lead_times)),
+        "never": float(np.mean(lead_times <= 0.0)),
         "n": int(lead_times.size),
+        "confidence": metrics.LEAD_TIME_CONFIDENCE,
     }
+
+
+def reliability_json(scores: MethodScores) -> dict:
+    """Per fraction, the reliability diagram's bins (``metrics.reliability``) of one method."""
+    if scores.confidence.size == 0:
+        return {}
+    out = {"bins": metrics.ECE_BINS, "count": [], "confidence": [], "accuracy": []}
+    for conf, credit in zip(scores.confidence, scores.credit):
+        r = metrics.reliability(conf, credit)
+        for key in ("count", "confidence", "accuracy"):
+            out[key].append(r[key].tolist())
+    return out
 
 
 def _json_safe(value):
@@ -353,12 +378,14 @@ def score_method(
             gap = max(gap, float(np.max(np.abs(last - full[row]))))
             at_fraction[f, k, columns[k]] = last
         grid_credit[k] = metrics.map_weights(full[metrics.fraction_rows(e.t, grid)])[:, true]
-        lead_times[k] = metrics.lead_time(e.t, full, true)
+        lead_times[k] = metrics.lead_time(e.t, full, true, metrics.LEAD_TIME_CONFIDENCE)
         if e.episode in keep_posteriors:
             kept[e.episode] = full
     seconds = time.perf_counter() - started
 
     measures: dict[str, list[float]] = {m: [] for m in metrics.MEASURES}
+    confidence = at_fraction.max(axis=2)
+    credit = np.stack([metrics.correct_credit(at_fraction[f], y_true) for f in range(len(fractions))])
     for f in range(len(fractions)):
         for measure, value in metrics.score_fraction(at_fraction[f], y_true).items():
             measures[measure].append(value)
@@ -366,7 +393,7 @@ def score_method(
     sensitivity = grid_accuracy[np.isin(grid, FINE_FRACTIONS)]
     average = metrics.average_accuracy(grid, grid_accuracy)
     measures["average_accuracy"] = average[np.searchsorted(grid, fractions)].tolist()
-    return MethodScores(name, measures, lead_times, sensitivity, gap, 0.0, seconds, kept)
+    return MethodScores(name, measures, lead_times, sensitivity, gap, 0.0, seconds, kept, confidence, credit)
 
 
 def evaluate(
@@ -437,6 +464,163 @@ def evaluate(
     return result
 
 
+# ---------------------------------------------------------------------------------------------
+# Person-held-out evaluation: folds grouped by subject
+
+#: Two-sided 97.5% quantiles of Student's t by degrees of freedom (the 95% interval of a mean over
+#: K folds uses K - 1); past 30 the normal quantile.
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+         2.045, 2.042)
+
+
+def fold_interval(values) -> tuple[float, float, float]:
+    """(mean, low, high): the mean over folds and its 95% t interval (``low = high = mean`` for one
+    fold). Folds, not episodes, are the units: a new person is what the interval is about."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    mean = float(v.mean())
+    if v.size < 2:
+        return mean, mean, mean
+    half = (_T975[v.size - 2] if v.size - 2 < len(_T975) else 1.96) * float(v.std(ddof=1)) / math.sqrt(v.size)
+    return mean, mean - half, mean + half
+
+
+def subject_folds(episodes: list[Episode], n_folds: int | None = None) -> list[tuple[str, ...]]:
+    """The test subjects of each fold: one per subject (leave-one-subject-out) or ``n_folds``
+    groups, subjects dealt round-robin in sorted order. Needs at least two subjects."""
+    subjects = sorted({e.subject for e in episodes})
+    if len(subjects) < 2:
+        found = f"only subject {subjects[0]!r}" if subjects and subjects[0] else "no subject column values"
+        raise ValueError(f"--cv subject needs episodes of at least two subjects ({found}); "
+                         "use --train/--test or --data --split instead")
+    if n_folds is None:
+        return [(s,) for s in subjects]
+    if not 2 <= n_folds <= len(subjects):
+        raise ValueError(f"--folds must be between 2 and the number of subjects ({len(subjects)}), got {n_folds}")
+    return [tuple(subjects[i::n_folds]) for i in range(n_folds)]
+
+
+def validation_subjects(train_episodes: list[Episode], fold: int) -> tuple[list[Episode], list[Episode], tuple[str, ...]]:
+    """(train, valid, valid subjects) within a fold's training side. With two or more training
+    subjects one of them (rotating with the fold) is held out whole, so early stopping and fitted
+    settings are chosen on a person the model has not seen; with one subject, every eighth of its
+    episodes (a fixed stride, so the split is reproducible and spans the session)."""
+    subjects = sorted({e.subject for e in train_episodes})
+    if len(subjects) >= 2:
+        held = subjects[fold % len(subjects)]
+        return ([e for e in train_episodes if e.subject != held], [e for e in train_episodes if e.subject == held],
+                (held,))
+    valid = train_episodes[3::8] or train_episodes[:1]
+    ids = {e.episode for e in valid}
+    return [e for e in train_episodes if e.episode not in ids], valid, ()
+
+
+@dataclass
+class CrossValidation:
+    """The per-fold evaluations behind a person-held-out ``Evaluation``."""
+
+    scheme: str
+    test_subjects: list[tuple[str, ...]]
+    valid_subjects: list[tuple[str, ...]]
+    evaluations: list[Evaluation]
+
+    def interval(self, method: str, measure: str) -> list[tuple[float, float, float]]:
+        """Per fraction, (mean, low, high) over the folds that scored ``method``."""
+        per_fold = [ev.scores[method].measures[measure] for ev in self.evaluations if method in ev.scores]
+        return [fold_interval(col) for col in zip(*per_fold)]
+
+    def to_json(self) -> dict:
+        methods = sorted({n for ev in self.evaluations for n in ev.scores},
+                         key=lambda n: list(METHODS).index(n) if n in METHODS else len(METHODS))
+        return {
+            "scheme": self.scheme,
+            "k": len(self.evaluations),
+            "folds": [
+                {
+                    "test_subjects": list(test),
+                    "valid_subjects": list(valid),
+                    "episodes": {"train": ev.n_train, "test": ev.n_test},
+                    "methods": {n: sc.measures for n, sc in ev.scores.items()},
+                    "lead_time_s": {n: lead_time_summary(sc.lead_times_s) for n, sc in ev.scores.items()},
+                    "unavailable": dict(ev.unavailable),
+                    "failed": dict(ev.failed),
+                }
+                for test, valid, ev in zip(self.test_subjects, self.valid_subjects, self.evaluations)
+            ],
+            "ci95": {
+                n: {
+                    measure: {"low": [lo for _, lo, _ in iv], "high": [hi for _, _, hi in iv]}
+                    for measure in ("accuracy", "log_loss", "ece", "brier")
+                    for iv in [self.interval(n, measure)]
+                }
+                for n in methods
+            },
+        }
+
+
+def combine_folds(cv: CrossValidation, dataset: Dataset) -> Evaluation:
+    """One ``Evaluation`` of the folds together: every measure the mean over the folds that scored
+    the method (the JSON keys of a single split, so readers need not know about folds), lead times,
+    reliability points and posteriors pooled over all test episodes (each is tested exactly once)."""
+    first = cv.evaluations[0]
+    result = Evaluation(dataset.name, dataset.name, first.fractions, sum(ev.n_train for ev in cv.evaluations),
+                        sum(ev.n_test for ev in cv.evaluations), first.seed,
+                        [i for ev in cv.evaluations for i in ev.test_episode_ids], folds=cv)
+    names = [n for n in METHODS if any(n in ev.scores for ev in cv.evaluations)]
+    names += [n for ev in cv.evaluations for n in ev.scores if n not in names]
+    for name in dict.fromkeys(names):
+        parts = [ev.scores[name] for ev in cv.evaluations if name in ev.scores]
+        measures = {m: [mean for mean, _, _ in cv.interval(name, m)] for m in parts[0].measures}
+        result.scores[name] = MethodScores(
+            name, measures,
+            np.concatenate([p.lead_times_s for p in parts]),
+            np.mean([p.sensitivity for p in parts], axis=0),
+            max(p.causality_gap for p in parts),
+            sum(p.fit_seconds for p in parts), sum(p.predict_seconds for p in parts),
+            {k: v for p in parts for k, v in p.posteriors.items()},
+            np.concatenate([p.confidence for p in parts], axis=1),
+            np.concatenate([p.credit for p in parts], axis=1),
+        )
+    for ev in cv.evaluations:
+        for name, why in ev.unavailable.items():
+            if name not in result.scores:
+                result.unavailable.setdefault(name, why)
+        for name, why in ev.failed.items():
+            result.failed.setdefault(name, why)
+    return result
+
+
+def cross_validate(
+    dataset: Dataset,
+    methods: list[str],
+    fractions=DEFAULT_FRACTIONS,
+    seed: int = 0,
+    n_folds: int | None = None,
+    registry: dict[str, Method] | None = None,
+    keep_posteriors: tuple[str, ...] = (),
+    log: Callable[[str], None] = lambda line: None,
+) -> Evaluation:
+    """Person-held-out evaluation: for each fold of subjects (``subject_folds``) fit every method on
+    the other subjects (one of them held out for validation: ``validation_subjects``) and score it
+    on the fold's; returns ``combine_folds`` of them."""
+    folds = subject_folds(list(dataset.episodes), n_folds)
+    cv = CrossValidation("leave-one-subject-out" if n_folds is None else f"{n_folds} folds by subject", [], [], [])
+    for k, test_subjects in enumerate(folds):
+        test = [e for e in dataset.episodes if e.subject in test_subjects]
+        train, valid, valid_subjects = validation_subjects(
+            [e for e in dataset.episodes if e.subject not in test_subjects], k)
+        log(f"eval: fold {k + 1}/{len(folds)}: test subjects {', '.join(test_subjects)} ({len(test)} episodes), "
+            f"train {len(train)} + valid {len(valid)} episodes"
+            + (f" (validation subject {valid_subjects[0]})" if valid_subjects else ""))
+        cv.test_subjects.append(test_subjects)
+        cv.valid_subjects.append(valid_subjects)
+        cv.evaluations.append(evaluate(dataset, train, dataset, test, methods, fractions, seed, valid,
+                                       registry=registry, keep_posteriors=keep_posteriors, log=log))
+    return combine_folds(cv, dataset)
+
+
 def check_fractions(fractions) -> np.ndarray:
     values = np.asarray([float(f) for f in fractions])
     if values.size == 0 or not np.all(np.isfinite(values)) or np.any(values <= 0) or np.any(values > 1):
@@ -456,7 +640,7 @@ TITLES = {
     "macro_recall": "Macro recall (%)",
     "log_loss": "Log loss (nats)",
     "brier": "Brier",
-    "ece": "ECE (10 bins)",
+    "ece": "ECE (15 bins)",
     "mean_p_true": "Mean P(true)",
     "average_accuracy": "Average acc. (%)",
     "accuracy_ci_low": "Accuracy 95% CI (%)",
@@ -476,9 +660,13 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
     lines = [
         f"# Goal prediction on {result.test_name}",
         "",
-        f"Trained on {result.n_train} episodes of `{result.train_name}`, scored on {result.n_test} "
-        f"held-out episodes of `{result.test_name}` (seed {result.seed}). At fraction f a method sees "
-        "the samples with t <= t_first + f (t_last - t_first).",
+        (f"Person-held-out: {result.folds.scheme} over the subjects of `{result.test_name}` "
+         f"({len(result.folds.evaluations)} folds, {result.n_test} test episodes in all, seed {result.seed}); "
+         "every measure is the mean over folds (per-fold values and 95% t intervals below). "
+         if result.folds is not None else
+         f"Trained on {result.n_train} episodes of `{result.train_name}`, scored on {result.n_test} "
+         f"held-out episodes of `{result.test_name}` (seed {result.seed}). ")
+        + "At fraction f a method sees the samples with t <= t_first + f (t_last - t_first).",
         "",
         "| Method | What it is |",
         "|---|---|",
@@ -496,20 +684,23 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
                     for lo, hi in zip(s.measures["accuracy_ci_low"], s.measures["accuracy_ci_high"])
                 )
             lines.append(f"| {name if i == 0 else ''} | {TITLES[measure]} | {cells} |")
+    if result.folds is not None:
+        lines += fold_lines(result)
     lines += [
         "",
         "## Lead time",
         "",
-        "Seconds before the end of the reach from which the MAP goal is right and stays right "
-        "(0 when it is wrong at the end).",
+        f"Seconds before the end of the reach from which the true goal is the MAP goal with probability "
+        f">= {metrics.LEAD_TIME_CONFIDENCE:g} and stays so (0 when it never is: the share in the 'never' column).",
         "",
-        "| Method | Median (s) | 10th percentile (s) | Mean (s) | Fit (s) | Predict (s) |",
-        "|---|---|---|---|---|---|",
+        "| Method | Median (s) | 10th percentile (s) | Mean (s) | Never (%) | Fit (s) | Predict (s) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, s in result.scores.items():
         lt = lead_time_summary(s.lead_times_s)
         lines.append(
-            f"| {name} | {lt['median']:.3f} | {lt['p10']:.3f} | {lt['mean']:.3f} | {s.fit_seconds:.1f} | {s.predict_seconds:.1f} |"
+            f"| {name} | {lt['median']:.3f} | {lt['p10']:.3f} | {lt['mean']:.3f} | {100 * lt['never']:.1f} | "
+            f"{s.fit_seconds:.1f} | {s.predict_seconds:.1f} |"
         )
     if result.unavailable or result.failed:
         lines += ["", "## Methods not scored", ""]
@@ -538,7 +729,8 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
         "- Macro precision / recall over goal ids (Gaurav Tables 1-2); a goal never predicted has "
         "precision 0; goals never true are left out of the recall.",
         "- Log loss: mean -log P(true goal), probabilities clipped at 1e-15 (Gaurav Fig. 3). "
-        "Brier: sum over goals of squared error (0 best, 2 worst). ECE: 10 equal-width confidence bins.",
+        "Brier: sum over goals of squared error (0 best, 2 worst). ECE: top-label, 15 equal-width "
+        "confidence bins (Guo et al. 2017); the reliability diagrams plot the same bins.",
         "- Accuracy 95% CI: percentile bootstrap over test episodes (2000 resamples, fixed seed); "
         "methods whose intervals overlap are not shown apart by this test set.",
         "",
@@ -546,12 +738,34 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
     return "\n".join(lines)
 
 
+def fold_lines(result: Evaluation) -> list[str]:
+    """The report's per-fold section: accuracy, log loss and ECE per fold and as mean [95% interval]."""
+    cv = result.folds
+    heads = " | ".join(f"{round(100 * f):d}%" for f in result.fractions)
+    lines = ["", "## Folds (person-held-out)", ""]
+    lines += [f"- Fold {k + 1}: test {', '.join(t)}; validation {', '.join(v) if v else 'a stride of the training episodes'}; "
+              f"{ev.n_train} training and {ev.n_test} test episodes"
+              for k, (t, v, ev) in enumerate(zip(cv.test_subjects, cv.valid_subjects, cv.evaluations))]
+    for measure in ("accuracy", "log_loss", "ece"):
+        lines += ["", f"{TITLES[measure]}, per fold and mean [95% interval over folds]:", "",
+                  f"| Method | Fold | {heads} |", "|---|---|" + "---|" * len(result.fractions)]
+        for name in result.scores:
+            for k, ev in enumerate(cv.evaluations):
+                if name in ev.scores:
+                    cells = " | ".join(_cell(measure, v) for v in ev.scores[name].measures[measure])
+                    lines.append(f"| {name if k == 0 else ''} | {k + 1} | {cells} |")
+            cells = " | ".join(f"{_cell(measure, m)} [{_cell(measure, lo)}, {_cell(measure, hi)}]"
+                               for m, lo, hi in cv.interval(name, measure))
+            lines.append(f"| | mean | {cells} |")
+    return lines
+
+
 # ---------------------------------------------------------------------------------------------
 # Command line
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    data = parser.add_argument_group("data (either --train and --test, or --data with --split)")
+    data = parser.add_argument_group("data (--train and --test, or --data with --split or --cv subject)")
     data.add_argument("--train", metavar="DIR", help="v1 dataset to train on (all its episodes)")
     data.add_argument("--test", metavar="DIR", help="v1 dataset to score on (all its episodes)")
     data.add_argument("--data", metavar="DIR", help="one v1 dataset, split by its episodes' split column")
@@ -560,6 +774,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --data: train on the 'train' episodes (models with early stopping validate on the "
         "'valid' ones, the others train on them too), score on the 'test' ones",
     )
+    data.add_argument(
+        "--cv", choices=("subject",),
+        help="with --data: person-held-out cross-validation, leave-one-subject-out (or --folds K groups "
+        "of subjects); every measure is the mean over folds, with per-fold values and 95%% intervals",
+    )
+    data.add_argument("--folds", type=int, metavar="K", help="with --cv subject: K folds of subjects instead of one per subject")
     parser.add_argument(
         "--methods", nargs="+", default=list(METHODS), metavar="NAME",
         help=f"methods to score, names or comma lists (default: all): {', '.join(METHODS)}",
@@ -579,6 +799,14 @@ def _load(args) -> tuple[Dataset, list[Episode], list[Episode], Dataset, list[Ep
     """(training dataset, its train episodes, its valid episodes, test dataset, test episodes)."""
     from intentd.protocol.dataset import read_dataset
 
+    if args.folds is not None and not args.cv:
+        raise ValueError("--folds goes with --cv subject")
+    if args.cv:
+        if not args.data or args.train or args.test or args.split:
+            raise ValueError("--cv subject goes with --data DIR alone (the folds replace --split and --train/--test)")
+        dataset = read_dataset(args.data)
+        subject_folds(list(dataset.episodes), args.folds)  # fewer than two subjects: say so before any work
+        return dataset, list(dataset.episodes), [], dataset, list(dataset.episodes)
     if args.data:
         if args.train or args.test:
             raise ValueError("give either --data DIR --split, or --train DIR --test DIR, not both")
@@ -625,12 +853,16 @@ def run(args) -> int:
     if plot_episode not in episode_ids:
         log(f"intentd eval: error: --plot-episode {plot_episode!r} is not a test episode")
         return 2
-    log(f"eval: train {train.name} ({len(train_episodes)} train + {len(valid_episodes)} valid episodes), "
-        f"test {test.name} ({len(test_episodes)} episodes)")
-    result = evaluate(
-        train, train_episodes, test, test_episodes, methods, fractions, args.seed, valid_episodes,
-        keep_posteriors=(plot_episode,), log=log,
-    )
+    if args.cv:
+        log(f"eval: {train.name}: person-held-out folds over {len({e.subject for e in test_episodes})} subjects")
+        result = cross_validate(train, methods, fractions, args.seed, args.folds, keep_posteriors=(plot_episode,), log=log)
+    else:
+        log(f"eval: train {train.name} ({len(train_episodes)} train + {len(valid_episodes)} valid episodes), "
+            f"test {test.name} ({len(test_episodes)} episodes)")
+        result = evaluate(
+            train, train_episodes, test, test_episodes, methods, fractions, args.seed, valid_episodes,
+            keep_posteriors=(plot_episode,), log=log,
+        )
     plots: dict[str, str] = {}
     if args.plots and result.scores:
         from intentd.tools import plots as plotting

@@ -158,7 +158,29 @@ def brier_score(proba: np.ndarray, y_true: np.ndarray) -> float:
     return float(np.mean(np.sum((proba - onehot) ** 2, axis=1)))
 
 
-def expected_calibration_error(proba: np.ndarray, y_true: np.ndarray, n_bins: int = 10) -> float:
+#: Equal-width confidence bins of the ECE and of the reliability diagrams (top-label, as Guo et al.).
+ECE_BINS = 15
+#: The confidence a robot acts on (the handover bridge commits at 0.8): the lead time counts from
+#: when the true goal is the MAP goal with at least this probability, and stays so.
+LEAD_TIME_CONFIDENCE = 0.8
+
+
+def reliability(confidence: np.ndarray, credit: np.ndarray, n_bins: int = ECE_BINS) -> dict[str, np.ndarray]:
+    """The reliability diagram of the MAP confidence (Guo et al. 2017, section 2) from each
+    prediction's confidence ``max_j p_j`` and correctness credit (``correct_credit``): per
+    equal-width bin (as in ``expected_calibration_error``) the count, the mean confidence and the
+    accuracy (NaN for an empty bin). A calibrated predictor has accuracy = confidence in every bin."""
+    confidence = np.asarray(confidence, dtype=float)
+    credit = np.asarray(credit, dtype=float)
+    bins = np.clip(np.ceil(confidence * n_bins).astype(int) - 1, 0, n_bins - 1)
+    count = np.bincount(bins, minlength=n_bins).astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        conf = np.bincount(bins, weights=confidence, minlength=n_bins) / count
+        acc = np.bincount(bins, weights=credit, minlength=n_bins) / count
+    return {"edges": np.linspace(0.0, 1.0, n_bins + 1), "count": count, "confidence": conf, "accuracy": acc}
+
+
+def expected_calibration_error(proba: np.ndarray, y_true: np.ndarray, n_bins: int = ECE_BINS) -> float:
     """Expected calibration error of the MAP confidence (Guo et al. 2017, eq. 3).
 
     Confidence c_n = max_j p_nj, correctness a_n = ``correct_credit``; the confidences are cut
@@ -238,19 +260,21 @@ def fraction_rows(t: np.ndarray, fractions: np.ndarray) -> np.ndarray:
     return np.searchsorted(elapsed, cutoffs, side="right") - 1
 
 
-def lead_time(t: np.ndarray, proba: np.ndarray, true_index: int) -> float:
+def lead_time(t: np.ndarray, proba: np.ndarray, true_index: int, confidence: float = 0.0) -> float:
     """Seconds before the episode's end from which the MAP goal is right and stays right.
 
-    ``proba`` is the (T, G) posterior after each sample at times ``t``. With i the first sample of
-    the final run of samples whose unique MAP goal is the true goal (a tie is not right), the lead
-    time is t_last - t_i; it is 0 when the last sample is wrong (the prediction is never ahead of
-    the end). An episode right from its first sample scores its whole duration.
+    ``proba`` is the (T, G) posterior after each sample at times ``t``. A sample is right when its
+    unique MAP goal is the true goal (a tie is not right) with probability >= ``confidence`` (the
+    evaluation uses ``LEAD_TIME_CONFIDENCE``: when a robot would act). With i the first sample of
+    the final run of right samples, the lead time is t_last - t_i; it is 0 when the last sample is
+    not right (the prediction is never ahead of the end). An episode right from its first sample
+    scores its whole duration.
     """
     t = np.asarray(t, dtype=float)
     proba = np.asarray(proba, dtype=float)
     if proba.ndim != 2 or proba.shape[0] != t.shape[0]:
         raise ValueError(f"proba must be ({t.shape[0]}, G), got {proba.shape}")
-    right = map_weights(proba)[:, true_index] == 1.0
+    right = (map_weights(proba)[:, true_index] == 1.0) & (proba[:, true_index] >= confidence)
     wrong = np.flatnonzero(~right)
     if wrong.size == 0:
         return float(t[-1] - t[0])

@@ -28,11 +28,12 @@ def _save(fig: Figure, path: Path) -> Path:
 
 def plot_measure(fractions, values: dict[str, list[float]], ylabel: str, path: Path, *, percent: bool = False,
                  curves: dict[str, tuple[np.ndarray, np.ndarray]] | None = None, title: str = "",
-                 symlog: float = 0.0) -> Path:
+                 symlog: float = 0.0, bands: dict[str, tuple[list[float], list[float]]] | None = None) -> Path:
     """One line per method of a measure against the fraction of the reach (markers at the
     scored fractions; ``curves`` adds a fine line per method, e.g. the 1% accuracy curve).
     ``symlog`` > 0: a y axis linear below that value and logarithmic above, so that a hard
-    predictor's 34.5-nat misses do not flatten everyone else's curve."""
+    predictor's 34.5-nat misses do not flatten everyone else's curve. ``bands`` shades each
+    method's (low, high) interval at the scored fractions (the 95% interval over folds)."""
     fig = Figure(figsize=(6.4, 4.0))
     ax = fig.add_subplot()
     scale = 100.0 if percent else 1.0
@@ -41,6 +42,9 @@ def plot_measure(fractions, values: dict[str, list[float]], ylabel: str, path: P
         # ten colours, then a second marker: more than ten methods stay distinguishable
         colour, marker = f"C{i % 10}", markers[(i // 10) % len(markers)]
         ys = np.array([np.nan if v is None else v for v in ys], dtype=float) * scale
+        if bands and name in bands:
+            low, high = (np.array([np.nan if v is None else v for v in b], dtype=float) * scale for b in bands[name])
+            ax.fill_between(100 * np.asarray(fractions), low, high, color=colour, alpha=0.12, lw=0)
         if curves and name in curves:
             xs, fine = curves[name]
             ax.plot(100 * np.asarray(xs), scale * np.asarray(fine), color=colour, lw=1.0, alpha=0.6,
@@ -93,6 +97,34 @@ def plot_posteriors(t: np.ndarray, posteriors: dict[str, np.ndarray], goal_ids: 
     return _save(fig, path)
 
 
+def plot_reliability(fractions, reliability: dict, ece: list[float], path: Path, title: str = "") -> Path:
+    """A reliability diagram (Guo et al. 2017, Fig. 1): per scored fraction, the accuracy of the
+    MAP goal against its confidence in equal-width bins (marker area ~ the bin's count); the
+    diagonal is calibration, points below it are overconfidence."""
+    fig = Figure(figsize=(4.8, 4.6))
+    ax = fig.add_subplot()
+    ax.plot([0, 1], [0, 1], color="grey", lw=1, ls=":", label="calibrated")
+    for i, f in enumerate(fractions):
+        conf = np.asarray(reliability["confidence"][i], dtype=float)
+        acc = np.asarray(reliability["accuracy"][i], dtype=float)
+        count = np.asarray(reliability["count"][i], dtype=float)
+        keep = count > 0
+        if not keep.any():
+            continue
+        ax.plot(conf[keep], acc[keep], "-", color=f"C{i % 10}", lw=1, alpha=0.7)
+        ax.scatter(conf[keep], acc[keep], s=12 + 120 * count[keep] / count.sum(), color=f"C{i % 10}",
+                   label=f"{round(100 * f)}% (ECE {ece[i]:.3f})" if ece[i] is not None else f"{round(100 * f)}%")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("confidence of the MAP goal")
+    ax.set_ylabel("accuracy")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", title="observed", title_fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def write_all(result, test: Dataset, episode_id: str, directory: Path) -> dict[str, Path]:
     """The evaluation's plots into ``directory``; returns {title: path}."""
     directory = Path(directory)
@@ -109,9 +141,21 @@ def write_all(result, test: Dataset, episode_id: str, directory: Path) -> dict[s
             fractions, {n: s.measures["accuracy"] for n, s in result.scores.items()},
             "accuracy (%)", directory / "accuracy.png", percent=True,
             curves={n: (FINE_FRACTIONS, s.sensitivity) for n, s in result.scores.items()},
-            title="Accuracy / sensitivity (lines: 1% grid)",
+            title="Accuracy / sensitivity (lines: 1% grid)" + (", bands: 95% over folds" if result.folds else ""),
+            bands=None if result.folds is None else {
+                n: tuple(zip(*[(lo, hi) for _, lo, hi in result.folds.interval(n, "accuracy")])) for n in result.scores},
         ),
     }
+    for name, scores in result.scores.items():
+        if scores.confidence.size == 0:
+            continue
+        from intentd.tools.evaluate import reliability_json
+
+        safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+        written[f"Reliability, {name}"] = plot_reliability(
+            fractions, reliability_json(scores), scores.measures["ece"], directory / f"reliability_{safe_name}.png",
+            title=f"{name}: reliability of the MAP goal",
+        )
     posteriors = {n: s.posteriors[episode_id] for n, s in result.scores.items() if episode_id in s.posteriors}
     if posteriors:
         episode = next(e for e in test.episodes if e.episode == episode_id)
