@@ -193,17 +193,17 @@ def test_measures_are_bounded_and_do_not_depend_on_goal_order(case, rnd):
 def test_lead_time_counts_from_the_confidence_a_robot_acts_on():
     t = np.arange(5) * 0.1
     proba = np.array([[0.3, 0.7], [0.6, 0.4], [0.7, 0.3], [0.85, 0.15], [0.9, 0.1]])
-    assert metrics.lead_time(t, proba, 0) == pytest.approx(0.3)  # right from sample 1 on
-    assert metrics.lead_time(t, proba, 0, confidence=0.8) == pytest.approx(0.1)  # >= 0.8 from sample 3
-    assert metrics.lead_time(t, proba, 0, confidence=0.95) == 0.0  # never confident enough
+    assert m.lead_time(t, proba, 0) == pytest.approx(0.3)  # right from sample 1 on
+    assert m.lead_time(t, proba, 0, confidence=0.8) == pytest.approx(0.1)  # >= 0.8 from sample 3
+    assert m.lead_time(t, proba, 0, confidence=0.95) == 0.0  # never confident enough
 
 
 def test_reliability_bins_match_the_ece():
     rng = np.random.default_rng(3)
     proba = rng.dirichlet(np.ones(4), size=200)
     y = rng.integers(0, 4, 200)
-    r = metrics.reliability(proba.max(axis=1), metrics.correct_credit(proba, y))
-    assert r["count"].sum() == 200 and len(r["count"]) == metrics.ECE_BINS
+    r = m.reliability(proba.max(axis=1), m.correct_credit(proba, y))
+    assert r["count"].sum() == 200 and len(r["count"]) == m.ECE_BINS
     keep = r["count"] > 0
     ece = np.sum(r["count"][keep] / 200 * np.abs(r["accuracy"][keep] - r["confidence"][keep]))
-    assert ece == pytest.approx(metrics.expected_calibration_error(proba, y))
+    assert ece == pytest.approx(m.expected_calibration_error(proba, y))
