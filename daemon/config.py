@@ -114,6 +114,9 @@ class PosteriorSettings:
     intent_switch_hazard: float = 0.0
     use_gaze: bool = True
     gaze_average_frames: int = 4
+    # head position (workspace metres) used as the eye origin of gaze samples without one, so that
+    # fixations are found on gaze directions, robust to vergence depth noise; empty = none
+    gaze_viewpoint: tuple[float, ...] = ()
     forecast: bool = True
     forecast_steps: int = 30
     forecast_covariance: bool = False
@@ -151,6 +154,7 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "reach.speed_window_s": (_positive, "a positive number of seconds"),
     "posterior.intent_switch_hazard": (lambda v: 0.0 <= v < 1.0, "a probability in [0, 1)"),
     "posterior.forecast_steps": (lambda v: 1 <= v <= 1000, "an integer in 1..1000 (model steps)"),
+    "posterior.gaze_viewpoint": (lambda v: len(v) in (0, 3), "empty, or [x, y, z] in metres"),
 }
 
 _SECTIONS = {
@@ -234,6 +238,11 @@ def _convert(key: str, value: Any, annotation: str) -> Any:
         if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
             raise ConfigError(key, f"must be a list of non-empty strings, got {value!r}")
         return tuple(value)
+    if annotation == "tuple[float, ...]":
+        if not isinstance(value, list) or not all(
+                not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in value):
+            raise ConfigError(key, f"must be a list of finite numbers, got {value!r}")
+        return tuple(float(v) for v in value)
     raise AssertionError(f"no converter for {annotation}")  # a programming error, not bad input
 
 

@@ -29,6 +29,14 @@ Thresholds (defaults, all overridable):
   fixation (invalid samples, blinks or dropped frames in between); shorter gaps are bridged.
   It must exceed the sample interval (rates above 13.3 Hz for the default).
 
+Depth noise. A 3D gaze point from binocular vergence jitters along the eye ray by centimetres per
+sample, and that jitter alone exceeds the linear speed threshold, so without an eye origin no
+fixation would ever be found. Velocity and dispersion are therefore measured on gaze *directions*
+whenever an origin is known: the sample's own eye origin, else a ``viewpoint`` (a configured head
+position, or one estimated from recorded gaze by ``estimate_viewpoint``: the point where the
+principal axes of the gaze clouds around the targets meet, since depth noise stretches each
+cloud along its ray). Only with neither does the detector fall back to the linear speed.
+
 The linear thresholds assume a viewing distance near 1 m (Mitra's targets at 0.95-1.15 m). For
 raw 90-120 Hz 3D gaze hit points at 1-3 m, as in VR, average to about 30 Hz first
 (``average_frames=3`` or ``4``) and scale the speed threshold with distance (30 deg/s at 2 m is
@@ -406,6 +414,46 @@ def assign_targets(
     return np.where(ok, best, -1)
 
 
+def estimate_viewpoint(points, targets, *, radius_m: float = 0.3, min_elongation: float = 2.0,
+                       min_points: int = 30) -> np.ndarray | None:
+    """Where the gaze rays come from, from 3D gaze points alone (N, 3); None when the data cannot tell.
+
+    Each valid point joins the nearest of ``targets`` (G, 3) within ``radius_m``. Depth noise
+    stretches each target's cloud along the ray from the eye, so its principal axis (SVD of the
+    centred cloud) is that ray when the cloud is elongated: first singular value at least
+    ``min_elongation`` times the second. The viewpoint is the least-squares meeting point of those
+    lines, ``argmin_x sum_k |(I - d_k d_k^T)(x - c_k)|^2``, solved as
+    ``(sum_k P_k) x = sum_k P_k c_k`` with ``P_k = I - d_k d_k^T`` (c_k the cloud's centroid, d_k its
+    axis). Needs two elongated clouds whose axes are not parallel (condition number below 1e6);
+    without depth noise the clouds are round and no viewpoint is needed (the linear speed works)."""
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    targets = np.asarray(targets, dtype=float).reshape(-1, 3)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if len(points) == 0 or len(targets) < 2:
+        return None
+    dist = np.linalg.norm(points[:, None, :] - targets[None, :, :], axis=2)
+    nearest = np.argmin(dist, axis=1)
+    near = dist[np.arange(len(points)), nearest] <= radius_m
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    lines = 0
+    for k in range(len(targets)):
+        cloud = points[near & (nearest == k)]
+        if len(cloud) < min_points:
+            continue
+        centroid = cloud.mean(axis=0)
+        _, sv, vt = np.linalg.svd(cloud - centroid, full_matrices=False)
+        if sv[1] <= 0 or sv[0] / sv[1] < min_elongation:
+            continue
+        P = np.eye(3) - np.outer(vt[0], vt[0])
+        A += P
+        b += P @ centroid
+        lines += 1
+    if lines < 2 or np.linalg.cond(A) > 1e6:
+        return None
+    return np.linalg.solve(A, b)
+
+
 def afd_prior(durations, target_index, n_targets: int, *, eps: float = 0.1) -> np.ndarray:
     """The gaze prior of Mitra eq. 1 with a uniform floor.
 
@@ -447,6 +495,8 @@ class GazePrior:
       eyes closed, or no sample yet) the prior is uniform: an old gaze must not steer the robot.
     * ``eps`` is the uniform floor of ``afd_prior``. ``radius_m`` / ``max_angle_deg`` as for
       ``assign_targets`` (angle when the samples carry eye origins).
+    * ``viewpoint`` (3,): the head position used as the eye origin of samples that carry none, so
+      that fixations are found on gaze directions, robust to depth noise (module docstring).
     * ``average_frames`` (default 1, off): average each block of that many consecutive raw samples
       first, as ``downsample_average`` does (Mitra Sec. 4: 120 Hz -> 30 Hz with 4); the block
       enters the detector at its last frame's time. Raw 90-120 Hz 3D gaze points are noisy enough
@@ -467,9 +517,15 @@ class GazePrior:
         stale_after_s: float = 1.0,
         include_current: bool = True,
         average_frames: int = 1,
+        viewpoint=None,
         **thresholds,
     ):
         targets = np.asarray(targets, dtype=float)
+        if viewpoint is not None:
+            viewpoint = np.array(viewpoint, dtype=float)
+            if viewpoint.shape != (3,) or not np.all(np.isfinite(viewpoint)):
+                raise ValueError(f"viewpoint must be a finite 3-vector, got {viewpoint!r}")
+        self.viewpoint = viewpoint
         if targets.ndim != 2 or targets.shape[1] != 3 or len(targets) < 1 or not np.all(np.isfinite(targets)):
             raise ValueError(f"targets must be a finite (G, 3) array with G >= 1, got shape {targets.shape}")
         if not 0.0 <= eps <= 1.0:
@@ -508,6 +564,8 @@ class GazePrior:
 
     def push(self, t: float, point, origin=None) -> list[Fixation]:
         """Feed one gaze sample; returns the fixations it completed."""
+        if origin is None and self.viewpoint is not None:
+            origin = self.viewpoint
         if self.average_frames > 1:
             block = self._average(t, point, origin)
             if block is None:
@@ -585,6 +643,8 @@ def gaze_prior_at(times, gaze_t, gaze, targets, *, gaze_origin=None, **options) 
     gaze = _as_points("gaze", gaze, len(gaze_t))
     origins = None if gaze_origin is None else _as_points("gaze_origin", gaze_origin, len(gaze_t))
     accumulator = GazePrior(targets, **options)  # validates every option
+    if origins is None and accumulator.viewpoint is not None:  # as GazePrior.push does per sample
+        origins = np.broadcast_to(accumulator.viewpoint, gaze.shape)
     if accumulator.average_frames > 1:  # blocks of raw frames, exactly as GazePrior.push forms them
         stacked = gaze if origins is None else np.hstack([gaze, origins])
         gaze_t, stacked = downsample_average(gaze_t, stacked, accumulator.average_frames)

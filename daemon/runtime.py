@@ -316,7 +316,8 @@ class Runtime:
             except ImportError:  # gaze model not installed: gaze is validated and counted only
                 return
             subject.gaze = GazePrior(subject.goal_set.positions, stale_after_s=self.cfg.input.stale_gaze_s,
-                                     average_frames=self.cfg.posterior.gaze_average_frames)
+                                     average_frames=self.cfg.posterior.gaze_average_frames,
+                                     viewpoint=self.cfg.posterior.gaze_viewpoint or None)
 
     def _subject(self, name: str, key: str) -> Subject | None:
         subject = self.subjects.get(name)

@@ -387,3 +387,59 @@ def test_detector_copies_samples_so_a_reused_buffer_is_safe():
     fixations += detector.flush()
     assert [f.n_samples for f in fixations] == [5, 5]
     assert np.allclose(fixations[0].centroid, TARGETS[0]) and np.allclose(fixations[1].centroid, TARGETS[1])
+
+
+# -- depth noise: fixations on gaze directions from a viewpoint ---------------------------------
+
+
+def test_depth_noise_hides_fixations_unless_found_on_directions():
+    """Vergence depth jitter of 4 cm per sample (binocular 3D gaze) exceeds the point-speed
+    threshold on its own: without an origin the prior stays uniform. The viewpoint estimated from
+    training gaze alone (the meeting point of the stretched clouds' axes) lies near the simulated
+    eyes, and fixations found on directions from it give the gaze prior back."""
+    from intentd.daemon.gaze import estimate_viewpoint
+    from intentd.tools.evaluate import episode_gaze_prior, fitted_gaze_options
+    from intentd.tools.synth import SCENE_DEFINITIONS, synthesise
+
+    ds = synthesise("handover", 48, 3, 7, gaze_depth_noise=0.04)
+    train, test = ds.episodes[:32], ds.episodes[32:]
+    options = fitted_gaze_options(train, ds)
+    eye = np.asarray(SCENE_DEFINITIONS["handover"].eye)
+    # the rays meet at shallow angles, so depth along them is loose; their directions are what count
+    assert np.linalg.norm(options["viewpoint"] - eye) < 0.2
+    goals = ds.goal_sets["handover"].positions
+    to_goals = [(g - options["viewpoint"]) / np.linalg.norm(g - options["viewpoint"]) for g in goals]
+    from_eye = [(g - eye) / np.linalg.norm(g - eye) for g in goals]
+    assert max(np.degrees(np.arccos(np.clip(a @ b, -1, 1))) for a, b in zip(to_goals, from_eye)) < 8.0  # sin 8 deg: 14% of the depth jitter leaks
+    right = {"none": [], "viewpoint": []}
+    informed = {"none": [], "viewpoint": []}
+    for e in test:
+        goals = ds.goals_of(e)
+        for name, opts in (("none", {}), ("viewpoint", options)):
+            prior = episode_gaze_prior(e, goals, **opts)
+            row = prior[len(prior) // 2]
+            right[name].append(np.argmax(row) == goals.index(e.goal) and np.ptp(row) > 0)
+            informed[name].append(np.ptp(prior[-1]) > 0)
+    assert np.mean(informed["none"]) < 0.5  # mostly no fixation at all
+    assert np.mean(right["viewpoint"]) >= 0.9 and np.mean(informed["viewpoint"]) == 1.0
+    # round clouds (no depth spread) tell nothing: no viewpoint rather than a made-up one
+    rng = np.random.default_rng(0)
+    targets = np.array([[0.0, 1.0, 0.0], [0.5, 1.0, 0.0]])
+    round_clouds = np.concatenate([t + rng.normal(0, 0.01, (200, 3)) for t in targets])
+    assert estimate_viewpoint(round_clouds, targets) is None
+
+
+def test_viewpoint_is_the_origin_of_samples_without_one():
+    targets = np.array([[0.0, 1.0, 0.0], [0.4, 1.0, 0.0]])
+    head = np.array([0.0, 0.0, 0.4])
+    t = np.arange(60) / 30.0
+    points = np.tile(targets[1], (60, 1))
+    with_view = gaze_prior_at(t, t, points, targets, viewpoint=head)
+    explicit = gaze_prior_at(t, t, points, targets, gaze_origin=np.tile(head, (60, 1)))
+    np.testing.assert_allclose(with_view, explicit, rtol=0, atol=0)
+    streamed = GazePrior(targets, viewpoint=head)
+    for ti, p in zip(t, points):
+        streamed.push(ti, p)
+    np.testing.assert_allclose(streamed.prior(t[-1]), explicit[-1], rtol=1e-12)
+    with pytest.raises(ValueError):
+        GazePrior(targets, viewpoint=[0.0, np.nan, 1.0])

@@ -43,11 +43,11 @@ def test_known_horizon_equals_batch_value_difference(rng, lqr):
         np.testing.assert_allclose(p, softmax(ll), rtol=1e-9, atol=1e-12)
 
 
-def test_hypotheses_marginalise_and_die(rng, lqr):
+def test_hypotheses_marginalise_and_die_under_the_hold_rule(rng, lqr):
     X = reach(rng, 12, GOALS[0])
     lengths = (6, 10, 12, 20)
     log_h = np.log(np.array([0.1, 0.3, 0.4, 0.2]))
-    post = GoalPosterior(lqr, GOALS, Horizon("hypotheses", lengths, tuple(log_h)))
+    post = GoalPosterior(lqr, GOALS, Horizon("hypotheses", lengths, tuple(log_h)), evidence=Evidence(tail="hold"))
     cache = lqr.cache()
     for n in range(1, len(X) + 1):
         post.update(X[n - 1])
@@ -85,18 +85,28 @@ def stationary_terms(lqr, X, g, start):
     return total
 
 
-def test_a_reach_past_every_hypothesis_is_read_by_the_stationary_policy(rng, lqr):
-    """The default tail: after the longest hypothesis (5 states: 4 transitions) every further
-    transition adds the horizon-free policy's term to the surviving hypothesis."""
-    X = reach(rng, 10, GOALS[0])
-    post = GoalPosterior(lqr, GOALS, Horizon("hypotheses", (4, 5), (np.log(0.5), np.log(0.5))))
+def test_hypotheses_past_their_length_go_on_with_the_stationary_policy(rng, lqr):
+    """The default tail: a hypothesis of T states scores its T - 1 transitions with the
+    finite-horizon policy and every later one with the DARE policy; none dies, also after the
+    longest has ended (here 12 states against hypotheses of 4, 6 and 20)."""
+    X = reach(rng, 12, GOALS[0])
+    lengths, log_h = (4, 6, 20), np.log(np.array([0.3, 0.3, 0.4]))
+    post = GoalPosterior(lqr, GOALS, Horizon("hypotheses", lengths, tuple(log_h)))
+    short = GoalPosterior(lqr, GOALS, Horizon("hypotheses", (4, 5), (np.log(0.5), np.log(0.5))))
     for x in X:
-        post.update(x)
-    assert post.exhausted
+        post.update(x), short.update(x)
+    assert short.exhausted and not post.exhausted
     cache = lqr.cache()
-    ref = np.array([np.log(0.5) + loglik_value_difference(cache, lqr.M, X[:5], g, 5, 5)
-                    + stationary_terms(lqr, X, g, 4) for g in GOALS])
-    np.testing.assert_allclose(post.log_likelihood, ref, rtol=1e-11, atol=1e-9)
+
+    def term(T, g):
+        if T >= len(X):
+            return loglik_value_difference(cache, lqr.M, X, g, T, len(X))
+        return loglik_value_difference(cache, lqr.M, X[:T], g, T, T) + stationary_terms(lqr, X, g, T - 1)
+
+    for p, Ls, lh in ((post, lengths, log_h), (short, (4, 5), np.log([0.5, 0.5]))):
+        ref = np.logaddexp.reduce(np.array([[lhk + term(T, g) for g in GOALS] for T, lhk in zip(Ls, lh)]), axis=0)
+        np.testing.assert_allclose(p.log_likelihood, ref, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(p.probabilities, softmax(ref), rtol=1e-9)
 
 
 def test_temperature_is_a_power_on_every_likelihood_term(rng, lqr):

@@ -91,6 +91,24 @@ def episode_gaze_prior(episode: Episode, goals: GoalSet, *, rate_hz: float | Non
     return gaze_prior_at(episode.t, gaze_t, gaze, goals.positions, **options)
 
 
+def fitted_gaze_options(episodes: list[Episode], dataset: Dataset) -> dict:
+    """Gaze settings learnt from training gaze: the viewpoint (head position) that the training
+    gaze rays meet at (``estimate_viewpoint``), when depth noise makes it visible, so that test
+    fixations are found on directions; {} when the data cannot tell (fixations then use the
+    point speed, which works when depth is clean). Per goal set, the one with the most samples."""
+    from intentd.daemon.gaze import estimate_viewpoint
+
+    by_set: dict[str, list[np.ndarray]] = {}
+    for e in episodes:
+        if e.gaze is not None and len(e.gaze):
+            by_set.setdefault(e.goal_set, []).append(np.asarray(e.gaze, dtype=float))
+    if not by_set:
+        return {}
+    name = max(by_set, key=lambda n: sum(len(g) for g in by_set[n]))
+    viewpoint = estimate_viewpoint(np.concatenate(by_set[name]), dataset.goal_sets[name].positions)
+    return {} if viewpoint is None else {"viewpoint": viewpoint}
+
+
 class GazeOnlyPredictor:
     """Goal posterior from gaze alone: the AFD prior itself (Mitra section 3, "Eye")."""
 
@@ -101,7 +119,8 @@ class GazeOnlyPredictor:
 
     def fit(self, episodes: list[Episode], dataset: Dataset):
         _gaze_functions()  # fail at fit time, not on the first test episode
-        self.n_train_episodes_ = len(episodes)  # nothing to learn: the AFD prior has no parameters
+        self.n_train_episodes_ = len(episodes)  # the AFD prior itself has no parameters
+        self.gaze_options = {**fitted_gaze_options(episodes, dataset), **self.gaze_options}
         return self
 
     def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
@@ -169,7 +188,8 @@ def _gaze_only(train: list[Episode], dataset: Dataset, seed: int, valid_episodes
 def _with_gaze(hand_fit):
     def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
         _gaze_functions()  # report a missing gaze pipeline before spending time on training
-        return GazeFusedPredictor(hand_fit(train, dataset, seed, valid_episodes=valid_episodes))
+        return GazeFusedPredictor(hand_fit(train, dataset, seed, valid_episodes=valid_episodes),
+                                  **fitted_gaze_options(list(train) + list(valid_episodes or []), dataset))
 
     return fit
 
@@ -435,7 +455,8 @@ def evaluate(
         try:
             if method.hand_method in fitted:  # same data, same seed: the same hand model
                 log(f"eval: {name}: the gaze prior fused with the fitted {method.hand_method} model")
-                predictor = GazeFusedPredictor(fitted[method.hand_method])
+                predictor = GazeFusedPredictor(fitted[method.hand_method],
+                                               **fitted_gaze_options(train_episodes + valid_episodes, train))
             else:
                 log(f"eval: {name}: fitting on {n_train} episodes")
                 predictor = method.fit(train_episodes, train, seed, valid_episodes=valid_episodes)

@@ -13,7 +13,10 @@ Hand (30 Hz tracker, positions in metres)
   fraction of the distance, with trial noise) and a lift over the table. The bump peaks at a
   per-subject warped time, so paths are not symmetric.
 - Duration: Fitts-like, ``T = speed * (a + b log2(2 D / W)) * exp(N(0, 0.07^2))`` with per-subject
-  a, b and speed factor (typical 0.6-1.4 s).
+  a, b and speed factor (typical 0.6-1.4 s). ``--speed F`` multiplies every subject's factor (a
+  population F times slower; 0.5 is twice as fast) and ``--speed-sd`` sets the spread of the
+  per-subject factor in log space (default 0.12), for testing transfer to people unlike the training
+  ones.
 - Motor noise: signal-dependent (Harris & Wolpert 1998): a smooth velocity noise whose standard
   deviation is proportional to the planned speed, integrated into position; it also scatters
   the end point (total ~1-2 cm).
@@ -34,7 +37,8 @@ Gaze (120 Hz, 3D gaze points in the same frame)
   noise and a per-subject vergence bias. Some subjects (about 40 %) over-converge by ~0.55
   degree, which pulls a far target's gaze point onto the near target of the same bearing: the
   depth confusion of Mitra et al., section 4 (black and red looked at while the user meant
-  yellow and green).
+  yellow and green). ``--gaze-depth-noise M`` adds white depth noise of sd M metres per sample
+  along the ray (binocular trackers' vergence depth jitters by centimetres).
 - Blinks (Poisson, 0.2-0.4 per second, 100-150 ms) and rare single-sample losses are invalid
   samples, written as rows of NaN. Gaze starts slightly before hand onset (before the first
   saccade) and ends with the hand episode.
@@ -159,7 +163,8 @@ class Subject:
     eye: np.ndarray  # (3,) eye position
 
 
-def _subjects(rng: np.random.Generator, count: int, scene: Scene) -> list[Subject]:
+def _subjects(rng: np.random.Generator, count: int, scene: Scene, speed: float = 1.0,
+              speed_sd: float = 0.12) -> list[Subject]:
     subjects = []
     for k in range(count):
         confused = rng.random() < 0.4  # Mitra section 4: far targets read as near ones
@@ -168,7 +173,7 @@ def _subjects(rng: np.random.Generator, count: int, scene: Scene) -> list[Subjec
             name=f"s{k + 1:02d}",
             fitts_a=rng.uniform(0.25, 0.40),
             fitts_b=rng.uniform(0.12, 0.18),
-            speed=float(np.exp(rng.normal(0.0, 0.12))),
+            speed=speed * float(np.exp(rng.normal(0.0, speed_sd))),
             curvature=sign * abs(rng.normal(0.06, 0.025)),
             lift=rng.uniform(*scene.lift),
             bump_warp=rng.uniform(0.8, 1.25),
@@ -206,10 +211,12 @@ def _smooth_unit_noise(rng: np.random.Generator, n: int, sigma_samples: float, d
     return smooth * math.sqrt(2.0 * math.sqrt(math.pi) * sigma_samples)  # 1 / sqrt(sum k^2)
 
 
-def _duration(rng: np.random.Generator, subject: Subject, distance: float, width: float) -> float:
+def _duration(rng: np.random.Generator, subject: Subject, distance: float, width: float,
+              population_speed: float = 1.0) -> float:
     index_of_difficulty = math.log2(max(2.0 * distance / width, 1.0))  # Fitts, bits
     nominal = subject.speed * (subject.fitts_a + subject.fitts_b * index_of_difficulty)
-    return float(np.clip(nominal * math.exp(rng.normal(0.0, 0.07)), 0.45, 1.9))
+    # the plausible range moves with the population's speed factor
+    return float(np.clip(nominal * math.exp(rng.normal(0.0, 0.07)), 0.45 * population_speed, 1.9 * population_speed))
 
 
 def _reach_path(rng: np.random.Generator, subject: Subject, start: np.ndarray, aim: np.ndarray,
@@ -259,7 +266,7 @@ def _track_hand(rng: np.random.Generator, subject: Subject, t_fine: np.ndarray, 
 
 
 def _gaze(rng: np.random.Generator, subject: Subject, scene: Scene, target: np.ndarray,
-          distractors: np.ndarray, end: float) -> tuple[np.ndarray, np.ndarray]:
+          distractors: np.ndarray, end: float, depth_noise: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Gaze times (relative to hand onset) and 3D gaze points, NaN rows for invalid samples."""
     eye = subject.eye
     lead = float(np.clip(rng.normal(subject.saccade_lead, 0.04), 0.10, 0.30))
@@ -303,6 +310,8 @@ def _gaze(rng: np.random.Generator, subject: Subject, scene: Scene, target: np.n
     vergence = vergence + subject.vergence_bias + math.radians(0.12) * _smooth_unit_noise(rng, n, 0.05 * GAZE_RATE_HZ, 1)[:, 0]
     vergence = np.maximum(vergence, math.radians(0.3))  # never parallel or diverging
     measured_depth = 0.5 * IPD_M / np.tan(0.5 * vergence)
+    if depth_noise > 0:
+        measured_depth = np.maximum(measured_depth + depth_noise * rng.standard_normal(n), 0.05)
     gaze = eye + direction * measured_depth[:, None]
 
     # Blinks and single-sample losses are invalid samples.
@@ -328,11 +337,17 @@ def _splits(rng: np.random.Generator, count: int) -> np.ndarray:
 
 
 def synthesise(scene: str, episodes: int, subjects: int, seed: int,
-               progress: Callable[[int, int], None] | None = None) -> Dataset:
+               progress: Callable[[int, int], None] | None = None, *, speed: float = 1.0,
+               speed_sd: float = 0.12, gaze_depth_noise: float = 0.0) -> Dataset:
     """A synthetic v1 dataset of `episodes` reaches by `subjects` people in `scene`.
 
-    ``progress(done, total)`` is called every 100 episodes and at the end when given.
+    ``progress(done, total)`` is called every 100 episodes and at the end when given. ``speed``,
+    ``speed_sd`` and ``gaze_depth_noise`` as in the module docstring; at their defaults a seed gives
+    the same dataset as before they existed.
     """
+    if not (speed > 0 and math.isfinite(speed) and speed_sd >= 0 and gaze_depth_noise >= 0):
+        raise ValueError(f"need speed > 0, speed_sd >= 0 and gaze_depth_noise >= 0 "
+                         f"(got {speed}, {speed_sd}, {gaze_depth_noise})")
     if scene not in SCENE_DEFINITIONS:
         raise ValueError(f"unknown scene {scene!r} (expected one of {', '.join(SCENES)})")
     if episodes < 1 or subjects < 1:
@@ -344,7 +359,7 @@ def synthesise(scene: str, episodes: int, subjects: int, seed: int,
         for name, goals in definition.goal_sets.items()
     }
     train_set, test_set = list(goal_sets)[0], list(goal_sets)[-1]
-    people = _subjects(rng, subjects, definition)
+    people = _subjects(rng, subjects, definition, speed, speed_sd)
     splits = _splits(rng, episodes)
     n_goals = len(goal_sets[train_set].ids)
     blocks = int(math.ceil(episodes / n_goals))
@@ -362,11 +377,11 @@ def synthesise(scene: str, episodes: int, subjects: int, seed: int,
         target = goal_set.positions[g]
         start = rest + rng.normal(0.0, 0.008, 3)
         aim = target + rng.normal(0.0, [0.006, 0.006, 0.004])
-        duration = _duration(rng, person, float(np.linalg.norm(aim - start)), definition.target_width)
+        duration = _duration(rng, person, float(np.linalg.norm(aim - start)), definition.target_width, speed)
         t_fine, path = _reach_path(rng, person, start, aim, duration)
         t_hand, hand = _track_hand(rng, person, t_fine, path)
         others = np.delete(goal_set.positions, g, axis=0)
-        t_gaze, gaze = _gaze(rng, person, definition, target, others, float(t_hand[-1]))
+        t_gaze, gaze = _gaze(rng, person, definition, target, others, float(t_hand[-1]), gaze_depth_noise)
         onset = clock[i % subjects]
         clock[i % subjects] = onset + t_hand[-1] + rng.uniform(2.5, 5.0)
         out.append(Episode(
@@ -382,8 +397,11 @@ def synthesise(scene: str, episodes: int, subjects: int, seed: int,
         episodes=out,
         description=(f"Synthetic {scene} reaches: minimum-jerk paths with curvature habits and "
                      f"signal-dependent noise, 30 Hz hand tracker, 120 Hz vergence-based 3D gaze."),
-        source=f"intentd synth --scene {scene} --episodes {episodes} --subjects {subjects} --seed {seed}",
+        source=f"intentd synth --scene {scene} --episodes {episodes} --subjects {subjects} --seed {seed}"
+               + (f" --speed {speed:g}" if speed != 1.0 else "") + (f" --speed-sd {speed_sd:g}" if speed_sd != 0.12 else "")
+               + (f" --gaze-depth-noise {gaze_depth_noise:g}" if gaze_depth_noise else ""),
         extra={"synth": {"scene": scene, "episodes": episodes, "subjects": subjects, "seed": seed,
+                         "speed": speed, "speed_sd": speed_sd, "gaze_depth_noise": gaze_depth_noise,
                          "rest": list(definition.rest), "eye": list(definition.eye),
                          "cue": list(definition.cue)}},
     )
@@ -400,6 +418,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--subjects", type=int, default=10, help="number of simulated people (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="random seed: the same seed gives the same files")
     parser.add_argument("--out", type=Path, required=True, help="dataset directory to write (created)")
+    parser.add_argument("--speed", type=float, default=1.0,
+                        help="population duration factor: 2 = everyone twice as slow, 0.5 = twice as fast (default 1)")
+    parser.add_argument("--speed-sd", type=float, default=0.12,
+                        help="spread of the per-subject speed factor, sd of its log (default 0.12)")
+    parser.add_argument("--gaze-depth-noise", type=float, default=0.0, metavar="M",
+                        help="white depth noise of the 3D gaze point along the eye ray, sd in metres per sample (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -408,7 +432,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         dataset = synthesise(args.scene, args.episodes, args.subjects, args.seed,
-                             progress=report if args.episodes >= 500 else None)
+                             progress=report if args.episodes >= 500 else None, speed=args.speed,
+                             speed_sd=args.speed_sd, gaze_depth_noise=args.gaze_depth_noise)
     except ValueError as error:
         print(f"intentd synth: {error}", file=sys.stderr)
         return 2

@@ -11,16 +11,18 @@ the likelihood accumulated so far is never touched by a prior change (a new gaze
 Horizon modes (how the unknown duration of a reach is handled):
 
 - ``known``: one hypothesis, the true length (the seed's evaluation setting; needs ``length``);
-- ``hypotheses``: lengths T_h with a prior learnt from training durations, marginalised; a
-  hypothesis dies (probability 0) once the reach has outlasted it;
+- ``hypotheses``: lengths T_h with a prior learnt from training durations, marginalised; past
+  its length a hypothesis goes on with the stationary policy (or dies: ``Evidence.tail``);
 - ``stationary``: the horizon-free policy of the discrete algebraic Riccati equation.
 
 Evidence (``Evidence``): a temperature ``tau`` in (0, 1] on the per-step log-likelihood terms, a
 power likelihood ``P(s | g, h)^tau`` (tempering; ``tau = 1`` is the seed's exact posterior), fitted on
 held-out people so that a model trained on one person is not overconfident on the next; and the
-``tail`` rule for a reach that outlasts every horizon hypothesis: ``stationary`` (default) scores
-the further steps with the horizon-free DARE policy, so the evidence keeps following the hand to
-where it stops; ``hold`` keeps the evidence as it was (``exhausted``).
+``tail`` rule for a reach that outlasts a horizon hypothesis: ``stationary`` (default) scores the
+steps past ``T_h`` with the horizon-free DARE policy (the person arrived and holds, or moves on at
+the policy's steady rate), so no hypothesis dies and the evidence keeps following the hand to where
+it stops; ``hold`` is the seed's rule: a hypothesis the reach outlasted dies, and once all have, the
+evidence is held (``exhausted``).
 
 Everything from the evidence to the published probabilities stays in log space (log-sum-exp over
 hypotheses and goals), so no goal's probability underflows to an exact zero by arithmetic.
@@ -56,8 +58,8 @@ class Evidence:
     """How the hand's evidence enters the posterior (module docstring).
 
     ``temperature``: tau in (0, 1], the power on every per-step likelihood term (1 = exact).
-    ``tail``: what a reach that has outlasted every horizon hypothesis adds, ``stationary`` (the
-    DARE policy's terms) or ``hold`` (nothing).
+    ``tail``: what the steps past a hypothesis' length add, ``stationary`` (the DARE policy's
+    terms) or ``hold`` (the hypothesis dies; past all of them nothing is added).
     """
 
     temperature: float = 1.0
@@ -262,8 +264,12 @@ class GoalPosterior:
 
     def _index_by_step(self) -> None:
         """Policy matrices of every hypothesis stacked by step ``tau`` (time-to-go
-        ``T_h - 1 - tau``), so an update slices instead of gathering. Dead hypotheses
-        (time-to-go < 1) get a log-normaliser of -inf."""
+        ``T_h - 1 - tau``), so an update slices instead of gathering. A hypothesis whose time is
+        up (time-to-go < 1) either dies (log-normaliser -inf; tail ``hold``) or, with the tail
+        ``stationary``, goes on with the horizon-free DARE policy: the person arrived at T_h and
+        holds there (or moves on at the policy's steady rate), so a quick reach that ended at its
+        goal keeps the short hypotheses alive, and the hand resting at a goal keeps adding
+        evidence for it and against the others."""
         c = self._cache
         L = self._lengths
         n_steps = int(L.max()) - 1
@@ -271,13 +277,20 @@ class GoalPosterior:
         alive = k >= 1
         ka = np.where(alive, k, 1)
         H = len(L)
+        K = c.K[ka]  # (steps, H, 3, 10)
         Kg = c.K_goal[ka]  # (steps, H, 3, 3)
         Huu = c.Huu[ka]
-        self._K_by_step = np.ascontiguousarray(c.K[ka].reshape(n_steps, H * 3, -1))  # one gemv per update
+        norm = np.where(alive, 0.5 * c.logdet_Huu[ka] + self._const, -np.inf)
+        if self.evidence.tail == "stationary":
+            st = self.lqr.stationary
+            dead = ~alive
+            K[dead], Kg[dead], Huu[dead] = st.K, st.K_goal, st.Huu
+            norm[dead] = 0.5 * st.logdet_Huu + self._const
+        self._K_by_step = np.ascontiguousarray(K.reshape(n_steps, H * 3, -1))  # one gemv per update
         # [Huu | -2 Huu K_goal]: one product gives a^T Huu and the goal-linear coefficients
         self._Hcat_by_step = np.ascontiguousarray(np.concatenate([Huu, -2.0 * (Huu @ Kg)], axis=3))  # (steps, H, 3, 6)
         self._KHK_by_step = np.ascontiguousarray(Kg.transpose(0, 1, 3, 2) @ Huu @ Kg)  # K_goal^T Huu K_goal
-        self._norm_by_step = np.where(alive, 0.5 * c.logdet_Huu[ka] + self._const, -np.inf)[:, :, None]
+        self._norm_by_step = norm[:, :, None]
         self._tau_for = tuple(L)
 
     def _index_goals(self) -> None:
@@ -340,8 +353,7 @@ class GoalPosterior:
         if tau >= len(self._K_by_step):
             self.exhausted = True
             if self.evidence.tail == "stationary":
-                # past every hypothesis' end: the horizon-free policy keeps reading where the hand
-                # goes (only the longest hypothesis is still finite; the dead ones stay -inf)
+                # past every hypothesis' end: each goes on with the horizon-free policy
                 self._loglik += self._stationary_terms(x_prev, u)[None, :]
             return
         H = self._loglik.shape[0]
