@@ -19,7 +19,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -29,11 +29,15 @@ from intentd.daemon.model.likelihood import (
     ReachBatch, goal_objective, goal_objective_hypotheses, trajectory_objective,
 )
 from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamics, soft_riccati
-from intentd.daemon.model.posterior import Horizon, Prior
+from intentd.daemon.model.posterior import Evidence, Horizon, Prior
 from intentd.protocol.dataset import Dataset, Episode
 from intentd.tools.optim import Adam
 
 DEFAULT_DT = 1.0 / 30.0
+#: The evidence temperature when no held-out person is available to fit it (one training subject):
+#: the median of the temperatures fitted on held-out people in the person-held-out folds of the
+#: shared real and synthetic sets (README, "A default model that transfers").
+DEFAULT_TEMPERATURE = 0.5
 DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8, 1.0)
 EPS_M = 1e-6
 
@@ -56,6 +60,12 @@ class TrainOptions:
     floor: float = 0.0
     duration_model: bool = True  # per-goal horizon prior from a Fitts-like fit of duration on distance
     hypotheses: int = 12  # horizon hypotheses (lengths) of the served model (24 measured no better)
+    speed_range: float = 1.0  # hypotheses cover people this many times faster or slower (Horizon.from_durations)
+    tail: str = "stationary"  # Evidence.tail of the served model
+    # Evidence temperature: None = fitted on the validation episodes when they are other people
+    # than the training ones (the only honest place to learn how far one person's evidence carries
+    # to the next), else DEFAULT_TEMPERATURE
+    temperature: float | None = None
     progress: bool = True
 
 
@@ -217,10 +227,53 @@ def fit_beta(params: Parameters, batch: ReachBatch, opts: TrainOptions) -> float
     return float(res.x)
 
 
+def fit_temperature(model: InverseLQRPredictor, dataset: Dataset, episodes: list[Episode],
+                    fractions=DEFAULT_FRACTIONS) -> float:
+    """The evidence temperature tau in [0.05, 1] minimising the mean log loss of the true goal over
+    ``episodes`` at ``fractions`` (temperature scaling, Guo et al. 2017, applied to the per-step
+    likelihood: ``Evidence``). Bounded scalar search on log tau; each candidate replays the
+    episodes through the served posterior."""
+    from scipy.optimize import minimize_scalar
+
+    from intentd.tools.metrics import fraction_rows
+
+    fr = np.asarray(fractions, dtype=float)
+    goals = [dataset.goals_of(e) for e in episodes]
+    true = [g.index(e.goal) for g, e in zip(goals, episodes)]
+
+    def loss(log_tau: float) -> float:
+        candidate = model.with_settings(evidence=replace(model.evidence, temperature=float(np.exp(log_tau))))
+        total = 0.0
+        for e, g, k in zip(episodes, goals, true):
+            p = candidate.predict_proba(e, g)[fraction_rows(e.t, fr), k]
+            total -= float(np.sum(np.log(np.maximum(p, 1e-15))))
+        return total
+
+    res = minimize_scalar(loss, bounds=(np.log(0.05), 0.0), method="bounded", options={"xatol": 0.02})
+    return float(np.exp(res.x))
+
+
+def held_out_person(episodes: list[Episode]) -> tuple[list[Episode], list[Episode]]:
+    """(train, valid) with one subject's episodes held out for validation when there are two or
+    more subjects (the one with the median episode count, so neither the largest nor a stray one);
+    else (episodes, [])."""
+    counts: dict[str, int] = {}
+    for e in episodes:
+        counts[e.subject] = counts.get(e.subject, 0) + 1
+    if len(counts) < 2:
+        return list(episodes), []
+    held = sorted(counts, key=lambda s: (counts[s], s))[len(counts) // 2]
+    return [e for e in episodes if e.subject != held], [e for e in episodes if e.subject == held]
+
+
 def fit_inverse_lqr(train_episodes: list[Episode], dataset: Dataset, objective: str = "both", seed: int = 0,
                     valid_episodes: list[Episode] | None = None, **options) -> InverseLQRPredictor:
-    """Train an inverse-LQR predictor (scikit-learn style factory used by ``intentd eval``)."""
+    """Train an inverse-LQR predictor (scikit-learn style factory used by ``intentd eval``). Without
+    validation episodes, one training subject is held out for them when there are several
+    (``held_out_person``), so early stopping and the temperature are chosen on a new person."""
     opts = TrainOptions(objective=objective, seed=seed, **options)
+    if not valid_episodes:
+        train_episodes, valid_episodes = held_out_person(train_episodes)
     return train_inverse_lqr(dataset, train_episodes, valid_episodes or train_episodes, opts)
 
 
@@ -237,7 +290,8 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         first = train.states[train.offset, :3]
         distances = np.linalg.norm(first - train.goals[np.arange(train.n_episodes), train.true_goal], axis=1)
         horizon = Horizon.from_durations(train.length, n_hypotheses=opts.hypotheses,
-                                         distances=distances if opts.duration_model else None)
+                                         distances=distances if opts.duration_model else None,
+                                         speed_range=opts.speed_range)
     else:
         horizon = Horizon(mode=opts.horizon_mode)
     # The goal objective is the one the served model answers: marginalised over horizon hypotheses
@@ -282,16 +336,37 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         "seed": opts.seed,
         "seconds": round(seconds, 2),
     }
-    _log(opts.progress, f"done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items()))
-    return InverseLQRPredictor(lqr=InverseLQR(M, Mf, opts.dt, k_max=k_max), horizon=horizon,
-                               prior=Prior(kind=opts.prior, beta=beta, floor=opts.floor),
-                               smoothing=opts.smoothing, training=training)
+    model = InverseLQRPredictor(lqr=InverseLQR(M, Mf, opts.dt, k_max=k_max), horizon=horizon,
+                                prior=Prior(kind=opts.prior, beta=beta, floor=opts.floor),
+                                smoothing=opts.smoothing, training=training, evidence=Evidence(tail=opts.tail))
+    new_people = {e.subject for e in valid_eps} - {e.subject for e in train_eps}
+    if opts.temperature is not None:
+        temperature, how = opts.temperature, "given"
+    elif new_people and new_people == {e.subject for e in valid_eps}:
+        temperature, how = fit_temperature(model, dataset, valid_eps, opts.fractions), "fitted on held-out people"
+    else:
+        temperature, how = DEFAULT_TEMPERATURE, "default (no held-out person to fit it on)"
+    model = model.with_settings(evidence=Evidence(temperature=temperature, tail=opts.tail))
+    training["evidence_temperature"] = {"value": temperature, "how": how,
+                                        "validation_subjects": sorted(new_people)}
+    seconds = time.perf_counter() - t_start
+    training["seconds"] = round(seconds, 2)
+    _log(opts.progress, f"done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items())
+         + f"; evidence temperature {temperature:.3f} ({how})")
+    return model
 
 
-def split_for_training(dataset: Dataset) -> tuple[list[Episode], list[Episode]]:
-    """The ``train`` episodes (all when no episode has a split) and the ``valid`` ones (the
-    training episodes again when there are none)."""
+def split_for_training(dataset: Dataset, validate: str = "split") -> tuple[list[Episode], list[Episode]]:
+    """(train, valid). ``validate="subject"`` (what `intentd train` does by default) with two or
+    more subjects among the train and valid episodes: one subject held out whole (``held_out_person``), so early stopping and the
+    temperature are chosen on a person the model never saw. Otherwise the split column: the
+    ``train`` episodes (all when no episode has a split) and the ``valid`` ones (the training
+    episodes again when there are none). Test episodes are never used."""
     train = dataset.split("train") or list(dataset.episodes)
+    if validate == "subject":
+        fit, held = held_out_person(train + dataset.split("valid"))
+        if held:
+            return fit, held
     valid = dataset.split("valid") or train
     return train, valid
 
@@ -318,6 +393,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="how the served model treats the unknown reach length")
     lqr.add_argument("--hypotheses", type=int, default=TrainOptions.hypotheses,
                      help="number of horizon hypotheses (reach lengths) with --horizon hypotheses")
+    lqr.add_argument("--validate", choices=("subject", "split"), default="subject",
+                     help="validation episodes: one held-out subject when there are two or more (default), "
+                     "or the dataset's valid split")
+    lqr.add_argument("--speed-range", type=float, default=TrainOptions.speed_range,
+                     help="horizon hypotheses hold for people this many times faster or slower than in training")
+    lqr.add_argument("--tail", choices=("stationary", "hold"), default=TrainOptions.tail,
+                     help="steps past a horizon hypothesis: the stationary policy (default) or the seed's rule (it dies)")
+    lqr.add_argument("--temperature", type=float, default=None,
+                     help="evidence temperature in (0, 1]; default: fitted on held-out people when the "
+                     f"validation episodes are other people, else {DEFAULT_TEMPERATURE}")
     lqr.add_argument("--prior", choices=("uniform", "distance"), default="uniform")
     lqr.add_argument("--floor", type=float, default=0.0, help="uniform share mixed into every posterior")
     lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
@@ -348,12 +433,14 @@ def run(args: argparse.Namespace) -> int:
         write_model_file(args.out, model)
         print(f"wrote {args.out}")
         return 0
-    train_eps, valid_eps = split_for_training(dataset)
+    train_eps, valid_eps = split_for_training(dataset, args.validate)
     opts = TrainOptions(objective=args.objective, dt=args.dt, fractions=parse_fractions(args.fractions),
                         steps_trajectory=args.steps_trajectory, steps_goal=args.steps_goal, lr=args.lr,
                         l1=args.l1, seed=args.seed, batch_size=args.batch_size,
                         smoothing=Smoothing() if args.smoothing == "default" else Smoothing(filter="none"),
-                        horizon_mode=args.horizon, hypotheses=args.hypotheses, prior=args.prior, floor=args.floor, progress=not args.quiet)
+                        horizon_mode=args.horizon, hypotheses=args.hypotheses, prior=args.prior, floor=args.floor,
+                        speed_range=args.speed_range, tail=args.tail, temperature=args.temperature,
+                        progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     write_model_file(args.out, model.to_dict())
     print(json.dumps({"out": args.out, **model.training["final_losses"], "seconds": model.training["seconds"]}))
