@@ -248,6 +248,7 @@ class MethodScores:
     # reliability diagram's points)
     confidence: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     credit: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    prequential: list | None = None  # tools.prequential records, when asked for and the model adapts
 
 
 @dataclass
@@ -287,6 +288,11 @@ class Evaluation:
         }
         if self.folds is not None:
             doc["folds"] = self.folds.to_json()
+        adapted = {n: s.prequential for n, s in self.scores.items() if s.prequential is not None}
+        if adapted:
+            from intentd.tools import prequential
+
+            doc["prequential"] = {n: prequential.summary(r, self.fractions) for n, r in adapted.items()}
         return _json_safe(doc)
 
 
@@ -428,8 +434,11 @@ def evaluate(
     registry: dict[str, Method] | None = None,
     keep_posteriors: tuple[str, ...] = (),
     log: Callable[[str], None] = lambda line: None,
+    prequential: bool = False,
 ) -> Evaluation:
-    """Fit each method on ``train_episodes`` (and ``valid_episodes``) and score it on ``test_episodes``."""
+    """Fit each method on ``train_episodes`` (and ``valid_episodes``) and score it on ``test_episodes``;
+    with ``prequential``, also replay each test person's reaches in order with online adaptation
+    (``tools.prequential``) for the methods that adapt."""
     registry = METHODS if registry is None else registry
     fractions = check_fractions(fractions)
     if not train_episodes:
@@ -477,6 +486,11 @@ def evaluate(
             log(f"eval: {name}: FAILED: {result.failed[name]}")
             continue
         scores.fit_seconds = fit_seconds
+        if prequential and hasattr(predictor, "expected_duration"):
+            from intentd.tools.prequential import prequential as replay
+
+            scores.prequential = replay(predictor, test, test_episodes, fractions)
+            log(f"eval: {name}: prequential replay of {len(scores.prequential)} reaches with adaptation")
         result.scores[name] = scores
         acc = ", ".join(f"{f:g}: {a:.3f}" for f, a in zip(fractions, scores.measures["accuracy"]))
         log(f"eval: {name}: scored in {scores.predict_seconds:.1f} s; accuracy {acc}")
@@ -603,6 +617,7 @@ def combine_folds(cv: CrossValidation, dataset: Dataset) -> Evaluation:
             {k: v for p in parts for k, v in p.posteriors.items()},
             np.concatenate([p.confidence for p in parts], axis=1),
             np.concatenate([p.credit for p in parts], axis=1),
+            None if any(p.prequential is None for p in parts) else [r for p in parts for r in p.prequential],
         )
     for ev in cv.evaluations:
         for name, why in ev.unavailable.items():
@@ -622,6 +637,7 @@ def cross_validate(
     registry: dict[str, Method] | None = None,
     keep_posteriors: tuple[str, ...] = (),
     log: Callable[[str], None] = lambda line: None,
+    prequential: bool = False,
 ) -> Evaluation:
     """Person-held-out evaluation: for each fold of subjects (``subject_folds``) fit every method on
     the other subjects (one of them held out for validation: ``validation_subjects``) and score it
@@ -638,7 +654,8 @@ def cross_validate(
         cv.test_subjects.append(test_subjects)
         cv.valid_subjects.append(valid_subjects)
         cv.evaluations.append(evaluate(dataset, train, dataset, test, methods, fractions, seed, valid,
-                                       registry=registry, keep_posteriors=keep_posteriors, log=log))
+                                       registry=registry, keep_posteriors=keep_posteriors, log=log,
+                                       prequential=prequential))
     return combine_folds(cv, dataset)
 
 
@@ -707,6 +724,17 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
             lines.append(f"| {name if i == 0 else ''} | {TITLES[measure]} | {cells} |")
     if result.folds is not None:
         lines += fold_lines(result)
+    adapted = {n: sc.prequential for n, sc in result.scores.items() if sc.prequential is not None}
+    if adapted:
+        from intentd.tools import prequential
+
+        lines += ["", "## Online adaptation (prequential)", "",
+                  "Each test person's reaches in time order, each predicted before the model adapts on it "
+                  "(the person's time scale, learnt from the durations of the reaches they completed and the "
+                  "goals their hand stopped at; no true label is used to adapt). 'Without adaptation' scores "
+                  "the same reaches with the model as trained.", ""]
+        for name, records in adapted.items():
+            lines += prequential.markdown(name, prequential.summary(records, result.fractions), result.fractions) + [""]
     lines += [
         "",
         "## Lead time",
@@ -809,6 +837,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fractions", default=",".join(f"{f:g}" for f in DEFAULT_FRACTIONS),
         help="comma-separated fractions of each episode's time (default %(default)s)",
     )
+    parser.add_argument("--prequential", action="store_true",
+                        help="also replay each test person's reaches in time order with online adaptation "
+                        "(predict each, then adapt on it): accuracy against reaches seen")
     parser.add_argument("--json", metavar="OUT.json", help="write the measures as JSON")
     parser.add_argument("--report", metavar="OUT.md", help="write the Markdown report")
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into this directory")
@@ -876,13 +907,14 @@ def run(args) -> int:
         return 2
     if args.cv:
         log(f"eval: {train.name}: person-held-out folds over {len({e.subject for e in test_episodes})} subjects")
-        result = cross_validate(train, methods, fractions, args.seed, args.folds, keep_posteriors=(plot_episode,), log=log)
+        result = cross_validate(train, methods, fractions, args.seed, args.folds, keep_posteriors=(plot_episode,), log=log,
+                                prequential=args.prequential)
     else:
         log(f"eval: train {train.name} ({len(train_episodes)} train + {len(valid_episodes)} valid episodes), "
             f"test {test.name} ({len(test_episodes)} episodes)")
         result = evaluate(
             train, train_episodes, test, test_episodes, methods, fractions, args.seed, valid_episodes,
-            keep_posteriors=(plot_episode,), log=log,
+            keep_posteriors=(plot_episode,), log=log, prequential=args.prequential,
         )
     plots: dict[str, str] = {}
     if args.plots and result.scores:

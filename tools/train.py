@@ -59,8 +59,8 @@ class TrainOptions:
     prior: str = "uniform"  # "uniform" | "distance" (beta fitted on the training set)
     floor: float = 0.0
     duration_model: bool = True  # per-goal horizon prior from a Fitts-like fit of duration on distance
-    hypotheses: int = 12  # horizon hypotheses (lengths) of the served model (24 measured no better)
-    speed_range: float = 1.0  # hypotheses cover people this many times faster or slower (Horizon.from_durations)
+    hypotheses: int = 16  # horizon hypotheses (lengths) of the served model, over the widened range
+    speed_range: float = 2.0  # hypotheses cover people this many times faster or slower (Horizon.from_durations)
     tail: str = "stationary"  # Evidence.tail of the served model
     # Evidence temperature: None = fitted on the validation episodes when they are other people
     # than the training ones (the only honest place to learn how far one person's evidence carries

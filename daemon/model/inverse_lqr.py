@@ -69,6 +69,12 @@ class InverseLQRPredictor:
             out[i] = post.probabilities
         return out
 
+    def expected_duration(self, start: np.ndarray, goal: np.ndarray) -> float:
+        """Seconds the training people typically take from ``start`` to ``goal`` (the horizon's
+        expected length, ``(T - 1) dt``): the reference of a person's time scale (adaptation)."""
+        length = self.horizon.expected_length(float(np.linalg.norm(np.asarray(goal) - np.asarray(start))))
+        return max(length - 1.0, 1.0) * self.dt
+
     # -- model file v1 -------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         A, B = dynamics(self.dt)

@@ -157,6 +157,17 @@ class Horizon:
         return cls(mode="hypotheses", lengths=tuple(int(x) for x in grid),
                    log_prior=tuple(float(x) for x in np.log(mass / mass.sum())), duration_model=duration_model)
 
+    def expected_length(self, distance: float) -> float:
+        """The typical length (states) of a reach over ``distance`` metres: the duration model's
+        median ``exp(a + b log D)``, else the prior's geometric mean of the lengths."""
+        if self.duration_model is not None:
+            a, b, _ = self.duration_model
+            return float(np.exp(a + b * np.log(max(distance, 1e-3))))
+        if self.mode == "hypotheses":
+            p = np.exp(np.asarray(self.log_prior))
+            return float(np.exp(np.sum(p * np.log(self.lengths)) / np.sum(p)))
+        raise ValueError(f"horizon mode {self.mode!r} has no expected reach length")
+
     def to_dict(self) -> dict:
         d = {"mode": self.mode}
         if self.lengths:

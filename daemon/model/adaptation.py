@@ -1,0 +1,104 @@
+"""Online adaptation to each person: their time scale, learnt from the reaches they complete.
+
+A model trained on some people carries their timing: the horizon hypotheses and the policy's gains
+expect the training people's speed, so a person twice as fast looks, mid-reach, as if bound for a
+farther goal on the same bearing. Measured on synthetic people twice as fast as anyone in training,
+replaying their reaches on a clock slowed by their true factor restores end-of-reach accuracy from
+58% to 100% (README, "A default model that transfers"). This module learns that factor per person:
+
+- After each completed reach, the ratio of its duration to the one the model expects for a reach to
+  the goal the hand stopped at, ``r_i = log(D_i / D_hat_i)``, clipped to ``+-log(max_factor)``
+  (one odd reach cannot move the scale by more than that share).
+- The person's log time scale is the shrunk mean ``log s = sum_i r_i / (n + n_0)``: ``n_0``
+  pseudo-reaches at the training scale (a normal prior on ``log s`` with the per-reach noise as
+  unit, so the first reach moves it part of the way), bounded to ``+-log(max_factor)``.
+- Serving: the person's sample times are read on their own clock,
+  ``t' = t_0 + (t - t_0) / s`` from the reach's first sample ``t_0``, before resampling onto the
+  model grid, so their reach looks like a training person's to every later step.
+
+``s = 1`` (no reach yet, or after ``reset``) is the model as trained, exactly. Pure computation:
+the daemon keeps one ``TimeScale`` per subject and the offline prequential evaluation runs the
+same code.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class AdaptationSettings:
+    """Bounds of a person's adaptation (module docstring)."""
+
+    prior_reaches: float = 1.0  # n_0: pseudo-reaches at the training time scale
+    max_factor: float = 3.0  # bound on the time scale and on each reach's ratio, both ways
+    stop_radius_m: float = 0.15  # a reach teaches only when it stops within this of a goal
+
+    def __post_init__(self):
+        if not (math.isfinite(self.prior_reaches) and self.prior_reaches > 0):
+            raise ValueError(f"prior_reaches must be > 0, got {self.prior_reaches!r}")
+        if not (math.isfinite(self.max_factor) and self.max_factor > 1):
+            raise ValueError(f"max_factor must be > 1, got {self.max_factor!r}")
+        if not (math.isfinite(self.stop_radius_m) and self.stop_radius_m > 0):
+            raise ValueError(f"stop_radius_m must be > 0, got {self.stop_radius_m!r}")
+
+
+@dataclass
+class TimeScale:
+    """One person's time scale ``s`` (> 1: slower than the training people)."""
+
+    settings: AdaptationSettings = AdaptationSettings()
+    log_ratio_sum: float = 0.0
+    reaches: int = 0
+
+    @property
+    def factor(self) -> float:
+        bound = math.log(self.settings.max_factor)
+        log_s = self.log_ratio_sum / (self.reaches + self.settings.prior_reaches)
+        return math.exp(min(max(log_s, -bound), bound))
+
+    def learn(self, duration_s: float, expected_s: float) -> bool:
+        """Teach one completed reach (its duration and the model's expected one); False (and
+        nothing learnt) when either is not a positive finite number."""
+        if not (math.isfinite(duration_s) and math.isfinite(expected_s) and duration_s > 0 and expected_s > 0):
+            return False
+        bound = math.log(self.settings.max_factor)
+        self.log_ratio_sum += min(max(math.log(duration_s / expected_s), -bound), bound)
+        self.reaches += 1
+        return True
+
+    def reset(self) -> None:
+        """Back to the model as trained (a new person, or an operator's reset)."""
+        self.log_ratio_sum = 0.0
+        self.reaches = 0
+
+    def warp(self, t: np.ndarray | float, t0: float) -> np.ndarray | float:
+        """Times on the person's own clock: ``t0 + (t - t0) / s``."""
+        s = self.factor
+        return t if s == 1.0 else t0 + (t - t0) / s
+
+    def to_dict(self) -> dict:
+        return {"log_ratio_sum": self.log_ratio_sum, "reaches": self.reaches}
+
+    @classmethod
+    def from_dict(cls, d: dict, settings: AdaptationSettings = AdaptationSettings()) -> "TimeScale":
+        """From a persisted state; ValueError when it is not one (a corrupt file)."""
+        if not isinstance(d, dict):
+            raise ValueError("adaptation state must be an object")
+        total, reaches = d.get("log_ratio_sum"), d.get("reaches")
+        if isinstance(total, bool) or not isinstance(total, (int, float)) or not math.isfinite(total):
+            raise ValueError(f"log_ratio_sum must be a finite number, got {total!r}")
+        if isinstance(reaches, bool) or not isinstance(reaches, int) or reaches < 0:
+            raise ValueError(f"reaches must be a non-negative integer, got {reaches!r}")
+        if abs(total) > reaches * math.log(settings.max_factor) + 1e-9:
+            raise ValueError("log_ratio_sum exceeds what that many bounded reaches can add")
+        return cls(settings, float(total), reaches)
+
+
+def stopped_at(goals: np.ndarray, position: np.ndarray, radius_m: float) -> int | None:
+    """Index of the goal nearest ``position`` if within ``radius_m``, else None (no lesson)."""
+    d = np.linalg.norm(np.asarray(goals, dtype=float) - np.asarray(position, dtype=float), axis=1)
+    k = int(np.argmin(d))
+    return k if d[k] <= radius_m else None
