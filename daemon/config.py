@@ -123,6 +123,18 @@ class PosteriorSettings:
 
 
 @dataclass(frozen=True)
+class AdaptationConfig:
+    """Online adaptation of each subject's time scale (``daemon.model.adaptation``)."""
+
+    enabled: bool = True
+    prior_reaches: float = 1.0
+    max_factor: float = 3.0
+    stop_radius_m: float = 0.15
+    # directory keeping each subject's state across restarts ("" = in memory only)
+    state_dir: str = ""
+
+
+@dataclass(frozen=True)
 class GoalSetConfig:
     name: str
     ids: tuple[str, ...]
@@ -155,6 +167,9 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "posterior.intent_switch_hazard": (lambda v: 0.0 <= v < 1.0, "a probability in [0, 1)"),
     "posterior.forecast_steps": (lambda v: 1 <= v <= 1000, "an integer in 1..1000 (model steps)"),
     "posterior.gaze_viewpoint": (lambda v: len(v) in (0, 3), "empty, or [x, y, z] in metres"),
+    "adaptation.prior_reaches": (_positive, "a positive number of pseudo-reaches"),
+    "adaptation.max_factor": (lambda v: 1.0 < v <= 10.0, "a factor in (1, 10]"),
+    "adaptation.stop_radius_m": (_positive, "a positive distance in metres"),
 }
 
 _SECTIONS = {
@@ -163,6 +178,7 @@ _SECTIONS = {
     "input": InputSettings,
     "reach": ReachSettings,
     "posterior": PosteriorSettings,
+    "adaptation": AdaptationConfig,
 }
 
 
@@ -187,6 +203,7 @@ class Config:
     input: InputSettings = field(default_factory=InputSettings)
     reach: ReachSettings = field(default_factory=ReachSettings)
     posterior: PosteriorSettings = field(default_factory=PosteriorSettings)
+    adaptation: AdaptationConfig = field(default_factory=AdaptationConfig)
     goal_sets: Mapping[str, GoalSetConfig] = field(default_factory=dict)
     source: str | None = None
 

@@ -53,7 +53,9 @@ from typing import Protocol
 
 import numpy as np
 
+from intentd.daemon.adaptation import Adaptation
 from intentd.daemon.config import Config, GoalSetConfig, load_calibration
+from intentd.daemon.model.adaptation import teach_reach
 from intentd.daemon.reach import ReachDetector
 from intentd.daemon.zenoh_io import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, STATUS_QUERY, Inbox, InboxItem
 from intentd.protocol import keys
@@ -226,6 +228,11 @@ class Subject:
     last_proc_us: float = 0.0
     last_overrun: bool = False
     last_input: float = -math.inf
+    # online adaptation (daemon.adaptation): the subject's time scale, and the first and last
+    # (t, point) absorbed in the current reach, what a completed reach teaches
+    time_scale: object | None = None  # TimeScale | None
+    reach_first: tuple | None = None
+    reach_last: tuple | None = None
 
 
 class Runtime:
@@ -277,6 +284,7 @@ class Runtime:
         self.calibration = load_calibration(cfg)  # validated when the configuration was loaded
         if not hasattr(self, "latency") or self.latency.size != cfg.daemon.latency_window:
             self.latency = LatencyRing(cfg.daemon.latency_window)
+        self.adaptation = Adaptation(cfg.adaptation, model)
 
     def reconfigure(self, cfg: Config, model, model_path: str = "") -> None:
         """Adopt a reloaded configuration and model; every subject restarts its belief."""
@@ -301,6 +309,7 @@ class Runtime:
         subject = Subject(name=name, goal_set=goal_set, own_goal_set=own, track=self.model.new_track(),
                           posterior=post, detector=ReachDetector.from_settings(self.cfg.reach))
         subject.last_input = self.clock()
+        subject.time_scale = self.adaptation.scale_for(name)
         self._attach_goal_models(subject)
         return subject
 
@@ -465,7 +474,7 @@ class Runtime:
             self._absorb(subject, msg.t, point, msg.seq)
             self._answer(subject, arrived)
             if event is not None and event.kind == "end":
-                self._end_reach(subject, publish=True)
+                self._end_reach(subject, publish=True, completed=True)
         else:
             subject.rest.append((msg.t, point, msg.seq))
 
@@ -475,13 +484,21 @@ class Runtime:
         subject.posterior.reset()
         subject.states.clear()
         subject.samples_in_reach = 0
+        subject.reach_first = subject.reach_last = None
         if subject.switch is not None:
             subject.switch.reset(len(subject.goal_set.ids))
         subject.reaching = True
         self.extra["reaches"] += 1
 
-    def _end_reach(self, subject: Subject, publish: bool) -> None:
+    def _end_reach(self, subject: Subject, publish: bool, completed: bool = False) -> None:
+        """End the reach; a ``completed`` one (its end detected or marked) teaches the subject's
+        time scale (``daemon.model.adaptation.teach_reach``, the prequential replay's rule)."""
         was = subject.reaching
+        if (completed and was and subject.time_scale is not None and subject.reach_first is not None
+                and subject.goal_set is not None):
+            (t0, p0), (t1, p1) = subject.reach_first, subject.reach_last
+            if teach_reach(subject.time_scale, self.model, t0, t1, p0, p1, subject.goal_set.positions):
+                self.adaptation.taught(subject.name, subject.time_scale)
         subject.reaching = False
         subject.track.reset()
         subject.states.clear()
@@ -501,7 +518,13 @@ class Runtime:
         post = subject.posterior
         if subject.gaze_fresh or subject.external_prior:
             self._apply_gaze_prior(subject, t)
-        for _, x in subject.track.push(t, point):
+        if subject.reach_first is None:
+            subject.reach_first = (t, point)
+        subject.reach_last = (t, point)
+        scale = subject.time_scale
+        # the person's own clock (identity until a reach has taught a time scale)
+        t_model = t if scale is None else scale.warp(t, subject.reach_first[0])
+        for _, x in subject.track.push(t_model, point):
             post.update(x)
             subject.states.append(x)
             if subject.switch is not None:
@@ -793,6 +816,10 @@ class Runtime:
                             "budget_ms": self.cfg.daemon.budget_ms,
                             "intent_switch_hazard": self.cfg.posterior.intent_switch_hazard}
         model_info.update({f"runtime.{k}": v for k, v in self.extra.items()})
+        model_info.update({f"runtime.{k}": v for k, v in self.adaptation.counts.items()})
+        model_info["adaptation.enabled"] = self.adaptation.enabled
+        model_info["adaptation.subjects_adapted"] = sum(
+            1 for s in self.subjects.values() if s.time_scale is not None and s.time_scale.reaches)
         errors = dict(sorted(self.errors.items(), key=lambda kv: -kv[1])[: m.MAX_MAP_ENTRIES])
         return m.Status(t=self._wall(), seq=self._status_seq, daemon=self.cfg.daemon.id,
                         uptime_s=max(0.0, self.clock() - self.started), samples=self.samples,

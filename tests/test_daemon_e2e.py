@@ -74,11 +74,11 @@ class Client:
     def put(self, key: str, payload: bytes) -> None:
         self.publisher(key).put(payload)
 
-    def send_reach(self, subject: str, t, p, seq0: int = 0, markers: bool = True) -> None:
+    def send_reach(self, subject: str, t, p, seq0: int = 0, markers: bool = True, end: bool = False) -> None:
         key = keys.hand_key(PREFIX, subject)
         for i in range(len(t)):
-            sample = m.HandSample(t=float(t[i]), seq=seq0 + i, p=tuple(map(float, p[i])),
-                                  reach="start" if markers and i == 0 else None)
+            marker = "start" if markers and i == 0 else ("end" if end and i == len(t) - 1 else None)
+            sample = m.HandSample(t=float(t[i]), seq=seq0 + i, p=tuple(map(float, p[i])), reach=marker)
             self.put(key, m.encode_hand(sample))
 
     def query(self, key: str, timeout: float = 5.0):
@@ -405,3 +405,88 @@ def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir, sma
     finally:
         client.close()
         assert daemon.stop() == 0
+
+
+# -- online adaptation ------------------------------------------------------------------------------
+
+
+def prequential_offline(model, episodes, offline):
+    """The offline prequential path (``tools.prequential``): each reach predicted on the clock
+    learnt from the reaches before it, then taught."""
+    from intentd.daemon.model.adaptation import TimeScale, teach_reach
+
+    scale, out = TimeScale(), []
+    for t, p in episodes:
+        out.append(offline(model, scale.warp(t, t[0]), p, GOALS))
+        assert teach_reach(scale, model, t[0], t[-1], p[0], p[-1], GOALS)
+    return out, scale
+
+
+def slow_reaches(goals, t0, seed0):
+    """Reaches of 1.1 s, a timing the random model's hypotheses do not expect."""
+    return [reach(GOALS[g], t0=t0 + 10 * k, duration=1.1, seed=seed0 + k) for k, g in enumerate(goals)]
+
+
+def send_reaches(client, subject, episodes, seq0=0):
+    for k, (t, p) in enumerate(episodes):
+        client.send_reach(subject, t, p, seq0=seq0 + 1000 * k, end=True)
+
+
+def rows_of(client, subject, t, seq0):
+    got = {p.seq: p for p in client.of(subject)}
+    return np.array([got[seq0 + i].prob for i in range(len(t) - 1)])  # the end-marked answer aside
+
+
+def test_predictions_after_n_reaches_equal_the_offline_prequential_path(running, model_file, offline):
+    daemon, client = running
+    model = load_model(model_file)
+    episodes = slow_reaches([0, 2, 1], 1000.0, 20)
+    send_reaches(client, "zoe", episodes)
+    total = sum(len(t) - 1 for t, _ in episodes)
+    assert client.wait(lambda: len(client.of("zoe")) >= total), daemon.log()
+    want, scale = prequential_offline(model, episodes, offline)
+    assert abs(np.log(scale.factor)) > 0.2  # they did adapt: this person's timing is not the model's
+    for k, (t, _) in enumerate(episodes):
+        np.testing.assert_allclose(rows_of(client, "zoe", t, 1000 * k), want[k][:-1], rtol=0, atol=1e-9)
+    # the adapted rows differ from the model as trained: the test sees the adaptation
+    assert np.max(np.abs(offline(model, *episodes[2], GOALS) - want[2])) > 1e-3
+    assert client.wait(lambda: client.status().model.get("runtime.reaches_taught", 0) >= 3), daemon.log()
+
+
+def test_adaptation_state_survives_a_restart_and_a_corrupt_file_is_survived(workdir, model_file, offline):
+    state = workdir / "adaptation-state"
+    state.mkdir(exist_ok=True)
+    (state / "mallory.json").write_text('{"log_ratio_sum": 1e308, "reaches": 1}')  # not a state
+    config_extra = f'\n[adaptation]\nstate_dir = "{state}"\n'
+    model = load_model(model_file)
+    episodes = slow_reaches([1, 0, 2], 2000.0, 40)
+    want, _ = prequential_offline(model, episodes, offline)
+    for run, chunk in ((0, episodes[:2]), (1, episodes[2:])):
+        daemon, endpoint, config = start_daemon(workdir, model_file, f"adapt{run}")
+        config.write_text(config.read_text() + config_extra)
+        daemon.stop()
+        daemon, endpoint, _ = restart_with(workdir, config, endpoint)
+        client = Client(endpoint)
+        try:
+            send_reaches(client, "yuri", chunk, seq0=10_000 * run)
+            n = sum(len(t) - 1 for t, _ in chunk)
+            assert client.wait(lambda: len(client.of("yuri")) >= n), daemon.log()
+            for k, (t, _) in enumerate(chunk):
+                np.testing.assert_allclose(rows_of(client, "yuri", t, 10_000 * run + 1000 * k),
+                                           want[2 * run + k][:-1], rtol=0, atol=1e-9)
+            assert client.wait(lambda: client.status().model.get("runtime.adaptation_saved", 0) >= len(chunk))
+            if run == 0:  # the corrupt file is read when its subject appears: reported, not fatal
+                t, p = reach(GOALS[0], t0=2500.0, seed=9)
+                client.send_reach("mallory", t, p)
+                assert client.wait(lambda: client.status().model.get("runtime.adaptation_corrupt", 0) == 1)
+                assert client.wait(lambda: len(client.of("mallory")) >= len(t)), daemon.log()
+        finally:
+            client.close()
+            daemon.stop()
+    assert (state / "yuri.json").is_file()
+
+
+def restart_with(workdir, config, endpoint):
+    daemon = DaemonProcess(["--config", str(config), "--listen", endpoint], workdir, watchdog_usec=400_000)
+    daemon.wait_ready()
+    return daemon, endpoint, config

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from intentd.daemon.model.adaptation import AdaptationSettings, TimeScale, stopped_at
+from intentd.daemon.model.adaptation import AdaptationSettings, TimeScale, teach_reach
 from intentd.protocol.dataset import Dataset, Episode
 from intentd.tools import metrics
 
@@ -42,16 +42,6 @@ def warped(episode: Episode, scale: TimeScale) -> Episode:
                    episode.hand, subject=episode.subject, split=episode.split, gaze_t=gaze_t, gaze=episode.gaze)
 
 
-def teach(scale: TimeScale, model, episode: Episode, goals) -> bool:
-    """What a completed reach teaches (the daemon's rule at reach end): its duration against the
-    model's expected duration to the goal the hand stopped at."""
-    k = stopped_at(goals.positions, episode.hand[-1], scale.settings.stop_radius_m)
-    if k is None:
-        return False
-    duration = float(episode.t[-1] - episode.t[0])
-    return scale.learn(duration, model.expected_duration(episode.hand[0], goals.positions[k]))
-
-
 def prequential(model, dataset: Dataset, episodes: list[Episode], fractions,
                 settings: AdaptationSettings = AdaptationSettings()) -> list[PrequentialRecord]:
     """Per subject, its episodes by start time: predict each on the person's clock learnt so far,
@@ -74,7 +64,7 @@ def prequential(model, dataset: Dataset, episodes: list[Episode], fractions,
                 subject, e.episode, scale.reaches, scale.factor,
                 metrics.correct_credit(adapted, y), metrics.correct_credit(static, y), adapted[:, true],
             ))
-            teach(scale, model, e, goals)
+            teach_reach(scale, model, e.t[0], e.t[-1], e.hand[0], e.hand[-1], goals.positions)
     return records
 
 

@@ -97,6 +97,16 @@ class TimeScale:
         return cls(settings, float(total), reaches)
 
 
+def teach_reach(scale: TimeScale, model, t0: float, t1: float, start, end, goal_positions) -> bool:
+    """What one completed reach teaches, live (the daemon at reach end) and offline (the prequential
+    replay) alike: its duration ``t1 - t0`` against ``model.expected_duration(start, goal)`` for the
+    goal the hand stopped at (``stopped_at``); nothing when it stopped near no goal."""
+    k = stopped_at(goal_positions, end, scale.settings.stop_radius_m)
+    if k is None:
+        return False
+    return scale.learn(float(t1) - float(t0), model.expected_duration(np.asarray(start, dtype=float), goal_positions[k]))
+
+
 def stopped_at(goals: np.ndarray, position: np.ndarray, radius_m: float) -> int | None:
     """Index of the goal nearest ``position`` if within ``radius_m``, else None (no lesson)."""
     d = np.linalg.norm(np.asarray(goals, dtype=float) - np.asarray(position, dtype=float), axis=1)
