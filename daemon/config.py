@@ -35,6 +35,7 @@ __all__ = [
     "InputSettings",
     "ReachSettings",
     "PosteriorSettings",
+    "Ros2Settings",
     "GoalSetConfig",
     "Config",
     "default_config_text",
@@ -120,6 +121,15 @@ class PosteriorSettings:
 
 
 @dataclass(frozen=True)
+class Ros2Settings:
+    enabled: bool = False
+    domain_id: int = 0
+    namespace: str = "/intentd"
+    node: str = "intentd"
+    frame_id: str = "workspace"
+
+
+@dataclass(frozen=True)
 class GoalSetConfig:
     name: str
     ids: tuple[str, ...]
@@ -151,6 +161,10 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "reach.speed_window_s": (_positive, "a positive number of seconds"),
     "posterior.intent_switch_hazard": (lambda v: 0.0 <= v < 1.0, "a probability in [0, 1)"),
     "posterior.forecast_steps": (lambda v: 1 <= v <= 1000, "an integer in 1..1000 (model steps)"),
+    "ros2.domain_id": (lambda v: 0 <= v <= 232, "a ROS_DOMAIN_ID in 0..232"),
+    "ros2.namespace": (lambda v: _is_ros_namespace(v), "a ROS 2 namespace such as /intentd (tokens of letters, digits, _)"),
+    "ros2.node": (lambda v: _is_ros_namespace("/" + v) and "/" not in v, "a ROS 2 node name (letters, digits, _)"),
+    "ros2.frame_id": (lambda v: 0 < len(v) <= 256, "a non-empty frame name"),
 }
 
 _SECTIONS = {
@@ -159,7 +173,14 @@ _SECTIONS = {
     "input": InputSettings,
     "reach": ReachSettings,
     "posterior": PosteriorSettings,
+    "ros2": Ros2Settings,
 }
+
+
+def _is_ros_namespace(v: str) -> bool:
+    from intentd.protocol.ros2_msgs import topic_name_problem
+
+    return topic_name_problem(v) is None
 
 
 def _is_chunk(v: str) -> bool:
@@ -183,6 +204,7 @@ class Config:
     input: InputSettings = field(default_factory=InputSettings)
     reach: ReachSettings = field(default_factory=ReachSettings)
     posterior: PosteriorSettings = field(default_factory=PosteriorSettings)
+    ros2: Ros2Settings = field(default_factory=Ros2Settings)
     goal_sets: Mapping[str, GoalSetConfig] = field(default_factory=dict)
     source: str | None = None
 

@@ -130,6 +130,7 @@ class ZenohIO:
         self._predictions: dict[str, object] = {}
         self.publish_errors = 0
         self.advanced = True  # advanced publishers with a cache for predictions (see module doc)
+        self.ros2 = None  # the optional [ros2] output (intentd.daemon.ros2_output), on open()
 
     # -- life cycle ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -165,6 +166,10 @@ class ZenohIO:
         ]
         log.info("zenoh session %s: subscribed under %s/*, liveliness %s", s.zid(), p,
                  keys.alive_key(p, self.daemon_id))
+        if self.cfg.ros2.enabled:
+            from intentd.daemon.ros2_output import Ros2Output
+
+            self.ros2 = Ros2Output(s, self.cfg.ros2)
 
     def close(self) -> None:
         session, self.session = self.session, None
@@ -177,6 +182,7 @@ class ZenohIO:
             log.debug("session close: %s", exc)
         self._declared.clear()
         self._predictions.clear()
+        self.ros2 = None
 
     # -- out ----------------------------------------------------------------------------------
     def _prediction_publisher(self, subject: str):
@@ -204,6 +210,8 @@ class ZenohIO:
         pub = self._predictions.pop(subject, None)
         if pub is not None:
             pub.undeclare()
+        if self.ros2 is not None:
+            self.ros2.forget(subject)
 
     def _put(self, pub, payload: bytes) -> None:
         try:
@@ -214,6 +222,8 @@ class ZenohIO:
 
     def publish_prediction(self, subject: str, payload: bytes) -> None:
         self._put(self._prediction_publisher(subject), payload)
+        if self.ros2 is not None:
+            self.ros2.publish(subject, payload)
 
     def publish_status(self, payload: bytes) -> None:
         self._put(self._status_pub, payload)

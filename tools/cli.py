@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("intentd.tools.calibrate", "fit a camera-to-workspace affine map from point pairs"),
     "run": ("intentd.daemon.main", "run the prediction daemon over Zenoh"),
     "view": ("intentd.sim_bridge.view", "record the daemon's topics into a rerun recording"),
+    "record": ("intentd.tools.record", "record every key under a prefix into an MCAP file"),
+    "replay": ("intentd.tools.replay", "republish a recording's inputs with their original timing"),
     "demo": ("intentd.tools.demo", "the closed loop live: daemon, robot, human and a rerun recording (--offline: the offline main job)"),
 }
 
@@ -35,6 +37,7 @@ NESTED: dict[str, dict[str, tuple[str, str]]] = {
     "import": {
         "intent-traj": ("intentd.tools.import_intent_traj", "import the Intent_Traj Kinect pickle"),
         "jov": ("intentd.tools.import_jov", "import the JoV 2024 VR recordings"),
+        "mcap": ("intentd.tools.import_mcap", "turn an MCAP recording into a v1 dataset (episodes, labels)"),
     },
     "sim": {
         "human": ("intentd.sim_bridge.human", "publish dataset episodes as hand and gaze streams"),
