@@ -74,7 +74,7 @@ FIELDS: dict[str, list[tuple[str, str, bool]]] = {
 # prediction is the one that matters.
 QOS_KEEP_LAST_1 = "::,1:,:,:,,"
 
-# ROS 2 names: tokens of [A-Za-z0-9_], not starting with a digit, no "__", no trailing "_"
+# ROS 2 names: tokens of [A-Za-z0-9_], not starting with a digit, no "__"
 _ROS_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
@@ -138,9 +138,9 @@ def topic_name_problem(topic: str) -> str | None:
     if not topic.startswith("/") or topic.endswith("/") or len(topic) < 2:
         return f"ROS 2 topic {topic!r} must start with '/' and not end with it"
     for token in topic[1:].split("/"):
-        if not _ROS_TOKEN.fullmatch(token) or "__" in token or token.endswith("_"):
+        if not _ROS_TOKEN.fullmatch(token) or "__" in token:
             return (f"ROS 2 topic {topic!r}: {token!r} is not a ROS name token "
-                    "(letters, digits and '_', not starting with a digit, no '__' and no trailing '_')")
+                    "(letters, digits and '_', not starting with a digit, no '__')")
     return None
 
 
