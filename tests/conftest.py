@@ -58,3 +58,77 @@ def small_medirl():
     model = initial_model("medirl", dataset, train, GridOptions(resolution=(12, 12), extent=None, hidden=(8, 8),
                                                                 progress=False))
     return dataset, dataset.goal_sets["handover"], model
+
+
+def _first_predictions(values) -> dict[int, dict]:
+    """The first prediction per answered hand sequence number (a later one is the reach's idle end)."""
+    out: dict[int, dict] = {}
+    for value in values:
+        out.setdefault(value["seq"], value)
+    return out
+
+
+@pytest.fixture(scope="session")
+def replay_through_fresh_daemon():
+    """``replay(recording) -> forecasts compared``: ``intentd replay`` of an MCAP recording
+    into a new daemon (its own process, another prefix) must give every recorded prediction again:
+    same states and MAP goals, probabilities, entropies and forecast mixtures within 1e-9 (a forecast
+    may miss its budget on either run, so mixtures are compared where both have one)."""
+    import subprocess
+    import sys
+    import time
+
+    import msgpack
+    import zenoh
+
+    from intentd.protocol import keys
+    from intentd.tools.bench_zenoh import DaemonProcess, client_config, short_tempdir
+    from intentd.tools.mcap_log import read_recording
+
+    def replay(path) -> int:
+        workdir = short_tempdir("replay-")  # unix socket paths are limited to 107 bytes
+        recording = read_recording(path)
+        daemon_ids = {k.split("/@daemon/")[1].split("/")[0] for k in (m.key for m in recording.of("status"))}
+        assert len(daemon_ids) == 1, daemon_ids
+        recorded = _first_predictions(v for _, v in recording.decoded("prediction"))
+        assert recorded
+        sock = f"unixsock-stream/{workdir / 'replay-daemon.sock'}"
+        daemon = DaemonProcess(["--prefix", "replayed", "--daemon-id", "again", "--listen", sock], workdir,
+                               watchdog_usec=None)
+        got: list[dict] = []
+        try:
+            daemon.wait_ready(60)
+            with zenoh.open(client_config([sock])) as session:
+                session.declare_subscriber(keys.prediction_selector("replayed"),
+                                           lambda sample: got.append(msgpack.unpackb(sample.payload.to_bytes())))
+                # a reply on the same link comes after our subscriber's declaration: the daemon knows it
+                deadline = time.monotonic() + 30
+                while not any(r.ok for r in session.get(keys.status_key("replayed", "again"), timeout=2)):
+                    assert time.monotonic() < deadline, daemon.log()
+                done = subprocess.run([sys.executable, "-m", "intentd.tools.cli", "replay", str(path),
+                                       "--prefix", "replayed", "--connect", sock],
+                                      capture_output=True, text=True, timeout=300)
+                assert done.returncode == 0, done.stderr
+                assert "inputs republished under replayed" in done.stderr
+                deadline = time.monotonic() + 20
+                while len(_first_predictions(list(got))) < len(recorded):
+                    assert time.monotonic() < deadline, (len(got), len(recorded))
+                    time.sleep(0.05)
+        finally:
+            daemon.stop()
+        again = _first_predictions(got)
+        assert set(again) == set(recorded)
+        forecasts = 0
+        for seq, before in recorded.items():
+            after = again[seq]
+            assert after["subject"] == before["subject"] and after["t"] == before["t"]
+            assert after["state"] == before["state"] and after["map"] == before["map"], seq
+            np.testing.assert_allclose(after["prob"], before["prob"], rtol=0, atol=1e-9)
+            assert abs(after["entropy"] - before["entropy"]) <= 1e-9
+            if "forecast" in before and "forecast" in after:
+                a, b = (np.frombuffer(x["forecast"]["mixture"]["data"], "<f8") for x in (after, before))
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+                forecasts += 1
+        return forecasts
+
+    return replay

@@ -54,7 +54,7 @@ def live_run(tmp_path_factory, dataset):
     write_dataset(dataset, out / "data")
     proc = subprocess.run(
         DEMO + ["--data", str(out / "data"), "--episodes", "2", "--gap", "2.0",
-                "--rrd", str(out / "demo.rrd"), "--json", str(out / "demo.json")],
+                "--rrd", str(out / "demo.rrd"), "--json", str(out / "demo.json"), "--record", str(out / "demo.mcap")],
         capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads((out / "demo.json").read_text())
@@ -234,3 +234,24 @@ def test_score_episodes_ties_predictions_and_events_to_episodes(dataset) -> None
     assert summary["predictions"] == sum(len(e.t) for e in episodes) - 1
     assert summary["predictions_published"] == summary["predictions"] + 2  # the idle re-publications
     assert summary["latency_us"]["proc_us"]["p50"] == 100.0 and summary["latency_us"]["status"] is None
+
+
+def test_demo_records_the_session_as_mcap(live_run, dataset) -> None:
+    """``--record``: the whole run in one MCAP file, which a fresh daemon replays to the same predictions."""
+    from intentd.tools.mcap_log import read_recording
+
+    proc, summary, _, path = live_run
+    mcap_path = path.with_suffix(".mcap")
+    assert f"session: {mcap_path}" in proc.stdout
+    recording = read_recording(mcap_path)
+    assert recording.complete and recording.prefix == summary["prefix"]
+    kinds = {m.kind for m in recording.messages}
+    assert {"hand", "gaze", "goals", "prediction", "status", "robot/state", "robot/event"} <= kinds
+    hands = recording.of("hand")
+    assert len(hands) == summary["hand_samples_seen"] == sum(len(e.t) for e in dataset.split("test")[:2])
+    assert {m.subject for m in hands} == {SUBJECT}
+
+
+def test_demo_recording_replays_to_the_same_predictions(live_run, replay_through_fresh_daemon) -> None:
+    _, _, _, path = live_run
+    assert replay_through_fresh_daemon(path.with_suffix(".mcap")) > 0

@@ -163,14 +163,6 @@ def session_run():
         daemon.stop()
 
 
-def predictions_of(recording) -> dict[int, dict]:
-    """The first prediction per answered hand sequence number (a later one is the reach's idle end)."""
-    out: dict[int, dict] = {}
-    for _, value in recording.decoded("prediction"):
-        out.setdefault(value["seq"], value)
-    return out
-
-
 def test_killed_recorder_leaves_a_readable_file(session_run):
     assert session_run["killed_code"] == -signal.SIGKILL
     killed = read_recording(session_run["killed"])
@@ -243,42 +235,10 @@ def test_ros2_channel_decodes_with_rosbags(session_run):
         assert msg.header.frame_id == "workspace"
 
 
-def test_replay_through_a_fresh_daemon_reproduces_the_predictions(session_run):
-    work, clean = session_run["work"], session_run["clean"]
-    recorded = predictions_of(read_recording(clean))
-    assert len(recorded) >= 0.95 * len(session_run["sent"])
-    sock = f"unixsock-stream/{work / 'daemon2.sock'}"
-    daemon = DaemonProcess(["--prefix", "replayed", "--daemon-id", "d2", "--listen", sock], work, watchdog_usec=None)
-    got: dict[int, dict] = {}
-    try:
-        daemon.wait_ready(60)
-        with zenoh.open(client_config([sock])) as session:
-            def keep(sample):
-                value = msgpack.unpackb(sample.payload.to_bytes())
-                got.setdefault(value["seq"], value)
-
-            session.declare_subscriber(keys.prediction_selector("replayed"), keep)
-            # a reply on the same link comes after our subscriber's declaration: the daemon knows it
-            wait(lambda: any(r.ok for r in session.get(keys.status_key("replayed", "d2"), timeout=2)), 30, "d2")
-            replay = subprocess.run(cli("replay", str(clean), "--prefix", "replayed", "--connect", sock),
-                                    capture_output=True, text=True, timeout=240)
-            assert replay.returncode == 0, replay.stderr
-            assert "inputs republished under replayed" in replay.stderr
-            wait(lambda: len(got) >= len(recorded), 20, "the replayed predictions")
-    finally:
-        daemon.stop()
-    assert set(got) == set(recorded)
-    forecasts = 0
-    for seq, before in recorded.items():
-        after = got[seq]
-        assert after["subject"] == before["subject"] and after["t"] == before["t"]
-        assert after["state"] == before["state"] and after["map"] == before["map"], seq
-        np.testing.assert_allclose(after["prob"], before["prob"], rtol=0, atol=1e-9)
-        assert abs(after["entropy"] - before["entropy"]) <= 1e-9
-        if "forecast" in before and "forecast" in after:  # a forecast may miss its budget on either run
-            a, b = (np.frombuffer(x["forecast"]["mixture"]["data"], "<f8") for x in (after, before))
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
-            forecasts += 1
+def test_replay_through_a_fresh_daemon_reproduces_the_predictions(session_run, replay_through_fresh_daemon):
+    recorded = read_recording(session_run["clean"])
+    assert len(recorded.of("prediction")) >= 0.95 * len(session_run["sent"])
+    forecasts = replay_through_fresh_daemon(session_run["clean"])
     assert forecasts > 0
 
 

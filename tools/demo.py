@@ -3,6 +3,7 @@
     intentd demo                                  # 20 held-out synthetic reaches, out/demo.rrd
     intentd demo --data DIR --episodes 10 --json out/demo.json
     intentd demo --offline                        # the offline main job (train, predict, table)
+    intentd demo --record session.mcap            # also the whole session as MCAP (intentd record)
 
 What runs (Mitra et al., section 2: "the robot moves to the predicted hand trajectory for
 takeover and delivers the block to the predicted target by the user"):
@@ -414,6 +415,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     viewer.add_argument("--connect", default=None, metavar="URL",
                         help="also stream to a rerun viewer at this gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy")
     parser.add_argument("--json", default=None, metavar="PATH", help="write the summary and per-episode rows as JSON")
+    parser.add_argument("--record", default=None, metavar="FILE.mcap",
+                        help="also record every key of the run into this MCAP file, as `intentd record` does")
 
 
 def _offline(args: argparse.Namespace) -> int:
@@ -500,7 +503,7 @@ def run(args: argparse.Namespace) -> int:
     # short: unix socket paths are limited to 107 bytes
     workdir = Path(tempfile.mkdtemp(prefix="intentd-demo-", dir="/tmp" if os.path.isdir("/tmp") else None))
     children: list[Child] = []
-    session = recorder = None
+    session = recorder = mcap_recorder = None
     try:
         try:
             data_dir, dataset, episodes, source = _episodes_for(args, workdir)
@@ -528,6 +531,12 @@ def run(args: argparse.Namespace) -> int:
         session = zenoh.open(session_config([], [ends["view"]]))
         recorder = Recorder("intentd-demo", path=args.rrd, connect=viewer_url)
         got = Collected()
+        if args.record:  # before any child starts, so the recording holds the whole session
+            from intentd.tools.mcap_log import SessionWriter
+            from intentd.tools.record import SessionRecorder
+
+            mcap_recorder = SessionRecorder(session, SessionWriter(args.record, prefix, recorder="intentd demo")).start()
+            _progress(f"recording the session into {args.record}")
         topics = TopicRecorder(session, prefix, recorder, subject=SUBJECT, listeners=[got], log=_progress)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         commands = child_commands(args, prefix, ends, data_dir, len(episodes), config)
@@ -591,6 +600,8 @@ def run(args: argparse.Namespace) -> int:
         for child in reversed(children):
             child.stop()
         topics.poll()
+        if mcap_recorder is not None:
+            mcap_recorder.close()
 
         simulated = None
         if not args.no_baseline:
@@ -611,6 +622,10 @@ def run(args: argparse.Namespace) -> int:
             summary["ignored_input"] = dict(topics.problems)
         print(format_summary(summary))
         print(f"recording: {args.rrd}  (wall time {summary['wall_s']:.0f} s)")
+        if mcap_recorder is not None:
+            w = mcap_recorder.writer
+            print(f"session: {args.record}  ({w.messages} messages on {w.channels} channels; "
+                  f"`intentd replay {args.record} --prefix P` republishes its inputs)")
         if args.json:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps({"summary": summary, "per_episode": rows}, indent=2) + "\n")
@@ -628,6 +643,9 @@ def run(args: argparse.Namespace) -> int:
             except Exception as error:  # keep stopping the others
                 print(f"intentd demo: stopping {child.name}: {error}", file=sys.stderr)
         try:
+            if mcap_recorder is not None:
+                mcap_recorder.close()
+                mcap_recorder.writer.close()
             if recorder is not None:
                 recorder.close()
         finally:

@@ -30,7 +30,8 @@ from intentd.tools.mcap_log import SessionWriter
 
 
 class SessionRecorder:
-    """Subscriptions on ``session`` that feed a :class:`SessionWriter`; drain with :meth:`poll`."""
+    """Subscriptions on ``session`` that feed a :class:`SessionWriter`: drain with :meth:`poll` from
+    one thread, or :meth:`start` a writer thread of its own (``intentd demo --record``)."""
 
     def __init__(self, session: zenoh.Session, writer: SessionWriter):
         self.writer = writer
@@ -45,6 +46,18 @@ class SessionRecorder:
         handler = lambda: zenoh.handlers.Callback(on_sample, indirect=False)  # noqa: E731
         self._subscribers = [session.declare_subscriber(selector, handler()) for selector in
                              (f"{prefix}/**", keys.status_selector(prefix), keys.errors_selector(prefix))]
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    def start(self) -> "SessionRecorder":
+        """Write from a thread of its own until :meth:`close`."""
+        def loop() -> None:
+            while not self._stop.is_set():
+                self.poll(timeout=0.05)
+
+        self._thread = threading.Thread(target=loop, name="mcap-recorder", daemon=True)
+        self._thread.start()
+        return self
 
     def poll(self, timeout: float = 0.0) -> int:
         """Write what has arrived (waiting up to ``timeout`` for something); returns the count."""
@@ -59,11 +72,17 @@ class SessionRecorder:
         return n
 
     def close(self) -> None:
+        """Undeclare, then write what is still queued (the writer stays open: the caller closes it)."""
         for sub in self._subscribers:
             try:
                 sub.undeclare()
             except zenoh.ZError:
                 pass
+        if self._thread is not None:
+            self._stop.set()
+            self._wake.set()
+            self._thread.join()
+            self._thread = None
         self.poll()
 
 
