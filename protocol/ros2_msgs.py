@@ -174,42 +174,38 @@ def attachment(sequence_number: int, source_timestamp_ns: int, gid: bytes) -> by
 
 
 # --- CDR -----------------------------------------------------------------------------------------
+_STRUCTS = {code: struct.Struct("<" + code) for code in "iIdQ?"}
+_PAD = [b"\x00" * n for n in range(8)]
+
+
 class _Cdr:
     """Little-endian XCDR1 writer: alignment counted from the end of the encapsulation header."""
 
     def __init__(self):
-        self.parts: list[bytes] = [b"\x00\x01\x00\x00"]
-        self.size = 0
+        self.buf = bytearray(b"\x00\x01\x00\x00")
 
-    def _align(self, n: int) -> None:
-        pad = -self.size % n
-        if pad:
-            self.parts.append(b"\x00" * pad)
-            self.size += pad
-
-    def put(self, fmt: str, value) -> None:
-        n = struct.calcsize(fmt)
-        self._align(n)
-        self.parts.append(struct.pack("<" + fmt, value))
-        self.size += n
+    def put(self, code: str, value) -> None:
+        packer = _STRUCTS[code]
+        buf = self.buf
+        buf += _PAD[-(len(buf) - 4) % packer.size]
+        buf += packer.pack(value)
 
     def string(self, text: str) -> None:
-        data = text.encode("utf-8") + b"\x00"
-        self.put("I", len(data))
-        self.parts.append(data)
-        self.size += len(data)
+        data = text.encode("utf-8")
+        self.put("I", len(data) + 1)  # the length counts the terminating NUL
+        self.buf += data
+        self.buf += b"\x00"
 
     def float64s(self, values: np.ndarray, per_element: int = 1) -> None:
         """A sequence of float64 (``per_element`` 1) or of structs of ``per_element`` float64s."""
         values = np.ascontiguousarray(values, dtype="<f8").ravel()
         self.put("I", values.size // per_element)
         if values.size:
-            self._align(8)
-            self.parts.append(values.tobytes())
-            self.size += 8 * values.size
+            self.buf += _PAD[-(len(self.buf) - 4) % 8]
+            self.buf += values.tobytes()
 
     def bytes(self) -> bytes:
-        return b"".join(self.parts)
+        return bytes(self.buf)
 
 
 def _array(value) -> np.ndarray:

@@ -74,6 +74,7 @@ def replay_through_fresh_daemon():
     into a new daemon (its own process, another prefix) must give every recorded prediction again:
     same states and MAP goals, probabilities, entropies and forecast mixtures within 1e-9 (a forecast
     may miss its budget on either run, so mixtures are compared where both have one)."""
+    import shutil
     import subprocess
     import sys
     import time
@@ -116,6 +117,7 @@ def replay_through_fresh_daemon():
                     time.sleep(0.05)
         finally:
             daemon.stop()
+            shutil.rmtree(workdir, ignore_errors=True)
         again = _first_predictions(got)
         assert set(again) == set(recorded)
         forecasts = 0

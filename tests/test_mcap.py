@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -161,6 +162,7 @@ def session_run():
         for p in procs:
             p.stop(signal.SIGKILL)
         daemon.stop()
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def test_killed_recorder_leaves_a_readable_file(session_run):

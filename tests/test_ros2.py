@@ -14,6 +14,7 @@ No ROS 2 runs here: what a ROS 2 node makes of these bytes is not tested (README
 """
 from __future__ import annotations
 
+import shutil
 import threading
 import time
 from importlib import resources
@@ -225,6 +226,7 @@ def test_daemon_publishes_ros2_messages_and_graph_tokens(store):
             log = daemon.log()
     finally:
         daemon.stop()
+        shutil.rmtree(work, ignore_errors=True)
     key = r.topic_key(3, topic)
     assert {k for k, _, _ in got_ros} == {key}  # bob-1 is no ROS 2 name: no topic for it
     assert "subject 'bob-1' has no ROS 2 topic" in log
