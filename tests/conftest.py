@@ -134,3 +134,21 @@ def replay_through_fresh_daemon():
         return forecasts
 
     return replay
+
+
+@pytest.fixture(scope="session")
+def ros2_typestore():
+    """A rosbags type store (ROS 2 Jazzy) with the shipped ``intentd_msgs`` .msg files registered:
+    an independent CDR serialiser and RIHS01 hasher for the [ros2] output's bytes."""
+    typesys = pytest.importorskip("rosbags.typesys", reason="rosbags (dev dependency) is the independent CDR reference")
+    from importlib import resources
+
+    from intentd.protocol import ros2_msgs
+
+    store = typesys.get_typestore(typesys.Stores.ROS2_JAZZY)
+    folder = resources.files("intentd.protocol").joinpath(ros2_msgs.MSG_DIR)
+    types = {}
+    for name in ("Forecast", "Prediction"):
+        types.update(typesys.get_types_from_msg(folder.joinpath(f"{name}.msg").read_text(), f"intentd_msgs/msg/{name}"))
+    store.register(types)
+    return store

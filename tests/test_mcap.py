@@ -212,19 +212,11 @@ def test_clean_recording_is_a_complete_indexed_mcap(session_run):
         t for t, c in topics.items() if c.message_encoding == "msgpack"}
 
 
-def test_ros2_channel_decodes_with_rosbags(session_run):
+def test_ros2_channel_decodes_with_rosbags(session_run, ros2_typestore):
     """The recording's CDR channel, read by an independent CDR implementation, holds the predictions."""
-    typesys = pytest.importorskip("rosbags.typesys", reason="rosbags (dev dependency) checks the CDR bytes")
-    from importlib import resources
-
     from intentd.protocol import ros2_msgs
 
-    store = typesys.get_typestore(typesys.Stores.ROS2_JAZZY)
-    folder = resources.files("intentd.protocol").joinpath(ros2_msgs.MSG_DIR)
-    types = {}
-    for name in ("Forecast", "Prediction"):
-        types.update(typesys.get_types_from_msg(folder.joinpath(f"{name}.msg").read_text(), f"intentd_msgs/msg/{name}"))
-    store.register(types)
+    store = ros2_typestore
     recording = read_recording(session_run["clean"])
     cdr = [x for x in recording.messages if x.encoding == "cdr"]
     msgpacked = [v for _, v in recording.decoded("prediction")]

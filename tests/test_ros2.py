@@ -17,8 +17,6 @@ from __future__ import annotations
 import shutil
 import threading
 import time
-from importlib import resources
-
 import msgpack
 import numpy as np
 import pytest
@@ -31,20 +29,13 @@ from intentd.protocol import messages as m
 from intentd.protocol import ros2_msgs as r
 from intentd.tools.bench_zenoh import DaemonProcess, client_config, short_tempdir
 
-typesys = pytest.importorskip("rosbags.typesys", reason="rosbags (dev dependency) is the independent CDR reference")
 
 STRING_HASH = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"  # rmw_zenoh design.md
 
 
 @pytest.fixture(scope="module")
-def store():
-    store = typesys.get_typestore(typesys.Stores.ROS2_JAZZY)
-    folder = resources.files("intentd.protocol").joinpath(r.MSG_DIR)
-    types = {}
-    for name in ("Forecast", "Prediction"):
-        types.update(typesys.get_types_from_msg(folder.joinpath(f"{name}.msg").read_text(), f"intentd_msgs/msg/{name}"))
-    store.register(types)
-    return store
+def store(ros2_typestore):
+    return ros2_typestore
 
 
 def test_type_hashes_match_rosbags(store):
