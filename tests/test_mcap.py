@@ -37,8 +37,8 @@ synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic d
 PREFIX = "rec"
 SUBJECT = "alice"
 EPISODES = 8
-GAP_S = 1.0  # between episodes: beyond stale_hand_s and stale_gaze_s (0.5 s) with room to spare
-SPEED = 2.0
+GAP_S = 1.0  # between episodes, on the sender's clock and in wall time (not divided by SPEED): well
+SPEED = 2.0  # beyond stale_hand_s and stale_gaze_s (0.5 s of the daemon's clock), in both runs
 
 
 def cli(*words: str) -> list[str]:
@@ -118,7 +118,7 @@ def send_session(session, dataset, episodes, on_half=None) -> list[m.HandSample]
             if kind == "hand":
                 sent.append(msg)
         clock = offset + episode_end(e) + GAP_S
-        time.sleep(GAP_S / SPEED)
+        time.sleep(GAP_S)
     return sent
 
 
