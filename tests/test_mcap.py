@@ -323,3 +323,32 @@ def test_record_refuses_a_bad_prefix_and_replay_a_missing_file(tmp_path, capsys)
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
     assert main(["import", "mcap", str(tmp_path / "junk.mcap"), str(tmp_path / "out")]) == 2
     assert "junk.mcap" in capsys.readouterr().err
+
+
+def test_import_takes_labels_from_a_label_key(tmp_path):
+    """``--label-key``: the first {goal, t} map on {prefix}/{subject}/SUFFIX within an episode labels it,
+    wherever the hand stopped; a label outside the goal set is skipped and counted."""
+    dataset = synth.synthesise("handover", 4, 1, 6)
+    goals = dataset.goals_of(dataset.episodes[0])
+    path = tmp_path / "labels.mcap"
+    with SessionWriter(path, PREFIX) as writer:
+        writer.add(keys.goals_key(PREFIX, SUBJECT), m.encode_goal_set(m.GoalSetMsg(
+            t=0.0, seq=0, name=goals.name, ids=goals.ids, positions=tuple(map(tuple, goals.positions.tolist())))))
+        clock, seq, told = 1.0, 0, []
+        for k, e in enumerate(dataset.episodes):
+            for i, p in enumerate(e.hand):
+                writer.add(keys.hand_key(PREFIX, SUBJECT), m.encode_hand(m.HandSample(
+                    t=clock, seq=seq, p=tuple(p), reach="start" if i == 0 else None)))
+                if i == 3:  # the scene manager says what was taken: not the goal the hand went to
+                    label = "nowhere" if k == 2 else goals.ids[(goals.ids.index(e.goal) + 1) % len(goals.ids)]
+                    told.append(label)
+                    writer.add(f"{PREFIX}/{SUBJECT}/taken", msgpack.packb({"goal": label, "t": clock}))
+                clock, seq = clock + 1 / 30, seq + 1
+            clock += 1.0
+    assert main(["import", "mcap", str(path), str(tmp_path / "out"), "--label-key", "taken"]) == 0
+    got = read_dataset(tmp_path / "out")
+    assert [e.goal for e in got.episodes] == [g for k, g in enumerate(told) if k != 2]
+    from intentd.tools.import_mcap import build_dataset
+
+    _, skipped = build_dataset(read_recording(path), name="x", label_key="taken")
+    assert skipped == {"label not in the goal set": 1}
