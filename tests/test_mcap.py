@@ -352,3 +352,17 @@ def test_import_takes_labels_from_a_label_key(tmp_path):
 
     _, skipped = build_dataset(read_recording(path), name="x", label_key="taken")
     assert skipped == {"label not in the goal set": 1}
+
+
+def test_a_recorder_killed_before_any_message_leaves_a_readable_file(tmp_path):
+    work = short_tempdir("mcap-empty-")
+    try:
+        rec = Proc(cli("record", "--out", str(work / "empty.mcap"), "--prefix", "quiet",
+                       "--listen", f"unixsock-stream/{work / 'r.sock'}"), work / "r.log")
+        rec.wait_for("recording")
+        assert rec.stop(signal.SIGKILL) == -signal.SIGKILL
+        recording = read_recording(work / "empty.mcap")
+        assert recording.prefix == "quiet" and recording.protocol_version == "1"
+        assert recording.messages == [] and not recording.complete
+    finally:
+        shutil.rmtree(work, ignore_errors=True)

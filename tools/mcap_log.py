@@ -131,8 +131,8 @@ class SessionWriter:
         self.ros2_messages = 0
         self.ros2_skipped = 0
         self.flush_s = flush_s
-        self._last_flush = time.monotonic()
         self._closed = False
+        self.flush()  # header and metadata on disk at once: even an immediate crash leaves a readable file
 
     def _schema(self, name: str, encoding: str, data: bytes) -> int:
         if name not in self._schemas:
