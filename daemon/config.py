@@ -35,6 +35,7 @@ __all__ = [
     "InputSettings",
     "ReachSettings",
     "PosteriorSettings",
+    "Ros2Settings",
     "GoalSetConfig",
     "Config",
     "default_config_text",
@@ -135,6 +136,15 @@ class AdaptationConfig:
 
 
 @dataclass(frozen=True)
+class Ros2Settings:
+    enabled: bool = False
+    domain_id: int = 0
+    namespace: str = "/intentd"
+    node: str = "intentd"
+    frame_id: str = "workspace"
+
+
+@dataclass(frozen=True)
 class GoalSetConfig:
     name: str
     ids: tuple[str, ...]
@@ -170,6 +180,10 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "adaptation.prior_reaches": (_positive, "a positive number of pseudo-reaches"),
     "adaptation.max_factor": (lambda v: 1.0 < v <= 10.0, "a factor in (1, 10]"),
     "adaptation.stop_radius_m": (_positive, "a positive distance in metres"),
+    "ros2.domain_id": (lambda v: 0 <= v <= 232, "a ROS_DOMAIN_ID in 0..232"),
+    "ros2.namespace": (lambda v: _is_ros_namespace(v), "a ROS 2 namespace such as /intentd (tokens of letters, digits, _)"),
+    "ros2.node": (lambda v: _is_ros_namespace("/" + v) and "/" not in v, "a ROS 2 node name (letters, digits, _)"),
+    "ros2.frame_id": (lambda v: 0 < len(v) <= 256, "a non-empty frame name"),
 }
 
 _SECTIONS = {
@@ -179,7 +193,14 @@ _SECTIONS = {
     "reach": ReachSettings,
     "posterior": PosteriorSettings,
     "adaptation": AdaptationConfig,
+    "ros2": Ros2Settings,
 }
+
+
+def _is_ros_namespace(v: str) -> bool:
+    from intentd.protocol.ros2_msgs import topic_name_problem
+
+    return topic_name_problem(v) is None
 
 
 def _is_chunk(v: str) -> bool:
@@ -204,6 +225,7 @@ class Config:
     reach: ReachSettings = field(default_factory=ReachSettings)
     posterior: PosteriorSettings = field(default_factory=PosteriorSettings)
     adaptation: AdaptationConfig = field(default_factory=AdaptationConfig)
+    ros2: Ros2Settings = field(default_factory=Ros2Settings)
     goal_sets: Mapping[str, GoalSetConfig] = field(default_factory=dict)
     source: str | None = None
 
