@@ -24,6 +24,12 @@ samples and, at exit, writes per-reach handover times (from reach onset), delive
 saved by prediction. A reach ends at the next onset: leave enough time between reaches (the
 baseline needs about 1 s after the hand stops) or the reach is cut short and counted as such.
 
+The arm (``--robot``: panda, ur5 or the project's light arm) stands at ``--robot-base x,y,z,yaw``
+(metres, degrees) or its own default; ``--robot-base auto`` waits for the first goal set and the
+first hand sample after it and places the base so every goal and the straight paths from that
+hand to each goal (the region forecasts cover) are in reach
+(:func:`intentd.sim_bridge.arms.place_base`), or exits with the reason when no placement exists.
+
 Bad input (undecodable payloads, predictions without a forecast, hand samples before any goal set)
 is counted and reported once per reason on stderr; nothing stops the loop. ``--record PATH``
 writes a rerun recording of the run (:mod:`intentd.sim_bridge.recorder`).
@@ -42,9 +48,10 @@ import zenoh
 
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
+from intentd.sim_bridge.arms import BasePose, PlacementError, place_base
 from intentd.sim_bridge.handover import HandoverBehaviour, HandoverConfig, HandoverPrediction
 from intentd.sim_bridge.robot import Robot
-from intentd.sim_bridge.session import add_zenoh_arguments, config_from_args, names_error
+from intentd.sim_bridge.session import add_robot_arguments, add_zenoh_arguments, base_from_args, config_from_args, names_error
 
 # behaviour event -> protocol RobotEvent.event (a fallback to the resting hand is a re-plan)
 EVENT_NAMES = {"approach": "plan", "replan": "replan", "recover": "replan", "grasp": "takeover", "done": "deliver",
@@ -55,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prefix", default=keys.DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
     parser.add_argument("--subject", default=None, help="the subject to serve (default: the first one heard)")
     add_zenoh_arguments(parser)
+    add_robot_arguments(parser)
     parser.add_argument("--rate", type=float, default=100.0, help="control rate in Hz (default: %(default)s)")
     parser.add_argument("--state-rate", type=float, default=30.0, help="robot/state rate in Hz (default: %(default)s)")
     parser.add_argument("--threshold", type=float, default=0.8,
@@ -74,6 +82,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stream to a rerun viewer at this gRPC URL (e.g. rerun+http://127.0.0.1:9876/proxy)")
 
 
+def auto_base_points(goal_positions: np.ndarray, hand: np.ndarray, per_path: int = 20) -> np.ndarray:
+    """Goals and the straight hand-to-goal paths (G * per_path + G, 3): what ``auto`` must reach."""
+    goals = np.asarray(goal_positions, float)
+    s = np.linspace(0.0, 1.0, per_path)[:, None, None]
+    paths = hand[None, None, :] + s * (goals[None, :, :] - hand[None, None, :])
+    return np.concatenate([goals, paths.reshape(-1, 3)])
+
+
 def to_handover_prediction(message: msgs.Prediction) -> HandoverPrediction | None:
     """The behaviour's view of a protocol Prediction (None without a forecast)."""
     fc = message.forecast
@@ -91,12 +107,17 @@ class RobotBridge:
         self.args = args
         self.prefix = keys.validate_prefix(args.prefix)
         self.subject: str | None = None if args.subject is None else keys.validate_subject(args.subject)
-        self.robot = robot or Robot.load(control_dt=1.0 / args.rate)
-        self.home = self.robot.gripper_position()
+        base = base_from_args(args)
+        self.placed_auto = base == "auto"
+        self.pending_goals: tuple | None = None  # auto: the goal set waiting for a hand sample
+        self.robot = robot
+        self.shadow_robot = None
         self.config = HandoverConfig(threshold=args.threshold, margin=args.margin, capture_radius=args.capture_radius)
         self.behaviour: HandoverBehaviour | None = None
-        # The waiting baseline on its own simulated arm, fed the same hand samples (--summary).
-        self.shadow_robot = Robot.load(control_dt=1.0 / args.rate) if args.summary else None
+        if robot is None and not self.placed_auto:
+            self._load_robots(base)
+        elif robot is not None:
+            self.home = robot.gripper_position()
         self.shadow: HandoverBehaviour | None = None
         self.reaches: list[dict] = []
         self.problems: Counter = Counter()
@@ -117,6 +138,24 @@ class RobotBridge:
                                                       zenoh.handlers.FifoChannel(1024))
         self.goals_sub, self.hand_sub, self.pred_sub = sub("goals"), sub("hand"), sub("prediction")
         self.publishers: dict[str, tuple] = {}
+
+    def _load_robots(self, base: BasePose | None) -> None:
+        """The arm (and, with --summary, the waiting baseline's own simulated arm) at ``base``."""
+        self.robot = Robot.load(robot=self.args.robot, base=base, control_dt=1.0 / self.args.rate)
+        self.home = self.robot.gripper_position()
+        if self.args.summary:
+            self.shadow_robot = Robot.load(robot=self.args.robot, base=base, control_dt=1.0 / self.args.rate)
+
+    def _place(self, hand: np.ndarray) -> None:
+        """``--robot-base auto``: place over the pending goal set and this hand (PlacementError if none)."""
+        ids, positions = self.pending_goals
+        base = place_base(auto_base_points(positions, hand), self.args.robot)
+        print(f"intentd sim robot: {self.args.robot} base placed at {base.text()} (x,y,z,yaw) over "
+              f"{len(ids)} goals and the hand at ({hand[0]:.2f}, {hand[1]:.2f}, {hand[2]:.2f})",
+              file=sys.stderr, flush=True)
+        self._load_robots(base)
+        self.pending_goals = None
+        self._set_goals(ids, positions)
 
     # ------------------------------------------------------------------ input
     def problem(self, reason: str) -> None:
@@ -145,6 +184,9 @@ class RobotBridge:
                 continue
             if self.recorder is not None:
                 self.recorder.set_time(goals.t)
+            if self.robot is None:  # auto placement waits for the first hand sample
+                self.pending_goals = (goals.ids, np.asarray(goals.positions, dtype=float))
+                continue
             self._set_goals(goals.ids, np.asarray(goals.positions, dtype=float))
         while (sample := self.hand_sub.try_recv()) is not None:
             if self._subject_of(sample, "hand") is None:
@@ -154,6 +196,8 @@ class RobotBridge:
                 self.problem(f"hand sample: {hand.reason}")
                 continue
             point = np.asarray(hand.point, dtype=float)
+            if self.robot is None and self.pending_goals is not None:
+                self._place(point)
             if self.behaviour is None:
                 self.problem("hand sample before any goal set")
             elif hand.reach == "start" or not self.reach_started:
@@ -272,6 +316,8 @@ class RobotBridge:
     def tick(self, tick: int) -> None:
         prediction = self.drain()
         b = self.behaviour
+        if self.robot is None:  # auto placement: no arm until a goal set and a hand sample arrived
+            return
         if b is None or self.last_hand is None:
             self.robot.hold()
             return
@@ -344,15 +390,28 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     period = 1.0 / args.rate
     state_every = max(1, int(round(args.rate / args.state_rate)))
+    try:
+        base_from_args(args)
+    except ValueError as error:
+        print(f"intentd sim robot: {error}", file=sys.stderr)
+        return 2
     session = zenoh.open(config_from_args(args))
     bridge = None
     try:
-        bridge = RobotBridge(session, args)
+        try:
+            bridge = RobotBridge(session, args)
+        except FileNotFoundError as error:
+            print(f"intentd sim robot: {error}", file=sys.stderr)
+            return 2
         print("intentd sim robot: ready", file=sys.stderr, flush=True)
         start = time.perf_counter()
         tick = 0
         while not stop["now"]:
-            bridge.tick(tick)
+            try:
+                bridge.tick(tick)
+            except PlacementError as error:
+                print(f"intentd sim robot: --robot-base auto: {error}", file=sys.stderr)
+                return 2
             if bridge.behaviour is not None and bridge.subject is not None and tick % state_every == 0:
                 bridge.publish_state(bridge.now())
             tick += 1

@@ -115,6 +115,9 @@ def geom_archetype(geom) -> rr.AsComponents | None:
     if geom.type == "cylinder":
         return rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], centers=[pos], quaternions=quat,
                               colors=[colour], fill_mode="solid")
+    if geom.type == "mesh" and geom.mesh_file:
+        # The package's STL in the body frame (MuJoCo recentres its copy; the file is drawn as authored).
+        return rr.Asset3D(path=geom.mesh_file, albedo_factor=[0.85, 0.85, 0.88, 1.0])
     return None
 
 

@@ -1,14 +1,16 @@
-"""The simulated robot: a MuJoCo arm driven by pinocchio damped least-squares IK.
+"""The simulated robot: a MuJoCo arm driven by pinocchio IK (pink's QP or damped least squares).
 
-One MJCF file (``assets/arm.xml``) is loaded twice: by MuJoCo for physics and by pinocchio
-(``buildModelFromMJCF``) for kinematics and dynamics; both keep the same joint order, and the
-``gripper`` site becomes a pinocchio frame. :meth:`Robot.load` adds the handover scene around the
+The arm (:mod:`intentd.sim_bridge.arms`: ``light``, the project's own, or the Franka Panda and
+UR5 of ``example-robot-data``) is loaded twice: by MuJoCo for physics and by pinocchio for
+kinematics and dynamics; both keep the same joint order, and the tool point ``gripper`` is a
+MuJoCo site and a pinocchio frame. :meth:`Robot.load` adds the handover scene around the
 arm with ``mujoco.MjSpec`` (a table top at z = 0, a free block, the person's hand as a mocap body and
 two weld equalities: hand-holds-block and gripper-holds-block) so the pinocchio model stays the bare
 arm.
 
 Frame: the workspace frame of the datasets (metres, user at the origin, +y across the table, +z up,
-table top at z = 0); the arm base stands at (0, 1.05, 0) (see the comment in ``arm.xml``).
+table top at z = 0); the arm base stands where :class:`~intentd.sim_bridge.arms.BasePose` puts it
+(default (0, 1.05, 0), among the targets, see ``arm.xml``).
 
 Control, one tick of ``dt`` (default 10 ms, physics at the model's 2 ms: 5 substeps):
 
@@ -17,15 +19,19 @@ Control, one tick of ``dt`` (default 10 ms, physics at the model's 2 ms: 5 subst
 2. A Cartesian set-point ``s`` moves towards the target with a trapezoidal speed profile
    (speed ``v <= v_max``, acceleration ``<= a_max``, and ``v <= sqrt(2 a_max d)`` so it stops at the
    target without overshoot).
-3. Damped least squares (Wampler 1986; Buss 2004), warm-started from the previous joint command::
+3. IK, warm-started from the previous joint command. ``RobotLimits.ik_solver = "pink"``: one
+   differential-IK QP of pink per tick (``pink.solve_ik``: a position-only frame task on the tool
+   point, a posture task towards the home posture with weight ``ik_posture_cost``, joint position
+   and velocity limits as inequality constraints; the velocity is integrated over ``dt``).
+   ``"dls"``: damped least squares (Wampler 1986; Buss 2004)::
 
        e  = s - p(q)                              (position error of the gripper site)
-       J  = d p / d q                             (3 x 6, pinocchio computeFrameJacobian,
+       J  = d p / d q                             (3 x nq, pinocchio computeFrameJacobian,
                                                    LOCAL_WORLD_ALIGNED, linear rows)
        dq = J^T (J J^T + lambda^2 I)^-1 e + (I - J^+ J) k_null (q_home - q),  J^+ = J^T (J J^T)^-1
        q  = clip(q + dq, q_min, q_max)            (joint limits by projection)
 
-   The null-space term keeps the three redundant degrees of freedom near a home posture. The
+   The null-space term keeps the redundant degrees of freedom near a home posture. The
    3 x 3 inverses are closed-form (:func:`inverse_3x3`): ``np.linalg.solve`` costs ~9 us a call
    here, more than the pinocchio Jacobian.
 4. The joint command goes to MuJoCo position servos (``kp (q_cmd - q) - kv qdot``) with two
@@ -39,24 +45,26 @@ The pure helpers (:func:`trapezoid_time`, :class:`Workspace`) are vectorised ove
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from importlib import resources
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
 import numpy as np
 import pinocchio as pin
 
+from intentd.sim_bridge.arms import TOOL_SITE, ArmDescription, BasePose, build_arm, light_xml_path
+
 ARM_XML = "arm.xml"
-GRIPPER_SITE = "gripper"
-GRIPPER_BODY = "gripper_body"
+GRIPPER_SITE = TOOL_SITE
+GRIPPER_BODY = "gripper_body"  # the light arm's tool body
 BLOCK_BODY = "block"
 HAND_BODY = "human_hand"
 WELD_GRIPPER = "gripper_holds_block"
 WELD_HAND = "hand_holds_block"
 GRAVITY = np.array([0.0, 0.0, -9.81])
 
-# Ready posture (gripper near (0, 0.8, 0.35), folded over the base): the IK null-space target and the reset pose.
+# The light arm's ready posture (gripper near (0, 0.8, 0.35), folded over the base).
 HOME_Q = np.array([0.0, -0.2, 2.15, 0.0, 1.55, 0.0])
 
 _GEOM_TYPES = {
@@ -66,12 +74,13 @@ _GEOM_TYPES = {
     int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): "ellipsoid",
     int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder",
     int(mujoco.mjtGeom.mjGEOM_BOX): "box",
+    int(mujoco.mjtGeom.mjGEOM_MESH): "mesh",
 }
 
 
 def arm_xml_path() -> Path:
-    """Path of the shipped arm model (package data)."""
-    return Path(str(resources.files("intentd.sim_bridge") / "assets" / ARM_XML))
+    """Path of the shipped light arm model (package data)."""
+    return light_xml_path()
 
 
 def inverse_3x3(m: np.ndarray) -> np.ndarray:
@@ -150,12 +159,13 @@ class GeomInfo:
     """One visual primitive of the robot, for the recorder (sizes are MuJoCo's half-sizes/radii)."""
 
     name: str
-    type: str  # box | capsule | cylinder | sphere | ellipsoid | plane
+    type: str  # box | capsule | cylinder | sphere | ellipsoid | plane | mesh
     size: np.ndarray  # (3,) MuJoCo geom_size
     rgba: np.ndarray  # (4,) in [0, 1]
     body: str
     pos: np.ndarray  # (3,) in the body frame
     quat: np.ndarray  # (4,) w, x, y, z in the body frame
+    mesh_file: str | None = None  # STL of a mesh geom, drawn in the body frame (URDF collision origin identity)
 
 
 @dataclass
@@ -186,7 +196,9 @@ class RobotLimits:
     v_max: float = 0.8  # m/s
     a_max: float = 3.0  # m/s^2
     settle_time: float = 0.08  # s, servo lag allowance in time_to_reach
-    qdot_max: np.ndarray = field(default_factory=lambda: np.full(6, 2.5))  # rad/s per joint
+    qdot_max: np.ndarray | None = None  # rad/s per joint (default: the arm's)
+    ik_solver: str = "pink"  # pink (QP with limits) | dls (damped least squares)
+    ik_posture_cost: float = 1e-2  # pink: posture task weight against the position task's 1
     ik_damping: float = 0.02
     ik_null_gain: float = 0.05
     ik_tol: float = 1e-4  # m
@@ -207,18 +219,30 @@ class Robot:
         mj_model: mujoco.MjModel,
         pin_model: pin.Model,
         *,
+        desc: ArmDescription | None = None,
         limits: RobotLimits | None = None,
         control_dt: float = 0.01,
+        base: BasePose | None = None,
     ) -> None:
+        if desc is None:
+            desc = build_arm("light")[2]
+        self.desc = desc
+        self.base = base or desc.default_base
+        self.home_q = np.asarray(desc.home_q, float).copy()
         self.model = mj_model
         self.data = mujoco.MjData(mj_model)
         self.pin_model = pin_model
         self.pin_data = pin_model.createData()
         self.limits = limits or RobotLimits()
+        if self.limits.ik_solver not in ("pink", "dls"):
+            raise ValueError(f"ik_solver must be pink or dls, got {self.limits.ik_solver!r}")
+        self.qdot_max = np.asarray(desc.qdot_max if self.limits.qdot_max is None else self.limits.qdot_max, float)
         self.control_dt = float(control_dt)
         self.gravity_compensation = True  # off only to show what it does (tests)
-        if pin_model.nq != 6:
-            raise ValueError(f"expected a 6-joint arm, pinocchio model has nq={pin_model.nq}")
+        self.nq = pin_model.nq
+        if self.home_q.shape != (self.nq,) or self.qdot_max.shape != (self.nq,):
+            raise ValueError(f"the {desc.name} description has {len(self.home_q)} home joints, "
+                             f"{len(self.qdot_max)} speed limits, the model nq={self.nq}")
         self._frame = pin_model.getFrameId(GRIPPER_SITE)
         if self._frame >= pin_model.nframes:
             raise ValueError(f"no frame {GRIPPER_SITE!r} in the pinocchio model")
@@ -239,15 +263,18 @@ class Robot:
         self.arm_body_ids = self._arm_bodies()
         self._block = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, BLOCK_BODY)
         self._hand = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, HAND_BODY)
-        self._gripper_body = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, GRIPPER_BODY)
+        self._gripper_body = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, desc.tool_body)
         self._weld_gripper = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_EQUALITY, WELD_GRIPPER)
         self._weld_hand = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_EQUALITY, WELD_HAND)
         self.has_scene = min(self._block, self._hand, self._weld_gripper, self._weld_hand) >= 0
         block_geom = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, BLOCK_BODY)
         self.block_half_size = float(mj_model.geom_size[block_geom][2]) if block_geom >= 0 else 0.0
-        shoulder = pin_model.getFrameId("upper_arm")
-        pin.framesForwardKinematics(pin_model, self.pin_data, np.zeros(6))
-        self.workspace = Workspace(centre=self.pin_data.oMf[shoulder].translation.copy())
+        shoulder = pin_model.getFrameId(desc.shoulder_frame)
+        pin.framesForwardKinematics(pin_model, self.pin_data, self.home_q)
+        self.workspace = Workspace(centre=self.pin_data.oMf[shoulder].translation.copy(), r_min=desc.r_min,
+                                   r_max=desc.r_max, z_min=desc.z_min)
+        self._pink = None  # pink's configuration and tasks, built on the first pink tick
+        self.ik_tick_s: list[float] = []  # wall time of each tick's IK (bounded below), for reports
         self.reset()
 
     # ------------------------------------------------------------------ construction
@@ -256,26 +283,35 @@ class Robot:
         cls,
         path: str | Path | None = None,
         *,
+        robot: str = "light",
+        base: BasePose | None = None,
         scene: bool = True,
         block_half_size: float = 0.025,
         block_mass: float = 0.1,
         limits: RobotLimits | None = None,
         control_dt: float = 0.01,
     ) -> "Robot":
-        """Load the arm (default: the shipped ``arm.xml``), optionally inside the handover scene."""
-        path = Path(path) if path is not None else arm_xml_path()
-        if not path.is_file():
-            raise FileNotFoundError(f"robot model not found: {path}")
-        pin_model = pin.buildModelFromMJCF(str(path))
-        spec = mujoco.MjSpec.from_file(str(path))
+        """Load arm ``robot`` (light, panda, ur5) standing at ``base``, optionally in the handover scene.
+
+        ``path``: an MJCF file of a 6-joint arm laid out like the light one (its names), instead.
+        """
+        if path is not None:
+            path = Path(path)
+            if not path.is_file():
+                raise FileNotFoundError(f"robot model not found: {path}")
+            pin_model = pin.buildModelFromMJCF(str(path))
+            spec = mujoco.MjSpec.from_file(str(path))
+            desc = build_arm("light")[2]
+        else:
+            spec, pin_model, desc = build_arm(robot, base)
         if scene:
-            _add_handover_scene(spec, block_half_size, block_mass)
+            _add_handover_scene(spec, block_half_size, block_mass, desc.tool_body)
         mj_model = spec.compile()
-        return cls(mj_model, pin_model, limits=limits, control_dt=control_dt)
+        return cls(mj_model, pin_model, desc=desc, limits=limits, control_dt=control_dt, base=base)
 
     def _arm_bodies(self) -> list[int]:
         """MuJoCo body ids of the arm subtree (the base and its descendants)."""
-        base = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "base")
+        base = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, self.desc.base_body)
         ids = []
         for b in range(self.model.nbody):
             a = b
@@ -288,7 +324,7 @@ class Robot:
     def reset(self, q: np.ndarray | None = None, hand_xyz: np.ndarray | None = None) -> None:
         """Arm at rest in ``q`` (default HOME_Q); block in the hand when a scene is present."""
         mujoco.mj_resetData(self.model, self.data)
-        q = HOME_Q.copy() if q is None else np.clip(np.asarray(q, float), self.q_min, self.q_max)
+        q = self.home_q.copy() if q is None else np.clip(np.asarray(q, float), self.q_min, self.q_max)
         self.data.qpos[self._qadr] = q
         self.data.ctrl[self._act] = q
         self.q_cmd = q.copy()
@@ -303,6 +339,8 @@ class Robot:
         mujoco.mj_forward(self.model, self.data)
         self.setpoint = self.gripper_position()
         self._speed = 0.0
+        if self._pink is not None:
+            self._pink[0].update(q.copy())
 
     # ------------------------------------------------------------------ kinematics and dynamics
     def q(self) -> np.ndarray:
@@ -323,7 +361,7 @@ class Robot:
         return pin.computeGeneralizedGravity(self.pin_model, self.pin_data, np.asarray(q, float)).copy()
 
     def position_jacobian(self, q: np.ndarray) -> np.ndarray:
-        """3 x 6 linear Jacobian of the gripper site, world-aligned (pinocchio computeFrameJacobian)."""
+        """3 x nq linear Jacobian of the gripper site, world-aligned (pinocchio computeFrameJacobian)."""
         J = pin.computeFrameJacobian(
             self.pin_model, self.pin_data, q, self._frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         )
@@ -350,7 +388,7 @@ class Robot:
             dq = J.T @ (inverse_3x3(JJt + lam2 * eye3) @ e)
             # Null-space posture term (I - J^+ J) k (q_home - q) with J^+ = J^T (J J^T)^-1
             # (a tiny ridge keeps it defined at singularities).
-            posture = lim.ik_null_gain * (HOME_Q - q)
+            posture = lim.ik_null_gain * (self.home_q - q)
             dq += posture - J.T @ (inverse_3x3(JJt + 1e-9 * eye3) @ (J @ posture))
             q = np.minimum(np.maximum(q + dq, self.q_min), self.q_max)
         return IKResult(q=q, iterations=it, error=err, converged=err < lim.ik_tol)
@@ -374,9 +412,15 @@ class Robot:
         else:
             self._speed = 0.0
         q_prev = self.q_cmd
-        sol = self.ik(self.setpoint, q_prev, max_iter=lim.ik_tick_iter)
-        # Joint speed limit on the command.
-        dq = np.clip(sol.q - q_prev, -lim.qdot_max * dt, lim.qdot_max * dt)
+        t0 = time.perf_counter()
+        if lim.ik_solver == "pink":
+            sol = self._pink_tick(self.setpoint, q_prev, dt)
+        else:
+            sol = self.ik(self.setpoint, q_prev, max_iter=lim.ik_tick_iter)
+        if len(self.ik_tick_s) < 100_000:
+            self.ik_tick_s.append(time.perf_counter() - t0)
+        # Joint speed limit on the command (pink has it as a constraint already; dls needs it here).
+        dq = np.clip(sol.q - q_prev, -self.qdot_max * dt, self.qdot_max * dt)
         self.q_cmd = q_prev + dq
         qdot_cmd = dq / dt
         self.data.ctrl[self._act] = self.q_cmd
@@ -394,13 +438,36 @@ class Robot:
             position=self.gripper_position(),
         )
 
+    def _pink_tick(self, target: np.ndarray, q0: np.ndarray, dt: float) -> IKResult:
+        """One pink differential-IK step towards ``target`` from ``q0`` (module doc, step 3)."""
+        import pink
+        from pink.tasks import FrameTask, PostureTask
+
+        if self._pink is None:
+            config = pink.Configuration(self.pin_model, self.pin_model.createData(), q0.copy())
+            position = FrameTask(GRIPPER_SITE, position_cost=1.0, orientation_cost=0.0)
+            posture = PostureTask(cost=self.limits.ik_posture_cost)
+            posture.set_target(self.home_q)
+            # Pink's velocity limit reads the model's; the arm's own speed limits go there.
+            config.model.velocityLimit = self.qdot_max.copy()
+            self._pink = (config, position, posture)
+        config, position, posture = self._pink
+        config.update(q0.copy())
+        position.set_target(pin.SE3(np.eye(3), np.asarray(target, float)))
+        velocity = pink.solve_ik(config, [position, posture], dt, solver="quadprog", damping=1e-8,
+                                 safety_break=False)
+        q = np.clip(pin.integrate(self.pin_model, q0, velocity * dt), self.q_min, self.q_max)
+        p = self.forward_kinematics(q)[0]
+        err = float(np.linalg.norm(np.asarray(target) - p))
+        return IKResult(q=q, iterations=1, error=err, converged=err < self.limits.ik_tol)
+
     def hold(self, dt: float | None = None) -> StepReport:
         """A control tick that keeps the current set-point."""
         return self.step_to(self.setpoint, dt)
 
     def _apply_feedforward(self, qdot_cmd: np.ndarray) -> None:
         q = self.data.qpos[self._qadr]
-        tau = self.gravity_torques(q) if self.gravity_compensation else np.zeros(6)
+        tau = self.gravity_torques(q) if self.gravity_compensation else np.zeros(self.nq)
         if self.holding:
             # Payload: the block hangs on the gripper weld; tau = -J^T m g (a force at the site).
             mass = float(self.model.body_mass[self._block])
@@ -428,7 +495,7 @@ class Robot:
                 sol = self.ik(pts, self.q_cmd)
                 if not sol.converged:
                     return np.inf
-                joint_t = float(np.max(np.abs(sol.q - self.q_cmd) / lim.qdot_max))
+                joint_t = float(np.max(np.abs(sol.q - self.q_cmd) / self.qdot_max))
                 t = max(t, joint_t + lim.settle_time)
             return t
         return t
@@ -518,6 +585,8 @@ class Robot:
                     body=mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b),
                     pos=m.geom_pos[g].copy(),
                     quat=m.geom_quat[g].copy(),
+                    mesh_file=self.desc.meshes.get(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b))
+                    if int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_MESH) else None,
                 )
             )
         return out
@@ -531,7 +600,8 @@ class Robot:
         return self.body_names(), self.data.xpos[ids].copy(), self.data.xquat[ids].copy()
 
 
-def _add_handover_scene(spec: mujoco.MjSpec, block_half_size: float, block_mass: float) -> None:
+def _add_handover_scene(spec: mujoco.MjSpec, block_half_size: float, block_mass: float,
+                        tool_body: str = GRIPPER_BODY) -> None:
     """Table, block, the person's hand (mocap) and the two welds, added around the arm."""
     world = spec.worldbody
     world.add_light(pos=[0.0, 0.6, 2.5], dir=[0.0, 0.0, -1.0], diffuse=[0.8, 0.8, 0.8])  # for MuJoCo renders
@@ -567,7 +637,7 @@ def _add_handover_scene(spec: mujoco.MjSpec, block_half_size: float, block_mass:
         contype=1,
         conaffinity=1,
     )
-    for name, body1 in ((WELD_GRIPPER, GRIPPER_BODY), (WELD_HAND, HAND_BODY)):
+    for name, body1 in ((WELD_GRIPPER, tool_body), (WELD_HAND, HAND_BODY)):
         spec.add_equality(
             name=name,
             type=mujoco.mjtEq.mjEQ_WELD,

@@ -11,6 +11,8 @@ import zenoh
 
 from intentd.protocol import keys
 
+ROBOTS = ("panda", "ur5", "light")  # the arms of intentd.sim_bridge.arms (ARMS), named here without importing it
+
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
@@ -48,3 +50,21 @@ def names_error(args: argparse.Namespace, command: str) -> int | None:
         print(f"intentd {command}: {error}", file=sys.stderr)
         return 2
     return None
+
+
+def add_robot_arguments(parser: argparse.ArgumentParser, default: str = "panda") -> None:
+    """``--robot`` and ``--robot-base``, shared by ``sim robot``, ``view`` and ``demo``."""
+    parser.add_argument("--robot", choices=ROBOTS, default=default,
+                        help="the arm: Franka Panda, UR5 (example-robot-data) or the project's light arm "
+                             "(default: %(default)s)")
+    parser.add_argument("--robot-base", default=None, metavar="X,Y,Z,YAW|auto",
+                        help="base position (m) and yaw (degrees about +z) in the workspace frame, or auto: "
+                             "placed so the goals and the forecast region are in reach (default: the arm's own, "
+                             "(0, 1.05, 0) facing the user)")
+
+
+def base_from_args(args: argparse.Namespace):
+    """The parsed ``--robot-base``: a BasePose, "auto" or None (the arm's default); ValueError with the reason."""
+    from intentd.sim_bridge.arms import parse_base  # MuJoCo and pinocchio only when a base is given
+
+    return None if args.robot_base is None else parse_base(args.robot_base)

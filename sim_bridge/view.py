@@ -47,7 +47,7 @@ import zenoh
 
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
-from intentd.sim_bridge.session import add_zenoh_arguments, config_from_args, names_error
+from intentd.sim_bridge.session import add_robot_arguments, add_zenoh_arguments, base_from_args, config_from_args, names_error
 
 DEFAULT_RRD = "out/view.rrd"
 CHANNEL_CAPACITY = 8192  # per topic; a slow poll loses nothing below this backlog
@@ -78,6 +78,11 @@ def ray_point(origin, direction, centre: np.ndarray) -> np.ndarray:
     return o + max(0.0, float(np.dot(np.asarray(centre, dtype=float) - o, d))) * d
 
 
+# Error-key reasons the daemon reports for input it still used (a clock jump restarts the track
+# from that sample; it is not dropped).
+KEPT_INPUT_REASONS = frozenset({"clock-jump"})
+
+
 @dataclass
 class _Goals:
     ids: tuple[str, ...]
@@ -87,16 +92,19 @@ class _Goals:
 class TopicRecorder:
     """Subscriptions on one session that feed one :class:`Recorder`; call :meth:`poll` often.
 
-    ``robot`` is the kinematic mirror for ``robot/state`` (default: :meth:`Robot.load`, loaded on
-    the first state message); ``listeners`` receive every decoded message after it is logged.
+    ``robot`` is the kinematic mirror for ``robot/state`` (default: :meth:`Robot.load` of arm
+    ``robot_name`` at ``robot_base``, loaded on the first state message: it must be the arm the
+    robot bridge runs, where it stands); ``listeners`` receive every decoded message after it is logged.
     """
 
     def __init__(self, session: zenoh.Session, prefix: str, recorder, *, subject: str | None = None,
-                 robot=None, listeners: list[Listener] | None = None, log=None) -> None:
+                 robot=None, robot_name: str = "panda", robot_base=None,
+                 listeners: list[Listener] | None = None, log=None) -> None:
         self.prefix = keys.validate_prefix(prefix)
         self.subject = None if subject is None else keys.validate_subject(subject)
         self.recorder = recorder
         self.robot = robot
+        self.robot_name, self.robot_base = robot_name, robot_base
         self.listeners: list[Listener] = list(listeners or [])
         self.log = log if log is not None else (lambda text: print(text, file=sys.stderr, flush=True))
         self.counts: Counter = Counter()
@@ -198,7 +206,7 @@ class TopicRecorder:
         if self.robot is None:
             from intentd.sim_bridge.robot import Robot
 
-            self.robot = Robot.load()
+            self.robot = Robot.load(robot=self.robot_name, base=self.robot_base)
         return self.robot
 
     def _log_robot_state(self, subject: str, m: msgs.RobotState) -> None:
@@ -225,6 +233,10 @@ class TopicRecorder:
 
     def _log_error(self, _subject, m) -> None:
         self._at(self.recorder.t)
+        if m.reason in KEPT_INPUT_REASONS:  # the sample was used: a notice, not a refusal
+            self.recorder.log_event(f"daemon notice on {m.key}: {m.reason} ({m.detail}), count {m.count}",
+                                    level="INFO")
+            return
         self.recorder.log_event(f"daemon refused input on {m.key}: {m.reason} ({m.detail}), count {m.count}",
                                 level="WARN")
 
@@ -241,6 +253,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sink.add_argument("--connect-viewer", default=None, metavar="URL",
                       help="stream to a rerun viewer at this gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy")
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until stopped)")
+    add_robot_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -252,6 +265,15 @@ def run(args: argparse.Namespace) -> int:
     if (code := names_error(args, "view")) is not None:
         return code
     rrd = args.rrd or (None if args.spawn or args.connect_viewer else DEFAULT_RRD)
+    try:
+        base = base_from_args(args)
+    except ValueError as error:
+        print(f"intentd view: {error}", file=sys.stderr)
+        return 2
+    if base == "auto":
+        print("intentd view: --robot-base auto is for the robot; give the mirror the base it printed (x,y,z,yaw)",
+              file=sys.stderr)
+        return 2
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
@@ -263,7 +285,8 @@ def run(args: argparse.Namespace) -> int:
     recorder = None
     try:
         recorder = Recorder("intentd", path=rrd, connect=args.connect_viewer, spawn=args.spawn)
-        topics = TopicRecorder(session, args.prefix, recorder, subject=args.subject)
+        topics = TopicRecorder(session, args.prefix, recorder, subject=args.subject, robot_name=args.robot,
+                               robot_base=base)
         print(f"intentd view: recording {args.prefix}/* " + (f"into {rrd}" if rrd else "to the viewer"),
               file=sys.stderr, flush=True)
         start = time.monotonic()

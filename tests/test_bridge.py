@@ -130,7 +130,7 @@ def test_bridge_meets_the_hand_over_zenoh(bridge_process) -> None:
     assert T0 < takeover.time
     assert np.linalg.norm(np.array(plan.p) - np.array(takeover.p)) < 0.06
     assert np.linalg.norm(np.array(events[-1].p)[:2] - POSITIONS[true][:2]) < 0.06  # the block lies at red
-    assert states and all(isinstance(s, msgs.RobotState) and len(s.joints) == 6 for s in states)
+    assert states and all(isinstance(s, msgs.RobotState) and len(s.joints) == 7 for s in states)  # the Panda
     phases = {s.phase for s in states}
     assert {"approach", "carry"} <= phases
     assert any(s.holding for s in states) and any(s.takeover is not None for s in states)

@@ -110,7 +110,7 @@ def in_process_recording(tmp_path_factory, short_dir):
     view_session = zenoh.open(session_config([], [endpoint]))
     try:
         recorder = Recorder("intentd-test", path=path, flush_interval=0.0)
-        topics = TopicRecorder(view_session, PREFIX, recorder, log=problems.append,
+        topics = TopicRecorder(view_session, PREFIX, recorder, log=problems.append, robot_name="light",
                                listeners=[lambda kind, subject, _m: heard.append((kind, subject))])
         with zenoh.open(session_config([endpoint], [])) as publisher:
             publish_all(publisher, messages())
@@ -172,7 +172,7 @@ def test_view_command_records_and_stops_on_sigterm(tmp_path_factory, short_dir) 
     endpoint = f"unixsock-stream/{where / 'cli.sock'}"
     path = tmp_path_factory.mktemp("viewcli") / "cli.rrd"
     proc = subprocess.Popen([sys.executable, "-m", "intentd.tools.cli", "view", "--prefix", PREFIX,
-                             "--listen", endpoint, "--rrd", str(path), "--duration", "60"],
+                             "--listen", endpoint, "--rrd", str(path), "--duration", "60", "--robot", "light"],
                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30

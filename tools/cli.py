@@ -31,6 +31,7 @@ NESTED: dict[str, dict[str, tuple[str, str]]] = {
         "e2e": ("intentd.tools.bench_zenoh", "sample-to-prediction latency against a bare Zenoh relay"),
         "load": ("intentd.tools.bench_load", "subjects and goals the daemon sustains at 120 Hz"),
         "grid": ("intentd.tools.bench_grid", "grid MaxEnt value iteration and update cost"),
+        "arm": ("intentd.tools.bench_arm", "handover, IK time and tracking per arm and IK solver"),
     },
     "import": {
         "intent-traj": ("intentd.tools.import_intent_traj", "import the Intent_Traj Kinect pickle"),
