@@ -98,6 +98,7 @@ class InputSettings:
     stale_gaze_s: float = 0.5
     forget_subject_s: float = 30.0
     calibration: str = ""
+    min_confidence: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -144,6 +145,7 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "input.stale_hand_s": (_positive, "a positive number of seconds"),
     "input.stale_gaze_s": (_positive, "a positive number of seconds"),
     "input.forget_subject_s": (_positive, "a positive number of seconds"),
+    "input.min_confidence": (lambda v: 0.0 <= v <= 1.0, "a confidence in [0, 1]"),
     "reach.onset_speed": (_positive, "a positive speed in m/s"),
     "reach.end_speed": (_positive, "a positive speed in m/s"),
     "reach.onset_hold_s": (_non_negative, ">= 0 seconds"),

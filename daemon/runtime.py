@@ -54,6 +54,7 @@ from typing import Protocol
 import numpy as np
 
 from intentd.daemon.config import Config, GoalSetConfig, load_calibration
+from intentd.protocol.calibration import FrameError, hand_point
 from intentd.daemon.reach import ReachDetector
 from intentd.daemon.zenoh_io import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, STATUS_QUERY, Inbox, InboxItem
 from intentd.protocol import keys
@@ -439,15 +440,22 @@ class Runtime:
         order = self._ordered(subject.hand, msg.t, msg.seq, key)
         if order is None:
             return
-        self.extra["accepted"] += 1
-        subject.last_input = subject.hand.last_arrival = arrived
         if order == "restart":
             self._end_reach(subject, publish=subject.reaching)
             subject.detector.reset()
             subject.rest.clear()
-        point = msg.point  # three floats, validated by the decoder
-        if self.calibration is not None:
-            point = tuple(self.calibration.apply(point).tolist())
+        # Low confidence and frames (PROTOCOL.md 4.1): dropped and counted, never guessed at.
+        if msg.conf is not None and msg.conf < self.cfg.input.min_confidence:
+            self._refuse("low-confidence", key, "conf",
+                         f"conf {msg.conf:.3g} < input.min_confidence {self.cfg.input.min_confidence:g}")
+            return
+        try:
+            point = hand_point(msg, self.calibration)  # workspace metres, from the sample's frame
+        except FrameError as exc:
+            self._refuse(exc.reason, key, "frame", exc.detail)
+            return
+        self.extra["accepted"] += 1
+        subject.last_input = subject.hand.last_arrival = arrived
         try:
             event = subject.detector.update(msg.t, point, msg.reach)
         except ValueError as exc:  # the detector refuses nothing the decoder admits; belt and braces

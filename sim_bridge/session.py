@@ -52,15 +52,15 @@ def names_error(args: argparse.Namespace, command: str) -> int | None:
     return None
 
 
-def add_robot_arguments(parser: argparse.ArgumentParser, default: str = "panda") -> None:
+def add_robot_arguments(parser: argparse.ArgumentParser, default: str = "panda", base: str | None = None) -> None:
     """``--robot`` and ``--robot-base``, shared by ``sim robot``, ``view`` and ``demo``."""
     parser.add_argument("--robot", choices=ROBOTS, default=default,
                         help="the arm: Franka Panda, UR5 (example-robot-data) or the project's light arm "
                              "(default: %(default)s)")
-    parser.add_argument("--robot-base", default=None, metavar="X,Y,Z,YAW|auto",
+    parser.add_argument("--robot-base", default=base, metavar="X,Y,Z,YAW|auto",
                         help="base position (m) and yaw (degrees about +z) in the workspace frame, or auto: "
-                             "placed so the goals and the forecast region are in reach (default: the arm's own, "
-                             "(0, 1.05, 0) facing the user)")
+                             "placed so the goals and the forecast region are in reach (default: "
+                             + (base if base else "the arm's own, (0, 1.05, 0) facing the user") + ")")
 
 
 def base_from_args(args: argparse.Namespace):

@@ -46,6 +46,14 @@ prediction is tied to the exact sample it answers):
 * **daemon latency**: ``latency_us`` of the daemon's status queryable at the end (its recent
   window) and percentiles of the ``proc_us`` of the predictions received.
 
+The arm: ``--robot`` (default the Franka Panda; ``ur5``, or the project's ``light`` arm) standing
+at ``--robot-base x,y,z,yaw`` or ``auto`` (default: placed by
+:func:`intentd.sim_bridge.arms.place_base` so the goals and every replayed hand sample are in
+reach). Before anything starts the replayed goals and hand paths are checked against that
+placement, and against the model's frame (the shipped model is in metres on a table top: goals
+far outside a 3 m box, or hand paths spanning more than that, are a different unit or frame), and
+the run stops with what is out of reach or out of frame instead of scoring 0 %.
+
 Time: the robot runs on the sender's clock advanced by wall time, so handover figures mean what
 they say at ``--speed 1`` only (a faster replay makes the hand faster than the arm believes).
 Prediction accuracy and latency do not depend on the pace.
@@ -76,10 +84,11 @@ import zenoh
 
 from intentd.protocol import keys
 from intentd.protocol import messages as msgs
+from intentd.daemon.config import DaemonSettings
 from intentd.protocol.dataset import Dataset, Episode, read_dataset, write_dataset
 from intentd.sim_bridge.handover import HandoverConfig
 from intentd.sim_bridge.human import select_episodes
-from intentd.sim_bridge.session import session_config
+from intentd.sim_bridge.session import add_robot_arguments, base_from_args, session_config
 from intentd.sim_bridge.view import TopicRecorder
 
 SUBJECT = "demo"
@@ -92,6 +101,7 @@ STDERR_TAIL_LINES = 25
 ACCURACY_FRACTION = 0.5
 ROBOT_RATE_HZ = 100.0
 SETTLE_S = 1.0  # after the human's last sample and gap: the last events and states arrive
+FRAME_BOX_M = 3.0  # a workspace in metres fits in this box around the user; larger is another unit or frame
 
 
 class DemoError(RuntimeError):
@@ -325,7 +335,7 @@ def summarise(rows: list[dict], got: Collected, status: msgs.Status | None, with
 
 
 def simulated_takeovers(episodes: list[Episode], dataset: Dataset, config: HandoverConfig, control_rate: float,
-                        model=None) -> list[dict]:
+                        model=None, robot_name: str = "light", base=None) -> list[dict]:
     """Takeover times (s from onset, None without one) of simulated runs on each recorded reach.
 
     ``baseline_takeover_s``: the waiting baseline. ``simulated_takeover_s`` (when ``model`` is
@@ -336,7 +346,7 @@ def simulated_takeovers(episodes: list[Episode], dataset: Dataset, config: Hando
     from intentd.sim_bridge.handover import predictions_from_model, run_episode
     from intentd.sim_bridge.robot import Robot
 
-    robot = Robot.load(control_dt=1.0 / control_rate)
+    robot = Robot.load(robot=robot_name, base=base, control_dt=1.0 / control_rate)
     out = []
     for e in episodes:
         goals = dataset.goals_of(e)
@@ -374,12 +384,17 @@ def format_summary(s: dict) -> str:
     if sim is not None:
         lines.append(f"predictive robot, simulated   success {num(100 * sim['success_rate'], '{:.1f}', ' %')}, "
                      f"median takeover {num(sim['median_takeover_s'], unit=' s')} (same model in-process, hand only)")
-    st, pr = lat["status"], lat["proc_us"]
-    lines.append("daemon latency (status)       " + (
-        "n/a" if st is None else f"p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us, max {st['max']:.0f} us"))
-    lines.append("daemon latency (proc_us)      " + (
-        "n/a" if pr is None else f"p50 {pr['p50']:.0f} us, p99 {pr['p99']:.0f} us over the predictions received")
-                 + f"; {s['overruns']} overruns")
+    pr = lat["proc_us"]
+    budget = s.get("budget_ms")
+    over = f"{s['overruns']} of {s['predictions']} predictions over the {num(budget, '{:g}', ' ms')} budget"
+    if pr is None:
+        lines.append(f"daemon latency                n/a; {over}")
+    else:
+        lines.append(f"daemon latency                p50 {pr['p50']:.0f} us, p99 {pr['p99']:.0f} us, max {pr['max']:.0f} us "
+                     f"per prediction; {over}")
+        if budget is not None and pr["p99"] > 1e3 * budget:
+            lines.append(f"                              (p99 over budget: {os.cpu_count()} cores shared by the daemon, "
+                         "robot, human and this recorder; `intentd bench e2e` measures the daemon alone)")
     return "\n".join(lines)
 
 
@@ -402,6 +417,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gap", type=float, default=2.5,
                         help="seconds between episodes, for the robot to deliver and go home (default: %(default)s)")
     parser.add_argument("--no-gaze", action="store_true", help="replay hand samples only")
+    add_robot_arguments(parser, base="auto")
     parser.add_argument("--no-baseline", action="store_true", help="skip the simulated waiting baseline")
     parser.add_argument("--budget-ms", type=float, default=None,
                         help="the daemon's per-sample budget (default: its configuration's)")
@@ -445,7 +461,54 @@ def _episodes_for(args: argparse.Namespace, workdir: Path) -> tuple[Path, Datase
     path = workdir / "handover"
     write_dataset(dataset, path)
     episodes = select_episodes(dataset, args.split, args.episodes)
-    return path, dataset, episodes, f"synthetic handover, seed {args.seed}, {count} episodes ({args.split} split)"
+    return path, dataset, episodes, f"the {args.split} split of {count} synthesised handover episodes (seed {args.seed})"
+
+
+class DemoSetupError(ValueError):
+    """The replay cannot make sense (out of reach, out of frame); the message says what and why."""
+
+
+def check_placement(args: argparse.Namespace, dataset: Dataset, episodes: list[Episode]):
+    """The robot's base for the run, after checking the data's frame and its reachability.
+
+    Raises DemoSetupError naming the unit/frame problem, the goals or the share of hand samples
+    out of reach, and what to do.
+    """
+    from intentd.sim_bridge.arms import PlacementError, build_arm, place_base, reach_of, shoulder_offset
+
+    goals = {g: p for e in episodes for g, p in zip(dataset.goals_of(e).ids, dataset.goals_of(e).positions)}
+    goal_points = np.array(list(goals.values()), dtype=float)
+    hand = np.concatenate([e.hand for e in episodes])
+    hand = hand[np.all(np.isfinite(hand), axis=1)]
+    span = np.ptp(np.concatenate([goal_points, hand]), axis=0)
+    far = np.abs(goal_points).max()
+    if far > FRAME_BOX_M or np.any(span > FRAME_BOX_M):
+        raise DemoSetupError(
+            f"the data is not in the workspace frame in metres: goals lie up to {far:.3g} from the origin and the "
+            f"hand paths span {span[0]:.3g} x {span[1]:.3g} x {span[2]:.3g}; the model and the robot work in metres "
+            f"on a table top within {FRAME_BOX_M:g} m (import the data with its unit and a calibration, e.g. "
+            "`intentd import ... --calibration`)")
+    try:
+        base = base_from_args(args)
+        if base == "auto":
+            base = place_base(np.concatenate([goal_points, hand]), args.robot)
+    except (ValueError, PlacementError, FileNotFoundError) as error:
+        raise DemoSetupError(str(error)) from None
+    _, _, desc = build_arm(args.robot)
+    base = base or desc.default_base
+    shoulder = shoulder_offset(args.robot)[:3]
+    at_goals = reach_of(goal_points, base, desc, shoulder)
+    if not at_goals.all_inside:
+        out = [f"{g} by {d:.2f} m" for g, d, ok in zip(goals, at_goals.beyond_m, at_goals.inside) if not ok]
+        raise DemoSetupError(f"the {args.robot} at base {base.text()} cannot reach goals {', '.join(out)} "
+                             "(try --robot-base auto, or place it with --robot-base x,y,z,yaw)")
+    at_hand = reach_of(hand, base, desc, shoulder)
+    share = 1.0 - float(np.mean(at_hand.inside))
+    if share > 0.0:
+        raise DemoSetupError(f"the {args.robot} at base {base.text()} cannot reach {100 * share:.0f} % of the hand "
+                             f"samples (the farthest by {at_hand.beyond_m.max():.2f} m): the handover would fail "
+                             "there (try --robot-base auto)")
+    return base
 
 
 def _query_status(session: zenoh.Session, prefix: str, timeout: float = 2.0) -> msgs.Status | None:
@@ -458,7 +521,7 @@ def _query_status(session: zenoh.Session, prefix: str, timeout: float = 2.0) -> 
 
 
 def child_commands(args: argparse.Namespace, prefix: str, ends: dict[str, str], data_dir: Path, count: int,
-                   config: HandoverConfig) -> dict[str, list[str]]:
+                   config: HandoverConfig, base=None) -> dict[str, list[str]]:
     """The daemon's, robot's and human's command lines: the full loopback mesh, one prefix."""
     daemon = cli("run", "--prefix", prefix, "--daemon-id", DAEMON_ID, "--listen", ends["daemon"],
                  "--connect", ends["view"])
@@ -469,7 +532,8 @@ def child_commands(args: argparse.Namespace, prefix: str, ends: dict[str, str], 
     robot = cli("sim", "robot", "--prefix", prefix, "--subject", SUBJECT, "--listen", ends["robot"],
                 "--connect", ends["view"], "--connect", ends["daemon"], "--rate", str(ROBOT_RATE_HZ),
                 "--threshold", str(config.threshold), "--margin", str(config.margin),
-                "--capture-radius", str(config.capture_radius))
+                "--capture-radius", str(config.capture_radius), "--robot", getattr(args, "robot", "panda"),
+                *([] if base is None else ["--robot-base", base.text()]))
     human = cli("sim", "human", "--data", str(data_dir), "--episodes", args.split, "--limit", str(count),
                 "--speed", str(args.speed), "--gap", str(args.gap), "--subject", SUBJECT, "--prefix", prefix,
                 "--wait-subscribers", "20", *(["--no-gaze"] if args.no_gaze else []),
@@ -510,7 +574,13 @@ def run(args: argparse.Namespace) -> int:
         if not episodes:
             print(f"intentd demo: no episodes in split {args.split!r}", file=sys.stderr)
             return 2
-        _progress(f"{len(episodes)} episodes from {source}")
+        _progress(f"replaying {len(episodes)} episodes: {source}")
+        try:
+            base = check_placement(args, dataset, episodes)
+        except DemoSetupError as error:
+            print(f"intentd demo: {error}", file=sys.stderr)
+            return 2
+        _progress(f"robot: {args.robot} at base {base.text()} (x, y, z m, yaw deg); every goal and hand sample in reach")
         if args.speed != 1.0:
             _progress(f"speed {args.speed:g}: the robot runs in real time, so its handover figures assume speed 1")
         prefix = f"intentd-demo/{uuid.uuid4().hex[:12]}"
@@ -528,9 +598,10 @@ def run(args: argparse.Namespace) -> int:
         session = zenoh.open(session_config([], [ends["view"]]))
         recorder = Recorder("intentd-demo", path=args.rrd, connect=viewer_url)
         got = Collected()
-        topics = TopicRecorder(session, prefix, recorder, subject=SUBJECT, listeners=[got], log=_progress)
+        topics = TopicRecorder(session, prefix, recorder, subject=SUBJECT, listeners=[got], log=_progress,
+                               robot_name=args.robot, robot_base=base)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        commands = child_commands(args, prefix, ends, data_dir, len(episodes), config)
+        commands = child_commands(args, prefix, ends, data_dir, len(episodes), config, base)
         daemon, robot, human = (Child(name, argv, workdir / f"{name}.log") for name, argv in commands.items())
 
         def check(*alive: Child) -> None:
@@ -599,11 +670,14 @@ def run(args: argparse.Namespace) -> int:
             _progress("simulating the waiting baseline (and the predictive robot) on the same reaches")
             model = load_model(args.model)
             simulated = simulated_takeovers(episodes, dataset, config, ROBOT_RATE_HZ,
-                                            model if getattr(model, "kind", "") == "inverse-lqr" else None)
+                                            model if getattr(model, "kind", "") == "inverse-lqr" else None,
+                                            robot_name=args.robot, base=base)
         rows = score_episodes(episodes, dataset, got, config, simulated)
         for i, row in enumerate(rows, 1):
             _progress(_episode_line(i, row))
         summary = summarise(rows, got, status, with_baseline=simulated is not None)
+        summary.update(budget_ms=args.budget_ms if args.budget_ms is not None else DaemonSettings().budget_ms,
+                       robot=args.robot, robot_base=base.text())
         summary.update(source=source, model=args.model or "shipped default (daemon/data/handover-inverse-lqr.json)",
                        speed=args.speed, rrd=str(args.rrd), prefix=prefix,
                        children={c.name: c.pid for c in children}, wall_s=time.perf_counter() - wall0)
