@@ -32,8 +32,8 @@ def test_readme_minimal_client_prints_the_predictions() -> None:
         run = subprocess.run([sys.executable, "-c", snippet.replace("tcp/127.0.0.1:7447", endpoint)],
                              capture_output=True, text=True, timeout=60)
     finally:
-        daemon.stop()
         log = daemon.log()
+        daemon.stop()
         shutil.rmtree(workdir, ignore_errors=True)
     assert run.returncode == 0, run.stderr
     lines = run.stdout.splitlines()
