@@ -17,6 +17,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
@@ -316,6 +317,44 @@ def _check_whole(cfg: Config) -> None:
         raise ConfigError("zenoh.connect", "client mode needs at least one router endpoint")
     if cfg.input.calibration:
         load_calibration(cfg)  # a bad file is a configuration error, caught before it is served
+    check_zenoh_config_file(cfg.zenoh)
+
+
+def check_zenoh_config_file(settings: "ZenohSettings", environ: Mapping[str, str] | None = None) -> None:
+    """A named Zenoh configuration file (``config_file`` or ``ZENOH_CONFIG``) must exist and parse.
+
+    Raises ConfigError naming the key or variable and the file, with the parser's own reason minus
+    its source location (which names no file of the user's).
+    """
+    path = zenoh_config_file(settings, environ)
+    if not path:
+        return
+    where = "zenoh.config_file" if settings.config_file else "ZENOH_CONFIG"
+    if not os.path.isfile(path):
+        raise ConfigError(where, f"Zenoh configuration file {path} does not exist")
+    import zenoh  # only when a file is named: the parser is Zenoh's own
+
+    try:
+        zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        reason = re.sub(r"\s+at \S+\.rs:\d+\.?\s*$", "", str(exc)).strip()
+        raise ConfigError(where, f"{path} is not a valid Zenoh JSON5 configuration:\n{reason}") from None
+
+
+def endpoints_text(settings: "ZenohSettings", environ: Mapping[str, str] | None = None) -> str:
+    """``listen [..], connect [..]`` of the session, from the file when one is named (for the log)."""
+    path = zenoh_config_file(settings, environ)
+    if path:
+        import zenoh
+
+        conf = zenoh.Config.from_file(path)
+        mode, listen, connect = (json.loads(conf.get_json(k) or "null")
+                                 for k in ("mode", "listen/endpoints", "connect/endpoints"))
+        origin = f" (from {path})"
+    else:
+        mode, listen, connect, origin = settings.mode, list(settings.listen), list(settings.connect), ""
+    return (f"{mode or 'peer'}, listening on {', '.join(listen or []) or 'nothing'}, "
+            f"connecting to {', '.join(connect or []) or 'nothing'}{origin}")
 
 
 def load_calibration(cfg: Config):

@@ -27,7 +27,7 @@ import signal
 import sys
 from pathlib import Path
 
-from intentd.daemon.config import Config, ConfigError, apply_overrides, default_config_text, load_config
+from intentd.daemon.config import Config, ConfigError, apply_overrides, default_config_text, endpoints_text, load_config
 
 log = logging.getLogger("intentd.daemon")
 
@@ -172,8 +172,8 @@ def run(args: argparse.Namespace) -> int:
         gc.collect()
         gc.freeze()
         notifier.ready(f"serving {cfg.daemon.prefix}/*/hand with model {model_path}")
-        log.info("ready: prefix %s, daemon %s, model %s (dt %.4g s), budget %.3g ms%s",
-                 cfg.daemon.prefix, cfg.daemon.id, model_path, model.dt, cfg.daemon.budget_ms,
+        log.info("ready: prefix %s, daemon %s, %s, model %s (dt %.4g s), budget %.3g ms%s",
+                 cfg.daemon.prefix, cfg.daemon.id, endpoints_text(cfg.zenoh), model_path, model.dt, cfg.daemon.budget_ms,
                  f", watchdog every {watchdog.interval_s:.3g} s" if watchdog.enabled else "")
         loop.run()
         log.info("stopping")

@@ -50,12 +50,14 @@ def test_default_zenoh_session_is_a_loopback_peer_without_multicast():
     zenoh.Config.from_json5(zenoh_config_json5(load_config().zenoh))  # zenoh accepts it
 
 
-def test_zenoh_config_file_from_setting_or_environment():
+def test_zenoh_config_file_from_setting_or_environment(tmp_path):
     cfg = load_config()
     assert zenoh_config_file(cfg.zenoh, {}) is None
     assert zenoh_config_file(cfg.zenoh, {"ZENOH_CONFIG": "z.json5"}) == "z.json5"
-    other = apply_overrides(cfg, {"zenoh.config_file": "mine.json5"})
-    assert zenoh_config_file(other.zenoh, {"ZENOH_CONFIG": "z.json5"}) == "mine.json5"
+    mine = tmp_path / "mine.json5"
+    mine.write_text('{ mode: "peer" }')  # a named file must exist and parse (checked with the configuration)
+    other = apply_overrides(cfg, {"zenoh.config_file": str(mine)})
+    assert zenoh_config_file(other.zenoh, {"ZENOH_CONFIG": "z.json5"}) == str(mine)
 
 
 @pytest.mark.parametrize(
@@ -136,3 +138,27 @@ def test_print_default_config_prints_the_shipped_file(capsys):
 
     assert main(["run", "--print-default-config"]) == 0
     assert capsys.readouterr().out == default_config_text()
+
+
+def test_check_config_refuses_a_missing_or_bad_zenoh_config_file(tmp_path, monkeypatch, capfd) -> None:
+    from intentd.daemon.config import ConfigError, check_zenoh_config_file, endpoints_text, parse_config
+    from intentd.tools.cli import main
+
+    missing = tmp_path / "absent.json5"
+    monkeypatch.setenv("ZENOH_CONFIG", str(missing))
+    assert main(["run", "--check-config"]) == 2
+    assert f"ZENOH_CONFIG: Zenoh configuration file {missing} does not exist" in capfd.readouterr().err
+    bad = tmp_path / "bad.json5"
+    bad.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:7447"] }, bogus')
+    with pytest.raises(ConfigError) as info:
+        check_zenoh_config_file(parse_config({}).zenoh, {"ZENOH_CONFIG": str(bad)})
+    text = str(info.value)
+    assert str(bad) in text and "expected" in text and ".rs:" not in text  # the file, not Rust's source
+    good = tmp_path / "good.json5"
+    good.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:7447"] }, connect: { endpoints: [] } }')
+    monkeypatch.setenv("ZENOH_CONFIG", str(good))
+    assert main(["run", "--check-config"]) == 0
+    described = endpoints_text(parse_config({}).zenoh, {"ZENOH_CONFIG": str(good)})
+    assert described == f"peer, listening on tcp/127.0.0.1:7447, connecting to nothing (from {good})"
+    cfg = parse_config({"zenoh": {"listen": ["tcp/127.0.0.1:9"], "connect": ["tcp/127.0.0.1:10"]}})
+    assert endpoints_text(cfg.zenoh, {}) == "peer, listening on tcp/127.0.0.1:9, connecting to tcp/127.0.0.1:10"
