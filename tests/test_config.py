@@ -141,7 +141,7 @@ def test_print_default_config_prints_the_shipped_file(capsys):
 
 
 def test_check_config_refuses_a_missing_or_bad_zenoh_config_file(tmp_path, monkeypatch, capfd) -> None:
-    from intentd.daemon.config import ConfigError, check_zenoh_config_file, endpoints_text, parse_config
+    from intentd.daemon.config import ConfigError, check_zenoh_config_file, endpoints_text
     from intentd.tools.cli import main
 
     missing = tmp_path / "absent.json5"
@@ -150,15 +150,18 @@ def test_check_config_refuses_a_missing_or_bad_zenoh_config_file(tmp_path, monke
     assert f"ZENOH_CONFIG: Zenoh configuration file {missing} does not exist" in capfd.readouterr().err
     bad = tmp_path / "bad.json5"
     bad.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:7447"] }, bogus')
+    monkeypatch.delenv("ZENOH_CONFIG")
+    settings = load_config().zenoh
     with pytest.raises(ConfigError) as info:
-        check_zenoh_config_file(parse_config({}).zenoh, {"ZENOH_CONFIG": str(bad)})
+        check_zenoh_config_file(settings, {"ZENOH_CONFIG": str(bad)})
     text = str(info.value)
     assert str(bad) in text and "expected" in text and ".rs:" not in text  # the file, not Rust's source
     good = tmp_path / "good.json5"
     good.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:7447"] }, connect: { endpoints: [] } }')
     monkeypatch.setenv("ZENOH_CONFIG", str(good))
     assert main(["run", "--check-config"]) == 0
-    described = endpoints_text(parse_config({}).zenoh, {"ZENOH_CONFIG": str(good)})
+    described = endpoints_text(settings, {"ZENOH_CONFIG": str(good)})
     assert described == f"peer, listening on tcp/127.0.0.1:7447, connecting to nothing (from {good})"
-    cfg = parse_config({"zenoh": {"listen": ["tcp/127.0.0.1:9"], "connect": ["tcp/127.0.0.1:10"]}})
+    monkeypatch.delenv("ZENOH_CONFIG")
+    cfg = apply_overrides(load_config(), {"zenoh.listen": ["tcp/127.0.0.1:9"], "zenoh.connect": ["tcp/127.0.0.1:10"]})
     assert endpoints_text(cfg.zenoh, {}) == "peer, listening on tcp/127.0.0.1:9, connecting to tcp/127.0.0.1:10"
