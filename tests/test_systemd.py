@@ -7,6 +7,7 @@ import os
 import shutil
 import socket
 import subprocess
+import sys
 import uuid
 from pathlib import Path
 
@@ -135,3 +136,24 @@ def test_unit_file_passes_systemd_analyze_verify(tmp_path):
                 if "intentd.service" in line and "Failed to" not in line.split(":", 1)[0]]
     assert result.returncode == 0, result.stdout + result.stderr
     assert not [p for p in problems if "unknown" in p.lower() or "invalid" in p.lower()], problems
+
+
+def test_install_service_writes_a_unit_for_this_environment(tmp_path):
+    from intentd.tools.cli import main
+    from intentd.tools.install_service import render_unit, shipped_unit
+
+    unit, config = tmp_path / "intentd.service", tmp_path / "etc" / "intentd.toml"
+    assert main(["install-service", "--out", str(unit), "--config", str(config), "--write-config"]) == 0
+    text = unit.read_text()
+    exec_line = next(line for line in text.splitlines() if line.startswith("ExecStart="))
+    assert exec_line == f"ExecStart={os.path.abspath(sys.executable)} -m intentd.tools.cli run --config {config}"
+    assert config.read_text().startswith("#") and "[daemon]" in config.read_text()  # the defaults, loadable
+    assert main(["run", "--check-config", "--config", str(config)]) == 0
+    # everything else is the shipped unit, and a venv in a home folder gets a readable home
+    assert [line for line in text.splitlines()[1:] if not line.startswith(("ExecStart=", "ReadOnlyPaths="))] == \
+        [line for line in shipped_unit().splitlines() if not line.startswith(("ExecStart=", "ReadOnlyPaths="))]
+    home, notes = render_unit(shipped_unit(), "/home/ada/venv/bin/python", "/etc/intentd/intentd.toml")
+    assert "ProtectHome=read-only" in home and "ProtectHome=yes" not in home and notes
+    if shutil.which("systemd-analyze"):  # the command ran verify on what it wrote
+        result = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0, result.stdout + result.stderr

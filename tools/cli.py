@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("intentd.tools.calibrate", "fit a camera-to-workspace affine map from point pairs"),
     "run": ("intentd.daemon.main", "run the prediction daemon over Zenoh"),
     "view": ("intentd.sim_bridge.view", "record the daemon's topics into a rerun recording"),
+    "install-service": ("intentd.tools.install_service", "write the systemd unit for this environment's Python"),
     "demo": ("intentd.tools.demo", "the closed loop live: daemon, robot, human and a rerun recording (--offline: the offline main job)"),
 }
 
