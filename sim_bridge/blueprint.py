@@ -24,7 +24,10 @@ def default_blueprint(show_events: bool = True) -> rrb.Blueprint:
         plots.append(rrb.TextLogView(name="events", origin="events"))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name="workspace", origin="world"),
+            # The eye behind and above the user (origin), looking across the table at the goals.
+            rrb.Spatial3DView(name="workspace", origin="world",
+                              eye_controls=rrb.EyeControls3D(position=[0.0, -0.7, 1.1], look_target=[0.0, 0.7, 0.1],
+                                                             eye_up=[0.0, 0.0, 1.0])),
             rrb.Vertical(*plots),
             column_shares=[3, 2],
         ),

@@ -19,8 +19,10 @@ Entity paths:
 ``world/mixture``               LineStrips3D, the probability-weighted forecast
 ``world/takeover``              Points3D, the robot's planned takeover point (cleared when none)
 ``world/robot/<body>``          Transform3D of each arm body in the workspace frame
-``world/robot/<body>/<geom>``   the body's primitive geoms (static): Boxes3D, Capsules3D,
-                                Cylinders3D or Ellipsoids3D, in the body frame
+``world/robot/<body>/<geom>``   the body's geoms (static): Boxes3D, Capsules3D, Cylinders3D,
+                                Ellipsoids3D, or Asset3D of the arm package's STL meshes, in the
+                                body frame
+``world/table``                 Boxes3D (static), the table top of the handover scene
 ``world/block``                 Transform3D + Boxes3D (static) of the object handed over
 ``plots/probability/<goal>``    Scalars, P(goal | observations)
 ``plots/entropy``               Scalars, posterior entropy in nats
@@ -292,6 +294,11 @@ class Recorder:
                 archetype = geom_archetype(geom)
                 if archetype is not None:
                     self.rec.log(f"world/robot/{part(geom.body)}/{part(geom.name)}", archetype, static=True)
+            table = robot.table_box()
+            if table is not None:
+                centre, half = table
+                self.rec.log("world/table", rr.Boxes3D(half_sizes=[half], centers=[centre], colors=[(140, 115, 90, 110)],
+                                                       fill_mode="solid"), static=True)
             if robot.has_scene:
                 h = robot.block_half_size
                 self.rec.log("world/block", rr.Boxes3D(half_sizes=[[h, h, h]], colors=[(230, 205, 25)],

@@ -591,6 +591,13 @@ class Robot:
             )
         return out
 
+    def table_box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The scene's table top: centre (3,) and half sizes (3,) in the workspace frame, or None."""
+        g = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "table")
+        if g < 0:
+            return None
+        return self.model.geom_pos[g].copy(), self.model.geom_size[g].copy()
+
     def body_names(self) -> list[str]:
         return [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, b) for b in self.arm_body_ids]
 

@@ -114,6 +114,7 @@ class TopicRecorder:
         self._goal_sets: dict[str, _Goals] = {}  # name -> named goal set
         self._hand: dict[str, np.ndarray] = {}  # subject -> newest hand point
         self._delivered: dict[str, np.ndarray] = {}  # subject -> where this reach's block was put down
+        self._fixations: dict = {}  # subject -> its FixationDetector
         fifo = lambda: zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)  # noqa: E731
         self._subs = [("goal_set", session.declare_subscriber(keys.goal_set_selector(self.prefix), fifo()))]
         self._subs += [(kind, session.declare_subscriber(keys.subject_selector(self.prefix, kind), fifo()))
@@ -182,6 +183,20 @@ class TopicRecorder:
             centre = goals.positions.mean(axis=0) if goals is not None else np.zeros(3)
             p = ray_point(m.origin, m.dir, centre)
         self.recorder.log_gaze(p, valid=m.valid)
+        # Fixations, as the daemon's gaze prior detects them (I-VT on the gaze point).
+        detector = self._fixations.get(subject)
+        if detector is None:
+            from intentd.daemon.gaze import FixationDetector
+
+            detector = self._fixations[subject] = FixationDetector("ivt")
+        point = np.asarray(p, dtype=float) if (m.valid and p is not None) else np.full(3, np.nan)
+        try:
+            done = detector.push(m.t, point)
+        except ValueError:  # out of order or a new clock: start over
+            detector.reset()
+            done = []
+        for fixation in done:
+            self.recorder.log_fixation(fixation.centroid)
 
     def _log_goals(self, subject: str, m: msgs.GoalSetMsg) -> None:
         self._at(m.t)
