@@ -191,14 +191,15 @@ def _urdf_text(entry: dict) -> tuple[str, dict]:
     return ET.tostring(tree, encoding="unicode"), meshes
 
 
-def _place_pinocchio(model: pin.Model, T: pin.SE3) -> None:
-    """Premultiply everything attached to the universe by ``T`` (moves the whole arm)."""
+def _place_pinocchio(model: pin.Model, T: pin.SE3, keep: tuple[str, ...] = ()) -> None:
+    """Premultiply everything attached to the universe by ``T`` (moves the whole arm), except the
+    frames named in ``keep`` (a mount that stays put)."""
     for j in range(1, model.njoints):
         if model.parents[j] == 0:
             model.jointPlacements[j] = T * model.jointPlacements[j]
     for f in range(model.nframes):
         frame = model.frames[f]
-        if frame.parentJoint == 0 and f > 0:
+        if frame.parentJoint == 0 and f > 0 and frame.name not in keep:
             frame.placement = T * frame.placement
             model.frames[f] = frame
 
@@ -216,7 +217,7 @@ def build_arm(name: str = "light", base: BasePose | None = None) -> tuple[mujoco
         spec = mujoco.MjSpec.from_file(str(path))
         base = base or desc.default_base
         file_base = desc.default_base  # arm.xml stands at the default base
-        _place_pinocchio(pin_model, base.transform() * file_base.transform().inverse())
+        _place_pinocchio(pin_model, base.transform() * file_base.transform().inverse(), keep=("table_mount",))
         body = spec.body(desc.base_body)
         body.pos = [base.x, base.y, base.z]
         body.quat = base.quat_wxyz()

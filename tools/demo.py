@@ -417,6 +417,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gap", type=float, default=2.5,
                         help="seconds between episodes, for the robot to deliver and go home (default: %(default)s)")
     parser.add_argument("--no-gaze", action="store_true", help="replay hand samples only")
+    parser.add_argument("--skip-checks", action="store_true",
+                        help="replay data that does not look like the workspace frame (metres, +z up) anyway")
     add_robot_arguments(parser, base="auto")
     parser.add_argument("--no-baseline", action="store_true", help="skip the simulated waiting baseline")
     parser.add_argument("--budget-ms", type=float, default=None,
@@ -468,7 +470,7 @@ class DemoSetupError(ValueError):
     """The replay cannot make sense (out of reach, out of frame); the message says what and why."""
 
 
-def check_placement(args: argparse.Namespace, dataset: Dataset, episodes: list[Episode]):
+def check_placement(args: argparse.Namespace, dataset: Dataset, episodes: list[Episode], frame: bool = True):
     """The robot's base for the run, after checking the data's frame and its reachability.
 
     Raises DemoSetupError naming the unit/frame problem, the goals or the share of hand samples
@@ -482,12 +484,23 @@ def check_placement(args: argparse.Namespace, dataset: Dataset, episodes: list[E
     hand = hand[np.all(np.isfinite(hand), axis=1)]
     span = np.ptp(np.concatenate([goal_points, hand]), axis=0)
     far = np.abs(goal_points).max()
-    if far > FRAME_BOX_M or np.any(span > FRAME_BOX_M):
+    if frame and far > FRAME_BOX_M or np.any(span > FRAME_BOX_M):
         raise DemoSetupError(
             f"the data is not in the workspace frame in metres: goals lie up to {far:.3g} from the origin and the "
             f"hand paths span {span[0]:.3g} x {span[1]:.3g} x {span[2]:.3g}; the model and the robot work in metres "
             f"on a table top within {FRAME_BOX_M:g} m (import the data with its unit and a calibration, e.g. "
             "`intentd import ... --calibration`)")
+    spread = np.ptp(goal_points, axis=0)
+    flat = int(np.argmin(spread))
+    if frame and len(goal_points) >= 3 and flat != 2 and spread[flat] < 0.06 and spread[2] > 4 * max(spread[flat], 0.01):
+        axis = "xyz"[flat]
+        raise DemoSetupError(
+            f"the data is not in the workspace frame: its {len(goal_points)} goals all lie at {axis} = "
+            f"{goal_points[:, flat].mean():.3f} m (spread {100 * spread[flat]:.1f} cm) while their heights z span "
+            f"{spread[2]:.2f} m, so the table plane is {axis} = const and +z is not up (a camera's frame?). The "
+            "models and the robot use the workspace frame: +z up, the table top at z = 0, the user at the origin. "
+            "Import the data with a calibration that maps it (`intentd calibrate`, then the importer's "
+            "--calibration), or pass --skip-checks to replay it as it is")
     try:
         base = base_from_args(args)
         if base == "auto":
@@ -576,7 +589,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         _progress(f"replaying {len(episodes)} episodes: {source}")
         try:
-            base = check_placement(args, dataset, episodes)
+            base = check_placement(args, dataset, episodes, frame=not args.skip_checks)
         except DemoSetupError as error:
             print(f"intentd demo: {error}", file=sys.stderr)
             return 2
