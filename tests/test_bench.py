@@ -35,3 +35,13 @@ def test_bench_load_sweeps_the_relays_and_the_daemon(tmp_path, capsys):
             assert row["drops"] is not None and row["overruns"] is not None
     assert set(out["max_sustained"]) == servers
     assert "most subjects at 120 Hz" in capsys.readouterr().out
+
+
+def test_bench_arm_reports_each_arm_and_solver(tmp_path, capsys):
+    report = tmp_path / "arm.json"
+    assert main(["bench", "arm", "--arms", "light", "--episodes", "2", "--json", str(report)]) == 0
+    rows = json.loads(report.read_text())["rows"]
+    assert [(r["arm"], r["ik"]) for r in rows] == [("light", "dls"), ("light", "pink")]
+    for r in rows:
+        assert 0.0 <= r["success_rate"] <= 1.0 and r["ik_us"]["p50"] > 0 and r["tracking_mm"]["p99"] >= 0
+    assert "light   pink" in capsys.readouterr().out
