@@ -259,6 +259,9 @@ def build_arm(name: str = "light", base: BasePose | None = None) -> tuple[mujoco
     for g in spec.geoms:
         g.contype = 0
         g.conaffinity = 0
+    # discardvisual drops geoms that cannot collide at compile time: the parser has left the .dae
+    # visuals out already, and the collision meshes just made non-colliding must stay (drawn, massless).
+    spec.compiler.discardvisual = False
     spec.option.timestep = 0.002
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     return spec, pin_model, desc

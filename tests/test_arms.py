@@ -147,3 +147,15 @@ def test_demo_checks_frame_and_reach_before_starting() -> None:
                           [dataclasses.replace(e, hand=100 * e.hand) for e in episodes])
     with pytest.raises(DemoSetupError, match="not in the workspace frame in metres"):
         check_placement(_demo_args(), centimetres, centimetres.episodes)
+
+
+def test_real_arms_are_drawn_with_their_stl_meshes() -> None:
+    import rerun as rr
+
+    from intentd.sim_bridge.recorder import geom_archetype
+
+    for name in ("panda", "ur5"):
+        geoms = Robot.load(robot=name).geoms()
+        meshes = [g for g in geoms if g.type == "mesh"]
+        assert len(meshes) >= 6 and all(g.mesh_file.endswith(".stl") for g in meshes)
+        assert all(isinstance(geom_archetype(g), rr.Asset3D) for g in meshes)
