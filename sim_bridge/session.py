@@ -58,7 +58,8 @@ def add_robot_arguments(parser: argparse.ArgumentParser, default: str = "panda",
                         help="the arm: Franka Panda, UR5 (example-robot-data) or the project's light arm "
                              "(default: %(default)s)")
     parser.add_argument("--robot-base", default=base, metavar="X,Y,Z,YAW|auto",
-                        help="base position (m) and yaw (degrees about +z) in the workspace frame, or auto: "
+                        help="base position (m) and yaw (degrees about +z) in the workspace frame (with a "
+                             "negative x, write --robot-base=-0.3,0.8,0,10), or auto: "
                              "placed so the goals and the forecast region are in reach (default: "
                              + (base if base else "the arm's own, (0, 1.05, 0) facing the user") + ")")
 

@@ -68,7 +68,8 @@ def wait_for(condition, timeout: float, what: str) -> None:
 def bridge_process(tmp_path: Path):
     socket = f"unixsock-stream/{tmp_path / 'bridge.sock'}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "intentd.tools.cli", "sim", "robot", "--listen", socket, "--subject", SUBJECT,
+        # the light arm: this test is about the bridge over Zenoh (the real arms: test_arms, test_demo)
+        [sys.executable, "-m", "intentd.tools.cli", "sim", "robot", "--robot", "light", "--listen", socket, "--subject", SUBJECT,
          "--duration", "30", "--record", str(tmp_path / "robot.rrd"), "--summary", str(tmp_path / "summary.json")],
         stderr=subprocess.PIPE, text=True,
     )
@@ -130,7 +131,7 @@ def test_bridge_meets_the_hand_over_zenoh(bridge_process) -> None:
     assert T0 < takeover.time
     assert np.linalg.norm(np.array(plan.p) - np.array(takeover.p)) < 0.06
     assert np.linalg.norm(np.array(events[-1].p)[:2] - POSITIONS[true][:2]) < 0.06  # the block lies at red
-    assert states and all(isinstance(s, msgs.RobotState) and len(s.joints) == 7 for s in states)  # the Panda
+    assert states and all(isinstance(s, msgs.RobotState) and len(s.joints) == 6 for s in states)
     phases = {s.phase for s in states}
     assert {"approach", "carry"} <= phases
     assert any(s.holding for s in states) and any(s.takeover is not None for s in states)

@@ -85,6 +85,11 @@ def test_summary_counts_and_ranges(live_run, dataset) -> None:
         assert 0 < lat["p50"] <= lat["p99"] <= lat["max"], (source, lat)
     assert summary["daemon"]["malformed"] == 0
     assert "accuracy at 50% of the reach" in proc.stdout and "handover success rate" in proc.stdout
+    # one latency line, with its denominator and the budget it is held against
+    assert proc.stdout.count("daemon latency") == 1
+    assert f"{summary['overruns']} of {summary['predictions']} predictions over the 2 ms budget" in proc.stdout
+    assert summary["robot"] == "panda" and "intentd demo: replaying 2 episodes" in proc.stderr
+    assert "every goal and hand sample in reach" in proc.stderr
 
 
 def test_no_child_left_running(live_run) -> None:
@@ -101,13 +106,14 @@ def test_recording_has_the_world_and_plots_on_both_timelines(live_run, dataset) 
         names = chunk.to_record_batch().schema.names
         timelines.setdefault(chunk.entity_path, set()).update(n for n in ("sample_time", "tick") if n in names)
     ids = dataset.goal_sets["handover"].ids
-    wanted = ["/world/goals", "/world/hand", "/world/mixture", "/world/robot/upper_arm", "/world/robot/gripper_body",
-              "/world/block", "/plots/entropy", "/plots/latency_us", "/events"]
+    wanted = ["/world/goals", "/world/hand", "/world/mixture", "/world/robot/panda_link3", "/world/robot/panda_hand",
+              "/world/block", "/plots/entropy", "/plots/latency_us", "/events"]  # the Panda, the demo's default
     wanted += [f"/world/forecast/{g}" for g in ids] + [f"/plots/probability/{g}" for g in ids]
     for entity in wanted:
         assert timelines.get(entity) == {"sample_time", "tick"}, (entity, sorted(timelines))
     summary_text = str(rr.chunk.RrdReader(path).stream().collect().summary())
     assert "/world/hand " in summary_text
+    assert "/world/table " in summary_text and "/world/robot/panda_link3/" in summary_text  # its STL mesh
 
 
 
@@ -123,6 +129,9 @@ def test_recorded_values(live_run, dataset, rrd_column) -> None:
     assert np.all((prob >= 0) & (prob <= 1)) and np.allclose(prob.sum(axis=0), 1.0, atol=1e-5)
     texts = [t[0] for t in rrd_column(path, "/events", "TextLog:text")]
     assert any(t.startswith(f"{SUBJECT}: plan ") for t in texts), texts
+    # the replay's clock restarts at each episode: the daemon keeps those samples, and says so
+    assert any("notice" in t and "clock-jump" in t for t in texts), texts
+    assert not any("refused" in t and "clock-jump" in t for t in texts), texts
 
 
 def test_a_child_dying_early_fails_with_its_output(tmp_path) -> None:

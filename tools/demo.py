@@ -546,7 +546,7 @@ def child_commands(args: argparse.Namespace, prefix: str, ends: dict[str, str], 
                 "--connect", ends["view"], "--connect", ends["daemon"], "--rate", str(ROBOT_RATE_HZ),
                 "--threshold", str(config.threshold), "--margin", str(config.margin),
                 "--capture-radius", str(config.capture_radius), "--robot", getattr(args, "robot", "panda"),
-                *([] if base is None else ["--robot-base", base.text()]))
+                *([] if base is None else [f"--robot-base={base.text()}"]))  # "=": a negative x is not an option
     human = cli("sim", "human", "--data", str(data_dir), "--episodes", args.split, "--limit", str(count),
                 "--speed", str(args.speed), "--gap", str(args.gap), "--subject", SUBJECT, "--prefix", prefix,
                 "--wait-subscribers", "20", *(["--no-gaze"] if args.no_gaze else []),
