@@ -159,3 +159,29 @@ def test_real_arms_are_drawn_with_their_stl_meshes() -> None:
         meshes = [g for g in geoms if g.type == "mesh"]
         assert len(meshes) >= 6 and all(g.mesh_file.endswith(".stl") for g in meshes)
         assert all(isinstance(geom_archetype(g), rr.Asset3D) for g in meshes)
+
+
+def test_sim_robot_auto_base_is_placed_at_the_first_hand_sample() -> None:
+    import zenoh
+
+    from intentd.sim_bridge.bridge import RobotBridge, add_arguments
+    from intentd.sim_bridge.session import session_config
+    from tests.test_handover import GOALS, POSITIONS
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    with zenoh.open(session_config([], [])) as session:
+        args = parser.parse_args(["--robot", "panda", "--robot-base", "auto"])
+        bridge = RobotBridge(session, args)
+        assert bridge.robot is None  # waits for a goal set and a hand
+        bridge.pending_goals = (GOALS, POSITIONS)
+        bridge._place(np.array([0.0, 0.25, 0.1]))
+        assert bridge.robot is not None and bridge.behaviour is not None and bridge.pending_goals is None
+        assert bridge.robot.workspace.contains(POSITIONS + [0.0, 0.0, 0.05]).all()  # above each goal, over the floor
+        args = parser.parse_args(["--robot", "panda", "--robot-base", "auto"])
+        far = RobotBridge(session, args)
+        far.pending_goals = (GOALS, POSITIONS * 4)
+        with pytest.raises(PlacementError):
+            far._place(np.array([0.0, 0.25, 0.1]))
+        bridge.close()
+        far.close()
