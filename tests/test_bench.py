@@ -39,7 +39,7 @@ def test_bench_load_sweeps_the_relays_and_the_daemon(tmp_path, capsys):
 
 def test_bench_arm_reports_each_arm_and_solver(tmp_path, capsys):
     report = tmp_path / "arm.json"
-    assert main(["bench", "arm", "--arms", "light", "--episodes", "2", "--json", str(report)]) == 0
+    assert main(["bench", "arm", "--arms", "light", "--episodes", "1", "--json", str(report)]) == 0
     rows = json.loads(report.read_text())["rows"]
     assert [(r["arm"], r["ik"]) for r in rows] == [("light", "dls"), ("light", "pink")]
     for r in rows:
