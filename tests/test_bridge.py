@@ -68,7 +68,8 @@ def wait_for(condition, timeout: float, what: str) -> None:
 def bridge_process(tmp_path: Path):
     socket = f"unixsock-stream/{tmp_path / 'bridge.sock'}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "intentd.tools.cli", "sim", "robot", "--listen", socket, "--subject", SUBJECT,
+        # the light arm: this test is about the bridge over Zenoh (the real arms: test_arms, test_demo)
+        [sys.executable, "-m", "intentd.tools.cli", "sim", "robot", "--robot", "light", "--listen", socket, "--subject", SUBJECT,
          "--duration", "30", "--record", str(tmp_path / "robot.rrd"), "--summary", str(tmp_path / "summary.json")],
         stderr=subprocess.PIPE, text=True,
     )

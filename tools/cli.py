@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("intentd.sim_bridge.view", "record the daemon's topics into a rerun recording"),
     "record": ("intentd.tools.record", "record every key under a prefix into an MCAP file"),
     "replay": ("intentd.tools.replay", "republish a recording's inputs with their original timing"),
+    "install-service": ("intentd.tools.install_service", "write the systemd unit for this environment's Python"),
     "demo": ("intentd.tools.demo", "the closed loop live: daemon, robot, human and a rerun recording (--offline: the offline main job)"),
 }
 
@@ -33,6 +34,7 @@ NESTED: dict[str, dict[str, tuple[str, str]]] = {
         "e2e": ("intentd.tools.bench_zenoh", "sample-to-prediction latency against a bare Zenoh relay"),
         "load": ("intentd.tools.bench_load", "subjects and goals the daemon sustains at 120 Hz"),
         "grid": ("intentd.tools.bench_grid", "grid MaxEnt value iteration and update cost"),
+        "arm": ("intentd.tools.bench_arm", "handover, IK time and tracking per arm and IK solver"),
     },
     "import": {
         "intent-traj": ("intentd.tools.import_intent_traj", "import the Intent_Traj Kinect pickle"),
