@@ -125,6 +125,30 @@ def plot_reliability(fractions, reliability: dict, ece: list[float], path: Path,
     return _save(fig, path)
 
 
+def plot_prequential(fractions, summaries: dict[str, list[dict]], path: Path, at: float = 0.4) -> Path:
+    """Accuracy at fraction ``at`` against the reaches a person had taught before (the
+    prequential rows), with adaptation (solid) and without it on the same reaches (dashed)."""
+    f = int(np.argmin(np.abs(np.asarray(fractions) - at)))
+    fig = Figure(figsize=(6.0, 3.8))
+    ax = fig.add_subplot()
+    for i, (name, rows) in enumerate(summaries.items()):
+        labels = [f"{r['seen'][0]}" if r["seen"][1] == r["seen"][0] + 1 else
+                  (f"{r['seen'][0]}-{r['seen'][1] - 1}" if r["seen"][1] is not None else f"{r['seen'][0]}+") for r in rows]
+        x = np.arange(len(rows))
+        ax.plot(x, [100 * r["accuracy"][f] for r in rows], "o-", color=f"C{i % 10}", label=f"{name}, adapted")
+        ax.plot(x, [100 * r["accuracy_static"][f] for r in rows], "s--", color=f"C{i % 10}", alpha=0.6,
+                label=f"{name}, as trained")
+        ax.set_xticks(x, labels)
+    ax.set_xlabel("reaches the person had completed before")
+    ax.set_ylabel(f"accuracy at {round(100 * fractions[f])}% of the reach (%)")
+    ax.set_ylim(0, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Online adaptation, prequential (each reach predicted before it teaches)", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def write_all(result, test: Dataset, episode_id: str, directory: Path) -> dict[str, Path]:
     """The evaluation's plots into ``directory``; returns {title: path}."""
     directory = Path(directory)
@@ -156,6 +180,12 @@ def write_all(result, test: Dataset, episode_id: str, directory: Path) -> dict[s
             fractions, reliability_json(scores), scores.measures["ece"], directory / f"reliability_{safe_name}.png",
             title=f"{name}: reliability of the MAP goal",
         )
+    adapted = {n: s.prequential for n, s in result.scores.items() if s.prequential is not None}
+    if adapted:
+        from intentd.tools.prequential import summary
+
+        written["Online adaptation (prequential)"] = plot_prequential(
+            fractions, {n: summary(r, fractions) for n, r in adapted.items()}, directory / "prequential.png")
     posteriors = {n: s.posteriors[episode_id] for n, s in result.scores.items() if episode_id in s.posteriors}
     if posteriors:
         episode = next(e for e in test.episodes if e.episode == episode_id)
