@@ -208,6 +208,12 @@ METHODS: dict[str, Method] = {
             "inverse LQR, goal likelihood from the trajectory optimum (Gaurav Thm 3.2, 4.3)",
         ),
         Method(
+            "goal_likelihood@seed",
+            _inverse_lqr("both", hypotheses=12, speed_range=1.0, tail="hold", temperature=1.0),
+            "the goal-likelihood recipe before person transfer: 12 hypotheses over the training range, "
+            "hypotheses die past their length, no tempering",
+        ),
+        Method(
             "goal_likelihood@stationary",
             _inverse_lqr("both", horizon_mode="stationary"),
             "goal likelihood served with the horizon-free DARE policy",
@@ -435,8 +441,11 @@ def evaluate(
     keep_posteriors: tuple[str, ...] = (),
     log: Callable[[str], None] = lambda line: None,
     prequential: bool = False,
+    ablate: bool = False,
 ) -> Evaluation:
     """Fit each method on ``train_episodes`` (and ``valid_episodes``) and score it on ``test_episodes``;
+    with ``ablate``, also each inverse-LQR model re-served with one run-time lever undone
+    (``ablations``);
     with ``prequential``, also replay each test person's reaches in order with online adaptation
     (``tools.prequential``) for the methods that adapt."""
     registry = METHODS if registry is None else registry
@@ -486,6 +495,11 @@ def evaluate(
             log(f"eval: {name}: FAILED: {result.failed[name]}")
             continue
         scores.fit_seconds = fit_seconds
+        if ablate and hasattr(predictor, "evidence"):
+            for variant, settings in ablations(predictor).items():
+                label = f"{name}~{variant}"
+                result.scores[label] = score_method(label, settings, test, test_episodes, fractions)
+                log(f"eval: {label}: the fitted {name} re-served without one lever")
         if prequential and hasattr(predictor, "expected_duration"):
             from intentd.tools.prequential import prequential as replay
 
@@ -638,6 +652,7 @@ def cross_validate(
     keep_posteriors: tuple[str, ...] = (),
     log: Callable[[str], None] = lambda line: None,
     prequential: bool = False,
+    ablate: bool = False,
 ) -> Evaluation:
     """Person-held-out evaluation: for each fold of subjects (``subject_folds``) fit every method on
     the other subjects (one of them held out for validation: ``validation_subjects``) and score it
@@ -655,8 +670,23 @@ def cross_validate(
         cv.valid_subjects.append(valid_subjects)
         cv.evaluations.append(evaluate(dataset, train, dataset, test, methods, fractions, seed, valid,
                                        registry=registry, keep_posteriors=keep_posteriors, log=log,
-                                       prequential=prequential))
+                                       prequential=prequential, ablate=ablate))
     return combine_folds(cv, dataset)
+
+
+def ablations(predictor) -> dict:
+    """The fitted inverse-LQR model with one run-time lever of person transfer undone at a time
+    (the same parameters, so the difference is that lever's alone): no evidence temperature, and
+    the seed's tail (hypotheses die past their length)."""
+    from intentd.daemon.model.posterior import Evidence
+
+    ev = predictor.evidence
+    out = {}
+    if ev.temperature != 1.0:
+        out["no_temperature"] = predictor.with_settings(evidence=Evidence(temperature=1.0, tail=ev.tail))
+    if ev.tail != "hold":
+        out["hold_tail"] = predictor.with_settings(evidence=Evidence(temperature=ev.temperature, tail="hold"))
+    return out
 
 
 def check_fractions(fractions) -> np.ndarray:
@@ -840,6 +870,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prequential", action="store_true",
                         help="also replay each test person's reaches in time order with online adaptation "
                         "(predict each, then adapt on it): accuracy against reaches seen")
+    parser.add_argument("--ablate", action="store_true",
+                        help="also score each fitted inverse-LQR model with one run-time lever undone "
+                        "(NAME~no_temperature, NAME~hold_tail)")
     parser.add_argument("--json", metavar="OUT.json", help="write the measures as JSON")
     parser.add_argument("--report", metavar="OUT.md", help="write the Markdown report")
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into this directory")
@@ -908,13 +941,13 @@ def run(args) -> int:
     if args.cv:
         log(f"eval: {train.name}: person-held-out folds over {len({e.subject for e in test_episodes})} subjects")
         result = cross_validate(train, methods, fractions, args.seed, args.folds, keep_posteriors=(plot_episode,), log=log,
-                                prequential=args.prequential)
+                                prequential=args.prequential, ablate=args.ablate)
     else:
         log(f"eval: train {train.name} ({len(train_episodes)} train + {len(valid_episodes)} valid episodes), "
             f"test {test.name} ({len(test_episodes)} episodes)")
         result = evaluate(
             train, train_episodes, test, test_episodes, methods, fractions, args.seed, valid_episodes,
-            keep_posteriors=(plot_episode,), log=log, prequential=args.prequential,
+            keep_posteriors=(plot_episode,), log=log, prequential=args.prequential, ablate=args.ablate,
         )
     plots: dict[str, str] = {}
     if args.plots and result.scores:
