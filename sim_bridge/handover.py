@@ -9,6 +9,17 @@ trajectory for takeover and delivers the block to the predicted target by the us
   is the earliest ``k`` with ``now + r_k + margin <= t_k``: the first place the robot can be
   waiting before the hand arrives. If there is none, the reachable point the hand reaches last
   (where the reach ends) is taken and the plan is marked late.
+* **Takeover rule** (``HandoverConfig.rule``). ``"mean"`` (the default): the path is the MAP goal's
+  mean and the robot plans once the MAP probability reaches ``threshold``. ``"spread"``: the
+  prediction's calibrated covariances are used instead of the threshold: a point ``f_k`` of the MAP
+  goal's mean path qualifies when the robot's capture ball covers the predicted hand there,
+  ``P(||X_k - f_k|| <= capture_radius) >= confidence`` with ``X_k`` the forecast mixture
+  ``sum_g P(g) Normal(m_gk, C_gk)`` (:func:`capture_probability`, Monte Carlo with fixed draws);
+  the takeover point is the earliest qualifying point the robot reaches ``margin`` before the
+  hand (else the qualifying reachable point the hand reaches last, marked late; no plan while no
+  point qualifies). Goal uncertainty is inside the mixture, so no separate threshold is needed:
+  a point far from every other goal's path is covered with at most about P(MAP). Every new
+  prediction re-plans by the same rules.
 * **Re-planning** (:func:`needs_replan`, pure), on a new confident prediction: when the MAP goal
   switches, or the current takeover point is more than ``replan_tolerance`` from the newly
   predicted path (it has moved off the path), or the plan has become late while the new choice is
@@ -57,6 +68,7 @@ class HandoverPrediction:
     means: np.ndarray  # (G, S, 3)
     dt: float
     mixture: np.ndarray | None = None  # (S, 3)
+    cov: np.ndarray | None = None  # (G, S, 3, 3) calibrated position covariances, for rule "spread"
 
     def __post_init__(self) -> None:
         p = np.asarray(self.probabilities, dtype=float)
@@ -70,6 +82,11 @@ class HandoverPrediction:
             raise ValueError(f"probabilities must be non-negative and sum to one (sum {p.sum():.6g})")
         if not self.dt > 0:
             raise ValueError(f"forecast dt must be positive, got {self.dt}")
+        if self.cov is not None:
+            cov = np.asarray(self.cov, dtype=float)
+            if cov.shape != means.shape + (3,) or not np.all(np.isfinite(cov)):
+                raise ValueError(f"covariances must be finite with shape {means.shape + (3,)}, got {cov.shape}")
+            object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "probabilities", p)
         object.__setattr__(self, "means", means)
 
@@ -100,24 +117,29 @@ class TakeoverChoice:
 
 
 def choose_takeover(
-    path: np.ndarray, hand_times: np.ndarray, robot_times: np.ndarray, margin: float
+    path: np.ndarray, hand_times: np.ndarray, robot_times: np.ndarray, margin: float,
+    admissible: np.ndarray | None = None,
 ) -> TakeoverChoice | None:
     """The earliest path point the robot reaches ``margin`` before the hand (pure, vectorised).
 
     ``path`` (S, 3), ``hand_times`` (S,) absolute, ``robot_times`` (S,) absolute (inf when
     unreachable). Falls back to the reachable point the hand reaches last (``on_time=False``);
-    returns None when no point is reachable.
+    returns None when no point is reachable. ``admissible`` (S,) bool, when given, restricts the
+    choice (fallback included) to those points (the spread rule's covered points).
     """
     path = np.asarray(path, dtype=float)
     hand_times = np.asarray(hand_times, dtype=float)
     robot_times = np.asarray(robot_times, dtype=float)
     if path.ndim != 2 or path.shape[1] != 3 or hand_times.shape != (len(path),) or robot_times.shape != hand_times.shape:
         raise ValueError(f"shapes disagree: path {path.shape}, hand {hand_times.shape}, robot {robot_times.shape}")
-    on_time = robot_times + margin <= hand_times
+    allowed = np.ones(len(path), dtype=bool) if admissible is None else np.asarray(admissible, dtype=bool)
+    if allowed.shape != hand_times.shape:
+        raise ValueError(f"admissible has shape {allowed.shape}, expected {hand_times.shape}")
+    on_time = (robot_times + margin <= hand_times) & allowed
     if np.any(on_time):
         k = int(np.argmax(on_time))
     else:
-        reachable = np.flatnonzero(np.isfinite(robot_times))
+        reachable = np.flatnonzero(np.isfinite(robot_times) & allowed)
         if reachable.size == 0:
             return None
         k = int(reachable[-1])
@@ -128,6 +150,27 @@ def choose_takeover(
         robot_time=float(robot_times[k]),
         on_time=bool(on_time[k]),
     )
+
+
+#: Standard normal draws of :func:`capture_probability` (fixed: the same prediction, the same plan).
+CAPTURE_DRAWS = np.random.default_rng(20191103).standard_normal((256, 3))
+
+
+def capture_probability(weights: np.ndarray, means: np.ndarray, cov: np.ndarray, centres: np.ndarray,
+                        radius: float) -> np.ndarray:
+    """Per forecast step k, ``P(||X_k - c_k|| <= radius)`` for ``X_k ~ sum_g w_g Normal(m_gk, C_gk)``.
+
+    ``weights`` (G,), ``means`` (G, S, 3), ``cov`` (G, S, 3, 3), ``centres`` (S, 3) -> (S,). Each
+    Gaussian's probability of the ball is the share of ``CAPTURE_DRAWS`` mapped through its Cholesky
+    factor (a tiny jitter keeps a zero covariance, the current position, factorisable).
+    """
+    weights = np.asarray(weights, dtype=float)
+    means, cov, centres = (np.asarray(a, dtype=float) for a in (means, cov, centres))
+    L = np.linalg.cholesky(cov + 1e-12 * np.eye(3))
+    offset = means - centres[None]  # (G, S, 3)
+    points = offset[:, :, None, :] + np.einsum("gsab,nb->gsna", L, CAPTURE_DRAWS)  # (G, S, N, 3)
+    inside = np.mean(np.sum(points * points, axis=-1) <= radius * radius, axis=-1)  # (G, S)
+    return weights @ inside
 
 
 def distance_to_path(point: np.ndarray, path: np.ndarray) -> float:
@@ -162,9 +205,14 @@ def needs_replan(
     return (not current.on_time) and new.on_time and float(np.linalg.norm(new.point - current.point)) > tolerance
 
 
+TAKEOVER_RULES = ("mean", "spread")
+
+
 @dataclass
 class HandoverConfig:
-    threshold: float = 0.8  # MAP probability that starts the approach
+    threshold: float = 0.8  # MAP probability that starts the approach (rule "mean")
+    rule: str = "mean"  # takeover rule (module docstring): "mean" or "spread"
+    confidence: float = 0.8  # rule "spread": probability the capture ball must cover the hand
     margin: float = 0.15  # s the robot should be waiting before the hand arrives
     replan_tolerance: float = 0.03  # m
     capture_radius: float = 0.05  # m, hand to gripper
@@ -205,6 +253,11 @@ class HandoverBehaviour:
     ) -> None:
         if mode not in ("predict", "wait"):
             raise ValueError(f"mode must be 'predict' or 'wait', got {mode!r}")
+        checked = config or HandoverConfig()
+        if checked.rule not in TAKEOVER_RULES:
+            raise ValueError(f"takeover rule must be one of {TAKEOVER_RULES}, got {checked.rule!r}")
+        if not 0 < checked.confidence < 1:
+            raise ValueError(f"confidence must lie in (0, 1), got {checked.confidence}")
         self.robot = robot
         self.config = config or HandoverConfig()
         self.mode = mode
@@ -265,11 +318,19 @@ class HandoverBehaviour:
         g = prediction.map_index
         path = prediction.means[g]
         robot_times = now + np.asarray(self.robot.time_to_reach(path))
-        choice = choose_takeover(path, prediction.forecast_times(), robot_times, self.config.margin)
+        admissible = None
+        if self.config.rule == "spread":
+            covered = capture_probability(prediction.probabilities, prediction.means, prediction.cov, path,
+                                          self.config.capture_radius)
+            admissible = covered >= self.config.confidence
+        choice = choose_takeover(path, prediction.forecast_times(), robot_times, self.config.margin, admissible)
         return prediction.goal_ids[g], choice, path
 
     def _consider(self, prediction: HandoverPrediction, now: float) -> None:
-        if prediction.confidence < self.config.threshold:
+        if self.config.rule == "spread":
+            if prediction.cov is None:
+                return  # no spread to plan on: nothing new to go by
+        elif prediction.confidence < self.config.threshold:
             return
         goal, choice, path = self._plan_from(prediction, now)
         if choice is None:
@@ -423,13 +484,16 @@ PredictionSource = Callable[[int, float, np.ndarray], HandoverPrediction | None]
 
 
 def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.ndarray,
-                           forecast_steps: int = 45) -> PredictionSource:
+                           forecast_steps: int = 45,
+                           spread: Callable[[np.ndarray], np.ndarray] | None = None) -> PredictionSource:
     """Causal predictions from an inverse-LQR predictor, made the way the daemon makes them.
 
     Per hand sample: ``track.push(t, p)`` gives the model-grid states due, each goes to
     ``posterior.update`` (the per-goal likelihood terms of Gaurav eq. 12, fused by Bayes as in Mitra
     eq. 2), then ``posterior.forecast`` gives the per-goal mean paths (row 0 the current position)
-    at the time of the newest grid state. A new source starts a new reach.
+    at the time of the newest grid state. A new source starts a new reach. With ``spread`` the
+    predictions carry covariances: ``spread`` maps the model's (G, S, 3, 3) forecast covariance to
+    the calibrated one the spread rule plans on.
     """
     track = model.new_track()
     posterior = model.new_posterior(np.asarray(goal_positions, dtype=float))
@@ -441,9 +505,10 @@ def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.nd
             posterior.update(x)
         if not states or posterior.steps < 2:
             return None
-        fc = posterior.forecast(steps=forecast_steps)
+        fc = posterior.forecast(steps=forecast_steps, with_cov=spread is not None)
         return HandoverPrediction(t=float(states[-1][0]), goal_ids=ids, probabilities=posterior.probabilities,
-                                  means=fc.means, dt=float(model.dt), mixture=fc.mixture)
+                                  means=fc.means, dt=float(model.dt), mixture=fc.mixture,
+                                  cov=None if spread is None else spread(fc.cov))
 
     return source
 

@@ -310,6 +310,7 @@ def summarise(rows: list[dict], got: Collected, status: msgs.Status | None, with
             "median_takeover_s": median([r["simulated_takeover_s"] for r in rows
                                          if r.get("simulated_takeover_s") is not None]),
         },
+        "takeover_rules": takeover_rules(rows),
         "latency_us": {
             "status": None if status is None else {k: float(v) for k, v in status.latency_us.items()},
             "proc_us": percentiles(proc),
@@ -324,15 +325,39 @@ def summarise(rows: list[dict], got: Collected, status: msgs.Status | None, with
     return summary
 
 
+def takeover_rules(rows: list[dict]) -> dict | None:
+    """The mean-path rule against the spread rule on the same simulated reaches: median takeover
+    time (s from onset, over the reaches handed over), missed handovers (no takeover) and wrong
+    deliveries (handed over, not delivered to the true goal). None unless both were simulated."""
+    if not any("spread_takeover_s" in r for r in rows):
+        return None
+    out = {"how": "both rules simulated in-process on the same reaches with the same model, hand only"}
+    for rule, prefix in (("mean", "simulated"), ("spread", "spread")):
+        times = [r[f"{prefix}_takeover_s"] for r in rows if r.get(f"{prefix}_takeover_s") is not None]
+        out[rule] = {
+            "median_takeover_s": float(np.median(times)) if times else None,
+            "missed": sum(r.get(f"{prefix}_takeover_s") is None for r in rows),
+            "wrong_deliveries": sum(r.get(f"{prefix}_takeover_s") is not None
+                                    and not r.get(f"{prefix}_correct_delivery") for r in rows),
+            "episodes": len(rows),
+        }
+    return out
+
+
 def simulated_takeovers(episodes: list[Episode], dataset: Dataset, config: HandoverConfig, control_rate: float,
-                        model=None) -> list[dict]:
+                        model=None, spread=None) -> list[dict]:
     """Takeover times (s from onset, None without one) of simulated runs on each recorded reach.
 
     ``baseline_takeover_s``: the waiting baseline. ``simulated_takeover_s`` (when ``model`` is
     given): the predictive behaviour fed by ``model`` in-process, hand only
-    (:func:`intentd.sim_bridge.handover.predictions_from_model`), a check on the live loop.
+    (:func:`intentd.sim_bridge.handover.predictions_from_model`), a check on the live loop; with
+    ``simulated_correct_delivery``. With ``spread`` (the calibration of the forecast covariance)
+    also ``spread_takeover_s`` and ``spread_correct_delivery``: the same reach under the spread
+    takeover rule (``HandoverConfig.rule = "spread"``), everything else equal.
     Same arm, same handover settings, simulated time.
     """
+    from dataclasses import replace
+
     from intentd.sim_bridge.handover import predictions_from_model, run_episode
     from intentd.sim_bridge.robot import Robot
 
@@ -344,10 +369,33 @@ def simulated_takeovers(episodes: list[Episode], dataset: Dataset, config: Hando
                                                   mode="wait", config=config).handover_time}
         if model is not None:
             source = predictions_from_model(model, goals.ids, goals.positions)
-            row["simulated_takeover_s"] = run_episode(robot, e.t, e.hand, goals.ids, goals.positions, e.goal,
-                                                      mode="predict", predictions=source, config=config).handover_time
+            run = run_episode(robot, e.t, e.hand, goals.ids, goals.positions, e.goal, mode="predict",
+                              predictions=source, config=config)
+            row["simulated_takeover_s"], row["simulated_correct_delivery"] = run.handover_time, run.correct_delivery
+        if model is not None and spread is not None:
+            source = predictions_from_model(model, goals.ids, goals.positions, spread=spread)
+            run = run_episode(robot, e.t, e.hand, goals.ids, goals.positions, e.goal, mode="predict",
+                              predictions=source, config=replace(config, rule="spread"))
+            row["spread_takeover_s"], row["spread_correct_delivery"] = run.handover_time, run.correct_delivery
         out.append(row)
     return out
+
+
+def spread_calibration(model, dataset: Dataset, replayed: list[Episode]):
+    """The spread rule's calibration of ``model``'s forecast covariance
+    (:func:`intentd.tools.forecast_eval.fit_model_spread`), fitted on the dataset's ``valid``
+    episodes (``train`` when there are none) that are not replayed: (spread function, description),
+    or (None, None) when no such episode exists."""
+    from intentd.tools import forecast_eval
+
+    ids = {e.episode for e in replayed}
+    for split in ("valid", "train"):
+        pool = [e for e in dataset.split(split) if e.episode not in ids]
+        if pool:
+            scale = forecast_eval.fit_model_spread(model, dataset, pool)
+            return forecast_eval.spread_function(scale), {"split": split, "episodes": len(pool),
+                                                          "scale": scale.tolist()}
+    return None, None
 
 
 def format_summary(s: dict) -> str:
@@ -374,6 +422,17 @@ def format_summary(s: dict) -> str:
     if sim is not None:
         lines.append(f"predictive robot, simulated   success {num(100 * sim['success_rate'], '{:.1f}', ' %')}, "
                      f"median takeover {num(sim['median_takeover_s'], unit=' s')} (same model in-process, hand only)")
+    rules = s.get("takeover_rules")
+    if rules is not None:
+        m, sp = rules["mean"], rules["spread"]
+        conf = rules.get("confidence")
+        lines += [
+            f"takeover rule (simulated)     {'mean path, P(MAP) >= ' + format(rules.get('threshold', 0.8), 'g'):26s}"
+            f"spread, capture >= {conf if conf is None else format(conf, 'g')}",
+            f"  median takeover             {num(m['median_takeover_s'], unit=' s'):26s}{num(sp['median_takeover_s'], unit=' s')}",
+            f"  missed handovers            {m['missed']:<26d}{sp['missed']}",
+            f"  wrong deliveries            {m['wrong_deliveries']:<26d}{sp['wrong_deliveries']}",
+        ]
     st, pr = lat["status"], lat["proc_us"]
     lines.append("daemon latency (status)       " + (
         "n/a" if st is None else f"p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us, max {st['max']:.0f} us"))
@@ -592,18 +651,24 @@ def run(args: argparse.Namespace) -> int:
             child.stop()
         topics.poll()
 
-        simulated = None
+        simulated = calibration = None
         if not args.no_baseline:
             from intentd.daemon.model.loader import load_model
 
             _progress("simulating the waiting baseline (and the predictive robot) on the same reaches")
             model = load_model(args.model)
-            simulated = simulated_takeovers(episodes, dataset, config, ROBOT_RATE_HZ,
-                                            model if getattr(model, "kind", "") == "inverse-lqr" else None)
+            model = model if getattr(model, "kind", "") == "inverse-lqr" else None
+            spread, calibration = (None, None) if model is None else spread_calibration(model, dataset, episodes)
+            if calibration is not None:
+                _progress(f"forecast spread calibrated on {calibration['episodes']} {calibration['split']} episodes")
+            simulated = simulated_takeovers(episodes, dataset, config, ROBOT_RATE_HZ, model, spread)
         rows = score_episodes(episodes, dataset, got, config, simulated)
         for i, row in enumerate(rows, 1):
             _progress(_episode_line(i, row))
         summary = summarise(rows, got, status, with_baseline=simulated is not None)
+        if summary.get("takeover_rules") is not None:
+            summary["takeover_rules"].update(threshold=config.threshold, confidence=config.confidence,
+                                             calibration=calibration)
         summary.update(source=source, model=args.model or "shipped default (daemon/data/handover-inverse-lqr.json)",
                        speed=args.speed, rrd=str(args.rrd), prefix=prefix,
                        children={c.name: c.pid for c in children}, wall_s=time.perf_counter() - wall0)

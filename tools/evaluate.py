@@ -30,7 +30,7 @@ import numpy as np
 
 from intentd.daemon.model.predictor import GoalPredictor
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
-from intentd.tools import metrics
+from intentd.tools import forecast_eval, metrics
 from intentd.tools.baselines import BASELINES, fuse_prior
 
 DEFAULT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -238,6 +238,7 @@ class Evaluation:
     scores: dict[str, MethodScores] = field(default_factory=dict)
     unavailable: dict[str, str] = field(default_factory=dict)
     failed: dict[str, str] = field(default_factory=dict)
+    forecast: dict | None = None  # the hand-path forecast block (tools/forecast_eval.py)
 
     def to_json(self) -> dict:
         """The JSON document of ``intentd eval --json`` (NaN written as null)."""
@@ -259,6 +260,8 @@ class Evaluation:
             "unavailable": dict(self.unavailable),
             "failed": dict(self.failed),
         }
+        if self.forecast is not None:
+            doc["forecast"] = self.forecast
         return _json_safe(doc)
 
 
@@ -381,6 +384,7 @@ def evaluate(
     registry: dict[str, Method] | None = None,
     keep_posteriors: tuple[str, ...] = (),
     log: Callable[[str], None] = lambda line: None,
+    forecast: bool = True,
 ) -> Evaluation:
     """Fit each method on ``train_episodes`` (and ``valid_episodes``) and score it on ``test_episodes``."""
     registry = METHODS if registry is None else registry
@@ -398,6 +402,7 @@ def evaluate(
                         [e.episode for e in test_episodes])
     has_gaze = all(e.gaze_t is not None and len(e.gaze_t) > 0 for e in test_episodes)
     fitted: dict[str, GoalPredictor] = {}
+    scored: dict[str, GoalPredictor] = {}
     for name in methods:
         method = registry[name]
         if method.needs_gaze and not has_gaze:
@@ -430,10 +435,16 @@ def evaluate(
             continue
         scores.fit_seconds = fit_seconds
         result.scores[name] = scores
+        scored[name] = predictor
         acc = ", ".join(f"{f:g}: {a:.3f}" for f, a in zip(fractions, scores.measures["accuracy"]))
         log(f"eval: {name}: scored in {scores.predict_seconds:.1f} s; accuracy {acc}")
         if scores.causality_gap > 1e-9:
             log(f"eval: {name}: WARNING posterior rows depend on later samples (max diff {scores.causality_gap:.3g})")
+    if forecast:
+        result.forecast = forecast_eval.evaluate_forecasts(
+            scored, train, valid_episodes or list(train_episodes), test, test_episodes,
+            fractions,
+            calibration_source="valid" if valid_episodes else "train", log=log)
     return result
 
 
@@ -525,6 +536,7 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
         ]
     else:
         lines.append("- Every scored method's posterior rows depend only on the samples up to them.")
+    lines += forecast_eval.markdown_section(result.forecast)
     if plots:
         lines += ["", "## Plots", ""]
         lines += [f"![{title}]({path})" for title, path in plots.items()]
@@ -573,6 +585,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into this directory")
     parser.add_argument("--plot-episode", metavar="ID", help="test episode whose posterior is plotted (default: the first)")
     parser.add_argument("--seed", type=int, default=0, help="seed passed to every method's training (default 0)")
+    parser.add_argument("--no-forecast", action="store_true",
+                        help="skip the hand-path forecast scores (displacement errors, spread calibration, baselines)")
 
 
 def _load(args) -> tuple[Dataset, list[Episode], list[Episode], Dataset, list[Episode]]:
@@ -629,13 +643,14 @@ def run(args) -> int:
         f"test {test.name} ({len(test_episodes)} episodes)")
     result = evaluate(
         train, train_episodes, test, test_episodes, methods, fractions, args.seed, valid_episodes,
-        keep_posteriors=(plot_episode,), log=log,
+        keep_posteriors=(plot_episode,), log=log, forecast=not args.no_forecast,
     )
     plots: dict[str, str] = {}
     if args.plots and result.scores:
         from intentd.tools import plots as plotting
 
         written = plotting.write_all(result, test, plot_episode, Path(args.plots))
+        written.update(forecast_eval.write_plot(result.forecast, Path(args.plots)))
         base = Path(args.report).resolve().parent if args.report else Path.cwd()
         plots = {title: _relative(path, base) for title, path in written.items()}
         for path in written.values():

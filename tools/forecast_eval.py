@@ -1,0 +1,602 @@
+"""How good is the hand-path forecast: displacement errors, likelihood and calibration of the
+spread, against the predictors anyone would try first.
+
+Protocol (the same cut as ``intentd eval``'s goal scores): at fraction f of an episode's time a
+method sees the hand samples with t <= t_first + f (t_last - t_first). Its forecast starts at the
+newest model-grid state of that cut, at grid time ``t_0``; step j of the forecast is the hand
+position predicted for ``t_0 + j dt``. The truth there is the recorded hand, linearly
+interpolated. A look-ahead h covers the steps ``j = 1 .. round(h / dt)`` that lie before the
+reach's last sample ("cut at the reach's end"); a query with no such step is left out at that
+look-ahead (late in a short reach the 1 s look-ahead covers what is left of it).
+
+Per query and look-ahead (``e_j = ||prediction_j - truth_j||``, metres):
+
+- **ADE / FDE** of the mixture mean ``sum_g P(g) m_g`` (Trajectron++'s most-likely-free measure):
+  mean of ``e_j`` over the covered steps / ``e_j`` at the last covered step;
+- **minADE / minFDE**: the goal whose mean path has the smallest ADE (best of G, an oracle choice);
+- **MAP ADE / FDE**: the most probable goal's mean path (what the robot plans on today);
+- **NLL**: ``-log sum_g P(g) N(truth_j; m_gj, Sigma_gj)`` averaged over the covered steps (nats,
+  density in m^-3, so negative values are good);
+- **coverage 50 / 90**: the share of (query, step) points whose truth lies inside the mixture's
+  highest-density region of that probability (for a single Gaussian exactly the chi-square
+  ellipsoid; for a mixture the union the density's level set encloses, found by Monte Carlo with
+  a fixed seed). Calibrated means 0.5 and 0.9.
+
+Spread calibration. The inverse-LQR covariance is the maximum-entropy policy's action noise
+propagated through the closed loop (``S <- Acl S Acl^T + B Su B^T``, posterior.py); nothing
+trains it to match people's deviations from the mean path. So the forecast code (not the model)
+fits one scale per look-ahead step on the calibration episodes (the ``valid`` split, other people
+than the test split where the split is by person; else the training episodes):
+``Sigma_gj <- s_j^2 (Sigma_gj + eps^2 I)``, ``s_j`` maximising the mixture likelihood of the
+calibration truths, ``eps = 1 mm`` keeping a zero covariance (time-to-go 0) a proper density.
+Both raw and calibrated figures are reported.
+
+Baselines, from the same smoothed track (``HandTrack`` with the first forecasting method's ``dt``
+and smoothing, so the same ``x = [p, v, a]``):
+
+- **constant velocity** ``p + v tau``; **constant acceleration** ``p + v tau + a tau^2 / 2``;
+- **minimum jerk** to the goal nearest the heading ray (the smallest perpendicular distance among
+  goals ahead; the nearest goal when none is ahead or the hand is still), the quintic from the
+  current ``(p, v, a)`` to ``(g, 0, 0)`` (Flash & Hogan 1985), over the remaining time of a
+  Fitts-like duration ``log T = a + b log D`` fitted on the calibration episodes;
+- each with an isotropic spread ``sigma_j^2 I`` per step, ``sigma_j^2 = mean e_j^2 / 3`` on the
+  calibration episodes (the Gaussian maximum-likelihood fit).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+from scipy.special import logsumexp
+from scipy.stats import chi2
+
+from intentd.daemon.estimation import Smoothing, track_episode
+from intentd.protocol.dataset import Dataset, Episode, GoalSet
+from intentd.tools import metrics
+
+HORIZONS_S = (0.25, 0.5, 1.0)
+FORECAST_FRACTIONS = (0.2, 0.4, 0.6, 0.8)
+COVERAGE_LEVELS = (0.5, 0.9)
+#: Floor added to every model covariance before scaling (m): a zero covariance is no density.
+COVARIANCE_FLOOR_M = 1e-3
+#: Monte Carlo draws per (query, step) for the mixture's highest-density region.
+HPD_SAMPLES = 400
+HPD_SEED = 20190507
+BASELINES = ("constant_velocity", "constant_acceleration", "minimum_jerk")
+DEFAULT_DT = 1.0 / 30.0
+MIN_REMAINING_S = 0.2  # a minimum-jerk path never gets less time than this to reach its goal
+
+
+# ---------------------------------------------------------------------------------------------
+# Queries: the cut episodes and the truth after them
+
+
+@dataclass
+class Query:
+    """One forecast to score: an episode cut at a fraction, the truth after it."""
+
+    episode: Episode
+    goal_positions: np.ndarray  # (G, 3)
+    fraction: int  # index into the fractions scored
+    cut: Episode
+    states: np.ndarray  # (K, 10) grid states of the cut (the same track as the model's)
+    t0: float  # grid time of the newest state, where the forecast starts
+    truth: np.ndarray  # (J, 3) hand at t0 + j dt, j = 1..J
+    covered: np.ndarray  # (J,) bool: step j lies within the reach
+    goalset: GoalSet | None = None
+
+
+def make_queries(dataset: Dataset, episodes: list[Episode], fractions, dt: float, smoothing: Smoothing,
+                 steps: int) -> list[Query]:
+    """The cut of each episode at each fraction (``intentd eval``'s cut) and its future truth."""
+    from intentd.tools.evaluate import cut_episode
+
+    fractions = np.asarray(fractions, dtype=float)
+    out = []
+    for e in episodes:
+        goals = dataset.goals_of(e)
+        rows = metrics.fraction_rows(e.t, fractions)
+        for f, (frac, row) in enumerate(zip(fractions, rows)):
+            t_end = e.t[0] + frac * (e.t[-1] - e.t[0])
+            cut = cut_episode(e, max(t_end, e.t[row]))
+            grid_t, states, _ = track_episode(cut.t, cut.hand, dt, smoothing)
+            if len(states) < 2:
+                continue
+            t0 = float(grid_t[-1])
+            times = t0 + dt * np.arange(1, steps + 1)
+            covered = times <= e.t[-1] + 1e-9
+            truth = np.column_stack([np.interp(times, e.t, e.hand[:, i]) for i in range(3)])
+            out.append(Query(e, goals.positions, f, cut, states, t0, truth, covered, goals))
+    return out
+
+
+@dataclass
+class Prediction:
+    """A forecast: a Gaussian mixture per step. ``weights`` (G,), ``means`` (G, J, 3) at steps
+    1..J, ``cov`` (G, J, 3, 3)."""
+
+    weights: np.ndarray
+    means: np.ndarray
+    cov: np.ndarray
+
+
+# ---------------------------------------------------------------------------------------------
+# The model's forecast
+
+
+def forecaster_of(predictor):
+    """The inverse-LQR model inside a predictor (itself, or the hand model a gaze fusion wraps),
+    or None when the predictor makes no forecast."""
+    for _ in range(3):
+        if predictor is None:
+            return None
+        if hasattr(predictor, "new_posterior") and hasattr(predictor, "lqr"):
+            return predictor
+        predictor = getattr(predictor, "hand_model", None)
+    return None
+
+
+def model_prediction(predictor, query: Query, steps: int) -> Prediction:
+    """The forecast ``GoalPosterior.forecast`` serves at the cut, weighted by the predictor's own
+    posterior there (which includes a gaze prior when the predictor fuses one)."""
+    model = forecaster_of(predictor)
+    goals_positions = query.goal_positions
+    length = max(2, len(query.states)) if model.horizon.mode == "known" else None
+    post = model.new_posterior(goals_positions, length=length)
+    for x in query.states:
+        post.update(x)
+    weights = np.asarray(query_weights(predictor, query), dtype=float)
+    fc = post.forecast(steps=steps, with_cov=True, weights=weights)
+    return Prediction(weights, fc.means[:, 1:], fc.cov[:, 1:])
+
+
+def query_weights(predictor, query: Query) -> np.ndarray:
+    """The posterior row answering the cut's last sample (the goal score of ``intentd eval``)."""
+    return predictor.predict_proba(query.cut, query.goalset)[-1]
+
+
+# ---------------------------------------------------------------------------------------------
+# Baselines
+
+
+def duration_model(dataset: Dataset, episodes: list[Episode]) -> tuple[float, float]:
+    """``log T = a + b log D`` (T the reach's duration in s, D start-to-goal distance in m) by
+    least squares on ``episodes``; (a, b)."""
+    logT, logD = [], []
+    for e in episodes:
+        g = dataset.goals_of(e).positions[dataset.goals_of(e).index(e.goal)]
+        logT.append(math.log(max(float(e.t[-1] - e.t[0]), 1e-3)))
+        logD.append(math.log(max(float(np.linalg.norm(g - e.hand[0])), 1e-3)))
+    if len(logT) < 2 or np.ptp(logD) < 1e-9:
+        return float(np.mean(logT)) if logT else 0.0, 0.0
+    X = np.column_stack([np.ones(len(logD)), logD])
+    (a, b), *_ = np.linalg.lstsq(X, np.asarray(logT), rcond=None)
+    return float(a), float(b)
+
+
+def heading_goal(p: np.ndarray, v: np.ndarray, goals: np.ndarray, min_speed: float = 0.05) -> int:
+    """The goal nearest the heading ray ``p + s v, s > 0`` (perpendicular distance, goals ahead
+    only); the nearest goal when none is ahead or the hand moves slower than ``min_speed``."""
+    rel = goals - p
+    speed = float(np.linalg.norm(v))
+    if speed >= min_speed:
+        u = v / speed
+        along = rel @ u
+        ahead = along > 0
+        if ahead.any():
+            perp = np.linalg.norm(rel - along[:, None] * u, axis=1)
+            return int(np.flatnonzero(ahead)[np.argmin(perp[ahead])])
+    return int(np.argmin(np.linalg.norm(rel, axis=1)))
+
+
+def minimum_jerk(p0, v0, a0, goal, T: float, taus: np.ndarray) -> np.ndarray:
+    """Positions at ``taus`` (J,) of the quintic from ``(p0, v0, a0)`` to ``(goal, 0, 0)`` in time
+    ``T`` (the minimum-jerk path with these boundary conditions; Flash & Hogan 1985), held at the
+    goal after T. Returns (J, 3)."""
+    p0, v0, a0, goal = (np.asarray(x, dtype=float) for x in (p0, v0, a0, goal))
+    c0, c1, c2 = p0, v0, a0 / 2.0
+    A = np.array([[T ** 3, T ** 4, T ** 5], [3 * T ** 2, 4 * T ** 3, 5 * T ** 4], [6 * T, 12 * T ** 2, 20 * T ** 3]])
+    rhs = np.stack([goal - (c0 + c1 * T + c2 * T ** 2), -(c1 + 2 * c2 * T), -2 * c2])  # (3, 3 axes)
+    c3, c4, c5 = np.linalg.solve(A, rhs)
+    s = np.minimum(np.asarray(taus, dtype=float), T)[:, None]
+    return c0 + c1 * s + c2 * s ** 2 + c3 * s ** 3 + c4 * s ** 4 + c5 * s ** 5
+
+
+def baseline_paths(query: Query, dt: float, steps: int, duration: tuple[float, float]) -> dict[str, np.ndarray]:
+    """(J, 3) mean path of each baseline from the cut's newest state."""
+    x = query.states[-1]
+    p, v, a = x[0:3], x[3:6], x[6:9]
+    taus = dt * np.arange(1, steps + 1)[:, None]
+    g = heading_goal(p, v, query.goal_positions)
+    e = query.episode
+    start = query.states[0][0:3]
+    total = math.exp(duration[0] + duration[1] * math.log(max(float(np.linalg.norm(query.goal_positions[g] - start)), 1e-3)))
+    remaining = max(total - (query.t0 - float(e.t[0])), MIN_REMAINING_S)
+    return {
+        "constant_velocity": p + v * taus,
+        "constant_acceleration": p + v * taus + 0.5 * a * taus ** 2,
+        "minimum_jerk": minimum_jerk(p, v, a, query.goal_positions[g], remaining, taus[:, 0]),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Scores
+
+
+def mixture_logpdf(y: np.ndarray, weights: np.ndarray, means: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """``log sum_g w_g N(y_j; m_gj, C_gj)`` per step: y (J, 3), weights (G,), means (G, J, 3),
+    cov (G, J, 3, 3) -> (J,)."""
+    L = np.linalg.cholesky(cov)
+    r = np.linalg.solve(L, (y[None] - means)[..., None])[..., 0]  # (G, J, 3)
+    maha = np.sum(r * r, axis=-1)
+    logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+    with np.errstate(divide="ignore"):
+        logw = np.log(weights)[:, None]
+    return logsumexp(logw - 0.5 * (maha + logdet + 3 * math.log(2 * math.pi)), axis=0)
+
+
+_HPD_NORMALS = np.random.default_rng(HPD_SEED).standard_normal((HPD_SAMPLES, 3))
+_HPD_U = (np.arange(HPD_SAMPLES) + 0.5) / HPD_SAMPLES
+
+
+def hpd_level(y: np.ndarray, weights: np.ndarray, means: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Per step, the probability mass of the mixture's region denser than at ``y``: the truth lies
+    in the highest-density region of level alpha iff this is <= alpha. A single dominant goal
+    (weight > 0.999) is a Gaussian: the chi-square(3) CDF of the Mahalanobis distance. Otherwise
+    Monte Carlo with fixed draws (components by systematic resampling of the weights)."""
+    k = int(np.argmax(weights))
+    if weights[k] > 0.999:
+        L = np.linalg.cholesky(cov[k])
+        r = np.linalg.solve(L, (y - means[k])[..., None])[..., 0]
+        return chi2.cdf(np.sum(r * r, axis=-1), df=3)
+    comps = np.minimum(np.searchsorted(np.cumsum(weights / weights.sum()), _HPD_U), len(weights) - 1)
+    L = np.linalg.cholesky(cov)  # (G, J, 3, 3)
+    draws = means[comps] + np.einsum("njab,nb->nja", L[comps], _HPD_NORMALS)  # (N, J, 3)
+    dens_y = mixture_logpdf(y, weights, means, cov)
+    out = np.empty(len(y))
+    for j in range(len(y)):
+        dens = mixture_logpdf(draws[:, j], weights, np.repeat(means[:, j:j + 1], HPD_SAMPLES, axis=1),
+                              np.repeat(cov[:, j:j + 1], HPD_SAMPLES, axis=1))
+        out[j] = float(np.mean(dens > dens_y[j]))
+    return out
+
+
+def calibrated(cov: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """``s_j^2 (C + eps^2 I)`` per step (module docstring); cov (G, J, 3, 3), scale (J,)."""
+    return (scale ** 2)[None, :, None, None] * (cov + COVARIANCE_FLOOR_M ** 2 * np.eye(3))
+
+
+def fit_spread_scale(queries: list[Query], predictions: list[Prediction], steps: int) -> np.ndarray:
+    """Per step j, the ``s_j`` maximising the calibration truths' mixture likelihood (a step no
+    calibration query covers takes the nearest fitted step's; 1 when none is fitted). Scaling a covariance by ``s^2`` divides the Mahalanobis
+    term by ``s^2`` and adds ``6 log s`` to the log-determinant, so each component's two terms are
+    computed once and the scalar search is over arrays."""
+    scale = np.full(steps, np.nan)
+    floor = COVARIANCE_FLOOR_M ** 2 * np.eye(3)
+    for j in range(steps):
+        rows = [(np.log(np.maximum(p.weights, 1e-300)), *_maha_logdet(q.truth[j], p.means[:, j], p.cov[:, j] + floor))
+                for q, p in zip(queries, predictions) if q.covered[j]]
+        if not rows:
+            continue
+        G = max(len(r[0]) for r in rows)
+        logw, maha, logdet = (np.full((len(rows), G), fill) for fill in (-np.inf, 0.0, 0.0))
+        for i, (w, m, d) in enumerate(rows):
+            logw[i, :len(w)], maha[i, :len(w)], logdet[i, :len(w)] = w, m, d
+
+        def nll(log_s: float) -> float:
+            terms = logw - 0.5 * (maha * math.exp(-2 * log_s) + logdet + 6 * log_s + 3 * math.log(2 * math.pi))
+            return -float(np.sum(logsumexp(terms, axis=1)))
+
+        scale[j] = math.exp(minimize_scalar(nll, bounds=(math.log(1e-3), math.log(1e3)), method="bounded",
+                                            options={"xatol": 1e-4}).x)
+    return _fill_nearest(scale, 1.0)
+
+
+def _fill_nearest(values: np.ndarray, default: float) -> np.ndarray:
+    """NaN entries take the nearest fitted entry's value (``default`` when nothing is fitted)."""
+    fitted = np.flatnonzero(~np.isnan(values))
+    if fitted.size == 0:
+        return np.full(len(values), default)
+    nearest = fitted[np.argmin(np.abs(np.arange(len(values))[:, None] - fitted[None, :]), axis=1)]
+    return values[nearest]
+
+
+def _maha_logdet(y: np.ndarray, means: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Squared Mahalanobis distance of ``y`` (3,) and log-determinant per component: means (G, 3),
+    cov (G, 3, 3) -> (G,), (G,)."""
+    L = np.linalg.cholesky(cov)
+    r = np.linalg.solve(L, (y[None] - means)[..., None])[..., 0]
+    return np.sum(r * r, axis=-1), 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+
+
+def fit_model_spread(predictor, dataset: Dataset, episodes: list[Episode], fractions=FORECAST_FRACTIONS) -> np.ndarray:
+    """The per-step spread scale of ``predictor``'s forecast fitted on ``episodes`` (1 s of steps)."""
+    model = forecaster_of(predictor)
+    if model is None:
+        raise ValueError(f"{getattr(predictor, 'kind', predictor)!r} makes no forecast")
+    steps = max(horizon_steps(float(model.dt)))
+    queries = make_queries(dataset, episodes, fractions, float(model.dt), model.smoothing, steps)
+    return fit_spread_scale(queries, [model_prediction(predictor, q, steps) for q in queries], steps)
+
+
+def spread_function(scale: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """The calibration as the handover's ``spread``: (G, S, 3, 3) forecast covariances with row 0
+    the current position -> ``s_j^2 (C + eps^2 I)``, row j >= 1 taking step j's scale (row 0 the
+    first's; steps past the fitted ones the last's)."""
+    scale = np.asarray(scale, dtype=float)
+
+    def spread(cov: np.ndarray) -> np.ndarray:
+        S = cov.shape[1]
+        per_row = scale[np.clip(np.arange(S) - 1, 0, len(scale) - 1)]
+        return calibrated(cov, per_row)
+
+    return spread
+
+
+def isotropic_spread(queries: list[Query], paths: list[np.ndarray], steps: int) -> np.ndarray:
+    """Per step, ``sigma_j^2 = mean ||e_j||^2 / 3`` over the calibration queries covering it (the
+    maximum-likelihood isotropic Gaussian); steps nobody covers take the nearest covered one's."""
+    var = np.full(steps, np.nan)
+    for j in range(steps):
+        err = [float(np.sum((p[j] - q.truth[j]) ** 2)) for q, p in zip(queries, paths) if q.covered[j]]
+        if err:
+            var[j] = max(np.mean(err) / 3.0, COVARIANCE_FLOOR_M ** 2)
+    return _fill_nearest(var, COVARIANCE_FLOOR_M ** 2)
+
+
+@dataclass
+class ForecastRecord:
+    """Per-query scores of one forecaster (pooled over queries, then summarised)."""
+
+    fraction: list[int] = field(default_factory=list)
+    covered: list[np.ndarray] = field(default_factory=list)  # (J,)
+    error: list[np.ndarray] = field(default_factory=list)  # (J,) mixture mean
+    error_map: list[np.ndarray] = field(default_factory=list)
+    min_ade: list[np.ndarray] = field(default_factory=list)  # (n_horizons,) best goal
+    min_fde: list[np.ndarray] = field(default_factory=list)
+    nll: list[np.ndarray] = field(default_factory=list)  # (J,) calibrated spread
+    level: list[np.ndarray] = field(default_factory=list)
+    nll_raw: list[np.ndarray] = field(default_factory=list)  # (J,) the model's own spread
+    level_raw: list[np.ndarray] = field(default_factory=list)
+
+
+def horizon_steps(dt: float, horizons=HORIZONS_S) -> list[int]:
+    return [max(1, int(round(h / dt))) for h in horizons]
+
+
+def _ade_fde(err: np.ndarray, covered: np.ndarray, n: int) -> tuple[float, float]:
+    c = covered[:n]
+    if not c.any():
+        return math.nan, math.nan
+    e = err[:n][c]
+    return float(e.mean()), float(e[-1])
+
+
+def record(queries: list[Query], predictions: list[Prediction], scale: np.ndarray | None, dt: float) -> ForecastRecord:
+    """Score each query's prediction (``scale`` None: the prediction's spread is used as it is,
+    the baselines' fitted one)."""
+    rec = ForecastRecord()
+    hsteps = horizon_steps(dt)
+    for q, p in zip(queries, predictions):
+        mix = np.einsum("g,gja->ja", p.weights, p.means)
+        per_goal = np.linalg.norm(p.means - q.truth[None], axis=-1)  # (G, J)
+        rec.fraction.append(q.fraction)
+        rec.covered.append(q.covered)
+        rec.error.append(np.linalg.norm(mix - q.truth, axis=-1))
+        if scale is not None:  # a goal model: its best goal's and its MAP goal's paths too
+            rec.error_map.append(per_goal[int(np.argmax(p.weights))])
+            best = [min((_ade_fde(row, q.covered, n) for row in per_goal), key=lambda af: af[0]) for n in hsteps]
+            rec.min_ade.append(np.array([b[0] for b in best]))
+            rec.min_fde.append(np.array([b[1] for b in best]))
+        c = q.covered
+        for cov, nll, level in ((p.cov if scale is None else calibrated(p.cov, scale), rec.nll, rec.level),
+                                (None if scale is None else p.cov + COVARIANCE_FLOOR_M ** 2 * np.eye(3), rec.nll_raw, rec.level_raw)):
+            if cov is None:
+                continue
+            full_nll = np.full(len(c), np.nan)
+            full_level = np.full(len(c), np.nan)
+            full_nll[c] = -mixture_logpdf(q.truth[c], p.weights, p.means[:, c], cov[:, c])
+            full_level[c] = hpd_level(q.truth[c], p.weights, p.means[:, c], cov[:, c])
+            nll.append(full_nll)
+            level.append(full_level)
+    return rec
+
+
+def summarise(rec: ForecastRecord, n_fractions: int, dt: float) -> dict:
+    """The ``forecast`` block of one forecaster: ``measure -> {horizon: [value per fraction]}``
+    (NaN where no query covers a step), ``n`` queries per fraction, and ``ade_by_lookahead``:
+    per fraction, the ADE up to each step (the PNG's curves)."""
+    hsteps = horizon_steps(dt)
+    frac = np.asarray(rec.fraction)
+    cov = np.asarray(rec.covered) if rec.covered else np.zeros((0, 0), bool)
+    out: dict = {"n_queries": [int(np.sum(frac == f)) for f in range(n_fractions)]}
+
+    def per_query(arrays, n, kind):
+        vals = []
+        for a, c in zip(arrays, cov):
+            c = c[:n] & ~np.isnan(a[:n])
+            if not c.any():
+                vals.append(math.nan)
+            elif kind == "mean":
+                vals.append(float(np.mean(a[:n][c])))
+            else:
+                vals.append(float(a[:n][c][-1]))
+        return np.asarray(vals)
+
+    def by_fraction(values: np.ndarray) -> list[float]:
+        res = []
+        for f in range(n_fractions):
+            v = values[frac == f] if len(values) else np.zeros(0)
+            v = v[~np.isnan(v)]
+            res.append(float(v.mean()) if v.size else math.nan)
+        return res
+
+    def pointwise(arrays, n, transform):
+        """Mean over covered (query, step) points up to step n, per fraction."""
+        res = []
+        for f in range(n_fractions):
+            pts = [transform(a[:n][c[:n]]) for a, c, g in zip(arrays, cov, frac) if g == f]
+            pts = np.concatenate(pts) if pts else np.zeros(0)
+            pts = pts[~np.isnan(pts)]
+            res.append(float(pts.mean()) if pts.size else math.nan)
+        return res
+
+    measures: dict[str, dict[str, list[float]]] = {}
+    for h, n in zip(HORIZONS_S, hsteps):
+        key = f"{h:g}"
+        measures.setdefault("ade_m", {})[key] = by_fraction(per_query(rec.error, n, "mean"))
+        measures.setdefault("fde_m", {})[key] = by_fraction(per_query(rec.error, n, "final"))
+        if rec.min_ade:
+            i = hsteps.index(n)
+            measures.setdefault("min_ade_m", {})[key] = by_fraction(np.asarray([m[i] for m in rec.min_ade]))
+            measures.setdefault("min_fde_m", {})[key] = by_fraction(np.asarray([m[i] for m in rec.min_fde]))
+            measures.setdefault("map_ade_m", {})[key] = by_fraction(per_query(rec.error_map, n, "mean"))
+            measures.setdefault("map_fde_m", {})[key] = by_fraction(per_query(rec.error_map, n, "final"))
+        measures.setdefault("nll_nats", {})[key] = by_fraction(per_query(rec.nll, n, "mean"))
+        for level in COVERAGE_LEVELS:
+            measures.setdefault(f"coverage_{round(100 * level)}", {})[key] = pointwise(
+                rec.level, n, lambda x, level=level: (x <= level).astype(float))
+        if rec.nll_raw:
+            measures.setdefault("nll_raw_nats", {})[key] = by_fraction(per_query(rec.nll_raw, n, "mean"))
+            for level in COVERAGE_LEVELS:
+                measures.setdefault(f"coverage_{round(100 * level)}_raw", {})[key] = pointwise(
+                    rec.level_raw, n, lambda x, level=level: (x <= level).astype(float))
+    out.update(measures)
+    steps = max(hsteps)
+    out["ade_by_lookahead"] = {
+        "lookahead_s": (dt * np.arange(1, steps + 1)).tolist(),
+        "ade_m": [[by_fraction(per_query(rec.error, n, "mean"))[f] for n in range(1, steps + 1)]
+                  for f in range(n_fractions)],
+    }
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole evaluation
+
+
+def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: list[Episode], test: Dataset,
+                       test_episodes: list[Episode], fractions=FORECAST_FRACTIONS, calibration_source: str = "valid",
+                       log: Callable[[str], None] = lambda line: None) -> dict | None:
+    """The ``forecast`` block of ``intentd eval``'s JSON: every predictor that forecasts, and the
+    three baselines, scored at ``fractions`` (only those below 1: at 1 nothing is left to forecast).
+    None when no predictor forecasts."""
+    forecasting = {n: p for n, p in predictors.items() if forecaster_of(p) is not None}
+    fractions = [float(f) for f in fractions if f < 1.0]
+    if not forecasting or not fractions or not calibration_episodes:
+        return None
+    first = forecaster_of(next(iter(forecasting.values())))
+    dt, smoothing = float(first.dt), first.smoothing
+    steps = max(horizon_steps(dt))
+    calib_q = make_queries(train, calibration_episodes, fractions, dt, smoothing, steps)
+    test_q = make_queries(test, test_episodes, fractions, dt, smoothing, steps)
+    block: dict = {
+        "fractions": fractions, "horizons_s": list(HORIZONS_S), "dt_s": dt,
+        "coverage_levels": list(COVERAGE_LEVELS),
+        "calibration": {"source": calibration_source, "episodes": len(calibration_episodes),
+                        "queries": len(calib_q)},
+        "methods": {}, "baselines": {},
+    }
+    for name, predictor in forecasting.items():
+        model = forecaster_of(predictor)
+        if float(model.dt) != dt or model.smoothing != smoothing:  # another grid: queries of its own
+            cq = make_queries(train, calibration_episodes, fractions, float(model.dt), model.smoothing, steps)
+            tq = make_queries(test, test_episodes, fractions, float(model.dt), model.smoothing, steps)
+        else:
+            cq, tq = calib_q, test_q
+        log(f"eval: {name}: forecast on {len(cq)} calibration and {len(tq)} test cuts")
+        scale = fit_spread_scale(cq, [model_prediction(predictor, q, steps) for q in cq], steps)
+        rec = record(tq, [model_prediction(predictor, q, steps) for q in tq], scale, float(model.dt))
+        summary = summarise(rec, len(fractions), float(model.dt))
+        summary["spread_scale"] = scale.tolist()
+        block["methods"][name] = summary
+    duration = duration_model(train, calibration_episodes)
+    calib_paths = [baseline_paths(q, dt, steps, duration) for q in calib_q]
+    test_paths = [baseline_paths(q, dt, steps, duration) for q in test_q]
+    for name in BASELINES:
+        var = isotropic_spread(calib_q, [p[name] for p in calib_paths], steps)
+        cov = var[:, None, None] * np.eye(3)
+        preds = [Prediction(np.ones(1), p[name][None], cov[None]) for p in test_paths]
+        summary = summarise(record(test_q, preds, None, dt), len(fractions), dt)
+        summary["spread_sigma_m"] = np.sqrt(var).tolist()
+        block["baselines"][name] = summary
+    block["baselines"]["minimum_jerk"]["duration_model"] = {"a": duration[0], "b": duration[1]}
+    return block
+
+
+# ---------------------------------------------------------------------------------------------
+# Report and plot
+
+
+def _fmt(v, percent=False) -> str:
+    if v is None or not math.isfinite(v):
+        return "-"
+    return f"{100 * v:.0f}" if percent else f"{v:.3f}"
+
+
+def markdown_section(block: dict | None) -> list[str]:
+    """Lines of the report's forecast section (nothing when no method forecasts)."""
+    if not block:
+        return []
+    heads = " | ".join(f"{round(100 * f)}%" for f in block["fractions"])
+    cal = block["calibration"]
+    lines = [
+        "", "## Hand-path forecast", "",
+        f"At each fraction the forecast from the newest grid state is compared with the recorded hand "
+        f"{', '.join(f'{h:g}' for h in block['horizons_s'])} s ahead (cut at the reach's end). ADE / FDE: "
+        "mean / final distance of the mixture mean (m); minADE: best goal's mean; MAP ADE: the most "
+        "probable goal's mean; NLL: -log density of the truth under the mixture (nats, m^-3); "
+        "coverage: % of points inside the 50% / 90% highest-density region (calibrated: 50 / 90). "
+        f"Spreads calibrated on {cal['episodes']} `{cal['source']}` episodes ({cal['queries']} cuts): "
+        "a scale per step for the models (raw = the model's own covariance), a fitted isotropic "
+        "Gaussian for the baselines (constant velocity / acceleration from the same smoothed track; "
+        "minimum jerk to the goal nearest the heading).",
+    ]
+    rows = [("ade_m", "ADE (m)", False), ("fde_m", "FDE (m)", False), ("min_ade_m", "minADE (m)", False),
+            ("map_ade_m", "MAP ADE (m)", False), ("nll_nats", "NLL (nats)", False),
+            ("coverage_50", "Coverage 50 (%)", True), ("coverage_90", "Coverage 90 (%)", True),
+            ("nll_raw_nats", "NLL, raw spread", False), ("coverage_90_raw", "Coverage 90, raw (%)", True)]
+    everyone = {**block["methods"], **block["baselines"]}
+    for h in block["horizons_s"]:
+        key = f"{h:g}"
+        lines += ["", f"**Look-ahead {key} s**", "", f"| Forecaster | Measure | {heads} |",
+                  "|---|---|" + "---|" * len(block["fractions"])]
+        for name, s in everyone.items():
+            first = True
+            for measure, title, percent in rows:
+                if measure not in s:
+                    continue
+                cells = " | ".join(_fmt(v, percent) for v in s[measure][key])
+                lines.append(f"| {name if first else ''} | {title} | {cells} |")
+                first = False
+    return lines
+
+
+def write_plot(block: dict | None, directory: Path) -> dict[str, Path]:
+    """ADE against look-ahead, one panel per fraction, every forecaster; {title: path}."""
+    if not block:
+        return {}
+    from intentd.tools.plots import _save
+    from matplotlib.figure import Figure
+
+    fractions = block["fractions"]
+    fig = Figure(figsize=(3.2 * len(fractions), 3.4))
+    everyone = {**block["methods"], **block["baselines"]}
+    for f, frac in enumerate(fractions):
+        ax = fig.add_subplot(1, len(fractions), f + 1)
+        for i, (name, s) in enumerate(everyone.items()):
+            curve = s["ade_by_lookahead"]
+            ax.plot(curve["lookahead_s"], np.asarray(curve["ade_m"][f], dtype=float) * 100,
+                    "-" if name in block["methods"] else "--", color=f"C{i % 10}", label=name)
+        ax.set_title(f"{round(100 * frac)}% of the reach seen", fontsize=9)
+        ax.set_xlabel("look-ahead (s)")
+        if f == 0:
+            ax.set_ylabel("ADE of the mean path (cm)")
+            ax.legend(fontsize=6)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return {"Forecast ADE against look-ahead": _save(fig, Path(directory) / "forecast_ade.png")}
