@@ -485,15 +485,15 @@ PredictionSource = Callable[[int, float, np.ndarray], HandoverPrediction | None]
 
 def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.ndarray,
                            forecast_steps: int = 45,
-                           spread: Callable[[np.ndarray], np.ndarray] | None = None) -> PredictionSource:
+                           spread: Callable[..., np.ndarray] | None = None) -> PredictionSource:
     """Causal predictions from an inverse-LQR predictor, made the way the daemon makes them.
 
     Per hand sample: ``track.push(t, p)`` gives the model-grid states due, each goes to
     ``posterior.update`` (the per-goal likelihood terms of Gaurav eq. 12, fused by Bayes as in Mitra
     eq. 2), then ``posterior.forecast`` gives the per-goal mean paths (row 0 the current position)
     at the time of the newest grid state. A new source starts a new reach. With ``spread`` the
-    predictions carry covariances: ``spread`` maps the model's (G, S, 3, 3) forecast covariance to
-    the calibrated one the spread rule plans on.
+    predictions carry covariances: ``spread(posterior, forecast)`` gives the calibrated (G, S, 3, 3)
+    covariances the spread rule plans on from the model's forecast (and the posterior behind it).
     """
     track = model.new_track()
     posterior = model.new_posterior(np.asarray(goal_positions, dtype=float))
@@ -508,7 +508,7 @@ def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.nd
         fc = posterior.forecast(steps=forecast_steps, with_cov=spread is not None)
         return HandoverPrediction(t=float(states[-1][0]), goal_ids=ids, probabilities=posterior.probabilities,
                                   means=fc.means, dt=float(model.dt), mixture=fc.mixture,
-                                  cov=None if spread is None else spread(fc.cov))
+                                  cov=None if spread is None else spread(posterior, fc))
 
     return source
 

@@ -22,7 +22,7 @@ import rerun as rr
 from intentd.protocol import messages as msgs
 from intentd.protocol.dataset import write_dataset
 from intentd.tools.demo import (Collected, SUBJECT, landed_goal, sample_at_fraction, score_episodes,
-                                     summarise)
+                                summarise, takeover_rules)
 from intentd.sim_bridge.handover import HandoverConfig
 
 DEMO = [sys.executable, "-m", "intentd.tools.cli", "demo"]
@@ -85,6 +85,12 @@ def test_summary_counts_and_ranges(live_run, dataset) -> None:
         assert 0 < lat["p50"] <= lat["p99"] <= lat["max"], (source, lat)
     assert summary["daemon"]["malformed"] == 0
     assert "accuracy at 50% of the reach" in proc.stdout and "handover success rate" in proc.stdout
+    rules = summary["takeover_rules"]  # both takeover rules simulated on the same two reaches
+    assert rules["mean"]["episodes"] == rules["spread"]["episodes"] == 2
+    assert rules["confidence"] == HandoverConfig().confidence and rules["calibration"]["split"] == "valid"
+    assert rules["mean"]["missed"] == sum(r["simulated_takeover_s"] is None for r in rows)
+    assert rules["spread"]["missed"] == sum(r["spread_takeover_s"] is None for r in rows)
+    assert "takeover rule (simulated)" in proc.stdout and "wrong deliveries" in proc.stdout
 
 
 def test_no_child_left_running(live_run) -> None:
@@ -170,6 +176,20 @@ def test_ctrl_c_stops_every_process(tmp_path) -> None:
 
 
 # ---------------------------------------------------------------------- scoring, on plain data
+def test_takeover_rules_side_by_side() -> None:
+    """Median takeover over the reaches handed over; a reach without one is missed; a handover to
+    the wrong goal is a wrong delivery; each rule counted on the same reaches."""
+    rows = [
+        {"simulated_takeover_s": 1.0, "simulated_correct_delivery": True, "spread_takeover_s": 0.8, "spread_correct_delivery": True},
+        {"simulated_takeover_s": 1.2, "simulated_correct_delivery": False, "spread_takeover_s": None, "spread_correct_delivery": False},
+        {"simulated_takeover_s": None, "simulated_correct_delivery": False, "spread_takeover_s": 0.9, "spread_correct_delivery": False},
+    ]
+    got = takeover_rules(rows)
+    assert got["mean"] == {"median_takeover_s": pytest.approx(1.1), "missed": 1, "wrong_deliveries": 1, "episodes": 3}
+    assert got["spread"] == {"median_takeover_s": pytest.approx(0.85), "missed": 1, "wrong_deliveries": 1, "episodes": 3}
+    assert takeover_rules([{"simulated_takeover_s": 1.0}]) is None  # the spread rule was not simulated
+
+
 def test_sample_at_fraction_and_landed_goal() -> None:
     t = np.array([10.0, 10.1, 10.2, 10.5, 11.0])
     assert sample_at_fraction(t, 0.5) == 3  # 10.5 is exactly half way

@@ -9,6 +9,7 @@ from intentd.sim_bridge.handover import (
     HandoverConfig,
     HandoverPrediction,
     TakeoverChoice,
+    capture_probability,
     choose_takeover,
     compare_with_baseline,
     distance_to_path,
@@ -40,16 +41,18 @@ def hand_samples(goal: int) -> tuple[np.ndarray, np.ndarray]:
     return times, reach(goal, times)
 
 
-def scripted_predictions(belief):
+def scripted_predictions(belief, sigma: float | None = None):
     """One prediction per new hand sample; ``belief(progress) -> (G,)`` probabilities.
 
-    Each goal's forecast is the minimum-jerk reach to that goal (for the true goal, the real future).
+    Each goal's forecast is the minimum-jerk reach to that goal (for the true goal, the real future);
+    with ``sigma`` (m) every point carries the isotropic covariance ``sigma^2 I``.
     """
     def source(k: int, t_k: float, position: np.ndarray):
         future = t_k + FORECAST_DT * np.arange(FORECAST_STEPS)  # row 0: now
         means = np.stack([reach(g, future) for g in range(len(GOALS))])
+        cov = None if sigma is None else np.broadcast_to(sigma**2 * np.eye(3), means.shape + (3,)).copy()
         return HandoverPrediction(t=t_k, goal_ids=GOALS, probabilities=belief(t_k / REACH_TIME), means=means,
-                                  dt=FORECAST_DT)
+                                  dt=FORECAST_DT, cov=cov)
 
     return source
 
@@ -98,6 +101,59 @@ def test_choose_takeover_skips_unreachable_and_falls_back_late() -> None:
         choose_takeover(path, hand_times[:3], robot_times, 0.1)
 
 
+def test_choose_takeover_only_among_admissible_points() -> None:
+    path = np.stack([np.linspace(0, 1, 11), np.zeros(11), np.zeros(11)], axis=1)
+    hand_times = np.linspace(0.1, 1.1, 11)
+    robot_times = np.full(11, 0.6)
+    covered = np.arange(11) >= 9
+    c = choose_takeover(path, hand_times, robot_times, margin=0.15, admissible=covered)
+    assert c.index == 9 and c.on_time  # index 7 would be on time, but is not covered
+    late = choose_takeover(path, hand_times, np.full(11, 5.0), margin=0.15, admissible=np.arange(11) <= 4)
+    assert late.index == 4 and not late.on_time  # the last admissible reachable point
+    assert choose_takeover(path, hand_times, robot_times, 0.15, admissible=np.zeros(11, bool)) is None
+
+
+def test_capture_probability_of_a_gaussian_is_the_chi_square_ball() -> None:
+    """An isotropic Gaussian centred on the ball: P(|X| <= r) = chi2_3(r^2 / sigma^2); a second goal
+    far away adds nothing but its weight's absence."""
+    from scipy.stats import chi2
+
+    sigma, r = np.array([0.01, 0.03, 0.06]), 0.05
+    means = np.zeros((2, 3, 3))
+    means[1] += 1.0
+    cov = (sigma**2)[None, :, None, None] * np.eye(3)[None, None] * np.ones((2, 1, 1, 1))
+    p = capture_probability(np.array([0.7, 0.3]), means, cov, np.zeros((3, 3)), r)
+    np.testing.assert_allclose(p, 0.7 * chi2.cdf(r**2 / sigma**2, df=3), atol=0.05)
+    assert p[0] == pytest.approx(0.7)  # a tight spread: all the MAP goal's mass inside
+    zero = capture_probability(np.array([1.0, 0.0]), means, np.zeros_like(cov), np.zeros((3, 3)), r)
+    np.testing.assert_allclose(zero, 1.0)  # the current position: no spread at all
+
+
+def test_spread_rule_plans_on_a_tight_spread_and_waits_on_a_wide_one(robot: Robot) -> None:
+    true = GOALS.index("red")
+    times, hand = hand_samples(true)
+    spread = HandoverConfig(rule="spread", confidence=0.8)
+    tight = run_episode(robot, times, hand, GOALS, POSITIONS, "red",
+                        predictions=scripted_predictions(confident_in(true), sigma=0.01), config=spread)
+    assert tight.success and tight.correct_delivery and not tight.recovered
+    assert tight.handover_time < REACH_TIME  # met the hand on its way
+    # The same paths and probabilities with a spread wider than the capture ball: never covered.
+    wide = run_episode(robot, times, hand, GOALS, POSITIONS, "red",
+                       predictions=scripted_predictions(confident_in(true), sigma=0.2), config=spread)
+    kinds = [e.kind for e in wide.events]
+    assert kinds.index("recover") < kinds.index("approach")  # no plan before the hand rested
+    assert wide.recovered and wide.handover_time > REACH_TIME
+    # No covariance in the predictions: the spread rule has nothing to plan on.
+    bare = run_episode(robot, times, hand, GOALS, POSITIONS, "red",
+                       predictions=scripted_predictions(confident_in(true)), config=spread)
+    assert bare.recovered
+    # Unsure between goals whose paths part early: coverage stays below the confidence until late.
+    unsure = lambda progress: np.array([0.1, 0.1, 0.7, 0.1])  # noqa: E731
+    late = run_episode(robot, times, hand, GOALS, POSITIONS, "red",
+                       predictions=scripted_predictions(unsure, sigma=0.01), config=spread)
+    assert late.handover_time > tight.handover_time
+
+
 def test_distance_to_path() -> None:
     path = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 1.0, 0]])
     assert distance_to_path(np.array([0.5, 0.3, 0]), path) == pytest.approx(0.3)
@@ -128,6 +184,8 @@ def test_prediction_validation() -> None:
         HandoverPrediction(0.0, GOALS, np.full(4, 0.25), np.zeros((3, 5, 3)), FORECAST_DT)
     with pytest.raises(ValueError, match="dt must be positive"):
         HandoverPrediction(0.0, GOALS, np.full(4, 0.25), means, 0.0)
+    with pytest.raises(ValueError, match="covariances"):
+        HandoverPrediction(0.0, GOALS, np.full(4, 0.25), means, 0.1, cov=np.zeros((4, 5, 3)))
     p = HandoverPrediction(2.0, GOALS, np.array([0.1, 0.1, 0.7, 0.1]), means, 0.1)
     assert p.map_goal == "red" and p.confidence == pytest.approx(0.7)
     np.testing.assert_allclose(p.forecast_times(), [2.0, 2.1, 2.2, 2.3, 2.4])
@@ -249,6 +307,10 @@ def test_behaviour_rejects_bad_configuration(robot: Robot) -> None:
         HandoverBehaviour(robot, GOALS, POSITIONS, mode="teleport")
     with pytest.raises(ValueError, match="positions of shape"):
         HandoverBehaviour(robot, GOALS, POSITIONS[:2])
+    with pytest.raises(ValueError, match="takeover rule"):
+        HandoverBehaviour(robot, GOALS, POSITIONS, HandoverConfig(rule="guess"))
+    with pytest.raises(ValueError, match="confidence"):
+        HandoverBehaviour(robot, GOALS, POSITIONS, HandoverConfig(rule="spread", confidence=1.0))
 
 
 # ---------------------------------------------------------------- with a learnt model
@@ -304,3 +366,27 @@ def test_evaluate_episodes_summary(learnt, robot: Robot) -> None:
     assert summary["wait"]["success_rate"] == 1.0  # the hand always comes to rest within reach
     saved = [r["time_saved"] for r in out["results"] if r["time_saved"] is not None]
     assert summary["median_time_saved_s"] == pytest.approx(np.median(saved))
+
+
+def test_model_predictions_carry_the_calibrated_spread(learnt) -> None:
+    from intentd.sim_bridge.handover import predictions_from_model
+
+    data, model = learnt
+    episode = data.split("test")[0]
+    goals = data.goals_of(episode)
+    seen = []
+
+    def spread(posterior, forecast):
+        seen.append(forecast.cov.shape)
+        return 4.0 * forecast.cov + 1e-6 * np.eye(3)
+
+    source = predictions_from_model(model, goals.ids, goals.positions, forecast_steps=20, spread=spread)
+    plain = predictions_from_model(model, goals.ids, goals.positions, forecast_steps=20)
+    for k, (t, p) in enumerate(zip(episode.t, episode.hand)):
+        a, b = source(k, t, p), plain(k, t, p)
+        if a is None:
+            assert b is None
+            continue
+        assert b.cov is None and a.cov.shape == (len(goals.ids), 21, 3, 3)
+        np.testing.assert_array_equal(a.means, b.means)
+    assert seen and all(s == (len(goals.ids), 21, 3, 3) for s in seen)

@@ -392,9 +392,8 @@ def spread_calibration(model, dataset: Dataset, replayed: list[Episode]):
     for split in ("valid", "train"):
         pool = [e for e in dataset.split(split) if e.episode not in ids]
         if pool:
-            scale = forecast_eval.fit_model_spread(model, dataset, pool)
-            return forecast_eval.spread_function(scale), {"split": split, "episodes": len(pool),
-                                                          "scale": scale.tolist()}
+            calibration = forecast_eval.fit_model_spread(model, dataset, pool)
+            return calibration.for_posterior, {"split": split, "episodes": len(pool), **calibration.to_dict()}
     return None, None
 
 

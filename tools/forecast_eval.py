@@ -25,11 +25,12 @@ Per query and look-ahead (``e_j = ||prediction_j - truth_j||``, metres):
 Spread calibration. The inverse-LQR covariance is the maximum-entropy policy's action noise
 propagated through the closed loop (``S <- Acl S Acl^T + B Su B^T``, posterior.py); nothing
 trains it to match people's deviations from the mean path. So the forecast code (not the model)
-fits one scale per look-ahead step on the calibration episodes (the ``valid`` split, other people
-than the test split where the split is by person; else the training episodes):
-``Sigma_gj <- s_j^2 (Sigma_gj + eps^2 I)``, ``s_j`` maximising the mixture likelihood of the
-calibration truths, ``eps = 1 mm`` keeping a zero covariance (time-to-go 0) a proper density.
-Both raw and calibrated figures are reported.
+fits scales on the calibration episodes (the ``valid`` split, other people than the test split
+where the split is by person; else the training episodes, in-sample): one per look-ahead step and
+per quartile of the model's own reach progress (:class:`SpreadCalibration`, known live, so the
+robot can use it), ``Sigma_gj <- s_{b,j}^2 (Sigma_gj + eps^2 I)``, each ``s`` maximising the
+mixture likelihood of the calibration truths, ``eps = 1 mm`` keeping a zero covariance
+(time-to-go 0) a proper density. Both raw and calibrated figures are reported.
 
 Baselines, from the same smoothed track (``HandTrack`` with the first forecasting method's ``dt``
 and smoothing, so the same ``x = [p, v, a]``):
@@ -117,11 +118,21 @@ def make_queries(dataset: Dataset, episodes: list[Episode], fractions, dt: float
 @dataclass
 class Prediction:
     """A forecast: a Gaussian mixture per step. ``weights`` (G,), ``means`` (G, J, 3) at steps
-    1..J, ``cov`` (G, J, 3, 3)."""
+    1..J, ``cov`` (G, J, 3, 3); ``progress`` the model's own estimate of the share of the reach
+    done (:func:`reach_progress`; NaN when it has none)."""
 
     weights: np.ndarray
     means: np.ndarray
     cov: np.ndarray
+    progress: float = math.nan
+
+
+def reach_progress(states_seen: int, steps_to_go: np.ndarray, weights: np.ndarray) -> float:
+    """``n / (n + k)``: the share of the reach done by the MAP goal's most probable horizon
+    hypothesis (n grid steps seen, k to go); NaN without hypotheses (stationary policy)."""
+    k = int(np.asarray(steps_to_go)[int(np.argmax(weights))])
+    n = max(int(states_seen) - 1, 0)
+    return math.nan if k < 0 else n / max(n + k, 1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,7 +162,7 @@ def model_prediction(predictor, query: Query, steps: int) -> Prediction:
         post.update(x)
     weights = np.asarray(query_weights(predictor, query), dtype=float)
     fc = post.forecast(steps=steps, with_cov=True, weights=weights)
-    return Prediction(weights, fc.means[:, 1:], fc.cov[:, 1:])
+    return Prediction(weights, fc.means[:, 1:], fc.cov[:, 1:], reach_progress(post.steps, fc.steps_to_go, weights))
 
 
 def query_weights(predictor, query: Query) -> np.ndarray:
@@ -247,22 +258,83 @@ def hpd_level(y: np.ndarray, weights: np.ndarray, means: np.ndarray, cov: np.nda
     """Per step, the probability mass of the mixture's region denser than at ``y``: the truth lies
     in the highest-density region of level alpha iff this is <= alpha. A single dominant goal
     (weight > 0.999) is a Gaussian: the chi-square(3) CDF of the Mahalanobis distance. Otherwise
-    Monte Carlo with fixed draws (components by systematic resampling of the weights)."""
+    Monte Carlo with fixed draws (components by systematic resampling of the weights).
+    y (J, 3), weights (G,), means (G, J, 3), cov (G, J, 3, 3) -> (J,)."""
     k = int(np.argmax(weights))
+    L = np.linalg.cholesky(cov)  # (G, J, 3, 3)
     if weights[k] > 0.999:
-        L = np.linalg.cholesky(cov[k])
-        r = np.linalg.solve(L, (y - means[k])[..., None])[..., 0]
+        r = np.linalg.solve(L[k], (y - means[k])[..., None])[..., 0]
         return chi2.cdf(np.sum(r * r, axis=-1), df=3)
     comps = np.minimum(np.searchsorted(np.cumsum(weights / weights.sum()), _HPD_U), len(weights) - 1)
-    L = np.linalg.cholesky(cov)  # (G, J, 3, 3)
     draws = means[comps] + np.einsum("njab,nb->nja", L[comps], _HPD_NORMALS)  # (N, J, 3)
-    dens_y = mixture_logpdf(y, weights, means, cov)
-    out = np.empty(len(y))
-    for j in range(len(y)):
-        dens = mixture_logpdf(draws[:, j], weights, np.repeat(means[:, j:j + 1], HPD_SAMPLES, axis=1),
-                              np.repeat(cov[:, j:j + 1], HPD_SAMPLES, axis=1))
-        out[j] = float(np.mean(dens > dens_y[j]))
-    return out
+    logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)  # (G, J)
+    with np.errstate(divide="ignore"):
+        logw = np.log(weights)[:, None, None]
+
+    def logpdf(points: np.ndarray) -> np.ndarray:  # (N, J, 3) -> (N, J), up to a constant
+        diff = points[None] - means[:, None]  # (G, N, J, 3)
+        r = np.linalg.solve(L[:, None], diff[..., None])[..., 0]
+        return logsumexp(logw - 0.5 * (np.sum(r * r, axis=-1) + logdet[:, None]), axis=0)
+
+    return np.mean(logpdf(draws) > logpdf(y[None])[0][None], axis=0)
+
+
+@dataclass(frozen=True)
+class SpreadCalibration:
+    """``Sigma_gj <- s_{b,j}^2 (Sigma_gj + eps^2 I)``: a scale per look-ahead step j and per bin b
+    of the model's reach progress (:func:`reach_progress`, known live), bins at the calibration
+    set's quartiles. Early in a reach the mean path is worst and the raw spread narrowest, late the
+    reverse; one scale per step alone over-covers late and under-covers early. Within a bin the
+    per-step scales are fitted by likelihood (:func:`fit_spread_scale`). (A further factor aimed
+    at 90% coverage of the MAP ellipsoid, or of the nearest likely goal's, was tried on the
+    synthetic handover set and made coverage worse at some fractions: not kept.)
+
+    ``edges`` (B + 1,) progress bin edges (outer ones infinite), ``scale`` (B, J)."""
+
+    edges: np.ndarray
+    scale: np.ndarray
+
+    def bin(self, progress: float) -> int:
+        if not math.isfinite(progress):
+            return len(self.scale) // 2
+        return int(np.clip(np.searchsorted(self.edges, progress, side="right") - 1, 0, len(self.scale) - 1))
+
+    def apply(self, cov: np.ndarray, progress: float) -> np.ndarray:
+        """Calibrated covariances of steps 1..J (G, J, 3, 3)."""
+        return calibrated(cov, self.scale[self.bin(progress)][: cov.shape[1]])
+
+    def for_forecast(self, cov: np.ndarray, progress: float) -> np.ndarray:
+        """The same for a served forecast (G, S, 3, 3) whose row 0 is the current position: row
+        j >= 1 takes step j's scale (row 0 the first's; steps past the fitted ones the last's)."""
+        scale = self.scale[self.bin(progress)]
+        return calibrated(cov, scale[np.clip(np.arange(cov.shape[1]) - 1, 0, len(scale) - 1)])
+
+    def for_posterior(self, posterior, forecast) -> np.ndarray:
+        """The handover's ``spread``: a served forecast's calibrated covariances, binned by the
+        progress of the posterior that made it."""
+        progress = reach_progress(posterior.steps, forecast.steps_to_go, posterior.probabilities)
+        return self.for_forecast(forecast.cov, progress)
+
+    def to_dict(self) -> dict:
+        return {"progress_edges": [float(e) if math.isfinite(e) else None for e in self.edges],
+                "scale": self.scale.tolist()}
+
+    @classmethod
+    def fit(cls, queries: list[Query], predictions: list[Prediction], steps: int, bins: int = 4) -> "SpreadCalibration":
+        progress = np.array([p.progress for p in predictions])
+        finite = progress[np.isfinite(progress)]
+        if finite.size < 4 * bins or bins < 2:
+            edges = np.array([-np.inf, np.inf])
+        else:
+            edges = np.concatenate([[-np.inf], np.unique(np.quantile(finite, np.arange(1, bins) / bins)), [np.inf]])
+        draft = cls(edges, np.ones((len(edges) - 1, steps)))
+        which = np.array([draft.bin(p) for p in progress])
+        scale = []
+        for b in range(len(edges) - 1):
+            qs = [q for q, w in zip(queries, which) if w == b]
+            ps = [p for p, w in zip(predictions, which) if w == b]
+            scale.append(fit_spread_scale(qs, ps, steps))
+        return cls(edges, np.stack(scale))
 
 
 def calibrated(cov: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -272,9 +344,10 @@ def calibrated(cov: np.ndarray, scale: np.ndarray) -> np.ndarray:
 
 def fit_spread_scale(queries: list[Query], predictions: list[Prediction], steps: int) -> np.ndarray:
     """Per step j, the ``s_j`` maximising the calibration truths' mixture likelihood (a step no
-    calibration query covers takes the nearest fitted step's; 1 when none is fitted). Scaling a covariance by ``s^2`` divides the Mahalanobis
-    term by ``s^2`` and adds ``6 log s`` to the log-determinant, so each component's two terms are
-    computed once and the scalar search is over arrays."""
+    calibration query covers takes the nearest fitted step's; 1 when none is fitted). Scaling a
+    covariance by ``s^2`` divides the Mahalanobis term by ``s^2`` and adds ``6 log s`` to the
+    log-determinant, so each component's two terms are computed once and the scalar search is over
+    arrays."""
     scale = np.full(steps, np.nan)
     floor = COVARIANCE_FLOOR_M ** 2 * np.eye(3)
     for j in range(steps):
@@ -305,36 +378,22 @@ def _fill_nearest(values: np.ndarray, default: float) -> np.ndarray:
     return values[nearest]
 
 
+def fit_model_spread(predictor, dataset: Dataset, episodes: list[Episode], fractions=FORECAST_FRACTIONS) -> SpreadCalibration:
+    """The spread calibration of ``predictor``'s forecast fitted on ``episodes`` (1 s of steps)."""
+    model = forecaster_of(predictor)
+    if model is None:
+        raise ValueError(f"{getattr(predictor, 'kind', predictor)!r} makes no forecast")
+    steps = max(horizon_steps(float(model.dt)))
+    queries = make_queries(dataset, episodes, fractions, float(model.dt), model.smoothing, steps)
+    return SpreadCalibration.fit(queries, [model_prediction(predictor, q, steps) for q in queries], steps)
+
+
 def _maha_logdet(y: np.ndarray, means: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Squared Mahalanobis distance of ``y`` (3,) and log-determinant per component: means (G, 3),
     cov (G, 3, 3) -> (G,), (G,)."""
     L = np.linalg.cholesky(cov)
     r = np.linalg.solve(L, (y[None] - means)[..., None])[..., 0]
     return np.sum(r * r, axis=-1), 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
-
-
-def fit_model_spread(predictor, dataset: Dataset, episodes: list[Episode], fractions=FORECAST_FRACTIONS) -> np.ndarray:
-    """The per-step spread scale of ``predictor``'s forecast fitted on ``episodes`` (1 s of steps)."""
-    model = forecaster_of(predictor)
-    if model is None:
-        raise ValueError(f"{getattr(predictor, 'kind', predictor)!r} makes no forecast")
-    steps = max(horizon_steps(float(model.dt)))
-    queries = make_queries(dataset, episodes, fractions, float(model.dt), model.smoothing, steps)
-    return fit_spread_scale(queries, [model_prediction(predictor, q, steps) for q in queries], steps)
-
-
-def spread_function(scale: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-    """The calibration as the handover's ``spread``: (G, S, 3, 3) forecast covariances with row 0
-    the current position -> ``s_j^2 (C + eps^2 I)``, row j >= 1 taking step j's scale (row 0 the
-    first's; steps past the fitted ones the last's)."""
-    scale = np.asarray(scale, dtype=float)
-
-    def spread(cov: np.ndarray) -> np.ndarray:
-        S = cov.shape[1]
-        per_row = scale[np.clip(np.arange(S) - 1, 0, len(scale) - 1)]
-        return calibrated(cov, per_row)
-
-    return spread
 
 
 def isotropic_spread(queries: list[Query], paths: list[np.ndarray], steps: int) -> np.ndarray:
@@ -376,9 +435,10 @@ def _ade_fde(err: np.ndarray, covered: np.ndarray, n: int) -> tuple[float, float
     return float(e.mean()), float(e[-1])
 
 
-def record(queries: list[Query], predictions: list[Prediction], scale: np.ndarray | None, dt: float) -> ForecastRecord:
-    """Score each query's prediction (``scale`` None: the prediction's spread is used as it is,
-    the baselines' fitted one)."""
+def record(queries: list[Query], predictions: list[Prediction], calibration: SpreadCalibration | None,
+           dt: float) -> ForecastRecord:
+    """Score each query's prediction (``calibration`` None: the prediction's spread is used as it
+    is, the baselines' fitted one)."""
     rec = ForecastRecord()
     hsteps = horizon_steps(dt)
     for q, p in zip(queries, predictions):
@@ -387,14 +447,15 @@ def record(queries: list[Query], predictions: list[Prediction], scale: np.ndarra
         rec.fraction.append(q.fraction)
         rec.covered.append(q.covered)
         rec.error.append(np.linalg.norm(mix - q.truth, axis=-1))
-        if scale is not None:  # a goal model: its best goal's and its MAP goal's paths too
+        if calibration is not None:  # a goal model: its best goal's and its MAP goal's paths too
             rec.error_map.append(per_goal[int(np.argmax(p.weights))])
             best = [min((_ade_fde(row, q.covered, n) for row in per_goal), key=lambda af: af[0]) for n in hsteps]
             rec.min_ade.append(np.array([b[0] for b in best]))
             rec.min_fde.append(np.array([b[1] for b in best]))
         c = q.covered
-        for cov, nll, level in ((p.cov if scale is None else calibrated(p.cov, scale), rec.nll, rec.level),
-                                (None if scale is None else p.cov + COVARIANCE_FLOOR_M ** 2 * np.eye(3), rec.nll_raw, rec.level_raw)):
+        raw = None if calibration is None else p.cov + COVARIANCE_FLOOR_M ** 2 * np.eye(3)
+        for cov, nll, level in ((p.cov if calibration is None else calibration.apply(p.cov, p.progress), rec.nll, rec.level),
+                                (raw, rec.nll_raw, rec.level_raw)):
             if cov is None:
                 continue
             full_nll = np.full(len(c), np.nan)
@@ -509,10 +570,10 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
         else:
             cq, tq = calib_q, test_q
         log(f"eval: {name}: forecast on {len(cq)} calibration and {len(tq)} test cuts")
-        scale = fit_spread_scale(cq, [model_prediction(predictor, q, steps) for q in cq], steps)
-        rec = record(tq, [model_prediction(predictor, q, steps) for q in tq], scale, float(model.dt))
+        calibration = SpreadCalibration.fit(cq, [model_prediction(predictor, q, steps) for q in cq], steps)
+        rec = record(tq, [model_prediction(predictor, q, steps) for q in tq], calibration, float(model.dt))
         summary = summarise(rec, len(fractions), float(model.dt))
-        summary["spread_scale"] = scale.tolist()
+        summary["spread_calibration"] = calibration.to_dict()
         block["methods"][name] = summary
     duration = duration_model(train, calibration_episodes)
     calib_paths = [baseline_paths(q, dt, steps, duration) for q in calib_q]
@@ -552,7 +613,7 @@ def markdown_section(block: dict | None) -> list[str]:
         "probable goal's mean; NLL: -log density of the truth under the mixture (nats, m^-3); "
         "coverage: % of points inside the 50% / 90% highest-density region (calibrated: 50 / 90). "
         f"Spreads calibrated on {cal['episodes']} `{cal['source']}` episodes ({cal['queries']} cuts): "
-        "a scale per step for the models (raw = the model's own covariance), a fitted isotropic "
+        "a scale per step and reach-progress quartile for the models (raw = the model's own covariance), a fitted isotropic "
         "Gaussian for the baselines (constant velocity / acceleration from the same smoothed track; "
         "minimum jerk to the goal nearest the heading).",
     ]

@@ -1,0 +1,199 @@
+"""Forecast scores: displacement errors, mixture density, highest-density coverage, the spread
+calibration, the baselines, and the ``forecast`` block of ``intentd eval``."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2, multivariate_normal
+
+from intentd.daemon.estimation import NO_SMOOTHING
+from intentd.protocol.dataset import Dataset, Episode, GoalSet
+from intentd.tools import forecast_eval as fe
+
+
+@pytest.fixture(scope="module")
+def learnt():
+    """A small inverse-LQR model trained on synthetic handover reaches."""
+    from intentd.tools.synth import synthesise
+    from intentd.tools.train import fit_inverse_lqr, split_for_training
+
+    data = synthesise("handover", 60, 2, 1)
+    train, valid = split_for_training(data)
+    model = fit_inverse_lqr(train, data, objective="trajectory", seed=0, valid_episodes=valid,
+                            steps_trajectory=30, steps_goal=0, progress=False)
+    return data, model
+
+
+def line_dataset(velocity=(0.3, 0.2, 0.0), duration=1.2, rate=60.0) -> Dataset:
+    """One straight reach at constant velocity towards goal "a" (goal "b" off to the side)."""
+    goals = GoalSet("s", ("a", "b"), np.array([[0.36, 0.24, 0.0], [-0.4, 0.3, 0.0]]))
+    t = np.arange(0.0, duration + 1e-9, 1.0 / rate)
+    hand = np.asarray(velocity)[None] * t[:, None]
+    episode = Episode("e0", "s", "a", t, hand, subject="p", split="test")
+    return Dataset("line", {"s": goals}, [episode])
+
+
+def test_minimum_jerk_meets_its_boundary_conditions() -> None:
+    p0, v0, a0, goal, T = np.array([0.1, 0.2, 0.0]), np.array([0.5, -0.2, 0.1]), np.array([1.0, 0.0, -2.0]), \
+        np.array([0.5, 0.6, 0.05]), 0.7
+    h = 1e-5
+    taus = np.array([0.0, h, 2 * h, T - 2 * h, T - h, T, T + 0.3])
+    x = fe.minimum_jerk(p0, v0, a0, goal, T, taus)
+    np.testing.assert_allclose(x[0], p0, atol=1e-12)
+    np.testing.assert_allclose((x[1] - x[0]) / h, v0, atol=1e-3)
+    np.testing.assert_allclose((x[2] - 2 * x[1] + x[0]) / h**2, a0, atol=1e-2)
+    np.testing.assert_allclose(x[5], goal, atol=1e-12)
+    np.testing.assert_allclose((x[5] - x[4]) / h, 0.0, atol=1e-3)
+    np.testing.assert_allclose(x[6], goal, atol=1e-12)  # held after T
+
+
+def test_heading_goal_is_the_goal_along_the_ray() -> None:
+    goals = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-0.1, 0.0, 0.0]])
+    assert fe.heading_goal(np.zeros(3), np.array([1.0, 0.1, 0.0]), goals) == 0
+    assert fe.heading_goal(np.zeros(3), np.array([0.1, 1.0, 0.0]), goals) == 1
+    assert fe.heading_goal(np.zeros(3), np.zeros(3), goals) == 2  # still: the nearest goal
+    assert fe.heading_goal(np.zeros(3), np.array([0.0, 0.0, -1.0]), goals) == 2  # nothing ahead
+
+
+def test_mixture_logpdf_matches_scipy(rng) -> None:
+    G, J = 3, 4
+    means = rng.normal(size=(G, J, 3))
+    A = rng.normal(size=(G, J, 3, 3))
+    cov = A @ A.transpose(0, 1, 3, 2) + 0.1 * np.eye(3)
+    w = np.array([0.2, 0.5, 0.3])
+    y = rng.normal(size=(J, 3))
+    got = fe.mixture_logpdf(y, w, means, cov)
+    want = [math.log(sum(w[g] * multivariate_normal(means[g, j], cov[g, j]).pdf(y[j]) for g in range(G)))
+            for j in range(J)]
+    np.testing.assert_allclose(got, want, rtol=1e-10)
+    # a goal of probability 0 changes nothing
+    np.testing.assert_allclose(fe.mixture_logpdf(y, np.array([0.0, 1.0, 0.0]), means, cov),
+                               [multivariate_normal(means[1, j], cov[1, j]).logpdf(y[j]) for j in range(J)])
+
+
+def test_hpd_level_is_uniform_for_draws_from_the_forecast(rng) -> None:
+    """The truth drawn from the predicted distribution itself lands inside the alpha region with
+    probability alpha: the coverage measure is right for a calibrated forecaster (one Gaussian:
+    exact chi-square; a two-goal mixture: Monte Carlo)."""
+    J = 1
+    cov = np.array([[[[0.04, 0.01, 0.0], [0.01, 0.02, 0.0], [0.0, 0.0, 0.01]]]] * 2).reshape(2, J, 3, 3)
+    means = np.array([[[0.0, 0.0, 0.0]], [[0.5, 0.1, 0.0]]])
+    for w in (np.array([1.0, 0.0]), np.array([0.6, 0.4])):
+        levels = []
+        for _ in range(300):
+            g = rng.choice(2, p=w)
+            y = rng.multivariate_normal(means[g, 0], cov[g, 0])[None]
+            levels.append(fe.hpd_level(y, w, means, cov)[0])
+        levels = np.asarray(levels)
+        for alpha in (0.5, 0.9):
+            assert abs(np.mean(levels <= alpha) - alpha) < 0.08, (w, alpha, np.mean(levels <= alpha))
+    # a single Gaussian is exactly the chi-square ellipsoid
+    y = np.array([[0.1, -0.05, 0.02]])
+    d2 = float((y[0] @ np.linalg.solve(cov[0, 0], y[0])))
+    assert fe.hpd_level(y, np.array([1.0, 0.0]), means, cov)[0] == pytest.approx(chi2.cdf(d2, 3))
+
+
+def test_spread_scale_recovers_a_known_scale(rng) -> None:
+    """Truths drawn from s^2 C around the mean: the likelihood fit finds s."""
+    steps, true_scale = 3, np.array([0.5, 2.0, 4.0])
+    C = np.diag([4e-4, 1e-4, 2e-4])
+    queries, predictions = [], []
+    for _ in range(400):
+        means = rng.normal(size=(1, steps, 3))
+        truth = np.stack([rng.multivariate_normal(means[0, j], true_scale[j] ** 2 * (C + 1e-6 * np.eye(3)))
+                          for j in range(steps)])
+        queries.append(fe.Query(None, None, 0, None, None, 0.0, truth, np.ones(steps, bool)))
+        predictions.append(fe.Prediction(np.ones(1), means, np.broadcast_to(C, (1, steps, 3, 3)).copy()))
+    scale = fe.fit_spread_scale(queries, predictions, steps)
+    np.testing.assert_allclose(scale, true_scale, rtol=0.1)
+    # a step no query covers takes the nearest fitted one's
+    for q in queries:
+        q.covered[2] = False
+    assert fe.fit_spread_scale(queries, predictions, steps)[2] == pytest.approx(scale[1], rel=1e-6)
+
+
+def test_constant_velocity_is_exact_on_a_straight_constant_speed_reach() -> None:
+    data = line_dataset()
+    queries = fe.make_queries(data, data.episodes, (0.5,), 1 / 30, NO_SMOOTHING, 30)
+    (q,) = queries
+    assert q.covered.sum() == pytest.approx((1.2 - (q.t0 - 0.0)) * 30, abs=1)  # cut at the reach's end
+    paths = fe.baseline_paths(q, 1 / 30, 30, (0.0, 0.0))
+    np.testing.assert_allclose(paths["constant_velocity"][q.covered], q.truth[q.covered], atol=1e-9)
+    np.testing.assert_allclose(paths["constant_acceleration"][q.covered], q.truth[q.covered], atol=1e-6)
+
+
+def test_model_forecast_at_a_cut_ignores_the_future(learnt) -> None:
+    """Changing every hand sample after the cut leaves the scored forecast unchanged."""
+    data, model = learnt
+    e = data.split("test")[0]
+    later = e.t > e.t[0] + 0.4 * (e.t[-1] - e.t[0])
+    moved = Episode(e.episode, e.goal_set, e.goal, e.t, e.hand + later[:, None] * 0.2, subject=e.subject,
+                    split=e.split)
+    one = Dataset("a", data.goal_sets, [e])
+    two = Dataset("b", data.goal_sets, [moved])
+    (qa,) = fe.make_queries(one, one.episodes, (0.4,), model.dt, model.smoothing, 30)
+    (qb,) = fe.make_queries(two, two.episodes, (0.4,), model.dt, model.smoothing, 30)
+    pa, pb = fe.model_prediction(model, qa, 30), fe.model_prediction(model, qb, 30)
+    np.testing.assert_array_equal(pa.means, pb.means)
+    np.testing.assert_array_equal(pa.weights, pb.weights)
+    assert not np.allclose(qa.truth, qb.truth)  # the truth did change
+    assert pa.means.shape == (len(qa.goal_positions), 30, 3) and 0 <= pa.progress <= 1
+
+
+def test_eval_writes_a_forecast_block_report_and_plot(learnt, tmp_path) -> None:
+    from intentd.tools import evaluate as ev
+
+    data, model = learnt
+    registry = {"lqr": ev.Method("lqr", lambda *a, **k: model, "the small model"),
+                "direction": ev.METHODS["direction"]}
+    result = ev.evaluate(data, data.split("train"), data, data.split("test"), ["lqr", "direction"],
+                         valid_episodes=data.split("valid"), registry=registry)
+    block = result.forecast
+    assert set(block["methods"]) == {"lqr"}  # the direction baseline makes no forecast
+    assert set(block["baselines"]) == set(fe.BASELINES)
+    assert block["fractions"] == [0.2, 0.4, 0.6, 0.8] and block["calibration"]["source"] == "valid"
+    lqr = block["methods"]["lqr"]
+    for measure in ("ade_m", "fde_m", "min_ade_m", "map_ade_m", "nll_nats", "coverage_50", "coverage_90",
+                    "nll_raw_nats", "coverage_90_raw"):
+        assert set(lqr[measure]) == {"0.25", "0.5", "1"}
+        assert len(lqr[measure]["0.5"]) == 4
+    for h in ("0.25", "0.5", "1"):
+        for f in range(4):
+            assert lqr["min_ade_m"][h][f] <= lqr["map_ade_m"][h][f] + 1e-12  # the best goal is best
+            assert 0 <= lqr["coverage_50"][h][f] <= lqr["coverage_90"][h][f] <= 1
+    cv = block["baselines"]["constant_velocity"]
+    assert "min_ade_m" not in cv and len(cv["spread_sigma_m"]) == 30
+    doc = json.loads(json.dumps(result.to_json(), allow_nan=False))
+    assert doc["forecast"]["methods"]["lqr"]["ade_m"]["0.5"] == pytest.approx(lqr["ade_m"]["0.5"], nan_ok=True)
+    report = ev.markdown_report(result, {}, registry)
+    assert "## Hand-path forecast" in report and "| constant_velocity | ADE (m) |" in report
+    written = fe.write_plot(block, tmp_path)
+    (path,) = written.values()
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # no forecasting method, no block; and --no-forecast turns it off
+    assert ev.evaluate(data, data.split("train"), data, data.split("test"), ["direction"]).forecast is None
+    assert ev.evaluate(data, data.split("train"), data, data.split("test"), ["lqr"], registry=registry,
+                       forecast=False).forecast is None
+
+
+def test_spread_calibration_bins_and_serves_the_handover(learnt) -> None:
+    data, model = learnt
+    calibration = fe.fit_model_spread(model, data, data.split("valid"))
+    assert calibration.scale.shape[1] == 30 and np.all(calibration.scale > 0)
+    assert np.all(np.diff(calibration.edges) > 0)
+    post = model.new_posterior(data.goals_of(data.split("test")[0]).positions)
+    e = data.split("test")[0]
+    from intentd.daemon.estimation import track_episode
+
+    _, states, _ = track_episode(e.t, e.hand, model.dt, model.smoothing)
+    for x in states[:10]:
+        post.update(x)
+    fc = post.forecast(steps=45, with_cov=True)
+    cov = calibration.for_posterior(post, fc)
+    progress = fe.reach_progress(post.steps, fc.steps_to_go, post.probabilities)
+    scale = calibration.scale[calibration.bin(progress)]
+    np.testing.assert_allclose(cov[:, 5], scale[4] ** 2 * (fc.cov[:, 5] + 1e-6 * np.eye(3)))
+    np.testing.assert_allclose(cov[:, 44], scale[-1] ** 2 * (fc.cov[:, 44] + 1e-6 * np.eye(3)))
