@@ -58,3 +58,17 @@ def small_medirl():
     model = initial_model("medirl", dataset, train, GridOptions(resolution=(12, 12), extent=None, hidden=(8, 8),
                                                                 progress=False))
     return dataset, dataset.goal_sets["handover"], model
+
+
+@pytest.fixture(scope="session")
+def small_inverse_lqr():
+    """(dataset, a small inverse-LQR model trained on it): synthetic handover reaches, trajectory
+    likelihood only (under a second)."""
+    from intentd.tools.synth import synthesise
+    from intentd.tools.train import fit_inverse_lqr, split_for_training
+
+    data = synthesise("handover", 60, 2, 1)
+    train, valid = split_for_training(data)
+    model = fit_inverse_lqr(train, data, objective="trajectory", seed=0, valid_episodes=valid,
+                            steps_trajectory=30, steps_goal=0, progress=False)
+    return data, model

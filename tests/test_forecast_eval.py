@@ -15,16 +15,8 @@ from intentd.tools import forecast_eval as fe
 
 
 @pytest.fixture(scope="module")
-def learnt():
-    """A small inverse-LQR model trained on synthetic handover reaches."""
-    from intentd.tools.synth import synthesise
-    from intentd.tools.train import fit_inverse_lqr, split_for_training
-
-    data = synthesise("handover", 60, 2, 1)
-    train, valid = split_for_training(data)
-    model = fit_inverse_lqr(train, data, objective="trajectory", seed=0, valid_episodes=valid,
-                            steps_trajectory=30, steps_goal=0, progress=False)
-    return data, model
+def learnt(small_inverse_lqr):
+    return small_inverse_lqr
 
 
 def line_dataset(velocity=(0.3, 0.2, 0.0), duration=1.2, rate=60.0) -> Dataset:

@@ -317,16 +317,8 @@ def test_behaviour_rejects_bad_configuration(robot: Robot) -> None:
 
 
 @pytest.fixture(scope="module")
-def learnt():
-    """A small inverse-LQR model trained on synthetic handover reaches (under a second)."""
-    from intentd.tools.synth import synthesise
-    from intentd.tools.train import fit_inverse_lqr, split_for_training
-
-    data = synthesise("handover", 60, 2, 1)
-    train, valid = split_for_training(data)
-    model = fit_inverse_lqr(train, data, objective="trajectory", seed=0, valid_episodes=valid,
-                            steps_trajectory=30, steps_goal=0, progress=False)
-    return data, model
+def learnt(small_inverse_lqr):
+    return small_inverse_lqr
 
 
 def test_model_predictions_equal_the_batch_posterior(learnt) -> None:
