@@ -42,6 +42,21 @@ and smoothing, so the same ``x = [p, v, a]``):
   Fitts-like duration ``log T = a + b log D`` fitted on the calibration episodes;
 - each with an isotropic spread ``sigma_j^2 I`` per step, ``sigma_j^2 = mean e_j^2 / 3`` on the
   calibration episodes (the Gaussian maximum-likelihood fit).
+
+The ``forecast`` block of ``intentd eval --json`` (:func:`evaluate_forecasts`)::
+
+    {"fractions": [0.2, ...], "horizons_s": [0.25, 0.5, 1.0], "dt_s": ..., "coverage_levels": [0.5, 0.9],
+     "calibration": {"source": "valid" | "train", "episodes": N, "queries": Q},
+     "methods":   {name: {MEASURE: {"0.25": [one value per fraction], "0.5": [...], "1": [...]}, ...,
+                          "n_queries": [per fraction], "ade_by_lookahead": {"lookahead_s": [...],
+                          "ade_m": [[per step] per fraction]}, "spread_calibration": {...}}},
+     "baselines": {"constant_velocity" | "constant_acceleration" | "minimum_jerk": {... the same,
+                   without min/MAP and raw measures, with "spread_sigma_m": [per step]}}}
+
+MEASURE: ``ade_m``, ``fde_m``, ``min_ade_m``, ``min_fde_m``, ``map_ade_m``, ``map_fde_m`` (m),
+``nll_nats``, ``coverage_50``, ``coverage_90`` (shares in [0, 1]) with the calibrated spread, and
+``nll_raw_nats``, ``coverage_50_raw``, ``coverage_90_raw`` with the model's own; null where no
+query reaches that far.
 """
 from __future__ import annotations
 
