@@ -152,3 +152,15 @@ def ros2_typestore():
         types.update(typesys.get_types_from_msg(folder.joinpath(f"{name}.msg").read_text(), f"intentd_msgs/msg/{name}"))
     store.register(types)
     return store
+@pytest.fixture(scope="session")
+def small_inverse_lqr():
+    """(dataset, a small inverse-LQR model trained on it): synthetic handover reaches, trajectory
+    likelihood only (under a second)."""
+    from intentd.tools.synth import synthesise
+    from intentd.tools.train import fit_inverse_lqr, split_for_training
+
+    data = synthesise("handover", 60, 2, 1)
+    train, valid = split_for_training(data)
+    model = fit_inverse_lqr(train, data, objective="trajectory", seed=0, valid_episodes=valid,
+                            steps_trajectory=30, steps_goal=0, progress=False)
+    return data, model

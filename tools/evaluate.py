@@ -30,7 +30,7 @@ import numpy as np
 
 from intentd.daemon.model.predictor import GoalPredictor
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
-from intentd.tools import metrics
+from intentd.tools import forecast_eval, metrics
 from intentd.tools.baselines import BASELINES, fuse_prior
 
 DEFAULT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -270,6 +270,7 @@ class Evaluation:
     unavailable: dict[str, str] = field(default_factory=dict)
     failed: dict[str, str] = field(default_factory=dict)
     folds: "CrossValidation | None" = None  # set when the measures are means over subject folds
+    forecast: dict | None = None  # the hand-path forecast block (tools/forecast_eval.py)
 
     def to_json(self) -> dict:
         """The JSON document of ``intentd eval --json`` (NaN written as null)."""
@@ -299,6 +300,8 @@ class Evaluation:
             from intentd.tools import prequential
 
             doc["prequential"] = {n: prequential.summary(r, self.fractions) for n, r in adapted.items()}
+        if self.forecast is not None:
+            doc["forecast"] = self.forecast
         return _json_safe(doc)
 
 
@@ -442,6 +445,7 @@ def evaluate(
     log: Callable[[str], None] = lambda line: None,
     prequential: bool = False,
     ablate: bool = False,
+    forecast: bool = True,
 ) -> Evaluation:
     """Fit each method on ``train_episodes`` (and ``valid_episodes``) and score it on ``test_episodes``;
     with ``ablate``, also each inverse-LQR model re-served with one run-time lever undone
@@ -463,6 +467,7 @@ def evaluate(
                         [e.episode for e in test_episodes])
     has_gaze = all(e.gaze_t is not None and len(e.gaze_t) > 0 for e in test_episodes)
     fitted: dict[str, GoalPredictor] = {}
+    scored: dict[str, GoalPredictor] = {}
     for name in methods:
         method = registry[name]
         if method.needs_gaze and not has_gaze:
@@ -506,10 +511,16 @@ def evaluate(
             scores.prequential = replay(predictor, test, test_episodes, fractions)
             log(f"eval: {name}: prequential replay of {len(scores.prequential)} reaches with adaptation")
         result.scores[name] = scores
+        scored[name] = predictor
         acc = ", ".join(f"{f:g}: {a:.3f}" for f, a in zip(fractions, scores.measures["accuracy"]))
         log(f"eval: {name}: scored in {scores.predict_seconds:.1f} s; accuracy {acc}")
         if scores.causality_gap > 1e-9:
             log(f"eval: {name}: WARNING posterior rows depend on later samples (max diff {scores.causality_gap:.3g})")
+    if forecast:
+        result.forecast = forecast_eval.evaluate_forecasts(
+            scored, train, valid_episodes or list(train_episodes), test, test_episodes,
+            fractions,
+            calibration_source="valid" if valid_episodes else "train", log=log)
     return result
 
 
@@ -595,6 +606,8 @@ class CrossValidation:
                     "lead_time_s": {n: lead_time_summary(sc.lead_times_s) for n, sc in ev.scores.items()},
                     "unavailable": dict(ev.unavailable),
                     "failed": dict(ev.failed),
+                    # the fold's forecast block (tools/forecast_eval.py), calibrated on its validation person
+                    "forecast": ev.forecast,
                 }
                 for test, valid, ev in zip(self.test_subjects, self.valid_subjects, self.evaluations)
             ],
@@ -653,6 +666,7 @@ def cross_validate(
     log: Callable[[str], None] = lambda line: None,
     prequential: bool = False,
     ablate: bool = False,
+    forecast: bool = True,
 ) -> Evaluation:
     """Person-held-out evaluation: for each fold of subjects (``subject_folds``) fit every method on
     the other subjects (one of them held out for validation: ``validation_subjects``) and score it
@@ -670,7 +684,7 @@ def cross_validate(
         cv.valid_subjects.append(valid_subjects)
         cv.evaluations.append(evaluate(dataset, train, dataset, test, methods, fractions, seed, valid,
                                        registry=registry, keep_posteriors=keep_posteriors, log=log,
-                                       prequential=prequential, ablate=ablate))
+                                       prequential=prequential, ablate=ablate, forecast=forecast))
     return combine_folds(cv, dataset)
 
 
@@ -795,6 +809,7 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
         ]
     else:
         lines.append("- Every scored method's posterior rows depend only on the samples up to them.")
+    lines += forecast_eval.markdown_section(result.forecast)
     if plots:
         lines += ["", "## Plots", ""]
         lines += [f"![{title}]({path})" for title, path in plots.items()]
@@ -878,6 +893,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into this directory")
     parser.add_argument("--plot-episode", metavar="ID", help="test episode whose posterior is plotted (default: the first)")
     parser.add_argument("--seed", type=int, default=0, help="seed passed to every method's training (default 0)")
+    parser.add_argument("--no-forecast", action="store_true",
+                        help="skip the hand-path forecast scores (displacement errors, spread calibration, baselines)")
 
 
 def _load(args) -> tuple[Dataset, list[Episode], list[Episode], Dataset, list[Episode]]:
@@ -938,22 +955,25 @@ def run(args) -> int:
     if plot_episode not in episode_ids:
         log(f"intentd eval: error: --plot-episode {plot_episode!r} is not a test episode")
         return 2
+    forecast = not args.no_forecast
     if args.cv:
         log(f"eval: {train.name}: person-held-out folds over {len({e.subject for e in test_episodes})} subjects")
         result = cross_validate(train, methods, fractions, args.seed, args.folds, keep_posteriors=(plot_episode,), log=log,
-                                prequential=args.prequential, ablate=args.ablate)
+                                prequential=args.prequential, ablate=args.ablate, forecast=forecast)
     else:
         log(f"eval: train {train.name} ({len(train_episodes)} train + {len(valid_episodes)} valid episodes), "
             f"test {test.name} ({len(test_episodes)} episodes)")
         result = evaluate(
             train, train_episodes, test, test_episodes, methods, fractions, args.seed, valid_episodes,
             keep_posteriors=(plot_episode,), log=log, prequential=args.prequential, ablate=args.ablate,
+            forecast=forecast,
         )
     plots: dict[str, str] = {}
     if args.plots and result.scores:
         from intentd.tools import plots as plotting
 
         written = plotting.write_all(result, test, plot_episode, Path(args.plots))
+        written.update(forecast_eval.write_plot(result.forecast, Path(args.plots)))
         base = Path(args.report).resolve().parent if args.report else Path.cwd()
         plots = {title: _relative(path, base) for title, path in written.items()}
         for path in written.values():
