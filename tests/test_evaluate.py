@@ -191,7 +191,7 @@ def test_average_accuracy_and_lead_time_follow_the_metric_definitions():
     assert s.measures["average_accuracy"][1] == pytest.approx(float(np.mean(credit)))
     for k, e in enumerate(test.episodes):
         posterior = s.posteriors[e.episode]
-        assert s.lead_times_s[k] == metrics.lead_time(e.t, posterior, GOALS.index(e.goal))
+        assert s.lead_times_s[k] == metrics.lead_time(e.t, posterior, GOALS.index(e.goal), metrics.LEAD_TIME_CONFIDENCE)
     assert s.sensitivity[0] == pytest.approx(1 / 3)  # no movement yet: a three-way tie
 
 

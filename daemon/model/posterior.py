@@ -299,7 +299,9 @@ class GoalPosterior:
             norm[dead] = 0.5 * st.logdet_Huu + self._const
         self._K_by_step = np.ascontiguousarray(K.reshape(n_steps, H * 3, -1))  # one gemv per update
         # [Huu | -2 Huu K_goal]: one product gives a^T Huu and the goal-linear coefficients
-        self._Hcat_by_step = np.ascontiguousarray(np.concatenate([Huu, -2.0 * (Huu @ Kg)], axis=3))  # (steps, H, 3, 6)
+        # (the temperature tau scales every term, so it costs nothing per step: Evidence)
+        tau = self.evidence.temperature
+        self._Hcat_by_step = np.ascontiguousarray(tau * np.concatenate([Huu, -2.0 * (Huu @ Kg)], axis=3))  # (steps, H, 3, 6)
         self._KHK_by_step = np.ascontiguousarray(Kg.transpose(0, 1, 3, 2) @ Huu @ Kg)  # K_goal^T Huu K_goal
         self._norm_by_step = norm[:, :, None]
         self._tau_for = tuple(L)
@@ -315,8 +317,8 @@ class GoalPosterior:
             self._stat_Qg = np.einsum("gi,ij,gj->g", g, st.K_goal.T @ HK, g)
         if self.horizon.mode != "stationary":
             # the normaliser minus the goal-only term, per step, hypothesis and goal
-            self._base_by_step = self._norm_by_step - np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g,
-                                                                optimize=True)
+            goal_terms = np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g, optimize=True)
+            self._base_by_step = self.evidence.temperature * (self._norm_by_step - goal_terms)
             self._goals_T = np.ascontiguousarray(g.T)
         self._goals_for = g
 
@@ -347,11 +349,11 @@ class GoalPosterior:
         return self.probabilities
 
     def _stationary_terms(self, x_prev: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """``log pi_inf(u | z)`` per goal (G,) under the DARE policy (Gaurav eq. 12 with k -> inf)."""
+        """``tau log pi_inf(u | z)`` per goal (G,) under the DARE policy (Gaurav eq. 12, k -> inf)."""
         st = self.lqr.stationary
         a = u + st.K @ x_prev
         quad = (a @ st.Huu @ a) - 2.0 * (self.goals @ (a @ self._stat_HK)) + self._stat_Qg
-        return (0.5 * st.logdet_Huu + self._const) - quad
+        return self.evidence.temperature * ((0.5 * st.logdet_Huu + self._const) - quad)
 
     def _add_step(self, x_prev: np.ndarray, u: np.ndarray) -> None:
         """One ``log pi_k(u | z)`` per (hypothesis, goal). With ``a = u + K x`` (goal-free) and
@@ -392,29 +394,49 @@ class GoalPosterior:
         return lp
 
     def _tempered(self) -> np.ndarray:
-        """``tau log P(s | g, h) + log P(h | g)`` per hypothesis and goal (H, G)."""
-        tau = self.evidence.temperature
-        return (self._loglik if tau == 1.0 else tau * self._loglik) + self._log_h
+        """``tau log P(s | g, h) + log P(h | g)`` per hypothesis and goal (H, G): the accumulated
+        terms carry the temperature already (it scales the per-step matrices)."""
+        return self._loglik + self._log_h
 
     @property
     def log_likelihood(self) -> np.ndarray:
         """``log sum_h P(h) P(s | g, h)^tau`` per goal (G,) (tau = 1: the exact evidence)."""
         return log_sum_exp(self._tempered(), axis=0)
 
-    def _compute(self) -> np.ndarray:
-        """The log posterior (G,), normalised by log-sum-exp: Gaurav eq. 4 / Mitra eq. 2 in log space,
-        then the floor as a log-space mixture ``log((1 - f) p + f / G)``."""
-        logp = self.log_likelihood + self.log_prior
-        if not np.any(np.isfinite(logp)):  # every goal impossible (a zero external prior everywhere)
-            logp = np.zeros_like(logp)
-        logp = logp - log_sum_exp(logp)
-        if self.prior.floor > 0:
-            logp = np.logaddexp(np.log1p(-self.prior.floor) + logp, np.log(self.prior.floor / len(logp)))
-        return logp
+    def _compute(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(unnormalised log posterior ``l`` (G,), its maximum ``m`` and ``z = sum exp(l - m)``):
+        Gaurav eq. 4 / Mitra eq. 2 in log space, ``log P(g | s) = l_g - m - log z``. Per-goal maxima
+        over the hypotheses keep every finite log-probability finite however far below the best goal
+        it lies; the probabilities are ``exp(l - m) / z``, the log posterior is formed only when
+        asked for (``log_probabilities``)."""
+        a = self._tempered()
+        if a.shape[0] == 1:
+            ll = a[0]
+        elif self.evidence.tail == "hold":  # dead hypotheses: columns may be all -inf
+            ll = log_sum_exp(a, axis=0)
+        else:
+            m = a.max(axis=0)
+            ll = m + np.log(np.exp(a - m).sum(axis=0))
+        if self._external_log_prior is not None or self.prior.kind == "distance":
+            ll = ll + self.log_prior
+        top = ll.max()
+        if not np.isfinite(top):
+            if not np.any(np.isfinite(ll)):  # every goal impossible (a zero external prior everywhere)
+                ll = np.zeros_like(ll)
+            top = np.max(ll[np.isfinite(ll)])
+        w = np.exp(ll - top)
+        return ll, w, float(top)
 
     def _refresh(self) -> None:
-        self._logp_current = self._compute()
-        self._p_current_post = np.exp(self._logp_current)
+        ll, w, top = self._compute()
+        z = w.sum()  # >= 1: the best goal contributes exp(0)
+        p = w / z
+        floor = self.prior.floor
+        if floor > 0:
+            p = (1.0 - floor) * p + floor / len(p)
+        self._read = (ll, top, z)
+        self._logp_current = None
+        self._p_current_post = p
         self._dirty = False
 
     @property
@@ -426,9 +448,17 @@ class GoalPosterior:
     @property
     def log_probabilities(self) -> np.ndarray:
         """The log posterior itself (G,), not the log of the rounded probabilities: finite for every
-        goal whose likelihood and prior are, however small."""
+        goal whose likelihood and prior are, however small (the floor as a log-space mixture
+        ``log((1 - f) p + f / G)``)."""
         if self._dirty:
             self._refresh()
+        if self._logp_current is None:
+            ll, top, z = self._read
+            logp = ll - (top + np.log(z))
+            floor = self.prior.floor
+            if floor > 0:
+                logp = np.logaddexp(np.log1p(-floor) + logp, np.log(floor / len(logp)))
+            self._logp_current = logp
         return self._logp_current
 
     # -- forecast ---------------------------------------------------------------------------------
