@@ -107,6 +107,7 @@ class ReachSettings:
     onset_hold_s: float = 0.05
     end_hold_s: float = 0.2
     speed_window_s: float = 0.05
+    max_reach_s: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -149,6 +150,7 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "reach.onset_hold_s": (_non_negative, ">= 0 seconds"),
     "reach.end_hold_s": (_non_negative, ">= 0 seconds"),
     "reach.speed_window_s": (_positive, "a positive number of seconds"),
+    "reach.max_reach_s": (lambda v: 0 < v <= 60, "a number of seconds in (0, 60]"),
     "posterior.intent_switch_hazard": (lambda v: 0.0 <= v < 1.0, "a probability in [0, 1)"),
     "posterior.forecast_steps": (lambda v: 1 <= v <= 1000, "an integer in 1..1000 (model steps)"),
 }

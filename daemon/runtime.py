@@ -54,8 +54,10 @@ from typing import Protocol
 import numpy as np
 
 from intentd.daemon.config import Config, GoalSetConfig, load_calibration
-from intentd.daemon.reach import ReachDetector
+from intentd.daemon.reach import REACH, ReachDetector
 from intentd.daemon.zenoh_io import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, STATUS_QUERY, Inbox, InboxItem
+
+QUERY_KINDS = (BELIEF_QUERY, STATUS_QUERY)  # dropped queries are not input samples: not in drops
 from intentd.protocol import keys
 from intentd.protocol import messages as m
 
@@ -78,6 +80,8 @@ NOTICES = ("clock-jump", "forecast-invalid")
 MAX_ERROR_REPORTS_PER_S = 100  # a flood of bad input is counted in full but reported sparsely
 MAX_TEXT = 1000
 MAX_KNOWN_KEYS = 4096  # memoised key -> subject entries per input kind
+MAX_FILLED = 64  # late samples per gap that can retract it (swapped, not lost)
+GOAL_SET_REPLAY_PERIOD_S = 1.0  # a subject's goal-set change replays its reach at most this often
 
 
 class Outbox(Protocol):
@@ -183,6 +187,8 @@ class ModalityClock:
     last_t: float | None = None
     last_seq: int | None = None
     last_arrival: float = -math.inf
+    held: tuple | None = None  # (t, seq, message) of a sample that jumped, until the next decides
+    gap: tuple | None = None  # (first, last, filled numbers) of the last gap counted
 
     def reset(self) -> None:
         self.last_t = None
@@ -226,6 +232,8 @@ class Subject:
     last_proc_us: float = 0.0
     last_overrun: bool = False
     last_input: float = -math.inf
+    reach_t0: float = -math.inf  # sender's time of the current reach's first sample
+    last_goal_set_replay: float = -math.inf  # daemon clock of the last replay on a goal-set change
 
 
 class Runtime:
@@ -251,13 +259,16 @@ class Runtime:
         self.errors: dict[str, int] = {}
         self.extra = {"accepted": 0, "refused": 0, "forecasts": 0, "forecasts_reused": 0, "forecasts_skipped": 0, "answers_reused": 0, "reaches": 0,
                       "rest_resets": 0, "stale_gaze": 0, "goal_set_changes": 0, "queries": 0,
-                      "ticks": 0, "late_ticks": 0, "reloads": 0, "forgotten_subjects": 0}
-        self.inbox_drops = lambda: 0  # set by the loop owner (Inbox.dropped)
+                      "ticks": 0, "late_ticks": 0, "reloads": 0, "forgotten_subjects": 0, "held": 0, "reach_splits": 0,
+                      "goal_set_restarts": 0}
+        self.inbox_drops = lambda: 0  # set by the loop owner (Inbox.dropped, samples only)
+        self.query_drops = lambda: 0  # likewise: queries the full inbox finalised unanswered
         self._status_seq = 0
         self._error_seq = 0
         self._error_counts: dict[tuple[str, str], int] = {}
         self._report_window = (0.0, 0)
         self._last_status = -math.inf
+        self.refused_reloads = 0
 
     # -- configuration ---------------------------------------------------------------------------
     def _configure(self, cfg: Config, model, model_path: str) -> None:
@@ -383,23 +394,61 @@ class Runtime:
         elif item.kind == STATUS_QUERY:
             self.on_status_query(item.payload)
 
-    def _ordered(self, clock: ModalityClock, t: float, seq: int, key: str) -> str | None:
-        """Apply the ordering rules; returns None (refused), "ok" or "restart" (clock jump)."""
+    def _ordered(self, clock: ModalityClock, t: float, seq: int, key: str, msg=None):
+        """Apply the ordering rules (PROTOCOL.md section 7): returns None (refused, or held),
+        ``"ok"``, or ``("restart", held_msg)`` when the clock jumped at the held sample.
+
+        A sample more than ``clock_jump_s`` away from the stream's clock is held, not acted on:
+        the next sample decides. If it follows the held one, the sender's clock jumped and the
+        track restarts from the held sample; if it follows the old clock, the held one was a
+        stray (a late or early packet) and is dropped as out-of-order -- one stray sample
+        cannot end a reach. Gaps count across a jump as anywhere else."""
         jump = self.cfg.input.clock_jump_s
+        held = clock.held
+        restart = None
+        if held is not None:
+            clock.held = None
+            self.extra["held"] -= 1
+            held_t, held_seq, held_msg = held
+            if 0.0 < t - held_t <= jump:  # the stream goes on from the held sample: a real jump
+                self.extra["accepted"] += 1
+                self._count("clock-jump")
+                self._report("clock-jump", key, "t", f"t jumped by {held_t - clock.last_t:.6g} s: track restarted")
+                self._count_gap(clock, held_seq)
+                clock.last_t, clock.last_seq = held_t, held_seq
+                restart = ("restart", held_msg)
+            else:
+                self._refuse("out-of-order", key, "t", f"t={held_t!r} jumped from {clock.last_t!r} and the "
+                             "stream did not follow it: a stray sample (dropped)")
         if clock.last_t is not None:
             step = t - clock.last_t
             if step > jump or step < -jump:
-                self._count("clock-jump")
-                self._report("clock-jump", key, "t", f"t jumped by {step:.6g} s: track restarted")
-                clock.last_t, clock.last_seq = t, seq
-                return "restart"
+                clock.held = (t, seq, msg)
+                self.extra["held"] += 1
+                return restart  # a held sample after a confirmed jump cannot happen (it follows)
             if step <= 0:
                 self._refuse("out-of-order", key, "t", f"t={t!r} is not after {clock.last_t!r}")
+                self._fill_gap(clock, seq)
                 return None
-            if clock.last_seq is not None and seq > clock.last_seq + 1:
-                self.gaps += seq - clock.last_seq - 1
+            self._count_gap(clock, seq)
         clock.last_t, clock.last_seq = t, seq
-        return "ok"
+        return restart or "ok"
+
+    def _count_gap(self, clock: ModalityClock, seq: int) -> None:
+        """``seq > last + 1``: the missing numbers are gaps (the last gap is remembered, so a late
+        sample filling it is not also a loss)."""
+        last = clock.last_seq
+        if last is not None and seq > last + 1:
+            self.gaps += seq - last - 1
+            clock.gap = (last + 1, seq - 1, set())
+
+    def _fill_gap(self, clock: ModalityClock, seq: int) -> None:
+        """A late sample whose number was counted missing arrived after all: not a gap (it is
+        counted out-of-order instead); each number once, at most ``MAX_FILLED`` per gap."""
+        gap = clock.gap
+        if gap is not None and gap[0] <= seq <= gap[1] and seq not in gap[2] and len(gap[2]) < MAX_FILLED:
+            gap[2].add(seq)
+            self.gaps -= 1
 
     def _subject_name(self, key: str, kind: str, chunk: str) -> str | None:
         """``keys.parse_subject`` memoised per key (bounded: a flood of distinct keys clears it)."""
@@ -436,15 +485,24 @@ class Runtime:
         if subject.posterior is None:
             self._refuse("no-goal-set", key, None, "no goal set for this subject")
             return
-        order = self._ordered(subject.hand, msg.t, msg.seq, key)
+        order = self._ordered(subject.hand, msg.t, msg.seq, key, (msg, arrived))
         if order is None:
             return
         self.extra["accepted"] += 1
         subject.last_input = subject.hand.last_arrival = arrived
-        if order == "restart":
+        if order != "ok":  # the clock jumped at the held sample: restart from it (section 7.2)
+            markers = subject.detector.markers
             self._end_reach(subject, publish=subject.reaching)
             subject.detector.reset()
             subject.rest.clear()
+            held, held_arrived = order[1]
+            if markers and held.reach is None:  # a marked stream restarts at the held sample as at a "start"
+                subject.detector.state = REACH
+                self._start_reach(subject, held.t)
+            self._hand_sample(subject, held, held_arrived, answer=True)  # answered late, but answered
+        self._hand_sample(subject, msg, arrived, answer=True)
+
+    def _hand_sample(self, subject: Subject, msg: m.HandSample, arrived: float, answer: bool) -> None:
         point = msg.point  # three floats, validated by the decoder
         if self.calibration is not None:
             point = tuple(self.calibration.apply(point).tolist())
@@ -453,8 +511,12 @@ class Runtime:
         except ValueError as exc:  # the detector refuses nothing the decoder admits; belt and braces
             log.warning("reach detector: %s", exc)
             event = None
+        if subject.reaching and msg.t - subject.reach_t0 > self.cfg.reach.max_reach_s:
+            # longer than any reach: split it, the belief restarts here (bounds replays and work)
+            self.extra["reach_splits"] += 1
+            self._start_reach(subject, msg.t)
         if event is not None and event.kind == "start":
-            self._start_reach(subject)
+            self._start_reach(subject, event.t)
             if not event.forced:  # replay the samples since the onset the detector dated
                 for t_r, p_r, seq_r in subject.rest:
                     if t_r >= event.t:
@@ -462,13 +524,18 @@ class Runtime:
             subject.rest.clear()
         if subject.reaching:
             self._absorb(subject, msg.t, point, msg.seq)
-            self._answer(subject, arrived)
+            if answer:
+                self._answer(subject, arrived)
             if event is not None and event.kind == "end":
-                self._end_reach(subject, publish=True)
+                # a marked end: the answer to its sample carries the posterior it completes (state
+                # "reaching") and no "idle" answer follows; an end found from the speed is
+                # announced by an "idle" answer to the sample that confirmed it
+                self._end_reach(subject, publish=not event.forced)
         else:
             subject.rest.append((msg.t, point, msg.seq))
 
-    def _start_reach(self, subject: Subject) -> None:
+    def _start_reach(self, subject: Subject, t0: float = -math.inf) -> None:
+        subject.reach_t0 = t0
         subject.forecast_cache = None
         subject.track.reset()
         subject.posterior.reset()
@@ -747,6 +814,17 @@ class Runtime:
             post = subject.posterior
             post.set_prior(None)
             subject.external_prior = False
+            now = self.clock()
+            if now - subject.last_goal_set_replay < GOAL_SET_REPLAY_PERIOD_S:
+                # changes faster than the replay period: the belief restarts from the next sample
+                # instead of replaying the reach again (one bounded replay per period per subject)
+                self.extra["goal_set_restarts"] += 1
+                subject.states.clear()
+                subject.track.reset()
+                subject.samples_in_reach = 0
+                subject.last_prob = None
+                return
+            subject.last_goal_set_replay = now
             for x in subject.states:
                 post.update(x)
                 if subject.switch is not None:
@@ -782,23 +860,43 @@ class Runtime:
 
     def on_status_query(self, query) -> None:
         self.extra["queries"] += 1
-        self.outbox.reply(query, keys.status_key(self.prefix, self.cfg.daemon.id), m.encode_status(self.status()))
+        self.outbox.reply(query, keys.status_key(self.prefix, self.cfg.daemon.id), self.encoded_status())
 
     def status(self) -> m.Status:
+        """The status message; every counter saturates at the encoding's bound (``MAX_SEQ``), so
+        no count, however it grew, can make the status unencodable."""
         self._status_seq += 1
         model_info: dict = {"kind": getattr(self.model, "kind", "?"), "dt": float(self.model.dt),
                             "path": _safe_text(self.model_path),
                             "horizon": getattr(getattr(self.model, "horizon", None), "mode", "?"),
                             "budget_ms": self.cfg.daemon.budget_ms,
                             "intent_switch_hazard": self.cfg.posterior.intent_switch_hazard}
-        model_info.update({f"runtime.{k}": v for k, v in self.extra.items()})
-        errors = dict(sorted(self.errors.items(), key=lambda kv: -kv[1])[: m.MAX_MAP_ENTRIES])
-        return m.Status(t=self._wall(), seq=self._status_seq, daemon=self.cfg.daemon.id,
-                        uptime_s=max(0.0, self.clock() - self.started), samples=self.samples,
-                        predictions=self.predictions, malformed=self.malformed, overruns=self.overruns,
-                        drops=self.inbox_drops(), gaps=self.gaps, out_of_order=self.out_of_order,
-                        errors=errors, subjects=tuple(sorted(self.subjects)),
+        model_info.update({f"runtime.{k}": _saturated(v) for k, v in self.extra.items()})
+        model_info["runtime.queries_dropped"] = _saturated(self.query_drops())
+        model_info["runtime.refused_reloads"] = _saturated(self.refused_reloads)
+        errors = {k: _saturated(v) for k, v in sorted(self.errors.items(), key=lambda kv: -kv[1])[: m.MAX_MAP_ENTRIES]}
+        return m.Status(t=self._wall(), seq=_saturated(self._status_seq), daemon=self.cfg.daemon.id,
+                        uptime_s=min(max(0.0, self.clock() - self.started), m.MAX_TIME_S),
+                        samples=_saturated(self.samples), predictions=_saturated(self.predictions),
+                        malformed=_saturated(self.malformed), overruns=_saturated(self.overruns),
+                        drops=_saturated(self.inbox_drops()), gaps=_saturated(self.gaps),
+                        out_of_order=_saturated(self.out_of_order), errors=errors,
+                        subjects=tuple(sorted(self.subjects))[: m.MAX_SUBJECTS],
                         latency_us=self.latency.percentiles(), model=model_info)
+
+    def encoded_status(self) -> bytes:
+        """The status, encoded; should the full message ever fail to encode (a bug), a reduced one
+        that names the failure: a status request is always answered."""
+        try:
+            return m.encode_status(self.status())
+        except Exception as exc:  # noqa: BLE001 -- status must never stop; the cause is logged
+            self._count("internal-error")
+            log.error("status not encodable (%s); sending a reduced status", exc)
+            return m.encode_status(m.Status(
+                t=self._wall(), seq=_saturated(self._status_seq), daemon=self.cfg.daemon.id, uptime_s=0.0,
+                samples=0, predictions=0, malformed=0, overruns=0, drops=0, gaps=0, out_of_order=0,
+                errors={"status-unencodable": 1}, subjects=(), latency_us={"p50": 0.0, "p99": 0.0, "max": 0.0},
+                model={"error": _safe_text(str(exc))}))
 
     def status_line(self) -> str:
         """One line for systemd's STATUS=."""
@@ -808,7 +906,7 @@ class Runtime:
                 f"{self.inbox_drops()} drops")
 
     def publish_status(self) -> None:
-        self.outbox.publish_status(m.encode_status(self.status()))
+        self.outbox.publish_status(self.encoded_status())
 
     # -- the tick ------------------------------------------------------------------------------------
     def tick(self, now: float) -> None:
@@ -840,7 +938,7 @@ class Loop:
     """The fixed-rate control loop: sleeps on the inbox until input or the next tick (``dt``), drains
     the inbox, runs ``Runtime.tick`` and pings the watchdog -- all in the calling thread."""
 
-    MAX_BATCH = 512  # inputs handled between two checks of the tick under a flood
+    MAX_BATCH = 512  # inputs handled at most between two turns of the loop
 
     def __init__(self, runtime: Runtime, inbox: Inbox, watchdog=None, notifier=None, clock=time.perf_counter):
         self.runtime = runtime
@@ -852,10 +950,17 @@ class Loop:
         self.stop_requested = False
         self.reload_requested = False
         self.on_reload = None  # callable run in the loop thread when reload_requested
-        runtime.inbox_drops = lambda: sum(inbox.dropped.values())
+        self._soon: deque = deque()  # callables other threads hand to the loop thread
+        runtime.inbox_drops = lambda: sum(n for kind, n in inbox.dropped.items() if kind not in QUERY_KINDS)
+        runtime.query_drops = lambda: sum(inbox.dropped[kind] for kind in QUERY_KINDS)
 
     def request_stop(self) -> None:
         self.stop_requested = True
+        self.inbox.wake()
+
+    def call_soon(self, fn) -> None:
+        """Run ``fn`` in the loop thread at its next turn (from any thread)."""
+        self._soon.append(fn)
         self.inbox.wake()
 
     def request_reload(self) -> None:
@@ -887,8 +992,19 @@ class Loop:
                 self.reload_requested = False
                 if self.on_reload is not None:
                     self.on_reload()
+            while self._soon:
+                try:
+                    self._soon.popleft()()
+                except Exception:  # as for inputs: counted and logged, the loop goes on
+                    runtime._count("internal-error")
+                    log.exception("deferred call")
             inbox.wait(next_tick - self.clock())
+            clock = self.clock
             for _ in range(self.MAX_BATCH):
+                # time-sliced: once the next tick is due, the tick (staleness, status, watchdog)
+                # runs before any further input, whatever the burst costs per item
+                if clock() >= next_tick:
+                    break
                 item = inbox.pop()
                 if item is None:
                     break
@@ -908,6 +1024,12 @@ def _mixture(prob: np.ndarray, means: np.ndarray) -> np.ndarray:
     """The mixture path ``sum_g P(g) mean_g`` (S, 3) of per-goal paths (G, S, 3): one (G) x (G, 3S)
     product."""
     return (prob @ means.reshape(len(prob), -1)).reshape(means.shape[1], 3)
+
+
+def _saturated(count) -> int:
+    """A counter as the status encodes it: saturating at ``MAX_SEQ`` (2^64 - 1) instead of
+    overflowing the encoding."""
+    return count if type(count) is not int else min(max(count, 0), m.MAX_SEQ)
 
 
 def _proc_us(value: float) -> float:

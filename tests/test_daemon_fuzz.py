@@ -137,7 +137,9 @@ def daemon():
 def check_accounts(proc, status: m.Status, sent: int) -> None:
     assert proc.proc.poll() is None, proc.log()
     assert status.samples + status.drops == sent  # nothing lost without a count
-    assert status.model["runtime.accepted"] + status.model["runtime.refused"] == status.samples
+    # a sample that jumped the clock is held until the next sample of its stream decides
+    assert (status.model["runtime.accepted"] + status.model["runtime.refused"] + status.model["runtime.held"]
+            == status.samples)
     decoder_reasons = sum(n for reason, n in status.errors.items() if reason in m.REASONS)
     assert status.malformed == decoder_reasons
     assert "internal-error" not in status.errors, status.errors

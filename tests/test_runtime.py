@@ -201,13 +201,52 @@ def test_out_of_order_gaps_and_clock_jumps(model):
     assert rt.out_of_order == 2 and rt.errors["out-of-order"] == 2
     assert out.errors[-1].reason == "out-of-order" and out.errors[-1].count == 2
     n = len(out.probs("d"))
-    send(4, t[2] + 100.0, 8)  # the sender's clock jumped forward: restart, sample kept
-    assert rt.errors["clock-jump"] == 1
-    assert rt.subjects["d"].track.steps == 0 and not rt.subjects["d"].reaching
-    send(5, t[2] - 5.0, 9, "start")  # and back: restart again
+    send(4, t[2] + 100.0, 8)  # the sender's clock jumped forward: held until the next sample decides
+    assert "clock-jump" not in rt.errors and rt.extra["held"] == 1 and len(out.probs("d")) == n
+    send(5, t[2] + 100.01, 9)  # ... which follows it: the track restarted at the held sample, both answered
+    assert rt.errors["clock-jump"] == 1 and rt.extra["held"] == 0
+    assert len(out.probs("d")) == n + 2 and rt.subjects["d"].reaching
+    send(6, t[2] - 5.0, 10, "start")  # and back: restart again once confirmed
+    send(7, t[2] - 4.99, 11)
     assert rt.errors["clock-jump"] == 2 and rt.subjects["d"].reaching
-    assert len(out.probs("d")) == n + 1
-    assert rt.samples == 7 and rt.extra["accepted"] + rt.extra["refused"] == rt.samples
+    assert len(out.probs("d")) == n + 4
+    assert rt.samples == 9 and rt.extra["accepted"] + rt.extra["refused"] == rt.samples
+
+
+def test_one_stray_sample_cannot_end_a_reach(model):
+    """A single sample 2 s in the past (a late packet) is dropped as out-of-order once the next
+    sample shows the stream went on: the reach and its belief go on, no clock jump is counted."""
+    rt, out = runtime(model)
+    t, p = reach_episode(GOALS3[0])
+    key = "intentd/s/hand"
+    send = lambda i, tt, seq, reach=None: rt.handle(InboxItem(HAND, key, hand(tt, p[i], seq, reach), time.perf_counter()))
+    for i in range(10):
+        send(i, t[i], i, "start" if i == 0 else None)
+    send(10, t[9] - 2.0, 3)  # the stray
+    for i in range(10, 20):
+        send(i, t[i], i)
+    assert "clock-jump" not in rt.errors and rt.out_of_order == 1
+    assert rt.subjects["s"].reaching and rt.subjects["s"].samples_in_reach == 20
+    assert rt.extra["reaches"] == 1 and len(out.probs("s")) == 20
+    assert rt.gaps == 0  # seq 3 arrived twice; nothing went missing
+
+
+def test_gaps_are_counted_across_a_clock_jump_and_a_swapped_pair_is_no_gap(model):
+    rt, out = runtime(model)
+    t = 10.0 + np.arange(300) / 120
+    pos = np.tile([0.1, 0.0, 0.2], (300, 1))
+    key = "intentd/g/hand"
+    send = lambda i, seq: rt.handle(InboxItem(HAND, key, hand(t[i], pos[i], seq), time.perf_counter()))
+    for i in range(20):
+        send(i, i)
+    for i in range(260, 280):  # 2 s of samples lost (a router outage): a jump of the sample clock
+        send(i, i)
+    assert rt.gaps == 240 and rt.errors["clock-jump"] == 1
+    rt2, _ = runtime(model)
+    send2 = lambda i, seq: rt2.handle(InboxItem(HAND, key, hand(t[i], pos[i], seq), time.perf_counter()))
+    for i in (0, 1, 3, 2, 4):  # 2 and 3 swapped on the way: late, dropped, but not lost
+        send2(i, i)
+    assert rt2.gaps == 0 and rt2.out_of_order == 1
 
 
 def test_malformed_input_is_counted_by_reason_and_reported(model):
