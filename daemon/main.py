@@ -25,6 +25,8 @@ import gc
 import logging
 import signal
 import sys
+import threading
+import time
 from pathlib import Path
 
 from intentd.daemon.config import Config, ConfigError, apply_overrides, default_config_text, load_config
@@ -75,7 +77,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> Config:
-    cfg = load_config(args.config)
+    try:
+        cfg = load_config(args.config)
+    except (RecursionError, MemoryError, OverflowError, ArithmeticError, LookupError, TypeError) as exc:
+        raise ConfigError("", f"configuration {args.config} cannot be loaded ({type(exc).__name__})") from None
     return apply_overrides(cfg, {key: getattr(args, attr, None) for attr, key in FLAG_KEYS.items()})
 
 
@@ -83,11 +88,18 @@ def load_daemon_model(cfg: Config):
     """The model named by ``daemon.model`` (or the packaged one); raises ValueError with the file."""
     from intentd.daemon.model.loader import default_model_path, load_model, served_model
 
+    from intentd.daemon.limits import check_model_sizes
+
     path = Path(cfg.daemon.model) if cfg.daemon.model else default_model_path()
     try:
         model = served_model(load_model(path))
+        check_model_sizes(model)
     except (OSError, ValueError) as exc:  # ModelFileError is a ValueError
         raise ValueError(f"model {path}: {exc}") from None
+    except (RecursionError, MemoryError, OverflowError, ArithmeticError, LookupError, TypeError) as exc:
+        # nothing a file holds may stop the daemon: JSON nested thousands deep, sizes no memory
+        # holds -- the model is refused like any invalid one
+        raise ValueError(f"model {path}: cannot be loaded ({type(exc).__name__}: {str(exc)[:200]})") from None
     for needed in ("new_posterior", "new_track", "dt"):
         if not hasattr(model, needed):
             raise ValueError(f"model {path}: kind {getattr(model, 'kind', '?')!r} cannot be served incrementally")
@@ -103,6 +115,38 @@ def _keep_session_settings(new: Config, running: Config) -> Config:
     if changed:
         log.warning("reload: %s change(s) need a restart; running values kept", ", ".join(changed))
     return dataclasses.replace(new, daemon=dataclasses.replace(new.daemon, **kept), zenoh=running.zenoh)
+
+
+RETRY_FIRST_S = 0.1  # client mode: first wait for the router, doubled up to RETRY_MAX_S
+RETRY_MAX_S = 2.0
+
+
+def _open_with_retry(io, cfg: Config, loop, notifier, watchdog, sleep=time.sleep) -> bool:
+    """Open the session. In client mode a router that is not up yet is waited for, with backoff
+    (``RETRY_FIRST_S`` doubling to ``RETRY_MAX_S``), reported in ``STATUS=``, the watchdog fed
+    meanwhile; READY follows once connected. False when a stop was requested while waiting."""
+    import zenoh
+
+    wait, attempt = RETRY_FIRST_S, 0
+    while True:
+        try:
+            io.open()
+            if attempt:
+                log.info("connected to the router after %d attempts", attempt + 1)
+            return True
+        except zenoh.ZError as exc:
+            if cfg.zenoh.mode != "client":
+                raise
+            attempt += 1
+            log.warning("router not reachable (%s); retrying in %.1f s", exc, wait)
+            notifier.status(f"waiting for the router (attempt {attempt}): {str(exc)[:120]}")
+        deadline = time.monotonic() + wait
+        while time.monotonic() < deadline:
+            if loop.stop_requested:
+                return False
+            watchdog.tick()
+            sleep(0.05)
+        wait = min(2 * wait, RETRY_MAX_S)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -130,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from intentd.daemon.runtime import Loop, Runtime
-    from intentd.daemon.zenoh_io import Inbox, ZenohIO
+    from intentd.daemon.zenoh_io import DuplicateDaemon, Inbox, ZenohIO
 
     # the Zenoh receive thread needs the GIL to enqueue a sample: hand it over sooner than 5 ms
     sys.setswitchinterval(0.0005)
@@ -141,19 +185,45 @@ def run(args: argparse.Namespace) -> int:
     runtime = Runtime(cfg, model, io, model_path=model_path)
     loop = Loop(runtime, inbox, watchdog, notifier)
 
-    def reload() -> None:
-        notifier.reloading()
+    reloading = threading.Lock()  # one reload at a time; a SIGHUP during one is ignored (logged)
+
+    def load_new() -> None:
+        """Off the loop thread: read and build the new configuration and model (a large model must
+        not stall serving, the watchdog or signals), then hand them to the loop to adopt."""
         try:
             new_cfg = _keep_session_settings(build_config(args), runtime.cfg)
             new_model, new_path = load_daemon_model(new_cfg)
         except (ConfigError, ValueError) as exc:
-            log.error("reload refused, running configuration and model kept: %s", exc)
-            notifier.ready(f"reload refused: {exc}")
+            loop.call_soon(lambda exc=exc: refused(exc))
             return
-        configure_logging(new_cfg.daemon.log_level)
-        runtime.reconfigure(new_cfg, new_model, new_path)
-        log.info("reloaded configuration %s and model %s", new_cfg.source or "(defaults)", new_path)
-        notifier.ready(f"reloaded; model {new_path}")
+        except Exception as exc:  # noqa: BLE001 -- nothing a file holds may stop the daemon
+            log.exception("reload")
+            loop.call_soon(lambda exc=exc: refused(exc))
+            return
+
+        def adopt() -> None:
+            try:
+                configure_logging(new_cfg.daemon.log_level)
+                runtime.reconfigure(new_cfg, new_model, new_path)
+            finally:
+                reloading.release()
+            log.info("reloaded configuration %s and model %s", new_cfg.source or "(defaults)", new_path)
+            notifier.ready(f"reloaded; model {new_path}")
+
+        loop.call_soon(adopt)
+
+    def refused(exc: Exception) -> None:
+        reloading.release()
+        runtime.refused_reloads += 1
+        log.error("reload refused, running configuration and model kept: %s", exc)
+        notifier.ready(f"reload refused: {str(exc)[:200]}")
+
+    def reload() -> None:
+        if not reloading.acquire(blocking=False):
+            log.warning("reload requested while one is in progress: ignored")
+            return
+        notifier.reloading()
+        threading.Thread(target=load_new, name="intentd-reload", daemon=True).start()
 
     loop.on_reload = reload
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
@@ -162,10 +232,15 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGHUP, lambda *_: loop.request_reload())
     try:
         try:
-            io.open()
+            if not _open_with_retry(io, cfg, loop, notifier, watchdog):
+                return 0  # stopped while waiting for the router
         except zenoh.ZError as exc:
             log.error("cannot open the Zenoh session: %s", exc)
             return 1
+        except DuplicateDaemon as exc:
+            log.error("refusing to start: %s", exc)
+            notifier.stopping(f"refused: {exc}")
+            return 2
         runtime.publish_status()
         # what exists now lives as long as the process: keep it out of the collector's way, so
         # collections during serving stay short

@@ -107,7 +107,10 @@ class Horizon:
     @classmethod
     def from_dict(cls, d: dict) -> "Horizon":
         dm = d.get("duration_model")
-        return cls(mode=d.get("mode", "hypotheses"), lengths=tuple(int(x) for x in d.get("lengths", ())),
+        from intentd.daemon.limits import check_horizon_lengths
+
+        # bounded before anything is sized by them (a length of 1e12 would be a 1e12-step recursion)
+        return cls(mode=d.get("mode", "hypotheses"), lengths=check_horizon_lengths(d.get("lengths", ())),
                    log_prior=tuple(float(x) for x in d.get("log_prior", ())),
                    duration_model=None if dm is None else (float(dm["a"]), float(dm["b"]), float(dm["sigma"])))
 
