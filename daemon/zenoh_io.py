@@ -34,13 +34,14 @@ import zenoh.ext
 from intentd.daemon.config import Config, zenoh_config_file, zenoh_config_json5
 from intentd.protocol import keys
 
-__all__ = ["Inbox", "InboxItem", "ZenohIO", "open_session", "session_config"]
+__all__ = ["DuplicateDaemon", "Inbox", "InboxItem", "ZenohIO", "open_session", "session_config"]
 
 log = logging.getLogger("intentd.zenoh")
 
 MSGPACK = "application/msgpack"
 
 # input kinds of the inbox
+DUPLICATE_QUERY_S = 1.0  # how long a starting daemon asks for another one's liveliness token
 HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY = "hand", "gaze", "goals", "goal_set", "belief_q", "status_q"
 KINDS = (HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY)
 
@@ -105,6 +106,33 @@ class Inbox:
             return None
 
 
+class DuplicateDaemon(RuntimeError):
+    """Another daemon with this daemon's id already holds ``{prefix}/@daemon/{id}/alive``: two
+    would answer every sample twice, so the second refuses to start."""
+
+
+def is_wildcard(key: str) -> bool:
+    """A key expression with wildcard chunks (``*``, ``**``, ``$*``): a put on one reaches every
+    subscriber it intersects, i.e. several of the daemon's."""
+    return "*" in key
+
+
+class WildcardFilter:
+    """Admits one delivery of each wildcard put: the same sample (same key, payload and HLC
+    timestamp) reaching several of the daemon's subscribers is one input, counted once."""
+
+    def __init__(self, size: int = 64):
+        self._seen: deque = deque(maxlen=size)
+
+    def first(self, sample: zenoh.Sample, payload: bytes) -> bool:
+        stamp = sample.timestamp
+        token = (str(sample.key_expr), payload, None if stamp is None else str(stamp))
+        if token in self._seen:
+            return False
+        self._seen.append(token)
+        return True
+
+
 def session_config(cfg: Config) -> zenoh.Config:
     """The session's configuration: a JSON5 file when one is named, else ``[zenoh]``."""
     path = zenoh_config_file(cfg.zenoh)
@@ -130,16 +158,28 @@ class ZenohIO:
         self._predictions: dict[str, object] = {}
         self.publish_errors = 0
         self.advanced = True  # advanced publishers with a cache for predictions (see module doc)
+        self.duplicates_seen = 0  # other daemons with this id that appeared after the start
 
     # -- life cycle ---------------------------------------------------------------------------
     def open(self) -> None:
+        """Open the session, refuse to start beside a daemon with the same id and prefix
+        (:class:`DuplicateDaemon`), then declare everything."""
         self.session = open_session(self.cfg)
         s, p = self.session, self.prefix
         inbox = self.inbox
+        alive = keys.alive_key(p, self.daemon_id)
+        others = [r.ok for r in s.liveliness().get(alive, timeout=DUPLICATE_QUERY_S) if r.ok is not None]
+        if others:
+            self.close()
+            raise DuplicateDaemon(f"another daemon already serves as {alive} (same daemon.id and daemon.prefix)")
+        wildcards = WildcardFilter()
 
         def subscriber(selector: str, kind: str):
             def on_sample(sample: zenoh.Sample, kind=kind):
-                inbox.put(kind, str(sample.key_expr), sample.payload.to_bytes())
+                key, payload = str(sample.key_expr), sample.payload.to_bytes()
+                if "*" in key and not wildcards.first(sample, payload):
+                    return  # the same wildcard put, delivered to another of our subscribers
+                inbox.put(kind, key, payload)
 
             return s.declare_subscriber(selector, zenoh.handlers.Callback(on_sample, indirect=False))
 
@@ -159,12 +199,21 @@ class ZenohIO:
             subscriber(keys.goal_set_selector(p), GOAL_SET),
             queryable(keys.belief_selector(p), BELIEF_QUERY),
             queryable(keys.status_key(p, self.daemon_id), STATUS_QUERY),
-            s.liveliness().declare_token(keys.alive_key(p, self.daemon_id)),
+            s.liveliness().declare_token(alive),
+            # a daemon with the same id that starts while this one's token had not reached it yet
+            s.liveliness().declare_subscriber(alive, self._on_other_daemon),
             self._status_pub,
             self._errors_pub,
         ]
         log.info("zenoh session %s: subscribed under %s/*, liveliness %s", s.zid(), p,
                  keys.alive_key(p, self.daemon_id))
+
+    def _on_other_daemon(self, sample: zenoh.Sample) -> None:
+        # a subscriber on our own token key sees the other daemons' tokens only (not our own)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.duplicates_seen += 1
+            log.error("another daemon declared %s: two daemons with the same id answer every sample "
+                      "twice; stop one of them", sample.key_expr)
 
     def close(self) -> None:
         session, self.session = self.session, None

@@ -28,6 +28,7 @@ of the asked kind. This module holds no Zenoh session code and imports no Zenoh.
 from __future__ import annotations
 
 import re
+import unicodedata
 from functools import lru_cache
 
 DEFAULT_PREFIX = "intentd"
@@ -71,6 +72,13 @@ def chunk_problem(name: object, what: str = "name") -> str | None:
         name.encode("utf-8")
     except UnicodeEncodeError:
         return f"{what} {name!r} is not valid UTF-8 (lone surrogate)"
+    if not name.isascii():
+        # look-alikes must not be distinct names: one spelling (NFC), no invisible or bidi
+        # format characters (zero-width spaces and joiners, direction overrides, BOM)
+        if any(unicodedata.category(c) == "Cf" for c in name):
+            return f"{what} {name!r} contains an invisible or bidi control character"
+        if unicodedata.normalize("NFC", name) != name:
+            return f"{what} {name!r} is not in Unicode normal form C (send {unicodedata.normalize('NFC', name)!r})"
     return None
 
 
