@@ -108,3 +108,31 @@ def test_predict_options_change_the_answer(setup):
     assert len(a) == len(b) and not np.allclose(a, b)
     with pytest.raises(SystemExit, match="beta"):
         main(base + ["--out", str(tmp / "c.csv"), "--prior", "distance"])
+
+
+def test_predict_refuses_an_invalid_dataset_with_the_file_line_message_alone(setup, capsys):
+    tmp, *_ = setup
+    hand_csv = next((tmp / "data").rglob("hand.csv"))
+    hand_csv.write_text(hand_csv.read_text() + "not,a,row,of,numbers\n")
+    rc = main(["predict", "--model", str(tmp / "model.json"), "--data", str(tmp / "data"), "--out", str(tmp / "o.csv")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "hand.csv:" in err and "Traceback" not in err
+
+
+def test_predict_refuses_a_goal_beyond_the_position_bound(tmp_path, setup, capsys):
+    tmp, _, _, goals, episodes = setup
+    far = GoalSet("g", ("a", "b", "c"), np.array([[1e308, 0.0, 0.0], *goals[1:]]))
+    write_dataset(Dataset("far", {"g": far}, episodes), tmp_path / "far")
+    rc = main(["predict", "--model", str(tmp / "model.json"), "--data", str(tmp_path / "far"), "--out", str(tmp_path / "o.csv")])
+    assert rc == 2 and "beyond 100 m" in capsys.readouterr().err
+
+
+def test_predict_csv_ids_cannot_start_a_spreadsheet_formula(tmp_path, setup):
+    tmp, _, _, goals, episodes = setup
+    gs = GoalSet("g", ("=1+1", "b", "@c"), goals)
+    eps = [Episode("=HYPERLINK(1)", "g", "=1+1", episodes[0].t, episodes[0].hand, split="test")]
+    write_dataset(Dataset("inj", {"g": gs}, eps), tmp_path / "inj")
+    assert main(["predict", "--model", str(tmp / "model.json"), "--data", str(tmp_path / "inj"),
+                 "--out", str(tmp_path / "o.csv")]) == 0
+    rows = read_rows(tmp_path / "o.csv")
+    assert {r["episode"] for r in rows} == {"'=HYPERLINK(1)"} and {r["goal"] for r in rows} == {"'=1+1", "b", "'@c"}

@@ -64,10 +64,33 @@ def configured_model(args: argparse.Namespace):
     return model.with_settings(horizon=horizon, prior=prior, smoothing=smoothing)
 
 
-def run(args: argparse.Namespace) -> int:
-    from intentd.protocol.dataset import read_dataset
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
 
-    dataset = read_dataset(args.data)
+
+def csv_text(text: str) -> str:
+    """An id as a CSV cell a spreadsheet shows as text: one that would start a formula (``=``,
+    ``+``, ``-``, ``@``, tab, CR) gets a leading apostrophe (the OWASP CSV-injection rule)."""
+    return "'" + text if text.startswith(FORMULA_STARTS) else text
+
+
+def run(args: argparse.Namespace) -> int:
+    from intentd.protocol.dataset import DatasetError, read_dataset
+    from intentd.protocol.messages import MAX_ABS_POSITION_M
+
+    try:
+        dataset = read_dataset(args.data)
+    except DatasetError as exc:  # the file:line problems alone, no traceback
+        print(f"intentd predict: invalid dataset {args.data}: {exc}", file=sys.stderr)
+        return 2
+    for goal_set in dataset.goal_sets.values():
+        # the wire protocol's bound on positions: a goal at 1e308 m is finite, but every distance
+        # to it overflows, and the probabilities would be NaN
+        far = np.abs(np.asarray(goal_set.positions, dtype=float)) > MAX_ABS_POSITION_M
+        if far.any():
+            row = int(np.argwhere(far)[0][0])
+            print(f"intentd predict: invalid dataset {args.data}: goals.csv: goal set {goal_set.name!r}, goal "
+                  f"{goal_set.ids[row]!r}: a position beyond {MAX_ABS_POSITION_M:g} m", file=sys.stderr)
+            return 2
     model = configured_model(args)
     episodes = dataset.split(args.episodes)
     if not episodes:
@@ -83,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
             frac = (ep.t - ep.t[0]) / span if span > 0 else np.ones_like(ep.t)
             for j in range(len(ep.t)):
                 for g, gid in enumerate(goals.ids):
-                    writer.writerow([ep.episode, repr(float(ep.t[j])), repr(float(frac[j])), gid,
+                    writer.writerow([csv_text(ep.episode), repr(float(ep.t[j])), repr(float(frac[j])), csv_text(gid),
                                      repr(float(P[j, g]))])
             if args.out != "-" and (i + 1) % 50 == 0:
                 print(f"  {i + 1}/{len(episodes)} episodes", file=sys.stderr, flush=True)
