@@ -118,7 +118,7 @@ def _keep_session_settings(new: Config, running: Config) -> Config:
 
 
 RETRY_FIRST_S = 0.1  # client mode: first wait for the router, doubled up to RETRY_MAX_S
-RETRY_MAX_S = 2.0
+RETRY_MAX_S = 1.0
 
 
 def _open_with_retry(io, cfg: Config, loop, notifier, watchdog, sleep=time.sleep) -> bool:

@@ -31,6 +31,7 @@ NESTED: dict[str, dict[str, tuple[str, str]]] = {
         "e2e": ("intentd.tools.bench_zenoh", "sample-to-prediction latency against a bare Zenoh relay"),
         "load": ("intentd.tools.bench_load", "subjects and goals the daemon sustains at 120 Hz"),
         "grid": ("intentd.tools.bench_grid", "grid MaxEnt value iteration and update cost"),
+        "faults": ("intentd.tools.bench_faults", "the daemon under attack: one row per fault, survival and accounting"),
     },
     "import": {
         "intent-traj": ("intentd.tools.import_intent_traj", "import the Intent_Traj Kinect pickle"),
