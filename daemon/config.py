@@ -376,7 +376,7 @@ def zenoh_config_json5(settings: ZenohSettings) -> str:
         "connect": {"endpoints": list(settings.connect)},
         "scouting": {"multicast": {"enabled": settings.multicast_scouting}},
         "transport": {"shared_memory": {"enabled": settings.shared_memory}},
-        # HLC timestamps on every sample: the advanced publisher's cache sequences by them
+        # HLC timestamps on every sample: a wildcard put reaching several subscribers is one sample
         "timestamping": {"enabled": {"router": True, "peer": True, "client": True}},
     })
 

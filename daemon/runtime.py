@@ -734,7 +734,7 @@ class Runtime:
         order = self._ordered(subject.gaze_clock, msg.t, msg.seq, key)
         if order is None:
             return
-        if order == "restart" and subject.gaze is not None:
+        if order != "ok" and subject.gaze is not None:  # the clock jumped (the held sample is not replayed)
             subject.gaze.reset()
         subject.last_input = arrived
         if subject.gaze is None:  # no goal set or no gaze model: validated and counted only

@@ -9,13 +9,15 @@ drops could not be counted, and it cannot be waited on with a timeout, so the lo
 poll (adding up to a poll period to every sample's latency). The inbox counts every refused
 item per kind, and its signal (a bare lock) wakes the loop the moment a sample arrives.
 
-Outgoing: predictions go through one ``zenoh.ext`` advanced publisher per subject with a cache of
-the last sample, so a late subscriber that asks for history (``declare_advanced_subscriber`` with
-``HistoryConfig(detect_late_publishers=True)``) gets the last prediction; plain subscribers see
-ordinary puts. The advanced publisher needs HLC timestamping, which the session configuration
-built from ``[zenoh]`` enables; with a user's JSON5 file that leaves it off, the daemon falls back to
-plain publishers (logged) and late joiners use the belief queryable (``session.get`` on
-``{prefix}/{subject}/belief``), which answers the same question for anyone.
+Outgoing: predictions are ``session.put`` on ``{prefix}/{subject}/prediction``, with no
+per-subject declaration. A declared publisher per subject (and more so a ``zenoh.ext`` advanced
+publisher, with its cache queryable and liveliness token) makes every further declaration cost
+more the more are declared: measured in one session, a new advanced publisher cost 0.8 ms
+among the first thousand and 15 ms past three thousand, a plain one 0.3 ms and 4.5 ms, while a put
+on a new key stays at 0.01-0.03 ms. A late joiner asks instead: one queryable on
+``{prefix}/*/prediction`` answers a ``get`` with the last prediction published for that subject
+(the bytes kept per subject, answered on the Zenoh thread: a dictionary look-up and a reply, no
+daemon work), and ``{prefix}/{subject}/belief`` answers the current belief.
 
 Congestion: predictions and error reports are latest-value streams (``CongestionControl.DROP``):
 a slow subscriber must never stall the loop.
@@ -29,7 +31,6 @@ from collections import deque
 from dataclasses import dataclass
 
 import zenoh
-import zenoh.ext
 
 from intentd.daemon.config import Config, zenoh_config_file, zenoh_config_json5
 from intentd.protocol import keys
@@ -155,9 +156,8 @@ class ZenohIO:
         self.inbox = inbox
         self.session: zenoh.Session | None = None
         self._declared: list = []
-        self._predictions: dict[str, object] = {}
+        self._last: dict[str, tuple[str, bytes]] = {}  # subject -> (prediction key, last payload)
         self.publish_errors = 0
-        self.advanced = True  # advanced publishers with a cache for predictions (see module doc)
         self.duplicates_seen = 0  # other daemons with this id that appeared after the start
 
     # -- life cycle ---------------------------------------------------------------------------
@@ -199,6 +199,8 @@ class ZenohIO:
             subscriber(keys.goal_set_selector(p), GOAL_SET),
             queryable(keys.belief_selector(p), BELIEF_QUERY),
             queryable(keys.status_key(p, self.daemon_id), STATUS_QUERY),
+            s.declare_queryable(keys.prediction_selector(p),
+                                zenoh.handlers.Callback(self._on_prediction_query, indirect=False)),
             s.liveliness().declare_token(alive),
             # a daemon with the same id that starts while this one's token had not reached it yet
             s.liveliness().declare_subscriber(alive, self._on_other_daemon),
@@ -225,34 +227,25 @@ class ZenohIO:
         except zenoh.ZError as exc:  # already closing: nothing else to do
             log.debug("session close: %s", exc)
         self._declared.clear()
-        self._predictions.clear()
+        self._last.clear()
 
     # -- out ----------------------------------------------------------------------------------
-    def _prediction_publisher(self, subject: str):
-        pub = self._predictions.get(subject)
-        if pub is None:
-            key = keys.prediction_key(self.prefix, subject)
-            if self.advanced:
-                try:
-                    pub = zenoh.ext.declare_advanced_publisher(
-                        self.session, key, encoding=MSGPACK,
-                        congestion_control=zenoh.CongestionControl.DROP,  # latest-value stream
-                        cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
-                except zenoh.ZError as exc:
-                    # e.g. a user's JSON5 file without timestamping: late joiners still have the
-                    # belief queryable
-                    log.warning("advanced publisher unavailable (%s); plain publishers from now on", exc)
-                    self.advanced = False
-            if pub is None:
-                pub = self.session.declare_publisher(key, encoding=MSGPACK,
-                                                     congestion_control=zenoh.CongestionControl.DROP)
-            self._predictions[subject] = pub
-        return pub
-
     def forget_subject(self, subject: str) -> None:
-        pub = self._predictions.pop(subject, None)
-        if pub is not None:
-            pub.undeclare()
+        self._last.pop(subject, None)
+
+    def _on_prediction_query(self, query: zenoh.Query) -> None:
+        """A late joiner's ``get`` on a subject's prediction key: the last prediction published."""
+        try:
+            subject = keys.parse_subject(self.prefix, str(query.key_expr), "prediction")
+            last = self._last.get(subject) if subject is not None else None
+            if last is None:
+                query.reply_err(b"no prediction published for " + str(query.key_expr).encode()[:200])
+            else:
+                query.reply(last[0], last[1], encoding=MSGPACK)
+        except zenoh.ZError as exc:
+            log.debug("prediction query: %s", exc)
+        finally:
+            query.drop()
 
     def _put(self, pub, payload: bytes) -> None:
         try:
@@ -262,7 +255,14 @@ class ZenohIO:
             log.warning("put on %s failed: %s", pub.key_expr, exc)
 
     def publish_prediction(self, subject: str, payload: bytes) -> None:
-        self._put(self._prediction_publisher(subject), payload)
+        last = self._last.get(subject)
+        key = last[0] if last is not None else keys.prediction_key(self.prefix, subject)
+        self._last[subject] = (key, payload)
+        try:
+            self.session.put(key, payload, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.DROP)
+        except zenoh.ZError as exc:
+            self.publish_errors += 1
+            log.warning("put on %s failed: %s", key, exc)
 
     def publish_status(self, payload: bytes) -> None:
         self._put(self._status_pub, payload)

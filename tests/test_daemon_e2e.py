@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-import zenoh.ext
 
 from intentd.daemon.model.loader import load_model
 from intentd.protocol import keys
@@ -187,28 +186,29 @@ def test_goal_set_change_mid_stream(running, model_file, offline):
     np.testing.assert_allclose([after[i].prob for i in range(half, len(t))], want[half:], atol=1e-9, rtol=0)
 
 
-def test_late_subscriber_gets_the_cached_prediction(running):
+def test_late_joiner_gets_the_last_prediction_and_subjects_declare_nothing(running):
+    """A late joiner asks for the last prediction (a get on the subject's prediction key); the
+    daemon declares nothing per subject (no publisher, no cache, no liveliness token), so a
+    subject's cost does not grow with the subjects that came before."""
     daemon, client = running
     t, p = reach(GOALS[0], t0=300.0, seed=3)
     client.send_reach("dave", t, p)
     assert client.wait(lambda: len(client.of("dave")) >= len(t))
     last = client.of("dave")[-1]
-    got: list[m.Prediction] = []
-    late = client.session  # a subscriber declared after the fact, asking for history
-    sub = zenoh.ext.declare_advanced_subscriber(
-        late, keys.prediction_key(PREFIX, "dave"),
-        lambda s: got.append(m.decode_prediction(s.payload.to_bytes())),
-        history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1))
-    try:
-        assert client.wait(lambda: len(got) >= 1, timeout=10)
-        # the cached sample: the last prediction (or, once the hand went stale, the idle one
-        # that followed it for the same sample)
-        assert got[0].seq == last.seq
-        with client.lock:
-            published = [x for x in client.predictions if x.subject == "dave" and x.seq == last.seq]
-        assert any(np.array_equal(got[0].prob, x.prob) and got[0].state == x.state for x in published)
-    finally:
-        sub.undeclare()
+    replies = list(client.session.get(keys.prediction_key(PREFIX, "dave"), timeout=5))
+    got = [m.decode_prediction(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+    # the last prediction (or, once the hand went stale, the idle one that followed it for the
+    # same sample)
+    assert len(got) == 1 and got[0].seq == last.seq
+    with client.lock:
+        published = [x for x in client.predictions if x.subject == "dave" and x.seq == last.seq]
+    assert any(np.array_equal(got[0].prob, x.prob) and got[0].state == x.state for x in published)
+    unknown = list(client.session.get(keys.prediction_key(PREFIX, "nobody-yet"), timeout=5))
+    assert len(unknown) == 1 and unknown[0].err is not None
+    # an advanced publisher's token would live at {prefix}/{subject}/prediction/@adv/pub/...
+    tokens = [str(r.ok.key_expr) for r in client.session.liveliness().get(f"{PREFIX}/*/prediction/@adv/**", timeout=5)
+              if r.ok is not None]
+    assert tokens == [], tokens
 
 
 def test_belief_and_status_queryables_and_liveliness(running):
@@ -317,7 +317,7 @@ def test_client_mode_through_a_router(workdir, model_file):
 def test_zenoh_json5_file_replaces_the_session_settings(workdir, model_file):
     endpoint = f"unixsock-stream/{workdir}/json5.sock"
     zconf = workdir / "zenoh.json5"
-    # JSON5: comments and unquoted keys; no timestamping, so predictions fall back to plain puts
+    # JSON5: comments and unquoted keys
     zconf.write_text("{ mode: 'peer', // a comment\n listen: { endpoints: ['" + endpoint + "'] },\n"
                      " scouting: { multicast: { enabled: false } } }\n")
     daemon, _, _ = start_daemon(workdir, model_file, "json5-ignored", ["--zenoh-config", str(zconf)],
@@ -327,7 +327,6 @@ def test_zenoh_json5_file_replaces_the_session_settings(workdir, model_file):
         t, p = reach(GOALS[2], t0=800.0, seed=9)
         client.send_reach("ivy", t, p)
         assert client.wait(lambda: len(client.of("ivy")) >= len(t)), daemon.log()
-        assert "plain publishers" in daemon.log()
         assert not (workdir / "json5-ignored.sock").exists()  # the [zenoh] / --listen keys were not used
     finally:
         client.close()

@@ -434,17 +434,34 @@ def attack_lookalike_names(suite: Suite) -> Row:
 
 
 def attack_burst(suite: Suite, subjects: int = 10_000) -> Row:
-    """Defect 4: 10,000 new subjects at once starved the watchdog."""
+    """Defects 4 and 5: 10,000 new subjects at once starved the watchdog, and each new subject cost
+    more the more had existed. Sent in four bursts; each burst's time until counted, per subject,
+    shows whether a subject's cost grows with those before it."""
     t0 = suite.next_t()
+    per_subject_ms = []
 
     def send(c):
-        for i in range(subjects):
-            c.put(f"{PREFIX}/burst{i}/hand", hand(t0, 0))
+        quarter = subjects // 4
+        for q in range(4):
+            before = c.status()
+            sent0, start = c.sent, time.monotonic()
+            for i in range(q * quarter, (q + 1) * quarter):
+                c.put(f"{PREFIX}/burst{i}/hand", hand(t0, 0))
+            c.settled(sent0, before.samples + before.drops, timeout=120)
+            per_subject_ms.append((time.monotonic() - start) / quarter * 1e3)
 
     def check(c, before, after):
-        return len(after.subjects) >= min(subjects, 10_000), f"{len(after.subjects)} subjects tracked"
+        tracked = len([s for s in after.subjects if s.startswith("burst")])
+        growth = per_subject_ms[-1] / per_subject_ms[0] if per_subject_ms and per_subject_ms[0] > 0 else math.nan
+        checks["timing"] = growth < 2.0
+        return tracked == subjects, (f"{tracked} tracked; ms per new subject by quarter "
+                                     + " / ".join(f"{x:.2f}" for x in per_subject_ms) + f" (last/first {growth:.2f})")
 
-    return suite.input_attack(f"{subjects}-subject burst", f"one hand sample each from {subjects} new subjects", send, check)
+    checks = {}
+    row = suite.input_attack(f"{subjects}-subject burst", f"one hand sample each from {subjects} new subjects, 4 bursts",
+                             send, check)
+    row.timing_ok = checks.get("timing", False)
+    return row
 
 
 def attack_soak(suite: Suite, seconds: float = 60.0, subjects: int = 4) -> Row:
