@@ -726,7 +726,12 @@ def _rss_kb(pid: int) -> int:
 FAST = [attack_stray_sample, attack_outage_gaps, attack_swapped_pair, attack_reach_end, attack_wildcard_put,
         attack_lookalike_names, attack_flood, attack_goal_set_churn, attack_seq_overflow, attack_sigkill_restart,
         attack_router_restart, attack_router_late, attack_sigstop, attack_sighup_models, attack_duplicate_daemon]
-SLOW = [attack_burst, attack_soak]
+def attack_flood_long(suite: Suite) -> Row:
+    """The 50x flood for 20 s, as the black-box attack ran it."""
+    return attack_flood(suite, seconds=20.0)
+
+
+SLOW = [attack_flood_long, attack_burst, attack_soak]
 
 
 def table(rows: list[Row]) -> str:
