@@ -81,6 +81,7 @@ MAX_ERROR_REPORTS_PER_S = 100  # a flood of bad input is counted in full but rep
 MAX_TEXT = 1000
 MAX_KNOWN_KEYS = 4096  # memoised key -> subject entries per input kind
 MAX_FILLED = 64  # late samples per gap that can retract it (swapped, not lost)
+FORGET_SWEEP = 256  # subjects the tick checks for forgetting, round robin
 GOAL_SET_REPLAY_PERIOD_S = 1.0  # a subject's goal-set change replays its reach at most this often
 
 
@@ -269,6 +270,9 @@ class Runtime:
         self._report_window = (0.0, 0)
         self._last_status = -math.inf
         self.refused_reloads = 0
+        self._active: dict[str, Subject] = {}  # subjects the tick checks for staleness
+        self._sweep: list[str] = []  # the forgetting sweep's round of subject names
+        self._sweep_at = 0
 
     # -- configuration ---------------------------------------------------------------------------
     def _configure(self, cfg: Config, model, model_path: str) -> None:
@@ -544,6 +548,7 @@ class Runtime:
         if subject.switch is not None:
             subject.switch.reset(len(subject.goal_set.ids))
         subject.reaching = True
+        self._active[subject.name] = subject
         self.extra["reaches"] += 1
 
     def _end_reach(self, subject: Subject, publish: bool) -> None:
@@ -750,6 +755,7 @@ class Runtime:
         if msg.valid:
             subject.gaze_clock.last_arrival = arrived
             subject.gaze_fresh = True
+            self._active[subject.name] = subject
 
     def _gaze_point(self, msg: m.GazeSample, goals: np.ndarray) -> np.ndarray:
         """The 3D gaze point in the workspace: ``p`` when sent; for a bare ray, the point of the ray
@@ -910,15 +916,29 @@ class Runtime:
 
     # -- the tick ------------------------------------------------------------------------------------
     def tick(self, now: float) -> None:
-        """Fixed-rate work: staleness, forgetting, optional per-tick predictions, the status."""
+        """Fixed-rate work: staleness, forgetting, optional per-tick predictions, the status.
+
+        The tick's cost does not grow with idle subjects: staleness is checked for the *active*
+        ones (reaching, or with fresh gaze), and forgetting sweeps at most ``FORGET_SWEEP`` subjects
+        per tick, round robin (a full sweep of 10,000 subjects takes under a second at 60 Hz,
+        against ``forget_subject_s`` of 30 s)."""
         self.extra["ticks"] += 1
         stale_hand, stale_gaze = self.cfg.input.stale_hand_s, self.cfg.input.stale_gaze_s
         forget = self.cfg.input.forget_subject_s
-        for name, subject in list(self.subjects.items()):
-            if now - subject.last_input > forget:
+        if self._sweep_at >= len(self._sweep):
+            self._sweep, self._sweep_at = list(self.subjects), 0
+        end = self._sweep_at + FORGET_SWEEP
+        for name in self._sweep[self._sweep_at:end]:
+            subject = self.subjects.get(name)
+            if subject is not None and now - subject.last_input > forget:
                 del self.subjects[name]
+                self._active.pop(name, None)
                 self.outbox.forget_subject(name)
                 self.extra["forgotten_subjects"] += 1
+        self._sweep_at = end
+        for name, subject in list(self._active.items()):
+            if self.subjects.get(name) is not subject or not (subject.reaching or subject.gaze_fresh):
+                del self._active[name]
                 continue
             if subject.reaching and now - subject.hand.last_arrival > stale_hand:
                 self._end_reach(subject, publish=True)

@@ -15,7 +15,7 @@ import pytest
 
 from intentd.daemon.runtime import Loop, Runtime
 from intentd.daemon.config import parse_config
-from intentd.daemon.zenoh_io import HAND, Inbox
+from intentd.daemon.zenoh_io import HAND, Inbox, InboxItem
 from intentd.protocol import messages as m
 from intentd.tools import bench_faults as bf
 from intentd.tools.bench_zenoh import short_tempdir
@@ -109,3 +109,25 @@ def test_a_burst_of_new_subjects_cannot_hold_off_the_tick():
     # a tick period (dt = 1/60 s) holds at most dt / 1 ms readings of work: far fewer than the
     # 512 inputs an untimed batch took before the tick could run again
     assert between.max() <= 20, between.max()
+
+
+def test_the_tick_sweeps_idle_subjects_in_slices_and_still_forgets_them_all():
+    """The tick checks active subjects every time and idle ones a slice at a time (so its cost
+    does not grow with idle subjects); every idle subject is still forgotten."""
+    from test_runtime import Collect, random_model
+
+    from intentd.daemon import runtime as rt_module
+
+    cfg = parse_config({"daemon": {"max_subjects": 10000}, "input": {"forget_subject_s": 1.0},
+                        "goal_sets": {"table": {"ids": ["a", "b"], "positions": [[0.4, 0.2, 0.0], [0.4, -0.2, 0.0]]}}})
+    now = [0.0]
+    runtime = Runtime(cfg, random_model(), Collect(), clock=lambda: now[0])
+    n = 3 * rt_module.FORGET_SWEEP + 10
+    for i in range(n):
+        runtime.handle(InboxItem(HAND, f"intentd/i{i}/hand", m.encode_hand(m.HandSample(t=5.0, seq=0, p=(0.1, 0.0, 0.2))), 0.0))
+    now[0] = 10.0
+    runtime.tick(now[0])
+    assert len(runtime.subjects) == n - rt_module.FORGET_SWEEP  # one slice per tick
+    for _ in range(3):
+        runtime.tick(now[0])
+    assert not runtime.subjects and runtime.extra["forgotten_subjects"] == n

@@ -111,6 +111,12 @@ class Client:
         if isinstance(msg, m.Prediction):
             self.predictions.setdefault(msg.subject, []).append((time.monotonic(), msg))
 
+    def put_once(self, key: str, payload: bytes) -> None:
+        """A put with no publisher declared: a client's own declarations cost more the more it
+        holds, which would be measured as the daemon's (the burst row)."""
+        self.session.put(key, payload, congestion_control=self.zenoh.CongestionControl.BLOCK)
+        self.sent += 1
+
     def put(self, key: str, payload: bytes, wait_match: bool = True) -> None:
         pub = self.pubs.get(key)
         if pub is None:
@@ -446,15 +452,16 @@ def attack_burst(suite: Suite, subjects: int = 10_000) -> Row:
             before = c.status()
             sent0, start = c.sent, time.monotonic()
             for i in range(q * quarter, (q + 1) * quarter):
-                c.put(f"{PREFIX}/burst{i}/hand", hand(t0, 0))
+                c.put_once(f"{PREFIX}/burst{i}/hand", hand(t0, 0))
             c.settled(sent0, before.samples + before.drops, timeout=120)
             per_subject_ms.append((time.monotonic() - start) / quarter * 1e3)
 
     def check(c, before, after):
         tracked = len([s for s in after.subjects if s.startswith("burst")])
+        room = 10_000 - len([s for s in before.subjects if not s.startswith("burst")])  # max_subjects
         growth = per_subject_ms[-1] / per_subject_ms[0] if per_subject_ms and per_subject_ms[0] > 0 else math.nan
         checks["timing"] = growth < 2.0
-        return tracked == subjects, (f"{tracked} tracked; ms per new subject by quarter "
+        return tracked == min(subjects, room), (f"{tracked} tracked (room for {room}); ms per new subject by quarter "
                                      + " / ".join(f"{x:.2f}" for x in per_subject_ms) + f" (last/first {growth:.2f})")
 
     checks = {}
