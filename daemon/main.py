@@ -6,12 +6,14 @@
 Configuration: the TOML file (every key documented in the default file), then flags, which win.
 The Zenoh session comes from ``[zenoh]`` or a Zenoh JSON5 file (``--zenoh-config`` or the
 ``ZENOH_CONFIG`` environment variable). Exit codes: 0 after a clean stop (SIGTERM, SIGINT),
-2 for an invalid configuration or model (the message names the key or the file), 1 when the Zenoh
-session cannot be opened.
+2 for an invalid configuration or model (the message names the key or the file) and when another
+daemon with the same ``daemon.id`` and ``daemon.prefix`` is alive, 1 when the Zenoh session cannot
+be opened in peer mode. In client mode a router that is not up yet is waited for (backoff up to
+1 s, ``STATUS=`` says so), and ``READY=1`` follows once connected.
 
 Signals: SIGTERM and SIGINT stop the loop at once (the session is closed on the way out); SIGHUP
-reloads the configuration file and the model, keeping the running ones if the new ones are
-invalid. Keys that shape the session (``daemon.prefix``, ``daemon.id``, ``daemon.queue_capacity``,
+reloads the configuration file and the model -- built on a thread of its own, adopted by the loop
+-- keeping the running ones if the new ones are invalid or cannot be loaded at all. Keys that shape the session (``daemon.prefix``, ``daemon.id``, ``daemon.queue_capacity``,
 ``[zenoh]``) need a restart and are kept at their running values on reload.
 
 Under systemd (``Type=notify``): ``READY=1`` once subscribed, ``WATCHDOG=1`` from the loop at half
@@ -86,9 +88,8 @@ def build_config(args: argparse.Namespace) -> Config:
 
 def load_daemon_model(cfg: Config):
     """The model named by ``daemon.model`` (or the packaged one); raises ValueError with the file."""
-    from intentd.daemon.model.loader import default_model_path, load_model, served_model
-
     from intentd.daemon.limits import check_model_sizes
+    from intentd.daemon.model.loader import default_model_path, load_model, served_model
 
     path = Path(cfg.daemon.model) if cfg.daemon.model else default_model_path()
     try:

@@ -35,7 +35,7 @@ import zenoh
 from intentd.daemon.config import Config, zenoh_config_file, zenoh_config_json5
 from intentd.protocol import keys
 
-__all__ = ["DuplicateDaemon", "Inbox", "InboxItem", "ZenohIO", "open_session", "session_config"]
+__all__ = ["DuplicateDaemon", "Inbox", "InboxItem", "WildcardFilter", "ZenohIO", "open_session", "session_config"]
 
 log = logging.getLogger("intentd.zenoh")
 
@@ -112,15 +112,11 @@ class DuplicateDaemon(RuntimeError):
     would answer every sample twice, so the second refuses to start."""
 
 
-def is_wildcard(key: str) -> bool:
-    """A key expression with wildcard chunks (``*``, ``**``, ``$*``): a put on one reaches every
-    subscriber it intersects, i.e. several of the daemon's."""
-    return "*" in key
-
-
 class WildcardFilter:
-    """Admits one delivery of each wildcard put: the same sample (same key, payload and HLC
-    timestamp) reaching several of the daemon's subscribers is one input, counted once."""
+    """Admits one delivery of each wildcard put (a key with ``*``: it reaches every subscriber it
+    intersects): the same sample (same key, payload and HLC timestamp) reaching several of the
+    daemon's subscribers is one input, counted once. Without timestamps (a user's JSON5 that turns
+    them off) identical payloads on one wildcard key within the last ``size`` count once."""
 
     def __init__(self, size: int = 64):
         self._seen: deque = deque(maxlen=size)
