@@ -110,6 +110,7 @@ class ReachSettings:
     onset_hold_s: float = 0.05
     end_hold_s: float = 0.2
     speed_window_s: float = 0.05
+    max_reach_s: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -177,6 +178,7 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "reach.onset_hold_s": (_non_negative, ">= 0 seconds"),
     "reach.end_hold_s": (_non_negative, ">= 0 seconds"),
     "reach.speed_window_s": (_positive, "a positive number of seconds"),
+    "reach.max_reach_s": (lambda v: 0 < v <= 60, "a number of seconds in (0, 60]"),
     "posterior.intent_switch_hazard": (lambda v: 0.0 <= v < 1.0, "a probability in [0, 1)"),
     "posterior.forecast_steps": (lambda v: 1 <= v <= 1000, "an integer in 1..1000 (model steps)"),
     "posterior.gaze_viewpoint": (lambda v: len(v) in (0, 3), "empty, or [x, y, z] in metres"),
@@ -463,7 +465,7 @@ def zenoh_config_json5(settings: ZenohSettings) -> str:
         "connect": {"endpoints": list(settings.connect)},
         "scouting": {"multicast": {"enabled": settings.multicast_scouting}},
         "transport": {"shared_memory": {"enabled": settings.shared_memory}},
-        # HLC timestamps on every sample: the advanced publisher's cache sequences by them
+        # HLC timestamps on every sample: a wildcard put reaching several subscribers is one sample
         "timestamping": {"enabled": {"router": True, "peer": True, "client": True}},
     })
 

@@ -9,13 +9,15 @@ drops could not be counted, and it cannot be waited on with a timeout, so the lo
 poll (adding up to a poll period to every sample's latency). The inbox counts every refused
 item per kind, and its signal (a bare lock) wakes the loop the moment a sample arrives.
 
-Outgoing: predictions go through one ``zenoh.ext`` advanced publisher per subject with a cache of
-the last sample, so a late subscriber that asks for history (``declare_advanced_subscriber`` with
-``HistoryConfig(detect_late_publishers=True)``) gets the last prediction; plain subscribers see
-ordinary puts. The advanced publisher needs HLC timestamping, which the session configuration
-built from ``[zenoh]`` enables; with a user's JSON5 file that leaves it off, the daemon falls back to
-plain publishers (logged) and late joiners use the belief queryable (``session.get`` on
-``{prefix}/{subject}/belief``), which answers the same question for anyone.
+Outgoing: predictions are ``session.put`` on ``{prefix}/{subject}/prediction``, with no
+per-subject declaration. A declared publisher per subject (and more so a ``zenoh.ext`` advanced
+publisher, with its cache queryable and liveliness token) makes every further declaration cost
+more the more are declared: measured in one session, a new advanced publisher cost 0.8 ms
+among the first thousand and 15 ms past three thousand, a plain one 0.3 ms and 4.5 ms, while a put
+on a new key stays at 0.01-0.03 ms. A late joiner asks instead: one queryable on
+``{prefix}/*/prediction`` answers a ``get`` with the last prediction published for that subject
+(the bytes kept per subject, answered on the Zenoh thread: a dictionary look-up and a reply, no
+daemon work), and ``{prefix}/{subject}/belief`` answers the current belief.
 
 Congestion: predictions and error reports are latest-value streams (``CongestionControl.DROP``):
 a slow subscriber must never stall the loop.
@@ -29,18 +31,18 @@ from collections import deque
 from dataclasses import dataclass
 
 import zenoh
-import zenoh.ext
 
 from intentd.daemon.config import Config, zenoh_config_file, zenoh_config_json5
 from intentd.protocol import keys
 
-__all__ = ["Inbox", "InboxItem", "ZenohIO", "open_session", "session_config"]
+__all__ = ["DuplicateDaemon", "Inbox", "InboxItem", "WildcardFilter", "ZenohIO", "open_session", "session_config"]
 
 log = logging.getLogger("intentd.zenoh")
 
 MSGPACK = "application/msgpack"
 
 # input kinds of the inbox
+DUPLICATE_QUERY_S = 1.0  # how long a starting daemon asks for another one's liveliness token
 HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY = "hand", "gaze", "goals", "goal_set", "belief_q", "status_q"
 KINDS = (HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY)
 
@@ -105,6 +107,29 @@ class Inbox:
             return None
 
 
+class DuplicateDaemon(RuntimeError):
+    """Another daemon with this daemon's id already holds ``{prefix}/@daemon/{id}/alive``: two
+    would answer every sample twice, so the second refuses to start."""
+
+
+class WildcardFilter:
+    """Admits one delivery of each wildcard put (a key with ``*``: it reaches every subscriber it
+    intersects): the same sample (same key, payload and HLC timestamp) reaching several of the
+    daemon's subscribers is one input, counted once. Without timestamps (a user's JSON5 that turns
+    them off) identical payloads on one wildcard key within the last ``size`` count once."""
+
+    def __init__(self, size: int = 64):
+        self._seen: deque = deque(maxlen=size)
+
+    def first(self, sample: zenoh.Sample, payload: bytes) -> bool:
+        stamp = sample.timestamp
+        token = (str(sample.key_expr), payload, None if stamp is None else str(stamp))
+        if token in self._seen:
+            return False
+        self._seen.append(token)
+        return True
+
+
 def session_config(cfg: Config) -> zenoh.Config:
     """The session's configuration: a JSON5 file when one is named, else ``[zenoh]``."""
     path = zenoh_config_file(cfg.zenoh)
@@ -127,20 +152,31 @@ class ZenohIO:
         self.inbox = inbox
         self.session: zenoh.Session | None = None
         self._declared: list = []
-        self._predictions: dict[str, object] = {}
+        self._last: dict[str, tuple[str, bytes]] = {}  # subject -> (prediction key, last payload)
         self.publish_errors = 0
-        self.advanced = True  # advanced publishers with a cache for predictions (see module doc)
         self.ros2 = None  # the optional [ros2] output (intentd.daemon.ros2_output), on open()
+        self.duplicates_seen = 0  # other daemons with this id that appeared after the start
 
     # -- life cycle ---------------------------------------------------------------------------
     def open(self) -> None:
+        """Open the session, refuse to start beside a daemon with the same id and prefix
+        (:class:`DuplicateDaemon`), then declare everything."""
         self.session = open_session(self.cfg)
         s, p = self.session, self.prefix
         inbox = self.inbox
+        alive = keys.alive_key(p, self.daemon_id)
+        others = [r.ok for r in s.liveliness().get(alive, timeout=DUPLICATE_QUERY_S) if r.ok is not None]
+        if others:
+            self.close()
+            raise DuplicateDaemon(f"another daemon already serves as {alive} (same daemon.id and daemon.prefix)")
+        wildcards = WildcardFilter()
 
         def subscriber(selector: str, kind: str):
             def on_sample(sample: zenoh.Sample, kind=kind):
-                inbox.put(kind, str(sample.key_expr), sample.payload.to_bytes())
+                key, payload = str(sample.key_expr), sample.payload.to_bytes()
+                if "*" in key and not wildcards.first(sample, payload):
+                    return  # the same wildcard put, delivered to another of our subscribers
+                inbox.put(kind, key, payload)
 
             return s.declare_subscriber(selector, zenoh.handlers.Callback(on_sample, indirect=False))
 
@@ -160,7 +196,11 @@ class ZenohIO:
             subscriber(keys.goal_set_selector(p), GOAL_SET),
             queryable(keys.belief_selector(p), BELIEF_QUERY),
             queryable(keys.status_key(p, self.daemon_id), STATUS_QUERY),
-            s.liveliness().declare_token(keys.alive_key(p, self.daemon_id)),
+            s.declare_queryable(keys.prediction_selector(p),
+                                zenoh.handlers.Callback(self._on_prediction_query, indirect=False)),
+            s.liveliness().declare_token(alive),
+            # a daemon with the same id that starts while this one's token had not reached it yet
+            s.liveliness().declare_subscriber(alive, self._on_other_daemon),
             self._status_pub,
             self._errors_pub,
         ]
@@ -170,6 +210,13 @@ class ZenohIO:
             from intentd.daemon.ros2_output import Ros2Output
 
             self.ros2 = Ros2Output(s, self.cfg.ros2)
+
+    def _on_other_daemon(self, sample: zenoh.Sample) -> None:
+        # a subscriber on our own token key sees the other daemons' tokens only (not our own)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.duplicates_seen += 1
+            log.error("another daemon declared %s: two daemons with the same id answer every sample "
+                      "twice; stop one of them", sample.key_expr)
 
     def close(self) -> None:
         session, self.session = self.session, None
@@ -181,37 +228,28 @@ class ZenohIO:
         except zenoh.ZError as exc:  # already closing: nothing else to do
             log.debug("session close: %s", exc)
         self._declared.clear()
-        self._predictions.clear()
+        self._last.clear()
         self.ros2 = None
 
     # -- out ----------------------------------------------------------------------------------
-    def _prediction_publisher(self, subject: str):
-        pub = self._predictions.get(subject)
-        if pub is None:
-            key = keys.prediction_key(self.prefix, subject)
-            if self.advanced:
-                try:
-                    pub = zenoh.ext.declare_advanced_publisher(
-                        self.session, key, encoding=MSGPACK,
-                        congestion_control=zenoh.CongestionControl.DROP,  # latest-value stream
-                        cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
-                except zenoh.ZError as exc:
-                    # e.g. a user's JSON5 file without timestamping: late joiners still have the
-                    # belief queryable
-                    log.warning("advanced publisher unavailable (%s); plain publishers from now on", exc)
-                    self.advanced = False
-            if pub is None:
-                pub = self.session.declare_publisher(key, encoding=MSGPACK,
-                                                     congestion_control=zenoh.CongestionControl.DROP)
-            self._predictions[subject] = pub
-        return pub
-
     def forget_subject(self, subject: str) -> None:
-        pub = self._predictions.pop(subject, None)
-        if pub is not None:
-            pub.undeclare()
+        self._last.pop(subject, None)
         if self.ros2 is not None:
             self.ros2.forget(subject)
+
+    def _on_prediction_query(self, query: zenoh.Query) -> None:
+        """A late joiner's ``get`` on a subject's prediction key: the last prediction published."""
+        try:
+            subject = keys.parse_subject(self.prefix, str(query.key_expr), "prediction")
+            last = self._last.get(subject) if subject is not None else None
+            if last is None:
+                query.reply_err(b"no prediction published for " + str(query.key_expr).encode()[:200])
+            else:
+                query.reply(last[0], last[1], encoding=MSGPACK)
+        except zenoh.ZError as exc:
+            log.debug("prediction query: %s", exc)
+        finally:
+            query.drop()
 
     def _put(self, pub, payload: bytes) -> None:
         try:
@@ -221,7 +259,14 @@ class ZenohIO:
             log.warning("put on %s failed: %s", pub.key_expr, exc)
 
     def publish_prediction(self, subject: str, payload: bytes) -> None:
-        self._put(self._prediction_publisher(subject), payload)
+        last = self._last.get(subject)
+        key = last[0] if last is not None else keys.prediction_key(self.prefix, subject)
+        self._last[subject] = (key, payload)
+        try:
+            self.session.put(key, payload, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.DROP)
+        except zenoh.ZError as exc:
+            self.publish_errors += 1
+            log.warning("put on %s failed: %s", key, exc)
         if self.ros2 is not None:
             self.ros2.publish(subject, payload)
 
