@@ -81,7 +81,7 @@ def test_cells_round_trip_and_up_is_away_from_the_user():
 def test_from_data_infers_forward_and_covers_points():
     rng = np.random.default_rng(0)
     pts = np.column_stack([rng.uniform(-0.2, 0.2, 50), rng.uniform(0.4, 1.1, 50), rng.uniform(0, 0.1, 50)])
-    spec = GridSpec.from_data(pts, np.array([0.0, 0.6, 0.05]), resolution=(20, 25), extent=None)
+    spec = GridSpec.from_data(pts, np.array([0.0, 0.6, 0.05]), resolution=(20, 25), extent=None, plane="xy")
     assert np.allclose(spec.forward, [0, 1, 0]) and np.allclose(spec.lateral, [1, 0, 0])
     uv = spec.plane_coords(pts)
     assert np.all(uv >= 0) and np.all(uv < np.array(spec.extent))
@@ -90,6 +90,30 @@ def test_from_data_infers_forward_and_covers_points():
     assert GridSpec.from_dict(spec.to_dict()).to_dict() == spec.to_dict()
     with pytest.raises(ValueError, match="grid.shape"):
         GridSpec.from_dict({**spec.to_dict(), "shape": [3]})
+
+
+def test_a_fitted_grid_lies_in_the_hand_samples_plane_and_clamps_nothing():
+    """The default grid: the principal plane of the hand samples (here a table tilted by 20
+    degrees about x), square cells of the given size, goals and samples inside with the margin."""
+    rng = np.random.default_rng(1)
+    tilt = np.deg2rad(20.0)
+    lateral_w, forward_w = np.array([1.0, 0.0, 0.0]), np.array([0.0, np.cos(tilt), np.sin(tilt)])
+    plane_pts = rng.uniform(-0.3, 0.3, (400, 1)) * lateral_w + rng.uniform(0.0, 0.7, (400, 1)) * forward_w
+    hand = plane_pts + rng.normal(0.0, 0.005, (400, 3)) * np.cross(lateral_w, forward_w)
+    goals = np.array([[-0.25, 0.8 * np.cos(tilt), 0.8 * np.sin(tilt)], [0.3, 0.75 * np.cos(tilt), 0.75 * np.sin(tilt)]])
+    pts = np.vstack([hand, goals])
+    spec = GridSpec.from_data(pts, forward_w, cell_size=0.025, margin=0.05, plane_points=hand)
+    assert abs(spec.normal @ np.cross(lateral_w, forward_w)) > 0.999  # the tilted table's normal
+    assert spec.forward @ forward_w > 0.999
+    assert spec.cell_size == pytest.approx((0.025, 0.025))
+    assert spec.outside_fraction(pts) == 0.0
+    uv = spec.plane_coords(pts)
+    assert uv.min() >= 0.05 - 1e-9 and np.all(np.array(spec.extent) - uv.max(axis=0) >= 0.05 - 1e-9)
+    # a fixed 0.3 m grid over the same data clamps most of it, and says how much
+    small = GridSpec.from_data(pts, forward_w, extent=(0.3, 0.3), plane_points=hand)
+    assert small.outside_fraction(pts) > 0.3
+    with pytest.raises(ValueError, match="line"):
+        GridSpec.from_data(pts, forward_w, plane_points=np.outer(np.linspace(0, 1, 10), forward_w))
 
 
 def test_transitions_respect_the_grid_edges():

@@ -255,6 +255,7 @@ def test_served_posterior_without_lapse_is_the_trained_likelihood(dataset, train
 
     model = GridGoalModel.from_dict(trained["grid-speed"].to_dict())
     model.lapse = 0.0
+    model.speed = None  # the walk's likelihood alone: the speed term is not part of the objectives
     for e in dataset.split("test")[:3]:
         goals = dataset.goals_of(e)
         P = model.predict_proba(e, goals)

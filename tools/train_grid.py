@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from sklearn.base import BaseEstimator
+from threadpoolctl import threadpool_limits
 
 from intentd.daemon.model.grid import ACTION_SETS, CellTracker, GridSpec, causal_speeds, trajectory_to_cells
 from intentd.daemon.model.grid_predictor import GridGoalModel
@@ -42,8 +43,10 @@ from intentd.daemon.model.mitra_features import (
     cell_moments,
     fit_velocity_profile,
     kinematics,
+    fit_speed_emission,
     raw_features,
     speed_bin_moments,
+    speed_ratios,
 )
 from intentd.daemon.model.reward import LinearReward, MLPReward
 from intentd.protocol.dataset import Dataset, Episode
@@ -51,6 +54,10 @@ from intentd.tools.optim import Adam
 
 DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 DEFAULT_LR = {"grid": 0.05, "medirl": 0.003}
+#: Default square cell (m); chosen on held-out subjects (README, "Grid MaxEnt IRL and MEDIRL").
+CELL_SIZE = 0.025
+#: A model that clamps more than this share of its own training samples says so when trained.
+CLAMP_WARNING = 0.01
 
 
 @dataclass
@@ -60,12 +67,16 @@ class GridOptions:
     objective: str = "both"
     fractions: tuple[float, ...] = DEFAULT_FRACTIONS
     seed: int = 0
-    resolution: tuple[int, int] = (30, 30)
-    extent: tuple[float, float] | None = (0.6, 0.6)  # None: fit the data's bounding box
-    plane: str = "xy"
+    resolution: tuple[int, int] = (30, 30)  # used when cell_size is 0
+    extent: tuple[float, float] | None = None  # None: fit goals and data with a margin
+    cell_size: float = CELL_SIZE  # metres, square cells over the fitted extent; 0: resolution
+    margin: float = 0.05  # metres around goals and data
+    plane: str = "auto"
     forward: str = "auto"
     actions: str = "mitra5"
     speed_bins: int = 1  # 1: the state is the cell (Mitra); B > 1: (cell, speed bin)
+    speed_profile: bool = True  # score each step's sample speed by the goal-conditioned eq. 10-11
+    speed_weights: tuple[float, ...] = (0.0, 0.03, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5, 2.0)
     horizon: int = 0  # 0: 1.25 x the longest training walk
     goal_radius: float = 1.0
     lapse: float = 0.01
@@ -73,8 +84,8 @@ class GridOptions:
     cell_smoothing: float = 1.5
     time_smoothing: float = 0.05
     hidden: tuple[int, ...] = (128, 128, 128, 128)
-    steps_trajectory: int = 150
-    steps_goal: int = 150
+    steps_trajectory: int = 60
+    steps_goal: int = 60
     lr: float = 0.0  # 0: the kind's default
     l2: float = 1e-4
     validate_every: int = 5
@@ -91,12 +102,16 @@ class GridOptions:
             objective=get("objective", d.objective),
             fractions=tuple(float(f) for f in fractions),
             seed=int(get("seed", d.seed)),
-            resolution=_pair(get("grid_resolution", "30x30"), int, "--grid-resolution"),
-            extent=None if get("grid_extent", "0.6x0.6") == "auto" else _pair(get("grid_extent", "0.6x0.6"), float, "--grid-extent"),
+            resolution=_pair(get("grid_resolution", None) or "30x30", int, "--grid-resolution"),
+            extent=None if get("grid_extent", "auto") == "auto" else _pair(get("grid_extent", "auto"), float, "--grid-extent"),
+            # an explicit --grid-resolution means that many cells
+            cell_size=0.0 if get("grid_resolution", None) else float(get("grid_cell", d.cell_size)),
+            margin=float(get("grid_margin", d.margin)),
             plane=get("grid_plane", d.plane),
             forward=get("grid_forward", d.forward),
             actions=get("grid_actions", d.actions),
             speed_bins=int(get("grid_speed_bins", d.speed_bins)),
+            speed_profile=get("grid_speed_profile", "on") == "on",
             horizon=int(get("grid_horizon", d.horizon)),
             goal_radius=float(get("grid_goal_radius", d.goal_radius)),
             lapse=float(get("grid_lapse", d.lapse)),
@@ -131,15 +146,24 @@ def add_grid_arguments(parser) -> None:
     ``--fractions`` are the shared options of ``intentd train``)."""
     d = GridOptions()
     add = parser.add_argument
-    add("--grid-resolution", default="30x30", help="cells along lateral x forward (default 30x30, Mitra)")
-    add("--grid-extent", default="0.6x0.6",
-        help="metres along lateral x forward (default 0.6x0.6, Mitra), or 'auto' to fit the data")
-    add("--grid-plane", default=d.plane, help="two world axes spanning the workspace plane (default xy)")
+    add("--grid-cell", type=float, default=d.cell_size,
+        help=f"square cell size in metres over the fitted grid (default {d.cell_size}, chosen on held-out "
+             "subjects); 0: 30x30 cells")
+    add("--grid-resolution", default=None,
+        help="cells along lateral x forward (Mitra: 30x30); given, it replaces --grid-cell")
+    add("--grid-extent", default="auto",
+        help="'auto' (default): goals and hand samples plus --grid-margin; or metres AxB (Mitra: 0.6x0.6)")
+    add("--grid-margin", type=float, default=d.margin, help="metres of grid around goals and data (default 0.05)")
+    add("--grid-plane", default=d.plane,
+        help="'auto' (default): the principal plane of the hand samples; or two world axes such as xy")
     add("--grid-forward", default=d.forward,
         help="'up' (away from the user): auto = mean reach direction, or a signed axis like +y")
     add("--grid-actions", default=d.actions, choices=sorted(ACTION_SETS), help="action set (default mitra5)")
     add("--grid-speed-bins", type=int, default=d.speed_bins,
         help="speed bins in the state (1 = cells only, as Mitra; more lets the reward see the hand's speed)")
+    add("--grid-speed-profile", choices=("on", "off"), default="on",
+        help="score each cell step's sample speed against the goal-conditioned desired-speed profile "
+             "(Mitra eq. 10-11), weighted by validation (default on)")
     add("--grid-horizon", type=int, default=d.horizon, help="steps of value iteration (0 = 1.25 x longest walk)")
     add("--grid-goal-radius", type=float, default=d.goal_radius, help="absorbing goal region radius in cells")
     add("--grid-lapse", type=float, default=d.lapse, help="uniform share mixed into the served policy")
@@ -233,19 +257,21 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
     points = np.vstack([e.hand for e in episodes] + [gs.positions for gs in goal_sets.values()])
     displacement = np.mean([e.hand[-1] - e.hand[0] for e in episodes], axis=0)
     spec = GridSpec.from_data(points, displacement, resolution=opts.resolution, extent=opts.extent,
-                              plane=opts.plane, forward=opts.forward, action_set=opts.actions)
+                              plane=opts.plane, forward=opts.forward, action_set=opts.actions,
+                              cell_size=opts.cell_size if opts.extent is None else 0.0, margin=opts.margin,
+                              plane_points=np.vstack([e.hand for e in episodes]))
     if opts.speed_bins < 1:
         raise ValueError(f"speed bins must be at least 1, got {opts.speed_bins}")
     state_speeds = np.concatenate([causal_speeds(spec, e.t, e.hand) for e in episodes])
     if opts.speed_bins > 1:  # equal-count bins of the speeds the states will carry
         edges = np.unique(np.quantile(state_speeds[state_speeds > 0], np.arange(1, opts.speed_bins) / opts.speed_bins))
         spec = dataclasses.replace(spec, speed_edges=tuple(edges.tolist()))
-    uv_all = spec.plane_coords(points)
-    outside = np.mean((uv_all < 0).any(axis=1) | (uv_all >= np.array(spec.extent)).any(axis=1))
-    if outside > 0:
-        _log(opts, f"warning: {100 * outside:.1f}% of hand samples and goals fall outside the "
-                   f"{spec.extent[0]:.2f} x {spec.extent[1]:.2f} m grid and are clamped to its border "
-                   "(--grid-extent auto fits the data)")
+    outside = spec.outside_fraction(points)
+    if outside > CLAMP_WARNING:
+        # always said, even with --quiet: a clamped model cannot tell apart what the border merges
+        print(f"warning: {100 * outside:.1f}% of the training hand samples and goals fall outside the "
+              f"{spec.extent[0]:.2f} x {spec.extent[1]:.2f} m grid and are clamped to its border "
+              "(--grid-extent auto fits the data)", file=sys.stderr, flush=True)
     dists, speeds, states, sp_all, acc_all, jerk_all = [], [], [], [], [], []
     for e in episodes:
         uv = spec.plane_coords(e.hand)
@@ -266,9 +292,25 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
         reward = LinearReward(len(FEATURE_NAMES), bias=-1.0)
     else:
         reward = MLPReward(len(FEATURE_NAMES), opts.hidden, seed=opts.seed)
+    speed = None
+    if opts.speed_profile:
+        xi, reach, sp = [], [], []
+        for e in episodes:
+            uv = spec.plane_coords(e.hand)
+            goal_uv = spec.plane_coords(dataset.goal_position(e)[None, :])[0]
+            D = max(float(np.linalg.norm(goal_uv - uv[0])), 1e-3)
+            ratio = speed_ratios(causal_speeds(spec, e.t, e.hand), uv[:, 0] - uv[0, 0], uv[:, 1] - uv[0, 1], e.t - e.t[0])
+            ok = np.isfinite(ratio)
+            xi.append(np.linalg.norm(uv - goal_uv, axis=1)[ok] / D)
+            reach.append(D)
+            sp.append(ratio[ok])
+        fit = fit_speed_emission(xi, reach, sp)
+        speed = {"coef": fit["coef"], "sigma": fit["sigma"], "weight": 1.0}
+        velocity = {**velocity, "goal_conditioned": fit}
     model = GridGoalModel(kind, spec, reward, start=start, moments=moments, velocity=velocity, scaler=scaler,
                           bin_moments=bin_moments, path_scale=opts.path_scale, horizon=max(opts.horizon, 1), goal_radius=opts.goal_radius,
-                          lapse=opts.lapse)
+                          lapse=opts.lapse, speed=speed)
+    model.training["clamped_fraction"] = outside
     if opts.horizon <= 0:  # from the walks themselves, so every training walk fits
         model.horizon = 10 ** 6
         lengths = []
@@ -350,6 +392,14 @@ def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_
         raise ValueError(f"objective must be trajectory, goal or both, got {opts.objective!r}")
     if not opts.fractions or any(not 0 < f <= 1 for f in opts.fractions):
         raise ValueError("fractions must be numbers in (0, 1]")
+    # one BLAS thread: the network's products are small, and on a laptop's few shared cores a
+    # threaded BLAS spends more time synchronising than multiplying (measured 2x slower)
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit_grid_model(dataset, kind, train_eps, valid_eps, opts)
+
+
+def _fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_eps: list[Episode],
+                    opts: GridOptions) -> GridGoalModel:
     t_start = time.perf_counter()
     model = initial_model(kind, dataset, train_eps, opts)
     train, dropped = build_batches(model, dataset, train_eps, opts.fractions)
@@ -375,6 +425,14 @@ def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_
                  floor=start_goal if opts.objective == "both" else None)
         if opts.objective == "both" and evaluate(model, train, "goal")[0] < start_goal:
             model.reward.params = start_params  # never end below the trajectory start (Gaurav 3.1)
+    if model.speed is not None:
+        chosen_on = valid_eps or train_eps
+        w, scores = select_speed_weight(model, dataset, chosen_on, opts.fractions, opts.speed_weights)
+        model.speed["weight"] = w
+        model.clear_cache()
+        _log(opts, f"  speed term weight {w:g} (mean log P(goal | prefix) on {'validation' if valid_eps else 'training'} "
+                   "reaches: " + ", ".join(f"{k:g}: {v:.3f}" for k, v in scores.items()) + ")")
+        losses["speed_weight_score"] = scores[w]
     losses["train_trajectory_loglik"] = evaluate(model, train, "trajectory")[0]
     losses["train_goal_loglik"] = evaluate(model, train, "goal")[0]
     if valid:
@@ -382,6 +440,7 @@ def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_
         losses["valid_goal_loglik"] = evaluate(model, valid, "goal")[0]
     seconds = time.perf_counter() - t_start
     model.training = {
+        **model.training,
         "objective": opts.objective,
         "dataset": dataset.name,
         "episodes": {"train": n_train, "train_left_out": dropped, "valid": sum(len(b.walks) for b in valid)},
@@ -397,6 +456,32 @@ def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_
     model.clear_cache()
     _log(opts, f"{kind} done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items()))
     return model
+
+
+def select_speed_weight(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], fractions,
+                        weights) -> tuple[float, dict[float, float]]:
+    """The speed term's weight with the best mean ``log P(g* | prefix)`` of the served model
+    (lapse included) over ``episodes`` cut at ``fractions`` of their samples; ties go to the
+    smaller weight. The walk terms do not depend on the weight, so each episode is scored once."""
+    rows = []
+    for e in episodes:
+        goals = dataset.goals_of(e)
+        _, steps_at, terms, speed = model.episode_terms(e, goals)
+        idx = np.round(np.asarray(fractions) * (len(e.t) - 1)).astype(int)
+        G = terms.shape[1]
+        cum = np.vstack([np.zeros((1, G)), np.cumsum(terms, axis=0)])[steps_at[idx]]
+        cum_s = np.vstack([np.zeros((1, G)), np.cumsum(speed, axis=0)])[steps_at[idx]]
+        rows.append((cum, cum_s, goals.index(e.goal)))
+    scores = {}
+    for w in weights:
+        total = []
+        for cum, cum_s, g in rows:
+            joint = cum + w * cum_s
+            m = np.max(joint, axis=1, keepdims=True)
+            total.extend(joint[:, g] - (m[:, 0] + np.log(np.sum(np.exp(joint - m), axis=1))))
+        scores[float(w)] = float(np.mean(total)) if total else -np.inf
+    best = max(scores, key=lambda w: (scores[w], -w))
+    return best, scores
 
 
 def split_for_training(dataset: Dataset) -> tuple[list[Episode], list[Episode]]:
@@ -427,7 +512,7 @@ class GridIRLEstimator(BaseEstimator):
     def __init__(self, kind: str = "grid", objective: str = "both", seed: int = 0,
                  resolution: tuple[int, int] = (30, 30), extent: tuple[float, float] | None = (0.6, 0.6),
                  speed_bins: int = 1, hidden: tuple[int, ...] = (128, 128, 128, 128),
-                 steps_trajectory: int = 150, steps_goal: int = 150, lr: float = 0.0, l2: float = 1e-4,
+                 steps_trajectory: int = 60, steps_goal: int = 60, lr: float = 0.0, l2: float = 1e-4,
                  lapse: float = 0.01, progress: bool = False):
         self.kind = kind
         self.objective = objective

@@ -141,24 +141,47 @@ class GridSpec:
         displacement: np.ndarray,
         *,
         resolution: tuple[int, int] = (30, 30),
-        extent: tuple[float, float] | None = (0.6, 0.6),
-        plane: str = "xy",
+        extent: tuple[float, float] | None = None,
+        plane: str = "auto",
         forward: str = "auto",
         action_set: str = "mitra5",
         speed_edges: tuple[float, ...] = (),
+        cell_size: float = 0.0,
+        margin: float = 0.05,
+        plane_points: np.ndarray | None = None,
     ) -> "GridSpec":
         """Lay a grid over ``points`` (hand samples and goals, (N, 3)).
 
-        ``plane`` names two world axes spanning the workspace plane. ``forward`` is ``"auto"``
+        ``plane`` names two world axes spanning the workspace plane, or ``"auto"``: the plane of
+        the two principal directions of ``plane_points`` (the hand samples; ``points`` when
+        None), whose normal is the direction of least variance (PCA). ``forward`` is ``"auto"``
         (the in-plane direction of ``displacement``, the mean start-to-end vector of the reaches)
-        or a signed world axis such as ``"+y"``. ``extent`` in metres (Mitra: 0.6 x 0.6), or None
-        to fit the bounding box of ``points`` with a one-cell margin. The grid is centred on the
-        bounding box of ``points``.
+        or a signed world axis such as ``"+y"``. ``extent`` in metres (Mitra: 0.6 x 0.6) centred
+        on the bounding box of ``points``, or None to fit it: the bounding box plus ``margin``
+        metres on every side, so nothing the grid was fitted to is clamped. ``cell_size`` (m,
+        square cells) sets the shape from the fitted extent; 0 keeps ``resolution`` cells.
         """
-        if len(plane) != 2 or plane[0] == plane[1] or any(c not in _AXES for c in plane):
-            raise ValueError(f"plane must name two distinct world axes such as 'xy', got {plane!r}")
-        e1, e2 = _AXES[plane[0]], _AXES[plane[1]]
-        normal = np.cross(e1, e2)
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("points must be finite")
+        if plane == "auto":
+            cloud = pts if plane_points is None else np.asarray(plane_points, dtype=float).reshape(-1, 3)
+            if len(cloud) < 3 or not np.all(np.isfinite(cloud)):
+                raise ValueError("a fitted plane needs at least three finite points")
+            _, sv, vt = np.linalg.svd(cloud - cloud.mean(axis=0), full_matrices=False)
+            if sv[1] < 1e-9 * max(sv[0], 1e-300):
+                raise ValueError("cannot fit a plane: the points lie on a line")
+            normal = vt[2]
+            # a sign convention, so the same data always give the same grid: the normal points
+            # up (world +z) when it has an up component, else along its largest component
+            ref = 2 if abs(normal[2]) > 0.1 else int(np.argmax(np.abs(normal)))
+            normal = normal * (1.0 if normal[ref] > 0 else -1.0)
+            axes = "auto"
+        else:
+            if len(plane) != 2 or plane[0] == plane[1] or any(c not in _AXES for c in plane):
+                raise ValueError(f"plane must be 'auto' or name two distinct world axes such as 'xy', got {plane!r}")
+            normal = np.cross(_AXES[plane[0]], _AXES[plane[1]])
+            axes = plane
         if forward == "auto":
             d = np.asarray(displacement, dtype=float).reshape(3)
             d = d - (d @ normal) * normal
@@ -166,27 +189,34 @@ class GridSpec:
                 raise ValueError("cannot infer the forward direction: reaches have no in-plane displacement")
             fwd = d / np.linalg.norm(d)
         else:
-            if len(forward) != 2 or forward[0] not in "+-" or forward[1] not in plane:
-                raise ValueError(f"forward must be 'auto' or a signed in-plane axis like '+{plane[1]}', got {forward!r}")
+            if axes == "auto" or len(forward) != 2 or forward[0] not in "+-" or forward[1] not in axes:
+                raise ValueError(f"forward must be 'auto' or a signed in-plane axis of a named plane, got {forward!r}")
             fwd = _AXES[forward[1]] * (1.0 if forward[0] == "+" else -1.0)
         lateral = np.cross(fwd, normal)  # right-handed: facing forward with the normal up
-        pts = np.asarray(points, dtype=float).reshape(-1, 3)
-        if not np.all(np.isfinite(pts)):
-            raise ValueError("points must be finite")
         cu, cv = pts @ lateral, pts @ fwd
         lo = np.array([cu.min(), cv.min()])
         hi = np.array([cu.max(), cv.max()])
         nu, nv = (int(n) for n in resolution)
         if extent is None:
-            span = np.maximum(hi - lo, 1e-3)
-            size = span / (np.array([nu, nv]) - 2.0)  # one cell of margin either side
-            ext = size * np.array([nu, nv])
+            if not margin >= 0:
+                raise ValueError(f"margin must be non-negative, got {margin}")
+            span = np.maximum(hi - lo, 1e-3) + 2.0 * margin
+            if cell_size > 0:
+                nu, nv = (int(n) for n in np.maximum(np.ceil(span / cell_size - 1e-9), 2))
+                ext = np.array([nu, nv]) * float(cell_size)
+            else:
+                ext = span
         else:
             ext = np.asarray(extent, dtype=float)
         corner = (lo + hi) / 2.0 - ext / 2.0
         mean_normal = float(np.mean(pts @ normal))
         origin = corner[0] * lateral + corner[1] * fwd + mean_normal * normal
         return cls(origin, lateral, fwd, (nu, nv), (float(ext[0]), float(ext[1])), action_set, speed_edges)
+
+    def outside_fraction(self, positions: np.ndarray) -> float:
+        """Share of ``positions`` whose projection falls outside the grid (and would be clamped)."""
+        uv = self.plane_coords(positions)
+        return float(np.mean((uv < 0).any(axis=1) | (uv >= np.array(self.extent)).any(axis=1)))
 
     def to_dict(self) -> dict:
         return {
@@ -226,6 +256,11 @@ class GridSpec:
             raise ValueError(f"grid: {exc}") from None
 
     # ------------------------------------------------------------------ geometry
+    @property
+    def normal(self) -> np.ndarray:
+        """(3,) unit normal of the grid plane, ``lateral x forward``."""
+        return np.cross(self.lateral, self.forward)
+
     @property
     def n_cells(self) -> int:
         return self.shape[0] * self.shape[1]
@@ -433,9 +468,10 @@ class CellTracker:
     steps); a speed change without a cell change waits for the next cell step.
     """
 
-    def __init__(self, spec: GridSpec, window: float = SPEED_WINDOW):
+    def __init__(self, spec: GridSpec, window: float = SPEED_WINDOW, track_speed: bool = False):
         self.spec = spec
         self.window = window
+        self.track_speed = track_speed  # keep ``speed`` (the last sample's causal speed) up to date
         self._forward_only = spec.forward_only
         self._offsets = spec.offset_list
         self._binned = spec.n_speeds > 1
@@ -446,11 +482,14 @@ class CellTracker:
         self.cell: tuple[int, int] | None = None
         self.max_forward = -1
         self.bin = 0
+        self.speed = 0.0
+        self.uv = (0.0, 0.0)
         self._history: list[tuple[float, float, float]] = []
 
-    def _speed_bin(self, t, u: float, v: float) -> int:
+    def _causal_speed(self, t, u: float, v: float) -> float:
+        """:func:`causal_speeds` of one more sample, in plain floats."""
         if t is None:
-            raise ValueError("a speed-binned grid needs sample times")
+            raise ValueError("sample times are needed for the hand's speed")
         t = float(t)
         hist = self._history
         while len(hist) > 1 and hist[0][0] < t - self.window:
@@ -462,14 +501,19 @@ class CellTracker:
         else:
             speed = 0.0
         hist.append((t, u, v))
-        return bisect.bisect_right(self._edges, speed)
+        return speed
 
     def push(self, position, t: float | None = None) -> list[tuple[int, int]]:
         """Steps ``[(state, action), ...]`` caused by one new hand sample at time ``t`` (empty if
         none); ``t`` is needed only with speed bins."""
         u, v = self.spec.uv_of(position)
         i, j = self.spec.cell_of_uv(u, v)
-        target_bin = self._speed_bin(t, u, v) if self._binned else 0
+        self.uv = (u, v)
+        target_bin = 0
+        if self._binned or self.track_speed:
+            self.speed = self._causal_speed(t, u, v)
+            if self._binned:
+                target_bin = bisect.bisect_right(self._edges, self.speed)
         return self.advance(i, j, target_bin)
 
     def advance(self, i: int, j: int, target_bin: int = 0) -> list[tuple[int, int]]:

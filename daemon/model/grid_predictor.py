@@ -53,13 +53,21 @@ import numpy as np
 from intentd.daemon.model.grid import (
     CellTracker,
     GridSpec,
+    causal_speeds,
     goal_objective,
     soft_value_iteration,
     trajectory_objective,
     trajectory_to_cells,
 )
-from intentd.daemon.model.mitra_features import FEATURE_NAMES, MOMENT_NAMES, FeatureScaler, raw_features
-from intentd.daemon.model.posterior import Prior
+from intentd.daemon.model.mitra_features import (
+    FEATURE_NAMES,
+    MOMENT_NAMES,
+    FeatureScaler,
+    raw_features,
+    speed_log_density,
+    speed_ratios,
+)
+from intentd.daemon.model.posterior import Forecast, Prior
 from intentd.daemon.model.predictor import normalise_log
 from intentd.daemon.model.reward import LinearReward, MLPReward, reward_from_dict
 from intentd.protocol.dataset import Episode, GoalSet
@@ -68,6 +76,8 @@ FORMAT = "intentd-model"
 VERSION = 1
 KINDS = {"grid": "linear", "medirl": "mlp"}
 _CACHE_SIZE = 8
+#: Slowest hand speed (m/s) the forecast's timing assumes, so every forecast reaches its goal.
+MIN_FORECAST_SPEED = 0.05
 
 
 def _goal_positions(goals) -> np.ndarray:
@@ -112,6 +122,37 @@ def _posterior(log_lik: np.ndarray, log_prior: np.ndarray) -> np.ndarray:
     return normalise_log(joint, axis=-1)
 
 
+def _checked_speed(d) -> dict:
+    """The ``speed`` field: desired-speed ``coef`` (6 numbers, eq. 10 with coefficients linear in
+    the reach length, :func:`~.mitra_features.goal_desired_speed`), ``sigma`` > 0 (m/s) and
+    ``weight`` >= 0 of the per-step speed term."""
+    if not isinstance(d, dict) or not {"coef", "sigma", "weight"} <= set(d):
+        raise ValueError("speed: expected an object with coef, sigma and weight")
+    coef = d["coef"]
+    if not (isinstance(coef, (list, tuple, np.ndarray)) and len(coef) == 6
+            and all(isinstance(c, (int, float, np.floating)) and not isinstance(c, bool) and math.isfinite(c) for c in coef)):
+        raise ValueError("speed.coef: expected six finite numbers (a0, b0, c0, a1, b1, c1 of the profile)")
+    out = {"coef": np.asarray(coef, dtype=float)}
+    for key in ("sigma", "weight"):
+        x = d[key]
+        if not isinstance(x, (int, float)) or isinstance(x, bool) or not math.isfinite(x) or x < 0 or (key == "sigma" and x == 0):
+            raise ValueError(f"speed.{key}: expected a finite number {'> 0' if key == 'sigma' else '>= 0'}, got {x!r}")
+        out[key] = float(x)
+    return out
+
+
+def _speed_terms(speed_model: dict, tab: dict, reach: np.ndarray, u, v, speed) -> np.ndarray:
+    """``weight * -(v_des_G - v)^2 / (2 sigma^2)`` of a cell step: Mitra eq. 10-11 on the causal
+    speed ``speed`` of the sample that caused it, at in-plane position (u, v), with
+    ``xi_G = X_G / D_G`` (``reach`` = D, (G,)); (G,) for scalars, (n, G) for (n,) arrays."""
+    u, v, speed = (np.asarray(x, dtype=float)[..., None] for x in (u, v, speed))
+    du, dv = u - tab["goal_u"], v - tab["goal_v"]
+    xi = np.sqrt(du * du + dv * dv) / reach
+    with np.errstate(invalid="ignore"):
+        out = speed_model["weight"] * speed_log_density(speed_model["coef"], speed_model["sigma"], xi, reach, speed)
+    return np.where(np.isnan(speed), 0.0, out)  # no ratio yet: no speed evidence
+
+
 class GridGoalModel:
     """Goal predictor on a grid MDP with a learnt state reward (Mitra section 2; Gaurav 3.1)."""
 
@@ -130,6 +171,7 @@ class GridGoalModel:
         horizon: int = 60,
         goal_radius: float = 1.0,
         lapse: float = 0.01,
+        speed: dict | None = None,
         training: dict | None = None,
     ):
         if kind not in KINDS:
@@ -163,6 +205,7 @@ class GridGoalModel:
         self.horizon = int(horizon)
         self.goal_radius = float(goal_radius)
         self.lapse = float(lapse)
+        self.speed = None if speed is None else _checked_speed(speed)
         self.training = dict(training or {})
         self.next_state, self.valid = spec.transitions()
         self._n_valid = self.valid.sum(axis=1)
@@ -196,7 +239,9 @@ class GridGoalModel:
         r = self.rewards(pos)
         mask = self.goal_mask(pos)
         V = soft_value_iteration(r, mask, self.next_state, self.valid, self.horizon)
-        entry = {"positions": pos, "rewards": r, "goal_mask": mask, "V": V}
+        goal_uv = self.spec.plane_coords(pos)
+        entry = {"positions": pos, "rewards": r, "goal_mask": mask, "V": V,
+                 "goal_u": goal_uv[:, 0].copy(), "goal_v": goal_uv[:, 1].copy()}
         self._cache[key] = entry
         if len(self._cache) > _CACHE_SIZE:
             self._cache.popitem(last=False)
@@ -238,21 +283,140 @@ class GridGoalModel:
         with np.errstate(divide="ignore"):
             return np.log((1.0 - self.lapse) * pi + self.lapse * uniform)
 
+    def reach_lengths(self, tab: dict, start_u: float, start_v: float) -> np.ndarray:
+        """(G,) in-plane distance ``D_G`` from a reach's first sample to each goal (floored at a
+        millimetre)."""
+        du, dv = tab["goal_u"] - start_u, tab["goal_v"] - start_v
+        return np.maximum(np.sqrt(du * du + dv * dv), 1e-3)
+
+    def speed_terms(self, tab: dict, reach: np.ndarray, u, v, speed) -> np.ndarray:
+        """The speed term of a cell step (:func:`_speed_terms` with this model's speed model)."""
+        return _speed_terms(self.speed, tab, reach, u, v, speed)
+
     # ------------------------------------------------------------------ GoalPredictor
-    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
-        """Posterior (T, G) after each hand sample (Mitra eq. 2 and 8); see the module docstring."""
+    def episode_terms(self, episode: Episode, goals) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray | None]:
+        """The pieces of :meth:`predict_proba`: the goal set's tables, ``steps_at`` (T,), the walk's
+        per-step policy terms (m, G) and the per-step speed terms at unit weight (m, G), or None
+        without a speed model."""
         hand = np.asarray(episode.hand, dtype=float)
         if hand.ndim != 2 or hand.shape[1] != 3 or len(hand) == 0:
             raise ValueError(f"episode {episode.episode!r}: hand must be (T, 3) with T >= 1, got {hand.shape}")
         if not np.all(np.isfinite(hand)):
             raise ValueError(f"episode {episode.episode!r}: hand positions must be finite")
         tab = self.tables(goals)
-        G = tab["positions"].shape[0]
-        log_prior = _log_prior(prior, len(hand), G)
         walk = trajectory_to_cells(self.spec, hand, episode.t)
         terms = self.step_logliks(tab, walk.states[:-1], walk.actions)  # (m, G)
+        speed = None
+        if self.speed is not None:
+            # each step carries the speed of the sample that caused it (Mitra eq. 10-11)
+            cause = np.searchsorted(walk.steps_at, np.arange(len(walk.actions)), side="right")
+            uv = self.spec.plane_coords(hand)
+            t = np.asarray(episode.t, dtype=float)
+            reach = self.reach_lengths(tab, uv[0, 0], uv[0, 1])
+            ratio = speed_ratios(causal_speeds(self.spec, t, hand), uv[:, 0] - uv[0, 0], uv[:, 1] - uv[0, 1], t - t[0])
+            unit = dict(self.speed, weight=1.0)
+            speed = _speed_terms(unit, tab, reach, uv[cause, 0], uv[cause, 1], ratio[cause])
+        return tab, walk.steps_at, terms, speed
+
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
+        """Posterior (T, G) after each hand sample (Mitra eq. 2 and 8); see the module docstring."""
+        tab, steps_at, terms, speed = self.episode_terms(episode, goals)
+        G = tab["positions"].shape[0]
+        log_prior = _log_prior(prior, len(steps_at), G)
+        if speed is not None:
+            terms = terms + self.speed["weight"] * speed
         cum = np.vstack([np.zeros((1, G)), np.cumsum(terms, axis=0)])  # (m+1, G)
-        return _posterior(cum[walk.steps_at], log_prior)
+        return _posterior(cum[steps_at], log_prior)
+
+    # ------------------------------------------------------------------ forecast
+    def expected_walks(self, tab: dict, state: int, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Expected cell path to each goal under the soft policy (Mitra eq. 5) from ``state`` after
+        ``step`` steps: per goal, the mean in-plane position (G, n+1, 2), its covariance
+        (G, n+1, 2, 2) and the absorbed share (G, n+1) after each of n further cell steps.
+
+        The walk starts at time-to-go ``k = max(K - step, 1)`` (or K when the goal is out of reach
+        in k steps), so every walk is absorbed within k steps; absorbed mass sits at the goal's
+        own position, moving mass at cell centres (each a uniform cell: variance ``du^2 / 12``).
+        Only states holding mass are visited, so a step costs O(G x occupied states x A)."""
+        V, r, mask = tab["V"], tab["rewards"], tab["goal_mask"]
+        K = V.shape[0] - 1
+        G, S = r.shape
+        k0 = np.full(G, max(K - step, 1))
+        k0 = np.where(np.isfinite(V[k0, np.arange(G), state]), k0, K)
+        n = int(k0.max())
+        centres = self.spec.centres_uv()[np.arange(S) % self.spec.n_cells]  # (S, 2)
+        goal_uv = np.stack([tab["goal_u"], tab["goal_v"]], axis=1)
+        du, dv = self.spec.cell_size
+        cell_var = np.diag([du * du / 12.0, dv * dv / 12.0])
+        moving = np.zeros((G, S))
+        inside = mask[:, state]
+        moving[~inside, state] = 1.0
+        absorbed = inside.astype(float)
+        means = np.zeros((G, n + 1, 2))
+        cov = np.zeros((G, n + 1, 2, 2))
+        share = np.zeros((G, n + 1))
+        for i in range(n + 1):
+            # the mass sums to one for a reachable goal; normalised, so a walk that dies out
+            # (its goal out of reach) still reports the mass it has
+            total = np.maximum(moving.sum(axis=1) + absorbed, 1e-300)
+            moving, absorbed = moving / total[:, None], absorbed / total
+            m = moving @ centres + absorbed[:, None] * goal_uv  # (G, 2)
+            second = np.einsum("gs,si,sj->gij", moving, centres, centres) \
+                + absorbed[:, None, None] * goal_uv[:, :, None] * goal_uv[:, None, :]
+            means[:, i] = m
+            cov[:, i] = second - m[:, :, None] * m[:, None, :] + (1.0 - absorbed)[:, None, None] * cell_var
+            share[:, i] = absorbed
+            if i == n:
+                break
+            g_i, s_i = np.nonzero(moving > 1e-12)
+            k = k0[g_i] - i
+            live = k >= 1
+            g_i, s_i, k = g_i[live], s_i[live], k[live]
+            nxt = self.next_state[s_i]  # (n_s, A)
+            with np.errstate(invalid="ignore", under="ignore"):
+                pi = np.exp(r[g_i[:, None], nxt] + V[k[:, None] - 1, g_i[:, None], nxt]
+                            - V[k, g_i, s_i][:, None])  # Mitra eq. 5
+            pi = np.where(self.valid[s_i] & np.isfinite(pi), pi, 0.0)
+            flow = moving[g_i, s_i][:, None] * pi
+            arrived = np.bincount((g_i[:, None] * S + nxt).ravel(), weights=flow.ravel(),
+                                  minlength=G * S).reshape(G, S)
+            absorbed = absorbed + np.where(mask, arrived, 0.0).sum(axis=1)
+            moving = np.where(mask, 0.0, arrived)
+        return means, cov, share
+
+    def forecast_paths(self, tab: dict, state: int, step: int, height: float, n_out: int, dt: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-goal mean hand path (G, n_out, 3) and covariance (G, n_out, 3, 3) at times
+        ``0, dt, 2 dt, ...`` in world coordinates: the expected cell path
+        (:meth:`expected_walks`) timed by the training speeds along it (the per-cell expected
+        speed ``E[v]`` of the cell under the mean, at least ``MIN_FORECAST_SPEED``), held at the
+        goal once absorbed. The normal coordinate moves from the hand's ``height`` above the grid
+        plane to the goal's with the absorbed share."""
+        means, cov, share = self.expected_walks(tab, state, step)
+        G, n1 = share.shape
+        spec = self.spec
+        ev = self.moments[1]
+        ij = np.stack([np.clip(np.floor(means[..., 0] / spec.cell_size[0]), 0, spec.shape[0] - 1),
+                       np.clip(np.floor(means[..., 1] / spec.cell_size[1]), 0, spec.shape[1] - 1)], axis=-1).astype(int)
+        speed = np.maximum(ev[ij[..., 1] * spec.shape[0] + ij[..., 0]], MIN_FORECAST_SPEED)  # (G, n+1)
+        seg = np.linalg.norm(np.diff(means, axis=1), axis=-1)  # (G, n)
+        times = np.concatenate([np.zeros((G, 1)), np.cumsum(seg / speed[:, :-1], axis=1)], axis=1)
+        t_out = dt * np.arange(n_out)
+        goal_h = (tab["positions"] - spec.origin) @ spec.normal
+        out_mean = np.empty((G, n_out, 3))
+        out_cov = np.empty((G, n_out, 3, 3))
+        J = np.stack([spec.lateral, spec.forward], axis=1)  # (3, 2)
+        normal = spec.normal
+        for g in range(G):
+            uv = np.stack([np.interp(t_out, times[g], means[g, :, c]) for c in range(2)], axis=1)
+            a = np.interp(t_out, times[g], share[g])
+            c2 = np.stack([np.stack([np.interp(t_out, times[g], cov[g, :, i, j]) for j in range(2)], -1)
+                           for i in range(2)], -2)  # (n_out, 2, 2)
+            h = (1.0 - a) * height + a * goal_h[g]
+            out_mean[g] = spec.origin + uv @ J.T + h[:, None] * normal
+            c3 = J @ c2 @ J.T
+            out_cov[g] = 0.5 * (c3 + np.swapaxes(c3, -1, -2))
+        return out_mean, out_cov
 
     def new_posterior(self, goals, prior: np.ndarray | None = None) -> "GridPosterior":
         return GridPosterior(self, goals, prior)
@@ -307,6 +471,8 @@ class GridGoalModel:
                 "high": self.scaler.high.tolist(),
             },
             "velocity_fit": self.velocity,
+            **({} if self.speed is None else {"speed": {"coef": self.speed["coef"].tolist(), "sigma": self.speed["sigma"],
+                                                         "weight": self.speed["weight"]}}),
             "training": self.training,
         }
 
@@ -386,10 +552,14 @@ class GridGoalModel:
         training = d.get("training", {})
         if not isinstance(training, dict):
             raise ValueError("model file: training must be an object")
+        try:
+            speed = None if d.get("speed") is None else _checked_speed(d["speed"])
+        except ValueError as exc:
+            raise ValueError(f"model file: {exc}") from None
         return cls(kind, spec, reward, start=start, moments=moments, velocity=vel, scaler=FeatureScaler(low, high),
                    bin_moments=bin_moments,
                    path_scale=float(path_scale), horizon=int(horizon), goal_radius=float(goal_radius),
-                   lapse=float(lapse), training=training)
+                   lapse=float(lapse), speed=speed, training=training)
 
 
 class GridPosterior:
@@ -409,7 +579,9 @@ class GridPosterior:
             self._log_prior = _log_prior(prior, None, self.n_goals)
         elif prior is not None:
             self._log_prior = _log_prior(prior, None, self.n_goals)
-        self._tracker = CellTracker(self.model.spec)
+        self._tracker = CellTracker(self.model.spec, track_speed=self.model.speed is not None)
+        self._reach = None  # (G,) reach lengths D_G, from the reach's first sample
+        self.height = 0.0  # the hand's height over the grid plane at the last cell step (m)
         self.log_likelihood = np.zeros(self.n_goals)
         self.steps = 0
         self.probabilities = _posterior(self.log_likelihood, self._log_prior)
@@ -430,13 +602,24 @@ class GridPosterior:
         if prior is not None:
             self._log_prior = _log_prior(prior, None, self.n_goals)
             changed = True
-        steps = self._tracker.push(position, t)
+        tracker = self._tracker
+        steps = tracker.push(position, t)
+        if self._reach is None and self.model.speed is not None:
+            self._reach = self.model.reach_lengths(self._tables, *tracker.uv)
+            self._start = (float(t), *tracker.uv)
         if steps:
             ll = self.log_likelihood
+            speed = None
+            if self.model.speed is not None:  # every step of this sample carries its speed
+                u, v = tracker.uv
+                ratio = speed_ratios(tracker.speed, u - self._start[1], v - self._start[2], float(t) - self._start[0])
+                speed = self.model.speed_terms(self._tables, self._reach, u, v, ratio)
             for s, a in steps:  # sequential sum, the same order as the batch cumulative sum
-                ll = ll + self.model.step_loglik(self._tables, s, a, self.steps)
+                term = self.model.step_loglik(self._tables, s, a, self.steps)
+                ll = ll + (term if speed is None else term + speed)
                 self.steps += 1
             self.log_likelihood = ll
+            self.height = float((np.asarray(position, dtype=float) - self.model.spec.origin) @ self.model.spec.normal)
             changed = True
         if changed:
             self.probabilities = _posterior(self.log_likelihood, self._log_prior)
@@ -461,10 +644,30 @@ class SampleTrack:
 class ServedGridPosterior(GridPosterior):
     """:class:`GridPosterior` behind the interface the daemon's runtime drives every model
     through: ``update(state)`` with the ``(t, position)`` states of :class:`SampleTrack`,
-    ``reset(goal_positions=...)``, ``set_prior``, ``log_prior`` and ``prior`` (the model's own
-    prior is uniform, with no floor). There is no forecast: a grid model has no dynamics to roll out."""
+    ``reset(goal_positions=...)``, ``set_prior`` (the gaze prior, Mitra eq. 1-2), ``log_prior``,
+    ``prior`` (the model's own prior is uniform, with no floor) and ``forecast``."""
 
     prior = Prior()
+
+    def __init__(self, model: GridGoalModel, goals, prior: np.ndarray | None = None, dt: float = 1.0 / 30.0):
+        self.dt = float(dt)
+        super().__init__(model, goals, prior)
+
+    def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
+        """Per-goal mean hand path and spread at the served step ``dt`` (row 0: the walk's current
+        cell), from the expected cell path under the soft policy to each goal
+        (:meth:`GridGoalModel.forecast_paths`), and their mixture weighted by ``weights`` (G,),
+        by default this posterior's probabilities. It depends on the walk's state only, so it
+        stays valid until the next cell step."""
+        state = self._tracker.state
+        if state is None:
+            raise ValueError("no state yet")
+        means, cov = self.model.forecast_paths(self._tables, state, self.steps, self.height, int(steps), self.dt)
+        weights = self.probabilities if weights is None else np.asarray(weights, dtype=float)
+        G = means.shape[0]
+        mixture = (weights @ means.reshape(G, -1)).reshape(means.shape[1], 3)
+        togo = np.full(G, max(self.model.horizon - self.steps, 1))
+        return Forecast(means=means, mixture=mixture, cov=cov if with_cov else None, steps_to_go=togo)
 
     def reset(self, goal_positions=None, prior: np.ndarray | None = None) -> None:
         super().reset(goals=goal_positions, prior=prior)
@@ -480,13 +683,15 @@ class ServedGridPosterior(GridPosterior):
 
 class ServedGridModel:
     """A grid or MEDIRL model as the daemon serves it (``intentd run --model``): a per-sample
-    posterior (Mitra eq. 2 and 8, equal to ``predict_proba`` row by row) and no forecast.
+    posterior (Mitra eq. 2 and 8, equal to ``predict_proba`` row by row), the gaze prior through
+    ``set_prior`` and a hand-path forecast per goal.
 
     ``dt`` is the period of the daemon's fixed-rate loop (staleness checks, per-tick
-    publication): a grid model has no time step of its own, so the loop ticks at ``TICK_S``."""
+    publication) and the forecast's step: a grid model has no time step of its own, so the loop
+    ticks at ``TICK_S``."""
 
     TICK_S = 1.0 / 30.0
-    forecasts = False
+    forecasts = True
 
     def __init__(self, model: GridGoalModel):
         self.model = model
@@ -497,4 +702,4 @@ class ServedGridModel:
         return SampleTrack()
 
     def new_posterior(self, goal_positions) -> ServedGridPosterior:
-        return ServedGridPosterior(self.model, goal_positions)
+        return ServedGridPosterior(self.model, goal_positions, dt=self.dt)
