@@ -285,3 +285,55 @@ def test_steps_after_arrival_are_scored_as_settling_motion(dataset, trained):
         assert term[g] == pytest.approx(-np.log(model.valid[state].sum()))
         others = [h for h in range(len(goals.ids)) if not tab["goal_mask"][h, state]]
         assert all(term[h] < 0 for h in others)
+
+
+def _one_bearing_dataset(n: int, seed: int):
+    """Minimum-jerk reaches from one start to a near (0.4 m) or a far (0.65 m) goal straight
+    ahead, at paces from 0.6 to 1.4 s: the walk over cells is the same for both goals until the
+    near one is reached, only the timing tells them apart."""
+    from intentd.protocol.dataset import Dataset, Episode, GoalSet
+
+    rng = np.random.default_rng(seed)
+    goals = GoalSet("line", ("near", "far"), np.array([[0.0, 0.4, 0.0], [0.0, 0.65, 0.0]]))
+    episodes = []
+    for i in range(n):
+        g = i % 2
+        T = rng.uniform(0.6, 1.4) * (1.0 if g == 0 else 1.15)
+        t = np.arange(0.0, T + 1e-9, 1 / 30)
+        tau = t / T
+        s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+        end = goals.positions[g] + np.append(rng.normal(0, 0.005, 2), 0.0)
+        hand = s[:, None] * end[None, :] + np.column_stack([rng.normal(0, 0.002, (len(t), 2)), np.zeros(len(t))])
+        split = "valid" if i % 5 == 4 else "train"
+        episodes.append(Episode(f"e{i:03d}", "line", goals.ids[g], t + 10.0 * i, hand, subject=f"s{i % 5}", split=split))
+    return Dataset("one bearing", {"line": goals}, episodes)
+
+
+def test_the_speed_term_tells_a_near_goal_from_a_far_one_on_the_same_bearing():
+    """Near and far goals on one bearing: without the speed term the walk cannot separate them
+    before the hand passes the near goal; with the goal-conditioned speed profile (Mitra eq.
+    10-11, pace-free) it can, and validation gives the term a positive weight."""
+    from intentd.tools.train_grid import select_speed_weight
+
+    data = _one_bearing_dataset(80, 3)
+    train, valid = data.split("train"), data.split("valid")
+    opts = GridOptions(objective="trajectory", progress=False)
+    model = initial_model("grid", data, train, opts)
+    weight, scores = select_speed_weight(model, data, valid, (0.3, 0.5, 0.7), opts.speed_weights)
+    assert weight > 0 and scores[weight] > scores[0.0] + 0.1
+
+    test = _one_bearing_dataset(40, 4).episodes
+
+    def accuracy(w: float, fraction: float) -> float:
+        model.speed["weight"] = w
+        hits = []
+        for e in test:
+            n = int(round(fraction * (len(e.t) - 1)))
+            hits.append(int(np.argmax(model.predict_proba(e, data.goal_sets["line"])[n])) == ("near", "far").index(e.goal))
+        return float(np.mean(hits))
+
+    for fraction in (0.6, 0.7):
+        without, with_speed = accuracy(0.0, fraction), accuracy(weight, fraction)
+        assert without <= 0.7, (fraction, without)
+        assert with_speed >= 0.9, (fraction, with_speed)
+    assert accuracy(weight, 0.5) >= accuracy(0.0, 0.5) + 0.1

@@ -67,9 +67,9 @@ class GridOptions:
     objective: str = "both"
     fractions: tuple[float, ...] = DEFAULT_FRACTIONS
     seed: int = 0
-    resolution: tuple[int, int] = (30, 30)  # used when cell_size is 0
+    resolution: tuple[int, int] | None = None  # that many cells; None: square cells of cell_size
     extent: tuple[float, float] | None = None  # None: fit goals and data with a margin
-    cell_size: float = CELL_SIZE  # metres, square cells over the fitted extent; 0: resolution
+    cell_size: float = CELL_SIZE  # metres, square cells over the fitted extent (without resolution)
     margin: float = 0.05  # metres around goals and data
     plane: str = "auto"
     forward: str = "auto"
@@ -102,10 +102,9 @@ class GridOptions:
             objective=get("objective", d.objective),
             fractions=tuple(float(f) for f in fractions),
             seed=int(get("seed", d.seed)),
-            resolution=_pair(get("grid_resolution", None) or "30x30", int, "--grid-resolution"),
+            resolution=_pair(get("grid_resolution", None), int, "--grid-resolution") if get("grid_resolution", None) else None,
             extent=None if get("grid_extent", "auto") == "auto" else _pair(get("grid_extent", "auto"), float, "--grid-extent"),
-            # an explicit --grid-resolution means that many cells
-            cell_size=0.0 if get("grid_resolution", None) else float(get("grid_cell", d.cell_size)),
+            cell_size=float(get("grid_cell", d.cell_size)),
             margin=float(get("grid_margin", d.margin)),
             plane=get("grid_plane", d.plane),
             forward=get("grid_forward", d.forward),
@@ -148,7 +147,7 @@ def add_grid_arguments(parser) -> None:
     add = parser.add_argument
     add("--grid-cell", type=float, default=d.cell_size,
         help=f"square cell size in metres over the fitted grid (default {d.cell_size}, chosen on held-out "
-             "subjects); 0: 30x30 cells")
+             "subjects); --grid-resolution replaces it")
     add("--grid-resolution", default=None,
         help="cells along lateral x forward (Mitra: 30x30); given, it replaces --grid-cell")
     add("--grid-extent", default="auto",
@@ -256,9 +255,15 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
     goal_sets = {e.goal_set: dataset.goals_of(e) for e in episodes}
     points = np.vstack([e.hand for e in episodes] + [gs.positions for gs in goal_sets.values()])
     displacement = np.mean([e.hand[-1] - e.hand[0] for e in episodes], axis=0)
-    spec = GridSpec.from_data(points, displacement, resolution=opts.resolution, extent=opts.extent,
+    resolution = opts.resolution
+    if resolution is None:
+        if not opts.cell_size > 0:
+            raise ValueError(f"cell size must be positive, got {opts.cell_size}")
+        if opts.extent is not None:  # a fixed extent in cells of about the cell size
+            resolution = tuple(max(2, int(round(x / opts.cell_size))) for x in opts.extent)
+    spec = GridSpec.from_data(points, displacement, resolution=resolution or (30, 30), extent=opts.extent,
                               plane=opts.plane, forward=opts.forward, action_set=opts.actions,
-                              cell_size=opts.cell_size if opts.extent is None else 0.0, margin=opts.margin,
+                              cell_size=opts.cell_size if resolution is None else 0.0, margin=opts.margin,
                               plane_points=np.vstack([e.hand for e in episodes]))
     if opts.speed_bins < 1:
         raise ValueError(f"speed bins must be at least 1, got {opts.speed_bins}")
@@ -294,7 +299,7 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
         reward = MLPReward(len(FEATURE_NAMES), opts.hidden, seed=opts.seed)
     speed = None
     if opts.speed_profile:
-        xi, reach, sp = [], [], []
+        xi, sp = [], []
         for e in episodes:
             uv = spec.plane_coords(e.hand)
             goal_uv = spec.plane_coords(dataset.goal_position(e)[None, :])[0]
@@ -302,10 +307,9 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
             ratio = speed_ratios(causal_speeds(spec, e.t, e.hand), uv[:, 0] - uv[0, 0], uv[:, 1] - uv[0, 1], e.t - e.t[0])
             ok = np.isfinite(ratio)
             xi.append(np.linalg.norm(uv - goal_uv, axis=1)[ok] / D)
-            reach.append(D)
             sp.append(ratio[ok])
-        fit = fit_speed_emission(xi, reach, sp)
-        speed = {"coef": fit["coef"], "sigma": fit["sigma"], "weight": 1.0}
+        fit = fit_speed_emission(xi, sp)
+        speed = {"knots": fit["knots"], "mean": fit["mean"], "sd": fit["sd"], "weight": 1.0}
         velocity = {**velocity, "goal_conditioned": fit}
     model = GridGoalModel(kind, spec, reward, start=start, moments=moments, velocity=velocity, scaler=scaler,
                           bin_moments=bin_moments, path_scale=opts.path_scale, horizon=max(opts.horizon, 1), goal_radius=opts.goal_radius,
@@ -507,10 +511,11 @@ class GridIRLEstimator(BaseEstimator):
     """scikit-learn style wrapper: ``fit(episodes, dataset)`` trains a :class:`GridGoalModel`
     into ``model_`` and returns the estimator; ``predict_proba`` is the model's
     (a ``GoalPredictor``). Options are those of :class:`GridOptions`; ``extent=None`` fits the
-    grid to the data."""
+    grid to the data (the default)."""
 
     def __init__(self, kind: str = "grid", objective: str = "both", seed: int = 0,
-                 resolution: tuple[int, int] = (30, 30), extent: tuple[float, float] | None = (0.6, 0.6),
+                 resolution: tuple[int, int] | None = None, extent: tuple[float, float] | None = None,
+                 cell_size: float = CELL_SIZE,
                  speed_bins: int = 1, hidden: tuple[int, ...] = (128, 128, 128, 128),
                  steps_trajectory: int = 60, steps_goal: int = 60, lr: float = 0.0, l2: float = 1e-4,
                  lapse: float = 0.01, progress: bool = False):
@@ -518,6 +523,7 @@ class GridIRLEstimator(BaseEstimator):
         self.objective = objective
         self.seed = seed
         self.resolution = resolution
+        self.cell_size = cell_size
         self.extent = extent
         self.speed_bins = speed_bins
         self.hidden = hidden

@@ -123,33 +123,40 @@ def _posterior(log_lik: np.ndarray, log_prior: np.ndarray) -> np.ndarray:
 
 
 def _checked_speed(d) -> dict:
-    """The ``speed`` field: desired-speed ``coef`` (6 numbers, eq. 10 with coefficients linear in
-    the reach length, :func:`~.mitra_features.goal_desired_speed`), ``sigma`` > 0 (m/s) and
+    """The ``speed`` field: the desired-speed profile (``knots``, ``mean``, ``sd`` > 0, equal
+    lengths >= 2, knots increasing; :func:`~.mitra_features.fit_speed_emission`) and the
     ``weight`` >= 0 of the per-step speed term."""
-    if not isinstance(d, dict) or not {"coef", "sigma", "weight"} <= set(d):
-        raise ValueError("speed: expected an object with coef, sigma and weight")
-    coef = d["coef"]
-    if not (isinstance(coef, (list, tuple, np.ndarray)) and len(coef) == 6
-            and all(isinstance(c, (int, float, np.floating)) and not isinstance(c, bool) and math.isfinite(c) for c in coef)):
-        raise ValueError("speed.coef: expected six finite numbers (a0, b0, c0, a1, b1, c1 of the profile)")
-    out = {"coef": np.asarray(coef, dtype=float)}
-    for key in ("sigma", "weight"):
-        x = d[key]
-        if not isinstance(x, (int, float)) or isinstance(x, bool) or not math.isfinite(x) or x < 0 or (key == "sigma" and x == 0):
-            raise ValueError(f"speed.{key}: expected a finite number {'> 0' if key == 'sigma' else '>= 0'}, got {x!r}")
-        out[key] = float(x)
+    if not isinstance(d, dict) or not {"knots", "mean", "sd", "weight"} <= set(d):
+        raise ValueError("speed: expected an object with knots, mean, sd and weight")
+    out = {}
+    for key in ("knots", "mean", "sd"):
+        v = d[key]
+        if not (isinstance(v, (list, tuple, np.ndarray)) and len(v) >= 2
+                and all(isinstance(c, (int, float, np.floating)) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
+            raise ValueError(f"speed.{key}: expected a list of at least two finite numbers")
+        out[key] = np.asarray(v, dtype=float)
+    if not len(out["knots"]) == len(out["mean"]) == len(out["sd"]):
+        raise ValueError("speed: knots, mean and sd must have the same length")
+    if np.any(np.diff(out["knots"]) <= 0) or np.any(out["sd"] <= 0):
+        raise ValueError("speed: knots must increase and sd must be positive")
+    w = d["weight"]
+    if not isinstance(w, (int, float)) or isinstance(w, bool) or not math.isfinite(w) or w < 0:
+        raise ValueError(f"speed.weight: expected a finite number >= 0, got {w!r}")
+    out["weight"] = float(w)
     return out
 
 
 def _speed_terms(speed_model: dict, tab: dict, reach: np.ndarray, u, v, speed) -> np.ndarray:
-    """``weight * -(v_des_G - v)^2 / (2 sigma^2)`` of a cell step: Mitra eq. 10-11 on the causal
-    speed ``speed`` of the sample that caused it, at in-plane position (u, v), with
-    ``xi_G = X_G / D_G`` (``reach`` = D, (G,)); (G,) for scalars, (n, G) for (n,) arrays."""
+    """``weight * log p(v | xi_G)`` of a cell step: Mitra eq. 10-11 on the speed ratio ``speed``
+    (:func:`~.mitra_features.speed_ratios`) of the sample that caused it, at in-plane position
+    (u, v), with ``xi_G = X_G / D_G`` (``reach`` = D, (G,)); (G,) for scalars, (n, G) for (n,)
+    arrays; 0 where the ratio is NaN (too early in the reach)."""
     u, v, speed = (np.asarray(x, dtype=float)[..., None] for x in (u, v, speed))
     du, dv = u - tab["goal_u"], v - tab["goal_v"]
     xi = np.sqrt(du * du + dv * dv) / reach
     with np.errstate(invalid="ignore"):
-        out = speed_model["weight"] * speed_log_density(speed_model["coef"], speed_model["sigma"], xi, reach, speed)
+        out = speed_model["weight"] * speed_log_density(speed_model["knots"], speed_model["mean"], speed_model["sd"],
+                                                        xi, speed)
     return np.where(np.isnan(speed), 0.0, out)  # no ratio yet: no speed evidence
 
 
@@ -471,8 +478,8 @@ class GridGoalModel:
                 "high": self.scaler.high.tolist(),
             },
             "velocity_fit": self.velocity,
-            **({} if self.speed is None else {"speed": {"coef": self.speed["coef"].tolist(), "sigma": self.speed["sigma"],
-                                                         "weight": self.speed["weight"]}}),
+            **({} if self.speed is None else {"speed": {k: self.speed[k].tolist() for k in ("knots", "mean", "sd")}
+                                              | {"weight": self.speed["weight"]}}),
             "training": self.training,
         }
 

@@ -112,34 +112,6 @@ def desired_speed(coef: np.ndarray, distance: np.ndarray) -> np.ndarray:
     return np.maximum(np.polyval(np.asarray(coef, float), distance), 0.0)
 
 
-#: Normalised distances beyond this are clipped: eq. 10 is not extrapolated far past a reach's start.
-XI_MAX = 1.5
-
-
-def speed_basis(xi: np.ndarray, reach: np.ndarray) -> np.ndarray:
-    """(..., 6) basis ``[xi^2, xi, 1, D xi^2, D xi, D]`` of the goal-conditioned profile."""
-    xi = np.minimum(np.asarray(xi, dtype=float), XI_MAX)
-    D = np.broadcast_to(np.asarray(reach, dtype=float), xi.shape)
-    xi2 = xi * xi
-    return np.stack([xi2, xi, np.ones_like(xi), D * xi2, D * xi, D], axis=-1)
-
-
-def goal_desired_speed(coef: np.ndarray, xi: np.ndarray, reach: np.ndarray) -> np.ndarray:
-    """``v_des = a(D) xi^2 + b(D) xi + c(D)``, each coefficient linear in the reach length D
-    (``a(D) = a0 + a1 D``, ...), floored at 0: Mitra eq. 10 with ``X`` measured in units of the
-    reach, ``xi = X_G / D_G``. Per reach, speed against distance to the end point is close to
-    a parabola (Mitra's average R^2 of 0.97 for per-reach fits); pooled over reaches of different
-    lengths a single parabola in X is not (its peak speed and its zero both move with D), which
-    is what scaling by D restores. Written out term by term, so a single sample (the served
-    path) and a batch round the same way."""
-    xi = np.minimum(np.asarray(xi, dtype=float), XI_MAX)
-    D = np.asarray(reach, dtype=float)
-    c = [float(x) for x in coef]
-    xi2 = xi * xi
-    v = (c[0] + c[3] * D) * xi2 + (c[1] + c[4] * D) * xi + (c[2] + c[5] * D)
-    return np.maximum(v, 0.0)
-
-
 #: Displacement from the reach's start (m) below which the mean speed is too noisy to normalise by.
 MIN_DISPLACEMENT = 0.02
 
@@ -158,34 +130,54 @@ def speed_ratios(speed, du, dv, dt):
         return np.where(ok, speed * dt / disp, np.nan)
 
 
-def fit_speed_emission(xi: list[np.ndarray], reach: list[np.ndarray], speeds: list[np.ndarray]) -> dict:
+#: Knots of the desired-speed profile over ``xi`` (distance to the goal over the reach length).
+PROFILE_KNOTS = tuple(round(0.05 * i, 2) for i in range(31))  # 0 .. 1.5
+#: Smallest spread (in units of the mean speed) the profile allows at a knot.
+MIN_PROFILE_SD = 0.03
+
+
+def fit_speed_emission(xi: list[np.ndarray], ratios: list[np.ndarray], knots=PROFILE_KNOTS) -> dict:
     """The goal-conditioned desired-speed profile the served model scores sample speeds with.
 
-    :func:`goal_desired_speed` fitted by least squares on the causal sample speeds
-    (:func:`~.grid.causal_speeds`, the speeds a live tracker sees) against ``xi``, each sample's
-    in-plane distance to its reach's goal over the reach length ``D`` (start to goal): ``coef``
-    (6) and ``sigma``, the RMS residual (m/s). Eq. 11 scaled by the residual variance,
-    ``-(v_des_G - v)^2 / (2 sigma^2)``, is then the log-density (up to a constant shared by every
-    goal) of a sample speed ``v`` under goal G.
+    Mitra eq. 10 relates the desired speed to ``X``, the distance to the end of the reach, by a
+    quadratic. Here the speed is the pace-free ratio of :func:`speed_ratios` and ``X`` is
+    measured in units of the reach, ``xi = X / D``; on these axes a quadratic leaves structured
+    residuals (about +-0.1 mean speeds, measured on the synthetic handover set), so the profile
+    is piecewise linear over ``knots``: at each knot the mean ``mu`` and standard deviation
+    ``sd`` of the ratios with triangular (linear-interpolation) weights of one knot spacing; a
+    knot no sample reached takes its nearest neighbour's values.
     """
     x = np.concatenate([np.asarray(a, float) for a in xi])
-    D = np.concatenate([np.broadcast_to(np.asarray(d, float), np.shape(a)) for a, d in zip(xi, reach)])
-    v = np.concatenate([np.asarray(s, float) for s in speeds])
-    if len(v) < 7:
-        raise ValueError(f"need at least 7 samples to fit a speed profile, got {len(v)}")
-    coef, *_ = np.linalg.lstsq(speed_basis(x, D), v, rcond=None)
-    res = v - goal_desired_speed(coef, x, D)
-    ss_tot = float(np.sum((v - v.mean()) ** 2))
-    sigma = float(np.sqrt(np.mean(res**2)))
-    return {"coef": coef.tolist(), "sigma": max(sigma, 1e-3), "samples": int(len(v)),
+    r = np.concatenate([np.asarray(q, float) for q in ratios])
+    if len(r) < 10:
+        raise ValueError(f"need at least 10 samples to fit a speed profile, got {len(r)}")
+    k = np.asarray(knots, dtype=float)
+    h = k[1] - k[0]
+    w = np.maximum(1.0 - np.abs(np.minimum(x, k[-1])[None, :] - k[:, None]) / h, 0.0)  # (K, N)
+    n = w.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mu = (w @ r) / n
+        sd = np.sqrt(np.maximum((w @ (r * r)) / n - mu * mu, 0.0))
+    seen = np.flatnonzero(n >= 3.0)
+    if not len(seen):
+        raise ValueError("no knot of the speed profile has samples")
+    nearest = seen[np.argmin(np.abs(np.arange(len(k))[:, None] - seen[None, :]), axis=1)]
+    mu, sd = mu[nearest], np.maximum(sd[nearest], MIN_PROFILE_SD)
+    res = r - np.interp(x, k, mu)
+    ss_tot = float(np.sum((r - r.mean()) ** 2))
+    return {"knots": k.tolist(), "mean": mu.tolist(), "sd": sd.tolist(), "samples": int(len(r)),
             "r2": 1.0 - float(np.sum(res**2)) / ss_tot if ss_tot > 0 else None}
 
 
-def speed_log_density(coef: np.ndarray, sigma: float, xi: np.ndarray, reach: np.ndarray, speed: np.ndarray) -> np.ndarray:
-    """``-(v_des_G - v)^2 / (2 sigma^2)`` (Mitra eq. 11 on a sample's own speed ``v``, with the
-    goal-conditioned eq. 10 of :func:`goal_desired_speed`), broadcast over goals."""
-    dev = goal_desired_speed(coef, xi, reach) - speed
-    return -(dev * dev) / (2.0 * sigma * sigma)
+def speed_log_density(knots: np.ndarray, mean: np.ndarray, sd: np.ndarray, xi: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """``-(v_des(xi) - v)^2 / (2 sd(xi)^2) - log sd(xi)``: Mitra eq. 11 on a sample's own speed
+    ratio ``v`` against the profile of :func:`fit_speed_emission`, scaled by its spread there
+    (the log-density of a normal, up to a constant shared by every goal); broadcast over goals."""
+    xi = np.asarray(xi, dtype=float)
+    m = np.interp(xi, knots, mean)
+    s = np.interp(xi, knots, sd)
+    dev = m - ratio
+    return -(dev * dev) / (2.0 * s * s) - np.log(s)
 
 
 # ---------------------------------------------------------------------- per-cell expectations
