@@ -538,6 +538,44 @@ def test_calibration_maps_camera_frame_input_to_the_workspace(model, tmp_path):
     assert not np.allclose(camera, p)
 
 
+def test_a_grid_model_with_gaze_equals_predict_proba_with_the_gaze_prior(small_medirl):
+    """Gaze and hand samples interleaved in time through the runtime of a MEDIRL model: every
+    answer equals ``predict_proba`` with, as its prior, the AFD prior (Mitra eq. 1) of the gaze
+    seen so far, fused by Bayes (eq. 2)."""
+    from intentd.daemon.gaze import GazePrior
+    from intentd.daemon.model.loader import served_model
+
+    dataset, goal_set, grid = small_medirl
+    cfg = parse_config({"daemon": {"default_goal_set": "handover"}, "posterior": {"gaze_average_frames": 1},
+                        "goal_sets": {"handover": {"ids": list(goal_set.ids),
+                                                   "positions": goal_set.positions.tolist()}}})
+    out = Collect()
+    rt = Runtime(cfg, served_model(grid), out)
+    rng = np.random.default_rng(7)
+    episode = dataset.episodes[2]
+    t = episode.t - episode.t[0] + 100.0
+    episode = dataclasses.replace(episode, t=t)
+    target = goal_set.positions[(goal_set.index(episode.goal) + 1) % len(goal_set.ids)]  # a misleading gaze
+    gaze_t = np.arange(t[0] - 0.3, t[-1], 1 / 60)
+    gaze = target + rng.normal(0.0, 0.004, (len(gaze_t), 3))
+    offline = GazePrior(goal_set.positions, stale_after_s=cfg.input.stale_gaze_s, average_frames=1)
+    priors, g = [], 0
+    for i in range(len(t)):
+        while g < len(gaze_t) and gaze_t[g] <= t[i]:
+            sample = m.GazeSample(t=float(gaze_t[g]), seq=g, valid=True, p=tuple(gaze[g]))
+            rt.handle(InboxItem(GAZE, "intentd/g/gaze", m.encode_gaze(sample), time.perf_counter()))
+            offline.push(float(gaze_t[g]), gaze[g])
+            g += 1
+        rt.handle(InboxItem(HAND, "intentd/g/hand", hand(t[i], episode.hand[i], i, "start" if i == 0 else None),
+                            time.perf_counter()))
+        priors.append(offline.prior(max(t[i], float(gaze_t[g - 1]))))
+    got = np.array([p.prob for _, p in out.predictions if p.state == "reaching"])
+    want = grid.predict_proba(episode, goal_set, prior=np.array(priors))
+    np.testing.assert_allclose(got, want, atol=1e-12, rtol=0)
+    assert np.abs(want - grid.predict_proba(episode, goal_set)).max() > 0.05  # the gaze moved it
+    assert rt.errors.get("internal-error", 0) == 0
+
+
 def test_a_bad_calibration_file_is_a_configuration_error(tmp_path):
     from intentd.daemon.config import ConfigError, parse_config
 
@@ -549,25 +587,39 @@ def test_a_bad_calibration_file_is_a_configuration_error(tmp_path):
 
 def test_a_grid_model_is_served_per_sample_and_equals_predict_proba(small_medirl):
     """A MEDIRL model through the same runtime: every hand sample is a state, the posterior equals
-    the predictor's own predict_proba row by row, and there is no forecast to publish."""
+    the predictor's own predict_proba row by row, and every answer after the first cell step
+    carries the forecast of an offline posterior fed the same samples (a budget no machine
+    misses, so that no forecast is skipped for time)."""
     from intentd.daemon.model.loader import served_model
 
     dataset, goal_set, grid = small_medirl
     served = served_model(grid)
-    cfg = parse_config({"daemon": {"default_goal_set": "handover"},
+    cfg = parse_config({"daemon": {"default_goal_set": "handover", "budget_ms": 10_000.0},
+                        "posterior": {"forecast_covariance": True},
                         "goal_sets": {"handover": {"ids": list(goal_set.ids),
                                                    "positions": goal_set.positions.tolist()}}})
     out = Collect()
     rt = Runtime(cfg, served, out)
-    assert not rt.forecasts and served.dt == pytest.approx(1 / 30)
+    assert rt.forecasts and served.dt == pytest.approx(1 / 30)
     for k, episode in enumerate(dataset.episodes[:4]):
         episode = dataclasses.replace(episode, t=episode.t - episode.t[0] + 100.0 + 5 * k)  # one clock
         before = len(out.predictions)
         feed(rt, "g", episode.t, episode.hand, seq0=1000 * k)
-        got = np.array([p.prob for _, p in out.predictions[before:] if p.state == "reaching"])
+        answers = [p for _, p in out.predictions[before:] if p.state == "reaching"]
+        got = np.array([p.prob for p in answers])
         np.testing.assert_allclose(got, grid.predict_proba(episode, goal_set), atol=1e-12, rtol=0)
-    preds = [p for _, p in out.predictions]
-    assert all(p.forecast is None for p in preds) and rt.extra["forecasts"] == 0
+        offline = served.new_posterior(goal_set.positions)
+        for i, answer in enumerate(answers):
+            offline.update((episode.t[i], tuple(episode.hand[i])))
+            if offline.steps == 0:
+                assert answer.forecast is None
+                continue
+            want = offline.forecast(cfg.posterior.forecast_steps, with_cov=True, weights=np.asarray(answer.prob))
+            assert answer.forecast is not None, (i, rt.extra, rt.errors)
+            np.testing.assert_allclose(answer.forecast.mean, want.means, atol=1e-9, rtol=0)
+            np.testing.assert_allclose(answer.forecast.mixture, want.mixture, atol=1e-9, rtol=0)
+            np.testing.assert_allclose(answer.forecast.cov, want.cov, atol=1e-12, rtol=0)
+    assert rt.extra["forecasts"] > 0 and rt.extra["forecasts_skipped"] == 0
     assert rt.errors.get("internal-error", 0) == 0
     # a goal-set change mid-reach replays the reach's samples into the new goals' posterior
     episode = dataset.episodes[5]

@@ -130,6 +130,7 @@ class GridSpec:
         if any(not math.isfinite(e) or e <= 0 for e in edges) or any(b <= a for a, b in zip(edges, edges[1:])):
             raise ValueError(f"speed edges must be positive and increasing, got {list(edges)}")
         object.__setattr__(self, "speed_edges", edges)
+        object.__setattr__(self, "_normal", np.cross(self.lateral, self.forward))
         object.__setattr__(self, "_scalars", (tuple(self.origin.tolist()), tuple(self.lateral.tolist()),
                                               tuple(self.forward.tolist())))
 
@@ -259,7 +260,7 @@ class GridSpec:
     @property
     def normal(self) -> np.ndarray:
         """(3,) unit normal of the grid plane, ``lateral x forward``."""
-        return np.cross(self.lateral, self.forward)
+        return self._normal
 
     @property
     def n_cells(self) -> int:

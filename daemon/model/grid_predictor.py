@@ -78,6 +78,8 @@ KINDS = {"grid": "linear", "medirl": "mlp"}
 _CACHE_SIZE = 8
 #: Slowest hand speed (m/s) the forecast's timing assumes, so every forecast reaches its goal.
 MIN_FORECAST_SPEED = 0.05
+#: Forecasts kept per goal set (state, time-to-go): about 10 kB each at 4 goals and 30 steps.
+_FORECAST_CACHE = 2048
 
 
 def _goal_positions(goals) -> np.ndarray:
@@ -336,94 +338,137 @@ class GridGoalModel:
         return _posterior(cum[steps_at], log_prior)
 
     # ------------------------------------------------------------------ forecast
-    def expected_walks(self, tab: dict, state: int, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def expected_walks(self, tab: dict, state: int, step: int, duration: float = math.inf
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Expected cell path to each goal under the soft policy (Mitra eq. 5) from ``state`` after
         ``step`` steps: per goal, the mean in-plane position (G, n+1, 2), its covariance
-        (G, n+1, 2, 2) and the absorbed share (G, n+1) after each of n further cell steps.
+        (G, n+1, 2, 2), the absorbed share (G, n+1) and the time (G, n+1) of each of n further
+        cell steps.
 
         The walk starts at time-to-go ``k = max(K - step, 1)`` (or K when the goal is out of reach
         in k steps), so every walk is absorbed within k steps; absorbed mass sits at the goal's
         own position, moving mass at cell centres (each a uniform cell: variance ``du^2 / 12``).
-        Only states holding mass are visited, so a step costs O(G x occupied states x A)."""
+        A step takes the length of the mean's move at the training speed of the cell under the
+        mean (the per-cell ``E[v]``, at least ``MIN_FORECAST_SPEED``); the walk stops once every
+        goal's time passes ``duration``. Only occupied states are visited: a step costs
+        O(occupied states x A), not O(G S A)."""
         V, r, mask = tab["V"], tab["rewards"], tab["goal_mask"]
         K = V.shape[0] - 1
         G, S = r.shape
+        spec = self.spec
         k0 = np.full(G, max(K - step, 1))
         k0 = np.where(np.isfinite(V[k0, np.arange(G), state]), k0, K)
         n = int(k0.max())
-        centres = self.spec.centres_uv()[np.arange(S) % self.spec.n_cells]  # (S, 2)
-        goal_uv = np.stack([tab["goal_u"], tab["goal_v"]], axis=1)
-        du, dv = self.spec.cell_size
-        cell_var = np.diag([du * du / 12.0, dv * dv / 12.0])
-        moving = np.zeros((G, S))
+        cu, cv = (c[np.arange(S) % spec.n_cells] for c in spec.centres_uv().T)
+        gu, gv = tab["goal_u"], tab["goal_v"]
+        du, dv = spec.cell_size
+        ev = self.moments[1]
+        nu, nv = spec.shape
+        # active entries: goal index, state, mass (one start per goal not already absorbed)
         inside = mask[:, state]
-        moving[~inside, state] = 1.0
+        g_i = np.flatnonzero(~inside)
+        s_i = np.full(len(g_i), int(state))
+        w = np.ones(len(g_i))
         absorbed = inside.astype(float)
-        means = np.zeros((G, n + 1, 2))
-        cov = np.zeros((G, n + 1, 2, 2))
-        share = np.zeros((G, n + 1))
+        means, covs, shares, times = [], [], [], []
+        clock = np.zeros(G)
+        prev = None
         for i in range(n + 1):
-            # the mass sums to one for a reachable goal; normalised, so a walk that dies out
-            # (its goal out of reach) still reports the mass it has
-            total = np.maximum(moving.sum(axis=1) + absorbed, 1e-300)
-            moving, absorbed = moving / total[:, None], absorbed / total
-            m = moving @ centres + absorbed[:, None] * goal_uv  # (G, 2)
-            second = np.einsum("gs,si,sj->gij", moving, centres, centres) \
-                + absorbed[:, None, None] * goal_uv[:, :, None] * goal_uv[:, None, :]
-            means[:, i] = m
-            cov[:, i] = second - m[:, :, None] * m[:, None, :] + (1.0 - absorbed)[:, None, None] * cell_var
-            share[:, i] = absorbed
-            if i == n:
+            mg = np.bincount(g_i, w, G)
+            total = np.maximum(mg + absorbed, 1e-300)  # one for a reachable goal
+            wu, wv = w * cu[s_i], w * cv[s_i]
+            mu = (np.bincount(g_i, wu, G) + absorbed * gu) / total
+            mv = (np.bincount(g_i, wv, G) + absorbed * gv) / total
+            # E[x^2] - E[x]^2 may round below zero where the mass is in one place
+            suu = np.maximum((np.bincount(g_i, wu * cu[s_i], G) + absorbed * gu * gu) / total - mu * mu, 0.0)
+            svv = np.maximum((np.bincount(g_i, wv * cv[s_i], G) + absorbed * gv * gv) / total - mv * mv, 0.0)
+            suv = (np.bincount(g_i, wu * cv[s_i], G) + absorbed * gu * gv) / total - mu * mv
+            moving = mg / total
+            if prev is not None:  # the time this step took, at the speed of the cell left
+                pu, pv = prev
+                ci = np.clip(np.floor(pu / du), 0, nu - 1).astype(int)
+                cj = np.clip(np.floor(pv / dv), 0, nv - 1).astype(int)
+                speed = np.maximum(ev[cj * nu + ci], MIN_FORECAST_SPEED)
+                clock = clock + np.sqrt((mu - pu) ** 2 + (mv - pv) ** 2) / speed
+            prev = (mu, mv)
+            means.append(np.stack([mu, mv], axis=1))
+            covs.append(np.stack([np.stack([suu + moving * du * du / 12.0, suv], -1),
+                                  np.stack([suv, svv + moving * dv * dv / 12.0], -1)], -2))
+            shares.append(absorbed / total)
+            times.append(clock)
+            if i == n or not len(g_i) or clock.min() > duration:
                 break
-            g_i, s_i = np.nonzero(moving > 1e-12)
             k = k0[g_i] - i
             live = k >= 1
-            g_i, s_i, k = g_i[live], s_i[live], k[live]
+            g_i, s_i, w, k = g_i[live], s_i[live], w[live], k[live]
             nxt = self.next_state[s_i]  # (n_s, A)
+            gg = g_i[:, None]
             with np.errstate(invalid="ignore", under="ignore"):
-                pi = np.exp(r[g_i[:, None], nxt] + V[k[:, None] - 1, g_i[:, None], nxt]
-                            - V[k, g_i, s_i][:, None])  # Mitra eq. 5
-            pi = np.where(self.valid[s_i] & np.isfinite(pi), pi, 0.0)
-            flow = moving[g_i, s_i][:, None] * pi
-            arrived = np.bincount((g_i[:, None] * S + nxt).ravel(), weights=flow.ravel(),
-                                  minlength=G * S).reshape(G, S)
-            absorbed = absorbed + np.where(mask, arrived, 0.0).sum(axis=1)
-            moving = np.where(mask, 0.0, arrived)
-        return means, cov, share
+                pi = np.exp(r[gg, nxt] + V[k[:, None] - 1, gg, nxt] - V[k, g_i, s_i][:, None])  # Mitra eq. 5
+            flow = np.where(self.valid[s_i] & np.isfinite(pi), pi, 0.0) * w[:, None]
+            key = (gg * S + nxt).ravel()
+            arrived = np.bincount(key, flow.ravel(), G * S)
+            into_goal = mask.ravel()[key]
+            absorbed = absorbed + np.bincount(key[into_goal] // S, flow.ravel()[into_goal], G)
+            arrived[mask.ravel()] = 0.0
+            keep = np.flatnonzero(arrived > 1e-12)
+            g_i, s_i, w = keep // S, keep % S, arrived[keep]
+        return (np.stack(means, axis=1), np.stack(covs, axis=1), np.stack(shares, axis=1),
+                np.stack(times, axis=1))
 
     def forecast_paths(self, tab: dict, state: int, step: int, height: float, n_out: int, dt: float
                        ) -> tuple[np.ndarray, np.ndarray]:
         """Per-goal mean hand path (G, n_out, 3) and covariance (G, n_out, 3, 3) at times
         ``0, dt, 2 dt, ...`` in world coordinates: the expected cell path
-        (:meth:`expected_walks`) timed by the training speeds along it (the per-cell expected
-        speed ``E[v]`` of the cell under the mean, at least ``MIN_FORECAST_SPEED``), held at the
-        goal once absorbed. The normal coordinate moves from the hand's ``height`` above the grid
-        plane to the goal's with the absorbed share."""
-        means, cov, share = self.expected_walks(tab, state, step)
-        G, n1 = share.shape
+        (:meth:`expected_walks`) at its own timing, interpolated, held at its last point (the
+        goal, once absorbed). The normal coordinate moves from the hand's ``height`` above the
+        grid plane to the goal's with the absorbed share.
+
+        The paths depend on the state, the time-to-go and the output steps only (the height
+        enters linearly), so they are kept per goal set (the most recent ``_FORECAST_CACHE``):
+        a reach through cells an earlier reach crossed costs a look-up."""
         spec = self.spec
-        ev = self.moments[1]
-        ij = np.stack([np.clip(np.floor(means[..., 0] / spec.cell_size[0]), 0, spec.shape[0] - 1),
-                       np.clip(np.floor(means[..., 1] / spec.cell_size[1]), 0, spec.shape[1] - 1)], axis=-1).astype(int)
-        speed = np.maximum(ev[ij[..., 1] * spec.shape[0] + ij[..., 0]], MIN_FORECAST_SPEED)  # (G, n+1)
-        seg = np.linalg.norm(np.diff(means, axis=1), axis=-1)  # (G, n)
-        times = np.concatenate([np.zeros((G, 1)), np.cumsum(seg / speed[:, :-1], axis=1)], axis=1)
+        K = tab["V"].shape[0] - 1
+        key = (int(state), min(int(step), K), int(n_out), float(dt))
+        memo = tab.setdefault("forecasts", OrderedDict())
+        hit = memo.get(key)
+        if hit is None:
+            hit = self._forecast_in_plane(tab, state, step, n_out, dt)
+            memo[key] = hit
+            if len(memo) > _FORECAST_CACHE:
+                memo.popitem(last=False)
+        else:
+            memo.move_to_end(key)
+        base, away, cov = hit
+        return base + (away * height)[..., None] * spec.normal, cov
+
+    def _forecast_in_plane(self, tab: dict, state: int, step: int, n_out: int, dt: float):
+        """(mean at height 0 (G, n_out, 3), the not-yet-absorbed share (G, n_out), covariance)."""
+        spec = self.spec
+        means, cov, share, times = self.expected_walks(tab, state, step, duration=dt * (n_out - 1))
+        G = means.shape[0]
         t_out = dt * np.arange(n_out)
         goal_h = (tab["positions"] - spec.origin) @ spec.normal
-        out_mean = np.empty((G, n_out, 3))
-        out_cov = np.empty((G, n_out, 3, 3))
         J = np.stack([spec.lateral, spec.forward], axis=1)  # (3, 2)
-        normal = spec.normal
-        for g in range(G):
-            uv = np.stack([np.interp(t_out, times[g], means[g, :, c]) for c in range(2)], axis=1)
-            a = np.interp(t_out, times[g], share[g])
-            c2 = np.stack([np.stack([np.interp(t_out, times[g], cov[g, :, i, j]) for j in range(2)], -1)
-                           for i in range(2)], -2)  # (n_out, 2, 2)
-            h = (1.0 - a) * height + a * goal_h[g]
-            out_mean[g] = spec.origin + uv @ J.T + h[:, None] * normal
-            c3 = J @ c2 @ J.T
-            out_cov[g] = 0.5 * (c3 + np.swapaxes(c3, -1, -2))
-        return out_mean, out_cov
+        # one interpolation for every goal and series: per goal, the output times' place in
+        # that goal's own step times
+        n1 = times.shape[1]
+        idx = np.stack([np.searchsorted(times[g], t_out, side="right") for g in range(G)])  # (G, n_out)
+        hi = np.minimum(idx, n1 - 1)
+        lo = np.maximum(hi - 1, 0)
+        g = np.arange(G)[:, None]
+        t_lo, t_hi = times[g, lo], times[g, hi]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            f = np.where(t_hi > t_lo, (t_out[None, :] - t_lo) / (t_hi - t_lo), 1.0)
+        f = np.clip(f, 0.0, 1.0)
+        lerp = lambda x: x[g, lo] + (x[g, hi] - x[g, lo]) * (f.reshape(f.shape + (1,) * (x.ndim - 2)))  # noqa: E731
+        uv, a, c2 = lerp(means), lerp(share), lerp(cov)
+        base = spec.origin + uv @ J.T + (a * goal_h[:, None])[..., None] * spec.normal
+        c3 = J @ c2 @ J.T
+        c3 = 0.5 * (c3 + np.swapaxes(c3, -1, -2))
+        d = np.arange(3)
+        c3[..., d, d] = np.maximum(c3[..., d, d], 0.0)  # rounding, never a real negative variance
+        return base, 1.0 - a, c3
 
     def new_posterior(self, goals, prior: np.ndarray | None = None) -> "GridPosterior":
         return GridPosterior(self, goals, prior)
