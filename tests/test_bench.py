@@ -35,3 +35,16 @@ def test_bench_load_sweeps_the_relays_and_the_daemon(tmp_path, capsys):
             assert row["drops"] is not None and row["overruns"] is not None
     assert set(out["max_sustained"]) == servers
     assert "most subjects at 120 Hz" in capsys.readouterr().out
+
+
+def test_bench_grid_checks_its_numbers_and_reports_forecast_and_training():
+    from intentd.tools.bench_grid import format_table, run_bench
+
+    res = run_bench(size=(10, 10), goals=3, horizon=16, repeats=1, samples=60, scaling=(5,), train_episodes=24,
+                    train_options={"steps_trajectory": 2, "steps_goal": 2, "hidden": (8,), "progress": False})
+    assert res["value_iteration"]["max_abs_difference"] < 1e-9 and res["update"]["max_abs_difference"] < 1e-9
+    assert res["update_by_goals"][0]["goals"] == 5 and res["update_by_goals"][0]["max_abs_difference"] < 1e-9
+    assert res["forecast"]["cold_ms"] > 0 and res["training"]["episodes"] == 24
+    assert res["training"]["steps"] == {"trajectory": 2, "goal": 2}
+    table = format_table(res)
+    assert "forecast" in table and "MEDIRL training, 24" in table

@@ -376,8 +376,11 @@ def test_interleaved_subjects_keep_separate_beliefs(running, model_file, offline
 
 def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir, small_medirl):
     """``intentd run --model`` with a MEDIRL model: per-sample posteriors equal the predictor's own
-    ``predict_proba`` on the same episodes, without forecasts; the status names the kind."""
+    ``predict_proba`` on the same episodes, and the forecasts it publishes are the offline
+    posterior's; the status names the kind."""
     import dataclasses
+
+    from intentd.daemon.model.grid_predictor import ServedGridModel
 
     from intentd.protocol.modelfile import write_model_file
 
@@ -396,10 +399,21 @@ def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir, sma
         total = sum(len(e.t) for e in episodes)
         assert client.wait(lambda: len(client.of("gina")) >= total), daemon.log()
         got = {p.seq: p for p in client.of("gina")}
+        served = ServedGridModel(grid)
         for k, e in enumerate(episodes):
             rows = np.array([got[1000 * k + i].prob for i in range(len(e.t))])
             np.testing.assert_allclose(rows, grid.predict_proba(e, goal_set), rtol=0, atol=1e-9)
-        assert all(p.forecast is None and p.ids == goal_set.ids for p in got.values())
+            # a forecast the budget allowed equals the offline posterior's (the budget, not
+            # this test, decides how many there are on a loaded machine)
+            offline = served.new_posterior(goal_set.positions)
+            for i in range(len(e.t)):
+                offline.update((e.t[i], tuple(e.hand[i])))
+                answer = got[1000 * k + i]
+                if answer.forecast is not None:
+                    want = offline.forecast(answer.forecast.mean.shape[1], weights=np.asarray(answer.prob))
+                    np.testing.assert_allclose(answer.forecast.mean, want.means, rtol=0, atol=1e-9)
+                    np.testing.assert_allclose(answer.forecast.mixture, want.mixture, rtol=0, atol=1e-9)
+        assert all(p.ids == goal_set.ids for p in got.values())
         status = client.status()
         assert status.model["kind"] == "medirl" and status.errors.get("internal-error", 0) == 0
     finally:

@@ -5,6 +5,12 @@ loop-based implementation written here, in the same run, on the same inputs.
 Default size is Mitra's: a 30 x 30 grid, five forward actions, four goals, horizon 60. The loop
 versions compute the same quantities state by state and goal by goal with ``math``; the run
 checks that both give the same numbers before it reports their times.
+
+It also reports the cost of a new goal set (features, rewards and one soft value iteration: what
+a goal set changed at run time costs, never a refit), of the served hand-path forecast (cold: the
+expected walk computed; warm: a state seen before), the per-sample update at 10 and 100 goals,
+and the time to train a MEDIRL model with the default options on ``--train-episodes`` synthetic
+handover reaches (progress on stderr).
 """
 from __future__ import annotations
 
@@ -179,8 +185,45 @@ def update_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, r
     return t_post, t_loop, diff, n_reps * len(reach), post.steps
 
 
+def forecast_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, repeats: int) -> tuple[float, float]:
+    """Mean seconds of a served forecast (30 steps with covariances) at each cell step of the
+    reach: cold (the expected walks computed) and warm (the same states again)."""
+    from intentd.daemon.model.grid_predictor import ServedGridModel
+
+    served = ServedGridModel(model)
+    post = served.new_posterior(goal_pos)
+    t = np.arange(len(reach)) / 30.0
+    cold, n = 0.0, 0
+    for i, p in enumerate(reach):
+        before = post.steps
+        post.update((t[i], tuple(p)))
+        if post.steps > before:
+            t0 = time.perf_counter()
+            post.forecast(30, with_cov=True)
+            cold += time.perf_counter() - t0
+            n += 1
+    warm = _best_time(lambda: post.forecast(30, with_cov=True), repeats)
+    return cold / max(n, 1), warm
+
+
+def training_time(episodes: int, seed: int, **options) -> dict:
+    """Seconds to train MEDIRL with the default options on synthetic handover reaches
+    (85% train, 15% validation)."""
+    from intentd.tools.synth import synthesise
+    from intentd.tools.train_grid import GridOptions, fit_grid_model
+
+    data = synthesise("handover", episodes, max(2, episodes // 60), seed)
+    eps = list(data.episodes)
+    n_valid = max(1, int(round(0.15 * len(eps))))
+    t0 = time.perf_counter()
+    model = fit_grid_model(data, "medirl", eps[n_valid:], eps[:n_valid], GridOptions(seed=seed, **options))
+    seconds = time.perf_counter() - t0
+    return {"episodes": episodes, "seconds": seconds, "grid": list(model.spec.shape), "horizon": model.horizon,
+            "steps": model.training["steps"]}
+
+
 def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0,
-              scaling: tuple[int, ...] = ()) -> dict:
+              scaling: tuple[int, ...] = (), train_episodes: int = 0, train_options: dict | None = None) -> dict:
     model, goal_pos, reach = bench_model(size, goals, horizon, seed)
     r = model.rewards(goal_pos)
     mask = model.goal_mask(goal_pos)
@@ -204,6 +247,8 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
                          "max_abs_difference": d})
     model.clear_cache()
     t_tables = _best_time(lambda: (model.clear_cache(), model.tables(goal_pos)), repeats)
+    t_cold, t_warm = forecast_cost(model, goal_pos, reach, repeats)
+    train = training_time(train_episodes, seed, **(train_options or {})) if train_episodes > 0 else None
     return {
         "size": list(size), "actions": model.spec.n_actions, "goals": goals, "horizon": horizon,
         "states": model.spec.n_states,
@@ -213,6 +258,8 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
                    "max_abs_difference": diff, "samples": n_samples, "cell_steps": n_steps},
         "update_by_goals": by_goals,
         "goal_set_tables_s": t_tables,
+        "forecast": {"cold_ms": 1e3 * t_cold, "warm_ms": 1e3 * t_warm},
+        "training": train,
     }
 
 
@@ -236,6 +283,13 @@ def format_table(res: dict) -> str:
              f"{row['ratio']:.1f}x", f"{row['max_abs_difference']:.1e}"), widths)))
     lines.append(f"\nnew goal set (features, rewards, value iteration): "
                  f"{1e3 * res['goal_set_tables_s']:.1f} ms")
+    fc = res["forecast"]
+    lines.append(f"forecast (30 steps, covariances): {fc['cold_ms']:.2f} ms cold, {fc['warm_ms']:.3f} ms warm")
+    tr = res.get("training")
+    if tr:
+        lines.append(f"MEDIRL training, {tr['episodes']} synthetic handover episodes, grid {tr['grid'][0]}x{tr['grid'][1]}, "
+                     f"horizon {tr['horizon']}, {tr['steps']['trajectory']} + {tr['steps']['goal']} Adam steps: "
+                     f"{tr['seconds']:.1f} s")
     return "\n".join(lines)
 
 
@@ -256,8 +310,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed repetitions; the best is reported")
     parser.add_argument("--samples", type=int, default=600, help="hand samples per timed update run")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--scaling", default="", metavar="G,G,...",
-                        help="also time the update for these goal counts (e.g. 16,64)")
+    parser.add_argument("--scaling", default="10,100", metavar="G,G,...",
+                        help="also time the update for these goal counts (default 10,100; '' for none)")
+    parser.add_argument("--train-episodes", type=int, default=500,
+                        help="time MEDIRL training on this many synthetic reaches (default 500; 0 skips)")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
 
 
@@ -268,7 +324,10 @@ def run(args: argparse.Namespace) -> int:
         scaling = tuple(int(g) for g in args.scaling.split(",") if g.strip())
     except ValueError:
         raise SystemExit(f"intentd bench grid: --scaling expects comma-separated integers, got {args.scaling!r}") from None
-    res = run_bench(args.size, args.goals, args.horizon, args.repeats, args.samples, args.seed, scaling)
+    if args.train_episodes < 0:
+        raise SystemExit("intentd bench grid: --train-episodes must be >= 0")
+    res = run_bench(args.size, args.goals, args.horizon, args.repeats, args.samples, args.seed, scaling,
+                    args.train_episodes)
     print(format_table(res))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
