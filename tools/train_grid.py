@@ -3,9 +3,12 @@ reward) goal models of :mod:`intentd.daemon.model.grid_predictor`.
 
 Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
 
-1. lay the grid over the training reaches and their goals (:meth:`GridSpec.from_data`);
+1. lay the grid over the training reaches and their goals (:meth:`GridSpec.from_data`): the
+   principal plane of the hand samples, goals and samples plus a margin, square cells of
+   ``--grid-cell`` metres; a grid that clamps more than 1% of them says so;
 2. fit the desired-speed profile (Mitra eq. 10, Table 1) and the per-cell kinematic
-   expectations, then the feature range for normalisation (:mod:`mitra_features`);
+   expectations, then the feature range for normalisation (:mod:`mitra_features`), and the
+   goal-conditioned, pace-free speed profile of the served speed term;
 3. turn every reach into a cell walk ending in its goal's absorbing region: the walk is cut at
    its first entry into that region, and a walk that stops short is completed to the goal cell by
    the fill rule of :func:`fill_steps`; a reach that still cannot end in its goal (it overshoots
@@ -18,7 +21,11 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
    ends with a lower training goal log-likelihood than its start (checked, else the start is kept),
    each with a Gaussian prior ``-l2/2 |w|^2`` on the parameters (Mitra eq. 3's ``log P(w)``);
 5. early stopping: the parameters of the best validation score of the objective being optimised
-   (``valid`` split; the training reaches when there is none).
+   (``valid`` split; the training reaches when there is none);
+6. the speed term's weight: the one of ``speed_weights`` with the best mean goal log-likelihood
+   of the served model over the validation prefixes.
+
+BLAS runs on one thread while training (faster on a few shared cores, measured).
 
 Value functions are computed once per goal set and step; progress goes to stderr.
 """
@@ -84,8 +91,8 @@ class GridOptions:
     cell_smoothing: float = 1.5
     time_smoothing: float = 0.05
     hidden: tuple[int, ...] = (128, 128, 128, 128)
-    steps_trajectory: int = 60
-    steps_goal: int = 60
+    steps_trajectory: int = 30
+    steps_goal: int = 50
     lr: float = 0.0  # 0: the kind's default
     l2: float = 1e-4
     validate_every: int = 5
@@ -517,7 +524,7 @@ class GridIRLEstimator(BaseEstimator):
                  resolution: tuple[int, int] | None = None, extent: tuple[float, float] | None = None,
                  cell_size: float = CELL_SIZE,
                  speed_bins: int = 1, hidden: tuple[int, ...] = (128, 128, 128, 128),
-                 steps_trajectory: int = 60, steps_goal: int = 60, lr: float = 0.0, l2: float = 1e-4,
+                 steps_trajectory: int = 30, steps_goal: int = 50, lr: float = 0.0, l2: float = 1e-4,
                  lapse: float = 0.01, progress: bool = False):
         self.kind = kind
         self.objective = objective

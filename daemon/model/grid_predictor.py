@@ -27,6 +27,18 @@ loses to the goal it heads for, since directed moves score higher there than uni
 
 Time-to-go starts at the model's horizon ``K`` and is clamped at 1 for walks longer than ``K``.
 
+Timing (optional ``speed`` field): a cell walk alone cannot tell a near goal from a far one on
+the same bearing. Each cell step therefore also adds, per goal, ``weight * log p(v | xi_G)``:
+Mitra eq. 10-11 evaluated on the actual speed of the sample that caused the step, as the
+pace-free ratio ``v / v_bar`` (causal speed over the reach's mean speed so far), against the
+desired-speed profile at ``xi_G = X_G / D_G`` (distance to goal G over G's distance from the
+reach's first sample), with the profile's own spread there
+(:func:`~.mitra_features.fit_speed_emission`). The weight is chosen on validation reaches.
+
+Forecast (served): per goal, the expected cell path under the soft policy (Mitra eq. 5) with
+its spread, timed by the training speeds of the cells it crosses, in workspace coordinates at
+the served step (:meth:`GridGoalModel.forecast_paths`).
+
 Model file (kinds ``grid`` and ``medirl``), beside the common header:
 
 | field          | content                                                                    |
@@ -37,7 +49,8 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 | `lapse`        | uniform share mixed into the served policy, in [0, 1)                      |
 | `reward`       | linear: theta (4), bias; mlp: hidden widths, weights and biases per layer  |
 | `features`     | names, start (3), path_scale, moments (5 per-cell maps), speed_bins (mean, mean2 per bin), low/high (4) |
-| `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report |
+| `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report (plus the goal-conditioned profile's fit report) |
+| `speed`        | optional: the goal-conditioned desired-speed profile (knots, mean, sd over xi) and the weight of its per-step term |
 | `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds |
 
 :meth:`GridGoalModel.from_dict` checks every field (types, shapes, finiteness, ranges) and names

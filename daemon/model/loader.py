@@ -42,7 +42,7 @@ def load_model(path: str | Path | None = None):
 def served_model(model):
     """The model as the daemon's runtime drives it (``new_track``, ``new_posterior``, ``dt``):
     inverse-LQR models as they are; grid and MEDIRL models through
-    :class:`~.grid_predictor.ServedGridModel` (a per-sample posterior, no forecast)."""
+    :class:`~.grid_predictor.ServedGridModel` (a per-sample posterior and a forecast)."""
     from intentd.daemon.model.grid_predictor import GridGoalModel, ServedGridModel
 
     return ServedGridModel(model) if isinstance(model, GridGoalModel) else model
