@@ -337,3 +337,23 @@ def test_the_speed_term_tells_a_near_goal_from_a_far_one_on_the_same_bearing():
         assert without <= 0.7, (fraction, without)
         assert with_speed >= 0.9, (fraction, with_speed)
     assert accuracy(weight, 0.5) >= accuracy(0.0, 0.5) + 0.1
+
+
+def test_the_action_set_turns_to_king8_when_reaches_turn_back(dataset):
+    """``actions="auto"``: Mitra's forward moves where they express the reaches, eight
+    directions where many reaches turn back towards the user."""
+    from dataclasses import replace
+
+    from intentd.protocol.dataset import GoalSet
+
+    opts = GridOptions(objective="trajectory", progress=False)
+    model = initial_model("grid", dataset, split_for_training(dataset)[0], opts)
+    assert model.spec.action_set == "mitra5" and model.training["actions"]["chosen"] == "mitra5"
+    line = _one_bearing_dataset(40, 5)
+    back = GoalSet("line", ("near", "far"), np.array([[0.0, 0.4, 0.0], [0.05, -0.3, 0.0]]))
+    # the far reaches go back towards the user instead, to (0.05, -0.3)
+    episodes = [e if e.goal == "near" else replace(e, hand=np.outer(e.hand[:, 1] / 0.65, back.positions[1]))
+                for e in line.episodes]
+    turned = replace(line, goal_sets={"line": back}, episodes=episodes)
+    model = initial_model("grid", turned, turned.split("train"), opts)
+    assert model.spec.action_set == "king8" and model.training["actions"]["forward_only_left_out"] > 0.05

@@ -65,6 +65,10 @@ DEFAULT_LR = {"grid": 0.05, "medirl": 0.003}
 CELL_SIZE = 0.025
 #: A model that clamps more than this share of its own training samples says so when trained.
 CLAMP_WARNING = 0.01
+#: ``actions="auto"`` takes king8 when forward-only moves cannot end this share of the training
+#: reaches in their goal (they turn back towards the user): on Intent_Traj 16% of the reaches,
+#: and the served validation goal log-likelihood -5.0 with mitra5 against -0.17 with king8.
+AUTO_ACTIONS_LEFT_OUT = 0.05
 
 
 @dataclass
@@ -80,7 +84,7 @@ class GridOptions:
     margin: float = 0.05  # metres around goals and data
     plane: str = "auto"
     forward: str = "auto"
-    actions: str = "mitra5"
+    actions: str = "auto"  # auto: mitra5 unless it cannot express the reaches (AUTO_ACTIONS_LEFT_OUT)
     speed_bins: int = 1  # 1: the state is the cell (Mitra); B > 1: (cell, speed bin)
     speed_profile: bool = True  # score each step's sample speed by the goal-conditioned eq. 10-11
     speed_weights: tuple[float, ...] = (0.0, 0.03, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5, 2.0)
@@ -164,7 +168,9 @@ def add_grid_arguments(parser) -> None:
         help="'auto' (default): the principal plane of the hand samples; or two world axes such as xy")
     add("--grid-forward", default=d.forward,
         help="'up' (away from the user): auto = mean reach direction, or a signed axis like +y")
-    add("--grid-actions", default=d.actions, choices=sorted(ACTION_SETS), help="action set (default mitra5)")
+    add("--grid-actions", default=d.actions, choices=["auto", *sorted(ACTION_SETS)],
+        help="action set (default auto: Mitra's five forward moves, or king8 when more than "
+             f"{100 * AUTO_ACTIONS_LEFT_OUT:.0f}%% of the training reaches need a backward move)")
     add("--grid-speed-bins", type=int, default=d.speed_bins,
         help="speed bins in the state (1 = cells only, as Mitra; more lets the reward see the hand's speed)")
     add("--grid-speed-profile", choices=("on", "off"), default="on",
@@ -259,6 +265,17 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
         raise ValueError(f"kind must be 'grid' or 'medirl', got {kind!r}")
     if not episodes:
         raise ValueError("no training episodes")
+    if opts.actions == "auto":
+        model = initial_model(kind, dataset, episodes, dataclasses.replace(opts, actions="mitra5"))
+        left_out = np.mean([training_walk(model, e, dataset.goals_of(e).positions,
+                                          dataset.goals_of(e).index(e.goal)) is None for e in episodes])
+        if left_out <= AUTO_ACTIONS_LEFT_OUT:
+            model.training["actions"] = {"chosen": "mitra5", "forward_only_left_out": float(left_out)}
+            return model
+        _log(opts, f"  {100 * left_out:.0f}% of the training reaches need a backward move: king8 actions")
+        model = initial_model(kind, dataset, episodes, dataclasses.replace(opts, actions="king8"))
+        model.training["actions"] = {"chosen": "king8", "forward_only_left_out": float(left_out)}
+        return model
     goal_sets = {e.goal_set: dataset.goals_of(e) for e in episodes}
     points = np.vstack([e.hand for e in episodes] + [gs.positions for gs in goal_sets.values()])
     displacement = np.mean([e.hand[-1] - e.hand[0] for e in episodes], axis=0)
