@@ -429,3 +429,10 @@ def test_causal_speed_and_binned_walks_are_the_same_batch_and_streaming():
     with pytest.raises(ValueError, match="speed edges"):
         binned_spec(edges=(0.5, 0.2))
     assert GridSpec.from_dict(spec.to_dict()).speed_edges == spec.speed_edges
+
+
+def test_a_fitted_grid_over_a_room_keeps_at_most_sixty_cells_a_side():
+    pts = np.column_stack([np.linspace(-2.0, 2.0, 50), np.linspace(0.0, 3.5, 50), np.zeros(50)])
+    spec = GridSpec.from_data(pts, np.array([0.0, 1.0, 0.0]), plane="xy", cell_size=0.025)
+    assert max(spec.shape) == 60 and spec.cell_size[0] == pytest.approx(spec.cell_size[1])
+    assert spec.outside_fraction(pts) == 0.0

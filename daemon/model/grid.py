@@ -150,6 +150,7 @@ class GridSpec:
         cell_size: float = 0.0,
         margin: float = 0.05,
         plane_points: np.ndarray | None = None,
+        max_side: int = 60,
     ) -> "GridSpec":
         """Lay a grid over ``points`` (hand samples and goals, (N, 3)).
 
@@ -160,7 +161,8 @@ class GridSpec:
         or a signed world axis such as ``"+y"``. ``extent`` in metres (Mitra: 0.6 x 0.6) centred
         on the bounding box of ``points``, or None to fit it: the bounding box plus ``margin``
         metres on every side, so nothing the grid was fitted to is clamped. ``cell_size`` (m,
-        square cells) sets the shape from the fitted extent; 0 keeps ``resolution`` cells.
+        square cells) sets the shape from the fitted extent, with cells enlarged so that no side
+        has more than ``max_side``; 0 keeps ``resolution`` cells.
         """
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
         if not np.all(np.isfinite(pts)):
@@ -203,8 +205,11 @@ class GridSpec:
                 raise ValueError(f"margin must be non-negative, got {margin}")
             span = np.maximum(hi - lo, 1e-3) + 2.0 * margin
             if cell_size > 0:
-                nu, nv = (int(n) for n in np.maximum(np.ceil(span / cell_size - 1e-9), 2))
-                ext = np.array([nu, nv]) * float(cell_size)
+                # cells grow where the workspace is large (a room walked through), so that a
+                # side never exceeds max_side cells
+                cell = max(float(cell_size), float(span.max()) / max_side)
+                nu, nv = (int(n) for n in np.maximum(np.ceil(span / cell - 1e-9), 2))
+                ext = np.array([nu, nv]) * cell
             else:
                 ext = span
         else:
