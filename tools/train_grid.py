@@ -61,7 +61,8 @@ from intentd.tools.optim import Adam
 
 DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 DEFAULT_LR = {"grid": 0.05, "medirl": 0.003}
-#: Default square cell (m); chosen on held-out subjects (README, "Grid MaxEnt IRL and MEDIRL").
+#: Default square cell (m): Mitra's 2 cm grid a little coarser, so that a fitted grid stays
+#: near Mitra's 30 x 30 cells over a tabletop; a default, not the result of a validation sweep.
 CELL_SIZE = 0.025
 #: A model that clamps more than this share of its own training samples says so when trained.
 CLAMP_WARNING = 0.01
@@ -157,8 +158,8 @@ def add_grid_arguments(parser) -> None:
     d = GridOptions()
     add = parser.add_argument
     add("--grid-cell", type=float, default=d.cell_size,
-        help=f"square cell size in metres over the fitted grid (default {d.cell_size}, chosen on held-out "
-             "subjects); --grid-resolution replaces it")
+        help=f"square cell size in metres over the fitted grid (default {d.cell_size}, at most 60 cells "
+             "a side); --grid-resolution replaces it")
     add("--grid-resolution", default=None,
         help="cells along lateral x forward (Mitra: 30x30); given, it replaces --grid-cell")
     add("--grid-extent", default="auto",
