@@ -27,6 +27,18 @@ loses to the goal it heads for, since directed moves score higher there than uni
 
 Time-to-go starts at the model's horizon ``K`` and is clamped at 1 for walks longer than ``K``.
 
+Timing (optional ``speed`` field): a cell walk alone cannot tell a near goal from a far one on
+the same bearing. Each cell step therefore also adds, per goal, ``weight * log p(v | xi_G)``:
+Mitra eq. 10-11 evaluated on the actual speed of the sample that caused the step, as the
+pace-free ratio ``v / v_bar`` (causal speed over the reach's mean speed so far), against the
+desired-speed profile at ``xi_G = X_G / D_G`` (distance to goal G over G's distance from the
+reach's first sample), with the profile's own spread there
+(:func:`~.mitra_features.fit_speed_emission`). The weight is chosen on validation reaches.
+
+Forecast (served): per goal, the expected cell path under the soft policy (Mitra eq. 5) with
+its spread, timed by the training speeds of the cells it crosses, in workspace coordinates at
+the served step (:meth:`GridGoalModel.forecast_paths`).
+
 Model file (kinds ``grid`` and ``medirl``), beside the common header:
 
 | field          | content                                                                    |
@@ -37,7 +49,8 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 | `lapse`        | uniform share mixed into the served policy, in [0, 1)                      |
 | `reward`       | linear: theta (4), bias; mlp: hidden widths, weights and biases per layer  |
 | `features`     | names, start (3), path_scale, moments (5 per-cell maps), speed_bins (mean, mean2 per bin), low/high (4) |
-| `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report |
+| `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report (plus the goal-conditioned profile's fit report) |
+| `speed`        | optional: the goal-conditioned desired-speed profile (knots, mean, sd over xi) and the weight of its per-step term |
 | `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds |
 
 :meth:`GridGoalModel.from_dict` checks every field (types, shapes, finiteness, ranges) and names
@@ -53,13 +66,21 @@ import numpy as np
 from intentd.daemon.model.grid import (
     CellTracker,
     GridSpec,
+    causal_speeds,
     goal_objective,
     soft_value_iteration,
     trajectory_objective,
     trajectory_to_cells,
 )
-from intentd.daemon.model.mitra_features import FEATURE_NAMES, MOMENT_NAMES, FeatureScaler, raw_features
-from intentd.daemon.model.posterior import Prior
+from intentd.daemon.model.mitra_features import (
+    FEATURE_NAMES,
+    MOMENT_NAMES,
+    FeatureScaler,
+    raw_features,
+    speed_log_density,
+    speed_ratios,
+)
+from intentd.daemon.model.posterior import Forecast, Prior
 from intentd.daemon.model.predictor import normalise_log
 from intentd.daemon.model.reward import LinearReward, MLPReward, reward_from_dict
 from intentd.protocol.dataset import Episode, GoalSet
@@ -68,6 +89,10 @@ FORMAT = "intentd-model"
 VERSION = 1
 KINDS = {"grid": "linear", "medirl": "mlp"}
 _CACHE_SIZE = 8
+#: Slowest hand speed (m/s) the forecast's timing assumes, so every forecast reaches its goal.
+MIN_FORECAST_SPEED = 0.05
+#: Forecasts kept per goal set (state, time-to-go): about 10 kB each at 4 goals and 30 steps.
+_FORECAST_CACHE = 2048
 
 
 def _goal_positions(goals) -> np.ndarray:
@@ -112,6 +137,44 @@ def _posterior(log_lik: np.ndarray, log_prior: np.ndarray) -> np.ndarray:
     return normalise_log(joint, axis=-1)
 
 
+def _checked_speed(d) -> dict:
+    """The ``speed`` field: the desired-speed profile (``knots``, ``mean``, ``sd`` > 0, equal
+    lengths >= 2, knots increasing; :func:`~.mitra_features.fit_speed_emission`) and the
+    ``weight`` >= 0 of the per-step speed term."""
+    if not isinstance(d, dict) or not {"knots", "mean", "sd", "weight"} <= set(d):
+        raise ValueError("speed: expected an object with knots, mean, sd and weight")
+    out = {}
+    for key in ("knots", "mean", "sd"):
+        v = d[key]
+        if not (isinstance(v, (list, tuple, np.ndarray)) and len(v) >= 2
+                and all(isinstance(c, (int, float, np.floating)) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
+            raise ValueError(f"speed.{key}: expected a list of at least two finite numbers")
+        out[key] = np.asarray(v, dtype=float)
+    if not len(out["knots"]) == len(out["mean"]) == len(out["sd"]):
+        raise ValueError("speed: knots, mean and sd must have the same length")
+    if np.any(np.diff(out["knots"]) <= 0) or np.any(out["sd"] <= 0):
+        raise ValueError("speed: knots must increase and sd must be positive")
+    w = d["weight"]
+    if not isinstance(w, (int, float)) or isinstance(w, bool) or not math.isfinite(w) or w < 0:
+        raise ValueError(f"speed.weight: expected a finite number >= 0, got {w!r}")
+    out["weight"] = float(w)
+    return out
+
+
+def _speed_terms(speed_model: dict, tab: dict, reach: np.ndarray, u, v, speed) -> np.ndarray:
+    """``weight * log p(v | xi_G)`` of a cell step: Mitra eq. 10-11 on the speed ratio ``speed``
+    (:func:`~.mitra_features.speed_ratios`) of the sample that caused it, at in-plane position
+    (u, v), with ``xi_G = X_G / D_G`` (``reach`` = D, (G,)); (G,) for scalars, (n, G) for (n,)
+    arrays; 0 where the ratio is NaN (too early in the reach)."""
+    u, v, speed = (np.asarray(x, dtype=float)[..., None] for x in (u, v, speed))
+    du, dv = u - tab["goal_u"], v - tab["goal_v"]
+    xi = np.sqrt(du * du + dv * dv) / reach
+    with np.errstate(invalid="ignore"):
+        out = speed_model["weight"] * speed_log_density(speed_model["knots"], speed_model["mean"], speed_model["sd"],
+                                                        xi, speed)
+    return np.where(np.isnan(speed), 0.0, out)  # no ratio yet: no speed evidence
+
+
 class GridGoalModel:
     """Goal predictor on a grid MDP with a learnt state reward (Mitra section 2; Gaurav 3.1)."""
 
@@ -130,6 +193,7 @@ class GridGoalModel:
         horizon: int = 60,
         goal_radius: float = 1.0,
         lapse: float = 0.01,
+        speed: dict | None = None,
         training: dict | None = None,
     ):
         if kind not in KINDS:
@@ -163,6 +227,7 @@ class GridGoalModel:
         self.horizon = int(horizon)
         self.goal_radius = float(goal_radius)
         self.lapse = float(lapse)
+        self.speed = None if speed is None else _checked_speed(speed)
         self.training = dict(training or {})
         self.next_state, self.valid = spec.transitions()
         self._n_valid = self.valid.sum(axis=1)
@@ -196,7 +261,9 @@ class GridGoalModel:
         r = self.rewards(pos)
         mask = self.goal_mask(pos)
         V = soft_value_iteration(r, mask, self.next_state, self.valid, self.horizon)
-        entry = {"positions": pos, "rewards": r, "goal_mask": mask, "V": V}
+        goal_uv = self.spec.plane_coords(pos)
+        entry = {"positions": pos, "rewards": r, "goal_mask": mask, "V": V,
+                 "goal_u": goal_uv[:, 0].copy(), "goal_v": goal_uv[:, 1].copy()}
         self._cache[key] = entry
         if len(self._cache) > _CACHE_SIZE:
             self._cache.popitem(last=False)
@@ -238,21 +305,183 @@ class GridGoalModel:
         with np.errstate(divide="ignore"):
             return np.log((1.0 - self.lapse) * pi + self.lapse * uniform)
 
+    def reach_lengths(self, tab: dict, start_u: float, start_v: float) -> np.ndarray:
+        """(G,) in-plane distance ``D_G`` from a reach's first sample to each goal (floored at a
+        millimetre)."""
+        du, dv = tab["goal_u"] - start_u, tab["goal_v"] - start_v
+        return np.maximum(np.sqrt(du * du + dv * dv), 1e-3)
+
+    def speed_terms(self, tab: dict, reach: np.ndarray, u, v, speed) -> np.ndarray:
+        """The speed term of a cell step (:func:`_speed_terms` with this model's speed model)."""
+        return _speed_terms(self.speed, tab, reach, u, v, speed)
+
     # ------------------------------------------------------------------ GoalPredictor
-    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
-        """Posterior (T, G) after each hand sample (Mitra eq. 2 and 8); see the module docstring."""
+    def episode_terms(self, episode: Episode, goals) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray | None]:
+        """The pieces of :meth:`predict_proba`: the goal set's tables, ``steps_at`` (T,), the walk's
+        per-step policy terms (m, G) and the per-step speed terms at unit weight (m, G), or None
+        without a speed model."""
         hand = np.asarray(episode.hand, dtype=float)
         if hand.ndim != 2 or hand.shape[1] != 3 or len(hand) == 0:
             raise ValueError(f"episode {episode.episode!r}: hand must be (T, 3) with T >= 1, got {hand.shape}")
         if not np.all(np.isfinite(hand)):
             raise ValueError(f"episode {episode.episode!r}: hand positions must be finite")
         tab = self.tables(goals)
-        G = tab["positions"].shape[0]
-        log_prior = _log_prior(prior, len(hand), G)
         walk = trajectory_to_cells(self.spec, hand, episode.t)
         terms = self.step_logliks(tab, walk.states[:-1], walk.actions)  # (m, G)
+        speed = None
+        if self.speed is not None:
+            # each step carries the speed of the sample that caused it (Mitra eq. 10-11)
+            cause = np.searchsorted(walk.steps_at, np.arange(len(walk.actions)), side="right")
+            uv = self.spec.plane_coords(hand)
+            t = np.asarray(episode.t, dtype=float)
+            reach = self.reach_lengths(tab, uv[0, 0], uv[0, 1])
+            ratio = speed_ratios(causal_speeds(self.spec, t, hand), uv[:, 0] - uv[0, 0], uv[:, 1] - uv[0, 1], t - t[0])
+            unit = dict(self.speed, weight=1.0)
+            speed = _speed_terms(unit, tab, reach, uv[cause, 0], uv[cause, 1], ratio[cause])
+        return tab, walk.steps_at, terms, speed
+
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
+        """Posterior (T, G) after each hand sample (Mitra eq. 2 and 8); see the module docstring."""
+        tab, steps_at, terms, speed = self.episode_terms(episode, goals)
+        G = tab["positions"].shape[0]
+        log_prior = _log_prior(prior, len(steps_at), G)
+        if speed is not None:
+            terms = terms + self.speed["weight"] * speed
         cum = np.vstack([np.zeros((1, G)), np.cumsum(terms, axis=0)])  # (m+1, G)
-        return _posterior(cum[walk.steps_at], log_prior)
+        return _posterior(cum[steps_at], log_prior)
+
+    # ------------------------------------------------------------------ forecast
+    def expected_walks(self, tab: dict, state: int, step: int, duration: float = math.inf
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Expected cell path to each goal under the soft policy (Mitra eq. 5) from ``state`` after
+        ``step`` steps: per goal, the mean in-plane position (G, n+1, 2), its covariance
+        (G, n+1, 2, 2), the absorbed share (G, n+1) and the time (G, n+1) of each of n further
+        cell steps.
+
+        The walk starts at time-to-go ``k = max(K - step, 1)`` (or K when the goal is out of reach
+        in k steps), so every walk is absorbed within k steps; absorbed mass sits at the goal's
+        own position, moving mass at cell centres (each a uniform cell: variance ``du^2 / 12``).
+        A step takes the length of the mean's move at the training speed of the cell under the
+        mean (the per-cell ``E[v]``, at least ``MIN_FORECAST_SPEED``); the walk stops once every
+        goal's time passes ``duration``. Only occupied states are visited: a step costs
+        O(occupied states x A), not O(G S A)."""
+        V, r, mask = tab["V"], tab["rewards"], tab["goal_mask"]
+        K = V.shape[0] - 1
+        G, S = r.shape
+        spec = self.spec
+        k0 = np.full(G, max(K - step, 1))
+        k0 = np.where(np.isfinite(V[k0, np.arange(G), state]), k0, K)
+        n = int(k0.max())
+        cu, cv = (c[np.arange(S) % spec.n_cells] for c in spec.centres_uv().T)
+        gu, gv = tab["goal_u"], tab["goal_v"]
+        du, dv = spec.cell_size
+        ev = self.moments[1]
+        nu, nv = spec.shape
+        # active entries: goal index, state, mass (one start per goal not already absorbed)
+        inside = mask[:, state]
+        g_i = np.flatnonzero(~inside)
+        s_i = np.full(len(g_i), int(state))
+        w = np.ones(len(g_i))
+        absorbed = inside.astype(float)
+        means, covs, shares, times = [], [], [], []
+        clock = np.zeros(G)
+        prev = None
+        for i in range(n + 1):
+            mg = np.bincount(g_i, w, G)
+            total = np.maximum(mg + absorbed, 1e-300)  # one for a reachable goal
+            wu, wv = w * cu[s_i], w * cv[s_i]
+            mu = (np.bincount(g_i, wu, G) + absorbed * gu) / total
+            mv = (np.bincount(g_i, wv, G) + absorbed * gv) / total
+            # E[x^2] - E[x]^2 may round below zero where the mass is in one place
+            suu = np.maximum((np.bincount(g_i, wu * cu[s_i], G) + absorbed * gu * gu) / total - mu * mu, 0.0)
+            svv = np.maximum((np.bincount(g_i, wv * cv[s_i], G) + absorbed * gv * gv) / total - mv * mv, 0.0)
+            suv = (np.bincount(g_i, wu * cv[s_i], G) + absorbed * gu * gv) / total - mu * mv
+            moving = mg / total
+            if prev is not None:  # the time this step took, at the speed of the cell left
+                pu, pv = prev
+                ci = np.clip(np.floor(pu / du), 0, nu - 1).astype(int)
+                cj = np.clip(np.floor(pv / dv), 0, nv - 1).astype(int)
+                speed = np.maximum(ev[cj * nu + ci], MIN_FORECAST_SPEED)
+                clock = clock + np.sqrt((mu - pu) ** 2 + (mv - pv) ** 2) / speed
+            prev = (mu, mv)
+            means.append(np.stack([mu, mv], axis=1))
+            covs.append(np.stack([np.stack([suu + moving * du * du / 12.0, suv], -1),
+                                  np.stack([suv, svv + moving * dv * dv / 12.0], -1)], -2))
+            shares.append(absorbed / total)
+            times.append(clock)
+            if i == n or not len(g_i) or clock.min() > duration:
+                break
+            k = k0[g_i] - i
+            live = k >= 1
+            g_i, s_i, w, k = g_i[live], s_i[live], w[live], k[live]
+            nxt = self.next_state[s_i]  # (n_s, A)
+            gg = g_i[:, None]
+            with np.errstate(invalid="ignore", under="ignore"):
+                pi = np.exp(r[gg, nxt] + V[k[:, None] - 1, gg, nxt] - V[k, g_i, s_i][:, None])  # Mitra eq. 5
+            flow = np.where(self.valid[s_i] & np.isfinite(pi), pi, 0.0) * w[:, None]
+            key = (gg * S + nxt).ravel()
+            arrived = np.bincount(key, flow.ravel(), G * S)
+            into_goal = mask.ravel()[key]
+            absorbed = absorbed + np.bincount(key[into_goal] // S, flow.ravel()[into_goal], G)
+            arrived[mask.ravel()] = 0.0
+            keep = np.flatnonzero(arrived > 1e-12)
+            g_i, s_i, w = keep // S, keep % S, arrived[keep]
+        return (np.stack(means, axis=1), np.stack(covs, axis=1), np.stack(shares, axis=1),
+                np.stack(times, axis=1))
+
+    def forecast_paths(self, tab: dict, state: int, step: int, height: float, n_out: int, dt: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-goal mean hand path (G, n_out, 3) and covariance (G, n_out, 3, 3) at times
+        ``0, dt, 2 dt, ...`` in world coordinates: the expected cell path
+        (:meth:`expected_walks`) at its own timing, interpolated, held at its last point (the
+        goal, once absorbed). The normal coordinate moves from the hand's ``height`` above the
+        grid plane to the goal's with the absorbed share.
+
+        The paths depend on the state, the time-to-go and the output steps only (the height
+        enters linearly), so they are kept per goal set (the most recent ``_FORECAST_CACHE``):
+        a reach through cells an earlier reach crossed costs a look-up."""
+        spec = self.spec
+        K = tab["V"].shape[0] - 1
+        key = (int(state), min(int(step), K), int(n_out), float(dt))
+        memo = tab.setdefault("forecasts", OrderedDict())
+        hit = memo.get(key)
+        if hit is None:
+            hit = self._forecast_in_plane(tab, state, step, n_out, dt)
+            memo[key] = hit
+            if len(memo) > _FORECAST_CACHE:
+                memo.popitem(last=False)
+        else:
+            memo.move_to_end(key)
+        base, away, cov = hit
+        return base + (away * height)[..., None] * spec.normal, cov
+
+    def _forecast_in_plane(self, tab: dict, state: int, step: int, n_out: int, dt: float):
+        """(mean at height 0 (G, n_out, 3), the not-yet-absorbed share (G, n_out), covariance)."""
+        spec = self.spec
+        means, cov, share, times = self.expected_walks(tab, state, step, duration=dt * (n_out - 1))
+        G = means.shape[0]
+        t_out = dt * np.arange(n_out)
+        goal_h = (tab["positions"] - spec.origin) @ spec.normal
+        J = np.stack([spec.lateral, spec.forward], axis=1)  # (3, 2)
+        # one interpolation for every goal and series: per goal, the output times' place in
+        # that goal's own step times
+        n1 = times.shape[1]
+        idx = np.stack([np.searchsorted(times[g], t_out, side="right") for g in range(G)])  # (G, n_out)
+        hi = np.minimum(idx, n1 - 1)
+        lo = np.maximum(hi - 1, 0)
+        g = np.arange(G)[:, None]
+        t_lo, t_hi = times[g, lo], times[g, hi]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            f = np.where(t_hi > t_lo, (t_out[None, :] - t_lo) / (t_hi - t_lo), 1.0)
+        f = np.clip(f, 0.0, 1.0)
+        lerp = lambda x: x[g, lo] + (x[g, hi] - x[g, lo]) * (f.reshape(f.shape + (1,) * (x.ndim - 2)))  # noqa: E731
+        uv, a, c2 = lerp(means), lerp(share), lerp(cov)
+        base = spec.origin + uv @ J.T + (a * goal_h[:, None])[..., None] * spec.normal
+        c3 = J @ c2 @ J.T
+        c3 = 0.5 * (c3 + np.swapaxes(c3, -1, -2))
+        d = np.arange(3)
+        c3[..., d, d] = np.maximum(c3[..., d, d], 0.0)  # rounding, never a real negative variance
+        return base, 1.0 - a, c3
 
     def new_posterior(self, goals, prior: np.ndarray | None = None) -> "GridPosterior":
         return GridPosterior(self, goals, prior)
@@ -307,6 +536,8 @@ class GridGoalModel:
                 "high": self.scaler.high.tolist(),
             },
             "velocity_fit": self.velocity,
+            **({} if self.speed is None else {"speed": {k: self.speed[k].tolist() for k in ("knots", "mean", "sd")}
+                                              | {"weight": self.speed["weight"]}}),
             "training": self.training,
         }
 
@@ -386,10 +617,14 @@ class GridGoalModel:
         training = d.get("training", {})
         if not isinstance(training, dict):
             raise ValueError("model file: training must be an object")
+        try:
+            speed = None if d.get("speed") is None else _checked_speed(d["speed"])
+        except ValueError as exc:
+            raise ValueError(f"model file: {exc}") from None
         return cls(kind, spec, reward, start=start, moments=moments, velocity=vel, scaler=FeatureScaler(low, high),
                    bin_moments=bin_moments,
                    path_scale=float(path_scale), horizon=int(horizon), goal_radius=float(goal_radius),
-                   lapse=float(lapse), training=training)
+                   lapse=float(lapse), speed=speed, training=training)
 
 
 class GridPosterior:
@@ -409,7 +644,9 @@ class GridPosterior:
             self._log_prior = _log_prior(prior, None, self.n_goals)
         elif prior is not None:
             self._log_prior = _log_prior(prior, None, self.n_goals)
-        self._tracker = CellTracker(self.model.spec)
+        self._tracker = CellTracker(self.model.spec, track_speed=self.model.speed is not None)
+        self._reach = None  # (G,) reach lengths D_G, from the reach's first sample
+        self.height = 0.0  # the hand's height over the grid plane at the last cell step (m)
         self.log_likelihood = np.zeros(self.n_goals)
         self.steps = 0
         self.probabilities = _posterior(self.log_likelihood, self._log_prior)
@@ -430,13 +667,24 @@ class GridPosterior:
         if prior is not None:
             self._log_prior = _log_prior(prior, None, self.n_goals)
             changed = True
-        steps = self._tracker.push(position, t)
+        tracker = self._tracker
+        steps = tracker.push(position, t)
+        if self._reach is None and self.model.speed is not None:
+            self._reach = self.model.reach_lengths(self._tables, *tracker.uv)
+            self._start = (float(t), *tracker.uv)
         if steps:
             ll = self.log_likelihood
+            speed = None
+            if self.model.speed is not None:  # every step of this sample carries its speed
+                u, v = tracker.uv
+                ratio = speed_ratios(tracker.speed, u - self._start[1], v - self._start[2], float(t) - self._start[0])
+                speed = self.model.speed_terms(self._tables, self._reach, u, v, ratio)
             for s, a in steps:  # sequential sum, the same order as the batch cumulative sum
-                ll = ll + self.model.step_loglik(self._tables, s, a, self.steps)
+                term = self.model.step_loglik(self._tables, s, a, self.steps)
+                ll = ll + (term if speed is None else term + speed)
                 self.steps += 1
             self.log_likelihood = ll
+            self.height = float((np.asarray(position, dtype=float) - self.model.spec.origin) @ self.model.spec.normal)
             changed = True
         if changed:
             self.probabilities = _posterior(self.log_likelihood, self._log_prior)
@@ -461,10 +709,30 @@ class SampleTrack:
 class ServedGridPosterior(GridPosterior):
     """:class:`GridPosterior` behind the interface the daemon's runtime drives every model
     through: ``update(state)`` with the ``(t, position)`` states of :class:`SampleTrack`,
-    ``reset(goal_positions=...)``, ``set_prior``, ``log_prior`` and ``prior`` (the model's own
-    prior is uniform, with no floor). There is no forecast: a grid model has no dynamics to roll out."""
+    ``reset(goal_positions=...)``, ``set_prior`` (the gaze prior, Mitra eq. 1-2), ``log_prior``,
+    ``prior`` (the model's own prior is uniform, with no floor) and ``forecast``."""
 
     prior = Prior()
+
+    def __init__(self, model: GridGoalModel, goals, prior: np.ndarray | None = None, dt: float = 1.0 / 30.0):
+        self.dt = float(dt)
+        super().__init__(model, goals, prior)
+
+    def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
+        """Per-goal mean hand path and spread at the served step ``dt`` (row 0: the walk's current
+        cell), from the expected cell path under the soft policy to each goal
+        (:meth:`GridGoalModel.forecast_paths`), and their mixture weighted by ``weights`` (G,),
+        by default this posterior's probabilities. It depends on the walk's state only, so it
+        stays valid until the next cell step."""
+        state = self._tracker.state
+        if state is None:
+            raise ValueError("no state yet")
+        means, cov = self.model.forecast_paths(self._tables, state, self.steps, self.height, int(steps), self.dt)
+        weights = self.probabilities if weights is None else np.asarray(weights, dtype=float)
+        G = means.shape[0]
+        mixture = (weights @ means.reshape(G, -1)).reshape(means.shape[1], 3)
+        togo = np.full(G, max(self.model.horizon - self.steps, 1))
+        return Forecast(means=means, mixture=mixture, cov=cov if with_cov else None, steps_to_go=togo)
 
     def reset(self, goal_positions=None, prior: np.ndarray | None = None) -> None:
         super().reset(goals=goal_positions, prior=prior)
@@ -480,13 +748,15 @@ class ServedGridPosterior(GridPosterior):
 
 class ServedGridModel:
     """A grid or MEDIRL model as the daemon serves it (``intentd run --model``): a per-sample
-    posterior (Mitra eq. 2 and 8, equal to ``predict_proba`` row by row) and no forecast.
+    posterior (Mitra eq. 2 and 8, equal to ``predict_proba`` row by row), the gaze prior through
+    ``set_prior`` and a hand-path forecast per goal.
 
     ``dt`` is the period of the daemon's fixed-rate loop (staleness checks, per-tick
-    publication): a grid model has no time step of its own, so the loop ticks at ``TICK_S``."""
+    publication) and the forecast's step: a grid model has no time step of its own, so the loop
+    ticks at ``TICK_S``."""
 
     TICK_S = 1.0 / 30.0
-    forecasts = False
+    forecasts = True
 
     def __init__(self, model: GridGoalModel):
         self.model = model
@@ -497,4 +767,4 @@ class ServedGridModel:
         return SampleTrack()
 
     def new_posterior(self, goal_positions) -> ServedGridPosterior:
-        return ServedGridPosterior(self.model, goal_positions)
+        return ServedGridPosterior(self.model, goal_positions, dt=self.dt)

@@ -112,6 +112,74 @@ def desired_speed(coef: np.ndarray, distance: np.ndarray) -> np.ndarray:
     return np.maximum(np.polyval(np.asarray(coef, float), distance), 0.0)
 
 
+#: Displacement from the reach's start (m) below which the mean speed is too noisy to normalise by.
+MIN_DISPLACEMENT = 0.02
+
+
+def speed_ratios(speed, du, dv, dt):
+    """``v / v_bar``: a sample's causal speed over the reach's mean speed so far (displacement
+    from its first sample over the time since, ``sqrt(du^2 + dv^2) / dt``); NaN while the
+    displacement is below :data:`MIN_DISPLACEMENT`. The ratio is free of the person's pace: a
+    reach of length D and duration T has ``v = (D/T) S'(t/T)`` and ``v_bar = (D/T) S(t/T) / (t/T)``,
+    so their ratio depends on the progress along the reach alone, which is what tells a near
+    goal from a far one on the same bearing (Mitra eq. 10 in units the pace cancels from)."""
+    speed, du, dv, dt = (np.asarray(x, dtype=float) for x in (speed, du, dv, dt))
+    disp = np.sqrt(du * du + dv * dv)
+    ok = (disp >= MIN_DISPLACEMENT) & (dt > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ok, speed * dt / disp, np.nan)
+
+
+#: Knots of the desired-speed profile over ``xi`` (distance to the goal over the reach length).
+PROFILE_KNOTS = tuple(round(0.05 * i, 2) for i in range(31))  # 0 .. 1.5
+#: Smallest spread (in units of the mean speed) the profile allows at a knot.
+MIN_PROFILE_SD = 0.03
+
+
+def fit_speed_emission(xi: list[np.ndarray], ratios: list[np.ndarray], knots=PROFILE_KNOTS) -> dict:
+    """The goal-conditioned desired-speed profile the served model scores sample speeds with.
+
+    Mitra eq. 10 relates the desired speed to ``X``, the distance to the end of the reach, by a
+    quadratic. Here the speed is the pace-free ratio of :func:`speed_ratios` and ``X`` is
+    measured in units of the reach, ``xi = X / D``; on these axes a quadratic leaves structured
+    residuals (about +-0.1 mean speeds, measured on the synthetic handover set), so the profile
+    is piecewise linear over ``knots``: at each knot the mean ``mu`` and standard deviation
+    ``sd`` of the ratios with triangular (linear-interpolation) weights of one knot spacing; a
+    knot no sample reached takes its nearest neighbour's values.
+    """
+    x = np.concatenate([np.asarray(a, float) for a in xi])
+    r = np.concatenate([np.asarray(q, float) for q in ratios])
+    if len(r) < 10:
+        raise ValueError(f"need at least 10 samples to fit a speed profile, got {len(r)}")
+    k = np.asarray(knots, dtype=float)
+    h = k[1] - k[0]
+    w = np.maximum(1.0 - np.abs(np.minimum(x, k[-1])[None, :] - k[:, None]) / h, 0.0)  # (K, N)
+    n = w.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mu = (w @ r) / n
+        sd = np.sqrt(np.maximum((w @ (r * r)) / n - mu * mu, 0.0))
+    seen = np.flatnonzero(n >= 3.0)
+    if not len(seen):
+        raise ValueError("no knot of the speed profile has samples")
+    nearest = seen[np.argmin(np.abs(np.arange(len(k))[:, None] - seen[None, :]), axis=1)]
+    mu, sd = mu[nearest], np.maximum(sd[nearest], MIN_PROFILE_SD)
+    res = r - np.interp(x, k, mu)
+    ss_tot = float(np.sum((r - r.mean()) ** 2))
+    return {"knots": k.tolist(), "mean": mu.tolist(), "sd": sd.tolist(), "samples": int(len(r)),
+            "r2": 1.0 - float(np.sum(res**2)) / ss_tot if ss_tot > 0 else None}
+
+
+def speed_log_density(knots: np.ndarray, mean: np.ndarray, sd: np.ndarray, xi: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """``-(v_des(xi) - v)^2 / (2 sd(xi)^2) - log sd(xi)``: Mitra eq. 11 on a sample's own speed
+    ratio ``v`` against the profile of :func:`fit_speed_emission`, scaled by its spread there
+    (the log-density of a normal, up to a constant shared by every goal); broadcast over goals."""
+    xi = np.asarray(xi, dtype=float)
+    m = np.interp(xi, knots, mean)
+    s = np.interp(xi, knots, sd)
+    dev = m - ratio
+    return -(dev * dev) / (2.0 * s * s) - np.log(s)
+
+
 # ---------------------------------------------------------------------- per-cell expectations
 def _gaussian_matrix(n: int, sigma: float) -> np.ndarray:
     if sigma <= 0:
