@@ -370,3 +370,21 @@ def test_fold_interval_is_a_t_interval():
     assert mean == pytest.approx(0.7)
     assert hi - mean == pytest.approx(4.303 * 0.2 / np.sqrt(3))  # t_{0.975, 2} s / sqrt(K)
     assert ev.fold_interval([0.4]) == (0.4, 0.4, 0.4)
+
+
+def test_eval_scores_an_existing_model_file_without_retraining(dirs, tmp_path, capsys):
+    from intentd.tools.bench_zenoh import write_random_model
+
+    model = write_random_model(tmp_path / "m.json", dt=1 / 30)
+    code, stdout, stderr = run_cli(capsys, "--train", str(dirs / "train"), "--test", str(dirs / "test"),
+                                   "--model", str(model), "--methods", "nearest_goal", "--no-forecast",
+                                   "--json", str(tmp_path / "e.json"), "--report", str(tmp_path / "r.md"))
+    assert code == 0, stderr
+    doc = json.loads((tmp_path / "e.json").read_text())
+    assert list(doc["methods"]) == ["nearest_goal", "model"]
+    assert "fitting" in stderr and "eval: model: fitted in" in stderr
+    assert "the model file m.json, not retrained" in (tmp_path / "r.md").read_text()
+    assert "gaze" in doc["unavailable"]["model+gaze"]  # the toy test set has no gaze
+    code, _, stderr = run_cli(capsys, "--train", str(dirs / "train"), "--test", str(dirs / "test"),
+                              "--model", str(tmp_path / "missing.json"))
+    assert code == 2 and "missing.json" in stderr

@@ -136,3 +136,28 @@ def test_predict_csv_ids_cannot_start_a_spreadsheet_formula(tmp_path, setup):
                  "--out", str(tmp_path / "o.csv")]) == 0
     rows = read_rows(tmp_path / "o.csv")
     assert {r["episode"] for r in rows} == {"'=HYPERLINK(1)"} and {r["goal"] for r in rows} == {"'=1+1", "b", "'@c"}
+
+
+def test_predict_fuses_the_gaze_prior_when_asked(tmp_path):
+    from intentd.protocol.dataset import write_dataset
+    from intentd.tools.cli import main
+    from intentd.tools.evaluate import episode_gaze_prior
+    from intentd.tools.synth import synthesise
+    from intentd.daemon.model.loader import default_model_path, load_model
+
+    data = synthesise("handover", 12, 2, 4)
+    write_dataset(data, tmp_path / "d")
+    assert main(["predict", "--data", str(tmp_path / "d"), "--episodes", "all", "--gaze", "--out", str(tmp_path / "g.csv")]) == 0
+    assert main(["predict", "--data", str(tmp_path / "d"), "--episodes", "all", "--out", str(tmp_path / "h.csv")]) == 0
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "g.csv")))
+    model = load_model(default_model_path())
+    e = data.episodes[0]
+    goals = data.goal_sets[e.goal_set]
+    want = model.predict_proba(e, goals, prior=episode_gaze_prior(e, goals))
+    got = np.array([float(r["probability"]) for r in rows if r["episode"] == e.episode]).reshape(-1, len(goals.ids))
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    hand = list(csv.DictReader(open(tmp_path / "h.csv")))
+    assert any(a["probability"] != b["probability"] for a, b in zip(rows, hand))  # the gaze changed them
+    assert main(["predict", "--data", str(tmp_path / "d"), "--gaze-viewpoint", "1,2", "--out", "-"]) == 2

@@ -875,8 +875,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     data.add_argument("--folds", type=int, metavar="K", help="with --cv subject: K folds of subjects instead of one per subject")
     parser.add_argument(
-        "--methods", nargs="+", default=list(METHODS), metavar="NAME",
-        help=f"methods to score, names or comma lists (default: all): {', '.join(METHODS)}",
+        "--methods", nargs="+", default=None, metavar="NAME",
+        help=f"methods to score, names or comma lists (default: all; with --model: the baselines): {', '.join(METHODS)}",
+    )
+    parser.add_argument(
+        "--model", metavar="M.json",
+        help="also score this model file as it is, not retrained (method 'model', and 'model+gaze' "
+        "when the test episodes have gaze)",
     )
     parser.add_argument(
         "--fractions", default=",".join(f"{f:g}" for f in DEFAULT_FRACTIONS),
@@ -931,9 +936,28 @@ def _load(args) -> tuple[Dataset, list[Episode], list[Episode], Dataset, list[Ep
     return train, list(train.episodes), [], test, list(test.episodes)
 
 
-def _method_names(raw: list[str]) -> list[str]:
+def model_file_methods(path: str) -> dict[str, Method]:
+    """Methods scoring a trained model file as it is (``--model``): nothing is fitted."""
+    from intentd.daemon.model.loader import load_model
+
+    model = load_model(path)  # a bad file is reported before any work
+
+    def fit(train, dataset, seed, valid_episodes=None):
+        return model
+
+    return {
+        "model": Method("model", fit, f"the model file {Path(path).name}, not retrained"),
+        "model+gaze": Method("model+gaze", _with_gaze(fit), f"the model file {Path(path).name} fused with the "
+                             "gaze prior (Mitra eq. 2)", needs_gaze=True, hand_method="model"),
+    }
+
+
+def _method_names(raw: list[str] | None, extra: dict | None = None) -> list[str]:
+    if raw is None:
+        return list(BASELINES) + list(extra) if extra else list(METHODS)
     names = [n.strip() for item in raw for n in item.split(",") if n.strip()]
-    unknown = [n for n in names if n not in METHODS]
+    names += [n for n in (extra or {}) if n not in names]
+    unknown = [n for n in names if n not in METHODS and n not in (extra or {})]
     if unknown:
         raise ValueError(f"unknown methods {unknown}; known: {', '.join(METHODS)}")
     return list(dict.fromkeys(names))
@@ -944,7 +968,9 @@ def run(args) -> int:
         print(line, file=sys.stderr, flush=True)
 
     try:
-        methods = _method_names(args.methods)
+        extra = model_file_methods(args.model) if args.model else None
+        registry = {**METHODS, **(extra or {})}
+        methods = _method_names(args.methods, extra)
         fractions = check_fractions(f for f in str(args.fractions).split(",") if f.strip())
         train, train_episodes, valid_episodes, test, test_episodes = _load(args)
     except (ValueError, OSError) as exc:  # DatasetError is a ValueError listing every problem
@@ -958,15 +984,16 @@ def run(args) -> int:
     forecast = not args.no_forecast
     if args.cv:
         log(f"eval: {train.name}: person-held-out folds over {len({e.subject for e in test_episodes})} subjects")
-        result = cross_validate(train, methods, fractions, args.seed, args.folds, keep_posteriors=(plot_episode,), log=log,
+        result = cross_validate(train, methods, fractions, args.seed, args.folds, registry=registry,
+                                keep_posteriors=(plot_episode,), log=log,
                                 prequential=args.prequential, ablate=args.ablate, forecast=forecast)
     else:
         log(f"eval: train {train.name} ({len(train_episodes)} train + {len(valid_episodes)} valid episodes), "
             f"test {test.name} ({len(test_episodes)} episodes)")
         result = evaluate(
             train, train_episodes, test, test_episodes, methods, fractions, args.seed, valid_episodes,
-            keep_posteriors=(plot_episode,), log=log, prequential=args.prequential, ablate=args.ablate,
-            forecast=forecast,
+            registry=registry, keep_posteriors=(plot_episode,), log=log, prequential=args.prequential,
+            ablate=args.ablate, forecast=forecast,
         )
     plots: dict[str, str] = {}
     if args.plots and result.scores:
@@ -982,7 +1009,7 @@ def run(args) -> int:
         Path(args.json).write_text(json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n")
         log(f"eval: wrote {args.json}")
     if args.report:
-        Path(args.report).write_text(markdown_report(result, plots))
+        Path(args.report).write_text(markdown_report(result, plots, registry))
         log(f"eval: wrote {args.report}")
     for name, s in result.scores.items():
         print(f"{name:24s} " + "  ".join(f"{100 * a:5.1f}" for a in s.measures["accuracy"]))

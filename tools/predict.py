@@ -33,6 +33,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="reach-length handling (inverse-lqr): the model's, or known = each episode's own length")
     parser.add_argument("--smoothing", choices=("model", "default", "none"), default="model",
                         help="hand smoothing (inverse-lqr): the model's, the default One Euro filter, or none")
+    parser.add_argument("--gaze", action="store_true",
+                        help="fuse the episodes' gaze as the AFD gaze prior (Mitra eq. 1-2), as the daemon does")
+    parser.add_argument("--gaze-viewpoint", metavar="X,Y,Z", default=None,
+                        help="with --gaze: the head position used as the eye origin (fixations on gaze "
+                        "directions, robust to depth noise); default: none")
 
 
 def configured_model(args: argparse.Namespace):
@@ -95,13 +100,31 @@ def run(args: argparse.Namespace) -> int:
     episodes = dataset.split(args.episodes)
     if not episodes:
         raise SystemExit(f"no episodes in split {args.episodes!r}")
+    gaze_options = {}
+    if args.gaze_viewpoint is not None:
+        try:
+            viewpoint = [float(v) for v in args.gaze_viewpoint.split(",")]
+        except ValueError:
+            viewpoint = []
+        if len(viewpoint) != 3 or not np.all(np.isfinite(viewpoint)):
+            print(f"intentd predict: --gaze-viewpoint needs X,Y,Z in metres, got {args.gaze_viewpoint!r}", file=sys.stderr)
+            return 2
+        gaze_options["viewpoint"] = viewpoint
+    if args.gaze:
+        missing = [e.episode for e in episodes if e.gaze_t is None or len(e.gaze_t) == 0]
+        if missing:
+            print(f"intentd predict: --gaze: {len(missing)} episode(s) have no gaze samples, e.g. {missing[0]!r}",
+                  file=sys.stderr)
+            return 2
+        from intentd.tools.evaluate import episode_gaze_prior
     out = sys.stdout if args.out == "-" else open(args.out, "w", newline="")
     try:
         writer = csv.writer(out, lineterminator="\n")
         writer.writerow(["episode", "t", "fraction", "goal", "probability"])
         for i, ep in enumerate(episodes):
             goals = dataset.goal_sets[ep.goal_set]
-            P = model.predict_proba(ep, goals)
+            prior = episode_gaze_prior(ep, goals, **gaze_options) if args.gaze else None
+            P = model.predict_proba(ep, goals, prior=prior)
             span = ep.t[-1] - ep.t[0]
             frac = (ep.t - ep.t[0]) / span if span > 0 else np.ones_like(ep.t)
             for j in range(len(ep.t)):
