@@ -84,7 +84,8 @@ def test_eval_writes_json_report_and_plots(dirs, tmp_path, capsys):
     assert "|  | Accuracy 95% CI (%) |" in report and "| 100.0-100.0 |" in report
     links = [line[line.index("](") + 2 : -1] for line in report.splitlines() if line.startswith("![")]
     # log loss, accuracy, a reliability diagram per method, one episode's posterior
-    assert len(links) == 3 + len(BASELINES)
+    assert len(links) == 4 + len(BASELINES)  # and the small multiples
+    assert any("accuracy_panels.png" in link for link in links)
     assert sum("reliability_" in link for link in links) == len(BASELINES)
     for link in links:
         png = (out / link).resolve()

@@ -97,6 +97,47 @@ def plot_posteriors(t: np.ndarray, posteriors: dict[str, np.ndarray], goal_ids: 
     return _save(fig, path)
 
 
+def plot_accuracy_panels(fractions, accuracy: dict[str, list[float]], path: Path, *,
+                         curves: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+                         bands: dict[str, tuple[list[float], list[float]]] | None = None,
+                         reference: str | None = None, title: str = "") -> Path:
+    """Small multiples: one panel per method (its accuracy at the scored fractions, its fine curve,
+    its 95% band), each with the ``reference`` method (the best baseline) in grey, so no legend
+    covers data and no colour repeats."""
+    names = list(accuracy)
+    cols = min(4, len(names))
+    rows = math.ceil(len(names) / cols)
+    fig = Figure(figsize=(3.0 * cols, 2.4 * rows + 0.5))
+    x = 100 * np.asarray(fractions)
+    for k, name in enumerate(names):
+        ax = fig.add_subplot(rows, cols, k + 1)
+        if reference is not None and reference != name and reference in accuracy:
+            ax.plot(x, 100 * np.asarray(accuracy[reference], dtype=float), "-", color="0.6", lw=1.2, label=reference)
+        if bands and name in bands:
+            low, high = (100 * np.array([np.nan if v is None else v for v in b], dtype=float) for b in bands[name])
+            ax.fill_between(x, low, high, color="C0", alpha=0.2, lw=0)
+        if curves and name in curves:
+            xs, fine = curves[name]
+            ax.plot(100 * np.asarray(xs), 100 * np.asarray(fine), color="C0", lw=0.8, alpha=0.6)
+        ax.plot(x, 100 * np.array([np.nan if v is None else v for v in accuracy[name]], dtype=float), "o-", color="C0",
+                ms=3)
+        ax.set_title(name, fontsize=8)
+        ax.set_ylim(0, 102)
+        ax.set_xlim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
+        if k % cols == 0:
+            ax.set_ylabel("accuracy (%)", fontsize=8)
+        if k >= len(names) - cols:
+            ax.set_xlabel("reach observed (%)", fontsize=8)
+        if reference is not None and reference != name and k == 0:
+            ax.legend(fontsize=6, loc="lower right")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def plot_reliability(fractions, reliability: dict, ece: list[float], path: Path, title: str = "") -> Path:
     """A reliability diagram (Guo et al. 2017, Fig. 1): per scored fraction, the accuracy of the
     MAP goal against its confidence in equal-width bins (marker area ~ the bin's count); the
@@ -170,6 +211,15 @@ def write_all(result, test: Dataset, episode_id: str, directory: Path) -> dict[s
                 n: tuple(zip(*[(lo, hi) for _, lo, hi in result.folds.interval(n, "accuracy")])) for n in result.scores},
         ),
     }
+    baselines = [n for n in ("logistic_regression", "direction", "markov", "nearest_goal") if n in result.scores]
+    reference = max(baselines, key=lambda n: np.nansum(np.array(result.scores[n].measures["accuracy"], dtype=float)),
+                    default=None)
+    written["Accuracy per method (small multiples)"] = plot_accuracy_panels(
+        fractions, {n: s.measures["accuracy"] for n, s in result.scores.items()}, directory / "accuracy_panels.png",
+        curves={n: (FINE_FRACTIONS, s.sensitivity) for n, s in result.scores.items()},
+        bands=None if result.folds is None else {
+            n: tuple(zip(*[(lo, hi) for _, lo, hi in result.folds.interval(n, "accuracy")])) for n in result.scores},
+        reference=reference, title=f"Accuracy per method; grey: the best baseline ({reference})" if reference else "")
     for name, scores in result.scores.items():
         if scores.confidence.size == 0:
             continue
