@@ -18,7 +18,7 @@ import numpy as np
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.model.loader import default_model_path, load_model
 from intentd.daemon.model.lqr import log_policy
-from intentd.daemon.model.posterior import Horizon
+from intentd.daemon.model.posterior import Evidence, Horizon
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,11 +73,20 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
         horizon = model.horizon if model.horizon.mode == "hypotheses" else Horizon.from_durations([length] * 5)
     else:
         horizon = Horizon("stationary")
-    m = model.with_settings(horizon=horizon)
+    # the reference below is the seed's recursion (tau = 1, hypotheses die past their length); the
+    # model's own evidence settings are timed beside it on the same reaches ("served")
+    m = model.with_settings(horizon=horizon, evidence=Evidence(temperature=1.0, tail="hold"))
     post = m.new_posterior(goals, length=length if mode == "known" else None)
-    upd, rec = [], []
+    served = model.with_settings(horizon=horizon).new_posterior(goals, length=length if mode == "known" else None)
+    upd, rec, srv = [], [], []
     max_err = 0.0
     for X in reaches:
+        served.reset(length=length if mode == "known" else None)
+        for x in X:
+            t0 = time.perf_counter_ns()
+            served.update(x)
+            served.probabilities
+            srv.append(time.perf_counter_ns() - t0)
         post.reset(length=length if mode == "known" else None)
         for n in range(1, len(X) + 1):
             t0 = time.perf_counter_ns()
@@ -95,7 +104,9 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
                 max_err = max(max_err, float(np.max(np.abs(q - p))))
     u = np.array(upd[len(upd) // 10:]) / 1e3  # drop warm-up
     r = np.array(rec[len(rec) // 10:]) / 1e3
+    sv = np.array(srv[len(srv) // 10:]) / 1e3
     return {"G": G, "mode": mode, "H": int(len(post._lengths)), "update_p50_us": float(np.percentile(u, 50)),
+            "served_update_p50_us": float(np.percentile(sv, 50)), "served_evidence": model.evidence.to_dict(),
             "update_p99_us": float(np.percentile(u, 99)), "recompute_p50_us": float(np.percentile(r, 50)),
             "recompute_p99_us": float(np.percentile(r, 99)), "ratio_p50": float(np.percentile(r, 50) / np.percentile(u, 50)),
             "max_abs_diff": max_err}
@@ -108,13 +119,15 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     reaches = synthetic_reaches(rng, args.reaches, args.length, model.dt)
     rows = []
-    print(f"{'G':>5} {'mode':>11} {'H':>3} {'update p50':>11} {'p99':>9} {'recompute p50':>14} {'p99':>10} "
+    print(f"served evidence: {model.evidence.to_dict()} (timed beside the seed's settings, same reaches)")
+    print(f"{'G':>5} {'mode':>11} {'H':>3} {'update p50':>11} {'p99':>9} {'served p50':>11} {'recompute p50':>14} {'p99':>10} "
           f"{'ratio':>7} {'max |dp|':>9}")
     for G in (int(x) for x in args.goals.split(",")):
         for mode in args.modes.split(","):
             row = measure(model, G, mode, reaches, rng)
             rows.append(row)
             print(f"{G:5d} {mode:>11} {row['H']:3d} {row['update_p50_us']:9.1f}us {row['update_p99_us']:7.1f}us "
+                  f"{row['served_update_p50_us']:9.1f}us "
                   f"{row['recompute_p50_us']:12.1f}us {row['recompute_p99_us']:8.1f}us {row['ratio_p50']:6.1f}x "
                   f"{row['max_abs_diff']:9.1e}", flush=True)
     by = {(r["G"], r["mode"]): r for r in rows}
