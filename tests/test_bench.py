@@ -58,3 +58,13 @@ def test_bench_grid_checks_its_numbers_and_reports_forecast_and_training():
     assert res["training"]["steps"] == {"trajectory": 2, "goal": 2}
     table = format_table(res)
     assert "forecast" in table and "MEDIRL training, 24" in table
+
+
+def test_bench_update_checks_against_the_seed_recursion_and_times_the_served_settings(tmp_path):
+    report = tmp_path / "update.json"
+    assert main(["bench", "update", "--reaches", "2", "--goals", "4", "--json", str(report)]) == 0
+    rows = json.loads(report.read_text())["rows"]
+    assert {r["mode"] for r in rows} == {"known", "hypotheses", "stationary"}
+    for r in rows:
+        assert r["max_abs_diff"] < 1e-9 and r["served_update_p50_us"] > 0
+        assert set(r["served_evidence"]) == {"temperature", "tail"}
