@@ -406,38 +406,29 @@ class GoalPosterior:
         """``log sum_h P(h) P(s | g, h)^tau`` per goal (G,) (tau = 1: the exact evidence)."""
         return log_sum_exp(self._tempered(), axis=0)
 
-    def _compute(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """(unnormalised log posterior ``l`` (G,), its maximum ``m`` and ``z = sum exp(l - m)``):
-        Gaurav eq. 4 / Mitra eq. 2 in log space, ``log P(g | s) = l_g - m - log z``. Per-goal maxima
-        over the hypotheses keep every finite log-probability finite however far below the best goal
-        it lies; the probabilities are ``exp(l - m) / z``, the log posterior is formed only when
-        asked for (``log_probabilities``)."""
+    def _refresh(self) -> None:
+        """The probabilities, Gaurav eq. 4 / Mitra eq. 2: ``p_g = sum_h exp(a_hg - M) / z`` with
+        ``a`` the tempered evidence plus ``log P(h | g)`` (and the goal log prior), ``M`` its
+        maximum and ``z`` the sum, so nothing is exponentiated and logged back (the published
+        probabilities are the log posterior's exponentials, exact down to the smallest double).
+        The log posterior itself is formed only when asked for (``log_probabilities``), by
+        log-sum-exp with per-goal maxima, finite however far below the best goal a goal lies."""
         a = self._tempered()
-        if a.shape[0] == 1:
-            ll = a[0]
-        elif self.evidence.tail == "hold":  # dead hypotheses: columns may be all -inf
-            ll = log_sum_exp(a, axis=0)
-        else:
-            m = a.max(axis=0)
-            ll = m + np.log(np.exp(a - m).sum(axis=0))
-        if self._external_log_prior is not None or self.prior.kind == "distance":
-            ll = ll + self.log_prior
-        top = ll.max()
-        if not np.isfinite(top):
+        prior = self._external_log_prior is not None or self.prior.kind == "distance"
+        if self.evidence.tail == "hold" or prior:
+            # dead hypotheses (-inf columns) or a goal prior: through the log evidence per goal
+            ll = log_sum_exp(a, axis=0) + (self.log_prior if prior else 0.0)
             if not np.any(np.isfinite(ll)):  # every goal impossible (a zero external prior everywhere)
                 ll = np.zeros_like(ll)
-            top = np.max(ll[np.isfinite(ll)])
-        w = np.exp(ll - top)
-        return ll, w, float(top)
-
-    def _refresh(self) -> None:
-        ll, w, top = self._compute()
-        z = w.sum()  # >= 1: the best goal contributes exp(0)
-        p = w / z
+            a = ll[None, :]
+        top = a.max()
+        w = np.exp(a - top)
+        w = w[0] if w.shape[0] == 1 else w.sum(axis=0)
+        p = w / w.sum()
         floor = self.prior.floor
         if floor > 0:
             p = (1.0 - floor) * p + floor / len(p)
-        self._read = (ll, top, z)
+        self._read = a
         self._logp_current = None
         self._p_current_post = p
         self._dirty = False
@@ -456,8 +447,8 @@ class GoalPosterior:
         if self._dirty:
             self._refresh()
         if self._logp_current is None:
-            ll, top, z = self._read
-            logp = ll - (top + np.log(z))
+            ll = log_sum_exp(self._read, axis=0)
+            logp = ll - log_sum_exp(ll)
             floor = self.prior.floor
             if floor > 0:
                 logp = np.logaddexp(np.log1p(-floor) + logp, np.log(floor / len(logp)))
