@@ -55,7 +55,7 @@ import numpy as np
 
 from intentd.daemon.adaptation import Adaptation
 from intentd.daemon.config import Config, GoalSetConfig, load_calibration
-from intentd.daemon.model.adaptation import teach_reach
+from intentd.daemon.model.adaptation import TimeScale, teach_reach
 from intentd.daemon.reach import REACH, ReachDetector
 from intentd.daemon.zenoh_io import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, STATUS_QUERY, Inbox, InboxItem
 
@@ -238,7 +238,7 @@ class Subject:
     last_input: float = -math.inf
     # online adaptation (daemon.adaptation): the subject's time scale, and the first and last
     # (t, point) absorbed in the current reach, what a completed reach teaches
-    time_scale: object | None = None  # TimeScale | None
+    time_scale: TimeScale | None = None  # None: adaptation off, or the model cannot adapt
     reach_first: tuple | None = None
     reach_last: tuple | None = None
     reach_t0: float = -math.inf  # sender's time of the current reach's first sample
@@ -300,7 +300,12 @@ class Runtime:
         self.calibration = load_calibration(cfg)  # validated when the configuration was loaded
         if not hasattr(self, "latency") or self.latency.size != cfg.daemon.latency_window:
             self.latency = LatencyRing(cfg.daemon.latency_window)
+        # a reload keeps the counts; the subjects' states restart with their beliefs (from
+        # state_dir when configured)
+        counts = self.adaptation.counts if hasattr(self, "adaptation") else None
         self.adaptation = Adaptation(cfg.adaptation, model)
+        if counts is not None:
+            self.adaptation.counts.update(counts)
 
     def reconfigure(self, cfg: Config, model, model_path: str = "") -> None:
         """Adopt a reloaded configuration and model; every subject restarts its belief."""

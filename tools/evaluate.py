@@ -567,11 +567,11 @@ def validation_subjects(train_episodes: list[Episode], fold: int) -> tuple[list[
     subjects one of them (rotating with the fold) is held out whole, so early stopping and fitted
     settings are chosen on a person the model has not seen; with one subject, every eighth of its
     episodes (a fixed stride, so the split is reproducible and spans the session)."""
-    subjects = sorted({e.subject for e in train_episodes})
-    if len(subjects) >= 2:
-        held = subjects[fold % len(subjects)]
-        return ([e for e in train_episodes if e.subject != held], [e for e in train_episodes if e.subject == held],
-                (held,))
+    from intentd.tools.train import held_out_person
+
+    train, valid = held_out_person(train_episodes, index=fold)
+    if valid:
+        return train, valid, (valid[0].subject,)
     valid = train_episodes[3::8] or train_episodes[:1]
     ids = {e.episode for e in valid}
     return [e for e in train_episodes if e.episode not in ids], valid, ()
@@ -661,16 +661,12 @@ def cross_validate(
     fractions=DEFAULT_FRACTIONS,
     seed: int = 0,
     n_folds: int | None = None,
-    registry: dict[str, Method] | None = None,
-    keep_posteriors: tuple[str, ...] = (),
     log: Callable[[str], None] = lambda line: None,
-    prequential: bool = False,
-    ablate: bool = False,
-    forecast: bool = True,
+    **options,
 ) -> Evaluation:
     """Person-held-out evaluation: for each fold of subjects (``subject_folds``) fit every method on
     the other subjects (one of them held out for validation: ``validation_subjects``) and score it
-    on the fold's; returns ``combine_folds`` of them."""
+    on the fold's with ``evaluate`` (``options`` are its keywords); returns ``combine_folds`` of them."""
     folds = subject_folds(list(dataset.episodes), n_folds)
     cv = CrossValidation("leave-one-subject-out" if n_folds is None else f"{n_folds} folds by subject", [], [], [])
     for k, test_subjects in enumerate(folds):
@@ -683,8 +679,7 @@ def cross_validate(
         cv.test_subjects.append(test_subjects)
         cv.valid_subjects.append(valid_subjects)
         cv.evaluations.append(evaluate(dataset, train, dataset, test, methods, fractions, seed, valid,
-                                       registry=registry, keep_posteriors=keep_posteriors, log=log,
-                                       prequential=prequential, ablate=ablate, forecast=forecast))
+                                       log=log, **options))
     return combine_folds(cv, dataset)
 
 

@@ -253,16 +253,20 @@ def fit_temperature(model: InverseLQRPredictor, dataset: Dataset, episodes: list
     return float(np.exp(res.x))
 
 
-def held_out_person(episodes: list[Episode]) -> tuple[list[Episode], list[Episode]]:
-    """(train, valid) with one subject's episodes held out for validation when there are two or
-    more subjects (the one with the median episode count, so neither the largest nor a stray one);
-    else (episodes, [])."""
+def held_out_person(episodes: list[Episode], index: int | None = None) -> tuple[list[Episode], list[Episode]]:
+    """(train, valid) with one subject's episodes held out whole for validation when there are two
+    or more subjects, else (episodes, []). The subject: ``index`` into the sorted subjects (modulo
+    their number: the evaluation's folds rotate it), or by default the one with the median episode
+    count, so neither the largest nor a stray one."""
     counts: dict[str, int] = {}
     for e in episodes:
         counts[e.subject] = counts.get(e.subject, 0) + 1
     if len(counts) < 2:
         return list(episodes), []
-    held = sorted(counts, key=lambda s: (counts[s], s))[len(counts) // 2]
+    if index is None:
+        held = sorted(counts, key=lambda s: (counts[s], s))[len(counts) // 2]
+    else:
+        held = sorted(counts)[index % len(counts)]
     return [e for e in episodes if e.subject != held], [e for e in episodes if e.subject == held]
 
 

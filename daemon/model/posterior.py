@@ -24,8 +24,9 @@ the policy's steady rate), so no hypothesis dies and the evidence keeps followin
 it stops; ``hold`` is the seed's rule: a hypothesis the reach outlasted dies, and once all have, the
 evidence is held (``exhausted``).
 
-Everything from the evidence to the published probabilities stays in log space (log-sum-exp over
-hypotheses and goals), so no goal's probability underflows to an exact zero by arithmetic.
+The evidence stays in log space up to the read-out: the probabilities are one scaled exponential
+of it (nothing is exponentiated and logged back), and ``log_probabilities`` is the log posterior
+itself by log-sum-exp, finite for a goal whose probability is below the smallest double.
 
 Priors: ``uniform``; ``distance`` (Gaurav eq. 17, ``prior(g) ∝ exp(-beta ||p_t - g||)`` at the current
 position); and an external vector (the gaze prior, Mitra eq. 1) set with ``set_prior``; the log prior
