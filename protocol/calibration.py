@@ -219,10 +219,10 @@ def to_workspace(frame: str | None, points, calibration: AffineMap | None) -> np
 def hand_point(sample, calibration: AffineMap | None) -> tuple[float, float, float]:
     """The tracked point of a ``HandSample`` in workspace metres: ``p`` mapped, or else the landmarks
     mapped one by one and then combined (``messages.tracked_point``). Raises FrameError."""
-    from intentd.protocol.messages import tracked_point
-
     if calibration is None and (sample.frame is None or sample.frame in WORKSPACE_FRAMES):
         return sample.point  # the common case, validated by the decoder: no copies on the hot path
+    from intentd.protocol.messages import tracked_point  # (messages imports nothing from here)
+
     if sample.p is not None:
         point = to_workspace(sample.frame, sample.p, calibration)
     else:
