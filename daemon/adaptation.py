@@ -18,6 +18,7 @@ from urllib.parse import quote
 
 from intentd.daemon.config import AdaptationConfig
 from intentd.daemon.model.adaptation import AdaptationSettings, TimeScale
+from intentd.daemon.model.served import ServedModel
 
 log = logging.getLogger("intentd.adaptation")
 
@@ -26,10 +27,10 @@ MAX_STATE_BYTES = 4096  # a state is two numbers: anything larger is not one
 
 class Adaptation:
     """Time scales by subject name; ``None`` for every subject when adaptation is off or the
-    served model cannot tell an expected duration (no ``expected_duration``)."""
+    served model cannot tell an expected duration (``ServedModel.adapts``)."""
 
-    def __init__(self, cfg: AdaptationConfig, model):
-        self.enabled = bool(cfg.enabled) and callable(getattr(model, "expected_duration", None))
+    def __init__(self, cfg: AdaptationConfig, model: ServedModel):
+        self.enabled = bool(cfg.enabled) and model.adapts
         self.settings = AdaptationSettings(cfg.prior_reaches, cfg.max_factor, cfg.stop_radius_m)
         self.directory = Path(cfg.state_dir) if cfg.state_dir else None
         self.counts = {"adaptation_loaded": 0, "adaptation_corrupt": 0, "adaptation_saved": 0,

@@ -46,6 +46,7 @@ __all__ = [
     "zenoh_config_json5",
 ]
 
+RECEIVE_MODES = ("direct", "queue")
 MODES = ("peer", "client")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
@@ -75,6 +76,8 @@ class DaemonSettings:
     budget_ms: float = 2.0
     forecast_reserve_ms: float = 0.5
     publish_every_tick: bool = False
+    tick_hz: float = 30.0
+    receive: str = "direct"
     status_period_s: float = 1.0
     queue_capacity: int = 8192
     max_subjects: int = 256
@@ -160,6 +163,8 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "daemon.forecast_reserve_ms": (_non_negative, ">= 0"),
     "daemon.status_period_s": (_positive, "a positive number of seconds"),
     "daemon.queue_capacity": (_positive, "a positive integer"),
+    "daemon.tick_hz": (lambda v: 10.0 <= v <= 1000.0, "a rate in 10..1000 Hz"),
+    "daemon.receive": (lambda v: v in RECEIVE_MODES, "'direct' or 'queue'"),
     "daemon.max_subjects": (lambda v: 1 <= v <= 10_000, "an integer in 1..10000"),
     "daemon.latency_window": (_positive, "a positive integer"),
     "posterior.gaze_average_frames": (lambda v: 1 <= v <= 64, "an integer in 1..64"),

@@ -59,18 +59,19 @@ def estimated_cost_per_s(dt: float, hypotheses: int) -> float:
 
 
 def check_model_sizes(model) -> None:
-    """Refuse a served model beyond the limits (ValueError naming the quantity and its limit)."""
-    dt = float(model.dt)
-    if not MIN_DT_S <= dt <= MAX_DT_S:
-        raise ValueError(f"dt = {dt!r} s is outside the served range {MIN_DT_S:g}..{MAX_DT_S:g} s")
-    horizon = getattr(model, "horizon", None)
-    lengths = tuple(getattr(horizon, "lengths", ()) or ())
+    """Refuse a served model (a ``ServedModel``) beyond the limits (ValueError naming the quantity
+    and its limit)."""
+    dt = model.state_step_s
+    lengths = model.horizon_lengths
     check_horizon_lengths(lengths)
-    spec = getattr(getattr(model, "model", model), "spec", None)
-    cells = getattr(spec, "n_cells", 0)
+    if dt is not None:
+        dt = float(dt)
+        if not MIN_DT_S <= dt <= MAX_DT_S:
+            raise ValueError(f"dt = {dt!r} s is outside the served range {MIN_DT_S:g}..{MAX_DT_S:g} s")
+        cost = estimated_cost_per_s(dt, len(lengths))
+        if cost > MAX_COST_PER_S:
+            raise ValueError(f"estimated cost {cost:.3g} updates/s per subject (dt {dt:g} s, {len(lengths)} "
+                             f"hypotheses) exceeds {MAX_COST_PER_S:.3g}")
+    cells = model.grid_cells
     if cells > MAX_GRID_CELLS:
         raise ValueError(f"grid: {cells} cells, at most {MAX_GRID_CELLS}")
-    cost = estimated_cost_per_s(dt, len(lengths))
-    if cost > MAX_COST_PER_S:
-        raise ValueError(f"estimated cost {cost:.3g} updates/s per subject (dt {dt:g} s, {len(lengths)} "
-                         f"hypotheses) exceeds {MAX_COST_PER_S:.3g}")

@@ -50,7 +50,7 @@ FLAG_KEYS = {
     "zenoh_config": "zenoh.config_file",
     "intent_switch_hazard": "posterior.intent_switch_hazard",
 }
-RESTART_ONLY = ("prefix", "id", "queue_capacity")
+RESTART_ONLY = ("prefix", "id", "queue_capacity", "receive")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,7 +89,8 @@ def build_config(args: argparse.Namespace) -> Config:
 def load_daemon_model(cfg: Config):
     """The model named by ``daemon.model`` (or the packaged one); raises ValueError with the file."""
     from intentd.daemon.limits import check_model_sizes
-    from intentd.daemon.model.loader import default_model_path, load_model, served_model
+    from intentd.daemon.model.loader import default_model_path, load_model
+    from intentd.daemon.model.served import served_model
 
     path = Path(cfg.daemon.model) if cfg.daemon.model else default_model_path()
     try:
@@ -101,9 +102,6 @@ def load_daemon_model(cfg: Config):
         # nothing a file holds may stop the daemon: JSON nested thousands deep, sizes no memory
         # holds -- the model is refused like any invalid one
         raise ValueError(f"model {path}: cannot be loaded ({type(exc).__name__}: {str(exc)[:200]})") from None
-    for needed in ("new_posterior", "new_track", "dt"):
-        if not hasattr(model, needed):
-            raise ValueError(f"model {path}: kind {getattr(model, 'kind', '?')!r} cannot be served incrementally")
     return model, str(path)
 
 
@@ -174,17 +172,22 @@ def run(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from intentd.daemon.runtime import Loop, Runtime
-    from intentd.daemon.zenoh_io import DuplicateDaemon, Inbox, ZenohIO
+    from intentd.daemon.inbox import Inbox
+    from intentd.daemon.loop import Dispatcher, Loop
+    from intentd.daemon.runtime import Runtime
+    from intentd.daemon.zenoh_io import DuplicateDaemon, ZenohIO
 
-    # the Zenoh receive thread needs the GIL to enqueue a sample: hand it over sooner than 5 ms
+    # the Zenoh receive thread needs the GIL to handle or queue a sample: hand it over sooner
+    # than 5 ms
     sys.setswitchinterval(0.0005)
     notifier = Notifier()
     watchdog = Watchdog(notifier, watchdog_period())
     inbox = Inbox(cfg.daemon.queue_capacity)
-    io = ZenohIO(cfg, inbox)
+    io = ZenohIO(cfg, None)
     runtime = Runtime(cfg, model, io, model_path=model_path)
-    loop = Loop(runtime, inbox, watchdog, notifier)
+    dispatcher = Dispatcher(runtime, inbox, direct=cfg.daemon.receive == "direct")
+    io.inbox = dispatcher
+    loop = Loop(runtime, inbox, watchdog, notifier, dispatcher=dispatcher)
 
     reloading = threading.Lock()  # one reload at a time; a SIGHUP during one is ignored (logged)
 
@@ -249,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
         gc.freeze()
         notifier.ready(f"serving {cfg.daemon.prefix}/*/hand with model {model_path}")
         log.info("ready: prefix %s, daemon %s, %s, model %s (dt %.4g s), budget %.3g ms%s",
-                 cfg.daemon.prefix, cfg.daemon.id, endpoints_text(cfg.zenoh), model_path, model.dt, cfg.daemon.budget_ms,
+                 cfg.daemon.prefix, cfg.daemon.id, endpoints_text(cfg.zenoh), model_path, model.forecast_step_s, cfg.daemon.budget_ms,
                  f", watchdog every {watchdog.interval_s:.3g} s" if watchdog.enabled else "")
         loop.run()
         log.info("stopping")

@@ -1,13 +1,10 @@
 """The daemon's only Zenoh code: session, subscribers, publishers, queryables, liveliness.
 
-Receiving never blocks Zenoh and never runs daemon work on a Zenoh thread. Each subscriber and
-queryable has a tiny callback that runs directly on the Zenoh receive thread (``indirect=False``:
-no extra Python thread) and only appends ``(kind, key, payload, arrival time)`` to a bounded
-:class:`Inbox`; the control loop drains the inbox in its own thread. Why a bounded deque rather
-than ``handlers.RingChannel`` drained with ``try_recv``: a ring channel overwrites silently, so
-drops could not be counted, and it cannot be waited on with a timeout, so the loop would have to
-poll (adding up to a poll period to every sample's latency). The inbox counts every refused
-item per kind, and its signal (a bare lock) wakes the loop the moment a sample arrives.
+Receiving never blocks Zenoh. Each subscriber and queryable has a tiny callback that runs directly
+on the Zenoh receive thread (``indirect=False``: no extra Python thread) and hands
+``(kind, key, payload)`` to an :class:`InputSink` -- the loop's ``Dispatcher`` in the daemon,
+which processes the input right there when the runtime is free and queues it otherwise
+(``daemon.loop`` documents the threading model).
 
 Outgoing: predictions are ``session.put`` on ``{prefix}/{subject}/prediction``, with no
 per-subject declaration. A declared publisher per subject (and more so a ``zenoh.ext`` advanced
@@ -25,86 +22,28 @@ a slow subscriber must never stall the loop.
 from __future__ import annotations
 
 import logging
-import threading
-import time
 from collections import deque
-from dataclasses import dataclass
+from typing import Protocol
 
 import zenoh
 
 from intentd.daemon.config import Config, zenoh_config_file, zenoh_config_json5
+from intentd.daemon.inbox import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, STATUS_QUERY
 from intentd.protocol import keys
 
-__all__ = ["DuplicateDaemon", "Inbox", "InboxItem", "WildcardFilter", "ZenohIO", "open_session", "session_config"]
+__all__ = ["DuplicateDaemon", "InputSink", "WildcardFilter", "ZenohIO", "open_session", "session_config"]
 
 log = logging.getLogger("intentd.zenoh")
 
 MSGPACK = "application/msgpack"
 
-# input kinds of the inbox
 DUPLICATE_QUERY_S = 1.0  # how long a starting daemon asks for another one's liveliness token
-HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY = "hand", "gaze", "goals", "goal_set", "belief_q", "status_q"
-KINDS = (HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY)
 
 
-@dataclass(slots=True)
-class InboxItem:
-    kind: str
-    key: str
-    payload: object  # bytes for samples, a zenoh.Query for queries
-    arrived: float  # time.perf_counter() at receipt
+class InputSink(Protocol):
+    """Where the callbacks hand every input (``Inbox`` or the loop's ``Dispatcher``)."""
 
-
-class Inbox:
-    """Bounded multi-producer, single-consumer queue with a wake-up signal and drop counters.
-
-    ``put`` is called from Zenoh threads; ``pop`` from the loop. ``deque.append`` and
-    ``popleft`` are atomic in CPython, so the only lock is the wake-up signal: a bare lock used as
-    a binary semaphore (held = nothing signalled; ``put`` releases it, the loop's ``wait``
-    acquires it). Acquiring and releasing are single C calls, where ``threading.Event`` runs a
-    condition variable in Python on both threads: that halves the wake-up latency of the loop.
-    """
-
-    def __init__(self, capacity: int):
-        self.capacity = int(capacity)
-        self._items: deque[InboxItem] = deque()
-        self._signal = threading.Lock()
-        self._signal.acquire()
-        self.dropped = {k: 0 for k in KINDS}
-
-    def put(self, kind: str, key: str, payload) -> bool:
-        if len(self._items) >= self.capacity:
-            self.dropped[kind] += 1
-            if isinstance(payload, zenoh.Query):
-                payload.drop()  # finalise it, or the querier waits for its timeout
-            return False
-        self._items.append(InboxItem(kind, key, payload, time.perf_counter()))
-        self.wake()
-        return True
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def wait(self, timeout: float) -> None:
-        """Sleep until an item arrives, ``wake()`` is called, or ``timeout`` seconds pass."""
-        if not self._items and timeout > 0:
-            self._signal.acquire(timeout=timeout)
-        else:
-            self._signal.acquire(blocking=False)  # consume a signal already given
-
-    def wake(self) -> None:
-        if not self._signal.locked():  # signalled already (the loop is busy): nothing to do
-            return
-        try:
-            self._signal.release()
-        except RuntimeError:  # another thread signalled between the test and the release
-            pass
-
-    def pop(self) -> InboxItem | None:
-        try:
-            return self._items.popleft()
-        except IndexError:
-            return None
+    def put(self, kind: str, key: str, payload) -> bool: ...
 
 
 class DuplicateDaemon(RuntimeError):
@@ -145,7 +84,7 @@ def open_session(cfg: Config) -> zenoh.Session:
 class ZenohIO:
     """Declarations of one daemon on one session. ``close()`` undeclares everything (idempotent)."""
 
-    def __init__(self, cfg: Config, inbox: Inbox):
+    def __init__(self, cfg: Config, inbox: InputSink):
         self.prefix = cfg.daemon.prefix
         self.daemon_id = cfg.daemon.id
         self.cfg = cfg

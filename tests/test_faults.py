@@ -13,9 +13,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from intentd.daemon.runtime import Loop, Runtime
+from intentd.daemon.loop import Loop
+from intentd.daemon.runtime import Runtime
 from intentd.daemon.config import parse_config
-from intentd.daemon.zenoh_io import HAND, Inbox, InboxItem
+from intentd.daemon.inbox import HAND, Inbox, InboxItem
 from intentd.protocol import messages as m
 from intentd.tools import bench_faults as bf
 from intentd.tools.bench_zenoh import short_tempdir

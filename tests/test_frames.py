@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from intentd.daemon.zenoh_io import HAND, InboxItem
+from intentd.daemon.inbox import HAND, InboxItem
 from intentd.protocol import messages as m
 from intentd.protocol.calibration import (
     AffineMap,

@@ -17,8 +17,11 @@ from intentd.daemon.config import parse_config
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.model.lqr import InverseLQR
 from intentd.daemon.model.posterior import Horizon
-from intentd.daemon.runtime import IntentSwitchFilter, LatencyRing, Loop, Runtime
-from intentd.daemon.zenoh_io import GAZE, GOAL_SET, GOALS, HAND, Inbox, InboxItem
+from intentd.daemon.counters import LatencyRing
+from intentd.daemon.loop import Loop
+from intentd.daemon.model.switching import IntentSwitchFilter
+from intentd.daemon.runtime import Runtime
+from intentd.daemon.inbox import GAZE, GOAL_SET, GOALS, HAND, Inbox, InboxItem
 from intentd.protocol import messages as m
 from intentd.protocol.dataset import Episode, GoalSet
 
@@ -529,10 +532,10 @@ def test_first_prediction_per_goal_set_is_validated_then_trusted_with_the_same_c
     t, p = reach_episode(GOALS3[0])
     feed(rt, "v", t[:20], p[:20])
     subject = rt.subjects["v"]
-    assert subject.checked_goal_set is subject.goal_set  # names and ids checked once
+    assert subject.answer.checked_goal_set is subject.goal_set  # names and ids checked once
     msg = m.GoalSetMsg(t=1.0, seq=0, name="pair", ids=("near", "far"), positions=GOALS3[:2])
     rt.handle(InboxItem(GOALS, "intentd/v/goals", m.encode_goal_set(msg), time.perf_counter()))
-    assert subject.checked_goal_set is subject.goal_set and subject.goal_set.name == "pair"
+    assert subject.answer.checked_goal_set is subject.goal_set and subject.goal_set.name == "pair"
     for i in range(20, len(t)):
         rt.handle(InboxItem(HAND, "intentd/v/hand", hand(t[i], p[i], i), time.perf_counter()))
     preds = [x for _, x in out.predictions]  # every one decoded by the strict decoder (Collect)
@@ -582,7 +585,7 @@ def test_a_grid_model_with_gaze_equals_predict_proba_with_the_gaze_prior(small_m
     answer equals ``predict_proba`` with, as its prior, the AFD prior (Mitra eq. 1) of the gaze
     seen so far, fused by Bayes (eq. 2)."""
     from intentd.daemon.gaze import GazePrior
-    from intentd.daemon.model.loader import served_model
+    from intentd.daemon.model.served import served_model
 
     dataset, goal_set, grid = small_medirl
     cfg = parse_config({"daemon": {"default_goal_set": "handover"}, "posterior": {"gaze_average_frames": 1},
@@ -629,7 +632,7 @@ def test_a_grid_model_is_served_per_sample_and_equals_predict_proba(small_medirl
     the predictor's own predict_proba row by row, and every answer after the first cell step
     carries the forecast of an offline posterior fed the same samples (a budget no machine
     misses, so that no forecast is skipped for time)."""
-    from intentd.daemon.model.loader import served_model
+    from intentd.daemon.model.served import served_model
 
     dataset, goal_set, grid = small_medirl
     served = served_model(grid)
@@ -639,7 +642,7 @@ def test_a_grid_model_is_served_per_sample_and_equals_predict_proba(small_medirl
                                                    "positions": goal_set.positions.tolist()}}})
     out = Collect()
     rt = Runtime(cfg, served, out)
-    assert rt.forecasts and served.dt == pytest.approx(1 / 30)
+    assert rt.answerer.forecasts and served.forecast_step_s == pytest.approx(1 / 30)
     for k, episode in enumerate(dataset.episodes[:4]):
         episode = dataclasses.replace(episode, t=episode.t - episode.t[0] + 100.0 + 5 * k)  # one clock
         before = len(out.predictions)

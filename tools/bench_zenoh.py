@@ -176,7 +176,7 @@ def relay_main(argv: list[str]) -> int:
     """
     import zenoh
 
-    from intentd.daemon.zenoh_io import HAND, Inbox
+    from intentd.daemon.inbox import HAND, Inbox
     from intentd.protocol import keys
     from intentd.protocol.messages import DecodeError, decode_hand
 

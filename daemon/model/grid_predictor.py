@@ -82,6 +82,7 @@ from intentd.daemon.model.mitra_features import (
 )
 from intentd.daemon.model.posterior import Forecast, Prior
 from intentd.daemon.model.predictor import normalise_log
+from intentd.daemon.model.served import ServedModel
 from intentd.daemon.model.reward import LinearReward, MLPReward, reward_from_dict
 from intentd.protocol.dataset import Episode, GoalSet
 
@@ -746,25 +747,33 @@ class ServedGridPosterior(GridPosterior):
         return self._log_prior
 
 
-class ServedGridModel:
+class ServedGridModel(ServedModel):
     """A grid or MEDIRL model as the daemon serves it (``intentd run --model``): a per-sample
     posterior (Mitra eq. 2 and 8, equal to ``predict_proba`` row by row), the gaze prior through
     ``set_prior`` and a hand-path forecast per goal.
 
-    ``dt`` is the period of the daemon's fixed-rate loop (staleness checks, per-tick
-    publication) and the forecast's step: a grid model has no time step of its own, so the loop
-    ticks at ``TICK_S``."""
+    Every hand sample is a state (:class:`SampleTrack`); a grid model has no time step of its
+    own, so its forecast paths are sampled every ``forecast_step_s`` (default
+    ``FORECAST_STEP_S``)."""
 
-    TICK_S = 1.0 / 30.0
+    FORECAST_STEP_S = 1.0 / 30.0
     forecasts = True
 
-    def __init__(self, model: GridGoalModel):
+    def __init__(self, model: GridGoalModel, forecast_step_s: float | None = None):
         self.model = model
         self.kind = model.kind
-        self.dt = self.TICK_S
+        self._forecast_step_s = float(forecast_step_s or self.FORECAST_STEP_S)
+
+    @property
+    def forecast_step_s(self) -> float:
+        return self._forecast_step_s
+
+    @property
+    def grid_cells(self) -> int:
+        return int(self.model.spec.n_cells)
 
     def new_track(self) -> SampleTrack:
         return SampleTrack()
 
     def new_posterior(self, goal_positions) -> ServedGridPosterior:
-        return ServedGridPosterior(self.model, goal_positions, dt=self.dt)
+        return ServedGridPosterior(self.model, goal_positions, dt=self._forecast_step_s)

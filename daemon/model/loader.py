@@ -37,12 +37,3 @@ def model_from_dict(d: dict):
 def load_model(path: str | Path | None = None):
     """The predictor stored at ``path`` (the shipped default when None)."""
     return model_from_dict(read_model_file(Path(path) if path is not None else default_model_path()))
-
-
-def served_model(model):
-    """The model as the daemon's runtime drives it (``new_track``, ``new_posterior``, ``dt``):
-    inverse-LQR models as they are; grid and MEDIRL models through
-    :class:`~.grid_predictor.ServedGridModel` (a per-sample posterior and a forecast)."""
-    from intentd.daemon.model.grid_predictor import GridGoalModel, ServedGridModel
-
-    return ServedGridModel(model) if isinstance(model, GridGoalModel) else model
