@@ -1,13 +1,25 @@
-"""Admission: an input's key and payload checked before any subject state is touched.
+"""Admission: an input's key, payload and place in its stream checked before it changes a belief.
 
 An input is counted (``samples``), its key parsed to a subject name (``{prefix}/{subject}/{kind}``,
 memoised per key), its payload decoded (``protocol.messages``); a hand sample's position is mapped
 to the workspace (``protocol.calibration``: frames, confidence). Whatever fails is refused with its
 reason (``daemon.reporting``) and goes no further.
+
+Ordering of one subject's stream (PROTOCOL.md section 7, :class:`StreamOrder`):
+
+- sample times (the sender's clock) must increase per subject and modality: a sample not after
+  the previous one is dropped (``out-of-order``) -- unless it is earlier by more than
+  ``clock_jump_s``, or later by more than ``clock_jump_s``: the sender's clock jumped, so the
+  subject's track and belief restart from that sample (``clock-jump``, the sample is kept);
+- a sequence number above the previous one plus one counts the missing numbers as ``gaps``; a
+  sequence number that goes back while the time goes forward is a sender restart (no gap); a late
+  sample whose number was counted missing is not a loss (it is out-of-order instead).
 """
 from __future__ import annotations
 
-from typing import Callable
+import math
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 
@@ -16,7 +28,7 @@ from intentd.protocol import keys
 from intentd.protocol import messages as m
 from intentd.protocol.calibration import AffineMap, FrameError, hand_point
 
-__all__ = ["Admission", "MAX_KNOWN_KEYS"]
+__all__ = ["Admission", "MAX_KNOWN_KEYS", "ModalityClock", "StreamOrder", "OK", "Restart"]
 
 MAX_KNOWN_KEYS = 4096  # memoised key -> subject entries per input kind
 
@@ -89,3 +101,96 @@ class Admission:
             d = cal.A @ d
             d = d / np.linalg.norm(d)
         return o + max(0.0, float(d @ (goals.mean(axis=0) - o))) * d
+
+
+# -- ordering ----------------------------------------------------------------------------------
+
+MAX_FILLED = 64  # late samples per gap that can retract it (swapped, not lost)
+
+OK = "ok"
+
+
+@dataclass(frozen=True)
+class Restart:
+    """The sender's clock jumped at the held sample ``held``: the stream restarts from it."""
+
+    held: Any
+
+
+@dataclass
+class ModalityClock:
+    """Ordering state of one input stream of one subject."""
+
+    last_t: float | None = None
+    last_seq: int | None = None
+    last_arrival: float = -math.inf  # daemon clock of the last sample used (staleness)
+    held: tuple | None = None  # (t, seq, message) of a sample that jumped, until the next decides
+    gap: tuple | None = None  # (first, last, filled numbers) of the last gap counted
+
+    def reset(self) -> None:
+        self.last_t = None
+        self.last_seq = None
+
+
+class StreamOrder:
+    """Applies the ordering rules to a stream's :class:`ModalityClock`, counting what they find."""
+
+    def __init__(self, reporter: ErrorReporter, clock_jump_s: float):
+        self.reporter = reporter
+        self.counters = reporter.counters
+        self.jump = float(clock_jump_s)
+
+    def order(self, clock: ModalityClock, t: float, seq: int, key: str, msg: Any = None) -> str | Restart | None:
+        """``None`` (refused, or held), :data:`OK`, or a :class:`Restart` when the clock jumped at
+        the held sample.
+
+        A sample more than ``clock_jump_s`` away from the stream's clock is held, not acted on:
+        the next sample decides. If it follows the held one, the sender's clock jumped and the
+        track restarts from the held sample; if it follows the old clock, the held one was a
+        stray (a late or early packet) and is dropped as out-of-order -- one stray sample
+        cannot end a reach. Gaps count across a jump as anywhere else."""
+        jump, extra = self.jump, self.counters.extra
+        held = clock.held
+        restart = None
+        if held is not None:
+            clock.held = None
+            extra["held"] -= 1
+            held_t, held_seq, held_msg = held
+            if 0.0 < t - held_t <= jump:  # the stream goes on from the held sample: a real jump
+                extra["accepted"] += 1
+                self.reporter.notice("clock-jump", key, "t", f"t jumped by {held_t - clock.last_t:.6g} s: track restarted")
+                self._count_gap(clock, held_seq)
+                clock.last_t, clock.last_seq = held_t, held_seq
+                restart = Restart(held_msg)
+            else:
+                self.reporter.refuse("out-of-order", key, "t", f"t={held_t!r} jumped from {clock.last_t!r} and the "
+                                     "stream did not follow it: a stray sample (dropped)")
+        if clock.last_t is not None:
+            step = t - clock.last_t
+            if step > jump or step < -jump:
+                clock.held = (t, seq, msg)
+                extra["held"] += 1
+                return restart  # a held sample after a confirmed jump cannot happen (it follows)
+            if step <= 0:
+                self.reporter.refuse("out-of-order", key, "t", f"t={t!r} is not after {clock.last_t!r}")
+                self._fill_gap(clock, seq)
+                return None
+            self._count_gap(clock, seq)
+        clock.last_t, clock.last_seq = t, seq
+        return restart or OK
+
+    def _count_gap(self, clock: ModalityClock, seq: int) -> None:
+        """``seq > last + 1``: the missing numbers are gaps (the last gap is remembered, so a late
+        sample filling it is not also a loss)."""
+        last = clock.last_seq
+        if last is not None and seq > last + 1:
+            self.counters.gaps += seq - last - 1
+            clock.gap = (last + 1, seq - 1, set())
+
+    def _fill_gap(self, clock: ModalityClock, seq: int) -> None:
+        """A late sample whose number was counted missing arrived after all: not a gap (it is
+        counted out-of-order instead); each number once, at most ``MAX_FILLED`` per gap."""
+        gap = clock.gap
+        if gap is not None and gap[0] <= seq <= gap[1] and seq not in gap[2] and len(gap[2]) < MAX_FILLED:
+            gap[2].add(seq)
+            self.counters.gaps -= 1

@@ -1,93 +1,23 @@
-"""The loop and its timers, and the threading model of the daemon.
+"""The loop and its timers: the fixed-rate tick (``[daemon] tick_hz``), reloads, deferred calls.
 
-Threads: Zenoh's receive threads run the subscribers' and queryables' callbacks (``zenoh_io``);
-the loop thread (:class:`Loop`, the main thread) runs the fixed-rate tick (staleness, forgetting,
-status, the systemd watchdog), reloads and deferred calls; a reload reads its files on a thread of
-its own and hands the result to the loop.
-
-Who owns a subject's state: whoever holds :attr:`Dispatcher.lock`. Every call into the
-:class:`~intentd.daemon.runtime.Runtime` is made with it held, so the runtime itself needs no
-locks and sees one input at a time.
-
-The way of an input (:meth:`Dispatcher.put`, on the Zenoh thread), with ``receive = "direct"``:
-
-- when the inbox is empty, the loop is not waiting for the lock and the lock is free, the input is
-  handled right there on the Zenoh thread (no hand-over to another thread: that hop costs a
-  thread wake-up and a GIL hand-over per sample);
-- otherwise it is appended to the bounded :class:`~intentd.daemon.inbox.Inbox` (a full inbox drops
-  and counts it) and the loop handles it, in arrival order, at its next turn.
-
-No input is handled twice or lost uncounted: each is either handled at once under the lock or
-appended to the inbox, from which only the loop pops it, once, under the lock. Order within a
-subject is kept: an input is handled directly only when nothing is queued before it. The work per
-callback is bounded as everywhere (one input; the per-sample budget and overrun counting are the
-runtime's), no callback blocks on I/O (predictions are non-blocking puts), and the loop cannot be
-starved: while it waits for the lock, new inputs are queued rather than handled, so it gets the
-lock after at most the input in hand. With ``receive = "queue"`` every input goes through the
-inbox (the previous design; kept to measure the two side by side, ``intentd bench e2e``).
+The loop thread (the main thread) runs the tick (staleness, forgetting, status, the systemd
+watchdog), adopts reloads and drains the inputs the :class:`~intentd.daemon.runtime.Dispatcher`
+queued, always holding the dispatcher's lock (the threading model is in ``daemon.runtime``). A
+reload reads its files on a thread of its own and hands the result to the loop (``call_soon``).
 """
 from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections import deque
 
 from intentd.daemon.inbox import QUERY_KINDS, Inbox
-from intentd.daemon.runtime import Runtime
+from intentd.daemon.runtime import Dispatcher, Runtime
 
-__all__ = ["Dispatcher", "Loop"]
+__all__ = ["Loop"]
 
 log = logging.getLogger("intentd.runtime")
-
-
-class Dispatcher:
-    """Hands each input to the runtime: at once on the calling thread, or through the inbox."""
-
-    def __init__(self, runtime: Runtime, inbox: Inbox, *, direct: bool = True, clock=time.perf_counter):
-        self.runtime = runtime
-        self.inbox = inbox
-        self.direct = bool(direct)
-        self.clock = clock
-        self.lock = threading.Lock()  # held by whoever calls into the runtime
-        self.loop_waiting = False  # the loop wants the lock: inputs queue until it has had it
-
-    def put(self, kind: str, key: str, payload) -> bool:
-        """An input from a Zenoh callback; never raises, never blocks on anything but the lock's
-        current holder finishing its input (never: ``acquire(blocking=False)``)."""
-        arrived = self.clock()
-        inbox = self.inbox
-        if self.direct and not self.loop_waiting and not len(inbox) and self.lock.acquire(blocking=False):
-            try:
-                self.runtime.extra["direct"] += 1
-                self.handle(kind, key, payload, arrived)
-            finally:
-                self.lock.release()
-            return True
-        queued = inbox.put(kind, key, payload, arrived)
-        if queued:
-            self.runtime.extra["queued"] += 1
-        return queued
-
-    def handle(self, kind: str, key: str, payload, arrived: float) -> None:
-        """One input, with the lock held; a bug is counted and logged, never raised."""
-        runtime = self.runtime
-        try:
-            runtime.handle_input(kind, key, payload, arrived)
-        except Exception:  # a bug must not kill the daemon: count it, log it, go on
-            runtime.count_internal_error()
-            log.exception("handling %s on %s", kind, key)
-            if kind in QUERY_KINDS:
-                try:
-                    payload.drop()
-                except Exception:
-                    pass
-
-    def acquire_for_loop(self) -> None:
-        self.loop_waiting = True
-        self.lock.acquire()
-        self.loop_waiting = False
 
 
 class Loop:

@@ -43,6 +43,7 @@ FLAG_KEYS = {
     "budget_ms": "daemon.budget_ms",
     "publish_every_tick": "daemon.publish_every_tick",
     "status_period_s": "daemon.status_period_s",
+    "receive": "daemon.receive",
     "log_level": "daemon.log_level",
     "mode": "zenoh.mode",
     "listen": "zenoh.listen",
@@ -66,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--publish-every-tick", action="store_const", const=True, default=None,
                         help="also publish every subject's prediction at every tick")
     parser.add_argument("--status-period-s", type=float, help="status put period in seconds")
+    parser.add_argument("--receive", choices=("direct", "queue"),
+                        help="handle samples on the Zenoh thread when free (direct, default) or always "
+                             "hand them to the loop thread (queue)")
     parser.add_argument("--intent-switch-hazard", type=float, metavar="H",
                         help="per-step goal-switch probability (0 = off)")
     parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
@@ -173,8 +177,8 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from intentd.daemon.inbox import Inbox
-    from intentd.daemon.loop import Dispatcher, Loop
-    from intentd.daemon.runtime import Runtime
+    from intentd.daemon.loop import Loop
+    from intentd.daemon.runtime import Dispatcher, Runtime
     from intentd.daemon.zenoh_io import DuplicateDaemon, ZenohIO
 
     # the Zenoh receive thread needs the GIL to handle or queue a sample: hand it over sooner

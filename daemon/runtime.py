@@ -2,12 +2,12 @@
 
 The way of one hand sample (five files):
 
-1. ``daemon/zenoh_io.py``: the Zenoh callback hands ``(kind, key, payload)`` to the loop's
-   :class:`~intentd.daemon.loop.Dispatcher`, which runs it at once on that thread when the runtime is
-   free (``daemon/loop.py``), else queues it;
+1. ``daemon/zenoh_io.py``: the Zenoh callback hands ``(kind, key, payload)`` to the
+   :class:`Dispatcher` (here), which runs it at once on that thread when the runtime is free, else
+   queues it for the loop (``daemon/loop.py``);
 2. :meth:`Runtime.on_hand` (here): ``daemon/admission.py`` counts it, parses its key, decodes it
-   (``protocol.messages.decode_hand``) and maps it to the workspace; ``daemon/ordering.py`` checks
-   its time and sequence number against the subject's stream;
+   (``protocol.messages.decode_hand``), maps it to the workspace and checks its time and sequence
+   number against the subject's stream;
 3. ``daemon/subject.py``: the reach detector, then ``Subject.absorb``: the model's track turns the
    sample into states, one ``posterior.update`` per state;
 4. ``daemon/answering.py``: the forecast if the budget allows, the prediction encoded and put on
@@ -21,24 +21,48 @@ Every input's outcome is counted (``daemon.counters``); refusals are also report
 (``daemon.reporting``, reasons in ``REFUSALS``). Staleness uses the daemon's monotonic clock: no hand
 sample for ``stale_hand_s`` ends the reach (the belief resets: the hand is at rest or lost); gaze
 older than ``stale_gaze_s`` stops counting (the gaze prior returns to uniform). The runtime does no
-I/O of its own and is not thread-safe: the loop (``daemon.loop``) serialises every call into it.
+I/O of its own and needs no locks of its own: the dispatcher's lock serialises every call into it.
+
+Threads: Zenoh's receive threads run the subscribers' and queryables' callbacks (``zenoh_io``);
+the loop thread runs the tick, reloads and deferred calls (``daemon.loop``).
+
+Who owns a subject's state: whoever holds :attr:`Dispatcher.lock`. Every call into the
+:class:`Runtime` is made with it held, so the runtime sees one input at a time.
+
+The way of an input (:meth:`Dispatcher.put`, on the Zenoh thread), with ``receive = "direct"``:
+
+- when the inbox is empty, the loop is not waiting for the lock and the lock is free, the input is
+  handled right there on the Zenoh thread (no hand-over to another thread: that hop costs a
+  thread wake-up and a GIL hand-over per sample);
+- otherwise it is appended to the bounded :class:`~intentd.daemon.inbox.Inbox` (a full inbox drops
+  and counts it) and the loop handles it, in arrival order, at its next turn.
+
+No input is handled twice or lost uncounted: each is either handled at once under the lock or
+appended to the inbox, from which only the loop pops it, once, under the lock. Order within a
+subject is kept: an input is handled directly only when nothing is queued before it. The work per
+callback is bounded as everywhere (one input; the per-sample budget and overrun counting are the
+runtime's), no callback blocks on I/O (predictions are non-blocking puts), and the loop cannot be
+starved: while it waits for the lock, new inputs are queued rather than handled, so it gets the
+lock after at most the input in hand. With ``receive = "queue"`` every input goes through the
+inbox (the previous design; kept to measure the two side by side, ``intentd bench e2e``).
 """
 from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from typing import Protocol
 
 from intentd.daemon.adaptation import Adaptation
-from intentd.daemon.admission import Admission
+from intentd.daemon.admission import OK, Admission, StreamOrder
 from intentd.daemon.answering import Answerer
 from intentd.daemon.config import Config, load_calibration
 from intentd.daemon.counters import Counters, LatencyRing
-from intentd.daemon.inbox import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, STATUS_QUERY, InboxItem
+from intentd.daemon.inbox import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, QUERY_KINDS, STATUS_QUERY, Inbox, InboxItem
 from intentd.daemon.model.adaptation import teach_reach
 from intentd.daemon.model.served import ServedModel, served_model
-from intentd.daemon.ordering import OK, StreamOrder
+
 from intentd.daemon.reach import REACH, ReachDetector
 from intentd.daemon.reporting import NOTICES, REFUSALS, ErrorReporter
 from intentd.daemon.status import encoded_status, status_line, status_message
@@ -46,7 +70,7 @@ from intentd.daemon.subject import GoalSetState, Subject
 from intentd.protocol import keys
 from intentd.protocol import messages as m
 
-__all__ = ["Outbox", "Runtime", "REFUSALS", "NOTICES"]
+__all__ = ["Dispatcher", "Outbox", "Runtime", "REFUSALS", "NOTICES"]
 
 log = logging.getLogger("intentd.runtime")
 
@@ -417,3 +441,51 @@ class Runtime:
         if now - self._last_status >= self.cfg.daemon.status_period_s:
             self._last_status = now
             self.publish_status()
+
+
+class Dispatcher:
+    """Hands each input to the runtime: at once on the calling thread, or through the inbox."""
+
+    def __init__(self, runtime: Runtime, inbox: Inbox, *, direct: bool = True, clock=time.perf_counter):
+        self.runtime = runtime
+        self.inbox = inbox
+        self.direct = bool(direct)
+        self.clock = clock
+        self.lock = threading.Lock()  # held by whoever calls into the runtime
+        self.loop_waiting = False  # the loop wants the lock: inputs queue until it has had it
+
+    def put(self, kind: str, key: str, payload) -> bool:
+        """An input from a Zenoh callback; never raises, never blocks on anything but the lock's
+        current holder finishing its input (never: ``acquire(blocking=False)``)."""
+        arrived = self.clock()
+        inbox = self.inbox
+        if self.direct and not self.loop_waiting and not len(inbox) and self.lock.acquire(blocking=False):
+            try:
+                self.runtime.extra["direct"] += 1
+                self.handle(kind, key, payload, arrived)
+            finally:
+                self.lock.release()
+            return True
+        queued = inbox.put(kind, key, payload, arrived)
+        if queued:
+            self.runtime.extra["queued"] += 1
+        return queued
+
+    def handle(self, kind: str, key: str, payload, arrived: float) -> None:
+        """One input, with the lock held; a bug is counted and logged, never raised."""
+        runtime = self.runtime
+        try:
+            runtime.handle_input(kind, key, payload, arrived)
+        except Exception:  # a bug must not kill the daemon: count it, log it, go on
+            runtime.count_internal_error()
+            log.exception("handling %s on %s", kind, key)
+            if kind in QUERY_KINDS:
+                try:
+                    payload.drop()
+                except Exception:
+                    pass
+
+    def acquire_for_loop(self) -> None:
+        self.loop_waiting = True
+        self.lock.acquire()
+        self.loop_waiting = False

@@ -18,7 +18,7 @@ from intentd.daemon.config import GoalSetConfig, PosteriorSettings
 from intentd.daemon.model.adaptation import TimeScale
 from intentd.daemon.model.served import ServedModel, ServedPosterior, ServedTrack
 from intentd.daemon.model.switching import IntentSwitchFilter
-from intentd.daemon.ordering import ModalityClock
+from intentd.daemon.admission import ModalityClock
 from intentd.daemon.reach import ReachDetector
 from intentd.protocol import messages as m
 

@@ -8,17 +8,21 @@ import json
 from intentd.tools.cli import main
 
 
-def test_bench_e2e_measures_the_relay_the_queued_relay_and_the_daemon(tmp_path, capsys):
+def test_bench_e2e_measures_the_relays_and_the_daemon_both_ways(tmp_path, capsys):
     report = tmp_path / "e2e.json"
-    assert main(["bench", "e2e", "--samples", "40", "--rounds", "1", "--json", str(report)]) == 0
+    assert main(["bench", "e2e", "--samples", "40", "--rounds", "2", "--json", str(report)]) == 0
     out = json.loads(report.read_text())
-    for server in ("relay_us", "queued_relay_us", "daemon_us"):
-        assert out[server]["n"] == 40 and out[server]["lost"] == 0, (server, out[server])
-    assert out["daemon_exit"] == 0
-    assert out["ratio"]["p50"] == out["daemon_us"]["p50"] / out["relay_us"]["p50"]
-    assert out["ratio_to_queued_relay"]["p50"] == out["daemon_us"]["p50"] / out["queued_relay_us"]["p50"]
+    for server in ("relay_us", "queued_relay_us", "daemon_us", "daemon_queue_us"):
+        assert out[server]["n"] == 80 and out[server]["lost"] == 0, (server, out[server])
+    assert out["daemon_exit"] == [0, 0]
+    # the ratios are per round, against the relay's round, and their median
+    rounds = out["rounds_us"]
+    for q in ("p50", "p99"):
+        want = [d[q] / r[q] for d, r in zip(rounds["daemon"], rounds["relay"])]
+        assert out["ratio"][f"{q}_rounds"] == want and out["ratio"][q] == sum(want) / 2
+    assert all(len(r) == 2 and all(x["n"] == 40 for x in r) for r in rounds.values())
     printed = capsys.readouterr().out
-    assert "queued relay" in printed and "daemon/relay" in printed
+    assert "queued relay" in printed and "daemon/relay" in printed and "daemon queue/relay" in printed
 
 
 def test_bench_load_sweeps_the_relays_and_the_daemon(tmp_path, capsys):

@@ -14,7 +14,8 @@ import pytest
 from intentd.daemon.config import parse_config
 from intentd.daemon.inbox import HAND, Inbox
 from intentd.daemon.limits import check_model_sizes
-from intentd.daemon.loop import Dispatcher, Loop
+from intentd.daemon.loop import Loop
+from intentd.daemon.runtime import Dispatcher
 from intentd.daemon.model.served import ServedInverseLQR, ServedModel, served_model
 from intentd.daemon.runtime import Runtime
 from tests.test_faults import SteppedClock

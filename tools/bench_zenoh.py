@@ -348,9 +348,11 @@ class LatencyProbe:
         self.sent[(subject, seq)] = time.perf_counter()
         self.publishers[subject].put(payload)
 
-    def latencies_us(self) -> np.ndarray:
+    def latencies_us(self, seqs: range | None = None) -> np.ndarray:
+        """Put -> receipt of every answered sample (``seqs``: only those sequence numbers)."""
         with self._lock:
-            return np.array([(self.received[k] - t) * 1e6 for k, t in self.sent.items() if k in self.received])
+            return np.array([(self.received[k] - t) * 1e6 for k, t in self.sent.items()
+                             if k in self.received and (seqs is None or k[1] in seqs)])
 
     def lost(self) -> int:
         with self._lock:
@@ -408,9 +410,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goals", type=int, default=10, help="goals in the goal set (default 10)")
     parser.add_argument("--rate", type=float, default=120.0, help="hand samples per second (default 120)")
     parser.add_argument("--samples", type=int, default=360, help="samples per round (default 360)")
-    parser.add_argument("--rounds", type=int, default=4, help="rounds per server, alternating (default 4)")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds per server, alternating (default 5)")
     parser.add_argument("--no-forecast", action="store_true", help="serve posteriors only (posterior.forecast = false)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+
+
+SERVERS = (("relay", "relay"), ("queued relay", "queued"), ("daemon", "bench"), ("daemon queue", "benchq"))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -422,42 +427,46 @@ def run(args: argparse.Namespace) -> int:
     work = short_tempdir("intentd-e2e-")
     goals = goal_ring(args.goals)
     model = bench_model_path(work, args.model)
-    daemon_ep = f"unixsock-stream/{work}/daemon.sock"
-    relay_ep = f"unixsock-stream/{work}/relay.sock"
-    queued_ep = f"unixsock-stream/{work}/queued.sock"
+    endpoint = {prefix: f"unixsock-stream/{work}/{prefix}.sock" for _, prefix in SERVERS}
     config = write_bench_config(work / "bench.toml", goals, model)
     if args.no_forecast:
         with open(config, "a") as f:
             f.write("[posterior]\nforecast = false\n")
-    daemon = DaemonProcess(["--config", str(config), "--listen", daemon_ep, "--prefix", "bench",
-                            "--daemon-id", "bench"], work, watchdog_usec=None)
+    # the same daemon twice: samples handled on the Zenoh thread (the default), and handed to the
+    # loop thread through the queue (receive = "queue", the design before)
+    daemons = [DaemonProcess(["--config", str(config), "--listen", endpoint[prefix], "--prefix", prefix,
+                              "--daemon-id", prefix, "--receive", receive], work, watchdog_usec=None)
+               for prefix, receive in (("bench", "direct"), ("benchq", "queue"))]
     relays: list[RelayProcess] = []
     session = None
     try:
-        daemon.wait_ready()
-        relays.append(RelayProcess(work, relay_ep))
-        relays.append(RelayProcess(work, queued_ep, prefix="queued", queued=True))
-        session = zenoh.open(client_config([daemon_ep, relay_ep, queued_ep]))
-        probes = {name: LatencyProbe(session, prefix, ["s0"])
-                  for name, prefix in (("relay", "relay"), ("queued", "queued"), ("daemon", "bench"))}
+        for daemon in daemons:
+            daemon.wait_ready()
+        relays.append(RelayProcess(work, endpoint["relay"]))
+        relays.append(RelayProcess(work, endpoint["queued"], prefix="queued", queued=True))
+        session = zenoh.open(client_config(list(endpoint.values())))
+        probes = {name: LatencyProbe(session, prefix, ["s0"]) for name, prefix in SERVERS}
         for name, probe in probes.items():
             if not probe.wait_matched():
                 raise RuntimeError(f"{name} did not subscribe")
         time.sleep(0.3)  # let the answer subscriptions propagate both ways
         t, p = reach_samples(args.samples, args.rate, goals[0])
         seq = 0
+        rounds: dict[str, list[range]] = {name: [] for name in probes}
         for _ in range(args.rounds):
             for name in probes:
-                probe = probes[name]
+                probe, first = probes[name], seq
                 for i in paced(args.samples, args.rate):
                     msg = m.HandSample(t=float(t[0]) + seq / args.rate, seq=seq, p=tuple(p[i]),  # sender clock at the rate
                                        reach="start" if i == 0 else None)
                     probe.put("s0", seq, m.encode_hand(msg))
                     seq += 1
+                rounds[name].append(range(first, seq))
                 time.sleep(0.2)
         time.sleep(0.5)
         results = {name: percentiles(probe.latencies_us()) | {"lost": probe.lost()} for name, probe in probes.items()}
-        # the daemon's own share: arrival in its inbox -> prediction published (its status)
+        per_round = {name: [percentiles(probes[name].latencies_us(r)) for r in rounds[name]] for name in probes}
+        # the daemon's own share: receipt -> prediction published (its status)
         replies = list(session.get(keys.status_key("bench", "bench"), timeout=5))
         status = m.decode_status(replies[0].ok.payload.to_bytes()) if replies and replies[0].ok is not None else None
         internal = status.latency_us if isinstance(status, m.Status) else None
@@ -466,28 +475,43 @@ def run(args: argparse.Namespace) -> int:
             session.close()
         for relay in relays:
             relay.stop()
-        rc = daemon.stop()
+        rcs = [daemon.stop() for daemon in daemons]
         shutil.rmtree(work, ignore_errors=True)
-    d, r, q = results["daemon"], results["relay"], results["queued"]
-    ratio = {"p50": d["p50"] / r["p50"], "p99": d["p99"] / r["p99"]}
-    ratio_queued = {"p50": d["p50"] / q["p50"], "p99": d["p99"] / q["p99"]}
+    r = results["relay"]
+
+    def round_ratios(name: str) -> dict:
+        """Per round, the server's percentile over the relay's in the same round; their median."""
+        out = {}
+        for q in ("p50", "p99"):
+            ratios = [a[q] / b[q] for a, b in zip(per_round[name], per_round["relay"])]
+            out[q] = float(np.median(ratios))
+            out[f"{q}_rounds"] = ratios
+        return out
+
+    ratios = {name: round_ratios(name) for name, _ in SERVERS if name != "relay"}
     out = {"goals": args.goals, "rate_hz": args.rate, "samples_per_server": args.samples * args.rounds,
-           "model": model, "relay_us": r, "queued_relay_us": q, "daemon_us": d, "ratio": ratio,
-           "ratio_to_queued_relay": ratio_queued,
-           "goal": {"p50": 1.2, "p99": 1.5}, "daemon_exit": rc, "forecast": not args.no_forecast,
-           "daemon_internal_us": internal,
-           "load_average": os.getloadavg()}
-    print(f"sample put -> prediction receipt, G={args.goals}, {args.rate:g} Hz, "
-          f"{args.samples * args.rounds} samples each, separate processes, unix sockets, "
-          f"forecast {'off' if args.no_forecast else 'on'}, load average {os.getloadavg()[0]:.1f}")
+           "rounds": args.rounds, "model": model, "servers_us": results, "rounds_us": per_round,
+           "relay_us": r, "queued_relay_us": results["queued relay"], "daemon_us": results["daemon"],
+           "daemon_queue_us": results["daemon queue"],
+           "ratio": ratios["daemon"], "ratio_queue_daemon": ratios["daemon queue"],
+           "ratio_queued_relay": ratios["queued relay"],
+           "goal": {"p50": 1.15, "p99": 1.5}, "daemon_exit": rcs, "forecast": not args.no_forecast,
+           "daemon_internal_us": internal, "cores": os.cpu_count(), "load_average": os.getloadavg()}
+    print(f"sample put -> prediction receipt, G={args.goals}, {args.rate:g} Hz, {args.rounds} alternating rounds of "
+          f"{args.samples} samples per server, separate processes, unix sockets, forecast "
+          f"{'off' if args.no_forecast else 'on'}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
     print(f"{'':14} {'n':>6} {'p50 us':>9} {'p99 us':>9} {'max us':>9} {'lost':>5}")
-    for name, row in (("relay", r), ("queued relay", q), ("daemon", d)):
+    for name, _ in SERVERS:
+        row = results[name]
         print(f"{name:14} {row['n']:>6} {row['p50']:>9.0f} {row['p99']:>9.0f} {row['max']:>9.0f} {row['lost']:>5}")
-    print(f"{'daemon/relay':14} {'':>6} {ratio['p50']:>9.2f} {ratio['p99']:>9.2f}   (goal: p50 <= 1.2, p99 <= 1.5)")
-    print(f"{'daemon/queued':14} {'':>6} {ratio_queued['p50']:>9.2f} {ratio_queued['p99']:>9.2f}   "
-          f"(the model's share: the queued relay hands samples to a loop thread as the daemon does)")
+    print("over the relay in the same round, median over rounds (and each round's):")
+    for name, ratio in ratios.items():
+        rounds_text = " ".join(f"{a:.2f}/{b:.2f}" for a, b in zip(ratio["p50_rounds"], ratio["p99_rounds"]))
+        print(f"{name + '/relay':20} p50 {ratio['p50']:.2f}  p99 {ratio['p99']:.2f}   rounds p50/p99: {rounds_text}")
+    print("goal: daemon/relay p50 <= 1.15 (stretch 1.1), p99 <= 1.5; 'daemon queue' is the same daemon with "
+          "receive = \"queue\" (every sample handed to the loop thread)")
     if internal is not None:
-        print(f"daemon's own share (inbox arrival -> published, its status over the last samples): "
+        print(f"daemon's own share (receipt -> published, its status over the last samples): "
               f"p50 {internal['p50']:.0f} us, p99 {internal['p99']:.0f} us")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
