@@ -34,7 +34,8 @@ class Adaptation:
         self.settings = AdaptationSettings(cfg.prior_reaches, cfg.max_factor, cfg.stop_radius_m)
         self.directory = Path(cfg.state_dir) if cfg.state_dir else None
         self.counts = {"adaptation_loaded": 0, "adaptation_corrupt": 0, "adaptation_saved": 0,
-                       "adaptation_save_errors": 0, "reaches_taught": 0}
+                       "adaptation_save_errors": 0, "reaches_taught": 0, "labels_applied": 0,
+                       "adaptation_resets": 0}
 
     def _path(self, name: str) -> Path:
         return self.directory / f"{quote(name, safe='')}.json"
@@ -60,6 +61,10 @@ class Adaptation:
     def taught(self, name: str, scale: TimeScale) -> None:
         """A reach taught ``scale``: count it and persist it when a directory is configured."""
         self.counts["reaches_taught"] += 1
+        self.save(name, scale)
+
+    def save(self, name: str, scale: TimeScale) -> None:
+        """Persist ``scale`` (after a reach, a label's correction or a reset), when configured."""
         if self.directory is None:
             return
         path = self._path(name)

@@ -77,7 +77,7 @@ class DaemonSettings:
     forecast_reserve_ms: float = 0.5
     publish_every_tick: bool = False
     tick_hz: float = 30.0
-    receive: str = "direct"
+    receive: str = "queue"
     status_period_s: float = 1.0
     queue_capacity: int = 8192
     max_subjects: int = 256
@@ -137,6 +137,7 @@ class AdaptationConfig:
     prior_reaches: float = 1.0
     max_factor: float = 3.0
     stop_radius_m: float = 0.15
+    label_window_s: float = 5.0
     # directory keeping each subject's state across restarts ("" = in memory only)
     state_dir: str = ""
 
@@ -190,6 +191,7 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "adaptation.prior_reaches": (_positive, "a positive number of pseudo-reaches"),
     "adaptation.max_factor": (lambda v: 1.0 < v <= 10.0, "a factor in (1, 10]"),
     "adaptation.stop_radius_m": (_positive, "a positive distance in metres"),
+    "adaptation.label_window_s": (lambda v: 0.0 <= v <= 3600.0, "a number of seconds in 0..3600"),
     "ros2.domain_id": (lambda v: 0 <= v <= 232, "a ROS_DOMAIN_ID in 0..232"),
     "ros2.namespace": (lambda v: _is_ros_namespace(v), "a ROS 2 namespace such as /intentd (tokens of letters, digits, _)"),
     "ros2.node": (lambda v: _is_ros_namespace("/" + v) and "/" not in v, "a ROS 2 node name (letters, digits, _)"),

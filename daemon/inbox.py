@@ -13,12 +13,13 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-__all__ = ["HAND", "GAZE", "GOALS", "GOAL_SET", "BELIEF_QUERY", "STATUS_QUERY", "KINDS", "QUERY_KINDS",
+__all__ = ["HAND", "GAZE", "GOALS", "GOAL_SET", "LABEL", "BELIEF_QUERY", "STATUS_QUERY", "KINDS", "QUERY_KINDS",
            "Inbox", "InboxItem"]
 
 # input kinds
-HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY = "hand", "gaze", "goals", "goal_set", "belief_q", "status_q"
-KINDS = (HAND, GAZE, GOALS, GOAL_SET, BELIEF_QUERY, STATUS_QUERY)
+HAND, GAZE, GOALS, GOAL_SET, LABEL, BELIEF_QUERY, STATUS_QUERY = (
+    "hand", "gaze", "goals", "goal_set", "label", "belief_q", "status_q")
+KINDS = (HAND, GAZE, GOALS, GOAL_SET, LABEL, BELIEF_QUERY, STATUS_QUERY)
 QUERY_KINDS = (BELIEF_QUERY, STATUS_QUERY)  # dropped queries are not input samples: not in drops
 
 

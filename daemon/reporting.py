@@ -25,6 +25,7 @@ REFUSALS = {
     "no-goal-set": "the subject has no goal set yet (no default, none received)",
     "goal-set-name": "the goal set's name differs from the one in its key",
     "gaze-invalid": "the gaze sample cannot be used (see detail)",
+    "label-unused": "the label names no goal of the subject's goal set, labels no reach, or adaptation is off",
 }
 # not refusals, reported in the errors map too: the input was used, but something was off
 NOTICES = ("clock-jump", "forecast-invalid")

@@ -29,7 +29,7 @@ the loop thread runs the tick, reloads and deferred calls (``daemon.loop``).
 Who owns a subject's state: whoever holds :attr:`Dispatcher.lock`. Every call into the
 :class:`Runtime` is made with it held, so the runtime sees one input at a time.
 
-The way of an input (:meth:`Dispatcher.put`, on the Zenoh thread), with ``receive = "direct"``:
+The way of an input (:meth:`Dispatcher.put`, on the Zenoh thread) with ``receive = "direct"``:
 
 - when the inbox is empty, the loop is not waiting for the lock and the lock is free, the input is
   handled right there on the Zenoh thread (no hand-over to another thread: that hop costs a
@@ -43,8 +43,13 @@ subject is kept: an input is handled directly only when nothing is queued before
 callback is bounded as everywhere (one input; the per-sample budget and overrun counting are the
 runtime's), no callback blocks on I/O (predictions are non-blocking puts), and the loop cannot be
 starved: while it waits for the lock, new inputs are queued rather than handled, so it gets the
-lock after at most the input in hand. With ``receive = "queue"`` every input goes through the
-inbox (the previous design; kept to measure the two side by side, ``intentd bench e2e``).
+lock after at most the input in hand.
+
+``receive = "queue"`` (the default) sends every input through the inbox to the loop thread.
+Why not direct by default: measured, the direct path saves the hand-over at the median, but in a
+burst of samples its answers -- puts made on Zenoh's receive thread -- are dropped by Zenoh when
+they cannot be sent within the congestion control's ``wait_before_drop`` (1 ms by default), which
+the same burst through the queue never showed (README, "The receive path").
 """
 from __future__ import annotations
 
@@ -59,14 +64,14 @@ from intentd.daemon.admission import OK, Admission, StreamOrder
 from intentd.daemon.answering import Answerer
 from intentd.daemon.config import Config, load_calibration
 from intentd.daemon.counters import Counters, LatencyRing
-from intentd.daemon.inbox import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, QUERY_KINDS, STATUS_QUERY, Inbox, InboxItem
-from intentd.daemon.model.adaptation import teach_reach
+from intentd.daemon.inbox import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, LABEL, QUERY_KINDS, STATUS_QUERY, Inbox, InboxItem
+from intentd.daemon.model.adaptation import reach_lesson
 from intentd.daemon.model.served import ServedModel, served_model
 
 from intentd.daemon.reach import REACH, ReachDetector
 from intentd.daemon.reporting import NOTICES, REFUSALS, ErrorReporter
 from intentd.daemon.status import encoded_status, status_line, status_message
-from intentd.daemon.subject import GoalSetState, Subject
+from intentd.daemon.subject import CompletedReach, GoalSetState, Subject
 from intentd.protocol import keys
 from intentd.protocol import messages as m
 
@@ -214,6 +219,8 @@ class Runtime:
             self.on_subject_goals(key, payload)
         elif kind == GOAL_SET:
             self.on_named_goal_set(key, payload)
+        elif kind == LABEL:
+            self.on_label(key, payload)
         elif kind == BELIEF_QUERY:
             self.on_belief_query(payload)
         elif kind == STATUS_QUERY:
@@ -285,15 +292,70 @@ class Runtime:
 
     def _end_reach(self, subject: Subject, publish: bool, completed: bool = False) -> None:
         """End the reach; a ``completed`` one (its end detected or marked) teaches the subject's
-        time scale (``daemon.model.adaptation.teach_reach``, the prequential replay's rule)."""
-        if (completed and subject.reaching and subject.time_scale is not None and subject.reach_first is not None
-                and subject.goal_set is not None):
+        time scale (``daemon.model.adaptation.reach_lesson``, the prequential replay's rule): for
+        the goal a label gave it, else for the goal the hand stopped at."""
+        if completed and subject.reaching and subject.reach_first is not None and subject.goal_set is not None:
             (t0, p0), (t1, p1) = subject.reach_first, subject.reach_last
-            if teach_reach(subject.time_scale, self.model, t0, t1, p0, p1, subject.goal_set.positions):
-                self.adaptation.taught(subject.name, subject.time_scale)
+            reach = subject.last_reach = CompletedReach(t0, t1, p0, p1, subject.goal_set)
+            scale = subject.time_scale
+            if scale is not None:
+                reach.lesson = reach_lesson(scale, self.model, t0, t1, p0, p1, subject.goal_set.positions,
+                                            goal=subject.pending_label)
+                if reach.lesson is not None:
+                    scale.add(reach.lesson)
+                    self.adaptation.taught(subject.name, scale)
+                    if subject.pending_label is not None:
+                        self.adaptation.counts["labels_applied"] += 1
         was = subject.finish_reach()
         if subject.posterior is not None and was and publish and subject.last_sample is not None:
             self.answerer.publish(subject, state="idle")
+
+    # -- labels ------------------------------------------------------------------------------------
+    def on_label(self, key: str, data: bytes) -> None:
+        """A label (PROTOCOL.md 4.10): the goal of the reach in progress (taught at its end), or of
+        the last completed one (its lesson replaced), or a reset of the subject's adaptation."""
+        admitted = self._admit(key, data, "label", m.decode_label)
+        if admitted is None:
+            return
+        subject, msg = admitted
+        scale = subject.time_scale
+        if scale is None:
+            self.reporter.refuse("label-unused", key, None, "adaptation is off, or the model does not adapt")
+            return
+        if msg.reset:
+            scale.reset()
+            subject.pending_label = None
+            subject.last_reach = None
+            self.adaptation.counts["adaptation_resets"] += 1
+            self.adaptation.save(subject.name, scale)
+            self.extra["accepted"] += 1
+            return
+        goal_set = subject.goal_set
+        if goal_set is None or msg.goal not in goal_set.ids:
+            self.reporter.refuse("label-unused", key, "goal", f"{msg.goal!r} is not a goal of the subject's goal set")
+            return
+        k = goal_set.ids.index(msg.goal)
+        if subject.reaching and (subject.reach_first is None or msg.t >= subject.reach_first[0]):
+            subject.pending_label = k  # the reach in progress: taught for this goal at its end
+            self.extra["accepted"] += 1
+            return
+        reach = subject.last_reach
+        window = self.cfg.adaptation.label_window_s
+        if reach is None or reach.goal_set is not goal_set or not reach.t0 <= msg.t <= reach.t1 + window:
+            self.reporter.refuse("label-unused", key, "t", f"t={msg.t!r} is in no reach of the subject and not within "
+                                 f"adaptation.label_window_s = {window:g} s after the last one's end")
+            return
+        lesson = reach_lesson(scale, self.model, reach.t0, reach.t1, reach.p0, reach.p1, goal_set.positions, goal=k)
+        if lesson is None:
+            self.reporter.refuse("label-unused", key, "t", "the labelled reach has no duration to learn from")
+            return
+        scale.revise(reach.lesson, lesson)
+        if reach.lesson is None:
+            self.adaptation.counts["reaches_taught"] += 1
+        reach.lesson = lesson
+        self.adaptation.counts["labels_applied"] += 1
+        self.adaptation.save(subject.name, scale)
+        self.extra["accepted"] += 1
 
     # -- gaze --------------------------------------------------------------------------------------
     def on_gaze(self, key: str, data: bytes, arrived: float) -> None:

@@ -44,7 +44,17 @@ def status_message(rt: "Runtime", seq: int) -> m.Status:
                     drops=saturated(rt.inbox_drops()), gaps=saturated(c.gaps),
                     out_of_order=saturated(c.out_of_order), errors=errors,
                     subjects=tuple(sorted(rt.subjects))[: m.MAX_SUBJECTS],
-                    latency_us=rt.latency.percentiles(), model=model_info)
+                    latency_us=rt.latency.percentiles(), model=model_info,
+                    taught=taught_by_subject(rt))
+
+
+def taught_by_subject(rt: "Runtime") -> dict[str, int] | None:
+    """Reaches taught per adapted subject (subjects that taught none are left out); None when
+    adaptation is off."""
+    if not rt.adaptation.enabled:
+        return None
+    return {name: min(s.time_scale.reaches, m.MAX_SEQ) for name, s in sorted(rt.subjects.items())[: m.MAX_SUBJECTS]
+            if s.time_scale is not None and s.time_scale.reaches}
 
 
 def encoded_status(rt: "Runtime", seq: int) -> bytes:

@@ -22,7 +22,7 @@ from intentd.daemon.admission import ModalityClock
 from intentd.daemon.reach import ReachDetector
 from intentd.protocol import messages as m
 
-__all__ = ["GoalSetState", "Subject", "AnswerCache"]
+__all__ = ["GoalSetState", "Subject", "AnswerCache", "CompletedReach"]
 
 
 @dataclass
@@ -35,6 +35,20 @@ class GoalSetState:
     def of(cls, g: GoalSetConfig | m.GoalSetMsg) -> "GoalSetState":
         positions = np.array(g.positions, dtype=float)
         return cls(g.name, tuple(g.ids), positions)
+
+
+@dataclass
+class CompletedReach:
+    """The subject's last completed reach, kept so that a label arriving after its end can correct
+    what it taught: sender times and points of its first and last samples, the goal set it ran
+    over and the lesson it taught (``TimeScale.lesson``; None: nothing)."""
+
+    t0: float
+    t1: float
+    p0: tuple
+    p1: tuple
+    goal_set: GoalSetState
+    lesson: float | None = None
 
 
 @dataclass
@@ -91,6 +105,8 @@ class Subject:
     last_input: float = -math.inf  # daemon clock of the last input (forgetting)
     last_goal_set_replay: float = -math.inf  # daemon clock of the last replay on a goal-set change
     time_scale: TimeScale | None = None  # None: adaptation off, or the model cannot adapt
+    pending_label: int | None = None  # goal index a label gave the reach in progress
+    last_reach: CompletedReach | None = None
     answer: AnswerCache = field(default_factory=AnswerCache)
 
     @classmethod
@@ -169,6 +185,7 @@ class Subject:
         """End the reach (track and belief reset); returns whether one was going on."""
         was = self.reaching
         self.reaching = False
+        self.pending_label = None
         self.track.reset()
         self.states.clear()
         self.samples_in_reach = 0

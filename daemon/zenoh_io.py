@@ -2,9 +2,9 @@
 
 Receiving never blocks Zenoh. Each subscriber and queryable has a tiny callback that runs directly
 on the Zenoh receive thread (``indirect=False``: no extra Python thread) and hands
-``(kind, key, payload)`` to an :class:`InputSink` -- the loop's ``Dispatcher`` in the daemon,
-which processes the input right there when the runtime is free and queues it otherwise
-(``daemon.loop`` documents the threading model).
+``(kind, key, payload)`` to an :class:`InputSink` -- the runtime's ``Dispatcher`` in the daemon,
+which queues it for the loop thread or, with ``receive = "direct"``, processes it right there
+when the runtime is free (``daemon.runtime`` documents the threading model).
 
 Outgoing: predictions are ``session.put`` on ``{prefix}/{subject}/prediction``, with no
 per-subject declaration. A declared publisher per subject (and more so a ``zenoh.ext`` advanced
@@ -28,7 +28,7 @@ from typing import Protocol
 import zenoh
 
 from intentd.daemon.config import Config, zenoh_config_file, zenoh_config_json5
-from intentd.daemon.inbox import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, STATUS_QUERY
+from intentd.daemon.inbox import BELIEF_QUERY, GAZE, GOAL_SET, GOALS, HAND, LABEL, STATUS_QUERY
 from intentd.protocol import keys
 
 __all__ = ["DuplicateDaemon", "InputSink", "WildcardFilter", "ZenohIO", "open_session", "session_config"]
@@ -133,6 +133,7 @@ class ZenohIO:
             subscriber(keys.gaze_selector(p), GAZE),
             subscriber(keys.goals_selector(p), GOALS),
             subscriber(keys.goal_set_selector(p), GOAL_SET),
+            subscriber(keys.label_selector(p), LABEL),
             queryable(keys.belief_selector(p), BELIEF_QUERY),
             queryable(keys.status_key(p, self.daemon_id), STATUS_QUERY),
             s.declare_queryable(keys.prediction_selector(p),

@@ -40,7 +40,7 @@ GOAL_SETS_CHUNK = "goals"
 RESERVED_SUBJECTS = frozenset({GOAL_SETS_CHUNK})
 
 # Per-subject keys: kind -> suffix after {prefix}/{subject}/
-SUBJECT_KINDS = ("hand", "gaze", "goals", "prediction", "belief", "robot/state", "robot/event")
+SUBJECT_KINDS = ("hand", "gaze", "goals", "label", "prediction", "belief", "robot/state", "robot/event")
 # Per-daemon keys: kind -> suffix after {prefix}/@daemon/{daemon_id}/
 DAEMON_KINDS = ("status", "errors", "alive")
 
@@ -169,6 +169,11 @@ def goals_key(prefix: str, subject: str) -> str:
     return subject_key(prefix, subject, "goals")
 
 
+def label_key(prefix: str, subject: str) -> str:
+    """Where the goal of a subject's reach is told (``label`` messages)."""
+    return subject_key(prefix, subject, "label")
+
+
 def prediction_key(prefix: str, subject: str) -> str:
     return subject_key(prefix, subject, "prediction")
 
@@ -229,6 +234,10 @@ def gaze_selector(prefix: str) -> str:
 def goals_selector(prefix: str) -> str:
     """Every subject's own goal set."""
     return subject_selector(prefix, "goals")
+
+
+def label_selector(prefix: str) -> str:
+    return subject_selector(prefix, "label")
 
 
 def prediction_selector(prefix: str) -> str:

@@ -57,6 +57,7 @@ __all__ = [
     "ErrorReport",
     "RobotState",
     "RobotEvent",
+    "Label",
     "Message",
     "MESSAGE_TYPES",
     "DECODERS",
@@ -83,6 +84,8 @@ __all__ = [
     "decode_robot_state",
     "encode_robot_event",
     "decode_robot_event",
+    "encode_label",
+    "decode_label",
 ]
 
 SCHEMA_VERSION = 1
@@ -125,6 +128,7 @@ MAX_BYTES: dict[str, int] = {
     "error": 64 * _KIB,
     "robot-state": 64 * _KIB,
     "robot-event": 64 * _KIB,
+    "label": 64 * _KIB,
 }
 
 REASONS: dict[str, str] = {
@@ -917,6 +921,7 @@ class Status(_Message):
     subjects: tuple[str, ...]
     latency_us: dict[str, float]
     model: dict[str, Union[str, int, float, bool]]
+    taught: dict[str, int] | None = None  # reaches each adapted subject has taught (optional)
 
     def __post_init__(self) -> None:
         _set(self, "t", _time(self.t, "t"))
@@ -944,6 +949,14 @@ class Status(_Message):
         )
         model = _small_map(self.model, "model")
         _set(self, "model", {_ident(k, "model"): _scalar(model[k], f"model.{k}") for k in sorted(model)})
+        if self.taught is not None:
+            taught = self.taught
+            if not isinstance(taught, Mapping):
+                raise MessageError("bad-type", "taught", f"expected a map, got {_type_name(taught)}")
+            if len(taught) > MAX_SUBJECTS:
+                raise MessageError("out-of-range", "taught", f"more than {MAX_SUBJECTS} subjects")
+            _set(self, "taught", {_key_name(k, "taught", _keys.validate_subject): _uint(taught[k], "taught")
+                                  for k in sorted(taught)})
 
 
 def _small_map(value: object, field: str) -> dict:
@@ -1045,10 +1058,37 @@ class RobotEvent(_Message):
         _set(self, "time", _time(self.time, "time"))
 
 
-Message = Union[HandSample, GazeSample, GoalSetMsg, Prediction, Belief, Status, ErrorReport, RobotState, RobotEvent]
+@dataclass(frozen=True, kw_only=True)
+class Label(_Message):
+    """What a subject's last completed reach was for (``goal``, an id of the subject's goal set),
+    from whoever knows (an experimenter, a grasp detector, the robot); or, with ``reset`` true and
+    no ``goal``, an operator's reset of the subject's adaptation. ``t`` is a time of the reach
+    labelled, or after its end (the sender's clock, as the hand samples')."""
+
+    KIND: ClassVar[str] = "label"
+    t: float
+    seq: int
+    goal: str | None = None
+    reset: bool = False
+
+    def __post_init__(self) -> None:
+        _set(self, "t", _time(self.t, "t"))
+        _set(self, "seq", _uint(self.seq, "seq"))
+        _set(self, "reset", _bool(self.reset, "reset"))
+        if self.goal is not None:
+            _set(self, "goal", _ident(self.goal, "goal"))
+        if self.reset and self.goal is not None:
+            raise MessageError("bad-value", "goal", "a reset names no goal")
+        if not self.reset and self.goal is None:
+            raise MessageError("missing-field", "goal", "a label names a goal (or resets, reset: true)")
+
+
+Message = Union[HandSample, GazeSample, GoalSetMsg, Prediction, Belief, Status, ErrorReport, RobotState, RobotEvent,
+                Label]
 MESSAGE_TYPES: dict[str, type] = {
     cls.KIND: cls
-    for cls in (HandSample, GazeSample, GoalSetMsg, Prediction, Belief, Status, ErrorReport, RobotState, RobotEvent)
+    for cls in (HandSample, GazeSample, GoalSetMsg, Prediction, Belief, Status, ErrorReport, RobotState, RobotEvent,
+                Label)
 }
 assert set(MESSAGE_TYPES) == set(MAX_BYTES)
 
@@ -1359,6 +1399,14 @@ def _encode_as(message: Message, cls: type, dtype: str = "f8") -> bytes:
     return encode(message, dtype=dtype)
 
 
+def encode_label(message: Label) -> bytes:
+    return _encode_as(message, Label)
+
+
+def decode_label(data: bytes) -> Label | DecodeError:
+    return _decode(Label, data)
+
+
 DECODERS = {
     "hand": decode_hand,
     "gaze": decode_gaze,
@@ -1369,4 +1417,5 @@ DECODERS = {
     "error": decode_error,
     "robot-state": decode_robot_state,
     "robot-event": decode_robot_event,
+    "label": decode_label,
 }

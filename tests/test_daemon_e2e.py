@@ -503,3 +503,51 @@ def restart_with(workdir, config, endpoint):
     daemon = DaemonProcess(["--config", str(config), "--listen", endpoint], workdir, watchdog_usec=400_000)
     daemon.wait_ready()
     return daemon, endpoint, config
+
+
+def label(client, subject, t, seq, goal=None, reset=False):
+    client.put(keys.label_key(PREFIX, subject), m.encode_label(m.Label(t=float(t), seq=seq, goal=goal, reset=reset)))
+
+
+def test_labels_teach_where_the_hand_stopped_near_no_goal_and_a_reset_forgets(running, model_file, offline):
+    """Reaches that stop between goals teach nothing by themselves; labels name their goals (one
+    during the reach, one after it): the status counts them per subject and the next reach is
+    predicted on the labelled clock, equal to the offline path; a reset label returns the subject
+    to the model as trained."""
+    from intentd.daemon.model.adaptation import TimeScale, reach_lesson
+
+    daemon, client = running
+    model = load_model(model_file)
+    stop = np.array([0.3, 0.125, 0.05])  # 0.19 m from the nearest goal: beyond the 0.15 m stop radius
+    a, b = [reach(stop, t0=3000.0 + 10 * k, duration=1.1, seed=60 + k) for k in range(2)]
+    label(client, "lena", a[0][5], 0, goal="left")  # refused: lena has no reach yet
+    client.send_reach("lena", *a, seq0=0, end=True)
+    assert client.wait(lambda: len(client.of("lena")) >= len(a[0]) - 1), daemon.log()
+    label(client, "lena", a[0][-1] + 1.0, 1, goal="left")  # after the reach: labels it
+    assert client.wait(lambda: (client.status().taught or {}).get("lena") == 1), daemon.log()
+    client.send_reach("lena", b[0][:10], b[1][:10], seq0=1000)
+    assert client.wait(lambda: len([p for p in client.of("lena") if p.seq >= 1000]) >= 10), daemon.log()
+    label(client, "lena", b[0][9], 2, goal="centre")  # during the reach: taught at its end
+    client.send_reach("lena", b[0][10:], b[1][10:], seq0=1010, markers=False, end=True)
+    assert client.wait(lambda: (client.status().taught or {}).get("lena") == 2), daemon.log()
+    # the same lessons offline
+    scale = TimeScale()
+    for (t, p), goal in ((a, 0), (b, 1)):
+        assert reach_lesson(scale, model, t[0], t[-1], p[0], p[-1], GOALS, goal=None) is None  # no stop rule
+        scale.add(reach_lesson(scale, model, t[0], t[-1], p[0], p[-1], GOALS, goal=goal))
+    c = reach(GOALS[2], t0=3100.0, duration=1.1, seed=70)
+    client.send_reach("lena", *c, seq0=2000, end=True)
+    assert client.wait(lambda: len([p for p in client.of("lena") if p.seq >= 2000]) >= len(c[0]) - 1), daemon.log()
+    want = offline(model, scale.warp(c[0], c[0][0]), c[1], GOALS)
+    np.testing.assert_allclose(rows_of(client, "lena", c[0], 2000), want[:-1], rtol=0, atol=1e-9)
+    status = client.status()
+    assert status.errors.get("label-unused", 0) == 1 and status.model["runtime.labels_applied"] >= 2
+    # a reset: the next reach is predicted by the model as trained
+    label(client, "lena", c[0][-1] + 100.0, 3, reset=True)
+    assert client.wait(lambda: "lena" not in (client.status().taught or {})), daemon.log()
+    d = reach(GOALS[1], t0=3200.0, duration=1.1, seed=71)
+    client.send_reach("lena", *d, seq0=3000)
+    assert client.wait(lambda: len([p for p in client.of("lena") if p.seq >= 3000]) >= len(d[0])), daemon.log()
+    got = {p.seq: p for p in client.of("lena")}
+    rows = np.array([got[3000 + i].prob for i in range(len(d[0]))])
+    np.testing.assert_allclose(rows, offline(model, d[0], d[1], GOALS), rtol=0, atol=1e-9)

@@ -312,7 +312,8 @@ def test_key_kinds():
     assert key_kind("p", "p/goals/table") == ("goal_set", None)
     assert key_kind("p", "p/@daemon/d/status") == ("status", None)
     assert key_kind("p", "p/@daemon/d/errors") == ("errors", None)
-    assert key_kind("p", "p/alice/label") == ("other", None)
+    assert key_kind("p", "p/alice/label") == ("label", "alice")
+    assert key_kind("p", "p/alice/elsewhere") == ("other", None)
 
 
 def test_record_refuses_a_bad_prefix_and_replay_a_missing_file(tmp_path, capsys):

@@ -38,11 +38,12 @@ def valid_messages() -> dict[str, object]:
         "status": m.Status(t=1.0, seq=1, daemon="d1", uptime_s=1.0, samples=1, predictions=1, malformed=0,
                            overruns=0, drops=0, gaps=0, out_of_order=0, errors={"bad-type": 1},
                            subjects=("alice",), latency_us={"p50": 1.0, "p99": 2.0, "max": 3.0},
-                           model={"kind": "inverse-lqr", "goals": 3}),
+                           model={"kind": "inverse-lqr", "goals": 3}, taught={"alice": 2}),
         "error": m.ErrorReport(t=1.0, seq=1, reason="bad-type", field="p", key="intentd/a/hand", detail="x", count=1),
         "robot-state": m.RobotState(t=1.0, seq=1, joints=(0.0, 0.5, -0.5), gripper=0.04, holding=True,
                                     phase="deliver", takeover=(0.5, 0.0, 0.9)),
         "robot-event": m.RobotEvent(t=1.0, seq=1, event="plan", goal="a", p=(0.5, 0.0, 0.9), time=1.5),
+        "label": m.Label(t=1.0, seq=1, goal="a"),
     }
 
 

@@ -675,3 +675,21 @@ def test_a_grid_model_is_served_per_sample_and_equals_predict_proba(small_medirl
     want = grid.predict_proba(head, DatasetGoalSet("pair", pair.ids, np.asarray(pair.positions)))[-1]
     assert last.goal_set == "pair"
     np.testing.assert_allclose(last.prob, want, atol=1e-12, rtol=0)
+
+
+def test_labels_the_daemon_cannot_use_are_refused_with_a_reason(model):
+    from intentd.daemon.inbox import LABEL
+
+    def send_label(rt, **fields):
+        rt.handle(InboxItem(LABEL, "intentd/lara/label", m.encode_label(m.Label(t=50.0, seq=0, **fields)),
+                            time.perf_counter()))
+
+    rt, out = runtime(model)
+    send_label(rt, goal="nowhere")  # not a goal of the subject's set
+    send_label(rt, goal="left")  # a goal, but no reach to label
+    assert rt.errors["label-unused"] == 2 and [e.field for e in out.errors[-2:]] == ["goal", "t"]
+    off, out_off = runtime(model, adaptation={"enabled": False})
+    send_label(off, reset=True)
+    assert off.errors["label-unused"] == 1 and off.status().taught is None
+    send_label(rt, reset=True)  # a reset is always usable while adaptation is on
+    assert rt.errors["label-unused"] == 2 and rt.status().model["runtime.adaptation_resets"] == 1

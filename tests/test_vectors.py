@@ -310,7 +310,17 @@ def robot_event_cases():
                             "bad-value", "event")
 
 
+def label_cases():
+    head = {"v": 1, "kind": "label", "t": 31.25, "seq": 4}
+    yield "goal", {**head, "goal": "red", "reset": False}
+    yield "goal-without-reset", ({**head, "goal": "red"}, {**head, "goal": "red", "reset": False})
+    yield "reset", {**head, "reset": True}
+    yield "neither", ({**head}, "missing-field", "goal")
+    yield "reset-with-goal", ({**head, "goal": "red", "reset": True}, "bad-value", "goal")
+
+
 SOURCES = {
+    "label": label_cases,
     "hand": hand_cases, "gaze": gaze_cases, "goals": goals_cases, "prediction": prediction_cases,
     "belief": belief_cases, "status": status_cases, "error": error_cases,
     "robot-state": robot_state_cases, "robot-event": robot_event_cases,

@@ -49,12 +49,12 @@ METADATA_NAME = "intentd"
 CHUNK_SIZE = 256 * 1024
 FLUSH_S = 0.5
 # the kinds a replay republishes: what a session's trackers and scene manager sent the daemon
-INPUT_KINDS = ("hand", "gaze", "goals", "goal_set")
+INPUT_KINDS = ("hand", "gaze", "goals", "goal_set", "label")
 # channel kind -> (schema kind, PROTOCOL.md section)
 _SCHEMAS = {
     "hand": ("hand", "4.1"), "gaze": ("gaze", "4.2"), "goals": ("goals", "4.3"), "goal_set": ("goals", "4.3"),
     "prediction": ("prediction", "4.4"), "status": ("status", "4.6"), "errors": ("error", "4.7"),
-    "robot/state": ("robot-state", "4.8"), "robot/event": ("robot-event", "4.9"),
+    "robot/state": ("robot-state", "4.8"), "robot/event": ("robot-event", "4.9"), "label": ("label", "4.10"),
 }
 
 

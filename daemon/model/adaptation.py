@@ -59,15 +59,35 @@ class TimeScale:
         log_s = self.log_ratio_sum / (self.reaches + self.settings.prior_reaches)
         return math.exp(min(max(log_s, -bound), bound))
 
+    def lesson(self, duration_s: float, expected_s: float) -> float | None:
+        """What one completed reach teaches, ``r = clip(log(D / D_hat), +-log(max_factor))``; None
+        when either time is not a positive finite number."""
+        if not (math.isfinite(duration_s) and math.isfinite(expected_s) and duration_s > 0 and expected_s > 0):
+            return None
+        bound = math.log(self.settings.max_factor)
+        return min(max(math.log(duration_s / expected_s), -bound), bound)
+
     def learn(self, duration_s: float, expected_s: float) -> bool:
         """Teach one completed reach (its duration and the model's expected one); False (and
         nothing learnt) when either is not a positive finite number."""
-        if not (math.isfinite(duration_s) and math.isfinite(expected_s) and duration_s > 0 and expected_s > 0):
+        r = self.lesson(duration_s, expected_s)
+        if r is None:
             return False
-        bound = math.log(self.settings.max_factor)
-        self.log_ratio_sum += min(max(math.log(duration_s / expected_s), -bound), bound)
-        self.reaches += 1
+        self.add(r)
         return True
+
+    def add(self, r: float) -> None:
+        """One reach's lesson ``r`` (from :meth:`lesson`) joins the mean."""
+        self.log_ratio_sum += r
+        self.reaches += 1
+
+    def revise(self, old: float | None, new: float) -> None:
+        """A reach's lesson corrected (a label named another goal than the one it stopped at):
+        ``old`` (None: the reach had taught nothing) is replaced by ``new``."""
+        if old is None:
+            self.add(new)
+        else:
+            self.log_ratio_sum += new - old
 
     def reset(self) -> None:
         """Back to the model as trained (a new person, or an operator's reset)."""
@@ -101,10 +121,22 @@ def teach_reach(scale: TimeScale, model, t0: float, t1: float, start, end, goal_
     """What one completed reach teaches, live (the daemon at reach end) and offline (the prequential
     replay) alike: its duration ``t1 - t0`` against ``model.expected_duration(start, goal)`` for the
     goal the hand stopped at (``stopped_at``); nothing when it stopped near no goal."""
-    k = stopped_at(goal_positions, end, scale.settings.stop_radius_m)
-    if k is None:
+    r = reach_lesson(scale, model, t0, t1, start, end, goal_positions)
+    if r is None:
         return False
-    return scale.learn(float(t1) - float(t0), model.expected_duration(np.asarray(start, dtype=float), goal_positions[k]))
+    scale.add(r)
+    return True
+
+
+def reach_lesson(scale: TimeScale, model, t0: float, t1: float, start, end, goal_positions,
+                 goal: int | None = None) -> float | None:
+    """The lesson of one completed reach (``TimeScale.lesson``) for ``goal`` (an index of
+    ``goal_positions``: a label), else for the goal the hand stopped at; None when it teaches
+    nothing (no goal near the stop, or no duration)."""
+    k = stopped_at(goal_positions, end, scale.settings.stop_radius_m) if goal is None else int(goal)
+    if k is None:
+        return None
+    return scale.lesson(float(t1) - float(t0), model.expected_duration(np.asarray(start, dtype=float), goal_positions[k]))
 
 
 def stopped_at(goals: np.ndarray, position: np.ndarray, radius_m: float) -> int | None:
