@@ -557,10 +557,8 @@ def test_a_grid_model_with_gaze_over_zenoh_equals_predict_proba_with_the_gaze_pr
     """Mitra's system end to end over Zenoh: gaze and hand samples of one subject interleaved in
     time from one session, a MEDIRL model in the daemon; every answer equals the predictor's own
     ``predict_proba`` with the AFD prior (Mitra eq. 1) of the gaze seen so far as its prior (eq. 2)."""
-    import dataclasses
-
-    from intentd.daemon.gaze import GazePrior
     from intentd.protocol.modelfile import write_model_file
+    from tests.test_runtime import encoded, misleading_gaze_stream
 
     dataset, goal_set, grid = small_medirl
     path = workdir / "medirl-gaze.json"
@@ -574,29 +572,15 @@ def test_a_grid_model_with_gaze_over_zenoh_equals_predict_proba_with_the_gaze_pr
         msg = m.GoalSetMsg(t=1.0, seq=0, name="handover", ids=goal_set.ids, positions=goal_set.positions)
         client.put(keys.goals_key(PREFIX, "gwen"), m.encode_goal_set(msg))
         assert client.wait(lambda: client.status().model.get("runtime.goal_set_changes", 0) >= 1), daemon.log()
-        rng = np.random.default_rng(7)
-        episode = dataset.episodes[2]
-        t = episode.t - episode.t[0] + 100.0
-        episode = dataclasses.replace(episode, t=t)
-        target = goal_set.positions[(goal_set.index(episode.goal) + 1) % len(goal_set.ids)]  # a misleading gaze
-        gaze_t = np.arange(t[0] - 0.3, t[-1], 1 / 60)
-        gaze = target + rng.normal(0.0, 0.004, (len(gaze_t), 3))
-        offline = GazePrior(goal_set.positions, stale_after_s=0.5, average_frames=1)
-        priors, g = [], 0
-        for i in range(len(t)):
-            while g < len(gaze_t) and gaze_t[g] <= t[i]:
-                sample = m.GazeSample(t=float(gaze_t[g]), seq=g, valid=True, p=tuple(gaze[g]))
-                client.put(keys.gaze_key(PREFIX, "gwen"), m.encode_gaze(sample))
-                offline.push(float(gaze_t[g]), gaze[g])
-                g += 1
-            client.put(keys.hand_key(PREFIX, "gwen"), m.encode_hand(m.HandSample(
-                t=float(t[i]), seq=i, p=tuple(map(float, episode.hand[i])), reach="start" if i == 0 else None)))
-            priors.append(offline.prior(max(t[i], float(gaze_t[g - 1]))))
-            time.sleep(0.002)  # paced: a stream, not a burst
+        episode, inputs, priors = misleading_gaze_stream(dataset.episodes[2], goal_set)
+        for kind, sample in inputs:
+            client.put(keys.subject_key(PREFIX, "gwen", kind), encoded(kind, sample))
+            time.sleep(0.001)  # paced: a stream, not a burst
+        t = episode.t
         assert client.wait(lambda: len(client.of("gwen")) >= len(t)), daemon.log()
         got = {p.seq: p for p in client.of("gwen") if p.state == "reaching"}
         rows = np.array([got[i].prob for i in range(len(t))])
-        want = grid.predict_proba(episode, goal_set, prior=np.array(priors))
+        want = grid.predict_proba(episode, goal_set, prior=priors)
         np.testing.assert_allclose(rows, want, rtol=0, atol=1e-9)
         assert np.abs(want - grid.predict_proba(episode, goal_set)).max() > 0.05  # the gaze moved it
         status = client.status()

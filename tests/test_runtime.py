@@ -580,11 +580,39 @@ def test_calibration_maps_camera_frame_input_to_the_workspace(model, tmp_path):
     assert not np.allclose(camera, p)
 
 
+def misleading_gaze_stream(episode, goal_set, stale_gaze_s: float = 0.5, seed: int = 7):
+    """An episode's hand samples (sender clock from 100 s) with 60 Hz gaze on another goal
+    interleaved in time: ``(episode, inputs, priors)``, the inputs ``(kind, message)`` in the
+    order to send, and per hand sample the AFD prior (Mitra eq. 1) of the gaze sent before it."""
+    from intentd.daemon.gaze import GazePrior
+
+    rng = np.random.default_rng(seed)
+    t = episode.t - episode.t[0] + 100.0
+    episode = dataclasses.replace(episode, t=t)
+    target = goal_set.positions[(goal_set.index(episode.goal) + 1) % len(goal_set.ids)]
+    gaze_t = np.arange(t[0] - 0.3, t[-1], 1 / 60)
+    gaze = target + rng.normal(0.0, 0.004, (len(gaze_t), 3))
+    offline = GazePrior(goal_set.positions, stale_after_s=stale_gaze_s, average_frames=1)
+    inputs, priors, g = [], [], 0
+    for i in range(len(t)):
+        while g < len(gaze_t) and gaze_t[g] <= t[i]:
+            inputs.append((GAZE, m.GazeSample(t=float(gaze_t[g]), seq=g, valid=True, p=tuple(gaze[g]))))
+            offline.push(float(gaze_t[g]), gaze[g])
+            g += 1
+        inputs.append((HAND, m.HandSample(t=float(t[i]), seq=i, p=tuple(map(float, episode.hand[i])),
+                                          reach="start" if i == 0 else None)))
+        priors.append(offline.prior(max(t[i], float(gaze_t[g - 1]))))
+    return episode, inputs, np.array(priors)
+
+
+def encoded(kind, msg) -> bytes:
+    return m.encode_gaze(msg) if kind == GAZE else m.encode_hand(msg)
+
+
 def test_a_grid_model_with_gaze_equals_predict_proba_with_the_gaze_prior(small_medirl):
     """Gaze and hand samples interleaved in time through the runtime of a MEDIRL model: every
     answer equals ``predict_proba`` with, as its prior, the AFD prior (Mitra eq. 1) of the gaze
     seen so far, fused by Bayes (eq. 2)."""
-    from intentd.daemon.gaze import GazePrior
     from intentd.daemon.model.served import served_model
 
     dataset, goal_set, grid = small_medirl
@@ -593,26 +621,11 @@ def test_a_grid_model_with_gaze_equals_predict_proba_with_the_gaze_prior(small_m
                                                    "positions": goal_set.positions.tolist()}}})
     out = Collect()
     rt = Runtime(cfg, served_model(grid), out)
-    rng = np.random.default_rng(7)
-    episode = dataset.episodes[2]
-    t = episode.t - episode.t[0] + 100.0
-    episode = dataclasses.replace(episode, t=t)
-    target = goal_set.positions[(goal_set.index(episode.goal) + 1) % len(goal_set.ids)]  # a misleading gaze
-    gaze_t = np.arange(t[0] - 0.3, t[-1], 1 / 60)
-    gaze = target + rng.normal(0.0, 0.004, (len(gaze_t), 3))
-    offline = GazePrior(goal_set.positions, stale_after_s=cfg.input.stale_gaze_s, average_frames=1)
-    priors, g = [], 0
-    for i in range(len(t)):
-        while g < len(gaze_t) and gaze_t[g] <= t[i]:
-            sample = m.GazeSample(t=float(gaze_t[g]), seq=g, valid=True, p=tuple(gaze[g]))
-            rt.handle(InboxItem(GAZE, "intentd/g/gaze", m.encode_gaze(sample), time.perf_counter()))
-            offline.push(float(gaze_t[g]), gaze[g])
-            g += 1
-        rt.handle(InboxItem(HAND, "intentd/g/hand", hand(t[i], episode.hand[i], i, "start" if i == 0 else None),
-                            time.perf_counter()))
-        priors.append(offline.prior(max(t[i], float(gaze_t[g - 1]))))
+    episode, inputs, priors = misleading_gaze_stream(dataset.episodes[2], goal_set, cfg.input.stale_gaze_s)
+    for kind, msg in inputs:
+        rt.handle(InboxItem(kind, f"intentd/g/{kind}", encoded(kind, msg), time.perf_counter()))
     got = np.array([p.prob for _, p in out.predictions if p.state == "reaching"])
-    want = grid.predict_proba(episode, goal_set, prior=np.array(priors))
+    want = grid.predict_proba(episode, goal_set, prior=priors)
     np.testing.assert_allclose(got, want, atol=1e-12, rtol=0)
     assert np.abs(want - grid.predict_proba(episode, goal_set)).max() > 0.05  # the gaze moved it
     assert rt.errors.get("internal-error", 0) == 0
