@@ -89,7 +89,8 @@ class Answerer:
     def _forecast(self, subject: Subject, prob: np.ndarray) -> m.Forecast | None:
         steps = self.cfg.posterior.forecast_steps
         fc = subject.posterior.forecast(steps=steps, with_cov=self.cfg.posterior.forecast_covariance, weights=prob)
-        cov = None if fc.cov is None else 0.5 * (fc.cov + np.swapaxes(fc.cov, -1, -2))
+        cov = self.model.forecast_spread(subject.posterior, fc)  # calibrated when the model carries one
+        cov = None if cov is None else 0.5 * (cov + np.swapaxes(cov, -1, -2))
         message = self._forecast_message(fc.means, fc.mixture, cov)
         subject.answer.forecast_cache = (subject.posterior.steps, fc.means, cov, message)
         return message

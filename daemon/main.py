@@ -50,6 +50,7 @@ FLAG_KEYS = {
     "connect": "zenoh.connect",
     "zenoh_config": "zenoh.config_file",
     "intent_switch_hazard": "posterior.intent_switch_hazard",
+    "forecast_covariance": "posterior.forecast_covariance",
 }
 RESTART_ONLY = ("prefix", "id", "queue_capacity", "receive")
 
@@ -72,6 +73,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "hand them to the loop thread (queue)")
     parser.add_argument("--intent-switch-hazard", type=float, metavar="H",
                         help="per-step goal-switch probability (0 = off)")
+    parser.add_argument("--forecast-covariance", action="store_const", const=True, default=None,
+                        help="serve each forecast's covariance (calibrated when the model carries a spread "
+                             "calibration; posterior.forecast_covariance)")
     parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
     parser.add_argument("--mode", choices=("peer", "client"), help="Zenoh session mode")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",

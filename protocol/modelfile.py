@@ -18,6 +18,8 @@ Kind ``inverse-lqr`` (the continuous model of docs "Inverse LQR goal prediction"
 | `prior`     | object: goal prior settings (Gaurav eq. 17, Mitra eq. 1)                       |
 | `smoothing` | object: hand-position smoothing before differencing                            |
 | `training`  | object: objective, dataset name and hash, steps, final losses, seed            |
+| `evidence`  | object (optional): evidence temperature and the horizon tail                   |
+| `forecast_spread` | object (optional): the forecast covariance's calibration (`daemon/model/spread.py`) |
 
 Reading validates what makes the soft policy a distribution (docs, "Costs and the soft policy"):
 M and Mf symmetric to 1e-9 relative, M positive semi-definite with its action block

@@ -67,6 +67,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state-rate", type=float, default=30.0, help="robot/state rate in Hz (default: %(default)s)")
     parser.add_argument("--threshold", type=float, default=0.8,
                         help="MAP probability that starts the approach (default: %(default)s)")
+    parser.add_argument("--rule", choices=("mean", "spread"), default="mean",
+                        help="takeover rule: the MAP goal's mean path once P(MAP) >= --threshold, or the "
+                             "spread of the served forecast (needs the daemon's --forecast-covariance; "
+                             "sim_bridge/handover.py) (default: %(default)s)")
+    parser.add_argument("--confidence", type=float, default=0.8,
+                        help="rule spread: probability the capture ball must cover the hand (default: %(default)s)")
     parser.add_argument("--margin", type=float, default=0.15,
                         help="seconds the robot should wait at the takeover point (default: %(default)s)")
     parser.add_argument("--capture-radius", type=float, default=0.05,
@@ -96,7 +102,8 @@ def to_handover_prediction(message: msgs.Prediction) -> HandoverPrediction | Non
     if fc is None:
         return None
     return HandoverPrediction(t=message.t, goal_ids=tuple(message.ids), probabilities=np.asarray(message.prob),
-                              means=np.asarray(fc.mean), dt=fc.dt, mixture=np.asarray(fc.mixture))
+                              means=np.asarray(fc.mean), dt=fc.dt, mixture=np.asarray(fc.mixture),
+                              cov=None if fc.cov is None else np.asarray(fc.cov))
 
 
 class RobotBridge:
@@ -112,7 +119,8 @@ class RobotBridge:
         self.pending_goals: tuple | None = None  # auto: the goal set waiting for a hand sample
         self.robot = robot
         self.shadow_robot = None
-        self.config = HandoverConfig(threshold=args.threshold, margin=args.margin, capture_radius=args.capture_radius)
+        self.config = HandoverConfig(threshold=args.threshold, margin=args.margin, capture_radius=args.capture_radius,
+                                     rule=args.rule, confidence=args.confidence)
         self.behaviour: HandoverBehaviour | None = None
         if robot is None and not self.placed_auto:
             self._load_robots(base)

@@ -1,6 +1,8 @@
 """``intentd sim robot`` in its own process, driven over a real Zenoh unix-socket link."""
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import subprocess
 import sys
@@ -53,7 +55,28 @@ def test_prediction_adapter() -> None:
     view = to_handover_prediction(prediction(10, 2))
     assert view.goal_ids == IDS and view.map_goal == "red"
     np.testing.assert_allclose(view.forecast_times()[:2], [T0 + 10 * DT, T0 + 11 * DT])
-    assert view.means.shape == (4, STEPS, 3)
+    assert view.means.shape == (4, STEPS, 3) and view.cov is None
+    # a served covariance reaches the spread rule
+    msg = prediction(10, 2)
+    cov = np.broadcast_to(np.eye(3) * 4e-4, (4, STEPS, 3, 3))
+    with_cov = dataclasses.replace(msg, forecast=dataclasses.replace(msg.forecast, cov=cov))
+    np.testing.assert_array_equal(to_handover_prediction(with_cov).cov, cov)
+
+
+def test_the_bridge_takes_its_takeover_rule_from_the_command_line() -> None:
+    import argparse
+
+    import zenoh
+
+    from intentd.sim_bridge.bridge import RobotBridge, add_arguments
+    from intentd.sim_bridge.session import session_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    with zenoh.open(session_config([], [])) as session:
+        bridge = RobotBridge(session, parser.parse_args(["--robot", "light", "--rule", "spread", "--confidence", "0.9"]))
+        assert bridge.config.rule == "spread" and bridge.config.confidence == 0.9
+        assert RobotBridge(session, parser.parse_args(["--robot", "light"])).config.rule == "mean"
 
 
 def wait_for(condition, timeout: float, what: str) -> None:

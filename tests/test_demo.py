@@ -284,3 +284,17 @@ def test_demo_records_the_session_as_mcap(live_run, dataset) -> None:
 def test_demo_recording_replays_to_the_same_predictions(live_run, replay_through_fresh_daemon) -> None:
     _, _, _, path = live_run
     assert replay_through_fresh_daemon(path.with_suffix(".mcap")) > 0
+
+
+def test_the_live_robot_can_plan_on_the_served_spread(tmp_path, dataset) -> None:
+    """``--takeover-rule spread``: the daemon serves its forecast covariances and the live robot
+    takes over where its capture ball covers the predicted hand with the configured confidence."""
+    write_dataset(dataset, tmp_path / "data")
+    proc = subprocess.run(
+        DEMO + ["--data", str(tmp_path / "data"), "--episodes", "2", "--gap", "2.0", "--no-baseline",
+                "--takeover-rule", "spread", "--rrd", str(tmp_path / "demo.rrd"), "--json", str(tmp_path / "demo.json")],
+        capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((tmp_path / "demo.json").read_text())["summary"]
+    assert summary["takeover_rule"] == "spread" and "live takeover rule: spread" in proc.stdout
+    assert summary["handover"]["success_rate"] > 0  # the robot met the hand on the spread rule

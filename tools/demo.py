@@ -417,7 +417,8 @@ def format_summary(s: dict) -> str:
         f"episodes replayed             {s['episodes']}",
         f"accuracy at 50% of the reach  {num(100 * s['accuracy_at_50'], '{:.1f}', ' %')}"
         f"  ({s['predictions']} predictions, {s['forecasts']} with a forecast)",
-        f"handover success rate         {num(100 * h['success_rate'], '{:.1f}', ' %')}  ({h['misses']} missed)",
+        f"handover success rate         {num(100 * h['success_rate'], '{:.1f}', ' %')}  ({h['misses']} missed; "
+        f"live takeover rule: {s.get('takeover_rule', 'mean')})",
         f"median takeover time          {num(h['median_takeover_s'], unit=' s')}  (reach onset to handover)",
         f"correct-delivery rate         {num(100 * h['correct_delivery_rate'], '{:.1f}', ' %')}",
     ]
@@ -480,6 +481,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replay data that does not look like the workspace frame (metres, +z up) anyway")
     add_robot_arguments(parser, base="auto")
     parser.add_argument("--no-baseline", action="store_true", help="skip the simulated waiting baseline")
+    parser.add_argument("--takeover-rule", choices=("mean", "spread"), default="mean",
+                        help="the live robot's takeover rule: the MAP goal's mean path (default), or the spread "
+                             "of the daemon's forecast (the daemon then serves its covariances, calibrated "
+                             "when the model carries a spread calibration)")
     parser.add_argument("--budget-ms", type=float, default=None,
                         help="the daemon's per-sample budget (default: its configuration's)")
     parser.add_argument("--transport", choices=("unix", "tcp"), default="unix",
@@ -597,8 +602,9 @@ def _query_status(session: zenoh.Session, prefix: str, timeout: float = 2.0) -> 
 def child_commands(args: argparse.Namespace, prefix: str, ends: dict[str, str], data_dir: Path, count: int,
                    config: HandoverConfig, base=None) -> dict[str, list[str]]:
     """The daemon's, robot's and human's command lines: the full loopback mesh, one prefix."""
+    rule = args.takeover_rule
     daemon = cli("run", "--prefix", prefix, "--daemon-id", DAEMON_ID, "--listen", ends["daemon"],
-                 "--connect", ends["view"])
+                 "--connect", ends["view"], *(["--forecast-covariance"] if rule == "spread" else []))
     if args.model:
         daemon += ["--model", args.model]
     if args.budget_ms is not None:
@@ -607,6 +613,7 @@ def child_commands(args: argparse.Namespace, prefix: str, ends: dict[str, str], 
                 "--connect", ends["view"], "--connect", ends["daemon"], "--rate", str(ROBOT_RATE_HZ),
                 "--threshold", str(config.threshold), "--margin", str(config.margin),
                 "--capture-radius", str(config.capture_radius), "--robot", getattr(args, "robot", "panda"),
+                "--rule", rule, "--confidence", str(config.confidence),
                 *([] if base is None else [f"--robot-base={base.text()}"]))  # "=": a negative x is not an option
     human = cli("sim", "human", "--data", str(data_dir), "--episodes", args.split, "--limit", str(count),
                 "--speed", str(args.speed), "--gap", str(args.gap), "--subject", SUBJECT, "--prefix", prefix,
@@ -762,7 +769,7 @@ def run(args: argparse.Namespace) -> int:
             _progress(_episode_line(i, row))
         summary = summarise(rows, got, status, with_baseline=simulated is not None)
         summary.update(budget_ms=args.budget_ms if args.budget_ms is not None else DaemonSettings().budget_ms,
-                       robot=args.robot, robot_base=base.text())
+                       robot=args.robot, robot_base=base.text(), takeover_rule=args.takeover_rule)
         if summary.get("takeover_rules") is not None:
             summary["takeover_rules"].update(threshold=config.threshold, confidence=config.confidence,
                                              calibration=calibration)

@@ -71,6 +71,7 @@ from scipy.special import logsumexp
 from scipy.stats import chi2
 
 from intentd.daemon.estimation import Smoothing, track_episode
+from intentd.daemon.model.spread import COVARIANCE_FLOOR_M, SpreadCalibration, calibrated, reach_progress
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools import metrics
 
@@ -78,7 +79,7 @@ HORIZONS_S = (0.25, 0.5, 1.0)
 FORECAST_FRACTIONS = (0.2, 0.4, 0.6, 0.8)
 COVERAGE_LEVELS = (0.5, 0.9)
 #: Floor added to every model covariance before scaling (m): a zero covariance is no density.
-COVARIANCE_FLOOR_M = 1e-3
+
 #: Monte Carlo draws per (query, step) for the mixture's highest-density region.
 HPD_SAMPLES = 400
 HPD_SEED = 20190507
@@ -140,14 +141,6 @@ class Prediction:
     means: np.ndarray
     cov: np.ndarray
     progress: float = math.nan
-
-
-def reach_progress(states_seen: int, steps_to_go: np.ndarray, weights: np.ndarray) -> float:
-    """``n / (n + k)``: the share of the reach done by the MAP goal's most probable horizon
-    hypothesis (n grid steps seen, k to go); NaN without hypotheses (stationary policy)."""
-    k = int(np.asarray(steps_to_go)[int(np.argmax(weights))])
-    n = max(int(states_seen) - 1, 0)
-    return math.nan if k < 0 else n / max(n + k, 1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -294,67 +287,24 @@ def hpd_level(y: np.ndarray, weights: np.ndarray, means: np.ndarray, cov: np.nda
     return np.mean(logpdf(draws) > logpdf(y[None])[0][None], axis=0)
 
 
-@dataclass(frozen=True)
-class SpreadCalibration:
-    """``Sigma_gj <- s_{b,j}^2 (Sigma_gj + eps^2 I)``: a scale per look-ahead step j and per bin b
-    of the model's reach progress (:func:`reach_progress`, known live), bins at the calibration
-    set's quartiles. Early in a reach the mean path is worst and the raw spread narrowest, late the
-    reverse; one scale per step alone over-covers late and under-covers early. Within a bin the
-    per-step scales are fitted by likelihood (:func:`fit_spread_scale`). (A further factor aimed
-    at 90% coverage of the MAP ellipsoid, or of the nearest likely goal's, was tried on the
-    synthetic handover set and made coverage worse at some fractions: not kept.)
-
-    ``edges`` (B + 1,) progress bin edges (outer ones infinite), ``scale`` (B, J)."""
-
-    edges: np.ndarray
-    scale: np.ndarray
-
-    def bin(self, progress: float) -> int:
-        if not math.isfinite(progress):
-            return len(self.scale) // 2
-        return int(np.clip(np.searchsorted(self.edges, progress, side="right") - 1, 0, len(self.scale) - 1))
-
-    def apply(self, cov: np.ndarray, progress: float) -> np.ndarray:
-        """Calibrated covariances of steps 1..J (G, J, 3, 3)."""
-        return calibrated(cov, self.scale[self.bin(progress)][: cov.shape[1]])
-
-    def for_forecast(self, cov: np.ndarray, progress: float) -> np.ndarray:
-        """The same for a served forecast (G, S, 3, 3) whose row 0 is the current position: row
-        j >= 1 takes step j's scale (row 0 the first's; steps past the fitted ones the last's)."""
-        scale = self.scale[self.bin(progress)]
-        return calibrated(cov, scale[np.clip(np.arange(cov.shape[1]) - 1, 0, len(scale) - 1)])
-
-    def for_posterior(self, posterior, forecast) -> np.ndarray:
-        """The handover's ``spread``: a served forecast's calibrated covariances, binned by the
-        progress of the posterior that made it."""
-        progress = reach_progress(posterior.steps, forecast.steps_to_go, posterior.probabilities)
-        return self.for_forecast(forecast.cov, progress)
-
-    def to_dict(self) -> dict:
-        return {"progress_edges": [float(e) if math.isfinite(e) else None for e in self.edges],
-                "scale": self.scale.tolist()}
-
-    @classmethod
-    def fit(cls, queries: list[Query], predictions: list[Prediction], steps: int, bins: int = 4) -> "SpreadCalibration":
-        progress = np.array([p.progress for p in predictions])
-        finite = progress[np.isfinite(progress)]
-        if finite.size < 4 * bins or bins < 2:
-            edges = np.array([-np.inf, np.inf])
-        else:
-            edges = np.concatenate([[-np.inf], np.unique(np.quantile(finite, np.arange(1, bins) / bins)), [np.inf]])
-        draft = cls(edges, np.ones((len(edges) - 1, steps)))
-        which = np.array([draft.bin(p) for p in progress])
-        scale = []
-        for b in range(len(edges) - 1):
-            qs = [q for q, w in zip(queries, which) if w == b]
-            ps = [p for p, w in zip(predictions, which) if w == b]
-            scale.append(fit_spread_scale(qs, ps, steps))
-        return cls(edges, np.stack(scale))
-
-
-def calibrated(cov: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """``s_j^2 (C + eps^2 I)`` per step (module docstring); cov (G, J, 3, 3), scale (J,)."""
-    return (scale ** 2)[None, :, None, None] * (cov + COVARIANCE_FLOOR_M ** 2 * np.eye(3))
+def fit_spread_calibration(queries: list[Query], predictions: list[Prediction], steps: int,
+                           bins: int = 4) -> SpreadCalibration:
+    """A :class:`SpreadCalibration` fitted on ``queries``: bin edges at the quartiles of their
+    reach progress, per-step scales per bin by likelihood (:func:`fit_spread_scale`)."""
+    progress = np.array([p.progress for p in predictions])
+    finite = progress[np.isfinite(progress)]
+    if finite.size < 4 * bins or bins < 2:
+        edges = np.array([-np.inf, np.inf])
+    else:
+        edges = np.concatenate([[-np.inf], np.unique(np.quantile(finite, np.arange(1, bins) / bins)), [np.inf]])
+    draft = SpreadCalibration(edges, np.ones((len(edges) - 1, steps)))
+    which = np.array([draft.bin(p) for p in progress])
+    scale = []
+    for b in range(len(edges) - 1):
+        qs = [q for q, w in zip(queries, which) if w == b]
+        ps = [p for p, w in zip(predictions, which) if w == b]
+        scale.append(fit_spread_scale(qs, ps, steps))
+    return SpreadCalibration(edges, np.stack(scale))
 
 
 def fit_spread_scale(queries: list[Query], predictions: list[Prediction], steps: int) -> np.ndarray:
@@ -400,7 +350,7 @@ def fit_model_spread(predictor, dataset: Dataset, episodes: list[Episode], fract
         raise ValueError(f"{getattr(predictor, 'kind', predictor)!r} makes no forecast")
     steps = max(horizon_steps(float(model.dt)))
     queries = make_queries(dataset, episodes, fractions, float(model.dt), model.smoothing, steps)
-    return SpreadCalibration.fit(queries, [model_prediction(predictor, q, steps) for q in queries], steps)
+    return fit_spread_calibration(queries, [model_prediction(predictor, q, steps) for q in queries], steps)
 
 
 def _maha_logdet(y: np.ndarray, means: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -585,7 +535,7 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
         else:
             cq, tq = calib_q, test_q
         log(f"eval: {name}: forecast on {len(cq)} calibration and {len(tq)} test cuts")
-        calibration = SpreadCalibration.fit(cq, [model_prediction(predictor, q, steps) for q in cq], steps)
+        calibration = fit_spread_calibration(cq, [model_prediction(predictor, q, steps) for q in cq], steps)
         rec = record(tq, [model_prediction(predictor, q, steps) for q in tq], calibration, float(model.dt))
         summary = summarise(rec, len(fractions), float(model.dt))
         summary["spread_calibration"] = calibration.to_dict()

@@ -375,6 +375,25 @@ def split_for_training(dataset: Dataset, validate: str = "split") -> tuple[list[
     return train, valid
 
 
+def with_forecast_spread(model: InverseLQRPredictor, dataset: Dataset, train_eps: list[Episode],
+                         valid_eps: list[Episode], progress: bool = True) -> InverseLQRPredictor:
+    """The model with its forecast covariance calibrated (``daemon.model.spread``): per look-ahead
+    step and reach-progress bin, fitted by likelihood on the validation episodes -- a held-out
+    person when there is one -- so that the daemon serves a spread that means what it says."""
+    from intentd.tools.forecast_eval import fit_model_spread
+
+    t0 = time.perf_counter()
+    spread = fit_model_spread(model, dataset, valid_eps)
+    new_people = {e.subject for e in valid_eps} - {e.subject for e in train_eps}
+    training = {**model.training, "forecast_spread": {
+        "how": "fitted on held-out people" if new_people else "fitted on the validation split",
+        "validation_subjects": sorted(new_people), "episodes": len(valid_eps),
+        "seconds": round(time.perf_counter() - t0, 2)}}
+    _log(progress, f"forecast spread calibrated on {len(valid_eps)} validation episodes in "
+         f"{time.perf_counter() - t0:.1f} s")
+    return replace(model, spread=spread, training=training)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="v1 dataset directory")
     parser.add_argument("--out", required=True, help="model file to write (JSON)")
@@ -410,6 +429,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--prior", choices=("uniform", "distance"), default="uniform")
     lqr.add_argument("--floor", type=float, default=0.0, help="uniform share mixed into every posterior")
     lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
+    lqr.add_argument("--no-forecast-spread", action="store_true",
+                     help="serve the forecast's own covariance, uncalibrated (default: calibrated on the "
+                          "validation episodes, daemon/model/spread.py)")
     lqr.add_argument("--quiet", action="store_true", help="no progress output")
     try:
         from intentd.tools.train_grid import add_grid_arguments
@@ -446,6 +468,8 @@ def run(args: argparse.Namespace) -> int:
                         speed_range=args.speed_range, tail=args.tail, temperature=args.temperature,
                         progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
+    if not args.no_forecast_spread:
+        model = with_forecast_spread(model, dataset, train_eps, valid_eps, progress=not args.quiet)
     write_model_file(args.out, model.to_dict())
     print(json.dumps({"out": args.out, **model.training["final_losses"], "seconds": model.training["seconds"]}))
     return 0

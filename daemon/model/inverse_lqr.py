@@ -14,6 +14,7 @@ import numpy as np
 from intentd.daemon.estimation import HandTrack, Smoothing, track_episode
 from intentd.daemon.model.lqr import InverseLQR, dynamics
 from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, Prior
+from intentd.daemon.model.spread import SpreadCalibration
 from intentd.protocol.dataset import Episode, GoalSet
 
 KIND = "inverse-lqr"
@@ -30,6 +31,7 @@ class InverseLQRPredictor:
     training: dict = field(default_factory=dict)
     kind: str = KIND
     evidence: Evidence = Evidence()
+    spread: SpreadCalibration | None = None  # the forecast covariance's calibration, when fitted
 
     @property
     def dt(self) -> float:
@@ -92,6 +94,7 @@ class InverseLQRPredictor:
             "smoothing": self.smoothing.to_dict(),
             "evidence": self.evidence.to_dict(),
             "training": self.training,
+            **({} if self.spread is None else {"forecast_spread": self.spread.to_dict()}),
         }
 
     @classmethod
@@ -110,4 +113,5 @@ class InverseLQRPredictor:
         lqr = InverseLQR(np.asarray(d["M"], dtype=float), np.asarray(d["Mf"], dtype=float), dt, k_max=k_max)
         return cls(lqr=lqr, horizon=horizon, prior=Prior.from_dict(d.get("prior", {})),
                    smoothing=Smoothing.from_dict(d.get("smoothing")), training=dict(d.get("training", {})),
-                   evidence=Evidence.from_dict(d.get("evidence")))
+                   evidence=Evidence.from_dict(d.get("evidence")),
+                   spread=SpreadCalibration.from_dict(d["forecast_spread"]) if d.get("forecast_spread") is not None else None)

@@ -117,6 +117,11 @@ class ServedModel(ABC):
         reference); only called when :attr:`adapts`."""
         raise NotImplementedError(f"{self.kind} models do not adapt a time scale")
 
+    def forecast_spread(self, posterior: ServedPosterior, forecast: Forecast) -> np.ndarray | None:
+        """The covariances (G, S, 3, 3) to serve with ``forecast`` (made by ``posterior``): the
+        model's own unless it carries a calibration; None when the forecast has none."""
+        return forecast.cov
+
 
 class ServedInverseLQR(ServedModel):
     """An :class:`~.inverse_lqr.InverseLQRPredictor` served: the soft-LQR posterior (Gaurav eq.
@@ -155,6 +160,14 @@ class ServedInverseLQR(ServedModel):
 
     def expected_duration(self, start: np.ndarray, goal: np.ndarray) -> float:
         return self.predictor.expected_duration(start, goal)
+
+    def forecast_spread(self, posterior, forecast: Forecast) -> np.ndarray | None:
+        """Calibrated by the model's ``forecast_spread`` when it has one (``daemon.model.spread``),
+        binned by the reach progress of the posterior that made the forecast."""
+        spread = self.predictor.spread
+        if forecast.cov is None or spread is None:
+            return forecast.cov
+        return spread.for_posterior(posterior, forecast)
 
 
 def served_model(model, *, forecast_step_s: float | None = None) -> ServedModel:
