@@ -69,8 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also publish every subject's prediction at every tick")
     parser.add_argument("--status-period-s", type=float, help="status put period in seconds")
     parser.add_argument("--receive", choices=("direct", "queue"),
-                        help="handle samples on the Zenoh thread when free (direct, default) or always "
-                             "hand them to the loop thread (queue)")
+                        help="hand every input to the loop thread (queue, the default) or handle it on the "
+                             "Zenoh thread when the daemon is free (direct; daemon.receive)")
     parser.add_argument("--intent-switch-hazard", type=float, metavar="H",
                         help="per-step goal-switch probability (0 = off)")
     parser.add_argument("--forecast-covariance", action="store_const", const=True, default=None,
