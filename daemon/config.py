@@ -44,9 +44,14 @@ __all__ = [
     "parse_config",
     "apply_overrides",
     "zenoh_config_json5",
+    "listen_endpoints",
 ]
 
 MODES = ("peer", "client")
+# where a peer listens when [zenoh] listen is empty; a client listens nowhere unless told to: it
+# reaches everyone through its router, and a fixed port would collide with the router's or a
+# second daemon's on the same host
+PEER_DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
@@ -85,7 +90,8 @@ class DaemonSettings:
 @dataclass(frozen=True)
 class ZenohSettings:
     mode: str = "peer"
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    # empty: the mode's own default (PEER_DEFAULT_LISTEN for a peer, nothing for a client)
+    listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
     shared_memory: bool = False
@@ -402,7 +408,7 @@ def endpoints_text(settings: "ZenohSettings", environ: Mapping[str, str] | None 
                                  for k in ("mode", "listen/endpoints", "connect/endpoints"))
         origin = f" (from {path})"
     else:
-        mode, listen, connect, origin = settings.mode, list(settings.listen), list(settings.connect), ""
+        mode, listen, connect, origin = settings.mode, list(listen_endpoints(settings)), list(settings.connect), ""
     return (f"{mode or 'peer'}, listening on {', '.join(listen or []) or 'nothing'}, "
             f"connecting to {', '.join(connect or []) or 'nothing'}{origin}")
 
@@ -457,11 +463,19 @@ def apply_overrides(cfg: Config, overrides: Mapping[str, Any]) -> Config:
     return out
 
 
+def listen_endpoints(settings: ZenohSettings) -> tuple[str, ...]:
+    """The endpoints the session listens on: ``listen``, else the mode's default (a peer
+    ``PEER_DEFAULT_LISTEN``, a client none)."""
+    if settings.listen:
+        return settings.listen
+    return PEER_DEFAULT_LISTEN if settings.mode == "peer" else ()
+
+
 def zenoh_config_json5(settings: ZenohSettings) -> str:
     """The Zenoh session configuration of ``[zenoh]`` as JSON5 (JSON is JSON5)."""
     return json.dumps({
         "mode": settings.mode,
-        "listen": {"endpoints": list(settings.listen)},
+        "listen": {"endpoints": list(listen_endpoints(settings))},
         "connect": {"endpoints": list(settings.connect)},
         "scouting": {"multicast": {"enabled": settings.multicast_scouting}},
         "transport": {"shared_memory": {"enabled": settings.shared_memory}},

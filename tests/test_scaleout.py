@@ -1,0 +1,130 @@
+"""Scale-out over Zenoh, every node its own process: a router (zenoh-python in router mode on a
+loopback TCP port), daemons in client mode, publishers and a subscriber connected to the router.
+
+Router deployment: a client-mode daemon listens nowhere, so several share a host. Static sharding:
+daemons serving disjoint subject chunks each answer their own subjects only.
+"""
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from intentd.protocol import keys
+from intentd.protocol import messages as m
+from intentd.tools.bench_zenoh import DaemonProcess, client_config, short_tempdir, write_random_model
+from intentd.tools.router import RouterProcess, free_tcp_endpoint
+
+PREFIX = "scale"
+GOALS = np.array([[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]])
+
+
+@pytest.fixture(scope="module")
+def workdir():
+    path = short_tempdir("intentd-scale-")
+    yield path
+    shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def model_file(workdir):
+    return write_random_model(workdir / "model.json", dt=1 / 60)
+
+
+@pytest.fixture(scope="module")
+def router(workdir):
+    r = RouterProcess(workdir, free_tcp_endpoint())
+    yield r
+    r.stop()
+
+
+def write_config(workdir: Path, model_file: Path, name: str, extra: str = "") -> Path:
+    """A client-mode daemon configuration without any listen endpoint (the router's is added by flag)."""
+    path = workdir / f"{name}.toml"
+    path.write_text(f'[daemon]\nmodel = "{model_file}"\nid = "{name}"\nprefix = "{PREFIX}"\nstatus_period_s = 0.2\n'
+                    f"{extra}"
+                    '[goal_sets.table]\nids = ["left", "centre", "right"]\n'
+                    "positions = [[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]]\n")
+    return path
+
+
+def start_client_daemon(workdir, model_file, router, name: str, extra: str = "") -> DaemonProcess:
+    config = write_config(workdir, model_file, name, extra)
+    daemon = DaemonProcess(["--config", str(config), "--mode", "client", "--connect", router.endpoint], workdir,
+                           watchdog_usec=None)
+    daemon.wait_ready()
+    return daemon
+
+
+class Answers:
+    """A subscriber session on the router: every prediction received, as (arrival, subject, seq, state)."""
+
+    def __init__(self, endpoint: str):
+        self.session = zenoh.open(client_config([endpoint], mode="client"))
+        self.lock = threading.Lock()
+        self.rows: list[tuple[float, str, int, str]] = []
+
+        def on_prediction(sample):
+            obj = msgpack.unpackb(sample.payload.to_bytes())
+            with self.lock:
+                self.rows.append((time.monotonic(), obj["subject"], obj["seq"], obj["state"]))
+
+        self.sub = self.session.declare_subscriber(keys.prediction_selector(PREFIX), on_prediction)
+
+    def subjects(self) -> set[str]:
+        with self.lock:
+            return {r[1] for r in self.rows}
+
+    def of(self, subject: str) -> list[tuple[float, str, int, str]]:
+        with self.lock:
+            return [r for r in self.rows if r[1] == subject]
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def send_samples(session, subject: str, n: int, t0: float, rate: float = 60.0) -> None:
+    """``n`` hand samples of a reach to the centre goal (plain puts: the publisher declares nothing)."""
+    start = np.array([0.1, 0.0, 0.2])
+    for i in range(n):
+        s = min(1.0, i / max(1, n - 1))
+        p = start + (GOALS[1] - start) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+        sample = m.HandSample(t=t0 + i / rate, seq=i, p=tuple(map(float, p)), reach="start" if i == 0 else None)
+        session.put(keys.hand_key(PREFIX, subject), m.encode_hand(sample))
+        time.sleep(1 / rate)
+
+
+def wait_for(predicate, timeout: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def test_client_mode_daemons_listen_nowhere_and_share_a_host_behind_a_router(workdir, model_file, router):
+    # two client-mode daemons with the default [zenoh] listen: neither binds a port (the old default
+    # endpoint would have refused the second one with "Address already in use")
+    first = start_client_daemon(workdir, model_file, router, "client-a", '[zenoh]\nlisten = []\n')
+    second = start_client_daemon(workdir, model_file, router, "client-b")
+    answers = Answers(router.endpoint)
+    try:
+        for daemon in (first, second):
+            assert f"client, listening on nothing, connecting to {router.endpoint}" in daemon.log()
+        with zenoh.open(client_config([router.endpoint], mode="client")) as publisher:
+            # both daemons answer (same prefix, every subject): each sample is answered twice
+            assert wait_for(lambda: len(list(publisher.liveliness().get(keys.alive_selector(PREFIX), timeout=2))) == 2)
+            send_samples(publisher, "hana", 30, t0=100.0)
+            assert wait_for(lambda: len(answers.of("hana")) >= 60), (len(answers.of("hana")), first.log())
+        seqs = [r[2] for r in answers.of("hana")]
+        assert all(seqs.count(s) == 2 for s in range(30))
+    finally:
+        answers.close()
+        assert first.stop() == 0 and second.stop() == 0
