@@ -85,6 +85,10 @@ class DaemonSettings:
     max_subjects: int = 256
     latency_window: int = 4096
     log_level: str = "info"
+    # the subjects this daemon serves: one key-expression chunk ("*", "cell-a-$*", a name)
+    subjects: str = "*"
+    # the group this daemon shares its subjects with ("" = none): see intentd.daemon.sharding
+    group: str = ""
 
 
 @dataclass(frozen=True)
@@ -172,6 +176,9 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "daemon.log_level": (lambda v: v in LOG_LEVELS, f"one of {', '.join(LOG_LEVELS)}"),
     "daemon.id": (lambda v: _is_chunk(v), "one key chunk: no * $ ? # /, whitespace or leading @"),
     "daemon.prefix": (lambda v: _is_prefix(v), "key chunks separated by /, none with * $ ? #, whitespace or leading @"),
+    "daemon.subjects": (lambda v: keys.subjects_chunk_problem(v) is None,
+                        "one key-expression chunk: '*', a subject name, or a name with $* wildcards ('cell-a-$*')"),
+    "daemon.group": (lambda v: v == "" or _is_chunk(v), "empty, or one key chunk: no * $ ? # /, whitespace or leading @"),
     "zenoh.mode": (lambda v: v in MODES, "'peer' or 'client'"),
     "input.max_abs_coordinate": (_positive, "a positive number of metres"),
     "input.clock_jump_s": (_positive, "a positive number of seconds"),

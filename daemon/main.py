@@ -13,7 +13,7 @@ be opened in peer mode. In client mode a router that is not up yet is waited for
 
 Signals: SIGTERM and SIGINT stop the loop at once (the session is closed on the way out); SIGHUP
 reloads the configuration file and the model -- built on a thread of its own, adopted by the loop
--- keeping the running ones if the new ones are invalid or cannot be loaded at all. Keys that shape the session (``daemon.prefix``, ``daemon.id``, ``daemon.queue_capacity``,
+-- keeping the running ones if the new ones are invalid or cannot be loaded at all. Keys that shape the session (``daemon.prefix``, ``daemon.id``, ``daemon.queue_capacity``, ``daemon.subjects``, ``daemon.group``,
 ``[zenoh]``) need a restart and are kept at their running values on reload.
 
 Under systemd (``Type=notify``): ``READY=1`` once subscribed, ``WATCHDOG=1`` from the loop at half
@@ -49,8 +49,10 @@ FLAG_KEYS = {
     "connect": "zenoh.connect",
     "zenoh_config": "zenoh.config_file",
     "intent_switch_hazard": "posterior.intent_switch_hazard",
+    "subjects": "daemon.subjects",
+    "group": "daemon.group",
 }
-RESTART_ONLY = ("prefix", "id", "queue_capacity")
+RESTART_ONLY = ("prefix", "id", "queue_capacity", "subjects", "group")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,6 +71,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--intent-switch-hazard", type=float, metavar="H",
                         help="per-step goal-switch probability (0 = off)")
     parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    parser.add_argument("--subjects", metavar="CHUNK",
+                        help="the subjects served, one key-expression chunk such as 'cell-a-$*' (daemon.subjects)")
+    parser.add_argument("--group", metavar="NAME",
+                        help="share the subjects with the other daemons of this group (daemon.group)")
     parser.add_argument("--mode", choices=("peer", "client"), help="Zenoh session mode")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
                         help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the file's)")
@@ -185,6 +191,8 @@ def run(args: argparse.Namespace) -> int:
     io = ZenohIO(cfg, inbox)
     runtime = Runtime(cfg, model, io, model_path=model_path)
     loop = Loop(runtime, inbox, watchdog, notifier)
+    # a subject this daemon's group moved away: its state goes, in the loop thread that owns it
+    io.on_release = lambda subject: loop.call_soon(lambda: runtime.drop_subject(subject))
 
     reloading = threading.Lock()  # one reload at a time; a SIGHUP during one is ignored (logged)
 
@@ -247,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
         # collections during serving stay short
         gc.collect()
         gc.freeze()
-        notifier.ready(f"serving {cfg.daemon.prefix}/*/hand with model {model_path}")
+        notifier.ready(f"serving {cfg.daemon.prefix}/{cfg.daemon.subjects}/hand{' in group ' + cfg.daemon.group if cfg.daemon.group else ''} with model {model_path}")
         log.info("ready: prefix %s, daemon %s, %s, model %s (dt %.4g s), budget %.3g ms%s",
                  cfg.daemon.prefix, cfg.daemon.id, endpoints_text(cfg.zenoh), model_path, model.dt, cfg.daemon.budget_ms,
                  f", watchdog every {watchdog.interval_s:.3g} s" if watchdog.enabled else "")

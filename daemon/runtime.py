@@ -965,6 +965,14 @@ class Runtime:
         self.outbox.publish_status(self.encoded_status())
 
     # -- the tick ------------------------------------------------------------------------------------
+    def drop_subject(self, name: str) -> bool:
+        """Forget ``name`` at once and publish nothing for it (its group moved it to another
+        daemon, which answers it from now on); False when it was not tracked."""
+        subject = self.subjects.pop(name, None)
+        self._active.pop(name, None)
+        self.outbox.forget_subject(name)
+        return subject is not None
+
     def tick(self, now: float) -> None:
         """Fixed-rate work: staleness, forgetting, optional per-tick predictions, the status.
 

@@ -156,6 +156,12 @@ class ZenohIO:
         self.publish_errors = 0
         self.ros2 = None  # the optional [ros2] output (intentd.daemon.ros2_output), on open()
         self.duplicates_seen = 0  # other daemons with this id that appeared after the start
+        self.unowned_suppressed = 0  # group: predictions of subjects moved away, not published
+        self.group = None  # the daemon's group membership (intentd.daemon.sharding), on open()
+        self._owned_entities: dict[str, list] = {}  # group: subject -> what serves it
+        # group: called (on the group's thread) with a subject this daemon no longer owns, after
+        # its subscriptions are gone; the daemon's owner drops the subject's state
+        self.on_release = lambda subject: None
 
     # -- life cycle ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -186,26 +192,42 @@ class ZenohIO:
 
             return s.declare_queryable(selector, zenoh.handlers.Callback(on_query, indirect=False))
 
+        def subject_entities(subjects: str) -> list:
+            """What serves the subjects ``subjects`` (a chunk: ``*``, ``cell-a-$*`` or one name)."""
+            return [
+                subscriber(keys.hand_selector(p, subjects), HAND),
+                subscriber(keys.gaze_selector(p, subjects), GAZE),
+                subscriber(keys.goals_selector(p, subjects), GOALS),
+                queryable(keys.belief_selector(p, subjects), BELIEF_QUERY),
+                s.declare_queryable(keys.prediction_selector(p, subjects),
+                                    zenoh.handlers.Callback(self._on_prediction_query, indirect=False)),
+            ]
+
+        self._subject_entities = subject_entities
+        chunk = self.cfg.daemon.subjects
         self._status_pub = s.declare_publisher(keys.status_key(p, self.daemon_id), encoding=MSGPACK)
         self._errors_pub = s.declare_publisher(keys.errors_key(p, self.daemon_id), encoding=MSGPACK,
                                                congestion_control=zenoh.CongestionControl.DROP)
+        # without a group, this daemon serves every subject of its chunk; in a group, the ones it owns
+        self._declared += [] if self.cfg.daemon.group else subject_entities(chunk)
         self._declared += [
-            subscriber(keys.hand_selector(p), HAND),
-            subscriber(keys.gaze_selector(p), GAZE),
-            subscriber(keys.goals_selector(p), GOALS),
             subscriber(keys.goal_set_selector(p), GOAL_SET),
-            queryable(keys.belief_selector(p), BELIEF_QUERY),
             queryable(keys.status_key(p, self.daemon_id), STATUS_QUERY),
-            s.declare_queryable(keys.prediction_selector(p),
-                                zenoh.handlers.Callback(self._on_prediction_query, indirect=False)),
             s.liveliness().declare_token(alive),
             # a daemon with the same id that starts while this one's token had not reached it yet
             s.liveliness().declare_subscriber(alive, self._on_other_daemon),
             self._status_pub,
             self._errors_pub,
         ]
-        log.info("zenoh session %s: subscribed under %s/*, liveliness %s", s.zid(), p,
-                 keys.alive_key(p, self.daemon_id))
+        if self.cfg.daemon.group:
+            from intentd.daemon.sharding import Group
+
+            self.group = Group(s, p, self.daemon_id, self.cfg.daemon.group, chunk, self._claim, self._release,
+                               forget_s=self.cfg.input.forget_subject_s)
+            self.group.start()
+        log.info("zenoh session %s: %s %s/%s, liveliness %s", s.zid(),
+                 f"in group {self.cfg.daemon.group}, serving its share of" if self.group else "subscribed under",
+                 p, chunk, keys.alive_key(p, self.daemon_id))
         if self.cfg.ros2.enabled:
             from intentd.daemon.ros2_output import Ros2Output
 
@@ -218,16 +240,32 @@ class ZenohIO:
             log.error("another daemon declared %s: two daemons with the same id answer every sample "
                       "twice; stop one of them", sample.key_expr)
 
+    # -- group ownership (called on the group's thread) ---------------------------------------------
+    def _claim(self, subject: str) -> None:
+        self._owned_entities[subject] = self._subject_entities(subject)
+
+    def _release(self, subject: str) -> None:
+        for entity in self._owned_entities.pop(subject, ()):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as exc:
+                log.debug("undeclare for %s: %s", subject, exc)
+        self.on_release(subject)
+
     def close(self) -> None:
         session, self.session = self.session, None
         if session is None:
             return
+        group, self.group = self.group, None
+        if group is not None:
+            group.close()
         # closing the session undeclares every entity and stops the callbacks
         try:
             session.close()
         except zenoh.ZError as exc:  # already closing: nothing else to do
             log.debug("session close: %s", exc)
         self._declared.clear()
+        self._owned_entities.clear()
         self._last.clear()
         self.ros2 = None
 
@@ -259,6 +297,10 @@ class ZenohIO:
             log.warning("put on %s failed: %s", pub.key_expr, exc)
 
     def publish_prediction(self, subject: str, payload: bytes) -> None:
+        group = self.group
+        if group is not None and subject not in group.owned:
+            self.unowned_suppressed += 1  # moved to another member: it answers now
+            return
         last = self._last.get(subject)
         key = last[0] if last is not None else keys.prediction_key(self.prefix, subject)
         self._last[subject] = (key, payload)

@@ -211,32 +211,71 @@ def alive_key(prefix: str, daemon_id: str) -> str:
 
 # --- wildcard selectors for subscriptions and queries -----------------------------------------
 
-
-def subject_selector(prefix: str, kind: str) -> str:
-    """``{prefix}/*/{kind}``: that kind for every subject (also matches ``{prefix}/goals/{kind}``
-    when a goal set is named like a kind; ``parse_subject`` rejects those)."""
-    return f"{validate_prefix(prefix)}/*/{_subject_kind(kind)}"
+ALL_SUBJECTS = "*"
 
 
-def hand_selector(prefix: str) -> str:
-    return subject_selector(prefix, "hand")
+def subjects_chunk_problem(chunk: object) -> str | None:
+    """Why ``chunk`` cannot name a set of subjects, or None when it can.
+
+    A set of subjects is one key-expression chunk: ``*`` (every subject), a subject name, or a
+    name with ``$*`` sub-chunk wildcards (``cell-a-$*``: every subject starting with ``cell-a-``).
+    It is in Zenoh's canonical form: no ``$*`` next to another, and ``*`` rather than ``$*``.
+    """
+    if chunk == ALL_SUBJECTS:
+        return None
+    if not isinstance(chunk, str) or not chunk:
+        return "a set of subjects must be a non-empty string"
+    if chunk == "$*":
+        return "write '*' for every subject (Zenoh's canonical form of '$*')"
+    if "$*$*" in chunk:
+        return f"{chunk!r}: '$*$*' is not canonical, write '$*'"
+    if chunk.startswith("@"):
+        return f"{chunk!r} must not start with '@' (reserved for verbatim chunks)"
+    for part in chunk.split("$*"):
+        if part and _CHUNK.fullmatch(part) is None and _CHUNK.fullmatch("x" + part) is None:
+            return (f"{chunk!r}: outside '$*' it may hold no '* $ ? # /', whitespace or control character "
+                    "(one key chunk)")
+    if len(chunk.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES:
+        return f"{chunk[:20]!r}... is longer than {MAX_NAME_BYTES} bytes"
+    return None
 
 
-def gaze_selector(prefix: str) -> str:
-    return subject_selector(prefix, "gaze")
+def validate_subjects_chunk(chunk: object) -> str:
+    """Return ``chunk`` if it can name a set of subjects (``subjects_chunk_problem``); raise ``InvalidName``."""
+    problem = subjects_chunk_problem(chunk)
+    if problem is not None:
+        raise InvalidName(problem)
+    return chunk  # type: ignore[return-value]
 
 
-def goals_selector(prefix: str) -> str:
-    """Every subject's own goal set."""
-    return subject_selector(prefix, "goals")
+def subject_selector(prefix: str, kind: str, subjects: str = ALL_SUBJECTS) -> str:
+    """``{prefix}/{subjects}/{kind}``: that kind for every subject of the set ``subjects`` (default
+    ``*``: all; ``*`` also matches ``{prefix}/goals/{kind}`` when a goal set is named like a kind,
+    ``parse_subject`` rejects those)."""
+    if subjects != ALL_SUBJECTS:
+        validate_subjects_chunk(subjects)
+    return f"{validate_prefix(prefix)}/{subjects}/{_subject_kind(kind)}"
 
 
-def prediction_selector(prefix: str) -> str:
-    return subject_selector(prefix, "prediction")
+def hand_selector(prefix: str, subjects: str = ALL_SUBJECTS) -> str:
+    return subject_selector(prefix, "hand", subjects)
 
 
-def belief_selector(prefix: str) -> str:
-    return subject_selector(prefix, "belief")
+def gaze_selector(prefix: str, subjects: str = ALL_SUBJECTS) -> str:
+    return subject_selector(prefix, "gaze", subjects)
+
+
+def goals_selector(prefix: str, subjects: str = ALL_SUBJECTS) -> str:
+    """Every subject's own goal set (of the set ``subjects``)."""
+    return subject_selector(prefix, "goals", subjects)
+
+
+def prediction_selector(prefix: str, subjects: str = ALL_SUBJECTS) -> str:
+    return subject_selector(prefix, "prediction", subjects)
+
+
+def belief_selector(prefix: str, subjects: str = ALL_SUBJECTS) -> str:
+    return subject_selector(prefix, "belief", subjects)
 
 
 def robot_state_selector(prefix: str) -> str:

@@ -128,3 +128,36 @@ def test_client_mode_daemons_listen_nowhere_and_share_a_host_behind_a_router(wor
     finally:
         answers.close()
         assert first.stop() == 0 and second.stop() == 0
+
+
+def test_static_shards_serve_disjoint_subject_chunks(workdir, model_file, router):
+    cell_a = start_client_daemon(workdir, model_file, router, "cell-a", 'subjects = "cell-a-$*"\n')
+    cell_b = start_client_daemon(workdir, model_file, router, "cell-b", 'subjects = "cell-b-$*"\n')
+    answers = Answers(router.endpoint)
+    try:
+        with zenoh.open(client_config([router.endpoint], mode="client")) as publisher:
+            # each daemon subscribes to its own chunk only: the router routes a key to one of them
+            for subject in ("cell-a-1", "cell-b-1"):
+                pub = publisher.declare_publisher(keys.hand_key(PREFIX, subject))
+                assert wait_for(lambda: pub.matching_status.matching), subject
+                pub.undeclare()
+            orphan = publisher.declare_publisher(keys.hand_key(PREFIX, "cell-c-1"))
+            time.sleep(0.5)
+            assert not orphan.matching_status.matching  # nobody serves cell-c-*
+            for subject in ("cell-a-1", "cell-a-2", "cell-b-1", "cell-c-1"):
+                send_samples(publisher, subject, 20, t0=200.0, rate=120.0)
+            assert wait_for(lambda: all(len(answers.of(s)) >= 20 for s in ("cell-a-1", "cell-a-2", "cell-b-1")))
+            time.sleep(0.3)
+        assert answers.subjects() == {"cell-a-1", "cell-a-2", "cell-b-1"}
+        for subject in ("cell-a-1", "cell-a-2", "cell-b-1"):
+            # every sample answered once (the reach's idle end, when the stream stops, is one more)
+            assert sorted(r[2] for r in answers.of(subject) if r[3] == "reaching") == list(range(20)), subject
+        with zenoh.open(client_config([router.endpoint], mode="client")) as probe:
+            def status(daemon_id):
+                replies = list(probe.get(keys.status_key(PREFIX, daemon_id), timeout=5))
+                return m.decode_status(replies[0].ok.payload.to_bytes())
+
+            assert status("cell-a").samples == 40 and status("cell-b").samples == 20  # receiving divided
+    finally:
+        answers.close()
+        assert cell_a.stop() == 0 and cell_b.stop() == 0
