@@ -157,3 +157,54 @@ def test_install_service_writes_a_unit_for_this_environment(tmp_path):
     if shutil.which("systemd-analyze"):  # the command ran verify on what it wrote
         result = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
         assert result.returncode == 0, result.stdout + result.stderr
+
+
+TEMPLATE = UNIT.with_name("intentd@.service")
+
+
+def _directives(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line and not line.startswith("#")]
+
+
+def test_template_unit_is_the_unit_with_one_instance_per_configuration():
+    unit, template = _directives(UNIT.read_text()), _directives(TEMPLATE.read_text())
+    exec_line = next(line for line in template if line.startswith("ExecStart="))
+    assert exec_line.endswith(" run --config /etc/intentd/%i.toml --daemon-id %i")
+    assert next(line for line in template if line.startswith("Description=")).endswith("instance %i")
+    # everything else -- notify, watchdog, restart, the sandbox -- is the single unit's, line for line
+    assert [line for line in template if not line.startswith(("ExecStart=", "Description="))] == \
+        [line for line in unit if not line.startswith(("ExecStart=", "Description="))]
+
+
+def _verify(path: Path) -> list[str]:
+    result = subprocess.run(["systemd-analyze", "verify", str(path)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stdout + result.stderr
+    # systemd-analyze exits 0 for directives it ignores: any line naming the unit is a finding
+    return [line for line in (result.stdout + result.stderr).splitlines() if "intentd@" in line]
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
+def test_template_unit_passes_systemd_analyze_verify_as_an_instance(tmp_path):
+    python = shutil.which("python3") or "/usr/bin/python3"
+    text = TEMPLATE.read_text().replace("/opt/intentd/venv/bin/python", python)
+    (tmp_path / "intentd@.service").write_text(text)
+    assert _verify(tmp_path / "intentd@cell-a.service") == []
+    # and the check sees a broken directive: it is not passing everything
+    (tmp_path / "intentd@.service").write_text(text.replace("Restart=on-failure", "Restart=sometimes"))
+    assert _verify(tmp_path / "intentd@cell-a.service")
+
+
+def test_install_service_writes_the_template_for_this_environment(tmp_path, capfd):
+    from intentd.tools.cli import main
+
+    unit = tmp_path / "intentd@.service"
+    assert main(["install-service", "--template", "--out", str(unit)]) == 0
+    text = unit.read_text()
+    exec_line = next(line for line in text.splitlines() if line.startswith("ExecStart="))
+    assert exec_line == (f"ExecStart={os.path.abspath(sys.executable)} -m intentd.tools.cli run "
+                         "--config /etc/intentd/%i.toml --daemon-id %i")
+    err = capfd.readouterr().err
+    assert "/etc/intentd/NAME.toml as daemon id NAME" in err
+    if shutil.which("systemd-analyze"):
+        assert "systemd-analyze verify passed" in err
+        assert _verify(tmp_path / "intentd@one.service") == []
