@@ -26,9 +26,13 @@ subjects. A subject whose token disappears (its publisher or the leader died) st
 flap when the leader fails.
 
 Hand-over: break before make. A member that loses a subject stops publishing its predictions at
-once (``Group.owned`` is read on every publication) and undeclares its subscriptions; a joining
-member claims nothing for ``SETTLE_S`` after its token is declared, while the others see the
-token and let go. A moved subject's belief restarts: the new owner starts it fresh from the next
+once (``Group.owned`` is read on every publication), undeclares its subscriptions, then drops the
+subject from its queryable ``{prefix}/@daemon/{id}/owned``. A member that gains a subject first
+asks every member's ``owned`` (one ``get``) and claims only subjects no other live member still
+serves, asking again every ``RETRY_S`` for the others (after ``CLAIM_WAIT_S`` it claims anyway,
+counted and logged: a member that never lets go must not leave a subject unanswered). A dead
+member answers nothing, so failover claims at once. A joiner first gathers the members and
+subjects alive for ``SETTLE_S``. A moved subject's belief restarts: the new owner starts it fresh from the next
 sample (its reach detector finds the next reach onset); nothing of the old owner's belief is
 handed over, so a reach in flight during a move loses its prior evidence.
 
@@ -54,7 +58,9 @@ log = logging.getLogger("intentd.sharding")
 
 DISCOVERY = "@discovery"  # the reserved name whose owner is the discovery leader (no subject starts with @)
 SUBJECT_CHUNK = "@subject"
-SETTLE_S = 0.3  # a joining member waits this long before claiming subjects (the others let go first)
+SETTLE_S = 0.2  # a joining member first gathers the members and subjects alive for this long
+CLAIM_WAIT_S = 2.0  # longest wait for another member to let a subject go before claiming it anyway
+RETRY_S = 0.05  # while a claim waits, the others' owned lists are asked again this often
 ABSENT_GRACE_S = 2.0  # a subject without its token stays known this long (a new leader announces it again)
 SWEEP_S = 0.5  # the thread's housekeeping period
 MAX_DISCOVERED = 10_000  # distinct keys the leader tracks; more are counted and ignored
@@ -108,6 +114,37 @@ def parse_member(prefix: str, group: str, key: str) -> str | None:
     return keys.parse_daemon_id(prefix, key[: -len("/" + group)], "alive")
 
 
+def owned_key(prefix: str, daemon_id: str) -> str:
+    """``{prefix}/@daemon/{id}/owned``: queryable, the subjects a member serves now."""
+    return keys.alive_key(prefix, daemon_id)[: -len("alive")] + "owned"
+
+
+def owned_selector(prefix: str) -> str:
+    return keys.alive_selector(prefix)[: -len("alive")] + "owned"
+
+
+def encode_owned(group: str, daemon_id: str, subjects: Iterable[str]) -> bytes:
+    """The ``owned`` reply: msgpack ``{"group": str, "daemon": str, "subjects": [str, ...]}`` (sorted)."""
+    import msgpack
+
+    return msgpack.packb({"group": group, "daemon": daemon_id, "subjects": sorted(subjects)})
+
+
+def decode_owned(payload: bytes) -> tuple[str, str, tuple[str, ...]] | None:
+    """(group, daemon, subjects) of an ``owned`` reply, or None for anything else (never raises)."""
+    import msgpack
+
+    try:
+        obj = msgpack.unpackb(payload, raw=False)
+        group, daemon, subjects = obj["group"], obj["daemon"], obj["subjects"]
+        if isinstance(group, str) and isinstance(daemon, str) and isinstance(subjects, list) \
+                and all(isinstance(x, str) for x in subjects):
+            return group, daemon, tuple(subjects)
+    except Exception:  # noqa: BLE001 -- network input: anything malformed is no answer
+        pass
+    return None
+
+
 def announce_key(prefix: str, subject: str) -> str:
     """``{prefix}/@subject/{subject}``: the liveliness token saying the subject exists."""
     return f"{keys.validate_prefix(prefix)}/{SUBJECT_CHUNK}/{keys.validate_subject(subject)}"
@@ -148,7 +185,10 @@ class Group:
         self.present: set[str] = set()  # subjects with a token alive
         self.absent_since: dict[str, float] = {}  # subject -> when its last token went
         self.owned: set[str] = set()
-        self.counters = {"moves_in": 0, "moves_out": 0, "announced": 0, "discovery_refused": 0, "leader_changes": 0}
+        self._owned_reply = encode_owned(group, daemon_id, ())  # replaced whole (read on Zenoh threads)
+        self._waiting: dict[str, float] = {}  # subject -> since when its claim waits for another member
+        self.counters = {"moves_in": 0, "moves_out": 0, "announced": 0, "discovery_refused": 0, "leader_changes": 0,
+                         "claims_waited": 0, "claims_forced": 0}
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._heard: dict[str, float] = {}  # leader: hand key -> last arrival (written on the Zenoh thread)
         self._tokens: dict[str, object] = {}  # leader: subject -> its announcement token
@@ -160,16 +200,27 @@ class Group:
 
     # -- life cycle --------------------------------------------------------------------------------
     def start(self) -> None:
-        s, ev = self.session, self._events
+        import zenoh
+
+        s, ev, PUT = self.session, self._events, zenoh.SampleKind.PUT
         live = s.liveliness()
 
         def on_member(sample):
-            ev.put(("member", str(sample.key_expr), sample.kind.name == "PUT"))
+            ev.put(("member", str(sample.key_expr), sample.kind == PUT))
 
         def on_announced(sample):
-            ev.put(("announced", str(sample.key_expr), sample.kind.name == "PUT"))
+            ev.put(("announced", str(sample.key_expr), sample.kind == PUT))
+
+        def on_owned_query(query):
+            try:
+                query.reply(owned_key(self.prefix, self.me), self._owned_reply)
+            except zenoh.ZError:
+                pass
+            finally:
+                query.drop()
 
         self._declared += [
+            s.declare_queryable(owned_key(self.prefix, self.me), zenoh.handlers.Callback(on_owned_query, indirect=False)),
             live.declare_token(member_key(self.prefix, self.me, self.group)),
             live.declare_subscriber(member_selector(self.prefix, self.group), on_member, history=True),
             live.declare_subscriber(announce_selector(self.prefix, self.subjects), on_announced, history=True),
@@ -196,7 +247,8 @@ class Group:
     def _run(self) -> None:
         next_sweep = self.clock()
         while not self._stop:
-            wait = SWEEP_S if self._settled else max(0.0, self._started + self.settle_s - self.clock())
+            wait = (RETRY_S if self._waiting else SWEEP_S) if self._settled else \
+                max(0.0, self._started + self.settle_s - self.clock())
             try:
                 event = self._events.get(timeout=wait)
             except queue.Empty:
@@ -214,7 +266,7 @@ class Group:
             if now >= next_sweep:
                 next_sweep = now + SWEEP_S
                 changed |= self._sweep(now)
-            if changed or (self.clock() - self._started >= self.settle_s and not self._settled):
+            if changed or self._waiting or (self.clock() - self._started >= self.settle_s and not self._settled):
                 try:
                     self._rebalance()
                 except Exception:  # never let the group thread die: log, retry at the next event
@@ -245,17 +297,8 @@ class Group:
         return False
 
     def _presence(self, subject: str, alive: bool) -> bool:
-        """A token of ``subject`` appeared or went; True when the subject is new to the group.
-
-        Several tokens may announce one subject (its publisher's, the leader's): when one goes, the
-        others are asked for (a liveliness get on the key) before the subject counts as absent."""
+        """A token of ``subject`` appeared or went; True when the subject is new to the group."""
         new = subject not in self.present and subject not in self.absent_since
-        if not alive:
-            try:
-                replies = list(self.session.liveliness().get(announce_key(self.prefix, subject), timeout=1.0))
-                alive = any(r.ok is not None for r in replies) or subject in self._tokens
-            except Exception:  # noqa: BLE001 -- the session may be closing: treat it as gone
-                alive = False
         if alive:
             self.present.add(subject)
             self.absent_since.pop(subject, None)
@@ -263,6 +306,17 @@ class Group:
             self.present.discard(subject)
             self.absent_since[subject] = self.clock()
         return new
+
+    def _still_announced(self, subject: str) -> bool:
+        """Several tokens may announce one subject (its publisher's, the leader's) and a DELETE
+        says only that one went: before a subject is retired, the others are asked for."""
+        if subject in self._tokens:
+            return True
+        try:
+            replies = list(self.session.liveliness().get(announce_key(self.prefix, subject), timeout=1.0))
+        except Exception:  # noqa: BLE001 -- the session may be closing: treat it as gone
+            return False
+        return any(r.ok is not None for r in replies)
 
     def _heard_new(self, key: str) -> bool:
         """Leader: a hand key heard for the first time (or again after being forgotten)."""
@@ -283,7 +337,10 @@ class Group:
         for subject, since in list(self.absent_since.items()):
             if now - since > self.absent_grace_s:
                 del self.absent_since[subject]
-                changed = True
+                if self._still_announced(subject):
+                    self.present.add(subject)
+                else:
+                    changed = True  # retired: its owner lets it go
         if self._discovery is not None:  # retire announcements of subjects no longer heard
             for key, last in list(self._heard.items()):
                 if now - last > self.forget_s:
@@ -298,24 +355,63 @@ class Group:
     def known(self) -> set[str]:
         return self.present | set(self.absent_since)
 
+    def _held_by_others(self, subjects: set[str]) -> set[str]:
+        """Which of ``subjects`` another live member of the group still serves (its ``owned`` reply)."""
+        held: set[str] = set()
+        try:
+            replies = list(self.session.get(owned_selector(self.prefix), timeout=1.0))
+        except Exception:  # noqa: BLE001 -- the session may be closing: nobody to wait for
+            return held
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            owned = decode_owned(reply.ok.payload.to_bytes())
+            if owned is not None and owned[0] == self.group and owned[1] != self.me:
+                held |= subjects & set(owned[2])
+        return held
+
     def _rebalance(self) -> None:
+        """Release what another member owns now, at once; claim what this one owns once no other
+        live member still serves it (break before make), or after ``CLAIM_WAIT_S`` regardless."""
         if self.clock() - self._started < self.settle_s:
-            return  # joining: the others let go first
+            return  # joining: the members and subjects alive are still arriving
         self._settled = True
         self._lead(leader(self.members) == self.me)
         mine = {s for s, o in owners(self.known(), self.members).items() if o == self.me}
         lost, gained = self.owned - mine, mine - self.owned
+        for subject in list(self._waiting):
+            if subject not in gained:
+                del self._waiting[subject]
         for subject in sorted(lost):
             self.owned.discard(subject)  # first: no prediction of it is published from now on
             self.counters["moves_out"] += 1
             self.on_lose(subject)
-        for subject in sorted(gained):
-            self.on_gain(subject)
-            self.owned.add(subject)
-            self.counters["moves_in"] += 1
-        if lost or gained:
+        if lost:  # a joiner waiting for these sees them go, after their subscriptions went
+            self._owned_reply = encode_owned(self.group, self.me, self.owned)
+        if gained:
+            now = self.clock()
+            held = self._held_by_others(gained)
+            for subject in held:
+                if subject not in self._waiting:
+                    self._waiting[subject] = now
+                    self.counters["claims_waited"] += 1
+            forced = {s for s in held if now - self._waiting[s] >= CLAIM_WAIT_S}
+            self.counters["claims_forced"] += len(forced)
+            for subject in forced:
+                log.warning("group %s: %s still serves %s after %.1f s: claimed anyway", self.group,
+                            "another member", subject, CLAIM_WAIT_S)
+            claim = (gained - held) | forced
+            for subject in sorted(claim):
+                self._waiting.pop(subject, None)
+                self.on_gain(subject)
+                self.owned.add(subject)
+                self.counters["moves_in"] += 1
+        else:
+            claim = set()
+        if lost or claim:
+            self._owned_reply = encode_owned(self.group, self.me, self.owned)
             log.info("group %s: %s owns %d of %d subjects (+%d -%d)", self.group, self.me, len(self.owned),
-                     len(self.known()), len(gained), len(lost))
+                     len(self.known()), len(claim), len(lost))
 
     def _lead(self, leading: bool) -> None:
         if leading and self._discovery is None:

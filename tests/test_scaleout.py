@@ -161,3 +161,82 @@ def test_static_shards_serve_disjoint_subject_chunks(workdir, model_file, router
     finally:
         answers.close()
         assert cell_a.stop() == 0 and cell_b.stop() == 0
+
+
+# --- a group: three members behind the router, one killed and started again ---------------------------
+
+
+def test_group_splits_subjects_fails_over_on_sigkill_and_rejoins_without_double_answers(workdir, model_file):
+    from intentd.daemon.sharding import announce_key, owners
+    from intentd.tools.bench_failover import Answers as GroupAnswers
+    from intentd.tools.bench_failover import Cluster, Publisher, analyse
+
+    prefix, rate = "grp", 60.0
+    subjects = [f"worker-{i}" for i in range(9)]
+    ids = ["d1", "d2", "d3"]
+    cluster = Cluster(workdir, prefix, "line-1", model_file)
+    answers = publisher = None
+    try:
+        for daemon_id in ids:
+            cluster.start(daemon_id)
+        answers = GroupAnswers(cluster.endpoint, prefix)
+        publisher = Publisher(workdir, cluster.endpoint, prefix, subjects, rate)  # plain puts, its own process
+        started = time.monotonic()
+        assert wait_for(lambda: answers.answered_since(started) >= set(subjects), 30), answers.answered_since(started)
+
+        with zenoh.open(client_config([cluster.endpoint], mode="client")) as probe:
+            def served(members):
+                """Each member tracks exactly the subjects rendezvous hashing gives it (status)."""
+                want = owners(subjects, members)
+                for daemon_id in members:
+                    replies = list(probe.get(keys.status_key(prefix, daemon_id), timeout=5))
+                    if len(replies) != 1 or replies[0].ok is None:
+                        return False
+                    status = m.decode_status(replies[0].ok.payload.to_bytes())
+                    if set(status.subjects) != {s for s, o in want.items() if o == daemon_id}:
+                        return False
+                return True
+
+            assert wait_for(lambda: served(ids), 15)
+            # an intent-aware client announces a subject before its first sample: exactly one member
+            # (its owner) declares its keys at once
+            token = probe.liveliness().declare_token(announce_key(prefix, "newcomer"))
+
+            def holders(subject):
+                return [r for r in probe.get(keys.prediction_key(prefix, subject), timeout=2)]
+
+            assert wait_for(lambda: len(holders("newcomer")) == 1, 10)
+            token.undeclare()
+
+            share = owners(subjects, ids)
+            victim = max(ids, key=lambda d: (sum(o == d for o in share.values()), d))
+            moved = [s for s, o in share.items() if o == victim]
+            assert moved
+            t_kill = time.monotonic()
+            cluster.kill(victim)
+            survivors = [d for d in ids if d != victim]
+            assert wait_for(lambda: answers.answered_since(t_kill + 0.5) >= set(subjects), 15)
+            assert wait_for(lambda: served(survivors), 15)
+            time.sleep(1.0)
+            t_rejoin = time.monotonic()
+            cluster.start(victim)  # the same id again
+            assert wait_for(lambda: served(ids), 15)
+            time.sleep(1.5)
+            t_end = time.monotonic()
+        rows = answers.snapshot()
+        before = analyse(rows, subjects, started + 1.0, t_kill)
+        kill = analyse(rows, subjects, t_kill, t_rejoin)
+        rejoin = analyse(rows, subjects, t_rejoin, t_end)
+        assert not kill.unanswered and not rejoin.unanswered
+        # generous bounds (a loaded machine must not fail this); `intentd bench failover` measures
+        assert kill.worst_gap[1] < 3.0, kill.max_gap_s
+        assert rejoin.worst_gap[1] < 3.0, rejoin.max_gap_s
+        assert sum(before.duplicates.values()) == 0 and sum(kill.duplicates.values()) == 0, (before, kill)
+        # break before make: a subject moving to the joiner is not answered twice for more than a tick
+        assert rejoin.worst_duplicates[1] <= 1, rejoin.duplicates
+    finally:
+        if publisher is not None:
+            publisher.stop()
+        if answers is not None:
+            answers.close()
+        cluster.close()

@@ -36,6 +36,7 @@ NESTED: dict[str, dict[str, tuple[str, str]]] = {
         "grid": ("intentd.tools.bench_grid", "grid MaxEnt value iteration and update cost"),
         "arm": ("intentd.tools.bench_arm", "handover, IK time and tracking per arm and IK solver"),
         "faults": ("intentd.tools.bench_faults", "the daemon under attack: one row per fault, survival and accounting"),
+        "failover": ("intentd.tools.bench_failover", "a group of daemons losing and regaining a member: gaps and duplicates"),
     },
     "import": {
         "intent-traj": ("intentd.tools.import_intent_traj", "import the Intent_Traj Kinect pickle"),
