@@ -51,8 +51,9 @@ from collections.abc import Callable, Iterable
 
 from intentd.protocol import keys
 
-__all__ = ["DISCOVERY", "Group", "announce_key", "announce_selector", "leader", "member_key", "member_selector",
-           "owner", "owners", "rendezvous_weight"]
+__all__ = ["DISCOVERY", "Group", "announce_key", "announce_selector", "decode_owned", "encode_owned", "leader",
+           "member_key", "member_selector", "owned_key", "owned_selector", "owner", "owners", "parse_announced",
+           "parse_member", "rendezvous_weight"]
 
 log = logging.getLogger("intentd.sharding")
 
