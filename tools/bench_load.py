@@ -19,6 +19,9 @@ overrun; an answer later than ``RELAY_LATE_US`` at the client counts as a relay'
 levels are judged by the daemon's rules. The most subjects a relay sustains is what the
 transport, the Python binding and the client leave on this machine for any server, the daemon
 included.
+
+``--daemons 1,2,3``: the same question for K daemons sharing the subjects behind a router, against K
+relays, with several load-generator processes (``intentd.tools.bench_scale``).
 """
 from __future__ import annotations
 
@@ -60,6 +63,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-baseline", action="store_true",
                         help="skip the bare relays (the transport's own limit on this machine)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    parser.add_argument("--daemons", metavar="K[,K...]",
+                        help="sharded: K daemons behind a router against K relays, for each K given (e.g. 1,2,3; "
+                             "goal set: the first of --goals); see intentd.tools.bench_scale")
+    parser.add_argument("--generators", type=int, default=2,
+                        help="with --daemons: load-generator processes (default 2)")
 
 
 def _status(session, prefix: str, daemon_id: str):
@@ -178,6 +186,10 @@ def _best(rows: list[dict], key: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.daemons:
+        from intentd.tools.bench_scale import run as run_sharded
+
+        return run_sharded(args)
     import zenoh
 
     from intentd.tools.bench_zenoh import RelayProcess

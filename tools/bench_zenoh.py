@@ -181,7 +181,9 @@ def relay_main(argv: list[str]) -> int:
     from intentd.protocol.messages import DecodeError, decode_hand
 
     parser = argparse.ArgumentParser(prog="bench_zenoh relay")
-    parser.add_argument("--listen", required=True)
+    parser.add_argument("--listen", help="listen here (peer mode)")
+    parser.add_argument("--connect", help="connect to this router instead (client mode)")
+    parser.add_argument("--subjects", default="*", help="the subjects relayed, one key-expression chunk (default *)")
     parser.add_argument("--prefix", default="relay")
     parser.add_argument("--ready-file", required=True)
     parser.add_argument("--queued", action="store_true", help="hand samples over to a loop thread first")
@@ -197,7 +199,10 @@ def relay_main(argv: list[str]) -> int:
     signal.signal(signal.SIGINT, request_stop)
     if args.queued:
         sys.setswitchinterval(0.0005)  # as the daemon
-    session = zenoh.open(client_config([], [args.listen]))
+    if args.connect:
+        session = zenoh.open(client_config([args.connect], mode="client"))
+    else:
+        session = zenoh.open(client_config([], [args.listen]))
     try:
         publishers: dict[str, object] = {}
 
@@ -218,7 +223,7 @@ def relay_main(argv: list[str]) -> int:
             def on_hand(sample):
                 relay(str(sample.key_expr), sample.payload.to_bytes())
 
-        session.declare_subscriber(keys.hand_selector(args.prefix),
+        session.declare_subscriber(keys.hand_selector(args.prefix, args.subjects),
                                    zenoh.handlers.Callback(on_hand, indirect=False))
         Path(args.ready_file).write_text("ready")
         while not stop.is_set():
@@ -234,9 +239,13 @@ def relay_main(argv: list[str]) -> int:
 
 
 class RelayProcess:
-    def __init__(self, workdir: Path, endpoint: str, prefix: str = "relay", queued: bool = False):
-        ready = Path(workdir) / f"{prefix}.ready"
-        self.proc = subprocess.Popen([sys.executable, "-m", "intentd.tools.bench_zenoh", "relay", "--listen", endpoint,
+    """The relay as a child process: listening on ``endpoint``, or (``connect``) a client of that router."""
+
+    def __init__(self, workdir: Path, endpoint: str, prefix: str = "relay", queued: bool = False,
+                 connect: bool = False, subjects: str = "*"):
+        ready = Path(workdir) / f"{prefix}-{time.monotonic_ns()}.ready"
+        self.proc = subprocess.Popen([sys.executable, "-m", "intentd.tools.bench_zenoh", "relay",
+                                      "--connect" if connect else "--listen", endpoint, "--subjects", subjects,
                                       "--prefix", prefix, "--ready-file", str(ready), *(["--queued"] if queued else [])],
                                      start_new_session=True)
         deadline = time.monotonic() + 30
