@@ -40,10 +40,10 @@ def test_bench_load_sweeps_the_relays_and_the_daemon(tmp_path, capsys):
 def test_bench_load_daemons_k_shards_behind_a_router_against_k_relays(tmp_path, capsys):
     report = tmp_path / "scale.json"
     assert main(["bench", "load", "--daemons", "1,2", "--goals", "4", "--seconds", "0.25", "--max-subjects", "2",
-                 "--generators", "2", "--json", str(report)]) == 0
+                 "--generators", "2", "--group", "--json", str(report)]) == 0
     out = json.loads(report.read_text())
     assert {(row["kind"], row["shards"]) for row in out["levels"]} == \
-        {("relay", 1), ("daemon", 1), ("relay", 2), ("daemon", 2)}
+        {(kind, k) for kind in ("relay", "daemon", "group") for k in (1, 2)}
     for row in out["levels"]:
         assert row["samples"] == int(0.25 * 120) * row["subjects"]  # the generators sent every sample
         assert row["latency_us"]["n"] + row["lost"] == row["samples"]

@@ -301,6 +301,13 @@ def run(args: argparse.Namespace) -> int:
         for daemon_id in ids:
             cluster.start(daemon_id)
         answers = Answers(cluster.endpoint, prefix)
+        # when the router reports a member gone (the detection part of a failover)
+        from intentd.daemon.sharding import member_selector
+
+        left: list[float] = []
+        answers.session.liveliness().declare_subscriber(
+            member_selector(prefix, group),
+            lambda sample: left.append(time.monotonic()) if str(sample.kind).endswith("DELETE") else None)
         publisher = Publisher(work, cluster.endpoint, prefix, subjects, args.rate)
         t = time.monotonic()
         if not wait_until(lambda: answers.answered_since(t) >= set(subjects), 30):
@@ -334,7 +341,9 @@ def run(args: argparse.Namespace) -> int:
             # the rejoin: from its token on (start() returns at READY, after the token and the settle)
             rejoin = analyse(rows, subjects, t_rejoin, t_end)
             moved_out = [s for s, o in owners_now(subjects, ids).items() if o == victim]
+            detected = [t for t in left if t >= t_kill]
             row = {"round": r + 1, "killed": victim, "subjects_moved": len(moved_out),
+                   "detection_s": (detected[0] - t_kill) if detected else None,
                    "kill_max_gap_s": kill.worst_gap[1], "kill_unanswered": kill.unanswered,
                    "rejoin_max_gap_s": rejoin.worst_gap[1], "rejoin_unanswered": rejoin.unanswered,
                    "rejoin_duplicates_max": rejoin.worst_duplicates[1],
@@ -342,7 +351,8 @@ def run(args: argparse.Namespace) -> int:
                    "rejoin_duplicate_span_max_s": max(rejoin.duplicate_span_s.values()),
                    "kill_duplicates_total": sum(kill.duplicates.values())}
             results.append(row)
-            print(f"round {r + 1}: SIGKILL {victim} ({len(moved_out)} subjects): largest gap "
+            detection = "?" if row["detection_s"] is None else f"{row['detection_s'] * 1e3:.0f} ms"
+            print(f"round {r + 1}: SIGKILL {victim} ({len(moved_out)} subjects, token gone after {detection}): largest gap "
                   f"{row['kill_max_gap_s'] * 1e3:6.0f} ms ({kill.worst_gap[0]}), unanswered {len(kill.unanswered)}; "
                   f"rejoin: largest gap {row['rejoin_max_gap_s'] * 1e3:6.0f} ms, duplicates "
                   f"{row['rejoin_duplicates_total']} (most {row['rejoin_duplicates_max']} for one subject, "

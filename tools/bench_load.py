@@ -68,6 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "goal set: the first of --goals); see intentd.tools.bench_scale")
     parser.add_argument("--generators", type=int, default=2,
                         help="with --daemons: load-generator processes (default 2)")
+    parser.add_argument("--group", action="store_true",
+                        help="with --daemons: also K members of one group (rendezvous ownership) beside the static shards")
 
 
 def _status(session, prefix: str, daemon_id: str):

@@ -17,8 +17,14 @@ at the client counts as its overrun). Printed per level: client latency p50/p99,
 lost, the servers' CPU per sample (all K together) and the generators' CPU per sample (so that a
 generator near a core's worth shows it is the bottleneck). Then per K the most subjects sustained by
 the daemons and by the relays, their ratio (goal >= 0.9) and the scaling over K = 1, beside the
-core count: on a machine with fewer cores than K servers + router + generators, the servers share
+the core count: on a machine with fewer cores than K servers + router + generators, the servers share
 cores and K > 1 cannot scale.
+
+``--group``: also K daemons of one group (``daemon.group``) in place of the static shards, the
+generators announcing their subjects (liveliness tokens, as an intent-aware client does) so the
+owners subscribe before the first sample. Beside the static shards at the same K, the difference
+is the group's own cost: the discovery leader's extra delivery of every hand sample and the
+per-subject declarations.
 """
 from __future__ import annotations
 
@@ -73,6 +79,7 @@ def generate_main(argv: list[str]) -> int:
     "cpu_s"}``. An empty line or end of input stops it."""
     import zenoh
 
+    from intentd.daemon.sharding import announce_key
     from intentd.protocol import keys
     from intentd.protocol import messages as m
     from intentd.tools.bench_zenoh import _seq_of
@@ -101,6 +108,10 @@ def generate_main(argv: list[str]) -> int:
                             received.setdefault((name, seq), now)
                 return on_prediction
 
+            # an intent-aware client announces its subjects first, so a group's owners subscribe before
+            # the first sample (without it a group loses each new subject's first samples)
+            tokens = [session.liveliness().declare_token(announce_key(cmd["prefix"], n))
+                      for n in names] if cmd.get("announce") else []
             subs = [session.declare_subscriber(keys.prediction_key(cmd["prefix"], n),
                                                zenoh.handlers.Callback(answer(n), indirect=False)) for n in names]
             pubs = [session.declare_publisher(keys.hand_key(cmd["prefix"], n), encoding=MSGPACK, express=True,
@@ -139,7 +150,7 @@ def generate_main(argv: list[str]) -> int:
                     if len(received) >= len(sent):
                         break
                 time.sleep(0.02)
-            for e in subs + pubs:
+            for e in subs + pubs + tokens:
                 e.undeclare()
             with lock:
                 lat = [(received[k] - v) * 1e6 for k, v in sent.items() if k in received]
@@ -160,13 +171,13 @@ class Generators:
             if json.loads(proc.stdout.readline() or "{}").get("ready") is not True:
                 raise RuntimeError("a load generator did not start")
 
-    def level(self, names: list[str], rate: float, seconds: float, t_base: float) -> list[dict]:
+    def level(self, names: list[str], rate: float, seconds: float, t_base: float, announce: bool = False) -> list[dict]:
         start = time.monotonic() + 1.0  # every generator declares its publishers, then all begin together
         parts = [names[g::len(self.procs)] for g in range(len(self.procs))]
         for g, proc in enumerate(self.procs):
             proc.stdin.write(json.dumps({"subjects": parts[g], "rate": rate, "seconds": seconds, "start": start,
                                          "t_base": t_base, "offset": g, "of": len(self.procs),
-                                         "prefix": PREFIX}) + "\n")
+                                         "prefix": PREFIX, "announce": announce}) + "\n")
             proc.stdin.flush()
         return [json.loads(proc.stdout.readline()) for proc in self.procs]
 
@@ -193,7 +204,15 @@ class Servers:
 
     def __init__(self, kind: str, shards: int, workdir: Path, endpoint: str, config: Path | None):
         self.kind, self.ids = kind, [f"shard{k}" for k in range(shards)]
-        if kind == "relay":
+        if kind == "group":  # K members of one group: rendezvous ownership, the leader's discovery subscription
+            self.ids = [f"member{k}" for k in range(shards)]
+            self.procs = [DaemonProcess(["--config", str(config), "--mode", "client", "--connect", endpoint,
+                                         "--prefix", PREFIX, "--daemon-id", self.ids[k], "--group", "bench"],
+                                        workdir, watchdog_usec=None) for k in range(shards)]
+            for d in self.procs:
+                d.wait_ready()
+            self.pids = [d.pid for d in self.procs]
+        elif kind == "relay":
             self.procs = [RelayProcess(workdir, endpoint, prefix=PREFIX, connect=True, subjects=shard_chunk(k))
                           for k in range(shards)]
             self.pids = [r.proc.pid for r in self.procs]
@@ -236,7 +255,7 @@ def _level(session, servers: Servers, generators: Generators, subjects: int, sha
     names = [subject_name(i, shards) for i in range(subjects)]
     before = servers.counters(session)
     cpu0 = servers.cpu_s()
-    results = generators.level(names, rate, seconds, t_base)
+    results = generators.level(names, rate, seconds, t_base, announce=servers.kind == "group")
     cpu1 = servers.cpu_s()
     after = servers.counters(session)
     sent = sum(r["sent"] for r in results)
@@ -260,7 +279,8 @@ def _cpu(value) -> str:
 
 
 def sweep(session, servers: Servers, generators: Generators, shards: int, args, t_base: float, label: str):
-    generators.level([subject_name(i, shards) for i in range(2 * shards)], args.rate, 1.0, t_base)  # warm-up
+    generators.level([subject_name(i, shards) for i in range(2 * shards)], args.rate, 1.0, t_base,
+                     announce=servers.kind == "group")  # warm-up
     t_base += 12.0
     rows = []
     for subjects in [s for s in LEVELS if shards <= s <= args.max_subjects]:
@@ -312,7 +332,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         with zenoh.open(client_config([router.endpoint], mode="client")) as session:
             for k in ks:
-                for kind, label in (("relay", f"{k} relay(s)"), ("daemon", f"{k} daemon(s)")):
+                kinds = [("relay", f"{k} relay(s)"), ("daemon", f"{k} daemon(s)")]
+                if args.group:
+                    kinds.append(("group", f"{k} in a group"))
+                for kind, label in kinds:
                     servers = Servers(kind, k, work, router.endpoint, config)
                     try:
                         time.sleep(0.5)  # the subscriptions reach the router
@@ -330,7 +353,8 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(f"most subjects at {args.rate:g} Hz (<= 1% over budget, no drops, nothing lost), G={n_goals}, "
           f"{cores} cores, load average {os.getloadavg()[0]:.1f}:")
-    print(f"  {'K':>2} {'daemons':>8} {'relays':>8} {'daemons/relays':>15} {'daemons vs K=1':>15}")
+    print(f"  {'K':>2} {'daemons':>8} {'relays':>8} {'daemons/relays':>15} {'daemons vs K=1':>15}"
+          f"{'   group' if args.group else ''}")
     base = None
     for k in ks:
         d = best([r for r in results if r["shards"] == k and r["kind"] == "daemon"])
@@ -339,7 +363,11 @@ def run(args: argparse.Namespace) -> int:
         summary[k] = {"daemons": d, "relays": r_}
         ratio = f"{d / r_:.2f}" if r_ else "-"
         scale = f"{d / base:.2f}x" if base else "-"
-        print(f"  {k:>2} {d:>8} {r_:>8} {ratio:>15} {scale:>15}   ({cores} cores)")
+        grouped = ""
+        if args.group:
+            summary[k]["group"] = g = best([r for r in results if r["shards"] == k and r["kind"] == "group"])
+            grouped = f" {g:>7}"
+        print(f"  {k:>2} {d:>8} {r_:>8} {ratio:>15} {scale:>15}{grouped}   ({cores} cores)")
     print("  (goal: daemons >= 0.9x relays at every K; K=2 >= 1.6x K=1 where the machine has the cores)")
     if args.json:
         Path(args.json).write_text(json.dumps({"cores": cores, "rate_hz": args.rate, "goals": n_goals,
