@@ -258,20 +258,24 @@ class Group:
             while event is not None:
                 if event[0] == "stop":
                     return
-                changed |= self._apply(event)
+                try:
+                    changed |= self._apply(event)
+                except Exception:  # never let the group thread die: log, go on with the next event
+                    log.exception("group %s: event %s", self.group, event[:2])
+                    changed = True
                 try:
                     event = self._events.get_nowait()
                 except queue.Empty:
                     event = None
             now = self.clock()
-            if now >= next_sweep:
-                next_sweep = now + SWEEP_S
-                changed |= self._sweep(now)
-            if changed or self._waiting or (self.clock() - self._started >= self.settle_s and not self._settled):
-                try:
+            try:
+                if now >= next_sweep:
+                    next_sweep = now + SWEEP_S
+                    changed |= self._sweep(now)
+                if changed or self._waiting or (self.clock() - self._started >= self.settle_s and not self._settled):
                     self._rebalance()
-                except Exception:  # never let the group thread die: log, retry at the next event
-                    log.exception("group %s: rebalance", self.group)
+            except Exception:  # likewise: log, and the next event or sweep tries again
+                log.exception("group %s: rebalance", self.group)
 
     _settled = False
 

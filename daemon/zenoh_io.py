@@ -21,6 +21,14 @@ daemon work), and ``{prefix}/{subject}/belief`` answers the current belief.
 
 Congestion: predictions and error reports are latest-value streams (``CongestionControl.DROP``):
 a slow subscriber must never stall the loop.
+
+Which subjects: ``daemon.subjects`` (a key-expression chunk, ``*`` by default) replaces the ``*``
+of every per-subject selector, so a static shard receives its own subjects' samples only. In a
+group (``daemon.group``) nothing per subject is declared at open: ``intentd.daemon.sharding``
+calls ``_claim`` and ``_release`` from its thread as ownership moves, which declare and undeclare
+the five per-subject entities (hand, gaze and goals subscribers, belief and prediction queryables)
+of one subject; ``publish_prediction`` publishes nothing for a subject the group has moved away,
+and ``on_release`` tells the daemon's owner to drop the subject's state.
 """
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ import zenoh
 
 from intentd.protocol import keys
 from intentd.protocol import messages as m
+from intentd.tools.bench_failover import wait_until
 from intentd.tools.bench_zenoh import DaemonProcess, client_config, short_tempdir, write_random_model
 from intentd.tools.router import RouterProcess, free_tcp_endpoint
 
@@ -101,12 +102,7 @@ def send_samples(session, subject: str, n: int, t0: float, rate: float = 60.0) -
 
 
 def wait_for(predicate, timeout: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
+    return wait_until(predicate, timeout)
 
 
 def test_client_mode_daemons_listen_nowhere_and_share_a_host_behind_a_router(workdir, model_file, router):
@@ -116,8 +112,9 @@ def test_client_mode_daemons_listen_nowhere_and_share_a_host_behind_a_router(wor
     second = start_client_daemon(workdir, model_file, router, "client-b")
     answers = Answers(router.endpoint)
     try:
-        for daemon in (first, second):
-            assert f"client, listening on nothing, connecting to {router.endpoint}" in daemon.log()
+        for daemon in (first, second):  # the "ready" log line follows READY=1
+            assert wait_for(lambda: f"client, listening on nothing, connecting to {router.endpoint}" in daemon.log(),
+                            10), daemon.log()
         with zenoh.open(client_config([router.endpoint], mode="client")) as publisher:
             # both daemons answer (same prefix, every subject): each sample is answered twice
             assert wait_for(lambda: len(list(publisher.liveliness().get(keys.alive_selector(PREFIX), timeout=2))) == 2)

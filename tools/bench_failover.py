@@ -27,7 +27,6 @@ import json
 import os
 import shutil
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -37,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from intentd.tools.bench_zenoh import DaemonProcess, client_config, process_cpu_s, short_tempdir, write_random_model
-from intentd.tools.router import RouterProcess, free_tcp_endpoint
+from intentd.tools.router import RouterProcess, free_tcp_endpoint, spawn_until_ready, stop_process
 
 GOALS = np.array([[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]])
 
@@ -103,29 +102,17 @@ class Publisher:
     def __init__(self, workdir: Path, endpoint: str, prefix: str, subjects: list[str], rate: float,
                  announce: bool = False):
         ready = Path(workdir) / f"publisher-{time.monotonic_ns()}.ready"
-        self.proc = subprocess.Popen([sys.executable, "-m", "intentd.tools.bench_failover", "publish",
-                                      "--connect", endpoint, "--prefix", prefix, "--subjects", ",".join(subjects),
-                                      "--rate", str(rate), "--ready-file", str(ready),
-                                      *(["--announce"] if announce else [])], start_new_session=True)
-        deadline = time.monotonic() + 30
-        while not ready.exists():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError("publisher did not start")
-            time.sleep(0.02)
+        self.proc = spawn_until_ready([sys.executable, "-m", "intentd.tools.bench_failover", "publish",
+                                       "--connect", endpoint, "--prefix", prefix, "--subjects", ",".join(subjects),
+                                       "--rate", str(rate), "--ready-file", str(ready),
+                                       *(["--announce"] if announce else [])], ready, "publisher")
 
     @property
     def pid(self) -> int:
         return self.proc.pid
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+        stop_process(self.proc)
 
 
 # --- the answers -------------------------------------------------------------------------------------------

@@ -13,7 +13,8 @@ shard{k}-$*``: decode, republish, no model), then K daemons, each swept over the
 load`` (S = 1, 2, 4, ... subjects in total, split round-robin over the shards), ``--seconds`` per
 level. A level is sustained, as in ``bench load``, when there are no drops and no answer is lost,
 with at most 1% of the samples over budget (the daemons' status; a relay's answer later than 5 ms
-at the client counts as its overrun). Printed per level: client latency p50/p99, overruns, drops,
+at the client counts as its overrun); the sweep stops after a level with more than 5% over budget,
+and the figure is the largest level sustained. Printed per level: client latency p50/p99, overruns, drops,
 lost, the servers' CPU per sample (all K together) and the generators' CPU per sample (so that a
 generator near a core's worth shows it is the bottleneck). Then per K the most subjects sustained by
 the daemons and by the relays, their ratio (goal >= 0.9) and the scaling over K = 1, beside the
@@ -300,12 +301,10 @@ def sweep(session, servers: Servers, generators: Generators, shards: int, args, 
 
 
 def best(rows: list[dict]) -> int:
-    out = 0
-    for r in rows:
-        if not r["sustained_1pct"]:
-            break
-        out = r["subjects"]
-    return out
+    """The largest level sustained. Unlike ``bench load`` a failed level below it does not count
+    against it: 1% of a small level's samples is two or three, which one hiccup of a shared machine
+    exceeds, and with K servers there are K times as many chances of one."""
+    return max((r["subjects"] for r in rows if r["sustained_1pct"]), default=0)
 
 
 def run(args: argparse.Namespace) -> int:

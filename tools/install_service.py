@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"with --template {TEMPLATE_UNIT})")
     parser.add_argument("--config", metavar="PATH",
                         help=f"the configuration the service runs with (default: {DEFAULT_CONFIG}, with --template "
-                             f"{TEMPLATE_CONFIG}: %%i is the instance name)")
+                             f"{TEMPLATE_CONFIG.replace('%', '%%')}: %%i is the instance name)")
     parser.add_argument("--template", action="store_true",
                         help="write the template unit intentd@.service: one instance per configuration, "
                              "the instance name its daemon id (several daemons on one host)")

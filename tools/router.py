@@ -21,7 +21,7 @@ import threading
 import time
 from pathlib import Path
 
-__all__ = ["RouterProcess", "free_tcp_endpoint", "router_config"]
+__all__ = ["RouterProcess", "free_tcp_endpoint", "router_config", "spawn_until_ready", "stop_process"]
 
 
 def router_config(listen: list[str]):
@@ -64,6 +64,30 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def spawn_until_ready(argv: list[str], ready: Path, what: str, timeout: float = 30.0, **popen) -> subprocess.Popen:
+    """Start ``argv`` (its own session) and wait until it writes ``ready``; RuntimeError naming
+    ``what`` when it exits or takes longer than ``timeout``."""
+    proc = subprocess.Popen(argv, start_new_session=True, **popen)
+    deadline = time.monotonic() + timeout
+    while not Path(ready).exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            stop_process(proc)
+            raise RuntimeError(f"{what} did not start")
+        time.sleep(0.02)
+    return proc
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL if it has not ended within ``timeout``."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 class RouterProcess:
     """``python -m intentd.tools.router`` as a child process; ``stop()`` ends it (SIGTERM)."""
 
@@ -72,28 +96,20 @@ class RouterProcess:
         ready = Path(workdir) / f"router-{time.monotonic_ns()}.ready"
         self.log_path = Path(workdir) / f"router-{time.monotonic_ns()}.log"
         self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "intentd.tools.router", "--listen", endpoint,
-                                      "--ready-file", str(ready)], stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-        deadline = time.monotonic() + timeout
-        while not ready.exists():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError(f"router did not start:\n{self.log_path.read_text(errors='replace')}")
-            time.sleep(0.02)
+        try:
+            self.proc = spawn_until_ready([sys.executable, "-m", "intentd.tools.router", "--listen", endpoint,
+                                           "--ready-file", str(ready)], ready, "router", timeout,
+                                          stdout=self._log, stderr=subprocess.STDOUT)
+        except RuntimeError:
+            self._log.close()
+            raise RuntimeError(f"router did not start:\n{self.log_path.read_text(errors='replace')}") from None
 
     @property
     def pid(self) -> int:
         return self.proc.pid
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+        stop_process(self.proc)
         self._log.close()
 
 
