@@ -42,13 +42,14 @@ def test_bench_load_daemons_k_shards_behind_a_router_against_k_relays(tmp_path, 
     assert main(["bench", "load", "--daemons", "1,2", "--goals", "4", "--seconds", "0.25", "--max-subjects", "2",
                  "--generators", "2", "--group", "--json", str(report)]) == 0
     out = json.loads(report.read_text())
-    assert {(row["kind"], row["shards"]) for row in out["levels"]} == \
-        {(kind, k) for kind in ("relay", "daemon", "group") for k in (1, 2)}
+    assert {(row["kind"], row["shards"], row["goals"]) for row in out["levels"]} == \
+        {(kind, k, None if kind == "relay" else 4) for kind in ("relay", "daemon", "group") for k in (1, 2)}
     for row in out["levels"]:
         assert row["samples"] == int(0.25 * 120) * row["subjects"]  # the generators sent every sample
         assert row["latency_us"]["n"] + row["lost"] == row["samples"]
         assert row["server_cpu_us_per_sample"] is not None and row["generator_cpu_us_per_sample"] is not None
     assert set(out["max_sustained_1pct"]) == {"1", "2"} and out["cores"]
+    assert set(out["max_sustained_1pct"]["2"]["daemons"]) == {"4"}
     assert "daemons/relays" in capsys.readouterr().out
 
 

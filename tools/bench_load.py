@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     parser.add_argument("--daemons", metavar="K[,K...]",
                         help="sharded: K daemons behind a router against K relays, for each K given (e.g. 1,2,3; "
-                             "goal set: the first of --goals); see intentd.tools.bench_scale")
+                             "the daemons once per goal-set size of --goals); see intentd.tools.bench_scale")
     parser.add_argument("--generators", type=int, default=2,
                         help="with --daemons: load-generator processes (default 2)")
     parser.add_argument("--group", action="store_true",

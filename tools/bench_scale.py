@@ -9,8 +9,9 @@ it publishes, so no generator receives another's answers). The generators are to
 subjects and start time on their standard input and print their results on their standard output.
 
 For K = each of ``--daemons`` (``1,2,3``), first K bare relays (``bench_zenoh relay --subjects
-shard{k}-$*``: decode, republish, no model), then K daemons, each swept over the levels of ``bench
-load`` (S = 1, 2, 4, ... subjects in total, split round-robin over the shards), ``--seconds`` per
+shard{k}-$*``: decode, republish, no model), then K daemons for each goal-set size of ``--goals``
+(4, 10, 100 by default: the latency percentiles per level show the growth with subjects and with
+goals), each swept over the levels of ``bench load`` (S = 1, 2, 4, ... subjects in total, split round-robin over the shards), ``--seconds`` per
 level. A level is sustained, as in ``bench load``, when there are no drops and no answer is lost,
 with at most 1% of the samples over budget (the daemons' status; a relay's answer later than 5 ms
 at the client counts as its overrun); the sweep stops after a level with more than 5% over budget,
@@ -314,28 +315,33 @@ def run(args: argparse.Namespace) -> int:
     if not ks or min(ks) < 1:
         print("intentd bench load: --daemons takes positive counts, e.g. 1,2,3", file=sys.stderr)
         return 2
-    n_goals = int(str(args.goals).split(",")[0])
+    sizes = [int(g) for g in str(args.goals).split(",") if g.strip()]
     work = short_tempdir("intentd-scale-")
     model = bench_model_path(work, args.model)
-    config = write_bench_config(work / "scale.toml", goal_ring(n_goals), model)
-    if args.no_forecast:
-        with open(config, "a") as f:
-            f.write("[posterior]\nforecast = false\n")
+    configs = {}
+    for n_goals in sizes:
+        configs[n_goals] = write_bench_config(work / f"scale-{n_goals}.toml", goal_ring(n_goals), model)
+        if args.no_forecast:
+            with open(configs[n_goals], "a") as f:
+                f.write("[posterior]\nforecast = false\n")
     router = RouterProcess(work, free_tcp_endpoint())
     generators = Generators(args.generators, router.endpoint)
     results: list[dict] = []
     t_base = 1000.0
     cores = os.cpu_count()
-    print(f"{cores} cores; router + K servers + {args.generators} load generators, G={n_goals}, "
-          f"{args.rate:g} Hz per subject, {args.seconds:g} s per level", flush=True)
+    print(f"{cores} cores; router + K servers + {args.generators} load generators, goal sets of "
+          f"{', '.join(map(str, sizes))}, {args.rate:g} Hz per subject, {args.seconds:g} s per level", flush=True)
     try:
         with zenoh.open(client_config([router.endpoint], mode="client")) as session:
             for k in ks:
-                kinds = [("relay", f"{k} relay(s)"), ("daemon", f"{k} daemon(s)")]
-                if args.group:
-                    kinds.append(("group", f"{k} in a group"))
-                for kind, label in kinds:
-                    servers = Servers(kind, k, work, router.endpoint, config)
+                # a relay does no model work: one sweep per K; the daemons, one per goal-set size
+                runs = [("relay", None, f"{k} relay(s)")]
+                for n_goals in sizes:
+                    runs.append(("daemon", n_goals, f"{k} daemon(s) G={n_goals}"))
+                    if args.group:
+                        runs.append(("group", n_goals, f"{k} grouped G={n_goals}"))
+                for kind, n_goals, label in runs:
+                    servers = Servers(kind, k, work, router.endpoint, configs[n_goals or sizes[0]])
                     try:
                         time.sleep(0.5)  # the subscriptions reach the router
                         rows, t_base = sweep(session, servers, generators, k, args, t_base, label)
@@ -348,28 +354,32 @@ def run(args: argparse.Namespace) -> int:
         generators.close()
         router.stop()
         shutil.rmtree(work, ignore_errors=True)
-    summary = {}
+    summary: dict[int, dict] = {}
     print()
-    print(f"most subjects at {args.rate:g} Hz (<= 1% over budget, no drops, nothing lost), G={n_goals}, "
-          f"{cores} cores, load average {os.getloadavg()[0]:.1f}:")
-    print(f"  {'K':>2} {'daemons':>8} {'relays':>8} {'daemons/relays':>15} {'daemons vs K=1':>15}"
+    print(f"most subjects at {args.rate:g} Hz (<= 1% over budget, no drops, nothing lost), {cores} cores, "
+          f"load average {os.getloadavg()[0]:.1f}:")
+    print(f"  {'K':>2} {'G':>4} {'daemons':>8} {'relays':>8} {'daemons/relays':>15} {'daemons vs K=1':>15}"
           f"{'   group' if args.group else ''}")
-    base = None
     for k in ks:
-        d = best([r for r in results if r["shards"] == k and r["kind"] == "daemon"])
-        r_ = best([r for r in results if r["shards"] == k and r["kind"] == "relay"])
-        base = d if base is None and k == 1 else base
-        summary[k] = {"daemons": d, "relays": r_}
-        ratio = f"{d / r_:.2f}" if r_ else "-"
-        scale = f"{d / base:.2f}x" if base else "-"
-        grouped = ""
-        if args.group:
-            summary[k]["group"] = g = best([r for r in results if r["shards"] == k and r["kind"] == "group"])
-            grouped = f" {g:>7}"
-        print(f"  {k:>2} {d:>8} {r_:>8} {ratio:>15} {scale:>15}{grouped}   ({cores} cores)")
+        relays = best([r for r in results if r["shards"] == k and r["kind"] == "relay"])
+        summary[k] = {"relays": relays, "daemons": {}, "group": {}}
+        for n_goals in sizes:
+            def of(kind, shards=k):
+                return best([r for r in results if r["shards"] == shards and r["kind"] == kind
+                             and r["goals"] == n_goals])
+
+            d = summary[k]["daemons"][n_goals] = of("daemon")
+            base = of("daemon", 1) if 1 in ks else 0
+            ratio = f"{d / relays:.2f}" if relays else "-"
+            scale = f"{d / base:.2f}x" if base else "-"
+            grouped = ""
+            if args.group:
+                summary[k]["group"][n_goals] = g = of("group")
+                grouped = f" {g:>7}"
+            print(f"  {k:>2} {n_goals:>4} {d:>8} {relays:>8} {ratio:>15} {scale:>15}{grouped}   ({cores} cores)")
     print("  (goal: daemons >= 0.9x relays at every K; K=2 >= 1.6x K=1 where the machine has the cores)")
     if args.json:
-        Path(args.json).write_text(json.dumps({"cores": cores, "rate_hz": args.rate, "goals": n_goals,
+        Path(args.json).write_text(json.dumps({"cores": cores, "rate_hz": args.rate, "goals": sizes,
                                                "generators": args.generators, "levels": results,
                                                "max_sustained_1pct": summary}, indent=2))
     return 0
