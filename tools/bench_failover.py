@@ -299,6 +299,11 @@ def run(args: argparse.Namespace) -> int:
         t = time.monotonic()
         if not wait_until(lambda: answers.answered_since(t) >= set(subjects), 30):
             raise RuntimeError(f"not every subject answered: {sorted(set(subjects) - answers.answered_since(t))}")
+        # discovery of plain subjects: from the publisher's first put to each subject's first answer
+        first = {}
+        for when, subject, _, _ in answers.snapshot():
+            first.setdefault(subject, when)
+        discovery_s = [first[s] - t for s in subjects]
         # the discovery leader's cost: CPU per hand sample of each member over a quiet window
         time.sleep(1.0)
         cpu0 = {d: process_cpu_s(cluster.daemons[d].pid) for d in ids}
@@ -311,6 +316,8 @@ def run(args: argparse.Namespace) -> int:
         share = {d: sum(1 for o in owners_now(subjects, ids).values() if o == d) for d in ids}
         print(f"{len(ids)} members, {len(subjects)} subjects at {args.rate:g} Hz, {os.cpu_count()} cores; "
               f"discovery leader {leader(ids)}")
+        print(f"  new plain subjects: first answer {min(discovery_s) * 1e3:.0f}-{max(discovery_s) * 1e3:.0f} ms "
+              f"after the publisher started (the leader hears, announces; the owner subscribes)")
         for d in ids:
             print(f"  {d}: owns {share[d]:>3} subjects, cpu {cpu_us[d]:6.1f} us per group hand sample"
                   f"{'  (leader: + the discovery subscription)' if d == leader(ids) else ''}")
@@ -353,6 +360,7 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             Path(args.json).write_text(json.dumps({"cores": os.cpu_count(), "rate_hz": args.rate,
                                                    "subjects": len(subjects), "members": ids,
+                                                   "discovery_first_answer_s": discovery_s,
                                                    "cpu_us_per_sample": cpu_us, "rounds": results}, indent=2))
     finally:
         if publisher is not None:
