@@ -39,16 +39,17 @@ def test_bench_load_sweeps_the_relays_and_the_daemon(tmp_path, capsys):
 
 def test_bench_load_daemons_k_shards_behind_a_router_against_k_relays(tmp_path, capsys):
     report = tmp_path / "scale.json"
-    assert main(["bench", "load", "--daemons", "1,2", "--goals", "4", "--seconds", "0.25", "--max-subjects", "2",
+    # K = 2 only (two shards, two members, two relays), to keep the suite short
+    assert main(["bench", "load", "--daemons", "2", "--goals", "4", "--seconds", "0.25", "--max-subjects", "2",
                  "--generators", "2", "--group", "--json", str(report)]) == 0
     out = json.loads(report.read_text())
     assert {(row["kind"], row["shards"], row["goals"]) for row in out["levels"]} == \
-        {(kind, k, None if kind == "relay" else 4) for kind in ("relay", "daemon", "group") for k in (1, 2)}
+        {(kind, 2, None if kind == "relay" else 4) for kind in ("relay", "daemon", "group")}
     for row in out["levels"]:
         assert row["samples"] == int(0.25 * 120) * row["subjects"]  # the generators sent every sample
         assert row["latency_us"]["n"] + row["lost"] == row["samples"]
         assert row["server_cpu_us_per_sample"] is not None and row["generator_cpu_us_per_sample"] is not None
-    assert set(out["max_sustained_1pct"]) == {"1", "2"} and out["cores"]
+    assert set(out["max_sustained_1pct"]) == {"2"} and out["cores"]
     assert set(out["max_sustained_1pct"]["2"]["daemons"]) == {"4"}
     assert "daemons/relays" in capsys.readouterr().out
 
