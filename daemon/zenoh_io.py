@@ -1,4 +1,5 @@
-"""The daemon's only Zenoh code: session, subscribers, publishers, queryables, liveliness.
+"""The daemon's Zenoh code: session, subscribers, publishers, queryables, liveliness (a group's
+membership and ownership live in ``intentd.daemon.sharding``, on this module's session).
 
 Receiving never blocks Zenoh and never runs daemon work on a Zenoh thread. Each subscriber and
 queryable has a tiny callback that runs directly on the Zenoh receive thread (``indirect=False``:
