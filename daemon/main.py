@@ -124,6 +124,7 @@ def _keep_session_settings(new: Config, running: Config) -> Config:
     return dataclasses.replace(new, daemon=dataclasses.replace(new.daemon, **kept), zenoh=running.zenoh)
 
 
+RELEASE_RECHECK_S = 1.0  # a released subject's state is dropped again this long after the release
 RETRY_FIRST_S = 0.1  # client mode: first wait for the router, doubled up to RETRY_MAX_S
 RETRY_MAX_S = 1.0
 
@@ -191,8 +192,20 @@ def run(args: argparse.Namespace) -> int:
     io = ZenohIO(cfg, inbox)
     runtime = Runtime(cfg, model, io, model_path=model_path)
     loop = Loop(runtime, inbox, watchdog, notifier)
-    # a subject this daemon's group moved away: its state goes, in the loop thread that owns it
-    io.on_release = lambda subject: loop.call_soon(lambda: runtime.drop_subject(subject))
+    def release(subject: str) -> None:
+        """A subject this daemon's group moved away: its state goes, in the loop thread that owns
+        it -- now, and once more after RELEASE_RECHECK_S, because a sample queued before its
+        subscription went may have brought it back meanwhile (unless it has moved back here)."""
+        def drop() -> None:
+            if not io.serves(subject):
+                runtime.drop_subject(subject)
+
+        loop.call_soon(drop)
+        timer = threading.Timer(RELEASE_RECHECK_S, loop.call_soon, (drop,))
+        timer.daemon = True
+        timer.start()
+
+    io.on_release = release
 
     reloading = threading.Lock()  # one reload at a time; a SIGHUP during one is ignored (logged)
 

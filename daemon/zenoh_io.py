@@ -305,6 +305,11 @@ class ZenohIO:
             self.publish_errors += 1
             log.warning("put on %s failed: %s", pub.key_expr, exc)
 
+    def serves(self, subject: str) -> bool:
+        """Whether this daemon answers ``subject`` now (always, outside a group)."""
+        group = self.group
+        return group is None or subject in group.owned
+
     def publish_prediction(self, subject: str, payload: bytes) -> None:
         group = self.group
         if group is not None and subject not in group.owned:

@@ -182,19 +182,24 @@ def test_group_splits_subjects_fails_over_on_sigkill_and_rejoins_without_double_
         assert wait_for(lambda: answers.answered_since(started) >= set(subjects), 30), answers.answered_since(started)
 
         with zenoh.open(client_config([cluster.endpoint], mode="client")) as probe:
+            seen: dict[str, object] = {}  # the last status subjects of each member, for the failure message
+
             def served(members):
                 """Each member tracks exactly the subjects rendezvous hashing gives it (status)."""
                 want = owners(subjects, members)
+                ok = True
                 for daemon_id in members:
                     replies = list(probe.get(keys.status_key(prefix, daemon_id), timeout=5))
                     if len(replies) != 1 or replies[0].ok is None:
-                        return False
+                        seen[daemon_id] = "no status"
+                        ok = False
+                        continue
                     status = m.decode_status(replies[0].ok.payload.to_bytes())
-                    if set(status.subjects) != {s for s, o in want.items() if o == daemon_id}:
-                        return False
-                return True
+                    seen[daemon_id] = (sorted(status.subjects), sorted(s for s, o in want.items() if o == daemon_id))
+                    ok &= set(status.subjects) == {s for s, o in want.items() if o == daemon_id}
+                return ok
 
-            assert wait_for(lambda: served(ids), 15)
+            assert wait_for(lambda: served(ids), 15), seen
             # an intent-aware client announces a subject before its first sample: exactly one member
             # (its owner) declares its keys at once
             token = probe.liveliness().declare_token(announce_key(prefix, "newcomer"))
@@ -213,11 +218,11 @@ def test_group_splits_subjects_fails_over_on_sigkill_and_rejoins_without_double_
             cluster.kill(victim)
             survivors = [d for d in ids if d != victim]
             assert wait_for(lambda: answers.answered_since(t_kill + 0.5) >= set(subjects), 15)
-            assert wait_for(lambda: served(survivors), 15)
+            assert wait_for(lambda: served(survivors), 15), (seen, cluster.daemons[survivors[0]].log()[-3000:])
             time.sleep(1.0)
             t_rejoin = time.monotonic()
             cluster.start(victim)  # the same id again
-            assert wait_for(lambda: served(ids), 15)
+            assert wait_for(lambda: served(ids), 15), (seen, {d: cluster.daemons[d].log()[-2000:] for d in ids})
             time.sleep(1.5)
             t_end = time.monotonic()
         rows = answers.snapshot()
