@@ -13,7 +13,7 @@ be opened in peer mode. In client mode a router that is not up yet is waited for
 
 Signals: SIGTERM and SIGINT stop the loop at once (the session is closed on the way out); SIGHUP
 reloads the configuration file and the model -- built on a thread of its own, adopted by the loop
--- keeping the running ones if the new ones are invalid or cannot be loaded at all. Keys that shape the session (``daemon.prefix``, ``daemon.id``, ``daemon.queue_capacity``,
+-- keeping the running ones if the new ones are invalid or cannot be loaded at all. Keys that shape the session (``daemon.prefix``, ``daemon.id``, ``daemon.queue_capacity``, ``daemon.subjects``, ``daemon.group``,
 ``[zenoh]``) need a restart and are kept at their running values on reload.
 
 Under systemd (``Type=notify``): ``READY=1`` once subscribed, ``WATCHDOG=1`` from the loop at half
@@ -51,8 +51,10 @@ FLAG_KEYS = {
     "zenoh_config": "zenoh.config_file",
     "intent_switch_hazard": "posterior.intent_switch_hazard",
     "forecast_covariance": "posterior.forecast_covariance",
+    "subjects": "daemon.subjects",
+    "group": "daemon.group",
 }
-RESTART_ONLY = ("prefix", "id", "queue_capacity", "receive")
+RESTART_ONLY = ("prefix", "id", "queue_capacity", "receive", "subjects", "group")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,6 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="serve each forecast's covariance (calibrated when the model carries a spread "
                              "calibration; posterior.forecast_covariance)")
     parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    parser.add_argument("--subjects", metavar="CHUNK",
+                        help="the subjects served, one key-expression chunk such as 'cell-a-$*' (daemon.subjects)")
+    parser.add_argument("--group", metavar="NAME",
+                        help="share the subjects with the other daemons of this group (daemon.group)")
     parser.add_argument("--mode", choices=("peer", "client"), help="Zenoh session mode")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
                         help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; replaces the file's)")
@@ -124,6 +130,7 @@ def _keep_session_settings(new: Config, running: Config) -> Config:
     return dataclasses.replace(new, daemon=dataclasses.replace(new.daemon, **kept), zenoh=running.zenoh)
 
 
+RELEASE_RECHECK_S = 1.0  # a released subject's state is dropped again this long after the release
 RETRY_FIRST_S = 0.1  # client mode: first wait for the router, doubled up to RETRY_MAX_S
 RETRY_MAX_S = 1.0
 
@@ -197,6 +204,21 @@ def run(args: argparse.Namespace) -> int:
     io.inbox = dispatcher
     loop = Loop(runtime, inbox, watchdog, notifier, dispatcher=dispatcher)
 
+    def release(subject: str) -> None:
+        """A subject this daemon's group moved away: its state goes, in the loop thread that owns
+        it -- now, and once more after RELEASE_RECHECK_S, because a sample queued before its
+        subscription went may have brought it back meanwhile (unless it has moved back here)."""
+        def drop() -> None:
+            if not io.serves(subject):
+                runtime.drop_subject(subject)
+
+        loop.call_soon(drop)
+        timer = threading.Timer(RELEASE_RECHECK_S, loop.call_soon, (drop,))
+        timer.daemon = True
+        timer.start()
+
+    io.on_release = release
+
     reloading = threading.Lock()  # one reload at a time; a SIGHUP during one is ignored (logged)
 
     def load_new() -> None:
@@ -258,7 +280,7 @@ def run(args: argparse.Namespace) -> int:
         # collections during serving stay short
         gc.collect()
         gc.freeze()
-        notifier.ready(f"serving {cfg.daemon.prefix}/*/hand with model {model_path}")
+        notifier.ready(f"serving {cfg.daemon.prefix}/{cfg.daemon.subjects}/hand{' in group ' + cfg.daemon.group if cfg.daemon.group else ''} with model {model_path}")
         log.info("ready: prefix %s, daemon %s, %s, model %s (dt %.4g s), budget %.3g ms%s",
                  cfg.daemon.prefix, cfg.daemon.id, endpoints_text(cfg.zenoh), model_path, model.forecast_step_s, cfg.daemon.budget_ms,
                  f", watchdog every {watchdog.interval_s:.3g} s" if watchdog.enabled else "")

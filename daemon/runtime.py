@@ -186,13 +186,13 @@ class Runtime:
         return subject
 
     def drop_subject(self, name: str) -> bool:
-        """Forget a subject now (its state and its last prediction); whether it was known."""
+        """Forget a subject at once, its state and its last prediction, and publish nothing for it
+        (forgotten after silence, or its group moved it to another daemon, which answers it from
+        now on); False when it was not tracked."""
         subject = self.subjects.pop(name, None)
         self._active.pop(name, None)
-        if subject is None:
-            return False
         self.outbox.forget_subject(name)
-        return True
+        return subject is not None
 
     def _admit(self, key: str, data: bytes, chunk: str, decode):
         """``(subject, message)`` of an input that passes admission, else None (refusal counted)."""
