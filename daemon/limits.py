@@ -12,14 +12,15 @@ quantity                      limit                  why
 ============================  =====================  ==============================================
 ``dt`` (model grid period)    1 ms .. 100 ms         states per 120 Hz sample <= 8; tick <= 0.1 s
 horizon length (states)       2 .. 2000              Riccati cache and per-update cost bounded
-horizon hypotheses ``H``      1 .. 64                per-update cost ``O(H G)``
+horizon hypotheses ``H``      1 .. 64                per-update cost ``O(S H G)``
+time scales ``S``             1 .. 9                 (S H G: each scale's lengths)
 goals per goal set ``G``      1 .. 1000              the protocol's bound (``MAX_GOALS``)
 grid cells                    <= 262144              value iteration per goal set bounded
 estimated cost                <= 2.5e5 updates/s     per subject with 16 goals (see below)
 ============================  =====================  ==============================================
 
 The cost estimate counts, per second of one subject's hand stream, grid states times horizon
-hypotheses times goals (``(1 / dt) * H * G_ref``, ``G_ref = 16``): a pure function of the model's
+hypotheses (each time scale's lengths: ``S H``) times goals (``(1 / dt) * S H * G_ref``, ``G_ref = 16``): a pure function of the model's
 sizes, so it gives the same answer on any machine and under any load.
 """
 from __future__ import annotations
@@ -70,7 +71,9 @@ def check_model_sizes(model) -> None:
     cells = getattr(spec, "n_cells", 0)
     if cells > MAX_GRID_CELLS:
         raise ValueError(f"grid: {cells} cells, at most {MAX_GRID_CELLS}")
-    cost = estimated_cost_per_s(dt, len(lengths))
+    # every (time scale, length) pair is one hypothesis of the update
+    hypotheses = max(1, len(lengths)) * len(tuple(getattr(horizon, "time_scales", (1.0,)) or (1.0,)))
+    cost = estimated_cost_per_s(dt, hypotheses)
     if cost > MAX_COST_PER_S:
-        raise ValueError(f"estimated cost {cost:.3g} updates/s per subject (dt {dt:g} s, {len(lengths)} "
+        raise ValueError(f"estimated cost {cost:.3g} updates/s per subject (dt {dt:g} s, {hypotheses} "
                          f"hypotheses) exceeds {MAX_COST_PER_S:.3g}")

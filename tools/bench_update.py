@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -73,20 +74,25 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
         horizon = model.horizon if model.horizon.mode == "hypotheses" else Horizon.from_durations([length] * 5)
     else:
         horizon = Horizon("stationary")
-    # the reference below is the seed's recursion (tau = 1, hypotheses die past their length); the
-    # model's own evidence settings are timed beside it on the same reaches ("served")
-    m = model.with_settings(horizon=horizon, evidence=Evidence(temperature=1.0, tail="hold"))
+    # the reference below is the seed's recursion (tau = 1, hypotheses die past their length, the
+    # training time scale alone); the model's own evidence settings and time scales are timed beside
+    # it on the same reaches ("served"), and the served settings without the time scales ("one scale")
+    seed_horizon = replace(horizon, time_scales=(1.0,), time_scale_log_prior=(0.0,))
+    m = model.with_settings(horizon=seed_horizon, evidence=Evidence(temperature=1.0, tail="hold"))
     post = m.new_posterior(goals, length=length if mode == "known" else None)
-    served = model.with_settings(horizon=horizon).new_posterior(goals, length=length if mode == "known" else None)
-    upd, rec, srv = [], [], []
+    known = length if mode == "known" else None
+    served = model.with_settings(horizon=horizon).new_posterior(goals, length=known)
+    one_scale = model.with_settings(horizon=seed_horizon).new_posterior(goals, length=known)
+    upd, rec, srv, one = [], [], [], []
     max_err = 0.0
     for X in reaches:
-        served.reset(length=length if mode == "known" else None)
-        for x in X:
-            t0 = time.perf_counter_ns()
-            served.update(x)
-            served.probabilities
-            srv.append(time.perf_counter_ns() - t0)
+        for p_, out in ((served, srv), (one_scale, one)):
+            p_.reset(length=known)
+            for x in X:
+                t0 = time.perf_counter_ns()
+                p_.update(x)
+                p_.probabilities
+                out.append(time.perf_counter_ns() - t0)
         post.reset(length=length if mode == "known" else None)
         for n in range(1, len(X) + 1):
             t0 = time.perf_counter_ns()
@@ -105,8 +111,11 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
     u = np.array(upd[len(upd) // 10:]) / 1e3  # drop warm-up
     r = np.array(rec[len(rec) // 10:]) / 1e3
     sv = np.array(srv[len(srv) // 10:]) / 1e3
+    sv1 = np.array(one[len(one) // 10:]) / 1e3
     return {"G": G, "mode": mode, "H": int(len(post._lengths)), "update_p50_us": float(np.percentile(u, 50)),
             "served_update_p50_us": float(np.percentile(sv, 50)), "served_evidence": model.evidence.to_dict(),
+            "served_time_scales": len(horizon.time_scales), "served_hypotheses": int(len(served._lengths)),
+            "served_one_scale_update_p50_us": float(np.percentile(sv1, 50)),
             "update_p99_us": float(np.percentile(u, 99)), "recompute_p50_us": float(np.percentile(r, 50)),
             "recompute_p99_us": float(np.percentile(r, 99)), "ratio_p50": float(np.percentile(r, 50) / np.percentile(u, 50)),
             "max_abs_diff": max_err}
@@ -120,14 +129,16 @@ def run(args: argparse.Namespace) -> int:
     reaches = synthetic_reaches(rng, args.reaches, args.length, model.dt)
     rows = []
     print(f"served evidence: {model.evidence.to_dict()} (timed beside the seed's settings, same reaches)")
-    print(f"{'G':>5} {'mode':>11} {'H':>3} {'update p50':>11} {'p99':>9} {'served p50':>11} {'recompute p50':>14} {'p99':>10} "
-          f"{'ratio':>7} {'max |dp|':>9}")
+    print(f"time scales served: {model.horizon.time_scales} ('one scale': the served settings with the "
+          f"training scale alone, same reaches)")
+    print(f"{'G':>5} {'mode':>11} {'H':>3} {'update p50':>11} {'p99':>9} {'served p50':>11} {'one scale':>10} "
+          f"{'recompute p50':>14} {'p99':>10} {'ratio':>7} {'max |dp|':>9}")
     for G in (int(x) for x in args.goals.split(",")):
         for mode in args.modes.split(","):
             row = measure(model, G, mode, reaches, rng)
             rows.append(row)
             print(f"{G:5d} {mode:>11} {row['H']:3d} {row['update_p50_us']:9.1f}us {row['update_p99_us']:7.1f}us "
-                  f"{row['served_update_p50_us']:9.1f}us "
+                  f"{row['served_update_p50_us']:9.1f}us {row['served_one_scale_update_p50_us']:8.1f}us "
                   f"{row['recompute_p50_us']:12.1f}us {row['recompute_p99_us']:8.1f}us {row['ratio_p50']:6.1f}x "
                   f"{row['max_abs_diff']:9.1e}", flush=True)
     by = {(r["G"], r["mode"]): r for r in rows}

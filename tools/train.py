@@ -62,6 +62,10 @@ class TrainOptions:
     hypotheses: int = 16  # horizon hypotheses (lengths) of the served model, over the widened range
     speed_range: float = 2.0  # hypotheses cover people this many times faster or slower (Horizon.from_durations)
     tail: str = "stationary"  # Evidence.tail of the served model
+    # Within-reach time-scale hypotheses of the served model over [1/speed_range, speed_range]
+    # (Horizon.with_time_scales): kept only when they lower the log loss on the held-out person
+    # (against the training scale alone); with no held-out person they are kept
+    time_scales: int = 3
     # Evidence temperature: None = fitted on the validation episodes when they are other people
     # than the training ones (the only honest place to learn how far one person's evidence carries
     # to the next), else DEFAULT_TEMPERATURE
@@ -227,30 +231,36 @@ def fit_beta(params: Parameters, batch: ReachBatch, opts: TrainOptions) -> float
     return float(res.x)
 
 
-def fit_temperature(model: InverseLQRPredictor, dataset: Dataset, episodes: list[Episode],
-                    fractions=DEFAULT_FRACTIONS) -> float:
-    """The evidence temperature tau in [0.05, 1] minimising the mean log loss of the true goal over
-    ``episodes`` at ``fractions`` (temperature scaling, Guo et al. 2017, applied to the per-step
-    likelihood: ``Evidence``). Bounded scalar search on log tau; each candidate replays the
-    episodes through the served posterior."""
-    from scipy.optimize import minimize_scalar
-
+def validation_log_loss(model: InverseLQRPredictor, dataset: Dataset, episodes: list[Episode],
+                        fractions=DEFAULT_FRACTIONS) -> float:
+    """Mean log loss of the true goal over ``episodes`` at ``fractions``, replayed through the
+    served posterior (what the temperature and the time scales are chosen on)."""
     from intentd.tools.metrics import fraction_rows
 
     fr = np.asarray(fractions, dtype=float)
-    goals = [dataset.goals_of(e) for e in episodes]
-    true = [g.index(e.goal) for g, e in zip(goals, episodes)]
+    total = 0.0
+    for e in episodes:
+        g = dataset.goals_of(e)
+        p = model.predict_proba(e, g)[fraction_rows(e.t, fr), g.index(e.goal)]
+        total -= float(np.sum(np.log(np.maximum(p, 1e-15))))
+    return total / max(1, len(episodes) * len(fr))
+
+
+def fit_temperature(model: InverseLQRPredictor, dataset: Dataset, episodes: list[Episode],
+                    fractions=DEFAULT_FRACTIONS, with_loss: bool = False):
+    """The evidence temperature tau in [0.05, 1] minimising the mean log loss of the true goal over
+    ``episodes`` at ``fractions`` (temperature scaling, Guo et al. 2017, applied to the per-step
+    likelihood: ``Evidence``). Bounded scalar search on log tau; each candidate replays the
+    episodes through the served posterior. ``with_loss``: ``(tau, that mean log loss)``."""
+    from scipy.optimize import minimize_scalar
 
     def loss(log_tau: float) -> float:
         candidate = model.with_settings(evidence=replace(model.evidence, temperature=float(np.exp(log_tau))))
-        total = 0.0
-        for e, g, k in zip(episodes, goals, true):
-            p = candidate.predict_proba(e, g)[fraction_rows(e.t, fr), k]
-            total -= float(np.sum(np.log(np.maximum(p, 1e-15))))
-        return total
+        return validation_log_loss(candidate, dataset, episodes, fractions)
 
     res = minimize_scalar(loss, bounds=(np.log(0.05), 0.0), method="bounded", options={"xatol": 0.02})
-    return float(np.exp(res.x))
+    tau = float(np.exp(res.x))
+    return (tau, float(res.fun)) if with_loss else tau
 
 
 def held_out_person(episodes: list[Episode], index: int | None = None) -> tuple[list[Episode], list[Episode]]:
@@ -296,8 +306,12 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         horizon = Horizon.from_durations(train.length, n_hypotheses=opts.hypotheses,
                                          distances=distances if opts.duration_model else None,
                                          speed_range=opts.speed_range)
+        # the candidate with time-scale hypotheses: the speed spread is theirs, not the durations'
+        scaled_horizon = Horizon.from_durations(train.length, n_hypotheses=opts.hypotheses,
+                                                distances=distances if opts.duration_model else None,
+                                                speed_range=opts.speed_range, widen=False)
     else:
-        horizon = Horizon(mode=opts.horizon_mode)
+        horizon = scaled_horizon = Horizon(mode=opts.horizon_mode)
     # The goal objective is the one the served model answers: marginalised over horizon hypotheses
     # when it has them; the seed's known length otherwise (a stationary model is scored as known).
     goal_horizon = horizon if horizon.mode == "hypotheses" else None
@@ -344,19 +358,40 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
                                 prior=Prior(kind=opts.prior, beta=beta, floor=opts.floor),
                                 smoothing=opts.smoothing, training=training, evidence=Evidence(tail=opts.tail))
     new_people = {e.subject for e in valid_eps} - {e.subject for e in train_eps}
-    if opts.temperature is not None:
-        temperature, how = opts.temperature, "given"
-    elif new_people and new_people == {e.subject for e in valid_eps}:
-        temperature, how = fit_temperature(model, dataset, valid_eps, opts.fractions), "fitted on held-out people"
-    else:
-        temperature, how = DEFAULT_TEMPERATURE, "default (no held-out person to fit it on)"
+    held_out = bool(new_people) and new_people == {e.subject for e in valid_eps}
+    # candidates: the time-scale hypotheses and the training scale alone, each with its own
+    # temperature; the held-out person's log loss chooses (none held out: the first is kept)
+    scales = ([opts.time_scales, 1] if horizon.mode != "known" and opts.time_scales > 1 and opts.speed_range > 1
+              else [1])
+    choice = []
+    for n in scales:
+        candidate = model.with_settings(horizon=horizon if n == 1 else
+                                        scaled_horizon.with_time_scales(n, opts.speed_range))
+        if opts.temperature is not None:
+            temperature, how = opts.temperature, "given"
+            loss = validation_log_loss(candidate.with_settings(evidence=Evidence(temperature, opts.tail)),
+                                       dataset, valid_eps, opts.fractions) if held_out and len(scales) > 1 else None
+        elif held_out:
+            (temperature, loss), how = fit_temperature(candidate, dataset, valid_eps, opts.fractions,
+                                                       with_loss=True), "fitted on held-out people"
+        else:
+            temperature, how, loss = DEFAULT_TEMPERATURE, "default (no held-out person to fit it on)", None
+        choice.append((loss, n, candidate, temperature, how))
+    best = min(choice, key=lambda c: c[0]) if held_out and len(choice) > 1 else choice[0]
+    _, n_scales, model, temperature, how = best
     model = model.with_settings(evidence=Evidence(temperature=temperature, tail=opts.tail))
     training["evidence_temperature"] = {"value": temperature, "how": how,
                                         "validation_subjects": sorted(new_people)}
+    training["time_scales"] = {
+        "value": n_scales, "speed_range": opts.speed_range,
+        "how": ("chosen on held-out people" if held_out and len(choice) > 1 else
+                "default (no held-out person to choose on)" if len(choice) > 1 else "given"),
+        "validation_log_loss": {str(c[1]): c[0] for c in choice if c[0] is not None}}
     seconds = time.perf_counter() - t_start
     training["seconds"] = round(seconds, 2)
     _log(opts.progress, f"done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items())
-         + f"; evidence temperature {temperature:.3f} ({how})")
+         + f"; evidence temperature {temperature:.3f} ({how}); time scales {n_scales} "
+         + f"({training['time_scales']['how']})")
     return model
 
 
@@ -402,6 +437,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      "or the dataset's valid split")
     lqr.add_argument("--speed-range", type=float, default=TrainOptions.speed_range,
                      help="horizon hypotheses hold for people this many times faster or slower than in training")
+    lqr.add_argument("--time-scales", type=int, default=TrainOptions.time_scales,
+                     help="within-reach time-scale hypotheses over [1/speed-range, speed-range] (1 = off); "
+                     "kept only when they lower the held-out person's log loss")
     lqr.add_argument("--tail", choices=("stationary", "hold"), default=TrainOptions.tail,
                      help="steps past a horizon hypothesis: the stationary policy (default) or the seed's rule (it dies)")
     lqr.add_argument("--temperature", type=float, default=None,
@@ -444,6 +482,7 @@ def run(args: argparse.Namespace) -> int:
                         smoothing=Smoothing() if args.smoothing == "default" else Smoothing(filter="none"),
                         horizon_mode=args.horizon, hypotheses=args.hypotheses, prior=args.prior, floor=args.floor,
                         speed_range=args.speed_range, tail=args.tail, temperature=args.temperature,
+                        time_scales=args.time_scales,
                         progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     write_model_file(args.out, model.to_dict())

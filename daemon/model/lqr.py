@@ -55,6 +55,12 @@ def dynamics(dt: float) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
+def time_scale_state_weights(s: float) -> np.ndarray:
+    """``diag(D_s)`` (10,): the state ``[p, v, a, 1]`` of a person ``s`` times as slow in the units of
+    the training people's time, ``[p, s v, s^2 a, 1]`` (``InverseLQR.time_scaled``; our extension)."""
+    return np.concatenate([np.ones(3), np.full(3, s), np.full(3, s * s), [1.0]])
+
+
 def goal_states(goals: np.ndarray) -> np.ndarray:
     """Goal states ``x_g = [g, 0, 0, 0]`` (Gaurav eq. 15) for goal positions (G, 3) -> (G, 10)."""
     goals = np.asarray(goals, dtype=float).reshape(-1, 3)
@@ -226,6 +232,41 @@ class InverseLQR:
         self._cache = soft_riccati(self.A, self.B, self.M, self.Mf, max(1, int(k_max)))
         self._stationary: StationaryPolicy | None = None
         self._tables: dict = {}
+        self._scaled: dict[float, InverseLQR] = {}
+
+    def time_scaled(self, s: float) -> "InverseLQR":
+        """The same person moving ``s`` times as slowly (``s < 1``: faster), on the same grid.
+
+        Our extension (not in the seeds). A person whose reach is the training people's played
+        ``1/s`` times as fast has, at each grid state, velocities ``v / s`` and accelerations
+        ``a / s^2`` of a training person at that point of the reach, and one grid step of theirs is
+        ``dt / s`` of the training people's time. So their trajectory, read in training units
+        ``x_tr = D_s x`` with ``D_s = diag(I, I, s I, s^2 I, 1)`` over ``[p, v, a, 1]`` (and the action,
+        a velocity, ``u_tr = s u``), follows the training dynamics of period ``dt / s``
+        (``p' = p + (dt/s) u_tr``, ``v' = u_tr``, ``a' = (u_tr - v_tr) / (dt/s)``: Gaurav eq. 1, 13, 14,
+        exactly). The cost the training people pay per unit of their time, ``w_tr^T M w_tr / dt``
+        (Gaurav eq. 2 as a rate), over a step of ``dt / s`` is ``w_tr^T M w_tr / s``; the final cost
+        (Gaurav eq. 3) is not a rate. Written in the person's own units on the person's grid:
+
+            M_s  = W_s M W_s / s,   W_s = diag(s I, D_s)   (w = [u; z])
+            Mf_s = D_s Mf D_s
+
+        The model keeps ``A``, ``B`` of ``dt``, so every scale's policy is a density over the same
+        observed actions and the evidence of different scales is comparable (no resampling).
+        ``W_s`` is diagonal and positive, so ``M_s`` keeps every invariant ``check_parameters`` asks.
+        ``s = 1`` is this model itself. Built once per scale and kept."""
+        s = float(s)
+        if not (np.isfinite(s) and s > 0):
+            raise ValueError(f"time scale must be a positive number, got {s!r}")
+        if s == 1.0:
+            return self
+        if s not in self._scaled:
+            d = time_scale_state_weights(s)
+            w = np.concatenate([np.full(N_ACTION, s), d])
+            M = (w[:, None] * self.M * w[None, :]) / s
+            Mf = d[:, None] * self.Mf * d[None, :]
+            self._scaled[s] = InverseLQR(M, Mf, self.dt, k_max=self._cache.k_max)
+        return self._scaled[s]
 
     def forecast_tables(self, steps: int, stationary: bool = False, k_max: int = 1) -> ForecastTables:
         """Forecast tables for ``steps`` steps, built once per (cache, steps) and kept."""

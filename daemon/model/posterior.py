@@ -35,14 +35,16 @@ uniform share: ``p <- (1 - floor) p + floor / G``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.special import ndtr
 
-from intentd.daemon.model.lqr import LOG_PI, N_ACTION, InverseLQR
+from intentd.daemon.model.lqr import LOG_PI, N_ACTION, N_STATE, InverseLQR
 
 HORIZON_MODES = ("known", "hypotheses", "stationary")
+MAX_TIME_SCALES = 9  # time-scale hypotheses multiply the per-update work (O(S H G))
+MAX_TIME_SCALE_FACTOR = 4.0
 TAIL_RULES = ("stationary", "hold")
 
 
@@ -94,10 +96,26 @@ class Horizon:
     # (m) from the reach's first position to the goal and T in grid states. When set, the
     # hypotheses' prior is per goal (a farther goal takes longer), replacing ``log_prior``.
     duration_model: tuple[float, float, float] | None = None
+    # Within-reach time-scale hypotheses (our extension): factors s (the person's reach takes s
+    # times the training people's time; InverseLQR.time_scaled) and their log prior, marginalised
+    # with the lengths: P(s, T_h | g) = P(s) P(T_h | g). (1.0,) is the model as trained, exactly.
+    time_scales: tuple[float, ...] = (1.0,)
+    time_scale_log_prior: tuple[float, ...] = (0.0,)
 
     def __post_init__(self):
         if self.mode not in HORIZON_MODES:
             raise ValueError(f"horizon mode must be one of {HORIZON_MODES}, got {self.mode!r}")
+        if not self.time_scales or len(self.time_scales) != len(self.time_scale_log_prior):
+            raise ValueError("time scales need factors and a log prior of the same size")
+        if len(self.time_scales) > MAX_TIME_SCALES:
+            raise ValueError(f"horizon: {len(self.time_scales)} time scales, at most {MAX_TIME_SCALES}")
+        if len(set(self.time_scales)) != len(self.time_scales):
+            raise ValueError("time scales must be distinct")
+        for x in self.time_scales:
+            if not (np.isfinite(x) and 1.0 / MAX_TIME_SCALE_FACTOR <= x <= MAX_TIME_SCALE_FACTOR):
+                raise ValueError(f"time scale {x!r} is outside 1/{MAX_TIME_SCALE_FACTOR:g}..{MAX_TIME_SCALE_FACTOR:g}")
+        if not np.all(np.isfinite(self.time_scale_log_prior)):
+            raise ValueError("time scale log prior must be finite")
         if self.mode == "hypotheses":
             if not self.lengths or len(self.lengths) != len(self.log_prior):
                 raise ValueError("hypotheses need lengths and a log prior of the same size")
@@ -110,20 +128,22 @@ class Horizon:
                 if not (np.isfinite(a) and np.isfinite(b) and sigma > 0):
                     raise ValueError("duration model needs finite a, b and sigma > 0")
 
-    def goal_log_prior(self, distances: np.ndarray) -> np.ndarray:
-        """log P(T_h | g) per hypothesis and goal (H, G) from the duration model (normalised over
-        h: each hypothesis gets the probability mass of its cell in log length)."""
+    def goal_log_prior(self, distances: np.ndarray, time_scale: float = 1.0) -> np.ndarray:
+        """log P(T_h | g, s) per hypothesis and goal (H, G) from the duration model (normalised over
+        h: each hypothesis gets the probability mass of its cell in log length). A person of time
+        scale ``s`` takes ``s`` times the training people's time: ``log T ~ a + b log D + log s``
+        (our extension; ``s = 1`` is the training people's own duration model)."""
         a, b, sigma = self.duration_model
         L = np.asarray(self.lengths, dtype=float)
         edges = np.log(np.concatenate([[L[0] - 0.5], (L[1:] + L[:-1]) / 2, [L[-1] + 0.5]]))
-        mu = a + b * np.log(np.maximum(distances, 1e-3))  # (G,)
+        mu = a + b * np.log(np.maximum(distances, 1e-3)) + np.log(time_scale)  # (G,)
         cdf = ndtr((edges[:, None] - mu[None, :]) / sigma)
         mass = np.maximum(np.diff(cdf, axis=0), 1e-12)
         return np.log(mass / mass.sum(axis=0, keepdims=True))
 
     @classmethod
     def from_durations(cls, lengths_seen, n_hypotheses: int = 12, spread: float = 3.0,
-                       distances=None, speed_range: float = 1.0) -> "Horizon":
+                       distances=None, speed_range: float = 1.0, widen: bool = True) -> "Horizon":
         """Hypotheses from training lengths: a log-normal fit, ``n_hypotheses`` lengths evenly spaced
         in log length over mean +- ``spread`` standard deviations, each with the fitted probability
         mass of its cell (normalised). With ``distances`` (start-to-goal, m) also the duration model
@@ -134,11 +154,15 @@ class Horizon:
         longest x s, and both deviations widen by ``log(s) / 2`` in quadrature, so a person s times
         faster than the training mean sits two deviations out instead of off the grid. Which
         hypothesis fits is then read from the reach itself: the posterior over ``h`` is an online
-        estimate of the reach's time scale."""
+        estimate of the reach's time scale.
+
+        ``widen=False`` keeps the grid's reach but not the widened deviations: for a horizon whose
+        time-scale hypotheses carry the speed spread instead (``with_time_scales``; the duration
+        model is then shifted per scale, so the spread is counted once)."""
         if not speed_range >= 1.0:
             raise ValueError(f"speed_range must be >= 1, got {speed_range!r}")
         logT = np.log(np.asarray(lengths_seen, dtype=float))
-        widen = (np.log(speed_range) / 2.0) ** 2
+        widen = (np.log(speed_range) / 2.0) ** 2 if widen else 0.0
         mu, sigma = float(np.mean(logT)), max(float(np.std(logT)), 0.05)
         sigma = float(np.sqrt(sigma ** 2 + widen))
         duration_model = None
@@ -158,6 +182,28 @@ class Horizon:
         return cls(mode="hypotheses", lengths=tuple(int(x) for x in grid),
                    log_prior=tuple(float(x) for x in np.log(mass / mass.sum())), duration_model=duration_model)
 
+    def with_time_scales(self, n_scales: int, speed_range: float) -> "Horizon":
+        """This horizon with ``n_scales`` time-scale hypotheses evenly spaced in log over
+        ``[1/speed_range, speed_range]`` (``n_scales = 1``: the scale 1 alone), each with the mass of
+        its cell under ``log s ~ Normal(0, (log(speed_range) / 2)^2)`` (normalised): a person
+        ``speed_range`` times faster or slower than the training people is two deviations out.
+        Our extension; the posterior over ``s`` is a within-reach estimate of the person's tempo."""
+        if n_scales < 1 or n_scales > MAX_TIME_SCALES:
+            raise ValueError(f"time scales: 1..{MAX_TIME_SCALES}, got {n_scales!r}")
+        if n_scales == 1:
+            return replace(self, time_scales=(1.0,), time_scale_log_prior=(0.0,))
+        if not speed_range > 1.0:
+            raise ValueError(f"time scales need a speed range > 1, got {speed_range!r}")
+        log_s = np.linspace(-np.log(speed_range), np.log(speed_range), n_scales)
+        if n_scales % 2:
+            log_s[n_scales // 2] = 0.0  # the training scale itself, exactly
+        sd = np.log(speed_range) / 2.0
+        edges = np.concatenate([[-np.inf], (log_s[1:] + log_s[:-1]) / 2, [np.inf]])
+        mass = np.maximum(np.diff(ndtr(edges / sd)), 1e-12)
+        factors = np.exp(log_s)
+        return replace(self, time_scales=tuple(float(x) for x in factors),
+                       time_scale_log_prior=tuple(float(x) for x in np.log(mass / mass.sum())))
+
     def expected_length(self, distance: float) -> float:
         """The typical length (states) of a reach over ``distance`` metres: the duration model's
         median ``exp(a + b log D)``, else the prior's geometric mean of the lengths."""
@@ -176,6 +222,8 @@ class Horizon:
             d["log_prior"] = list(self.log_prior)
         if self.duration_model is not None:
             d["duration_model"] = dict(zip(("a", "b", "sigma"), self.duration_model))
+        if self.time_scales != (1.0,):
+            d["time_scales"] = {"factors": list(self.time_scales), "log_prior": list(self.time_scale_log_prior)}
         return d
 
     @classmethod
@@ -184,9 +232,14 @@ class Horizon:
         from intentd.daemon.limits import check_horizon_lengths
 
         # bounded before anything is sized by them (a length of 1e12 would be a 1e12-step recursion)
+        ts = d.get("time_scales") or {"factors": [1.0], "log_prior": [0.0]}
+        if not isinstance(ts, dict) or len(ts.get("factors", ())) > MAX_TIME_SCALES:
+            raise ValueError(f"horizon.time_scales: an object of at most {MAX_TIME_SCALES} factors and their log prior")
         return cls(mode=d.get("mode", "hypotheses"), lengths=check_horizon_lengths(d.get("lengths", ())),
                    log_prior=tuple(float(x) for x in d.get("log_prior", ())),
-                   duration_model=None if dm is None else (float(dm["a"]), float(dm["b"]), float(dm["sigma"])))
+                   duration_model=None if dm is None else (float(dm["a"]), float(dm["b"]), float(dm["sigma"])),
+                   time_scales=tuple(float(x) for x in ts["factors"]),
+                   time_scale_log_prior=tuple(float(x) for x in ts["log_prior"]))
 
 
 @dataclass(frozen=True)
@@ -234,10 +287,11 @@ class GoalPosterior:
         self.prior = prior
         self.evidence = evidence
         self._const = -0.5 * N_ACTION * LOG_PI
-        if horizon.mode == "hypotheses":
-            self._cache = lqr.cache(max(horizon.lengths))
-        else:
-            self._cache = lqr.cache()
+        # one model per time-scale hypothesis (InverseLQR.time_scaled; the first scale 1 is ``lqr``)
+        self._lqrs = [lqr.time_scaled(x) for x in horizon.time_scales]
+        self._log_s = np.asarray(horizon.time_scale_log_prior, dtype=float)
+        k_max = max(horizon.lengths) if horizon.mode == "hypotheses" else None
+        self._caches = [m.cache(k_max) for m in self._lqrs]
         self._external_log_prior: np.ndarray | None = None
         self.reset(goal_positions, length=length)
 
@@ -253,18 +307,23 @@ class GoalPosterior:
             self.goals = goals
         G = len(self.goals)
         mode = self.horizon.mode
+        S = len(self._lqrs)
+        # hypotheses are (time scale, length) pairs, scale-major: row j * H + h
         if mode == "known":
             if length is None or length < 2:
                 raise ValueError("horizon mode 'known' needs the reach length (>= 2 states)")
-            self._lengths = np.array([int(length)])
-            self._log_h = np.zeros((1, 1))
-            self._cache = self.lqr.cache(int(length))
+            lengths, log_h = np.array([int(length)]), np.zeros(1)
+            self._caches = [m.cache(int(length)) for m in self._lqrs]
         elif mode == "hypotheses":
-            self._lengths = np.asarray(self.horizon.lengths, dtype=int)
-            self._log_h = np.asarray(self.horizon.log_prior, dtype=float)[:, None]  # (H, 1) or (H, G)
+            lengths = np.asarray(self.horizon.lengths, dtype=int)
+            log_h = np.asarray(self.horizon.log_prior, dtype=float)
         else:
-            self._lengths = np.zeros(1, dtype=int)
-            self._log_h = np.zeros((1, 1))
+            lengths, log_h = np.zeros(1, dtype=int), np.zeros(1)
+        H = len(lengths)
+        self._lengths = np.tile(lengths, S)
+        self._scale_of = np.repeat(np.arange(S), H)
+        self._log_h = (self._log_s[:, None] + log_h[None, :]).reshape(-1, 1)  # (S H, 1); (S H, G) once a
+        # duration model sees the reach's start
         if mode != "stationary" and getattr(self, "_tau_for", None) != tuple(self._lengths):
             self._index_by_step()
             self._goals_for = None
@@ -285,22 +344,27 @@ class GoalPosterior:
         holds there (or moves on at the policy's steady rate), so a quick reach that ended at its
         goal keeps the short hypotheses alive, and the hand resting at a goal keeps adding
         evidence for it and against the others."""
-        c = self._cache
         L = self._lengths
         n_steps = int(L.max()) - 1
         k = L[None, :] - 1 - np.arange(n_steps)[:, None]  # (steps, H)
         alive = k >= 1
         ka = np.where(alive, k, 1)
         H = len(L)
-        K = c.K[ka]  # (steps, H, 3, 10)
-        Kg = c.K_goal[ka]  # (steps, H, 3, 3)
-        Huu = c.Huu[ka]
-        norm = np.where(alive, 0.5 * c.logdet_Huu[ka] + self._const, -np.inf)
+        K = np.empty((n_steps, H, N_ACTION, N_STATE))  # (steps, H, 3, 10)
+        Kg = np.empty((n_steps, H, N_ACTION, 3))  # (steps, H, 3, 3)
+        Huu = np.empty((n_steps, H, N_ACTION, N_ACTION))
+        logdet = np.empty((n_steps, H))
+        for j, c in enumerate(self._caches):
+            cols = self._scale_of == j
+            kj = ka[:, cols]
+            K[:, cols], Kg[:, cols], Huu[:, cols], logdet[:, cols] = c.K[kj], c.K_goal[kj], c.Huu[kj], c.logdet_Huu[kj]
+        norm = np.where(alive, 0.5 * logdet + self._const, -np.inf)
         if self.evidence.tail == "stationary":
-            st = self.lqr.stationary
-            dead = ~alive
-            K[dead], Kg[dead], Huu[dead] = st.K, st.K_goal, st.Huu
-            norm[dead] = 0.5 * st.logdet_Huu + self._const
+            for j, m in enumerate(self._lqrs):
+                st = m.stationary
+                dead = ~alive & (self._scale_of == j)[None, :]
+                K[dead], Kg[dead], Huu[dead] = st.K, st.K_goal, st.Huu
+                norm[dead] = 0.5 * st.logdet_Huu + self._const
         self._K_by_step = np.ascontiguousarray(K.reshape(n_steps, H * 3, -1))  # one gemv per update
         # [Huu | -2 Huu K_goal]: one product gives a^T Huu and the goal-linear coefficients
         # (the temperature tau scales every term, so it costs nothing per step: Evidence)
@@ -315,10 +379,13 @@ class GoalPosterior:
         ``(a - K g)^T H (a - K g) = a^T H a - 2 (a^T H K) g + g^T K^T H K g``."""
         g = self.goals
         if self.horizon.mode == "stationary" or self.evidence.tail == "stationary":
-            st = self.lqr.stationary
-            HK = st.Huu @ st.K_goal
+            st = [m.stationary for m in self._lqrs]  # one DARE policy per time scale, stacked (S, ...)
+            self._stat_K = np.stack([p.K for p in st])
+            self._stat_Huu = np.stack([p.Huu for p in st])
+            self._stat_norm = np.array([0.5 * p.logdet_Huu for p in st])[:, None] + self._const
+            HK = self._stat_Huu @ np.stack([p.K_goal for p in st])
             self._stat_HK = HK
-            self._stat_Qg = np.einsum("gi,ij,gj->g", g, st.K_goal.T @ HK, g)
+            self._stat_Qg = np.einsum("gi,sij,gj->sg", g, np.stack([p.K_goal.T for p in st]) @ HK, g)
         if self.horizon.mode != "stationary":
             # the normaliser minus the goal-only term, per step, hypothesis and goal
             goal_terms = np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g, optimize=True)
@@ -343,7 +410,9 @@ class GoalPosterior:
         """Add one grid state ``x = [p, v, a, 1]``; returns the posterior (G,)."""
         x = np.asarray(x, dtype=float)
         if self._x_prev is None and self.horizon.mode == "hypotheses" and self.horizon.duration_model is not None:
-            self._log_h = self.horizon.goal_log_prior(np.linalg.norm(self.goals - x[0:3], axis=1))
+            d = np.linalg.norm(self.goals - x[0:3], axis=1)
+            lp = np.stack([self.horizon.goal_log_prior(d, s) for s in self.horizon.time_scales])  # (S, H, G)
+            self._log_h = (self._log_s[:, None, None] + lp).reshape(-1, len(d))
         if self._x_prev is not None and not (self.exhausted and self.evidence.tail == "hold"):
             self._add_step(self._x_prev, x[3:6])
         self._x_prev = x
@@ -353,11 +422,13 @@ class GoalPosterior:
         return self.probabilities
 
     def _stationary_terms(self, x_prev: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """``tau log pi_inf(u | z)`` per goal (G,) under the DARE policy (Gaurav eq. 12, k -> inf)."""
-        st = self.lqr.stationary
-        a = u + st.K @ x_prev
-        quad = (a @ st.Huu @ a) - 2.0 * (self.goals @ (a @ self._stat_HK)) + self._stat_Qg
-        return self.evidence.temperature * ((0.5 * st.logdet_Huu + self._const) - quad)
+        """``tau log pi_inf(u | z)`` per time scale and goal (S, G) under the DARE policy of each
+        scale (Gaurav eq. 12, k -> inf)."""
+        a = u + self._stat_K @ x_prev  # (S, 3)
+        aH = (a[:, None, :] @ self._stat_Huu)[:, 0, :]
+        aHK = (a[:, None, :] @ self._stat_HK)[:, 0, :]
+        quad = (aH * a).sum(axis=1)[:, None] - 2.0 * (aHK @ self.goals.T) + self._stat_Qg
+        return self.evidence.temperature * (self._stat_norm - quad)
 
     def _add_step(self, x_prev: np.ndarray, u: np.ndarray) -> None:
         """One ``log pi_k(u | z)`` per (hypothesis, goal). With ``a = u + K x`` (goal-free) and
@@ -365,13 +436,14 @@ class GoalPosterior:
         into a goal-free part, one (H x 3)(3 x G) product and a per-goal-set constant."""
         tau = self.steps - 1  # index of the transition being added
         if self.horizon.mode == "stationary":
-            self._loglik[0] += self._stationary_terms(x_prev, u)
+            self._loglik += self._stationary_terms(x_prev, u)  # one hypothesis per time scale
             return
         if tau >= len(self._K_by_step):
             self.exhausted = True
             if self.evidence.tail == "stationary":
-                # past every hypothesis' end: each goes on with the horizon-free policy
-                self._loglik += self._stationary_terms(x_prev, u)[None, :]
+                # past every hypothesis' end: each goes on with its scale's horizon-free policy
+                terms = self._stationary_terms(x_prev, u)
+                self._loglik += terms if len(terms) == 1 else terms[self._scale_of]
             return
         H = self._loglik.shape[0]
         a = (self._K_by_step[tau] @ x_prev).reshape(H, 3) + u  # (H, 3)
@@ -465,6 +537,20 @@ class GoalPosterior:
         best = np.argmax(self._tempered(), axis=0)
         return np.maximum(self._lengths[best] - self.steps, 0)
 
+    def time_scale_probabilities(self) -> np.ndarray:
+        """``P(s | s_{1:n})`` over the time-scale hypotheses (S,): the within-reach estimate of the
+        person's tempo relative to the training people (1 entry for a model without scales)."""
+        a = self._tempered() + self.log_prior[None, :]
+        S = len(self._lqrs)
+        per_scale = log_sum_exp(a.reshape(S, -1), axis=1)
+        return np.exp(per_scale - log_sum_exp(per_scale))
+
+    def _best_scale(self) -> np.ndarray:
+        """Per goal, the time scale (index) of its most probable hypothesis (G,)."""
+        if len(self._lqrs) == 1:
+            return np.zeros(len(self.goals), dtype=int)
+        return self._scale_of[np.argmax(self._tempered(), axis=0)]
+
     def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
         """Mean future path per goal from the current state, ``z <- (A - B K_k) z`` down the
         remaining time-to-go (stationary: the DARE gain), back in world coordinates by adding
@@ -476,21 +562,30 @@ class GoalPosterior:
         if self._x_prev is None:
             raise ValueError("no state yet")
         togo = self.steps_to_go()
-        tables = self.lqr.forecast_tables(steps, stationary=self.horizon.mode == "stationary",
-                                          k_max=int(togo.max()) if len(togo) else 1)
+        stationary = self.horizon.mode == "stationary"
         G = len(self.goals)
-        k = np.zeros(G, dtype=int) if self.horizon.mode == "stationary" else togo
+        k = np.zeros(G, dtype=int) if stationary else togo
         z = np.repeat(self._x_prev[None, :], G, axis=0)
         z[:, 0:3] -= self.goals
-        if G and (k == k[0]).all():
-            # one time-to-go for every goal (one hypothesis leads them all, or stationary): one
-            # (G x n)(n x 3S) product instead of a gather of G tables
-            table = tables.position[k[0]]  # (S, 3, n)
-            means = (z @ table.reshape(-1, table.shape[-1]).T).reshape(G, table.shape[0], 3)
-        else:
-            means = np.einsum("gsij,gj->gsi", tables.position[k], z)
+        scale = self._best_scale()
+        means = np.empty((G, steps + 1, 3))
+        cov = np.empty((G, steps + 1, 3, 3)) if with_cov else None
+        for j in np.unique(scale):
+            # each goal's path under the time scale of its most probable hypothesis
+            gi = np.nonzero(scale == j)[0]
+            tables = self._lqrs[j].forecast_tables(steps, stationary=stationary,
+                                                   k_max=int(togo.max()) if len(togo) else 1)
+            kj = k[gi]
+            if (kj == kj[0]).all():
+                # one time-to-go for these goals (one hypothesis leads them, or stationary): one
+                # (G x n)(n x 3S) product instead of a gather of G tables
+                table = tables.position[kj[0]]  # (S, 3, n)
+                means[gi] = (z[gi] @ table.reshape(-1, table.shape[-1]).T).reshape(len(gi), table.shape[0], 3)
+            else:
+                means[gi] = np.einsum("gsij,gj->gsi", tables.position[kj], z[gi])
+            if with_cov:
+                cov[gi] = tables.covariance[kj]
         means += self.goals[:, None, :]
-        cov = tables.covariance[k] if with_cov else None
         weights = self.probabilities if weights is None else weights
         mixture = (weights @ means.reshape(G, -1)).reshape(means.shape[1], 3)
         return Forecast(means=means, mixture=mixture, cov=cov, steps_to_go=togo)
