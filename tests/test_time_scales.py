@@ -223,8 +223,10 @@ def test_training_keeps_the_time_scales_only_when_the_held_out_person_says_so():
     losses = record["validation_log_loss"]
     chosen = min(losses, key=losses.get)
     assert record["value"] == int(chosen) and len(model.horizon.time_scales) == int(chosen)
-    # the recorded loss is the served model's on the held-out person
-    assert validation_log_loss(model, data, valid) == pytest.approx(losses[chosen], rel=1e-6)
+    # the recorded loss is the served model's on the held-out person, as they are and played
+    # twice as fast and twice as slow
+    assert record["validation_speeds"] == [0.5, 1.0, 2.0]
+    assert validation_log_loss(model, data, valid, speeds=(0.5, 1.0, 2.0)) == pytest.approx(losses[chosen], rel=1e-6)
     # one training person, no one to choose on: the time scales are kept (the default)
     alone = [e for e in train if e.subject == train[0].subject]
     single = train_inverse_lqr(data, alone, alone, opts)

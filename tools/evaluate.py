@@ -214,6 +214,12 @@ METHODS: dict[str, Method] = {
             "hypotheses die past their length, no tempering",
         ),
         Method(
+            "goal_likelihood@one_scale",
+            _inverse_lqr("both", time_scales=1),
+            "the goal-likelihood recipe before within-reach time scales: the training scale alone, "
+            "the speed spread in the horizon's deviations",
+        ),
+        Method(
             "goal_likelihood@stationary",
             _inverse_lqr("both", horizon_mode="stationary"),
             "goal likelihood served with the horizon-free DARE policy",

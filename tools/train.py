@@ -231,19 +231,30 @@ def fit_beta(params: Parameters, batch: ReachBatch, opts: TrainOptions) -> float
     return float(res.x)
 
 
+def time_scaled_episode(episode: Episode, s: float) -> Episode:
+    """The same reach played ``s`` times as slowly (``t' = t_0 + s (t - t_0)``, gaze too): the
+    validation person as a faster or slower person (time-scale augmentation)."""
+    t0 = float(episode.t[0])
+    gaze_t = None if episode.gaze_t is None else t0 + s * (episode.gaze_t - t0)
+    return replace(episode, t=t0 + s * (episode.t - t0), gaze_t=gaze_t)
+
+
 def validation_log_loss(model: InverseLQRPredictor, dataset: Dataset, episodes: list[Episode],
-                        fractions=DEFAULT_FRACTIONS) -> float:
+                        fractions=DEFAULT_FRACTIONS, speeds=(1.0,)) -> float:
     """Mean log loss of the true goal over ``episodes`` at ``fractions``, replayed through the
-    served posterior (what the temperature and the time scales are chosen on)."""
+    served posterior (what the temperature and the time scales are chosen on), averaged over the
+    episodes played at each time scale of ``speeds``."""
     from intentd.tools.metrics import fraction_rows
 
     fr = np.asarray(fractions, dtype=float)
     total = 0.0
-    for e in episodes:
-        g = dataset.goals_of(e)
-        p = model.predict_proba(e, g)[fraction_rows(e.t, fr), g.index(e.goal)]
-        total -= float(np.sum(np.log(np.maximum(p, 1e-15))))
-    return total / max(1, len(episodes) * len(fr))
+    for s in speeds:
+        for e in episodes:
+            e = e if s == 1.0 else time_scaled_episode(e, s)
+            g = dataset.goals_of(e)
+            p = model.predict_proba(e, g)[fraction_rows(e.t, fr), g.index(e.goal)]
+            total -= float(np.sum(np.log(np.maximum(p, 1e-15))))
+    return total / max(1, len(episodes) * len(fr) * len(speeds))
 
 
 def fit_temperature(model: InverseLQRPredictor, dataset: Dataset, episodes: list[Episode],
@@ -360,7 +371,10 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     new_people = {e.subject for e in valid_eps} - {e.subject for e in train_eps}
     held_out = bool(new_people) and new_people == {e.subject for e in valid_eps}
     # candidates: the time-scale hypotheses and the training scale alone, each with its own
-    # temperature; the held-out person's log loss chooses (none held out: the first is kept)
+    # temperature (fitted on the held-out person as they are); the held-out person's log loss
+    # over the speeds the model must serve (their reaches as they are and played speed_range times
+    # faster and slower) chooses. None held out: the first is kept
+    speeds = (1.0 / opts.speed_range, 1.0, opts.speed_range) if opts.speed_range > 1 else (1.0,)
     scales = ([opts.time_scales, 1] if horizon.mode != "known" and opts.time_scales > 1 and opts.speed_range > 1
               else [1])
     choice = []
@@ -369,13 +383,14 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
                                         scaled_horizon.with_time_scales(n, opts.speed_range))
         if opts.temperature is not None:
             temperature, how = opts.temperature, "given"
-            loss = validation_log_loss(candidate.with_settings(evidence=Evidence(temperature, opts.tail)),
-                                       dataset, valid_eps, opts.fractions) if held_out and len(scales) > 1 else None
         elif held_out:
-            (temperature, loss), how = fit_temperature(candidate, dataset, valid_eps, opts.fractions,
-                                                       with_loss=True), "fitted on held-out people"
+            temperature, how = fit_temperature(candidate, dataset, valid_eps, opts.fractions), "fitted on held-out people"
         else:
-            temperature, how, loss = DEFAULT_TEMPERATURE, "default (no held-out person to fit it on)", None
+            temperature, how = DEFAULT_TEMPERATURE, "default (no held-out person to fit it on)"
+        loss = None
+        if held_out and len(scales) > 1:
+            loss = validation_log_loss(candidate.with_settings(evidence=Evidence(temperature, opts.tail)),
+                                       dataset, valid_eps, opts.fractions, speeds)
         choice.append((loss, n, candidate, temperature, how))
     best = min(choice, key=lambda c: c[0]) if held_out and len(choice) > 1 else choice[0]
     _, n_scales, model, temperature, how = best
@@ -386,7 +401,8 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         "value": n_scales, "speed_range": opts.speed_range,
         "how": ("chosen on held-out people" if held_out and len(choice) > 1 else
                 "default (no held-out person to choose on)" if len(choice) > 1 else "given"),
-        "validation_log_loss": {str(c[1]): c[0] for c in choice if c[0] is not None}}
+        "validation_log_loss": {str(c[1]): c[0] for c in choice if c[0] is not None},
+        "validation_speeds": list(speeds)}
     seconds = time.perf_counter() - t_start
     training["seconds"] = round(seconds, 2)
     _log(opts.progress, f"done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items())
