@@ -231,3 +231,15 @@ def test_training_keeps_the_time_scales_only_when_the_held_out_person_says_so():
     alone = [e for e in train if e.subject == train[0].subject]
     single = train_inverse_lqr(data, alone, alone, opts)
     assert single.training["time_scales"]["how"].startswith("default") and len(single.horizon.time_scales) == 3
+
+
+def test_time_scaled_episode_plays_the_reach_slower_or_faster():
+    from intentd.protocol.dataset import Episode
+    from intentd.tools.train import time_scaled_episode
+
+    e = Episode("e", "g", "a", np.array([1.0, 1.5, 3.0]), np.zeros((3, 3)), gaze_t=np.array([1.0, 2.0]),
+                gaze=np.zeros((2, 3)))
+    f = time_scaled_episode(e, 0.5)
+    np.testing.assert_allclose(f.t, [1.0, 1.25, 2.0])
+    np.testing.assert_allclose(f.gaze_t, [1.0, 1.5])
+    assert f.duration == pytest.approx(e.duration / 2) and e.t[2] == 3.0  # the original is untouched

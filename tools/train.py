@@ -258,16 +258,17 @@ def validation_log_loss(model: InverseLQRPredictor, dataset: Dataset, episodes: 
 
 
 def fit_temperature(model: InverseLQRPredictor, dataset: Dataset, episodes: list[Episode],
-                    fractions=DEFAULT_FRACTIONS, with_loss: bool = False):
+                    fractions=DEFAULT_FRACTIONS, with_loss: bool = False, speeds=(1.0,)):
     """The evidence temperature tau in [0.05, 1] minimising the mean log loss of the true goal over
     ``episodes`` at ``fractions`` (temperature scaling, Guo et al. 2017, applied to the per-step
     likelihood: ``Evidence``). Bounded scalar search on log tau; each candidate replays the
-    episodes through the served posterior. ``with_loss``: ``(tau, that mean log loss)``."""
+    episodes through the served posterior (at each time scale of ``speeds``: ``validation_log_loss``).
+    ``with_loss``: ``(tau, that mean log loss)``."""
     from scipy.optimize import minimize_scalar
 
     def loss(log_tau: float) -> float:
         candidate = model.with_settings(evidence=replace(model.evidence, temperature=float(np.exp(log_tau))))
-        return validation_log_loss(candidate, dataset, episodes, fractions)
+        return validation_log_loss(candidate, dataset, episodes, fractions, speeds)
 
     res = minimize_scalar(loss, bounds=(np.log(0.05), 0.0), method="bounded", options={"xatol": 0.02})
     tau = float(np.exp(res.x))
@@ -370,27 +371,30 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
                                 smoothing=opts.smoothing, training=training, evidence=Evidence(tail=opts.tail))
     new_people = {e.subject for e in valid_eps} - {e.subject for e in train_eps}
     held_out = bool(new_people) and new_people == {e.subject for e in valid_eps}
-    # candidates: the time-scale hypotheses and the training scale alone, each with its own
-    # temperature (fitted on the held-out person as they are); the held-out person's log loss
-    # over the speeds the model must serve (their reaches as they are and played speed_range times
-    # faster and slower) chooses. None held out: the first is kept
-    speeds = (1.0 / opts.speed_range, 1.0, opts.speed_range) if opts.speed_range > 1 else (1.0,)
     scales = ([opts.time_scales, 1] if horizon.mode != "known" and opts.time_scales > 1 and opts.speed_range > 1
               else [1])
+    # candidates: the time-scale hypotheses and the training scale alone. The held-out person's
+    # reaches as they are and played speed_range times faster and slower (the speeds the model
+    # must serve) fit each candidate's temperature and choose between them by that log loss.
+    # None held out: the first is kept. One candidate: the temperature on the person as they are
+    speeds = ((1.0 / opts.speed_range, 1.0, opts.speed_range) if opts.speed_range > 1 and len(scales) > 1
+              else (1.0,))
     choice = []
     for n in scales:
         candidate = model.with_settings(horizon=horizon if n == 1 else
                                         scaled_horizon.with_time_scales(n, opts.speed_range))
+        loss = None
         if opts.temperature is not None:
             temperature, how = opts.temperature, "given"
+            if held_out and len(scales) > 1:
+                loss = validation_log_loss(candidate.with_settings(evidence=Evidence(temperature, opts.tail)),
+                                           dataset, valid_eps, opts.fractions, speeds)
         elif held_out:
-            temperature, how = fit_temperature(candidate, dataset, valid_eps, opts.fractions), "fitted on held-out people"
+            temperature, loss = fit_temperature(candidate, dataset, valid_eps, opts.fractions, with_loss=True,
+                                                speeds=speeds)
+            how = "fitted on held-out people" + (" at the served speeds" if len(speeds) > 1 else "")
         else:
             temperature, how = DEFAULT_TEMPERATURE, "default (no held-out person to fit it on)"
-        loss = None
-        if held_out and len(scales) > 1:
-            loss = validation_log_loss(candidate.with_settings(evidence=Evidence(temperature, opts.tail)),
-                                       dataset, valid_eps, opts.fractions, speeds)
         choice.append((loss, n, candidate, temperature, how))
     best = min(choice, key=lambda c: c[0]) if held_out and len(choice) > 1 else choice[0]
     _, n_scales, model, temperature, how = best
@@ -401,7 +405,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         "value": n_scales, "speed_range": opts.speed_range,
         "how": ("chosen on held-out people" if held_out and len(choice) > 1 else
                 "default (no held-out person to choose on)" if len(choice) > 1 else "given"),
-        "validation_log_loss": {str(c[1]): c[0] for c in choice if c[0] is not None},
+        "validation_log_loss": {str(c[1]): c[0] for c in choice if c[0] is not None and len(choice) > 1},
         "validation_speeds": list(speeds)}
     seconds = time.perf_counter() - t_start
     training["seconds"] = round(seconds, 2)
