@@ -3,26 +3,12 @@ the model file, and what they buy at the end of a quick person's reach."""
 import numpy as np
 import pytest
 
-from conftest import random_psd
 from intentd.daemon.estimation import states_from_positions
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.model.loader import load_model
-from intentd.daemon.model.lqr import InverseLQR, dynamics, goal_states, log_policy, soft_riccati, time_scale_state_weights
+from intentd.daemon.model.lqr import dynamics, goal_states, log_policy, soft_riccati, time_scale_state_weights
 from intentd.daemon.model.posterior import MAX_TIME_SCALES, Evidence, GoalPosterior, Horizon, log_sum_exp
-
-DT = 1 / 30
-GOALS = np.array([[0.3, 0.5, 0.0], [-0.2, 0.45, 0.05], [0.05, 0.6, -0.1], [0.0, 0.9, 0.0]])
-
-
-@pytest.fixture
-def lqr(rng):
-    return InverseLQR(random_psd(rng, 13, 0.5), random_psd(rng, 10, 2.0), DT, k_max=40)
-
-
-def reach(rng, T, goal):
-    s = np.linspace(0, 1, T)[:, None]
-    mj = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
-    return states_from_positions(mj * goal + rng.normal(scale=0.003, size=(T, 3)), DT)
+from test_posterior import DT, GOALS, lqr, reach  # noqa: F401 (lqr is a fixture)
 
 
 @pytest.mark.parametrize("s", [0.5, 0.8, 1.7])
