@@ -229,3 +229,15 @@ def test_time_scaled_episode_plays_the_reach_slower_or_faster():
     np.testing.assert_allclose(f.t, [1.0, 1.25, 2.0])
     np.testing.assert_allclose(f.gaze_t, [1.0, 1.5])
     assert f.duration == pytest.approx(e.duration / 2) and e.t[2] == 3.0  # the original is untouched
+
+
+def test_the_ablation_re_serves_the_fitted_model_with_the_training_scale_alone(lqr):
+    from intentd.tools.evaluate import ablations
+
+    model = InverseLQRPredictor(lqr, Horizon.from_durations([8, 10, 14]).with_time_scales(3, 2.0),
+                                evidence=Evidence(temperature=0.6))
+    variants = ablations(model)
+    one = variants["one_time_scale"]
+    assert one.horizon.time_scales == (1.0,) and one.horizon.lengths == model.horizon.lengths
+    assert one.lqr is model.lqr and one.evidence == model.evidence
+    assert variants["no_temperature"].horizon == model.horizon
