@@ -318,12 +318,8 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         horizon = Horizon.from_durations(train.length, n_hypotheses=opts.hypotheses,
                                          distances=distances if opts.duration_model else None,
                                          speed_range=opts.speed_range)
-        # the candidate with time-scale hypotheses: the speed spread is theirs, not the durations'
-        scaled_horizon = Horizon.from_durations(train.length, n_hypotheses=opts.hypotheses,
-                                                distances=distances if opts.duration_model else None,
-                                                speed_range=opts.speed_range, widen=False)
     else:
-        horizon = scaled_horizon = Horizon(mode=opts.horizon_mode)
+        horizon = Horizon(mode=opts.horizon_mode)
     # The goal objective is the one the served model answers: marginalised over horizon hypotheses
     # when it has them; the seed's known length otherwise (a stationary model is scored as known).
     goal_horizon = horizon if horizon.mode == "hypotheses" else None
@@ -381,8 +377,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
               else (1.0,))
     choice = []
     for n in scales:
-        candidate = model.with_settings(horizon=horizon if n == 1 else
-                                        scaled_horizon.with_time_scales(n, opts.speed_range))
+        candidate = model.with_settings(horizon=horizon.with_time_scales(n, opts.speed_range))
         loss = None
         if opts.temperature is not None:
             temperature, how = opts.temperature, "given"

@@ -143,7 +143,7 @@ class Horizon:
 
     @classmethod
     def from_durations(cls, lengths_seen, n_hypotheses: int = 12, spread: float = 3.0,
-                       distances=None, speed_range: float = 1.0, widen: bool = True) -> "Horizon":
+                       distances=None, speed_range: float = 1.0) -> "Horizon":
         """Hypotheses from training lengths: a log-normal fit, ``n_hypotheses`` lengths evenly spaced
         in log length over mean +- ``spread`` standard deviations, each with the fitted probability
         mass of its cell (normalised). With ``distances`` (start-to-goal, m) also the duration model
@@ -154,15 +154,11 @@ class Horizon:
         longest x s, and both deviations widen by ``log(s) / 2`` in quadrature, so a person s times
         faster than the training mean sits two deviations out instead of off the grid. Which
         hypothesis fits is then read from the reach itself: the posterior over ``h`` is an online
-        estimate of the reach's time scale.
-
-        ``widen=False`` keeps the grid's reach but not the widened deviations: for a horizon whose
-        time-scale hypotheses carry the speed spread instead (``with_time_scales``; the duration
-        model is then shifted per scale, so the spread is counted once)."""
+        estimate of the reach's time scale."""
         if not speed_range >= 1.0:
             raise ValueError(f"speed_range must be >= 1, got {speed_range!r}")
         logT = np.log(np.asarray(lengths_seen, dtype=float))
-        widen = (np.log(speed_range) / 2.0) ** 2 if widen else 0.0
+        widen = (np.log(speed_range) / 2.0) ** 2
         mu, sigma = float(np.mean(logT)), max(float(np.std(logT)), 0.05)
         sigma = float(np.sqrt(sigma ** 2 + widen))
         duration_model = None
