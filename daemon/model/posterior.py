@@ -3,9 +3,12 @@
     log P(g | s_{1:n}) = log prior(g) + log sum_h P(h) P(s_{1:n} | g, h) - (normaliser over g)
                                                               (Gaurav eq. 4 and 12; Mitra eq. 2)
 
-``h`` ranges over horizon hypotheses (total lengths T_h, in grid states). Each new state adds one
-``log pi_{T_h-1-tau}(u_tau | z_tau)`` term per (goal, hypothesis): O(G x H) vectorised work in log
-space, the policy-product form of Gaurav eq. 12. The prior is applied when the posterior is read, so
+``h`` ranges over horizon hypotheses (total lengths T_h, in grid states), and, with time scales
+(``Horizon.time_scales``, our extension), over (time scale s, length) pairs, each scale's policy
+that of the time-scaled model (``InverseLQR.time_scaled``: the trained cost per unit of time on the
+person's own grid, so every scale scores the same observed actions). Each new state adds one
+``log pi_{T_h-1-tau}(u_tau | z_tau)`` term per (goal, hypothesis): O(G x S x H) vectorised work in
+log space, the policy-product form of Gaurav eq. 12. The prior is applied when the posterior is read, so
 the likelihood accumulated so far is never touched by a prior change (a new gaze prior costs nothing).
 
 Horizon modes (how the unknown duration of a reach is handled):
@@ -98,7 +101,8 @@ class Horizon:
     duration_model: tuple[float, float, float] | None = None
     # Within-reach time-scale hypotheses (our extension): factors s (the person's reach takes s
     # times the training people's time; InverseLQR.time_scaled) and their log prior, marginalised
-    # with the lengths: P(s, T_h | g) = P(s) P(T_h | g). (1.0,) is the model as trained, exactly.
+    # with the lengths: P(s, T_h | g) = P(s) P(T_h | g, s), the duration model shifted by log s
+    # (goal_log_prior; without one, P(T_h)). (1.0,) is the model as trained, exactly.
     time_scales: tuple[float, ...] = (1.0,)
     time_scale_log_prior: tuple[float, ...] = (0.0,)
 
@@ -283,7 +287,7 @@ class GoalPosterior:
         self.prior = prior
         self.evidence = evidence
         self._const = -0.5 * N_ACTION * LOG_PI
-        # one model per time-scale hypothesis (InverseLQR.time_scaled; the first scale 1 is ``lqr``)
+        # one model per time-scale hypothesis (InverseLQR.time_scaled; the scale 1 is ``lqr`` itself)
         self._lqrs = [lqr.time_scaled(x) for x in horizon.time_scales]
         self._log_s = np.asarray(horizon.time_scale_log_prior, dtype=float)
         k_max = max(horizon.lengths) if horizon.mode == "hypotheses" else None
