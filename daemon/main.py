@@ -110,6 +110,7 @@ def load_daemon_model(cfg: Config):
     try:
         model = served_model(load_model(path))
         check_model_sizes(model)
+        model.warm_up(cfg.posterior.forecast_steps)  # off the loop: the first reach costs what the next do
     except (OSError, ValueError) as exc:  # ModelFileError is a ValueError
         raise ValueError(f"model {path}: {exc}") from None
     except (RecursionError, MemoryError, OverflowError, ArithmeticError, LookupError, TypeError) as exc:

@@ -23,6 +23,8 @@ semi-definite: then every ``P_k`` is PSD and every ``Huu`` positive definite.
 """
 from __future__ import annotations
 
+from collections import OrderedDict
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -233,6 +235,25 @@ class InverseLQR:
         self._stationary: StationaryPolicy | None = None
         self._tables: dict = {}
         self._scaled: dict[float, InverseLQR] = {}
+        self._shared: OrderedDict = OrderedDict()
+
+    SHARED_TABLES = 64  # posterior tables kept per model (distinct horizons x goal sets), least recent dropped
+
+    def shared(self, key: tuple, build):
+        """``build()`` once per ``key`` for every posterior of this model: tables that depend only on
+        the model, the horizon and the goal set (read-only arrays), so a new subject costs a look-up
+        instead of their construction, and many subjects share one copy. Bounded (``SHARED_TABLES``)."""
+        tables = self._shared.get(key)
+        if tables is None:
+            tables = build()
+            for a in tables:
+                a.setflags(write=False)
+            self._shared[key] = tables
+            while len(self._shared) > self.SHARED_TABLES:
+                self._shared.popitem(last=False)
+        else:
+            self._shared.move_to_end(key)
+        return tables
 
     def time_scaled(self, s: float) -> "InverseLQR":
         """The same person moving ``s`` times as slowly (``s < 1``: faster), on the same grid.

@@ -343,7 +343,16 @@ class GoalPosterior:
         ``stationary``, goes on with the horizon-free DARE policy: the person arrived at T_h and
         holds there (or moves on at the policy's steady rate), so a quick reach that ended at its
         goal keeps the short hypotheses alive, and the hand resting at a goal keeps adding
-        evidence for it and against the others."""
+        evidence for it and against the others. The stacks depend on the model and the horizon
+        only: built once and shared by every posterior of the model (``InverseLQR.shared``)."""
+        key = ("by-step", tuple(self.horizon.time_scales), tuple(int(x) for x in self._lengths),
+               self.evidence.tail, float(self.evidence.temperature))
+        self._step_key = key
+        self._K_by_step, self._Hcat_by_step, self._KHK_by_step, self._norm_by_step = self.lqr.shared(
+            key, self._build_by_step)
+        self._tau_for = tuple(self._lengths)
+
+    def _build_by_step(self) -> tuple:
         L = self._lengths
         n_steps = int(L.max()) - 1
         k = L[None, :] - 1 - np.arange(n_steps)[:, None]  # (steps, H)
@@ -365,14 +374,14 @@ class GoalPosterior:
                 dead = ~alive & (self._scale_of == j)[None, :]
                 K[dead], Kg[dead], Huu[dead] = st.K, st.K_goal, st.Huu
                 norm[dead] = 0.5 * st.logdet_Huu + self._const
-        self._K_by_step = np.ascontiguousarray(K.reshape(n_steps, H * 3, -1))  # one gemv per update
+        K_by_step = np.ascontiguousarray(K.reshape(n_steps, H * 3, -1))  # one gemv per update
         # [Huu | -2 Huu K_goal]: one product gives a^T Huu and the goal-linear coefficients
         # (the temperature tau scales every term, so it costs nothing per step: Evidence)
         tau = self.evidence.temperature
-        self._Hcat_by_step = np.ascontiguousarray(tau * np.concatenate([Huu, -2.0 * (Huu @ Kg)], axis=3))  # (steps, H, 3, 6)
-        self._KHK_by_step = np.ascontiguousarray(Kg.transpose(0, 1, 3, 2) @ Huu @ Kg)  # K_goal^T Huu K_goal
-        self._norm_by_step = norm[:, :, None]
-        self._tau_for = tuple(L)
+        Hcat = np.ascontiguousarray(tau * np.concatenate([Huu, -2.0 * (Huu @ Kg)], axis=3))  # (steps, H, 3, 6)
+        KHK = np.ascontiguousarray(Kg.transpose(0, 1, 3, 2) @ Huu @ Kg)  # K_goal^T Huu K_goal
+        return K_by_step, Hcat, KHK, np.ascontiguousarray(norm[:, :, None])
+
 
     def _index_goals(self) -> None:
         """Goal-only terms of the quadratic form, once per goal set:
@@ -387,9 +396,13 @@ class GoalPosterior:
             self._stat_HK = HK
             self._stat_Qg = np.einsum("gi,sij,gj->sg", g, np.stack([p.K_goal.T for p in st]) @ HK, g)
         if self.horizon.mode != "stationary":
-            # the normaliser minus the goal-only term, per step, hypothesis and goal
-            goal_terms = np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g, optimize=True)
-            self._base_by_step = self.evidence.temperature * (self._norm_by_step - goal_terms)
+            # the normaliser minus the goal-only term, per step, hypothesis and goal: shared by the
+            # posteriors of this model and horizon over the same goal positions
+            def build():
+                goal_terms = np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g, optimize=True)
+                return (self.evidence.temperature * (self._norm_by_step - goal_terms),)
+
+            (self._base_by_step,) = self.lqr.shared(("goals", self._step_key, g.tobytes()), build)
             self._goals_T = np.ascontiguousarray(g.T)
         self._goals_for = g
 

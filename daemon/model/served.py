@@ -103,6 +103,12 @@ class ServedModel(ABC):
         return ()
 
     @property
+    def hypotheses(self) -> int:
+        """Hypotheses each state updates per goal (serving limits bound their cost): one per
+        horizon length, at least one."""
+        return max(1, len(self.horizon_lengths))
+
+    @property
     def grid_cells(self) -> int:
         """Cells of the model's grid (serving limits bound them); 0 without a grid."""
         return 0
@@ -121,6 +127,10 @@ class ServedModel(ABC):
         """The covariances (G, S, 3, 3) to serve with ``forecast`` (made by ``posterior``): the
         model's own unless it carries a calibration; None when the forecast has none."""
         return forecast.cov
+
+    def warm_up(self, forecast_steps: int) -> None:
+        """Build what every subject shares (tables, caches) before serving, so that the first
+        subject's first reach costs what later ones do; by default nothing to build."""
 
 
 class ServedInverseLQR(ServedModel):
@@ -155,11 +165,29 @@ class ServedInverseLQR(ServedModel):
         return tuple(self.predictor.horizon.lengths or ())
 
     @property
+    def hypotheses(self) -> int:
+        """One per (time scale, length) pair (``Horizon.time_scales``)."""
+        return max(1, len(self.horizon_lengths)) * len(self.predictor.horizon.time_scales)
+
+    @property
     def adapts(self) -> bool:
         return True
 
     def expected_duration(self, start: np.ndarray, goal: np.ndarray) -> float:
         return self.predictor.expected_duration(start, goal)
+
+    def warm_up(self, forecast_steps: int) -> None:
+        """The posterior's per-step tables (shared by every posterior of the model) and every time
+        scale's forecast tables for ``forecast_steps``."""
+        self.new_posterior(np.zeros((1, 3)))
+        horizon = self.predictor.horizon
+        k_max = max(horizon.lengths) if horizon.lengths else 1
+        for s in horizon.time_scales:
+            lqr = self.predictor.lqr.time_scaled(s)
+            lqr.forecast_tables(forecast_steps, stationary=True)
+            if horizon.mode == "hypotheses":
+                for k in sorted(set(horizon.lengths)):
+                    lqr.forecast_tables(forecast_steps, k_max=int(k))
 
     def forecast_spread(self, posterior, forecast: Forecast) -> np.ndarray | None:
         """Calibrated by the model's ``forecast_spread`` when it has one (``daemon.model.spread``),
