@@ -60,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=2.0, help="duration of each level (default 2)")
     parser.add_argument("--max-subjects", type=int, default=64, help="largest level tried (default 64)")
     parser.add_argument("--no-forecast", action="store_true", help="serve posteriors only (posterior.forecast = false)")
+    parser.add_argument("--receive", default="queue",
+                        help="the daemon's ways of receiving to sweep, comma separated: queue (the default "
+                             "configuration), direct (daemon.receive)")
     parser.add_argument("--no-baseline", action="store_true",
                         help="skip the bare relays (the transport's own limit on this machine)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON")
@@ -215,29 +218,36 @@ def run(args: argparse.Namespace) -> int:
             if session is not None:
                 session.close()
             relay.stop()
+    receives = [r.strip() for r in str(args.receive).split(",") if r.strip()]
+    labels = []
     for n_goals in sizes:
-        goals = goal_ring(n_goals)
-        config = write_bench_config(work / f"load-{n_goals}.toml", goals, model)
-        if args.no_forecast:
-            with open(config, "a") as f:
-                f.write("[posterior]\nforecast = false\n")
-        endpoint = f"unixsock-stream/{work}/load-{n_goals}.sock"
-        daemon = DaemonProcess(["--config", str(config), "--listen", endpoint, "--prefix", "load",
-                                "--daemon-id", "bench"], work, watchdog_usec=None)
-        session = None
-        try:
-            daemon.wait_ready()
-            session = zenoh.open(client_config([endpoint]))
-            rows, t_base = _sweep(session, "load", f"daemon G={n_goals}", goals, args, t_base, daemon.pid, "bench")
-            for row in rows:
-                row["goals"] = n_goals
-            results += rows
-        finally:
-            if session is not None:
-                session.close()
-            daemon.stop()
+        for receive in receives:
+            goals = goal_ring(n_goals)
+            config = write_bench_config(work / f"load-{n_goals}.toml", goals, model)
+            if args.no_forecast:
+                with open(config, "a") as f:
+                    f.write("[posterior]\nforecast = false\n")
+            endpoint = f"unixsock-stream/{work}/load-{n_goals}-{receive}.sock"
+            daemon = DaemonProcess(["--config", str(config), "--listen", endpoint, "--prefix", "load",
+                                    "--daemon-id", "bench", "--receive", receive], work, watchdog_usec=None)
+            # the default way of receiving keeps the plain label; the other says which it is
+            label = f"daemon G={n_goals}" if receive == "queue" else f"daemon {receive} G={n_goals}"
+            labels.append(label)
+            session = None
+            try:
+                daemon.wait_ready()
+                session = zenoh.open(client_config([endpoint]))
+                rows, t_base = _sweep(session, "load", label, goals, args, t_base, daemon.pid, "bench")
+                for row in rows:
+                    row["goals"] = n_goals
+                    row["receive"] = receive
+                results += rows
+            finally:
+                if session is not None:
+                    session.close()
+                daemon.stop()
     shutil.rmtree(work, ignore_errors=True)
-    servers = [label for label, _ in baselines] + [f"daemon G={g}" for g in sizes]
+    servers = [label for label, _ in baselines] + labels
     best = {name: _best([r for r in results if r["server"] == name], "sustained") for name in servers}
     best_1pct = {name: _best([r for r in results if r["server"] == name], "sustained_1pct") for name in servers}
     print()
