@@ -445,6 +445,13 @@ def send_reaches(client, subject, episodes, seq0=0):
         client.send_reach(subject, t, p, seq0=seq0 + 1000 * k, end=True)
 
 
+def all_answered(client, subject, episodes, seq0=0):
+    """Whether every sample of ``episodes`` (sent by ``send_reaches`` from ``seq0``) has its answer:
+    waiting for a count instead lets an extra answer stand in for a late one."""
+    got = {p.seq for p in client.of(subject)}
+    return all(seq0 + 1000 * k + i in got for k, (t, _) in enumerate(episodes) for i in range(len(t)))
+
+
 def rows_of(client, subject, t, seq0):
     got = {p.seq: p for p in client.of(subject)}
     return np.array([got[seq0 + i].prob for i in range(len(t) - 1)])  # the end-marked answer aside
@@ -456,7 +463,7 @@ def test_predictions_after_n_reaches_equal_the_offline_prequential_path(running,
     episodes = slow_reaches([0, 2, 1], 1000.0, 20)
     send_reaches(client, "zoe", episodes)
     total = sum(len(t) - 1 for t, _ in episodes)
-    assert client.wait(lambda: len(client.of("zoe")) >= total), daemon.log()
+    assert client.wait(lambda: len(client.of("zoe")) >= total and all_answered(client, "zoe", episodes)), daemon.log()
     want, scale = prequential_offline(model, episodes, offline)
     assert abs(np.log(scale.factor)) > 0.2  # they did adapt: this person's timing is not the model's
     for k, (t, _) in enumerate(episodes):
@@ -483,7 +490,8 @@ def test_adaptation_state_survives_a_restart_and_a_corrupt_file_is_survived(work
         try:
             send_reaches(client, "yuri", chunk, seq0=10_000 * run)
             n = sum(len(t) - 1 for t, _ in chunk)
-            assert client.wait(lambda: len(client.of("yuri")) >= n), daemon.log()
+            assert client.wait(lambda: len(client.of("yuri")) >= n
+                               and all_answered(client, "yuri", chunk, 10_000 * run)), daemon.log()
             for k, (t, _) in enumerate(chunk):
                 np.testing.assert_allclose(rows_of(client, "yuri", t, 10_000 * run + 1000 * k),
                                            want[2 * run + k][:-1], rtol=0, atol=1e-9)
@@ -537,7 +545,7 @@ def test_labels_teach_where_the_hand_stopped_near_no_goal_and_a_reset_forgets(ru
         scale.add(reach_lesson(scale, model, t[0], t[-1], p[0], p[-1], GOALS, goal=goal))
     c = reach(GOALS[2], t0=3100.0, duration=1.1, seed=70)
     client.send_reach("lena", *c, seq0=2000, end=True)
-    assert client.wait(lambda: len([p for p in client.of("lena") if p.seq >= 2000]) >= len(c[0]) - 1), daemon.log()
+    assert client.wait(lambda: all_answered(client, "lena", [c], 2000)), daemon.log()
     want = offline(model, scale.warp(c[0], c[0][0]), c[1], GOALS)
     np.testing.assert_allclose(rows_of(client, "lena", c[0], 2000), want[:-1], rtol=0, atol=1e-9)
     status = client.status()
@@ -547,7 +555,7 @@ def test_labels_teach_where_the_hand_stopped_near_no_goal_and_a_reset_forgets(ru
     assert client.wait(lambda: "lena" not in (client.status().taught or {})), daemon.log()
     d = reach(GOALS[1], t0=3200.0, duration=1.1, seed=71)
     client.send_reach("lena", *d, seq0=3000)
-    assert client.wait(lambda: len([p for p in client.of("lena") if p.seq >= 3000]) >= len(d[0])), daemon.log()
+    assert client.wait(lambda: all_answered(client, "lena", [d], 3000)), daemon.log()
     got = {p.seq: p for p in client.of("lena")}
     rows = np.array([got[3000 + i].prob for i in range(len(d[0]))])
     np.testing.assert_allclose(rows, offline(model, d[0], d[1], GOALS), rtol=0, atol=1e-9)
