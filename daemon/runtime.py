@@ -156,7 +156,7 @@ class Runtime:
         for name, subject in list(self.subjects.items()):
             goal_set = subject.goal_set if subject.own_goal_set else self._shared_goal_set(subject.goal_set)
             self.subjects[name] = self._new_subject(name, goal_set, subject.own_goal_set)
-        self.extra["reloads"] += 1
+        self.counters.extra["reloads"] += 1
 
     def _shared_goal_set(self, current: GoalSetState | None) -> GoalSetState | None:
         if current is not None:
@@ -240,7 +240,7 @@ class Runtime:
         point = self.admission.workspace_point(key, msg)
         if point is None:
             return
-        self.extra["accepted"] += 1
+        self.counters.extra["accepted"] += 1
         subject.last_input = subject.hand.last_arrival = arrived
         if order is not OK:  # the clock jumped at the held sample: restart from it (section 7.2)
             markers = subject.detector.markers
@@ -264,7 +264,7 @@ class Runtime:
             event = None
         if subject.reaching and msg.t - subject.reach_t0 > self.cfg.reach.max_reach_s:
             # longer than any reach: split it, the belief restarts here (bounds replays and work)
-            self.extra["reach_splits"] += 1
+            self.counters.extra["reach_splits"] += 1
             self._start_reach(subject, msg.t)
         if event is not None and event.kind == "start":
             self._start_reach(subject, event.t)
@@ -288,7 +288,7 @@ class Runtime:
     def _start_reach(self, subject: Subject, t0: float = -math.inf) -> None:
         subject.start_reach(t0)
         self._active[subject.name] = subject
-        self.extra["reaches"] += 1
+        self.counters.extra["reaches"] += 1
 
     def _end_reach(self, subject: Subject, publish: bool, completed: bool = False) -> None:
         """End the reach; a ``completed`` one (its end detected or marked) teaches the subject's
@@ -328,7 +328,7 @@ class Runtime:
             subject.last_reach = None
             self.adaptation.counts["adaptation_resets"] += 1
             self.adaptation.save(subject.name, scale)
-            self.extra["accepted"] += 1
+            self.counters.extra["accepted"] += 1
             return
         goal_set = subject.goal_set
         if goal_set is None or msg.goal not in goal_set.ids:
@@ -337,7 +337,7 @@ class Runtime:
         k = goal_set.ids.index(msg.goal)
         if subject.reaching and (subject.reach_first is None or msg.t >= subject.reach_first[0]):
             subject.pending_label = k  # the reach in progress: taught for this goal at its end
-            self.extra["accepted"] += 1
+            self.counters.extra["accepted"] += 1
             return
         reach = subject.last_reach
         window = self.cfg.adaptation.label_window_s
@@ -355,7 +355,7 @@ class Runtime:
         reach.lesson = lesson
         self.adaptation.counts["labels_applied"] += 1
         self.adaptation.save(subject.name, scale)
-        self.extra["accepted"] += 1
+        self.counters.extra["accepted"] += 1
 
     # -- gaze --------------------------------------------------------------------------------------
     def on_gaze(self, key: str, data: bytes, arrived: float) -> None:
@@ -370,7 +370,7 @@ class Runtime:
             subject.gaze.reset()
         subject.last_input = arrived
         if subject.gaze is None:  # no goal set or no gaze model: validated and counted only
-            self.extra["accepted"] += 1
+            self.counters.extra["accepted"] += 1
             return
         point = self.admission.gaze_point(msg, subject.goal_set.positions)
         try:
@@ -378,7 +378,7 @@ class Runtime:
         except ValueError as exc:
             self.reporter.refuse("gaze-invalid", key, None, str(exc))
             return
-        self.extra["accepted"] += 1
+        self.counters.extra["accepted"] += 1
         if msg.valid:
             subject.gaze_clock.last_arrival = arrived
             subject.gaze_fresh = True
@@ -390,7 +390,7 @@ class Runtime:
         if admitted is None:
             return
         subject, msg = admitted
-        self.extra["accepted"] += 1
+        self.counters.extra["accepted"] += 1
         self._change_goal_set(subject, GoalSetState.of(msg), own=True)
 
     def on_named_goal_set(self, key: str, data: bytes) -> None:
@@ -406,7 +406,7 @@ class Runtime:
         if msg.name != name:
             self.reporter.refuse("goal-set-name", key, "name", f"message names {msg.name!r}, key names {name!r}")
             return
-        self.extra["accepted"] += 1
+        self.counters.extra["accepted"] += 1
         state = GoalSetState.of(msg)
         self.named_goal_sets[name] = state
         for subject in self.subjects.values():
@@ -419,13 +419,13 @@ class Runtime:
         posterior over the new goals (the Riccati cache is shared, so this is G x K small work),
         at most once per ``GOAL_SET_REPLAY_PERIOD_S``; faster changes restart the belief from the
         next sample instead (one bounded replay per period per subject)."""
-        self.extra["goal_set_changes"] += 1
+        self.counters.extra["goal_set_changes"] += 1
         subject.take_goal_set(goal_set, own, self.model, self.cfg.posterior, self.cfg.input.stale_gaze_s)
         if not (subject.reaching and subject.states):
             return
         now = self.clock()
         if now - subject.last_goal_set_replay < GOAL_SET_REPLAY_PERIOD_S:
-            self.extra["goal_set_restarts"] += 1
+            self.counters.extra["goal_set_restarts"] += 1
             subject.drop_reach_states()
             return
         subject.last_goal_set_replay = now
@@ -438,7 +438,7 @@ class Runtime:
         return None if subject is None else self.answerer.belief(subject)
 
     def on_belief_query(self, query) -> None:
-        self.extra["queries"] += 1
+        self.counters.extra["queries"] += 1
         key = str(query.key_expr)
         name = keys.parse_subject(self.prefix, key, "belief")
         belief = self.belief(name) if name is not None else None
@@ -448,7 +448,7 @@ class Runtime:
         self.outbox.reply(query, keys.belief_key(self.prefix, name), m.encode_belief(belief))
 
     def on_status_query(self, query) -> None:
-        self.extra["queries"] += 1
+        self.counters.extra["queries"] += 1
         self.outbox.reply(query, keys.status_key(self.prefix, self.cfg.daemon.id), self.encoded_status())
 
     # -- status --------------------------------------------------------------------------------------
@@ -475,7 +475,7 @@ class Runtime:
         ones (reaching, or with fresh gaze), and forgetting sweeps at most ``FORGET_SWEEP`` subjects
         per tick, round robin (a full sweep of 10,000 subjects takes under a second at 30 Hz,
         against ``forget_subject_s`` of 30 s)."""
-        self.extra["ticks"] += 1
+        self.counters.extra["ticks"] += 1
         stale_hand, stale_gaze = self.cfg.input.stale_hand_s, self.cfg.input.stale_gaze_s
         forget = self.cfg.input.forget_subject_s
         if self._sweep_at >= len(self._sweep):
@@ -485,7 +485,7 @@ class Runtime:
             subject = self.subjects.get(name)
             if subject is not None and now - subject.last_input > forget:
                 self.drop_subject(name)
-                self.extra["forgotten_subjects"] += 1
+                self.counters.extra["forgotten_subjects"] += 1
         self._sweep_at = end
         for name, subject in list(self._active.items()):
             if self.subjects.get(name) is not subject or not (subject.reaching or subject.gaze_fresh):
@@ -494,10 +494,10 @@ class Runtime:
             if subject.reaching and now - subject.hand.last_arrival > stale_hand:
                 self._end_reach(subject, publish=True)
                 subject.detector.reset()
-                self.extra["rest_resets"] += 1
+                self.counters.extra["rest_resets"] += 1
             if subject.gaze_fresh and now - subject.gaze_clock.last_arrival > stale_gaze:
                 subject.gaze_fresh = False  # the gaze prior is uniform again from the next sample
-                self.extra["stale_gaze"] += 1
+                self.counters.extra["stale_gaze"] += 1
             if self.cfg.daemon.publish_every_tick and subject.reaching and subject.last_prob is not None:
                 self.answerer.publish(subject, state="reaching")
         if now - self._last_status >= self.cfg.daemon.status_period_s:
@@ -523,14 +523,14 @@ class Dispatcher:
         inbox = self.inbox
         if self.direct and not self.loop_waiting and not len(inbox) and self.lock.acquire(blocking=False):
             try:
-                self.runtime.extra["direct"] += 1
+                self.runtime.counters.extra["direct"] += 1
                 self.handle(kind, key, payload, arrived)
             finally:
                 self.lock.release()
             return True
         queued = inbox.put(kind, key, payload, arrived)
         if queued:
-            self.runtime.extra["queued"] += 1
+            self.runtime.counters.extra["queued"] += 1
         return queued
 
     def handle(self, kind: str, key: str, payload, arrived: float) -> None:

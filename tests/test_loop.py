@@ -145,5 +145,4 @@ def test_a_grid_model_is_served_without_a_time_step_of_its_own(small_medirl):
     assert served.state_step_s is None and served.forecast_step_s == 0.05 and not served.adapts
     assert served.grid_cells == grid.spec.n_cells
     check_model_sizes(served)  # no dt to check: every sample is a state
-    with pytest.raises(NotImplementedError):
-        served.expected_duration(np.zeros(3), np.ones(3))
+    assert served.expected_duration(np.zeros(3), np.ones(3)) is None

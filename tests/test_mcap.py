@@ -326,9 +326,11 @@ def test_record_refuses_a_bad_prefix_and_replay_a_missing_file(tmp_path, capsys)
     assert "junk.mcap" in capsys.readouterr().err
 
 
-def test_import_takes_labels_from_a_label_key(tmp_path):
+@pytest.mark.parametrize("suffix", ["taken", "label"])
+def test_import_takes_labels_from_a_label_key(tmp_path, suffix):
     """``--label-key``: the first {goal, t} map on {prefix}/{subject}/SUFFIX within an episode labels it,
-    wherever the hand stopped; a label outside the goal set is skipped and counted."""
+    wherever the hand stopped; a label outside the goal set is skipped and counted. ``label``: the
+    protocol's own label messages (a reset among them labels nothing)."""
     dataset = synth.synthesise("handover", 4, 1, 6)
     goals = dataset.goals_of(dataset.episodes[0])
     path = tmp_path / "labels.mcap"
@@ -343,15 +345,19 @@ def test_import_takes_labels_from_a_label_key(tmp_path):
                 if i == 3:  # the scene manager says what was taken: not the goal the hand went to
                     label = "nowhere" if k == 2 else goals.ids[(goals.ids.index(e.goal) + 1) % len(goals.ids)]
                     told.append(label)
-                    writer.add(f"{PREFIX}/{SUBJECT}/taken", msgpack.packb({"goal": label, "t": clock}))
+                    if suffix == "label":
+                        writer.add(keys.label_key(PREFIX, SUBJECT), m.encode_label(m.Label(t=clock, seq=k, goal=label)))
+                        writer.add(keys.label_key(PREFIX, SUBJECT), m.encode_label(m.Label(t=clock, seq=k, reset=True)))
+                    else:
+                        writer.add(f"{PREFIX}/{SUBJECT}/taken", msgpack.packb({"goal": label, "t": clock}))
                 clock, seq = clock + 1 / 30, seq + 1
             clock += 1.0
-    assert main(["import", "mcap", str(path), str(tmp_path / "out"), "--label-key", "taken"]) == 0
+    assert main(["import", "mcap", str(path), str(tmp_path / "out"), "--label-key", suffix]) == 0
     got = read_dataset(tmp_path / "out")
     assert [e.goal for e in got.episodes] == [g for k, g in enumerate(told) if k != 2]
     from intentd.tools.import_mcap import build_dataset
 
-    _, skipped = build_dataset(read_recording(path), name="x", label_key="taken")
+    _, skipped = build_dataset(read_recording(path), name="x", label_key=suffix)
     assert skipped == {"label not in the goal set": 1}
 
 

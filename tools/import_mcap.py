@@ -14,7 +14,8 @@ Reads the recording's hand, gaze and goal-set messages (``intentd record``'s lay
   first sample, else the latest named goal set ``--goal-set`` received before it;
 * **label**: with ``--label-key SUFFIX``, the ``goal`` of the first msgpack map received on
   ``{prefix}/{subject}/{SUFFIX}`` between the episode's first sample and the next episode's (for
-  a scene manager that publishes what was taken); otherwise the goal the hand stopped at: the goal
+  a scene manager that publishes what was taken; ``--label-key label`` reads the protocol's own
+  ``label`` messages, PROTOCOL.md 4.10); otherwise the goal the hand stopped at: the goal
   nearest the episode's last hand sample, if it lies within ``--stop-radius`` metres. An episode
   without a label is skipped and counted;
 * **samples**: hand positions are the tracked point (PROTOCOL.md 4.1); gaze samples between the
@@ -85,6 +86,14 @@ def streams(recording: Recording, label_key: str | None, skipped: Counter) -> tu
                 skipped["undecodable goal set"] += 1
             else:
                 named.append((index, _goal_set(msg)))
+            continue
+        if label_key and m.kind == "label" and label_key == "label":
+            # the protocol's own labels (PROTOCOL.md 4.10): decoded and checked; a reset names no goal
+            msg = msgs.decode_label(m.data)
+            if isinstance(msg, msgs.DecodeError):
+                skipped["undecodable label"] += 1
+            elif msg.goal is not None:
+                out.setdefault(m.subject, _Stream()).labels.append((msg.t, msg.goal))
             continue
         if label_key and m.kind == "other" and m.key.startswith(prefix + "/") and m.key.endswith("/" + label_key):
             subject = m.key[len(prefix) + 1: -len(label_key) - 1]
@@ -236,7 +245,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal-set", default="table",
                         help="named goal set for subjects without their own (default: %(default)s)")
     parser.add_argument("--label-key", default=None, metavar="SUFFIX",
-                        help="labels from {prefix}/{subject}/SUFFIX maps {goal, t} instead of where the hand stopped")
+                        help="labels from {prefix}/{subject}/SUFFIX maps {goal, t} instead of where the hand stopped "
+                             "('label': the protocol's label messages)")
     parser.add_argument("--stop-radius", type=float, default=0.1,
                         help="label: the goal within this many metres of the reach's last sample (default: %(default)s)")
     parser.add_argument("--max-gap", type=float, default=0.5,

@@ -118,10 +118,11 @@ class ServedModel(ABC):
         """Whether a subject's time scale can adapt (:meth:`expected_duration` is known)."""
         return False
 
-    def expected_duration(self, start: np.ndarray, goal: np.ndarray) -> float:
+    def expected_duration(self, start: np.ndarray, goal: np.ndarray) -> float | None:
         """Seconds the training people typically take from ``start`` to ``goal`` (adaptation's
-        reference); only called when :attr:`adapts`."""
-        raise NotImplementedError(f"{self.kind} models do not adapt a time scale")
+        reference; asked only when :attr:`adapts`); None for a model without such a duration
+        (a grid model's walk has no time of its own)."""
+        return None
 
     def forecast_spread(self, posterior: ServedPosterior, forecast: Forecast) -> np.ndarray | None:
         """The covariances (G, S, 3, 3) to serve with ``forecast`` (made by ``posterior``): the
