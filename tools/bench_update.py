@@ -83,10 +83,13 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
     known = length if mode == "known" else None
     served = model.with_settings(horizon=horizon).new_posterior(goals, length=known)
     one_scale = model.with_settings(horizon=seed_horizon).new_posterior(goals, length=known)
-    upd, rec, srv, one = [], [], [], []
+    # the served settings without the kinematic cues (the same model when it has none)
+    no_cues = model.with_settings(horizon=horizon, evidence=replace(model.evidence, cues=None)).new_posterior(
+        goals, length=known)
+    upd, rec, srv, one, bare = [], [], [], [], []
     max_err = 0.0
     for X in reaches:
-        for p_, out in ((served, srv), (one_scale, one)):
+        for p_, out in ((served, srv), (one_scale, one), (no_cues, bare)):
             p_.reset(length=known)
             for x in X:
                 t0 = time.perf_counter_ns()
@@ -112,10 +115,13 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
     r = np.array(rec[len(rec) // 10:]) / 1e3
     sv = np.array(srv[len(srv) // 10:]) / 1e3
     sv1 = np.array(one[len(one) // 10:]) / 1e3
+    sv0 = np.array(bare[len(bare) // 10:]) / 1e3
     return {"G": G, "mode": mode, "H": int(len(post._lengths)), "update_p50_us": float(np.percentile(u, 50)),
             "served_update_p50_us": float(np.percentile(sv, 50)), "served_evidence": model.evidence.to_dict(),
             "served_time_scales": len(horizon.time_scales), "served_hypotheses": int(len(served._lengths)),
             "served_one_scale_update_p50_us": float(np.percentile(sv1, 50)),
+            "served_cues": model.evidence.cues is not None,
+            "served_no_cues_update_p50_us": float(np.percentile(sv0, 50)),
             "update_p99_us": float(np.percentile(u, 99)), "recompute_p50_us": float(np.percentile(r, 50)),
             "recompute_p99_us": float(np.percentile(r, 99)), "ratio_p50": float(np.percentile(r, 50) / np.percentile(u, 50)),
             "max_abs_diff": max_err}
@@ -131,7 +137,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"served evidence: {model.evidence.to_dict()} (timed beside the seed's settings, same reaches)")
     print(f"time scales served: {model.horizon.time_scales} ('one scale': the served settings with the "
           f"training scale alone, same reaches)")
+    print(f"kinematic cues served: {model.evidence.cues is not None} ('no cues': the served settings without "
+          f"them, same reaches)")
     print(f"{'G':>5} {'mode':>11} {'H':>3} {'update p50':>11} {'p99':>9} {'served p50':>11} {'one scale':>10} "
+          f"{'no cues':>10} "
           f"{'recompute p50':>14} {'p99':>10} {'ratio':>7} {'max |dp|':>9}")
     for G in (int(x) for x in args.goals.split(",")):
         for mode in args.modes.split(","):
@@ -139,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
             rows.append(row)
             print(f"{G:5d} {mode:>11} {row['H']:3d} {row['update_p50_us']:9.1f}us {row['update_p99_us']:7.1f}us "
                   f"{row['served_update_p50_us']:9.1f}us {row['served_one_scale_update_p50_us']:8.1f}us "
+                  f"{row['served_no_cues_update_p50_us']:8.1f}us "
                   f"{row['recompute_p50_us']:12.1f}us {row['recompute_p99_us']:8.1f}us {row['ratio_p50']:6.1f}x "
                   f"{row['max_abs_diff']:9.1e}", flush=True)
     by = {(r["G"], r["mode"]): r for r in rows}

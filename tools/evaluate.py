@@ -693,18 +693,19 @@ def ablations(predictor) -> dict:
     """The fitted inverse-LQR model with one run-time lever of person transfer undone at a time
     (the same parameters, so the difference is that lever's alone): no evidence temperature, and
     the seed's tail (hypotheses die past their length), and the training time scale alone (no
-    within-reach time-scale hypotheses; the same model when it has none)."""
+    within-reach time-scale hypotheses; the same model when it has none), and the evidence without
+    the kinematic cues pooled with it (when it has them)."""
     from dataclasses import replace
-
-    from intentd.daemon.model.posterior import Evidence
 
     ev = predictor.evidence
     out = {"one_time_scale": predictor.with_settings(
         horizon=replace(predictor.horizon, time_scales=(1.0,), time_scale_log_prior=(0.0,)))}
     if ev.temperature != 1.0:
-        out["no_temperature"] = predictor.with_settings(evidence=Evidence(temperature=1.0, tail=ev.tail))
+        out["no_temperature"] = predictor.with_settings(evidence=replace(ev, temperature=1.0))
     if ev.tail != "hold":
-        out["hold_tail"] = predictor.with_settings(evidence=Evidence(temperature=ev.temperature, tail="hold"))
+        out["hold_tail"] = predictor.with_settings(evidence=replace(ev, tail="hold"))
+    if ev.cues is not None:
+        out["no_cues"] = predictor.with_settings(evidence=replace(ev, cues=None))
     return out
 
 
@@ -897,7 +898,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(predict each, then adapt on it): accuracy against reaches seen")
     parser.add_argument("--ablate", action="store_true",
                         help="also score each fitted inverse-LQR model with one run-time lever undone "
-                        "(NAME~no_temperature, NAME~hold_tail, NAME~one_time_scale)")
+                        "(NAME~no_temperature, NAME~hold_tail, NAME~one_time_scale, NAME~no_cues)")
     parser.add_argument("--json", metavar="OUT.json", help="write the measures as JSON")
     parser.add_argument("--report", metavar="OUT.md", help="write the Markdown report")
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into this directory")

@@ -70,6 +70,9 @@ class TrainOptions:
     # than the training ones (the only honest place to learn how far one person's evidence carries
     # to the next), else DEFAULT_TEMPERATURE
     temperature: float | None = None
+    # Kinematic cues pooled with the evidence (daemon/model/cues.py), fitted on the held-out person
+    # and kept when they beat the model alone there out of fold; no held-out person: none
+    cues: bool = True
     progress: bool = True
 
 
@@ -396,6 +399,21 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     model = model.with_settings(evidence=Evidence(temperature=temperature, tail=opts.tail))
     training["evidence_temperature"] = {"value": temperature, "how": how,
                                         "validation_subjects": sorted(new_people)}
+    if opts.cues and held_out:
+        from intentd.tools.cue_fit import fit_cues
+
+        _log(opts.progress, f"fitting the kinematic cues on {len(valid_eps)} held-out reaches")
+        cues, cue_report = fit_cues(model, dataset, valid_eps, opts.fractions, speeds)
+        if "out_of_fold_log_loss" in cue_report:
+            oof = cue_report["out_of_fold_log_loss"]
+            _log(opts.progress, f"  out-of-fold log loss {oof['pooled']:.4f} pooled against {oof['model']:.4f} "
+                                f"alone; model weight {cue_report['model_weight'][0]:.3f} "
+                                f"+ {cue_report['model_weight'][1]:.3f} rho")
+        if cues is not None:
+            model = model.with_settings(evidence=replace(model.evidence, cues=cues))
+    else:
+        cue_report = {"how": "off" if not opts.cues else "not fitted: no held-out person"}
+    training["cues"] = cue_report
     training["time_scales"] = {
         "value": n_scales, "speed_range": opts.speed_range,
         "how": ("chosen on held-out people" if held_out and len(choice) > 1 else
@@ -406,7 +424,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     training["seconds"] = round(seconds, 2)
     _log(opts.progress, f"done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items())
          + f"; evidence temperature {temperature:.3f} ({how}); time scales {n_scales} "
-         + f"({training['time_scales']['how']})")
+         + f"({training['time_scales']['how']}); cues: {cue_report['how']}")
     return model
 
 
@@ -479,6 +497,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--temperature", type=float, default=None,
                      help="evidence temperature in (0, 1]; default: fitted on held-out people when the "
                      f"validation episodes are other people, else {DEFAULT_TEMPERATURE}")
+    lqr.add_argument("--no-cues", action="store_true",
+                     help="serve the model's evidence alone (default: pooled with kinematic cues fitted on "
+                          "the held-out person when that beats the evidence alone there)")
     lqr.add_argument("--prior", choices=("uniform", "distance"), default="uniform")
     lqr.add_argument("--floor", type=float, default=0.0, help="uniform share mixed into every posterior")
     lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
@@ -519,7 +540,7 @@ def run(args: argparse.Namespace) -> int:
                         smoothing=Smoothing() if args.smoothing == "default" else Smoothing(filter="none"),
                         horizon_mode=args.horizon, hypotheses=args.hypotheses, prior=args.prior, floor=args.floor,
                         speed_range=args.speed_range, tail=args.tail, temperature=args.temperature,
-                        time_scales=args.time_scales,
+                        time_scales=args.time_scales, cues=not args.no_cues,
                         progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     if not args.no_forecast_spread:

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.special import ndtr
 
+from intentd.daemon.model.cues import CueTrack, CueWeights
 from intentd.daemon.model.lqr import LOG_PI, N_ACTION, N_STATE, InverseLQR
 
 HORIZON_MODES = ("known", "hypotheses", "stationary")
@@ -70,6 +71,7 @@ class Evidence:
 
     temperature: float = 1.0
     tail: str = "stationary"
+    cues: CueWeights | None = None  # kinematic cues pooled with the evidence (cues.py); None: none
 
     def __post_init__(self):
         if not (np.isfinite(self.temperature) and 0.0 < self.temperature <= 1.0):
@@ -78,14 +80,18 @@ class Evidence:
             raise ValueError(f"evidence tail must be one of {TAIL_RULES}, got {self.tail!r}")
 
     def to_dict(self) -> dict:
-        return {"temperature": self.temperature, "tail": self.tail}
+        out = {"temperature": self.temperature, "tail": self.tail}
+        if self.cues is not None:
+            out["cues"] = self.cues.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "Evidence":
         # a model file written before the section existed keeps its old behaviour exactly
         if not d:
             return cls(temperature=1.0, tail="hold")
-        return cls(temperature=float(d.get("temperature", 1.0)), tail=str(d.get("tail", "stationary")))
+        cues = CueWeights.from_dict(d["cues"]) if d.get("cues") is not None else None
+        return cls(temperature=float(d.get("temperature", 1.0)), tail=str(d.get("tail", "stationary")), cues=cues)
 
 
 @dataclass(frozen=True)
@@ -293,6 +299,7 @@ class GoalPosterior:
         k_max = max(horizon.lengths) if horizon.mode == "hypotheses" else None
         self._caches = [m.cache(k_max) for m in self._lqrs]
         self._external_log_prior: np.ndarray | None = None
+        self._cue_track = CueTrack(lqr.dt) if evidence.cues is not None else None
         self.reset(goal_positions, length=length)
 
     # -- life cycle -------------------------------------------------------------------------
@@ -334,6 +341,8 @@ class GoalPosterior:
         self.steps = 0  # states seen
         self.exhausted = False  # the reach outlasted every horizon hypothesis (see Evidence.tail)
         self._position = None
+        if self._cue_track is not None:
+            self._cue_track.reset()
         self._dirty = True
 
     def _index_by_step(self) -> None:
@@ -430,6 +439,8 @@ class GoalPosterior:
             self._add_step(self._x_prev, x[3:6])
         self._x_prev = x
         self._position = x[0:3]
+        if self._cue_track is not None:
+            self._cue_track.push(x)
         self.steps += 1
         self._dirty = True
         return self.probabilities
@@ -489,8 +500,15 @@ class GoalPosterior:
 
     @property
     def log_likelihood(self) -> np.ndarray:
-        """``log sum_h P(h) P(s | g, h)^tau`` per goal (G,) (tau = 1: the exact evidence)."""
+        """``log sum_h P(h) P(s | g, h)^tau`` per goal (G,) (tau = 1: the exact evidence; the
+        model's own, without the cues: ``Evidence.cues`` enter at the read-out)."""
         return log_sum_exp(self._tempered(), axis=0)
+
+    def cue_features(self) -> np.ndarray:
+        """The kinematic cues of the reach so far against the goals (G, F) (``cues.CUE_FEATURES``)."""
+        if self._cue_track is None:
+            raise ValueError("this posterior does not track cues (its evidence has none)")
+        return self._cue_track.features(self.goals)
 
     def _refresh(self) -> None:
         """The probabilities, Gaurav eq. 4 / Mitra eq. 2: ``p_g = sum_h exp(a_hg - M) / z`` with
@@ -501,9 +519,15 @@ class GoalPosterior:
         log-sum-exp with per-goal maxima, finite however far below the best goal a goal lies."""
         a = self._tempered()
         prior = self._external_log_prior is not None or self.prior.kind == "distance"
-        if self.evidence.tail == "hold" or prior:
-            # dead hypotheses (-inf columns) or a goal prior: through the log evidence per goal
-            ll = log_sum_exp(a, axis=0) + (self.log_prior if prior else 0.0)
+        cues = self.evidence.cues
+        if self.evidence.tail == "hold" or prior or cues is not None:
+            # dead hypotheses (-inf columns), a goal prior or the cues: through the log evidence
+            # per goal
+            ll = log_sum_exp(a, axis=0)
+            if cues is not None:  # the pool of cues.py: w(rho) log L(g) + c . f(g)
+                w = cues.weight(self._cue_track.travelled(self.goals))
+                ll = (w * ll if w > 0 else np.zeros_like(ll)) + self.cue_features() @ cues.coef_array
+            ll = ll + (self.log_prior if prior else 0.0)
             if not np.any(np.isfinite(ll)):  # every goal impossible (a zero external prior everywhere)
                 ll = np.zeros_like(ll)
             a = ll[None, :]

@@ -1,0 +1,167 @@
+"""Kinematic cues fused with the inverse-LQR evidence: one log-linear pool, fitted on new people.
+
+The soft-LQR likelihood reads a reach through the training people's timing and kinematics; on a
+new person that evidence is strong and, where the person moves differently, wrong, while simple
+goal-relative cues (is the hand heading for the goal, how far is it, does the reach's amplitude
+fit the goal's distance) transfer across people. The served posterior pools both:
+
+    log P(g | s_1:n) = w(rho) log L(g) + sum_k c_k f_k(g | s_1:n) + log prior(g) - (normaliser)
+    w(rho) = w_0 + w_1 min(rho, RHO_MAX),   rho = (distance travelled) / scale
+
+with ``log L(g) = log sum_h P(h | g) P(s | g, h)^tau`` the tempered evidence of the posterior
+(``GoalPosterior.log_likelihood``; Gaurav eq. 4 and 12), ``f_k`` the conditional logit's
+goal-relative features (McFadden 1974, Gaurav ref. [8]; :data:`CUE_FEATURES`, the same as the
+``logistic_regression`` baseline's) evaluated on the model's own grid states, and the prior the
+model's and the external one (gaze, Mitra eq. 1-2) by Bayes as before. The weight on the model's
+evidence grows with the share of the reach travelled (``scale`` is the mean start-to-goal
+distance), ``w_0, w_1 >= 0``: a new person's first centimetres say little about the training
+people's cost, their whole reach says more. ``(w_0, w_1, c)`` are fitted by the log loss of the
+true goal on a held-out person (``intentd.tools.cue_fit``), so how much the model's evidence is
+trusted against the cues is learnt on someone the model never saw. It is a product of experts
+(Hinton 2002) whose weights are a conditional logit's: our extension of the seeds.
+``w_0 = 1, w_1 = 0, c = 0`` is the posterior without cues, exactly.
+
+Everything here is pure and O(G) per read-out; :class:`CueTrack` keeps the running quantities of
+the reach (start, path length, peak speed and its time) as the grid states arrive.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["CUE_FEATURES", "CueWeights", "CueTrack"]
+
+#: The goal-relative features, in order (each a function of the reach so far and one goal).
+CUE_FEATURES = (
+    "cos_displacement",  # cos angle(p_t - p_0, g - p_0)
+    "cos_displacement_x_path",  # ... times the distance travelled / scale
+    "cos_displacement_x_elapsed",  # ... times the elapsed time (s)
+    "cos_velocity",  # cos angle(v_t, g - p_t)
+    "cos_velocity_x_speed",  # ... times the speed relative to the peak so far
+    "distance",  # ||g - p_t|| / scale
+    "log_remaining",  # log(||g - p_t|| / ||g - p_0||), floored at log 0.02
+    "progress",  # (||g - p_0|| - ||g - p_t||) / scale
+    "amplitude_mismatch",  # | 2 v_peak t_peak / 1.875 - ||g - p_0|| | / scale (minimum jerk)
+)
+_TINY = 1e-12
+_REMAINING_FLOOR = 0.02
+RHO_MAX = 2.0  # the travelled share past which the model's weight stops growing (walking reaches)
+
+
+@dataclass(frozen=True)
+class CueWeights:
+    """``w_0`` (``model_weight``) and ``w_1`` (``model_weight_travelled``), both >= 0, weigh the
+    model's log evidence; ``c`` (``coef``, one per :data:`CUE_FEATURES`) the cues; the model file's
+    ``evidence.cues``."""
+
+    model_weight: float
+    coef: tuple[float, ...]
+    model_weight_travelled: float = 0.0
+
+    def __post_init__(self):
+        for w in (self.model_weight, self.model_weight_travelled):
+            if not (math.isfinite(w) and w >= 0.0):
+                raise ValueError(f"cue model weights must be finite and >= 0, got {w!r}")
+        if len(self.coef) != len(CUE_FEATURES) or not all(math.isfinite(c) for c in self.coef):
+            raise ValueError(f"cues need {len(CUE_FEATURES)} finite coefficients ({', '.join(CUE_FEATURES)})")
+
+    def to_dict(self) -> dict:
+        return {"model_weight": float(self.model_weight),
+                "model_weight_travelled": float(self.model_weight_travelled),
+                "features": list(CUE_FEATURES), "coef": [float(c) for c in self.coef]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CueWeights":
+        """From a model file's ``evidence.cues``; ValueError naming what is wrong."""
+        if not isinstance(d, dict):
+            raise ValueError("evidence.cues must be a table")
+        names = tuple(d.get("features", CUE_FEATURES))
+        if names != CUE_FEATURES:
+            raise ValueError(f"evidence.cues.features must be {list(CUE_FEATURES)}, got {list(names)}")
+        try:
+            return cls(model_weight=float(d["model_weight"]), coef=tuple(float(c) for c in d["coef"]),
+                       model_weight_travelled=float(d.get("model_weight_travelled", 0.0)))
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"evidence.cues needs model_weight and coef ({e})") from None
+
+    @property
+    def coef_array(self) -> np.ndarray:
+        return np.asarray(self.coef, dtype=float)
+
+    def weight(self, travelled: float) -> float:
+        """``w(rho) = w_0 + w_1 min(rho, RHO_MAX)``."""
+        return self.model_weight + self.model_weight_travelled * min(travelled, RHO_MAX)
+
+
+class CueTrack:
+    """The running quantities of one reach on the model's grid (states ``x = [p, v, a, 1]`` every
+    ``dt`` seconds) that the cues need; :meth:`features` evaluates them against a goal set."""
+
+    def __init__(self, dt: float):
+        self.dt = float(dt)
+        self.reset()
+
+    def reset(self) -> None:
+        self.start: np.ndarray | None = None
+        self.position = self.velocity = None
+        self.steps = 0
+        self.path = 0.0  # metres travelled
+        self.peak_speed = 0.0  # m/s
+        self.peak_elapsed = 0.0  # s, the latest time the peak was reached
+
+    def push(self, x: np.ndarray) -> None:
+        p, v = x[0:3], x[3:6]
+        if self.start is None:
+            self.start = np.array(p, dtype=float)
+        else:
+            self.path += float(np.linalg.norm(p - self.position))
+        self.position, self.velocity = np.array(p, dtype=float), np.array(v, dtype=float)
+        speed = float(np.linalg.norm(v))
+        elapsed = self.steps * self.dt
+        if speed >= self.peak_speed:
+            self.peak_speed, self.peak_elapsed = speed, elapsed
+        self.steps += 1
+
+    def travelled(self, goals: np.ndarray) -> float:
+        """``rho``: the distance travelled over the mean start-to-goal distance (0 before a state)."""
+        if self.start is None:
+            return 0.0
+        return self.path / max(float(np.linalg.norm(np.asarray(goals, dtype=float) - self.start, axis=1).mean()), _TINY)
+
+    def features(self, goals: np.ndarray) -> np.ndarray:
+        """(G, F) features in the order of :data:`CUE_FEATURES` (zeros before the first state).
+        Distances are divided by ``scale``, the mean start-to-goal distance, so the cues are free of
+        the workspace's size and units (as the ``logistic_regression`` baseline's)."""
+        goals = np.asarray(goals, dtype=float)
+        G = len(goals)
+        if self.start is None:
+            return np.zeros((G, len(CUE_FEATURES)))
+        start_to_goal = goals - self.start
+        start_distance = np.linalg.norm(start_to_goal, axis=1)
+        scale = max(float(start_distance.mean()), _TINY)
+        displacement = self.position - self.start
+        norms = float(np.linalg.norm(displacement)) * start_distance
+        dot = start_to_goal @ displacement
+        cos_displacement = np.divide(dot, norms, out=np.zeros(G), where=norms > _TINY)
+        to_goal = goals - self.position
+        distance = np.linalg.norm(to_goal, axis=1)
+        speed = float(np.linalg.norm(self.velocity))
+        vnorm = speed * distance
+        cos_velocity = np.divide(to_goal @ self.velocity, vnorm, out=np.zeros(G), where=vnorm > _TINY)
+        relative_speed = speed / max(self.peak_speed, _TINY)
+        elapsed = (self.steps - 1) * self.dt
+        amplitude = 2.0 * (self.peak_speed / scale) * self.peak_elapsed / 1.875
+        remaining = distance / np.maximum(start_distance, _TINY)
+        return np.stack([
+            cos_displacement,
+            cos_displacement * (self.path / scale),
+            cos_displacement * elapsed,
+            cos_velocity,
+            cos_velocity * relative_speed,
+            distance / scale,
+            np.log(np.maximum(remaining, _REMAINING_FLOOR)),
+            (start_distance - distance) / scale,
+            np.abs(amplitude - start_distance / scale),
+        ], axis=1)

@@ -1,0 +1,164 @@
+"""Kinematic cues pooled with the inverse-LQR evidence (daemon/model/cues.py, tools/cue_fit.py):
+the features, the pool's read-out, its gradient, the fit's choice and the model file."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from intentd.daemon.model.cues import CUE_FEATURES, CueTrack, CueWeights
+from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
+from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, log_sum_exp
+from intentd.tools.cue_fit import PoolRows, fit_cues, fit_pool, pool_loss
+from test_posterior import DT, GOALS, lqr, reach  # noqa: F401 (lqr is a fixture)
+
+HORIZON = Horizon("hypotheses", lengths=(12, 20, 30), log_prior=(-1.2, -0.9, -1.2))
+
+
+def reference_features(states: np.ndarray, goals: np.ndarray, dt: float) -> np.ndarray:
+    """The features after the last of ``states``, from the whole state array at once (an
+    independent writing of CUE_FEATURES' definitions)."""
+    p, v = states[:, 0:3], states[:, 3:6]
+    p0, pt, vt = p[0], p[-1], v[-1]
+    d0 = np.linalg.norm(goals - p0, axis=1)
+    scale = d0.mean()
+    dt_goal = np.linalg.norm(goals - pt, axis=1)
+    speed = np.linalg.norm(v, axis=1)
+    k_peak = len(speed) - 1 - int(np.argmax(speed[::-1]))  # the latest maximum
+    disp = pt - p0
+    cos_d = (goals - p0) @ disp / (np.linalg.norm(disp) * d0)
+    cos_v = (goals - pt) @ vt / (np.linalg.norm(vt) * dt_goal)
+    path = np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))
+    elapsed = (len(states) - 1) * dt
+    amplitude = 2 * speed[k_peak] / scale * k_peak * dt / 1.875
+    return np.stack([cos_d, cos_d * path / scale, cos_d * elapsed, cos_v, cos_v * speed[-1] / speed.max(),
+                     dt_goal / scale, np.log(np.maximum(dt_goal / d0, 0.02)), (d0 - dt_goal) / scale,
+                     np.abs(amplitude - d0 / scale)], axis=1)
+
+
+def test_cue_features_follow_their_definitions(rng):
+    states = reach(rng, 25, GOALS[1])
+    track = CueTrack(DT)
+    for x in states:
+        track.push(x)
+    got = track.features(GOALS)
+    assert got.shape == (len(GOALS), len(CUE_FEATURES))
+    np.testing.assert_allclose(got, reference_features(states, GOALS, DT), rtol=1e-12, atol=1e-12)
+    # the goal reached has the highest heading cue and the smallest remaining distance
+    assert np.argmax(got[:, 0]) == 1 and np.argmin(got[:, 5]) == 1
+    # before the first state: no cue at all
+    assert np.all(CueTrack(DT).features(GOALS) == 0) and CueTrack(DT).travelled(GOALS) == 0
+    # rho: the path over the mean start-to-goal distance
+    path = np.sum(np.linalg.norm(np.diff(states[:, :3], axis=0), axis=1))
+    assert track.travelled(GOALS) == pytest.approx(path / np.linalg.norm(GOALS - states[0, :3], axis=1).mean(), rel=1e-12)
+
+
+def cue_evidence(w: float, coef, w_travelled: float = 0.0) -> Evidence:
+    return Evidence(temperature=0.6, tail="stationary",
+                    cues=CueWeights(model_weight=w, coef=tuple(coef), model_weight_travelled=w_travelled))
+
+
+def test_the_pool_is_the_weighted_evidence_plus_the_cues_in_log_space(lqr, rng):
+    states = reach(rng, 22, GOALS[2])
+    plain = GoalPosterior(lqr, GOALS, HORIZON, evidence=Evidence(0.6, "stationary"))
+    coef = np.linspace(-1.0, 2.0, len(CUE_FEATURES))
+    pooled = GoalPosterior(lqr, GOALS, HORIZON, evidence=cue_evidence(0.4, coef, 0.5))
+    identity = GoalPosterior(lqr, GOALS, HORIZON, evidence=cue_evidence(1.0, np.zeros(len(CUE_FEATURES))))
+    track = CueTrack(DT)
+    for x in states:
+        p_plain, p_pool, p_id = plain.update(x), pooled.update(x), identity.update(x)
+        track.push(x)
+        rho = track.travelled(GOALS)
+        z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + track.features(GOALS) @ coef
+        np.testing.assert_allclose(pooled.log_probabilities, z - log_sum_exp(z), atol=1e-10, rtol=0)
+        np.testing.assert_allclose(p_pool, np.exp(z - log_sum_exp(z)), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(p_id, p_plain, atol=1e-12, rtol=0)  # w_m = 1, c = 0: no cues
+        assert p_pool.sum() == pytest.approx(1.0, abs=1e-12)
+    # the model's own evidence is untouched by the cues (the switch filter reads it)
+    np.testing.assert_array_equal(pooled.log_likelihood, plain.log_likelihood)
+    # a gaze prior still enters by Bayes on top of the pool (Mitra eq. 2)
+    prior = np.array([0.6, 0.2, 0.1, 0.1])
+    pooled.set_prior(prior)
+    z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + track.features(GOALS) @ coef + np.log(prior)
+    np.testing.assert_allclose(pooled.log_probabilities, z - log_sum_exp(z), atol=1e-10, rtol=0)
+    # a new reach forgets the cues too
+    pooled.reset()
+    assert np.all(pooled.cue_features() == 0)
+
+
+def synthetic_rows(rng, n=300, G=4):
+    """Rows whose model evidence is noise and whose first cue names the true goal (noisily)."""
+    rows = PoolRows()
+    for r in range(n):
+        y = int(rng.integers(G))
+        loglik = rng.normal(0, 3, G)
+        features = rng.normal(0, 1, (G, len(CUE_FEATURES)))
+        features[y, 0] += 2.0
+        rows.add(loglik, features, np.zeros(G), float(rng.uniform(0, 1.5)), y, r // 3)
+    return rows
+
+
+def test_pool_loss_gradient_matches_finite_differences(rng):
+    data = synthetic_rows(rng, n=40).arrays()
+    spread = np.abs(rng.normal(1, 0.2, len(CUE_FEATURES)))
+    theta = rng.normal(0, 0.5, 2 + len(CUE_FEATURES))
+    theta[0], theta[1] = 0.7, 0.4
+    loss, grad = pool_loss(theta, data, spread, lam=0.3)
+    eps = 1e-6
+    fd = np.array([(pool_loss(theta + eps * e, data, spread, 0.3)[0] - pool_loss(theta - eps * e, data, spread, 0.3)[0])
+                   / (2 * eps) for e in np.eye(len(theta))])
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_the_fit_trusts_the_informative_cue_over_useless_evidence(rng):
+    data = synthetic_rows(rng).arrays()
+    theta = fit_pool(data, np.ones(len(CUE_FEATURES)))
+    assert theta[0] < 0.05 and theta[1] < 0.05  # the noise evidence is dropped (bounded at 0)
+    assert theta[2] > 1.0 and np.all(np.abs(theta[3:]) < 0.5 * theta[2])
+    alone = np.zeros_like(theta)
+    alone[0] = 1.0
+    assert pool_loss(theta, data, np.ones(len(CUE_FEATURES)), 0)[0] < 0.6 * pool_loss(alone, data, np.ones(len(CUE_FEATURES)), 0)[0]
+
+
+def test_cue_weights_round_trip_and_bad_values(lqr):
+    model = InverseLQRPredictor(lqr=lqr, horizon=HORIZON,
+                                evidence=cue_evidence(0.3, np.arange(len(CUE_FEATURES), dtype=float), 0.7))
+    again = InverseLQRPredictor.from_dict(model.to_dict())
+    assert again.evidence == model.evidence
+    without = InverseLQRPredictor.from_dict(replace(model, evidence=Evidence(0.6, "stationary")).to_dict())
+    assert without.evidence.cues is None and "cues" not in without.evidence.to_dict()
+    with pytest.raises(ValueError, match="model weights"):
+        CueWeights(model_weight=-1.0, coef=(0.0,) * len(CUE_FEATURES))
+    with pytest.raises(ValueError, match="model weights"):
+        CueWeights(model_weight=1.0, coef=(0.0,) * len(CUE_FEATURES), model_weight_travelled=float("nan"))
+    with pytest.raises(ValueError, match="coefficients"):
+        CueWeights(model_weight=1.0, coef=(0.0, 1.0))
+    with pytest.raises(ValueError, match="features"):
+        CueWeights.from_dict({"model_weight": 1, "coef": [0] * len(CUE_FEATURES), "features": ["speed"]})
+    with pytest.raises(ValueError, match="model_weight"):
+        CueWeights.from_dict({"coef": [0] * len(CUE_FEATURES)})
+
+
+def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_recorded():
+    from intentd.tools.synth import synthesise
+    from intentd.tools.train import TrainOptions, held_out_person, train_inverse_lqr
+
+    data = synthesise("handover", episodes=60, subjects=3, seed=5)
+    train, valid = held_out_person(data.episodes)
+    opts = TrainOptions(objective="trajectory", steps_trajectory=15, time_scales=1, progress=False)
+    model = train_inverse_lqr(data, train, valid, opts)
+    record = model.training["cues"]
+    assert record["rows"] == len(valid) * len(opts.fractions)
+    oof = record["out_of_fold_log_loss"]
+    kept = model.evidence.cues is not None
+    assert kept == (oof["pooled"] < oof["model"]), record
+    assert record["how"].startswith("fitted" if kept else "not kept")
+    # the choice is the same fit again (deterministic), and off means off
+    cues, again = fit_cues(model.with_settings(evidence=replace(model.evidence, cues=None)), data, valid, opts.fractions)
+    assert again["out_of_fold_log_loss"] == pytest.approx(oof) and (cues is not None) == kept
+    quick = replace(opts, steps_trajectory=2)
+    off = train_inverse_lqr(data, train, valid, replace(quick, cues=False))
+    assert off.evidence.cues is None and off.training["cues"]["how"] == "off"
+    # one person: no one to fit on
+    alone = [e for e in train if e.subject == train[0].subject]
+    single = train_inverse_lqr(data, alone, alone, quick)
+    assert single.evidence.cues is None and single.training["cues"]["how"].startswith("not fitted")

@@ -1,0 +1,174 @@
+"""Fitting the pool of the inverse-LQR evidence and the kinematic cues on a held-out person.
+
+The served posterior (``intentd.daemon.model.cues``) is
+
+    log P(g | s) = (w_0 + w_1 rho) log L(g) + c . f(g) + log prior(g) - (normaliser)
+
+This module replays a held-out person's reaches through the model as served without cues,
+collects ``log L``, ``f``, ``rho`` (capped at ``RHO_MAX``) and the model's own log prior at fixed fractions of each reach (played at
+each of the served speeds, as the temperature is fitted), and minimises the mean log loss of the
+true goal plus a ridge ``lam / 2 sum_k (s_k c_k)^2`` on the cue weights in standardised units
+(``s_k`` the features' spread): a conditional logit with the model's log evidence as one more
+feature, and its product with ``rho`` another (McFadden 1974), their weights bounded below by 0.
+Gradient (``pool_loss``), with ``d_rg = p_rg - y_rg``:
+
+    dL/dw_0 = mean_r sum_g d_rg log L_rg,   dL/dw_1 = mean_r rho_r sum_g d_rg log L_rg,
+    dL/dc = mean_r sum_g d_rg f_rg + lam s^2 c
+
+The pool is kept only if it beats the model alone out of fold: two folds over the held-out
+person's reaches, each fitted on one and scored on the other.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import replace
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.special import logsumexp
+
+from intentd.daemon.estimation import track_episode
+from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, CueTrack, CueWeights
+from intentd.protocol.dataset import Dataset, Episode
+
+__all__ = ["PoolRows", "pool_rows", "pool_loss", "fit_pool", "fit_cues"]
+
+RIDGE = 1e-2
+
+
+class PoolRows:
+    """Per row r (a partial reach): ``loglik`` (G_r,), ``features`` (G_r, F), ``offset`` (G_r,)
+    (the model's own log prior), ``rho`` and the true goal's index. Goal sets may differ in size,
+    so the rows are stacked per goal-set size."""
+
+    def __init__(self):
+        self.by_size: dict[int, list[list]] = {}
+
+    def add(self, loglik: np.ndarray, features: np.ndarray, offset: np.ndarray, rho: float, true: int,
+            group: int) -> None:
+        if not (np.all(np.isfinite(loglik)) and np.all(np.isfinite(offset))):
+            return  # a hypothesis set the reach outlived (tail "hold"): not a row the pool can score
+        rows = self.by_size.setdefault(len(loglik), [[], [], [], [], [], []])
+        for bucket, value in zip(rows, (loglik, features, offset, min(rho, RHO_MAX), true, group)):
+            bucket.append(value)
+
+    def arrays(self, groups: set[int] | None = None):
+        """``[(L (R, G), F (R, G, K), O (R, G), rho (R,), y (R,)), ...]`` per goal-set size,
+        optionally only the rows of ``groups``."""
+        out = []
+        for rows in self.by_size.values():
+            keep = np.array([groups is None or g in groups for g in rows[5]], dtype=bool)
+            if keep.any():
+                out.append(tuple(np.asarray(b)[keep] for b in rows[:5]))
+        return out
+
+    def __len__(self) -> int:
+        return sum(len(r[4]) for r in self.by_size.values())
+
+
+def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,)) -> PoolRows:
+    """Replay ``episodes`` (each at every speed of ``speeds``) through ``model`` served without
+    cues; the rows at ``fractions`` of each reach. ``group`` = the episode's index (for folds)."""
+    from intentd.tools.metrics import fraction_rows
+    from intentd.tools.train import time_scaled_episode
+
+    plain = model.with_settings(evidence=replace(model.evidence, cues=None))
+    out = PoolRows()
+    fr = np.asarray(fractions, dtype=float)
+    for s in speeds:
+        for index, e in enumerate(episodes):
+            e = e if s == 1.0 else time_scaled_episode(e, s)
+            goals = dataset.goals_of(e)
+            true = goals.index(e.goal)
+            _, states, due = track_episode(e.t, e.hand, plain.dt, plain.smoothing)
+            post = plain.new_posterior(goals.positions)
+            track = CueTrack(plain.dt)
+            wanted = Counter(int(r) for r in fraction_rows(e.t, fr))  # a row per fraction, as scored
+            fed = 0
+            for i in range(len(e.t)):
+                while fed < due[i]:
+                    post.update(states[fed])
+                    track.push(states[fed])
+                    fed += 1
+                if fed > 0:
+                    for _ in range(wanted.get(i, 0)):
+                        out.add(post.log_likelihood, track.features(goals.positions), post.log_prior,
+                                track.travelled(goals.positions), true, index)
+    return out
+
+
+def _spread(data) -> np.ndarray:
+    f = np.concatenate([F.reshape(-1, F.shape[-1]) for _, F, *_ in data])
+    return np.maximum(f.std(axis=0), 1e-6)
+
+
+def pool_loss(theta: np.ndarray, data, spread: np.ndarray, lam: float = RIDGE) -> tuple[float, np.ndarray]:
+    """Mean log loss of the true goal under ``theta = [w_0, w_1, c]`` over every row, plus the
+    ridge, and its gradient (module docstring)."""
+    w0, w1, c = float(theta[0]), float(theta[1]), np.asarray(theta[2:])
+    n = sum(len(y) for *_, y in data)
+    loss, grad = 0.0, np.zeros_like(theta, dtype=float)
+    for L, F, O, rho, y in data:
+        z = (w0 + w1 * rho)[:, None] * L + F @ c + O  # (R, G)
+        logp = z - logsumexp(z, axis=1, keepdims=True)
+        r = np.arange(len(y))
+        loss -= float(logp[r, y].sum())
+        d = np.exp(logp)
+        d[r, y] -= 1.0  # p - onehot
+        dL = (d * L).sum(axis=1)
+        grad[0] += float(dL.sum())
+        grad[1] += float(dL @ rho)
+        grad[2:] += np.einsum("rg,rgk->k", d, F)
+    loss, grad = loss / n, grad / n
+    sc = spread * c
+    loss += 0.5 * lam * float(sc @ sc)
+    grad[2:] += lam * spread * sc
+    return loss, grad
+
+
+def fit_pool(data, spread: np.ndarray, lam: float = RIDGE) -> np.ndarray:
+    """``theta = [w_0, w_1, c]`` minimising :func:`pool_loss` from the model alone (1, 0, 0);
+    L-BFGS-B with w_0, w_1 >= 0."""
+    res = minimize(pool_loss, _model_alone(), args=(data, spread, lam), jac=True, method="L-BFGS-B",
+                   bounds=[(0.0, None)] * 2 + [(None, None)] * len(CUE_FEATURES), options={"maxiter": 500})
+    return res.x
+
+
+def _model_alone() -> np.ndarray:
+    theta = np.zeros(2 + len(CUE_FEATURES))
+    theta[0] = 1.0
+    return theta
+
+
+def fit_cues(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,)):
+    """``(CueWeights or None, report)``: the pool fitted on ``episodes`` (a held-out person), kept
+    only if its two-fold out-of-fold log loss is below the model alone's."""
+    rows = pool_rows(model, dataset, episodes, fractions, speeds)
+    report = {"rows": len(rows), "speeds": list(speeds), "ridge": RIDGE}
+    n = len(episodes)
+    if n < 4 or len(rows) == 0:
+        report["how"] = "not fitted: fewer than 4 held-out reaches"
+        return None, report
+    folds = [set(range(0, n, 2)), set(range(1, n, 2))]
+    alone = fused = 0.0
+    for k in range(2):
+        train, test = rows.arrays(folds[k]), rows.arrays(folds[1 - k])
+        if not train or not test:
+            report["how"] = "not fitted: a fold without rows"
+            return None, report
+        spread = _spread(train)
+        theta = fit_pool(train, spread)
+        weight = sum(len(y) for *_, y in test)
+        fused += pool_loss(theta, test, spread, 0.0)[0] * weight
+        alone += pool_loss(_model_alone(), test, spread, 0.0)[0] * weight
+    total = sum(len(y) for *_, y in rows.arrays())
+    report["out_of_fold_log_loss"] = {"model": alone / total, "pooled": fused / total}
+    data = rows.arrays()
+    theta = fit_pool(data, _spread(data))
+    report["model_weight"] = [float(theta[0]), float(theta[1])]
+    if fused >= alone:
+        report["how"] = "not kept: no better than the model alone out of fold"
+        return None, report
+    report["how"] = "fitted on held-out people, kept by two-fold validation on them"
+    return CueWeights(model_weight=float(theta[0]), model_weight_travelled=float(theta[1]),
+                      coef=tuple(float(c) for c in theta[2:])), report
