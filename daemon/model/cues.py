@@ -110,25 +110,40 @@ class CueTrack:
         self.path = 0.0  # metres travelled
         self.peak_speed = 0.0  # m/s
         self.peak_elapsed = 0.0  # s, the latest time the peak was reached
+        self._for = None  # (goals, start-to-goal terms) of the last goal set asked about
 
     def push(self, x: np.ndarray) -> None:
-        p, v = x[0:3], x[3:6]
+        px, py, pz, vx, vy, vz = (float(c) for c in x[0:6])
         if self.start is None:
-            self.start = np.array(p, dtype=float)
+            self.start = np.array((px, py, pz))
+            self._for = None
         else:
-            self.path += float(np.linalg.norm(p - self.position))
-        self.position, self.velocity = np.array(p, dtype=float), np.array(v, dtype=float)
-        speed = float(np.linalg.norm(v))
-        elapsed = self.steps * self.dt
+            qx, qy, qz = self.position
+            self.path += math.sqrt((px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2)
+        self.position, self.velocity = (px, py, pz), (vx, vy, vz)
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if speed >= self.peak_speed:
-            self.peak_speed, self.peak_elapsed = speed, elapsed
+            self.peak_speed, self.peak_elapsed = speed, self.steps * self.dt
         self.steps += 1
+
+    def _goal_terms(self, goals: np.ndarray):
+        """Start-to-goal vectors, distances and the scale: fixed for a reach and a goal set, so
+        computed once per (reach, goal set) and reused by every read-out."""
+        cached = self._for
+        if cached is not None and cached[0] is goals:
+            return cached[1]
+        start_to_goal = goals - self.start
+        start_distance = np.sqrt(np.einsum("gi,gi->g", start_to_goal, start_to_goal))
+        scale = max(float(start_distance.mean()), _TINY)
+        terms = (start_to_goal, start_distance, scale, np.maximum(start_distance, _TINY))
+        self._for = (goals, terms)
+        return terms
 
     def travelled(self, goals: np.ndarray) -> float:
         """``rho``: the distance travelled over the mean start-to-goal distance (0 before a state)."""
         if self.start is None:
             return 0.0
-        return self.path / max(float(np.linalg.norm(np.asarray(goals, dtype=float) - self.start, axis=1).mean()), _TINY)
+        return self.path / self._goal_terms(np.asarray(goals, dtype=float))[2]
 
     def features(self, goals: np.ndarray) -> np.ndarray:
         """(G, F) features in the order of :data:`CUE_FEATURES` (zeros before the first state).
@@ -136,32 +151,32 @@ class CueTrack:
         the workspace's size and units (as the ``logistic_regression`` baseline's)."""
         goals = np.asarray(goals, dtype=float)
         G = len(goals)
+        out = np.zeros((G, len(CUE_FEATURES)))
         if self.start is None:
-            return np.zeros((G, len(CUE_FEATURES)))
-        start_to_goal = goals - self.start
-        start_distance = np.linalg.norm(start_to_goal, axis=1)
-        scale = max(float(start_distance.mean()), _TINY)
-        displacement = self.position - self.start
-        norms = float(np.linalg.norm(displacement)) * start_distance
-        dot = start_to_goal @ displacement
-        cos_displacement = np.divide(dot, norms, out=np.zeros(G), where=norms > _TINY)
-        to_goal = goals - self.position
-        distance = np.linalg.norm(to_goal, axis=1)
-        speed = float(np.linalg.norm(self.velocity))
+            return out
+        start_to_goal, start_distance, scale, start_floor = self._goal_terms(goals)
+        px, py, pz = self.position
+        vx, vy, vz = self.velocity
+        sx, sy, sz = self.start
+        dx, dy, dz = px - sx, py - sy, pz - sz
+        moved = math.sqrt(dx * dx + dy * dy + dz * dz)
+        norms = moved * start_distance
+        cos_d = out[:, 0]
+        np.divide(start_to_goal @ np.array((dx, dy, dz)), norms, out=cos_d, where=norms > _TINY)
+        to_goal = goals - np.array((px, py, pz))
+        distance = np.sqrt(np.einsum("gi,gi->g", to_goal, to_goal))
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         vnorm = speed * distance
-        cos_velocity = np.divide(to_goal @ self.velocity, vnorm, out=np.zeros(G), where=vnorm > _TINY)
+        cos_v = out[:, 3]
+        np.divide(to_goal @ np.array((vx, vy, vz)), vnorm, out=cos_v, where=vnorm > _TINY)
         relative_speed = speed / max(self.peak_speed, _TINY)
         elapsed = (self.steps - 1) * self.dt
         amplitude = 2.0 * (self.peak_speed / scale) * self.peak_elapsed / 1.875
-        remaining = distance / np.maximum(start_distance, _TINY)
-        return np.stack([
-            cos_displacement,
-            cos_displacement * (self.path / scale),
-            cos_displacement * elapsed,
-            cos_velocity,
-            cos_velocity * relative_speed,
-            distance / scale,
-            np.log(np.maximum(remaining, _REMAINING_FLOOR)),
-            (start_distance - distance) / scale,
-            np.abs(amplitude - start_distance / scale),
-        ], axis=1)
+        out[:, 1] = cos_d * (self.path / scale)
+        out[:, 2] = cos_d * elapsed
+        out[:, 4] = cos_v * relative_speed
+        out[:, 5] = distance / scale
+        out[:, 6] = np.log(np.maximum(distance / start_floor, _REMAINING_FLOOR))
+        out[:, 7] = (start_distance - distance) / scale
+        out[:, 8] = np.abs(amplitude - start_distance / scale)
+        return out
