@@ -95,6 +95,7 @@ class Subject:
     reaching: bool = False
     reach_t0: float = -math.inf  # sender's time of the reach's first sample
     states: list = field(default_factory=list)  # model states of the reach (for replays)
+    samples: list = field(default_factory=list)  # (t on the person's clock, point) of the reach (replays)
     rest: deque = field(default_factory=lambda: deque(maxlen=256))  # (t, p, seq) before onset
     samples_in_reach: int = 0
     # first and last (t, point) absorbed in the reach: what a completed reach teaches
@@ -157,6 +158,8 @@ class Subject:
             post.update(x)
             if self.switch is not None:
                 self.switch.step(post.log_likelihood)
+        for t, point in self.samples:  # the samples' own cues read only the sequence of samples
+            post.observe(t, point)
         self.last_prob = self.probabilities()
 
     def drop_reach_states(self) -> None:
@@ -164,6 +167,7 @@ class Subject:
         self.posterior.set_prior(None)
         self.external_prior = False
         self.states.clear()
+        self.samples.clear()
         self.track.reset()
         self.samples_in_reach = 0
         self.last_prob = None
@@ -175,6 +179,7 @@ class Subject:
         self.track.reset()
         self.posterior.reset()
         self.states.clear()
+        self.samples.clear()
         self.samples_in_reach = 0
         self.reach_first = self.reach_last = None
         if self.switch is not None:
@@ -188,6 +193,7 @@ class Subject:
         self.pending_label = None
         self.track.reset()
         self.states.clear()
+        self.samples.clear()
         self.samples_in_reach = 0
         self.answer.forget_forecast()
         if self.posterior is not None:
@@ -213,6 +219,8 @@ class Subject:
             self.states.append(x)
             if self.switch is not None:
                 self.switch.step(post.log_likelihood)
+        post.observe(t_model, point)
+        self.samples.append((t_model, point))
         self.samples_in_reach += 1
         self.last_sample = (t, seq)
 

@@ -7,49 +7,39 @@ import pytest
 
 from intentd.daemon.model.cues import CUE_FEATURES, CueTrack, CueWeights
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
+from intentd.daemon.estimation import states_from_positions
 from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, log_sum_exp
+from intentd.protocol.dataset import Episode, GoalSet
 from intentd.tools.cue_fit import PoolRows, fit_cues, fit_pool, pool_loss
-from test_posterior import DT, GOALS, lqr, reach  # noqa: F401 (lqr is a fixture)
+from test_posterior import DT, GOALS, lqr  # noqa: F401 (lqr is a fixture)
 
 HORIZON = Horizon("hypotheses", lengths=(12, 20, 30), log_prior=(-1.2, -0.9, -1.2))
 
 
-def reference_features(states: np.ndarray, goals: np.ndarray, dt: float) -> np.ndarray:
-    """The features after the last of ``states``, from the whole state array at once (an
-    independent writing of CUE_FEATURES' definitions)."""
-    p, v = states[:, 0:3], states[:, 3:6]
-    p0, pt, vt = p[0], p[-1], v[-1]
-    d0 = np.linalg.norm(goals - p0, axis=1)
-    scale = d0.mean()
-    dt_goal = np.linalg.norm(goals - pt, axis=1)
-    speed = np.linalg.norm(v, axis=1)
-    k_peak = len(speed) - 1 - int(np.argmax(speed[::-1]))  # the latest maximum
-    disp = pt - p0
-    cos_d = (goals - p0) @ disp / (np.linalg.norm(disp) * d0)
-    cos_v = (goals - pt) @ vt / (np.linalg.norm(vt) * dt_goal)
-    path = np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))
-    elapsed = (len(states) - 1) * dt
-    amplitude = 2 * speed[k_peak] / scale * k_peak * dt / 1.875
-    return np.stack([cos_d, cos_d * path / scale, cos_d * elapsed, cos_v, cos_v * speed[-1] / speed.max(),
-                     dt_goal / scale, np.log(np.maximum(dt_goal / d0, 0.02)), (d0 - dt_goal) / scale,
-                     np.abs(amplitude - d0 / scale)], axis=1)
+def an_episode(rng, goal, n=40, rate=90.0):
+    """A minimum-jerk reach from rest to ``goal`` sampled irregularly around ``rate`` Hz, with noise."""
+    t = np.cumsum(rng.uniform(0.6, 1.4, n) / rate)
+    s = np.linspace(0, 1, n)[:, None]
+    hand = (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5) * goal + rng.normal(scale=0.002, size=(n, 3))
+    return Episode("e", "gs", "g", t, hand)
 
 
-def test_cue_features_follow_their_definitions(rng):
-    states = reach(rng, 25, GOALS[1])
-    track = CueTrack(DT)
-    for x in states:
-        track.push(x)
-    got = track.features(GOALS)
-    assert got.shape == (len(GOALS), len(CUE_FEATURES))
-    np.testing.assert_allclose(got, reference_features(states, GOALS, DT), rtol=1e-12, atol=1e-12)
+def test_cue_features_are_the_logistic_baselines_sample_by_sample(rng):
+    from intentd.tools.baselines import FEATURE_NAMES, Kinematics, kinematic_features
+
+    assert FEATURE_NAMES == CUE_FEATURES
+    episode = an_episode(rng, GOALS[1])
+    goals = GoalSet("gs", tuple(f"g{i}" for i in range(len(GOALS))), GOALS)
+    reference = kinematic_features(Kinematics(episode, goals))  # (T, G, F), the whole episode at once
+    track = CueTrack()
+    assert np.all(track.features(GOALS) == 0) and track.travelled(GOALS) == 0  # before a sample
+    for i in range(len(episode.t)):
+        track.push(episode.t[i], episode.hand[i])
+        np.testing.assert_allclose(track.features(GOALS), reference[i], rtol=1e-10, atol=1e-12)
+    path = np.sum(np.linalg.norm(np.diff(episode.hand, axis=0), axis=1))
+    assert track.travelled(GOALS) == pytest.approx(path / np.linalg.norm(GOALS - episode.hand[0], axis=1).mean(), rel=1e-12)
     # the goal reached has the highest heading cue and the smallest remaining distance
-    assert np.argmax(got[:, 0]) == 1 and np.argmin(got[:, 5]) == 1
-    # before the first state: no cue at all
-    assert np.all(CueTrack(DT).features(GOALS) == 0) and CueTrack(DT).travelled(GOALS) == 0
-    # rho: the path over the mean start-to-goal distance
-    path = np.sum(np.linalg.norm(np.diff(states[:, :3], axis=0), axis=1))
-    assert track.travelled(GOALS) == pytest.approx(path / np.linalg.norm(GOALS - states[0, :3], axis=1).mean(), rel=1e-12)
+    assert np.argmax(track.features(GOALS)[:, 0]) == 1 and np.argmin(track.features(GOALS)[:, 5]) == 1
 
 
 def cue_evidence(w: float, coef, w_travelled: float = 0.0) -> Evidence:
@@ -58,21 +48,26 @@ def cue_evidence(w: float, coef, w_travelled: float = 0.0) -> Evidence:
 
 
 def test_the_pool_is_the_weighted_evidence_plus_the_cues_in_log_space(lqr, rng):
-    states = reach(rng, 22, GOALS[2])
+    episode = an_episode(rng, GOALS[2], n=60)
+    states = states_from_positions(episode.hand[::3], DT)  # the grid states, a third of the samples
     plain = GoalPosterior(lqr, GOALS, HORIZON, evidence=Evidence(0.6, "stationary"))
     coef = np.linspace(-1.0, 2.0, len(CUE_FEATURES))
     pooled = GoalPosterior(lqr, GOALS, HORIZON, evidence=cue_evidence(0.4, coef, 0.5))
     identity = GoalPosterior(lqr, GOALS, HORIZON, evidence=cue_evidence(1.0, np.zeros(len(CUE_FEATURES))))
-    track = CueTrack(DT)
-    for x in states:
-        p_plain, p_pool, p_id = plain.update(x), pooled.update(x), identity.update(x)
-        track.push(x)
+    track = CueTrack()
+    for i in range(len(episode.t)):
+        if i % 3 == 0:
+            for post in (plain, pooled, identity):
+                post.update(states[i // 3])
+        for post in (plain, pooled, identity):
+            post.observe(episode.t[i], episode.hand[i])
+        track.push(episode.t[i], episode.hand[i])
         rho = track.travelled(GOALS)
         z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + track.features(GOALS) @ coef
         np.testing.assert_allclose(pooled.log_probabilities, z - log_sum_exp(z), atol=1e-10, rtol=0)
-        np.testing.assert_allclose(p_pool, np.exp(z - log_sum_exp(z)), atol=1e-12, rtol=0)
-        np.testing.assert_allclose(p_id, p_plain, atol=1e-12, rtol=0)  # w_m = 1, c = 0: no cues
-        assert p_pool.sum() == pytest.approx(1.0, abs=1e-12)
+        np.testing.assert_allclose(pooled.probabilities, np.exp(z - log_sum_exp(z)), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(identity.probabilities, plain.probabilities, atol=1e-12, rtol=0)  # no cues
+        assert pooled.probabilities.sum() == pytest.approx(1.0, abs=1e-12)
     # the model's own evidence is untouched by the cues (the switch filter reads it)
     np.testing.assert_array_equal(pooled.log_likelihood, plain.log_likelihood)
     # a gaze prior still enters by Bayes on top of the pool (Mitra eq. 2)

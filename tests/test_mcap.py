@@ -269,6 +269,7 @@ def test_import_recovers_the_episodes_then_train_and_eval_run(session_run, capsy
     for t, p in zip(test_episode.t, test_episode.hand):
         for _, x in track.push(float(t), p):
             post.update(x)
+        post.observe(float(t), p)
     assert abs(post.probabilities.sum() - 1) < 1e-9
     code = main(["eval", "--data", str(out), "--split", "--methods", "nearest_goal", "direction",
                  "--json", str(work / "eval.json")])

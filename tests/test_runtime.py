@@ -468,6 +468,7 @@ def test_forecast_reuse_between_grid_states_equals_a_fresh_forecast():
     for i, pred in enumerate(published):
         for _, x in track.push(float(t[i]), p[i]):
             post.update(x)
+        post.observe(float(t[i]), p[i])
         fresh = post.forecast(steps=30)
         np.testing.assert_allclose(pred.forecast.mean, fresh.means, atol=1e-12, rtol=0)
         np.testing.assert_allclose(pred.forecast.mixture, fresh.mixture, atol=1e-12, rtol=0)

@@ -67,6 +67,7 @@ def test_the_daemon_serves_the_calibrated_covariance(calibrated_model):
                             time.perf_counter()))
         for _, x in track.push(t[i], episode.hand[i]):
             offline.update(x)
+        offline.observe(t[i], episode.hand[i])
         answer = out.predictions[-1][1]
         if answer.forecast is None or offline.steps == 0:
             continue

@@ -82,18 +82,17 @@ def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speed
             true = goals.index(e.goal)
             _, states, due = track_episode(e.t, e.hand, plain.dt, plain.smoothing)
             post = plain.new_posterior(goals.positions)
-            track = CueTrack(plain.dt)
+            track = CueTrack()
             wanted = Counter(int(r) for r in fraction_rows(e.t, fr))  # a row per fraction, as scored
             fed = 0
             for i in range(len(e.t)):
                 while fed < due[i]:
                     post.update(states[fed])
-                    track.push(states[fed])
                     fed += 1
-                if fed > 0:
-                    for _ in range(wanted.get(i, 0)):
-                        out.add(post.log_likelihood, track.features(goals.positions), post.log_prior,
-                                track.travelled(goals.positions), true, index)
+                track.push(e.t[i], e.hand[i])  # what the served posterior observes (predict_proba)
+                for _ in range(wanted.get(i, 0)):
+                    out.add(post.log_likelihood, track.features(goals.positions), post.log_prior,
+                            track.travelled(goals.positions), true, index)
     return out
 
 

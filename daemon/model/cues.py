@@ -11,7 +11,7 @@ fit the goal's distance) transfer across people. The served posterior pools both
 with ``log L(g) = log sum_h P(h | g) P(s | g, h)^tau`` the tempered evidence of the posterior
 (``GoalPosterior.log_likelihood``; Gaurav eq. 4 and 12), ``f_k`` the conditional logit's
 goal-relative features (McFadden 1974, Gaurav ref. [8]; :data:`CUE_FEATURES`, the same as the
-``logistic_regression`` baseline's) evaluated on the model's own grid states, and the prior the
+``logistic_regression`` baseline's, from the hand samples themselves), and the prior the
 model's and the external one (gaze, Mitra eq. 1-2) by Bayes as before. The weight on the model's
 evidence grows with the share of the reach travelled (``scale`` is the mean start-to-goal
 distance), ``w_0, w_1 >= 0``: a new person's first centimetres say little about the training
@@ -22,11 +22,13 @@ trusted against the cues is learnt on someone the model never saw. It is a produ
 ``w_0 = 1, w_1 = 0, c = 0`` is the posterior without cues, exactly.
 
 Everything here is pure and O(G) per read-out; :class:`CueTrack` keeps the running quantities of
-the reach (start, path length, peak speed and its time) as the grid states arrive.
+the reach (start, path length, velocity, peak speed and its time) as the hand samples arrive
+(``GoalPosterior.observe``, after the sample's grid states).
 """
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +49,8 @@ CUE_FEATURES = (
 )
 _TINY = 1e-12
 _REMAINING_FLOOR = 0.02
+#: The velocity is the displacement over this trailing window (s), as the baseline's.
+VELOCITY_WINDOW_S = 0.1
 RHO_MAX = 2.0  # the travelled share past which the model's weight stops growing (walking reaches)
 
 
@@ -96,35 +100,52 @@ class CueWeights:
 
 
 class CueTrack:
-    """The running quantities of one reach on the model's grid (states ``x = [p, v, a, 1]`` every
-    ``dt`` seconds) that the cues need; :meth:`features` evaluates them against a goal set."""
+    """The running quantities of one reach that the cues need, from the hand samples themselves
+    (``push(t, p)``, every sample as it arrives: the model's grid states lag the newest sample by
+    up to a step, which early in a quick reach is a large share of what has been seen), exactly
+    as the ``logistic_regression`` baseline computes them from an episode (``tools.baselines.
+    Kinematics``): the velocity over a causal :data:`VELOCITY_WINDOW_S` window, the path, the peak
+    speed and its (latest) time. :meth:`features` evaluates them against a goal set."""
 
-    def __init__(self, dt: float):
-        self.dt = float(dt)
+    def __init__(self, window_s: float = VELOCITY_WINDOW_S):
+        self.window_s = float(window_s)
         self.reset()
 
     def reset(self) -> None:
         self.start: np.ndarray | None = None
+        self.t0 = 0.0
         self.position = self.velocity = None
-        self.steps = 0
+        self.elapsed = 0.0  # s since the reach's first sample
         self.path = 0.0  # metres travelled
         self.peak_speed = 0.0  # m/s
         self.peak_elapsed = 0.0  # s, the latest time the peak was reached
+        self._recent: deque = deque()  # earlier samples (t, x, y, z) still inside the window
         self._for = None  # (goals, start-to-goal terms) of the last goal set asked about
 
-    def push(self, x: np.ndarray) -> None:
-        px, py, pz, vx, vy, vz = (float(c) for c in x[0:6])
+    def push(self, t: float, p) -> None:
+        t = float(t)
+        px, py, pz = (float(c) for c in p[0:3])
+        recent = self._recent
         if self.start is None:
             self.start = np.array((px, py, pz))
+            self.t0 = t
             self._for = None
+            vx = vy = vz = 0.0  # a reach starts from rest (the baseline's v_0 = 0)
         else:
             qx, qy, qz = self.position
             self.path += math.sqrt((px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2)
+            # the earliest earlier sample within the window, else the previous one
+            while len(recent) > 1 and recent[0][0] < t - self.window_s:
+                recent.popleft()
+            tj, jx, jy, jz = recent[0]
+            dt = t - tj
+            vx, vy, vz = ((px - jx) / dt, (py - jy) / dt, (pz - jz) / dt) if dt > 0 else (0.0, 0.0, 0.0)
+        recent.append((t, px, py, pz))
         self.position, self.velocity = (px, py, pz), (vx, vy, vz)
+        self.elapsed = t - self.t0
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         if speed >= self.peak_speed:
-            self.peak_speed, self.peak_elapsed = speed, self.steps * self.dt
-        self.steps += 1
+            self.peak_speed, self.peak_elapsed = speed, self.elapsed
 
     def _goal_terms(self, goals: np.ndarray):
         """Start-to-goal vectors, distances and the scale: fixed for a reach and a goal set, so
@@ -140,13 +161,13 @@ class CueTrack:
         return terms
 
     def travelled(self, goals: np.ndarray) -> float:
-        """``rho``: the distance travelled over the mean start-to-goal distance (0 before a state)."""
+        """``rho``: the distance travelled over the mean start-to-goal distance (0 before a sample)."""
         if self.start is None:
             return 0.0
         return self.path / self._goal_terms(np.asarray(goals, dtype=float))[2]
 
     def features(self, goals: np.ndarray) -> np.ndarray:
-        """(G, F) features in the order of :data:`CUE_FEATURES` (zeros before the first state).
+        """(G, F) features in the order of :data:`CUE_FEATURES` (zeros before the first sample).
         Distances are divided by ``scale``, the mean start-to-goal distance, so the cues are free of
         the workspace's size and units (as the ``logistic_regression`` baseline's)."""
         goals = np.asarray(goals, dtype=float)
@@ -170,10 +191,9 @@ class CueTrack:
         cos_v = out[:, 3]
         np.divide(to_goal @ np.array((vx, vy, vz)), vnorm, out=cos_v, where=vnorm > _TINY)
         relative_speed = speed / max(self.peak_speed, _TINY)
-        elapsed = (self.steps - 1) * self.dt
         amplitude = 2.0 * (self.peak_speed / scale) * self.peak_elapsed / 1.875
         out[:, 1] = cos_d * (self.path / scale)
-        out[:, 2] = cos_d * elapsed
+        out[:, 2] = cos_d * self.elapsed
         out[:, 4] = cos_v * relative_speed
         out[:, 5] = distance / scale
         out[:, 6] = np.log(np.maximum(distance / start_floor, _REMAINING_FLOOR))

@@ -656,6 +656,9 @@ class GridPosterior:
         self._log_prior = _log_prior(prior, None, self.n_goals)
         self.probabilities = _posterior(self.log_likelihood, self._log_prior)
 
+    def observe(self, t: float, p) -> None:
+        """Nothing: every sample already enters through ``update`` (``ServedPosterior``)."""
+
     def update(self, position, t: float | None = None, *, prior: np.ndarray | None = None) -> np.ndarray:
         """Posterior (G,) after one more hand sample (3,) at time ``t`` (needed by speed-binned
         grids); ``prior`` (G,) replaces the current one.

@@ -66,6 +66,7 @@ class InverseLQRPredictor:
             while fed < due[i]:
                 post.update(states[fed])
                 fed += 1
+            post.observe(episode.t[i], episode.hand[i])
             if prior is not None:
                 post.set_prior(prior[i] if per_sample else prior)
             out[i] = post.probabilities

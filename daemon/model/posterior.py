@@ -299,7 +299,7 @@ class GoalPosterior:
         k_max = max(horizon.lengths) if horizon.mode == "hypotheses" else None
         self._caches = [m.cache(k_max) for m in self._lqrs]
         self._external_log_prior: np.ndarray | None = None
-        self._cue_track = CueTrack(lqr.dt) if evidence.cues is not None else None
+        self._cue_track = CueTrack() if evidence.cues is not None else None
         self.reset(goal_positions, length=length)
 
     # -- life cycle -------------------------------------------------------------------------
@@ -439,11 +439,16 @@ class GoalPosterior:
             self._add_step(self._x_prev, x[3:6])
         self._x_prev = x
         self._position = x[0:3]
-        if self._cue_track is not None:
-            self._cue_track.push(x)
         self.steps += 1
         self._dirty = True
         return self.probabilities
+
+    def observe(self, t: float, p: np.ndarray) -> None:
+        """The hand sample itself, after the grid states it completed (``update``): what the
+        kinematic cues read (``Evidence.cues``); nothing for a posterior without them."""
+        if self._cue_track is not None:
+            self._cue_track.push(t, p)
+            self._dirty = True
 
     def _stationary_terms(self, x_prev: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``tau log pi_inf(u | z)`` per time scale and goal (S, G) under the DARE policy of each

@@ -9,7 +9,8 @@ through it (no probing of attributes). A served model makes two per-subject obje
 
 Per subject the runtime runs exactly what ``predict_proba`` runs for an episode: at reach onset
 ``track.reset(); posterior.reset()``; for each sample ``for (t_k, x) in track.push(t, p):
-posterior.update(x)``; the answer to that sample carries ``posterior.probabilities``.
+posterior.update(x)``, then ``posterior.observe(t, p)``; the answer to that sample carries
+``posterior.probabilities``.
 
 The loop's tick (staleness, status, the watchdog) is the daemon's own (``[daemon] tick_hz``):
 a model's time step, where it has one, is the step of its states and forecasts only.
@@ -58,6 +59,11 @@ class ServedPosterior(Protocol):
     def reset(self, goal_positions: np.ndarray | None = None) -> None: ...
 
     def update(self, state: Any) -> np.ndarray: ...
+
+    def observe(self, t: float, p: np.ndarray) -> None:
+        """The hand sample itself, after the states it completed (what sample-level cues read;
+        nothing for a model without them)."""
+        ...
 
     def set_prior(self, prior: np.ndarray | None) -> None:
         """An external goal prior (the gaze prior, Mitra eq. 1), fused by Bayes (Mitra eq. 2);
