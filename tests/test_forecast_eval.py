@@ -107,6 +107,79 @@ def test_spread_scale_recovers_a_known_scale(rng) -> None:
     assert fe.fit_spread_scale(queries, predictions, steps)[2] == pytest.approx(scale[1], rel=1e-6)
 
 
+def heavy_tailed_draws(rng, n: int, steps: int, C: np.ndarray, weights: np.ndarray, offsets: np.ndarray):
+    """Queries whose truths deviate from a goal's mean path heavier-tailed than a Gaussian: the
+    goal drawn by ``weights``, then ``N(0, C)`` for 70% of them and ``N(0, 25 C)`` for 30% (a scale
+    mixture, as when some people's timing is far off) -- and the predictions that claim ``N(m, C)``."""
+    queries, predictions = [], []
+    G = len(weights)
+    for _ in range(n):
+        means = rng.normal(size=(1, steps, 3)) + offsets[:, None, :]  # (G, steps, 3)
+        g = rng.choice(G, p=weights)
+        wide = 5.0 if rng.random() < 0.3 else 1.0
+        truth = means[g] + wide * rng.multivariate_normal(np.zeros(3), C, size=steps)
+        queries.append(fe.Query(None, None, 0, None, None, 0.0, truth, np.ones(steps, bool)))
+        predictions.append(fe.Prediction(weights.copy(), means, np.broadcast_to(C, (G, steps, 3, 3)).copy()))
+    return queries, predictions
+
+
+def stacked(queries, predictions, calibration=None, scale=None):
+    """The queries' points as one long forecast (their goal weights are the same), for one
+    :func:`hpd_level` call: y (Q J, 3), means (G, Q J, 3), calibrated cov (G, Q J, 3, 3)."""
+    y = np.concatenate([q.truth for q in queries])
+    means = np.concatenate([p.means for p in predictions], axis=1)
+    cov = np.concatenate([calibration.apply(p.cov, p.progress) if scale is None else fe.calibrated(p.cov, scale)
+                          for p in predictions], axis=1)
+    return y, predictions[0].weights, means, cov
+
+
+def held_out_coverage(calibration, queries, predictions, level: float) -> float:
+    return float(np.mean(fe.hpd_level(*stacked(queries, predictions, calibration)) <= level))
+
+
+@pytest.mark.parametrize("weights", [np.array([1.0]), np.array([0.6, 0.4])], ids=["one goal", "two goals"])
+def test_coverage_fit_makes_the_90_region_cover_90_percent_of_new_heavy_tailed_draws(rng, weights) -> None:
+    """The spread fitted to coverage covers 90% of fresh truths whose errors are heavier-tailed
+    than a Gaussian; the likelihood fit, on the same calibration set, under-covers them."""
+    steps, C = 2, np.diag([4e-4, 1e-4, 2e-4])
+    offsets = np.array([[0.0, 0.0, 0.0], [0.08, 0.0, 0.0]])[: len(weights)]
+    calib = heavy_tailed_draws(rng, 400, steps, C, weights, offsets)
+    test = heavy_tailed_draws(rng, 600, steps, C, weights, offsets)
+    fitted = fe.fit_spread_calibration(*calib, steps)
+    assert fitted.fit == "coverage" and fitted.level == 0.9 and fitted.scale.shape == (1, steps)
+    assert abs(held_out_coverage(fitted, *test, 0.9) - 0.9) < 0.03
+    by_likelihood = fe.fit_spread_calibration(*calib, steps, fit="likelihood")
+    assert by_likelihood.fit == "likelihood" and by_likelihood.level is None
+    assert held_out_coverage(by_likelihood, *test, 0.9) < 0.86
+    # on the calibration set itself the fitted region holds ceil(0.9 n) truths per step, and a
+    # slightly smaller scale fewer: the smallest such scale
+    for j in range(steps):
+        def inside(scale):
+            step = [fe.Query(None, None, 0, None, None, 0.0, q.truth[j:j + 1], q.covered[j:j + 1]) for q in calib[0]]
+            cut = [fe.Prediction(p.weights, p.means[:, j:j + 1], p.cov[:, j:j + 1]) for p in calib[1]]
+            return int(np.sum(fe.hpd_level(*stacked(step, cut, scale=np.array([scale]))) <= 0.9))
+        s = fitted.scale[0, j]
+        assert inside(s) >= math.ceil(0.9 * 400) > inside(s * 0.999)
+    with pytest.raises(ValueError, match="fit"):
+        fe.fit_spread_calibration(*calib, steps, fit="quantile")
+
+
+def test_the_coverage_fit_scores_levels_exactly_as_the_evaluation(rng) -> None:
+    """The fit's fast level at any per-step scale is :func:`hpd_level` of the scaled covariances."""
+    steps = 4
+    for G in (1, 3):
+        weights = np.array([1.0]) if G == 1 else np.array([0.5, 0.3, 0.2])
+        A = rng.normal(size=(G, steps, 3, 3)) * 0.02
+        cov = A @ np.swapaxes(A, -1, -2)
+        p = fe.Prediction(weights, rng.normal(size=(G, steps, 3)) * 0.05, cov)
+        q = fe.Query(None, None, 0, None, None, 0.0, rng.normal(size=(steps, 3)) * 0.05,
+                     np.array([True, True, False, True]))
+        s = np.array([0.5, 2.0, 3.0])
+        want = fe.hpd_level(q.truth[q.covered], weights, p.means[:, q.covered],
+                            fe.calibrated(p.cov[:, q.covered], s))
+        np.testing.assert_allclose(fe._levels_at(fe._level_terms(q, p, steps), s), want, atol=1e-12)
+
+
 def test_constant_velocity_is_exact_on_a_straight_constant_speed_reach() -> None:
     data = line_dataset()
     queries = fe.make_queries(data, data.episodes, (0.5,), 1 / 30, NO_SMOOTHING, 30)

@@ -2,6 +2,7 @@
 training on held-out people, stored in the model file, applied to every served covariance."""
 from __future__ import annotations
 
+import json
 import math
 import time
 
@@ -30,6 +31,8 @@ def test_training_fits_a_spread_that_widens_the_early_forecast(calibrated_model)
     spread = model.spread
     assert spread.scale.shape[1] == 30 and np.all(spread.scale > 0)  # 1 s of 1/30 s steps
     assert model.training["forecast_spread"]["how"] == "fitted on held-out people"
+    assert spread.fit == "coverage" and spread.level == 0.9  # the 90% region's coverage, not likelihood
+    assert model.training["forecast_spread"]["fit"] == "coverage"
     assert len(spread.edges) >= 3 and spread.edges[0] == -math.inf and spread.edges[-1] == math.inf
     # what the calibration is for: early in a reach the raw spread is far too narrow
     assert spread.scale[0].mean() > spread.scale[-1].mean()
@@ -40,11 +43,35 @@ def test_the_model_file_keeps_the_spread_and_refuses_a_bad_one(calibrated_model)
     back = InverseLQRPredictor.from_dict(model.to_dict())
     np.testing.assert_array_equal(back.spread.scale, model.spread.scale)
     np.testing.assert_array_equal(back.spread.edges, model.spread.edges)
+    assert (back.spread.fit, back.spread.level) == ("coverage", 0.9)
     bad = model.to_dict()
     bad["forecast_spread"] = {**bad["forecast_spread"], "scale": [[-1.0]]}
     with pytest.raises(ValueError, match="forecast_spread"):
         InverseLQRPredictor.from_dict(bad)
     assert "forecast_spread" not in InverseLQRPredictor.from_dict({**model.to_dict(), "forecast_spread": None}).to_dict()
+    for key, value in (("fit", "quantile"), ("level", 1.5)):
+        bad["forecast_spread"] = {**model.to_dict()["forecast_spread"], key: value}
+        with pytest.raises(ValueError, match=f"forecast_spread.{key}"):
+            InverseLQRPredictor.from_dict(bad)
+
+
+def test_a_model_file_from_before_the_coverage_fit_loads_and_serves_the_same(calibrated_model):
+    """A ``forecast_spread`` with only edges and scales (likelihood-fitted, as files written before
+    the coverage fit, the shipped one among them) loads as such and calibrates exactly as before."""
+    from intentd.daemon.model.loader import default_model_path
+
+    _, model = calibrated_model
+    old = model.to_dict()
+    old["forecast_spread"] = {k: old["forecast_spread"][k] for k in ("progress_edges", "scale")}
+    back = InverseLQRPredictor.from_dict(old)
+    assert (back.spread.fit, back.spread.level) == ("likelihood", None)
+    cov = np.broadcast_to(np.diag([1e-4, 4e-4, 9e-4]), (2, 31, 3, 3)).copy()
+    for progress in (0.1, 0.5, 0.95, math.nan):
+        np.testing.assert_array_equal(back.spread.for_forecast(cov, progress), model.spread.for_forecast(cov, progress))
+    shipped = json.loads(default_model_path().read_text())
+    spread = SpreadCalibration.from_dict(shipped["forecast_spread"])
+    assert spread.fit == shipped["forecast_spread"].get("fit", "likelihood")
+    np.testing.assert_array_equal(spread.scale, np.asarray(shipped["forecast_spread"]["scale"]))
 
 
 def test_the_daemon_serves_the_calibrated_covariance(calibrated_model):

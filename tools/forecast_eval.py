@@ -28,9 +28,13 @@ trains it to match people's deviations from the mean path. So the forecast code 
 fits scales on the calibration episodes (the ``valid`` split, other people than the test split
 where the split is by person; else the training episodes, in-sample): one per look-ahead step and
 per quartile of the model's own reach progress (:class:`SpreadCalibration`, known live, so the
-robot can use it), ``Sigma_gj <- s_{b,j}^2 (Sigma_gj + eps^2 I)``, each ``s`` maximising the
-mixture likelihood of the calibration truths, ``eps = 1 mm`` keeping a zero covariance
-(time-to-go 0) a proper density. Both raw and calibrated figures are reported.
+robot can use it), ``Sigma_gj <- s_{b,j}^2 (Sigma_gj + eps^2 I)``, ``eps = 1 mm`` keeping a zero
+covariance (time-to-go 0) a proper density. Each ``s`` is the smallest scale at which the
+mixture's 90% highest-density region holds 90% of the calibration truths of its bin and step
+(:func:`fit_spread_coverage`, the evaluation's own coverage measure); the earlier fit, each ``s``
+maximising the calibration truths' mixture likelihood (:func:`fit_spread_scale`), under-covers
+the 90% region because people's deviations are heavier-tailed than a Gaussian. Both raw and
+calibrated figures are reported.
 
 Baselines, from the same smoothed track (``HandTrack`` with the first forecasting method's ``dt``
 and smoothing, so the same ``x = [p, v, a]``):
@@ -287,10 +291,20 @@ def hpd_level(y: np.ndarray, weights: np.ndarray, means: np.ndarray, cov: np.nda
     return np.mean(logpdf(draws) > logpdf(y[None])[0][None], axis=0)
 
 
+#: How the spread scales are fitted by default: to the coverage of the 90% region (see
+#: :func:`fit_spread_coverage`); ``"likelihood"`` is the earlier fit (:func:`fit_spread_scale`).
+SPREAD_FIT = "coverage"
+SPREAD_LEVEL = 0.9
+
+
 def fit_spread_calibration(queries: list[Query], predictions: list[Prediction], steps: int,
-                           bins: int = 4) -> SpreadCalibration:
+                           bins: int = 4, fit: str = SPREAD_FIT, level: float = SPREAD_LEVEL) -> SpreadCalibration:
     """A :class:`SpreadCalibration` fitted on ``queries``: bin edges at the quartiles of their
-    reach progress, per-step scales per bin by likelihood (:func:`fit_spread_scale`)."""
+    reach progress, per-step scales per bin so that the mixture's ``level`` highest-density region
+    covers that share of the calibration truths (``fit="coverage"``, :func:`fit_spread_coverage`)
+    or maximising their likelihood (``fit="likelihood"``, :func:`fit_spread_scale`)."""
+    if fit not in ("coverage", "likelihood"):
+        raise ValueError(f"fit must be 'coverage' or 'likelihood', not {fit!r}")
     progress = np.array([p.progress for p in predictions])
     finite = progress[np.isfinite(progress)]
     if finite.size < 4 * bins or bins < 2:
@@ -303,8 +317,9 @@ def fit_spread_calibration(queries: list[Query], predictions: list[Prediction], 
     for b in range(len(edges) - 1):
         qs = [q for q, w in zip(queries, which) if w == b]
         ps = [p for p, w in zip(predictions, which) if w == b]
-        scale.append(fit_spread_scale(qs, ps, steps))
-    return SpreadCalibration(edges, np.stack(scale))
+        scale.append(fit_spread_scale(qs, ps, steps) if fit == "likelihood"
+                     else fit_spread_coverage(qs, ps, steps, level))
+    return SpreadCalibration(edges, np.stack(scale), fit=fit, level=level if fit == "coverage" else None)
 
 
 def fit_spread_scale(queries: list[Query], predictions: list[Prediction], steps: int) -> np.ndarray:
@@ -332,6 +347,94 @@ def fit_spread_scale(queries: list[Query], predictions: list[Prediction], steps:
         scale[j] = math.exp(minimize_scalar(nll, bounds=(math.log(1e-3), math.log(1e3)), method="bounded",
                                             options={"xatol": 1e-4}).x)
     return _fill_nearest(scale, 1.0)
+
+
+def fit_spread_coverage(queries: list[Query], predictions: list[Prediction], steps: int,
+                        level: float = SPREAD_LEVEL, iterations: int = 30) -> np.ndarray:
+    """Per step j, the smallest ``s_j`` at which the mixture's ``level`` highest-density region,
+    the covariances scaled ``s_j^2 (Sigma + eps^2 I)``, holds ``k = ceil(level n_j)`` of the
+    ``n_j`` calibration truths at step j -- the coverage measure of the evaluation
+    (:func:`hpd_level`, the same draws): the empirical ``level`` quantile of each truth's own
+    critical scale (a split-conformal style quantile fit), so the region covers ``level`` of new
+    people's positions when they are like the calibration people. (The conformal finite-sample
+    target ``ceil((n + 1) level) / n`` guarantees at least ``level`` but, with 40-90 truths per
+    bin and step, over-covered the person-held-out sets: 93-96% at 60-80% of the reach; README.)
+
+    Each truth's level ``l_i(s)`` (the mass of the region denser than the truth) falls as ``s``
+    grows (exactly for one Gaussian, ``l = F_chi2_3(d^2 / s^2)``; for a mixture up to the Monte
+    Carlo draws and the components' overlap), so the share ``c(s) = mean_i [l_i(s) <= level]`` is a
+    step function rising in ``s``: bisection on ``log s`` in ``[1e-3, 1e3]`` per step, all steps at
+    once, finds where it reaches the target. Why not likelihood: people's deviations from the mean
+    path are heavier-tailed than a Gaussian, and the likelihood-fitted scale under-covers the 90%
+    region (README, "The hand-path forecast"). A step no query covers takes the nearest fitted
+    step's scale (1 when none is fitted)."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must lie in (0, 1), not {level}")
+    groups: dict = {}  # the queries' covered points, stacked by kind and number of goals
+    for q, p in zip(queries, predictions):
+        t = _level_terms(q, p, steps)
+        key = (t[0], len(p.weights))
+        groups.setdefault(key, []).append((np.flatnonzero(q.covered[:steps]), t))
+    stacked = [(np.concatenate([c for c, _ in rows]),
+                (kind, *(np.concatenate([t[i] for _, t in rows], axis=-1) for i in range(1, len(rows[0][1])))))
+               for (kind, _), rows in groups.items()]
+    n = np.zeros(steps)
+    for step, _ in stacked:
+        n += np.bincount(step, minlength=steps)
+    lo, hi = np.full(steps, math.log(1e-3)), np.full(steps, math.log(1e3))
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        inside = np.zeros(steps)
+        for step, t in stacked:
+            inside += np.bincount(step, weights=_levels_at(t, np.exp(mid[step])) <= level, minlength=steps)
+        enough = inside >= np.ceil(level * n - 1e-9)
+        hi = np.where(enough, mid, hi)
+        lo = np.where(enough, lo, mid)
+    return _fill_nearest(np.where(n > 0, np.exp(hi), np.nan), 1.0)
+
+
+def _level_terms(query: Query, prediction: Prediction, steps: int) -> tuple:
+    """What :func:`hpd_level` needs to be evaluated at any per-step scale ``s`` without new
+    Cholesky factors, for the covered steps: with ``L_gj`` the factor of ``Sigma_gj + eps^2 I``,
+    the truth's ``d_g = |L_g^-1 (y - m_g)|^2`` and, for each fixed draw n of component c(n),
+    ``x_n = m_c + s L_c z_n``, the Mahalanobis distance to component g is
+    ``|L_g^-1 (m_c - m_g) / s + L_g^-1 L_c z_n|^2 = a / s^2 + 2 b / s + e`` (the common ``6 log s``
+    of the log-determinants cancels in the comparison of densities)."""
+    c = np.flatnonzero(query.covered[:steps])
+    w = prediction.weights
+    means = prediction.means[:, c]
+    L = np.linalg.cholesky(prediction.cov[:, c] + COVARIANCE_FLOOR_M ** 2 * np.eye(3))  # (G, J, 3, 3)
+    Linv = np.linalg.inv(L)
+    k = int(np.argmax(w))
+    r = np.einsum("gjab,gjb->gja", Linv, query.truth[c][None] - means)
+    d = np.sum(r * r, axis=-1)  # (G, J)
+    if w[k] > 0.999:
+        return ("gaussian", d[k])  # hpd_level's single dominant goal: its chi-square ellipsoid
+    comps = np.minimum(np.searchsorted(np.cumsum(w / w.sum()), _HPD_U), len(w) - 1)  # (N,)
+    delta = np.einsum("gjab,ngjb->gnja", Linv, means[comps][:, None] - means[None])  # (G, N, J, 3)
+    u = np.einsum("gjab,njbc,nc->gnja", Linv, L[comps], _HPD_NORMALS)
+    logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)  # (G, J)
+    with np.errstate(divide="ignore"):
+        logw = np.log(w)[:, None] - 0.5 * logdet  # (G, J)
+    return ("mixture", d, logw, np.sum(delta * delta, -1), np.sum(delta * u, -1), np.sum(u * u, -1))
+
+
+def _levels_at(terms: tuple, s: np.ndarray) -> np.ndarray:
+    """:func:`hpd_level` of a query's covered steps with covariances scaled by ``s^2`` (J,)
+    (or of several queries' with as many goals, their terms joined along the last axis)."""
+    if terms[0] == "gaussian":
+        return chi2.cdf(terms[1] / s ** 2, df=3)
+    _, d, logw, a, b, e = terms
+    truth = _logsumexp0(logw - 0.5 * d / s ** 2)  # (J,)
+    draws = _logsumexp0(logw[:, None] - 0.5 * (a / s ** 2 + 2 * b / s + e))  # (N, J)
+    return np.mean(draws > truth[None], axis=0)
+
+
+def _logsumexp0(x: np.ndarray) -> np.ndarray:
+    """``log sum exp`` over axis 0 (the goals), without scipy's generality: the fit's inner loop."""
+    top = np.max(x, axis=0)
+    top = np.where(np.isfinite(top), top, 0.0)
+    return top + np.log(np.sum(np.exp(x - top), axis=0))
 
 
 def _fill_nearest(values: np.ndarray, default: float) -> np.ndarray:

@@ -428,8 +428,10 @@ def split_for_training(dataset: Dataset, validate: str = "split") -> tuple[list[
 def with_forecast_spread(model: InverseLQRPredictor, dataset: Dataset, train_eps: list[Episode],
                          valid_eps: list[Episode], progress: bool = True) -> InverseLQRPredictor:
     """The model with its forecast covariance calibrated (``daemon.model.spread``): per look-ahead
-    step and reach-progress bin, fitted by likelihood on the validation episodes -- a held-out
-    person when there is one -- so that the daemon serves a spread that means what it says."""
+    step and reach-progress bin, fitted on the validation episodes -- a held-out person when
+    there is one -- so that the mixture's 90% region covers 90% of their positions
+    (``tools.forecast_eval.fit_spread_coverage``) and the daemon serves a spread that means what
+    it says."""
     from intentd.tools.forecast_eval import fit_model_spread
 
     t0 = time.perf_counter()
@@ -437,6 +439,7 @@ def with_forecast_spread(model: InverseLQRPredictor, dataset: Dataset, train_eps
     new_people = {e.subject for e in valid_eps} - {e.subject for e in train_eps}
     training = {**model.training, "forecast_spread": {
         "how": "fitted on held-out people" if new_people else "fitted on the validation split",
+        "fit": spread.fit, "level": spread.level,
         "validation_subjects": sorted(new_people), "episodes": len(valid_eps),
         "seconds": round(time.perf_counter() - t0, 2)}}
     _log(progress, f"forecast spread calibrated on {len(valid_eps)} validation episodes in "

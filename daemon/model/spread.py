@@ -9,10 +9,21 @@ early in a reach and too wide late (README, "The hand-path forecast"). The calib
 with a scale ``s`` per look-ahead step ``j`` and per bin ``b`` of the model's reach progress
 ``n / (n + k)`` (:func:`reach_progress`: n model steps seen, k to go for the MAP goal's most
 probable horizon hypothesis, known live), and ``eps`` = :data:`COVARIANCE_FLOOR_M` so that a
-degenerate covariance still has a spread. The scales are fitted by likelihood on held-out people
-(``intentd.tools.forecast_eval.fit_spread_calibration``); this module only applies them, so the
-daemon serves exactly what the evaluation measured. (Our extension of the seeds: neither fits
-the forecast's spread.)
+degenerate covariance still has a spread. The scales are fitted on held-out people
+(``intentd.tools.forecast_eval.fit_spread_calibration``) in one of two ways, recorded as ``fit``:
+
+- ``"coverage"`` (``level`` alpha, 0.9 by default): ``s_{b,j}`` is the smallest scale at which
+  the mixture's highest-density region of probability alpha holds ``ceil(alpha n)`` of the
+  ``n`` calibration truths of bin b at step j -- the empirical alpha-quantile of each truth's
+  critical scale (``fit_spread_coverage``). People's deviations from the mean path are
+  heavier-tailed than a Gaussian, so no single scale makes every level right: this one makes the
+  alpha region (what the robot's capture rule uses) mean what it says; lower levels over-cover.
+- ``"likelihood"``: ``s_{b,j}`` maximises the calibration truths' mixture likelihood
+  (``fit_spread_scale``); under-covers the 90% region. A model file whose ``forecast_spread``
+  has no ``fit`` key was fitted so and is served unchanged.
+
+This module only applies the scales, so the daemon serves exactly what the evaluation measured.
+(Our extension of the seeds: neither fits the forecast's spread.)
 """
 from __future__ import annotations
 
@@ -40,14 +51,20 @@ class SpreadCalibration:
     of the model's reach progress (:func:`reach_progress`, known live), bins at the calibration
     set's quartiles. Early in a reach the mean path is worst and the raw spread narrowest, late the
     reverse; one scale per step alone over-covers late and under-covers early. Within a bin the
-    per-step scales are fitted by likelihood (``tools.forecast_eval.fit_spread_scale``). (A further factor aimed
-    at 90% coverage of the MAP ellipsoid, or of the nearest likely goal's, was tried on the
-    synthetic handover set and made coverage worse at some fractions: not kept.)
+    per-step scales are fitted to the coverage of the mixture's ``level`` region (``fit`` =
+    ``"coverage"``, ``tools.forecast_eval.fit_spread_coverage``) or by likelihood (``"likelihood"``,
+    ``tools.forecast_eval.fit_spread_scale``; model files from before the coverage fit). (A factor
+    on top of the likelihood scales aimed at 90% coverage of the MAP ellipsoid, or of the nearest
+    likely goal's, was tried on the synthetic handover set and made coverage worse at some
+    fractions: not kept; the coverage fit targets the mixture's own region instead.)
 
-    ``edges`` (B + 1,) progress bin edges (outer ones infinite), ``scale`` (B, J)."""
+    ``edges`` (B + 1,) progress bin edges (outer ones infinite), ``scale`` (B, J); ``fit`` and
+    ``level`` say how the scales were fitted (applying them does not depend on it)."""
 
     edges: np.ndarray
     scale: np.ndarray
+    fit: str = "likelihood"  # how the scales were fitted (a model file without the key: likelihood)
+    level: float | None = None  # the region's probability a coverage fit matched
 
     def bin(self, progress: float) -> int:
         if not math.isfinite(progress):
@@ -72,7 +89,8 @@ class SpreadCalibration:
 
     def to_dict(self) -> dict:
         return {"progress_edges": [float(e) if math.isfinite(e) else None for e in self.edges],
-                "scale": self.scale.tolist()}
+                "scale": self.scale.tolist(), "fit": self.fit,
+                **({} if self.level is None else {"level": float(self.level)})}
 
     @classmethod
     def from_dict(cls, d: dict) -> "SpreadCalibration":
@@ -89,7 +107,12 @@ class SpreadCalibration:
             raise ValueError("forecast_spread.scale: every scale must be finite, > 0 and <= 1000")
         if not (np.all(np.diff(edges) > 0) and np.all(np.isfinite(edges[1:-1]))):
             raise ValueError("forecast_spread.progress_edges must increase, only the outer ones infinite")
-        return cls(edges, scale)
+        fit, level = d.get("fit", "likelihood"), d.get("level")
+        if fit not in ("likelihood", "coverage"):
+            raise ValueError(f"forecast_spread.fit must be 'likelihood' or 'coverage', not {fit!r}")
+        if level is not None and not (isinstance(level, (int, float)) and 0.0 < level < 1.0):
+            raise ValueError(f"forecast_spread.level must lie in (0, 1), not {level!r}")
+        return cls(edges, scale, fit, None if level is None else float(level))
 
 
 def calibrated(cov: np.ndarray, scale: np.ndarray) -> np.ndarray:
