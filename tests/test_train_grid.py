@@ -24,7 +24,8 @@ from intentd.tools.train_grid import (
 
 synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic data generator")
 
-SMALL = dict(resolution=(12, 12), extent=None, hidden=(8, 8), steps_trajectory=12, steps_goal=12,
+# a fixed grid and action set: one training, no validation sweep of cell and actions
+SMALL = dict(resolution=(12, 12), extent=None, actions="mitra5", hidden=(8, 8), steps_trajectory=12, steps_goal=12,
              validate_every=3, progress=False)
 
 
@@ -357,3 +358,94 @@ def test_the_action_set_turns_to_king8_when_reaches_turn_back(dataset):
     turned = replace(line, goal_sets={"line": back}, episodes=episodes)
     model = initial_model("grid", turned, turned.split("train"), opts)
     assert model.spec.action_set == "king8" and model.training["actions"]["forward_only_left_out"] > 0.05
+
+
+# ---------------------------------------------------------------------- the grid sweep
+SWEEP = dict(extent=None, steps_trajectory=6, steps_goal=6, validate_every=3, progress=False)
+
+
+def test_the_sweep_chooses_the_cell_that_tells_the_goals_apart_and_records_it(dataset):
+    """Cells of 1.7 x the goal spacing (20 cm here) put neighbouring goals into one absorbing
+    region, so the hand cannot tell them apart; spacing / 4 can. The sweep over both cells and
+    both action sets must choose the fine cell by the held-out goal log loss (a sweep that kept
+    the first, the coarsest, candidate would not), and the file carries every score and the
+    choice through a save and load."""
+    from intentd.tools.train import validation_log_loss
+    from intentd.tools.train_grid import goal_spacing
+
+    train, valid = split_for_training(dataset)
+    spacing = goal_spacing(dataset, train)
+    assert spacing == pytest.approx(np.hypot(0.2391 - 0.1975, 1.1249 - 0.9292), rel=0.02)
+    model = fit_grid_model(dataset, "grid", train, valid, GridOptions(cell_divisors=(0.6, 4.0), **SWEEP))
+    sweep = model.training["grid_sweep"]
+    rows = sweep["candidates"]
+    assert [(r["actions"], r["cell_m"] > 0.1) for r in rows] == [
+        ("mitra5", True), ("king8", True), ("mitra5", False), ("king8", False)]
+    scored = [r for r in rows if "valid_goal_log_loss" in r]
+    coarse = min(r["valid_goal_log_loss"] for r in scored if r["cell_m"] > 0.1)
+    fine = min(r["valid_goal_log_loss"] for r in scored if r["cell_m"] < 0.1)
+    assert fine < coarse - 0.2, rows
+    chosen = sweep["chosen"]
+    assert chosen["cell_m"] == pytest.approx(spacing / 4, rel=1e-3)
+    assert model.spec.cell_size[0] == pytest.approx(spacing / 4, rel=1e-3)
+    assert chosen["actions"] == model.spec.action_set
+    assert chosen["valid_goal_log_loss"] == min(r["valid_goal_log_loss"] for r in scored)
+    # the recorded score is the kept model's, on the validation reaches
+    assert validation_log_loss(model, dataset, valid, GridOptions().fractions) == pytest.approx(
+        chosen["valid_goal_log_loss"], abs=1e-5)
+    assert sweep["how"].startswith("chosen on the validation split") and sweep["validation"]["episodes"] == len(valid)
+    assert all(max(r["shape"]) <= sweep["max_side"] for r in rows)
+    assert model.training["seconds"] >= sum(r["seconds"] for r in rows) - 0.05
+    loaded = GridGoalModel.from_dict(json.loads(json.dumps(model.to_dict())))
+    assert loaded.training["grid_sweep"] == json.loads(json.dumps(sweep))
+    assert loaded.spec.shape == model.spec.shape and loaded.spec.action_set == model.spec.action_set
+    e = valid[0]
+    np.testing.assert_allclose(loaded.predict_proba(e, dataset.goals_of(e)), model.predict_proba(e, dataset.goals_of(e)),
+                               atol=1e-12)
+
+
+def test_the_sweep_holds_out_a_person_when_there_is_no_valid_split(dataset):
+    """Without validation reaches the sweep validates on one training subject held out whole
+    (``held_out_person``); with one subject it says it trained the defaults."""
+    from dataclasses import replace
+
+    from intentd.tools.train import held_out_person
+
+    train, _ = split_for_training(dataset)
+    opts = GridOptions(cell_divisors=(4.0,), actions="mitra5", **SWEEP)
+    model = fit_grid_model(dataset, "grid", train, [], opts)
+    fit_on, held = held_out_person(train)
+    sweep = model.training["grid_sweep"]
+    assert sweep["validation"]["subjects"] == [held[0].subject] and sweep["validation"]["episodes"] == len(held)
+    assert "(held-out people)" in sweep["how"]
+    assert model.training["episodes"]["train"] + model.training["episodes"]["train_left_out"] == len(fit_on)
+    alone = [replace(e, subject="s01") for e in train]
+    model = fit_grid_model(dataset, "grid", alone, [], opts)
+    assert model.training["grid_sweep"]["how"].startswith("defaults")
+    assert model.spec.cell_size[0] == pytest.approx(0.025) and model.spec.action_set == "mitra5"
+
+
+def test_explicit_cell_and_actions_skip_the_sweep(tmp_path, dataset):
+    """``--grid-cell`` and ``--grid-actions`` given: one training at that grid, no sweep; the
+    default command line sweeps and writes the sweep into the model file."""
+    from intentd.protocol.dataset import write_dataset
+    from intentd.tools.cli import main
+
+    data = tmp_path / "data"
+    write_dataset(dataset, data)
+    steps = ["--quiet", "--grid-steps-trajectory", "3", "--grid-steps-goal", "3"]
+    given, swept = tmp_path / "given.json", tmp_path / "swept.json"
+    assert main(["train", "--kind", "grid", "--data", str(data), "--out", str(given), *steps,
+                 "--grid-cell", "0.04", "--grid-actions", "king8"]) == 0
+    model = GridGoalModel.from_dict(json.loads(given.read_text()))
+    assert "grid_sweep" not in model.training
+    assert model.spec.cell_size[0] == pytest.approx(0.04) and model.spec.action_set == "king8"
+    assert main(["train", "--kind", "grid", "--data", str(data), "--out", str(swept), *steps,
+                 "--grid-cell-divisors", "3,5", "--grid-actions", "mitra5"]) == 0
+    model = GridGoalModel.from_dict(json.loads(swept.read_text()))
+    sweep = model.training["grid_sweep"]
+    assert [r["actions"] for r in sweep["candidates"]] == ["mitra5", "mitra5"]
+    assert sweep["given"] == {"cell_m": None, "resolution": None, "actions": "mitra5"}
+    assert model.spec.cell_size[0] == pytest.approx(sweep["chosen"]["cell_m"], abs=1e-6)
+    with pytest.raises(SystemExit, match="--grid-cell"):
+        main(["train", "--kind", "grid", "--data", str(data), "--out", str(given), "--grid-cell", "-1"])

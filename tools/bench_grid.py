@@ -207,10 +207,13 @@ def forecast_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray,
 
 
 def training_time(episodes: int, seed: int, **options) -> dict:
-    """Seconds to train MEDIRL with the default options on synthetic handover reaches
-    (85% train, 15% validation)."""
+    """Seconds of one MEDIRL training on synthetic handover reaches (85% train, 15% validation)
+    at :data:`CELL_SIZE` cells and Mitra's forward moves unless ``options`` say otherwise: the
+    default training's validation sweep trains one such model per candidate grid."""
     from intentd.tools.synth import synthesise
-    from intentd.tools.train_grid import GridOptions, fit_grid_model
+    from intentd.tools.train_grid import CELL_SIZE, GridOptions, fit_grid_model
+
+    options = {"cell_size": CELL_SIZE, "actions": "mitra5", **options}
 
     data = synthesise("handover", episodes, max(2, episodes // 60), seed)
     eps = list(data.episodes)

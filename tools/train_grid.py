@@ -23,7 +23,14 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
 5. early stopping: the parameters of the best validation score of the objective being optimised
    (``valid`` split; the training reaches when there is none);
 6. the speed term's weight: the one of ``speed_weights`` with the best mean goal log-likelihood
-   of the served model over the validation prefixes.
+   of the served model over the validation prefixes;
+7. the cell size and the action set, unless given: a sweep over cells of the goal spacing
+   divided by ``cell_divisors`` (at most ``max_side`` cells a side) and the action sets of
+   ``sweep_actions``, each candidate trained by 1-6 and scored by the served model's goal log
+   loss on held-out people (the ``valid`` split when there is one, else one training subject
+   held out whole by :func:`intentd.tools.train.held_out_person`); the best is kept, and every
+   score and the choice go into the model file's ``training["grid_sweep"]``
+   (:func:`sweep_grid_settings`).
 
 BLAS runs on one thread while training (faster on a few shared cores, measured).
 
@@ -61,9 +68,17 @@ from intentd.tools.optim import Adam
 
 DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
 DEFAULT_LR = {"grid": 0.05, "medirl": 0.003}
-#: Default square cell (m): Mitra's 2 cm grid a little coarser, so that a fitted grid stays
-#: near Mitra's 30 x 30 cells over a tabletop; a default, not the result of a validation sweep.
+#: Square cell (m) when there is nothing to validate a cell size on (one subject and no
+#: ``valid`` split): Mitra's 2 cm grid a little coarser, near Mitra's 30 x 30 cells over a tabletop.
 CELL_SIZE = 0.025
+#: The sweep's candidate cells are the goal spacing (median distance from a goal to its nearest
+#: neighbour) divided by these, so that the candidates scale from a tabletop to a room.
+CELL_DIVISORS = (4.0, 6.0, 8.0)
+#: The sweep's candidate action sets: Mitra's forward moves and any direction.
+SWEEP_ACTIONS = ("mitra5", "king8")
+#: Cells along a side at most (cells grow beyond the candidate size to stay within it): bounds
+#: the cost of a room-sized workspace (JoV's 3.8 x 4.0 m took 21 min at 60 a side).
+MAX_SIDE = 40
 #: A model that clamps more than this share of its own training samples says so when trained.
 CLAMP_WARNING = 0.01
 #: ``actions="auto"`` takes king8 when forward-only moves cannot end this share of the training
@@ -81,11 +96,15 @@ class GridOptions:
     seed: int = 0
     resolution: tuple[int, int] | None = None  # that many cells; None: square cells of cell_size
     extent: tuple[float, float] | None = None  # None: fit goals and data with a margin
-    cell_size: float = CELL_SIZE  # metres, square cells over the fitted extent (without resolution)
+    cell_size: float | None = None  # metres, square cells over the fitted extent; None: the sweep chooses
+    cell_divisors: tuple[float, ...] = CELL_DIVISORS  # sweep candidates: goal spacing / each
+    max_side: int = MAX_SIDE  # cells along a side at most (fitted extent)
     margin: float = 0.05  # metres around goals and data
     plane: str = "auto"
     forward: str = "auto"
-    actions: str = "auto"  # auto: mitra5 unless it cannot express the reaches (AUTO_ACTIONS_LEFT_OUT)
+    actions: str = "auto"  # auto: the sweep chooses among sweep_actions (without validation reaches:
+    # mitra5 unless it cannot express the reaches, AUTO_ACTIONS_LEFT_OUT)
+    sweep_actions: tuple[str, ...] = SWEEP_ACTIONS
     speed_bins: int = 1  # 1: the state is the cell (Mitra); B > 1: (cell, speed bin)
     speed_profile: bool = True  # score each step's sample speed by the goal-conditioned eq. 10-11
     speed_weights: tuple[float, ...] = (0.0, 0.03, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5, 2.0)
@@ -116,7 +135,9 @@ class GridOptions:
             seed=int(get("seed", d.seed)),
             resolution=_pair(get("grid_resolution", None), int, "--grid-resolution") if get("grid_resolution", None) else None,
             extent=None if get("grid_extent", "auto") == "auto" else _pair(get("grid_extent", "auto"), float, "--grid-extent"),
-            cell_size=float(get("grid_cell", d.cell_size)),
+            cell_size=_cell_option(get("grid_cell", "auto")),
+            cell_divisors=tuple(float(x) for x in str(get("grid_cell_divisors", "4,6,8")).split(",") if x.strip()),
+            max_side=int(get("grid_max_side", d.max_side)),
             margin=float(get("grid_margin", d.margin)),
             plane=get("grid_plane", d.plane),
             forward=get("grid_forward", d.forward),
@@ -139,6 +160,18 @@ class GridOptions:
         )
 
 
+def _cell_option(value) -> float | None:
+    if value is None or str(value) == "auto":
+        return None
+    try:
+        cell = float(value)
+    except ValueError:
+        raise SystemExit(f"--grid-cell: expected 'auto' or metres, got {value!r}") from None
+    if not cell > 0:
+        raise SystemExit(f"--grid-cell: must be positive, got {value!r}")
+    return cell
+
+
 def _pair(text, kind, option: str):
     if isinstance(text, (tuple, list)):
         return tuple(kind(x) for x in text)
@@ -157,9 +190,14 @@ def add_grid_arguments(parser) -> None:
     ``--fractions`` are the shared options of ``intentd train``)."""
     d = GridOptions()
     add = parser.add_argument
-    add("--grid-cell", type=float, default=d.cell_size,
-        help=f"square cell size in metres over the fitted grid (default {d.cell_size}, at most 60 cells "
-             "a side); --grid-resolution replaces it")
+    add("--grid-cell", default="auto",
+        help="square cell size in metres over the fitted grid, or 'auto' (default): chosen by a "
+             "validation sweep over the goal spacing / --grid-cell-divisors on held-out people "
+             f"({CELL_SIZE} m without validation reaches); --grid-resolution replaces it")
+    add("--grid-cell-divisors", default=",".join(f"{x:g}" for x in CELL_DIVISORS),
+        help="the sweep's candidate cells: the goal spacing (median nearest-goal distance) divided by each")
+    add("--grid-max-side", type=int, default=d.max_side,
+        help=f"cells along a side at most over a fitted extent (default {d.max_side}; cells grow to stay within)")
     add("--grid-resolution", default=None,
         help="cells along lateral x forward (Mitra: 30x30); given, it replaces --grid-cell")
     add("--grid-extent", default="auto",
@@ -170,8 +208,9 @@ def add_grid_arguments(parser) -> None:
     add("--grid-forward", default=d.forward,
         help="'up' (away from the user): auto = mean reach direction, or a signed axis like +y")
     add("--grid-actions", default=d.actions, choices=["auto", *sorted(ACTION_SETS)],
-        help="action set (default auto: Mitra's five forward moves, or king8 when more than "
-             f"{100 * AUTO_ACTIONS_LEFT_OUT:.0f}%% of the training reaches need a backward move)")
+        help="action set (default auto: chosen by the validation sweep between "
+             f"{' and '.join(SWEEP_ACTIONS)}; without validation reaches Mitra's five forward moves, or king8 "
+             f"when more than {100 * AUTO_ACTIONS_LEFT_OUT:.0f}%% of the training reaches need a backward move)")
     add("--grid-speed-bins", type=int, default=d.speed_bins,
         help="speed bins in the state (1 = cells only, as Mitra; more lets the reward see the hand's speed)")
     add("--grid-speed-profile", choices=("on", "off"), default="on",
@@ -259,6 +298,27 @@ def build_batches(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
     return list(groups.values()), dropped
 
 
+def lay_grid(dataset: Dataset, episodes: list[Episode], opts: GridOptions) -> GridSpec:
+    """The grid over the training reaches and their goals (step 1 of the pipeline), speed bins
+    aside. ``opts.cell_size`` None lays :data:`CELL_SIZE` cells."""
+    goal_sets = {e.goal_set: dataset.goals_of(e) for e in episodes}
+    points = np.vstack([e.hand for e in episodes] + [gs.positions for gs in goal_sets.values()])
+    displacement = np.mean([e.hand[-1] - e.hand[0] for e in episodes], axis=0)
+    cell = CELL_SIZE if opts.cell_size is None else opts.cell_size
+    resolution = opts.resolution
+    if resolution is None:
+        if not cell > 0:
+            raise ValueError(f"cell size must be positive, got {cell}")
+        if opts.extent is not None:  # a fixed extent in cells of about the cell size
+            resolution = tuple(max(2, int(round(x / cell))) for x in opts.extent)
+    if opts.max_side < 2:
+        raise ValueError(f"at most {opts.max_side} cells a side: need at least 2")
+    return GridSpec.from_data(points, displacement, resolution=resolution or (30, 30), extent=opts.extent,
+                              plane=opts.plane, forward=opts.forward, action_set=opts.actions,
+                              cell_size=cell if resolution is None else 0.0, margin=opts.margin,
+                              plane_points=np.vstack([e.hand for e in episodes]), max_side=opts.max_side)
+
+
 def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: GridOptions) -> GridGoalModel:
     """Grid, velocity profile, per-cell expectations and feature range from the training reaches,
     with the initial reward (linear: zero weights, unit step cost; MLP: seeded He weights)."""
@@ -279,17 +339,7 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
         return model
     goal_sets = {e.goal_set: dataset.goals_of(e) for e in episodes}
     points = np.vstack([e.hand for e in episodes] + [gs.positions for gs in goal_sets.values()])
-    displacement = np.mean([e.hand[-1] - e.hand[0] for e in episodes], axis=0)
-    resolution = opts.resolution
-    if resolution is None:
-        if not opts.cell_size > 0:
-            raise ValueError(f"cell size must be positive, got {opts.cell_size}")
-        if opts.extent is not None:  # a fixed extent in cells of about the cell size
-            resolution = tuple(max(2, int(round(x / opts.cell_size))) for x in opts.extent)
-    spec = GridSpec.from_data(points, displacement, resolution=resolution or (30, 30), extent=opts.extent,
-                              plane=opts.plane, forward=opts.forward, action_set=opts.actions,
-                              cell_size=opts.cell_size if resolution is None else 0.0, margin=opts.margin,
-                              plane_points=np.vstack([e.hand for e in episodes]))
+    spec = lay_grid(dataset, episodes, opts)
     if opts.speed_bins < 1:
         raise ValueError(f"speed bins must be at least 1, got {opts.speed_bins}")
     state_speeds = np.concatenate([causal_speeds(spec, e.t, e.hand) for e in episodes])
@@ -424,14 +474,132 @@ def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_
     # one BLAS thread: the network's products are small, and on a laptop's few shared cores a
     # threaded BLAS spends more time synchronising than multiplying (measured 2x slower)
     with threadpool_limits(limits=1, user_api="blas"):
+        if opts.resolution is None and opts.cell_size is None or opts.actions == "auto":
+            return sweep_grid_settings(dataset, kind, train_eps, valid_eps, opts)
         return _fit_grid_model(dataset, kind, train_eps, valid_eps, opts)
 
 
+def goal_spacing(dataset: Dataset, episodes: list[Episode]) -> float:
+    """Median distance (m) from each goal of the episodes' goal sets to its nearest neighbour in
+    its set: the scale the sweep's cells are relative to (8 x :data:`CELL_SIZE` without one)."""
+    nearest: list[float] = []
+    for name in sorted({e.goal_set for e in episodes}):
+        P = np.asarray(dataset.goal_sets[name].positions, dtype=float)
+        if len(P) < 2:
+            continue
+        D = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=2)
+        np.fill_diagonal(D, np.inf)
+        nearest.extend(D.min(axis=1).tolist())
+    nearest = [d for d in nearest if d > 0]
+    return float(np.median(nearest)) if nearest else 8 * CELL_SIZE
+
+
+def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], valid_eps: list[Episode],
+                        opts: GridOptions) -> GridGoalModel:
+    """The cell size and action set chosen by validation on held-out people (step 7).
+
+    Validation reaches: ``valid_eps`` when given (the ``valid`` split; ``intentd eval``'s held-out
+    person of each fold), else one training subject held out whole (``held_out_person``; the
+    others train). Candidates: the goal spacing over each of ``cell_divisors`` (or the given
+    cell / resolution) times ``sweep_actions`` (or the given action set); grids that come out
+    the same after the ``max_side`` cap are trained once, and a forward-only candidate that
+    cannot express more than :data:`AUTO_ACTIONS_LEFT_OUT` of the training reaches is skipped.
+    Each is trained (early stopping and speed weight on the same validation reaches) and scored
+    by the served model's mean ``-log P(g* | prefix)`` at ``fractions`` of each validation reach
+    (``intentd.tools.train.validation_log_loss``); the lowest is kept, ties to the earlier (the
+    coarser cell, then the smaller action set). With nothing to validate on (one subject, no
+    ``valid`` split) the defaults are trained: :data:`CELL_SIZE` and the forward-move rule.
+    """
+    from intentd.tools.train import held_out_person, validation_log_loss
+
+    t0 = time.perf_counter()
+    fit_on, score_on = list(train_eps), list(valid_eps)
+    source = "the validation split"
+    if not score_on:
+        fit_on, score_on = held_out_person(train_eps)
+        source = "a held-out training subject"
+    people = sorted({e.subject for e in score_on} - {e.subject for e in fit_on})
+    record: dict = {"cell_divisors": list(opts.cell_divisors), "max_side": opts.max_side,
+                    "given": {"cell_m": opts.cell_size, "resolution": None if opts.resolution is None else list(opts.resolution),
+                              "actions": None if opts.actions == "auto" else opts.actions}}
+    if not score_on:
+        model = _fit_grid_model(dataset, kind, train_eps, [], opts)
+        record["how"] = "defaults: one subject and no valid split, nothing to validate on"
+        record["chosen"] = {"cell_m": round(model.spec.cell_size[0], 6), "shape": list(model.spec.shape),
+                            "actions": model.spec.action_set}
+        model.training["grid_sweep"] = record
+        return model
+    spacing = goal_spacing(dataset, fit_on)
+    if opts.resolution is None and opts.cell_size is None:
+        if not opts.cell_divisors or any(not x > 0 for x in opts.cell_divisors):
+            raise ValueError(f"cell divisors must be positive numbers, got {opts.cell_divisors}")
+        cells: list[float | None] = [spacing / x for x in sorted(opts.cell_divisors)]
+    else:
+        cells = [opts.cell_size]
+    actions = list(opts.sweep_actions) if opts.actions == "auto" else [opts.actions]
+    unknown = [a for a in actions if a not in ACTION_SETS]
+    if unknown:
+        raise ValueError(f"unknown action sets {unknown}; choose among {sorted(ACTION_SETS)}")
+    plan, seen = [], set()
+    for a in actions:
+        for c in cells:
+            spec = lay_grid(dataset, fit_on, dataclasses.replace(opts, cell_size=c, actions=a))
+            key = (spec.shape, round(spec.cell_size[0], 9), a)
+            if key not in seen:
+                seen.add(key)
+                plan.append((c, a, spec))
+    plan.sort(key=lambda p: (-p[2].cell_size[0], actions.index(p[1])))
+    _log(opts, f"{kind} grid sweep: {len(plan)} candidates (goal spacing {100 * spacing:.1f} cm), "
+               f"scored on {len(score_on)} reaches of {source}" + (f" ({', '.join(people)})" if people else ""))
+    candidates, best, best_loss = [], None, math.inf
+    for n, (c, a, spec) in enumerate(plan, 1):
+        size = spec.cell_size[0]
+        _log(opts, f"{kind} grid sweep {n}/{len(plan)}: {100 * size:.2f} cm cells, {spec.shape[0]}x{spec.shape[1]}, {a}")
+        t = time.perf_counter()
+        row = {"cell_m": round(size, 6), "shape": list(spec.shape), "actions": a}
+        one = dataclasses.replace(opts, cell_size=c, actions=a)
+        model = _fit_grid_model(dataset, kind, fit_on, score_on, one,
+                                max_left_out=AUTO_ACTIONS_LEFT_OUT if len(actions) > 1 and a == "mitra5" else None)
+        if model is None:
+            row["skipped"] = f"more than {100 * AUTO_ACTIONS_LEFT_OUT:.0f}% of the training reaches need a backward move"
+        else:
+            loss = validation_log_loss(model, dataset, score_on, opts.fractions)
+            row.update(horizon=model.horizon, valid_goal_log_loss=round(loss, 6))
+            if loss < best_loss:
+                best, best_loss = model, loss
+        row["seconds"] = round(time.perf_counter() - t, 2)
+        candidates.append(row)
+        _log(opts, f"{kind} grid sweep {n}/{len(plan)}: " + (row.get("skipped") or
+                   f"validation goal log loss {row['valid_goal_log_loss']:.4f}") + f" ({row['seconds']:.1f} s)")
+    if best is None:
+        raise ValueError("no grid candidate could express the training reaches")
+    seconds = time.perf_counter() - t0
+    record.update(how=f"chosen on {source}" + (" (held-out people)" if people else ""),
+                  validation={"episodes": len(score_on), "subjects": people, "fractions": list(opts.fractions)},
+                  goal_spacing_m=round(spacing, 6), candidates=candidates,
+                  chosen={"cell_m": round(best.spec.cell_size[0], 6), "shape": list(best.spec.shape),
+                          "actions": best.spec.action_set, "valid_goal_log_loss": round(best_loss, 6)},
+                  seconds=round(seconds, 2))
+    best.training["grid_sweep"] = record
+    best.training["actions"] = {"chosen": best.spec.action_set, "how": "grid sweep"}
+    best.training["seconds_final_fit"] = best.training["seconds"]
+    best.training["seconds"] = round(seconds, 2)
+    _log(opts, f"{kind} grid sweep chose {100 * best.spec.cell_size[0]:.2f} cm cells "
+               f"({best.spec.shape[0]}x{best.spec.shape[1]}), {best.spec.action_set}: validation goal log loss "
+               f"{best_loss:.4f}; {len(plan)} candidates in {seconds:.1f} s")
+    return best
+
+
 def _fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_eps: list[Episode],
-                    opts: GridOptions) -> GridGoalModel:
+                    opts: GridOptions, max_left_out: float | None = None) -> GridGoalModel | None:
+    """One training (steps 1-6) at the options' grid; None when ``max_left_out`` is given and
+    more than that share of the training reaches cannot be turned into walks."""
     t_start = time.perf_counter()
     model = initial_model(kind, dataset, train_eps, opts)
     train, dropped = build_batches(model, dataset, train_eps, opts.fractions)
+    if max_left_out is not None and dropped > max_left_out * len(train_eps):
+        _log(opts, f"  {dropped} of {len(train_eps)} training reaches cannot be walked with {model.spec.action_set}: skipped")
+        return None
     valid, dropped_valid = build_batches(model, dataset, valid_eps, opts.fractions) if valid_eps else ([], 0)
     n_train = sum(len(b.walks) for b in train)
     _log(opts, f"{kind}: grid {model.spec.shape[0]}x{model.spec.shape[1]} over "
@@ -540,7 +708,7 @@ class GridIRLEstimator(BaseEstimator):
 
     def __init__(self, kind: str = "grid", objective: str = "both", seed: int = 0,
                  resolution: tuple[int, int] | None = None, extent: tuple[float, float] | None = None,
-                 cell_size: float = CELL_SIZE,
+                 cell_size: float | None = None,
                  speed_bins: int = 1, hidden: tuple[int, ...] = (128, 128, 128, 128),
                  steps_trajectory: int = 30, steps_goal: int = 50, lr: float = 0.0, l2: float = 1e-4,
                  lapse: float = 0.01, progress: bool = False):
