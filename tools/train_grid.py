@@ -319,6 +319,13 @@ def lay_grid(dataset: Dataset, episodes: list[Episode], opts: GridOptions) -> Gr
                               plane_points=np.vstack([e.hand for e in episodes]), max_side=opts.max_side)
 
 
+def unwalkable_share(model: GridGoalModel, dataset: Dataset, episodes: list[Episode]) -> float:
+    """Share of ``episodes`` whose reach cannot end in its goal's region with the model's moves
+    (a forward-only grid and a reach that turns back towards the user)."""
+    return float(np.mean([training_walk(model, e, dataset.goals_of(e).positions,
+                                        dataset.goals_of(e).index(e.goal)) is None for e in episodes]))
+
+
 def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: GridOptions) -> GridGoalModel:
     """Grid, velocity profile, per-cell expectations and feature range from the training reaches,
     with the initial reward (linear: zero weights, unit step cost; MLP: seeded He weights)."""
@@ -328,8 +335,7 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
         raise ValueError("no training episodes")
     if opts.actions == "auto":
         model = initial_model(kind, dataset, episodes, dataclasses.replace(opts, actions="mitra5"))
-        left_out = np.mean([training_walk(model, e, dataset.goals_of(e).positions,
-                                          dataset.goals_of(e).index(e.goal)) is None for e in episodes])
+        left_out = unwalkable_share(model, dataset, episodes)
         if left_out <= AUTO_ACTIONS_LEFT_OUT:
             model.training["actions"] = {"chosen": "mitra5", "forward_only_left_out": float(left_out)}
             return model
@@ -592,14 +598,17 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
 
 def _fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_eps: list[Episode],
                     opts: GridOptions, max_left_out: float | None = None) -> GridGoalModel | None:
-    """One training (steps 1-6) at the options' grid; None when ``max_left_out`` is given and
-    more than that share of the training reaches cannot be turned into walks."""
+    """One training (steps 1-6) at the options' grid; None when ``max_left_out`` is given and more
+    than that share of the training reaches cannot end in their goal with its moves (``unwalkable_share``)."""
     t_start = time.perf_counter()
     model = initial_model(kind, dataset, train_eps, opts)
+    if max_left_out is not None:
+        left_out = unwalkable_share(model, dataset, train_eps)
+        if left_out > max_left_out:
+            _log(opts, f"  {100 * left_out:.0f}% of the training reaches cannot end in their goal with "
+                       f"{model.spec.action_set} moves: skipped")
+            return None
     train, dropped = build_batches(model, dataset, train_eps, opts.fractions)
-    if max_left_out is not None and dropped > max_left_out * len(train_eps):
-        _log(opts, f"  {dropped} of {len(train_eps)} training reaches cannot be walked with {model.spec.action_set}: skipped")
-        return None
     valid, dropped_valid = build_batches(model, dataset, valid_eps, opts.fractions) if valid_eps else ([], 0)
     n_train = sum(len(b.walks) for b in train)
     _log(opts, f"{kind}: grid {model.spec.shape[0]}x{model.spec.shape[1]} over "
