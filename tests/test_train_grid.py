@@ -394,6 +394,9 @@ def test_the_sweep_chooses_the_cell_that_tells_the_goals_apart_and_records_it(da
     assert validation_log_loss(model, dataset, valid, GridOptions().fractions) == pytest.approx(
         chosen["valid_goal_log_loss"], abs=1e-5)
     assert sweep["how"].startswith("chosen on the validation split") and sweep["validation"]["episodes"] == len(valid)
+    # a real valid split: the chosen candidate already trained on all the training episodes
+    assert sweep["served"]["episodes"] == len(train) and "cell_m" not in sweep["served"]
+    assert model.training["episodes"]["valid"] > 0
     assert all(max(r["shape"]) <= sweep["max_side"] for r in rows)
     assert model.training["seconds"] >= sum(r["seconds"] for r in rows) - 0.05
     loaded = GridGoalModel.from_dict(json.loads(json.dumps(model.to_dict())))
@@ -406,19 +409,42 @@ def test_the_sweep_chooses_the_cell_that_tells_the_goals_apart_and_records_it(da
 
 def test_the_sweep_holds_out_a_person_when_there_is_no_valid_split(dataset):
     """Without validation reaches the sweep validates on one training subject held out whole
-    (``held_out_person``); with one subject it says it trained the defaults."""
+    (``held_out_person``), then serves the chosen cell and action set retrained on all the
+    training episodes: the same model, to 1e-12, as an explicit-options training on all of them
+    (not the candidate trained without the held-out person); with one subject it says it
+    trained the defaults."""
     from dataclasses import replace
 
     from intentd.tools.train import held_out_person
 
     train, _ = split_for_training(dataset)
-    opts = GridOptions(cell_divisors=(4.0,), actions="mitra5", **SWEEP)
+    opts = GridOptions(cell_divisors=(4.0, 6.0), actions="mitra5", **SWEEP)
     model = fit_grid_model(dataset, "grid", train, [], opts)
     fit_on, held = held_out_person(train)
+    assert len(fit_on) < len(train)
     sweep = model.training["grid_sweep"]
     assert sweep["validation"]["subjects"] == [held[0].subject] and sweep["validation"]["episodes"] == len(held)
     assert "(held-out people)" in sweep["how"]
-    assert model.training["episodes"]["train"] + model.training["episodes"]["train_left_out"] == len(fit_on)
+    served = sweep["served"]
+    assert served["episodes"] == len(train) and served["how"].startswith(f"retrained on all {len(train)} training")
+    assert model.training["episodes"]["train"] + model.training["episodes"]["train_left_out"] == len(train)
+    assert model.training["episodes"]["valid"] == 0
+    assert served["cell_m"] == pytest.approx(sweep["chosen"]["cell_m"], abs=1e-6)
+    assert served["actions"] == sweep["chosen"]["actions"] == model.spec.action_set
+    assert model.training["seconds"] >= sum(r["seconds"] for r in sweep["candidates"]) + served["seconds"] - 0.05
+    assert model.training["seconds_final_fit"] == served["seconds"]
+    given = fit_grid_model(dataset, "grid", train, [],
+                           replace(opts, cell_size=served["cell_m"], actions=served["actions"]))
+    assert "grid_sweep" not in given.training and given.spec.shape == model.spec.shape
+    candidate = fit_grid_model(dataset, "grid", fit_on, held,
+                               replace(opts, cell_size=served["cell_m"], actions=served["actions"]))
+    moved = 0.0
+    for e in held[:3] + fit_on[:3]:
+        goals = dataset.goals_of(e)
+        p = model.predict_proba(e, goals)
+        np.testing.assert_allclose(p, given.predict_proba(e, goals), atol=1e-12, rtol=0)
+        moved = max(moved, float(np.max(np.abs(p - candidate.predict_proba(e, goals)))))
+    assert moved > 1e-6  # the candidate trained without the held-out person is another model
     alone = [replace(e, subject="s01") for e in train]
     model = fit_grid_model(dataset, "grid", alone, [], opts)
     assert model.training["grid_sweep"]["how"].startswith("defaults")

@@ -28,9 +28,10 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
    divided by ``cell_divisors`` (at most ``max_side`` cells a side) and the action sets of
    ``sweep_actions``, each candidate trained by 1-6 and scored by the served model's goal log
    loss on held-out people (the ``valid`` split when there is one, else one training subject
-   held out whole by :func:`intentd.tools.train.held_out_person`); the best is kept, and every
-   score and the choice go into the model file's ``training["grid_sweep"]``
-   (:func:`sweep_grid_settings`).
+   held out whole by :func:`intentd.tools.train.held_out_person`); the best is kept (retrained
+   once on all the training episodes when its validation person was taken out of them), and
+   every score, the choice and what was served go into the model file's
+   ``training["grid_sweep"]`` (:func:`sweep_grid_settings`).
 
 BLAS runs on one thread while training (faster on a few shared cores, measured).
 
@@ -512,8 +513,12 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     cannot express more than :data:`AUTO_ACTIONS_LEFT_OUT` of the training reaches is skipped.
     Each is trained (early stopping and speed weight on the same validation reaches) and scored
     by the served model's mean ``-log P(g* | prefix)`` at ``fractions`` of each validation reach
-    (``intentd.tools.train.validation_log_loss``); the lowest is kept, ties to the earlier (the
-    coarser cell, then the smaller action set). With nothing to validate on (one subject, no
+    (``intentd.tools.train.validation_log_loss``); the lowest is chosen, ties to the earlier (the
+    coarser cell, then the smaller action set). When the validation person was taken out of the
+    training episodes, the chosen cell and action set are trained once more on all of them (as
+    if given explicitly) and that model is served; with a ``valid`` split the chosen candidate
+    already trained on all of them and is kept. ``training["grid_sweep"]["served"]`` says which,
+    and ``training["seconds"]`` is the whole. With nothing to validate on (one subject, no
     ``valid`` split) the defaults are trained: :data:`CELL_SIZE` and the forward-move rule.
     """
     from intentd.tools.train import held_out_person, validation_log_loss
@@ -579,20 +584,38 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
                    f"validation goal log loss {row['valid_goal_log_loss']:.4f}") + f" ({row['seconds']:.1f} s)")
     if best is None:
         raise ValueError("no grid candidate could express the training reaches")
-    seconds = time.perf_counter() - t0
     record.update(how=f"chosen on {source}" + (" (held-out people)" if people else ""),
                   validation={"episodes": len(score_on), "subjects": people, "fractions": list(opts.fractions)},
                   goal_spacing_m=round(spacing, 6), candidates=candidates,
                   chosen={"cell_m": round(best.spec.cell_size[0], 6), "shape": list(best.spec.shape),
-                          "actions": best.spec.action_set, "valid_goal_log_loss": round(best_loss, 6)},
-                  seconds=round(seconds, 2))
+                          "actions": best.spec.action_set, "valid_goal_log_loss": round(best_loss, 6)})
+    _log(opts, f"{kind} grid sweep chose {100 * best.spec.cell_size[0]:.2f} cm cells "
+               f"({best.spec.shape[0]}x{best.spec.shape[1]}), {best.spec.action_set}: validation goal log loss "
+               f"{best_loss:.4f}; {len(plan)} candidates in {time.perf_counter() - t0:.1f} s")
+    if len(fit_on) < len(train_eps):
+        # the validation person was taken out of the training episodes: the served model is the
+        # chosen settings trained once more on all of them (the explicit-options path), so it
+        # keeps that person's reaches
+        cell = float(best.spec.cell_size[0])
+        served_opts = dataclasses.replace(opts, cell_size=cell, actions=best.spec.action_set)
+        _log(opts, f"{kind} grid sweep: retraining {100 * cell:.2f} cm cells, {best.spec.action_set} "
+                   f"on all {len(train_eps)} training episodes")
+        best = _fit_grid_model(dataset, kind, train_eps, [], served_opts)
+        record["served"] = {
+            "how": f"retrained on all {len(train_eps)} training episodes with the chosen cell and action set "
+                   "(early stopping and speed weight on the training reaches)",
+            "episodes": len(train_eps), "cell_m": cell, "shape": list(best.spec.shape),
+            "actions": best.spec.action_set, "seconds": best.training["seconds"]}
+    else:
+        record["served"] = {"how": f"the chosen candidate, trained on all {len(train_eps)} training episodes",
+                            "episodes": len(train_eps)}
+    seconds = time.perf_counter() - t0
+    record["seconds"] = round(seconds, 2)
     best.training["grid_sweep"] = record
     best.training["actions"] = {"chosen": best.spec.action_set, "how": "grid sweep"}
     best.training["seconds_final_fit"] = best.training["seconds"]
     best.training["seconds"] = round(seconds, 2)
-    _log(opts, f"{kind} grid sweep chose {100 * best.spec.cell_size[0]:.2f} cm cells "
-               f"({best.spec.shape[0]}x{best.spec.shape[1]}), {best.spec.action_set}: validation goal log loss "
-               f"{best_loss:.4f}; {len(plan)} candidates in {seconds:.1f} s")
+    _log(opts, f"{kind} grid sweep done in {seconds:.1f} s (served: {record['served']['how']})")
     return best
 
 
