@@ -33,9 +33,14 @@ def test_cue_features_are_the_logistic_baselines_sample_by_sample(rng):
     reference = kinematic_features(Kinematics(episode, goals))  # (T, G, F), the whole episode at once
     track = CueTrack()
     assert np.all(track.features(GOALS) == 0) and track.travelled(GOALS) == 0  # before a sample
+    coef = np.linspace(-2.0, 3.0, len(CUE_FEATURES))
+    many = np.concatenate([GOALS] * 8)  # more goals than the scalar path serves: the NumPy one
     for i in range(len(episode.t)):
         track.push(episode.t[i], episode.hand[i])
         np.testing.assert_allclose(track.features(GOALS), reference[i], rtol=1e-10, atol=1e-12)
+        # the read-out's score, over floats (few goals) and with NumPy (many), is c . f
+        np.testing.assert_allclose(track.score(GOALS, coef), reference[i] @ coef, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(track.score(many, coef), np.tile(reference[i] @ coef, 8), rtol=1e-10, atol=1e-10)
     path = np.sum(np.linalg.norm(np.diff(episode.hand, axis=0), axis=1))
     assert track.travelled(GOALS) == pytest.approx(path / np.linalg.norm(GOALS - episode.hand[0], axis=1).mean(), rel=1e-12)
     # the goal reached has the highest heading cue and the smallest remaining distance

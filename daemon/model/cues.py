@@ -51,6 +51,8 @@ _TINY = 1e-12
 _REMAINING_FLOOR = 0.02
 #: The velocity is the displacement over this trailing window (s), as the baseline's.
 VELOCITY_WINDOW_S = 0.1
+#: Up to this many goals the read-out's cue score is computed over floats, above it with NumPy.
+SCALAR_GOALS = 24
 RHO_MAX = 2.0  # the travelled share past which the model's weight stops growing (walking reaches)
 
 
@@ -121,6 +123,7 @@ class CueTrack:
         self.peak_elapsed = 0.0  # s, the latest time the peak was reached
         self._recent: deque = deque()  # earlier samples (t, x, y, z) still inside the window
         self._for = None  # (goals, start-to-goal terms) of the last goal set asked about
+        self._for_scalar = None  # the same as floats, per goal (score)
 
     def push(self, t: float, p) -> None:
         t = float(t)
@@ -129,7 +132,7 @@ class CueTrack:
         if self.start is None:
             self.start = np.array((px, py, pz))
             self.t0 = t
-            self._for = None
+            self._for = self._for_scalar = None
             vx = vy = vz = 0.0  # a reach starts from rest (the baseline's v_0 = 0)
         else:
             qx, qy, qz = self.position
@@ -165,6 +168,46 @@ class CueTrack:
         if self.start is None:
             return 0.0
         return self.path / self._goal_terms(np.asarray(goals, dtype=float))[2]
+
+    def score(self, goals: np.ndarray, coef: np.ndarray) -> np.ndarray:
+        """``c . f(g)`` per goal (G,), equal to ``features(goals) @ coef`` (a test): what the
+        served posterior adds at every read-out. Up to :data:`SCALAR_GOALS` goals it is a loop over
+        floats (each NumPy call costs more than a goal's arithmetic at these sizes), else NumPy."""
+        goals = np.asarray(goals, dtype=float)
+        if self.start is None:
+            return np.zeros(len(goals))
+        if len(goals) > SCALAR_GOALS:
+            return self.features(goals) @ np.asarray(coef, dtype=float)
+        cached = self._for_scalar
+        if cached is None or cached[0] is not goals:
+            stg, sd, scale, floor = self._goal_terms(goals)
+            cached = (goals, [(float(a), float(b), float(c), float(d), float(e)) for (a, b, c), d, e
+                              in zip(stg, sd, floor)], scale)
+            self._for_scalar = cached
+        _, per_goal, scale = cached
+        c0, c1, c2, c3, c4, c5, c6, c7, c8 = (float(c) for c in coef)
+        px, py, pz = self.position
+        vx, vy, vz = self.velocity
+        sx, sy, sz = self.start
+        dx, dy, dz = px - sx, py - sy, pz - sz
+        moved = math.sqrt(dx * dx + dy * dy + dz * dz)
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        relative_speed = speed / max(self.peak_speed, _TINY)
+        amplitude = 2.0 * (self.peak_speed / scale) * self.peak_elapsed / 1.875
+        heading_weight = c0 + c1 * (self.path / scale) + c2 * self.elapsed  # f0, f1, f2 share cos_d
+        velocity_weight = c3 + c4 * relative_speed  # f3, f4 share cos_v
+        out = []
+        for gx, gy, gz, sd, sd_floor in per_goal:
+            norms = moved * sd
+            cos_d = (gx * dx + gy * dy + gz * dz) / norms if norms > _TINY else 0.0
+            tx, ty, tz = sx + gx - px, sy + gy - py, sz + gz - pz  # g - p
+            distance = math.sqrt(tx * tx + ty * ty + tz * tz)
+            vnorm = speed * distance
+            cos_v = (tx * vx + ty * vy + tz * vz) / vnorm if vnorm > _TINY else 0.0
+            out.append(heading_weight * cos_d + velocity_weight * cos_v + c5 * distance / scale
+                       + c6 * math.log(max(distance / sd_floor, _REMAINING_FLOOR))
+                       + c7 * (sd - distance) / scale + c8 * abs(amplitude - sd / scale))
+        return np.array(out)
 
     def features(self, goals: np.ndarray) -> np.ndarray:
         """(G, F) features in the order of :data:`CUE_FEATURES` (zeros before the first sample).

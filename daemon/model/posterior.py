@@ -60,6 +60,15 @@ def log_sum_exp(a: np.ndarray, axis: int = 0) -> np.ndarray:
         return m_safe + np.log(np.sum(np.exp(a - np.expand_dims(m_safe, axis)), axis=axis))
 
 
+def _log_sum_exp_columns(a: np.ndarray) -> np.ndarray:
+    """:func:`log_sum_exp` over axis 0 of a 2-D array in fewer NumPy calls when every column has a
+    finite maximum (what the read-out with cues meets per sample); the general one otherwise."""
+    m = a.max(axis=0)
+    if m.min() == -np.inf:
+        return log_sum_exp(a, axis=0)
+    return m + np.log(np.exp(a - m).sum(axis=0))
+
+
 @dataclass(frozen=True)
 class Evidence:
     """How the hand's evidence enters the posterior (module docstring).
@@ -528,10 +537,10 @@ class GoalPosterior:
         if self.evidence.tail == "hold" or prior or cues is not None:
             # dead hypotheses (-inf columns), a goal prior or the cues: through the log evidence
             # per goal
-            ll = log_sum_exp(a, axis=0)
+            ll = _log_sum_exp_columns(a) if cues is not None else log_sum_exp(a, axis=0)
             if cues is not None:  # the pool of cues.py: w(rho) log L(g) + c . f(g)
                 w = cues.weight(self._cue_track.travelled(self.goals))
-                ll = (w * ll if w > 0 else np.zeros_like(ll)) + self.cue_features() @ cues.coef_array
+                ll = (w * ll if w > 0 else np.zeros_like(ll)) + self._cue_track.score(self.goals, cues.coef)
             ll = ll + (self.log_prior if prior else 0.0)
             if not np.any(np.isfinite(ll)):  # every goal impossible (a zero external prior everywhere)
                 ll = np.zeros_like(ll)
