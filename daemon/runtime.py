@@ -15,7 +15,7 @@ The way of one hand sample (five files):
 
 Per subject, exactly what ``intentd predict`` does for an episode: at reach onset
 ``track.reset(); posterior.reset()``; for each hand sample ``for (t_k, x) in track.push(t, p):
-posterior.update(x)``, then ``posterior.observe(t, p)``; the prediction answering that sample
+posterior.update(x)``, after ``posterior.observe(t, p)``; the prediction answering that sample
 carries ``posterior.probabilities``.
 
 Every input's outcome is counted (``daemon.counters``); refusals are also reported on the errors key

@@ -154,12 +154,12 @@ class Subject:
         post = self.posterior
         post.set_prior(None)
         self.external_prior = False
+        for t, point in self.samples:  # the cues read the sequence of samples alone
+            post.observe(t, point)
         for x in self.states:
             post.update(x)
             if self.switch is not None:
                 self.switch.step(post.log_likelihood)
-        for t, point in self.samples:  # the samples' own cues read only the sequence of samples
-            post.observe(t, point)
         self.last_prob = self.probabilities()
 
     def drop_reach_states(self) -> None:
@@ -214,13 +214,13 @@ class Subject:
         scale = self.time_scale
         # the person's own clock (identity until a reach has taught a time scale)
         t_model = t if scale is None else scale.warp(t, self.reach_first[0])
+        post.observe(t_model, point)
+        self.samples.append((t_model, point))
         for _, x in self.track.push(t_model, point):
             post.update(x)
             self.states.append(x)
             if self.switch is not None:
                 self.switch.step(post.log_likelihood)
-        post.observe(t_model, point)
-        self.samples.append((t_model, point))
         self.samples_in_reach += 1
         self.last_sample = (t, seq)
 

@@ -490,7 +490,7 @@ def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.nd
 
     Per hand sample: ``track.push(t, p)`` gives the model-grid states due, each goes to
     ``posterior.update`` (the per-goal likelihood terms of Gaurav eq. 12, fused by Bayes as in Mitra
-    eq. 2), the sample itself to ``posterior.observe`` (the kinematic cues), then ``posterior.forecast`` gives the per-goal mean paths (row 0 the current position)
+    eq. 2), after the sample itself to ``posterior.observe`` (the kinematic cues), then ``posterior.forecast`` gives the per-goal mean paths (row 0 the current position)
     at the time of the newest grid state. A new source starts a new reach. With ``spread`` the
     predictions carry covariances: ``spread(posterior, forecast)`` gives the calibrated (G, S, 3, 3)
     covariances the spread rule plans on from the model's forecast (and the posterior behind it).
@@ -500,10 +500,10 @@ def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.nd
     ids = tuple(goal_ids)
 
     def source(index: int, t: float, position: np.ndarray) -> HandoverPrediction | None:
+        posterior.observe(float(t), np.asarray(position, dtype=float))
         states = track.push(float(t), np.asarray(position, dtype=float))
         for _, x in states:
             posterior.update(x)
-        posterior.observe(float(t), np.asarray(position, dtype=float))
         if not states or posterior.steps < 2:
             return None
         fc = posterior.forecast(steps=forecast_steps, with_cov=spread is not None)

@@ -13,14 +13,14 @@ def rng():
 
 
 def _offline(model, t, p, goals):
-    """The `intentd predict` loop: a fresh track and posterior, every sample pushed (its states,
-    then the sample itself), the posterior recorded after each (T, G)."""
+    """The `intentd predict` loop: a fresh track and posterior, every sample pushed (the sample
+    itself, then its states), the posterior recorded after each (T, G)."""
     track, post = model.new_track(), model.new_posterior(goals)
     rows = []
     for i in range(len(t)):
+        post.observe(float(t[i]), p[i])
         for _, x in track.push(float(t[i]), p[i]):
             post.update(x)
-        post.observe(float(t[i]), p[i])
         rows.append(post.probabilities.copy())
     return np.array(rows)
 

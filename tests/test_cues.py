@@ -61,23 +61,26 @@ def test_the_pool_is_the_weighted_evidence_plus_the_cues_in_log_space(lqr, rng):
     identity = GoalPosterior(lqr, GOALS, HORIZON, evidence=cue_evidence(1.0, np.zeros(len(CUE_FEATURES))))
     track = CueTrack()
     for i in range(len(episode.t)):
+        for post in (plain, pooled, identity):
+            post.observe(episode.t[i], episode.hand[i])
         if i % 3 == 0:
             for post in (plain, pooled, identity):
                 post.update(states[i // 3])
-        for post in (plain, pooled, identity):
-            post.observe(episode.t[i], episode.hand[i])
         track.push(episode.t[i], episode.hand[i])
-        rho = track.travelled(GOALS)
-        z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + track.features(GOALS) @ coef
+        if i % 3 == 0:  # the cues are read when the belief is formed: at a new state
+            rho, f = track.travelled(GOALS), track.features(GOALS)
+        z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + f @ coef
         np.testing.assert_allclose(pooled.log_probabilities, z - log_sum_exp(z), atol=1e-10, rtol=0)
         np.testing.assert_allclose(pooled.probabilities, np.exp(z - log_sum_exp(z)), atol=1e-12, rtol=0)
         np.testing.assert_allclose(identity.probabilities, plain.probabilities, atol=1e-12, rtol=0)  # no cues
         assert pooled.probabilities.sum() == pytest.approx(1.0, abs=1e-12)
     # the model's own evidence is untouched by the cues (the switch filter reads it)
     np.testing.assert_array_equal(pooled.log_likelihood, plain.log_likelihood)
-    # a gaze prior still enters by Bayes on top of the pool (Mitra eq. 2)
+    # a gaze prior still enters by Bayes on top of the pool (Mitra eq. 2), and the belief it forms
+    # reads the newest sample's cues
     prior = np.array([0.6, 0.2, 0.1, 0.1])
     pooled.set_prior(prior)
+    rho = track.travelled(GOALS)
     z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + track.features(GOALS) @ coef + np.log(prior)
     np.testing.assert_allclose(pooled.log_probabilities, z - log_sum_exp(z), atol=1e-10, rtol=0)
     # a new reach forgets the cues too

@@ -267,9 +267,9 @@ def test_import_recovers_the_episodes_then_train_and_eval_run(session_run, capsy
     test_episode = imported.split("test")[0]
     track, post = served.new_track(), served.new_posterior(imported.goals_of(test_episode).positions)
     for t, p in zip(test_episode.t, test_episode.hand):
+        post.observe(float(t), p)
         for _, x in track.push(float(t), p):
             post.update(x)
-        post.observe(float(t), p)
     assert abs(post.probabilities.sum() - 1) < 1e-9
     code = main(["eval", "--data", str(out), "--split", "--methods", "nearest_goal", "direction",
                  "--json", str(work / "eval.json")])

@@ -466,9 +466,9 @@ def test_forecast_reuse_between_grid_states_equals_a_fresh_forecast():
     track, post = slow.new_track(), slow.new_posterior(GOALS3)
     published = [x for _, x in out.predictions if x.state == "reaching"]
     for i, pred in enumerate(published):
+        post.observe(float(t[i]), p[i])
         for _, x in track.push(float(t[i]), p[i]):
             post.update(x)
-        post.observe(float(t[i]), p[i])
         fresh = post.forecast(steps=30)
         np.testing.assert_allclose(pred.forecast.mean, fresh.means, atol=1e-12, rtol=0)
         np.testing.assert_allclose(pred.forecast.mixture, fresh.mixture, atol=1e-12, rtol=0)

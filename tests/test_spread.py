@@ -92,9 +92,9 @@ def test_the_daemon_serves_the_calibrated_covariance(calibrated_model):
     for i in range(len(t)):
         rt.handle(InboxItem(HAND, "intentd/s/hand", hand(t[i], episode.hand[i], i, "start" if i == 0 else None),
                             time.perf_counter()))
+        offline.observe(t[i], episode.hand[i])
         for _, x in track.push(t[i], episode.hand[i]):
             offline.update(x)
-        offline.observe(t[i], episode.hand[i])
         answer = out.predictions[-1][1]
         if answer.forecast is None or offline.steps == 0:
             continue

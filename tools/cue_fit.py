@@ -85,14 +85,18 @@ def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speed
             track = CueTrack()
             wanted = Counter(int(r) for r in fraction_rows(e.t, fr))  # a row per fraction, as scored
             fed = 0
+            # the served posterior reads the cues when its belief is formed (GoalPosterior.observe):
+            # at its first read-out, and at every sample that completes a state, each sample
+            # observed before its states; predict_proba reads the belief after every sample
             for i in range(len(e.t)):
+                track.push(e.t[i], e.hand[i])
+                if i == 0 or fed < due[i]:
+                    read = (track.features(goals.positions), track.travelled(goals.positions))
                 while fed < due[i]:
                     post.update(states[fed])
                     fed += 1
-                track.push(e.t[i], e.hand[i])  # what the served posterior observes (predict_proba)
                 for _ in range(wanted.get(i, 0)):
-                    out.add(post.log_likelihood, track.features(goals.positions), post.log_prior,
-                            track.travelled(goals.positions), true, index)
+                    out.add(post.log_likelihood, read[0], post.log_prior, read[1], true, index)
     return out
 
 

@@ -63,10 +63,10 @@ class InverseLQRPredictor:
             per_sample = prior.ndim == 2
         fed = 0
         for i in range(len(episode.t)):
+            post.observe(episode.t[i], episode.hand[i])
             while fed < due[i]:
                 post.update(states[fed])
                 fed += 1
-            post.observe(episode.t[i], episode.hand[i])
             if prior is not None:
                 post.set_prior(prior[i] if per_sample else prior)
             out[i] = post.probabilities

@@ -453,11 +453,13 @@ class GoalPosterior:
         return self.probabilities
 
     def observe(self, t: float, p: np.ndarray) -> None:
-        """The hand sample itself, after the grid states it completed (``update``): what the
-        kinematic cues read (``Evidence.cues``); nothing for a posterior without them."""
+        """The hand sample itself, before the grid states it completes (``update``): what the
+        kinematic cues read (``Evidence.cues``); nothing for a posterior without them. The cues are
+        read when the belief is next formed (a new state, or a new prior), not per sample: the
+        belief moves at the model's rate, so a sample that completes no state leaves the published
+        belief, and its encoded answer, as they were."""
         if self._cue_track is not None:
             self._cue_track.push(t, p)
-            self._dirty = True
 
     def _stationary_terms(self, x_prev: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``tau log pi_inf(u | z)`` per time scale and goal (S, G) under the DARE policy of each

@@ -9,7 +9,7 @@ through it (no probing of attributes). A served model makes two per-subject obje
 
 Per subject the runtime runs exactly what ``predict_proba`` runs for an episode: at reach onset
 ``track.reset(); posterior.reset()``; for each sample ``for (t_k, x) in track.push(t, p):
-posterior.update(x)``, then ``posterior.observe(t, p)``; the answer to that sample carries
+posterior.update(x)``, after ``posterior.observe(t, p)``; the answer to that sample carries
 ``posterior.probabilities``.
 
 The loop's tick (staleness, status, the watchdog) is the daemon's own (``[daemon] tick_hz``):
@@ -61,7 +61,7 @@ class ServedPosterior(Protocol):
     def update(self, state: Any) -> np.ndarray: ...
 
     def observe(self, t: float, p: np.ndarray) -> None:
-        """The hand sample itself, after the states it completed (what sample-level cues read;
+        """The hand sample itself, before the states it completes (what sample-level cues read;
         nothing for a model without them)."""
         ...
 
