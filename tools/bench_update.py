@@ -91,8 +91,9 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
     for X in reaches:
         for p_, out in ((served, srv), (one_scale, one), (no_cues, bare)):
             p_.reset(length=known)
-            for x in X:
+            for k, x in enumerate(X):
                 t0 = time.perf_counter_ns()
+                p_.observe(k * model.dt, x[0:3])  # the sample completing the state (the cues' input)
                 p_.update(x)
                 p_.probabilities
                 out.append(time.perf_counter_ns() - t0)
