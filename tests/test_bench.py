@@ -88,4 +88,7 @@ def test_bench_update_checks_against_the_seed_recursion_and_times_the_served_set
     assert {r["mode"] for r in rows} == {"known", "hypotheses", "stationary"}
     for r in rows:
         assert r["max_abs_diff"] < 1e-9 and r["served_update_p50_us"] > 0
-        assert set(r["served_evidence"]) == {"temperature", "tail"}
+        # the shipped model's evidence: its temperature and tail, and the kinematic cues it pools,
+        # timed beside the same settings without them
+        assert set(r["served_evidence"]) == {"temperature", "tail", "cues"} and r["served_cues"]
+        assert r["served_no_cues_update_p50_us"] > 0
