@@ -165,3 +165,25 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     alone = [e for e in train if e.subject == train[0].subject]
     single = train_inverse_lqr(data, alone, alone, quick)
     assert single.evidence.cues is None and single.training["cues"]["how"].startswith("not fitted")
+
+
+def test_the_fit_sees_the_cues_where_the_served_posterior_reads_them(small_inverse_lqr):
+    """The rows the pool is fitted on are the served posterior's own inputs: the pool formula on
+    them equals ``predict_proba`` of the model with those cues at every fraction (the cues read
+    when the belief is formed, each sample observed before its states)."""
+    from intentd.tools.cue_fit import pool_rows
+    from intentd.tools.metrics import fraction_rows
+    from scipy.special import softmax
+
+    data, model = small_inverse_lqr
+    episodes = data.episodes[:6]
+    fractions = (0.1, 0.2, 0.35, 0.5, 0.8, 1.0)
+    cues = CueWeights(model_weight=0.7, model_weight_travelled=0.4,
+                      coef=tuple(np.linspace(-1.5, 2.5, len(CUE_FEATURES))))
+    served = model.with_settings(evidence=replace(model.evidence, cues=cues))
+    (L, F, O, rho, y), = pool_rows(served, data, episodes, fractions).arrays()
+    z = (cues.model_weight + cues.model_weight_travelled * rho)[:, None] * L + F @ np.asarray(cues.coef) + O
+    want = np.concatenate([served.predict_proba(e, data.goals_of(e))[fraction_rows(e.t, np.asarray(fractions))]
+                           for e in episodes])
+    np.testing.assert_allclose(softmax(z, axis=1), want, atol=1e-10, rtol=0)
+    assert list(y) == [data.goals_of(e).index(e.goal) for e in episodes for _ in fractions]

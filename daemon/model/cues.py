@@ -92,10 +92,6 @@ class CueWeights:
         except (KeyError, TypeError) as e:
             raise ValueError(f"evidence.cues needs model_weight and coef ({e})") from None
 
-    @property
-    def coef_array(self) -> np.ndarray:
-        return np.asarray(self.coef, dtype=float)
-
     def weight(self, travelled: float) -> float:
         """``w(rho) = w_0 + w_1 min(rho, RHO_MAX)``."""
         return self.model_weight + self.model_weight_travelled * min(travelled, RHO_MAX)

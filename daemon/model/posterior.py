@@ -53,20 +53,15 @@ TAIL_RULES = ("stationary", "hold")
 
 
 def log_sum_exp(a: np.ndarray, axis: int = 0) -> np.ndarray:
-    """``log sum exp a`` along ``axis``, exact for columns that are all ``-inf`` (they give -inf)."""
+    """``log sum exp a`` along ``axis``, exact for columns that are all ``-inf`` (they give -inf).
+    When every column's maximum is finite (the common case, met per read-out) it skips the guards:
+    fewer NumPy calls on the daemon's per-sample path."""
     m = np.max(a, axis=axis)
+    if np.isfinite(m.min()) and np.isfinite(m.max()):
+        return m + np.log(np.sum(np.exp(a - np.expand_dims(m, axis)), axis=axis))
     m_safe = np.where(np.isfinite(m), m, 0.0)
     with np.errstate(divide="ignore"):
         return m_safe + np.log(np.sum(np.exp(a - np.expand_dims(m_safe, axis)), axis=axis))
-
-
-def _log_sum_exp_columns(a: np.ndarray) -> np.ndarray:
-    """:func:`log_sum_exp` over axis 0 of a 2-D array in fewer NumPy calls when every column has a
-    finite maximum (what the read-out with cues meets per sample); the general one otherwise."""
-    m = a.max(axis=0)
-    if m.min() == -np.inf:
-        return log_sum_exp(a, axis=0)
-    return m + np.log(np.exp(a - m).sum(axis=0))
 
 
 @dataclass(frozen=True)
@@ -539,7 +534,7 @@ class GoalPosterior:
         if self.evidence.tail == "hold" or prior or cues is not None:
             # dead hypotheses (-inf columns), a goal prior or the cues: through the log evidence
             # per goal
-            ll = _log_sum_exp_columns(a) if cues is not None else log_sum_exp(a, axis=0)
+            ll = log_sum_exp(a, axis=0)
             if cues is not None:  # the pool of cues.py: w(rho) log L(g) + c . f(g)
                 w = cues.weight(self._cue_track.travelled(self.goals))
                 ll = (w * ll if w > 0 else np.zeros_like(ll)) + self._cue_track.score(self.goals, cues.coef)
