@@ -323,8 +323,14 @@ def test_cv_subject_folds_json_report_and_intervals(tmp_path, capsys):
         assert np.all(lo <= per_fold.mean(axis=0) + 1e-12) and np.all(per_fold.mean(axis=0) <= hi + 1e-12)
         # the reliability bins hold every test episode once per fraction
         assert [sum(c) for c in doc["reliability"][name]["count"]] == [24] * 5
+        # the pooled ECE is the mean over folds' measure recomputed on all 24, beside its reference
+        r = doc["reliability"][name]
+        assert np.all(np.array(r["ece_calibrated"]) <= np.array(r["ece_calibrated_q95"]))
+        assert np.all(np.array(r["ece_calibrated"]) >= 0) and len(r["ece"]) == 5
+        assert len(doc["methods"][name]["ece_calibrated"]) == 5
     report = (tmp_path / "cv.md").read_text()
     assert "## Folds (person-held-out)" in report and "| | mean |" in report
+    assert "## Calibration against a calibrated predictor's ECE" in report
     assert (tmp_path / "plots" / "reliability_direction.png").read_bytes()[:8] == PNG_MAGIC
 
 

@@ -31,6 +31,7 @@ def test_perfect_predictor_scores_best_on_every_measure():
         "log_loss": 0.0,
         "brier": 0.0,
         "ece": 0.0,
+        "ece_calibrated": 0.0,  # sure and right: a calibrated predictor this sure cannot miss
         "mean_p_true": 1.0,
         "accuracy_ci_low": 1.0,
         "accuracy_ci_high": 1.0,
@@ -207,3 +208,25 @@ def test_reliability_bins_match_the_ece():
     keep = r["count"] > 0
     ece = np.sum(r["count"][keep] / 200 * np.abs(r["accuracy"][keep] - r["confidence"][keep]))
     assert ece == pytest.approx(m.expected_calibration_error(proba, y))
+
+
+def test_calibrated_ece_is_what_a_calibrated_predictor_scores():
+    """Labels drawn from the predicted probabilities (a calibrated predictor by construction) give
+    an ECE distributed as calibrated_ece says; an overconfident predictor's ECE lies beyond it."""
+    rng = np.random.default_rng(5)
+    n, goals = 60, 4
+    proba = rng.dirichlet(np.ones(goals) * 0.7, size=n)
+    confidence = proba.max(axis=1)
+    mean, q95 = m.calibrated_ece(confidence)
+    assert 0 < mean < q95 < 1
+    # ECE of this predictor on labels drawn from its own posterior, over many test sets
+    draws = [m.expected_calibration_error(proba, np.array([rng.choice(goals, p=p) for p in proba]))
+             for _ in range(400)]
+    assert np.mean(draws) == pytest.approx(mean, abs=0.01)
+    assert np.mean(np.array(draws) <= q95) == pytest.approx(0.95, abs=0.03)
+    # the bias is of order 1/sqrt(N): four times the predictions, about half the ECE
+    assert m.calibrated_ece(np.tile(confidence, 4))[0] == pytest.approx(mean / 2, rel=0.15)
+    # right on only 60% of the predictions it is sure of: far beyond the calibrated reference
+    sure = np.full(n, 0.95)
+    y = (rng.random(n) < 0.6).astype(int)
+    assert m.expected_calibration_error(np.stack([sure, 1 - sure], axis=1), 1 - y) > m.calibrated_ece(sure)[1]

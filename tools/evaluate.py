@@ -330,15 +330,45 @@ def lead_time_summary(lead_times: np.ndarray) -> dict[str, float]:
 
 
 def reliability_json(scores: MethodScores) -> dict:
-    """Per fraction, the reliability diagram's bins (``metrics.reliability``) of one method."""
+    """Per fraction, the reliability diagram's bins (``metrics.reliability``) of one method over all
+    its test predictions (pooled over folds), their ECE, and the ECE a calibrated predictor with the
+    same confidences scores on as many predictions (``metrics.calibrated_ece``: mean and 95th
+    percentile; an ECE at or below the percentile is consistent with calibration)."""
     if scores.confidence.size == 0:
         return {}
-    out = {"bins": metrics.ECE_BINS, "count": [], "confidence": [], "accuracy": []}
+    out = {"bins": metrics.ECE_BINS, "count": [], "confidence": [], "accuracy": [],
+           "ece": [], "ece_calibrated": [], "ece_calibrated_q95": []}
     for conf, credit in zip(scores.confidence, scores.credit):
         r = metrics.reliability(conf, credit)
         for key in ("count", "confidence", "accuracy"):
             out[key].append(r[key].tolist())
+        gap = np.nan_to_num(r["count"] * (r["accuracy"] - r["confidence"]))  # empty bins: 0
+        out["ece"].append(float(np.sum(np.abs(gap)) / len(conf)))
+        mean, q95 = metrics.calibrated_ece(conf)
+        out["ece_calibrated"].append(mean)
+        out["ece_calibrated_q95"].append(q95)
     return out
+
+
+def calibration_lines(result: Evaluation) -> list[str]:
+    """The report's calibration section: per method and fraction, the ECE over all test predictions
+    against the ECE a calibrated predictor with the same confidences would score on as many."""
+    heads = " | ".join(f"{round(100 * f):d}%" for f in result.fractions)
+    lines = ["", "## Calibration against a calibrated predictor's ECE", "",
+             f"ECE over all {result.n_test} test episodes (pooled over folds) / the ECE a perfectly calibrated "
+             "predictor with the same confidences scores on as many, mean [95th percentile] of "
+             f"{metrics.CONSISTENCY_DRAWS} draws (consistency resampling, Broecker & Smith 2007). "
+             "ECE is biased upwards on a finite test set; an ECE at or below the percentile (marked *) is "
+             "consistent with calibration, and no predictor can be expected below the mean.", "",
+             f"| Method | {heads} |", "|---|" + "---|" * len(result.fractions)]
+    for name, scores in result.scores.items():
+        r = reliability_json(scores)
+        if not r:
+            continue
+        cells = " | ".join(f"{e:.3f}{'*' if e <= q else ''} / {m:.3f} [{q:.3f}]"
+                           for e, m, q in zip(r["ece"], r["ece_calibrated"], r["ece_calibrated_q95"]))
+        lines.append(f"| {name} | {cells} |")
+    return lines
 
 
 def _json_safe(value):
@@ -729,6 +759,7 @@ TITLES = {
     "log_loss": "Log loss (nats)",
     "brier": "Brier",
     "ece": "ECE (15 bins)",
+    "ece_calibrated": "ECE if calibrated",
     "mean_p_true": "Mean P(true)",
     "average_accuracy": "Average acc. (%)",
     "accuracy_ci_low": "Accuracy 95% CI (%)",
@@ -772,6 +803,7 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
                     for lo, hi in zip(s.measures["accuracy_ci_low"], s.measures["accuracy_ci_high"])
                 )
             lines.append(f"| {name if i == 0 else ''} | {TITLES[measure]} | {cells} |")
+    lines += calibration_lines(result)
     if result.folds is not None:
         lines += fold_lines(result)
     adapted = {n: sc.prequential for n, sc in result.scores.items() if sc.prequential is not None}
@@ -830,7 +862,9 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
         "precision 0; goals never true are left out of the recall.",
         "- Log loss: mean -log P(true goal), probabilities clipped at 1e-15 (Gaurav Fig. 3). "
         "Brier: sum over goals of squared error (0 best, 2 worst). ECE: top-label, 15 equal-width "
-        "confidence bins (Guo et al. 2017); the reliability diagrams plot the same bins.",
+        "confidence bins (Guo et al. 2017); the reliability diagrams plot the same bins. ECE if "
+        "calibrated: the mean ECE of a predictor with the same confidences that is right with "
+        "probability equal to its confidence, on as many predictions (consistency resampling).",
         "- Accuracy 95% CI: percentile bootstrap over test episodes (2000 resamples, fixed seed); "
         "methods whose intervals overlap are not shown apart by this test set.",
         "",
@@ -846,7 +880,7 @@ def fold_lines(result: Evaluation) -> list[str]:
     lines += [f"- Fold {k + 1}: test {', '.join(t)}; validation {', '.join(v) if v else 'a stride of the training episodes'}; "
               f"{ev.n_train} training and {ev.n_test} test episodes"
               for k, (t, v, ev) in enumerate(zip(cv.test_subjects, cv.valid_subjects, cv.evaluations))]
-    for measure in ("accuracy", "log_loss", "ece"):
+    for measure in ("accuracy", "log_loss", "ece", "ece_calibrated"):
         lines += ["", f"{TITLES[measure]}, per fold and mean [95% interval over folds]:", "",
                   f"| Method | Fold | {heads} |", "|---|---|" + "---|" * len(result.fractions)]
         for name in result.scores:

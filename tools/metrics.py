@@ -14,7 +14,9 @@ Conventions shared by every function here:
 Sources: Gaurav & Ziebart 2019, section 4.7, Tables 1-2, Fig. 3 (accuracy, macro precision and
 recall, log loss of the true goal, against the fraction of the trajectory); Mitra et al., section 4
 (accuracy, average accuracy, sensitivity); Brier 1950 (Brier score); Guo et al. 2017, "On
-calibration of modern neural networks" (expected calibration error).
+calibration of modern neural networks" (expected calibration error); Broecker & Smith 2007,
+"Increasing the reliability of reliability diagrams" (consistency resampling: the ECE a calibrated
+predictor would score on the same number of predictions).
 """
 from __future__ import annotations
 
@@ -200,6 +202,42 @@ def expected_calibration_error(proba: np.ndarray, y_true: np.ndarray, n_bins: in
     return float(np.sum(np.abs(gap)) / n)  # sum_b |B_b|/N |mean(a - c)| = sum_b |sum(a - c)| / N
 
 
+#: Draws of the consistency resampling behind ``calibrated_ece``.
+CONSISTENCY_DRAWS = 2000
+
+
+def calibrated_ece(confidence: np.ndarray, n_bins: int = ECE_BINS, n_draws: int = CONSISTENCY_DRAWS,
+                   seed: int = 0) -> tuple[float, float]:
+    """The ECE that a perfectly calibrated predictor scores with these MAP confidences, as
+    (mean, 95th percentile) over ``n_draws`` draws (consistency resampling, Broecker & Smith 2007).
+
+    ECE is biased upwards on a finite test set: with N predictions a calibrated predictor's bin
+    accuracies scatter around their confidences by about sqrt(c (1 - c) / |B_b|), so its ECE is
+    of order 1 / sqrt(N), not 0. Each draw makes every prediction n correct with probability c_n
+    (what calibration means) and scores it as ``expected_calibration_error`` does:
+
+        ECE* = sum_b |sum_{n in B_b} (a*_n - c_n)| / N,   a*_n ~ Bernoulli(c_n).
+
+    An ECE at or below the 95th percentile is consistent with calibration on this many predictions;
+    a target below the mean is out of reach of any predictor with these confidences.
+    """
+    confidence = np.asarray(confidence, dtype=float).ravel()
+    n = confidence.size
+    if n == 0:
+        return float("nan"), float("nan")
+    bins = np.clip(np.ceil(confidence * n_bins).astype(int) - 1, 0, n_bins - 1)
+    one_hot = np.zeros((n, n_bins))
+    one_hot[np.arange(n), bins] = 1.0
+    rng = np.random.default_rng(seed)
+    chunk = max(1, min(n_draws, 2_000_000 // n))  # bounded memory for large test sets
+    scores = []
+    for start in range(0, n_draws, chunk):
+        hits = (rng.random((min(chunk, n_draws - start), n)) < confidence) - confidence  # a* - c, (m, N)
+        scores.append(np.abs(hits @ one_hot).sum(axis=1) / n)  # per bin sum of (a* - c), (m, B)
+    scores = np.concatenate(scores)
+    return float(scores.mean()), float(np.quantile(scores, 0.95))
+
+
 def average_accuracy(fractions: np.ndarray, accuracies: np.ndarray) -> np.ndarray:
     """Mitra's average accuracy: at each fraction, the mean of the accuracies from that fraction to
     the end of the task (Mitra section 4, "Average accuracy at a particular instant is the mean of
@@ -291,6 +329,7 @@ MEASURES = (
     "log_loss",
     "brier",
     "ece",
+    "ece_calibrated",
     "mean_p_true",
     "average_accuracy",
     "accuracy_ci_low",
@@ -308,6 +347,7 @@ def score_fraction(proba: np.ndarray, y_true: np.ndarray) -> dict[str, float]:
         "log_loss": log_loss(proba, y_true),
         "brier": brier_score(proba, y_true),
         "ece": expected_calibration_error(proba, y_true),
+        "ece_calibrated": calibrated_ece(np.asarray(proba, dtype=float).max(axis=1))[0],
         "mean_p_true": mean_true_probability(proba, y_true),
         "accuracy_ci_low": low,
         "accuracy_ci_high": high,

@@ -141,7 +141,9 @@ def plot_accuracy_panels(fractions, accuracy: dict[str, list[float]], path: Path
 def plot_reliability(fractions, reliability: dict, ece: list[float], path: Path, title: str = "") -> Path:
     """A reliability diagram (Guo et al. 2017, Fig. 1): per scored fraction, the accuracy of the
     MAP goal against its confidence in equal-width bins (marker area ~ the bin's count); the
-    diagonal is calibration, points below it are overconfidence."""
+    diagonal is calibration, points below it are overconfidence. The legend gives each fraction's
+    ECE over the plotted predictions and, when the reliability block has it, the ECE a calibrated
+    predictor with the same confidences would score on as many (``metrics.calibrated_ece``)."""
     fig = Figure(figsize=(4.8, 4.6))
     ax = fig.add_subplot()
     ax.plot([0, 1], [0, 1], color="grey", lw=1, ls=":", label="calibrated")
@@ -153,8 +155,12 @@ def plot_reliability(fractions, reliability: dict, ece: list[float], path: Path,
         if not keep.any():
             continue
         ax.plot(conf[keep], acc[keep], "-", color=f"C{i % 10}", lw=1, alpha=0.7)
-        ax.scatter(conf[keep], acc[keep], s=12 + 120 * count[keep] / count.sum(), color=f"C{i % 10}",
-                   label=f"{round(100 * f)}% (ECE {ece[i]:.3f})" if ece[i] is not None else f"{round(100 * f)}%")
+        if "ece_calibrated" in reliability:  # the plotted (pooled) predictions' ECE and its reference
+            label = (f"{round(100 * f)}% (ECE {reliability['ece'][i]:.3f}; "
+                     f"if calibrated {reliability['ece_calibrated'][i]:.3f})")
+        else:
+            label = f"{round(100 * f)}% (ECE {ece[i]:.3f})" if ece[i] is not None else f"{round(100 * f)}%"
+        ax.scatter(conf[keep], acc[keep], s=12 + 120 * count[keep] / count.sum(), color=f"C{i % 10}", label=label)
     ax.set_xlim(0, 1.02)
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("confidence of the MAP goal")
