@@ -10,7 +10,7 @@ from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.estimation import states_from_positions
 from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, log_sum_exp
 from intentd.protocol.dataset import Episode, GoalSet
-from intentd.tools.cue_fit import PoolRows, fit_cues, fit_pool, pool_loss
+from intentd.tools.cue_fit import POOL_FORMS, PoolRows, feature_spread, fit_cues, fit_pool, pool_loss
 from test_posterior import DT, GOALS, lqr  # noqa: F401 (lqr is a fixture)
 
 HORIZON = Horizon("hypotheses", lengths=(12, 20, 30), log_prior=(-1.2, -0.9, -1.2))
@@ -47,9 +47,10 @@ def test_cue_features_are_the_logistic_baselines_sample_by_sample(rng):
     assert np.argmax(track.features(GOALS)[:, 0]) == 1 and np.argmin(track.features(GOALS)[:, 5]) == 1
 
 
-def cue_evidence(w: float, coef, w_travelled: float = 0.0) -> Evidence:
+def cue_evidence(w: float, coef, w_travelled: float = 0.0, coef_travelled=()) -> Evidence:
     return Evidence(temperature=0.6, tail="stationary",
-                    cues=CueWeights(model_weight=w, coef=tuple(coef), model_weight_travelled=w_travelled))
+                    cues=CueWeights(model_weight=w, coef=tuple(coef), model_weight_travelled=w_travelled,
+                                    coef_travelled=tuple(coef_travelled)))
 
 
 def test_the_pool_is_the_weighted_evidence_plus_the_cues_in_log_space(lqr, rng):
@@ -57,7 +58,8 @@ def test_the_pool_is_the_weighted_evidence_plus_the_cues_in_log_space(lqr, rng):
     states = states_from_positions(episode.hand[::3], DT)  # the grid states, a third of the samples
     plain = GoalPosterior(lqr, GOALS, HORIZON, evidence=Evidence(0.6, "stationary"))
     coef = np.linspace(-1.0, 2.0, len(CUE_FEATURES))
-    pooled = GoalPosterior(lqr, GOALS, HORIZON, evidence=cue_evidence(0.4, coef, 0.5))
+    coef_travelled = np.linspace(1.5, -0.5, len(CUE_FEATURES))
+    pooled = GoalPosterior(lqr, GOALS, HORIZON, evidence=cue_evidence(0.4, coef, 0.5, coef_travelled))
     identity = GoalPosterior(lqr, GOALS, HORIZON, evidence=cue_evidence(1.0, np.zeros(len(CUE_FEATURES))))
     track = CueTrack()
     for i in range(len(episode.t)):
@@ -69,7 +71,7 @@ def test_the_pool_is_the_weighted_evidence_plus_the_cues_in_log_space(lqr, rng):
         track.push(episode.t[i], episode.hand[i])
         if i % 3 == 0:  # the cues are read when the belief is formed: at a new state
             rho, f = track.travelled(GOALS), track.features(GOALS)
-        z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + f @ coef
+        z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + f @ (coef + min(rho, 2.0) * coef_travelled)
         np.testing.assert_allclose(pooled.log_probabilities, z - log_sum_exp(z), atol=1e-10, rtol=0)
         np.testing.assert_allclose(pooled.probabilities, np.exp(z - log_sum_exp(z)), atol=1e-12, rtol=0)
         np.testing.assert_allclose(identity.probabilities, plain.probabilities, atol=1e-12, rtol=0)  # no cues
@@ -81,7 +83,8 @@ def test_the_pool_is_the_weighted_evidence_plus_the_cues_in_log_space(lqr, rng):
     prior = np.array([0.6, 0.2, 0.1, 0.1])
     pooled.set_prior(prior)
     rho = track.travelled(GOALS)
-    z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + track.features(GOALS) @ coef + np.log(prior)
+    z = (0.4 + 0.5 * min(rho, 2.0)) * plain.log_likelihood + track.features(GOALS) @ (
+        coef + min(rho, 2.0) * coef_travelled) + np.log(prior)
     np.testing.assert_allclose(pooled.log_probabilities, z - log_sum_exp(z), atol=1e-10, rtol=0)
     # a new reach forgets the cues too
     pooled.reset()
@@ -100,16 +103,35 @@ def synthetic_rows(rng, n=300, G=4):
     return rows
 
 
-def test_pool_loss_gradient_matches_finite_differences(rng):
+@pytest.mark.parametrize("per_cue", [1, 2], ids=["constant cue weights", "cue weights moving with rho"])
+def test_pool_loss_gradient_matches_finite_differences(rng, per_cue):
     data = synthetic_rows(rng, n=40).arrays()
-    spread = np.abs(rng.normal(1, 0.2, len(CUE_FEATURES)))
-    theta = rng.normal(0, 0.5, 2 + len(CUE_FEATURES))
+    spread = np.abs(rng.normal(1, 0.2, per_cue * len(CUE_FEATURES)))
+    theta = rng.normal(0, 0.5, 2 + per_cue * len(CUE_FEATURES))
     theta[0], theta[1] = 0.7, 0.4
     loss, grad = pool_loss(theta, data, spread, lam=0.3)
     eps = 1e-6
     fd = np.array([(pool_loss(theta + eps * e, data, spread, 0.3)[0] - pool_loss(theta - eps * e, data, spread, 0.3)[0])
                    / (2 * eps) for e in np.eye(len(theta))])
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_the_fit_finds_a_cue_that_only_speaks_late(rng):
+    """A cue informative only far into the reach is learnt as a weight that grows with rho (the
+    constant-weight pool cannot say it), and the out-of-fold choice serves that form."""
+    rows = PoolRows()
+    for r in range(300):
+        y, rho = int(rng.integers(4)), float(rng.uniform(0, 1.5))
+        features = rng.normal(0, 1, (4, len(CUE_FEATURES)))
+        features[:, 1] = rng.normal(0, 1, 4) * (1.5 - rho)  # noise early, silent late
+        features[y, 1] += 3.0 * rho  # names the true goal late only; a constant weight overtrusts early noise
+        rows.add(rng.normal(0, 0.1, 4), features, np.zeros(4), rho, y, r)
+    data = rows.arrays()
+    K = len(CUE_FEATURES)
+    theta = fit_pool(data, feature_spread(data, True))
+    assert theta[2 + K + 1] > 1.0 and theta[2 + K + 1] > 3 * abs(theta[2 + 1])
+    assert pool_loss(theta, data, feature_spread(data, True), 0)[0] < pool_loss(
+        fit_pool(data, feature_spread(data)), data, feature_spread(data), 0)[0] - 0.05
 
 
 def test_the_fit_trusts_the_informative_cue_over_useless_evidence(rng):
@@ -154,6 +176,7 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     oof = record["out_of_fold_log_loss"]
     kept = model.evidence.cues is not None
     assert kept == (oof["pooled"] < oof["model"]), record
+    assert oof["pooled"] == min(oof[f"pooled, {form}"] for form in POOL_FORMS) == oof[f"pooled, {record['form']}"]
     assert record["how"].startswith("fitted" if kept else "not kept")
     # the choice is the same fit again (deterministic), and off means off
     cues, again = fit_cues(model.with_settings(evidence=replace(model.evidence, cues=None)), data, valid, opts.fractions)
@@ -161,10 +184,17 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     quick = replace(opts, steps_trajectory=2)
     off = train_inverse_lqr(data, train, valid, replace(quick, cues=False))
     assert off.evidence.cues is None and off.training["cues"]["how"] == "off"
-    # one person: no one to fit on
+    # one person: no one else to fit on, so their own reaches, as they are and played twice as
+    # fast and twice as slow, stand in for a new person; one speed served: nothing to fit on
     alone = [e for e in train if e.subject == train[0].subject]
     single = train_inverse_lqr(data, alone, alone, quick)
-    assert single.evidence.cues is None and single.training["cues"]["how"].startswith("not fitted")
+    record = single.training["cues"]
+    assert record["speeds"] == [0.5, 1.0, 2.0] and record["rows"] == 3 * len(alone) * len(opts.fractions)
+    assert "own reaches, as they are and played 2 times" in record["how"] or record["how"].startswith("not kept")
+    assert (single.evidence.cues is not None) == (record["out_of_fold_log_loss"]["pooled"]
+                                                  < record["out_of_fold_log_loss"]["model"])
+    one_speed = train_inverse_lqr(data, alone, alone, replace(quick, speed_range=1.0))
+    assert one_speed.evidence.cues is None and one_speed.training["cues"]["how"].startswith("not fitted")
 
 
 def test_the_fit_sees_the_cues_where_the_served_posterior_reads_them(small_inverse_lqr):
@@ -179,10 +209,12 @@ def test_the_fit_sees_the_cues_where_the_served_posterior_reads_them(small_inver
     episodes = data.episodes[:6]
     fractions = (0.1, 0.2, 0.35, 0.5, 0.8, 1.0)
     cues = CueWeights(model_weight=0.7, model_weight_travelled=0.4,
-                      coef=tuple(np.linspace(-1.5, 2.5, len(CUE_FEATURES))))
+                      coef=tuple(np.linspace(-1.5, 2.5, len(CUE_FEATURES))),
+                      coef_travelled=tuple(np.linspace(0.5, -1.0, len(CUE_FEATURES))))
     served = model.with_settings(evidence=replace(model.evidence, cues=cues))
     (L, F, O, rho, y), = pool_rows(served, data, episodes, fractions).arrays()
-    z = (cues.model_weight + cues.model_weight_travelled * rho)[:, None] * L + F @ np.asarray(cues.coef) + O
+    z = ((cues.model_weight + cues.model_weight_travelled * rho)[:, None] * L + F @ np.asarray(cues.coef)
+         + rho[:, None] * (F @ np.asarray(cues.coef_travelled)) + O)
     want = np.concatenate([served.predict_proba(e, data.goals_of(e))[fraction_rows(e.t, np.asarray(fractions))]
                            for e in episodes])
     np.testing.assert_allclose(softmax(z, axis=1), want, atol=1e-10, rtol=0)

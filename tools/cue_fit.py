@@ -2,21 +2,22 @@
 
 The served posterior (``intentd.daemon.model.cues``) is
 
-    log P(g | s) = (w_0 + w_1 rho) log L(g) + c . f(g) + log prior(g) - (normaliser)
+    log P(g | s) = (w_0 + w_1 rho) log L(g) + (c + rho d) . f(g) + log prior(g) - (normaliser)
 
 This module replays a held-out person's reaches through the model as served without cues,
 collects ``log L``, ``f``, ``rho`` (capped at ``RHO_MAX``) and the model's own log prior at fixed fractions of each reach (played at
 each of the served speeds, as the temperature is fitted), and minimises the mean log loss of the
-true goal plus a ridge ``lam / 2 sum_k (s_k c_k)^2`` on the cue weights in standardised units
-(``s_k`` the features' spread): a conditional logit with the model's log evidence as one more
-feature, and its product with ``rho`` another (McFadden 1974), their weights bounded below by 0.
-Gradient (``pool_loss``), with ``d_rg = p_rg - y_rg``:
+true goal plus a ridge ``lam / 2 sum_k (s_k c_k)^2 + (t_k d_k)^2`` on the cue weights in
+standardised units (``s_k``, ``t_k`` the spreads of ``f_k`` and ``rho f_k``): a conditional logit
+with the model's log evidence as one more feature, and its product with ``rho`` another (McFadden
+1974), their weights bounded below by 0. Gradient (``pool_loss``), with ``e_rg = p_rg - y_rg``:
 
-    dL/dw_0 = mean_r sum_g d_rg log L_rg,   dL/dw_1 = mean_r rho_r sum_g d_rg log L_rg,
-    dL/dc = mean_r sum_g d_rg f_rg + lam s^2 c
+    dL/dw_0 = mean_r sum_g e_rg log L_rg,   dL/dw_1 = mean_r rho_r sum_g e_rg log L_rg,
+    dL/dc = mean_r sum_g e_rg f_rg + lam s^2 c,   dL/dd = mean_r rho_r sum_g e_rg f_rg + lam t^2 d
 
-The pool is kept only if it beats the model alone out of fold: two folds over the held-out
-person's reaches, each fitted on one and scored on the other.
+Which pool is served is chosen out of fold (two folds over the held-out person's reaches, each
+fitted on one and scored on the other): the model alone, the pool with constant cue weights
+(``d = 0``), or the pool whose cue weights move with ``rho``; the lowest log loss wins.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from intentd.daemon.estimation import track_episode
 from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, CueTrack, CueWeights
 from intentd.protocol.dataset import Dataset, Episode
 
-__all__ = ["PoolRows", "pool_rows", "pool_loss", "fit_pool", "fit_cues"]
+__all__ = ["PoolRows", "pool_rows", "pool_loss", "fit_pool", "fit_cues", "POOL_FORMS", "feature_spread"]
 
 RIDGE = 1e-2
 
@@ -100,52 +101,72 @@ def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speed
     return out
 
 
-def _spread(data) -> np.ndarray:
+def feature_spread(data, travelled: bool = False) -> np.ndarray:
+    """The spread of each cue feature (and with ``travelled`` of each ``rho f_k`` after them)."""
     f = np.concatenate([F.reshape(-1, F.shape[-1]) for _, F, *_ in data])
+    if travelled:
+        rf = np.concatenate([(rho[:, None, None] * F).reshape(-1, F.shape[-1]) for _, F, _, rho, _ in data])
+        f = np.concatenate([f, rf], axis=1)
     return np.maximum(f.std(axis=0), 1e-6)
 
 
 def pool_loss(theta: np.ndarray, data, spread: np.ndarray, lam: float = RIDGE) -> tuple[float, np.ndarray]:
-    """Mean log loss of the true goal under ``theta = [w_0, w_1, c]`` over every row, plus the
-    ridge, and its gradient (module docstring)."""
-    w0, w1, c = float(theta[0]), float(theta[1]), np.asarray(theta[2:])
+    """Mean log loss of the true goal under ``theta = [w_0, w_1, c]`` (or ``[w_0, w_1, c, d]``,
+    ``spread`` then of length 2K) over every row, plus the ridge, and its gradient (module
+    docstring)."""
+    K = len(CUE_FEATURES)
+    w0, w1, c = float(theta[0]), float(theta[1]), np.asarray(theta[2:2 + K])
+    travelled = len(theta) == 2 + 2 * K
+    d_coef = np.asarray(theta[2 + K:]) if travelled else None
     n = sum(len(y) for *_, y in data)
     loss, grad = 0.0, np.zeros_like(theta, dtype=float)
     for L, F, O, rho, y in data:
         z = (w0 + w1 * rho)[:, None] * L + F @ c + O  # (R, G)
+        if travelled:
+            z = z + rho[:, None] * (F @ d_coef)
         logp = z - logsumexp(z, axis=1, keepdims=True)
         r = np.arange(len(y))
         loss -= float(logp[r, y].sum())
-        d = np.exp(logp)
-        d[r, y] -= 1.0  # p - onehot
-        dL = (d * L).sum(axis=1)
+        e = np.exp(logp)
+        e[r, y] -= 1.0  # p - onehot
+        dL = (e * L).sum(axis=1)
         grad[0] += float(dL.sum())
         grad[1] += float(dL @ rho)
-        grad[2:] += np.einsum("rg,rgk->k", d, F)
+        per_row = np.einsum("rg,rgk->rk", e, F)
+        grad[2:2 + K] += per_row.sum(axis=0)
+        if travelled:
+            grad[2 + K:] += rho @ per_row
     loss, grad = loss / n, grad / n
-    sc = spread * c
+    sc = spread * np.asarray(theta[2:])
     loss += 0.5 * lam * float(sc @ sc)
     grad[2:] += lam * spread * sc
     return loss, grad
 
 
 def fit_pool(data, spread: np.ndarray, lam: float = RIDGE) -> np.ndarray:
-    """``theta = [w_0, w_1, c]`` minimising :func:`pool_loss` from the model alone (1, 0, 0);
-    L-BFGS-B with w_0, w_1 >= 0."""
-    res = minimize(pool_loss, _model_alone(), args=(data, spread, lam), jac=True, method="L-BFGS-B",
-                   bounds=[(0.0, None)] * 2 + [(None, None)] * len(CUE_FEATURES), options={"maxiter": 500})
+    """``theta = [w_0, w_1, c]`` (``[w_0, w_1, c, d]`` when ``spread`` has 2K entries) minimising
+    :func:`pool_loss` from the model alone (1, 0, 0); L-BFGS-B with w_0, w_1 >= 0."""
+    start = _model_alone(len(spread) == 2 * len(CUE_FEATURES))
+    res = minimize(pool_loss, start, args=(data, spread, lam), jac=True, method="L-BFGS-B",
+                   bounds=[(0.0, None)] * 2 + [(None, None)] * (len(start) - 2), options={"maxiter": 500})
     return res.x
 
 
-def _model_alone() -> np.ndarray:
-    theta = np.zeros(2 + len(CUE_FEATURES))
+def _model_alone(travelled: bool = False) -> np.ndarray:
+    theta = np.zeros(2 + len(CUE_FEATURES) * (2 if travelled else 1))
     theta[0] = 1.0
     return theta
 
 
-def fit_cues(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,)):
-    """``(CueWeights or None, report)``: the pool fitted on ``episodes`` (a held-out person), kept
-    only if its two-fold out-of-fold log loss is below the model alone's."""
+#: The pools compared out of fold: constant cue weights, and cue weights that move with rho.
+POOL_FORMS = {"cues": False, "cues moving with rho": True}
+
+
+def fit_cues(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
+             source: str = "held-out people"):
+    """``(CueWeights or None, report)``: the pool fitted on ``episodes`` (a held-out person, or
+    what ``source`` says they are), kept only if its two-fold out-of-fold log loss is below the
+    model alone's."""
     rows = pool_rows(model, dataset, episodes, fractions, speeds)
     report = {"rows": len(rows), "speeds": list(speeds), "ridge": RIDGE}
     n = len(episodes)
@@ -153,25 +174,31 @@ def fit_cues(model, dataset: Dataset, episodes: list[Episode], fractions, speeds
         report["how"] = "not fitted: fewer than 4 held-out reaches"
         return None, report
     folds = [set(range(0, n, 2)), set(range(1, n, 2))]
-    alone = fused = 0.0
+    alone = 0.0
+    fused = dict.fromkeys(POOL_FORMS, 0.0)
     for k in range(2):
         train, test = rows.arrays(folds[k]), rows.arrays(folds[1 - k])
         if not train or not test:
             report["how"] = "not fitted: a fold without rows"
             return None, report
-        spread = _spread(train)
-        theta = fit_pool(train, spread)
         weight = sum(len(y) for *_, y in test)
-        fused += pool_loss(theta, test, spread, 0.0)[0] * weight
-        alone += pool_loss(_model_alone(), test, spread, 0.0)[0] * weight
+        for form, travelled in POOL_FORMS.items():
+            spread = feature_spread(train, travelled)
+            fused[form] += pool_loss(fit_pool(train, spread), test, spread, 0.0)[0] * weight
+        alone += pool_loss(_model_alone(), test, feature_spread(train), 0.0)[0] * weight
     total = sum(len(y) for *_, y in rows.arrays())
-    report["out_of_fold_log_loss"] = {"model": alone / total, "pooled": fused / total}
+    form = min(fused, key=fused.get)
+    report["out_of_fold_log_loss"] = {"model": alone / total, "pooled": fused[form] / total,
+                                      **{f"pooled, {f}": v / total for f, v in fused.items()}}
+    report["form"] = form
     data = rows.arrays()
-    theta = fit_pool(data, _spread(data))
+    theta = fit_pool(data, feature_spread(data, POOL_FORMS[form]))
     report["model_weight"] = [float(theta[0]), float(theta[1])]
-    if fused >= alone:
+    if fused[form] >= alone:
         report["how"] = "not kept: no better than the model alone out of fold"
         return None, report
-    report["how"] = "fitted on held-out people, kept by two-fold validation on them"
+    report["how"] = f"fitted on {source}, kept by two-fold validation on them ({form})"
+    K = len(CUE_FEATURES)
     return CueWeights(model_weight=float(theta[0]), model_weight_travelled=float(theta[1]),
-                      coef=tuple(float(c) for c in theta[2:])), report
+                      coef=tuple(float(c) for c in theta[2:2 + K]),
+                      coef_travelled=tuple(float(c) for c in theta[2 + K:])), report

@@ -71,7 +71,8 @@ class TrainOptions:
     # to the next), else DEFAULT_TEMPERATURE
     temperature: float | None = None
     # Kinematic cues pooled with the evidence (daemon/model/cues.py), fitted on the held-out person
-    # and kept when they beat the model alone there out of fold; no held-out person: none
+    # and kept when they beat the model alone there out of fold; no held-out person: on the
+    # training people's own reaches at the other served speeds
     cues: bool = True
     progress: bool = True
 
@@ -399,20 +400,30 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     model = model.with_settings(evidence=Evidence(temperature=temperature, tail=opts.tail))
     training["evidence_temperature"] = {"value": temperature, "how": how,
                                         "validation_subjects": sorted(new_people)}
-    if opts.cues and held_out:
+    # no held-out person (one training subject): the training people's own reaches, as they are
+    # and played speed_range times faster and slower, stand in for a new person, a new tempo being
+    # the difference the served model must take (chosen on JoV and the synthetic handover trained
+    # on one person and tested on the others: README, "Kinematic cues")
+    own_speeds = (1.0 / opts.speed_range, 1.0, opts.speed_range) if opts.speed_range > 1 else ()
+    if opts.cues and (held_out or own_speeds):
         from intentd.tools.cue_fit import fit_cues
 
-        _log(opts.progress, f"fitting the kinematic cues on {len(valid_eps)} held-out reaches")
-        cues, cue_report = fit_cues(model, dataset, valid_eps, opts.fractions, speeds)
+        source = "held-out people" if held_out else (
+            f"the training people's own reaches, as they are and played {opts.speed_range:g} times faster and slower")
+        _log(opts.progress, f"fitting the kinematic cues on {len(valid_eps)} "
+                            f"{'held-out' if held_out else 'own'} reaches")
+        cues, cue_report = fit_cues(model, dataset, valid_eps, opts.fractions,
+                                    speeds if held_out else own_speeds, source=source)
         if "out_of_fold_log_loss" in cue_report:
             oof = cue_report["out_of_fold_log_loss"]
-            _log(opts.progress, f"  out-of-fold log loss {oof['pooled']:.4f} pooled against {oof['model']:.4f} "
+            forms = ", ".join(f"{k.removeprefix('pooled, ')} {v:.4f}" for k, v in oof.items() if k.startswith("pooled, "))
+            _log(opts.progress, f"  out-of-fold log loss {oof['pooled']:.4f} pooled ({forms}) against {oof['model']:.4f} "
                                 f"alone; model weight {cue_report['model_weight'][0]:.3f} "
                                 f"+ {cue_report['model_weight'][1]:.3f} rho")
         if cues is not None:
             model = model.with_settings(evidence=replace(model.evidence, cues=cues))
     else:
-        cue_report = {"how": "off" if not opts.cues else "not fitted: no held-out person"}
+        cue_report = {"how": "off" if not opts.cues else "not fitted: no held-out person and one speed served"}
     training["cues"] = cue_report
     training["time_scales"] = {
         "value": n_scales, "speed_range": opts.speed_range,

@@ -5,8 +5,9 @@ new person that evidence is strong and, where the person moves differently, wron
 goal-relative cues (is the hand heading for the goal, how far is it, does the reach's amplitude
 fit the goal's distance) transfer across people. The served posterior pools both:
 
-    log P(g | s_1:n) = w(rho) log L(g) + sum_k c_k f_k(g | s_1:n) + log prior(g) - (normaliser)
-    w(rho) = w_0 + w_1 min(rho, RHO_MAX),   rho = (distance travelled) / scale
+    log P(g | s_1:n) = w(rho) log L(g) + sum_k c_k(rho) f_k(g | s_1:n) + log prior(g) - (normaliser)
+    w(rho) = w_0 + w_1 min(rho, RHO_MAX),   c(rho) = c + d min(rho, RHO_MAX),
+    rho = (distance travelled) / scale
 
 with ``log L(g) = log sum_h P(h | g) P(s | g, h)^tau`` the tempered evidence of the posterior
 (``GoalPosterior.log_likelihood``; Gaurav eq. 4 and 12), ``f_k`` the conditional logit's
@@ -15,11 +16,13 @@ goal-relative features (McFadden 1974, Gaurav ref. [8]; :data:`CUE_FEATURES`, th
 model's and the external one (gaze, Mitra eq. 1-2) by Bayes as before. The weight on the model's
 evidence grows with the share of the reach travelled (``scale`` is the mean start-to-goal
 distance), ``w_0, w_1 >= 0``: a new person's first centimetres say little about the training
-people's cost, their whole reach says more. ``(w_0, w_1, c)`` are fitted by the log loss of the
+people's cost, their whole reach says more. The cues' weights move with ``rho`` too (``d``, zero
+unless validation keeps it): one sharpness for the whole reach leaves a pool over-confident early
+and under-confident late. ``(w_0, w_1, c, d)`` are fitted by the log loss of the
 true goal on a held-out person (``intentd.tools.cue_fit``), so how much the model's evidence is
 trusted against the cues is learnt on someone the model never saw. It is a product of experts
 (Hinton 2002) whose weights are a conditional logit's: our extension of the seeds.
-``w_0 = 1, w_1 = 0, c = 0`` is the posterior without cues, exactly.
+``w_0 = 1, w_1 = 0, c = d = 0`` is the posterior without cues, exactly.
 
 Everything here is pure and O(G) per read-out; :class:`CueTrack` keeps the running quantities of
 the reach (start, path length, velocity, peak speed and its time) as the hand samples arrive
@@ -59,12 +62,14 @@ RHO_MAX = 2.0  # the travelled share past which the model's weight stops growing
 @dataclass(frozen=True)
 class CueWeights:
     """``w_0`` (``model_weight``) and ``w_1`` (``model_weight_travelled``), both >= 0, weigh the
-    model's log evidence; ``c`` (``coef``, one per :data:`CUE_FEATURES`) the cues; the model file's
+    model's log evidence; ``c`` (``coef``, one per :data:`CUE_FEATURES`) and ``d``
+    (``coef_travelled``, the same length, or empty for zeros) the cues; the model file's
     ``evidence.cues``."""
 
     model_weight: float
     coef: tuple[float, ...]
     model_weight_travelled: float = 0.0
+    coef_travelled: tuple[float, ...] = ()
 
     def __post_init__(self):
         for w in (self.model_weight, self.model_weight_travelled):
@@ -72,11 +77,15 @@ class CueWeights:
                 raise ValueError(f"cue model weights must be finite and >= 0, got {w!r}")
         if len(self.coef) != len(CUE_FEATURES) or not all(math.isfinite(c) for c in self.coef):
             raise ValueError(f"cues need {len(CUE_FEATURES)} finite coefficients ({', '.join(CUE_FEATURES)})")
+        if len(self.coef_travelled) not in (0, len(CUE_FEATURES)) or not all(
+                math.isfinite(c) for c in self.coef_travelled):
+            raise ValueError(f"coef_travelled needs none or {len(CUE_FEATURES)} finite coefficients")
 
     def to_dict(self) -> dict:
         return {"model_weight": float(self.model_weight),
                 "model_weight_travelled": float(self.model_weight_travelled),
-                "features": list(CUE_FEATURES), "coef": [float(c) for c in self.coef]}
+                "features": list(CUE_FEATURES), "coef": [float(c) for c in self.coef],
+                "coef_travelled": [float(c) for c in self.coef_travelled]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "CueWeights":
@@ -88,13 +97,21 @@ class CueWeights:
             raise ValueError(f"evidence.cues.features must be {list(CUE_FEATURES)}, got {list(names)}")
         try:
             return cls(model_weight=float(d["model_weight"]), coef=tuple(float(c) for c in d["coef"]),
-                       model_weight_travelled=float(d.get("model_weight_travelled", 0.0)))
+                       model_weight_travelled=float(d.get("model_weight_travelled", 0.0)),
+                       coef_travelled=tuple(float(c) for c in d.get("coef_travelled", ())))
         except (KeyError, TypeError) as e:
             raise ValueError(f"evidence.cues needs model_weight and coef ({e})") from None
 
     def weight(self, travelled: float) -> float:
         """``w(rho) = w_0 + w_1 min(rho, RHO_MAX)``."""
         return self.model_weight + self.model_weight_travelled * min(travelled, RHO_MAX)
+
+    def coefficients(self, travelled: float) -> tuple[float, ...]:
+        """``c(rho) = c + d min(rho, RHO_MAX)``, per :data:`CUE_FEATURES`."""
+        if not self.coef_travelled:
+            return self.coef
+        r = min(travelled, RHO_MAX)
+        return tuple(c + r * d for c, d in zip(self.coef, self.coef_travelled))
 
 
 class CueTrack:

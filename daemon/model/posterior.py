@@ -535,9 +535,11 @@ class GoalPosterior:
             # dead hypotheses (-inf columns), a goal prior or the cues: through the log evidence
             # per goal
             ll = log_sum_exp(a, axis=0)
-            if cues is not None:  # the pool of cues.py: w(rho) log L(g) + c . f(g)
-                w = cues.weight(self._cue_track.travelled(self.goals))
-                ll = (w * ll if w > 0 else np.zeros_like(ll)) + self._cue_track.score(self.goals, cues.coef)
+            if cues is not None:  # the pool of cues.py: w(rho) log L(g) + c(rho) . f(g)
+                rho = self._cue_track.travelled(self.goals)
+                w = cues.weight(rho)
+                ll = ((w * ll if w > 0 else np.zeros_like(ll))
+                      + self._cue_track.score(self.goals, cues.coefficients(rho)))
             ll = ll + (self.log_prior if prior else 0.0)
             if not np.any(np.isfinite(ll)):  # every goal impossible (a zero external prior everywhere)
                 ll = np.zeros_like(ll)
