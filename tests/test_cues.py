@@ -10,7 +10,8 @@ from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.estimation import states_from_positions
 from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, log_sum_exp
 from intentd.protocol.dataset import Episode, GoalSet
-from intentd.tools.cue_fit import POOL_FORMS, PoolRows, feature_spread, fit_cues, fit_pool, pool_loss
+from intentd.tools.cue_fit import (POOL_FORMS, PoolRows, feature_spread, fit_cues, fit_cues_cross_fitted, fit_pool,
+                                   pool_loss)
 from test_posterior import DT, GOALS, lqr  # noqa: F401 (lqr is a fixture)
 
 HORIZON = Horizon("hypotheses", lengths=(12, 20, 30), log_prior=(-1.2, -0.9, -1.2))
@@ -185,12 +186,13 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     off = train_inverse_lqr(data, train, valid, replace(quick, cues=False))
     assert off.evidence.cues is None and off.training["cues"]["how"] == "off"
     # one person: no one else to fit on, so their own reaches, as they are and played twice as
-    # fast and twice as slow, stand in for a new person; one speed served: nothing to fit on
+    # fast and twice as slow, stand in for a new person, each replayed by the recipe trained on
+    # the other half of them; one speed served: nothing to fit on
     alone = [e for e in train if e.subject == train[0].subject]
     single = train_inverse_lqr(data, alone, alone, quick)
     record = single.training["cues"]
     assert record["speeds"] == [0.5, 1.0, 2.0] and record["rows"] == 3 * len(alone) * len(opts.fractions)
-    assert "own reaches, as they are and played 2 times" in record["how"] or record["how"].startswith("not kept")
+    assert record["cross_fitted"] and ("cross-fitted" in record["how"] or record["how"].startswith("not kept"))
     assert (single.evidence.cues is not None) == (record["out_of_fold_log_loss"]["pooled"]
                                                   < record["out_of_fold_log_loss"]["model"])
     one_speed = train_inverse_lqr(data, alone, alone, replace(quick, speed_range=1.0))
@@ -219,3 +221,21 @@ def test_the_fit_sees_the_cues_where_the_served_posterior_reads_them(small_inver
                            for e in episodes])
     np.testing.assert_allclose(softmax(z, axis=1), want, atol=1e-10, rtol=0)
     assert list(y) == [data.goals_of(e).index(e.goal) for e in episodes for _ in fractions]
+
+
+def test_cross_fitting_replays_each_half_with_the_model_of_the_other(small_inverse_lqr):
+    """Every reach's rows come from the model trained on the other half (never its own), and the
+    out-of-fold folds are those halves."""
+    data, model = small_inverse_lqr
+    episodes = data.episodes[:8]
+    trained_on = []
+
+    def recipe(half):
+        trained_on.append({e.episode for e in half})
+        return model
+    cues, report = fit_cues_cross_fitted(recipe, data, episodes, (0.5, 1.0), (1.0,))
+    assert trained_on == [{e.episode for e in episodes[0::2]}, {e.episode for e in episodes[1::2]}]
+    assert report["rows"] == 2 * len(episodes) and report["cross_fitted"]
+    # with one model for both halves the rows are the plain ones: the same choice as fit_cues
+    _, plain = fit_cues(model, data, episodes, (0.5, 1.0))
+    assert report["out_of_fold_log_loss"] == pytest.approx(plain["out_of_fold_log_loss"])

@@ -32,7 +32,8 @@ from intentd.daemon.estimation import track_episode
 from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, CueTrack, CueWeights
 from intentd.protocol.dataset import Dataset, Episode
 
-__all__ = ["PoolRows", "pool_rows", "pool_loss", "fit_pool", "fit_cues", "POOL_FORMS", "feature_spread"]
+__all__ = ["PoolRows", "pool_rows", "pool_loss", "fit_pool", "fit_cues", "fit_cues_cross_fitted", "choose_pool", "POOL_FORMS",
+           "feature_spread"]
 
 RIDGE = 1e-2
 
@@ -67,14 +68,17 @@ class PoolRows:
         return sum(len(r[4]) for r in self.by_size.values())
 
 
-def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,)) -> PoolRows:
+def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
+              groups: list[int] | None = None, out: PoolRows | None = None) -> PoolRows:
     """Replay ``episodes`` (each at every speed of ``speeds``) through ``model`` served without
-    cues; the rows at ``fractions`` of each reach. ``group`` = the episode's index (for folds)."""
+    cues; the rows at ``fractions`` of each reach, added to ``out`` (a new ``PoolRows`` by
+    default). ``group`` = ``groups[i]`` for episode i, by default its index (for folds)."""
     from intentd.tools.metrics import fraction_rows
     from intentd.tools.train import time_scaled_episode
 
     plain = model.with_settings(evidence=replace(model.evidence, cues=None))
-    out = PoolRows()
+    out = PoolRows() if out is None else out
+    groups = list(range(len(episodes))) if groups is None else groups
     fr = np.asarray(fractions, dtype=float)
     for s in speeds:
         for index, e in enumerate(episodes):
@@ -97,7 +101,7 @@ def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speed
                     post.update(states[fed])
                     fed += 1
                 for _ in range(wanted.get(i, 0)):
-                    out.add(post.log_likelihood, read[0], post.log_prior, read[1], true, index)
+                    out.add(post.log_likelihood, read[0], post.log_prior, read[1], true, groups[index])
     return out
 
 
@@ -168,10 +172,33 @@ def fit_cues(model, dataset: Dataset, episodes: list[Episode], fractions, speeds
     what ``source`` says they are), kept only if its two-fold out-of-fold log loss is below the
     model alone's."""
     rows = pool_rows(model, dataset, episodes, fractions, speeds)
-    report = {"rows": len(rows), "speeds": list(speeds), "ridge": RIDGE}
-    n = len(episodes)
+    return choose_pool(rows, len(episodes), {"rows": len(rows), "speeds": list(speeds), "ridge": RIDGE}, source)
+
+
+def fit_cues_cross_fitted(fit_model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
+                          source: str = "the training people's own reaches, cross-fitted"):
+    """``fit_cues`` on the training people's own reaches when no one is held out, with every row's
+    evidence out of sample: the reaches are split in two (even and odd), ``fit_model(half)`` (the
+    model's recipe without cues) is trained on each half and replays the other, so the pool
+    learns how far the model's evidence carries to reaches it was not trained on, not how well
+    it fits its own training reaches. The out-of-fold choice uses the same two halves."""
+    rows = PoolRows()
+    halves = [list(range(0, len(episodes), 2)), list(range(1, len(episodes), 2))]
+    for k in range(2):
+        if not halves[k] or not halves[1 - k]:
+            break
+        model = fit_model([episodes[i] for i in halves[k]])
+        pool_rows(model, dataset, [episodes[i] for i in halves[1 - k]], fractions, speeds,
+                  groups=halves[1 - k], out=rows)
+    return choose_pool(rows, len(episodes), {"rows": len(rows), "speeds": list(speeds), "ridge": RIDGE,
+                                             "cross_fitted": True}, source)
+
+
+def choose_pool(rows: PoolRows, n: int, report: dict, source: str):
+    """The pool form (or none) chosen two-fold out of fold over the groups ``0..n-1`` (even and
+    odd) of ``rows``, refitted on all of them: ``(CueWeights or None, report)``."""
     if n < 4 or len(rows) == 0:
-        report["how"] = "not fitted: fewer than 4 held-out reaches"
+        report["how"] = "not fitted: fewer than 4 reaches"
         return None, report
     folds = [set(range(0, n, 2)), set(range(1, n, 2))]
     alone = 0.0

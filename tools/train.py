@@ -401,19 +401,33 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     training["evidence_temperature"] = {"value": temperature, "how": how,
                                         "validation_subjects": sorted(new_people)}
     # no held-out person (one training subject): the training people's own reaches, as they are
-    # and played speed_range times faster and slower, stand in for a new person, a new tempo being
-    # the difference the served model must take (chosen on JoV and the synthetic handover trained
-    # on one person and tested on the others: README, "Kinematic cues")
+    # and played speed_range times faster and slower, stand in for a new person (a new tempo is
+    # the difference the served model must take), cross-fitted so that the evidence the pool
+    # learns to weigh is the model's on reaches it was not trained on. Chosen by training on one
+    # person of JoV and of the synthetic handover and testing on the others (README, "Kinematic cues")
     own_speeds = (1.0 / opts.speed_range, 1.0, opts.speed_range) if opts.speed_range > 1 else ()
-    if opts.cues and (held_out or own_speeds):
+    if opts.cues and held_out:
         from intentd.tools.cue_fit import fit_cues
 
-        source = "held-out people" if held_out else (
-            f"the training people's own reaches, as they are and played {opts.speed_range:g} times faster and slower")
-        _log(opts.progress, f"fitting the kinematic cues on {len(valid_eps)} "
-                            f"{'held-out' if held_out else 'own'} reaches")
-        cues, cue_report = fit_cues(model, dataset, valid_eps, opts.fractions,
-                                    speeds if held_out else own_speeds, source=source)
+        _log(opts.progress, f"fitting the kinematic cues on {len(valid_eps)} held-out reaches")
+        cues, cue_report = fit_cues(model, dataset, valid_eps, opts.fractions, speeds)
+    elif opts.cues and own_speeds:
+        from intentd.tools.cue_fit import fit_cues_cross_fitted
+
+        # every reach of the training people (training and validation episodes), not only a
+        # validation stride of a few reaches
+        own = list({id(e): e for e in train_eps + valid_eps}.values())
+        _log(opts.progress, f"fitting the kinematic cues on {len(own)} own reaches, cross-fitted "
+                            "(the recipe trained on each half replays the other)")
+
+        def recipe_without_cues(half: list[Episode]) -> InverseLQRPredictor:
+            return train_inverse_lqr(dataset, half, half, replace(opts, cues=False, progress=False))
+
+        cues, cue_report = fit_cues_cross_fitted(
+            recipe_without_cues, dataset, own, opts.fractions, own_speeds,
+            source=f"the training people's own reaches (as they are and {opts.speed_range:g} times faster "
+                   "and slower), cross-fitted")
+    if opts.cues and (held_out or own_speeds):
         if "out_of_fold_log_loss" in cue_report:
             oof = cue_report["out_of_fold_log_loss"]
             forms = ", ".join(f"{k.removeprefix('pooled, ')} {v:.4f}" for k, v in oof.items() if k.startswith("pooled, "))
