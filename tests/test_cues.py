@@ -197,6 +197,9 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
                                                   < record["out_of_fold_log_loss"]["model"])
     one_speed = train_inverse_lqr(data, alone, alone, replace(quick, speed_range=1.0))
     assert one_speed.evidence.cues is None and one_speed.training["cues"]["how"].startswith("not fitted")
+    # several people validated on their own reaches: the rule is for one person, so no cues
+    together = train_inverse_lqr(data, train, train, quick)
+    assert together.evidence.cues is None and "for one training person" in together.training["cues"]["how"]
 
 
 def test_the_fit_sees_the_cues_where_the_served_posterior_reads_them(small_inverse_lqr):

@@ -71,8 +71,8 @@ class TrainOptions:
     # to the next), else DEFAULT_TEMPERATURE
     temperature: float | None = None
     # Kinematic cues pooled with the evidence (daemon/model/cues.py), fitted on the held-out person
-    # and kept when they beat the model alone there out of fold; no held-out person: on the
-    # training people's own reaches at the other served speeds
+    # and kept when they beat the model alone there out of fold; one training person: on their
+    # own reaches at the served speeds, cross-fitted; several people and no one held out: none
     cues: bool = True
     progress: bool = True
 
@@ -406,12 +406,15 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     # learns to weigh is the model's on reaches it was not trained on. Chosen by training on one
     # person of JoV and of the synthetic handover and testing on the others (README, "Kinematic cues")
     own_speeds = (1.0 / opts.speed_range, 1.0, opts.speed_range) if opts.speed_range > 1 else ()
+    # the rule was chosen for one training person; several people validated on a split of their
+    # own reaches (``--validate split``) keep the evidence alone, as before
+    one_person = len({e.subject for e in train_eps + valid_eps}) == 1
     if opts.cues and held_out:
         from intentd.tools.cue_fit import fit_cues
 
         _log(opts.progress, f"fitting the kinematic cues on {len(valid_eps)} held-out reaches")
         cues, cue_report = fit_cues(model, dataset, valid_eps, opts.fractions, speeds)
-    elif opts.cues and own_speeds:
+    elif opts.cues and own_speeds and one_person:
         from intentd.tools.cue_fit import fit_cues_cross_fitted
 
         # every reach of the training people (training and validation episodes), not only a
@@ -427,7 +430,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
             recipe_without_cues, dataset, own, opts.fractions, own_speeds,
             source=f"the training people's own reaches (as they are and {opts.speed_range:g} times faster "
                    "and slower), cross-fitted")
-    if opts.cues and (held_out or own_speeds):
+    if opts.cues and (held_out or (own_speeds and one_person)):
         if "out_of_fold_log_loss" in cue_report:
             oof = cue_report["out_of_fold_log_loss"]
             forms = ", ".join(f"{k.removeprefix('pooled, ')} {v:.4f}" for k, v in oof.items() if k.startswith("pooled, "))
@@ -437,7 +440,9 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         if cues is not None:
             model = model.with_settings(evidence=replace(model.evidence, cues=cues))
     else:
-        cue_report = {"how": "off" if not opts.cues else "not fitted: no held-out person and one speed served"}
+        cue_report = {"how": "off" if not opts.cues else
+                      "not fitted: no held-out person" + (" and one speed served" if one_person else
+                                                          " (the own-reaches rule is for one training person)")}
     training["cues"] = cue_report
     training["time_scales"] = {
         "value": n_scales, "speed_range": opts.speed_range,
