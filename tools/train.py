@@ -409,6 +409,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     # the rule was chosen for one training person; several people validated on a split of their
     # own reaches (``--validate split``) keep the evidence alone, as before
     one_person = len({e.subject for e in train_eps + valid_eps}) == 1
+    cues = None
     if opts.cues and held_out:
         from intentd.tools.cue_fit import fit_cues
 
@@ -430,19 +431,18 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
             recipe_without_cues, dataset, own, opts.fractions, own_speeds,
             source=f"the training people's own reaches (as they are and {opts.speed_range:g} times faster "
                    "and slower), cross-fitted")
-    if opts.cues and (held_out or (own_speeds and one_person)):
-        if "out_of_fold_log_loss" in cue_report:
-            oof = cue_report["out_of_fold_log_loss"]
-            forms = ", ".join(f"{k.removeprefix('pooled, ')} {v:.4f}" for k, v in oof.items() if k.startswith("pooled, "))
-            _log(opts.progress, f"  out-of-fold log loss {oof['pooled']:.4f} pooled ({forms}) against {oof['model']:.4f} "
-                                f"alone; model weight {cue_report['model_weight'][0]:.3f} "
-                                f"+ {cue_report['model_weight'][1]:.3f} rho")
-        if cues is not None:
-            model = model.with_settings(evidence=replace(model.evidence, cues=cues))
     else:
         cue_report = {"how": "off" if not opts.cues else
                       "not fitted: no held-out person" + (" and one speed served" if one_person else
                                                           " (the own-reaches rule is for one training person)")}
+    if "out_of_fold_log_loss" in cue_report:
+        oof = cue_report["out_of_fold_log_loss"]
+        forms = ", ".join(f"{k.removeprefix('pooled, ')} {v:.4f}" for k, v in oof.items() if k.startswith("pooled, "))
+        _log(opts.progress, f"  out-of-fold log loss {oof['pooled']:.4f} pooled ({forms}) against {oof['model']:.4f} "
+                            f"alone; model weight {cue_report['model_weight'][0]:.3f} "
+                            f"+ {cue_report['model_weight'][1]:.3f} rho")
+    if cues is not None:
+        model = model.with_settings(evidence=replace(model.evidence, cues=cues))
     training["cues"] = cue_report
     training["time_scales"] = {
         "value": n_scales, "speed_range": opts.speed_range,
