@@ -72,13 +72,20 @@ def test_bench_grid_checks_its_numbers_and_reports_forecast_and_training():
     from intentd.tools.bench_grid import format_table, run_bench
 
     res = run_bench(size=(10, 10), goals=3, horizon=16, repeats=1, samples=60, scaling=(5,), train_episodes=24,
-                    train_options={"steps_trajectory": 2, "steps_goal": 2, "hidden": (8,), "progress": False})
+                    train_options={"steps_trajectory": 2, "steps_goal": 2, "hidden": (8,), "progress": False},
+                    sweep_jobs=(1, 2))
     assert res["value_iteration"]["max_abs_difference"] < 1e-9 and res["update"]["max_abs_difference"] < 1e-9
     assert res["update_by_goals"][0]["goals"] == 5 and res["update_by_goals"][0]["max_abs_difference"] < 1e-9
     assert res["forecast"]["cold_ms"] > 0 and res["training"]["episodes"] == 24
     assert res["training"]["steps"] == {"trajectory": 2, "goal": 2}
+    # the default training, its sweep timed one candidate at a time and two at a time: the same
+    # choice either way, and the table says how many processes each row used
+    one, two = res["training_sweep"]
+    assert (one["processes"], two["processes"]) == (1, 2) and one["candidates"] >= 2
+    assert one["same_choice"] and two["same_choice"] and one["chosen"] == two["chosen"]
     table = format_table(res)
     assert "forecast" in table and "MEDIRL training, 24" in table
+    assert "1 process:" in table and "2 processes:" in table
 
 
 def test_bench_update_checks_against_the_seed_recursion_and_times_the_served_settings(tmp_path):

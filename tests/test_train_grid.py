@@ -60,6 +60,8 @@ def test_objective_gradients_match_finite_differences(dataset, kind, speed_bins,
     batches, _ = build_batches(model, dataset, train[:12], opts.fractions)
     value, grads = evaluate(model, batches, which)
     assert np.isfinite(value)
+    # a score alone (validation, reports) is the same number, without the gradient's work
+    assert evaluate(model, batches, which, with_grad=False) == (value, None)
     rng = np.random.default_rng(2)
     checked = 0
     eps = 1e-6
@@ -226,7 +228,7 @@ def test_cli_train_and_bench(tmp_path, dataset):
     assert model.kind == "grid"
     report = tmp_path / "bench.json"
     rc = main(["bench", "grid", "--json", str(report), "--size", "8x8", "--goals", "2", "--horizon", "10",
-               "--repeats", "1", "--samples", "20", "--scaling", "3"])
+               "--repeats", "1", "--samples", "20", "--scaling", "3", "--train-episodes", "0"])
     assert rc == 0
     bench = json.loads(report.read_text())
     assert bench["value_iteration"]["max_abs_difference"] < 1e-9
@@ -405,6 +407,22 @@ def test_the_sweep_chooses_the_cell_that_tells_the_goals_apart_and_records_it(da
     e = valid[0]
     np.testing.assert_allclose(loaded.predict_proba(e, dataset.goals_of(e)), model.predict_proba(e, dataset.goals_of(e)),
                                atol=1e-12)
+
+
+def test_the_sweep_trains_its_candidates_in_parallel_to_the_same_result(dataset):
+    """Two candidates at a time, each in its own process, give what one at a time gives: the same
+    candidates and scores, the same choice and the same reward parameters, bit for bit."""
+    train, valid = split_for_training(dataset)
+    opts = dict(SWEEP, cell_divisors=(0.6, 4.0), hidden=(8,))
+    serial = fit_grid_model(dataset, "medirl", train, valid, GridOptions(jobs=1, **opts))
+    parallel = fit_grid_model(dataset, "medirl", train, valid, GridOptions(jobs=2, **opts))
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]  # noqa: E731
+    a, b = serial.training["grid_sweep"], parallel.training["grid_sweep"]
+    assert len(a["candidates"]) == 4 and drop(a["candidates"]) == drop(b["candidates"])
+    assert a["chosen"] == b["chosen"]
+    assert all(np.array_equal(p, q) for p, q in zip(serial.reward.params, parallel.reward.params))
+    e = valid[0]
+    np.testing.assert_array_equal(serial.predict_proba(e, dataset.goals_of(e)), parallel.predict_proba(e, dataset.goals_of(e)))
 
 
 def test_the_sweep_holds_out_a_person_when_there_is_no_valid_split(dataset):

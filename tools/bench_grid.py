@@ -221,12 +221,33 @@ def training_time(episodes: int, seed: int, **options) -> dict:
     t0 = time.perf_counter()
     model = fit_grid_model(data, "medirl", eps[n_valid:], eps[:n_valid], GridOptions(seed=seed, **options))
     seconds = time.perf_counter() - t0
+    sweep = model.training.get("grid_sweep", {})
     return {"episodes": episodes, "seconds": seconds, "grid": list(model.spec.shape), "horizon": model.horizon,
-            "steps": model.training["steps"]}
+            "steps": model.training["steps"], "candidates": len(sweep.get("candidates", [])),
+            "chosen": sweep.get("chosen")}
+
+
+def sweep_times(episodes: int, seed: int, jobs: tuple[int, ...], **options) -> list[dict]:
+    """The default training (the validation sweep of cell size and action set, then the kept
+    model) on the same synthetic reaches once per entry of ``jobs`` (processes at a time; 0: one
+    per core), so the figures stand side by side in one run; each row says how many processes
+    it used and whether it chose what the first row chose (it must: the sweep's result does
+    not depend on how many candidates train at once)."""
+    from intentd.tools.train_grid import sweep_jobs
+
+    rows = []
+    for j in jobs:
+        t = training_time(episodes, seed, cell_size=None, actions="auto", jobs=j, **options)
+        rows.append({**t, "jobs": j, "processes": sweep_jobs(j, t["candidates"])})
+    for row in rows:
+        row["same_choice"] = row["chosen"] == rows[0]["chosen"]
+        row["ratio"] = rows[0]["seconds"] / row["seconds"]
+    return rows
 
 
 def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0,
-              scaling: tuple[int, ...] = (), train_episodes: int = 0, train_options: dict | None = None) -> dict:
+              scaling: tuple[int, ...] = (), train_episodes: int = 0, train_options: dict | None = None,
+              sweep_jobs: tuple[int, ...] = ()) -> dict:
     model, goal_pos, reach = bench_model(size, goals, horizon, seed)
     r = model.rewards(goal_pos)
     mask = model.goal_mask(goal_pos)
@@ -252,6 +273,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
     t_tables = _best_time(lambda: (model.clear_cache(), model.tables(goal_pos)), repeats)
     t_cold, t_warm = forecast_cost(model, goal_pos, reach, repeats)
     train = training_time(train_episodes, seed, **(train_options or {})) if train_episodes > 0 else None
+    sweeps = sweep_times(train_episodes, seed, sweep_jobs, **(train_options or {})) if train_episodes > 0 else []
     return {
         "size": list(size), "actions": model.spec.n_actions, "goals": goals, "horizon": horizon,
         "states": model.spec.n_states,
@@ -263,6 +285,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
         "goal_set_tables_s": t_tables,
         "forecast": {"cold_ms": 1e3 * t_cold, "warm_ms": 1e3 * t_warm},
         "training": train,
+        "training_sweep": sweeps,
     }
 
 
@@ -293,6 +316,12 @@ def format_table(res: dict) -> str:
         lines.append(f"MEDIRL training, {tr['episodes']} synthetic handover episodes, grid {tr['grid'][0]}x{tr['grid'][1]}, "
                      f"horizon {tr['horizon']}, {tr['steps']['trajectory']} + {tr['steps']['goal']} Adam steps: "
                      f"{tr['seconds']:.1f} s")
+    for row in res.get("training_sweep", []):
+        chosen = row["chosen"] or {}
+        lines.append(f"  default training (sweep of {row['candidates']} grids, then the kept one), "
+                     f"{row['processes']} process{'es' if row['processes'] > 1 else ''}: {row['seconds']:.1f} s"
+                     f" ({row['ratio']:.2f}x the first row; chose {100 * chosen.get('cell_m', 0):.2f} cm "
+                     f"{chosen.get('actions', '?')}{'' if row['same_choice'] else ', NOT the first row choice'})")
     return "\n".join(lines)
 
 
@@ -317,6 +346,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also time the update for these goal counts (default 10,100; '' for none)")
     parser.add_argument("--train-episodes", type=int, default=500,
                         help="time MEDIRL training on this many synthetic reaches (default 500; 0 skips)")
+    parser.add_argument("--sweep-jobs", default="1,0", metavar="J,J,...",
+                        help="also time the default training (the validation sweep of grids) on the same "
+                             "reaches with this many candidates at a time, each a process (0: one per core); "
+                             "default 1,0: one after another, then in parallel; '' skips")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
 
 
@@ -329,13 +362,20 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"intentd bench grid: --scaling expects comma-separated integers, got {args.scaling!r}") from None
     if args.train_episodes < 0:
         raise SystemExit("intentd bench grid: --train-episodes must be >= 0")
+    try:
+        jobs = tuple(int(j) for j in args.sweep_jobs.split(",") if j.strip())
+    except ValueError:
+        raise SystemExit(f"intentd bench grid: --sweep-jobs expects comma-separated integers, got {args.sweep_jobs!r}") from None
+    if any(j < 0 for j in jobs):
+        raise SystemExit("intentd bench grid: --sweep-jobs must be >= 0")
     res = run_bench(args.size, args.goals, args.horizon, args.repeats, args.samples, args.seed, scaling,
-                    args.train_episodes)
+                    args.train_episodes, sweep_jobs=jobs)
     print(format_table(res))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(res, fh, indent=2)
             fh.write("\n")
     ok = (res["value_iteration"]["max_abs_difference"] < 1e-9 and res["update"]["max_abs_difference"] < 1e-9
-          and all(row["max_abs_difference"] < 1e-9 for row in res["update_by_goals"]))
+          and all(row["max_abs_difference"] < 1e-9 for row in res["update_by_goals"])
+          and all(row["same_choice"] for row in res["training_sweep"]))
     return 0 if ok else 1

@@ -31,9 +31,13 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
    held out whole by :func:`intentd.tools.train.held_out_person`); the best is kept (retrained
    once on all the training episodes when its validation person was taken out of them), and
    every score, the choice and what was served go into the model file's
-   ``training["grid_sweep"]`` (:func:`sweep_grid_settings`).
+   ``training["grid_sweep"]`` (:func:`sweep_grid_settings`). The candidates train at once, one
+   process each, up to one per core (``--grid-jobs``): they are independent, and each is
+   deterministic, so the result is the same as one after another.
 
-BLAS runs on one thread while training (faster on a few shared cores, measured).
+BLAS runs on one thread while training (faster on a few shared cores, measured). A score that
+needs no gradient (validation, the reports) skips the policy, the visitation and the
+back-propagation.
 
 Value functions are computed once per goal set and step; progress goes to stderr.
 """
@@ -42,6 +46,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -121,7 +126,9 @@ class GridOptions:
     lr: float = 0.0  # 0: the kind's default
     l2: float = 1e-4
     validate_every: int = 5
+    jobs: int = 0  # sweep candidates trained at once, each in its own process; 0: one per core
     progress: bool = True
+    log_prefix: str = ""  # before every progress line (a sweep candidate's number when in parallel)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "GridOptions":
@@ -157,6 +164,7 @@ class GridOptions:
             lr=float(get("grid_lr", d.lr)),
             l2=float(get("grid_l2", d.l2)),
             validate_every=int(get("grid_validate_every", d.validate_every)),
+            jobs=int(get("grid_jobs", d.jobs)),
             progress=not bool(get("quiet", False)),
         )
 
@@ -229,6 +237,9 @@ def add_grid_arguments(parser) -> None:
     add("--grid-lr", type=float, default=d.lr, help="Adam step size (0 = 0.05 for grid, 0.003 for medirl)")
     add("--grid-l2", type=float, default=d.l2, help="Gaussian prior weight on the reward parameters")
     add("--grid-validate-every", type=int, default=d.validate_every, help="steps between validation checks")
+    add("--grid-jobs", type=int, default=d.jobs,
+        help="sweep candidates trained at once, each in its own process (default 0: one per available core; "
+             "1: one after another in this process); the result is the same either way")
 
 
 def _fmt(x, digits: int = 3) -> str:
@@ -237,7 +248,7 @@ def _fmt(x, digits: int = 3) -> str:
 
 def _log(opts: GridOptions, msg: str) -> None:
     if opts.progress:
-        print(msg, file=sys.stderr, flush=True)
+        print(opts.log_prefix + msg, file=sys.stderr, flush=True)
 
 
 # ---------------------------------------------------------------------- data preparation
@@ -411,31 +422,40 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
 
 # ---------------------------------------------------------------------- objectives and Adam
 def evaluate(model: GridGoalModel, batches: list[GoalSetBatch], which: str, l2: float = 0.0,
-             with_grad: bool = True) -> tuple[float, list[np.ndarray]]:
+             with_grad: bool = True) -> tuple[float, list[np.ndarray] | None]:
     """Mean log-likelihood over every walk (or prefix) of every goal set, minus the l2 prior,
-    and its gradient with respect to the reward parameters."""
+    and its gradient with respect to the reward parameters (None without ``with_grad``: a
+    score needs neither the policy, the visitation nor the back-propagation)."""
     total_n = sum(len(b.walks) if which == "trajectory" else len(b.prefix_steps) for b in batches)
     if total_n == 0:
         raise ValueError(f"no usable training walks for the {which} objective")
     value = 0.0
-    grads = [np.zeros_like(p) for p in model.reward.params]
+    grads = [np.zeros_like(p) for p in model.reward.params] if with_grad else None
     for b in batches:
         if which == "trajectory":
             n = len(b.walks)
             if n == 0:
                 continue
-            v, g = model.objective(b.positions, b.walks, b.goal_index, "trajectory")
+            v, g = model.objective(b.positions, b.walks, b.goal_index, "trajectory", with_grad=with_grad)
         else:
             n = len(b.prefix_steps)
             if n == 0:
                 continue
-            v, g = model.objective(b.positions, b.prefix_walks, b.prefix_goal, "goal", b.prefix_steps)
+            v, g = model.objective(b.positions, b.prefix_walks, b.prefix_goal, "goal", b.prefix_steps,
+                                   with_grad=with_grad)
         value += v * n / total_n
-        for acc, gi in zip(grads, g):
-            acc += gi * n / total_n
+        if with_grad:
+            for acc, gi in zip(grads, g):
+                acc += gi * n / total_n
     penalty = _penalty(model, l2)
-    grads = [g - l2 * p for g, p in zip(grads, model.reward.params)]
+    if with_grad:
+        grads = [g - l2 * p for g, p in zip(grads, model.reward.params)]
     return value - penalty, grads
+
+
+def score(model: GridGoalModel, batches: list[GoalSetBatch], which: str) -> float:
+    """The mean log-likelihood of :func:`evaluate`, without the prior or a gradient."""
+    return evaluate(model, batches, which, with_grad=False)[0]
 
 
 def _penalty(model: GridGoalModel, l2: float) -> float:
@@ -455,11 +475,11 @@ def optimise(model: GridGoalModel, train: list[GoalSetBatch], valid: list[GoalSe
         if not np.isfinite(train_value):
             raise FloatingPointError(f"{which} objective became non-finite at step {step}")
         if step % opts.validate_every == 0 or step == steps:
-            score = evaluate(model, valid, which)[0] if valid else train_value
+            score_now = score(model, valid, which) if valid else train_value
             unpenalised = train_value + _penalty(model, opts.l2)
             # the start itself must qualify despite the rounding of (value - penalty) + penalty
-            if score > best_score and (floor is None or unpenalised >= floor - 1e-12 * (1.0 + abs(floor))):
-                best_score, best = score, [p.copy() for p in model.reward.params]
+            if score_now > best_score and (floor is None or unpenalised >= floor - 1e-12 * (1.0 + abs(floor))):
+                best_score, best = score_now, [p.copy() for p in model.reward.params]
         history.append({"objective": which, "step": step, "train": train_value})
         if step % 25 == 0 or step == steps:
             _log(opts, f"  {model.kind} {which:>10} step {step:4d}/{steps}  train {train_value: .5f}  "
@@ -521,7 +541,7 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     and ``training["seconds"]`` is the whole. With nothing to validate on (one subject, no
     ``valid`` split) the defaults are trained: :data:`CELL_SIZE` and the forward-move rule.
     """
-    from intentd.tools.train import held_out_person, validation_log_loss
+    from intentd.tools.train import held_out_person
 
     t0 = time.perf_counter()
     fit_on, score_on = list(train_eps), list(valid_eps)
@@ -562,26 +582,36 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     plan.sort(key=lambda p: (-p[2].cell_size[0], actions.index(p[1])))
     _log(opts, f"{kind} grid sweep: {len(plan)} candidates (goal spacing {100 * spacing:.1f} cm), "
                f"scored on {len(score_on)} reaches of {source}" + (f" ({', '.join(people)})" if people else ""))
-    candidates, best, best_loss = [], None, math.inf
+    tasks = []
     for n, (c, a, spec) in enumerate(plan, 1):
-        size = spec.cell_size[0]
-        _log(opts, f"{kind} grid sweep {n}/{len(plan)}: {100 * size:.2f} cm cells, {spec.shape[0]}x{spec.shape[1]}, {a}")
-        t = time.perf_counter()
-        row = {"cell_m": round(size, 6), "shape": list(spec.shape), "actions": a}
         one = dataclasses.replace(opts, cell_size=c, actions=a)
-        model = _fit_grid_model(dataset, kind, fit_on, score_on, one,
-                                max_left_out=AUTO_ACTIONS_LEFT_OUT if len(actions) > 1 and a == "mitra5" else None)
+        max_left_out = AUTO_ACTIONS_LEFT_OUT if len(actions) > 1 and a == "mitra5" else None
+        tasks.append((dataset, kind, fit_on, score_on, one, max_left_out, f"{n}/{len(plan)}", spec))
+    jobs = sweep_jobs(opts.jobs, len(tasks))
+    if jobs > 1:
+        _log(opts, f"{kind} grid sweep: {jobs} candidates at a time, each in its own process")
+        tasks = [t[:4] + (dataclasses.replace(t[4], log_prefix=f"[{t[6]}] "),) + t[5:] for t in tasks]
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # a fresh interpreter per worker (forkserver, else spawn): nothing of this process's
+        # threads (a Zenoh session, BLAS pools) is forked
+        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(method)) as pool:
+            results = list(pool.map(_sweep_candidate, tasks))
+    else:
+        results = [_sweep_candidate(t) for t in tasks]
+    candidates, best, best_loss = [], None, math.inf
+    for (_, _, _, _, one, _, _, spec), (model, loss, seconds) in zip(tasks, results):
+        row = {"cell_m": round(spec.cell_size[0], 6), "shape": list(spec.shape), "actions": one.actions}
         if model is None:
             row["skipped"] = f"more than {100 * AUTO_ACTIONS_LEFT_OUT:.0f}% of the training reaches need a backward move"
         else:
-            loss = validation_log_loss(model, dataset, score_on, opts.fractions)
             row.update(horizon=model.horizon, valid_goal_log_loss=round(loss, 6))
-            if loss < best_loss:
+            if loss < best_loss:  # in plan order: ties go to the earlier candidate
                 best, best_loss = model, loss
-        row["seconds"] = round(time.perf_counter() - t, 2)
+        row["seconds"] = round(seconds, 2)
         candidates.append(row)
-        _log(opts, f"{kind} grid sweep {n}/{len(plan)}: " + (row.get("skipped") or
-                   f"validation goal log loss {row['valid_goal_log_loss']:.4f}") + f" ({row['seconds']:.1f} s)")
     if best is None:
         raise ValueError("no grid candidate could express the training reaches")
     record.update(how=f"chosen on {source}" + (" (held-out people)" if people else ""),
@@ -619,6 +649,35 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     return best
 
 
+def sweep_jobs(requested: int, candidates: int) -> int:
+    """Processes for ``candidates`` sweep trainings: ``requested`` (0: one per core this process
+    may run on), never more than there are candidates."""
+    if requested < 0:
+        raise ValueError(f"jobs must be 0 (one per core) or positive, got {requested}")
+    if requested == 0:
+        requested = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(requested, candidates))
+
+
+def _sweep_candidate(task) -> tuple[GridGoalModel | None, float | None, float]:
+    """One sweep candidate, trained and scored: (model or None when skipped, its validation goal
+    log loss, seconds). A module-level function of picklable arguments, so that a worker
+    process can run it; BLAS on one thread there too."""
+    from intentd.tools.train import validation_log_loss
+
+    dataset, kind, fit_on, score_on, opts, max_left_out, label, spec = task
+    kind_label = f"{kind} grid sweep {label}"
+    _log(opts, f"{kind_label}: {100 * spec.cell_size[0]:.2f} cm cells, {spec.shape[0]}x{spec.shape[1]}, {opts.actions}")
+    t = time.perf_counter()
+    with threadpool_limits(limits=1, user_api="blas"):
+        model = _fit_grid_model(dataset, kind, fit_on, score_on, opts, max_left_out=max_left_out)
+        loss = None if model is None else validation_log_loss(model, dataset, score_on, opts.fractions)
+    seconds = time.perf_counter() - t
+    _log(opts, f"{kind_label}: " + ("skipped" if model is None else f"validation goal log loss {loss:.4f}")
+         + f" ({seconds:.1f} s)")
+    return model, loss, seconds
+
+
 def _fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_eps: list[Episode],
                     opts: GridOptions, max_left_out: float | None = None) -> GridGoalModel | None:
     """One training (steps 1-6) at the options' grid; None when ``max_left_out`` is given and more
@@ -648,11 +707,11 @@ def _fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid
         optimise(model, train, valid, "trajectory", opts.steps_trajectory, opts, history)
     if opts.objective in ("goal", "both"):
         start_params = [p.copy() for p in model.reward.params]
-        start_goal = evaluate(model, train, "goal")[0]
+        start_goal = score(model, train, "goal")
         losses["start_train_goal_loglik"] = start_goal
         optimise(model, train, valid, "goal", opts.steps_goal, opts, history,
                  floor=start_goal if opts.objective == "both" else None)
-        if opts.objective == "both" and evaluate(model, train, "goal")[0] < start_goal:
+        if opts.objective == "both" and score(model, train, "goal") < start_goal:
             model.reward.params = start_params  # never end below the trajectory start (Gaurav 3.1)
     if model.speed is not None:
         chosen_on = valid_eps or train_eps
@@ -662,11 +721,11 @@ def _fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid
         _log(opts, f"  speed term weight {w:g} (mean log P(goal | prefix) on {'validation' if valid_eps else 'training'} "
                    "reaches: " + ", ".join(f"{k:g}: {v:.3f}" for k, v in scores.items()) + ")")
         losses["speed_weight_score"] = scores[w]
-    losses["train_trajectory_loglik"] = evaluate(model, train, "trajectory")[0]
-    losses["train_goal_loglik"] = evaluate(model, train, "goal")[0]
+    losses["train_trajectory_loglik"] = score(model, train, "trajectory")
+    losses["train_goal_loglik"] = score(model, train, "goal")
     if valid:
-        losses["valid_trajectory_loglik"] = evaluate(model, valid, "trajectory")[0]
-        losses["valid_goal_loglik"] = evaluate(model, valid, "goal")[0]
+        losses["valid_trajectory_loglik"] = score(model, valid, "trajectory")
+        losses["valid_goal_loglik"] = score(model, valid, "goal")
     seconds = time.perf_counter() - t_start
     model.training = {
         **model.training,

@@ -780,18 +780,21 @@ def loglik_gradient(
 
 def trajectory_objective(
     rewards: np.ndarray, goal_mask: np.ndarray, next_state: np.ndarray, valid: np.ndarray, horizon: int,
-    walks: list[np.ndarray], goal_index: np.ndarray,
-) -> tuple[float, np.ndarray]:
+    walks: list[np.ndarray], goal_index: np.ndarray, with_grad: bool = True,
+) -> tuple[float, np.ndarray | None]:
     """Mean trajectory log-likelihood of complete walks under their own goal and its gradient
     (G, S) with respect to the reward map: empirical minus expected state visitation
-    (Mitra eq. 4, Gaurav eq. 8)."""
+    (Mitra eq. 4, Gaurav eq. 8). Without ``with_grad`` the gradient is None and neither the
+    policy nor the visitation is computed (a validation score)."""
     V = soft_value_iteration(rewards, goal_mask, next_state, valid, horizon)
-    pi = policy(V, rewards, goal_mask, next_state, valid)
     steps = np.array([len(w) - 1 for w in walks])
     N, G = len(walks), rewards.shape[0]
+    ll = walk_logliks(V, rewards, walks, steps)[np.arange(N), goal_index]
+    if not with_grad:
+        return float(np.mean(ll)), None
+    pi = policy(V, rewards, goal_mask, next_state, valid)
     onehot = np.zeros((N, G))
     onehot[np.arange(N), goal_index] = 1.0 / N
-    ll = walk_logliks(V, rewards, walks, steps)[np.arange(N), goal_index]
     grad = loglik_gradient(pi, goal_mask, next_state, walks, steps, onehot)
     return float(np.mean(ll)), grad
 
@@ -799,13 +802,14 @@ def trajectory_objective(
 def goal_objective(
     rewards: np.ndarray, goal_mask: np.ndarray, next_state: np.ndarray, valid: np.ndarray, horizon: int,
     walks: list[np.ndarray], steps: np.ndarray, goal_index: np.ndarray, log_prior: np.ndarray | None = None,
-) -> tuple[float, np.ndarray]:
+    with_grad: bool = True,
+) -> tuple[float, np.ndarray | None]:
     """Mean goal log-likelihood ``log P(g* | c_{0:m})`` of walk prefixes and its gradient (G, S)
     with respect to the reward map (Gaurav Theorem 3.2 / Algorithm 1 with visitation counts in
     place of features): weights ``onehot(g*) - P(g | c_{0:m})`` on each goal's Lemma 3.1 term.
-    Posterior by Bayes (Gaurav eq. 4, Mitra eq. 2) with ``log_prior`` (G,) (uniform if None)."""
+    Posterior by Bayes (Gaurav eq. 4, Mitra eq. 2) with ``log_prior`` (G,) (uniform if None).
+    Without ``with_grad`` the gradient is None (as :func:`trajectory_objective`)."""
     V = soft_value_iteration(rewards, goal_mask, next_state, valid, horizon)
-    pi = policy(V, rewards, goal_mask, next_state, valid)
     N = len(walks)
     ll = walk_logliks(V, rewards, walks, steps)
     if log_prior is not None:
@@ -814,6 +818,9 @@ def goal_objective(
     true_lp = log_post[np.arange(N), goal_index]
     if not np.all(np.isfinite(true_lp)):
         raise ValueError("a training prefix cannot reach its own goal within the horizon")
+    if not with_grad:
+        return float(np.mean(true_lp)), None
+    pi = policy(V, rewards, goal_mask, next_state, valid)
     post = np.exp(log_post)
     weights = -post
     weights[np.arange(N), goal_index] += 1.0

@@ -489,13 +489,15 @@ class GridGoalModel:
 
     # ------------------------------------------------------------------ training hooks
     def objective(self, goal_positions: np.ndarray, walks: list[np.ndarray], goal_index: np.ndarray,
-                  which: str, steps: np.ndarray | None = None) -> tuple[float, list[np.ndarray]]:
+                  which: str, steps: np.ndarray | None = None, with_grad: bool = True
+                  ) -> tuple[float, list[np.ndarray] | None]:
         """Mean log-likelihood and its gradient with respect to the reward parameters.
 
         ``which`` is ``"trajectory"`` (complete walks under their goal, Mitra eq. 4) or
         ``"goal"`` (``log P(g* | prefix)`` of the prefixes of ``steps`` steps, Gaurav Theorem
         3.2). The gradient with respect to the reward map is back-propagated into the reward
-        (Mitra eq. 4's ``dg/dw``). Uses the strict model (no lapse).
+        (Mitra eq. 4's ``dg/dw``). Uses the strict model (no lapse). Without ``with_grad`` only
+        the value is computed and the gradient is None.
         """
         X = self.features(goal_positions)
         G, S, d = X.shape
@@ -503,13 +505,17 @@ class GridGoalModel:
         r = r_flat.reshape(G, S)
         mask = self.goal_mask(goal_positions)
         if which == "trajectory":
-            value, dr = trajectory_objective(r, mask, self.next_state, self.valid, self.horizon, walks, goal_index)
+            value, dr = trajectory_objective(r, mask, self.next_state, self.valid, self.horizon, walks, goal_index,
+                                             with_grad=with_grad)
         elif which == "goal":
             if steps is None:
                 raise ValueError("the goal objective needs prefix lengths")
-            value, dr = goal_objective(r, mask, self.next_state, self.valid, self.horizon, walks, steps, goal_index)
+            value, dr = goal_objective(r, mask, self.next_state, self.valid, self.horizon, walks, steps, goal_index,
+                                       with_grad=with_grad)
         else:
             raise ValueError(f"objective must be 'trajectory' or 'goal', got {which!r}")
+        if not with_grad:
+            return value, None
         return value, self.reward.backward(cache, dr.reshape(G * S))
 
     def clear_cache(self) -> None:
