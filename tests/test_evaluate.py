@@ -395,3 +395,16 @@ def test_eval_scores_an_existing_model_file_without_retraining(dirs, tmp_path, c
     code, _, stderr = run_cli(capsys, "--train", str(dirs / "train"), "--test", str(dirs / "test"),
                               "--model", str(tmp_path / "missing.json"))
     assert code == 2 and "missing.json" in stderr
+
+
+def test_the_reliability_block_is_computed_once_per_method():
+    """The JSON, the plots and the report read one reliability block per method: the calibrated
+    reference's resampling runs once, and all three show the same numbers."""
+    from intentd.tools.evaluate import MethodScores, reliability_json
+
+    rng = np.random.default_rng(0)
+    confidence = rng.uniform(0.3, 1.0, (2, 40))
+    scores = MethodScores("m", {}, np.zeros(40), np.zeros(3), 0.0, 0.0, 0.0, {}, confidence,
+                          (rng.uniform(size=(2, 40)) < confidence).astype(float))
+    first = reliability_json(scores)
+    assert len(first["ece"]) == 2 and reliability_json(scores) is first

@@ -23,6 +23,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Callable
 
@@ -262,6 +263,12 @@ class MethodScores:
     credit: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     prequential: list | None = None  # tools.prequential records, when asked for and the model adapts
 
+    @cached_property
+    def reliability(self) -> dict:
+        """:func:`reliability_json` of these scores, computed once: the JSON, the plots and the
+        report all read it, and its calibrated reference draws thousands of resamples per fraction."""
+        return _reliability_block(self)
+
 
 @dataclass
 class Evaluation:
@@ -333,7 +340,12 @@ def reliability_json(scores: MethodScores) -> dict:
     """Per fraction, the reliability diagram's bins (``metrics.reliability``) of one method over all
     its test predictions (pooled over folds), their ECE, and the ECE a calibrated predictor with the
     same confidences scores on as many predictions (``metrics.calibrated_ece``: mean and 95th
-    percentile; an ECE at or below the percentile is consistent with calibration)."""
+    percentile; an ECE at or below the percentile is consistent with calibration). Computed once
+    per :class:`MethodScores` (its ``reliability``)."""
+    return scores.reliability
+
+
+def _reliability_block(scores: MethodScores) -> dict:
     if scores.confidence.size == 0:
         return {}
     out = {"bins": metrics.ECE_BINS, "count": [], "confidence": [], "accuracy": [],
