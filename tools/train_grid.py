@@ -540,6 +540,8 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     already trained on all of them and is kept. ``training["grid_sweep"]["served"]`` says which,
     and ``training["seconds"]`` is the whole. With nothing to validate on (one subject, no
     ``valid`` split) the defaults are trained: :data:`CELL_SIZE` and the forward-move rule.
+    The candidates train in up to ``opts.jobs`` processes at once (:func:`sweep_jobs`), and their
+    scores are compared in plan order, so the choice does not depend on which finishes first.
     """
     from intentd.tools.train import held_out_person
 
