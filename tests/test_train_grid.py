@@ -211,6 +211,9 @@ def test_train_grid_hook_uses_the_shared_and_grid_options(dataset):
     assert all(opt.startswith("--grid-") for opt in parser._option_string_actions
                if opt not in ("-h", "--help", "--objective", "--fractions", "--seed"))
     assert "--grid-lapse" in help_text
+    # the command line sweeps on every core; the Python API one candidate at a time unless asked
+    assert GridOptions.from_args(args).jobs == 0 and GridOptions().jobs == 1
+    assert GridIRLEstimator().get_params()["jobs"] == 1
 
 
 def test_cli_train_and_bench(tmp_path, dataset):

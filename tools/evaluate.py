@@ -177,7 +177,9 @@ def _grid(kind: str, objective: str = "both"):
             from intentd.tools.train_grid import fit_grid
         except ImportError as exc:
             raise MethodUnavailable(f"needs intentd.tools.train_grid.fit_grid ({exc})") from exc
-        return fit_grid(train, dataset, kind=kind, objective=objective, seed=seed, valid_episodes=valid_episodes or None)
+        # the sweep's candidates in parallel, one process per core (a command, not a library call)
+        return fit_grid(train, dataset, kind=kind, objective=objective, seed=seed, valid_episodes=valid_episodes or None,
+                        jobs=0)
 
     return fit
 

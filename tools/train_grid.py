@@ -126,7 +126,11 @@ class GridOptions:
     lr: float = 0.0  # 0: the kind's default
     l2: float = 1e-4
     validate_every: int = 5
-    jobs: int = 0  # sweep candidates trained at once, each in its own process; 0: one per core
+    # sweep candidates trained at once, each in its own process; 0: one per core. The library
+    # default is one, in this process, as scikit-learn's n_jobs: worker processes re-import the
+    # caller's main module, which a script must guard with `if __name__ == "__main__"`; the
+    # command line (`intentd train`, `intentd eval`) uses every core
+    jobs: int = 1
     progress: bool = True
     log_prefix: str = ""  # before every progress line (a sweep candidate's number when in parallel)
 
@@ -164,7 +168,7 @@ class GridOptions:
             lr=float(get("grid_lr", d.lr)),
             l2=float(get("grid_l2", d.l2)),
             validate_every=int(get("grid_validate_every", d.validate_every)),
-            jobs=int(get("grid_jobs", d.jobs)),
+            jobs=int(get("grid_jobs", 0)),
             progress=not bool(get("quiet", False)),
         )
 
@@ -237,7 +241,7 @@ def add_grid_arguments(parser) -> None:
     add("--grid-lr", type=float, default=d.lr, help="Adam step size (0 = 0.05 for grid, 0.003 for medirl)")
     add("--grid-l2", type=float, default=d.l2, help="Gaussian prior weight on the reward parameters")
     add("--grid-validate-every", type=int, default=d.validate_every, help="steps between validation checks")
-    add("--grid-jobs", type=int, default=d.jobs,
+    add("--grid-jobs", type=int, default=0,
         help="sweep candidates trained at once, each in its own process (default 0: one per available core; "
              "1: one after another in this process); the result is the same either way")
 
@@ -804,7 +808,7 @@ class GridIRLEstimator(BaseEstimator):
                  cell_size: float | None = None,
                  speed_bins: int = 1, hidden: tuple[int, ...] = (128, 128, 128, 128),
                  steps_trajectory: int = 30, steps_goal: int = 50, lr: float = 0.0, l2: float = 1e-4,
-                 lapse: float = 0.01, progress: bool = False):
+                 lapse: float = 0.01, jobs: int = 1, progress: bool = False):
         self.kind = kind
         self.objective = objective
         self.seed = seed
@@ -818,6 +822,7 @@ class GridIRLEstimator(BaseEstimator):
         self.lr = lr
         self.l2 = l2
         self.lapse = lapse
+        self.jobs = jobs
         self.progress = progress
 
     def fit(self, episodes: list[Episode], dataset: Dataset, valid_episodes: list[Episode] | None = None):
