@@ -73,7 +73,7 @@ def test_bench_grid_checks_its_numbers_and_reports_forecast_and_training():
 
     res = run_bench(size=(10, 10), goals=3, horizon=16, repeats=1, samples=60, scaling=(5,), train_episodes=24,
                     train_options={"steps_trajectory": 2, "steps_goal": 2, "hidden": (8,), "progress": False},
-                    sweep_jobs=(1, 2))
+                    sweep_processes=(1, 2))
     assert res["value_iteration"]["max_abs_difference"] < 1e-9 and res["update"]["max_abs_difference"] < 1e-9
     assert res["update_by_goals"][0]["goals"] == 5 and res["update_by_goals"][0]["max_abs_difference"] < 1e-9
     assert res["forecast"]["cold_ms"] > 0 and res["training"]["episodes"] == 24

@@ -428,6 +428,18 @@ def test_the_sweep_trains_its_candidates_in_parallel_to_the_same_result(dataset)
     np.testing.assert_array_equal(serial.predict_proba(e, dataset.goals_of(e)), parallel.predict_proba(e, dataset.goals_of(e)))
 
 
+def test_sweep_jobs_never_exceed_the_candidates_and_zero_means_one_per_core():
+    import os
+
+    from intentd.tools.train_grid import sweep_jobs
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    assert sweep_jobs(0, 64) == min(cores, 64) and sweep_jobs(0, 1) == 1
+    assert sweep_jobs(3, 2) == 2 and sweep_jobs(1, 6) == 1 and sweep_jobs(4, 0) == 1
+    with pytest.raises(ValueError, match="jobs must be 0"):
+        sweep_jobs(-1, 4)
+
+
 def test_the_sweep_holds_out_a_person_when_there_is_no_valid_split(dataset):
     """Without validation reaches the sweep validates on one training subject held out whole
     (``held_out_person``), then serves the chosen cell and action set retrained on all the

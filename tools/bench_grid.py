@@ -247,7 +247,7 @@ def sweep_times(episodes: int, seed: int, jobs: tuple[int, ...], **options) -> l
 
 def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0,
               scaling: tuple[int, ...] = (), train_episodes: int = 0, train_options: dict | None = None,
-              sweep_jobs: tuple[int, ...] = ()) -> dict:
+              sweep_processes: tuple[int, ...] = ()) -> dict:
     model, goal_pos, reach = bench_model(size, goals, horizon, seed)
     r = model.rewards(goal_pos)
     mask = model.goal_mask(goal_pos)
@@ -273,7 +273,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
     t_tables = _best_time(lambda: (model.clear_cache(), model.tables(goal_pos)), repeats)
     t_cold, t_warm = forecast_cost(model, goal_pos, reach, repeats)
     train = training_time(train_episodes, seed, **(train_options or {})) if train_episodes > 0 else None
-    sweeps = sweep_times(train_episodes, seed, sweep_jobs, **(train_options or {})) if train_episodes > 0 else []
+    sweeps = sweep_times(train_episodes, seed, sweep_processes, **(train_options or {})) if train_episodes > 0 else []
     return {
         "size": list(size), "actions": model.spec.n_actions, "goals": goals, "horizon": horizon,
         "states": model.spec.n_states,
@@ -369,7 +369,7 @@ def run(args: argparse.Namespace) -> int:
     if any(j < 0 for j in jobs):
         raise SystemExit("intentd bench grid: --sweep-jobs must be >= 0")
     res = run_bench(args.size, args.goals, args.horizon, args.repeats, args.samples, args.seed, scaling,
-                    args.train_episodes, sweep_jobs=jobs)
+                    args.train_episodes, sweep_processes=jobs)
     print(format_table(res))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
