@@ -73,12 +73,23 @@ ACTION_SETS: dict[str, tuple[tuple[str, int, int], ...]] = {
 _AXES = {"x": np.array([1.0, 0.0, 0.0]), "y": np.array([0.0, 1.0, 0.0]), "z": np.array([0.0, 0.0, 1.0])}
 
 
-def logsumexp(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    """``log sum exp`` along ``axis``; an all ``-inf`` slice gives ``-inf`` (never NaN)."""
+def logsumexp(x: np.ndarray, axis: int = -1, out: np.ndarray | None = None,
+              overwrite_input: bool = False) -> np.ndarray:
+    """``log sum exp`` along ``axis``; an all ``-inf`` slice gives ``-inf`` (never NaN).
+
+    ``out`` receives the result; with ``overwrite_input`` the shifted exponentials are computed in
+    ``x`` itself. Both only save allocations (the soft value iteration's loop): the arithmetic is
+    the same."""
     m = np.max(x, axis=axis, keepdims=True)
-    m = np.where(np.isfinite(m), m, 0.0)
+    np.copyto(m, 0.0, where=~np.isfinite(m))
     with np.errstate(divide="ignore", under="ignore"):
-        out = np.log(np.sum(np.exp(x - m), axis=axis)) + np.squeeze(m, axis=axis)
+        e = np.subtract(x, m, out=x if overwrite_input else None)
+        np.exp(e, out=e)
+        if out is None:  # a 1-D input sums to a scalar, which cannot be written in place
+            return np.log(np.sum(e, axis=axis)) + np.squeeze(m, axis=axis)
+        np.sum(e, axis=axis, out=out)
+        np.log(out, out=out)
+    out += np.squeeze(m, axis=axis)
     return out
 
 
@@ -614,25 +625,15 @@ def soft_value_iteration(
     # over a short last one
     next_t = np.ascontiguousarray(next_state.T)
     r_next = rewards[:, next_t] + np.where(valid.T, 0.0, -np.inf)[None]  # fixed over k
-    # V_{k-1}(s') for every (g, a, s) as one flat gather, and the step's logsumexp in place:
-    # the same arithmetic as `logsumexp`, without a new array per operation (15-20% faster)
+    # V_{k-1}(s') for every (g, a, s) as one flat gather into one buffer, and the step's
+    # logsumexp in place (15-20% faster than a new array per operation)
     gather = (np.arange(G)[:, None, None] * S + next_t[None]).ravel()
     Q = np.empty((G, A, S))
-    top = np.empty((G, S))
-    total = np.empty((G, S))
-    with np.errstate(divide="ignore", under="ignore", invalid="ignore"):
-        for k in range(1, horizon + 1):
-            np.take(V[k - 1].ravel(), gather, out=Q.reshape(-1))
-            Q += r_next  # Mitra eq. 7
-            np.max(Q, axis=1, out=top)
-            np.copyto(top, 0.0, where=~np.isfinite(top))  # a dead state: all -inf, stays -inf
-            Q -= top[:, None, :]
-            np.exp(Q, out=Q)
-            np.sum(Q, axis=1, out=total)
-            np.log(total, out=total)
-            total += top  # Mitra eq. 6
-            total[goal_mask] = 0.0  # absorbing goal
-            V[k] = total
+    for k in range(1, horizon + 1):
+        np.take(V[k - 1].ravel(), gather, out=Q.reshape(-1))
+        Q += r_next  # Mitra eq. 7
+        logsumexp(Q, axis=1, out=V[k], overwrite_input=True)  # Mitra eq. 6
+        V[k][goal_mask] = 0.0  # absorbing goal
     return V
 
 
