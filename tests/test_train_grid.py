@@ -423,6 +423,8 @@ def test_the_sweep_trains_its_candidates_in_parallel_to_the_same_result(dataset)
     a, b = serial.training["grid_sweep"], parallel.training["grid_sweep"]
     assert len(a["candidates"]) == 4 and drop(a["candidates"]) == drop(b["candidates"])
     assert a["chosen"] == b["chosen"]
+    # and the candidates really trained elsewhere: in worker processes, never in this one
+    assert a["worker_processes"] == 0 and 1 <= b["worker_processes"] <= 2
     assert all(np.array_equal(p, q) for p, q in zip(serial.reward.params, parallel.reward.params))
     e = valid[0]
     np.testing.assert_array_equal(serial.predict_proba(e, dataset.goals_of(e)), parallel.predict_proba(e, dataset.goals_of(e)))

@@ -588,15 +588,16 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     plan.sort(key=lambda p: (-p[2].cell_size[0], actions.index(p[1])))
     _log(opts, f"{kind} grid sweep: {len(plan)} candidates (goal spacing {100 * spacing:.1f} cm), "
                f"scored on {len(score_on)} reaches of {source}" + (f" ({', '.join(people)})" if people else ""))
+    jobs = sweep_jobs(opts.jobs, len(plan))
     tasks = []
     for n, (c, a, spec) in enumerate(plan, 1):
-        one = dataclasses.replace(opts, cell_size=c, actions=a)
+        label = f"{n}/{len(plan)}"
+        # in parallel, each progress line says which candidate it is of
+        one = dataclasses.replace(opts, cell_size=c, actions=a, log_prefix=f"[{label}] " if jobs > 1 else "")
         max_left_out = AUTO_ACTIONS_LEFT_OUT if len(actions) > 1 and a == "mitra5" else None
-        tasks.append((dataset, kind, fit_on, score_on, one, max_left_out, f"{n}/{len(plan)}", spec))
-    jobs = sweep_jobs(opts.jobs, len(tasks))
+        tasks.append((dataset, kind, fit_on, score_on, one, max_left_out, label, spec))
     if jobs > 1:
         _log(opts, f"{kind} grid sweep: {jobs} candidates at a time, each in its own process")
-        tasks = [t[:4] + (dataclasses.replace(t[4], log_prefix=f"[{t[6]}] "),) + t[5:] for t in tasks]
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
@@ -608,7 +609,7 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     else:
         results = [_sweep_candidate(t) for t in tasks]
     candidates, best, best_loss = [], None, math.inf
-    for (_, _, _, _, one, _, _, spec), (model, loss, seconds) in zip(tasks, results):
+    for (_, _, _, _, one, _, _, spec), (model, loss, seconds, _) in zip(tasks, results):
         row = {"cell_m": round(spec.cell_size[0], 6), "shape": list(spec.shape), "actions": one.actions}
         if model is None:
             row["skipped"] = f"more than {100 * AUTO_ACTIONS_LEFT_OUT:.0f}% of the training reaches need a backward move"
@@ -620,6 +621,8 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
         candidates.append(row)
     if best is None:
         raise ValueError("no grid candidate could express the training reaches")
+    # how the candidates ran: the processes other than this one that trained them (0: all here)
+    record["worker_processes"] = len({pid for *_, pid in results} - {os.getpid()})
     record.update(how=f"chosen on {source}" + (" (held-out people)" if people else ""),
                   validation={"episodes": len(score_on), "subjects": people, "fractions": list(opts.fractions)},
                   goal_spacing_m=round(spacing, 6), candidates=candidates,
@@ -665,10 +668,10 @@ def sweep_jobs(requested: int, candidates: int) -> int:
     return max(1, min(requested, candidates))
 
 
-def _sweep_candidate(task) -> tuple[GridGoalModel | None, float | None, float]:
+def _sweep_candidate(task) -> tuple[GridGoalModel | None, float | None, float, int]:
     """One sweep candidate, trained and scored: (model or None when skipped, its validation goal
-    log loss, seconds). A module-level function of picklable arguments, so that a worker
-    process can run it; BLAS on one thread there too."""
+    log loss, seconds, the id of the process that trained it). A module-level function of
+    picklable arguments, so that a worker process can run it; BLAS on one thread there too."""
     from intentd.tools.train import validation_log_loss
 
     dataset, kind, fit_on, score_on, opts, max_left_out, label, spec = task
@@ -681,7 +684,7 @@ def _sweep_candidate(task) -> tuple[GridGoalModel | None, float | None, float]:
     seconds = time.perf_counter() - t
     _log(opts, f"{kind_label}: " + ("skipped" if model is None else f"validation goal log loss {loss:.4f}")
          + f" ({seconds:.1f} s)")
-    return model, loss, seconds
+    return model, loss, seconds, os.getpid()
 
 
 def _fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_eps: list[Episode],

@@ -51,7 +51,7 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 | `features`     | names, start (3), path_scale, moments (5 per-cell maps), speed_bins (mean, mean2 per bin), low/high (4) |
 | `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report (plus the goal-conditioned profile's fit report) |
 | `speed`        | optional: the goal-conditioned desired-speed profile (knots, mean, sd over xi) and the weight of its per-step term |
-| `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds; `grid_sweep`: how the cell size and action set were chosen (validation reaches, every candidate's cell, shape, actions, validation goal log loss and seconds, the choice, `served`: the chosen candidate or its retrain on all N training episodes when the validation person was taken out of them) |
+| `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds; `grid_sweep`: how the cell size and action set were chosen (validation reaches, every candidate's cell, shape, actions, validation goal log loss and seconds, the choice, `worker_processes`: how many processes besides the trainer's trained the candidates (0: all in it), `served`: the chosen candidate or its retrain on all N training episodes when the validation person was taken out of them) |
 
 :meth:`GridGoalModel.from_dict` checks every field (types, shapes, finiteness, ranges) and names
 the one that is wrong; a model file is JSON only and nothing in it is ever executed.
