@@ -82,6 +82,7 @@ def test_bench_grid_checks_its_numbers_and_reports_forecast_and_training():
     # choice either way, and the table says how many processes each row used
     one, two = res["training_sweep"]
     assert (one["processes"], two["processes"]) == (1, 2) and one["candidates"] >= 2
+    assert one["worker_processes"] == 0 and two["worker_processes"] >= 1  # the second row did run in parallel
     assert one["same_choice"] and two["same_choice"] and one["chosen"] == two["chosen"]
     table = format_table(res)
     assert "forecast" in table and "MEDIRL training, 24" in table

@@ -224,7 +224,7 @@ def training_time(episodes: int, seed: int, **options) -> dict:
     sweep = model.training.get("grid_sweep", {})
     return {"episodes": episodes, "seconds": seconds, "grid": list(model.spec.shape), "horizon": model.horizon,
             "steps": model.training["steps"], "candidates": len(sweep.get("candidates", [])),
-            "chosen": sweep.get("chosen")}
+            "chosen": sweep.get("chosen"), "worker_processes": sweep.get("worker_processes", 0)}
 
 
 def sweep_times(episodes: int, seed: int, jobs: tuple[int, ...], **options) -> list[dict]:
