@@ -738,7 +738,8 @@ def ablations(predictor) -> dict:
     (the same parameters, so the difference is that lever's alone): no evidence temperature, and
     the seed's tail (hypotheses die past their length), and the training time scale alone (no
     within-reach time-scale hypotheses; the same model when it has none), and the evidence without
-    the kinematic cues pooled with it (when it has them)."""
+    the kinematic cues pooled with it (when it has them), and without the goal spread (when it has
+    one)."""
     from dataclasses import replace
 
     ev = predictor.evidence
@@ -750,6 +751,8 @@ def ablations(predictor) -> dict:
         out["hold_tail"] = predictor.with_settings(evidence=replace(ev, tail="hold"))
     if ev.cues is not None:
         out["no_cues"] = predictor.with_settings(evidence=replace(ev, cues=None))
+    if ev.goal_spread > 0:
+        out["no_goal_spread"] = predictor.with_settings(evidence=replace(ev, goal_spread=0.0))
     return out
 
 

@@ -38,6 +38,12 @@ DEFAULT_DT = 1.0 / 30.0
 #: the median of the temperatures fitted on held-out people in the person-held-out folds of the
 #: shared real and synthetic sets (README, "A default model that transfers").
 DEFAULT_TEMPERATURE = 0.5
+#: The goal spread (m, ``Evidence.goal_spread``) candidates chosen between by the held-out
+#: person's log loss, and the value served when no one is held out (one training subject): the
+#: median of the spreads chosen on held-out people in the person-held-out folds of the shared
+#: real and synthetic sets (README, "The goal spread").
+GOAL_SPREAD_CANDIDATES = (0.0, 0.01, 0.02, 0.04, 0.08)
+DEFAULT_GOAL_SPREAD = 0.005
 DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8, 1.0)
 EPS_M = 1e-6
 
@@ -70,6 +76,10 @@ class TrainOptions:
     # than the training ones (the only honest place to learn how far one person's evidence carries
     # to the next), else DEFAULT_TEMPERATURE
     temperature: float | None = None
+    # Goal spread (Evidence.goal_spread, m): None = chosen among GOAL_SPREAD_CANDIDATES on the
+    # held-out person at the served speeds (then the temperature refitted with it), else
+    # DEFAULT_GOAL_SPREAD when no one is held out
+    goal_spread: float | None = None
     # Kinematic cues pooled with the evidence (daemon/model/cues.py), fitted on the held-out person
     # and kept when they beat the model alone there out of fold; one training person: on their
     # own reaches at the served speeds, cross-fitted; several people and no one held out: none
@@ -279,6 +289,37 @@ def fit_temperature(model: InverseLQRPredictor, dataset: Dataset, episodes: list
     return (tau, float(res.fun)) if with_loss else tau
 
 
+def choose_goal_spread(model: InverseLQRPredictor, dataset: Dataset, held_out: list[Episode], opts: TrainOptions,
+                       speeds, temperature: float, how: str):
+    """The served goal spread (``Evidence.goal_spread``): ``opts.goal_spread`` when given; else, with
+    a held-out person (``held_out``), the candidate of :data:`GOAL_SPREAD_CANDIDATES` of lowest
+    log loss on their reaches at ``speeds``, at the temperature fitted without it, and then the
+    temperature refitted with it (the two soften the same evidence, so the second fit keeps their
+    sum right); else :data:`DEFAULT_GOAL_SPREAD`. Returns ``(model, temperature, how, report)``."""
+    if opts.goal_spread is not None or not held_out:
+        sigma = DEFAULT_GOAL_SPREAD if opts.goal_spread is None else float(opts.goal_spread)
+        report = {"value": sigma, "how": "given" if opts.goal_spread is not None else
+                  "default (no held-out person to choose on)"}
+        return model.with_settings(evidence=replace(model.evidence, goal_spread=sigma)), temperature, how, report
+    losses = {}
+    for sigma in GOAL_SPREAD_CANDIDATES:
+        candidate = model.with_settings(evidence=replace(model.evidence, goal_spread=sigma))
+        losses[sigma] = validation_log_loss(candidate, dataset, held_out, opts.fractions, speeds)
+    sigma = min(losses, key=losses.get)
+    model = model.with_settings(evidence=replace(model.evidence, goal_spread=sigma))
+    if sigma > 0 and opts.temperature is None:
+        temperature, loss = fit_temperature(model, dataset, held_out, opts.fractions, with_loss=True, speeds=speeds)
+        if loss <= losses[sigma]:
+            model = model.with_settings(evidence=replace(model.evidence, temperature=temperature))
+            how += ", refitted with the goal spread"
+        else:  # the bounded search can miss the old optimum; never serve a worse pair
+            temperature = model.evidence.temperature
+    _log(opts.progress, "goal spread on the held-out person: " + ", ".join(
+        f"{s:g} m {v:.4f}" for s, v in losses.items()) + f"; chosen {sigma:g} m")
+    return model, temperature, how, {"value": sigma, "how": "chosen on held-out people",
+                                     "validation_log_loss": {str(s): v for s, v in losses.items()}}
+
+
 def held_out_person(episodes: list[Episode], index: int | None = None) -> tuple[list[Episode], list[Episode]]:
     """(train, valid) with one subject's episodes held out whole for validation when there are two
     or more subjects, else (episodes, []). The subject: ``index`` into the sorted subjects (modulo
@@ -398,6 +439,8 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     best = min(choice, key=lambda c: c[0]) if held_out and len(choice) > 1 else choice[0]
     _, n_scales, model, temperature, how = best
     model = model.with_settings(evidence=Evidence(temperature=temperature, tail=opts.tail))
+    model, temperature, how, training["goal_spread"] = choose_goal_spread(
+        model, dataset, valid_eps if held_out else [], opts, speeds, temperature, how)
     training["evidence_temperature"] = {"value": temperature, "how": how,
                                         "validation_subjects": sorted(new_people)}
     # no held-out person (one training subject): the training people's own reaches, as they are
@@ -453,7 +496,8 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     seconds = time.perf_counter() - t_start
     training["seconds"] = round(seconds, 2)
     _log(opts.progress, f"done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items())
-         + f"; evidence temperature {temperature:.3f} ({how}); time scales {n_scales} "
+         + f"; evidence temperature {temperature:.3f} ({how}); goal spread "
+         + f"{model.evidence.goal_spread:g} m ({training['goal_spread']['how']}); time scales {n_scales} "
          + f"({training['time_scales']['how']}); cues: {cue_report['how']}")
     return model
 
@@ -530,6 +574,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--temperature", type=float, default=None,
                      help="evidence temperature in (0, 1]; default: fitted on held-out people when the "
                      f"validation episodes are other people, else {DEFAULT_TEMPERATURE}")
+    lqr.add_argument("--goal-spread", type=float, default=None, metavar="M",
+                     help="sigma (m) of the end-point offset the evidence is marginalised over (0 = off); "
+                     f"default: chosen on held-out people among {', '.join(f'{x:g}' for x in GOAL_SPREAD_CANDIDATES)}, "
+                     f"else {DEFAULT_GOAL_SPREAD}")
     lqr.add_argument("--no-cues", action="store_true",
                      help="serve the model's evidence alone (default: pooled with kinematic cues fitted on "
                           "the held-out person when that beats the evidence alone there)")
@@ -573,7 +621,7 @@ def run(args: argparse.Namespace) -> int:
                         smoothing=Smoothing() if args.smoothing == "default" else Smoothing(filter="none"),
                         horizon_mode=args.horizon, hypotheses=args.hypotheses, prior=args.prior, floor=args.floor,
                         speed_range=args.speed_range, tail=args.tail, temperature=args.temperature,
-                        time_scales=args.time_scales, cues=not args.no_cues,
+                        time_scales=args.time_scales, goal_spread=args.goal_spread, cues=not args.no_cues,
                         progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     if not args.no_forecast_spread:

@@ -27,6 +27,24 @@ the policy's steady rate), so no hypothesis dies and the evidence keeps followin
 it stops; ``hold`` is the seed's rule: a hypothesis the reach outlasted dies, and once all have, the
 evidence is held (``exhausted``).
 
+Goal spread (``Evidence.goal_spread``, sigma in metres, 0 = off: the seed's posterior): where a
+person's hand ends is not the goal's registered position but somewhere around it, by an offset
+``d`` that is one per reach (a person's grasp point, a tracker's landmark against the object's
+centre), ``d ~ N(0, sigma^2 I)``. The evidence is marginalised over it, per hypothesis:
+
+    P(s | g, h) = int N(d; 0, sigma^2 I) P(s | g + d, h) dd
+
+Each step's log-likelihood term is quadratic in the goal (Gaurav eq. 12: the residual is
+``a - K_goal g``), so ``l_h(g) = c_h + b_h^T g - g^T A_h g`` with ``b_h = sum 2 tau K_goal^T Huu a``
+and ``A_h = sum tau K_goal^T Huu K_goal`` accumulated step by step, and the integral is closed:
+
+    log P(s | g, h) = l_h(g) + 1/2 r^T (2 A_h + I / sigma^2)^{-1} r - 1/2 log det(I + 2 sigma^2 A_h),
+    r = b_h - 2 A_h g = grad_g l_h(g)
+
+(our extension of the seed). Far from the goals it changes little (the direction of the hand
+carries the evidence); at the end of a reach a hand that stops a few centimetres off the
+registered goal is no longer evidence against it.
+
 The evidence stays in log space up to the read-out: the probabilities are one scaled exponential
 of it (nothing is exponentiated and logged back), and ``log_probabilities`` is the log posterior
 itself by log-sum-exp, finite for a goal whose probability is below the smallest double.
@@ -50,6 +68,7 @@ HORIZON_MODES = ("known", "hypotheses", "stationary")
 MAX_TIME_SCALES = 9  # time-scale hypotheses multiply the per-update work (O(S H G))
 MAX_TIME_SCALE_FACTOR = 4.0
 TAIL_RULES = ("stationary", "hold")
+MAX_GOAL_SPREAD_M = 1.0  # a goal spread beyond a metre says the goal positions mean nothing
 
 
 def log_sum_exp(a: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -76,15 +95,20 @@ class Evidence:
     temperature: float = 1.0
     tail: str = "stationary"
     cues: CueWeights | None = None  # kinematic cues pooled with the evidence (cues.py); None: none
+    goal_spread: float = 0.0  # sigma (m) of the per-reach end-point offset marginalised (module docstring)
 
     def __post_init__(self):
         if not (np.isfinite(self.temperature) and 0.0 < self.temperature <= 1.0):
             raise ValueError(f"evidence temperature must be in (0, 1], got {self.temperature!r}")
+        if not (np.isfinite(self.goal_spread) and 0.0 <= self.goal_spread <= MAX_GOAL_SPREAD_M):
+            raise ValueError(f"evidence goal_spread must be in [0, {MAX_GOAL_SPREAD_M}] m, got {self.goal_spread!r}")
         if self.tail not in TAIL_RULES:
             raise ValueError(f"evidence tail must be one of {TAIL_RULES}, got {self.tail!r}")
 
     def to_dict(self) -> dict:
         out = {"temperature": self.temperature, "tail": self.tail}
+        if self.goal_spread > 0:
+            out["goal_spread"] = self.goal_spread
         if self.cues is not None:
             out["cues"] = self.cues.to_dict()
         return out
@@ -95,7 +119,8 @@ class Evidence:
         if not d:
             return cls(temperature=1.0, tail="hold")
         cues = CueWeights.from_dict(d["cues"]) if d.get("cues") is not None else None
-        return cls(temperature=float(d.get("temperature", 1.0)), tail=str(d.get("tail", "stationary")), cues=cues)
+        return cls(temperature=float(d.get("temperature", 1.0)), tail=str(d.get("tail", "stationary")), cues=cues,
+                   goal_spread=float(d.get("goal_spread", 0.0)))
 
 
 @dataclass(frozen=True)
@@ -341,6 +366,10 @@ class GoalPosterior:
         if getattr(self, "_goals_for", None) is not self.goals:
             self._index_goals()
         self._loglik = np.zeros((len(self._lengths), G))
+        if self.evidence.goal_spread > 0:  # the goal-linear and -quadratic sums (Goal spread)
+            self._goal_lin = np.zeros((len(self._lengths), 3))
+            self._goal_quad = np.zeros((len(self._lengths), 3, 3))
+            self._spread_for = -1
         self._x_prev: np.ndarray | None = None
         self.steps = 0  # states seen
         self.exhausted = False  # the reach outlasted every horizon hypothesis (see Evidence.tail)
@@ -407,7 +436,8 @@ class GoalPosterior:
             self._stat_norm = np.array([0.5 * p.logdet_Huu for p in st])[:, None] + self._const
             HK = self._stat_Huu @ np.stack([p.K_goal for p in st])
             self._stat_HK = HK
-            self._stat_Qg = np.einsum("gi,sij,gj->sg", g, np.stack([p.K_goal.T for p in st]) @ HK, g)
+            self._stat_KHK = np.stack([p.K_goal.T for p in st]) @ HK  # (S, 3, 3)
+            self._stat_Qg = np.einsum("gi,sij,gj->sg", g, self._stat_KHK, g)
         if self.horizon.mode != "stationary":
             # the normaliser minus the goal-only term, per step, hypothesis and goal: shared by the
             # posteriors of this model and horizon over the same goal positions
@@ -470,8 +500,11 @@ class GoalPosterior:
         ``K z = K x - K_goal g``, the residual is ``a - K_goal g`` and its quadratic form splits
         into a goal-free part, one (H x 3)(3 x G) product and a per-goal-set constant."""
         tau = self.steps - 1  # index of the transition being added
+        spread = self.evidence.goal_spread > 0
         if self.horizon.mode == "stationary":
             self._loglik += self._stationary_terms(x_prev, u)  # one hypothesis per time scale
+            if spread:
+                self._add_stationary_goal_terms(x_prev, u, None)
             return
         if tau >= len(self._K_by_step):
             self.exhausted = True
@@ -479,6 +512,8 @@ class GoalPosterior:
                 # past every hypothesis' end: each goes on with its scale's horizon-free policy
                 terms = self._stationary_terms(x_prev, u)
                 self._loglik += terms if len(terms) == 1 else terms[self._scale_of]
+                if spread:
+                    self._add_stationary_goal_terms(x_prev, u, self._scale_of)
             return
         H = self._loglik.shape[0]
         a = (self._K_by_step[tau] @ x_prev).reshape(H, 3) + u  # (H, 3)
@@ -487,6 +522,38 @@ class GoalPosterior:
         aH = (a[:, None, :] @ self._Hcat_by_step[tau])[:, 0, :]
         aHa = (aH[:, :3] * a).sum(axis=1)
         self._loglik += self._base_by_step[tau] - aHa[:, None] - aH[:, 3:] @ self._goals_T
+        if spread:  # the same term's goal-linear coefficient and (tempered) quadratic form
+            self._goal_lin -= aH[:, 3:]
+            self._goal_quad += self.evidence.temperature * self._KHK_by_step[tau]
+
+    def _add_stationary_goal_terms(self, x_prev: np.ndarray, u: np.ndarray, rows: np.ndarray | None) -> None:
+        """The goal-linear coefficient ``2 tau a^T Huu K_goal`` and quadratic ``tau K_goal^T Huu
+        K_goal`` of the DARE policy's term (``_stationary_terms``), per scale, onto the hypotheses'
+        sums (``rows``: the scale of each hypothesis; None: one hypothesis per scale)."""
+        a = u + self._stat_K @ x_prev  # (S, 3)
+        lin = 2.0 * self.evidence.temperature * (a[:, None, :] @ self._stat_HK)[:, 0, :]
+        quad = self.evidence.temperature * self._stat_KHK
+        self._goal_lin += lin if rows is None else lin[rows]
+        self._goal_quad += quad if rows is None else quad[rows]
+
+    def _goal_spread_terms(self) -> np.ndarray:
+        """``1/2 r^T (2 A + I / sigma^2)^{-1} r - 1/2 log det(I + 2 sigma^2 A)`` per hypothesis and
+        goal (H, G), ``r = b - 2 A g`` (module docstring, Goal spread): what marginalising the
+        end-point offset adds to each hypothesis' log evidence. Cached per step."""
+        if self._spread_for == self.steps:
+            return self._spread_terms
+        s2 = self.evidence.goal_spread ** 2
+        A = self._goal_quad
+        eye = np.eye(3)
+        r = self._goal_lin[:, None, :] - 2.0 * (self.goals @ A)  # (H, G, 3); A is symmetric
+        # (2 A + I / sigma^2)^-1 = sigma^2 (I + 2 sigma^2 A)^-1: one 3 x 3 inverse per hypothesis
+        # (positive definite, A being PSD), shared by every goal
+        C = eye + 2.0 * s2 * A
+        Pinv = s2 * np.linalg.inv(C)
+        _, logdet = np.linalg.slogdet(C)
+        self._spread_terms = 0.5 * np.einsum("hgi,hij,hgj->hg", r, Pinv, r) - 0.5 * logdet[:, None]
+        self._spread_for = self.steps
+        return self._spread_terms
 
     # -- reading --------------------------------------------------------------------------------
     def _model_log_prior(self) -> np.ndarray | float:
@@ -507,6 +574,8 @@ class GoalPosterior:
     def _tempered(self) -> np.ndarray:
         """``tau log P(s | g, h) + log P(h | g)`` per hypothesis and goal (H, G): the accumulated
         terms carry the temperature already (it scales the per-step matrices)."""
+        if self.evidence.goal_spread > 0:
+            return self._loglik + self._log_h + self._goal_spread_terms()
         return self._loglik + self._log_h
 
     @property
@@ -601,10 +670,24 @@ class GoalPosterior:
             return np.zeros(len(self.goals), dtype=int)
         return self._scale_of[np.argmax(self._tempered(), axis=0)]
 
+    def goal_targets(self) -> np.ndarray:
+        """Where the hand is expected to end for each goal (G, 3): the goal's position, and with a
+        goal spread its posterior mean under the goal's most probable hypothesis,
+        ``g + (2 A_h + I / sigma^2)^{-1} r_h(g)`` (the end-point offset's Gaussian posterior given
+        the reach so far: module docstring, Goal spread)."""
+        if self.evidence.goal_spread <= 0 or self._x_prev is None:
+            return self.goals
+        best = np.argmax(self._tempered(), axis=0)  # (G,)
+        A = self._goal_quad[best]  # (G, 3, 3)
+        r = self._goal_lin[best] - 2.0 * np.einsum("gij,gj->gi", A, self.goals)
+        P = 2.0 * A + np.eye(3) / self.evidence.goal_spread ** 2
+        return self.goals + np.linalg.solve(P, r[..., None])[..., 0]
+
     def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
         """Mean future path per goal from the current state, ``z <- (A - B K_k) z`` down the
         remaining time-to-go (stationary: the DARE gain), back in world coordinates by adding
-        ``x_g``; covariance ``S <- Acl S Acl^T + B Su B^T``. Paths hold still once time-to-go is 0.
+        ``x_g`` (the goal's expected end point, ``goal_targets``); covariance
+        ``S <- Acl S Acl^T + B Su B^T``. Paths hold still once time-to-go is 0.
 
         Both are linear in the current state, so they come from per-model tables of the
         closed-loop transitions (``ForecastTables``): one gather and one product per call.
@@ -615,8 +698,9 @@ class GoalPosterior:
         stationary = self.horizon.mode == "stationary"
         G = len(self.goals)
         k = np.zeros(G, dtype=int) if stationary else togo
+        targets = self.goal_targets()
         z = np.repeat(self._x_prev[None, :], G, axis=0)
-        z[:, 0:3] -= self.goals
+        z[:, 0:3] -= targets
         scale = self._best_scale()
         means = np.empty((G, steps + 1, 3))
         cov = np.empty((G, steps + 1, 3, 3)) if with_cov else None
@@ -635,7 +719,7 @@ class GoalPosterior:
                 means[gi] = np.einsum("gsij,gj->gsi", tables.position[kj], z[gi])
             if with_cov:
                 cov[gi] = tables.covariance[kj]
-        means += self.goals[:, None, :]
+        means += targets[:, None, :]
         weights = self.probabilities if weights is None else weights
         mixture = (weights @ means.reshape(G, -1)).reshape(means.shape[1], 3)
         return Forecast(means=means, mixture=mixture, cov=cov, steps_to_go=togo)
