@@ -157,3 +157,13 @@ def test_training_chooses_the_spread_on_the_held_out_person():
     single = train_inverse_lqr(data, alone, alone, opts)
     assert single.evidence.goal_spread == DEFAULT_GOAL_SPREAD
     assert single.training["goal_spread"]["how"].startswith("default")
+
+
+def test_inverse_3x3_is_the_inverse(rng):
+    from intentd.daemon.model.posterior import inverse_3x3
+
+    A = rng.normal(size=(7, 3, 3))
+    C = np.eye(3) + A @ A.transpose(0, 2, 1)
+    inv, det = inverse_3x3(C)
+    np.testing.assert_allclose(inv, np.linalg.inv(C), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(det, np.linalg.det(C), rtol=1e-12)

@@ -83,6 +83,21 @@ def log_sum_exp(a: np.ndarray, axis: int = 0) -> np.ndarray:
         return m_safe + np.log(np.sum(np.exp(a - np.expand_dims(m_safe, axis)), axis=axis))
 
 
+def inverse_3x3(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses and determinants of a stack of 3 x 3 matrices (..., 3, 3), by the adjugate: at a
+    few dozen matrices several times faster than the batched LAPACK call. For well-conditioned
+    matrices only (the goal spread's ``I + 2 sigma^2 A``, eigenvalues >= 1)."""
+    a, b, c = C[..., 0, 0], C[..., 0, 1], C[..., 0, 2]
+    d, e, f = C[..., 1, 0], C[..., 1, 1], C[..., 1, 2]
+    g, h, i = C[..., 2, 0], C[..., 2, 1], C[..., 2, 2]
+    co = np.empty_like(C)  # the adjugate (transposed cofactors)
+    co[..., 0, 0], co[..., 0, 1], co[..., 0, 2] = e * i - f * h, c * h - b * i, b * f - c * e
+    co[..., 1, 0], co[..., 1, 1], co[..., 1, 2] = f * g - d * i, a * i - c * g, c * d - a * f
+    co[..., 2, 0], co[..., 2, 1], co[..., 2, 2] = d * h - e * g, b * g - a * h, a * e - b * d
+    det = a * co[..., 0, 0] + b * co[..., 1, 0] + c * co[..., 2, 0]
+    return co / det[..., None, None], det
+
+
 @dataclass(frozen=True)
 class Evidence:
     """How the hand's evidence enters the posterior (module docstring).
@@ -544,14 +559,12 @@ class GoalPosterior:
             return self._spread_terms
         s2 = self.evidence.goal_spread ** 2
         A = self._goal_quad
-        eye = np.eye(3)
         r = self._goal_lin[:, None, :] - 2.0 * (self.goals @ A)  # (H, G, 3); A is symmetric
         # (2 A + I / sigma^2)^-1 = sigma^2 (I + 2 sigma^2 A)^-1: one 3 x 3 inverse per hypothesis
         # (positive definite, A being PSD), shared by every goal
-        C = eye + 2.0 * s2 * A
-        Pinv = s2 * np.linalg.inv(C)
-        _, logdet = np.linalg.slogdet(C)
-        self._spread_terms = 0.5 * np.einsum("hgi,hij,hgj->hg", r, Pinv, r) - 0.5 * logdet[:, None]
+        C = np.eye(3) + 2.0 * s2 * A
+        C_inv, det = inverse_3x3(C)
+        self._spread_terms = 0.5 * s2 * np.sum((r @ C_inv) * r, axis=2) - 0.5 * np.log(det)[:, None]
         self._spread_for = self.steps
         return self._spread_terms
 
