@@ -385,6 +385,8 @@ class GoalPosterior:
             self._goal_lin = np.zeros((len(self._lengths), 3))
             self._goal_quad = np.zeros((len(self._lengths), 3, 3))
             self._spread_for = -1
+            self._goals_T3 = np.ascontiguousarray(self.goals.T)
+            self._goal_pairs_for = None
         self._x_prev: np.ndarray | None = None
         self.steps = 0  # states seen
         self.exhausted = False  # the reach outlasted every horizon hypothesis (see Evidence.tail)
@@ -558,13 +560,22 @@ class GoalPosterior:
         if self._spread_for == self.steps:
             return self._spread_terms
         s2 = self.evidence.goal_spread ** 2
-        A = self._goal_quad
-        r = self._goal_lin[:, None, :] - 2.0 * (self.goals @ A)  # (H, G, 3); A is symmetric
+        A, b = self._goal_quad, self._goal_lin
         # (2 A + I / sigma^2)^-1 = sigma^2 (I + 2 sigma^2 A)^-1: one 3 x 3 inverse per hypothesis
         # (positive definite, A being PSD), shared by every goal
-        C = np.eye(3) + 2.0 * s2 * A
-        C_inv, det = inverse_3x3(C)
-        self._spread_terms = 0.5 * s2 * np.sum((r @ C_inv) * r, axis=2) - 0.5 * np.log(det)[:, None]
+        C_inv, det = inverse_3x3(np.eye(3) + 2.0 * s2 * A)
+        # r^T C^-1 r with r = b - 2 A g, expanded so that the goals enter through two products
+        # (H x 3)(3 x G) and (H x 9)(9 x G) instead of H x G small ones:
+        # b^T C^-1 b - 4 (b^T C^-1 A) g + 4 g^T (A C^-1 A) g
+        CA = C_inv @ A
+        bCb = np.einsum("hi,hij,hj->h", b, C_inv, b)
+        bCA = np.einsum("hi,hij->hj", b, CA)
+        ACA = (A @ CA).reshape(len(A), 9)
+        if self._goal_pairs_for is not self.goals:
+            self._goal_pairs = np.ascontiguousarray((self.goals[:, :, None] * self.goals[:, None, :]).reshape(-1, 9).T)
+            self._goal_pairs_for = self.goals
+        quad = bCb[:, None] - 4.0 * (bCA @ self._goals_T3) + 4.0 * (ACA @ self._goal_pairs)
+        self._spread_terms = 0.5 * s2 * quad - 0.5 * np.log(det)[:, None]
         self._spread_for = self.steps
         return self._spread_terms
 
