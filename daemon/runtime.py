@@ -287,6 +287,11 @@ class Runtime:
             subject.rest.append((msg.t, point, msg.seq))
 
     def _start_reach(self, subject: Subject, t0: float = -math.inf) -> None:
+        reference = self.model.end_offset_reference
+        scale = subject.time_scale
+        if reference is not None and scale is not None and subject.posterior is not None:
+            # the person's end-point offset learnt so far widens the goal spread for this reach
+            subject.posterior.set_goal_spread(scale.goal_spread(*reference))
         subject.start_reach(t0)
         self._active[subject.name] = subject
         self.counters.extra["reaches"] += 1
@@ -304,6 +309,9 @@ class Runtime:
                                             goal=subject.pending_label)
                 if reach.lesson is not None:
                     scale.add(reach.lesson)
+                    reach.offset_lesson = scale.offset_lesson(subject.goal_set.positions, p1, goal=subject.pending_label)
+                    if reach.offset_lesson is not None:
+                        scale.add_offset(reach.offset_lesson)
                     self.adaptation.taught(subject.name, scale)
                     if subject.pending_label is not None:
                         self.adaptation.counts["labels_applied"] += 1
@@ -351,6 +359,10 @@ class Runtime:
             self.reporter.refuse("label-unused", key, "t", "the labelled reach has no duration to learn from")
             return
         scale.revise(reach.lesson, lesson)
+        offset = scale.offset_lesson(goal_set.positions, reach.p1, goal=k)
+        if offset is not None:
+            scale.revise_offset(reach.offset_lesson, offset)
+            reach.offset_lesson = offset
         if reach.lesson is None:
             self.adaptation.counts["reaches_taught"] += 1
         reach.lesson = lesson

@@ -41,7 +41,7 @@ class GoalSetState:
 class CompletedReach:
     """The subject's last completed reach, kept so that a label arriving after its end can correct
     what it taught: sender times and points of its first and last samples, the goal set it ran
-    over and the lesson it taught (``TimeScale.lesson``; None: nothing)."""
+    over and the lessons it taught (``TimeScale.lesson`` and ``offset_lesson``; None: nothing)."""
 
     t0: float
     t1: float
@@ -49,6 +49,7 @@ class CompletedReach:
     p1: tuple
     goal_set: GoalSetState
     lesson: float | None = None
+    offset_lesson: float | None = None  # its squared end-point offset (``TimeScale.offset_lesson``)
 
 
 @dataclass

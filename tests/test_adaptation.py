@@ -84,3 +84,43 @@ def test_prequential_predicts_each_reach_before_it_teaches(tmp_path):
     rows = prequential.summary(records, [0.4, 1.0])
     assert [r["reaches"] for r in rows] == [2, 2, 2] and rows[0]["accuracy"] == rows[0]["accuracy_static"]
     assert "| Reaches seen |" in prequential.markdown("m", rows, [0.4, 1.0])[0]
+
+
+def test_the_end_point_offset_widens_the_spread_only_beyond_the_training_people_s():
+    settings = AdaptationSettings(prior_reaches=1.0, stop_radius_m=0.15)
+    scale = TimeScale(settings)
+    goals = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]])
+    assert scale.goal_spread(0.01, 1e-4) == 0.01  # nothing taught: the model's spread, exactly
+    q = scale.offset_lesson(goals, [0.5, 0.03, 0.04])  # 5 cm beside goal 0
+    assert q == pytest.approx(0.0025)
+    assert scale.offset_lesson(goals, [0.3, 0.3, 0.0]) is None  # stopped near no goal
+    assert scale.offset_lesson(goals, [0.05, 0.45, 0.0], goal=1) == pytest.approx(0.005)  # labelled
+    assert scale.offset_lesson(goals, [0.5, 0.5, 0.5], goal=0) == pytest.approx(0.15 ** 2)  # clipped: bounded
+    scale.add_offset(q)
+    # m = (n0 m_train + q / 3) / (n0 + 1); sigma^2 = sigma_model^2 + max(0, m - m_train)
+    m = (1e-4 + 0.0025 / 3) / 2
+    assert scale.goal_spread(0.01, 1e-4) == pytest.approx(np.sqrt(0.01 ** 2 + m - 1e-4))
+    # a person who ends where the training people did keeps the model's spread
+    same = TimeScale(settings)
+    for _ in range(5):
+        same.add_offset(3e-4)
+    assert same.goal_spread(0.01, 1e-4) == 0.01
+    # a label replaces a reach's offset lesson; a reset forgets it
+    scale.revise_offset(q, 0.0)
+    assert scale.goal_spread(0.0, 1e-4) == 0.0
+    scale.reset()
+    assert (scale.offset_sq_sum, scale.offset_reaches) == (0.0, 0)
+
+
+def test_offset_state_round_trip_old_states_and_corrupt_offsets():
+    settings = AdaptationSettings()
+    scale = TimeScale(settings, log_ratio_sum=0.3, reaches=2, offset_sq_sum=0.002, offset_reaches=2)
+    again = TimeScale.from_dict(scale.to_dict(), settings)
+    assert (again.offset_sq_sum, again.offset_reaches) == (0.002, 2)
+    old = TimeScale.from_dict({"log_ratio_sum": 0.3, "reaches": 2}, settings)  # written before the offsets
+    assert (old.offset_sq_sum, old.offset_reaches) == (0.0, 0)
+    for bad in ({"offset_sq_sum": -1.0, "offset_reaches": 1}, {"offset_sq_sum": float("nan"), "offset_reaches": 1},
+                {"offset_sq_sum": 0.0, "offset_reaches": -1}, {"offset_sq_sum": 0.0, "offset_reaches": True},
+                {"offset_sq_sum": 1.0, "offset_reaches": 1}):  # more than one bounded reach can add
+        with pytest.raises(ValueError):
+            TimeScale.from_dict({"log_ratio_sum": 0.0, "reaches": 1, **bad}, settings)

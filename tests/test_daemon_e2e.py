@@ -596,3 +596,42 @@ def test_a_grid_model_with_gaze_over_zenoh_equals_predict_proba_with_the_gaze_pr
     finally:
         client.close()
         assert daemon.stop() == 0
+
+
+def test_a_person_s_end_point_offset_widens_the_spread_live_as_offline(workdir, model_file, offline):
+    """A person whose hand stops 3 cm beside the goals, against training people who stopped on
+    them: after each reach the subject is served with the spread its offsets taught, over Zenoh
+    exactly as the offline prequential path serves it."""
+    import json
+    from dataclasses import replace
+
+    from intentd.daemon.model.adaptation import TimeScale, teach_reach
+    from intentd.daemon.model.served import served_model
+
+    d = json.loads(Path(model_file).read_text())
+    d.setdefault("training", {})["end_offset"] = {"mean_square_per_axis_m2": 1e-6}
+    path = workdir / "offset-model.json"
+    path.write_text(json.dumps(d))
+    model = load_model(path)
+    reference = served_model(model).end_offset_reference
+    assert reference == (model.evidence.goal_spread, 1e-6)
+    offset = np.array([0.0, 0.03, 0.0])
+    episodes = [reach(GOALS[g] + offset, t0=2000.0 + 10 * k, duration=1.1, seed=60 + k) for k, g in enumerate([1, 0, 2])]
+    daemon, endpoint, _ = start_daemon(workdir, path, "offset")
+    client = Client(endpoint)
+    try:
+        send_reaches(client, "olga", episodes)
+        total = sum(len(t) - 1 for t, _ in episodes)
+        assert client.wait(lambda: len(client.of("olga")) >= total and all_answered(client, "olga", episodes)), daemon.log()
+        scale, spreads = TimeScale(), []
+        for k, (t, p) in enumerate(episodes):
+            sigma = scale.goal_spread(*reference)
+            spreads.append(sigma)
+            served = model.with_settings(evidence=replace(model.evidence, goal_spread=sigma))
+            want = offline(served, scale.warp(t, t[0]), p, GOALS)
+            np.testing.assert_allclose(rows_of(client, "olga", t, 1000 * k), want[:-1], rtol=0, atol=1e-9)
+            assert teach_reach(scale, model, t[0], t[-1], p[0], p[-1], GOALS)
+        assert spreads[0] == reference[0] and spreads[2] > spreads[1] > 0.005  # the offsets widened it
+    finally:
+        client.close()
+        assert daemon.stop() == 0

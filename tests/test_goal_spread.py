@@ -148,6 +148,9 @@ def test_training_chooses_the_spread_on_the_held_out_person():
     assert set(losses) == set(GOAL_SPREAD_CANDIDATES)
     chosen = min(losses, key=losses.get)
     assert record["value"] == chosen == model.evidence.goal_spread
+    # the training people's end-point offsets, the reference a served person's are learnt against
+    end = model.training["end_offset"]
+    assert end["reaches"] == len(train) and model.training_end_offset_ms == end["mean_square_per_axis_m2"] > 0
     # served as chosen; a refitted temperature may only lower the held-out person's loss
     assert validation_log_loss(model, data, valid) <= losses[chosen] + 1e-9
     # given: served as given; one training person: the default

@@ -2,18 +2,19 @@
 predicted before the model adapts on it (Dawid 1984's prequential principle: every prediction is
 out of sample), with the daemon's own adaptation code (``daemon.model.adaptation``).
 
-A reach teaches what the daemon would learn live: its duration and the goal the hand stopped at
-(nearest within the settings' radius; no goal in reach, no lesson). The true labels are used only
+A reach teaches what the daemon would learn live: its duration and its end-point offset from the
+goal the hand stopped at (nearest within the settings' radius; no goal in reach, no lesson). The true labels are used only
 to score. The same reaches are also scored without adaptation, so the table shows what adapting
 bought on exactly those reaches.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from intentd.daemon.model.adaptation import AdaptationSettings, TimeScale, teach_reach
+from intentd.daemon.model.served import served_model
 from intentd.protocol.dataset import Dataset, Episode
 from intentd.tools import metrics
 
@@ -51,14 +52,19 @@ def prequential(model, dataset: Dataset, episodes: list[Episode], fractions,
     for e in episodes:
         by_subject.setdefault(e.subject, []).append(e)
     records = []
+    reference = served_model(model).end_offset_reference  # None: the offset is not learnt
     for subject, own in by_subject.items():
         scale = TimeScale(settings)
         for e in sorted(own, key=lambda e: float(e.t[0])):
             goals = dataset.goals_of(e)
             true = goals.index(e.goal)
             rows = metrics.fraction_rows(e.t, fractions)
-            adapted = model.predict_proba(warped(e, scale), goals)[rows]
-            static = model.predict_proba(e, goals)[rows] if scale.factor != 1.0 else adapted
+            served = model
+            if reference is not None and scale.goal_spread(*reference) != reference[0]:
+                # the person's end-point offset widens the spread (the runtime's set_goal_spread)
+                served = model.with_settings(evidence=replace(model.evidence, goal_spread=scale.goal_spread(*reference)))
+            adapted = served.predict_proba(warped(e, scale), goals)[rows]
+            static = model.predict_proba(e, goals)[rows] if scale.factor != 1.0 or served is not model else adapted
             y = np.full(len(rows), true)
             records.append(PrequentialRecord(
                 subject, e.episode, scale.reaches, scale.factor,

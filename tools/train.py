@@ -320,6 +320,21 @@ def choose_goal_spread(model: InverseLQRPredictor, dataset: Dataset, held_out: l
                                      "validation_log_loss": {str(s): v for s, v in losses.items()}}
 
 
+def end_offset_statistic(dataset: Dataset, episodes: list[Episode]) -> dict:
+    """The training people's mean squared end-point offset per axis: ``||p_end - g||^2 / 3`` over
+    the reaches whose last sample stopped within the adaptation's default radius of a goal, that
+    goal being the one it stopped at (the rule a served person's reaches are read by:
+    ``TimeScale.offset_lesson``), so the two are comparable."""
+    from intentd.daemon.model.adaptation import AdaptationSettings, TimeScale
+
+    reader = TimeScale(AdaptationSettings())
+    lessons = [reader.offset_lesson(dataset.goals_of(e).positions, e.hand[-1]) for e in episodes]
+    lessons = [q for q in lessons if q is not None]
+    ms = float(np.mean(lessons) / 3.0) if lessons else 0.0
+    return {"mean_square_per_axis_m2": ms, "reaches": len(lessons),
+            "rule": "the last sample against the goal it stopped at (within the adaptation's default stop radius)"}
+
+
 def held_out_person(episodes: list[Episode], index: int | None = None) -> tuple[list[Episode], list[Episode]]:
     """(train, valid) with one subject's episodes held out whole for validation when there are two
     or more subjects, else (episodes, []). The subject: ``index`` into the sorted subjects (modulo
@@ -443,6 +458,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         model, dataset, valid_eps if held_out else [], opts, speeds, temperature, how)
     training["evidence_temperature"] = {"value": temperature, "how": how,
                                         "validation_subjects": sorted(new_people)}
+    training["end_offset"] = end_offset_statistic(dataset, train_eps)
     # no held-out person (one training subject): the training people's own reaches, as they are
     # and played speed_range times faster and slower, stand in for a new person (a new tempo is
     # the difference the served model must take), cross-fitted so that the evidence the pool

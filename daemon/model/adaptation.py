@@ -16,6 +16,14 @@ replaying their reaches on a clock slowed by their true factor restores end-of-r
   ``t' = t_0 + (t - t_0) / s`` from the reach's first sample ``t_0``, before resampling onto the
   model grid, so their reach looks like a training person's to every later step.
 
+The same reaches teach the person's **end-point offset** (``Evidence.goal_spread``: where their
+hand stops beside a goal's registered position). Each completed reach's squared offset from the goal
+it stopped at, ``q_i = ||p_end - g||^2`` (below ``stop_radius_m^2`` by construction), joins a shrunk
+mean per axis, ``m = (n_0 m_train + sum_i q_i / 3) / (n_0 + n)``, with ``m_train`` the training
+people's own (the model's ``training.end_offset``); the person's offset beyond theirs widens the
+served spread, ``sigma^2 = sigma_model^2 + max(0, m - m_train)``. A person who ends where the
+training people did keeps the model's spread exactly.
+
 ``s = 1`` (no reach yet, or after ``reset``) is the model as trained, exactly. Pure computation:
 the daemon keeps one ``TimeScale`` per subject and the offline prequential evaluation runs the
 same code.
@@ -52,6 +60,8 @@ class TimeScale:
     settings: AdaptationSettings = AdaptationSettings()
     log_ratio_sum: float = 0.0
     reaches: int = 0
+    offset_sq_sum: float = 0.0  # sum of the reaches' squared end-point offsets (m^2)
+    offset_reaches: int = 0
 
     @property
     def factor(self) -> float:
@@ -89,10 +99,40 @@ class TimeScale:
         else:
             self.log_ratio_sum += new - old
 
+    def offset_lesson(self, goal_positions, end, goal: int | None = None) -> float | None:
+        """What one completed reach teaches of the end-point offset: ``||end - g||^2`` for ``goal``
+        (a label), else for the goal the hand stopped at; None when it stopped near no goal. A
+        labelled goal farther than ``stop_radius_m`` is clipped there (one reach, bounded)."""
+        k = stopped_at(goal_positions, end, self.settings.stop_radius_m) if goal is None else int(goal)
+        if k is None:
+            return None
+        q = float(np.sum((np.asarray(end, dtype=float) - np.asarray(goal_positions, dtype=float)[k]) ** 2))
+        return min(q, self.settings.stop_radius_m ** 2) if math.isfinite(q) else None
+
+    def add_offset(self, q: float) -> None:
+        self.offset_sq_sum += q
+        self.offset_reaches += 1
+
+    def revise_offset(self, old: float | None, new: float) -> None:
+        """A reach's offset lesson corrected by a label (``old`` None: it had taught none)."""
+        if old is None:
+            self.add_offset(new)
+        else:
+            self.offset_sq_sum += new - old
+
+    def goal_spread(self, model_spread: float, training_ms: float) -> float:
+        """The person's served goal spread (m): ``sqrt(sigma_model^2 + max(0, m - m_train))`` with
+        ``m = (n_0 m_train + sum q / 3) / (n_0 + n)`` (module docstring)."""
+        n0 = self.settings.prior_reaches
+        m = (n0 * training_ms + self.offset_sq_sum / 3.0) / (n0 + self.offset_reaches)
+        return math.sqrt(model_spread ** 2 + max(0.0, m - training_ms))
+
     def reset(self) -> None:
         """Back to the model as trained (a new person, or an operator's reset)."""
         self.log_ratio_sum = 0.0
         self.reaches = 0
+        self.offset_sq_sum = 0.0
+        self.offset_reaches = 0
 
     def warp(self, t: np.ndarray | float, t0: float) -> np.ndarray | float:
         """Times on the person's own clock: ``t0 + (t - t0) / s``."""
@@ -100,7 +140,8 @@ class TimeScale:
         return t if s == 1.0 else t0 + (t - t0) / s
 
     def to_dict(self) -> dict:
-        return {"log_ratio_sum": self.log_ratio_sum, "reaches": self.reaches}
+        return {"log_ratio_sum": self.log_ratio_sum, "reaches": self.reaches,
+                "offset_sq_sum": self.offset_sq_sum, "offset_reaches": self.offset_reaches}
 
     @classmethod
     def from_dict(cls, d: dict, settings: AdaptationSettings = AdaptationSettings()) -> "TimeScale":
@@ -114,17 +155,29 @@ class TimeScale:
             raise ValueError(f"reaches must be a non-negative integer, got {reaches!r}")
         if abs(total) > reaches * math.log(settings.max_factor) + 1e-9:
             raise ValueError("log_ratio_sum exceeds what that many bounded reaches can add")
-        return cls(settings, float(total), reaches)
+        # a state written before the end-point offset was learnt has none
+        sq, n_sq = d.get("offset_sq_sum", 0.0), d.get("offset_reaches", 0)
+        if isinstance(sq, bool) or not isinstance(sq, (int, float)) or not math.isfinite(sq) or sq < 0:
+            raise ValueError(f"offset_sq_sum must be a finite number >= 0, got {sq!r}")
+        if isinstance(n_sq, bool) or not isinstance(n_sq, int) or n_sq < 0:
+            raise ValueError(f"offset_reaches must be a non-negative integer, got {n_sq!r}")
+        if sq > n_sq * settings.stop_radius_m ** 2 + 1e-12:
+            raise ValueError("offset_sq_sum exceeds what that many bounded reaches can add")
+        return cls(settings, float(total), reaches, float(sq), n_sq)
 
 
 def teach_reach(scale: TimeScale, model, t0: float, t1: float, start, end, goal_positions) -> bool:
     """What one completed reach teaches, live (the daemon at reach end) and offline (the prequential
     replay) alike: its duration ``t1 - t0`` against ``model.expected_duration(start, goal)`` for the
-    goal the hand stopped at (``stopped_at``); nothing when it stopped near no goal."""
+    goal the hand stopped at (``stopped_at``), and its end-point offset from that goal; nothing
+    when it stopped near no goal."""
     r = reach_lesson(scale, model, t0, t1, start, end, goal_positions)
     if r is None:
         return False
     scale.add(r)
+    q = scale.offset_lesson(goal_positions, end)  # the runtime's order: the time, then the offset
+    if q is not None:
+        scale.add_offset(q)
     return True
 
 

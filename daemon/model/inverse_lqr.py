@@ -72,6 +72,16 @@ class InverseLQRPredictor:
             out[i] = post.probabilities
         return out
 
+    @property
+    def training_end_offset_ms(self) -> float | None:
+        """The training people's mean squared end-point offset per axis (m^2; the model file's
+        ``training.end_offset``): the reference a person's own offset is learnt against
+        (``daemon.model.adaptation``); None for a file written before it was recorded."""
+        value = self.training.get("end_offset", {}).get("mean_square_per_axis_m2")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+            return None
+        return float(value)
+
     def expected_duration(self, start: np.ndarray, goal: np.ndarray) -> float:
         """Seconds the training people typically take from ``start`` to ``goal`` (the horizon's
         expected length, ``(T - 1) dt``): the reference of a person's time scale (adaptation)."""

@@ -344,6 +344,7 @@ class GoalPosterior:
         self._caches = [m.cache(k_max) for m in self._lqrs]
         self._external_log_prior: np.ndarray | None = None
         self._cue_track = CueTrack() if evidence.cues is not None else None
+        self._spread_next: float | None = None  # a subject's own goal spread (set_goal_spread)
         self.reset(goal_positions, length=length)
 
     # -- life cycle -------------------------------------------------------------------------
@@ -381,7 +382,8 @@ class GoalPosterior:
         if getattr(self, "_goals_for", None) is not self.goals:
             self._index_goals()
         self._loglik = np.zeros((len(self._lengths), G))
-        if self.evidence.goal_spread > 0:  # the goal-linear and -quadratic sums (Goal spread)
+        self._spread = self.evidence.goal_spread if self._spread_next is None else self._spread_next
+        if self._spread > 0:  # the goal-linear and -quadratic sums (Goal spread)
             self._goal_lin = np.zeros((len(self._lengths), 3))
             self._goal_quad = np.zeros((len(self._lengths), 3, 3))
             self._spread_for = -1
@@ -394,6 +396,15 @@ class GoalPosterior:
         if self._cue_track is not None:
             self._cue_track.reset()
         self._dirty = True
+
+    def set_goal_spread(self, sigma: float | None) -> None:
+        """Serve this posterior with its own goal spread (m; a person's learnt end-point offset,
+        ``daemon.model.adaptation``) from the next :meth:`reset` on, the sums it needs being
+        accumulated from a reach's first state; None returns to the model's
+        (``Evidence.goal_spread``). The same posterior as a model whose evidence has that spread."""
+        if sigma is not None and not (np.isfinite(sigma) and 0.0 <= sigma <= MAX_GOAL_SPREAD_M):
+            raise ValueError(f"goal spread must be in [0, {MAX_GOAL_SPREAD_M}] m, got {sigma!r}")
+        self._spread_next = None if sigma is None else float(sigma)
 
     def _index_by_step(self) -> None:
         """Policy matrices of every hypothesis stacked by step ``tau`` (time-to-go
@@ -517,7 +528,7 @@ class GoalPosterior:
         ``K z = K x - K_goal g``, the residual is ``a - K_goal g`` and its quadratic form splits
         into a goal-free part, one (H x 3)(3 x G) product and a per-goal-set constant."""
         tau = self.steps - 1  # index of the transition being added
-        spread = self.evidence.goal_spread > 0
+        spread = self._spread > 0
         if self.horizon.mode == "stationary":
             self._loglik += self._stationary_terms(x_prev, u)  # one hypothesis per time scale
             if spread:
@@ -559,7 +570,7 @@ class GoalPosterior:
         end-point offset adds to each hypothesis' log evidence. Cached per step."""
         if self._spread_for == self.steps:
             return self._spread_terms
-        s2 = self.evidence.goal_spread ** 2
+        s2 = self._spread ** 2
         A, b = self._goal_quad, self._goal_lin
         # (2 A + I / sigma^2)^-1 = sigma^2 (I + 2 sigma^2 A)^-1: one 3 x 3 inverse per hypothesis
         # (positive definite, A being PSD), shared by every goal
@@ -598,7 +609,7 @@ class GoalPosterior:
     def _tempered(self) -> np.ndarray:
         """``tau log P(s | g, h) + log P(h | g)`` per hypothesis and goal (H, G): the accumulated
         terms carry the temperature already (it scales the per-step matrices)."""
-        if self.evidence.goal_spread > 0:
+        if self._spread > 0:
             return self._loglik + self._log_h + self._goal_spread_terms()
         return self._loglik + self._log_h
 
@@ -699,12 +710,12 @@ class GoalPosterior:
         goal spread its posterior mean under the goal's most probable hypothesis,
         ``g + (2 A_h + I / sigma^2)^{-1} r_h(g)`` (the end-point offset's Gaussian posterior given
         the reach so far: module docstring, Goal spread)."""
-        if self.evidence.goal_spread <= 0 or self._x_prev is None:
+        if self._spread <= 0 or self._x_prev is None:
             return self.goals
         best = np.argmax(self._tempered(), axis=0)  # (G,)
         A = self._goal_quad[best]  # (G, 3, 3)
         r = self._goal_lin[best] - 2.0 * np.einsum("gij,gj->gi", A, self.goals)
-        P = 2.0 * A + np.eye(3) / self.evidence.goal_spread ** 2
+        P = 2.0 * A + np.eye(3) / self._spread ** 2
         return self.goals + np.linalg.solve(P, r[..., None])[..., 0]
 
     def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:

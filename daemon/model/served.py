@@ -135,6 +135,13 @@ class ServedModel(ABC):
         model's own unless it carries a calibration; None when the forecast has none."""
         return forecast.cov
 
+    @property
+    def end_offset_reference(self) -> tuple[float, float] | None:
+        """``(model goal spread (m), training people's mean squared end-point offset per axis
+        (m^2))`` when a person's own offset can widen the spread (adaptation: the posterior's
+        ``set_goal_spread``); None when it cannot."""
+        return None
+
     def warm_up(self, forecast_steps: int) -> None:
         """Build what every subject shares (tables, caches) before serving, so that the first
         subject's first reach costs what later ones do; by default nothing to build."""
@@ -195,6 +202,11 @@ class ServedInverseLQR(ServedModel):
             if horizon.mode == "hypotheses":
                 for k in sorted(set(horizon.lengths)):
                     lqr.forecast_tables(forecast_steps, k_max=int(k))
+
+    @property
+    def end_offset_reference(self) -> tuple[float, float] | None:
+        ms = self.predictor.training_end_offset_ms
+        return None if ms is None else (float(self.predictor.evidence.goal_spread), ms)
 
     def forecast_spread(self, posterior, forecast: Forecast) -> np.ndarray | None:
         """Calibrated by the model's ``forecast_spread`` when it has one (``daemon.model.spread``),
