@@ -315,6 +315,8 @@ class Evaluation:
             from intentd.tools import prequential
 
             doc["prequential"] = {n: prequential.summary(r, self.fractions) for n, r in adapted.items()}
+            doc["prequential_by_subject"] = {n: prequential.summary_by_subject(r, self.fractions)
+                                             for n, r in adapted.items()}
         if self.forecast is not None:
             doc["forecast"] = self.forecast
         return _json_safe(doc)
@@ -829,11 +831,15 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
 
         lines += ["", "## Online adaptation (prequential)", "",
                   "Each test person's reaches in time order, each predicted before the model adapts on it "
-                  "(the person's time scale, learnt from the durations of the reaches they completed and the "
-                  "goals their hand stopped at; no true label is used to adapt). 'Without adaptation' scores "
-                  "the same reaches with the model as trained.", ""]
+                  "(the person's time scale and end-point offset, learnt from the durations of the reaches they "
+                  "completed and where their hand stopped beside the goals; no true label is used to adapt). "
+                  "'Without adaptation' scores the same reaches with the model as trained.", ""]
         for name, records in adapted.items():
             lines += prequential.markdown(name, prequential.summary(records, result.fractions), result.fractions) + [""]
+            by_subject = prequential.summary_by_subject(records, result.fractions)
+            if len(by_subject) > 1:
+                for subject, rows in by_subject.items():
+                    lines += [f"Test person {subject}:", ""] + prequential.markdown(name, rows, result.fractions) + [""]
     lines += [
         "",
         "## Lead time",

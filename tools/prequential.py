@@ -30,6 +30,7 @@ class PrequentialRecord:
     episode: str
     seen: int  # reaches this person had taught before this one
     time_scale: float  # the factor it was predicted with
+    goal_spread: float  # the goal spread (m) it was predicted with (the model's until offsets widen it)
     credit: np.ndarray  # (F,) MAP correctness credit at each fraction, adapted
     credit_static: np.ndarray  # (F,) the same without adaptation
     p_true: np.ndarray  # (F,) probability of the true goal, adapted
@@ -59,15 +60,16 @@ def prequential(model, dataset: Dataset, episodes: list[Episode], fractions,
             goals = dataset.goals_of(e)
             true = goals.index(e.goal)
             rows = metrics.fraction_rows(e.t, fractions)
-            served = model
+            served, spread = model, model.evidence.goal_spread
             if reference is not None and scale.goal_spread(*reference) != reference[0]:
                 # the person's end-point offset widens the spread (the runtime's set_goal_spread)
-                served = model.with_settings(evidence=replace(model.evidence, goal_spread=scale.goal_spread(*reference)))
+                spread = scale.goal_spread(*reference)
+                served = model.with_settings(evidence=replace(model.evidence, goal_spread=spread))
             adapted = served.predict_proba(warped(e, scale), goals)[rows]
             static = model.predict_proba(e, goals)[rows] if scale.factor != 1.0 or served is not model else adapted
             y = np.full(len(rows), true)
             records.append(PrequentialRecord(
-                subject, e.episode, scale.reaches, scale.factor,
+                subject, e.episode, scale.reaches, scale.factor, float(spread),
                 metrics.correct_credit(adapted, y), metrics.correct_credit(static, y), adapted[:, true],
             ))
             teach_reach(scale, model, e.t[0], e.t[-1], e.hand[0], e.hand[-1], goals.positions)
@@ -87,18 +89,25 @@ def summary(records: list[PrequentialRecord], fractions) -> list[dict]:
             "accuracy": np.mean([r.credit for r in chosen], axis=0).tolist(),
             "accuracy_static": np.mean([r.credit_static for r in chosen], axis=0).tolist(),
             "time_scale_median": float(np.median([r.time_scale for r in chosen])),
+            "goal_spread_median_m": float(np.median([r.goal_spread for r in chosen])),
         })
     return rows
+
+
+def summary_by_subject(records: list[PrequentialRecord], fractions) -> dict[str, list[dict]]:
+    """:func:`summary` per test person (a pooled table hides which person adapting helped)."""
+    subjects = sorted({r.subject for r in records})
+    return {s: summary([r for r in records if r.subject == s], fractions) for s in subjects}
 
 
 def markdown(name: str, rows: list[dict], fractions, at: float = 0.4) -> list[str]:
     """The report's table for one method: accuracy at ``at`` against reaches seen."""
     f = int(np.argmin(np.abs(np.asarray(fractions) - at)))
     lines = [f"| Reaches seen | Reaches | {name} adapted, {round(100 * fractions[f])}% | without adaptation | "
-             "median time scale |", "|---|---|---|---|---|"]
+             "median time scale | median goal spread (cm) |", "|---|---|---|---|---|---|"]
     for r in rows:
         lo, hi = r["seen"]
         label = f"{lo}" if hi == lo + 1 else (f"{lo}-{hi - 1}" if hi is not None else f"{lo}+")
         lines.append(f"| {label} | {r['reaches']} | {100 * r['accuracy'][f]:.1f} | {100 * r['accuracy_static'][f]:.1f} | "
-                     f"{r['time_scale_median']:.2f} |")
+                     f"{r['time_scale_median']:.2f} | {100 * r['goal_spread_median_m']:.2f} |")
     return lines
