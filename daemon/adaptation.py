@@ -22,7 +22,7 @@ from intentd.daemon.model.served import ServedModel
 
 log = logging.getLogger("intentd.adaptation")
 
-MAX_STATE_BYTES = 4096  # a state is four numbers: anything larger is not one
+MAX_STATE_BYTES = 65536  # four numbers and a few per goal: anything larger is not a state
 
 
 class Adaptation:

@@ -290,8 +290,11 @@ class Runtime:
         reference = self.model.end_offset_reference
         scale = subject.time_scale
         if reference is not None and scale is not None and subject.posterior is not None:
-            # the person's end-point offset learnt so far widens the goal spread for this reach
+            # the person's end-point offsets learnt so far: where they stop at each goal, and how
+            # widely, for this reach
             subject.posterior.set_goal_spread(scale.goal_spread(*reference))
+            if subject.goal_set is not None:
+                subject.posterior.set_goal_offsets(scale.goal_offsets_for(subject.goal_set.name, subject.goal_set.ids))
         subject.start_reach(t0)
         self._active[subject.name] = subject
         self.counters.extra["reaches"] += 1
@@ -309,9 +312,15 @@ class Runtime:
                                             goal=subject.pending_label)
                 if reach.lesson is not None:
                     scale.add(reach.lesson)
-                    reach.offset_lesson = scale.offset_lesson(subject.goal_set.positions, p1, goal=subject.pending_label)
+                    goal_set = subject.goal_set
+                    reach.offset_lesson = scale.offset_lesson(goal_set.positions, p1, goal=subject.pending_label)
                     if reach.offset_lesson is not None:
                         scale.add_offset(reach.offset_lesson)
+                    if self.model.end_offset_reference is not None:
+                        reach.goal_offset_lesson = scale.offset_vector_lesson(
+                            goal_set.name, goal_set.ids, goal_set.positions, p1, goal=subject.pending_label)
+                        if reach.goal_offset_lesson is not None:
+                            scale.add_goal_offset(reach.goal_offset_lesson)
                     self.adaptation.taught(subject.name, scale)
                     if subject.pending_label is not None:
                         self.adaptation.counts["labels_applied"] += 1
@@ -363,6 +372,11 @@ class Runtime:
         if offset is not None:
             scale.revise_offset(reach.offset_lesson, offset)
             reach.offset_lesson = offset
+        if self.model.end_offset_reference is not None:
+            vector = scale.offset_vector_lesson(goal_set.name, goal_set.ids, goal_set.positions, reach.p1, goal=k)
+            if vector is not None:
+                scale.revise_goal_offset(reach.goal_offset_lesson, vector)
+                reach.goal_offset_lesson = vector
         if reach.lesson is None:
             self.adaptation.counts["reaches_taught"] += 1
         reach.lesson = lesson

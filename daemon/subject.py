@@ -50,6 +50,7 @@ class CompletedReach:
     goal_set: GoalSetState
     lesson: float | None = None
     offset_lesson: float | None = None  # its squared end-point offset (``TimeScale.offset_lesson``)
+    goal_offset_lesson: tuple | None = None  # (goal key, offset vector): ``offset_vector_lesson``
 
 
 @dataclass

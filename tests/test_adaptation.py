@@ -124,3 +124,58 @@ def test_offset_state_round_trip_old_states_and_corrupt_offsets():
                 {"offset_sq_sum": 1.0, "offset_reaches": 1}):  # more than one bounded reach can add
         with pytest.raises(ValueError):
             TimeScale.from_dict({"log_ratio_sum": 0.0, "reaches": 1, **bad}, settings)
+
+
+def test_per_goal_offsets_are_shrunk_means_of_where_the_person_stops():
+    settings = AdaptationSettings(prior_reaches=1.0, stop_radius_m=0.15)
+    scale = TimeScale(settings)
+    goals, ids = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]), ("a", "b")
+    assert scale.goal_offsets_for("s", ids) is None  # nothing taught: the goals as registered
+    lesson = scale.offset_vector_lesson("s", ids, goals, [0.53, 0.0, 0.04])
+    assert lesson[0] == "s/a" and np.allclose(lesson[1], [0.03, 0.0, 0.04])
+    assert scale.offset_vector_lesson("s", ids, goals, [0.3, 0.3, 0.0]) is None  # near no goal
+    far = scale.offset_vector_lesson("s", ids, goals, [0.5, 0.5, 0.5], goal=0)  # labelled, clipped
+    assert np.isclose(np.linalg.norm(far[1]), 0.15)
+    scale.add_goal_offset(lesson)
+    scale.add_goal_offset(lesson)
+    got = scale.goal_offsets_for("s", ids)
+    np.testing.assert_allclose(got, [[0.02, 0.0, 0.04 * 2 / 3], [0.0, 0.0, 0.0]])  # 2 / (n0 + 2)
+    assert scale.goal_offsets_for("other", ids) is None  # keyed by goal set
+    # a label moves a reach's lesson to another goal
+    moved = scale.offset_vector_lesson("s", ids, goals, [0.53, 0.0, 0.04], goal=1)
+    scale.revise_goal_offset(lesson, moved)
+    got = scale.goal_offsets_for("s", ids)
+    np.testing.assert_allclose(got[0], [0.015, 0.0, 0.02])
+    assert np.isclose(np.linalg.norm(moved[1]), 0.15)  # 73 cm from the labelled goal: clipped
+    np.testing.assert_allclose(got[1], np.asarray(moved[1]) / 2)
+    again = TimeScale.from_dict(scale.to_dict(), settings)
+    np.testing.assert_array_equal(again.goal_offsets_for("s", ids), got)
+    scale.reset()
+    assert scale.goal_offsets_for("s", ids) is None
+    for bad in ({"s/a": [0.0, 0.0, 0.0, 0]}, {"s/a": [0.0, 0.0]}, {"s/a": [1.0, 0.0, 0.0, 1]}, [],
+                {"s/a": [float("nan"), 0.0, 0.0, 1]}):
+        with pytest.raises(ValueError):
+            TimeScale.from_dict({"log_ratio_sum": 0.0, "reaches": 0, "goal_offsets": bad}, settings)
+
+
+def test_a_posterior_over_shifted_goals_is_the_posterior_of_the_shifted_goal_set(tmp_path):
+    model = load_model(write_random_model(tmp_path / "m.json", dt=1 / 30))
+    goals = np.array([[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]])
+    offsets = np.array([[0.0, 0.02, 0.0], [0.01, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    t = np.arange(40) / 60.0
+    p = np.linspace([0.1, 0.0, 0.2], goals[1] + offsets[1], 40)
+    shifted = model.new_posterior(goals)
+    shifted.set_goal_offsets(offsets)
+    shifted.reset()
+    plain = model.new_posterior(goals + offsets)
+    for post in (shifted, plain):
+        track = model.new_track()
+        for i in range(len(t)):
+            post.observe(t[i], p[i])
+            for _, x in track.push(t[i], p[i]):
+                post.update(x)
+    np.testing.assert_array_equal(shifted.probabilities, plain.probabilities)
+    np.testing.assert_array_equal(shifted.registered_goals, goals)
+    shifted.set_goal_offsets(None)
+    shifted.reset()
+    np.testing.assert_array_equal(shifted.goals, goals)

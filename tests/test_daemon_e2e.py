@@ -598,10 +598,10 @@ def test_a_grid_model_with_gaze_over_zenoh_equals_predict_proba_with_the_gaze_pr
         assert daemon.stop() == 0
 
 
-def test_a_person_s_end_point_offset_widens_the_spread_live_as_offline(workdir, model_file, offline):
+def test_a_person_s_end_point_offsets_are_learnt_live_as_offline(workdir, model_file, offline):
     """A person whose hand stops 3 cm beside the goals, against training people who stopped on
-    them: after each reach the subject is served with the spread its offsets taught, over Zenoh
-    exactly as the offline prequential path serves it."""
+    them: after each reach the subject is served with the spread and the stopping points its
+    offsets taught, over Zenoh exactly as the offline prequential path serves it."""
     import json
     from dataclasses import replace
 
@@ -616,7 +616,9 @@ def test_a_person_s_end_point_offset_widens_the_spread_live_as_offline(workdir, 
     reference = served_model(model).end_offset_reference
     assert reference == (model.evidence.goal_spread, 1e-6)
     offset = np.array([0.0, 0.03, 0.0])
-    episodes = [reach(GOALS[g] + offset, t0=2000.0 + 10 * k, duration=1.1, seed=60 + k) for k, g in enumerate([1, 0, 2])]
+    episodes = [reach(GOALS[g] + offset, t0=2000.0 + 10 * k, duration=1.1, seed=60 + k)
+                for k, g in enumerate([1, 0, 1, 2])]
+    ids = ("left", "centre", "right")
     daemon, endpoint, _ = start_daemon(workdir, path, "offset")
     client = Client(endpoint)
     try:
@@ -628,10 +630,15 @@ def test_a_person_s_end_point_offset_widens_the_spread_live_as_offline(workdir, 
             sigma = scale.goal_spread(*reference)
             spreads.append(sigma)
             served = model.with_settings(evidence=replace(model.evidence, goal_spread=sigma))
-            want = offline(served, scale.warp(t, t[0]), p, GOALS)
+            offsets = scale.goal_offsets_for("table", ids)
+            goals = GOALS if offsets is None else GOALS + offsets
+            want = offline(served, scale.warp(t, t[0]), p, goals)
             np.testing.assert_allclose(rows_of(client, "olga", t, 1000 * k), want[:-1], rtol=0, atol=1e-9)
-            assert teach_reach(scale, model, t[0], t[-1], p[0], p[-1], GOALS)
+            assert teach_reach(scale, model, t[0], t[-1], p[0], p[-1], GOALS, "table", ids)
         assert spreads[0] == reference[0] and spreads[2] > spreads[1] > 0.005  # the offsets widened it
+        # the centre goal, stopped at twice, is read 2/3 of the way to where this person stops
+        learnt = scale.goal_offsets_for("table", ids)
+        np.testing.assert_allclose(learnt[1], 2 * offset / 3, atol=0.004)
     finally:
         client.close()
         assert daemon.stop() == 0

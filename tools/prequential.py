@@ -65,14 +65,20 @@ def prequential(model, dataset: Dataset, episodes: list[Episode], fractions,
                 # the person's end-point offset widens the spread (the runtime's set_goal_spread)
                 spread = scale.goal_spread(*reference)
                 served = model.with_settings(evidence=replace(model.evidence, goal_spread=spread))
-            adapted = served.predict_proba(warped(e, scale), goals)[rows]
-            static = model.predict_proba(e, goals)[rows] if scale.factor != 1.0 or served is not model else adapted
+            read_goals = goals
+            offsets = scale.goal_offsets_for(goals.name, goals.ids) if reference is not None else None
+            if offsets is not None:  # where this person stops at each goal (the runtime's set_goal_offsets)
+                read_goals = replace(goals, positions=goals.positions + offsets)
+            adapted = served.predict_proba(warped(e, scale), read_goals)[rows]
+            static = (model.predict_proba(e, goals)[rows] if scale.factor != 1.0 or served is not model
+                      or read_goals is not goals else adapted)
             y = np.full(len(rows), true)
             records.append(PrequentialRecord(
                 subject, e.episode, scale.reaches, scale.factor, float(spread),
                 metrics.correct_credit(adapted, y), metrics.correct_credit(static, y), adapted[:, true],
             ))
-            teach_reach(scale, model, e.t[0], e.t[-1], e.hand[0], e.hand[-1], goals.positions)
+            teach_reach(scale, model, e.t[0], e.t[-1], e.hand[0], e.hand[-1], goals.positions,
+                        *((goals.name, goals.ids) if reference is not None else ()))
     return records
 
 

@@ -24,6 +24,13 @@ people's own (the model's ``training.end_offset``); the person's offset beyond t
 served spread, ``sigma^2 = sigma_model^2 + max(0, m - m_train)``. A person who ends where the
 training people did keeps the model's spread exactly.
 
+Where a person stops differs by goal (their grasp of each object: on Intent_Traj actor B's mean
+stopping points lie 2.4-5.5 cm from the six goals, each in its own direction), so the same
+reaches also learn a **per-goal offset**: ``delta_g = sum_{i at g} (p_end,i - g) / (n_0 + n_g)``,
+the mean of the reaches that stopped at goal ``g`` (or were labelled with it) shrunk towards zero,
+each reach's vector clipped to ``stop_radius_m``; the person's posterior reads goal ``g`` at
+``g + delta_g`` (``GoalPosterior.set_goal_offsets``), keyed by goal set and goal id.
+
 ``s = 1`` (no reach yet, or after ``reset``) is the model as trained, exactly. Pure computation:
 the daemon keeps one ``TimeScale`` per subject and the offline prequential evaluation runs the
 same code.
@@ -31,7 +38,7 @@ same code.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -62,6 +69,8 @@ class TimeScale:
     reaches: int = 0
     offset_sq_sum: float = 0.0  # sum of the reaches' squared end-point offsets (m^2)
     offset_reaches: int = 0
+    # per goal ("goal set/goal id"): [sum of the reaches' offset vectors (m), x3; their count]
+    goal_offsets: dict = field(default_factory=dict)
 
     @property
     def factor(self) -> float:
@@ -120,6 +129,53 @@ class TimeScale:
         else:
             self.offset_sq_sum += new - old
 
+    def offset_vector_lesson(self, goal_set: str, goal_ids, goal_positions, end,
+                             goal: int | None = None) -> tuple[str, tuple[float, float, float]] | None:
+        """``(key, p_end - g)`` for ``goal`` (a label), else for the goal the hand stopped at, the
+        vector clipped to ``stop_radius_m``; None when it stopped near no goal."""
+        k = stopped_at(goal_positions, end, self.settings.stop_radius_m) if goal is None else int(goal)
+        if k is None:
+            return None
+        v = np.asarray(end, dtype=float) - np.asarray(goal_positions, dtype=float)[k]
+        norm = float(np.linalg.norm(v))
+        if not math.isfinite(norm):
+            return None
+        if norm > self.settings.stop_radius_m:
+            v = v * (self.settings.stop_radius_m / norm)
+        return f"{goal_set}/{goal_ids[k]}", tuple(float(x) for x in v)
+
+    def add_goal_offset(self, lesson: tuple[str, tuple[float, float, float]]) -> None:
+        key, v = lesson
+        entry = self.goal_offsets.setdefault(key, [0.0, 0.0, 0.0, 0])
+        entry[0] += v[0]
+        entry[1] += v[1]
+        entry[2] += v[2]
+        entry[3] += 1
+
+    def revise_goal_offset(self, old, new) -> None:
+        """A reach's per-goal lesson corrected by a label: ``old`` (None: it taught none) taken
+        back, ``new`` added."""
+        if old is not None:
+            key, v = old
+            entry = self.goal_offsets[key]
+            entry[0] -= v[0]
+            entry[1] -= v[1]
+            entry[2] -= v[2]
+            entry[3] -= 1
+            if entry[3] == 0:
+                del self.goal_offsets[key]
+        self.add_goal_offset(new)
+
+    def goal_offsets_for(self, goal_set: str, goal_ids) -> np.ndarray | None:
+        """``delta_g`` per goal of the set (G, 3), shrunk means (module docstring); None while
+        no reach of the set has taught one (the goals as registered, exactly)."""
+        n0 = self.settings.prior_reaches
+        rows = [self.goal_offsets.get(f"{goal_set}/{g}") for g in goal_ids]
+        if not any(rows):
+            return None
+        return np.array([[0.0, 0.0, 0.0] if r is None else [r[0] / (n0 + r[3]), r[1] / (n0 + r[3]),
+                                                          r[2] / (n0 + r[3])] for r in rows])
+
     def goal_spread(self, model_spread: float, training_ms: float) -> float:
         """The person's served goal spread (m): ``sqrt(sigma_model^2 + max(0, m - m_train))`` with
         ``m = (n_0 m_train + sum q / 3) / (n_0 + n)`` (module docstring)."""
@@ -133,6 +189,7 @@ class TimeScale:
         self.reaches = 0
         self.offset_sq_sum = 0.0
         self.offset_reaches = 0
+        self.goal_offsets = {}
 
     def warp(self, t: np.ndarray | float, t0: float) -> np.ndarray | float:
         """Times on the person's own clock: ``t0 + (t - t0) / s``."""
@@ -141,7 +198,8 @@ class TimeScale:
 
     def to_dict(self) -> dict:
         return {"log_ratio_sum": self.log_ratio_sum, "reaches": self.reaches,
-                "offset_sq_sum": self.offset_sq_sum, "offset_reaches": self.offset_reaches}
+                "offset_sq_sum": self.offset_sq_sum, "offset_reaches": self.offset_reaches,
+                "goal_offsets": {k: list(v) for k, v in self.goal_offsets.items()}}
 
     @classmethod
     def from_dict(cls, d: dict, settings: AdaptationSettings = AdaptationSettings()) -> "TimeScale":
@@ -163,21 +221,39 @@ class TimeScale:
             raise ValueError(f"offset_reaches must be a non-negative integer, got {n_sq!r}")
         if sq > n_sq * settings.stop_radius_m ** 2 + 1e-12:
             raise ValueError("offset_sq_sum exceeds what that many bounded reaches can add")
-        return cls(settings, float(total), reaches, float(sq), n_sq)
+        offsets = d.get("goal_offsets", {})
+        if not isinstance(offsets, dict):
+            raise ValueError("goal_offsets must be an object")
+        clean = {}
+        for key, entry in offsets.items():
+            if (not isinstance(key, str) or not isinstance(entry, list) or len(entry) != 4
+                    or isinstance(entry[3], bool) or not isinstance(entry[3], int) or entry[3] < 1
+                    or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)
+                           for x in entry[:3])):
+                raise ValueError(f"goal_offsets[{key!r}] must be [x, y, z, count >= 1]")
+            if math.sqrt(sum(x * x for x in entry[:3])) > entry[3] * settings.stop_radius_m + 1e-9:
+                raise ValueError(f"goal_offsets[{key!r}] exceeds what that many bounded reaches can add")
+            clean[key] = [float(entry[0]), float(entry[1]), float(entry[2]), int(entry[3])]
+        return cls(settings, float(total), reaches, float(sq), n_sq, clean)
 
 
-def teach_reach(scale: TimeScale, model, t0: float, t1: float, start, end, goal_positions) -> bool:
+def teach_reach(scale: TimeScale, model, t0: float, t1: float, start, end, goal_positions,
+                goal_set: str | None = None, goal_ids=None) -> bool:
     """What one completed reach teaches, live (the daemon at reach end) and offline (the prequential
     replay) alike: its duration ``t1 - t0`` against ``model.expected_duration(start, goal)`` for the
-    goal the hand stopped at (``stopped_at``), and its end-point offset from that goal; nothing
-    when it stopped near no goal."""
+    goal the hand stopped at (``stopped_at``), and its end-point offset from that goal (with
+    ``goal_set`` and ``goal_ids``, per goal too); nothing when it stopped near no goal."""
     r = reach_lesson(scale, model, t0, t1, start, end, goal_positions)
     if r is None:
         return False
     scale.add(r)
-    q = scale.offset_lesson(goal_positions, end)  # the runtime's order: the time, then the offset
+    q = scale.offset_lesson(goal_positions, end)  # the runtime's order: the time, then the offsets
     if q is not None:
         scale.add_offset(q)
+    if goal_set is not None:
+        v = scale.offset_vector_lesson(goal_set, goal_ids, goal_positions, end)
+        if v is not None:
+            scale.add_goal_offset(v)
     return True
 
 

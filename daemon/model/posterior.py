@@ -345,6 +345,8 @@ class GoalPosterior:
         self._external_log_prior: np.ndarray | None = None
         self._cue_track = CueTrack() if evidence.cues is not None else None
         self._spread_next: float | None = None  # a subject's own goal spread (set_goal_spread)
+        self._goal_offsets_next: np.ndarray | None = None  # and stopping points (set_goal_offsets)
+        self._offsets_for = None
         self.reset(goal_positions, length=length)
 
     # -- life cycle -------------------------------------------------------------------------
@@ -356,7 +358,18 @@ class GoalPosterior:
                 raise ValueError("a goal set needs at least one goal")
             if self._external_log_prior is not None and len(self._external_log_prior) != len(goals):
                 self._external_log_prior = None
-            self.goals = goals
+            self.registered_goals = self.goals = goals
+            self._offsets_for = None
+        offsets = self._goal_offsets_next
+        if offsets is not None and offsets.shape != self.registered_goals.shape:
+            offsets = self._goal_offsets_next = None  # of another goal set: the goals as registered
+        if offsets is None:
+            self.goals = self.registered_goals
+        elif self._offsets_for is not offsets:
+            # a person's own stopping points (set_goal_offsets): a new array, so the goal-only
+            # tables are rebuilt for them once
+            self.goals = np.ascontiguousarray(self.registered_goals + offsets)
+            self._offsets_for = offsets
         G = len(self.goals)
         mode = self.horizon.mode
         S = len(self._lqrs)
@@ -405,6 +418,19 @@ class GoalPosterior:
         if sigma is not None and not (np.isfinite(sigma) and 0.0 <= sigma <= MAX_GOAL_SPREAD_M):
             raise ValueError(f"goal spread must be in [0, {MAX_GOAL_SPREAD_M}] m, got {sigma!r}")
         self._spread_next = None if sigma is None else float(sigma)
+
+    def set_goal_offsets(self, offsets: np.ndarray | None) -> None:
+        """Read each goal at ``registered + offsets[g]`` (G, 3) from the next :meth:`reset` on (a
+        person's learnt stopping points, ``daemon.model.adaptation``): the same posterior as one
+        made over the shifted positions. None (or a goal set of another size) returns to the goals
+        as registered, which ``reset(goal_positions)`` always sets."""
+        if offsets is None:
+            self._goal_offsets_next = None
+            return
+        offsets = np.array(offsets, dtype=float)
+        if offsets.ndim != 2 or offsets.shape[1] != 3 or not np.all(np.isfinite(offsets)):
+            raise ValueError("goal offsets must be a finite (G, 3) array")
+        self._goal_offsets_next = offsets
 
     def _index_by_step(self) -> None:
         """Policy matrices of every hypothesis stacked by step ``tau`` (time-to-go
