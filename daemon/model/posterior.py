@@ -496,7 +496,12 @@ class GoalPosterior:
             # the normaliser minus the goal-only term, per step, hypothesis and goal: shared by the
             # posteriors of this model and horizon over the same goal positions
             def build():
-                goal_terms = np.einsum("gi,shij,gj->shg", g, self._KHK_by_step, g, optimize=True)
+                # g^T KHK g for every step, hypothesis and goal as one (steps H x 9)(9 x G)
+                # product over the goals' outer products: a new goal set, or a person's own
+                # stopping points, rebuild this (the einsum it replaces took 24 ms at 24 goals)
+                KHK = self._KHK_by_step
+                pairs = (g[:, :, None] * g[:, None, :]).reshape(len(g), 9)
+                goal_terms = (KHK.reshape(-1, 9) @ pairs.T).reshape(KHK.shape[0], KHK.shape[1], len(g))
                 return (self.evidence.temperature * (self._norm_by_step - goal_terms),)
 
             (self._base_by_step,) = self.lqr.shared(("goals", self._step_key, g.tobytes()), build)
