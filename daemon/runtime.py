@@ -313,14 +313,10 @@ class Runtime:
                 if reach.lesson is not None:
                     scale.add(reach.lesson)
                     goal_set = subject.goal_set
-                    reach.offset_lesson = scale.offset_lesson(goal_set.positions, p1, goal=subject.pending_label)
+                    reach.offset_lesson = scale.offset_lesson(goal_set.name, goal_set.ids, goal_set.positions, p1,
+                                                              goal=subject.pending_label)
                     if reach.offset_lesson is not None:
                         scale.add_offset(reach.offset_lesson)
-                    if self.model.end_offset_reference is not None:
-                        reach.goal_offset_lesson = scale.offset_vector_lesson(
-                            goal_set.name, goal_set.ids, goal_set.positions, p1, goal=subject.pending_label)
-                        if reach.goal_offset_lesson is not None:
-                            scale.add_goal_offset(reach.goal_offset_lesson)
                     self.adaptation.taught(subject.name, scale)
                     if subject.pending_label is not None:
                         self.adaptation.counts["labels_applied"] += 1
@@ -368,15 +364,10 @@ class Runtime:
             self.reporter.refuse("label-unused", key, "t", "the labelled reach has no duration to learn from")
             return
         scale.revise(reach.lesson, lesson)
-        offset = scale.offset_lesson(goal_set.positions, reach.p1, goal=k)
+        offset = scale.offset_lesson(goal_set.name, goal_set.ids, goal_set.positions, reach.p1, goal=k)
         if offset is not None:
             scale.revise_offset(reach.offset_lesson, offset)
             reach.offset_lesson = offset
-        if self.model.end_offset_reference is not None:
-            vector = scale.offset_vector_lesson(goal_set.name, goal_set.ids, goal_set.positions, reach.p1, goal=k)
-            if vector is not None:
-                scale.revise_goal_offset(reach.goal_offset_lesson, vector)
-                reach.goal_offset_lesson = vector
         if reach.lesson is None:
             self.adaptation.counts["reaches_taught"] += 1
         reach.lesson = lesson

@@ -49,8 +49,7 @@ class CompletedReach:
     p1: tuple
     goal_set: GoalSetState
     lesson: float | None = None
-    offset_lesson: float | None = None  # its squared end-point offset (``TimeScale.offset_lesson``)
-    goal_offset_lesson: tuple | None = None  # (goal key, offset vector): ``offset_vector_lesson``
+    offset_lesson: tuple | None = None  # (goal key, end-point offset): ``TimeScale.offset_lesson``
 
 
 @dataclass

@@ -89,41 +89,39 @@ def test_prequential_predicts_each_reach_before_it_teaches(tmp_path):
 def test_the_end_point_offset_widens_the_spread_only_beyond_the_training_people_s():
     settings = AdaptationSettings(prior_reaches=1.0, stop_radius_m=0.15)
     scale = TimeScale(settings)
-    goals = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]])
+    goals, ids = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]), ("a", "b")
     assert scale.goal_spread(0.01, 1e-4) == 0.01  # nothing taught: the model's spread, exactly
-    q = scale.offset_lesson(goals, [0.5, 0.03, 0.04])  # 5 cm beside goal 0
-    assert q == pytest.approx(0.0025)
-    assert scale.offset_lesson(goals, [0.3, 0.3, 0.0]) is None  # stopped near no goal
-    assert scale.offset_lesson(goals, [0.05, 0.45, 0.0], goal=1) == pytest.approx(0.005)  # labelled
-    assert scale.offset_lesson(goals, [0.5, 0.5, 0.5], goal=0) == pytest.approx(0.15 ** 2)  # clipped: bounded
-    scale.add_offset(q)
+    lesson = scale.offset_lesson("s", ids, goals, [0.5, 0.03, 0.04])  # 5 cm beside goal a
+    assert lesson[0] == "s/a" and np.sum(np.square(lesson[1])) == pytest.approx(0.0025)
+    scale.add_offset(lesson)
     # m = (n0 m_train + q / 3) / (n0 + 1); sigma^2 = sigma_model^2 + max(0, m - m_train)
     m = (1e-4 + 0.0025 / 3) / 2
     assert scale.goal_spread(0.01, 1e-4) == pytest.approx(np.sqrt(0.01 ** 2 + m - 1e-4))
     # a person who ends where the training people did keeps the model's spread
     same = TimeScale(settings)
     for _ in range(5):
-        same.add_offset(3e-4)
-    assert same.goal_spread(0.01, 1e-4) == 0.01
-    # a label replaces a reach's offset lesson; a reset forgets it
-    scale.revise_offset(q, 0.0)
+        same.add_offset(("s/a", (0.03, 0.0, 0.0)))  # 3e-4 m^2 per axis against 1e-4 per axis x 3
+    assert same.goal_spread(0.01, 3e-4) == 0.01
+    # a label replaces a reach's lesson; a reset forgets it
+    scale.revise_offset(lesson, ("s/a", (0.0, 0.0, 0.0)))
     assert scale.goal_spread(0.0, 1e-4) == 0.0
     scale.reset()
-    assert (scale.offset_sq_sum, scale.offset_reaches) == (0.0, 0)
+    assert scale.goal_offsets == {} and scale.goal_spread(0.01, 1e-4) == 0.01
 
 
 def test_offset_state_round_trip_old_states_and_corrupt_offsets():
     settings = AdaptationSettings()
-    scale = TimeScale(settings, log_ratio_sum=0.3, reaches=2, offset_sq_sum=0.002, offset_reaches=2)
+    scale = TimeScale(settings, log_ratio_sum=0.3, reaches=2)
+    scale.add_offset(("s/a", (0.03, 0.0, 0.04)))
     again = TimeScale.from_dict(scale.to_dict(), settings)
-    assert (again.offset_sq_sum, again.offset_reaches) == (0.002, 2)
+    assert again.goal_offsets == scale.goal_offsets and again.goal_spread(0.0, 0.0) == scale.goal_spread(0.0, 0.0)
     old = TimeScale.from_dict({"log_ratio_sum": 0.3, "reaches": 2}, settings)  # written before the offsets
-    assert (old.offset_sq_sum, old.offset_reaches) == (0.0, 0)
-    for bad in ({"offset_sq_sum": -1.0, "offset_reaches": 1}, {"offset_sq_sum": float("nan"), "offset_reaches": 1},
-                {"offset_sq_sum": 0.0, "offset_reaches": -1}, {"offset_sq_sum": 0.0, "offset_reaches": True},
-                {"offset_sq_sum": 1.0, "offset_reaches": 1}):  # more than one bounded reach can add
-        with pytest.raises(ValueError):
-            TimeScale.from_dict({"log_ratio_sum": 0.0, "reaches": 1, **bad}, settings)
+    assert old.goal_offsets == {}
+    for bad in ({"s/a": [0.0, 0.0, 0.0, 0.0, 0]}, {"s/a": [0.0, 0.0, 0.0, 0.0]}, {"s/a": [1.0, 0.0, 0.0, 0.0, 1]},
+                {"s/a": [0.0, 0.0, 0.0, 1.0, 1]}, {"s/a": [0.0, 0.0, 0.0, -1.0, 1]}, [],
+                {"s/a": [float("nan"), 0.0, 0.0, 0.0, 1]}, {"s/a": [0.0, 0.0, 0.0, 0.0, True]}):
+        with pytest.raises(ValueError):  # malformed, or more than that many bounded reaches can add
+            TimeScale.from_dict({"log_ratio_sum": 0.0, "reaches": 0, "goal_offsets": bad}, settings)
 
 
 def test_per_goal_offsets_are_shrunk_means_of_where_the_person_stops():
@@ -131,19 +129,19 @@ def test_per_goal_offsets_are_shrunk_means_of_where_the_person_stops():
     scale = TimeScale(settings)
     goals, ids = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]]), ("a", "b")
     assert scale.goal_offsets_for("s", ids) is None  # nothing taught: the goals as registered
-    lesson = scale.offset_vector_lesson("s", ids, goals, [0.53, 0.0, 0.04])
+    lesson = scale.offset_lesson("s", ids, goals, [0.53, 0.0, 0.04])
     assert lesson[0] == "s/a" and np.allclose(lesson[1], [0.03, 0.0, 0.04])
-    assert scale.offset_vector_lesson("s", ids, goals, [0.3, 0.3, 0.0]) is None  # near no goal
-    far = scale.offset_vector_lesson("s", ids, goals, [0.5, 0.5, 0.5], goal=0)  # labelled, clipped
+    assert scale.offset_lesson("s", ids, goals, [0.3, 0.3, 0.0]) is None  # near no goal
+    far = scale.offset_lesson("s", ids, goals, [0.5, 0.5, 0.5], goal=0)  # labelled, clipped
     assert np.isclose(np.linalg.norm(far[1]), 0.15)
-    scale.add_goal_offset(lesson)
-    scale.add_goal_offset(lesson)
+    scale.add_offset(lesson)
+    scale.add_offset(lesson)
     got = scale.goal_offsets_for("s", ids)
     np.testing.assert_allclose(got, [[0.02, 0.0, 0.04 * 2 / 3], [0.0, 0.0, 0.0]])  # 2 / (n0 + 2)
     assert scale.goal_offsets_for("other", ids) is None  # keyed by goal set
     # a label moves a reach's lesson to another goal
-    moved = scale.offset_vector_lesson("s", ids, goals, [0.53, 0.0, 0.04], goal=1)
-    scale.revise_goal_offset(lesson, moved)
+    moved = scale.offset_lesson("s", ids, goals, [0.53, 0.0, 0.04], goal=1)
+    scale.revise_offset(lesson, moved)
     got = scale.goal_offsets_for("s", ids)
     np.testing.assert_allclose(got[0], [0.015, 0.0, 0.02])
     assert np.isclose(np.linalg.norm(moved[1]), 0.15)  # 73 cm from the labelled goal: clipped
@@ -152,10 +150,6 @@ def test_per_goal_offsets_are_shrunk_means_of_where_the_person_stops():
     np.testing.assert_array_equal(again.goal_offsets_for("s", ids), got)
     scale.reset()
     assert scale.goal_offsets_for("s", ids) is None
-    for bad in ({"s/a": [0.0, 0.0, 0.0, 0]}, {"s/a": [0.0, 0.0]}, {"s/a": [1.0, 0.0, 0.0, 1]}, [],
-                {"s/a": [float("nan"), 0.0, 0.0, 1]}):
-        with pytest.raises(ValueError):
-            TimeScale.from_dict({"log_ratio_sum": 0.0, "reaches": 0, "goal_offsets": bad}, settings)
 
 
 def test_a_posterior_over_shifted_goals_is_the_posterior_of_the_shifted_goal_set(tmp_path):
@@ -176,6 +170,10 @@ def test_a_posterior_over_shifted_goals_is_the_posterior_of_the_shifted_goal_set
                 post.update(x)
     np.testing.assert_array_equal(shifted.probabilities, plain.probabilities)
     np.testing.assert_array_equal(shifted.registered_goals, goals)
+    read = shifted.goals
+    shifted.set_goal_offsets(offsets.copy())  # the same offsets at the next reach onset
+    shifted.reset()
+    assert shifted.goals is read  # nothing rebuilt
     shifted.set_goal_offsets(None)
     shifted.reset()
     np.testing.assert_array_equal(shifted.goals, goals)

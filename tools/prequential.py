@@ -60,25 +60,24 @@ def prequential(model, dataset: Dataset, episodes: list[Episode], fractions,
             goals = dataset.goals_of(e)
             true = goals.index(e.goal)
             rows = metrics.fraction_rows(e.t, fractions)
-            served, spread = model, model.evidence.goal_spread
-            if reference is not None and scale.goal_spread(*reference) != reference[0]:
-                # the person's end-point offset widens the spread (the runtime's set_goal_spread)
+            # where this person stops (the runtime's set_goal_spread and set_goal_offsets)
+            served, read_goals, spread = model, goals, model.evidence.goal_spread
+            if reference is not None:
                 spread = scale.goal_spread(*reference)
-                served = model.with_settings(evidence=replace(model.evidence, goal_spread=spread))
-            read_goals = goals
-            offsets = scale.goal_offsets_for(goals.name, goals.ids) if reference is not None else None
-            if offsets is not None:  # where this person stops at each goal (the runtime's set_goal_offsets)
-                read_goals = replace(goals, positions=goals.positions + offsets)
+                if spread != reference[0]:
+                    served = model.with_settings(evidence=replace(model.evidence, goal_spread=spread))
+                offsets = scale.goal_offsets_for(goals.name, goals.ids)
+                if offsets is not None:
+                    read_goals = replace(goals, positions=goals.positions + offsets)
             adapted = served.predict_proba(warped(e, scale), read_goals)[rows]
-            static = (model.predict_proba(e, goals)[rows] if scale.factor != 1.0 or served is not model
-                      or read_goals is not goals else adapted)
+            same = scale.factor == 1.0 and served is model and read_goals is goals
+            static = adapted if same else model.predict_proba(e, goals)[rows]
             y = np.full(len(rows), true)
             records.append(PrequentialRecord(
                 subject, e.episode, scale.reaches, scale.factor, float(spread),
                 metrics.correct_credit(adapted, y), metrics.correct_credit(static, y), adapted[:, true],
             ))
-            teach_reach(scale, model, e.t[0], e.t[-1], e.hand[0], e.hand[-1], goals.positions,
-                        *((goals.name, goals.ids) if reference is not None else ()))
+            teach_reach(scale, model, e.t[0], e.t[-1], e.hand[0], e.hand[-1], goals.positions, goals.name, goals.ids)
     return records
 
 

@@ -328,10 +328,11 @@ def end_offset_statistic(dataset: Dataset, episodes: list[Episode]) -> dict:
     from intentd.daemon.model.adaptation import AdaptationSettings, TimeScale
 
     reader = TimeScale(AdaptationSettings())
-    lessons = [reader.offset_lesson(dataset.goals_of(e).positions, e.hand[-1]) for e in episodes]
-    lessons = [q for q in lessons if q is not None]
-    ms = float(np.mean(lessons) / 3.0) if lessons else 0.0
-    return {"mean_square_per_axis_m2": ms, "reaches": len(lessons),
+    lessons = [reader.offset_lesson("", g.ids, g.positions, e.hand[-1])
+               for e, g in ((e, dataset.goals_of(e)) for e in episodes)]
+    squares = [float(np.sum(np.square(v))) for _, v in filter(None, lessons)]
+    ms = float(np.mean(squares) / 3.0) if squares else 0.0
+    return {"mean_square_per_axis_m2": ms, "reaches": len(squares),
             "rule": "the last sample against the goal it stopped at (within the adaptation's default stop radius)"}
 
 

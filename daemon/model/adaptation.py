@@ -67,9 +67,8 @@ class TimeScale:
     settings: AdaptationSettings = AdaptationSettings()
     log_ratio_sum: float = 0.0
     reaches: int = 0
-    offset_sq_sum: float = 0.0  # sum of the reaches' squared end-point offsets (m^2)
-    offset_reaches: int = 0
-    # per goal ("goal set/goal id"): [sum of the reaches' offset vectors (m), x3; their count]
+    # per goal ("goal set/goal id"): the reaches' offset vectors summed (m, x3), their squared
+    # lengths summed (m^2) and their count; the spread's totals are sums over the goals
     goal_offsets: dict = field(default_factory=dict)
 
     @property
@@ -108,31 +107,11 @@ class TimeScale:
         else:
             self.log_ratio_sum += new - old
 
-    def offset_lesson(self, goal_positions, end, goal: int | None = None) -> float | None:
-        """What one completed reach teaches of the end-point offset: ``||end - g||^2`` for ``goal``
-        (a label), else for the goal the hand stopped at; None when it stopped near no goal. A
-        labelled goal farther than ``stop_radius_m`` is clipped there (one reach, bounded)."""
-        k = stopped_at(goal_positions, end, self.settings.stop_radius_m) if goal is None else int(goal)
-        if k is None:
-            return None
-        q = float(np.sum((np.asarray(end, dtype=float) - np.asarray(goal_positions, dtype=float)[k]) ** 2))
-        return min(q, self.settings.stop_radius_m ** 2) if math.isfinite(q) else None
-
-    def add_offset(self, q: float) -> None:
-        self.offset_sq_sum += q
-        self.offset_reaches += 1
-
-    def revise_offset(self, old: float | None, new: float) -> None:
-        """A reach's offset lesson corrected by a label (``old`` None: it had taught none)."""
-        if old is None:
-            self.add_offset(new)
-        else:
-            self.offset_sq_sum += new - old
-
-    def offset_vector_lesson(self, goal_set: str, goal_ids, goal_positions, end,
-                             goal: int | None = None) -> tuple[str, tuple[float, float, float]] | None:
-        """``(key, p_end - g)`` for ``goal`` (a label), else for the goal the hand stopped at, the
-        vector clipped to ``stop_radius_m``; None when it stopped near no goal."""
+    def offset_lesson(self, goal_set: str, goal_ids, goal_positions, end,
+                      goal: int | None = None) -> tuple[str, tuple[float, float, float]] | None:
+        """What one completed reach teaches of where the person stops: ``(key, p_end - g)`` for
+        ``goal`` (a label), else for the goal the hand stopped at, the vector clipped to
+        ``stop_radius_m`` (one reach, bounded); None when it stopped near no goal."""
         k = stopped_at(goal_positions, end, self.settings.stop_radius_m) if goal is None else int(goal)
         if k is None:
             return None
@@ -144,27 +123,23 @@ class TimeScale:
             v = v * (self.settings.stop_radius_m / norm)
         return f"{goal_set}/{goal_ids[k]}", tuple(float(x) for x in v)
 
-    def add_goal_offset(self, lesson: tuple[str, tuple[float, float, float]]) -> None:
+    def add_offset(self, lesson: tuple[str, tuple[float, float, float]], sign: int = 1) -> None:
+        """One reach's :meth:`offset_lesson` joins its goal's sums (``sign=-1`` takes it back)."""
         key, v = lesson
-        entry = self.goal_offsets.setdefault(key, [0.0, 0.0, 0.0, 0])
-        entry[0] += v[0]
-        entry[1] += v[1]
-        entry[2] += v[2]
-        entry[3] += 1
+        entry = self.goal_offsets.setdefault(key, [0.0, 0.0, 0.0, 0.0, 0])
+        for i in range(3):
+            entry[i] += sign * v[i]
+        entry[3] += sign * (v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        entry[4] += sign
+        if entry[4] == 0:
+            del self.goal_offsets[key]
 
-    def revise_goal_offset(self, old, new) -> None:
-        """A reach's per-goal lesson corrected by a label: ``old`` (None: it taught none) taken
-        back, ``new`` added."""
+    def revise_offset(self, old, new) -> None:
+        """A reach's lesson corrected by a label: ``old`` (None: it taught none) taken back, ``new``
+        added."""
         if old is not None:
-            key, v = old
-            entry = self.goal_offsets[key]
-            entry[0] -= v[0]
-            entry[1] -= v[1]
-            entry[2] -= v[2]
-            entry[3] -= 1
-            if entry[3] == 0:
-                del self.goal_offsets[key]
-        self.add_goal_offset(new)
+            self.add_offset(old, sign=-1)
+        self.add_offset(new)
 
     def goal_offsets_for(self, goal_set: str, goal_ids) -> np.ndarray | None:
         """``delta_g`` per goal of the set (G, 3), shrunk means (module docstring); None while
@@ -173,22 +148,21 @@ class TimeScale:
         rows = [self.goal_offsets.get(f"{goal_set}/{g}") for g in goal_ids]
         if not any(rows):
             return None
-        return np.array([[0.0, 0.0, 0.0] if r is None else [r[0] / (n0 + r[3]), r[1] / (n0 + r[3]),
-                                                          r[2] / (n0 + r[3])] for r in rows])
+        return np.array([[0.0, 0.0, 0.0] if r is None else [x / (n0 + r[4]) for x in r[:3]] for r in rows])
 
     def goal_spread(self, model_spread: float, training_ms: float) -> float:
         """The person's served goal spread (m): ``sqrt(sigma_model^2 + max(0, m - m_train))`` with
         ``m = (n_0 m_train + sum q / 3) / (n_0 + n)`` (module docstring)."""
         n0 = self.settings.prior_reaches
-        m = (n0 * training_ms + self.offset_sq_sum / 3.0) / (n0 + self.offset_reaches)
+        sq = sum(e[3] for e in self.goal_offsets.values())
+        n = sum(e[4] for e in self.goal_offsets.values())
+        m = (n0 * training_ms + sq / 3.0) / (n0 + n)
         return math.sqrt(model_spread ** 2 + max(0.0, m - training_ms))
 
     def reset(self) -> None:
         """Back to the model as trained (a new person, or an operator's reset)."""
         self.log_ratio_sum = 0.0
         self.reaches = 0
-        self.offset_sq_sum = 0.0
-        self.offset_reaches = 0
         self.goal_offsets = {}
 
     def warp(self, t: np.ndarray | float, t0: float) -> np.ndarray | float:
@@ -198,7 +172,6 @@ class TimeScale:
 
     def to_dict(self) -> dict:
         return {"log_ratio_sum": self.log_ratio_sum, "reaches": self.reaches,
-                "offset_sq_sum": self.offset_sq_sum, "offset_reaches": self.offset_reaches,
                 "goal_offsets": {k: list(v) for k, v in self.goal_offsets.items()}}
 
     @classmethod
@@ -213,47 +186,37 @@ class TimeScale:
             raise ValueError(f"reaches must be a non-negative integer, got {reaches!r}")
         if abs(total) > reaches * math.log(settings.max_factor) + 1e-9:
             raise ValueError("log_ratio_sum exceeds what that many bounded reaches can add")
-        # a state written before the end-point offset was learnt has none
-        sq, n_sq = d.get("offset_sq_sum", 0.0), d.get("offset_reaches", 0)
-        if isinstance(sq, bool) or not isinstance(sq, (int, float)) or not math.isfinite(sq) or sq < 0:
-            raise ValueError(f"offset_sq_sum must be a finite number >= 0, got {sq!r}")
-        if isinstance(n_sq, bool) or not isinstance(n_sq, int) or n_sq < 0:
-            raise ValueError(f"offset_reaches must be a non-negative integer, got {n_sq!r}")
-        if sq > n_sq * settings.stop_radius_m ** 2 + 1e-12:
-            raise ValueError("offset_sq_sum exceeds what that many bounded reaches can add")
+        # a state written before the offsets were learnt has none
         offsets = d.get("goal_offsets", {})
         if not isinstance(offsets, dict):
             raise ValueError("goal_offsets must be an object")
-        clean = {}
-        for key, entry in offsets.items():
-            if (not isinstance(key, str) or not isinstance(entry, list) or len(entry) != 4
-                    or isinstance(entry[3], bool) or not isinstance(entry[3], int) or entry[3] < 1
+        clean, r = {}, settings.stop_radius_m
+        for key, e in offsets.items():
+            if (not isinstance(key, str) or not isinstance(e, list) or len(e) != 5
+                    or isinstance(e[4], bool) or not isinstance(e[4], int) or e[4] < 1
                     or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)
-                           for x in entry[:3])):
-                raise ValueError(f"goal_offsets[{key!r}] must be [x, y, z, count >= 1]")
-            if math.sqrt(sum(x * x for x in entry[:3])) > entry[3] * settings.stop_radius_m + 1e-9:
+                           for x in e[:4])):
+                raise ValueError(f"goal_offsets[{key!r}] must be [x, y, z, squared sum >= 0, count >= 1]")
+            if not 0.0 <= e[3] <= e[4] * r * r + 1e-12 or math.sqrt(sum(x * x for x in e[:3])) > e[4] * r + 1e-9:
                 raise ValueError(f"goal_offsets[{key!r}] exceeds what that many bounded reaches can add")
-            clean[key] = [float(entry[0]), float(entry[1]), float(entry[2]), int(entry[3])]
-        return cls(settings, float(total), reaches, float(sq), n_sq, clean)
+            clean[key] = [float(x) for x in e[:4]] + [int(e[4])]
+        return cls(settings, float(total), reaches, clean)
 
 
 def teach_reach(scale: TimeScale, model, t0: float, t1: float, start, end, goal_positions,
                 goal_set: str | None = None, goal_ids=None) -> bool:
     """What one completed reach teaches, live (the daemon at reach end) and offline (the prequential
     replay) alike: its duration ``t1 - t0`` against ``model.expected_duration(start, goal)`` for the
-    goal the hand stopped at (``stopped_at``), and its end-point offset from that goal (with
-    ``goal_set`` and ``goal_ids``, per goal too); nothing when it stopped near no goal."""
+    goal the hand stopped at (``stopped_at``), and (given ``goal_set`` and ``goal_ids``) its
+    end-point offset from that goal; nothing when it stopped near no goal."""
     r = reach_lesson(scale, model, t0, t1, start, end, goal_positions)
     if r is None:
         return False
     scale.add(r)
-    q = scale.offset_lesson(goal_positions, end)  # the runtime's order: the time, then the offsets
-    if q is not None:
-        scale.add_offset(q)
-    if goal_set is not None:
-        v = scale.offset_vector_lesson(goal_set, goal_ids, goal_positions, end)
-        if v is not None:
-            scale.add_goal_offset(v)
+    if goal_set is not None:  # the runtime's order: the time, then where the hand stopped
+        lesson = scale.offset_lesson(goal_set, goal_ids, goal_positions, end)
+        if lesson is not None:
+            scale.add_offset(lesson)
     return True
 
 

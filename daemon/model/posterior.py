@@ -400,8 +400,6 @@ class GoalPosterior:
             self._goal_lin = np.zeros((len(self._lengths), 3))
             self._goal_quad = np.zeros((len(self._lengths), 3, 3))
             self._spread_for = -1
-            self._goals_T3 = np.ascontiguousarray(self.goals.T)
-            self._goal_pairs_for = None
         self._x_prev: np.ndarray | None = None
         self.steps = 0  # states seen
         self.exhausted = False  # the reach outlasted every horizon hypothesis (see Evidence.tail)
@@ -430,6 +428,8 @@ class GoalPosterior:
         offsets = np.array(offsets, dtype=float)
         if offsets.ndim != 2 or offsets.shape[1] != 3 or not np.all(np.isfinite(offsets)):
             raise ValueError("goal offsets must be a finite (G, 3) array")
+        if self._goal_offsets_next is not None and np.array_equal(offsets, self._goal_offsets_next):
+            return  # unchanged since the last reach: the shifted goals and their tables stay
         self._goal_offsets_next = offsets
 
     def _index_by_step(self) -> None:
@@ -483,6 +483,9 @@ class GoalPosterior:
         """Goal-only terms of the quadratic form, once per goal set:
         ``(a - K g)^T H (a - K g) = a^T H a - 2 (a^T H K) g + g^T K^T H K g``."""
         g = self.goals
+        self._goals_T = np.ascontiguousarray(g.T)
+        # the goals' outer products (9, G): g^T Q g for any Q as one (. x 9)(9 x G) product
+        self._goal_pairs = np.ascontiguousarray((g[:, :, None] * g[:, None, :]).reshape(len(g), 9).T)
         if self.horizon.mode == "stationary" or self.evidence.tail == "stationary":
             st = [m.stationary for m in self._lqrs]  # one DARE policy per time scale, stacked (S, ...)
             self._stat_K = np.stack([p.K for p in st])
@@ -500,12 +503,10 @@ class GoalPosterior:
                 # product over the goals' outer products: a new goal set, or a person's own
                 # stopping points, rebuild this (the einsum it replaces took 24 ms at 24 goals)
                 KHK = self._KHK_by_step
-                pairs = (g[:, :, None] * g[:, None, :]).reshape(len(g), 9)
-                goal_terms = (KHK.reshape(-1, 9) @ pairs.T).reshape(KHK.shape[0], KHK.shape[1], len(g))
+                goal_terms = (KHK.reshape(-1, 9) @ self._goal_pairs).reshape(KHK.shape[0], KHK.shape[1], len(g))
                 return (self.evidence.temperature * (self._norm_by_step - goal_terms),)
 
             (self._base_by_step,) = self.lqr.shared(("goals", self._step_key, g.tobytes()), build)
-            self._goals_T = np.ascontiguousarray(g.T)
         self._goals_for = g
 
     def set_prior(self, prior: np.ndarray | None) -> None:
@@ -613,11 +614,9 @@ class GoalPosterior:
         bCb = np.einsum("hi,hij,hj->h", b, C_inv, b)
         bCA = np.einsum("hi,hij->hj", b, CA)
         ACA = (A @ CA).reshape(len(A), 9)
-        if self._goal_pairs_for is not self.goals:
-            self._goal_pairs = np.ascontiguousarray((self.goals[:, :, None] * self.goals[:, None, :]).reshape(-1, 9).T)
-            self._goal_pairs_for = self.goals
-        quad = bCb[:, None] - 4.0 * (bCA @ self._goals_T3) + 4.0 * (ACA @ self._goal_pairs)
+        quad = bCb[:, None] - 4.0 * (bCA @ self._goals_T) + 4.0 * (ACA @ self._goal_pairs)
         self._spread_terms = 0.5 * s2 * quad - 0.5 * np.log(det)[:, None]
+        self._spread_C_inv = C_inv  # the offset's posterior mean needs it too (goal_targets)
         self._spread_for = self.steps
         return self._spread_terms
 
@@ -743,11 +742,10 @@ class GoalPosterior:
         the reach so far: module docstring, Goal spread)."""
         if self._spread <= 0 or self._x_prev is None:
             return self.goals
-        best = np.argmax(self._tempered(), axis=0)  # (G,)
-        A = self._goal_quad[best]  # (G, 3, 3)
-        r = self._goal_lin[best] - 2.0 * np.einsum("gij,gj->gi", A, self.goals)
-        P = 2.0 * A + np.eye(3) / self._spread ** 2
-        return self.goals + np.linalg.solve(P, r[..., None])[..., 0]
+        best = np.argmax(self._tempered(), axis=0)  # (G,); also fills the read-out's C^-1
+        r = self._goal_lin[best] - 2.0 * np.einsum("gij,gj->gi", self._goal_quad[best], self.goals)
+        # (2 A + I / sigma^2)^-1 r = sigma^2 C^-1 r, C^-1 as the read-out computed it
+        return self.goals + self._spread ** 2 * np.einsum("gij,gj->gi", self._spread_C_inv[best], r)
 
     def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
         """Mean future path per goal from the current state, ``z <- (A - B K_k) z`` down the
