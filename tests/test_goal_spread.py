@@ -170,3 +170,13 @@ def test_inverse_3x3_is_the_inverse(rng):
     inv, det = inverse_3x3(C)
     np.testing.assert_allclose(inv, np.linalg.inv(C), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(det, np.linalg.det(C), rtol=1e-12)
+
+
+def test_the_ablation_re_serves_the_fit_without_its_spread(lqr):
+    from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
+    from intentd.tools.evaluate import ablations
+
+    model = InverseLQRPredictor(lqr, HORIZONS["hypotheses"], evidence=Evidence(temperature=0.7, goal_spread=0.02))
+    undone = ablations(model)["no_goal_spread"]
+    assert undone.evidence == Evidence(temperature=0.7, goal_spread=0.0) and undone.lqr is model.lqr
+    assert "no_goal_spread" not in ablations(undone)  # nothing to undo without one
