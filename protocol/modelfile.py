@@ -18,7 +18,7 @@ Kind ``inverse-lqr`` (the continuous model of docs "Inverse LQR goal prediction"
 | `prior`     | object: goal prior settings (Gaurav eq. 17, Mitra eq. 1)                       |
 | `smoothing` | object: hand-position smoothing before differencing                            |
 | `training`  | object: objective, dataset name and hash, steps, final losses, seed            |
-| `evidence`  | object (optional): evidence temperature, the horizon tail, and `cues` (optional: the kinematic cues' weights `model_weight`, `model_weight_travelled`, `features`, `coef`, `daemon/model/cues.py`) |
+| `evidence`  | object (optional): evidence temperature, the horizon tail, `goal_spread` and `spread_hedge` (optional: `weight`, `spreads` in metres), and `cues` (optional: the kinematic cues' weights `model_weight`, `model_weight_travelled`, `features`, `coef`, `daemon/model/cues.py`) |
 | `forecast_spread` | object (optional): the forecast covariance's calibration (`daemon/model/spread.py`) |
 
 Reading validates what makes the soft policy a distribution (docs, "Costs and the soft policy"):

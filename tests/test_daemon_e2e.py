@@ -601,7 +601,8 @@ def test_a_grid_model_with_gaze_over_zenoh_equals_predict_proba_with_the_gaze_pr
 def test_a_person_s_end_point_offsets_are_learnt_live_as_offline(workdir, model_file, offline):
     """A person whose hand stops 3 cm beside the goals, against training people who stopped on
     them: after each reach the subject is served with the spread and the stopping points its
-    offsets taught, over Zenoh exactly as the offline prequential path serves it."""
+    offsets taught (the model's spread hedge kept beside them), over Zenoh exactly as the offline
+    prequential path serves it."""
     import json
     from dataclasses import replace
 
@@ -610,9 +611,12 @@ def test_a_person_s_end_point_offsets_are_learnt_live_as_offline(workdir, model_
 
     d = json.loads(Path(model_file).read_text())
     d.setdefault("training", {})["end_offset"] = {"mean_square_per_axis_m2": 1e-6}
+    d.setdefault("evidence", {"temperature": 1.0, "tail": "stationary"})["spread_hedge"] = {
+        "weight": 0.1, "spreads": [0.02, 0.04]}
     path = workdir / "offset-model.json"
     path.write_text(json.dumps(d))
     model = load_model(path)
+    assert model.evidence.spread_hedge == 0.1 and model.evidence.hedge_spreads == (0.02, 0.04)
     reference = served_model(model).end_offset_reference
     assert reference == (model.evidence.goal_spread, 1e-6)
     offset = np.array([0.0, 0.03, 0.0])

@@ -45,6 +45,20 @@ and ``A_h = sum tau K_goal^T Huu K_goal`` accumulated step by step, and the inte
 carries the evidence); at the end of a reach a hand that stops a few centimetres off the
 registered goal is no longer evidence against it.
 
+The spread hedge (``Evidence.spread_hedge``, eps; our extension): how far a new person's hand
+stops from the goals is unknown before their first reach (a grasp point, a tracker's landmark
+off the object's centre), and a spread learnt from people who stop on the goals pins the goals
+too tightly for one who does not. So the spread is a scale mixture: ``sigma = goal_spread`` with
+probability ``1 - eps``, else one of ``hedge_spreads`` (equally likely), marginalised per
+hypothesis like the offset itself,
+
+    P(s | g, h) = sum_k w_k int N(d; 0, sigma_k^2 I) P(s | g + d, h) dd,
+
+one more 3 x 3 inverse per component and hypothesis. A goal the hand stops beside takes the wide
+component and a goal it stops on the narrow one; the weights shift every goal's evidence alike,
+so ``eps`` costs little confidence where the narrow spread holds. ``eps = 0`` is the single
+spread exactly.
+
 The evidence stays in log space up to the read-out: the probabilities are one scaled exponential
 of it (nothing is exponentiated and logged back), and ``log_probabilities`` is the log posterior
 itself by log-sum-exp, finite for a goal whose probability is below the smallest double.
@@ -69,6 +83,8 @@ MAX_TIME_SCALES = 9  # time-scale hypotheses multiply the per-update work (O(S H
 MAX_TIME_SCALE_FACTOR = 4.0
 TAIL_RULES = ("stationary", "hold")
 MAX_GOAL_SPREAD_M = 1.0  # a goal spread beyond a metre says the goal positions mean nothing
+MAX_HEDGE_SPREADS = 4  # each one more 3 x 3 inverse per hypothesis and step
+DEFAULT_HEDGE_SPREADS_M = (0.02, 0.04, 0.08)  # a few centimetres to a hand's width off the goals
 
 
 def log_sum_exp(a: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -111,6 +127,10 @@ class Evidence:
     tail: str = "stationary"
     cues: CueWeights | None = None  # kinematic cues pooled with the evidence (cues.py); None: none
     goal_spread: float = 0.0  # sigma (m) of the per-reach end-point offset marginalised (module docstring)
+    # the spread hedge (module docstring, Goal spread): with probability ``spread_hedge`` a person's
+    # end points scatter by one of ``hedge_spreads`` (m, equally likely) instead of ``goal_spread``
+    spread_hedge: float = 0.0
+    hedge_spreads: tuple[float, ...] = DEFAULT_HEDGE_SPREADS_M
 
     def __post_init__(self):
         if not (np.isfinite(self.temperature) and 0.0 < self.temperature <= 1.0):
@@ -119,11 +139,30 @@ class Evidence:
             raise ValueError(f"evidence goal_spread must be in [0, {MAX_GOAL_SPREAD_M}] m, got {self.goal_spread!r}")
         if self.tail not in TAIL_RULES:
             raise ValueError(f"evidence tail must be one of {TAIL_RULES}, got {self.tail!r}")
+        if not (np.isfinite(self.spread_hedge) and 0.0 <= self.spread_hedge < 1.0):
+            raise ValueError(f"evidence spread_hedge must be in [0, 1), got {self.spread_hedge!r}")
+        if self.spread_hedge > 0 and not (
+                1 <= len(self.hedge_spreads) <= MAX_HEDGE_SPREADS
+                and all(np.isfinite(x) and 0.0 < x <= MAX_GOAL_SPREAD_M for x in self.hedge_spreads)):
+            raise ValueError(f"evidence hedge_spreads: 1..{MAX_HEDGE_SPREADS} spreads in (0, {MAX_GOAL_SPREAD_M}] m, "
+                             f"got {self.hedge_spreads!r}")
+
+    @property
+    def spread_components(self) -> tuple[np.ndarray, np.ndarray]:
+        """The goal spread's scale mixture: spreads sigma_k (m) and their log weights (K,), the
+        model's ``goal_spread`` first (weight 1 - hedge), then the hedge's (sharing the hedge)."""
+        if self.spread_hedge <= 0:
+            return np.array([self.goal_spread]), np.zeros(1)
+        n = len(self.hedge_spreads)
+        return (np.array((self.goal_spread,) + tuple(self.hedge_spreads)),
+                np.array([np.log1p(-self.spread_hedge)] + [np.log(self.spread_hedge / n)] * n))
 
     def to_dict(self) -> dict:
         out = {"temperature": self.temperature, "tail": self.tail}
         if self.goal_spread > 0:
             out["goal_spread"] = self.goal_spread
+        if self.spread_hedge > 0:
+            out["spread_hedge"] = {"weight": self.spread_hedge, "spreads": list(self.hedge_spreads)}
         if self.cues is not None:
             out["cues"] = self.cues.to_dict()
         return out
@@ -134,8 +173,13 @@ class Evidence:
         if not d:
             return cls(temperature=1.0, tail="hold")
         cues = CueWeights.from_dict(d["cues"]) if d.get("cues") is not None else None
+        hedge = d.get("spread_hedge") or {"weight": 0.0, "spreads": list(DEFAULT_HEDGE_SPREADS_M)}
+        spreads = hedge.get("spreads", ()) if isinstance(hedge, dict) else ()
+        if not isinstance(hedge, dict) or not isinstance(spreads, list) or len(spreads) > MAX_HEDGE_SPREADS:
+            raise ValueError(f"evidence.spread_hedge: an object with a weight and at most {MAX_HEDGE_SPREADS} spreads")
         return cls(temperature=float(d.get("temperature", 1.0)), tail=str(d.get("tail", "stationary")), cues=cues,
-                   goal_spread=float(d.get("goal_spread", 0.0)))
+                   goal_spread=float(d.get("goal_spread", 0.0)), spread_hedge=float(hedge.get("weight", 0.0)),
+                   hedge_spreads=tuple(float(x) for x in spreads))
 
 
 @dataclass(frozen=True)
@@ -396,7 +440,11 @@ class GoalPosterior:
             self._index_goals()
         self._loglik = np.zeros((len(self._lengths), G))
         self._spread = self.evidence.goal_spread if self._spread_next is None else self._spread_next
-        if self._spread > 0:  # the goal-linear and -quadratic sums (Goal spread)
+        spreads, self._spread_log_w = self.evidence.spread_components
+        spreads[0] = self._spread  # a person's own spread replaces the model's, the hedge stays
+        self._spread_s2 = spreads ** 2
+        self._spread_on = bool(spreads.max() > 0)
+        if self._spread_on:  # the goal-linear and -quadratic sums (Goal spread)
             self._goal_lin = np.zeros((len(self._lengths), 3))
             self._goal_quad = np.zeros((len(self._lengths), 3, 3))
             self._spread_for = -1
@@ -560,7 +608,7 @@ class GoalPosterior:
         ``K z = K x - K_goal g``, the residual is ``a - K_goal g`` and its quadratic form splits
         into a goal-free part, one (H x 3)(3 x G) product and a per-goal-set constant."""
         tau = self.steps - 1  # index of the transition being added
-        spread = self._spread > 0
+        spread = self._spread_on
         if self.horizon.mode == "stationary":
             self._loglik += self._stationary_terms(x_prev, u)  # one hypothesis per time scale
             if spread:
@@ -597,25 +645,34 @@ class GoalPosterior:
         self._goal_quad += quad if rows is None else quad[rows]
 
     def _goal_spread_terms(self) -> np.ndarray:
-        """``1/2 r^T (2 A + I / sigma^2)^{-1} r - 1/2 log det(I + 2 sigma^2 A)`` per hypothesis and
-        goal (H, G), ``r = b - 2 A g`` (module docstring, Goal spread): what marginalising the
-        end-point offset adds to each hypothesis' log evidence. Cached per step."""
+        """``log sum_k w_k exp(1/2 s_k r^T (I + 2 s_k A)^{-1} r - 1/2 log det(I + 2 s_k A))`` per
+        hypothesis and goal (H, G), ``s_k = sigma_k^2``, ``r = b - 2 A g`` (module docstring, Goal
+        spread; one component ``w = 1`` without the hedge): what marginalising the end-point offset
+        adds to each hypothesis' log evidence. Cached per step."""
         if self._spread_for == self.steps:
             return self._spread_terms
-        s2 = self._spread ** 2
+        s2 = self._spread_s2  # (K,)
         A, b = self._goal_quad, self._goal_lin
-        # (2 A + I / sigma^2)^-1 = sigma^2 (I + 2 sigma^2 A)^-1: one 3 x 3 inverse per hypothesis
-        # (positive definite, A being PSD), shared by every goal
-        C_inv, det = inverse_3x3(np.eye(3) + 2.0 * s2 * A)
+        # (2 A + I / sigma^2)^-1 = sigma^2 (I + 2 sigma^2 A)^-1: one 3 x 3 inverse per component
+        # and hypothesis (positive definite, A being PSD), shared by every goal
+        C_inv, det = inverse_3x3(np.eye(3) + 2.0 * s2[:, None, None, None] * A[None])  # (K, H, 3, 3)
         # r^T C^-1 r with r = b - 2 A g, expanded so that the goals enter through two products
-        # (H x 3)(3 x G) and (H x 9)(9 x G) instead of H x G small ones:
+        # (K H x 3)(3 x G) and (K H x 9)(9 x G) instead of K H G small ones:
         # b^T C^-1 b - 4 (b^T C^-1 A) g + 4 g^T (A C^-1 A) g
-        CA = C_inv @ A
-        bCb = np.einsum("hi,hij,hj->h", b, C_inv, b)
-        bCA = np.einsum("hi,hij->hj", b, CA)
-        ACA = (A @ CA).reshape(len(A), 9)
-        quad = bCb[:, None] - 4.0 * (bCA @ self._goals_T) + 4.0 * (ACA @ self._goal_pairs)
-        self._spread_terms = 0.5 * s2 * quad - 0.5 * np.log(det)[:, None]
+        K, H = C_inv.shape[:2]
+        CA = C_inv @ A[None]
+        bCb = np.einsum("hi,khij,hj->kh", b, C_inv, b)
+        bCA = np.einsum("hi,khij->khj", b, CA).reshape(K * H, 3)
+        ACA = (A[None] @ CA).reshape(K * H, 9)
+        quad = (bCb.reshape(K * H, 1) - 4.0 * (bCA @ self._goals_T)
+                + 4.0 * (ACA @ self._goal_pairs)).reshape(K, H, -1)
+        terms = 0.5 * s2[:, None, None] * quad - 0.5 * np.log(det)[:, :, None]  # (K, H, G)
+        if K == 1:
+            self._spread_terms, self._spread_resp = terms[0], None
+        else:  # the scale mixture, and each component's responsibility (goal_targets)
+            terms = terms + self._spread_log_w[:, None, None]
+            self._spread_terms = log_sum_exp(terms, axis=0)
+            self._spread_resp = np.exp(terms - self._spread_terms[None])
         self._spread_C_inv = C_inv  # the offset's posterior mean needs it too (goal_targets)
         self._spread_for = self.steps
         return self._spread_terms
@@ -639,7 +696,7 @@ class GoalPosterior:
     def _tempered(self) -> np.ndarray:
         """``tau log P(s | g, h) + log P(h | g)`` per hypothesis and goal (H, G): the accumulated
         terms carry the temperature already (it scales the per-step matrices)."""
-        if self._spread > 0:
+        if self._spread_on:
             return self._loglik + self._log_h + self._goal_spread_terms()
         return self._loglik + self._log_h
 
@@ -738,14 +795,19 @@ class GoalPosterior:
     def goal_targets(self) -> np.ndarray:
         """Where the hand is expected to end for each goal (G, 3): the goal's position, and with a
         goal spread its posterior mean under the goal's most probable hypothesis,
-        ``g + (2 A_h + I / sigma^2)^{-1} r_h(g)`` (the end-point offset's Gaussian posterior given
-        the reach so far: module docstring, Goal spread)."""
-        if self._spread <= 0 or self._x_prev is None:
+        ``g + sum_k P(k | s, g, h) (2 A_h + I / sigma_k^2)^{-1} r_h(g)`` (the end-point offset's
+        Gaussian posterior given the reach so far, per spread component ``k`` weighed by its
+        responsibility: module docstring, Goal spread)."""
+        if not self._spread_on or self._x_prev is None:
             return self.goals
         best = np.argmax(self._tempered(), axis=0)  # (G,); also fills the read-out's C^-1
         r = self._goal_lin[best] - 2.0 * np.einsum("gij,gj->gi", self._goal_quad[best], self.goals)
         # (2 A + I / sigma^2)^-1 r = sigma^2 C^-1 r, C^-1 as the read-out computed it
-        return self.goals + self._spread ** 2 * np.einsum("gij,gj->gi", self._spread_C_inv[best], r)
+        shift = np.einsum("kgij,gj->kgi", self._spread_C_inv[:, best], r) * self._spread_s2[:, None, None]
+        if self._spread_resp is None:
+            return self.goals + shift[0]
+        resp = self._spread_resp[:, best, np.arange(len(best))]  # (K, G)
+        return self.goals + np.einsum("kg,kgi->gi", resp, shift)
 
     def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
         """Mean future path per goal from the current state, ``z <- (A - B K_k) z`` down the
