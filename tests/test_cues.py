@@ -179,8 +179,10 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     assert kept == (oof["pooled"] < oof["model"]), record
     assert oof["pooled"] == min(oof[f"pooled, {form}"] for form in POOL_FORMS) == oof[f"pooled, {record['form']}"]
     assert record["how"].startswith("fitted" if kept else "not kept")
-    # the choice is the same fit again (deterministic), and off means off
-    cues, again = fit_cues(model.with_settings(evidence=replace(model.evidence, cues=None)), data, valid, opts.fractions)
+    # the choice is the same fit again (deterministic; on the evidence without the spread hedge,
+    # which is chosen after the cues), and off means off
+    unpooled = replace(model.evidence, cues=None, spread_hedge=0.0)
+    cues, again = fit_cues(model.with_settings(evidence=unpooled), data, valid, opts.fractions)
     assert again["out_of_fold_log_loss"] == pytest.approx(oof) and (cues is not None) == kept
     quick = replace(opts, steps_trajectory=2)
     off = train_inverse_lqr(data, train, valid, replace(quick, cues=False))

@@ -202,8 +202,9 @@ def test_training_keeps_the_time_scales_only_when_the_held_out_person_says_so():
 
     data = synthesise("handover", episodes=60, subjects=3, seed=5)
     train, valid = held_out_person(data.episodes)
-    # the goal spread off: chosen after the time scales, it would move the recorded loss
-    opts = TrainOptions(objective="trajectory", steps_trajectory=15, cues=False, goal_spread=0.0, progress=False)
+    # the goal spread and its hedge off: chosen after the time scales, they would move the recorded loss
+    opts = TrainOptions(objective="trajectory", steps_trajectory=15, cues=False, goal_spread=0.0, spread_hedge=0.0,
+                        progress=False)
     model = train_inverse_lqr(data, train, valid, opts)
     record = model.training["time_scales"]
     assert record["how"] == "chosen on held-out people" and set(record["validation_log_loss"]) == {"1", "3"}

@@ -740,8 +740,8 @@ def ablations(predictor) -> dict:
     (the same parameters, so the difference is that lever's alone): no evidence temperature, and
     the seed's tail (hypotheses die past their length), and the training time scale alone (no
     within-reach time-scale hypotheses; the same model when it has none), and the evidence without
-    the kinematic cues pooled with it (when it has them), and without the goal spread (when it has
-    one)."""
+    the kinematic cues pooled with it (when it has them), and without the goal spread and without
+    its hedge (when it has them)."""
     from dataclasses import replace
 
     ev = predictor.evidence
@@ -755,6 +755,8 @@ def ablations(predictor) -> dict:
         out["no_cues"] = predictor.with_settings(evidence=replace(ev, cues=None))
     if ev.goal_spread > 0:
         out["no_goal_spread"] = predictor.with_settings(evidence=replace(ev, goal_spread=0.0))
+    if ev.spread_hedge > 0:
+        out["no_spread_hedge"] = predictor.with_settings(evidence=replace(ev, spread_hedge=0.0))
     return out
 
 

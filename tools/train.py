@@ -44,6 +44,16 @@ DEFAULT_TEMPERATURE = 0.5
 #: real and synthetic sets (README, "The goal spread").
 GOAL_SPREAD_CANDIDATES = (0.0, 0.01, 0.02, 0.04, 0.08)
 DEFAULT_GOAL_SPREAD = 0.005
+#: The spread hedge (``Evidence.spread_hedge``: the probability that a new person's end points
+#: scatter by one of the wide spreads) candidates. The held-out person's log loss chooses the
+#: largest within ``SPREAD_HEDGE_TOLERANCE`` nats of the lowest: the hedge insures against the
+#: next person stopping off the goals, which one held-out person who stops on them cannot show,
+#: so a premium below the noise of that loss is paid. With no one held out:
+#: ``DEFAULT_SPREAD_HEDGE``, the median of the hedges so chosen in the person-held-out folds
+#: (README, "The spread hedge").
+SPREAD_HEDGE_CANDIDATES = (0.0, 0.01, 0.05, 0.2)
+SPREAD_HEDGE_TOLERANCE = 1e-3
+DEFAULT_SPREAD_HEDGE = 0.05
 DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8, 1.0)
 EPS_M = 1e-6
 
@@ -80,6 +90,9 @@ class TrainOptions:
     # held-out person at the served speeds (then the temperature refitted with it), else
     # DEFAULT_GOAL_SPREAD when no one is held out
     goal_spread: float | None = None
+    # Spread hedge (Evidence.spread_hedge): None = chosen among SPREAD_HEDGE_CANDIDATES on the
+    # held-out person at the served speeds, else DEFAULT_SPREAD_HEDGE when no one is held out
+    spread_hedge: float | None = None
     # Kinematic cues pooled with the evidence (daemon/model/cues.py), fitted on the held-out person
     # and kept when they beat the model alone there out of fold; one training person: on their
     # own reaches at the served speeds, cross-fitted; several people and no one held out: none
@@ -320,6 +333,33 @@ def choose_goal_spread(model: InverseLQRPredictor, dataset: Dataset, held_out: l
                                      "validation_log_loss": {str(s): v for s, v in losses.items()}}
 
 
+def choose_spread_hedge(model: InverseLQRPredictor, dataset: Dataset, held_out: list[Episode], opts: TrainOptions,
+                        speeds) -> tuple[InverseLQRPredictor, dict]:
+    """The served spread hedge (``Evidence.spread_hedge``): ``opts.spread_hedge`` when given; else,
+    with a held-out person, the largest candidate of :data:`SPREAD_HEDGE_CANDIDATES` whose log loss
+    on their reaches at ``speeds`` is within :data:`SPREAD_HEDGE_TOLERANCE` of the lowest (the
+    spread and temperature as chosen before it); else :data:`DEFAULT_SPREAD_HEDGE`. Returns
+    ``(model, report)``."""
+    def served(eps: float) -> InverseLQRPredictor:
+        return model.with_settings(evidence=replace(model.evidence, spread_hedge=eps))
+
+    if opts.spread_hedge is not None or not held_out:
+        eps = DEFAULT_SPREAD_HEDGE if opts.spread_hedge is None else float(opts.spread_hedge)
+        return served(eps), {"value": eps, "spreads_m": list(model.evidence.hedge_spreads),
+                             "how": "given" if opts.spread_hedge is not None else
+                             "default (no held-out person to choose on)"}
+    losses = {eps: validation_log_loss(served(eps), dataset, held_out, opts.fractions, speeds)
+              for eps in SPREAD_HEDGE_CANDIDATES}
+    lowest = min(losses.values())
+    eps = max(e for e, v in losses.items() if v <= lowest + SPREAD_HEDGE_TOLERANCE)
+    _log(opts.progress, "spread hedge on the held-out person: " + ", ".join(
+        f"{e:g} {v:.4f}" for e, v in losses.items()) + f"; chosen {eps:g}")
+    return served(eps), {"value": eps, "spreads_m": list(model.evidence.hedge_spreads),
+                         "how": f"chosen on held-out people (the largest within {SPREAD_HEDGE_TOLERANCE:g} nats "
+                                "of the lowest log loss)",
+                         "validation_log_loss": {str(e): v for e, v in losses.items()}}
+
+
 def end_offset_statistic(dataset: Dataset, episodes: list[Episode]) -> dict:
     """The training people's mean squared end-point offset per axis: ``||p_end - g||^2 / 3`` over
     the reaches whose last sample stopped within the adaptation's default radius of a goal, that
@@ -485,7 +525,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
                             "(the recipe trained on each half replays the other)")
 
         def recipe_without_cues(half: list[Episode]) -> InverseLQRPredictor:
-            return train_inverse_lqr(dataset, half, half, replace(opts, cues=False, progress=False))
+            return train_inverse_lqr(dataset, half, half, replace(opts, cues=False, spread_hedge=0.0, progress=False))
 
         cues, cue_report = fit_cues_cross_fitted(
             recipe_without_cues, dataset, own, opts.fractions, own_speeds,
@@ -504,6 +544,12 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     if cues is not None:
         model = model.with_settings(evidence=replace(model.evidence, cues=cues))
     training["cues"] = cue_report
+    # the hedge last, on the served model with its cues: it insures against what the training and
+    # held-out people cannot show (a new person stopping off the goals), so the pool is fitted on
+    # the evidence without it (a hedged evidence on the training person's own reaches left the
+    # pool nothing to learn there that carries to the next person: README, "The spread hedge")
+    model, training["spread_hedge"] = choose_spread_hedge(model, dataset, valid_eps if held_out else [], opts,
+                                                          speeds)
     training["time_scales"] = {
         "value": n_scales, "speed_range": opts.speed_range,
         "how": ("chosen on held-out people" if held_out and len(choice) > 1 else
@@ -514,7 +560,8 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     training["seconds"] = round(seconds, 2)
     _log(opts.progress, f"done in {seconds:.1f} s: " + ", ".join(f"{k} {v:.4f}" for k, v in losses.items())
          + f"; evidence temperature {temperature:.3f} ({how}); goal spread "
-         + f"{model.evidence.goal_spread:g} m ({training['goal_spread']['how']}); time scales {n_scales} "
+         + f"{model.evidence.goal_spread:g} m ({training['goal_spread']['how']}); spread hedge "
+         + f"{model.evidence.spread_hedge:g} ({training['spread_hedge']['how']}); time scales {n_scales} "
          + f"({training['time_scales']['how']}); cues: {cue_report['how']}")
     return model
 
@@ -595,6 +642,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="sigma (m) of the end-point offset the evidence is marginalised over (0 = off); "
                      f"default: chosen on held-out people among {', '.join(f'{x:g}' for x in GOAL_SPREAD_CANDIDATES)}, "
                      f"else {DEFAULT_GOAL_SPREAD}")
+    lqr.add_argument("--spread-hedge", type=float, default=None, metavar="EPS",
+                     help="probability in [0, 1) that a person's end points scatter by 2-8 cm instead of the "
+                     f"goal spread (0 = off); default: chosen on held-out people among "
+                     f"{', '.join(f'{x:g}' for x in SPREAD_HEDGE_CANDIDATES)}, else {DEFAULT_SPREAD_HEDGE}")
     lqr.add_argument("--no-cues", action="store_true",
                      help="serve the model's evidence alone (default: pooled with kinematic cues fitted on "
                           "the held-out person when that beats the evidence alone there)")
@@ -638,7 +689,8 @@ def run(args: argparse.Namespace) -> int:
                         smoothing=Smoothing() if args.smoothing == "default" else Smoothing(filter="none"),
                         horizon_mode=args.horizon, hypotheses=args.hypotheses, prior=args.prior, floor=args.floor,
                         speed_range=args.speed_range, tail=args.tail, temperature=args.temperature,
-                        time_scales=args.time_scales, goal_spread=args.goal_spread, cues=not args.no_cues,
+                        time_scales=args.time_scales, goal_spread=args.goal_spread,
+                        spread_hedge=args.spread_hedge, cues=not args.no_cues,
                         progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     if not args.no_forecast_spread:
