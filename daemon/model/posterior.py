@@ -654,26 +654,33 @@ class GoalPosterior:
         s2 = self._spread_s2  # (K,)
         A, b = self._goal_quad, self._goal_lin
         # (2 A + I / sigma^2)^-1 = sigma^2 (I + 2 sigma^2 A)^-1: one 3 x 3 inverse per component
-        # and hypothesis (positive definite, A being PSD), shared by every goal
-        C_inv, det = inverse_3x3(np.eye(3) + 2.0 * s2[:, None, None, None] * A[None])  # (K, H, 3, 3)
-        # r^T C^-1 r with r = b - 2 A g, expanded so that the goals enter through two products
-        # (K H x 3)(3 x G) and (K H x 9)(9 x G) instead of K H G small ones:
+        # and hypothesis (positive definite, A being PSD), shared by every goal. r^T C^-1 r with
+        # r = b - 2 A g is expanded so that the goals enter through two products (K H x 3)(3 x G)
+        # and (K H x 9)(9 x G) instead of K H G small ones:
         # b^T C^-1 b - 4 (b^T C^-1 A) g + 4 g^T (A C^-1 A) g
-        K, H = C_inv.shape[:2]
-        CA = C_inv @ A[None]
-        bCb = np.einsum("hi,khij,hj->kh", b, C_inv, b)
-        bCA = np.einsum("hi,khij->khj", b, CA).reshape(K * H, 3)
-        ACA = (A[None] @ CA).reshape(K * H, 9)
-        quad = (bCb.reshape(K * H, 1) - 4.0 * (bCA @ self._goals_T)
-                + 4.0 * (ACA @ self._goal_pairs)).reshape(K, H, -1)
-        terms = 0.5 * s2[:, None, None] * quad - 0.5 * np.log(det)[:, :, None]  # (K, H, G)
-        if K == 1:
-            self._spread_terms, self._spread_resp = terms[0], None
-        else:  # the scale mixture, and each component's responsibility (goal_targets)
-            terms = terms + self._spread_log_w[:, None, None]
-            self._spread_terms = log_sum_exp(terms, axis=0)
-            self._spread_resp = np.exp(terms - self._spread_terms[None])
-        self._spread_C_inv = C_inv  # the offset's posterior mean needs it too (goal_targets)
+        if len(s2) == 1:  # one spread: the same products without the component axis (fewer calls)
+            C_inv, det = inverse_3x3(np.eye(3) + 2.0 * s2[0] * A)
+            CA = C_inv @ A
+            bCb = np.einsum("hi,hij,hj->h", b, C_inv, b)
+            bCA = np.einsum("hi,hij->hj", b, CA)
+            ACA = (A @ CA).reshape(len(A), 9)
+            quad = bCb[:, None] - 4.0 * (bCA @ self._goals_T) + 4.0 * (ACA @ self._goal_pairs)
+            self._spread_terms = 0.5 * s2[0] * quad - 0.5 * np.log(det)[:, None]
+            self._spread_parts, C_inv = None, C_inv[None]
+        else:
+            C_inv, det = inverse_3x3(np.eye(3) + 2.0 * s2[:, None, None, None] * A[None])  # (K, H, 3, 3)
+            K, H = C_inv.shape[:2]
+            CA = C_inv @ A[None]
+            bCb = np.einsum("hi,khij,hj->kh", b, C_inv, b)
+            bCA = np.einsum("hi,khij->khj", b, CA).reshape(K * H, 3)
+            ACA = (A[None] @ CA).reshape(K * H, 9)
+            quad = (bCb.reshape(K * H, 1) - 4.0 * (bCA @ self._goals_T)
+                    + 4.0 * (ACA @ self._goal_pairs)).reshape(K, H, -1)
+            # the scale mixture; its parts kept for the responsibilities (goal_targets)
+            self._spread_parts = (0.5 * s2[:, None, None] * quad - 0.5 * np.log(det)[:, :, None]
+                                  + self._spread_log_w[:, None, None])  # (K, H, G)
+            self._spread_terms = log_sum_exp(self._spread_parts, axis=0)
+        self._spread_C_inv = C_inv  # (K, H, 3, 3): the offset's posterior mean needs it too (goal_targets)
         self._spread_for = self.steps
         return self._spread_terms
 
@@ -804,9 +811,10 @@ class GoalPosterior:
         r = self._goal_lin[best] - 2.0 * np.einsum("gij,gj->gi", self._goal_quad[best], self.goals)
         # (2 A + I / sigma^2)^-1 r = sigma^2 C^-1 r, C^-1 as the read-out computed it
         shift = np.einsum("kgij,gj->kgi", self._spread_C_inv[:, best], r) * self._spread_s2[:, None, None]
-        if self._spread_resp is None:
+        if self._spread_parts is None:
             return self.goals + shift[0]
-        resp = self._spread_resp[:, best, np.arange(len(best))]  # (K, G)
+        cols = np.arange(len(best))
+        resp = np.exp(self._spread_parts[:, best, cols] - self._spread_terms[best, cols])  # (K, G)
         return self.goals + np.einsum("kg,kgi->gi", resp, shift)
 
     def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
