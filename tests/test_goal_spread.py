@@ -136,9 +136,10 @@ def test_evidence_round_trip_and_validation():
             Evidence(goal_spread=bad)
 
 
-def test_training_chooses_the_spread_on_the_held_out_person():
+def test_training_chooses_the_spread_and_its_hedge_on_the_held_out_person():
     from intentd.tools.synth import synthesise
-    from intentd.tools.train import (DEFAULT_GOAL_SPREAD, GOAL_SPREAD_CANDIDATES, TrainOptions, held_out_person,
+    from intentd.tools.train import (DEFAULT_GOAL_SPREAD, DEFAULT_SPREAD_HEDGE, GOAL_SPREAD_CANDIDATES,
+                                     SPREAD_HEDGE_CANDIDATES, SPREAD_HEDGE_TOLERANCE, TrainOptions, held_out_person,
                                      train_inverse_lqr, validation_log_loss)
 
     data = synthesise("handover", episodes=60, subjects=3, seed=5)
@@ -154,15 +155,29 @@ def test_training_chooses_the_spread_on_the_held_out_person():
     # the training people's end-point offsets, the reference a served person's are learnt against
     end = model.training["end_offset"]
     assert end["reaches"] == len(train) and model.training_end_offset_ms == end["mean_square_per_axis_m2"] > 0
-    # served as chosen; a refitted temperature may only lower the held-out person's loss
-    assert validation_log_loss(model, data, valid) <= losses[chosen] + 1e-9
-    # given: served as given; one training person: the default
-    given = train_inverse_lqr(data, train, valid, TrainOptions(**{**opts.__dict__, "goal_spread": 0.03}))
+    # served as chosen; a refitted temperature may only lower the held-out person's loss (the
+    # hedge, chosen last, served off here)
+    unhedged = model.with_settings(evidence=replace(model.evidence, spread_hedge=0.0))
+    assert validation_log_loss(unhedged, data, valid) <= losses[chosen] + 1e-9
+    # the hedge: the largest candidate within the tolerance of the lowest held-out loss, as served
+    hedge = model.training["spread_hedge"]
+    assert hedge["how"].startswith("chosen on held-out people")
+    hedge_losses = {float(k): v for k, v in hedge["validation_log_loss"].items()}
+    assert set(hedge_losses) == set(SPREAD_HEDGE_CANDIDATES)
+    within = [e for e, v in hedge_losses.items() if v <= min(hedge_losses.values()) + SPREAD_HEDGE_TOLERANCE]
+    assert hedge["value"] == max(within) == model.evidence.spread_hedge
+    assert validation_log_loss(model, data, valid) == pytest.approx(hedge_losses[hedge["value"]], abs=1e-12)
+    # given: served as given; one training person: the defaults
+    given = train_inverse_lqr(data, train, valid, TrainOptions(**{**opts.__dict__, "goal_spread": 0.03,
+                                                                  "spread_hedge": 0.3}))
     assert given.evidence.goal_spread == 0.03 and given.training["goal_spread"]["how"] == "given"
+    assert given.evidence.spread_hedge == 0.3 and given.training["spread_hedge"]["how"] == "given"
     alone = [e for e in train if e.subject == train[0].subject]
     single = train_inverse_lqr(data, alone, alone, opts)
     assert single.evidence.goal_spread == DEFAULT_GOAL_SPREAD
     assert single.training["goal_spread"]["how"].startswith("default")
+    assert single.evidence.spread_hedge == DEFAULT_SPREAD_HEDGE
+    assert single.training["spread_hedge"]["how"].startswith("default")
 
 
 def test_inverse_3x3_is_the_inverse(rng):
@@ -282,32 +297,6 @@ def test_hedge_round_trip_and_validation():
     for bad in ({"weight": 0.1, "spreads": [0.01] * 100}, {"weight": 0.1, "spreads": "0.01"}, [0.1]):
         with pytest.raises(ValueError, match="spread_hedge"):
             Evidence.from_dict({"temperature": 0.5, "spread_hedge": bad})
-
-
-def test_training_chooses_the_hedge_on_the_held_out_person():
-    from intentd.tools.synth import synthesise
-    from intentd.tools.train import (DEFAULT_SPREAD_HEDGE, SPREAD_HEDGE_CANDIDATES, SPREAD_HEDGE_TOLERANCE,
-                                     TrainOptions, held_out_person,
-                                     train_inverse_lqr, validation_log_loss)
-
-    data = synthesise("handover", episodes=60, subjects=3, seed=6)
-    train, valid = held_out_person(data.episodes)
-    opts = TrainOptions(objective="trajectory", steps_trajectory=15, time_scales=1, cues=False, progress=False)
-    model = train_inverse_lqr(data, train, valid, opts)
-    record = model.training["spread_hedge"]
-    assert record["how"].startswith("chosen on held-out people")
-    losses = {float(k): v for k, v in record["validation_log_loss"].items()}
-    assert set(losses) == set(SPREAD_HEDGE_CANDIDATES)
-    # the largest hedge within the tolerance of the lowest loss
-    within = [e for e, v in losses.items() if v <= min(losses.values()) + SPREAD_HEDGE_TOLERANCE]
-    assert record["value"] == max(within) == model.evidence.spread_hedge
-    assert validation_log_loss(model, data, valid) == pytest.approx(losses[record["value"]], abs=1e-12)
-    given = train_inverse_lqr(data, train, valid, TrainOptions(**{**opts.__dict__, "spread_hedge": 0.3}))
-    assert given.evidence.spread_hedge == 0.3 and given.training["spread_hedge"]["how"] == "given"
-    alone = [e for e in train if e.subject == train[0].subject]
-    single = train_inverse_lqr(data, alone, alone, opts)
-    assert single.evidence.spread_hedge == DEFAULT_SPREAD_HEDGE
-    assert single.training["spread_hedge"]["how"].startswith("default")
 
 
 def test_the_ablation_re_serves_the_fit_without_its_hedge(lqr):
