@@ -53,7 +53,7 @@ DEFAULT_GOAL_SPREAD = 0.005
 #: (README, "The spread hedge").
 SPREAD_HEDGE_CANDIDATES = (0.0, 0.01, 0.05, 0.2)
 SPREAD_HEDGE_TOLERANCE = 1e-3
-DEFAULT_SPREAD_HEDGE = 0.05
+DEFAULT_SPREAD_HEDGE = 0.2
 DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8, 1.0)
 EPS_M = 1e-6
 
@@ -644,8 +644,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      f"else {DEFAULT_GOAL_SPREAD}")
     lqr.add_argument("--spread-hedge", type=float, default=None, metavar="EPS",
                      help="probability in [0, 1) that a person's end points scatter by 2-8 cm instead of the "
-                     f"goal spread (0 = off); default: chosen on held-out people among "
-                     f"{', '.join(f'{x:g}' for x in SPREAD_HEDGE_CANDIDATES)}, else {DEFAULT_SPREAD_HEDGE}")
+                     f"goal spread (0 = off); default: the largest of "
+                     f"{', '.join(f'{x:g}' for x in SPREAD_HEDGE_CANDIDATES)} within {SPREAD_HEDGE_TOLERANCE:g} nats "
+                     f"of the lowest held-out log loss, else {DEFAULT_SPREAD_HEDGE}")
     lqr.add_argument("--no-cues", action="store_true",
                      help="serve the model's evidence alone (default: pooled with kinematic cues fitted on "
                           "the held-out person when that beats the evidence alone there)")
