@@ -658,28 +658,34 @@ class GoalPosterior:
         # r = b - 2 A g is expanded so that the goals enter through two products (K H x 3)(3 x G)
         # and (K H x 9)(9 x G) instead of K H G small ones:
         # b^T C^-1 b - 4 (b^T C^-1 A) g + 4 g^T (A C^-1 A) g
+        # C^-1 A and C^-1 b come from one product; b^T C^-1 A = (C^-1 b)^T A, C^-1 being symmetric
+        AB = np.concatenate([A, b[:, :, None]], axis=2)  # (H, 3, 4)
         if len(s2) == 1:  # one spread: the same products without the component axis (fewer calls)
             C_inv, det = inverse_3x3(np.eye(3) + 2.0 * s2[0] * A)
-            CA = C_inv @ A
-            bCb = np.einsum("hi,hij,hj->h", b, C_inv, b)
-            bCA = np.einsum("hi,hij->hj", b, CA)
-            ACA = (A @ CA).reshape(len(A), 9)
+            CM = C_inv @ AB
+            Cb = CM[..., 3]
+            bCb = np.sum(b * Cb, axis=1)
+            bCA = (Cb[:, None, :] @ A)[:, 0, :]
+            ACA = (A @ CM[..., :3]).reshape(len(A), 9)
             quad = bCb[:, None] - 4.0 * (bCA @ self._goals_T) + 4.0 * (ACA @ self._goal_pairs)
             self._spread_terms = 0.5 * s2[0] * quad - 0.5 * np.log(det)[:, None]
             self._spread_parts, C_inv = None, C_inv[None]
         else:
             C_inv, det = inverse_3x3(np.eye(3) + 2.0 * s2[:, None, None, None] * A[None])  # (K, H, 3, 3)
             K, H = C_inv.shape[:2]
-            CA = C_inv @ A[None]
-            bCb = np.einsum("hi,khij,hj->kh", b, C_inv, b)
-            bCA = np.einsum("hi,khij->khj", b, CA).reshape(K * H, 3)
-            ACA = (A[None] @ CA).reshape(K * H, 9)
+            CM = C_inv @ AB[None]
+            Cb = CM[..., 3]
+            bCb = np.sum(b[None] * Cb, axis=2)  # (K, H)
+            bCA = (Cb[:, :, None, :] @ A[None]).reshape(K * H, 3)
+            ACA = (A[None] @ CM[..., :3]).reshape(K * H, 9)
             quad = (bCb.reshape(K * H, 1) - 4.0 * (bCA @ self._goals_T)
                     + 4.0 * (ACA @ self._goal_pairs)).reshape(K, H, -1)
-            # the scale mixture; its parts kept for the responsibilities (goal_targets)
-            self._spread_parts = (0.5 * s2[:, None, None] * quad - 0.5 * np.log(det)[:, :, None]
-                                  + self._spread_log_w[:, None, None])  # (K, H, G)
-            self._spread_terms = log_sum_exp(self._spread_parts, axis=0)
+            # the scale mixture; its parts kept for the responsibilities (goal_targets). Every part
+            # is finite (det >= 1), so the log-sum-exp needs no guards
+            parts = 0.5 * s2[:, None, None] * quad + (self._spread_log_w[:, None] - 0.5 * np.log(det))[:, :, None]
+            top = parts.max(axis=0)
+            self._spread_parts = parts
+            self._spread_terms = top + np.log(np.sum(np.exp(parts - top), axis=0))
         self._spread_C_inv = C_inv  # (K, H, 3, 3): the offset's posterior mean needs it too (goal_targets)
         self._spread_for = self.steps
         return self._spread_terms
