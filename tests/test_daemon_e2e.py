@@ -380,10 +380,12 @@ def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir, sma
     import dataclasses
 
     from intentd.daemon.model.grid_predictor import ServedGridModel
-
+    from intentd.daemon.model.predictor import running_rests
     from intentd.protocol.modelfile import write_model_file
+    from tests.test_detour_anchor import resting_elsewhere
 
     dataset, goal_set, grid = small_medirl
+    assert grid.anchor == "person"
     path = workdir / "medirl.json"
     write_model_file(path, grid.to_dict())
     daemon, endpoint, _ = start_daemon(workdir, path, "grid")
@@ -392,19 +394,29 @@ def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir, sma
         msg = m.GoalSetMsg(t=1.0, seq=0, name="handover", ids=goal_set.ids, positions=goal_set.positions)
         client.put(keys.goals_key(PREFIX, "gina"), m.encode_goal_set(msg))
         assert client.wait(lambda: client.status().model.get("runtime.goal_set_changes", 0) >= 1), daemon.log()
-        episodes = [dataclasses.replace(e, t=e.t - e.t[0] + 100.0 + 5 * k) for k, e in enumerate(dataset.episodes[:3])]
+        # one person whose reaches start in different cells: the detour is measured from the mean
+        # first sample of their reaches so far (the person anchor), which the daemon keeps
+        lateral = grid.spec.cell_size[0] * grid.spec.lateral
+        episodes = [dataclasses.replace(resting_elsewhere(e, n * lateral), t=e.t - e.t[0] + 100.0 + 5 * k,
+                                        subject="gina")
+                    for k, (e, n) in enumerate(zip(dataset.episodes[:3], (0, 3, -2)))]
+        rests = running_rests(episodes)
         for k, e in enumerate(episodes):
             client.send_reach("gina", e.t, e.hand, seq0=1000 * k)
         total = sum(len(e.t) for e in episodes)
         assert client.wait(lambda: len(client.of("gina")) >= total), daemon.log()
         got = {p.seq: p for p in client.of("gina")}
         served = ServedGridModel(grid)
+        offline = served.new_posterior(goal_set.positions)  # one person: their rest carries over
+        moved = 0.0
         for k, e in enumerate(episodes):
             rows = np.array([got[1000 * k + i].prob for i in range(len(e.t))])
-            np.testing.assert_allclose(rows, grid.predict_proba(e, goal_set), rtol=0, atol=1e-9)
+            want = grid.predict_proba(e, goal_set, rest=rests[k])
+            np.testing.assert_allclose(rows, want, rtol=0, atol=1e-9)
+            moved = max(moved, float(np.abs(want - grid.predict_proba(e, goal_set)).max()))
             # a forecast the budget allowed equals the offline posterior's (the budget, not
             # this test, decides how many there are on a loaded machine)
-            offline = served.new_posterior(goal_set.positions)
+            offline.reset()
             for i in range(len(e.t)):
                 offline.update((e.t[i], tuple(e.hand[i])))
                 answer = got[1000 * k + i]
@@ -412,6 +424,7 @@ def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir, sma
                     want = offline.forecast(answer.forecast.mean.shape[1], weights=np.asarray(answer.prob))
                     np.testing.assert_allclose(answer.forecast.mean, want.means, rtol=0, atol=1e-9)
                     np.testing.assert_allclose(answer.forecast.mixture, want.mixture, rtol=0, atol=1e-9)
+        assert moved > 1e-3  # the person's rest, not each reach's own start, is what was served
         assert all(p.ids == goal_set.ids for p in got.values())
         status = client.status()
         assert status.model["kind"] == "medirl" and status.errors.get("internal-error", 0) == 0

@@ -265,7 +265,7 @@ def test_served_posterior_without_lapse_is_the_trained_likelihood(dataset, train
     for e in dataset.split("test")[:3]:
         goals = dataset.goals_of(e)
         P = model.predict_proba(e, goals)
-        tab = model.tables(goals)
+        tab = model.tables(goals, model.detour_start(e.hand[0]))  # a first reach: its own start
         walk = trajectory_to_cells(model.spec, e.hand, e.t)
         # up to the first entry into any goal region (after it, arrival is scored as settling)
         entered = np.flatnonzero(tab["goal_mask"][:, walk.states].any(axis=0))

@@ -29,7 +29,7 @@ from typing import Callable
 
 import numpy as np
 
-from intentd.daemon.model.predictor import GoalPredictor
+from intentd.daemon.model.predictor import GoalPredictor, person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools import forecast_eval, metrics
 from intentd.tools.baselines import BASELINES, fuse_prior
@@ -136,12 +136,14 @@ class GazeFusedPredictor:
         self.hand_model = hand_model
         self.gaze_options = gaze_options
         self.kind = f"{getattr(hand_model, 'kind', 'model')}+gaze"
+        self.anchor = getattr(hand_model, "anchor", None)  # a person-anchored hand model takes the rest
 
-    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None,
+                      **person) -> np.ndarray:
         gaze = episode_gaze_prior(episode, goals, **self.gaze_options)
         if prior is not None:  # an outside prior multiplies in as well
             gaze = fuse_prior(np.log(gaze), prior)
-        return self.hand_model.predict_proba(episode, goals, prior=gaze)
+        return self.hand_model.predict_proba(episode, goals, prior=gaze, **person)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -171,7 +173,7 @@ def _inverse_lqr(objective: str, **options):
     return fit
 
 
-def _grid(kind: str, objective: str = "both"):
+def _grid(kind: str, objective: str = "both", **options):
     def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
         try:
             from intentd.tools.train_grid import fit_grid
@@ -179,7 +181,7 @@ def _grid(kind: str, objective: str = "both"):
             raise MethodUnavailable(f"needs intentd.tools.train_grid.fit_grid ({exc})") from exc
         # the sweep's candidates in parallel, one process per core (a command, not a library call)
         return fit_grid(train, dataset, kind=kind, objective=objective, seed=seed, valid_episodes=valid_episodes or None,
-                        jobs=0)
+                        jobs=0, **options)
 
     return fit
 
@@ -237,6 +239,8 @@ METHODS: dict[str, Method] = {
         ),
         Method("grid", _grid("grid"), "grid MaxEnt IRL, linear reward, goal likelihood (Gaurav Thm 3.2)"),
         Method("medirl", _grid("medirl"), "deep MaxEnt IRL, MLP reward (Mitra 2.1)"),
+        Method("medirl@pooled_anchor", _grid("medirl", anchor="pooled"),
+               "MEDIRL before the person anchor: the detour (Mitra eq. 9) from one pooled training start"),
         Method("medirl+gaze", _with_gaze(_grid("medirl")), "MEDIRL fused with the gaze prior (Mitra eq. 2)",
                needs_gaze=True, hand_method="medirl"),
     )
@@ -452,16 +456,19 @@ def score_method(
     gap = 0.0
     kept = {}
     started = time.perf_counter()
+    # a person-anchored grid model hears each person's rest as a daemon serving the test reaches
+    # in order would (the mean first sample of their reaches so far); other methods nothing
+    person = person_rest_kwargs(predictor, episodes)
     for k, e in enumerate(episodes):
         goals = test.goals_of(e)
         true = goals.index(e.goal)
         y_true[k] = columns[k][true]
-        full = _checked(predictor.predict_proba(e, goals), e, goals, name)
+        full = _checked(predictor.predict_proba(e, goals, **person[k]), e, goals, name)
         cut_times = e.t[0] + fractions * (e.t[-1] - e.t[0])
         rows = metrics.fraction_rows(e.t, fractions)
         for f, (t_end, row) in enumerate(zip(cut_times, rows)):
             seen = cut_episode(e, max(t_end, e.t[row]))  # the sample on the cut-off stays in
-            last = _checked(predictor.predict_proba(seen, goals), seen, goals, name)[-1]
+            last = _checked(predictor.predict_proba(seen, goals, **person[k]), seen, goals, name)[-1]
             gap = max(gap, float(np.max(np.abs(last - full[row]))))
             at_fraction[f, k, columns[k]] = last
         grid_credit[k] = metrics.map_weights(full[metrics.fraction_rows(e.t, grid)])[:, true]

@@ -17,6 +17,7 @@ import sys
 import numpy as np
 
 from intentd.daemon.model.loader import default_model_path, load_model
+from intentd.daemon.model.predictor import person_rest_kwargs
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -121,10 +122,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         writer = csv.writer(out, lineterminator="\n")
         writer.writerow(["episode", "t", "fraction", "goal", "probability"])
+        # a person-anchored grid model hears each person's rest from their reaches so far, in file order
+        person = person_rest_kwargs(model, episodes)
         for i, ep in enumerate(episodes):
             goals = dataset.goal_sets[ep.goal_set]
             prior = episode_gaze_prior(ep, goals, **gaze_options) if args.gaze else None
-            P = model.predict_proba(ep, goals, prior=prior)
+            P = model.predict_proba(ep, goals, prior=prior, **person[i])
             span = ep.t[-1] - ep.t[0]
             frac = (ep.t - ep.t[0]) / span if span > 0 else np.ones_like(ep.t)
             for j in range(len(ep.t)):

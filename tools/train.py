@@ -30,6 +30,7 @@ from intentd.daemon.model.likelihood import (
 )
 from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamics, soft_riccati
 from intentd.daemon.model.posterior import Evidence, Horizon, Prior
+from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode
 from intentd.tools.optim import Adam
 
@@ -274,12 +275,13 @@ def validation_log_loss(model: InverseLQRPredictor, dataset: Dataset, episodes: 
     from intentd.tools.metrics import fraction_rows
 
     fr = np.asarray(fractions, dtype=float)
+    person = person_rest_kwargs(model, episodes)  # a person-anchored grid model's rests
     total = 0.0
     for s in speeds:
-        for e in episodes:
+        for e, context in zip(episodes, person):
             e = e if s == 1.0 else time_scaled_episode(e, s)
             g = dataset.goals_of(e)
-            p = model.predict_proba(e, g)[fraction_rows(e.t, fr), g.index(e.goal)]
+            p = model.predict_proba(e, g, **context)[fraction_rows(e.t, fr), g.index(e.goal)]
             total -= float(np.sum(np.log(np.maximum(p, 1e-15))))
     return total / max(1, len(episodes) * len(fr) * len(speeds))
 

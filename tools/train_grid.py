@@ -56,7 +56,8 @@ from sklearn.base import BaseEstimator
 from threadpoolctl import threadpool_limits
 
 from intentd.daemon.model.grid import ACTION_SETS, CellTracker, GridSpec, causal_speeds, trajectory_to_cells
-from intentd.daemon.model.grid_predictor import GridGoalModel
+from intentd.daemon.model.grid_predictor import ANCHORS, GridGoalModel, detour_start
+from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.daemon.model.mitra_features import (
     FEATURE_NAMES,
     FeatureScaler,
@@ -113,6 +114,7 @@ class GridOptions:
     sweep_actions: tuple[str, ...] = SWEEP_ACTIONS
     speed_bins: int = 1  # 1: the state is the cell (Mitra); B > 1: (cell, speed bin)
     speed_profile: bool = True  # score each step's sample speed by the goal-conditioned eq. 10-11
+    anchor: str = "person"  # the detour's start (Mitra eq. 9): each person's rest, or one pooled start
     speed_weights: tuple[float, ...] = (0.0, 0.03, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5, 2.0)
     horizon: int = 0  # 0: 1.25 x the longest training walk
     goal_radius: float = 1.0
@@ -156,6 +158,7 @@ class GridOptions:
             actions=get("grid_actions", d.actions),
             speed_bins=int(get("grid_speed_bins", d.speed_bins)),
             speed_profile=get("grid_speed_profile", "on") == "on",
+            anchor=get("grid_anchor", d.anchor),
             horizon=int(get("grid_horizon", d.horizon)),
             goal_radius=float(get("grid_goal_radius", d.goal_radius)),
             lapse=float(get("grid_lapse", d.lapse)),
@@ -229,6 +232,9 @@ def add_grid_arguments(parser) -> None:
     add("--grid-speed-profile", choices=("on", "off"), default="on",
         help="score each cell step's sample speed against the goal-conditioned desired-speed profile "
              "(Mitra eq. 10-11), weighted by validation (default on)")
+    add("--grid-anchor", choices=ANCHORS, default=d.anchor,
+        help="where the detour feature (Mitra eq. 9) is measured from: each person's rest (the mean "
+             "first sample of their reaches so far; default) or one pooled start of the training reaches")
     add("--grid-horizon", type=int, default=d.horizon, help="steps of value iteration (0 = 1.25 x longest walk)")
     add("--grid-goal-radius", type=float, default=d.goal_radius, help="absorbing goal region radius in cells")
     add("--grid-lapse", type=float, default=d.lapse, help="uniform share mixed into the served policy")
@@ -263,6 +269,7 @@ class GoalSetBatch:
 
     name: str
     positions: np.ndarray
+    start: np.ndarray  # (3,) the walks' detour start (GridGoalModel.detour_start)
     walks: list[np.ndarray]
     goal_index: np.ndarray
     prefix_walks: list[np.ndarray] = field(default_factory=list)
@@ -290,9 +297,21 @@ def training_walk(model: GridGoalModel, episode: Episode, goal_positions: np.nda
     return walk, np.minimum(path.steps_at, len(walk) - 1)
 
 
+def person_starts(spec: GridSpec, anchor: str, pooled: np.ndarray, episodes: list[Episode]) -> dict[str, np.ndarray]:
+    """Each subject's detour start (:func:`detour_start`) at the mean first sample of their
+    reaches: their settled rest (every subject the ``pooled`` start with a pooled anchor)."""
+    firsts: dict[str, list[np.ndarray]] = {}
+    for e in episodes:
+        firsts.setdefault(e.subject, []).append(np.asarray(e.hand[0], dtype=float))
+    return {s: detour_start(spec, anchor, pooled, np.mean(f, axis=0)) for s, f in firsts.items()}
+
+
 def build_batches(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], fractions) -> tuple[list[GoalSetBatch], int]:
-    """Walks grouped by goal set; returns the batches and the number of reaches left out."""
-    groups: dict[str, GoalSetBatch] = {}
+    """Walks grouped by goal set and detour start (:func:`person_starts`: one group per distinct
+    start, so people resting in one cell share their value iterations); returns the batches and
+    the number of reaches left out."""
+    starts = person_starts(model.spec, model.anchor, model.start, episodes)
+    groups: dict[tuple[str, bytes], GoalSetBatch] = {}
     dropped = 0
     for e in episodes:
         goals = dataset.goals_of(e)
@@ -302,7 +321,9 @@ def build_batches(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
             dropped += 1
             continue
         walk, steps_at = tw
-        b = groups.setdefault(e.goal_set, GoalSetBatch(e.goal_set, goals.positions, [], np.zeros(0, int)))
+        start = starts[e.subject]
+        b = groups.setdefault((e.goal_set, start.tobytes()),
+                              GoalSetBatch(e.goal_set, goals.positions, start, [], np.zeros(0, int)))
         b.walks.append(walk)
         b.goal_index = np.append(b.goal_index, g)
         rows = np.round(np.asarray(fractions) * (len(e.t) - 1)).astype(int)
@@ -387,8 +408,13 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
                            np.concatenate(jerk_all), smoothing=opts.cell_smoothing)
     start = np.mean([e.hand[0] for e in episodes], axis=0)
     bin_moments = speed_bin_moments(spec, state_speeds) if spec.n_speeds > 1 else None
-    raw = np.concatenate([raw_features(spec, moments, np.array(velocity["coef"]), start, gs.positions, opts.path_scale,
-                                       bin_moments).reshape(-1, len(FEATURE_NAMES)) for gs in goal_sets.values()])
+    if opts.anchor not in ANCHORS:
+        raise ValueError(f"anchor must be one of {ANCHORS}, got {opts.anchor!r}")
+    # the feature range over every training person's detour start (one with a pooled anchor)
+    starts = {b.tobytes(): b for b in person_starts(spec, opts.anchor, start, episodes).values()}.values()
+    raw = np.concatenate([raw_features(spec, moments, np.array(velocity["coef"]), s, gs.positions, opts.path_scale,
+                                       bin_moments).reshape(-1, len(FEATURE_NAMES))
+                          for gs in goal_sets.values() for s in starts])
     scaler = FeatureScaler.fit(raw)
     if kind == "grid":
         reward = LinearReward(len(FEATURE_NAMES), bias=-1.0)
@@ -410,7 +436,7 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
         velocity = {**velocity, "goal_conditioned": fit}
     model = GridGoalModel(kind, spec, reward, start=start, moments=moments, velocity=velocity, scaler=scaler,
                           bin_moments=bin_moments, path_scale=opts.path_scale, horizon=max(opts.horizon, 1), goal_radius=opts.goal_radius,
-                          lapse=opts.lapse, speed=speed)
+                          lapse=opts.lapse, speed=speed, anchor=opts.anchor)
     model.training["clamped_fraction"] = outside
     if opts.horizon <= 0:  # from the walks themselves, so every training walk fits
         model.horizon = 10 ** 6
@@ -440,13 +466,14 @@ def evaluate(model: GridGoalModel, batches: list[GoalSetBatch], which: str, l2: 
             n = len(b.walks)
             if n == 0:
                 continue
-            v, g = model.objective(b.positions, b.walks, b.goal_index, "trajectory", with_grad=with_grad)
+            v, g = model.objective(b.positions, b.walks, b.goal_index, "trajectory", with_grad=with_grad,
+                                   start=b.start)
         else:
             n = len(b.prefix_steps)
             if n == 0:
                 continue
             v, g = model.objective(b.positions, b.prefix_walks, b.prefix_goal, "goal", b.prefix_steps,
-                                   with_grad=with_grad)
+                                   with_grad=with_grad, start=b.start)
         value += v * n / total_n
         if with_grad:
             for acc, gi in zip(grads, g):
@@ -761,9 +788,9 @@ def select_speed_weight(model: GridGoalModel, dataset: Dataset, episodes: list[E
     (lapse included) over ``episodes`` cut at ``fractions`` of their samples; ties go to the
     smaller weight. The walk terms do not depend on the weight, so each episode is scored once."""
     rows = []
-    for e in episodes:
+    for e, context in zip(episodes, person_rest_kwargs(model, episodes)):
         goals = dataset.goals_of(e)
-        _, steps_at, terms, speed = model.episode_terms(e, goals)
+        _, steps_at, terms, speed = model.episode_terms(e, goals, **context)
         idx = np.round(np.asarray(fractions) * (len(e.t) - 1)).astype(int)
         G = terms.shape[1]
         cum = np.vstack([np.zeros((1, G)), np.cumsum(terms, axis=0)])[steps_at[idx]]
@@ -811,7 +838,7 @@ class GridIRLEstimator(BaseEstimator):
                  cell_size: float | None = None,
                  speed_bins: int = 1, hidden: tuple[int, ...] = (128, 128, 128, 128),
                  steps_trajectory: int = 30, steps_goal: int = 50, lr: float = 0.0, l2: float = 1e-4,
-                 lapse: float = 0.01, jobs: int = 1, progress: bool = False):
+                 lapse: float = 0.01, anchor: str = "person", jobs: int = 1, progress: bool = False):
         self.kind = kind
         self.objective = objective
         self.seed = seed
@@ -825,6 +852,7 @@ class GridIRLEstimator(BaseEstimator):
         self.lr = lr
         self.l2 = l2
         self.lapse = lapse
+        self.anchor = anchor
         self.jobs = jobs
         self.progress = progress
 
@@ -833,5 +861,6 @@ class GridIRLEstimator(BaseEstimator):
         self.model_ = fit_grid_model(dataset, self.kind, list(episodes), list(valid_episodes or []), opts)
         return self
 
-    def predict_proba(self, episode: Episode, goals, *, prior: np.ndarray | None = None) -> np.ndarray:
-        return self.model_.predict_proba(episode, goals, prior=prior)
+    def predict_proba(self, episode: Episode, goals, *, prior: np.ndarray | None = None,
+                      rest: np.ndarray | None = None) -> np.ndarray:
+        return self.model_.predict_proba(episode, goals, prior=prior, rest=rest)

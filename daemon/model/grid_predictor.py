@@ -35,6 +35,16 @@ desired-speed profile at ``xi_G = X_G / D_G`` (distance to goal G over G's dista
 reach's first sample), with the profile's own spread there
 (:func:`~.mitra_features.fit_speed_emission`). The weight is chosen on validation reaches.
 
+Detour anchor: Mitra's distance feature (eq. 9) measures the detour from "the straight line path
+from start to end of the trajectory". With ``anchor = "pooled"`` the start is one position for
+everyone, the mean start of the training reaches (``features.start``). With ``anchor = "person"``
+it is the person's own rest: the mean first sample of their reaches so far, the current one
+included, snapped to the centre of the cell it falls in (so that a person whose rest settles in
+one cell costs one soft value iteration per goal set, then look-ups; the tables are cached by goal
+set and anchor). ``predict_proba(..., rest=)`` takes that mean; without it the reach's own first
+sample stands in (a person's first reach). :func:`~.predictor.running_rests` gives the causal means of a
+sequence of reaches, and a :class:`GridPosterior` keeps them across the reaches it is reset for.
+
 Forecast (served): per goal, the expected cell path under the soft policy (Mitra eq. 5) with
 its spread, timed by the training speeds of the cells it crosses, in workspace coordinates at
 the served step (:meth:`GridGoalModel.forecast_paths`).
@@ -48,7 +58,7 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 | `goal_radius`  | absorbing goal region radius, in cells                                     |
 | `lapse`        | uniform share mixed into the served policy, in [0, 1)                      |
 | `reward`       | linear: theta (4), bias; mlp: hidden widths, weights and biases per layer  |
-| `features`     | names, start (3), path_scale, moments (5 per-cell maps), speed_bins (mean, mean2 per bin), low/high (4) |
+| `features`     | names, start (3), anchor ("pooled" or "person"; absent: pooled), path_scale, moments (5 per-cell maps), speed_bins (mean, mean2 per bin), low/high (4) |
 | `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report (plus the goal-conditioned profile's fit report) |
 | `speed`        | optional: the goal-conditioned desired-speed profile (knots, mean, sd over xi) and the weight of its per-step term |
 | `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds; `grid_sweep`: how the cell size and action set were chosen (validation reaches, every candidate's cell, shape, actions, validation goal log loss and seconds, the choice, `worker_processes`: how many processes besides the trainer's trained the candidates (0: all in it), `served`: the chosen candidate or its retrain on all N training episodes when the validation person was taken out of them) |
@@ -89,11 +99,25 @@ from intentd.protocol.dataset import Episode, GoalSet
 FORMAT = "intentd-model"
 VERSION = 1
 KINDS = {"grid": "linear", "medirl": "mlp"}
+#: Where the detour of Mitra eq. 9 is measured from (module docstring, "Detour anchor").
+ANCHORS = ("pooled", "person")
 _CACHE_SIZE = 8
 #: Slowest hand speed (m/s) the forecast's timing assumes, so every forecast reaches its goal.
 MIN_FORECAST_SPEED = 0.05
 #: Forecasts kept per goal set (state, time-to-go): about 10 kB each at 4 goals and 30 steps.
 _FORECAST_CACHE = 2048
+
+
+def detour_start(spec: GridSpec, anchor: str, pooled: np.ndarray, rest=None) -> np.ndarray:
+    """(3,) where the detour of Mitra eq. 9 is measured from: the ``pooled`` training start, or
+    with ``anchor = "person"`` the centre of the cell under the person's ``rest`` (3,) (the
+    pooled start when no rest is known)."""
+    if anchor == "pooled" or rest is None:
+        return pooled
+    rest = np.asarray(rest, dtype=float).reshape(1, 3)
+    if not np.all(np.isfinite(rest)):
+        raise ValueError(f"rest must be a finite 3-vector, got {rest.ravel()!r}")
+    return spec.centres(spec.to_states(rest))[0]
 
 
 def _goal_positions(goals) -> np.ndarray:
@@ -195,6 +219,7 @@ class GridGoalModel:
         goal_radius: float = 1.0,
         lapse: float = 0.01,
         speed: dict | None = None,
+        anchor: str = "pooled",
         training: dict | None = None,
     ):
         if kind not in KINDS:
@@ -211,6 +236,9 @@ class GridGoalModel:
             raise ValueError(f"path_scale must be positive, got {path_scale}")
         if not goal_radius >= 0:
             raise ValueError(f"goal_radius must be non-negative, got {goal_radius}")
+        if anchor not in ANCHORS:
+            raise ValueError(f"anchor must be one of {ANCHORS}, got {anchor!r}")
+        self.anchor = anchor
         self.kind = kind
         self.spec = spec
         self.reward = reward
@@ -235,35 +263,42 @@ class GridGoalModel:
         self._cache: OrderedDict[bytes, dict] = OrderedDict()
 
     # ------------------------------------------------------------------ model maths
-    def features(self, goal_positions: np.ndarray) -> np.ndarray:
-        """(G, S, 4) normalised Mitra features (section 2.2) for a goal set."""
-        raw = raw_features(self.spec, self.moments, self.velocity_coef, self.start, goal_positions, self.path_scale,
-                           self.bin_moments)
+    def detour_start(self, rest=None) -> np.ndarray:
+        """(3,) this model's detour start for a person at ``rest`` (:func:`detour_start`)."""
+        return detour_start(self.spec, self.anchor, self.start, rest)
+
+    def features(self, goal_positions: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+        """(G, S, 4) normalised Mitra features (section 2.2) for a goal set, the detour measured
+        from ``start`` (3,) (default: the pooled training start)."""
+        raw = raw_features(self.spec, self.moments, self.velocity_coef, self.start if start is None else start,
+                           goal_positions, self.path_scale, self.bin_moments)
         return self.scaler.transform(raw)
 
-    def rewards(self, goal_positions: np.ndarray) -> np.ndarray:
+    def rewards(self, goal_positions: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
         """(G, S) goal-conditioned rewards ``r_G(s) = g(f_G(s), w)``."""
-        X = self.features(goal_positions)
+        X = self.features(goal_positions, start)
         G, S, d = X.shape
         return self.reward(X.reshape(G * S, d)).reshape(G, S)
 
     def goal_mask(self, goal_positions: np.ndarray) -> np.ndarray:
         return self.spec.goal_mask(goal_positions, self.goal_radius)
 
-    def tables(self, goals) -> dict:
-        """Cached per goal set: rewards (G, S), goal regions (G, S) and the values ``V``
-        (K+1, G, S); the policy of any step follows from them in O(G) (Mitra eq. 5)."""
+    def tables(self, goals, start: np.ndarray | None = None) -> dict:
+        """Cached per goal set and detour start (:meth:`detour_start`; default the pooled one):
+        rewards (G, S), goal regions (G, S) and the values ``V`` (K+1, G, S); the policy of any
+        step follows from them in O(G) (Mitra eq. 5)."""
         pos = _goal_positions(goals)
-        key = pos.tobytes()
+        start = self.start if start is None else np.asarray(start, dtype=float).reshape(3)
+        key = pos.tobytes() + start.tobytes()
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        r = self.rewards(pos)
+        r = self.rewards(pos, start)
         mask = self.goal_mask(pos)
         V = soft_value_iteration(r, mask, self.next_state, self.valid, self.horizon)
         goal_uv = self.spec.plane_coords(pos)
-        entry = {"positions": pos, "rewards": r, "goal_mask": mask, "V": V,
+        entry = {"positions": pos, "start": start, "rewards": r, "goal_mask": mask, "V": V,
                  "goal_u": goal_uv[:, 0].copy(), "goal_v": goal_uv[:, 1].copy()}
         self._cache[key] = entry
         if len(self._cache) > _CACHE_SIZE:
@@ -317,7 +352,8 @@ class GridGoalModel:
         return _speed_terms(self.speed, tab, reach, u, v, speed)
 
     # ------------------------------------------------------------------ GoalPredictor
-    def episode_terms(self, episode: Episode, goals) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray | None]:
+    def episode_terms(self, episode: Episode, goals, rest=None
+                      ) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray | None]:
         """The pieces of :meth:`predict_proba`: the goal set's tables, ``steps_at`` (T,), the walk's
         per-step policy terms (m, G) and the per-step speed terms at unit weight (m, G), or None
         without a speed model."""
@@ -326,7 +362,7 @@ class GridGoalModel:
             raise ValueError(f"episode {episode.episode!r}: hand must be (T, 3) with T >= 1, got {hand.shape}")
         if not np.all(np.isfinite(hand)):
             raise ValueError(f"episode {episode.episode!r}: hand positions must be finite")
-        tab = self.tables(goals)
+        tab = self.tables(goals, self.detour_start(hand[0] if rest is None else rest))
         walk = trajectory_to_cells(self.spec, hand, episode.t)
         terms = self.step_logliks(tab, walk.states[:-1], walk.actions)  # (m, G)
         speed = None
@@ -341,9 +377,12 @@ class GridGoalModel:
             speed = _speed_terms(unit, tab, reach, uv[cause, 0], uv[cause, 1], ratio[cause])
         return tab, walk.steps_at, terms, speed
 
-    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
-        """Posterior (T, G) after each hand sample (Mitra eq. 2 and 8); see the module docstring."""
-        tab, steps_at, terms, speed = self.episode_terms(episode, goals)
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None,
+                      rest: np.ndarray | None = None) -> np.ndarray:
+        """Posterior (T, G) after each hand sample (Mitra eq. 2 and 8); see the module docstring.
+        ``rest`` (3,): the person's rest (:func:`~.predictor.running_rests`) for a person-anchored detour;
+        default the reach's first sample. A pooled anchor ignores it."""
+        tab, steps_at, terms, speed = self.episode_terms(episode, goals, rest)
         G = tab["positions"].shape[0]
         log_prior = _log_prior(prior, len(steps_at), G)
         if speed is not None:
@@ -489,17 +528,18 @@ class GridGoalModel:
 
     # ------------------------------------------------------------------ training hooks
     def objective(self, goal_positions: np.ndarray, walks: list[np.ndarray], goal_index: np.ndarray,
-                  which: str, steps: np.ndarray | None = None, with_grad: bool = True
-                  ) -> tuple[float, list[np.ndarray] | None]:
+                  which: str, steps: np.ndarray | None = None, with_grad: bool = True,
+                  start: np.ndarray | None = None) -> tuple[float, list[np.ndarray] | None]:
         """Mean log-likelihood and its gradient with respect to the reward parameters.
 
         ``which`` is ``"trajectory"`` (complete walks under their goal, Mitra eq. 4) or
         ``"goal"`` (``log P(g* | prefix)`` of the prefixes of ``steps`` steps, Gaurav Theorem
         3.2). The gradient with respect to the reward map is back-propagated into the reward
         (Mitra eq. 4's ``dg/dw``). Uses the strict model (no lapse). Without ``with_grad`` only
-        the value is computed and the gradient is None.
+        the value is computed and the gradient is None. ``start``: the walks' detour start
+        (:meth:`detour_start`), default the pooled one.
         """
-        X = self.features(goal_positions)
+        X = self.features(goal_positions, start)
         G, S, d = X.shape
         r_flat, cache = self.reward.forward(X.reshape(G * S, d))
         r = r_flat.reshape(G, S)
@@ -535,6 +575,7 @@ class GridGoalModel:
             "features": {
                 "names": list(FEATURE_NAMES),
                 "start": self.start.tolist(),
+                "anchor": self.anchor,
                 "path_scale": self.path_scale,
                 "moments": {name: self.moments[i].tolist() for i, name in enumerate(MOMENT_NAMES)},
                 "speed_bins": {} if self.bin_moments is None else
@@ -596,6 +637,9 @@ class GridGoalModel:
             return arr
 
         start = array("features.start", f.get("start"), (3,))
+        anchor = f.get("anchor", "pooled")
+        if anchor not in ANCHORS:
+            raise ValueError(f"model file: features.anchor must be one of {list(ANCHORS)}, got {anchor!r}")
         path_scale = number("features.path_scale", f.get("path_scale"), 1e-12)
         m = f.get("moments")
         if not isinstance(m, dict) or set(m) != set(MOMENT_NAMES):
@@ -631,7 +675,7 @@ class GridGoalModel:
         return cls(kind, spec, reward, start=start, moments=moments, velocity=vel, scaler=FeatureScaler(low, high),
                    bin_moments=bin_moments,
                    path_scale=float(path_scale), horizon=int(horizon), goal_radius=float(goal_radius),
-                   lapse=float(lapse), speed=speed, training=training)
+                   lapse=float(lapse), speed=speed, anchor=anchor, training=training)
 
 
 class GridPosterior:
@@ -641,16 +685,38 @@ class GridPosterior:
 
     def __init__(self, model: GridGoalModel, goals, prior: np.ndarray | None = None):
         self.model = model
+        # the person's rest (a person-anchored detour): the first samples of their earlier
+        # reaches, and the first sample of the reach in progress, counted once its reach is over
+        self._rest_sum = np.zeros(3)
+        self._rest_count = 0
+        self._reach_first: np.ndarray | None = None
         self.reset(goals, prior)
 
+    def rest(self, first=None) -> np.ndarray | None:
+        """(3,) the person's rest as :func:`~.predictor.running_rests` gives it: the mean first sample of
+        their reaches so far, with ``first`` (3,) as the reach in progress' (None: none known)."""
+        if first is None:
+            return None if self._rest_count == 0 else self._rest_sum / self._rest_count
+        return (self._rest_sum + np.asarray(first, dtype=float)) / (self._rest_count + 1)
+
     def reset(self, goals=None, prior: np.ndarray | None = None) -> None:
-        """Start a new reach (optionally with a new goal set and prior)."""
+        """Start a new reach (optionally with a new goal set and prior).
+
+        Without goals this is the person's next reach, and the last one's first sample joins
+        their rest. With goals it may be the reach in progress replayed over a new goal set
+        (the daemon's goal-set change), so that reach's first sample is not counted yet."""
+        if goals is None and self._reach_first is not None:
+            self._rest_sum = self._rest_sum + self._reach_first
+            self._rest_count += 1
+            self._reach_first = None
         if goals is not None:
-            self._tables = self.model.tables(goals)
+            self._goal_positions = _goal_positions(goals)
+            self._tables = self.model.tables(goals, self.model.detour_start(self.rest()))
             self.n_goals = self._tables["positions"].shape[0]
             self._log_prior = _log_prior(prior, None, self.n_goals)
         elif prior is not None:
             self._log_prior = _log_prior(prior, None, self.n_goals)
+        self._first_seen = False
         self._tracker = CellTracker(self.model.spec, track_speed=self.model.speed is not None)
         self._reach = None  # (G,) reach lengths D_G, from the reach's first sample
         self.height = 0.0  # the hand's height over the grid plane at the last cell step (m)
@@ -677,6 +743,13 @@ class GridPosterior:
         if prior is not None:
             self._log_prior = _log_prior(prior, None, self.n_goals)
             changed = True
+        if not self._first_seen:
+            self._first_seen = True
+            self._reach_first = np.array(position, dtype=float)
+            if self.model.anchor == "person":
+                start = self.model.detour_start(self.rest(self._reach_first))
+                if not np.array_equal(start, self._tables.get("start")):
+                    self._tables = self.model.tables(self._goal_positions, start)
         tracker = self._tracker
         steps = tracker.push(position, t)
         if self._reach is None and self.model.speed is not None:

@@ -26,8 +26,33 @@ class GoalPredictor(Protocol):
         P(g | hand samples 0..i), each row sums to one. ``prior`` is None (the model's own
         prior), a (G,) vector, or a (T, G) array of per-sample priors (the gaze prior of
         Mitra eq. 1 evaluated at each hand sample's time), fused by Bayes (Mitra eq. 2).
+
+        A model whose ``anchor`` is ``"person"`` (the grid models' detour anchor) also takes
+        ``rest=`` (3,), the person's rest: :func:`person_rest_kwargs` gives it.
         """
         ...
+
+
+def running_rests(episodes) -> list[np.ndarray]:
+    """(3,) per episode: the mean first hand sample of its subject's episodes up to and including
+    it, in the given order (a person's rest as a daemon serving them in that order knows it)."""
+    sums: dict[str, tuple[np.ndarray, int]] = {}
+    out = []
+    for e in episodes:
+        total, n = sums.get(e.subject, (np.zeros(3), 0))
+        total, n = total + np.asarray(e.hand[0], dtype=float), n + 1
+        sums[e.subject] = (total, n)
+        out.append(total / n)
+    return out
+
+
+def person_rest_kwargs(predictor, episodes) -> list[dict]:
+    """Per episode, the keyword arguments of ``predictor.predict_proba`` that carry its person's
+    rest (:func:`running_rests`, in the given order) when the predictor anchors the detour on the
+    person; empty for any other predictor."""
+    if getattr(predictor, "anchor", None) != "person":
+        return [{} for _ in episodes]
+    return [{"rest": r} for r in running_rests(episodes)]
 
 
 def normalise_log(logp: np.ndarray, axis: int = -1) -> np.ndarray:
