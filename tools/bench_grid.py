@@ -271,6 +271,10 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
                          "max_abs_difference": d})
     model.clear_cache()
     t_tables = _best_time(lambda: (model.clear_cache(), model.tables(goal_pos)), repeats)
+    # a person-anchored model meeting a rest cell it has no tables for (a new person) does the
+    # same work for that cell: the detour features, the rewards and one value iteration
+    rest_cell = model.spec.centres(model.spec.to_states(reach[:1]) + 1)[0]
+    t_rest = _best_time(lambda: (model.clear_cache(), model.tables(goal_pos, rest_cell)), repeats)
     t_cold, t_warm = forecast_cost(model, goal_pos, reach, repeats)
     train = training_time(train_episodes, seed, **(train_options or {})) if train_episodes > 0 else None
     sweeps = sweep_times(train_episodes, seed, sweep_processes, **(train_options or {})) if train_episodes > 0 else []
@@ -283,6 +287,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
                    "max_abs_difference": diff, "samples": n_samples, "cell_steps": n_steps},
         "update_by_goals": by_goals,
         "goal_set_tables_s": t_tables,
+        "new_rest_cell_tables_s": t_rest,
         "forecast": {"cold_ms": 1e3 * t_cold, "warm_ms": 1e3 * t_warm},
         "training": train,
         "training_sweep": sweeps,
@@ -309,6 +314,9 @@ def format_table(res: dict) -> str:
              f"{row['ratio']:.1f}x", f"{row['max_abs_difference']:.1e}"), widths)))
     lines.append(f"\nnew goal set (features, rewards, value iteration): "
                  f"{1e3 * res['goal_set_tables_s']:.1f} ms")
+    if "new_rest_cell_tables_s" in res:
+        lines.append(f"new person's rest cell (person anchor: the same, once per rest cell): "
+                     f"{1e3 * res['new_rest_cell_tables_s']:.1f} ms")
     fc = res["forecast"]
     lines.append(f"forecast (30 steps, covariances): {fc['cold_ms']:.2f} ms cold, {fc['warm_ms']:.3f} ms warm")
     tr = res.get("training")
