@@ -187,13 +187,19 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     quick = replace(opts, steps_trajectory=2)
     off = train_inverse_lqr(data, train, valid, replace(quick, cues=False))
     assert off.evidence.cues is None and off.training["cues"]["how"] == "off"
-    # one person: no one else to fit on, so their own reaches, as they are and played twice as
-    # fast and twice as slow, stand in for a new person, each replayed by the recipe trained on
-    # the other half of them; one speed served: nothing to fit on
+    # one person: no one else to fit on, so their own reaches, as they are, played twice as fast
+    # and twice as slow and with their displacement scaled by 0.9 and 1.1, stand in for a new
+    # person, each replayed by the recipe trained on the other half of them; one speed served:
+    # nothing to fit on
     alone = [e for e in train if e.subject == train[0].subject]
     single = train_inverse_lqr(data, alone, alone, quick)
     record = single.training["cues"]
-    assert record["speeds"] == [0.5, 1.0, 2.0] and record["rows"] == 3 * len(alone) * len(opts.fractions)
+    assert record["speeds"] == [0.5, 1.0, 2.0] and record["sizes"] == [0.9, 1.1]
+    assert record["rows"] == (3 + 2) * len(alone) * len(opts.fractions)
+    assert "scaled by 0.9, 1.1" in record["how"] or record["how"].startswith("not kept")
+    tempos = train_inverse_lqr(data, alone, alone, replace(quick, stand_in_sizes=()))
+    assert tempos.training["cues"]["sizes"] == [] and tempos.training["cues"]["rows"] == 3 * len(alone) * len(
+        opts.fractions)
     assert record["cross_fitted"] and ("cross-fitted" in record["how"] or record["how"].startswith("not kept"))
     assert (single.evidence.cues is not None) == (record["out_of_fold_log_loss"]["pooled"]
                                                   < record["out_of_fold_log_loss"]["model"])
@@ -226,6 +232,31 @@ def test_the_fit_sees_the_cues_where_the_served_posterior_reads_them(small_inver
                            for e in episodes])
     np.testing.assert_allclose(softmax(z, axis=1), want, atol=1e-10, rtol=0)
     assert list(y) == [data.goals_of(e).index(e.goal) for e in episodes for _ in fractions]
+
+
+def test_size_stand_ins_are_the_scaled_reaches_rows_in_their_originals_fold(small_inverse_lqr):
+    """``pool_rows(..., sizes=(k,))`` adds, after the rows of the reaches as they are, exactly the
+    rows of the reaches with their displacement scaled by k, each in its original's group, so the
+    out-of-fold choice never scores a reach on a model fitted on its own stand-in."""
+    from intentd.tools.cue_fit import pool_rows
+    from intentd.tools.train import size_scaled_episode
+
+    data, model = small_inverse_lqr
+    episodes = data.episodes[:5]
+    fractions = (0.3, 0.7, 1.0)
+    both = pool_rows(model, data, episodes, fractions, sizes=(0.8,))
+    plain = pool_rows(model, data, episodes, fractions)
+    sized = pool_rows(model, data, [size_scaled_episode(e, 0.8) for e in episodes], fractions)
+    assert len(both) == len(plain) + len(sized) == 2 * len(episodes) * len(fractions)
+    (L, F, O, rho, y), = both.arrays()
+    (L1, F1, _, rho1, _), = plain.arrays()
+    (L2, F2, _, rho2, _), = sized.arrays()
+    np.testing.assert_array_equal(L, np.concatenate([L1, L2]))
+    np.testing.assert_array_equal(F, np.concatenate([F1, F2]))
+    np.testing.assert_array_equal(rho, np.concatenate([rho1, rho2]))
+    assert not np.allclose(F1, F2)  # the scaled reach is another reach to the cues
+    (*_, y0), = both.arrays({0})
+    assert len(y0) == 2 * len(fractions)  # reach 0 and its stand-in, together
 
 
 def test_cross_fitting_replays_each_half_with_the_model_of_the_other(small_inverse_lqr):

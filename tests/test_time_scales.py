@@ -233,6 +233,23 @@ def test_time_scaled_episode_plays_the_reach_slower_or_faster():
     assert f.duration == pytest.approx(e.duration / 2) and e.t[2] == 3.0  # the original is untouched
 
 
+def test_size_scaled_episode_scales_the_displacement_from_the_start():
+    from intentd.protocol.dataset import Episode
+    from intentd.tools.train import size_scaled_episode
+
+    hand = np.array([[0.1, 0.2, 0.3], [0.2, 0.2, 0.4], [0.5, 0.0, 0.3]])
+    e = Episode("e", "g", "a", np.array([1.0, 1.5, 3.0]), hand.copy(), gaze_t=np.array([1.0, 2.0]),
+                gaze=np.ones((2, 3)))
+    f = size_scaled_episode(e, 0.9)
+    np.testing.assert_allclose(f.hand[0], hand[0])
+    np.testing.assert_allclose(f.hand - hand[0], 0.9 * (hand - hand[0]))
+    assert f.t is e.t and f.gaze is e.gaze and f.goal == e.goal  # timing, gaze and goal unchanged
+    np.testing.assert_array_equal(e.hand, hand)  # the original is untouched
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="size scale"):
+            size_scaled_episode(e, bad)
+
+
 def test_the_ablation_re_serves_the_fitted_model_with_the_training_scale_alone(lqr):
     from intentd.tools.evaluate import ablations
 

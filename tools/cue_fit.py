@@ -69,20 +69,24 @@ class PoolRows:
 
 
 def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
-              groups: list[int] | None = None, out: PoolRows | None = None) -> PoolRows:
-    """Replay ``episodes`` (each at every speed of ``speeds``) through ``model`` served without
-    cues; the rows at ``fractions`` of each reach, added to ``out`` (a new ``PoolRows`` by
-    default). ``group`` = ``groups[i]`` for episode i, by default its index (for folds)."""
+              groups: list[int] | None = None, out: PoolRows | None = None, sizes=()) -> PoolRows:
+    """Replay ``episodes`` (each at every speed of ``speeds``, and as it is timed with its
+    displacement from the start scaled by each factor of ``sizes``) through ``model`` served
+    without cues; the rows at ``fractions`` of each reach, added to ``out`` (a new ``PoolRows`` by
+    default). ``group`` = ``groups[i]`` for episode i and every variant of it, by default its index
+    (for folds: a reach and its stand-ins stay on one side)."""
     from intentd.tools.metrics import fraction_rows
-    from intentd.tools.train import time_scaled_episode
+    from intentd.tools.train import size_scaled_episode, time_scaled_episode
 
     plain = model.with_settings(evidence=replace(model.evidence, cues=None))
     out = PoolRows() if out is None else out
     groups = list(range(len(episodes))) if groups is None else groups
     fr = np.asarray(fractions, dtype=float)
-    for s in speeds:
+    variants = [(s, 1.0) for s in speeds] + [(1.0, k) for k in sizes]
+    for s, k in variants:
         for index, e in enumerate(episodes):
             e = e if s == 1.0 else time_scaled_episode(e, s)
+            e = e if k == 1.0 else size_scaled_episode(e, k)
             goals = dataset.goals_of(e)
             true = goals.index(e.goal)
             _, states, due = track_episode(e.t, e.hand, plain.dt, plain.smoothing)
@@ -176,12 +180,14 @@ def fit_cues(model, dataset: Dataset, episodes: list[Episode], fractions, speeds
 
 
 def fit_cues_cross_fitted(fit_model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
-                          source: str = "the training people's own reaches, cross-fitted"):
+                          source: str = "the training people's own reaches, cross-fitted", sizes=()):
     """``fit_cues`` on the training people's own reaches when no one is held out, with every row's
     evidence out of sample: the reaches are split in two (even and odd), ``fit_model(half)`` (the
     model's recipe without cues) is trained on each half and replays the other, so the pool
     learns how far the model's evidence carries to reaches it was not trained on, not how well
-    it fits its own training reaches. The out-of-fold choice uses the same two halves."""
+    it fits its own training reaches. The out-of-fold choice uses the same two halves. ``sizes``:
+    the reaches also replayed with their displacement scaled (``pool_rows``), a person stopping
+    short of a goal or running past it."""
     rows = PoolRows()
     halves = [list(range(0, len(episodes), 2)), list(range(1, len(episodes), 2))]
     for k in range(2):
@@ -189,9 +195,9 @@ def fit_cues_cross_fitted(fit_model, dataset: Dataset, episodes: list[Episode], 
             break
         model = fit_model([episodes[i] for i in halves[k]])
         pool_rows(model, dataset, [episodes[i] for i in halves[1 - k]], fractions, speeds,
-                  groups=halves[1 - k], out=rows)
-    return choose_pool(rows, len(episodes), {"rows": len(rows), "speeds": list(speeds), "ridge": RIDGE,
-                                             "cross_fitted": True}, source)
+                  groups=halves[1 - k], out=rows, sizes=sizes)
+    return choose_pool(rows, len(episodes), {"rows": len(rows), "speeds": list(speeds), "sizes": list(sizes),
+                                             "ridge": RIDGE, "cross_fitted": True}, source)
 
 
 def choose_pool(rows: PoolRows, n: int, report: dict, source: str):

@@ -225,6 +225,12 @@ METHODS: dict[str, Method] = {
             "the speed spread in the horizon's deviations",
         ),
         Method(
+            "goal_likelihood@tempo_stand_ins",
+            _inverse_lqr("both", stand_in_sizes=()),
+            "the goal-likelihood recipe before the size stand-ins: one training person's cue pool "
+            "learns on their reaches at three tempos alone",
+        ),
+        Method(
             "goal_likelihood@stationary",
             _inverse_lqr("both", horizon_mode="stationary"),
             "goal likelihood served with the horizon-free DARE policy",

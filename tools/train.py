@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -98,6 +99,10 @@ class TrainOptions:
     # and kept when they beat the model alone there out of fold; one training person: on their
     # own reaches at the served speeds, cross-fitted; several people and no one held out: none
     cues: bool = True
+    # One training person: besides the tempos, their reaches with the displacement from the start
+    # scaled by these factors stand in for a new person (stopping short of the goal, running past
+    # it) in the cross-fitted cue pool; () = the tempos alone
+    stand_in_sizes: tuple[float, ...] = (0.9, 1.1)
     progress: bool = True
 
 
@@ -265,6 +270,16 @@ def time_scaled_episode(episode: Episode, s: float) -> Episode:
     t0 = float(episode.t[0])
     gaze_t = None if episode.gaze_t is None else t0 + s * (episode.gaze_t - t0)
     return replace(episode, t=t0 + s * (episode.t - t0), gaze_t=gaze_t)
+
+
+def size_scaled_episode(episode: Episode, k: float) -> Episode:
+    """The same reach with its displacement from the first sample scaled by ``k``
+    (``p' = p_0 + k (p - p_0)``; the timing, the goals and the gaze unchanged): the person as one
+    whose reach stops short of the goal (``k < 1``) or runs past it (``k > 1``)."""
+    if not (math.isfinite(k) and k > 0):
+        raise ValueError(f"a size scale must be finite and > 0, got {k!r}")
+    start = episode.hand[0]
+    return replace(episode, hand=start + k * (episode.hand - start))
 
 
 def validation_log_loss(model: InverseLQRPredictor, dataset: Dataset, episodes: list[Episode],
@@ -529,10 +544,11 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         def recipe_without_cues(half: list[Episode]) -> InverseLQRPredictor:
             return train_inverse_lqr(dataset, half, half, replace(opts, cues=False, spread_hedge=0.0, progress=False))
 
+        sizes = ", ".join(f"{k:g}" for k in opts.stand_in_sizes)
         cues, cue_report = fit_cues_cross_fitted(
-            recipe_without_cues, dataset, own, opts.fractions, own_speeds,
-            source=f"the training people's own reaches (as they are and {opts.speed_range:g} times faster "
-                   "and slower), cross-fitted")
+            recipe_without_cues, dataset, own, opts.fractions, own_speeds, sizes=opts.stand_in_sizes,
+            source=f"the training people's own reaches (as they are, {opts.speed_range:g} times faster "
+                   "and slower" + (f", and their displacement scaled by {sizes}" if sizes else "") + "), cross-fitted")
     else:
         cue_report = {"how": "off" if not opts.cues else
                       "not fitted: no held-out person" + (" and one speed served" if one_person else
@@ -652,6 +668,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--no-cues", action="store_true",
                      help="serve the model's evidence alone (default: pooled with kinematic cues fitted on "
                           "the held-out person when that beats the evidence alone there)")
+    lqr.add_argument("--stand-in-sizes", default=",".join(f"{k:g}" for k in TrainOptions.stand_in_sizes),
+                     metavar="K,K", help="one training person: the cue pool also learns on their reaches with the "
+                     "displacement from the start scaled by these factors (\"\" = none; default %(default)s)")
     lqr.add_argument("--prior", choices=("uniform", "distance"), default="uniform")
     lqr.add_argument("--floor", type=float, default=0.0, help="uniform share mixed into every posterior")
     lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
@@ -671,6 +690,16 @@ def parse_fractions(text: str) -> tuple[float, ...]:
     if not fr or any(not 0 < f <= 1 for f in fr):
         raise SystemExit("--fractions: comma-separated numbers in (0, 1]")
     return fr
+
+
+def parse_sizes(text: str) -> tuple[float, ...]:
+    try:
+        sizes = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise SystemExit("--stand-in-sizes: comma-separated numbers > 0") from None
+    if any(not (math.isfinite(k) and k > 0) for k in sizes):
+        raise SystemExit("--stand-in-sizes: comma-separated numbers > 0")
+    return sizes
 
 
 def run(args: argparse.Namespace) -> int:
@@ -694,7 +723,7 @@ def run(args: argparse.Namespace) -> int:
                         speed_range=args.speed_range, tail=args.tail, temperature=args.temperature,
                         time_scales=args.time_scales, goal_spread=args.goal_spread,
                         spread_hedge=args.spread_hedge, cues=not args.no_cues,
-                        progress=not args.quiet)
+                        stand_in_sizes=parse_sizes(args.stand_in_sizes), progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     if not args.no_forecast_spread:
         model = with_forecast_spread(model, dataset, train_eps, valid_eps, progress=not args.quiet)
