@@ -250,6 +250,15 @@ def test_size_scaled_episode_scales_the_displacement_from_the_start():
             size_scaled_episode(e, bad)
 
 
+def test_stand_in_sizes_on_the_command_line():
+    from intentd.tools.train import TrainOptions, parse_sizes
+
+    assert parse_sizes("0.9,1.1") == (0.9, 1.1) == TrainOptions.stand_in_sizes and parse_sizes("") == ()
+    for bad in ("0.9,x", "0,1.1", "-1", "nan"):
+        with pytest.raises(SystemExit, match="stand-in-sizes"):
+            parse_sizes(bad)
+
+
 def test_the_ablation_re_serves_the_fitted_model_with_the_training_scale_alone(lqr):
     from intentd.tools.evaluate import ablations
 

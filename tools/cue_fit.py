@@ -6,7 +6,8 @@ The served posterior (``intentd.daemon.model.cues``) is
 
 This module replays a held-out person's reaches through the model as served without cues,
 collects ``log L``, ``f``, ``rho`` (capped at ``RHO_MAX``) and the model's own log prior at fixed fractions of each reach (played at
-each of the served speeds, as the temperature is fitted), and minimises the mean log loss of the
+each of the served speeds, as the temperature is fitted, and for one training person also with the
+reach's size scaled), and minimises the mean log loss of the
 true goal plus a ridge ``lam / 2 sum_k (s_k c_k)^2 + (t_k d_k)^2`` on the cue weights in
 standardised units (``s_k``, ``t_k`` the spreads of ``f_k`` and ``rho f_k``): a conditional logit
 with the model's log evidence as one more feature, and its product with ``rho`` another (McFadden

@@ -517,11 +517,13 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     training["evidence_temperature"] = {"value": temperature, "how": how,
                                         "validation_subjects": sorted(new_people)}
     training["end_offset"] = end_offset_statistic(dataset, train_eps)
-    # no held-out person (one training subject): the training people's own reaches, as they are
-    # and played speed_range times faster and slower, stand in for a new person (a new tempo is
-    # the difference the served model must take), cross-fitted so that the evidence the pool
+    # no held-out person (one training subject): the training people's own reaches, as they are,
+    # played speed_range times faster and slower and with their displacement scaled by
+    # stand_in_sizes, stand in for a new person (a new tempo, a reach that stops short or runs on:
+    # the differences the served model must take), cross-fitted so that the evidence the pool
     # learns to weigh is the model's on reaches it was not trained on. Chosen by training on one
-    # person of JoV and of the synthetic handover and testing on the others (README, "Kinematic cues")
+    # person of JoV and of the synthetic handover and testing on the others (README, "One
+    # training person" and "Size stand-ins")
     own_speeds = (1.0 / opts.speed_range, 1.0, opts.speed_range) if opts.speed_range > 1 else ()
     # the rule was chosen for one training person; several people validated on a split of their
     # own reaches (``--validate split``) keep the evidence alone, as before
