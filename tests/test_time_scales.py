@@ -257,6 +257,12 @@ def test_stand_in_sizes_on_the_command_line():
     for bad in ("0.9,x", "0,1.1", "-1", "nan"):
         with pytest.raises(SystemExit, match="stand-in-sizes"):
             parse_sizes(bad)
+    from intentd.tools.train import parse_fractions
+
+    assert parse_fractions("0.2, 0.5,1") == (0.2, 0.5, 1.0)
+    for bad in ("", "0.5,x", "0", "1.5"):
+        with pytest.raises(SystemExit, match="--fractions"):
+            parse_fractions(bad)
 
 
 def test_the_ablation_re_serves_the_fitted_model_with_the_training_scale_alone(lqr):

@@ -687,21 +687,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_grid_arguments(parser.add_argument_group("grid / medirl options"))
 
 
+def _parse_numbers(text: str, option: str, what: str, valid, allow_empty: bool = False) -> tuple[float, ...]:
+    """Comma-separated numbers of a command-line option, each ``valid``; SystemExit naming
+    ``option`` and ``what`` it takes otherwise."""
+    try:
+        values = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        values = None
+    if values is None or (not values and not allow_empty) or not all(valid(v) for v in values):
+        raise SystemExit(f"{option}: comma-separated numbers {what}")
+    return values
+
+
 def parse_fractions(text: str) -> tuple[float, ...]:
-    fr = tuple(float(x) for x in text.split(",") if x.strip())
-    if not fr or any(not 0 < f <= 1 for f in fr):
-        raise SystemExit("--fractions: comma-separated numbers in (0, 1]")
-    return fr
+    return _parse_numbers(text, "--fractions", "in (0, 1]", lambda f: 0 < f <= 1)
 
 
 def parse_sizes(text: str) -> tuple[float, ...]:
-    try:
-        sizes = tuple(float(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise SystemExit("--stand-in-sizes: comma-separated numbers > 0") from None
-    if any(not (math.isfinite(k) and k > 0) for k in sizes):
-        raise SystemExit("--stand-in-sizes: comma-separated numbers > 0")
-    return sizes
+    return _parse_numbers(text, "--stand-in-sizes", "> 0", lambda k: math.isfinite(k) and k > 0, allow_empty=True)
 
 
 def run(args: argparse.Namespace) -> int:

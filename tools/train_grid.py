@@ -408,8 +408,6 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
                            np.concatenate(jerk_all), smoothing=opts.cell_smoothing)
     start = np.mean([e.hand[0] for e in episodes], axis=0)
     bin_moments = speed_bin_moments(spec, state_speeds) if spec.n_speeds > 1 else None
-    if opts.anchor not in ANCHORS:
-        raise ValueError(f"anchor must be one of {ANCHORS}, got {opts.anchor!r}")
     # the feature range over every training person's detour start (one with a pooled anchor)
     starts = {b.tobytes(): b for b in person_starts(spec, opts.anchor, start, episodes).values()}.values()
     raw = np.concatenate([raw_features(spec, moments, np.array(velocity["coef"]), s, gs.positions, opts.path_scale,

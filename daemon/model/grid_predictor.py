@@ -710,7 +710,6 @@ class GridPosterior:
             self._rest_count += 1
             self._reach_first = None
         if goals is not None:
-            self._goal_positions = _goal_positions(goals)
             self._tables = self.model.tables(goals, self.model.detour_start(self.rest()))
             self.n_goals = self._tables["positions"].shape[0]
             self._log_prior = _log_prior(prior, None, self.n_goals)
@@ -749,7 +748,7 @@ class GridPosterior:
             if self.model.anchor == "person":
                 start = self.model.detour_start(self.rest(self._reach_first))
                 if not np.array_equal(start, self._tables.get("start")):
-                    self._tables = self.model.tables(self._goal_positions, start)
+                    self._tables = self.model.tables(self._tables["positions"], start)
         tracker = self._tracker
         steps = tracker.push(position, t)
         if self._reach is None and self.model.speed is not None:
