@@ -374,8 +374,8 @@ def test_interleaved_subjects_keep_separate_beliefs(running, model_file, offline
 
 
 def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir, small_medirl):
-    """``intentd run --model`` with a MEDIRL model: per-sample posteriors equal the predictor's own
-    ``predict_proba`` on the same episodes, and the forecasts it publishes are the offline
+    """``intentd run --model`` with a MEDIRL model (kinematic cues pooled in): per-sample posteriors
+    equal the predictor's own ``predict_proba`` on the same episodes, and the forecasts it publishes are the offline
     posterior's; the status names the kind."""
     import dataclasses
 
@@ -384,8 +384,14 @@ def test_a_grid_model_is_served_over_zenoh_and_equals_predict_proba(workdir, sma
     from intentd.protocol.modelfile import write_model_file
     from tests.test_detour_anchor import resting_elsewhere
 
+    from intentd.daemon.model.cues import CUE_FEATURES, CueWeights
+    from intentd.daemon.model.grid_predictor import GridGoalModel
+
     dataset, goal_set, grid = small_medirl
     assert grid.anchor == "person"
+    # served with kinematic cues pooled into its evidence, as a trained model is by default
+    cues = CueWeights(model_weight=0.8, coef=tuple(np.linspace(-1.0, 1.0, len(CUE_FEATURES))))
+    grid = GridGoalModel.from_dict({**grid.to_dict(), "cues": cues.to_dict()})
     path = workdir / "medirl.json"
     write_model_file(path, grid.to_dict())
     daemon, endpoint, _ = start_daemon(workdir, path, "grid")

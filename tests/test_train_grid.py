@@ -262,6 +262,7 @@ def test_served_posterior_without_lapse_is_the_trained_likelihood(dataset, train
     model = GridGoalModel.from_dict(trained["grid-speed"].to_dict())
     model.lapse = 0.0
     model.speed = None  # the walk's likelihood alone: the speed term is not part of the objectives
+    model.cues = None  # nor are the kinematic cues pooled in after training
     for e in dataset.split("test")[:3]:
         goals = dataset.goals_of(e)
         P = model.predict_proba(e, goals)
@@ -395,8 +396,10 @@ def test_the_sweep_chooses_the_cell_that_tells_the_goals_apart_and_records_it(da
     assert model.spec.cell_size[0] == pytest.approx(spacing / 4, rel=1e-3)
     assert chosen["actions"] == model.spec.action_set
     assert chosen["valid_goal_log_loss"] == min(r["valid_goal_log_loss"] for r in scored)
-    # the recorded score is the kept model's, on the validation reaches
-    assert validation_log_loss(model, dataset, valid, GridOptions().fractions) == pytest.approx(
+    # the recorded score is the kept model's, on the validation reaches, before the cues were
+    # pooled into its evidence (step 8 follows the sweep)
+    alone = GridGoalModel.from_dict({k: v for k, v in model.to_dict().items() if k != "cues"})
+    assert validation_log_loss(alone, dataset, valid, GridOptions().fractions) == pytest.approx(
         chosen["valid_goal_log_loss"], abs=1e-5)
     assert sweep["how"].startswith("chosen on the validation split") and sweep["validation"]["episodes"] == len(valid)
     # a real valid split: the chosen candidate already trained on all the training episodes

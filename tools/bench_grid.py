@@ -8,7 +8,8 @@ checks that both give the same numbers before it reports their times.
 
 It also reports the cost of a new goal set (features, rewards and one soft value iteration: what
 a goal set changed at run time costs, never a refit), of the served hand-path forecast (cold: the
-expected walk computed; warm: a state seen before), the per-sample update at 10 and 100 goals,
+expected walk computed; warm: a state seen before), the per-sample update at 10 and 100 goals
+and with the kinematic cues pooled in beside the same update without them,
 and the time to train a MEDIRL model with the default options on ``--train-episodes`` synthetic
 handover reaches (progress on stderr).
 """
@@ -185,6 +186,31 @@ def update_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, r
     return t_post, t_loop, diff, n_reps * len(reach), post.steps
 
 
+def cue_update_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, repeats: int,
+                    samples: int) -> tuple[float, float]:
+    """Per-sample update time (s) of the served posterior without and with kinematic cues pooled
+    into its evidence (the default of a trained model), timed side by side on the same reach."""
+    from intentd.daemon.model.cues import CUE_FEATURES, CueWeights
+
+    cues = CueWeights(model_weight=0.8, coef=tuple(np.linspace(-1.0, 1.0, len(CUE_FEATURES))),
+                      model_weight_travelled=0.2, coef_travelled=tuple(np.linspace(0.5, -0.5, len(CUE_FEATURES))))
+    pooled = GridGoalModel.from_dict({**model.to_dict(), "cues": cues.to_dict()})
+    t = np.arange(len(reach)) / 30.0
+    n_reps = max(1, samples // len(reach))
+    times = []
+    for m in (model, pooled):
+        post = m.new_posterior(goal_pos)
+
+        def replay():
+            for _ in range(n_reps):
+                post.reset()
+                for i, p in enumerate(reach):
+                    post.update(p, t[i])
+
+        times.append(_best_time(replay, repeats) / (n_reps * len(reach)))
+    return times[0], times[1]
+
+
 def forecast_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, repeats: int) -> tuple[float, float]:
     """Mean seconds of a served forecast (30 steps with covariances) at each cell step of the
     reach: cold (the expected walks computed) and warm (the same states again)."""
@@ -263,6 +289,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
 
     # per-sample update: the reach replayed until `samples` updates are timed
     t_post, t_loop_post, diff, n_samples, n_steps = update_cost(model, goal_pos, reach, repeats, samples)
+    t_plain, t_cues = cue_update_cost(model, goal_pos, reach, repeats, samples)
     by_goals = []
     for g in scaling:  # how the update cost grows with the number of goals
         m_g, pos_g, reach_g = bench_model(size, g, horizon, seed)
@@ -285,6 +312,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
                             "max_abs_difference": vi_diff},
         "update": {"vectorised_us": 1e6 * t_post, "loop_us": 1e6 * t_loop_post, "ratio": t_loop_post / t_post,
                    "max_abs_difference": diff, "samples": n_samples, "cell_steps": n_steps},
+        "update_with_cues": {"without_us": 1e6 * t_plain, "with_us": 1e6 * t_cues, "ratio": t_cues / t_plain},
         "update_by_goals": by_goals,
         "goal_set_tables_s": t_tables,
         "new_rest_cell_tables_s": t_rest,
@@ -312,6 +340,10 @@ def format_table(res: dict) -> str:
         lines.append("".join(c.ljust(w) for c, w in zip(
             (f"  update, {row['goals']} goals", f"{row['vectorised_us']:.1f} us", f"{row['loop_us']:.1f} us",
              f"{row['ratio']:.1f}x", f"{row['max_abs_difference']:.1e}"), widths)))
+    cu = res.get("update_with_cues")
+    if cu:
+        lines.append(f"per-sample update with the kinematic cues pooled in: {cu['with_us']:.1f} us against "
+                     f"{cu['without_us']:.1f} us without, same run ({cu['ratio']:.2f}x)")
     lines.append(f"\nnew goal set (features, rewards, value iteration): "
                  f"{1e3 * res['goal_set_tables_s']:.1f} ms")
     if "new_rest_cell_tables_s" in res:

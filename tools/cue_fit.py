@@ -1,4 +1,5 @@
-"""Fitting the pool of the inverse-LQR evidence and the kinematic cues on a held-out person.
+"""Fitting the pool of a model's evidence (inverse LQR; grid and MEDIRL) and the kinematic cues
+on a held-out person.
 
 The served posterior (``intentd.daemon.model.cues``) is
 
@@ -18,12 +19,13 @@ with the model's log evidence as one more feature, and its product with ``rho`` 
 
 Which pool is served is chosen out of fold (two folds over the held-out person's reaches, each
 fitted on one and scored on the other): the model alone, the pool with constant cue weights
-(``d = 0``), or the pool whose cue weights move with ``rho``; the lowest log loss wins.
+(``d = 0``), or the pool whose cue weights move with ``rho``, and for a grid model also the pool
+whose evidence weight is held in [0, 1] (``GRID_POOL_FORMS``); the lowest log loss wins.
 """
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import minimize
@@ -33,7 +35,8 @@ from intentd.daemon.estimation import track_episode
 from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, CueTrack, CueWeights
 from intentd.protocol.dataset import Dataset, Episode
 
-__all__ = ["PoolRows", "pool_rows", "pool_loss", "fit_pool", "fit_cues", "fit_cues_cross_fitted", "choose_pool", "POOL_FORMS",
+__all__ = ["PoolRows", "pool_rows", "grid_pool_rows", "pool_loss", "fit_pool", "fit_cues", "fit_cues_cross_fitted", "choose_pool", "POOL_FORMS",
+           "GRID_POOL_FORMS", "PoolForm",
            "feature_spread"]
 
 RIDGE = 1e-2
@@ -110,6 +113,40 @@ def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speed
     return out
 
 
+def grid_pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,), sizes=(),
+                   groups: list[int] | None = None, out: PoolRows | None = None) -> PoolRows:
+    """:func:`pool_rows` for a grid or MEDIRL model (``GridGoalModel``): its own log evidence
+    (``log_evidence``, the cues apart) and the cues after the sample each fraction's row reads,
+    every variant of reach i in group ``groups[i]`` (default i). A person-anchored model
+    hears each person's rest as served (``running_rests`` over ``episodes`` in order; neither a
+    tempo nor a size changes a reach's first sample)."""
+    from intentd.daemon.model.predictor import person_rest_kwargs
+    from intentd.tools.metrics import fraction_rows
+    from intentd.tools.train import size_scaled_episode, time_scaled_episode
+
+    out = PoolRows() if out is None else out
+    groups = list(range(len(episodes))) if groups is None else groups
+    fr = np.asarray(fractions, dtype=float)
+    rests = person_rest_kwargs(model, episodes)
+    variants = [(s, 1.0) for s in speeds] + [(1.0, k) for k in sizes]
+    for s, k in variants:
+        for index, (e, rest) in enumerate(zip(episodes, rests)):
+            e = e if s == 1.0 else time_scaled_episode(e, s)
+            e = e if k == 1.0 else size_scaled_episode(e, k)
+            goals = dataset.goals_of(e)
+            true = goals.index(e.goal)
+            evidence = model.log_evidence(e, goals, **rest)
+            offset = np.zeros(len(goals.ids))  # the grid model's own prior is uniform
+            track = CueTrack()
+            wanted = Counter(int(r) for r in fraction_rows(e.t, fr))
+            for i in range(len(e.t)):
+                track.push(e.t[i], e.hand[i])
+                for _ in range(wanted.get(i, 0)):
+                    out.add(evidence[i], track.features(goals.positions), offset,
+                            track.travelled(goals.positions), true, groups[index])
+    return out
+
+
 def feature_spread(data, travelled: bool = False) -> np.ndarray:
     """The spread of each cue feature (and with ``travelled`` of each ``rho f_k`` after them)."""
     f = np.concatenate([F.reshape(-1, F.shape[-1]) for _, F, *_ in data])
@@ -152,12 +189,14 @@ def pool_loss(theta: np.ndarray, data, spread: np.ndarray, lam: float = RIDGE) -
     return loss, grad
 
 
-def fit_pool(data, spread: np.ndarray, lam: float = RIDGE) -> np.ndarray:
+def fit_pool(data, spread: np.ndarray, lam: float = RIDGE, tempered: bool = False) -> np.ndarray:
     """``theta = [w_0, w_1, c]`` (``[w_0, w_1, c, d]`` when ``spread`` has 2K entries) minimising
-    :func:`pool_loss` from the model alone (1, 0, 0); L-BFGS-B with w_0, w_1 >= 0."""
+    :func:`pool_loss` from the model alone (1, 0, 0); L-BFGS-B with w_0, w_1 >= 0. ``tempered``:
+    the evidence may be softened, never sharpened (``0 <= w_0 <= 1``, ``w_1 = 0``)."""
     start = _model_alone(len(spread) == 2 * len(CUE_FEATURES))
+    weights = [(0.0, 1.0), (0.0, 0.0)] if tempered else [(0.0, None)] * 2
     res = minimize(pool_loss, start, args=(data, spread, lam), jac=True, method="L-BFGS-B",
-                   bounds=[(0.0, None)] * 2 + [(None, None)] * (len(start) - 2), options={"maxiter": 500})
+                   bounds=weights + [(None, None)] * (len(start) - 2), options={"maxiter": 500})
     return res.x
 
 
@@ -167,8 +206,22 @@ def _model_alone(travelled: bool = False) -> np.ndarray:
     return theta
 
 
+@dataclass(frozen=True)
+class PoolForm:
+    """One form of the pool: cue weights that move with rho (``travelled``), and a model weight
+    held in [0, 1] (``tempered``)."""
+
+    travelled: bool = False
+    tempered: bool = False
+
+
 #: The pools compared out of fold: constant cue weights, and cue weights that move with rho.
-POOL_FORMS = {"cues": False, "cues moving with rho": True}
+POOL_FORMS = {"cues": PoolForm(), "cues moving with rho": PoolForm(travelled=True)}
+#: A grid model's pools add the tempered one: its evidence, a sum over cell steps, can come out
+#: under-confident on half of one person's reaches and confidently wrong on the other half, where
+#: a free weight that sharpened it (5x, fitted on one half of Intent_Traj's person B) cost 2.4 nats
+#: of out-of-fold log loss against the model alone's 0.74 (README, "Grid MaxEnt IRL and MEDIRL").
+GRID_POOL_FORMS = {**POOL_FORMS, "cues, the evidence tempered": PoolForm(tempered=True)}
 
 
 def fit_cues(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
@@ -201,24 +254,24 @@ def fit_cues_cross_fitted(fit_model, dataset: Dataset, episodes: list[Episode], 
                                              "ridge": RIDGE, "cross_fitted": True}, source)
 
 
-def choose_pool(rows: PoolRows, n: int, report: dict, source: str):
-    """The pool form (or none) chosen two-fold out of fold over the groups ``0..n-1`` (even and
-    odd) of ``rows``, refitted on all of them: ``(CueWeights or None, report)``."""
+def choose_pool(rows: PoolRows, n: int, report: dict, source: str, forms: dict[str, PoolForm] = POOL_FORMS):
+    """The pool form of ``forms`` (or none) chosen two-fold out of fold over the groups
+    ``0..n-1`` (even and odd) of ``rows``, refitted on all of them: ``(CueWeights or None, report)``."""
     if n < 4 or len(rows) == 0:
         report["how"] = "not fitted: fewer than 4 reaches"
         return None, report
     folds = [set(range(0, n, 2)), set(range(1, n, 2))]
     alone = 0.0
-    fused = dict.fromkeys(POOL_FORMS, 0.0)
+    fused = dict.fromkeys(forms, 0.0)
     for k in range(2):
         train, test = rows.arrays(folds[k]), rows.arrays(folds[1 - k])
         if not train or not test:
             report["how"] = "not fitted: a fold without rows"
             return None, report
         weight = sum(len(y) for *_, y in test)
-        for form, travelled in POOL_FORMS.items():
-            spread = feature_spread(train, travelled)
-            fused[form] += pool_loss(fit_pool(train, spread), test, spread, 0.0)[0] * weight
+        for name, form in forms.items():
+            spread = feature_spread(train, form.travelled)
+            fused[name] += pool_loss(fit_pool(train, spread, tempered=form.tempered), test, spread, 0.0)[0] * weight
         alone += pool_loss(_model_alone(), test, feature_spread(train), 0.0)[0] * weight
     total = sum(len(y) for *_, y in rows.arrays())
     form = min(fused, key=fused.get)
@@ -226,7 +279,7 @@ def choose_pool(rows: PoolRows, n: int, report: dict, source: str):
                                       **{f"pooled, {f}": v / total for f, v in fused.items()}}
     report["form"] = form
     data = rows.arrays()
-    theta = fit_pool(data, feature_spread(data, POOL_FORMS[form]))
+    theta = fit_pool(data, feature_spread(data, forms[form].travelled), tempered=forms[form].tempered)
     report["model_weight"] = [float(theta[0]), float(theta[1])]
     if fused[form] >= alone:
         report["how"] = "not kept: no better than the model alone out of fold"

@@ -33,7 +33,13 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
    every score, the choice and what was served go into the model file's
    ``training["grid_sweep"]`` (:func:`sweep_grid_settings`). The candidates train at once, one
    process each, up to one per core (``--grid-jobs``): they are independent, and each is
-   deterministic, so the result is the same as one after another.
+   deterministic, so the result is the same as one after another;
+8. the kinematic cues (``--grid-cues``, default on): the log-linear pool of
+   :mod:`intentd.daemon.model.cues` over the model's own evidence, cross-fitted on the training
+   and validation reaches: the chosen settings trained on half of the people replay the other
+   half (one person: half of their reaches, the other half also scaled in size by 0.9 and 1.1),
+   as they are and played twice as fast and twice as slow; kept only when two-fold validation on
+   those rows finds it better than the evidence alone (:func:`fit_grid_cues`).
 
 BLAS runs on one thread while training (faster on a few shared cores, measured). A score that
 needs no gradient (validation, the reports) skips the policy, the visitation and the
@@ -128,6 +134,7 @@ class GridOptions:
     lr: float = 0.0  # 0: the kind's default
     l2: float = 1e-4
     validate_every: int = 5
+    cues: bool = True  # step 8
     # sweep candidates trained at once, each in its own process; 0: one per core. The library
     # default is one, in this process, as scikit-learn's n_jobs: worker processes re-import the
     # caller's main module, which a script must guard with `if __name__ == "__main__"`; the
@@ -171,6 +178,7 @@ class GridOptions:
             lr=float(get("grid_lr", d.lr)),
             l2=float(get("grid_l2", d.l2)),
             validate_every=int(get("grid_validate_every", d.validate_every)),
+            cues=get("grid_cues", "on") == "on",
             jobs=int(get("grid_jobs", 0)),
             progress=not bool(get("quiet", False)),
         )
@@ -247,6 +255,10 @@ def add_grid_arguments(parser) -> None:
     add("--grid-lr", type=float, default=d.lr, help="Adam step size (0 = 0.05 for grid, 0.003 for medirl)")
     add("--grid-l2", type=float, default=d.l2, help="Gaussian prior weight on the reward parameters")
     add("--grid-validate-every", type=int, default=d.validate_every, help="steps between validation checks")
+    add("--grid-cues", choices=("on", "off"), default="on",
+        help="pool the model's evidence with kinematic cues fitted on the validation reaches (held-out people, "
+             "or one person's reaches with tempo and size stand-ins), kept when two-fold validation there "
+             "prefers it (default on; off: Mitra's posterior alone)")
     add("--grid-jobs", type=int, default=0,
         help="sweep candidates trained at once, each in its own process (default 0: one per available core; "
              "1: one after another in this process); the result is the same either way")
@@ -532,7 +544,98 @@ def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_
     with threadpool_limits(limits=1, user_api="blas"):
         if opts.resolution is None and opts.cell_size is None or opts.actions == "auto":
             return sweep_grid_settings(dataset, kind, train_eps, valid_eps, opts)
-        return _fit_grid_model(dataset, kind, train_eps, valid_eps, opts)
+        model = _fit_grid_model(dataset, kind, train_eps, valid_eps, opts)
+        return with_cues(model, *fit_grid_cues(model, dataset, train_eps + valid_eps, opts))
+
+
+def with_cues(model: GridGoalModel, cues, report: dict) -> GridGoalModel:
+    """``model`` serving ``cues`` (None: its evidence alone), the fit's report in its training record."""
+    model.cues = cues
+    model.training["cues"] = report
+    return model
+
+
+#: At most this many person folds cross-fit the cue pool (each costs one training).
+CUE_FOLDS = 4
+
+
+def cue_folds(episodes: list[Episode]) -> list[list[int]]:
+    """The folds the cue pool is cross-fitted over (:func:`fit_grid_cues`): with several people,
+    up to :data:`CUE_FOLDS` folds of whole people (every K-th of them, sorted), so each model
+    trains on most of the people as the served one does; with one person, their even and their
+    odd reaches."""
+    people = sorted({e.subject for e in episodes})
+    if len(people) > 1:
+        k = min(len(people), CUE_FOLDS)
+        return [[i for i, e in enumerate(episodes) if e.subject in set(people[f::k])] for f in range(k)]
+    return [list(range(0, len(episodes), 2)), list(range(1, len(episodes), 2))]
+
+
+def cross_fitted_rows(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], opts: GridOptions,
+                      speeds, sizes=()):
+    """The cue pool's rows (``tools.cue_fit.PoolRows``) and the number of groups: ``model``'s
+    settings (cell, actions; no cues) trained on all but one fold of :func:`cue_folds` (up to
+    ``opts.jobs`` trainings at once, one process each, as the sweep's candidates) replay that fold, its j-th reach as group ``2 j + (f mod 2)`` for fold f (so the pool's two-fold
+    choice, over even and odd groups, fits on some folds' rows and scores on the others': other
+    people, or reaches, under other models)."""
+    from intentd.tools.cue_fit import PoolRows, grid_pool_rows
+
+    folds = cue_folds(episodes)
+    recipe = dataclasses.replace(opts, resolution=None, cell_size=float(model.spec.cell_size[0]),
+                                 actions=model.spec.action_set, cues=False, progress=False)
+    tasks = [(dataset, model.kind, [e for i, e in enumerate(episodes) if i not in set(fold)], recipe)
+             for fold in folds]
+    models = run_jobs(_fold_model, tasks, sweep_jobs(opts.jobs, len(tasks)))  # independent: in parallel
+    rows, offset = PoolRows(), [0, 0]
+    for f, (fold, trained) in enumerate(zip(folds, models)):
+        parity = f % 2
+        groups = [2 * (offset[parity] + j) + parity for j in range(len(fold))]
+        offset[parity] += len(fold)
+        grid_pool_rows(trained, dataset, [episodes[i] for i in fold], opts.fractions, speeds, sizes,
+                       groups=groups, out=rows)
+    return rows, 2 * max(offset)
+
+
+def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], opts: GridOptions):
+    """Step 8: ``(CueWeights or None, report)``, the cue pool over the evidence of ``model``'s
+    recipe (``tools.cue_fit.choose_pool`` with the grid's forms), cross-fitted on ``episodes``
+    (the training people's reaches, validation reaches included; :func:`cross_fitted_rows`):
+    folds of whole people when there are several, so that every row is of a person its model
+    never saw; two halves of the reaches for one person, whose reaches then also stand in for new people with their
+    displacement scaled by 0.9 and 1.1, as in the inverse-LQR recipe's one-person pool. Every
+    reach is also played twice as fast and twice as slow. The served model trains on all of
+    them; the pool learns how far the evidence carries to people (or reaches) it did not train on."""
+    if not opts.cues:
+        return None, {"how": "off"}
+    from intentd.tools.cue_fit import GRID_POOL_FORMS, RIDGE, choose_pool
+    from intentd.tools.train import TrainOptions
+
+    episodes = list({id(e): e for e in episodes}.values())
+    people = sorted({e.subject for e in episodes})
+    r = TrainOptions.speed_range
+    speeds = (1.0 / r, 1.0, r)
+    tempo = f", as they are and {r:g} times faster and slower"
+    if len(people) > 1:
+        sizes: tuple[float, ...] = ()
+        source = (f"the training people's reaches{tempo}, cross-fitted over {min(len(people), CUE_FOLDS)} folds "
+                  f"of whole people ({len(people)} people)")
+    else:
+        sizes = TrainOptions.stand_in_sizes
+        source = (f"the training person's reaches{tempo}, and their displacement scaled by "
+                  + ", ".join(f"{k:g}" for k in sizes) + ", cross-fitted by reach")
+    report = {"speeds": list(speeds), "sizes": list(sizes), "ridge": RIDGE, "cross_fitted": True,
+              "by": "person" if len(people) > 1 else "reach"}
+    if min(len(h) for h in cue_folds(episodes)) < 2 and len(people) == 1:
+        return None, {**report, "how": "not fitted: too few reaches to cross-fit"}
+    _log(opts, f"fitting the kinematic cues on {len(episodes)} reaches of {source}")
+    rows, n_groups = cross_fitted_rows(model, dataset, episodes, opts, speeds, sizes)
+    report["rows"] = len(rows)
+    cues, report = choose_pool(rows, n_groups, report, source, GRID_POOL_FORMS)
+    if "out_of_fold_log_loss" in report:
+        oof = report["out_of_fold_log_loss"]
+        _log(opts, f"  cues: out-of-fold log loss {oof['pooled']:.4f} pooled against {oof['model']:.4f} alone "
+                   f"({report['how']})")
+    return cues, report
 
 
 def goal_spacing(dataset: Dataset, episodes: list[Episode]) -> float:
@@ -590,7 +693,7 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
         record["chosen"] = {"cell_m": round(model.spec.cell_size[0], 6), "shape": list(model.spec.shape),
                             "actions": model.spec.action_set}
         model.training["grid_sweep"] = record
-        return model
+        return with_cues(model, *fit_grid_cues(model, dataset, train_eps, opts))
     spacing = goal_spacing(dataset, fit_on)
     if opts.resolution is None and opts.cell_size is None:
         if not opts.cell_divisors or any(not x > 0 for x in opts.cell_divisors):
@@ -623,16 +726,7 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
         tasks.append((dataset, kind, fit_on, score_on, one, max_left_out, label, spec))
     if jobs > 1:
         _log(opts, f"{kind} grid sweep: {jobs} candidates at a time, each in its own process")
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        # a fresh interpreter per worker (forkserver, else spawn): nothing of this process's
-        # threads (a Zenoh session, BLAS pools) is forked
-        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context(method)) as pool:
-            results = list(pool.map(_sweep_candidate, tasks))
-    else:
-        results = [_sweep_candidate(t) for t in tasks]
+    results = run_jobs(_sweep_candidate, tasks, jobs)
     candidates, best, best_loss = [], None, math.inf
     for (_, _, _, _, one, _, _, spec), (model, loss, seconds, _) in zip(tasks, results):
         row = {"cell_m": round(spec.cell_size[0], 6), "shape": list(spec.shape), "actions": one.actions}
@@ -676,6 +770,7 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     seconds = time.perf_counter() - t0
     record["seconds"] = round(seconds, 2)
     best.training["grid_sweep"] = record
+    with_cues(best, *fit_grid_cues(best, dataset, list(train_eps) + list(valid_eps), opts))
     best.training["actions"] = {"chosen": best.spec.action_set, "how": "grid sweep"}
     best.training["seconds_final_fit"] = best.training["seconds"]
     best.training["seconds"] = round(seconds, 2)
@@ -691,6 +786,29 @@ def sweep_jobs(requested: int, candidates: int) -> int:
     if requested == 0:
         requested = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, min(requested, candidates))
+
+
+def run_jobs(fn, tasks: list, jobs: int) -> list:
+    """``[fn(t) for t in tasks]``, in up to ``jobs`` worker processes when ``jobs > 1`` (``fn`` a
+    module-level function of picklable arguments); the results in the order of ``tasks``."""
+    if jobs <= 1 or len(tasks) <= 1:
+        return [fn(t) for t in tasks]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # a fresh interpreter per worker (forkserver, else spawn): nothing of this process's
+    # threads (a Zenoh session, BLAS pools) is forked
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=multiprocessing.get_context(method)) as pool:
+        return list(pool.map(fn, tasks))
+
+
+def _fold_model(task) -> GridGoalModel:
+    """One cross-fitting model of the cue pool (:func:`cross_fitted_rows`), trained in a worker
+    process or in this one, BLAS on one thread."""
+    dataset, kind, episodes, opts = task
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit_grid_model(dataset, kind, episodes, [], opts)
 
 
 def _sweep_candidate(task) -> tuple[GridGoalModel | None, float | None, float, int]:
@@ -836,7 +954,8 @@ class GridIRLEstimator(BaseEstimator):
                  cell_size: float | None = None,
                  speed_bins: int = 1, hidden: tuple[int, ...] = (128, 128, 128, 128),
                  steps_trajectory: int = 30, steps_goal: int = 50, lr: float = 0.0, l2: float = 1e-4,
-                 lapse: float = 0.01, anchor: str = "person", jobs: int = 1, progress: bool = False):
+                 lapse: float = 0.01, anchor: str = "person", cues: bool = True, jobs: int = 1,
+                 progress: bool = False):
         self.kind = kind
         self.objective = objective
         self.seed = seed
@@ -851,6 +970,7 @@ class GridIRLEstimator(BaseEstimator):
         self.l2 = l2
         self.lapse = lapse
         self.anchor = anchor
+        self.cues = cues
         self.jobs = jobs
         self.progress = progress
 

@@ -90,6 +90,7 @@ from intentd.daemon.model.mitra_features import (
     speed_log_density,
     speed_ratios,
 )
+from intentd.daemon.model.cues import CueTrack, CueWeights
 from intentd.daemon.model.posterior import Forecast, Prior
 from intentd.daemon.model.predictor import normalise_log
 from intentd.daemon.model.served import ServedModel
@@ -162,6 +163,16 @@ def _posterior(log_lik: np.ndarray, log_prior: np.ndarray) -> np.ndarray:
     return normalise_log(joint, axis=-1)
 
 
+def pooled_evidence(cues: CueWeights, track: CueTrack, goals: np.ndarray, log_evidence: np.ndarray) -> np.ndarray:
+    """(G,) the log-linear pool of ``cues.py`` over a grid model's evidence,
+    ``w(rho) log L(g) + c(rho) . f(g)`` (module docstring, Cues); ``w = 0`` drops the evidence
+    (even an impossible goal's, which the cues alone then score)."""
+    rho = track.travelled(goals)
+    w = cues.weight(rho)
+    base = w * log_evidence if w > 0 else np.zeros(len(goals))
+    return base + track.score(goals, cues.coefficients(rho))
+
+
 def _checked_speed(d) -> dict:
     """The ``speed`` field: the desired-speed profile (``knots``, ``mean``, ``sd`` > 0, equal
     lengths >= 2, knots increasing; :func:`~.mitra_features.fit_speed_emission`) and the
@@ -220,6 +231,7 @@ class GridGoalModel:
         lapse: float = 0.01,
         speed: dict | None = None,
         anchor: str = "pooled",
+        cues: CueWeights | None = None,
         training: dict | None = None,
     ):
         if kind not in KINDS:
@@ -239,6 +251,7 @@ class GridGoalModel:
         if anchor not in ANCHORS:
             raise ValueError(f"anchor must be one of {ANCHORS}, got {anchor!r}")
         self.anchor = anchor
+        self.cues = cues
         self.kind = kind
         self.spec = spec
         self.reward = reward
@@ -377,18 +390,29 @@ class GridGoalModel:
             speed = _speed_terms(unit, tab, reach, uv[cause, 0], uv[cause, 1], ratio[cause])
         return tab, walk.steps_at, terms, speed
 
-    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None,
-                      rest: np.ndarray | None = None) -> np.ndarray:
-        """Posterior (T, G) after each hand sample (Mitra eq. 2 and 8); see the module docstring.
-        ``rest`` (3,): the person's rest (:func:`~.predictor.running_rests`) for a person-anchored detour;
-        default the reach's first sample. A pooled anchor ignores it."""
+    def log_evidence(self, episode: Episode, goals, rest=None) -> np.ndarray:
+        """(T, G) the model's own log evidence after each hand sample, ``sum_j log pi~(a_j | c_j)``
+        plus the weighted speed terms (Mitra eq. 8 and 10-11), before any cue or prior."""
         tab, steps_at, terms, speed = self.episode_terms(episode, goals, rest)
-        G = tab["positions"].shape[0]
-        log_prior = _log_prior(prior, len(steps_at), G)
         if speed is not None:
             terms = terms + self.speed["weight"] * speed
-        cum = np.vstack([np.zeros((1, G)), np.cumsum(terms, axis=0)])  # (m+1, G)
-        return _posterior(cum[steps_at], log_prior)
+        G = tab["positions"].shape[0]
+        return np.vstack([np.zeros((1, G)), np.cumsum(terms, axis=0)])[steps_at]  # (T, G)
+
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None,
+                      rest: np.ndarray | None = None) -> np.ndarray:
+        """Posterior (T, G) after each hand sample (Mitra eq. 2 and 8, pooled with the kinematic
+        cues when the model has them: module docstring, Cues); see the module docstring.
+        ``rest`` (3,): the person's rest (:func:`~.predictor.running_rests`) for a person-anchored detour;
+        default the reach's first sample. A pooled anchor ignores it."""
+        evidence = self.log_evidence(episode, goals, rest)
+        if self.cues is not None:
+            positions = _goal_positions(goals)
+            track = CueTrack()
+            for i, (t, p) in enumerate(zip(episode.t, np.asarray(episode.hand, dtype=float))):
+                track.push(t, p)
+                evidence[i] = pooled_evidence(self.cues, track, positions, evidence[i])
+        return _posterior(evidence, _log_prior(prior, len(evidence), evidence.shape[1]))
 
     # ------------------------------------------------------------------ forecast
     def expected_walks(self, tab: dict, state: int, step: int, duration: float = math.inf
@@ -586,6 +610,7 @@ class GridGoalModel:
             "velocity_fit": self.velocity,
             **({} if self.speed is None else {"speed": {k: self.speed[k].tolist() for k in ("knots", "mean", "sd")}
                                               | {"weight": self.speed["weight"]}}),
+            **({} if self.cues is None else {"cues": self.cues.to_dict()}),
             "training": self.training,
         }
 
@@ -672,10 +697,14 @@ class GridGoalModel:
             speed = None if d.get("speed") is None else _checked_speed(d["speed"])
         except ValueError as exc:
             raise ValueError(f"model file: {exc}") from None
+        try:
+            cues = None if d.get("cues") is None else CueWeights.from_dict(d["cues"])
+        except ValueError as exc:
+            raise ValueError(f"model file: {exc}".replace("evidence.cues", "cues")) from None
         return cls(kind, spec, reward, start=start, moments=moments, velocity=vel, scaler=FeatureScaler(low, high),
                    bin_moments=bin_moments,
                    path_scale=float(path_scale), horizon=int(horizon), goal_radius=float(goal_radius),
-                   lapse=float(lapse), speed=speed, anchor=anchor, training=training)
+                   lapse=float(lapse), speed=speed, anchor=anchor, cues=cues, training=training)
 
 
 class GridPosterior:
@@ -690,6 +719,7 @@ class GridPosterior:
         self._rest_sum = np.zeros(3)
         self._rest_count = 0
         self._reach_first: np.ndarray | None = None
+        self._cue_track = None if model.cues is None else CueTrack()
         self.reset(goals, prior)
 
     def rest(self, first=None) -> np.ndarray | None:
@@ -719,13 +749,16 @@ class GridPosterior:
         self._tracker = CellTracker(self.model.spec, track_speed=self.model.speed is not None)
         self._reach = None  # (G,) reach lengths D_G, from the reach's first sample
         self.height = 0.0  # the hand's height over the grid plane at the last cell step (m)
-        self.log_likelihood = np.zeros(self.n_goals)
+        self.log_likelihood = np.zeros(self.n_goals)  # the model's own evidence, without the cues
         self.steps = 0
-        self.probabilities = _posterior(self.log_likelihood, self._log_prior)
+        if self._cue_track is not None:
+            self._cue_track.reset()
+        self._evidence = self.log_likelihood  # what the read-out uses: pooled with the cues, if any
+        self.probabilities = _posterior(self._evidence, self._log_prior)
 
     def set_prior(self, prior: np.ndarray | None) -> None:
         self._log_prior = _log_prior(prior, None, self.n_goals)
-        self.probabilities = _posterior(self.log_likelihood, self._log_prior)
+        self.probabilities = _posterior(self._evidence, self._log_prior)
 
     def observe(self, t: float, p) -> None:
         """Nothing: every sample already enters through ``update`` (``ServedPosterior``)."""
@@ -735,9 +768,12 @@ class GridPosterior:
         grids); ``prior`` (G,) replaces the current one.
 
         The common case, a sample in the cell already reached, costs a cell lookup and nothing
-        else; a new cell adds one (G,) log-policy term per cell step."""
+        else (with cues, their O(G) read-out); a new cell adds one (G,) log-policy term per cell step."""
         if len(position) != 3 or not all(math.isfinite(x) for x in position):
             raise ValueError(f"position must be a finite 3-vector, got {position!r}")
+        cues = self._cue_track
+        if cues is not None and t is None:
+            raise ValueError("a grid model with cues needs each sample's time")
         changed = False
         if prior is not None:
             self._log_prior = _log_prior(prior, None, self.n_goals)
@@ -768,8 +804,14 @@ class GridPosterior:
             self.log_likelihood = ll
             self.height = float((np.asarray(position, dtype=float) - self.model.spec.origin) @ self.model.spec.normal)
             changed = True
+        if cues is not None:  # every sample moves the cues
+            cues.push(t, position)
+            self._evidence = pooled_evidence(self.model.cues, cues, self._tables["positions"], self.log_likelihood)
+            changed = True
+        elif steps:
+            self._evidence = self.log_likelihood
         if changed:
-            self.probabilities = _posterior(self.log_likelihood, self._log_prior)
+            self.probabilities = _posterior(self._evidence, self._log_prior)
         return self.probabilities
 
 
