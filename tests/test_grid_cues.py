@@ -14,7 +14,7 @@ from intentd.daemon.model.cues import CUE_FEATURES, CueTrack, CueWeights
 from intentd.daemon.model.grid_predictor import GridGoalModel
 from intentd.tools.cue_fit import GRID_POOL_FORMS, POOL_FORMS, fit_pool, grid_pool_rows, pool_loss
 from intentd.tools.metrics import fraction_rows
-from intentd.tools.train_grid import (GridOptions, _fit_grid_model, cross_fitted_rows, cue_folds, fit_grid_cues,
+from intentd.tools.train_grid import (CUE_FOLDS, GridOptions, _fit_grid_model, cross_fitted_rows, cue_folds, fit_grid_cues,
                                      fit_grid_model, initial_model, split_for_training)
 
 synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic data generator")
@@ -150,7 +150,7 @@ def test_the_cues_are_cross_fitted_by_person_each_row_under_a_model_that_never_s
     episodes = train + valid
     folds = cue_folds(episodes)
     people = [{episodes[i].subject for i in f} for f in folds]
-    assert people == [{"s01"}, {"s02"}, {"s03"}]  # three people: a fold each
+    assert people == [{"s01", "s03"}, {"s02"}]  # whole people, every other one
     rows, n = cross_fitted_rows(model, dataset, episodes, opts, speeds=(1.0,))
     # fold 1's reaches are replayed by the recipe trained on the other people alone, in odd groups
     recipe = dataclasses.replace(opts, cell_size=float(model.spec.cell_size[0]), resolution=None,
@@ -161,10 +161,10 @@ def test_the_cues_are_cross_fitted_by_person_each_row_under_a_model_that_never_s
     (L, *_), = rows.arrays(groups={1})
     at = fraction_rows(e.t, np.array(opts.fractions))
     np.testing.assert_allclose(L, other.log_evidence(e, dataset.goals_of(e))[at], rtol=0, atol=1e-12)
-    assert n == 2 * max(len(folds[0]) + len(folds[2]), len(folds[1]))
+    assert n == 2 * max(len(folds[0]), len(folds[1]))
     assert len(rows) == len(episodes) * len(opts.fractions)
     many = [dataclasses.replace(e, subject=f"p{i % 9}") for i, e in enumerate(episodes)]
-    assert len(cue_folds(many)) == 4  # at most four trainings, however many people
+    assert len(cue_folds(many)) == CUE_FOLDS == 2  # two trainings, however many people
 
 
 def test_one_persons_cues_are_cross_fitted_by_reach_with_the_size_stand_ins(dataset, plain):

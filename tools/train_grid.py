@@ -555,15 +555,17 @@ def with_cues(model: GridGoalModel, cues, report: dict) -> GridGoalModel:
     return model
 
 
-#: At most this many person folds cross-fit the cue pool (each costs one training).
-CUE_FOLDS = 4
+#: Folds of whole people the cue pool is cross-fitted over (each costs one training, and they
+#: train at once with ``jobs``). Four folds, each model trained on more of the people, fitted
+#: the handover's six training people to an out-of-fold log loss of 0.479 against 0.484 with
+#: two, at twice the trainings.
+CUE_FOLDS = 2
 
 
 def cue_folds(episodes: list[Episode]) -> list[list[int]]:
     """The folds the cue pool is cross-fitted over (:func:`fit_grid_cues`): with several people,
-    up to :data:`CUE_FOLDS` folds of whole people (every K-th of them, sorted), so each model
-    trains on most of the people as the served one does; with one person, their even and their
-    odd reaches."""
+    up to :data:`CUE_FOLDS` folds of whole people (every K-th of them, sorted); with one person,
+    their even and their odd reaches."""
     people = sorted({e.subject for e in episodes})
     if len(people) > 1:
         k = min(len(people), CUE_FOLDS)
@@ -628,9 +630,11 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
     if min(len(h) for h in cue_folds(episodes)) < 2 and len(people) == 1:
         return None, {**report, "how": "not fitted: too few reaches to cross-fit"}
     _log(opts, f"fitting the kinematic cues on {len(episodes)} reaches of {source}")
+    t0 = time.perf_counter()
     rows, n_groups = cross_fitted_rows(model, dataset, episodes, opts, speeds, sizes)
     report["rows"] = len(rows)
     cues, report = choose_pool(rows, n_groups, report, source, GRID_POOL_FORMS)
+    report["seconds"] = round(time.perf_counter() - t0, 2)
     if "out_of_fold_log_loss" in report:
         oof = report["out_of_fold_log_loss"]
         _log(opts, f"  cues: out-of-fold log loss {oof['pooled']:.4f} pooled against {oof['model']:.4f} alone "
