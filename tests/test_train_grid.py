@@ -111,7 +111,8 @@ def test_training_is_deterministic_for_a_seed(dataset):
     opts = GridOptions(objective="trajectory", **SMALL)
     a = fit_grid_model(dataset, "medirl", train, valid, opts).to_dict()
     b = fit_grid_model(dataset, "medirl", train, valid, opts).to_dict()
-    a["training"].pop("seconds"), b["training"].pop("seconds")
+    for d in (a, b):  # how long it took is not part of what was trained
+        d["training"].pop("seconds"), d["training"]["cues"].pop("seconds")
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
     c = fit_grid_model(dataset, "medirl", train, valid, GridOptions(objective="trajectory", **{**SMALL, "seed": 1}))
     assert not np.array_equal(c.reward.params[0], fit_grid_model(dataset, "medirl", train, valid, opts).reward.params[0])
