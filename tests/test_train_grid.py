@@ -347,6 +347,24 @@ def test_the_speed_term_tells_a_near_goal_from_a_far_one_on_the_same_bearing():
     assert accuracy(weight, 0.5) >= accuracy(0.0, 0.5) + 0.1
 
 
+def test_the_speed_profile_is_fitted_on_the_tempos_it_must_serve(dataset):
+    """The goal-conditioned profile (Mitra eq. 10-11) is fitted on the training reaches as recorded
+    and played twice as fast and twice as slow: a fixed-window speed reads those differently, so
+    the profile's spread widens to take them, and the record says which tempos it saw."""
+    train, _ = split_for_training(dataset)
+    one = initial_model("medirl", dataset, train, GridOptions(profile_tempos=(1.0,), **SMALL))
+    three = initial_model("medirl", dataset, train, GridOptions(**SMALL))
+    assert GridOptions().profile_tempos == (0.5, 1.0, 2.0)
+    assert three.velocity["goal_conditioned"]["tempos"] == [0.5, 1.0, 2.0]
+    assert one.velocity["goal_conditioned"]["tempos"] == [1.0]
+    assert np.mean(three.speed["sd"]) > 1.1 * np.mean(one.speed["sd"])
+    parser = argparse.ArgumentParser()
+    add_grid_arguments(parser)
+    assert GridOptions.from_args(parser.parse_args(["--grid-profile-tempos", "1"])).profile_tempos == (1.0,)
+    with pytest.raises(SystemExit, match="profile-tempos"):
+        GridOptions.from_args(parser.parse_args(["--grid-profile-tempos", "0,x"]))
+
+
 def test_the_action_set_turns_to_king8_when_reaches_turn_back(dataset):
     """``actions="auto"``: Mitra's forward moves where they express the reaches, eight
     directions where many reaches turn back towards the user."""

@@ -247,6 +247,8 @@ METHODS: dict[str, Method] = {
         Method("medirl", _grid("medirl"), "deep MaxEnt IRL, MLP reward (Mitra 2.1)"),
         Method("medirl@pooled_anchor", _grid("medirl", anchor="pooled"),
                "MEDIRL before the person anchor: the detour (Mitra eq. 9) from one pooled training start"),
+        Method("medirl@one_tempo_profile", _grid("medirl", profile_tempos=(1.0,)),
+               "MEDIRL before the tempo-augmented speed profile: eq. 10-11 fitted on the reaches as recorded"),
         Method("medirl@no_cues", _grid("medirl", cues=False),
                "MEDIRL's own posterior, without the kinematic cues pooled in (Mitra eq. 2 and 8 alone)"),
         Method("medirl+gaze", _with_gaze(_grid("medirl")), "MEDIRL fused with the gaze prior (Mitra eq. 2)",

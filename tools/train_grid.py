@@ -8,7 +8,8 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
    ``--grid-cell`` metres; a grid that clamps more than 1% of them says so;
 2. fit the desired-speed profile (Mitra eq. 10, Table 1) and the per-cell kinematic
    expectations, then the feature range for normalisation (:mod:`mitra_features`), and the
-   goal-conditioned, pace-free speed profile of the served speed term;
+   goal-conditioned, pace-free speed profile of the served speed term, on the training reaches
+   as recorded and played twice as fast and twice as slow (``profile_tempos``);
 3. turn every reach into a cell walk ending in its goal's absorbing region: the walk is cut at
    its first entry into that region, and a walk that stops short is completed to the goal cell by
    the fill rule of :func:`fill_steps`; a reach that still cannot end in its goal (it overshoots
@@ -120,6 +121,9 @@ class GridOptions:
     sweep_actions: tuple[str, ...] = SWEEP_ACTIONS
     speed_bins: int = 1  # 1: the state is the cell (Mitra); B > 1: (cell, speed bin)
     speed_profile: bool = True  # score each step's sample speed by the goal-conditioned eq. 10-11
+    # the training reaches at these tempos (times as slow) fit that profile; chosen on the
+    # handover's validation person against (1,) (README, "Grid MaxEnt IRL and MEDIRL")
+    profile_tempos: tuple[float, ...] = (0.5, 1.0, 2.0)
     anchor: str = "person"  # the detour's start (Mitra eq. 9): each person's rest, or one pooled start
     speed_weights: tuple[float, ...] = (0.0, 0.03, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5, 2.0)
     horizon: int = 0  # 0: 1.25 x the longest training walk
@@ -165,6 +169,7 @@ class GridOptions:
             actions=get("grid_actions", d.actions),
             speed_bins=int(get("grid_speed_bins", d.speed_bins)),
             speed_profile=get("grid_speed_profile", "on") == "on",
+            profile_tempos=_tempos(get("grid_profile_tempos", None), d.profile_tempos),
             anchor=get("grid_anchor", d.anchor),
             horizon=int(get("grid_horizon", d.horizon)),
             goal_radius=float(get("grid_goal_radius", d.goal_radius)),
@@ -182,6 +187,18 @@ class GridOptions:
             jobs=int(get("grid_jobs", 0)),
             progress=not bool(get("quiet", False)),
         )
+
+
+def _tempos(value, default: tuple[float, ...]) -> tuple[float, ...]:
+    if value is None:
+        return default
+    try:
+        tempos = tuple(float(x) for x in str(value).split(",") if x.strip())
+    except ValueError:
+        tempos = ()
+    if not tempos or not all(math.isfinite(x) and x > 0 for x in tempos):
+        raise SystemExit("--grid-profile-tempos: comma-separated numbers > 0 (times as slow as recorded)")
+    return tempos
 
 
 def _cell_option(value) -> float | None:
@@ -240,6 +257,9 @@ def add_grid_arguments(parser) -> None:
     add("--grid-speed-profile", choices=("on", "off"), default="on",
         help="score each cell step's sample speed against the goal-conditioned desired-speed profile "
              "(Mitra eq. 10-11), weighted by validation (default on)")
+    add("--grid-profile-tempos", default=None, metavar="S,S",
+        help="fit that desired-speed profile on the training reaches played at these tempos (times as slow as "
+             "recorded; default " + ",".join(f"{x:g}" for x in d.profile_tempos) + "; 1 = as recorded only)")
     add("--grid-anchor", choices=ANCHORS, default=d.anchor,
         help="where the detour feature (Mitra eq. 9) is measured from: each person's rest (the mean "
              "first sample of their reaches so far; default) or one pooled start of the training reaches")
@@ -256,9 +276,10 @@ def add_grid_arguments(parser) -> None:
     add("--grid-l2", type=float, default=d.l2, help="Gaussian prior weight on the reward parameters")
     add("--grid-validate-every", type=int, default=d.validate_every, help="steps between validation checks")
     add("--grid-cues", choices=("on", "off"), default="on",
-        help="pool the model's evidence with kinematic cues fitted on the validation reaches (held-out people, "
-             "or one person's reaches with tempo and size stand-ins), kept when two-fold validation there "
-             "prefers it (default on; off: Mitra's posterior alone)")
+        help="pool the model's evidence with kinematic cues fitted on people it did not train on "
+             "(cross-fitted over the training people, or one person's reaches with tempo and size "
+             "stand-ins), kept when two-fold validation there prefers it (default on; off: Mitra's "
+             "posterior alone)")
     add("--grid-jobs", type=int, default=0,
         help="sweep candidates trained at once, each in its own process (default 0: one per available core; "
              "1: one after another in this process); the result is the same either way")
@@ -433,7 +454,13 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
     speed = None
     if opts.speed_profile:
         xi, sp = [], []
-        for e in episodes:
+        # the profile is also fitted on the reaches played faster and slower (profile_tempos): the
+        # causal speed's fixed window reads a reach of another tempo differently, and a profile
+        # fitted on one tempo alone is too narrow for it (README, "Grid MaxEnt IRL and MEDIRL")
+        from intentd.tools.train import time_scaled_episode
+
+        played = [e if s == 1.0 else time_scaled_episode(e, s) for s in opts.profile_tempos for e in episodes]
+        for e in played:
             uv = spec.plane_coords(e.hand)
             goal_uv = spec.plane_coords(dataset.goal_position(e)[None, :])[0]
             D = max(float(np.linalg.norm(goal_uv - uv[0])), 1e-3)
@@ -443,7 +470,7 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
             sp.append(ratio[ok])
         fit = fit_speed_emission(xi, sp)
         speed = {"knots": fit["knots"], "mean": fit["mean"], "sd": fit["sd"], "weight": 1.0}
-        velocity = {**velocity, "goal_conditioned": fit}
+        velocity = {**velocity, "goal_conditioned": {**fit, "tempos": list(opts.profile_tempos)}}
     model = GridGoalModel(kind, spec, reward, start=start, moments=moments, velocity=velocity, scaler=scaler,
                           bin_moments=bin_moments, path_scale=opts.path_scale, horizon=max(opts.horizon, 1), goal_radius=opts.goal_radius,
                           lapse=opts.lapse, speed=speed, anchor=opts.anchor)
@@ -577,9 +604,10 @@ def cross_fitted_rows(model: GridGoalModel, dataset: Dataset, episodes: list[Epi
                       speeds, sizes=()):
     """The cue pool's rows (``tools.cue_fit.PoolRows``) and the number of groups: ``model``'s
     settings (cell, actions; no cues) trained on all but one fold of :func:`cue_folds` (up to
-    ``opts.jobs`` trainings at once, one process each, as the sweep's candidates) replay that fold, its j-th reach as group ``2 j + (f mod 2)`` for fold f (so the pool's two-fold
-    choice, over even and odd groups, fits on some folds' rows and scores on the others': other
-    people, or reaches, under other models)."""
+    ``opts.jobs`` trainings at once, one process each, as the sweep's candidates) replay that
+    fold, its j-th reach as group ``2 j + (f mod 2)`` for fold f (so the pool's two-fold choice,
+    over even and odd groups, fits on some folds' rows and scores on the others': other people,
+    or reaches, under other models)."""
     from intentd.tools.cue_fit import PoolRows, grid_pool_rows
 
     folds = cue_folds(episodes)
@@ -603,8 +631,9 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
     recipe (``tools.cue_fit.choose_pool`` with the grid's forms), cross-fitted on ``episodes``
     (the training people's reaches, validation reaches included; :func:`cross_fitted_rows`):
     folds of whole people when there are several, so that every row is of a person its model
-    never saw; two halves of the reaches for one person, whose reaches then also stand in for new people with their
-    displacement scaled by 0.9 and 1.1, as in the inverse-LQR recipe's one-person pool. Every
+    never saw; two halves of the reaches for one person, whose reaches then also stand in for
+    new people with their displacement scaled by 0.9 and 1.1, as in the inverse-LQR recipe's
+    one-person pool. Every
     reach is also played twice as fast and twice as slow. The served model trains on all of
     them; the pool learns how far the evidence carries to people (or reaches) it did not train on."""
     if not opts.cues:
@@ -627,7 +656,7 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
                   + ", ".join(f"{k:g}" for k in sizes) + ", cross-fitted by reach")
     report = {"speeds": list(speeds), "sizes": list(sizes), "ridge": RIDGE, "cross_fitted": True,
               "by": "person" if len(people) > 1 else "reach"}
-    if min(len(h) for h in cue_folds(episodes)) < 2 and len(people) == 1:
+    if min(len(f) for f in cue_folds(episodes)) < 2:
         return None, {**report, "how": "not fitted: too few reaches to cross-fit"}
     _log(opts, f"fitting the kinematic cues on {len(episodes)} reaches of {source}")
     t0 = time.perf_counter()

@@ -45,6 +45,15 @@ set and anchor). ``predict_proba(..., rest=)`` takes that mean; without it the r
 sample stands in (a person's first reach). :func:`~.predictor.running_rests` gives the causal means of a
 sequence of reaches, and a :class:`GridPosterior` keeps them across the reaches it is reset for.
 
+Cues (optional ``cues`` field, our extension of the seed): the model's evidence is pooled with
+the goal-relative kinematic cues of :mod:`.cues`, as the inverse-LQR model's is,
+
+    log P(G | psi) = w(rho) L(G) + c(rho) . f(G | psi) + log p(G) - logsumexp over goals
+
+with ``L(G)`` the sum above (walk and speed terms) and ``f`` the cues of the samples so far, read
+after every sample. The weights are fitted on people the model did not train on
+(``tools.train_grid.fit_grid_cues``); without the field the posterior is the one above, exactly.
+
 Forecast (served): per goal, the expected cell path under the soft policy (Mitra eq. 5) with
 its spread, timed by the training speeds of the cells it crosses, in workspace coordinates at
 the served step (:meth:`GridGoalModel.forecast_paths`).
@@ -61,6 +70,7 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 | `features`     | names, start (3), anchor ("pooled" or "person"; absent: pooled), path_scale, moments (5 per-cell maps), speed_bins (mean, mean2 per bin), low/high (4) |
 | `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report (plus the goal-conditioned profile's fit report) |
 | `speed`        | optional: the goal-conditioned desired-speed profile (knots, mean, sd over xi) and the weight of its per-step term |
+| `cues`         | optional: the weights of the cue pool (``cues.CueWeights``: model_weight, model_weight_travelled, features, coef, coef_travelled) |
 | `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds; `grid_sweep`: how the cell size and action set were chosen (validation reaches, every candidate's cell, shape, actions, validation goal log loss and seconds, the choice, `worker_processes`: how many processes besides the trainer's trained the candidates (0: all in it), `served`: the chosen candidate or its retrain on all N training episodes when the validation person was taken out of them) |
 
 :meth:`GridGoalModel.from_dict` checks every field (types, shapes, finiteness, ranges) and names
@@ -73,6 +83,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from intentd.daemon.model.cues import CueTrack, CueWeights
 from intentd.daemon.model.grid import (
     CellTracker,
     GridSpec,
@@ -90,7 +101,6 @@ from intentd.daemon.model.mitra_features import (
     speed_log_density,
     speed_ratios,
 )
-from intentd.daemon.model.cues import CueTrack, CueWeights
 from intentd.daemon.model.posterior import Forecast, Prior
 from intentd.daemon.model.predictor import normalise_log
 from intentd.daemon.model.served import ServedModel
@@ -165,7 +175,7 @@ def _posterior(log_lik: np.ndarray, log_prior: np.ndarray) -> np.ndarray:
 
 def pooled_evidence(cues: CueWeights, track: CueTrack, goals: np.ndarray, log_evidence: np.ndarray) -> np.ndarray:
     """(G,) the log-linear pool of ``cues.py`` over a grid model's evidence,
-    ``w(rho) log L(g) + c(rho) . f(g)`` (module docstring, Cues); ``w = 0`` drops the evidence
+    ``w(rho) L(g) + c(rho) . f(g)`` (module docstring, Cues); ``w = 0`` drops the evidence
     (even an impossible goal's, which the cues alone then score)."""
     rho = track.travelled(goals)
     w = cues.weight(rho)
