@@ -106,7 +106,7 @@ def test_the_model_file_keeps_the_cues_and_names_bad_ones(dataset, plain):
     assert CueWeights.from_dict(d["cues"]) == cues
     assert "cues" not in plain.to_dict()  # a model without cues writes none (and older files load)
     for bad, message in ((dict(d["cues"], coef=[1.0]), "cues need"), (dict(d["cues"], model_weight=-1.0), ">= 0"),
-                         ("yes", "cues must be a table")):
+                         ("yes", "model file: cues must be a table")):
         with pytest.raises(ValueError, match=message):
             GridGoalModel.from_dict({**d, "cues": bad})
     with pytest.raises(ValueError, match="sample's time"):
@@ -147,6 +147,8 @@ def test_the_cues_are_cross_fitted_by_person_each_row_under_a_model_that_never_s
     assert record["by"] == "person" and record["sizes"] == [] and record["speeds"] == [0.5, 1.0, 2.0]
     assert record["rows"] == len(train + valid) * 3 * len(opts.fractions)
     assert (model.cues is not None) == record["how"].startswith("fitted")
+    # every form of the grid's pool was scored out of fold, the tempered one included
+    assert set(record["out_of_fold_log_loss"]) == {"model", "pooled"} | {f"pooled, {f}" for f in GRID_POOL_FORMS}
     episodes = train + valid
     folds = cue_folds(episodes)
     people = [{episodes[i].subject for i in f} for f in folds]

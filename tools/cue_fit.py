@@ -72,6 +72,20 @@ class PoolRows:
         return sum(len(r[4]) for r in self.by_size.values())
 
 
+def stand_ins(episodes: list[Episode], speeds=(1.0,), sizes=()):
+    """``(i, reach)`` for reach i of ``episodes`` played at every speed of ``speeds`` (times as
+    slow), then as it is timed with its displacement from the start scaled by each factor of
+    ``sizes``: the variants the pool learns on, variant by variant."""
+    from intentd.tools.train import size_scaled_episode, time_scaled_episode
+
+    for s in speeds:
+        for index, e in enumerate(episodes):
+            yield index, (e if s == 1.0 else time_scaled_episode(e, s))
+    for k in sizes:
+        for index, e in enumerate(episodes):
+            yield index, (e if k == 1.0 else size_scaled_episode(e, k))
+
+
 def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
               groups: list[int] | None = None, out: PoolRows | None = None, sizes=()) -> PoolRows:
     """Replay ``episodes`` (each at every speed of ``speeds``, and as it is timed with its
@@ -80,36 +94,31 @@ def pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, speed
     default). ``group`` = ``groups[i]`` for episode i and every variant of it, by default its index
     (for folds: a reach and its stand-ins stay on one side)."""
     from intentd.tools.metrics import fraction_rows
-    from intentd.tools.train import size_scaled_episode, time_scaled_episode
 
     plain = model.with_settings(evidence=replace(model.evidence, cues=None))
     out = PoolRows() if out is None else out
     groups = list(range(len(episodes))) if groups is None else groups
     fr = np.asarray(fractions, dtype=float)
-    variants = [(s, 1.0) for s in speeds] + [(1.0, k) for k in sizes]
-    for s, k in variants:
-        for index, e in enumerate(episodes):
-            e = e if s == 1.0 else time_scaled_episode(e, s)
-            e = e if k == 1.0 else size_scaled_episode(e, k)
-            goals = dataset.goals_of(e)
-            true = goals.index(e.goal)
-            _, states, due = track_episode(e.t, e.hand, plain.dt, plain.smoothing)
-            post = plain.new_posterior(goals.positions)
-            track = CueTrack()
-            wanted = Counter(int(r) for r in fraction_rows(e.t, fr))  # a row per fraction, as scored
-            fed = 0
-            # the served posterior reads the cues when its belief is formed (GoalPosterior.observe):
-            # at its first read-out, and at every sample that completes a state, each sample
-            # observed before its states; predict_proba reads the belief after every sample
-            for i in range(len(e.t)):
-                track.push(e.t[i], e.hand[i])
-                if i == 0 or fed < due[i]:
-                    read = (track.features(goals.positions), track.travelled(goals.positions))
-                while fed < due[i]:
-                    post.update(states[fed])
-                    fed += 1
-                for _ in range(wanted.get(i, 0)):
-                    out.add(post.log_likelihood, read[0], post.log_prior, read[1], true, groups[index])
+    for index, e in stand_ins(episodes, speeds, sizes):
+        goals = dataset.goals_of(e)
+        true = goals.index(e.goal)
+        _, states, due = track_episode(e.t, e.hand, plain.dt, plain.smoothing)
+        post = plain.new_posterior(goals.positions)
+        track = CueTrack()
+        wanted = Counter(int(r) for r in fraction_rows(e.t, fr))  # a row per fraction, as scored
+        fed = 0
+        # the served posterior reads the cues when its belief is formed (GoalPosterior.observe):
+        # at its first read-out, and at every sample that completes a state, each sample
+        # observed before its states; predict_proba reads the belief after every sample
+        for i in range(len(e.t)):
+            track.push(e.t[i], e.hand[i])
+            if i == 0 or fed < due[i]:
+                read = (track.features(goals.positions), track.travelled(goals.positions))
+            while fed < due[i]:
+                post.update(states[fed])
+                fed += 1
+            for _ in range(wanted.get(i, 0)):
+                out.add(post.log_likelihood, read[0], post.log_prior, read[1], true, groups[index])
     return out
 
 
@@ -122,28 +131,23 @@ def grid_pool_rows(model, dataset: Dataset, episodes: list[Episode], fractions, 
     tempo nor a size changes a reach's first sample)."""
     from intentd.daemon.model.predictor import person_rest_kwargs
     from intentd.tools.metrics import fraction_rows
-    from intentd.tools.train import size_scaled_episode, time_scaled_episode
 
     out = PoolRows() if out is None else out
     groups = list(range(len(episodes))) if groups is None else groups
     fr = np.asarray(fractions, dtype=float)
     rests = person_rest_kwargs(model, episodes)
-    variants = [(s, 1.0) for s in speeds] + [(1.0, k) for k in sizes]
-    for s, k in variants:
-        for index, (e, rest) in enumerate(zip(episodes, rests)):
-            e = e if s == 1.0 else time_scaled_episode(e, s)
-            e = e if k == 1.0 else size_scaled_episode(e, k)
-            goals = dataset.goals_of(e)
-            true = goals.index(e.goal)
-            evidence = model.log_evidence(e, goals, **rest)
-            offset = np.zeros(len(goals.ids))  # the grid model's own prior is uniform
-            track = CueTrack()
-            wanted = Counter(int(r) for r in fraction_rows(e.t, fr))
-            for i in range(len(e.t)):
-                track.push(e.t[i], e.hand[i])
-                for _ in range(wanted.get(i, 0)):
-                    out.add(evidence[i], track.features(goals.positions), offset,
-                            track.travelled(goals.positions), true, groups[index])
+    for index, e in stand_ins(episodes, speeds, sizes):
+        goals = dataset.goals_of(e)
+        true = goals.index(e.goal)
+        evidence = model.log_evidence(e, goals, **rests[index])
+        offset = np.zeros(len(goals.ids))  # the grid model's own prior is uniform
+        track = CueTrack()
+        wanted = Counter(int(r) for r in fraction_rows(e.t, fr))
+        for i in range(len(e.t)):
+            track.push(e.t[i], e.hand[i])
+            for _ in range(wanted.get(i, 0)):
+                out.add(evidence[i], track.features(goals.positions), offset,
+                        track.travelled(goals.positions), true, groups[index])
     return out
 
 

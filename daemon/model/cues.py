@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CUE_FEATURES", "CueWeights", "CueTrack"]
+__all__ = ["CUE_FEATURES", "CueWeights", "CueTrack", "pool"]
 
 #: The goal-relative features, in order (each a function of the reach so far and one goal).
 CUE_FEATURES = (
@@ -88,19 +88,20 @@ class CueWeights:
                 "coef_travelled": [float(c) for c in self.coef_travelled]}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CueWeights":
-        """From a model file's ``evidence.cues``; ValueError naming what is wrong."""
+    def from_dict(cls, d: dict, where: str = "evidence.cues") -> "CueWeights":
+        """From a model file's ``where`` field (the inverse-LQR file's ``evidence.cues``, a grid
+        file's ``cues``); ValueError naming what is wrong."""
         if not isinstance(d, dict):
-            raise ValueError("evidence.cues must be a table")
+            raise ValueError(f"{where} must be a table")
         names = tuple(d.get("features", CUE_FEATURES))
         if names != CUE_FEATURES:
-            raise ValueError(f"evidence.cues.features must be {list(CUE_FEATURES)}, got {list(names)}")
+            raise ValueError(f"{where}.features must be {list(CUE_FEATURES)}, got {list(names)}")
         try:
             return cls(model_weight=float(d["model_weight"]), coef=tuple(float(c) for c in d["coef"]),
                        model_weight_travelled=float(d.get("model_weight_travelled", 0.0)),
                        coef_travelled=tuple(float(c) for c in d.get("coef_travelled", ())))
         except (KeyError, TypeError) as e:
-            raise ValueError(f"evidence.cues needs model_weight and coef ({e})") from None
+            raise ValueError(f"{where} needs model_weight and coef ({e})") from None
 
     def weight(self, travelled: float) -> float:
         """``w(rho) = w_0 + w_1 min(rho, RHO_MAX)``."""
@@ -112,6 +113,16 @@ class CueWeights:
             return self.coef
         r = min(travelled, RHO_MAX)
         return tuple(c + r * d for c, d in zip(self.coef, self.coef_travelled))
+
+
+def pool(weights: CueWeights, track: "CueTrack", goals: np.ndarray, log_evidence: np.ndarray) -> np.ndarray:
+    """(G,) the pool's log score before the prior, ``w(rho) log L(g) + c(rho) . f(g)`` (module
+    docstring) for a model's log evidence ``log_evidence`` (G,) and the reach ``track`` has seen;
+    ``w = 0`` drops the evidence (even an impossible goal's, which the cues alone then score)."""
+    rho = track.travelled(goals)
+    w = weights.weight(rho)
+    base = w * log_evidence if w > 0 else np.zeros(len(goals))
+    return base + track.score(goals, weights.coefficients(rho))
 
 
 class CueTrack:

@@ -83,7 +83,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from intentd.daemon.model.cues import CueTrack, CueWeights
+from intentd.daemon.model.cues import CueTrack, CueWeights, pool
 from intentd.daemon.model.grid import (
     CellTracker,
     GridSpec,
@@ -171,16 +171,6 @@ def _posterior(log_lik: np.ndarray, log_prior: np.ndarray) -> np.ndarray:
     dead = ~np.any(np.isfinite(joint), axis=-1, keepdims=True)
     joint = np.where(dead, np.broadcast_to(log_prior, joint.shape), joint)
     return normalise_log(joint, axis=-1)
-
-
-def pooled_evidence(cues: CueWeights, track: CueTrack, goals: np.ndarray, log_evidence: np.ndarray) -> np.ndarray:
-    """(G,) the log-linear pool of ``cues.py`` over a grid model's evidence,
-    ``w(rho) L(g) + c(rho) . f(g)`` (module docstring, Cues); ``w = 0`` drops the evidence
-    (even an impossible goal's, which the cues alone then score)."""
-    rho = track.travelled(goals)
-    w = cues.weight(rho)
-    base = w * log_evidence if w > 0 else np.zeros(len(goals))
-    return base + track.score(goals, cues.coefficients(rho))
 
 
 def _checked_speed(d) -> dict:
@@ -421,7 +411,7 @@ class GridGoalModel:
             track = CueTrack()
             for i, (t, p) in enumerate(zip(episode.t, np.asarray(episode.hand, dtype=float))):
                 track.push(t, p)
-                evidence[i] = pooled_evidence(self.cues, track, positions, evidence[i])
+                evidence[i] = pool(self.cues, track, positions, evidence[i])
         return _posterior(evidence, _log_prior(prior, len(evidence), evidence.shape[1]))
 
     # ------------------------------------------------------------------ forecast
@@ -708,9 +698,9 @@ class GridGoalModel:
         except ValueError as exc:
             raise ValueError(f"model file: {exc}") from None
         try:
-            cues = None if d.get("cues") is None else CueWeights.from_dict(d["cues"])
+            cues = None if d.get("cues") is None else CueWeights.from_dict(d["cues"], where="cues")
         except ValueError as exc:
-            raise ValueError(f"model file: {exc}".replace("evidence.cues", "cues")) from None
+            raise ValueError(f"model file: {exc}") from None
         return cls(kind, spec, reward, start=start, moments=moments, velocity=vel, scaler=FeatureScaler(low, high),
                    bin_moments=bin_moments,
                    path_scale=float(path_scale), horizon=int(horizon), goal_radius=float(goal_radius),
@@ -781,8 +771,8 @@ class GridPosterior:
         else (with cues, their O(G) read-out); a new cell adds one (G,) log-policy term per cell step."""
         if len(position) != 3 or not all(math.isfinite(x) for x in position):
             raise ValueError(f"position must be a finite 3-vector, got {position!r}")
-        cues = self._cue_track
-        if cues is not None and t is None:
+        cue_track = self._cue_track
+        if cue_track is not None and t is None:
             raise ValueError("a grid model with cues needs each sample's time")
         changed = False
         if prior is not None:
@@ -814,9 +804,9 @@ class GridPosterior:
             self.log_likelihood = ll
             self.height = float((np.asarray(position, dtype=float) - self.model.spec.origin) @ self.model.spec.normal)
             changed = True
-        if cues is not None:  # every sample moves the cues
-            cues.push(t, position)
-            self._evidence = pooled_evidence(self.model.cues, cues, self._tables["positions"], self.log_likelihood)
+        if cue_track is not None:  # every sample moves the cues
+            cue_track.push(t, position)
+            self._evidence = pool(self.model.cues, cue_track, self._tables["positions"], self.log_likelihood)
             changed = True
         elif steps:
             self._evidence = self.log_likelihood

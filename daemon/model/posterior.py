@@ -75,7 +75,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.special import ndtr
 
-from intentd.daemon.model.cues import CueTrack, CueWeights
+from intentd.daemon.model.cues import CueTrack, CueWeights, pool
 from intentd.daemon.model.lqr import LOG_PI, N_ACTION, N_STATE, InverseLQR
 
 HORIZON_MODES = ("known", "hypotheses", "stationary")
@@ -740,10 +740,7 @@ class GoalPosterior:
             # per goal
             ll = log_sum_exp(a, axis=0)
             if cues is not None:  # the pool of cues.py: w(rho) log L(g) + c(rho) . f(g)
-                rho = self._cue_track.travelled(self.goals)
-                w = cues.weight(rho)
-                ll = ((w * ll if w > 0 else np.zeros_like(ll))
-                      + self._cue_track.score(self.goals, cues.coefficients(rho)))
+                ll = pool(cues, self._cue_track, self.goals, ll)
             ll = ll + (self.log_prior if prior else 0.0)
             if not np.any(np.isfinite(ll)):  # every goal impossible (a zero external prior everywhere)
                 ll = np.zeros_like(ll)
