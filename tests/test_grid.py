@@ -6,6 +6,7 @@ import pytest
 
 from intentd.daemon.model.grid import (
     ACTION_SETS,
+    SPEED_CHORD_SAMPLES,
     CellTracker,
     GridSpec,
     causal_speeds,
@@ -429,6 +430,52 @@ def test_causal_speed_and_binned_walks_are_the_same_batch_and_streaming():
     with pytest.raises(ValueError, match="speed edges"):
         binned_spec(edges=(0.5, 0.2))
     assert GridSpec.from_dict(spec.to_dict()).speed_edges == spec.speed_edges
+
+
+def _chord_speeds_by_definition(uv: np.ndarray, t: np.ndarray, chord: float) -> np.ndarray:
+    """The chord rule read literally, one sample at a time: the latest earlier sample at least
+    ``chord`` away among the SPEED_CHORD_SAMPLES before it, else the oldest of them."""
+    speeds = np.zeros(len(t))
+    for i in range(1, len(t)):
+        window = range(max(i - SPEED_CHORD_SAMPLES, 0), i)
+        far = [r for r in window if np.hypot(*(uv[i] - uv[r])) >= chord]
+        r = far[-1] if far else window[0]
+        speeds[i] = np.hypot(*(uv[i] - uv[r])) / (t[i] - t[r])
+    return speeds
+
+
+def test_a_chord_speed_follows_its_rule_batch_and_streaming_and_is_the_same_ratio_at_every_tempo():
+    """Over a chord, a reach played s times as slowly has every speed divided by s exactly (the
+    same reference samples), which a fixed time window does not give; a hand at rest never spans
+    the chord and is measured over the last SPEED_CHORD_SAMPLES samples."""
+    chord = 0.04
+    spec = GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4), "mitra5", (), chord)
+    rng = np.random.default_rng(7)
+    n = 90
+    t = np.cumsum(rng.uniform(0.025, 0.04, n))
+    tau = np.clip((t - t[10]) / (t[70] - t[10]), 0.0, 1.0)  # rest, a reach, rest
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    hand = np.column_stack([0.05 + 0.1 * s, 0.02 + 0.3 * s, np.zeros(n)]) + rng.normal(0, 0.002, (n, 3))
+    speeds = causal_speeds(spec, t, hand)
+    assert np.allclose(speeds, _chord_speeds_by_definition(spec.plane_coords(hand), t, chord), rtol=1e-12, atol=0)
+    tracker = CellTracker(spec, track_speed=True)
+    streamed = []
+    for p, ti in zip(hand, t):
+        tracker.push(p, ti)
+        streamed.append(tracker.speed)
+    assert np.allclose(streamed, speeds, rtol=1e-12, atol=0)
+    for slow in (0.5, 2.0):
+        played = t[0] + slow * (t - t[0])
+        assert np.allclose(causal_speeds(spec, played, hand), speeds / slow, rtol=1e-12, atol=0)
+    windowed = GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4))
+    assert windowed.speed_chord is None
+    assert not np.allclose(causal_speeds(windowed, t[0] + 2.0 * (t - t[0]), hand), causal_speeds(windowed, t, hand) / 2.0)
+    assert GridSpec.from_dict(spec.to_dict()).speed_chord == chord
+    assert "speed_chord" not in windowed.to_dict() and GridSpec.from_dict(windowed.to_dict()).speed_chord is None
+    with pytest.raises(ValueError, match="speed chord"):
+        GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4), "mitra5", (), -0.1)
+    with pytest.raises(ValueError, match="grid.speed_chord"):
+        GridSpec.from_dict({**spec.to_dict(), "speed_chord": "far"})
 
 
 def test_a_fitted_grid_over_a_room_keeps_at_most_sixty_cells_a_side():

@@ -143,3 +143,25 @@ def test_speed_binned_states_carry_their_own_speed_in_the_velocity_feature():
         raw_features(g, m, coef, np.zeros(3), goals, 0.1)
     empty = speed_bin_moments(g, np.array([0.1]))  # bins nobody reached fall back to the edges
     assert np.allclose(empty[0], [0.1, 0.4, 0.6])
+
+
+def test_the_speed_emission_with_a_lapse_is_the_mixture_and_bounds_a_step_cost():
+    """``(1 - e) N(v; v_des, sd) + e / R`` in log space (lapse e): equal to the mixture computed
+    directly, never below ``log(e / R)`` however far a speed is from the profile, and without a
+    lapse the normal's log-density up to the constant every goal shares."""
+    from math import log, pi
+
+    from intentd.daemon.model.mitra_features import SPEED_RATIO_RANGE, speed_log_density
+
+    knots, mean, sd = np.array([0.0, 0.5, 1.0]), np.array([0.2, 1.5, 1.0]), np.array([0.05, 0.2, 0.1])
+    xi = np.array([0.0, 0.25, 0.7, 1.0, 1.3])
+    ratio = np.array([0.2, 3.0, 0.1, 1.05, 9.0])
+    m, s = np.interp(xi, knots, mean), np.interp(xi, knots, sd)
+    normal = np.exp(-((ratio - m) ** 2) / (2 * s * s)) / (s * np.sqrt(2 * pi))
+    for lapse in (0.01, 0.2):
+        got = speed_log_density(knots, mean, sd, xi, ratio, lapse)
+        assert np.allclose(got, np.log((1 - lapse) * normal + lapse / SPEED_RATIO_RANGE), rtol=1e-12, atol=1e-12)
+        assert np.all(got >= log(lapse / SPEED_RATIO_RANGE) - 1e-12)
+    plain = speed_log_density(knots, mean, sd, xi, ratio)
+    assert np.allclose(plain - 0.5 * log(2 * pi), -((ratio - m) ** 2) / (2 * s * s) - np.log(s * np.sqrt(2 * pi)) + 0.0)
+    assert plain.min() < -100  # unbounded without a lapse: the step cost the lapse caps

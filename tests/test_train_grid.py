@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from intentd.daemon.model.grid import SPEED_CHORD
 from intentd.daemon.model.grid_predictor import GridGoalModel
 from intentd.daemon.model.predictor import GoalPredictor
 from intentd.tools.train_grid import (
@@ -185,7 +186,16 @@ def test_from_dict_explains_what_is_wrong(trained):
          "features.moments.speed"),
         ({**good, "grid": {**good["grid"], "actions": "teleport"}}, "action set"),
         ({**good, "velocity_fit": {"coef": "os.system('true')"}}, "velocity_fit.coef"),
+        ({**good, "speed": {**good["speed"], "lapse": 1.0}}, "speed.lapse"),
+        ({**good, "grid": {**good["grid"], "speed_chord": 0.0}}, "speed chord"),
     ]
+    assert good["speed"]["lapse"] == GridOptions().speed_lapse > 0
+    assert good["grid"]["speed_chord"] == SPEED_CHORD
+    # a file written before the chord and the lapse: the 0.1 s window and a normal emission
+    before = {**good, "grid": {k: v for k, v in good["grid"].items() if k != "speed_chord"},
+              "speed": {k: v for k, v in good["speed"].items() if k != "lapse"}}
+    old = GridGoalModel.from_dict(before)
+    assert old.spec.speed_chord is None and old.speed["lapse"] == 0.0 and old.to_dict() == before
     for bad, message in cases:
         with pytest.raises(ValueError, match=message):
             GridGoalModel.from_dict(bad)
@@ -347,22 +357,38 @@ def test_the_speed_term_tells_a_near_goal_from_a_far_one_on_the_same_bearing():
     assert accuracy(weight, 0.5) >= accuracy(0.0, 0.5) + 0.1
 
 
-def test_the_speed_profile_is_fitted_on_the_tempos_it_must_serve(dataset):
-    """The goal-conditioned profile (Mitra eq. 10-11) is fitted on the training reaches as recorded
-    and played twice as fast and twice as slow: a fixed-window speed reads those differently, so
-    the profile's spread widens to take them, and the record says which tempos it saw."""
+def test_the_speed_profile_over_a_chord_is_the_same_at_every_tempo(dataset):
+    """The goal-conditioned profile (Mitra eq. 10-11) fitted on the training reaches as recorded
+    and also played twice as fast and twice as slow: over the default speed chord the three are
+    one profile (the pace-free ratio does not move with the tempo), over the 0.1 s window the
+    other tempos read differently and widen its spread; the record says which tempos it saw."""
     train, _ = split_for_training(dataset)
-    one = initial_model("medirl", dataset, train, GridOptions(profile_tempos=(1.0,), **SMALL))
-    three = initial_model("medirl", dataset, train, GridOptions(**SMALL))
-    assert GridOptions().profile_tempos == (0.5, 1.0, 2.0)
+    assert GridOptions().profile_tempos == (1.0,) and GridOptions().speed_chord == SPEED_CHORD
+    one = initial_model("medirl", dataset, train, GridOptions(**SMALL))
+    three = initial_model("medirl", dataset, train, GridOptions(profile_tempos=(0.5, 1.0, 2.0), **SMALL))
+    assert one.spec.speed_chord == SPEED_CHORD
     assert three.velocity["goal_conditioned"]["tempos"] == [0.5, 1.0, 2.0]
     assert one.velocity["goal_conditioned"]["tempos"] == [1.0]
-    assert np.mean(three.speed["sd"]) > 1.1 * np.mean(one.speed["sd"])
+    # on the reach (xi < 1; past its start a knot may have too few samples once, and enough three times)
+    reach = np.asarray(one.speed["knots"]) < 1.0
+    for key in ("mean", "sd"):
+        assert np.allclose(np.asarray(three.speed[key])[reach], np.asarray(one.speed[key])[reach], rtol=1e-9, atol=0)
+    one_w = initial_model("medirl", dataset, train, GridOptions(speed_chord=None, **SMALL))
+    three_w = initial_model("medirl", dataset, train, GridOptions(speed_chord=None, profile_tempos=(0.5, 1.0, 2.0), **SMALL))
+    assert one_w.spec.speed_chord is None
+    assert np.mean(three_w.speed["sd"]) > 1.1 * np.mean(one_w.speed["sd"])
     parser = argparse.ArgumentParser()
     add_grid_arguments(parser)
-    assert GridOptions.from_args(parser.parse_args(["--grid-profile-tempos", "1"])).profile_tempos == (1.0,)
+    assert GridOptions.from_args(parser.parse_args(["--grid-profile-tempos", "1,2"])).profile_tempos == (1.0, 2.0)
+    assert GridOptions.from_args(parser.parse_args(["--grid-speed-chord", "window"])).speed_chord is None
+    assert GridOptions.from_args(parser.parse_args(["--grid-speed-chord", "0.02"])).speed_chord == 0.02
     with pytest.raises(SystemExit, match="profile-tempos"):
         GridOptions.from_args(parser.parse_args(["--grid-profile-tempos", "0,x"]))
+    with pytest.raises(SystemExit, match="speed-chord"):
+        GridOptions.from_args(parser.parse_args(["--grid-speed-chord", "-1"]))
+    assert GridOptions.from_args(parser.parse_args(["--grid-speed-lapse", "0"])).speed_lapse == 0.0
+    with pytest.raises(SystemExit, match="speed-lapse"):
+        GridOptions.from_args(parser.parse_args(["--grid-speed-lapse", "1"]))
 
 
 def test_the_action_set_turns_to_king8_when_reaches_turn_back(dataset):

@@ -9,7 +9,8 @@ checks that both give the same numbers before it reports their times.
 It also reports the cost of a new goal set (features, rewards and one soft value iteration: what
 a goal set changed at run time costs, never a refit), of the served hand-path forecast (cold: the
 expected walk computed; warm: a state seen before), the per-sample update at 10 and 100 goals
-and with the kinematic cues pooled in beside the same update without them,
+with the kinematic cues pooled in beside the same update without them, with the speed term
+(each sample's speed over a chord, the default, beside over the last 0.1 s),
 and the time to train a MEDIRL model with the default options on ``--train-episodes`` synthetic
 handover reaches (progress on stderr).
 """
@@ -22,7 +23,7 @@ import time
 
 import numpy as np
 
-from intentd.daemon.model.grid import GridSpec, soft_value_iteration
+from intentd.daemon.model.grid import SPEED_CHORD, GridSpec, soft_value_iteration
 from intentd.daemon.model.grid_predictor import GridGoalModel
 from intentd.daemon.model.mitra_features import FEATURE_NAMES, FeatureScaler, cell_moments, raw_features
 from intentd.daemon.model.reward import LinearReward
@@ -195,20 +196,42 @@ def cue_update_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarra
     cues = CueWeights(model_weight=0.8, coef=tuple(np.linspace(-1.0, 1.0, len(CUE_FEATURES))),
                       model_weight_travelled=0.2, coef_travelled=tuple(np.linspace(0.5, -0.5, len(CUE_FEATURES))))
     pooled = GridGoalModel.from_dict({**model.to_dict(), "cues": cues.to_dict()})
+    plain_s, pooled_s = (_replay_cost(m, goal_pos, reach, repeats, samples) for m in (model, pooled))
+    return plain_s, pooled_s
+
+
+def speed_update_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, repeats: int,
+                      samples: int) -> tuple[float, float]:
+    """Per-sample update time (s) of the served posterior with the speed term (Mitra eq. 10-11),
+    each sample's speed over a chord (the default) and over the last 0.1 s, side by side on the
+    reach followed by as long a rest at its end (jitter only: where a chord looks back furthest)."""
+    rng = np.random.default_rng(1)
+    still = reach[-1] + np.column_stack([rng.normal(0.0, 0.002, (len(reach), 2)), np.zeros(len(reach))])
+    replay = np.vstack([reach, still])
+    knots = np.linspace(0.0, 1.5, 31)
+    speed = {"knots": knots.tolist(), "mean": (1.5 * np.sin(np.pi * np.minimum(knots, 1.0)) + 0.1).tolist(),
+             "sd": [0.2] * len(knots), "weight": 0.5, "lapse": 0.2}
+    base = {**model.to_dict(), "speed": speed}
+    chord = GridGoalModel.from_dict({**base, "grid": {**base["grid"], "speed_chord": SPEED_CHORD}})
+    window = GridGoalModel.from_dict(base)
+    chord_s, window_s = (_replay_cost(m, goal_pos, replay, repeats, samples) for m in (chord, window))
+    return chord_s, window_s
+
+
+def _replay_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, repeats: int, samples: int) -> float:
+    """Seconds per sample of the served posterior's update, the reach (at 30 Hz) replayed until
+    ``samples`` updates are timed; the best of ``repeats``."""
     t = np.arange(len(reach)) / 30.0
     n_reps = max(1, samples // len(reach))
-    times = []
-    for m in (model, pooled):
-        post = m.new_posterior(goal_pos)
+    post = model.new_posterior(goal_pos)
 
-        def replay():
-            for _ in range(n_reps):
-                post.reset()
-                for i, p in enumerate(reach):
-                    post.update(p, t[i])
+    def replay():
+        for _ in range(n_reps):
+            post.reset()
+            for i, p in enumerate(reach):
+                post.update(p, t[i])
 
-        times.append(_best_time(replay, repeats) / (n_reps * len(reach)))
-    return times[0], times[1]
+    return _best_time(replay, repeats) / (n_reps * len(reach))
 
 
 def forecast_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, repeats: int) -> tuple[float, float]:
@@ -291,6 +314,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
     # per-sample update: the reach replayed until `samples` updates are timed
     t_post, t_loop_post, diff, n_samples, n_steps = update_cost(model, goal_pos, reach, repeats, samples)
     t_plain, t_cues = cue_update_cost(model, goal_pos, reach, repeats, samples)
+    t_chord, t_window = speed_update_cost(model, goal_pos, reach, repeats, samples)
     by_goals = []
     for g in scaling:  # how the update cost grows with the number of goals
         m_g, pos_g, reach_g = bench_model(size, g, horizon, seed)
@@ -314,6 +338,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
         "update": {"vectorised_us": 1e6 * t_post, "loop_us": 1e6 * t_loop_post, "ratio": t_loop_post / t_post,
                    "max_abs_difference": diff, "samples": n_samples, "cell_steps": n_steps},
         "update_with_cues": {"without_us": 1e6 * t_plain, "with_us": 1e6 * t_cues, "ratio": t_cues / t_plain},
+        "update_with_speed": {"chord_us": 1e6 * t_chord, "window_us": 1e6 * t_window, "ratio": t_chord / t_window},
         "update_by_goals": by_goals,
         "goal_set_tables_s": t_tables,
         "new_rest_cell_tables_s": t_rest,
@@ -345,6 +370,10 @@ def format_table(res: dict) -> str:
     if cu:
         lines.append(f"per-sample update with the kinematic cues pooled in: {cu['with_us']:.1f} us against "
                      f"{cu['without_us']:.1f} us without, same run ({cu['ratio']:.2f}x)")
+    sp = res.get("update_with_speed")
+    if sp:
+        lines.append(f"per-sample update with the speed term, a reach and a rest: {sp['chord_us']:.1f} us with the "
+                     f"speed over a chord, {sp['window_us']:.1f} us over 0.1 s, same run ({sp['ratio']:.2f}x)")
     lines.append(f"\nnew goal set (features, rewards, value iteration): "
                  f"{1e3 * res['goal_set_tables_s']:.1f} ms")
     if "new_rest_cell_tables_s" in res:

@@ -247,8 +247,11 @@ METHODS: dict[str, Method] = {
         Method("medirl", _grid("medirl"), "deep MaxEnt IRL, MLP reward (Mitra 2.1)"),
         Method("medirl@pooled_anchor", _grid("medirl", anchor="pooled"),
                "MEDIRL before the person anchor: the detour (Mitra eq. 9) from one pooled training start"),
-        Method("medirl@one_tempo_profile", _grid("medirl", profile_tempos=(1.0,)),
-               "MEDIRL before the tempo-augmented speed profile: eq. 10-11 fitted on the reaches as recorded"),
+        Method("medirl@time_window", _grid("medirl", speed_chord=None, profile_tempos=(0.5, 1.0, 2.0), speed_lapse=0.0),
+               "MEDIRL before the speed chord and lapse: speeds over the last 0.1 s, the eq. 10-11 profile "
+               "fitted at three tempos, a normal speed emission"),
+        Method("medirl@no_speed_lapse", _grid("medirl", speed_lapse=0.0),
+               "MEDIRL with a normal speed emission, without its lapse (one step's speed cost unbounded)"),
         Method("medirl@no_cues", _grid("medirl", cues=False),
                "MEDIRL's own posterior, without the kinematic cues pooled in (Mitra eq. 2 and 8 alone)"),
         Method("medirl+gaze", _with_gaze(_grid("medirl")), "MEDIRL fused with the gaze prior (Mitra eq. 2)",

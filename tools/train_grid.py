@@ -9,7 +9,8 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
 2. fit the desired-speed profile (Mitra eq. 10, Table 1) and the per-cell kinematic
    expectations, then the feature range for normalisation (:mod:`mitra_features`), and the
    goal-conditioned, pace-free speed profile of the served speed term, on the training reaches
-   as recorded and played twice as fast and twice as slow (``profile_tempos``);
+   as recorded (``profile_tempos``: also played at other tempos), with every sample's speed
+   measured over a chord of ``speed_chord`` metres (:func:`~intentd.daemon.model.grid.causal_speeds`);
 3. turn every reach into a cell walk ending in its goal's absorbing region: the walk is cut at
    its first entry into that region, and a walk that stops short is completed to the goal cell by
    the fill rule of :func:`fill_steps`; a reach that still cannot end in its goal (it overshoots
@@ -62,7 +63,16 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from threadpoolctl import threadpool_limits
 
-from intentd.daemon.model.grid import ACTION_SETS, CellTracker, GridSpec, causal_speeds, trajectory_to_cells
+from intentd.daemon.model.grid import (
+    ACTION_SETS,
+    SPEED_CHORD,
+    SPEED_CHORD_SAMPLES,
+    SPEED_WINDOW,
+    CellTracker,
+    GridSpec,
+    causal_speeds,
+    trajectory_to_cells,
+)
 from intentd.daemon.model.grid_predictor import ANCHORS, GridGoalModel, detour_start
 from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.daemon.model.mitra_features import (
@@ -121,9 +131,15 @@ class GridOptions:
     sweep_actions: tuple[str, ...] = SWEEP_ACTIONS
     speed_bins: int = 1  # 1: the state is the cell (Mitra); B > 1: (cell, speed bin)
     speed_profile: bool = True  # score each step's sample speed by the goal-conditioned eq. 10-11
-    # the training reaches at these tempos (times as slow) fit that profile; chosen on the
-    # handover's validation person against (1,) (README, "Grid MaxEnt IRL and MEDIRL")
-    profile_tempos: tuple[float, ...] = (0.5, 1.0, 2.0)
+    # metres of the chord a sample's speed is measured over; None: the fixed SPEED_WINDOW seconds
+    # (chosen on the handover's validation person at three tempos: README, "Grid MaxEnt IRL and MEDIRL")
+    speed_chord: float | None = SPEED_CHORD
+    # uniform share of the speed emission (mitra_features.speed_log_density): bounds what one step
+    # of a person unlike the training people costs a goal
+    speed_lapse: float = 0.2
+    # the training reaches at these tempos (times as slow) fit that profile; over a chord the
+    # pace-free speed ratio is the same at every tempo, so the reaches as recorded suffice
+    profile_tempos: tuple[float, ...] = (1.0,)
     anchor: str = "person"  # the detour's start (Mitra eq. 9): each person's rest, or one pooled start
     speed_weights: tuple[float, ...] = (0.0, 0.03, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5, 2.0)
     horizon: int = 0  # 0: 1.25 x the longest training walk
@@ -169,6 +185,8 @@ class GridOptions:
             actions=get("grid_actions", d.actions),
             speed_bins=int(get("grid_speed_bins", d.speed_bins)),
             speed_profile=get("grid_speed_profile", "on") == "on",
+            speed_chord=_chord_option(get("grid_speed_chord", None), d.speed_chord),
+            speed_lapse=_lapse_option(get("grid_speed_lapse", None), d.speed_lapse),
             profile_tempos=_tempos(get("grid_profile_tempos", None), d.profile_tempos),
             anchor=get("grid_anchor", d.anchor),
             horizon=int(get("grid_horizon", d.horizon)),
@@ -199,6 +217,32 @@ def _tempos(value, default: tuple[float, ...]) -> tuple[float, ...]:
     if not tempos or not all(math.isfinite(x) and x > 0 for x in tempos):
         raise SystemExit("--grid-profile-tempos: comma-separated numbers > 0 (times as slow as recorded)")
     return tempos
+
+
+def _chord_option(value, default: float | None) -> float | None:
+    if value is None:
+        return default
+    if str(value) == "window":
+        return None
+    try:
+        chord = float(value)
+    except ValueError:
+        chord = float("nan")
+    if not (math.isfinite(chord) and chord > 0):
+        raise SystemExit(f"--grid-speed-chord: expected metres > 0 or 'window', got {value!r}")
+    return chord
+
+
+def _lapse_option(value, default: float) -> float:
+    if value is None:
+        return default
+    try:
+        lapse = float(value)
+    except ValueError:
+        lapse = float("nan")
+    if not 0.0 <= lapse < 1.0:
+        raise SystemExit(f"--grid-speed-lapse: expected a share in [0, 1), got {value!r}")
+    return lapse
 
 
 def _cell_option(value) -> float | None:
@@ -257,6 +301,13 @@ def add_grid_arguments(parser) -> None:
     add("--grid-speed-profile", choices=("on", "off"), default="on",
         help="score each cell step's sample speed against the goal-conditioned desired-speed profile "
              "(Mitra eq. 10-11), weighted by validation (default on)")
+    add("--grid-speed-chord", default=None, metavar="M",
+        help=f"metres of the chord each sample's speed is measured over (default {d.speed_chord:g}: the latest "
+             f"earlier sample that far, at most {SPEED_CHORD_SAMPLES} samples back); 'window': over the last "
+             f"{SPEED_WINDOW:g} s instead, as models trained before the chord")
+    add("--grid-speed-lapse", default=None, metavar="E",
+        help=f"uniform share of the speed emission (default {d.speed_lapse:g}): one step of a person whose speed "
+             "does not follow the training profile costs a goal at most -log(E / 4); 0 = a normal alone")
     add("--grid-profile-tempos", default=None, metavar="S,S",
         help="fit that desired-speed profile on the training reaches played at these tempos (times as slow as "
              "recorded; default " + ",".join(f"{x:g}" for x in d.profile_tempos) + "; 1 = as recorded only)")
@@ -384,7 +435,7 @@ def lay_grid(dataset: Dataset, episodes: list[Episode], opts: GridOptions) -> Gr
     if opts.max_side < 2:
         raise ValueError(f"at most {opts.max_side} cells a side: need at least 2")
     return GridSpec.from_data(points, displacement, resolution=resolution or (30, 30), extent=opts.extent,
-                              plane=opts.plane, forward=opts.forward, action_set=opts.actions,
+                              plane=opts.plane, forward=opts.forward, action_set=opts.actions, speed_chord=opts.speed_chord,
                               cell_size=cell if resolution is None else 0.0, margin=opts.margin,
                               plane_points=np.vstack([e.hand for e in episodes]), max_side=opts.max_side)
 
@@ -454,9 +505,8 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
     speed = None
     if opts.speed_profile:
         xi, sp = [], []
-        # the profile is also fitted on the reaches played faster and slower (profile_tempos): the
-        # causal speed's fixed window reads a reach of another tempo differently, and a profile
-        # fitted on one tempo alone is too narrow for it (README, "Grid MaxEnt IRL and MEDIRL")
+        # the profile can also be fitted on the reaches played faster and slower (profile_tempos):
+        # a fixed time window reads a reach of another tempo differently (a chord does not)
         from intentd.tools.train import time_scaled_episode
 
         played = [e if s == 1.0 else time_scaled_episode(e, s) for s in opts.profile_tempos for e in episodes]
@@ -469,7 +519,7 @@ def initial_model(kind: str, dataset: Dataset, episodes: list[Episode], opts: Gr
             xi.append(np.linalg.norm(uv - goal_uv, axis=1)[ok] / D)
             sp.append(ratio[ok])
         fit = fit_speed_emission(xi, sp)
-        speed = {"knots": fit["knots"], "mean": fit["mean"], "sd": fit["sd"], "weight": 1.0}
+        speed = {"knots": fit["knots"], "mean": fit["mean"], "sd": fit["sd"], "weight": 1.0, "lapse": opts.speed_lapse}
         velocity = {**velocity, "goal_conditioned": {**fit, "tempos": list(opts.profile_tempos)}}
     model = GridGoalModel(kind, spec, reward, start=start, moments=moments, velocity=velocity, scaler=scaler,
                           bin_moments=bin_moments, path_scale=opts.path_scale, horizon=max(opts.horizon, 1), goal_radius=opts.goal_radius,

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -118,6 +119,9 @@ class GridSpec:
     extent: tuple[float, float]  # metres along (lateral, forward)
     action_set: str = "mitra5"
     speed_edges: tuple[float, ...] = ()  # inner edges (m/s) of the speed bins; () = cells only
+    # how a sample's causal speed is measured (:func:`causal_speeds`): over the last chord of at
+    # least this many metres; None: over the last SPEED_WINDOW seconds (files written before chords)
+    speed_chord: float | None = None
     actions: tuple[tuple[str, int, int], ...] = field(default=ACTION_SETS["mitra5"])
 
     def __post_init__(self) -> None:
@@ -141,6 +145,11 @@ class GridSpec:
         if any(not math.isfinite(e) or e <= 0 for e in edges) or any(b <= a for a, b in zip(edges, edges[1:])):
             raise ValueError(f"speed edges must be positive and increasing, got {list(edges)}")
         object.__setattr__(self, "speed_edges", edges)
+        if self.speed_chord is not None:
+            chord = float(self.speed_chord)
+            if not (math.isfinite(chord) and chord > 0):
+                raise ValueError(f"speed chord must be a positive length in metres, got {self.speed_chord!r}")
+            object.__setattr__(self, "speed_chord", chord)
         object.__setattr__(self, "_normal", np.cross(self.lateral, self.forward))
         object.__setattr__(self, "_scalars", (tuple(self.origin.tolist()), tuple(self.lateral.tolist()),
                                               tuple(self.forward.tolist())))
@@ -158,6 +167,7 @@ class GridSpec:
         forward: str = "auto",
         action_set: str = "mitra5",
         speed_edges: tuple[float, ...] = (),
+        speed_chord: float | None = None,
         cell_size: float = 0.0,
         margin: float = 0.05,
         plane_points: np.ndarray | None = None,
@@ -228,7 +238,7 @@ class GridSpec:
         corner = (lo + hi) / 2.0 - ext / 2.0
         mean_normal = float(np.mean(pts @ normal))
         origin = corner[0] * lateral + corner[1] * fwd + mean_normal * normal
-        return cls(origin, lateral, fwd, (nu, nv), (float(ext[0]), float(ext[1])), action_set, speed_edges)
+        return cls(origin, lateral, fwd, (nu, nv), (float(ext[0]), float(ext[1])), action_set, speed_edges, speed_chord)
 
     def outside_fraction(self, positions: np.ndarray) -> float:
         """Share of ``positions`` whose projection falls outside the grid (and would be clamped)."""
@@ -244,6 +254,7 @@ class GridSpec:
             "extent": list(self.extent),
             "actions": self.action_set,
             "speed_edges": list(self.speed_edges),
+            **({} if self.speed_chord is None else {"speed_chord": self.speed_chord}),
         }
 
     @classmethod
@@ -266,9 +277,12 @@ class GridSpec:
         edges = d.get("speed_edges", [])
         if not (isinstance(edges, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in edges)):
             raise ValueError("grid.speed_edges: expected a list of numbers")
+        chord = d.get("speed_chord")
+        if chord is not None and (not isinstance(chord, (int, float)) or isinstance(chord, bool)):
+            raise ValueError("grid.speed_chord: expected a length in metres")
         try:
             return cls(np.array(d["origin"], float), np.array(d["lateral"], float), np.array(d["forward"], float),
-                       tuple(d["shape"]), tuple(d["extent"]), d["actions"], tuple(edges))
+                       tuple(d["shape"]), tuple(d["extent"]), d["actions"], tuple(edges), chord)
         except ValueError as exc:
             raise ValueError(f"grid: {exc}") from None
 
@@ -442,8 +456,14 @@ def fill_steps(spec: GridSpec, start: tuple[int, int], target: tuple[int, int]) 
     return steps
 
 
-#: Seconds of past samples over which the causal speed of a speed-binned state is measured.
+#: Seconds of past samples over which a grid without a speed chord measures the causal speed.
 SPEED_WINDOW = 0.1
+#: Metres of the chord over which a grid's causal speed is measured by default (chosen on a
+#: validation person of the synthetic handover scene, resampled at three tempos: README).
+SPEED_CHORD = 0.04
+#: Samples at most that a chord reaches back: a hand at rest never spans the chord, and its
+#: speed is then measured over this many samples instead of over its whole rest.
+SPEED_CHORD_SAMPLES = 32
 
 
 @dataclass
@@ -456,14 +476,36 @@ class CellPath:
     steps_at: np.ndarray
 
 
-def causal_speeds(spec: GridSpec, times: np.ndarray, positions: np.ndarray, window: float = SPEED_WINDOW) -> np.ndarray:
-    """(T,) in-plane speed of each sample from the displacement since the oldest sample at most
-    ``window`` seconds older (at least the previous sample); 0 for the first. Uses only the past,
-    so a streaming tracker computes exactly the same values (:class:`CellTracker`)."""
+def causal_speeds(spec: GridSpec, times: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """(T,) in-plane speed of each sample: its displacement from a reference sample over the time
+    between them; 0 for the first. Uses only the past, so a streaming tracker computes exactly the
+    same values (:class:`CellTracker`).
+
+    With ``spec.speed_chord`` = c the reference is the latest earlier sample at least c metres
+    away in the plane, looking back at most :data:`SPEED_CHORD_SAMPLES` samples (the oldest of
+    them when none is that far). A reach played s times as slowly then keeps its reference
+    samples and every speed divides by s, so the pace-free ratio of the speed term
+    (:func:`~.mitra_features.speed_ratios`) is the same at every tempo, while the chord averages
+    the tracker's jitter over a few centimetres. Without a chord the reference is the oldest
+    sample at most :data:`SPEED_WINDOW` seconds older (at least the previous one): a fixed time
+    covers a different share of a quick and of a slow reach."""
     t = np.asarray(times, dtype=float)
     uv = spec.plane_coords(positions)
     n = len(t)
-    ref = np.minimum(np.searchsorted(t, t - window, side="left"), np.arange(n) - 1)
+    if spec.speed_chord is None:
+        ref = np.minimum(np.searchsorted(t, t - SPEED_WINDOW, side="left"), np.arange(n) - 1)
+    else:
+        index = np.arange(n)
+        ref = index - SPEED_CHORD_SAMPLES  # no earlier sample a chord away: the oldest looked at
+        open_ = index > 0
+        for lag in range(1, SPEED_CHORD_SAMPLES + 1):  # nearest first: the latest sample wins
+            back = index - lag
+            far = open_ & (back >= 0)
+            far[far] = np.hypot(*(uv[far] - uv[back[far]]).T) >= spec.speed_chord
+            ref[far] = back[far]
+            open_ &= ~far
+            if not open_.any():
+                break
     ref = np.maximum(ref, 0)
     du, dv = uv[:, 0] - uv[ref, 0], uv[:, 1] - uv[ref, 1]
     dt = t - t[ref]
@@ -485,9 +527,9 @@ class CellTracker:
     steps); a speed change without a cell change waits for the next cell step.
     """
 
-    def __init__(self, spec: GridSpec, window: float = SPEED_WINDOW, track_speed: bool = False):
+    def __init__(self, spec: GridSpec, track_speed: bool = False):
         self.spec = spec
-        self.window = window
+        self._chord = spec.speed_chord
         self.track_speed = track_speed  # keep ``speed`` (the last sample's causal speed) up to date
         self._forward_only = spec.forward_only
         self._offsets = spec.offset_list
@@ -501,7 +543,9 @@ class CellTracker:
         self.bin = 0
         self.speed = 0.0
         self.uv = (0.0, 0.0)
-        self._history: list[tuple[float, float, float]] = []
+        # (t, u, v) of the samples the next speed may reach back to, newest last
+        self._history: deque[tuple[float, float, float]] = deque(
+            maxlen=None if self._chord is None else SPEED_CHORD_SAMPLES)
 
     def _causal_speed(self, t, u: float, v: float) -> float:
         """:func:`causal_speeds` of one more sample, in plain floats."""
@@ -509,10 +553,18 @@ class CellTracker:
             raise ValueError("sample times are needed for the hand's speed")
         t = float(t)
         hist = self._history
-        while len(hist) > 1 and hist[0][0] < t - self.window:
-            hist.pop(0)
-        if hist:
-            t0, u0, v0 = hist[0]
+        if self._chord is None:
+            while len(hist) > 1 and hist[0][0] < t - SPEED_WINDOW:
+                hist.popleft()
+            ref = hist[0] if hist else None
+        else:  # the latest sample a chord away, else the oldest kept (the deque's length bounds it)
+            ref = hist[0] if hist else None
+            for old in reversed(hist):
+                if math.hypot(u - old[1], v - old[2]) >= self._chord:
+                    ref = old
+                    break
+        if ref is not None:
+            t0, u0, v0 = ref
             du, dv = u - u0, v - v0
             speed = math.sqrt(du * du + dv * dv) / (t - t0) if t > t0 else 0.0
         else:
@@ -579,7 +631,7 @@ def trajectory_to_cells(spec: GridSpec, positions: np.ndarray, times: np.ndarray
     if spec.n_speeds > 1:
         if times is None or len(times) != len(positions):
             raise ValueError("a speed-binned grid needs one sample time per position")
-        bins = spec.speed_bins(causal_speeds(spec, times, positions, tracker.window))
+        bins = spec.speed_bins(causal_speeds(spec, times, positions))
     else:
         bins = np.zeros(len(positions), dtype=int)
     if spec.forward_only:

@@ -30,7 +30,8 @@ Time-to-go starts at the model's horizon ``K`` and is clamped at 1 for walks lon
 Timing (optional ``speed`` field): a cell walk alone cannot tell a near goal from a far one on
 the same bearing. Each cell step therefore also adds, per goal, ``weight * log p(v | xi_G)``:
 Mitra eq. 10-11 evaluated on the actual speed of the sample that caused the step, as the
-pace-free ratio ``v / v_bar`` (causal speed over the reach's mean speed so far), against the
+pace-free ratio ``v / v_bar`` (causal speed over a chord of the grid's ``speed_chord``,
+:func:`~.grid.causal_speeds`, over the reach's mean speed so far), against the
 desired-speed profile at ``xi_G = X_G / D_G`` (distance to goal G over G's distance from the
 reach's first sample), with the profile's own spread there
 (:func:`~.mitra_features.fit_speed_emission`). The weight is chosen on validation reaches.
@@ -62,7 +63,7 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 
 | field          | content                                                                    |
 |----------------|----------------------------------------------------------------------------|
-| `grid`         | origin, lateral and forward unit vectors (3 each), shape [nu, nv], extent [m, m], action-set name, speed_edges (m/s; [] = cells only) |
+| `grid`         | origin, lateral and forward unit vectors (3 each), shape [nu, nv], extent [m, m], action-set name, speed_edges (m/s; [] = cells only), optional speed_chord (m: each sample's speed over the latest earlier sample that far; absent: over the last 0.1 s) |
 | `horizon`      | steps of soft value iteration K (integer >= 1)                             |
 | `goal_radius`  | absorbing goal region radius, in cells                                     |
 | `lapse`        | uniform share mixed into the served policy, in [0, 1)                      |
@@ -194,6 +195,10 @@ def _checked_speed(d) -> dict:
     if not isinstance(w, (int, float)) or isinstance(w, bool) or not math.isfinite(w) or w < 0:
         raise ValueError(f"speed.weight: expected a finite number >= 0, got {w!r}")
     out["weight"] = float(w)
+    lapse = d.get("lapse", 0.0)  # absent: the pure normal of the files written before the lapse
+    if not isinstance(lapse, (int, float)) or isinstance(lapse, bool) or not (0.0 <= lapse < 1.0):
+        raise ValueError(f"speed.lapse: expected a number in [0, 1), got {lapse!r}")
+    out["lapse"] = float(lapse)
     return out
 
 
@@ -207,7 +212,7 @@ def _speed_terms(speed_model: dict, tab: dict, reach: np.ndarray, u, v, speed) -
     xi = np.sqrt(du * du + dv * dv) / reach
     with np.errstate(invalid="ignore"):
         out = speed_model["weight"] * speed_log_density(speed_model["knots"], speed_model["mean"], speed_model["sd"],
-                                                        xi, speed)
+                                                        xi, speed, speed_model.get("lapse", 0.0))
     return np.where(np.isnan(speed), 0.0, out)  # no ratio yet: no speed evidence
 
 
@@ -609,7 +614,8 @@ class GridGoalModel:
             },
             "velocity_fit": self.velocity,
             **({} if self.speed is None else {"speed": {k: self.speed[k].tolist() for k in ("knots", "mean", "sd")}
-                                              | {"weight": self.speed["weight"]}}),
+                                              | {"weight": self.speed["weight"]}
+                                              | ({"lapse": self.speed["lapse"]} if self.speed["lapse"] > 0 else {})}),
             **({} if self.cues is None else {"cues": self.cues.to_dict()}),
             "training": self.training,
         }

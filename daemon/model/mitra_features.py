@@ -36,6 +36,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 from intentd.daemon.model.grid import GridSpec
@@ -169,15 +171,29 @@ def fit_speed_emission(xi: list[np.ndarray], ratios: list[np.ndarray], knots=PRO
             "r2": 1.0 - float(np.sum(res**2)) / ss_tot if ss_tot > 0 else None}
 
 
-def speed_log_density(knots: np.ndarray, mean: np.ndarray, sd: np.ndarray, xi: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+#: The speed ratios a lapse's uniform share spreads over, [0, SPEED_RATIO_RANGE): a hand's speed
+#: is rarely above three times its reach's mean speed so far.
+SPEED_RATIO_RANGE = 4.0
+
+
+def speed_log_density(knots: np.ndarray, mean: np.ndarray, sd: np.ndarray, xi: np.ndarray, ratio: np.ndarray,
+                      lapse: float = 0.0) -> np.ndarray:
     """``-(v_des(xi) - v)^2 / (2 sd(xi)^2) - log sd(xi)``: Mitra eq. 11 on a sample's own speed
     ratio ``v`` against the profile of :func:`fit_speed_emission`, scaled by its spread there
-    (the log-density of a normal, up to a constant shared by every goal); broadcast over goals."""
+    (the log-density of a normal, up to a constant shared by every goal); broadcast over goals.
+
+    With ``lapse`` = e > 0 the density is the mixture ``(1 - e) N(v; v_des, sd) + e / R`` (R =
+    :data:`SPEED_RATIO_RANGE`), in log space: a person whose speed does not follow the training
+    people's profile costs a goal at most ``-log(e / R)`` per step instead of a quadratic without
+    bound (the policy's lapse, for the speed)."""
     xi = np.asarray(xi, dtype=float)
     m = np.interp(xi, knots, mean)
     s = np.interp(xi, knots, sd)
     dev = m - ratio
-    return -(dev * dev) / (2.0 * s * s) - np.log(s)
+    if lapse <= 0.0:
+        return -(dev * dev) / (2.0 * s * s) - np.log(s)
+    normal = -(dev * dev) / (2.0 * s * s) - np.log(s) - 0.5 * math.log(2.0 * math.pi)
+    return np.logaddexp(math.log1p(-lapse) + normal, math.log(lapse / SPEED_RATIO_RANGE))
 
 
 # ---------------------------------------------------------------------- per-cell expectations
