@@ -34,7 +34,9 @@ pace-free ratio ``v / v_bar`` (causal speed over a chord of the grid's ``speed_c
 :func:`~.grid.causal_speeds`, over the reach's mean speed so far), against the
 desired-speed profile at ``xi_G = X_G / D_G`` (distance to goal G over G's distance from the
 reach's first sample), with the profile's own spread there
-(:func:`~.mitra_features.fit_speed_emission`). The weight is chosen on validation reaches.
+(:func:`~.mitra_features.fit_speed_emission`), mixed with a uniform lapse so that one step
+costs a goal a bounded amount (:func:`~.mitra_features.speed_log_density`). The weight is chosen
+on validation reaches.
 
 Detour anchor: Mitra's distance feature (eq. 9) measures the detour from "the straight line path
 from start to end of the trajectory". With ``anchor = "pooled"`` the start is one position for
@@ -70,7 +72,7 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 | `reward`       | linear: theta (4), bias; mlp: hidden widths, weights and biases per layer  |
 | `features`     | names, start (3), anchor ("pooled" or "person"; absent: pooled), path_scale, moments (5 per-cell maps), speed_bins (mean, mean2 per bin), low/high (4) |
 | `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report (plus the goal-conditioned profile's fit report) |
-| `speed`        | optional: the goal-conditioned desired-speed profile (knots, mean, sd over xi) and the weight of its per-step term |
+| `speed`        | optional: the goal-conditioned desired-speed profile (knots, mean, sd over xi), the weight of its per-step term and the emission's lapse (absent: 0, a normal alone) |
 | `cues`         | optional: the weights of the cue pool (``cues.CueWeights``: model_weight, model_weight_travelled, features, coef, coef_travelled) |
 | `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds; `grid_sweep`: how the cell size and action set were chosen (validation reaches, every candidate's cell, shape, actions, validation goal log loss and seconds, the choice, `worker_processes`: how many processes besides the trainer's trained the candidates (0: all in it), `served`: the chosen candidate or its retrain on all N training episodes when the validation person was taken out of them) |
 
