@@ -262,3 +262,42 @@ def test_spread_calibration_bins_and_serves_the_handover(learnt) -> None:
     scale = calibration.scale[calibration.bin(progress)]
     np.testing.assert_allclose(cov[:, 5], scale[4] ** 2 * (fc.cov[:, 5] + 1e-6 * np.eye(3)))
     np.testing.assert_allclose(cov[:, 44], scale[-1] ** 2 * (fc.cov[:, 44] + 1e-6 * np.eye(3)))
+
+
+def test_a_grid_models_served_forecast_is_scored_on_the_same_cuts(small_medirl) -> None:
+    """A MEDIRL model's forecast is the daemon's (``ServedGridModel``) after the cut's samples,
+    its rows moved from the cut's last sample onto the cut's track times; it ignores the future,
+    equals the served rows when the two times agree, and ``evaluate_forecasts`` scores it beside
+    the baselines when no inverse-LQR model is in the run."""
+    from dataclasses import replace
+
+    from intentd.daemon.model.grid_predictor import ServedGridModel
+
+    data, goals, model = small_medirl
+    dt, steps = ServedGridModel.FORECAST_STEP_S, 30
+    e = data.episodes[0]
+    later = e.t > e.t[0] + 0.5 * (e.t[-1] - e.t[0])
+    moved = Episode(e.episode, e.goal_set, e.goal, e.t, e.hand + later[:, None] * 0.2, subject=e.subject,
+                    split=e.split)
+    (qa,) = fe.make_queries(data, [e], (0.5,), dt, fe.Smoothing(), steps)
+    (qb,) = fe.make_queries(Dataset("b", data.goal_sets, [moved]), [moved], (0.5,), dt, fe.Smoothing(), steps)
+    pa, pb = fe.grid_prediction(model, qa, steps, dt), fe.grid_prediction(model, qb, steps, dt)
+    np.testing.assert_array_equal(pa.means, pb.means)
+    assert pa.means.shape == (len(goals.ids), steps, 3) and pa.cov.shape == (len(goals.ids), steps, 3, 3)
+    assert 0 <= pa.progress <= 1 and np.isclose(pa.weights.sum(), 1.0)
+    # with the track's time at the cut's last sample the rows are the served ones, unmoved
+    post = ServedGridModel(model, forecast_step_s=dt).new_posterior(goals.positions)
+    for t, p in zip(qa.cut.t, qa.cut.hand):
+        post.update((float(t), p))
+    served = post.forecast(steps=steps + 1, with_cov=True, weights=pa.weights)
+    same = fe.grid_prediction(model, replace(qa, t0=float(qa.cut.t[-1])), steps, dt)
+    np.testing.assert_allclose(same.means, served.means[:, 1:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(same.cov, served.cov[:, 1:], rtol=0, atol=1e-12)
+    # half a step earlier: halfway between two served rows
+    half = fe.grid_prediction(model, replace(qa, t0=float(qa.cut.t[-1]) - 0.5 * dt), steps, dt)
+    np.testing.assert_allclose(half.means[:, 1:], 0.5 * (served.means[:, 1:-1] + served.means[:, 2:]), atol=1e-12)
+    block = fe.evaluate_forecasts({"medirl": model}, data, data.episodes[:6], data, data.episodes[6:], (0.3, 0.6))
+    assert set(block["methods"]) == {"medirl"} and set(block["baselines"]) == set(fe.BASELINES)
+    assert block["dt_s"] == dt
+    ade = np.array(block["methods"]["medirl"]["ade_m"]["0.5"], dtype=float)
+    assert ade.shape == (2,) and np.all(np.isfinite(ade)) and np.all(ade > 0)

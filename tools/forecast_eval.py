@@ -163,6 +163,40 @@ def forecaster_of(predictor):
     return None
 
 
+def grid_forecaster_of(predictor):
+    """The grid or MEDIRL model inside a predictor (itself, or the hand model a gaze fusion
+    wraps), or None."""
+    from intentd.daemon.model.grid_predictor import GridGoalModel
+
+    for _ in range(3):
+        if predictor is None or isinstance(predictor, GridGoalModel):
+            return predictor
+        predictor = getattr(predictor, "hand_model", None)
+    return None
+
+
+def grid_prediction(predictor, query: Query, steps: int, dt: float) -> Prediction:
+    """A grid or MEDIRL model's forecast as the daemon serves it (``ServedGridModel`` at step
+    ``dt``) after the cut's samples, weighted by the predictor's own posterior there. Its rows
+    are at ``t_s + k dt`` from the cut's last sample ``t_s``, the query's steps at ``t0 + j dt``
+    with the track's ``t0 <= t_s``, so the rows are linearly interpolated onto the query's times
+    (row 0 before ``t_s``). Progress: the walk's steps over the model's horizon."""
+    from intentd.daemon.model.grid_predictor import ServedGridModel
+
+    model = grid_forecaster_of(predictor)
+    post = ServedGridModel(model, forecast_step_s=dt).new_posterior(query.goal_positions)
+    for t, p in zip(query.cut.t, np.asarray(query.cut.hand, dtype=float)):
+        post.update((float(t), p))
+    weights = np.asarray(query_weights(predictor, query), dtype=float)
+    fc = post.forecast(steps=steps + 1, with_cov=True, weights=weights)
+    tau = np.clip(np.arange(1, steps + 1) - (float(query.cut.t[-1]) - query.t0) / dt, 0.0, steps)
+    lo = np.minimum(np.floor(tau).astype(int), steps - 1)
+    w = (tau - lo)[None, :]
+    means = (1.0 - w)[..., None] * fc.means[:, lo] + w[..., None] * fc.means[:, lo + 1]
+    cov = (1.0 - w)[..., None, None] * fc.cov[:, lo] + w[..., None, None] * fc.cov[:, lo + 1]
+    return Prediction(weights, means, cov, min(post.steps / max(model.horizon, 1), 1.0))
+
+
 def model_prediction(predictor, query: Query, steps: int) -> Prediction:
     """The forecast ``GoalPosterior.forecast`` serves at the cut, weighted by the predictor's own
     posterior there (which includes a gaze prior when the predictor fuses one)."""
@@ -615,11 +649,17 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
     three baselines, scored at ``fractions`` (only those below 1: at 1 nothing is left to forecast).
     None when no predictor forecasts."""
     forecasting = {n: p for n, p in predictors.items() if forecaster_of(p) is not None}
+    grids = {n: p for n, p in predictors.items() if forecaster_of(p) is None and grid_forecaster_of(p) is not None}
     fractions = [float(f) for f in fractions if f < 1.0]
-    if not forecasting or not fractions or not calibration_episodes:
+    if not (forecasting or grids) or not fractions or not calibration_episodes:
         return None
-    first = forecaster_of(next(iter(forecasting.values())))
-    dt, smoothing = float(first.dt), first.smoothing
+    if forecasting:
+        first = forecaster_of(next(iter(forecasting.values())))
+        dt, smoothing = float(first.dt), first.smoothing
+    else:  # grid models alone: the daemon's forecast step, the default track for the baselines
+        from intentd.daemon.model.grid_predictor import ServedGridModel
+
+        dt, smoothing = ServedGridModel.FORECAST_STEP_S, Smoothing()
     steps = max(horizon_steps(dt))
     calib_q = make_queries(train, calibration_episodes, fractions, dt, smoothing, steps)
     test_q = make_queries(test, test_episodes, fractions, dt, smoothing, steps)
@@ -641,6 +681,13 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
         calibration = fit_spread_calibration(cq, [model_prediction(predictor, q, steps) for q in cq], steps)
         rec = record(tq, [model_prediction(predictor, q, steps) for q in tq], calibration, float(model.dt))
         summary = summarise(rec, len(fractions), float(model.dt))
+        summary["spread_calibration"] = calibration.to_dict()
+        block["methods"][name] = summary
+    for name, predictor in grids.items():  # the served grid forecast, on the same cuts
+        log(f"eval: {name}: forecast on {len(calib_q)} calibration and {len(test_q)} test cuts")
+        calibration = fit_spread_calibration(calib_q, [grid_prediction(predictor, q, steps, dt) for q in calib_q], steps)
+        rec = record(test_q, [grid_prediction(predictor, q, steps, dt) for q in test_q], calibration, dt)
+        summary = summarise(rec, len(fractions), dt)
         summary["spread_calibration"] = calibration.to_dict()
         block["methods"][name] = summary
     duration = duration_model(train, calibration_episodes)
