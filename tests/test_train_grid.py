@@ -558,3 +558,26 @@ def test_explicit_cell_and_actions_skip_the_sweep(tmp_path, dataset):
     assert model.spec.cell_size[0] == pytest.approx(sweep["chosen"]["cell_m"], abs=1e-6)
     with pytest.raises(SystemExit, match="--grid-cell"):
         main(["train", "--kind", "grid", "--data", str(data), "--out", str(given), "--grid-cell", "-1"])
+
+
+def test_the_served_speed_term_is_bounded_by_the_model_files_lapse(dataset, trained):
+    """The model file's ``speed.lapse`` reaches the per-step speed term: a speed ratio far off
+    every goal's profile costs each goal at most ``-weight log(lapse / R)``, where the same model
+    without the lapse charges it far more."""
+    from intentd.daemon.model.mitra_features import SPEED_RATIO_RANGE
+
+    d = json.loads(json.dumps(trained["medirl"].to_dict()))
+    d["speed"]["weight"] = 1.0
+    bounded = GridGoalModel.from_dict(d)
+    unbounded = GridGoalModel.from_dict({**d, "speed": {k: v for k, v in d["speed"].items() if k != "lapse"}})
+    lapse = bounded.speed["lapse"]
+    assert lapse == GridOptions().speed_lapse > 0 and unbounded.speed["lapse"] == 0.0
+    goals = dataset.goals_of(dataset.split("test")[0])
+    u0, v0 = bounded.spec.plane_coords(dataset.split("test")[0].hand[:1])[0]
+    terms = {}
+    for name, model in (("bounded", bounded), ("unbounded", unbounded)):
+        tab = model.tables(goals)
+        reach = model.reach_lengths(tab, u0, v0)
+        terms[name] = model.speed_terms(tab, reach, u0 + 0.05, v0 + 0.1, 3.9)
+    assert np.all(terms["bounded"] >= np.log(lapse / SPEED_RATIO_RANGE) - 1e-12)
+    assert np.min(terms["unbounded"]) < np.log(lapse / SPEED_RATIO_RANGE) - 10.0

@@ -151,28 +151,26 @@ class Prediction:
 # The model's forecast
 
 
-def forecaster_of(predictor):
-    """The inverse-LQR model inside a predictor (itself, or the hand model a gaze fusion wraps),
-    or None when the predictor makes no forecast."""
+def _inner_model(predictor, is_it):
+    """The model inside a predictor for which ``is_it`` holds (the predictor itself, or the hand
+    model a gaze fusion wraps), or None."""
     for _ in range(3):
-        if predictor is None:
-            return None
-        if hasattr(predictor, "new_posterior") and hasattr(predictor, "lqr"):
+        if predictor is None or is_it(predictor):
             return predictor
         predictor = getattr(predictor, "hand_model", None)
     return None
+
+
+def forecaster_of(predictor):
+    """The inverse-LQR model inside a predictor, or None when the predictor makes no forecast."""
+    return _inner_model(predictor, lambda p: hasattr(p, "new_posterior") and hasattr(p, "lqr"))
 
 
 def grid_forecaster_of(predictor):
-    """The grid or MEDIRL model inside a predictor (itself, or the hand model a gaze fusion
-    wraps), or None."""
+    """The grid or MEDIRL model inside a predictor, or None."""
     from intentd.daemon.model.grid_predictor import GridGoalModel
 
-    for _ in range(3):
-        if predictor is None or isinstance(predictor, GridGoalModel):
-            return predictor
-        predictor = getattr(predictor, "hand_model", None)
-    return None
+    return _inner_model(predictor, lambda p: isinstance(p, GridGoalModel))
 
 
 def grid_prediction(predictor, query: Query, steps: int, dt: float) -> Prediction:

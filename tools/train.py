@@ -687,7 +687,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_grid_arguments(parser.add_argument_group("grid / medirl options"))
 
 
-def _parse_numbers(text: str, option: str, what: str, valid, allow_empty: bool = False) -> tuple[float, ...]:
+def parse_numbers(text: str, option: str, what: str, valid, allow_empty: bool = False) -> tuple[float, ...]:
     """Comma-separated numbers of a command-line option, each ``valid``; SystemExit naming
     ``option`` and ``what`` it takes otherwise."""
     try:
@@ -700,11 +700,11 @@ def _parse_numbers(text: str, option: str, what: str, valid, allow_empty: bool =
 
 
 def parse_fractions(text: str) -> tuple[float, ...]:
-    return _parse_numbers(text, "--fractions", "in (0, 1]", lambda f: 0 < f <= 1)
+    return parse_numbers(text, "--fractions", "in (0, 1]", lambda f: 0 < f <= 1)
 
 
 def parse_sizes(text: str) -> tuple[float, ...]:
-    return _parse_numbers(text, "--stand-in-sizes", "> 0", lambda k: math.isfinite(k) and k > 0, allow_empty=True)
+    return parse_numbers(text, "--stand-in-sizes", "> 0", lambda k: math.isfinite(k) and k > 0, allow_empty=True)
 
 
 def run(args: argparse.Namespace) -> int:

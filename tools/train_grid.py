@@ -210,13 +210,21 @@ class GridOptions:
 def _tempos(value, default: tuple[float, ...]) -> tuple[float, ...]:
     if value is None:
         return default
+    from intentd.tools.train import parse_numbers
+
+    return parse_numbers(str(value), "--grid-profile-tempos", "> 0 (times as slow as recorded)",
+                         lambda x: math.isfinite(x) and x > 0)
+
+
+def _one_number(value, option: str, what: str, valid) -> float:
+    """One number of a command-line option, ``valid``; SystemExit naming ``option`` otherwise."""
     try:
-        tempos = tuple(float(x) for x in str(value).split(",") if x.strip())
+        number = float(value)
     except ValueError:
-        tempos = ()
-    if not tempos or not all(math.isfinite(x) and x > 0 for x in tempos):
-        raise SystemExit("--grid-profile-tempos: comma-separated numbers > 0 (times as slow as recorded)")
-    return tempos
+        number = float("nan")
+    if not (math.isfinite(number) and valid(number)):
+        raise SystemExit(f"{option}: expected {what}, got {value!r}")
+    return number
 
 
 def _chord_option(value, default: float | None) -> float | None:
@@ -224,25 +232,13 @@ def _chord_option(value, default: float | None) -> float | None:
         return default
     if str(value) == "window":
         return None
-    try:
-        chord = float(value)
-    except ValueError:
-        chord = float("nan")
-    if not (math.isfinite(chord) and chord > 0):
-        raise SystemExit(f"--grid-speed-chord: expected metres > 0 or 'window', got {value!r}")
-    return chord
+    return _one_number(value, "--grid-speed-chord", "metres > 0 or 'window'", lambda x: x > 0)
 
 
 def _lapse_option(value, default: float) -> float:
     if value is None:
         return default
-    try:
-        lapse = float(value)
-    except ValueError:
-        lapse = float("nan")
-    if not 0.0 <= lapse < 1.0:
-        raise SystemExit(f"--grid-speed-lapse: expected a share in [0, 1), got {value!r}")
-    return lapse
+    return _one_number(value, "--grid-speed-lapse", "a share in [0, 1)", lambda x: 0.0 <= x < 1.0)
 
 
 def _cell_option(value) -> float | None:
@@ -683,9 +679,9 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
     folds of whole people when there are several, so that every row is of a person its model
     never saw; two halves of the reaches for one person, whose reaches then also stand in for
     new people with their displacement scaled by 0.9 and 1.1, as in the inverse-LQR recipe's
-    one-person pool. Every
-    reach is also played twice as fast and twice as slow. The served model trains on all of
-    them; the pool learns how far the evidence carries to people (or reaches) it did not train on."""
+    one-person pool. Every reach is also played twice as fast and twice as slow. The served model
+    trains on all of them; the pool learns how far the evidence carries to people (or reaches) it
+    did not train on."""
     if not opts.cues:
         return None, {"how": "off"}
     from intentd.tools.cue_fit import GRID_POOL_FORMS, RIDGE, choose_pool

@@ -556,9 +556,8 @@ class CellTracker:
         if self._chord is None:
             while len(hist) > 1 and hist[0][0] < t - SPEED_WINDOW:
                 hist.popleft()
-            ref = hist[0] if hist else None
-        else:  # the latest sample a chord away, else the oldest kept (the deque's length bounds it)
-            ref = hist[0] if hist else None
+        ref = hist[0] if hist else None  # the oldest kept (a chord's deque bounds how old)
+        if self._chord is not None:  # the latest sample a chord away, if any
             for old in reversed(hist):
                 if math.hypot(u - old[1], v - old[2]) >= self._chord:
                     ref = old

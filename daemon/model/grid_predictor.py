@@ -214,7 +214,7 @@ def _speed_terms(speed_model: dict, tab: dict, reach: np.ndarray, u, v, speed) -
     xi = np.sqrt(du * du + dv * dv) / reach
     with np.errstate(invalid="ignore"):
         out = speed_model["weight"] * speed_log_density(speed_model["knots"], speed_model["mean"], speed_model["sd"],
-                                                        xi, speed, speed_model.get("lapse", 0.0))
+                                                        xi, speed, speed_model["lapse"])
     return np.where(np.isnan(speed), 0.0, out)  # no ratio yet: no speed evidence
 
 

@@ -34,9 +34,8 @@ a Gaussian kernel in time, differentiated with the true sample times (``numpy.gr
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -190,9 +189,10 @@ def speed_log_density(knots: np.ndarray, mean: np.ndarray, sd: np.ndarray, xi: n
     m = np.interp(xi, knots, mean)
     s = np.interp(xi, knots, sd)
     dev = m - ratio
+    core = -(dev * dev) / (2.0 * s * s) - np.log(s)
     if lapse <= 0.0:
-        return -(dev * dev) / (2.0 * s * s) - np.log(s)
-    normal = -(dev * dev) / (2.0 * s * s) - np.log(s) - 0.5 * math.log(2.0 * math.pi)
+        return core
+    normal = core - 0.5 * math.log(2.0 * math.pi)  # the mixture needs the normal's own constant
     return np.logaddexp(math.log1p(-lapse) + normal, math.log(lapse / SPEED_RATIO_RANGE))
 
 
