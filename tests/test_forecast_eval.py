@@ -298,6 +298,36 @@ def test_a_grid_models_served_forecast_is_scored_on_the_same_cuts(small_medirl) 
     np.testing.assert_allclose(half.means[:, 1:], 0.5 * (served.means[:, 1:-1] + served.means[:, 2:]), atol=1e-12)
     block = fe.evaluate_forecasts({"medirl": model}, data, data.episodes[:6], data, data.episodes[6:], (0.3, 0.6))
     assert set(block["methods"]) == {"medirl"} and set(block["baselines"]) == set(fe.BASELINES)
+    # the spread the model file carries is scored beside the evaluation's own (none here)
+    from intentd.daemon.model.grid_predictor import GridGoalModel
+    from intentd.daemon.model.spread import SpreadCalibration
+
+    assert not set(fe.SERVED_MEASURES.values()) & set(block["methods"]["medirl"])
+    spread = SpreadCalibration(np.array([-np.inf, 0.3, np.inf]), np.stack([np.full(steps, 3.0), np.full(steps, 9.0)]),
+                               "coverage", 0.9)
+    carrying = GridGoalModel.from_dict({**model.to_dict(), "forecast_spread": spread.to_dict()})
+    got = fe.evaluate_forecasts({"medirl": carrying}, data, data.episodes[:6], data, data.episodes[6:], (0.3, 0.6))
+    test_q = fe.make_queries(data, data.episodes[6:], (0.3, 0.6), dt, fe.Smoothing(), steps)
+    want = fe.summarise(fe.record(test_q, [fe.grid_prediction(carrying, q, steps, dt) for q in test_q], spread, dt), 2, dt)
+    for measure, served in fe.SERVED_MEASURES.items():
+        for h in ("0.25", "0.5", "1"):
+            np.testing.assert_array_equal(got["methods"]["medirl"][served][h], want[measure][h])
+            np.testing.assert_array_equal(got["methods"]["medirl"][measure][h], block["methods"]["medirl"][measure][h])
+    assert got["methods"]["medirl"]["coverage_90_served"] != block["methods"]["medirl"]["coverage_90"]
     assert block["dt_s"] == dt
     ade = np.array(block["methods"]["medirl"]["ade_m"]["0.5"], dtype=float)
     assert ade.shape == (2,) and np.all(np.isfinite(ade)) and np.all(ade > 0)
+
+
+def test_a_cross_validated_report_shows_each_folds_forecast(learnt) -> None:
+    from intentd.tools import evaluate as ev
+
+    data, model = learnt
+    registry = {"lqr": ev.Method("lqr", lambda *a, **k: model, "the small model")}
+    result = ev.cross_validate(data, ["lqr"], (0.4, 0.8), registry=registry)
+    people = [", ".join(t) for t in result.folds.test_subjects]
+    assert len(people) == 2 and all(e.forecast is not None for e in result.folds.evaluations)
+    report = ev.markdown_report(result, {}, registry)
+    for k, person in enumerate(people):
+        assert f"### Fold {k + 1} (test {person}): hand-path forecast" in report
+    assert report.count("| constant_velocity | ADE (m) |") == 2 * 3  # every fold, every look-ahead

@@ -114,6 +114,8 @@ def test_training_is_deterministic_for_a_seed(dataset):
     b = fit_grid_model(dataset, "medirl", train, valid, opts).to_dict()
     for d in (a, b):  # how long it took is not part of what was trained
         d["training"].pop("seconds"), d["training"]["cues"].pop("seconds")
+        d["training"]["forecast_spread"].pop("seconds"), d["training"]["cross_fitting"].pop("seconds")
+    assert "forecast_spread" in a  # the spread is trained, and deterministically
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
     c = fit_grid_model(dataset, "medirl", train, valid, GridOptions(objective="trajectory", **{**SMALL, "seed": 1}))
     assert not np.array_equal(c.reward.params[0], fit_grid_model(dataset, "medirl", train, valid, opts).reward.params[0])

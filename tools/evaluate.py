@@ -936,6 +936,10 @@ def fold_lines(result: Evaluation) -> list[str]:
             cells = " | ".join(f"{_cell(measure, m)} [{_cell(measure, lo)}, {_cell(measure, hi)}]"
                                for m, lo, hi in cv.interval(name, measure))
             lines.append(f"| | mean | {cells} |")
+    for k, (test, ev) in enumerate(zip(cv.test_subjects, cv.evaluations)):
+        section = forecast_eval.markdown_section(ev.forecast)  # ["", "## Hand-path forecast", ...]
+        if section:
+            lines += ["", f"### Fold {k + 1} (test {', '.join(test)}): hand-path forecast"] + section[2:]
     return lines
 
 

@@ -59,8 +59,10 @@ The ``forecast`` block of ``intentd eval --json`` (:func:`evaluate_forecasts`)::
 
 MEASURE: ``ade_m``, ``fde_m``, ``min_ade_m``, ``min_fde_m``, ``map_ade_m``, ``map_fde_m`` (m),
 ``nll_nats``, ``coverage_50``, ``coverage_90`` (shares in [0, 1]) with the calibrated spread, and
-``nll_raw_nats``, ``coverage_50_raw``, ``coverage_90_raw`` with the model's own; null where no
-query reaches that far.
+``nll_raw_nats``, ``coverage_50_raw``, ``coverage_90_raw`` with the model's own, and
+``nll_served_nats``, ``coverage_50_served``, ``coverage_90_served`` with the calibration the model
+file carries (the spread the daemon serves; only when it carries one); null where no query
+reaches that far.
 """
 from __future__ import annotations
 
@@ -179,7 +181,7 @@ def grid_prediction(predictor, query: Query, steps: int, dt: float) -> Predictio
     are at ``t_s + k dt`` from the cut's last sample ``t_s``, the query's steps at ``t0 + j dt``
     with the track's ``t0 <= t_s``, so the rows are linearly interpolated onto the query's times
     (row 0 before ``t_s``). Progress: the walk's steps over the model's horizon."""
-    from intentd.daemon.model.grid_predictor import ServedGridModel
+    from intentd.daemon.model.grid_predictor import ServedGridModel, walk_progress
 
     model = grid_forecaster_of(predictor)
     post = ServedGridModel(model, forecast_step_s=dt).new_posterior(query.goal_positions)
@@ -192,7 +194,7 @@ def grid_prediction(predictor, query: Query, steps: int, dt: float) -> Predictio
     w = (tau - lo)[None, :]
     means = (1.0 - w)[..., None] * fc.means[:, lo] + w[..., None] * fc.means[:, lo + 1]
     cov = (1.0 - w)[..., None, None] * fc.cov[:, lo] + w[..., None, None] * fc.cov[:, lo + 1]
-    return Prediction(weights, means, cov, min(post.steps / max(model.horizon, 1), 1.0))
+    return Prediction(weights, means, cov, walk_progress(post.steps, model.horizon))
 
 
 def model_prediction(predictor, query: Query, steps: int) -> Prediction:
@@ -330,11 +332,13 @@ SPREAD_LEVEL = 0.9
 
 
 def fit_spread_calibration(queries: list[Query], predictions: list[Prediction], steps: int,
-                           bins: int = 4, fit: str = SPREAD_FIT, level: float = SPREAD_LEVEL) -> SpreadCalibration:
+                           bins: int = 4, fit: str = SPREAD_FIT, level: float = SPREAD_LEVEL,
+                           iterations: int = 30) -> SpreadCalibration:
     """A :class:`SpreadCalibration` fitted on ``queries``: bin edges at the quartiles of their
     reach progress, per-step scales per bin so that the mixture's ``level`` highest-density region
-    covers that share of the calibration truths (``fit="coverage"``, :func:`fit_spread_coverage`)
-    or maximising their likelihood (``fit="likelihood"``, :func:`fit_spread_scale`)."""
+    covers that share of the calibration truths (``fit="coverage"``, :func:`fit_spread_coverage`
+    with ``iterations`` bisection steps) or maximising their likelihood (``fit="likelihood"``,
+    :func:`fit_spread_scale`)."""
     if fit not in ("coverage", "likelihood"):
         raise ValueError(f"fit must be 'coverage' or 'likelihood', not {fit!r}")
     progress = np.array([p.progress for p in predictions])
@@ -350,7 +354,7 @@ def fit_spread_calibration(queries: list[Query], predictions: list[Prediction], 
         qs = [q for q, w in zip(queries, which) if w == b]
         ps = [p for p, w in zip(predictions, which) if w == b]
         scale.append(fit_spread_scale(qs, ps, steps) if fit == "likelihood"
-                     else fit_spread_coverage(qs, ps, steps, level))
+                     else fit_spread_coverage(qs, ps, steps, level, iterations))
     return SpreadCalibration(edges, np.stack(scale), fit=fit, level=level if fit == "coverage" else None)
 
 
@@ -636,6 +640,24 @@ def summarise(rec: ForecastRecord, n_fractions: int, dt: float) -> dict:
     return out
 
 
+#: The measures :func:`served_measures` reports, by the key they have in :func:`summarise`.
+SERVED_MEASURES = {"nll_nats": "nll_served_nats", "coverage_50": "coverage_50_served",
+                   "coverage_90": "coverage_90_served"}
+
+
+def served_measures(queries: list[Query], predictions: list[Prediction], spread: SpreadCalibration | None,
+                    n_fractions: int, dt: float) -> dict:
+    """NLL and coverage with the spread the model file carries, the one the daemon serves
+    (``nll_served_nats``, ``coverage_50_served``, ``coverage_90_served``); {} without one. The
+    evaluation's own calibration is fitted on its calibration episodes; the model's was fitted
+    when it was trained, on the reaches its training had, so this measures the served spread on
+    the test people as they come."""
+    if spread is None:
+        return {}
+    s = summarise(record(queries, predictions, spread, dt), n_fractions, dt)
+    return {served: s[key] for key, served in SERVED_MEASURES.items()}
+
+
 # ---------------------------------------------------------------------------------------------
 # The whole evaluation
 
@@ -677,16 +699,18 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
             cq, tq = calib_q, test_q
         log(f"eval: {name}: forecast on {len(cq)} calibration and {len(tq)} test cuts")
         calibration = fit_spread_calibration(cq, [model_prediction(predictor, q, steps) for q in cq], steps)
-        rec = record(tq, [model_prediction(predictor, q, steps) for q in tq], calibration, float(model.dt))
-        summary = summarise(rec, len(fractions), float(model.dt))
+        preds = [model_prediction(predictor, q, steps) for q in tq]
+        summary = summarise(record(tq, preds, calibration, float(model.dt)), len(fractions), float(model.dt))
         summary["spread_calibration"] = calibration.to_dict()
+        summary.update(served_measures(tq, preds, model.spread, len(fractions), float(model.dt)))
         block["methods"][name] = summary
     for name, predictor in grids.items():  # the served grid forecast, on the same cuts
         log(f"eval: {name}: forecast on {len(calib_q)} calibration and {len(test_q)} test cuts")
         calibration = fit_spread_calibration(calib_q, [grid_prediction(predictor, q, steps, dt) for q in calib_q], steps)
-        rec = record(test_q, [grid_prediction(predictor, q, steps, dt) for q in test_q], calibration, dt)
-        summary = summarise(rec, len(fractions), dt)
+        preds = [grid_prediction(predictor, q, steps, dt) for q in test_q]
+        summary = summarise(record(test_q, preds, calibration, dt), len(fractions), dt)
         summary["spread_calibration"] = calibration.to_dict()
+        summary.update(served_measures(test_q, preds, grid_forecaster_of(predictor).spread, len(fractions), dt))
         block["methods"][name] = summary
     duration = duration_model(train, calibration_episodes)
     calib_paths = [baseline_paths(q, dt, steps, duration) for q in calib_q]
@@ -726,14 +750,16 @@ def markdown_section(block: dict | None) -> list[str]:
         "probable goal's mean; NLL: -log density of the truth under the mixture (nats, m^-3); "
         "coverage: % of points inside the 50% / 90% highest-density region (calibrated: 50 / 90). "
         f"Spreads calibrated on {cal['episodes']} `{cal['source']}` episodes ({cal['queries']} cuts): "
-        "a scale per step and reach-progress quartile for the models (raw = the model's own covariance), a fitted isotropic "
+        "a scale per step and reach-progress quartile for the models (raw = the model's own covariance; served = "
+        "the calibration its model file carries, fitted when it was trained), a fitted isotropic "
         "Gaussian for the baselines (constant velocity / acceleration from the same smoothed track; "
         "minimum jerk to the goal nearest the heading).",
     ]
     rows = [("ade_m", "ADE (m)", False), ("fde_m", "FDE (m)", False), ("min_ade_m", "minADE (m)", False),
             ("map_ade_m", "MAP ADE (m)", False), ("nll_nats", "NLL (nats)", False),
             ("coverage_50", "Coverage 50 (%)", True), ("coverage_90", "Coverage 90 (%)", True),
-            ("nll_raw_nats", "NLL, raw spread", False), ("coverage_90_raw", "Coverage 90, raw (%)", True)]
+            ("nll_raw_nats", "NLL, raw spread", False), ("coverage_90_raw", "Coverage 90, raw (%)", True),
+            ("nll_served_nats", "NLL, served spread", False), ("coverage_90_served", "Coverage 90, served (%)", True)]
     everyone = {**block["methods"], **block["baselines"]}
     for h in block["horizons_s"]:
         key = f"{h:g}"

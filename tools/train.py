@@ -676,9 +676,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--prior", choices=("uniform", "distance"), default="uniform")
     lqr.add_argument("--floor", type=float, default=0.0, help="uniform share mixed into every posterior")
     lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
-    lqr.add_argument("--no-forecast-spread", action="store_true",
-                     help="serve the forecast's own covariance, uncalibrated (default: calibrated on the "
-                          "validation episodes, daemon/model/spread.py)")
+    parser.add_argument("--no-forecast-spread", action="store_true",
+                        help="serve the forecast's own covariance, uncalibrated (default: calibrated on "
+                             "held-out reaches, daemon/model/spread.py: inverse-LQR on the validation "
+                             "episodes, grid and MEDIRL on the cue pool's cross-fitted reaches)")
     lqr.add_argument("--quiet", action="store_true", help="no progress output")
     try:
         from intentd.tools.train_grid import add_grid_arguments

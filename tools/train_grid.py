@@ -41,7 +41,13 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
    and validation reaches: the chosen settings trained on half of the people replay the other
    half (one person: half of their reaches, the other half also scaled in size by 0.9 and 1.1),
    as they are and played twice as fast and twice as slow; kept only when two-fold validation on
-   those rows finds it better than the evidence alone (:func:`fit_grid_cues`).
+   those rows finds it better than the evidence alone (:func:`fit_grid_cues`);
+9. the forecast's spread (default on; ``--no-forecast-spread`` off): the calibration of
+   :mod:`intentd.daemon.model.spread` per look-ahead step and bin of the walk's progress, so that
+   the mixture's 90% region holds 90% of the true future positions of reaches forecast by a
+   model that never trained on them (:func:`fit_grid_spread`): the validation person's, by the
+   model step 7 chose on them, when there is one; otherwise every reach by its model of step 8's
+   cross-fitting (other people when there are several, else the person's other reaches).
 
 BLAS runs on one thread while training (faster on a few shared cores, measured). A score that
 needs no gradient (validation, the reports) skips the policy, the visitation and the
@@ -155,6 +161,7 @@ class GridOptions:
     l2: float = 1e-4
     validate_every: int = 5
     cues: bool = True  # step 8
+    forecast_spread: bool = True  # step 9
     # sweep candidates trained at once, each in its own process; 0: one per core. The library
     # default is one, in this process, as scikit-learn's n_jobs: worker processes re-import the
     # caller's main module, which a script must guard with `if __name__ == "__main__"`; the
@@ -202,6 +209,7 @@ class GridOptions:
             l2=float(get("grid_l2", d.l2)),
             validate_every=int(get("grid_validate_every", d.validate_every)),
             cues=get("grid_cues", "on") == "on",
+            forecast_spread=not bool(get("no_forecast_spread", False)),
             jobs=int(get("grid_jobs", 0)),
             progress=not bool(get("quiet", False)),
         )
@@ -618,7 +626,37 @@ def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_
         if opts.resolution is None and opts.cell_size is None or opts.actions == "auto":
             return sweep_grid_settings(dataset, kind, train_eps, valid_eps, opts)
         model = _fit_grid_model(dataset, kind, train_eps, valid_eps, opts)
-        return with_cues(model, *fit_grid_cues(model, dataset, train_eps + valid_eps, opts))
+        new_people = {e.subject for e in valid_eps} - {e.subject for e in train_eps}
+        held_out = (model, [e for e in valid_eps if e.subject in new_people]) if new_people else None
+        return finish_grid_model(model, dataset, train_eps + valid_eps, opts, held_out)
+
+
+def finish_grid_model(model: GridGoalModel, dataset: Dataset, episodes: list[Episode],
+                      opts: GridOptions, held_out: tuple[GridGoalModel, list[Episode]] | None = None
+                      ) -> GridGoalModel:
+    """Steps 8 and 9 on a trained ``model``: its cue pool, cross-fitted over ``episodes``
+    (:func:`cross_fitted_models`), and its forecast spread, fitted on ``held_out`` (a model and
+    reaches of people it never trained on) when given, else on the cross-fitted models' own
+    folds (trained once when either step needs them)."""
+    episodes = list({id(e): e for e in episodes}.values())
+    fitted = None
+    if (opts.cues or (opts.forecast_spread and held_out is None)) and can_cross_fit(episodes):
+        t0 = time.perf_counter()
+        fitted = cross_fitted_models(model, dataset, episodes, opts)
+        model.training["cross_fitting"] = {"folds": len(fitted), "episodes": len(episodes),
+                                           "seconds": round(time.perf_counter() - t0, 2)}
+    with_cues(model, *fit_grid_cues(model, dataset, episodes, opts, fitted))
+    if held_out is not None:
+        forecasters = [held_out]
+        source = f"the validation people's {len(held_out[1])} reaches, by the model chosen on them"
+    elif fitted is not None:
+        forecasters = [(fold_model, [episodes[i] for i in fold]) for fold, fold_model in fitted]
+        by = "people" if len({e.subject for e in episodes}) > 1 else "reaches"
+        source = f"{len(episodes)} reaches, each by its cross-fitted model (folds of {by})"
+    else:
+        forecasters, source = [], ""
+    model.spread, model.training["forecast_spread"] = fit_grid_spread(dataset, forecasters, opts, source)
+    return model
 
 
 def with_cues(model: GridGoalModel, cues, report: dict) -> GridGoalModel:
@@ -646,24 +684,37 @@ def cue_folds(episodes: list[Episode]) -> list[list[int]]:
     return [list(range(0, len(episodes), 2)), list(range(1, len(episodes), 2))]
 
 
-def cross_fitted_rows(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], opts: GridOptions,
-                      speeds, sizes=()):
-    """The cue pool's rows (``tools.cue_fit.PoolRows``) and the number of groups: ``model``'s
-    settings (cell, actions; no cues) trained on all but one fold of :func:`cue_folds` (up to
-    ``opts.jobs`` trainings at once, one process each, as the sweep's candidates) replay that
-    fold, its j-th reach as group ``2 j + (f mod 2)`` for fold f (so the pool's two-fold choice,
-    over even and odd groups, fits on some folds' rows and scores on the others': other people,
-    or reaches, under other models)."""
-    from intentd.tools.cue_fit import PoolRows, grid_pool_rows
+def can_cross_fit(episodes: list[Episode]) -> bool:
+    """Whether every fold of :func:`cue_folds` has the two reaches a cross-fitting needs."""
+    return min(len(f) for f in cue_folds(episodes)) >= 2
 
+
+def cross_fitted_models(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], opts: GridOptions
+                        ) -> list[tuple[list[int], GridGoalModel]]:
+    """Per fold of :func:`cue_folds`, the fold's indices into ``episodes`` and ``model``'s
+    settings (cell, actions; no cues, no spread) trained on every other fold (up to ``opts.jobs``
+    trainings at once, one process each, as the sweep's candidates)."""
     folds = cue_folds(episodes)
     recipe = dataclasses.replace(opts, resolution=None, cell_size=float(model.spec.cell_size[0]),
-                                 actions=model.spec.action_set, cues=False, progress=False)
+                                 actions=model.spec.action_set, cues=False, forecast_spread=False, progress=False)
     tasks = [(dataset, model.kind, [e for i, e in enumerate(episodes) if i not in set(fold)], recipe)
              for fold in folds]
     models = run_jobs(_fold_model, tasks, sweep_jobs(opts.jobs, len(tasks)))  # independent: in parallel
+    return list(zip(folds, models))
+
+
+def cross_fitted_rows(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], opts: GridOptions,
+                      speeds, sizes=(), fitted=None):
+    """The cue pool's rows (``tools.cue_fit.PoolRows``) and the number of groups: each fold's
+    model of :func:`cross_fitted_models` (``fitted``, trained here when None) replays that fold,
+    its j-th reach as group ``2 j + (f mod 2)`` for fold f (so the pool's two-fold choice, over
+    even and odd groups, fits on some folds' rows and scores on the others': other people, or
+    reaches, under other models)."""
+    from intentd.tools.cue_fit import PoolRows, grid_pool_rows
+
+    fitted = fitted if fitted is not None else cross_fitted_models(model, dataset, episodes, opts)
     rows, offset = PoolRows(), [0, 0]
-    for f, (fold, trained) in enumerate(zip(folds, models)):
+    for f, (fold, trained) in enumerate(fitted):
         parity = f % 2
         groups = [2 * (offset[parity] + j) + parity for j in range(len(fold))]
         offset[parity] += len(fold)
@@ -672,7 +723,8 @@ def cross_fitted_rows(model: GridGoalModel, dataset: Dataset, episodes: list[Epi
     return rows, 2 * max(offset)
 
 
-def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], opts: GridOptions):
+def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode], opts: GridOptions,
+                  fitted=None):
     """Step 8: ``(CueWeights or None, report)``, the cue pool over the evidence of ``model``'s
     recipe (``tools.cue_fit.choose_pool`` with the grid's forms), cross-fitted on ``episodes``
     (the training people's reaches, validation reaches included; :func:`cross_fitted_rows`):
@@ -681,7 +733,8 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
     new people with their displacement scaled by 0.9 and 1.1, as in the inverse-LQR recipe's
     one-person pool. Every reach is also played twice as fast and twice as slow. The served model
     trains on all of them; the pool learns how far the evidence carries to people (or reaches) it
-    did not train on."""
+    did not train on. ``fitted``: the cross-fitted models when already trained (trained here
+    when None)."""
     if not opts.cues:
         return None, {"how": "off"}
     from intentd.tools.cue_fit import GRID_POOL_FORMS, RIDGE, choose_pool
@@ -702,11 +755,11 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
                   + ", ".join(f"{k:g}" for k in sizes) + ", cross-fitted by reach")
     report = {"speeds": list(speeds), "sizes": list(sizes), "ridge": RIDGE, "cross_fitted": True,
               "by": "person" if len(people) > 1 else "reach"}
-    if min(len(f) for f in cue_folds(episodes)) < 2:
+    if not can_cross_fit(episodes):
         return None, {**report, "how": "not fitted: too few reaches to cross-fit"}
     _log(opts, f"fitting the kinematic cues on {len(episodes)} reaches of {source}")
     t0 = time.perf_counter()
-    rows, n_groups = cross_fitted_rows(model, dataset, episodes, opts, speeds, sizes)
+    rows, n_groups = cross_fitted_rows(model, dataset, episodes, opts, speeds, sizes, fitted)
     report["rows"] = len(rows)
     cues, report = choose_pool(rows, n_groups, report, source, GRID_POOL_FORMS)
     report["seconds"] = round(time.perf_counter() - t0, 2)
@@ -715,6 +768,50 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
         _log(opts, f"  cues: out-of-fold log loss {oof['pooled']:.4f} pooled against {oof['model']:.4f} alone "
                    f"({report['how']})")
     return cues, report
+
+
+#: Forecasts the spread is fitted on at most (every k-th of the cross-fitted ones, in order: an
+#: even share of the folds, reaches and fractions). The coverage fit's Monte Carlo levels cost
+#: about 30 ms a forecast; 480 of them put 120 truths in each progress bin and step, and 14
+#: bisection steps resolve each scale to 0.1%, far below those truths' sampling error.
+SPREAD_FORECASTS = 480
+SPREAD_BISECTIONS = 14
+
+
+def fit_grid_spread(dataset: Dataset, forecasters: list[tuple[GridGoalModel, list[Episode]]], opts: GridOptions,
+                    source: str = ""):
+    """Step 9: ``(SpreadCalibration or None, report)``. Each ``(model, reaches)`` of
+    ``forecasters`` -- reaches the model never trained on -- forecasts its reaches as the daemon
+    serves it (``tools.forecast_eval.grid_prediction``, at ``ServedGridModel.FORECAST_STEP_S``) at
+    the forecast evaluation's fractions, and the scales are fitted on all of them
+    (``tools.forecast_eval.fit_spread_calibration``, at most :data:`SPREAD_FORECASTS`). None when
+    off or with nothing to forecast. ``source`` says where the reaches came from, for the report."""
+    if not opts.forecast_spread:
+        return None, {"how": "off"}
+    if not forecasters:
+        return None, {"how": "not fitted: too few reaches to cross-fit"}
+    from intentd.daemon.estimation import Smoothing
+    from intentd.daemon.model.grid_predictor import ServedGridModel
+    from intentd.tools.forecast_eval import (FORECAST_FRACTIONS, fit_spread_calibration, grid_prediction,
+                                             horizon_steps, make_queries)
+
+    t0 = time.perf_counter()
+    dt = ServedGridModel.FORECAST_STEP_S
+    steps = max(horizon_steps(dt))
+    cuts = [(model, q) for model, reaches in forecasters
+            for q in make_queries(dataset, reaches, FORECAST_FRACTIONS, dt, Smoothing(), steps)]
+    if not cuts:
+        return None, {"how": "not fitted: no reach long enough to forecast"}
+    cuts = cuts[::math.ceil(len(cuts) / SPREAD_FORECASTS)]
+    queries = [q for _, q in cuts]
+    predictions = [grid_prediction(model, q, steps, dt) for model, q in cuts]
+    spread = fit_spread_calibration(queries, predictions, steps, iterations=SPREAD_BISECTIONS)
+    report = {"how": f"fitted on {len(queries)} forecasts of {source}", "fit": spread.fit, "level": spread.level,
+              "fractions": list(FORECAST_FRACTIONS), "forecast_step_s": dt, "queries": len(queries),
+              "seconds": round(time.perf_counter() - t0, 2)}
+    _log(opts, f"forecast spread calibrated on {len(queries)} forecasts of {source} in "
+               f"{time.perf_counter() - t0:.1f} s")
+    return spread, report
 
 
 def goal_spacing(dataset: Dataset, episodes: list[Episode]) -> float:
@@ -772,7 +869,7 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
         record["chosen"] = {"cell_m": round(model.spec.cell_size[0], 6), "shape": list(model.spec.shape),
                             "actions": model.spec.action_set}
         model.training["grid_sweep"] = record
-        return with_cues(model, *fit_grid_cues(model, dataset, train_eps, opts))
+        return finish_grid_model(model, dataset, train_eps, opts)
     spacing = goal_spacing(dataset, fit_on)
     if opts.resolution is None and opts.cell_size is None:
         if not opts.cell_divisors or any(not x > 0 for x in opts.cell_divisors):
@@ -829,6 +926,8 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     _log(opts, f"{kind} grid sweep chose {100 * best.spec.cell_size[0]:.2f} cm cells "
                f"({best.spec.shape[0]}x{best.spec.shape[1]}), {best.spec.action_set}: validation goal log loss "
                f"{best_loss:.4f}; {len(plan)} candidates in {time.perf_counter() - t0:.1f} s")
+    # the spread's reaches: the validation people's, forecast by the model that never saw them
+    held_out = (best, [e for e in score_on if e.subject in set(people)]) if people else None
     if len(fit_on) < len(train_eps):
         # the validation person was taken out of the training episodes: the served model is the
         # chosen settings trained once more on all of them (the explicit-options path), so it
@@ -849,7 +948,7 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     seconds = time.perf_counter() - t0
     record["seconds"] = round(seconds, 2)
     best.training["grid_sweep"] = record
-    with_cues(best, *fit_grid_cues(best, dataset, list(train_eps) + list(valid_eps), opts))
+    finish_grid_model(best, dataset, list(train_eps) + list(valid_eps), opts, held_out)
     best.training["actions"] = {"chosen": best.spec.action_set, "how": "grid sweep"}
     best.training["seconds_final_fit"] = best.training["seconds"]
     best.training["seconds"] = round(seconds, 2)
@@ -883,7 +982,7 @@ def run_jobs(fn, tasks: list, jobs: int) -> list:
 
 
 def _fold_model(task) -> GridGoalModel:
-    """One cross-fitting model of the cue pool (:func:`cross_fitted_rows`), trained in a worker
+    """One cross-fitted model (:func:`cross_fitted_models`), trained in a worker
     process or in this one, BLAS on one thread."""
     dataset, kind, episodes, opts = task
     with threadpool_limits(limits=1, user_api="blas"):

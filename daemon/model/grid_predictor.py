@@ -59,7 +59,13 @@ after every sample. The weights are fitted on people the model did not train on
 
 Forecast (served): per goal, the expected cell path under the soft policy (Mitra eq. 5) with
 its spread, timed by the training speeds of the cells it crosses, in workspace coordinates at
-the served step (:meth:`GridGoalModel.forecast_paths`).
+the served step (:meth:`GridGoalModel.forecast_paths`). The walk's own spread is the soft
+policy's cell-to-cell doubt alone, far narrower than people's deviations from the path (its 90%
+region held 2-15% of held-out people's positions at 0.5 s), so a trained model carries a calibration
+(``forecast_spread``, :class:`~intentd.daemon.model.spread.SpreadCalibration`): per look-ahead
+step and bin of :func:`walk_progress`, fitted by ``tools.train_grid.fit_grid_spread`` on reaches
+the model that forecast them never trained on, and applied by
+:meth:`ServedGridModel.forecast_spread`.
 
 Model file (kinds ``grid`` and ``medirl``), beside the common header:
 
@@ -74,6 +80,7 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 | `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report (plus the goal-conditioned profile's fit report) |
 | `speed`        | optional: the goal-conditioned desired-speed profile (knots, mean, sd over xi), the weight of its per-step term and the emission's lapse (absent: 0, a normal alone) |
 | `cues`         | optional: the weights of the cue pool (``cues.CueWeights``: model_weight, model_weight_travelled, features, coef, coef_travelled) |
+| `forecast_spread` | optional: the forecast's spread calibration (``spread.SpreadCalibration``: progress_edges over :func:`walk_progress`, scale per bin and look-ahead step, fit, level; absent: the walk's own spread is served) |
 | `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds; `grid_sweep`: how the cell size and action set were chosen (validation reaches, every candidate's cell, shape, actions, validation goal log loss and seconds, the choice, `worker_processes`: how many processes besides the trainer's trained the candidates (0: all in it), `served`: the chosen candidate or its retrain on all N training episodes when the validation person was taken out of them) |
 
 :meth:`GridGoalModel.from_dict` checks every field (types, shapes, finiteness, ranges) and names
@@ -107,6 +114,7 @@ from intentd.daemon.model.mitra_features import (
 from intentd.daemon.model.posterior import Forecast, Prior
 from intentd.daemon.model.predictor import normalise_log
 from intentd.daemon.model.served import ServedModel
+from intentd.daemon.model.spread import SpreadCalibration
 from intentd.daemon.model.reward import LinearReward, MLPReward, reward_from_dict
 from intentd.protocol.dataset import Episode, GoalSet
 
@@ -218,6 +226,13 @@ def _speed_terms(speed_model: dict, tab: dict, reach: np.ndarray, u, v, speed) -
     return np.where(np.isnan(speed), 0.0, out)  # no ratio yet: no speed evidence
 
 
+def walk_progress(steps: int, horizon: int) -> float:
+    """The share of the model's horizon ``K`` a walk of ``steps`` cell steps has used,
+    ``min(steps / K, 1)``: the reach progress a grid forecast's spread calibration is binned by
+    (known live; the inverse-LQR model's counterpart is ``spread.reach_progress``)."""
+    return min(int(steps) / max(int(horizon), 1), 1.0)
+
+
 class GridGoalModel:
     """Goal predictor on a grid MDP with a learnt state reward (Mitra section 2; Gaurav 3.1)."""
 
@@ -239,6 +254,7 @@ class GridGoalModel:
         speed: dict | None = None,
         anchor: str = "pooled",
         cues: CueWeights | None = None,
+        spread: SpreadCalibration | None = None,
         training: dict | None = None,
     ):
         if kind not in KINDS:
@@ -259,6 +275,7 @@ class GridGoalModel:
             raise ValueError(f"anchor must be one of {ANCHORS}, got {anchor!r}")
         self.anchor = anchor
         self.cues = cues
+        self.spread = spread
         self.kind = kind
         self.spec = spec
         self.reward = reward
@@ -619,6 +636,7 @@ class GridGoalModel:
                                               | {"weight": self.speed["weight"]}
                                               | ({"lapse": self.speed["lapse"]} if self.speed["lapse"] > 0 else {})}),
             **({} if self.cues is None else {"cues": self.cues.to_dict()}),
+            **({} if self.spread is None else {"forecast_spread": self.spread.to_dict()}),
             "training": self.training,
         }
 
@@ -709,10 +727,15 @@ class GridGoalModel:
             cues = None if d.get("cues") is None else CueWeights.from_dict(d["cues"], where="cues")
         except ValueError as exc:
             raise ValueError(f"model file: {exc}") from None
+        try:
+            spread = None if d.get("forecast_spread") is None else SpreadCalibration.from_dict(d["forecast_spread"])
+        except ValueError as exc:
+            raise ValueError(f"model file: {exc}") from None
         return cls(kind, spec, reward, start=start, moments=moments, velocity=vel, scaler=FeatureScaler(low, high),
                    bin_moments=bin_moments,
                    path_scale=float(path_scale), horizon=int(horizon), goal_radius=float(goal_radius),
-                   lapse=float(lapse), speed=speed, anchor=anchor, cues=cues, training=training)
+                   lapse=float(lapse), speed=speed, anchor=anchor, cues=cues, spread=spread,
+                   training=training)
 
 
 class GridPosterior:
@@ -908,3 +931,10 @@ class ServedGridModel(ServedModel):
 
     def new_posterior(self, goal_positions) -> ServedGridPosterior:
         return ServedGridPosterior(self.model, goal_positions, dt=self._forecast_step_s)
+
+    def forecast_spread(self, posterior: ServedGridPosterior, forecast: Forecast) -> np.ndarray | None:
+        """Calibrated by the model's ``forecast_spread`` when it has one (binned by the walk's
+        :func:`walk_progress`), else the walk's own; None when the forecast has no covariance."""
+        if forecast.cov is None or self.model.spread is None:
+            return forecast.cov
+        return self.model.spread.for_forecast(forecast.cov, walk_progress(posterior.steps, self.model.horizon))
