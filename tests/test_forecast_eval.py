@@ -331,3 +331,15 @@ def test_a_cross_validated_report_shows_each_folds_forecast(learnt) -> None:
     for k, person in enumerate(people):
         assert f"### Fold {k + 1} (test {person}): hand-path forecast" in report
     assert report.count("| constant_velocity | ADE (m) |") == 2 * 3  # every fold, every look-ahead
+
+
+def test_fitting_the_spread_bins_in_threads_gives_the_same_scales(learnt) -> None:
+    data, model = learnt
+    steps = 30
+    queries = fe.make_queries(data, data.split("valid"), fe.FORECAST_FRACTIONS, model.dt, model.smoothing, steps)
+    predictions = [fe.model_prediction(model, q, steps) for q in queries]
+    one = fe.fit_spread_calibration(queries, predictions, steps, iterations=12)
+    two = fe.fit_spread_calibration(queries, predictions, steps, iterations=12, threads=2)
+    assert len(one.scale) > 1  # several bins, so the threads had work to share
+    np.testing.assert_array_equal(one.scale, two.scale)
+    np.testing.assert_array_equal(one.edges, two.edges)

@@ -805,7 +805,8 @@ def fit_grid_spread(dataset: Dataset, forecasters: list[tuple[GridGoalModel, lis
     cuts = cuts[::math.ceil(len(cuts) / SPREAD_FORECASTS)]
     queries = [q for _, q in cuts]
     predictions = [grid_prediction(model, q, steps, dt) for model, q in cuts]
-    spread = fit_spread_calibration(queries, predictions, steps, iterations=SPREAD_BISECTIONS)
+    spread = fit_spread_calibration(queries, predictions, steps, iterations=SPREAD_BISECTIONS,
+                                    threads=sweep_jobs(opts.jobs, 4))
     report = {"how": f"fitted on {len(queries)} forecasts of {source}", "fit": spread.fit, "level": spread.level,
               "fractions": list(FORECAST_FRACTIONS), "forecast_step_s": dt, "queries": len(queries),
               "seconds": round(time.perf_counter() - t0, 2)}
