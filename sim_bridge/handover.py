@@ -486,7 +486,8 @@ PredictionSource = Callable[[int, float, np.ndarray], HandoverPrediction | None]
 def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.ndarray,
                            forecast_steps: int = 45,
                            spread: Callable[..., np.ndarray] | None = None) -> PredictionSource:
-    """Causal predictions from an inverse-LQR predictor, made the way the daemon makes them.
+    """Causal predictions from a model (inverse LQR, grid or MEDIRL), made the way the daemon
+    makes them, through the interface it serves every model by (``served_model``).
 
     Per hand sample: ``track.push(t, p)`` gives the model-grid states due, each goes to
     ``posterior.update`` (the per-goal likelihood terms of Gaurav eq. 12, fused by Bayes as in Mitra
@@ -495,8 +496,12 @@ def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.nd
     predictions carry covariances: ``spread(posterior, forecast)`` gives the calibrated (G, S, 3, 3)
     covariances the spread rule plans on from the model's forecast (and the posterior behind it).
     """
-    track = model.new_track()
-    posterior = model.new_posterior(np.asarray(goal_positions, dtype=float))
+    from intentd.daemon.model.served import served_model
+
+    served = served_model(model)
+    track = served.new_track()
+    posterior = served.new_posterior(np.asarray(goal_positions, dtype=float))
+    dt = float(served.forecast_step_s)
     ids = tuple(goal_ids)
 
     def source(index: int, t: float, position: np.ndarray) -> HandoverPrediction | None:
@@ -508,7 +513,7 @@ def predictions_from_model(model, goal_ids: Sequence[str], goal_positions: np.nd
             return None
         fc = posterior.forecast(steps=forecast_steps, with_cov=spread is not None)
         return HandoverPrediction(t=float(states[-1][0]), goal_ids=ids, probabilities=posterior.probabilities,
-                                  means=fc.means, dt=float(model.dt), mixture=fc.mixture,
+                                  means=fc.means, dt=dt, mixture=fc.mixture,
                                   cov=None if spread is None else spread(posterior, fc))
 
     return source

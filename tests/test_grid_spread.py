@@ -154,3 +154,38 @@ def test_the_daemon_serves_the_calibrated_covariance(small_medirl):
     fc = post.forecast(steps, with_cov=True)
     assert raw.forecast_spread(post, fc) is fc.cov
     assert raw.forecast_spread(post, dataclasses.replace(fc, cov=None)) is None
+
+
+def test_the_handover_plans_on_a_grid_models_served_spread(small_medirl):
+    """The robot's in-process predictions from a MEDIRL model are the daemon's: the posterior of
+    ``predict_proba`` at every sample, the forecast at the served step, and, for the spread rule,
+    the covariances calibrated by the spread its model file carries; ``intentd demo`` takes that
+    spread as it is and simulates both takeover rules with it."""
+    from intentd.sim_bridge.handover import HandoverConfig, predictions_from_model
+    from intentd.tools.demo import ROBOT_RATE_HZ, simulated_takeovers, spread_calibration
+
+    dataset, goal_set, grid = small_medirl
+    spread = SpreadCalibration(np.array([-math.inf, math.inf]), np.full((1, 30), 4.0), "coverage", 0.9)
+    calibrated = GridGoalModel.from_dict({**grid.to_dict(), "forecast_spread": spread.to_dict()})
+    fn, description = spread_calibration(calibrated, dataset, [])
+    assert description["source"] == "the model file" and description["scale"] == spread.to_dict()["scale"]
+    assert spread_calibration(grid, dataset, []) == (None, None)  # no spread in the file: none to plan on
+    episode = dataset.episodes[1]
+    source = predictions_from_model(calibrated, goal_set.ids, goal_set.positions, spread=fn)
+    want = calibrated.predict_proba(episode, goal_set)
+    offline = ServedGridModel(calibrated).new_posterior(goal_set.positions)
+    made = 0
+    for i, (t, p) in enumerate(zip(episode.t, episode.hand)):
+        prediction = source(i, t, p)
+        offline.update((float(t), p))
+        if prediction is None:
+            continue
+        np.testing.assert_allclose(prediction.probabilities, want[i], atol=1e-12, rtol=0)
+        assert prediction.dt == pytest.approx(ServedGridModel.FORECAST_STEP_S)
+        fc = offline.forecast(45, with_cov=True)
+        np.testing.assert_allclose(prediction.cov, spread.for_forecast(fc.cov, walk_progress(offline.steps, grid.horizon)),
+                                   rtol=1e-12, atol=0)
+        made += 1
+    assert made > 10
+    (row,) = simulated_takeovers([episode], dataset, HandoverConfig(), ROBOT_RATE_HZ, calibrated, spread=fn)
+    assert {"simulated_takeover_s", "spread_takeover_s", "spread_correct_delivery"} <= set(row)

@@ -393,11 +393,21 @@ def simulated_takeovers(episodes: list[Episode], dataset: Dataset, config: Hando
 
 
 def spread_calibration(model, dataset: Dataset, replayed: list[Episode]):
-    """The spread rule's calibration of ``model``'s forecast covariance
-    (:func:`intentd.tools.forecast_eval.fit_model_spread`), fitted on the dataset's ``valid``
-    episodes (``train`` when there are none) that are not replayed: (spread function, description),
-    or (None, None) when no such episode exists."""
+    """The spread rule's calibration of ``model``'s forecast covariance: (spread function,
+    description), or (None, None) without one. An inverse-LQR model's is fitted here
+    (:func:`intentd.tools.forecast_eval.fit_model_spread`) on the dataset's ``valid`` episodes
+    (``train`` when there are none) that are not replayed, since the shipped model's was fitted
+    by likelihood; a grid or MEDIRL model's is the one its model file carries, as the daemon
+    serves it (none when the file has none)."""
     from intentd.tools import forecast_eval
+
+    if getattr(model, "kind", "") != "inverse-lqr":
+        from intentd.daemon.model.served import served_model
+
+        if getattr(model, "spread", None) is None:
+            return None, None
+        how = model.training.get("forecast_spread", {}).get("how", "")
+        return served_model(model).forecast_spread, {"source": "the model file", "how": how, **model.spread.to_dict()}
 
     ids = {e.episode for e in replayed}
     for split in ("valid", "train"):
@@ -758,10 +768,10 @@ def run(args: argparse.Namespace) -> int:
 
             _progress("simulating the waiting baseline (and the predictive robot) on the same reaches")
             model = load_model(args.model)
-            model = model if getattr(model, "kind", "") == "inverse-lqr" else None
-            spread, calibration = (None, None) if model is None else spread_calibration(model, dataset, episodes)
+            spread, calibration = spread_calibration(model, dataset, episodes)
             if calibration is not None:
-                _progress(f"forecast spread calibrated on {calibration['episodes']} {calibration['split']} episodes")
+                _progress(f"forecast spread calibrated on {calibration['episodes']} {calibration['split']} episodes"
+                          if "episodes" in calibration else f"forecast spread from {calibration['source']}")
             simulated = simulated_takeovers(episodes, dataset, config, ROBOT_RATE_HZ, model,
                                             robot_name=args.robot, base=base, spread=spread)
         rows = score_episodes(episodes, dataset, got, config, simulated)
