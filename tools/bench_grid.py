@@ -274,7 +274,16 @@ def training_time(episodes: int, seed: int, **options) -> dict:
     return {"episodes": episodes, "seconds": seconds, "grid": list(model.spec.shape), "horizon": model.horizon,
             "steps": model.training["steps"], "candidates": len(sweep.get("candidates", [])),
             "chosen": sweep.get("chosen"), "worker_processes": sweep.get("worker_processes", 0),
-            "cue_fit_seconds": model.training.get("cues", {}).get("seconds", 0.0)}
+            "cross_fit_seconds": model.training.get("cross_fitting", {}).get("seconds", 0.0),
+            "cue_fit_seconds": model.training.get("cues", {}).get("seconds", 0.0),
+            "spread_fit_seconds": model.training.get("forecast_spread", {}).get("seconds", 0.0)}
+
+
+def _after_training(row: dict) -> str:
+    """What a timed training spent after the reward's: the cross-fitted models' trainings, the
+    cue pool's fit and the forecast spread's."""
+    return (f"the cross-fitted models {row.get('cross_fit_seconds', 0):.1f} s, the cue pool "
+            f"{row.get('cue_fit_seconds', 0):.1f} s, the forecast spread {row.get('spread_fit_seconds', 0):.1f} s")
 
 
 def sweep_times(episodes: int, seed: int, jobs: tuple[int, ...], **options) -> list[dict]:
@@ -385,12 +394,12 @@ def format_table(res: dict) -> str:
     if tr:
         lines.append(f"MEDIRL training, {tr['episodes']} synthetic handover episodes, grid {tr['grid'][0]}x{tr['grid'][1]}, "
                      f"horizon {tr['horizon']}, {tr['steps']['trajectory']} + {tr['steps']['goal']} Adam steps: "
-                     f"{tr['seconds']:.1f} s, of which the cue pool's cross-fitting {tr.get('cue_fit_seconds', 0):.1f} s")
+                     f"{tr['seconds']:.1f} s, of which {_after_training(tr)}")
     for row in res.get("training_sweep", []):
         chosen = row["chosen"] or {}
         lines.append(f"  default training (sweep of {row['candidates']} grids, then the kept one), "
                      f"{row['processes']} process{'es' if row['processes'] > 1 else ''}: {row['seconds']:.1f} s"
-                     f" (cues {row.get('cue_fit_seconds', 0):.1f} s)"
+                     f" (of which {_after_training(row)})"
                      f" ({row['ratio']:.2f}x the first row; chose {100 * chosen.get('cell_m', 0):.2f} cm "
                      f"{chosen.get('actions', '?')}{'' if row['same_choice'] else ', NOT the first row choice'})")
     return "\n".join(lines)
