@@ -11,11 +11,9 @@ import time
 import numpy as np
 import pytest
 
-from intentd.daemon.config import parse_config
 from intentd.daemon.model.grid_predictor import GridGoalModel, ServedGridModel, walk_progress
 from intentd.daemon.model.served import served_model
 from intentd.daemon.model.spread import SpreadCalibration
-from intentd.daemon.runtime import Runtime
 from intentd.tools.train_grid import (
     GridOptions,
     cross_fitted_models,
@@ -23,7 +21,7 @@ from intentd.tools.train_grid import (
     fit_grid_spread,
     split_for_training,
 )
-from tests.test_runtime import Collect, feed
+from tests.test_runtime import feed, forecasting_runtime
 
 synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic data generator")
 
@@ -123,13 +121,8 @@ def test_the_daemon_serves_the_calibrated_covariance(small_medirl):
     spread = SpreadCalibration(np.array([-math.inf, 0.2, math.inf]),
                                np.stack([np.linspace(2.0, 6.0, steps), np.linspace(1.5, 3.0, steps)]), "coverage", 0.9)
     calibrated = GridGoalModel.from_dict({**grid.to_dict(), "forecast_spread": spread.to_dict()})
-    served = served_model(calibrated)
-    cfg = parse_config({"daemon": {"default_goal_set": "handover", "budget_ms": 10_000.0},
-                        "posterior": {"forecast_covariance": True},
-                        "goal_sets": {"handover": {"ids": list(goal_set.ids),
-                                                   "positions": goal_set.positions.tolist()}}})
-    out = Collect()
-    rt = Runtime(cfg, served, out)
+    rt, out = forecasting_runtime(served_model(calibrated), goal_set)
+    cfg = rt.cfg
     episode = dataclasses.replace(dataset.episodes[1], t=dataset.episodes[1].t - dataset.episodes[1].t[0] + 100.0)
     feed(rt, "g", episode.t, episode.hand)
     answers = [p for _, p in out.predictions if p.state == "reaching"]

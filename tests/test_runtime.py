@@ -641,6 +641,17 @@ def test_a_bad_calibration_file_is_a_configuration_error(tmp_path):
         parse_config({**TABLE_CONFIG, "input": {"calibration": str(bad)}})
 
 
+def forecasting_runtime(served, goal_set) -> tuple[Runtime, Collect]:
+    """A runtime serving ``served`` on ``goal_set`` with forecast covariances, under a budget no
+    machine misses (so that no forecast is skipped for time), and what it publishes."""
+    cfg = parse_config({"daemon": {"default_goal_set": goal_set.name, "budget_ms": 10_000.0},
+                        "posterior": {"forecast_covariance": True},
+                        "goal_sets": {goal_set.name: {"ids": list(goal_set.ids),
+                                                      "positions": goal_set.positions.tolist()}}})
+    out = Collect()
+    return Runtime(cfg, served, out), out
+
+
 def test_a_grid_model_is_served_per_sample_and_equals_predict_proba(small_medirl):
     """A MEDIRL model through the same runtime: every hand sample is a state, the posterior equals
     the predictor's own predict_proba row by row, and every answer after the first cell step
@@ -650,12 +661,8 @@ def test_a_grid_model_is_served_per_sample_and_equals_predict_proba(small_medirl
 
     dataset, goal_set, grid = small_medirl
     served = served_model(grid)
-    cfg = parse_config({"daemon": {"default_goal_set": "handover", "budget_ms": 10_000.0},
-                        "posterior": {"forecast_covariance": True},
-                        "goal_sets": {"handover": {"ids": list(goal_set.ids),
-                                                   "positions": goal_set.positions.tolist()}}})
-    out = Collect()
-    rt = Runtime(cfg, served, out)
+    rt, out = forecasting_runtime(served, goal_set)
+    cfg = rt.cfg
     assert rt.answerer.forecasts and served.forecast_step_s == pytest.approx(1 / 30)
     for k, episode in enumerate(dataset.episodes[:4]):
         episode = dataclasses.replace(episode, t=episode.t - episode.t[0] + 100.0 + 5 * k)  # one clock
