@@ -87,6 +87,9 @@ def test_bench_grid_checks_its_numbers_and_reports_forecast_and_training():
     table = format_table(res)
     assert "forecast" in table and "MEDIRL training, 24" in table
     assert "1 process:" in table and "2 processes:" in table
+    # what a training spends after the reward's, by part, the forecast spread among them
+    assert res["training"]["spread_fit_seconds"] > 0 and res["training"]["cross_fit_seconds"] > 0
+    assert table.count("the forecast spread") == 3  # the training and both sweep rows
 
 
 def test_bench_update_checks_against_the_seed_recursion_and_times_the_served_settings(tmp_path):

@@ -20,7 +20,7 @@ from intentd.tools.train_grid import (CUE_FOLDS, GridOptions, _fit_grid_model, c
 synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic data generator")
 
 SMALL = dict(resolution=(12, 12), extent=None, actions="mitra5", hidden=(8, 8), steps_trajectory=6, steps_goal=6,
-             validate_every=3, progress=False)
+             validate_every=3, progress=False, forecast_spread=False)  # the spread: tests/test_grid_spread.py
 K = len(CUE_FEATURES)
 COEF = tuple(np.linspace(-1.5, 2.0, K))
 MOVING = tuple(np.linspace(0.5, -0.5, K))

@@ -27,7 +27,7 @@ synth = pytest.importorskip("intentd.tools.synth", reason="needs the synthetic d
 
 # a fixed grid and action set: one training, no validation sweep of cell and actions
 SMALL = dict(resolution=(12, 12), extent=None, actions="mitra5", hidden=(8, 8), steps_trajectory=12, steps_goal=12,
-             validate_every=3, progress=False)
+             validate_every=3, progress=False, forecast_spread=False)  # the spread: tests/test_grid_spread.py
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +109,7 @@ def test_goal_likelihood_improves_on_its_start_with_enough_steps(dataset):
 
 def test_training_is_deterministic_for_a_seed(dataset):
     train, valid = split_for_training(dataset)
-    opts = GridOptions(objective="trajectory", **SMALL)
+    opts = GridOptions(objective="trajectory", **{**SMALL, "forecast_spread": True})
     a = fit_grid_model(dataset, "medirl", train, valid, opts).to_dict()
     b = fit_grid_model(dataset, "medirl", train, valid, opts).to_dict()
     for d in (a, b):  # how long it took is not part of what was trained
@@ -117,8 +117,9 @@ def test_training_is_deterministic_for_a_seed(dataset):
         d["training"]["forecast_spread"].pop("seconds"), d["training"]["cross_fitting"].pop("seconds")
     assert "forecast_spread" in a  # the spread is trained, and deterministically
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    # another seed, another reward (the spread, fitted after the reward, is left out here)
     c = fit_grid_model(dataset, "medirl", train, valid, GridOptions(objective="trajectory", **{**SMALL, "seed": 1}))
-    assert not np.array_equal(c.reward.params[0], fit_grid_model(dataset, "medirl", train, valid, opts).reward.params[0])
+    assert not np.array_equal(c.reward.params[0], GridGoalModel.from_dict(a).reward.params[0])
 
 
 def test_predictions_are_distributions_and_incremental_equals_batch(dataset, trained):
@@ -414,7 +415,7 @@ def test_the_action_set_turns_to_king8_when_reaches_turn_back(dataset):
 
 
 # ---------------------------------------------------------------------- the grid sweep
-SWEEP = dict(extent=None, steps_trajectory=6, steps_goal=6, validate_every=3, progress=False)
+SWEEP = dict(extent=None, steps_trajectory=6, steps_goal=6, validate_every=3, progress=False, forecast_spread=False)
 
 
 def test_the_sweep_chooses_the_cell_that_tells_the_goals_apart_and_records_it(dataset):
