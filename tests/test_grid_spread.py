@@ -91,6 +91,16 @@ def test_the_spread_can_be_turned_off_and_is_fitted_without_cues(dataset):
     assert no_cues.cues is None and no_cues.spread is not None  # its own cross-fitting, for the spread alone
     assert fit_grid_spread(dataset, [], GridOptions(**SMALL)) == (
         None, {"how": "not fitted: too few reaches to cross-fit"})
+    # the command line's --no-forecast-spread reaches a grid training too (the default: on)
+    import argparse
+
+    from intentd.tools.train import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["--data", "d", "--out", "m.json", "--kind", "medirl"]
+    assert GridOptions.from_args(parser.parse_args(base)).forecast_spread is True
+    assert GridOptions.from_args(parser.parse_args(base + ["--no-forecast-spread"])).forecast_spread is False
 
 
 def test_the_model_file_keeps_the_spread_and_refuses_a_bad_one(trained):
