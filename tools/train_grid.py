@@ -636,8 +636,10 @@ def finish_grid_model(model: GridGoalModel, dataset: Dataset, episodes: list[Epi
                       ) -> GridGoalModel:
     """Steps 8 and 9 on a trained ``model``: its cue pool, cross-fitted over ``episodes``
     (:func:`cross_fitted_models`), and its forecast spread, fitted on ``held_out`` (a model and
-    reaches of people it never trained on) when given, else on the cross-fitted models' own
-    folds (trained once when either step needs them)."""
+    reaches of people its reward never trained on) when given, else on the cross-fitted models'
+    own folds (trained once when either step needs them). When ``held_out``'s model is the served
+    one, its cue pool is attached first, so the spread is fitted on the forecasts it will serve;
+    that pool's cross-fitting included those people's reaches, which only weigh the goals."""
     episodes = list({id(e): e for e in episodes}.values())
     fitted = None
     if (opts.cues or (opts.forecast_spread and held_out is None)) and can_cross_fit(episodes):
