@@ -505,9 +505,11 @@ def test_the_sweep_holds_out_a_person_when_there_is_no_valid_split(dataset):
 
     train, _ = split_for_training(dataset)
     opts = GridOptions(cell_divisors=(4.0, 6.0), actions="mitra5", **SWEEP)
-    model = fit_grid_model(dataset, "grid", train, [], opts)
+    model = fit_grid_model(dataset, "grid", train, [], replace(opts, forecast_spread=True))
     fit_on, held = held_out_person(train)
     assert len(fit_on) < len(train)
+    # the spread is fitted on the held-out person's reaches, by the candidate that never saw them
+    assert f"the validation people's {len(held)} reaches" in model.training["forecast_spread"]["how"]
     sweep = model.training["grid_sweep"]
     assert sweep["validation"]["subjects"] == [held[0].subject] and sweep["validation"]["episodes"] == len(held)
     assert "(held-out people)" in sweep["how"]

@@ -667,6 +667,19 @@ def served_measures(queries: list[Query], predictions: list[Prediction], spread:
     return {served: s[key] for key, served in SERVED_MEASURES.items()}
 
 
+def _scored(calib_q: list[Query], test_q: list[Query], predict: Callable[[Query], Prediction],
+            served: SpreadCalibration | None, steps: int, n_fractions: int, dt: float) -> dict:
+    """One model's forecast summary (``steps`` look-ahead steps of ``dt``): its spread calibrated
+    on ``calib_q``, scored on ``test_q``, with the measures of the spread its model file carries
+    (``served``) beside them."""
+    calibration = fit_spread_calibration(calib_q, [predict(q) for q in calib_q], steps)
+    preds = [predict(q) for q in test_q]
+    summary = summarise(record(test_q, preds, calibration, dt), n_fractions, dt)
+    summary["spread_calibration"] = calibration.to_dict()
+    summary.update(served_measures(test_q, preds, served, n_fractions, dt))
+    return summary
+
+
 # ---------------------------------------------------------------------------------------------
 # The whole evaluation
 
@@ -707,20 +720,12 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
         else:
             cq, tq = calib_q, test_q
         log(f"eval: {name}: forecast on {len(cq)} calibration and {len(tq)} test cuts")
-        calibration = fit_spread_calibration(cq, [model_prediction(predictor, q, steps) for q in cq], steps)
-        preds = [model_prediction(predictor, q, steps) for q in tq]
-        summary = summarise(record(tq, preds, calibration, float(model.dt)), len(fractions), float(model.dt))
-        summary["spread_calibration"] = calibration.to_dict()
-        summary.update(served_measures(tq, preds, model.spread, len(fractions), float(model.dt)))
-        block["methods"][name] = summary
+        block["methods"][name] = _scored(cq, tq, lambda q, p=predictor: model_prediction(p, q, steps),
+                                         model.spread, steps, len(fractions), float(model.dt))
     for name, predictor in grids.items():  # the served grid forecast, on the same cuts
         log(f"eval: {name}: forecast on {len(calib_q)} calibration and {len(test_q)} test cuts")
-        calibration = fit_spread_calibration(calib_q, [grid_prediction(predictor, q, steps, dt) for q in calib_q], steps)
-        preds = [grid_prediction(predictor, q, steps, dt) for q in test_q]
-        summary = summarise(record(test_q, preds, calibration, dt), len(fractions), dt)
-        summary["spread_calibration"] = calibration.to_dict()
-        summary.update(served_measures(test_q, preds, grid_forecaster_of(predictor).spread, len(fractions), dt))
-        block["methods"][name] = summary
+        block["methods"][name] = _scored(calib_q, test_q, lambda q, p=predictor: grid_prediction(p, q, steps, dt),
+                                         grid_forecaster_of(predictor).spread, steps, len(fractions), dt)
     duration = duration_model(train, calibration_episodes)
     calib_paths = [baseline_paths(q, dt, steps, duration) for q in calib_q]
     test_paths = [baseline_paths(q, dt, steps, duration) for q in test_q]

@@ -678,8 +678,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
     parser.add_argument("--no-forecast-spread", action="store_true",
                         help="serve the forecast's own covariance, uncalibrated (default: calibrated on "
-                             "held-out reaches, daemon/model/spread.py: inverse-LQR on the validation "
-                             "episodes, grid and MEDIRL on the cue pool's cross-fitted reaches)")
+                             "held-out reaches, daemon/model/spread.py: the validation episodes; for grid "
+                             "and MEDIRL without a validation person, the cue pool's cross-fitted reaches)")
     lqr.add_argument("--quiet", action="store_true", help="no progress output")
     try:
         from intentd.tools.train_grid import add_grid_arguments

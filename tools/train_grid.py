@@ -626,9 +626,16 @@ def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_
         if opts.resolution is None and opts.cell_size is None or opts.actions == "auto":
             return sweep_grid_settings(dataset, kind, train_eps, valid_eps, opts)
         model = _fit_grid_model(dataset, kind, train_eps, valid_eps, opts)
-        new_people = {e.subject for e in valid_eps} - {e.subject for e in train_eps}
-        held_out = (model, [e for e in valid_eps if e.subject in new_people]) if new_people else None
-        return finish_grid_model(model, dataset, train_eps + valid_eps, opts, held_out)
+        return finish_grid_model(model, dataset, train_eps + valid_eps, opts,
+                                 held_out_reaches(model, train_eps, valid_eps))
+
+
+def held_out_reaches(model: GridGoalModel, fit_on: list[Episode], score_on: list[Episode]
+             ) -> tuple[GridGoalModel, list[Episode]] | None:
+    """``(model, the reaches of score_on's people who are not in fit_on)``: what the forecast
+    spread is fitted on when ``model`` was trained on ``fit_on`` alone; None without such people."""
+    new_people = {e.subject for e in score_on} - {e.subject for e in fit_on}
+    return (model, [e for e in score_on if e.subject in new_people]) if new_people else None
 
 
 def finish_grid_model(model: GridGoalModel, dataset: Dataset, episodes: list[Episode],
@@ -636,9 +643,9 @@ def finish_grid_model(model: GridGoalModel, dataset: Dataset, episodes: list[Epi
                       ) -> GridGoalModel:
     """Steps 8 and 9 on a trained ``model``: its cue pool, cross-fitted over ``episodes``
     (:func:`cross_fitted_models`), and its forecast spread, fitted on ``held_out`` (a model and
-    reaches of people its reward never trained on) when given, else on the cross-fitted models'
-    own folds (trained once when either step needs them). When ``held_out``'s model is the served
-    one, its cue pool is attached first, so the spread is fitted on the forecasts it will serve;
+    reaches of people its reward never trained on, :func:`held_out_reaches`) when given, else on the
+    cross-fitted models' own folds (trained once when either step needs them). When ``held_out``'s
+    model is the served one, its cue pool is attached first, so the spread is fitted on the forecasts it will serve;
     that pool's cross-fitting included those people's reaches, which only weigh the goals."""
     episodes = list({id(e): e for e in episodes}.values())
     fitted = None
@@ -774,8 +781,9 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
 
 #: Forecasts the spread is fitted on at most (every k-th of the cross-fitted ones, in order: an
 #: even share of the folds, reaches and fractions). The coverage fit's Monte Carlo levels cost
-#: about 30 ms a forecast; 480 of them put 120 truths in each progress bin and step, and 14
-#: bisection steps resolve each scale to 0.1%, far below those truths' sampling error.
+#: about 30 ms a forecast at the evaluation's 30 bisection steps; 480 forecasts put 120 truths in
+#: each progress bin and step, and 14 steps resolve each scale to 0.1%, far below those truths'
+#: sampling error.
 SPREAD_FORECASTS = 480
 SPREAD_BISECTIONS = 14
 
@@ -929,8 +937,7 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     _log(opts, f"{kind} grid sweep chose {100 * best.spec.cell_size[0]:.2f} cm cells "
                f"({best.spec.shape[0]}x{best.spec.shape[1]}), {best.spec.action_set}: validation goal log loss "
                f"{best_loss:.4f}; {len(plan)} candidates in {time.perf_counter() - t0:.1f} s")
-    # the spread's reaches: the validation people's, forecast by the model that never saw them
-    held_out = (best, [e for e in score_on if e.subject in set(people)]) if people else None
+    spread_on = held_out_reaches(best, fit_on, score_on)  # before a retrain: best never saw these people
     if len(fit_on) < len(train_eps):
         # the validation person was taken out of the training episodes: the served model is the
         # chosen settings trained once more on all of them (the explicit-options path), so it
@@ -951,7 +958,7 @@ def sweep_grid_settings(dataset: Dataset, kind: str, train_eps: list[Episode], v
     seconds = time.perf_counter() - t0
     record["seconds"] = round(seconds, 2)
     best.training["grid_sweep"] = record
-    finish_grid_model(best, dataset, list(train_eps) + list(valid_eps), opts, held_out)
+    finish_grid_model(best, dataset, list(train_eps) + list(valid_eps), opts, spread_on)
     best.training["actions"] = {"chosen": best.spec.action_set, "how": "grid sweep"}
     best.training["seconds_final_fit"] = best.training["seconds"]
     best.training["seconds"] = round(seconds, 2)
