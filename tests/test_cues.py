@@ -10,8 +10,8 @@ from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.estimation import states_from_positions
 from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, log_sum_exp
 from intentd.protocol.dataset import Episode, GoalSet
-from intentd.tools.cue_fit import (POOL_FORMS, PoolRows, feature_spread, fit_cues, fit_cues_cross_fitted, fit_pool,
-                                   pool_loss)
+from intentd.tools.cue_fit import (POOL_FORMS, PoolRows, choose_pool, feature_spread, fit_cues, fit_cues_cross_fitted,
+                                   fit_pool, fit_pool_with_model_weight, pool_loss)
 from test_posterior import DT, GOALS, lqr  # noqa: F401 (lqr is a fixture)
 
 HORIZON = Horizon("hypotheses", lengths=(12, 20, 30), log_prior=(-1.2, -0.9, -1.2))
@@ -145,6 +145,52 @@ def test_the_fit_trusts_the_informative_cue_over_useless_evidence(rng):
     assert pool_loss(theta, data, np.ones(len(CUE_FEATURES)), 0)[0] < 0.6 * pool_loss(alone, data, np.ones(len(CUE_FEATURES)), 0)[0]
 
 
+def informative_evidence_rows(rng, n=240, G=4):
+    """Rows whose model evidence names the true goal (noisily) and whose first cue does too, more
+    weakly: a pool that trusts the evidence, as one person's own reaches teach it to."""
+    rows = PoolRows()
+    for r in range(n):
+        y = int(rng.integers(G))
+        loglik = rng.normal(0, 1, G)
+        loglik[y] += 2.5
+        features = rng.normal(0, 1, (G, len(CUE_FEATURES)))
+        features[y, 0] += 1.0
+        rows.add(loglik, features, np.zeros(G), float(rng.uniform(0, 1.5)), y, r)
+    return rows
+
+
+def test_the_shrink_serves_kappa_times_the_fitted_model_weight_with_the_cues_refitted(rng):
+    """``model_weight_shrink`` kappa: the served model weights are exactly kappa times the ones
+    fitted without it (reported beside them), the cue weights the minimum of the pool's loss with
+    the model's weights held there (zero gradient in the cues, and lower than the fitted cues at
+    that weight), and the out-of-fold choice is the unshrunk one's. kappa = 1 is the fit as it was."""
+    rows = informative_evidence_rows(rng)
+    n = len(rows)
+    fitted, plain = choose_pool(rows, n, {}, "s")
+    shrunk, report = choose_pool(rows, n, {}, "s", model_weight_shrink=0.25)
+    assert fitted is not None and shrunk is not None and fitted.model_weight > 0.5  # the evidence is trusted
+    assert "model_weight_fitted" not in plain and report["model_weight_fitted"] == plain["model_weight"]
+    assert report["model_weight_shrink"] == 0.25
+    assert report["form"] == plain["form"] and report["out_of_fold_log_loss"] == plain["out_of_fold_log_loss"]
+    assert shrunk.model_weight == pytest.approx(0.25 * fitted.model_weight, rel=0, abs=1e-12)
+    assert shrunk.model_weight_travelled == pytest.approx(0.25 * fitted.model_weight_travelled, rel=0, abs=1e-12)
+    assert report["model_weight"] == [shrunk.model_weight, shrunk.model_weight_travelled]
+    data = rows.arrays()
+    travelled = bool(shrunk.coef_travelled)
+    spread = feature_spread(data, travelled)
+    theta = np.array([shrunk.model_weight, shrunk.model_weight_travelled, *shrunk.coef, *shrunk.coef_travelled])
+    loss, grad = pool_loss(theta, data, spread)
+    np.testing.assert_allclose(grad[2:], 0.0, atol=1e-4)
+    kept_cues = theta.copy()
+    kept_cues[2:] = [*fitted.coef, *fitted.coef_travelled]
+    assert loss < pool_loss(kept_cues, data, spread)[0]
+    again = fit_pool_with_model_weight(data, spread, theta[0], theta[1])
+    np.testing.assert_allclose(again, theta, atol=1e-12)
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="model_weight_shrink"):
+            choose_pool(rows, n, {}, "s", model_weight_shrink=bad)
+
+
 def test_cue_weights_round_trip_and_bad_values(lqr):
     model = InverseLQRPredictor(lqr=lqr, horizon=HORIZON,
                                 evidence=cue_evidence(0.3, np.arange(len(CUE_FEATURES), dtype=float), 0.7))
@@ -195,6 +241,11 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     single = train_inverse_lqr(data, alone, alone, quick)
     record = single.training["cues"]
     assert record["speeds"] == [0.5, 1.0, 2.0] and record["sizes"] == [0.9, 1.1]
+    # kept here, and served at ONE_PERSON_MODEL_WEIGHT_SHRINK of the fitted weight
+    assert single.evidence.cues is not None
+    assert record["model_weight_shrink"] == TrainOptions.model_weight_shrink == 0.25
+    assert single.evidence.cues.model_weight == pytest.approx(0.25 * record["model_weight_fitted"][0], abs=1e-12)
+    assert "model weight served x 0.25" in record["how"]
     assert record["rows"] == (3 + 2) * len(alone) * len(opts.fractions)
     assert "scaled by 0.9, 1.1" in record["how"] or record["how"].startswith("not kept")
     tempos = train_inverse_lqr(data, alone, alone, replace(quick, stand_in_sizes=()))

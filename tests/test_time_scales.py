@@ -257,7 +257,15 @@ def test_stand_in_sizes_on_the_command_line():
     for bad in ("0.9,x", "0,1.1", "-1", "nan"):
         with pytest.raises(SystemExit, match="stand-in-sizes"):
             parse_sizes(bad)
-    from intentd.tools.train import parse_fractions
+    from intentd.tools.train import parse_fractions, parse_share
+
+    assert parse_share(0.25, "--model-weight-shrink", True) == 0.25 and parse_share(1.0, "--x", True) == 1.0
+    assert parse_share(0.0, "--spread-hedge", False) == 0.0
+    for bad, lower_open in ((0.0, True), (1.5, True), (float("nan"), True), (1.0, False), (-0.1, False)):
+        with pytest.raises(SystemExit, match="--opt: a number in"):
+            parse_share(bad, "--opt", lower_open)
+    with pytest.raises(ValueError, match="model_weight_shrink"):
+        TrainOptions(model_weight_shrink=0.0)
 
     assert parse_fractions("0.2, 0.5,1") == (0.2, 0.5, 1.0)
     for bad in ("", "0.5,x", "0", "1.5"):

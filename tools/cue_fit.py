@@ -21,6 +21,13 @@ Which pool is served is chosen out of fold (two folds over the held-out person's
 fitted on one and scored on the other): the model alone, the pool with constant cue weights
 (``d = 0``), or the pool whose cue weights move with ``rho``, and for a grid model also the pool
 whose evidence weight is held in [0, 1] (``GRID_POOL_FORMS``); the lowest log loss wins.
+
+With one training person the pool learns on their own reaches, cross-fitted
+(``fit_cues_cross_fitted``), where the model's evidence is as good as it will ever be; its
+weights are then served shrunk, ``kappa (w_0, w_1)``, the cue weights refitted to them
+(``choose_pool``'s ``model_weight_shrink``): a prior on how far one person's model carries to
+the next, chosen by training on one person of JoV and of the synthetic handover and scoring the
+others (README, "Evidence shrink").
 """
 from __future__ import annotations
 
@@ -35,9 +42,8 @@ from intentd.daemon.estimation import track_episode
 from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, CueTrack, CueWeights
 from intentd.protocol.dataset import Dataset, Episode
 
-__all__ = ["PoolRows", "pool_rows", "grid_pool_rows", "pool_loss", "fit_pool", "fit_cues", "fit_cues_cross_fitted", "choose_pool", "POOL_FORMS",
-           "GRID_POOL_FORMS", "PoolForm",
-           "feature_spread"]
+__all__ = ["PoolRows", "pool_rows", "grid_pool_rows", "pool_loss", "fit_pool", "fit_pool_with_model_weight", "fit_cues",
+           "fit_cues_cross_fitted", "choose_pool", "POOL_FORMS", "GRID_POOL_FORMS", "PoolForm", "feature_spread"]
 
 RIDGE = 1e-2
 
@@ -204,6 +210,19 @@ def fit_pool(data, spread: np.ndarray, lam: float = RIDGE, tempered: bool = Fals
     return res.x
 
 
+def fit_pool_with_model_weight(data, spread: np.ndarray, model_weight: float, model_weight_travelled: float,
+                               lam: float = RIDGE) -> np.ndarray:
+    """``theta`` minimising :func:`pool_loss` over the cue weights ``c`` (and ``d``) alone, the
+    model's weights held at ``w_0 = model_weight``, ``w_1 = model_weight_travelled``: the cues
+    refitted to a model weight given from outside (``choose_pool``'s ``model_weight_shrink``)."""
+    start = _model_alone(len(spread) == 2 * len(CUE_FEATURES))
+    start[0], start[1] = model_weight, model_weight_travelled
+    fixed = [(model_weight, model_weight), (model_weight_travelled, model_weight_travelled)]
+    res = minimize(pool_loss, start, args=(data, spread, lam), jac=True, method="L-BFGS-B",
+                   bounds=fixed + [(None, None)] * (len(start) - 2), options={"maxiter": 500})
+    return res.x
+
+
 def _model_alone(travelled: bool = False) -> np.ndarray:
     theta = np.zeros(2 + len(CUE_FEATURES) * (2 if travelled else 1))
     theta[0] = 1.0
@@ -238,14 +257,17 @@ def fit_cues(model, dataset: Dataset, episodes: list[Episode], fractions, speeds
 
 
 def fit_cues_cross_fitted(fit_model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
-                          source: str = "the training people's own reaches, cross-fitted", sizes=()):
+                          source: str = "the training people's own reaches, cross-fitted", sizes=(),
+                          model_weight_shrink: float = 1.0):
     """``fit_cues`` on the training people's own reaches when no one is held out, with every row's
     evidence out of sample: the reaches are split in two (even and odd), ``fit_model(half)`` (the
     model's recipe without cues) is trained on each half and replays the other, so the pool
     learns how far the model's evidence carries to reaches it was not trained on, not how well
     it fits its own training reaches. The out-of-fold choice uses the same two halves. ``sizes``:
     the reaches also replayed with their displacement scaled (``pool_rows``), a person stopping
-    short of a goal or running past it."""
+    short of a goal or running past it. ``model_weight_shrink``: the share of the fitted model
+    weight served (``choose_pool``); a person's own reaches, even cross-fitted, cannot show how
+    far the evidence carries to the next person."""
     rows = PoolRows()
     halves = [list(range(0, len(episodes), 2)), list(range(1, len(episodes), 2))]
     for k in range(2):
@@ -255,12 +277,21 @@ def fit_cues_cross_fitted(fit_model, dataset: Dataset, episodes: list[Episode], 
         pool_rows(model, dataset, [episodes[i] for i in halves[1 - k]], fractions, speeds,
                   groups=halves[1 - k], out=rows, sizes=sizes)
     return choose_pool(rows, len(episodes), {"rows": len(rows), "speeds": list(speeds), "sizes": list(sizes),
-                                             "ridge": RIDGE, "cross_fitted": True}, source)
+                                             "ridge": RIDGE, "cross_fitted": True}, source,
+                       model_weight_shrink=model_weight_shrink)
 
 
-def choose_pool(rows: PoolRows, n: int, report: dict, source: str, forms: dict[str, PoolForm] = POOL_FORMS):
+def choose_pool(rows: PoolRows, n: int, report: dict, source: str, forms: dict[str, PoolForm] = POOL_FORMS,
+                model_weight_shrink: float = 1.0):
     """The pool form of ``forms`` (or none) chosen two-fold out of fold over the groups
-    ``0..n-1`` (even and odd) of ``rows``, refitted on all of them: ``(CueWeights or None, report)``."""
+    ``0..n-1`` (even and odd) of ``rows``, refitted on all of them: ``(CueWeights or None, report)``.
+
+    ``model_weight_shrink`` (kappa in (0, 1]): the refit's model weights ``(w_0, w_1)`` are
+    served as ``kappa (w_0, w_1)``, the cue weights refitted to them
+    (``fit_pool_with_model_weight``); which form is kept, and whether, is decided on the pools
+    as fitted. The report keeps the fitted weights (``model_weight_fitted``) beside the served."""
+    if not (0.0 < model_weight_shrink <= 1.0):
+        raise ValueError(f"model_weight_shrink must be in (0, 1], got {model_weight_shrink!r}")
     if n < 4 or len(rows) == 0:
         report["how"] = "not fitted: fewer than 4 reaches"
         return None, report
@@ -283,7 +314,12 @@ def choose_pool(rows: PoolRows, n: int, report: dict, source: str, forms: dict[s
                                       **{f"pooled, {f}": v / total for f, v in fused.items()}}
     report["form"] = form
     data = rows.arrays()
-    theta = fit_pool(data, feature_spread(data, forms[form].travelled), tempered=forms[form].tempered)
+    spread = feature_spread(data, forms[form].travelled)
+    theta = fit_pool(data, spread, tempered=forms[form].tempered)
+    if model_weight_shrink != 1.0:
+        report["model_weight_fitted"] = [float(theta[0]), float(theta[1])]
+        report["model_weight_shrink"] = float(model_weight_shrink)
+        theta = fit_pool_with_model_weight(data, spread, model_weight_shrink * theta[0], model_weight_shrink * theta[1])
     report["model_weight"] = [float(theta[0]), float(theta[1])]
     if fused[form] >= alone:
         report["how"] = "not kept: no better than the model alone out of fold"

@@ -231,6 +231,12 @@ METHODS: dict[str, Method] = {
             "learns on their reaches at three tempos alone",
         ),
         Method(
+            "goal_likelihood@unshrunk",
+            _inverse_lqr("both", model_weight_shrink=1.0),
+            "the goal-likelihood recipe before the evidence shrink: one training person's cue pool "
+            "serves the model weight as fitted on their own reaches",
+        ),
+        Method(
             "goal_likelihood@stationary",
             _inverse_lqr("both", horizon_mode="stationary"),
             "goal likelihood served with the horizon-free DARE policy",

@@ -56,6 +56,13 @@ DEFAULT_GOAL_SPREAD = 0.005
 SPREAD_HEDGE_CANDIDATES = (0.0, 0.01, 0.05, 0.2)
 SPREAD_HEDGE_TOLERANCE = 1e-3
 DEFAULT_SPREAD_HEDGE = 0.2
+#: One training person: the share of the cue pool's fitted model weight that is served
+#: (``cue_fit.choose_pool``'s ``model_weight_shrink``). Their own reaches, even cross-fitted, show
+#: how well the model carries to more reaches of the same person, not to the next person.
+#: Chosen among 1, 0.5, 0.25, 0.1 and 0 by the mean log loss at 20-80% of the reach of eight
+#: one-person trainings (each of JoV's four participants and four synthetic handover subjects),
+#: scored on every other person (README, "Evidence shrink").
+ONE_PERSON_MODEL_WEIGHT_SHRINK = 0.25
 DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8, 1.0)
 EPS_M = 1e-6
 
@@ -103,7 +110,14 @@ class TrainOptions:
     # scaled by these factors stand in for a new person (stopping short of the goal, running past
     # it) in the cross-fitted cue pool; () = the tempos alone
     stand_in_sizes: tuple[float, ...] = (0.9, 1.1)
+    # One training person: the share of the cross-fitted pool's model weight served, the cues
+    # refitted to it (ONE_PERSON_MODEL_WEIGHT_SHRINK); 1 = the weight as fitted
+    model_weight_shrink: float = ONE_PERSON_MODEL_WEIGHT_SHRINK
     progress: bool = True
+
+    def __post_init__(self):
+        if not (0.0 < self.model_weight_shrink <= 1.0):
+            raise ValueError(f"model_weight_shrink must be in (0, 1], got {self.model_weight_shrink!r}")
 
 
 def episode_states(episodes: list[Episode], dt: float, smoothing: Smoothing) -> list[np.ndarray]:
@@ -550,7 +564,9 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         cues, cue_report = fit_cues_cross_fitted(
             recipe_without_cues, dataset, own, opts.fractions, own_speeds, sizes=opts.stand_in_sizes,
             source=f"the training people's own reaches (as they are, {opts.speed_range:g} times faster "
-                   "and slower" + (f", and their displacement scaled by {sizes}" if sizes else "") + "), cross-fitted")
+                   "and slower" + (f", and their displacement scaled by {sizes}" if sizes else "") + "), cross-fitted"
+                   + (f", the model weight served x {opts.model_weight_shrink:g}" if opts.model_weight_shrink != 1 else ""),
+            model_weight_shrink=opts.model_weight_shrink)
     else:
         cue_report = {"how": "off" if not opts.cues else
                       "not fitted: no held-out person" + (" and one speed served" if one_person else
@@ -673,6 +689,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--stand-in-sizes", default=",".join(f"{k:g}" for k in TrainOptions.stand_in_sizes),
                      metavar="K,K", help="one training person: the cue pool also learns on their reaches with the "
                      "displacement from the start scaled by these factors (\"\" = none; default %(default)s)")
+    lqr.add_argument("--model-weight-shrink", type=float, default=TrainOptions.model_weight_shrink, metavar="KAPPA",
+                     help="one training person: the share in (0, 1] of the cue pool's fitted model weight that is "
+                     "served, the cues refitted to it (1 = as fitted; default %(default)s)")
     lqr.add_argument("--prior", choices=("uniform", "distance"), default="uniform")
     lqr.add_argument("--floor", type=float, default=0.0, help="uniform share mixed into every posterior")
     lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
@@ -708,6 +727,14 @@ def parse_sizes(text: str) -> tuple[float, ...]:
     return parse_numbers(text, "--stand-in-sizes", "> 0", lambda k: math.isfinite(k) and k > 0, allow_empty=True)
 
 
+def parse_share(value: float, option: str, lower_open: bool) -> float:
+    """A command-line option's number, checked to lie in (0, 1] (``lower_open``) or [0, 1);
+    SystemExit naming ``option`` otherwise."""
+    if not ((0 < value <= 1) if lower_open else (0 <= value < 1)):
+        raise SystemExit(f"{option}: a number in {'(0, 1]' if lower_open else '[0, 1)'}, got {value:g}")
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     from intentd.protocol.dataset import read_dataset
     from intentd.protocol.modelfile import write_model_file
@@ -728,8 +755,10 @@ def run(args: argparse.Namespace) -> int:
                         horizon_mode=args.horizon, hypotheses=args.hypotheses, prior=args.prior, floor=args.floor,
                         speed_range=args.speed_range, tail=args.tail, temperature=args.temperature,
                         time_scales=args.time_scales, goal_spread=args.goal_spread,
-                        spread_hedge=args.spread_hedge, cues=not args.no_cues,
-                        stand_in_sizes=parse_sizes(args.stand_in_sizes), progress=not args.quiet)
+                        spread_hedge=None if args.spread_hedge is None else
+                        parse_share(args.spread_hedge, "--spread-hedge", False), cues=not args.no_cues,
+                        stand_in_sizes=parse_sizes(args.stand_in_sizes), model_weight_shrink=parse_share(args.model_weight_shrink, "--model-weight-shrink", True),
+                        progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     if not args.no_forecast_spread:
         model = with_forecast_spread(model, dataset, train_eps, valid_eps, progress=not args.quiet)
