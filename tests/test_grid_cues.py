@@ -147,6 +147,7 @@ def test_the_cues_are_cross_fitted_by_person_each_row_under_a_model_that_never_s
     assert record["by"] == "person" and record["sizes"] == [] and record["speeds"] == [0.5, 1.0, 2.0]
     assert record["rows"] == len(train + valid) * 3 * len(opts.fractions)
     assert (model.cues is not None) == record["how"].startswith("fitted")
+    assert "model_weight_shrink" not in record  # folds of whole people: the weight as fitted
     # every form of the grid's pool was scored out of fold, the tempered one included
     assert set(record["out_of_fold_log_loss"]) == {"model", "pooled"} | {f"pooled, {f}" for f in GRID_POOL_FORMS}
     episodes = train + valid
@@ -176,6 +177,16 @@ def test_one_persons_cues_are_cross_fitted_by_reach_with_the_size_stand_ins(data
     cues, report = fit_grid_cues(plain, dataset, one, opts)
     assert report["by"] == "reach" and report["sizes"] == [0.9, 1.1]
     assert report["rows"] == len(one) * 5 * len(opts.fractions)
+    # one person: the pool's weights on the evidence are served at ONE_PERSON_MODEL_WEIGHT_SHRINK
+    # of those fitted (recorded whether or not the pool is kept; not kept on this small set)
+    assert report["model_weight_shrink"] == opts.model_weight_shrink == 0.25
+    assert report["model_weight"] == pytest.approx([0.25 * w for w in report["model_weight_fitted"]], abs=1e-12)
+    assert (cues is not None) == report["how"].startswith("fitted")
+    _, unshrunk = fit_grid_cues(plain, dataset, one, dataclasses.replace(opts, model_weight_shrink=1.0))
+    assert "model_weight_shrink" not in unshrunk and unshrunk["model_weight"] == report["model_weight_fitted"]
+    assert unshrunk["form"] == report["form"] and unshrunk["how"].startswith("fitted") == (cues is not None)
+    with pytest.raises(ValueError, match="model_weight_shrink"):
+        GridOptions(model_weight_shrink=0.0)
     off, report = fit_grid_cues(plain, dataset, one, dataclasses.replace(opts, cues=False))
     assert off is None and report["how"] == "off"
     none, report = fit_grid_cues(plain, dataset, one[:3], opts)

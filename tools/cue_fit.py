@@ -42,10 +42,17 @@ from intentd.daemon.estimation import track_episode
 from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, CueTrack, CueWeights
 from intentd.protocol.dataset import Dataset, Episode
 
-__all__ = ["PoolRows", "pool_rows", "grid_pool_rows", "pool_loss", "fit_pool", "fit_pool_with_model_weight", "fit_cues",
+__all__ = ["ONE_PERSON_MODEL_WEIGHT_SHRINK", "PoolRows", "pool_rows", "grid_pool_rows", "pool_loss", "fit_pool", "fit_pool_with_model_weight", "fit_cues",
            "fit_cues_cross_fitted", "choose_pool", "POOL_FORMS", "GRID_POOL_FORMS", "PoolForm", "feature_spread"]
 
 RIDGE = 1e-2
+#: One training person: the share of the cross-fitted pool's fitted model weight that is served
+#: (``choose_pool``'s ``model_weight_shrink``), for the inverse-LQR and the grid and MEDIRL
+#: recipes alike. Chosen among 1, 0.5, 0.25, 0.1 and 0 by the mean log loss at 20-80% of the
+#: reach of one-person trainings (each of JoV's four participants and synthetic handover
+#: subjects s01, s03, s05, s07), each scored on every other person of its set: 0.25 was the
+#: lowest for both kinds (README, "Evidence shrink").
+ONE_PERSON_MODEL_WEIGHT_SHRINK = 0.25
 
 
 class PoolRows:

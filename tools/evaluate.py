@@ -258,6 +258,9 @@ METHODS: dict[str, Method] = {
                "fitted at three tempos, a normal speed emission"),
         Method("medirl@no_speed_lapse", _grid("medirl", speed_lapse=0.0),
                "MEDIRL with a normal speed emission, without its lapse (one step's speed cost unbounded)"),
+        Method("medirl@unshrunk", _grid("medirl", model_weight_shrink=1.0),
+               "MEDIRL before the evidence shrink: one training person's cue pool serves the model weight as "
+               "fitted on their own reaches"),
         Method("medirl@no_cues", _grid("medirl", cues=False),
                "MEDIRL's own posterior, without the kinematic cues pooled in (Mitra eq. 2 and 8 alone)"),
         Method("medirl+gaze", _with_gaze(_grid("medirl")), "MEDIRL fused with the gaze prior (Mitra eq. 2)",

@@ -26,6 +26,7 @@ import numpy as np
 
 from intentd.daemon.estimation import Smoothing, track_episode
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
+from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK
 from intentd.daemon.model.likelihood import (
     ReachBatch, goal_objective, goal_objective_hypotheses, trajectory_objective,
 )
@@ -56,13 +57,6 @@ DEFAULT_GOAL_SPREAD = 0.005
 SPREAD_HEDGE_CANDIDATES = (0.0, 0.01, 0.05, 0.2)
 SPREAD_HEDGE_TOLERANCE = 1e-3
 DEFAULT_SPREAD_HEDGE = 0.2
-#: One training person: the share of the cue pool's fitted model weight that is served
-#: (``cue_fit.choose_pool``'s ``model_weight_shrink``). Their own reaches, even cross-fitted, show
-#: how well the model carries to more reaches of the same person, not to the next person.
-#: Chosen among 1, 0.5, 0.25, 0.1 and 0 by the mean log loss at 20-80% of the reach of eight
-#: one-person trainings (each of JoV's four participants and four synthetic handover subjects),
-#: scored on every other person (README, "Evidence shrink").
-ONE_PERSON_MODEL_WEIGHT_SHRINK = 0.25
 DEFAULT_FRACTIONS = (0.2, 0.35, 0.5, 0.65, 0.8, 1.0)
 EPS_M = 1e-6
 
@@ -111,7 +105,7 @@ class TrainOptions:
     # it) in the cross-fitted cue pool; () = the tempos alone
     stand_in_sizes: tuple[float, ...] = (0.9, 1.1)
     # One training person: the share of the cross-fitted pool's model weight served, the cues
-    # refitted to it (ONE_PERSON_MODEL_WEIGHT_SHRINK); 1 = the weight as fitted
+    # refitted to it (cue_fit.ONE_PERSON_MODEL_WEIGHT_SHRINK); 1 = the weight as fitted
     model_weight_shrink: float = ONE_PERSON_MODEL_WEIGHT_SHRINK
     progress: bool = True
 
@@ -689,12 +683,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lqr.add_argument("--stand-in-sizes", default=",".join(f"{k:g}" for k in TrainOptions.stand_in_sizes),
                      metavar="K,K", help="one training person: the cue pool also learns on their reaches with the "
                      "displacement from the start scaled by these factors (\"\" = none; default %(default)s)")
-    lqr.add_argument("--model-weight-shrink", type=float, default=TrainOptions.model_weight_shrink, metavar="KAPPA",
-                     help="one training person: the share in (0, 1] of the cue pool's fitted model weight that is "
-                     "served, the cues refitted to it (1 = as fitted; default %(default)s)")
     lqr.add_argument("--prior", choices=("uniform", "distance"), default="uniform")
     lqr.add_argument("--floor", type=float, default=0.0, help="uniform share mixed into every posterior")
     lqr.add_argument("--smoothing", choices=("default", "none"), default="default")
+    parser.add_argument("--model-weight-shrink", type=float, default=TrainOptions.model_weight_shrink, metavar="KAPPA",
+                        help="every kind, one training person: the share in (0, 1] of the cue pool's fitted weight on "
+                        "the model's evidence that is served, the cues refitted to it (1 = as fitted; default %(default)s)")
     parser.add_argument("--no-forecast-spread", action="store_true",
                         help="serve the forecast's own covariance, uncalibrated (default: calibrated on "
                              "held-out reaches, daemon/model/spread.py: the validation episodes; for grid "
@@ -739,6 +733,7 @@ def run(args: argparse.Namespace) -> int:
     from intentd.protocol.dataset import read_dataset
     from intentd.protocol.modelfile import write_model_file
 
+    parse_share(args.model_weight_shrink, "--model-weight-shrink", True)
     dataset = read_dataset(args.data)
     if args.kind in ("grid", "medirl"):
         from intentd.tools.train_grid import train_grid
@@ -757,7 +752,7 @@ def run(args: argparse.Namespace) -> int:
                         time_scales=args.time_scales, goal_spread=args.goal_spread,
                         spread_hedge=None if args.spread_hedge is None else
                         parse_share(args.spread_hedge, "--spread-hedge", False), cues=not args.no_cues,
-                        stand_in_sizes=parse_sizes(args.stand_in_sizes), model_weight_shrink=parse_share(args.model_weight_shrink, "--model-weight-shrink", True),
+                        stand_in_sizes=parse_sizes(args.stand_in_sizes), model_weight_shrink=args.model_weight_shrink,
                         progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     if not args.no_forecast_spread:

@@ -94,6 +94,7 @@ from intentd.daemon.model.mitra_features import (
 )
 from intentd.daemon.model.reward import LinearReward, MLPReward
 from intentd.protocol.dataset import Dataset, Episode
+from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK
 from intentd.tools.optim import Adam
 
 DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
@@ -161,6 +162,9 @@ class GridOptions:
     l2: float = 1e-4
     validate_every: int = 5
     cues: bool = True  # step 8
+    # one training person: the share of the cross-fitted pool's model weight served, the cues
+    # refitted to it (cue_fit.ONE_PERSON_MODEL_WEIGHT_SHRINK); 1 = the weight as fitted
+    model_weight_shrink: float = ONE_PERSON_MODEL_WEIGHT_SHRINK
     forecast_spread: bool = True  # step 9
     # sweep candidates trained at once, each in its own process; 0: one per core. The library
     # default is one, in this process, as scikit-learn's n_jobs: worker processes re-import the
@@ -169,6 +173,10 @@ class GridOptions:
     jobs: int = 1
     progress: bool = True
     log_prefix: str = ""  # before every progress line (a sweep candidate's number when in parallel)
+
+    def __post_init__(self):
+        if not (0.0 < self.model_weight_shrink <= 1.0):
+            raise ValueError(f"model_weight_shrink must be in (0, 1], got {self.model_weight_shrink!r}")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "GridOptions":
@@ -209,6 +217,7 @@ class GridOptions:
             l2=float(get("grid_l2", d.l2)),
             validate_every=int(get("grid_validate_every", d.validate_every)),
             cues=get("grid_cues", "on") == "on",
+            model_weight_shrink=float(get("model_weight_shrink", d.model_weight_shrink)),
             forecast_spread=not bool(get("no_forecast_spread", False)),
             jobs=int(get("grid_jobs", 0)),
             progress=not bool(get("quiet", False)),
@@ -761,7 +770,8 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
     else:
         sizes = TrainOptions.stand_in_sizes
         source = (f"the training person's reaches{tempo}, and their displacement scaled by "
-                  + ", ".join(f"{k:g}" for k in sizes) + ", cross-fitted by reach")
+                  + ", ".join(f"{k:g}" for k in sizes) + ", cross-fitted by reach"
+                  + (f", the model weight served x {opts.model_weight_shrink:g}" if opts.model_weight_shrink != 1 else ""))
     report = {"speeds": list(speeds), "sizes": list(sizes), "ridge": RIDGE, "cross_fitted": True,
               "by": "person" if len(people) > 1 else "reach"}
     if not can_cross_fit(episodes):
@@ -770,7 +780,10 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
     t0 = time.perf_counter()
     rows, n_groups = cross_fitted_rows(model, dataset, episodes, opts, speeds, sizes, fitted)
     report["rows"] = len(rows)
-    cues, report = choose_pool(rows, n_groups, report, source, GRID_POOL_FORMS)
+    # one person's reaches overstate how far the evidence carries to the next person (the
+    # inverse-LQR recipe's rule); folds of whole people already measure it
+    shrink = opts.model_weight_shrink if len(people) == 1 else 1.0
+    cues, report = choose_pool(rows, n_groups, report, source, GRID_POOL_FORMS, model_weight_shrink=shrink)
     report["seconds"] = round(time.perf_counter() - t0, 2)
     if "out_of_fold_log_loss" in report:
         oof = report["out_of_fold_log_loss"]
