@@ -11,7 +11,7 @@ from intentd.daemon.estimation import states_from_positions
 from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, log_sum_exp
 from intentd.protocol.dataset import Episode, GoalSet
 from intentd.tools.cue_fit import (POOL_FORMS, PoolRows, choose_pool, feature_spread, fit_cues, fit_cues_cross_fitted,
-                                   fit_pool, fit_pool_with_model_weight, pool_loss)
+                                   fit_pool, pool_loss)
 from test_posterior import DT, GOALS, lqr  # noqa: F401 (lqr is a fixture)
 
 HORIZON = Horizon("hypotheses", lengths=(12, 20, 30), log_prior=(-1.2, -0.9, -1.2))
@@ -171,6 +171,7 @@ def test_the_shrink_serves_kappa_times_the_fitted_model_weight_with_the_cues_ref
     assert fitted is not None and shrunk is not None and fitted.model_weight > 0.5  # the evidence is trusted
     assert "model_weight_fitted" not in plain and report["model_weight_fitted"] == plain["model_weight"]
     assert report["model_weight_shrink"] == 0.25
+    assert "the model weight served x 0.25" in report["how"] and "served x" not in plain["how"]
     assert report["form"] == plain["form"] and report["out_of_fold_log_loss"] == plain["out_of_fold_log_loss"]
     assert shrunk.model_weight == pytest.approx(0.25 * fitted.model_weight, rel=0, abs=1e-12)
     assert shrunk.model_weight_travelled == pytest.approx(0.25 * fitted.model_weight_travelled, rel=0, abs=1e-12)
@@ -184,7 +185,7 @@ def test_the_shrink_serves_kappa_times_the_fitted_model_weight_with_the_cues_ref
     kept_cues = theta.copy()
     kept_cues[2:] = [*fitted.coef, *fitted.coef_travelled]
     assert loss < pool_loss(kept_cues, data, spread)[0]
-    again = fit_pool_with_model_weight(data, spread, theta[0], theta[1])
+    again = fit_pool(data, spread, model_weights=(theta[0], theta[1]))
     np.testing.assert_allclose(again, theta, atol=1e-12)
     for bad in (0.0, -0.5, 1.5, float("nan")):
         with pytest.raises(ValueError, match="model_weight_shrink"):

@@ -42,7 +42,7 @@ from intentd.daemon.estimation import track_episode
 from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, CueTrack, CueWeights
 from intentd.protocol.dataset import Dataset, Episode
 
-__all__ = ["ONE_PERSON_MODEL_WEIGHT_SHRINK", "PoolRows", "pool_rows", "grid_pool_rows", "pool_loss", "fit_pool", "fit_pool_with_model_weight", "fit_cues",
+__all__ = ["ONE_PERSON_MODEL_WEIGHT_SHRINK", "PoolRows", "pool_rows", "grid_pool_rows", "pool_loss", "fit_pool", "fit_cues", "check_model_weight_shrink",
            "fit_cues_cross_fitted", "choose_pool", "POOL_FORMS", "GRID_POOL_FORMS", "PoolForm", "feature_spread"]
 
 RIDGE = 1e-2
@@ -206,28 +206,30 @@ def pool_loss(theta: np.ndarray, data, spread: np.ndarray, lam: float = RIDGE) -
     return loss, grad
 
 
-def fit_pool(data, spread: np.ndarray, lam: float = RIDGE, tempered: bool = False) -> np.ndarray:
+def fit_pool(data, spread: np.ndarray, lam: float = RIDGE, tempered: bool = False,
+             model_weights: tuple[float, float] | None = None) -> np.ndarray:
     """``theta = [w_0, w_1, c]`` (``[w_0, w_1, c, d]`` when ``spread`` has 2K entries) minimising
     :func:`pool_loss` from the model alone (1, 0, 0); L-BFGS-B with w_0, w_1 >= 0. ``tempered``:
-    the evidence may be softened, never sharpened (``0 <= w_0 <= 1``, ``w_1 = 0``)."""
+    the evidence may be softened, never sharpened (``0 <= w_0 <= 1``, ``w_1 = 0``).
+    ``model_weights``: ``(w_0, w_1)`` held where given and the cue weights alone fitted to them
+    (``choose_pool``'s ``model_weight_shrink``)."""
     start = _model_alone(len(spread) == 2 * len(CUE_FEATURES))
-    weights = [(0.0, 1.0), (0.0, 0.0)] if tempered else [(0.0, None)] * 2
+    if model_weights is not None:
+        start[:2] = model_weights
+        weights = [(float(w), float(w)) for w in model_weights]
+    else:
+        weights = [(0.0, 1.0), (0.0, 0.0)] if tempered else [(0.0, None)] * 2
     res = minimize(pool_loss, start, args=(data, spread, lam), jac=True, method="L-BFGS-B",
                    bounds=weights + [(None, None)] * (len(start) - 2), options={"maxiter": 500})
     return res.x
 
 
-def fit_pool_with_model_weight(data, spread: np.ndarray, model_weight: float, model_weight_travelled: float,
-                               lam: float = RIDGE) -> np.ndarray:
-    """``theta`` minimising :func:`pool_loss` over the cue weights ``c`` (and ``d``) alone, the
-    model's weights held at ``w_0 = model_weight``, ``w_1 = model_weight_travelled``: the cues
-    refitted to a model weight given from outside (``choose_pool``'s ``model_weight_shrink``)."""
-    start = _model_alone(len(spread) == 2 * len(CUE_FEATURES))
-    start[0], start[1] = model_weight, model_weight_travelled
-    fixed = [(model_weight, model_weight), (model_weight_travelled, model_weight_travelled)]
-    res = minimize(pool_loss, start, args=(data, spread, lam), jac=True, method="L-BFGS-B",
-                   bounds=fixed + [(None, None)] * (len(start) - 2), options={"maxiter": 500})
-    return res.x
+def check_model_weight_shrink(kappa: float) -> float:
+    """``kappa`` if it is a share in (0, 1] (the served part of a fitted model weight), else
+    ValueError."""
+    if not (0.0 < kappa <= 1.0):
+        raise ValueError(f"model_weight_shrink must be in (0, 1], got {kappa!r}")
+    return kappa
 
 
 def _model_alone(travelled: bool = False) -> np.ndarray:
@@ -294,11 +296,11 @@ def choose_pool(rows: PoolRows, n: int, report: dict, source: str, forms: dict[s
     ``0..n-1`` (even and odd) of ``rows``, refitted on all of them: ``(CueWeights or None, report)``.
 
     ``model_weight_shrink`` (kappa in (0, 1]): the refit's model weights ``(w_0, w_1)`` are
-    served as ``kappa (w_0, w_1)``, the cue weights refitted to them
-    (``fit_pool_with_model_weight``); which form is kept, and whether, is decided on the pools
-    as fitted. The report keeps the fitted weights (``model_weight_fitted``) beside the served."""
-    if not (0.0 < model_weight_shrink <= 1.0):
-        raise ValueError(f"model_weight_shrink must be in (0, 1], got {model_weight_shrink!r}")
+    served as ``kappa (w_0, w_1)``, the cue weights refitted to them (``fit_pool`` with
+    ``model_weights``); which form is kept, and whether, is decided on the pools as fitted. The
+    report keeps the fitted weights (``model_weight_fitted``) beside the served, and its ``how``
+    says so."""
+    check_model_weight_shrink(model_weight_shrink)
     if n < 4 or len(rows) == 0:
         report["how"] = "not fitted: fewer than 4 reaches"
         return None, report
@@ -326,7 +328,8 @@ def choose_pool(rows: PoolRows, n: int, report: dict, source: str, forms: dict[s
     if model_weight_shrink != 1.0:
         report["model_weight_fitted"] = [float(theta[0]), float(theta[1])]
         report["model_weight_shrink"] = float(model_weight_shrink)
-        theta = fit_pool_with_model_weight(data, spread, model_weight_shrink * theta[0], model_weight_shrink * theta[1])
+        theta = fit_pool(data, spread, model_weights=(model_weight_shrink * theta[0], model_weight_shrink * theta[1]))
+        source += f", the model weight served x {model_weight_shrink:g}"
     report["model_weight"] = [float(theta[0]), float(theta[1])]
     if fused[form] >= alone:
         report["how"] = "not kept: no better than the model alone out of fold"

@@ -26,7 +26,6 @@ import numpy as np
 
 from intentd.daemon.estimation import Smoothing, track_episode
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
-from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK
 from intentd.daemon.model.likelihood import (
     ReachBatch, goal_objective, goal_objective_hypotheses, trajectory_objective,
 )
@@ -34,6 +33,7 @@ from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamic
 from intentd.daemon.model.posterior import Evidence, Horizon, Prior
 from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode
+from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink
 from intentd.tools.optim import Adam
 
 DEFAULT_DT = 1.0 / 30.0
@@ -110,8 +110,7 @@ class TrainOptions:
     progress: bool = True
 
     def __post_init__(self):
-        if not (0.0 < self.model_weight_shrink <= 1.0):
-            raise ValueError(f"model_weight_shrink must be in (0, 1], got {self.model_weight_shrink!r}")
+        check_model_weight_shrink(self.model_weight_shrink)
 
 
 def episode_states(episodes: list[Episode], dt: float, smoothing: Smoothing) -> list[np.ndarray]:
@@ -558,8 +557,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         cues, cue_report = fit_cues_cross_fitted(
             recipe_without_cues, dataset, own, opts.fractions, own_speeds, sizes=opts.stand_in_sizes,
             source=f"the training people's own reaches (as they are, {opts.speed_range:g} times faster "
-                   "and slower" + (f", and their displacement scaled by {sizes}" if sizes else "") + "), cross-fitted"
-                   + (f", the model weight served x {opts.model_weight_shrink:g}" if opts.model_weight_shrink != 1 else ""),
+                   "and slower" + (f", and their displacement scaled by {sizes}" if sizes else "") + "), cross-fitted",
             model_weight_shrink=opts.model_weight_shrink)
     else:
         cue_report = {"how": "off" if not opts.cues else

@@ -94,7 +94,7 @@ from intentd.daemon.model.mitra_features import (
 )
 from intentd.daemon.model.reward import LinearReward, MLPReward
 from intentd.protocol.dataset import Dataset, Episode
-from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK
+from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink
 from intentd.tools.optim import Adam
 
 DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
@@ -175,8 +175,7 @@ class GridOptions:
     log_prefix: str = ""  # before every progress line (a sweep candidate's number when in parallel)
 
     def __post_init__(self):
-        if not (0.0 < self.model_weight_shrink <= 1.0):
-            raise ValueError(f"model_weight_shrink must be in (0, 1], got {self.model_weight_shrink!r}")
+        check_model_weight_shrink(self.model_weight_shrink)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "GridOptions":
@@ -640,7 +639,7 @@ def fit_grid_model(dataset: Dataset, kind: str, train_eps: list[Episode], valid_
 
 
 def held_out_reaches(model: GridGoalModel, fit_on: list[Episode], score_on: list[Episode]
-             ) -> tuple[GridGoalModel, list[Episode]] | None:
+                     ) -> tuple[GridGoalModel, list[Episode]] | None:
     """``(model, the reaches of score_on's people who are not in fit_on)``: what the forecast
     spread is fitted on when ``model`` was trained on ``fit_on`` alone; None without such people."""
     new_people = {e.subject for e in score_on} - {e.subject for e in fit_on}
@@ -770,8 +769,7 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
     else:
         sizes = TrainOptions.stand_in_sizes
         source = (f"the training person's reaches{tempo}, and their displacement scaled by "
-                  + ", ".join(f"{k:g}" for k in sizes) + ", cross-fitted by reach"
-                  + (f", the model weight served x {opts.model_weight_shrink:g}" if opts.model_weight_shrink != 1 else ""))
+                  + ", ".join(f"{k:g}" for k in sizes) + ", cross-fitted by reach")
     report = {"speeds": list(speeds), "sizes": list(sizes), "ridge": RIDGE, "cross_fitted": True,
               "by": "person" if len(people) > 1 else "reach"}
     if not can_cross_fit(episodes):
