@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from intentd.daemon.model.cues import CUE_FEATURES, CueTrack, CueWeights
+from intentd.daemon.model.cues import CUE_FEATURES, DEFAULT_ARRIVAL, CueTrack, CueWeights
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.estimation import states_from_positions
 from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, log_sum_exp
@@ -243,12 +243,14 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     record = single.training["cues"]
     assert record["speeds"] == [0.5, 1.0, 2.0] and record["sizes"] == [0.9, 1.1]
     # kept here, and served at ONE_PERSON_MODEL_WEIGHT_SHRINK of the fitted weight
-    assert single.evidence.cues is not None
+    assert single.evidence.cues is not None and single.evidence.cues.arrival == DEFAULT_ARRIVAL
     assert record["model_weight_shrink"] == TrainOptions.model_weight_shrink == 0.25
     assert single.evidence.cues.model_weight == pytest.approx(0.25 * record["model_weight_fitted"][0], abs=1e-12)
     assert "model weight served x 0.25" in record["how"]
     assert record["rows"] == (3 + 2) * len(alone) * len(opts.fractions)
     assert "scaled by 0.9, 1.1" in record["how"] or record["how"].startswith("not kept")
+    never = train_inverse_lqr(data, alone, alone, replace(quick, arrival=None))
+    assert never.evidence.cues == replace(single.evidence.cues, arrival=None)  # served, not fitted
     tempos = train_inverse_lqr(data, alone, alone, replace(quick, stand_in_sizes=()))
     assert tempos.training["cues"]["sizes"] == [] and tempos.training["cues"]["rows"] == 3 * len(alone) * len(
         opts.fractions)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from intentd.daemon.model.cues import CUE_FEATURES, CueTrack, CueWeights
+from intentd.daemon.model.cues import CUE_FEATURES, Arrival, CueTrack, CueWeights
 from intentd.daemon.model.grid_predictor import GridGoalModel
 from intentd.tools.cue_fit import GRID_POOL_FORMS, POOL_FORMS, fit_pool, grid_pool_rows, pool_loss
 from intentd.tools.metrics import fraction_rows
@@ -70,6 +70,34 @@ def test_the_pool_is_the_weighted_evidence_plus_the_cues_batch_and_sample_by_sam
         np.testing.assert_array_equal(post.log_likelihood, evidence[-1])  # the model's own evidence
         post.reset()  # a new reach starts its cues afresh
         np.testing.assert_allclose(post.update(e.hand[0], e.t[0]), P[0], rtol=0, atol=1e-12)
+
+
+def test_the_arrival_holds_the_pool_batch_and_sample_by_sample(dataset, plain):
+    arrival = Arrival(stop_spread_m=0.03)
+    cues = CueWeights(model_weight=0.7, coef=COEF, model_weight_travelled=0.4, coef_travelled=MOVING)
+    free, held = with_weights(plain, cues), with_weights(plain, dataclasses.replace(cues, arrival=arrival))
+    assert held.with_cues(cues).cues == cues and held.cues.arrival == arrival  # a copy, the model untouched
+    arrived = 0
+    for e in dataset.split("test")[:4]:
+        goals = dataset.goals_of(e)
+        track, i_a = CueTrack(), None
+        for i in range(len(e.t)):  # the first sample at which the rule holds (cues.py)
+            track.push(e.t[i], e.hand[i])
+            if track.arrival_log_likelihood(goals.positions, arrival) is not None:
+                i_a = i
+                break
+        P, Q = held.predict_proba(e, goals), free.predict_proba(e, goals)
+        post = held.new_posterior(goals)
+        np.testing.assert_allclose(np.array([post.update(p, t) for p, t in zip(e.hand, e.t)]), P, rtol=0, atol=1e-12)
+        if i_a is None:
+            np.testing.assert_array_equal(P, Q)
+            continue
+        arrived += 1
+        np.testing.assert_array_equal(P[:i_a], Q[:i_a])
+        stop = -0.5 * np.sum((goals.positions - e.hand[i_a]) ** 2, axis=1) / 0.03 ** 2
+        z = np.log(Q[i_a]) + stop
+        np.testing.assert_allclose(P[i_a:], np.tile(np.exp(z - logsumexp(z)), (len(e.t) - i_a, 1)), rtol=0, atol=1e-9)
+    assert arrived >= 2  # the synthetic reaches end at rest at their goals
 
 
 def test_unit_weight_and_no_cue_is_the_model_alone_and_zero_weight_is_the_cues_alone(dataset, plain):

@@ -39,7 +39,7 @@ from scipy.optimize import minimize
 from scipy.special import logsumexp
 
 from intentd.daemon.estimation import track_episode
-from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, CueTrack, CueWeights
+from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, Arrival, CueTrack, CueWeights
 from intentd.protocol.dataset import Dataset, Episode
 
 __all__ = ["ONE_PERSON_MODEL_WEIGHT_SHRINK", "PoolRows", "pool_rows", "grid_pool_rows", "pool_loss", "fit_pool", "fit_cues", "check_model_weight_shrink",
@@ -257,17 +257,18 @@ GRID_POOL_FORMS = {**POOL_FORMS, "cues, the evidence tempered": PoolForm(tempere
 
 
 def fit_cues(model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
-             source: str = "held-out people"):
+             source: str = "held-out people", arrival: Arrival | None = None):
     """``(CueWeights or None, report)``: the pool fitted on ``episodes`` (a held-out person, or
     what ``source`` says they are), kept only if its two-fold out-of-fold log loss is below the
-    model alone's."""
+    model alone's; it serves ``arrival`` (``choose_pool``)."""
     rows = pool_rows(model, dataset, episodes, fractions, speeds)
-    return choose_pool(rows, len(episodes), {"rows": len(rows), "speeds": list(speeds), "ridge": RIDGE}, source)
+    return choose_pool(rows, len(episodes), {"rows": len(rows), "speeds": list(speeds), "ridge": RIDGE}, source,
+                       arrival=arrival)
 
 
 def fit_cues_cross_fitted(fit_model, dataset: Dataset, episodes: list[Episode], fractions, speeds=(1.0,),
                           source: str = "the training people's own reaches, cross-fitted", sizes=(),
-                          model_weight_shrink: float = 1.0):
+                          model_weight_shrink: float = 1.0, arrival: Arrival | None = None):
     """``fit_cues`` on the training people's own reaches when no one is held out, with every row's
     evidence out of sample: the reaches are split in two (even and odd), ``fit_model(half)`` (the
     model's recipe without cues) is trained on each half and replays the other, so the pool
@@ -276,7 +277,7 @@ def fit_cues_cross_fitted(fit_model, dataset: Dataset, episodes: list[Episode], 
     the reaches also replayed with their displacement scaled (``pool_rows``), a person stopping
     short of a goal or running past it. ``model_weight_shrink``: the share of the fitted model
     weight served (``choose_pool``); a person's own reaches, even cross-fitted, cannot show how
-    far the evidence carries to the next person."""
+    far the evidence carries to the next person. ``arrival``: served by the pool (``choose_pool``)."""
     rows = PoolRows()
     halves = [list(range(0, len(episodes), 2)), list(range(1, len(episodes), 2))]
     for k in range(2):
@@ -287,11 +288,11 @@ def fit_cues_cross_fitted(fit_model, dataset: Dataset, episodes: list[Episode], 
                   groups=halves[1 - k], out=rows, sizes=sizes)
     return choose_pool(rows, len(episodes), {"rows": len(rows), "speeds": list(speeds), "sizes": list(sizes),
                                              "ridge": RIDGE, "cross_fitted": True}, source,
-                       model_weight_shrink=model_weight_shrink)
+                       model_weight_shrink=model_weight_shrink, arrival=arrival)
 
 
 def choose_pool(rows: PoolRows, n: int, report: dict, source: str, forms: dict[str, PoolForm] = POOL_FORMS,
-                model_weight_shrink: float = 1.0):
+                model_weight_shrink: float = 1.0, arrival: Arrival | None = None):
     """The pool form of ``forms`` (or none) chosen two-fold out of fold over the groups
     ``0..n-1`` (even and odd) of ``rows``, refitted on all of them: ``(CueWeights or None, report)``.
 
@@ -299,7 +300,8 @@ def choose_pool(rows: PoolRows, n: int, report: dict, source: str, forms: dict[s
     served as ``kappa (w_0, w_1)``, the cue weights refitted to them (``fit_pool`` with
     ``model_weights``); which form is kept, and whether, is decided on the pools as fitted. The
     report keeps the fitted weights (``model_weight_fitted``) beside the served, and its ``how``
-    says so."""
+    says so. ``arrival``: the reach's end at a goal the kept pool serves (``cues.Arrival``; not
+    fitted: the rows are read as the pool without it); the report records it."""
     check_model_weight_shrink(model_weight_shrink)
     if n < 4 or len(rows) == 0:
         report["how"] = "not fitted: fewer than 4 reaches"
@@ -335,7 +337,8 @@ def choose_pool(rows: PoolRows, n: int, report: dict, source: str, forms: dict[s
         report["how"] = "not kept: no better than the model alone out of fold"
         return None, report
     report["how"] = f"fitted on {source}, kept by two-fold validation on them ({form})"
+    report["arrival"] = None if arrival is None else arrival.to_dict()
     K = len(CUE_FEATURES)
     return CueWeights(model_weight=float(theta[0]), model_weight_travelled=float(theta[1]),
                       coef=tuple(float(c) for c in theta[2:2 + K]),
-                      coef_travelled=tuple(float(c) for c in theta[2 + K:])), report
+                      coef_travelled=tuple(float(c) for c in theta[2 + K:]), arrival=arrival), report

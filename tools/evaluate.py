@@ -529,8 +529,8 @@ def evaluate(
     forecast: bool = True,
 ) -> Evaluation:
     """Fit each method on ``train_episodes`` (and ``valid_episodes``) and score it on ``test_episodes``;
-    with ``ablate``, also each inverse-LQR model re-served with one run-time lever undone
-    (``ablations``);
+    with ``ablate``, also each inverse-LQR, grid or MEDIRL model re-served with one run-time lever
+    undone (``ablations``);
     with ``prequential``, also replay each test person's reaches in order with online adaptation
     (``tools.prequential``) for the methods that adapt."""
     registry = METHODS if registry is None else registry
@@ -581,7 +581,7 @@ def evaluate(
             log(f"eval: {name}: FAILED: {result.failed[name]}")
             continue
         scores.fit_seconds = fit_seconds
-        if ablate and hasattr(predictor, "evidence"):
+        if ablate:
             for variant, settings in ablations(predictor).items():
                 label = f"{name}~{variant}"
                 result.scores[label] = score_method(label, settings, test, test_episodes, fractions)
@@ -765,14 +765,22 @@ def cross_validate(
 
 
 def ablations(predictor) -> dict:
-    """The fitted inverse-LQR model with one run-time lever of person transfer undone at a time
-    (the same parameters, so the difference is that lever's alone): no evidence temperature, and
-    the seed's tail (hypotheses die past their length), and the training time scale alone (no
-    within-reach time-scale hypotheses; the same model when it has none), and the evidence without
-    the kinematic cues pooled with it (when it has them), and without the goal spread and without
-    its hedge (when it has them)."""
+    """The fitted model with one run-time lever of person transfer undone at a time (the same
+    parameters, so the difference is that lever's alone). An inverse-LQR model: no evidence
+    temperature, and the seed's tail (hypotheses die past their length), and the training time
+    scale alone (no within-reach time-scale hypotheses; the same model when it has none), and the
+    evidence without the kinematic cues pooled with it (when it has them), and without the goal
+    spread and without its hedge (when it has them). Either kind: the cue pool without its
+    arrival (when it has one)."""
     from dataclasses import replace
 
+    from intentd.daemon.model.grid_predictor import GridGoalModel
+
+    cues = getattr(predictor, "cues", None) if isinstance(predictor, GridGoalModel) else None
+    if cues is not None and cues.arrival is not None:
+        return {"no_arrival": predictor.with_cues(replace(cues, arrival=None))}
+    if not hasattr(predictor, "evidence"):
+        return {}
     ev = predictor.evidence
     out = {"one_time_scale": predictor.with_settings(
         horizon=replace(predictor.horizon, time_scales=(1.0,), time_scale_log_prior=(0.0,)))}
@@ -782,6 +790,8 @@ def ablations(predictor) -> dict:
         out["hold_tail"] = predictor.with_settings(evidence=replace(ev, tail="hold"))
     if ev.cues is not None:
         out["no_cues"] = predictor.with_settings(evidence=replace(ev, cues=None))
+        if ev.cues.arrival is not None:
+            out["no_arrival"] = predictor.with_settings(evidence=replace(ev, cues=replace(ev.cues, arrival=None)))
     if ev.goal_spread > 0:
         out["no_goal_spread"] = predictor.with_settings(evidence=replace(ev, goal_spread=0.0))
     if ev.spread_hedge > 0:
@@ -989,8 +999,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also replay each test person's reaches in time order with online adaptation "
                         "(predict each, then adapt on it): accuracy against reaches seen")
     parser.add_argument("--ablate", action="store_true",
-                        help="also score each fitted inverse-LQR model with one run-time lever undone "
-                        "(NAME~no_temperature, NAME~hold_tail, NAME~one_time_scale, NAME~no_cues)")
+                        help="also score each fitted model with one run-time lever undone (inverse LQR: "
+                        "NAME~no_temperature, NAME~hold_tail, NAME~one_time_scale, NAME~no_cues, NAME~no_arrival; "
+                        "grid and MEDIRL: NAME~no_arrival)")
     parser.add_argument("--json", metavar="OUT.json", help="write the measures as JSON")
     parser.add_argument("--report", metavar="OUT.md", help="write the Markdown report")
     parser.add_argument("--plots", metavar="DIR", help="write PNG plots into this directory")

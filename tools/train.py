@@ -31,6 +31,7 @@ from intentd.daemon.model.likelihood import (
 )
 from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamics, soft_riccati
 from intentd.daemon.model.posterior import Evidence, Horizon, Prior
+from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival
 from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode
 from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink
@@ -107,6 +108,8 @@ class TrainOptions:
     # One training person: the share of the cross-fitted pool's model weight served, the cues
     # refitted to it (cue_fit.ONE_PERSON_MODEL_WEIGHT_SHRINK); 1 = the weight as fitted
     model_weight_shrink: float = ONE_PERSON_MODEL_WEIGHT_SHRINK
+    # The reach's end at a goal that the cue pool serves (cues.Arrival); None = never
+    arrival: Arrival | None = DEFAULT_ARRIVAL
     progress: bool = True
 
     def __post_init__(self):
@@ -540,7 +543,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         from intentd.tools.cue_fit import fit_cues
 
         _log(opts.progress, f"fitting the kinematic cues on {len(valid_eps)} held-out reaches")
-        cues, cue_report = fit_cues(model, dataset, valid_eps, opts.fractions, speeds)
+        cues, cue_report = fit_cues(model, dataset, valid_eps, opts.fractions, speeds, arrival=opts.arrival)
     elif opts.cues and own_speeds and one_person:
         from intentd.tools.cue_fit import fit_cues_cross_fitted
 
@@ -558,7 +561,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
             recipe_without_cues, dataset, own, opts.fractions, own_speeds, sizes=opts.stand_in_sizes,
             source=f"the training people's own reaches (as they are, {opts.speed_range:g} times faster "
                    "and slower" + (f", and their displacement scaled by {sizes}" if sizes else "") + "), cross-fitted",
-            model_weight_shrink=opts.model_weight_shrink)
+            model_weight_shrink=opts.model_weight_shrink, arrival=opts.arrival)
     else:
         cue_report = {"how": "off" if not opts.cues else
                       "not fitted: no held-out person" + (" and one speed served" if one_person else
@@ -687,6 +690,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model-weight-shrink", type=float, default=TrainOptions.model_weight_shrink, metavar="KAPPA",
                         help="every kind, one training person: the share in (0, 1] of the cue pool's fitted weight on "
                         "the model's evidence that is served, the cues refitted to it (1 = as fitted; default %(default)s)")
+    parser.add_argument("--no-arrival", action="store_true",
+                        help="every kind: never hold the belief where the hand stopped at a goal (default: the "
+                        "cue pool holds it from the first stop within 0.2 m of a goal, the stopping point "
+                        "weighing the goals; README, \"Arrival\")")
     parser.add_argument("--no-forecast-spread", action="store_true",
                         help="serve the forecast's own covariance, uncalibrated (default: calibrated on "
                              "held-out reaches, daemon/model/spread.py: the validation episodes; for grid "
@@ -751,7 +758,7 @@ def run(args: argparse.Namespace) -> int:
                         spread_hedge=None if args.spread_hedge is None else
                         parse_share(args.spread_hedge, "--spread-hedge", False), cues=not args.no_cues,
                         stand_in_sizes=parse_sizes(args.stand_in_sizes), model_weight_shrink=args.model_weight_shrink,
-                        progress=not args.quiet)
+                        arrival=None if args.no_arrival else DEFAULT_ARRIVAL, progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     if not args.no_forecast_spread:
         model = with_forecast_spread(model, dataset, train_eps, valid_eps, progress=not args.quiet)

@@ -69,6 +69,7 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from threadpoolctl import threadpool_limits
 
+from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival
 from intentd.daemon.model.grid import (
     ACTION_SETS,
     SPEED_CHORD,
@@ -165,6 +166,7 @@ class GridOptions:
     # one training person: the share of the cross-fitted pool's model weight served, the cues
     # refitted to it (cue_fit.ONE_PERSON_MODEL_WEIGHT_SHRINK); 1 = the weight as fitted
     model_weight_shrink: float = ONE_PERSON_MODEL_WEIGHT_SHRINK
+    arrival: Arrival | None = DEFAULT_ARRIVAL  # the reach's end at a goal the cue pool serves; None: never
     forecast_spread: bool = True  # step 9
     # sweep candidates trained at once, each in its own process; 0: one per core. The library
     # default is one, in this process, as scikit-learn's n_jobs: worker processes re-import the
@@ -217,6 +219,7 @@ class GridOptions:
             validate_every=int(get("grid_validate_every", d.validate_every)),
             cues=get("grid_cues", "on") == "on",
             model_weight_shrink=float(get("model_weight_shrink", d.model_weight_shrink)),
+            arrival=None if get("no_arrival", False) else d.arrival,
             forecast_spread=not bool(get("no_forecast_spread", False)),
             jobs=int(get("grid_jobs", 0)),
             progress=not bool(get("quiet", False)),
@@ -781,7 +784,8 @@ def fit_grid_cues(model: GridGoalModel, dataset: Dataset, episodes: list[Episode
     # one person's reaches overstate how far the evidence carries to the next person (the
     # inverse-LQR recipe's rule); folds of whole people already measure it
     shrink = opts.model_weight_shrink if len(people) == 1 else 1.0
-    cues, report = choose_pool(rows, n_groups, report, source, GRID_POOL_FORMS, model_weight_shrink=shrink)
+    cues, report = choose_pool(rows, n_groups, report, source, GRID_POOL_FORMS, model_weight_shrink=shrink,
+                               arrival=opts.arrival)
     report["seconds"] = round(time.perf_counter() - t0, 2)
     if "out_of_fold_log_loss" in report:
         oof = report["out_of_fold_log_loss"]

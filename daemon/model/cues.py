@@ -24,9 +24,25 @@ trusted against the cues is learnt on someone the model never saw. It is a produ
 (Hinton 2002) whose weights are a conditional logit's: our extension of the seeds.
 ``w_0 = 1, w_1 = 0, c = d = 0`` is the posterior without cues, exactly.
 
+**Arrival** (:class:`Arrival`, ``CueWeights.arrival``; our extension, not in the seeds). The
+model is of one reach towards one goal, so what the hand does once it has stopped at a goal (a
+recording or a live stream running on past the grasp: the hand leaves towards the next object)
+is not evidence about the reach that ended. The reach is taken to have ended at a goal at the
+first read-out where the hand has slowed below ``speed_share`` of its peak speed so far, within
+``radius_m`` of its nearest goal ``k``, having covered at least ``progress_share`` of its start's
+distance to ``k``. From then on the pool's score is held at its value at that read-out, plus the
+log-likelihood of the stopping point ``p_a`` under an isotropic normal around each goal,
+
+    log P(g | s_1:n) = score_a(g) - ||p_a - g||^2 / (2 sigma_stop^2) + log prior(g) - (normaliser),
+
+``sigma_stop`` = ``stop_spread_m`` (the constant of the normal is the same for every goal). A
+hand that stops at a goal is then read as reaching it, whatever the model expected of its
+timing, and a later departure does not move the belief. Without ``arrival`` the pool is the one
+above, exactly.
+
 Everything here is pure and O(G) per read-out; :class:`CueTrack` keeps the running quantities of
 the reach (start, path length, velocity, peak speed and its time) as the hand samples arrive
-(``GoalPosterior.observe``, after the sample's grid states).
+(``GoalPosterior.observe``, after the sample's grid states), and the held score once it arrived.
 """
 from __future__ import annotations
 
@@ -36,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CUE_FEATURES", "CueWeights", "CueTrack", "pool"]
+__all__ = ["CUE_FEATURES", "Arrival", "DEFAULT_ARRIVAL", "CueWeights", "CueTrack", "pool"]
 
 #: The goal-relative features, in order (each a function of the reach so far and one goal).
 CUE_FEATURES = (
@@ -60,6 +76,48 @@ RHO_MAX = 2.0  # the travelled share past which the model's weight stops growing
 
 
 @dataclass(frozen=True)
+class Arrival:
+    """When a reach has ended at a goal, and how sharply its stopping point names the goal
+    (module docstring, Arrival). ``speed_share`` in (0, 1): the speed below this share of the
+    peak so far is a stop; ``radius_m`` > 0: the nearest goal at most this far; ``progress_share``
+    in [0, 1]: the share of the start's distance to that goal covered; ``stop_spread_m`` > 0:
+    sigma_stop (m). The model file's ``cues.arrival``."""
+
+    speed_share: float = 0.2
+    radius_m: float = 0.2
+    progress_share: float = 0.5
+    stop_spread_m: float = 0.03
+
+    def __post_init__(self):
+        checks = (("speed_share", 0.0 < self.speed_share < 1.0, "in (0, 1)"),
+                  ("radius_m", 0.0 < self.radius_m, "positive"),
+                  ("progress_share", 0.0 <= self.progress_share <= 1.0, "in [0, 1]"),
+                  ("stop_spread_m", 0.0 < self.stop_spread_m, "positive"))
+        for name, ok, what in checks:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
+                raise ValueError(f"arrival {name} must be {what}, got {value!r}")
+
+    def to_dict(self) -> dict:
+        return {"speed_share": float(self.speed_share), "radius_m": float(self.radius_m),
+                "progress_share": float(self.progress_share), "stop_spread_m": float(self.stop_spread_m)}
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "cues.arrival") -> "Arrival":
+        if not isinstance(d, dict) or set(d) - set(cls.__dataclass_fields__):
+            raise ValueError(f"{where} must be a table of {', '.join(cls.__dataclass_fields__)}")
+        try:
+            return cls(**{k: float(v) for k, v in d.items()})
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: {e}") from None
+
+
+#: The arrival a newly trained model serves (``intentd train --no-arrival`` serves none): chosen
+#: on held-out people of JoV and the synthetic handover (README, "Arrival").
+DEFAULT_ARRIVAL = Arrival()
+
+
+@dataclass(frozen=True)
 class CueWeights:
     """``w_0`` (``model_weight``) and ``w_1`` (``model_weight_travelled``), both >= 0, weigh the
     model's log evidence; ``c`` (``coef``, one per :data:`CUE_FEATURES`) and ``d``
@@ -70,6 +128,7 @@ class CueWeights:
     coef: tuple[float, ...]
     model_weight_travelled: float = 0.0
     coef_travelled: tuple[float, ...] = ()
+    arrival: Arrival | None = None  # the reach's end at a goal (module docstring); None: never
 
     def __post_init__(self):
         for w in (self.model_weight, self.model_weight_travelled):
@@ -85,7 +144,8 @@ class CueWeights:
         return {"model_weight": float(self.model_weight),
                 "model_weight_travelled": float(self.model_weight_travelled),
                 "features": list(CUE_FEATURES), "coef": [float(c) for c in self.coef],
-                "coef_travelled": [float(c) for c in self.coef_travelled]}
+                "coef_travelled": [float(c) for c in self.coef_travelled],
+                **({} if self.arrival is None else {"arrival": self.arrival.to_dict()})}
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "evidence.cues") -> "CueWeights":
@@ -96,10 +156,12 @@ class CueWeights:
         names = tuple(d.get("features", CUE_FEATURES))
         if names != CUE_FEATURES:
             raise ValueError(f"{where}.features must be {list(CUE_FEATURES)}, got {list(names)}")
+        # a file written before the arrival existed serves none, exactly as before
+        arrival = None if d.get("arrival") is None else Arrival.from_dict(d["arrival"], where=f"{where}.arrival")
         try:
             return cls(model_weight=float(d["model_weight"]), coef=tuple(float(c) for c in d["coef"]),
                        model_weight_travelled=float(d.get("model_weight_travelled", 0.0)),
-                       coef_travelled=tuple(float(c) for c in d.get("coef_travelled", ())))
+                       coef_travelled=tuple(float(c) for c in d.get("coef_travelled", ())), arrival=arrival)
         except (KeyError, TypeError) as e:
             raise ValueError(f"{where} needs model_weight and coef ({e})") from None
 
@@ -118,11 +180,22 @@ class CueWeights:
 def pool(weights: CueWeights, track: "CueTrack", goals: np.ndarray, log_evidence: np.ndarray) -> np.ndarray:
     """(G,) the pool's log score before the prior, ``w(rho) log L(g) + c(rho) . f(g)`` (module
     docstring) for a model's log evidence ``log_evidence`` (G,) and the reach ``track`` has seen;
-    ``w = 0`` drops the evidence (even an impossible goal's, which the cues alone then score)."""
+    ``w = 0`` drops the evidence (even an impossible goal's, which the cues alone then score).
+    With ``weights.arrival``, from the read-out at which the reach ended at a goal on, the score
+    of that read-out plus the stopping point's log-likelihood (module docstring, Arrival)."""
+    held = track.held
+    if held is not None and held[0] is goals:
+        return held[1]
     rho = track.travelled(goals)
     w = weights.weight(rho)
     base = w * log_evidence if w > 0 else np.zeros(len(goals))
-    return base + track.score(goals, weights.coefficients(rho))
+    score = base + track.score(goals, weights.coefficients(rho))
+    if weights.arrival is not None:
+        stop = track.arrival_log_likelihood(goals, weights.arrival)
+        if stop is not None:
+            score = score + stop
+            track.held = (goals, score)
+    return score
 
 
 class CueTrack:
@@ -148,6 +221,7 @@ class CueTrack:
         self._recent: deque = deque()  # earlier samples (t, x, y, z) still inside the window
         self._for = None  # (goals, start-to-goal terms) of the last goal set asked about
         self._for_scalar = None  # the same as floats, per goal (score)
+        self.held = None  # (goals, score): the pool's score held once the reach arrived (pool)
 
     def push(self, t: float, p) -> None:
         t = float(t)
@@ -186,6 +260,25 @@ class CueTrack:
         terms = (start_to_goal, start_distance, scale, np.maximum(start_distance, _TINY))
         self._for = (goals, terms)
         return terms
+
+    def arrival_log_likelihood(self, goals: np.ndarray, arrival: Arrival) -> np.ndarray | None:
+        """``-||p - g||^2 / (2 sigma_stop^2)`` per goal (G,) if the reach has ended at a goal at
+        the newest sample (``arrival``'s rule, module docstring), else None. O(1) while the hand
+        is faster than the rule's share of its peak, O(G) otherwise."""
+        if self.start is None:
+            return None
+        vx, vy, vz = self.velocity
+        if not math.sqrt(vx * vx + vy * vy + vz * vz) < arrival.speed_share * self.peak_speed:
+            return None
+        goals = np.asarray(goals, dtype=float)
+        to_goal = goals - np.asarray(self.position)
+        squared = np.einsum("gi,gi->g", to_goal, to_goal)
+        k = int(np.argmin(squared))
+        distance = math.sqrt(float(squared[k]))
+        start_distance = float(self._goal_terms(goals)[1][k])
+        if distance > arrival.radius_m or start_distance - distance < arrival.progress_share * start_distance:
+            return None
+        return -0.5 * squared / arrival.stop_spread_m ** 2
 
     def travelled(self, goals: np.ndarray) -> float:
         """``rho``: the distance travelled over the mean start-to-goal distance (0 before a sample)."""

@@ -79,7 +79,7 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 | `features`     | names, start (3), anchor ("pooled" or "person"; absent: pooled), path_scale, moments (5 per-cell maps), speed_bins (mean, mean2 per bin), low/high (4) |
 | `velocity_fit` | coef of the desired-speed quadratic (eq. 10) and the Table 1 style fit report (plus the goal-conditioned profile's fit report) |
 | `speed`        | optional: the goal-conditioned desired-speed profile (knots, mean, sd over xi), the weight of its per-step term and the emission's lapse (absent: 0, a normal alone) |
-| `cues`         | optional: the weights of the cue pool (``cues.CueWeights``: model_weight, model_weight_travelled, features, coef, coef_travelled) |
+| `cues`         | optional: the weights of the cue pool (``cues.CueWeights``: model_weight, model_weight_travelled, features, coef, coef_travelled, and optionally arrival: speed_share, radius_m, progress_share, stop_spread_m) |
 | `forecast_spread` | optional: the forecast's spread calibration (``spread.SpreadCalibration``: progress_edges over :func:`walk_progress`, scale per bin and look-ahead step, fit, level; absent: the walk's own spread is served) |
 | `training`     | objective, dataset name, episodes, steps, fractions, lr, l2, final losses, seed, seconds; `grid_sweep`: how the cell size and action set were chosen (validation reaches, every candidate's cell, shape, actions, validation goal log loss and seconds, the choice, `worker_processes`: how many processes besides the trainer's trained the candidates (0: all in it), `served`: the chosen candidate or its retrain on all N training episodes when the validation person was taken out of them) |
 
@@ -88,6 +88,7 @@ the one that is wrong; a model file is JSON only and nothing in it is ever execu
 """
 from __future__ import annotations
 
+import copy
 import math
 from collections import OrderedDict
 
@@ -298,6 +299,13 @@ class GridGoalModel:
         self.next_state, self.valid = spec.transitions()
         self._n_valid = self.valid.sum(axis=1)
         self._cache: OrderedDict[bytes, dict] = OrderedDict()
+
+    def with_cues(self, cues: CueWeights | None) -> "GridGoalModel":
+        """A copy serving ``cues`` (None: its evidence alone), everything else shared: the reward,
+        the grid and the cached tables, which do not depend on the cues."""
+        other = copy.copy(self)
+        other.cues = cues
+        return other
 
     # ------------------------------------------------------------------ model maths
     def detour_start(self, rest=None) -> np.ndarray:
