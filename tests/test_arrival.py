@@ -148,3 +148,20 @@ def test_the_kept_pool_serves_the_arrival_it_is_given_and_the_ablation_undoes_it
     undone = ablations(model)["no_arrival"]
     assert undone.evidence.cues == plain and undone.evidence.temperature == 0.6
     assert "no_arrival" not in ablations(undone)
+
+
+def test_where_no_pool_is_kept_the_evidence_alone_serves_the_arrival(lqr, rng):  # noqa: F811
+    from intentd.tools.evaluate import ablations
+
+    arrival = Arrival(stop_spread_m=0.05)
+    alone = CueWeights.evidence_alone(arrival)
+    assert alone.is_evidence_alone and not heading_cues(arrival).is_evidence_alone
+    t, hand = reach_then_leave(rng)
+    _, plain = served_reach(lqr, None, t, hand)
+    _, held = served_reach(lqr, alone, t, hand)
+    i_a = first_arrival(t, hand, arrival)
+    np.testing.assert_allclose(held[:i_a], plain[:i_a], rtol=0, atol=1e-12)  # the posterior without cues
+    z = plain[i_a] + -0.5 * np.sum((GOALS - hand[i_a]) ** 2, axis=1) / 0.05 ** 2
+    np.testing.assert_allclose(held[i_a:], np.tile(z - log_sum_exp(z), (len(t) - i_a, 1)), rtol=0, atol=1e-10)
+    variants = ablations(InverseLQRPredictor(lqr=lqr, horizon=HORIZON, evidence=Evidence(0.6, "stationary", cues=alone)))
+    assert "no_cues" not in variants and variants["no_arrival"].evidence.cues is None

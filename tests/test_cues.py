@@ -222,7 +222,8 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     record = model.training["cues"]
     assert record["rows"] == len(valid) * len(opts.fractions)
     oof = record["out_of_fold_log_loss"]
-    kept = model.evidence.cues is not None
+    kept = not model.evidence.cues.is_evidence_alone  # not kept: the evidence alone, serving the arrival
+    assert model.evidence.cues.arrival == DEFAULT_ARRIVAL
     assert kept == (oof["pooled"] < oof["model"]), record
     assert oof["pooled"] == min(oof[f"pooled, {form}"] for form in POOL_FORMS) == oof[f"pooled, {record['form']}"]
     assert record["how"].startswith("fitted" if kept else "not kept")
@@ -255,13 +256,17 @@ def test_training_fits_the_cues_on_the_held_out_person_and_serves_what_it_record
     assert tempos.training["cues"]["sizes"] == [] and tempos.training["cues"]["rows"] == 3 * len(alone) * len(
         opts.fractions)
     assert record["cross_fitted"] and ("cross-fitted" in record["how"] or record["how"].startswith("not kept"))
-    assert (single.evidence.cues is not None) == (record["out_of_fold_log_loss"]["pooled"]
+    assert (not single.evidence.cues.is_evidence_alone) == (record["out_of_fold_log_loss"]["pooled"]
                                                   < record["out_of_fold_log_loss"]["model"])
     one_speed = train_inverse_lqr(data, alone, alone, replace(quick, speed_range=1.0))
-    assert one_speed.evidence.cues is None and one_speed.training["cues"]["how"].startswith("not fitted")
+    # no pool to fit: the evidence alone, serving the arrival
+    assert one_speed.evidence.cues == CueWeights.evidence_alone(DEFAULT_ARRIVAL)
+    assert one_speed.training["cues"]["how"].startswith("not fitted")
+    assert one_speed.training["cues"]["how"].endswith("the arrival served over the evidence alone")
     # several people validated on their own reaches: the rule is for one person, so no cues
     together = train_inverse_lqr(data, train, train, quick)
-    assert together.evidence.cues is None and "for one training person" in together.training["cues"]["how"]
+    assert together.evidence.cues.is_evidence_alone and "for one training person" in together.training["cues"]["how"]
+    assert train_inverse_lqr(data, train, train, replace(quick, arrival=None)).evidence.cues is None
 
 
 def test_the_fit_sees_the_cues_where_the_served_posterior_reads_them(small_inverse_lqr):

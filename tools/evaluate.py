@@ -769,16 +769,17 @@ def ablations(predictor) -> dict:
     parameters, so the difference is that lever's alone). An inverse-LQR model: no evidence
     temperature, and the seed's tail (hypotheses die past their length), and the training time
     scale alone (no within-reach time-scale hypotheses; the same model when it has none), and the
-    evidence without the kinematic cues pooled with it (when it has them), and without the goal
-    spread and without its hedge (when it has them). Either kind: the cue pool without its
-    arrival (when it has one)."""
+    evidence without the kinematic cues pooled with it (when it has them; the arrival goes with
+    them), and without the goal spread and without its hedge (when it has them). Either kind:
+    the cue pool without its arrival (when it has one; the evidence alone when the pool is only
+    there to serve it)."""
     from dataclasses import replace
 
     from intentd.daemon.model.grid_predictor import GridGoalModel
 
     cues = getattr(predictor, "cues", None) if isinstance(predictor, GridGoalModel) else None
     if cues is not None and cues.arrival is not None:
-        return {"no_arrival": predictor.with_cues(replace(cues, arrival=None))}
+        return {"no_arrival": predictor.with_cues(None if cues.is_evidence_alone else replace(cues, arrival=None))}
     if not hasattr(predictor, "evidence"):
         return {}
     ev = predictor.evidence
@@ -788,10 +789,11 @@ def ablations(predictor) -> dict:
         out["no_temperature"] = predictor.with_settings(evidence=replace(ev, temperature=1.0))
     if ev.tail != "hold":
         out["hold_tail"] = predictor.with_settings(evidence=replace(ev, tail="hold"))
-    if ev.cues is not None:
+    if ev.cues is not None and not ev.cues.is_evidence_alone:
         out["no_cues"] = predictor.with_settings(evidence=replace(ev, cues=None))
-        if ev.cues.arrival is not None:
-            out["no_arrival"] = predictor.with_settings(evidence=replace(ev, cues=replace(ev.cues, arrival=None)))
+    if ev.cues is not None and ev.cues.arrival is not None:
+        unheld = None if ev.cues.is_evidence_alone else replace(ev.cues, arrival=None)
+        out["no_arrival"] = predictor.with_settings(evidence=replace(ev, cues=unheld))
     if ev.goal_spread > 0:
         out["no_goal_spread"] = predictor.with_settings(evidence=replace(ev, goal_spread=0.0))
     if ev.spread_hedge > 0:

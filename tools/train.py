@@ -31,7 +31,7 @@ from intentd.daemon.model.likelihood import (
 )
 from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamics, soft_riccati
 from intentd.daemon.model.posterior import Evidence, Horizon, Prior
-from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival
+from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival, CueWeights
 from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode
 from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink
@@ -572,6 +572,12 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         _log(opts.progress, f"  out-of-fold log loss {oof['pooled']:.4f} pooled ({forms}) against {oof['model']:.4f} "
                             f"alone; model weight {cue_report['model_weight'][0]:.3f} "
                             f"+ {cue_report['model_weight'][1]:.3f} rho")
+    if cues is None and opts.cues and opts.arrival is not None:
+        # the arrival is about where a reach ends, not a cue: it holds over the evidence alone
+        # where no pool is kept (``--no-cues`` serves neither)
+        cues = CueWeights.evidence_alone(opts.arrival)
+        cue_report["arrival"] = opts.arrival.to_dict()
+        cue_report["how"] += "; the arrival served over the evidence alone"
     if cues is not None:
         model = model.with_settings(evidence=replace(model.evidence, cues=cues))
     training["cues"] = cue_report
@@ -679,8 +685,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      f"{', '.join(f'{x:g}' for x in SPREAD_HEDGE_CANDIDATES)} within {SPREAD_HEDGE_TOLERANCE:g} nats "
                      f"of the lowest held-out log loss, else {DEFAULT_SPREAD_HEDGE}")
     lqr.add_argument("--no-cues", action="store_true",
-                     help="serve the model's evidence alone (default: pooled with kinematic cues fitted on "
-                          "the held-out person when that beats the evidence alone there)")
+                     help="serve the model's evidence alone, without the arrival either (default: pooled with "
+                          "kinematic cues fitted on the held-out person when that beats the evidence alone there)")
     lqr.add_argument("--stand-in-sizes", default=",".join(f"{k:g}" for k in TrainOptions.stand_in_sizes),
                      metavar="K,K", help="one training person: the cue pool also learns on their reaches with the "
                      "displacement from the start scaled by these factors (\"\" = none; default %(default)s)")

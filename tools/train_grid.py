@@ -69,7 +69,7 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from threadpoolctl import threadpool_limits
 
-from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival
+from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival, CueWeights
 from intentd.daemon.model.grid import (
     ACTION_SETS,
     SPEED_CHORD,
@@ -665,7 +665,14 @@ def finish_grid_model(model: GridGoalModel, dataset: Dataset, episodes: list[Epi
         fitted = cross_fitted_models(model, dataset, episodes, opts)
         model.training["cross_fitting"] = {"folds": len(fitted), "episodes": len(episodes),
                                            "seconds": round(time.perf_counter() - t0, 2)}
-    with_cues(model, *fit_grid_cues(model, dataset, episodes, opts, fitted))
+    cues, report = fit_grid_cues(model, dataset, episodes, opts, fitted)
+    if cues is None and opts.cues and opts.arrival is not None:
+        # the arrival is about where a reach ends, not a cue: it holds over the evidence alone
+        # where no pool is kept (cues off serves neither), as in the inverse-LQR recipe
+        cues = CueWeights.evidence_alone(opts.arrival)
+        report = {**report, "arrival": opts.arrival.to_dict(),
+                  "how": report.get("how", "") + "; the arrival served over the evidence alone"}
+    with_cues(model, cues, report)
     if held_out is not None:
         forecasters = [held_out]
         source = f"the validation people's {len(held_out[1])} reaches, by the model chosen on them"

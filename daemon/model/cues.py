@@ -165,6 +165,18 @@ class CueWeights:
         except (KeyError, TypeError) as e:
             raise ValueError(f"{where} needs model_weight and coef ({e})") from None
 
+    @classmethod
+    def evidence_alone(cls, arrival: Arrival) -> "CueWeights":
+        """The pool that is the model's evidence alone (``w_0 = 1``, every other weight 0), serving
+        ``arrival``: the reach's end where no cue pool is kept."""
+        return cls(model_weight=1.0, coef=(0.0,) * len(CUE_FEATURES), arrival=arrival)
+
+    @property
+    def is_evidence_alone(self) -> bool:
+        """True for :meth:`evidence_alone`'s weights (whatever the arrival)."""
+        return (self.model_weight == 1.0 and self.model_weight_travelled == 0.0
+                and not any(self.coef) and not any(self.coef_travelled))
+
     def weight(self, travelled: float) -> float:
         """``w(rho) = w_0 + w_1 min(rho, RHO_MAX)``."""
         return self.model_weight + self.model_weight_travelled * min(travelled, RHO_MAX)
