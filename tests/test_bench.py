@@ -105,3 +105,5 @@ def test_bench_update_checks_against_the_seed_recursion_and_times_the_served_set
         assert r["served_no_cues_update_p50_us"] > 0
         # and without the spread hedge (the shipped model's held-out person chose none)
         assert r["served_hedge"] == 0.0 and r["served_no_hedge_update_p50_us"] > 0
+        # and without the arrival, which the shipped model serves
+        assert r["served_arrival"] and r["served_no_arrival_update_p50_us"] > 0

@@ -86,13 +86,19 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
     # the served settings without the kinematic cues (the same model when it has none)
     no_cues = model.with_settings(horizon=horizon, evidence=replace(model.evidence, cues=None)).new_posterior(
         goals, length=known)
+    # and without the arrival (the same model when it has none)
+    cues = model.evidence.cues
+    unheld = cues if cues is None or cues.arrival is None else (
+        None if cues.is_evidence_alone else replace(cues, arrival=None))
+    no_arrival = model.with_settings(horizon=horizon, evidence=replace(model.evidence, cues=unheld)).new_posterior(
+        goals, length=known)
     # and without the goal spread's hedge (the same model when it has none)
     no_hedge = model.with_settings(horizon=horizon, evidence=replace(model.evidence, spread_hedge=0.0)).new_posterior(
         goals, length=known)
-    upd, rec, srv, one, bare, unhedged = [], [], [], [], [], []
+    upd, rec, srv, one, bare, unhedged, unheld_t = [], [], [], [], [], [], []
     max_err = 0.0
     for X in reaches:
-        for p_, out in ((served, srv), (one_scale, one), (no_cues, bare), (no_hedge, unhedged)):
+        for p_, out in ((served, srv), (one_scale, one), (no_cues, bare), (no_hedge, unhedged), (no_arrival, unheld_t)):
             p_.reset(length=known)
             for k, x in enumerate(X):
                 t0 = time.perf_counter_ns()
@@ -121,6 +127,7 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
     sv1 = np.array(one[len(one) // 10:]) / 1e3
     sv0 = np.array(bare[len(bare) // 10:]) / 1e3
     svh = np.array(unhedged[len(unhedged) // 10:]) / 1e3
+    sva = np.array(unheld_t[len(unheld_t) // 10:]) / 1e3
     return {"G": G, "mode": mode, "H": int(len(post._lengths)), "update_p50_us": float(np.percentile(u, 50)),
             "served_update_p50_us": float(np.percentile(sv, 50)), "served_evidence": model.evidence.to_dict(),
             "served_time_scales": len(horizon.time_scales), "served_hypotheses": int(len(served._lengths)),
@@ -129,6 +136,8 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
             "served_no_cues_update_p50_us": float(np.percentile(sv0, 50)),
             "served_hedge": model.evidence.spread_hedge,
             "served_no_hedge_update_p50_us": float(np.percentile(svh, 50)),
+            "served_arrival": cues is not None and cues.arrival is not None,
+            "served_no_arrival_update_p50_us": float(np.percentile(sva, 50)),
             "update_p99_us": float(np.percentile(u, 99)), "recompute_p50_us": float(np.percentile(r, 50)),
             "recompute_p99_us": float(np.percentile(r, 99)), "ratio_p50": float(np.percentile(r, 50) / np.percentile(u, 50)),
             "max_abs_diff": max_err}
@@ -148,8 +157,11 @@ def run(args: argparse.Namespace) -> int:
           f"them, same reaches)")
     print(f"spread hedge served: {model.evidence.spread_hedge:g} ('no hedge': the served settings without it, "
           f"same reaches)")
+    cues = model.evidence.cues
+    print(f"arrival served: {cues is not None and cues.arrival is not None} ('no arrival': the served settings "
+          f"without it, same reaches)")
     print(f"{'G':>5} {'mode':>11} {'H':>3} {'update p50':>11} {'p99':>9} {'served p50':>11} {'one scale':>10} "
-          f"{'no cues':>10} {'no hedge':>10} "
+          f"{'no cues':>10} {'no hedge':>10} {'no arrival':>11} "
           f"{'recompute p50':>14} {'p99':>10} {'ratio':>7} {'max |dp|':>9}")
     for G in (int(x) for x in args.goals.split(",")):
         for mode in args.modes.split(","):
@@ -158,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{G:5d} {mode:>11} {row['H']:3d} {row['update_p50_us']:9.1f}us {row['update_p99_us']:7.1f}us "
                   f"{row['served_update_p50_us']:9.1f}us {row['served_one_scale_update_p50_us']:8.1f}us "
                   f"{row['served_no_cues_update_p50_us']:8.1f}us {row['served_no_hedge_update_p50_us']:8.1f}us "
+                  f"{row['served_no_arrival_update_p50_us']:9.1f}us "
                   f"{row['recompute_p50_us']:12.1f}us {row['recompute_p99_us']:8.1f}us {row['ratio_p50']:6.1f}x "
                   f"{row['max_abs_diff']:9.1e}", flush=True)
     by = {(r["G"], r["mode"]): r for r in rows}
