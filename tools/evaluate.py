@@ -779,7 +779,7 @@ def ablations(predictor) -> dict:
 
     cues = getattr(predictor, "cues", None) if isinstance(predictor, GridGoalModel) else None
     if cues is not None and cues.arrival is not None:
-        return {"no_arrival": predictor.with_cues(None if cues.is_evidence_alone else replace(cues, arrival=None))}
+        return {"no_arrival": predictor.with_cues(cues.without_arrival())}
     if not hasattr(predictor, "evidence"):
         return {}
     ev = predictor.evidence
@@ -792,8 +792,7 @@ def ablations(predictor) -> dict:
     if ev.cues is not None and not ev.cues.is_evidence_alone:
         out["no_cues"] = predictor.with_settings(evidence=replace(ev, cues=None))
     if ev.cues is not None and ev.cues.arrival is not None:
-        unheld = None if ev.cues.is_evidence_alone else replace(ev.cues, arrival=None)
-        out["no_arrival"] = predictor.with_settings(evidence=replace(ev, cues=unheld))
+        out["no_arrival"] = predictor.with_settings(evidence=replace(ev, cues=ev.cues.without_arrival()))
     if ev.goal_spread > 0:
         out["no_goal_spread"] = predictor.with_settings(evidence=replace(ev, goal_spread=0.0))
     if ev.spread_hedge > 0:

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -176,6 +176,11 @@ class CueWeights:
         """True for :meth:`evidence_alone`'s weights (whatever the arrival)."""
         return (self.model_weight == 1.0 and self.model_weight_travelled == 0.0
                 and not any(self.coef) and not any(self.coef_travelled))
+
+    def without_arrival(self) -> "CueWeights | None":
+        """These weights serving no arrival; None (no pool) for :meth:`evidence_alone`'s, which
+        are there only to serve one."""
+        return None if self.is_evidence_alone else replace(self, arrival=None)
 
     def weight(self, travelled: float) -> float:
         """``w(rho) = w_0 + w_1 min(rho, RHO_MAX)``."""
