@@ -333,13 +333,11 @@ def test_zenoh_json5_file_replaces_the_session_settings(workdir, model_file):
         assert daemon.stop() == 0
 
 
-def test_packaged_model_serves_predictions_equal_to_offline(workdir, offline):
-    from intentd.daemon.model.loader import default_model_path
-
-    if not default_model_path().exists():
-        pytest.skip("no packaged default model in this tree")
-    endpoint = f"unixsock-stream/{workdir}/packaged.sock"
-    config = workdir / "packaged.toml"
+def served_by_the_packaged_model(workdir, subject: str, t, p) -> np.ndarray:
+    """(T, G) what a daemon serving the packaged model (the default: no model in its config)
+    publishes for one marked reach of ``subject`` over the three goals."""
+    endpoint = f"unixsock-stream/{workdir}/{subject}.sock"
+    config = workdir / f"{subject}.toml"
     config.write_text(f'[daemon]\nid = "d1"\nprefix = "{PREFIX}"\n'
                       '[goal_sets.table]\nids = ["left", "centre", "right"]\n'
                       "positions = [[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]]\n")
@@ -347,26 +345,35 @@ def test_packaged_model_serves_predictions_equal_to_offline(workdir, offline):
     daemon.wait_ready()
     client = Client(endpoint)
     try:
-        model = load_model(default_model_path())
-        t, p = reach(GOALS[0], t0=900.0, seed=10)
-        client.send_reach("jo", t, p)
-        assert client.wait(lambda: len(client.of("jo")) >= len(t)), daemon.log()
-        got = {x.seq: x.prob for x in client.of("jo")}
-        np.testing.assert_allclose([got[i] for i in range(len(t))], offline(model, t, p, GOALS), atol=1e-9, rtol=0)
+        client.send_reach(subject, t, p)
+        assert client.wait(lambda: len(client.of(subject)) >= len(t)), daemon.log()
+        got = {x.seq: x.prob for x in client.of(subject)}
+        return np.array([got[i] for i in range(len(t))])
     finally:
         client.close()
         assert daemon.stop() == 0
+
+
+def packaged_model():
+    from intentd.daemon.model.loader import default_model_path
+
+    if not default_model_path().exists():
+        pytest.skip("no packaged default model in this tree")
+    return load_model(default_model_path())
+
+
+def test_packaged_model_serves_predictions_equal_to_offline(workdir, offline):
+    model = packaged_model()
+    t, p = reach(GOALS[0], t0=900.0, seed=10)
+    np.testing.assert_allclose(served_by_the_packaged_model(workdir, "jo", t, p), offline(model, t, p, GOALS),
+                               atol=1e-9, rtol=0)
 
 
 def test_a_reach_that_stops_at_a_goal_and_leaves_is_held_over_zenoh_as_offline(workdir, offline):
     """The packaged model's arrival (cues.Arrival): a reach to the left goal, a rest there, then
     the hand leaving for the right goal, one marked reach. The daemon publishes the held belief
     exactly as the offline path does."""
-    from intentd.daemon.model.loader import default_model_path
-
-    if not default_model_path().exists():
-        pytest.skip("no packaged default model in this tree")
-    model = load_model(default_model_path())
+    model = packaged_model()
     assert model.evidence.cues is not None and model.evidence.cues.arrival is not None
     t, p = reach(GOALS[0], t0=950.0, seed=11)
     rest_t = t[-1] + np.arange(1, 28) / 90.0
@@ -378,22 +385,7 @@ def test_a_reach_that_stops_at_a_goal_and_leaves_is_held_over_zenoh_as_offline(w
     want = offline(model, t, p, GOALS)
     held = np.flatnonzero(np.all(want == want[-1], axis=1))
     assert len(held) > len(leave_t) and np.argmax(want[-1]) == 0  # held from the rest on, at the left goal
-    endpoint = f"unixsock-stream/{workdir}/arrival.sock"
-    config = workdir / "arrival.toml"
-    config.write_text(f'[daemon]\nid = "d1"\nprefix = "{PREFIX}"\n'
-                      '[goal_sets.table]\nids = ["left", "centre", "right"]\n'
-                      "positions = [[0.45, 0.25, 0.05], [0.5, 0.0, 0.05], [0.45, -0.25, 0.05]]\n")
-    daemon = DaemonProcess(["--config", str(config), "--listen", endpoint], workdir, watchdog_usec=None)
-    daemon.wait_ready()
-    client = Client(endpoint)
-    try:
-        client.send_reach("ida", t, p)
-        assert client.wait(lambda: len(client.of("ida")) >= len(t)), daemon.log()
-        got = {x.seq: x.prob for x in client.of("ida")}
-        np.testing.assert_allclose([got[i] for i in range(len(t))], want, atol=1e-9, rtol=0)
-    finally:
-        client.close()
-        assert daemon.stop() == 0
+    np.testing.assert_allclose(served_by_the_packaged_model(workdir, "ida", t, p), want, atol=1e-9, rtol=0)
 
 
 def test_interleaved_subjects_keep_separate_beliefs(running, model_file, offline):
