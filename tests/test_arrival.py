@@ -165,3 +165,13 @@ def test_where_no_pool_is_kept_the_evidence_alone_serves_the_arrival(lqr, rng): 
     np.testing.assert_allclose(held[i_a:], np.tile(z - log_sum_exp(z), (len(t) - i_a, 1)), rtol=0, atol=1e-10)
     variants = ablations(InverseLQRPredictor(lqr=lqr, horizon=HORIZON, evidence=Evidence(0.6, "stationary", cues=alone)))
     assert "no_cues" not in variants and variants["no_arrival"].evidence.cues is None
+    # the recipes' one rule for it: a kept pool as fitted, none kept -> the evidence alone with the
+    # arrival, and no arrival asked for -> none
+    from intentd.tools.cue_fit import with_arrival_alone
+
+    kept = heading_cues(arrival)
+    assert with_arrival_alone(kept, {"how": "fitted"}, arrival) == (kept, {"how": "fitted"})
+    served, report = with_arrival_alone(None, {"how": "not kept"}, arrival)
+    assert served == alone and report == {"how": "not kept; the arrival served over the evidence alone",
+                                          "arrival": arrival.to_dict()}
+    assert with_arrival_alone(None, {"how": "not kept"}, None) == (None, {"how": "not kept"})

@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 
+from intentd.daemon.model.cues import DEFAULT_ARRIVAL
 from intentd.daemon.model.grid_predictor import GridGoalModel, ServedGridModel, walk_progress
 from intentd.daemon.model.served import served_model
 from intentd.daemon.model.spread import SpreadCalibration
@@ -78,6 +79,8 @@ def test_a_validation_person_is_forecast_by_the_model_that_never_saw_them(datase
     opts = GridOptions(**SMALL)
     model = fit_grid_model(dataset, "medirl", train, person, opts)
     assert "validation people's" in model.training["forecast_spread"]["how"]
+    # the recipe serves the arrival, in the kept pool or over the evidence alone
+    assert model.cues is not None and model.cues.arrival == DEFAULT_ARRIVAL
     again, _ = fit_grid_spread(dataset, [(model, person)], opts)
     np.testing.assert_array_equal(again.scale, model.spread.scale)
 

@@ -88,7 +88,7 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
         goals, length=known)
     # and without the arrival (the same model when it has none)
     cues = model.evidence.cues
-    unheld = cues if cues is None or cues.arrival is None else cues.without_arrival()
+    unheld = None if cues is None else cues.without_arrival()
     no_arrival = model.with_settings(horizon=horizon, evidence=replace(model.evidence, cues=unheld)).new_posterior(
         goals, length=known)
     # and without the goal spread's hedge (the same model when it has none)

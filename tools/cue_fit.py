@@ -43,7 +43,7 @@ from intentd.daemon.model.cues import CUE_FEATURES, RHO_MAX, Arrival, CueTrack, 
 from intentd.protocol.dataset import Dataset, Episode
 
 __all__ = ["ONE_PERSON_MODEL_WEIGHT_SHRINK", "PoolRows", "pool_rows", "grid_pool_rows", "pool_loss", "fit_pool", "fit_cues", "check_model_weight_shrink",
-           "fit_cues_cross_fitted", "choose_pool", "POOL_FORMS", "GRID_POOL_FORMS", "PoolForm", "feature_spread"]
+           "fit_cues_cross_fitted", "choose_pool", "with_arrival_alone", "POOL_FORMS", "GRID_POOL_FORMS", "PoolForm", "feature_spread"]
 
 RIDGE = 1e-2
 #: One training person: the share of the cross-fitted pool's fitted model weight that is served
@@ -230,6 +230,16 @@ def check_model_weight_shrink(kappa: float) -> float:
     if not (0.0 < kappa <= 1.0):
         raise ValueError(f"model_weight_shrink must be in (0, 1], got {kappa!r}")
     return kappa
+
+
+def with_arrival_alone(cues: CueWeights | None, report: dict, arrival: Arrival | None):
+    """``(cues, report)`` as fitted, or, where no pool is kept and ``arrival`` is given, the
+    evidence alone serving it (``CueWeights.evidence_alone``): the arrival is about where a reach
+    ends, not a cue, so whether a pool was kept does not decide it. The report says so."""
+    if cues is not None or arrival is None:
+        return cues, report
+    return CueWeights.evidence_alone(arrival), {**report, "arrival": arrival.to_dict(),
+                                                "how": report.get("how", "") + "; the arrival served over the evidence alone"}
 
 
 def _model_alone(travelled: bool = False) -> np.ndarray:

@@ -31,10 +31,10 @@ from intentd.daemon.model.likelihood import (
 )
 from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamics, soft_riccati
 from intentd.daemon.model.posterior import Evidence, Horizon, Prior
-from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival, CueWeights
+from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival
 from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode
-from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink
+from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink, with_arrival_alone
 from intentd.tools.optim import Adam
 
 DEFAULT_DT = 1.0 / 30.0
@@ -572,12 +572,8 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
         _log(opts.progress, f"  out-of-fold log loss {oof['pooled']:.4f} pooled ({forms}) against {oof['model']:.4f} "
                             f"alone; model weight {cue_report['model_weight'][0]:.3f} "
                             f"+ {cue_report['model_weight'][1]:.3f} rho")
-    if cues is None and opts.cues and opts.arrival is not None:
-        # the arrival is about where a reach ends, not a cue: it holds over the evidence alone
-        # where no pool is kept (``--no-cues`` serves neither)
-        cues = CueWeights.evidence_alone(opts.arrival)
-        cue_report["arrival"] = opts.arrival.to_dict()
-        cue_report["how"] += "; the arrival served over the evidence alone"
+    if opts.cues:  # ``--no-cues`` serves neither cues nor arrival
+        cues, cue_report = with_arrival_alone(cues, cue_report, opts.arrival)
     if cues is not None:
         model = model.with_settings(evidence=replace(model.evidence, cues=cues))
     training["cues"] = cue_report

@@ -69,7 +69,7 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from threadpoolctl import threadpool_limits
 
-from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival, CueWeights
+from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival
 from intentd.daemon.model.grid import (
     ACTION_SETS,
     SPEED_CHORD,
@@ -95,7 +95,7 @@ from intentd.daemon.model.mitra_features import (
 )
 from intentd.daemon.model.reward import LinearReward, MLPReward
 from intentd.protocol.dataset import Dataset, Episode
-from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink
+from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink, with_arrival_alone
 from intentd.tools.optim import Adam
 
 DEFAULT_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
@@ -666,12 +666,8 @@ def finish_grid_model(model: GridGoalModel, dataset: Dataset, episodes: list[Epi
         model.training["cross_fitting"] = {"folds": len(fitted), "episodes": len(episodes),
                                            "seconds": round(time.perf_counter() - t0, 2)}
     cues, report = fit_grid_cues(model, dataset, episodes, opts, fitted)
-    if cues is None and opts.cues and opts.arrival is not None:
-        # the arrival is about where a reach ends, not a cue: it holds over the evidence alone
-        # where no pool is kept (cues off serves neither), as in the inverse-LQR recipe
-        cues = CueWeights.evidence_alone(opts.arrival)
-        report = {**report, "arrival": opts.arrival.to_dict(),
-                  "how": report.get("how", "") + "; the arrival served over the evidence alone"}
+    if opts.cues:  # cues off serves neither cues nor arrival
+        cues, report = with_arrival_alone(cues, report, opts.arrival)
     with_cues(model, cues, report)
     if held_out is not None:
         forecasters = [held_out]

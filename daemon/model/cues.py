@@ -139,6 +139,9 @@ class CueWeights:
         if len(self.coef_travelled) not in (0, len(CUE_FEATURES)) or not all(
                 math.isfinite(c) for c in self.coef_travelled):
             raise ValueError(f"coef_travelled needs none or {len(CUE_FEATURES)} finite coefficients")
+        # whether any cue is weighed: the evidence-alone pool (evidence_alone) skips the cue score,
+        # exactly zero, at every read-out of the per-sample path
+        object.__setattr__(self, "reads_cues", any(self.coef) or any(self.coef_travelled))
 
     def to_dict(self) -> dict:
         return {"model_weight": float(self.model_weight),
@@ -174,8 +177,7 @@ class CueWeights:
     @property
     def is_evidence_alone(self) -> bool:
         """True for :meth:`evidence_alone`'s weights (whatever the arrival)."""
-        return (self.model_weight == 1.0 and self.model_weight_travelled == 0.0
-                and not any(self.coef) and not any(self.coef_travelled))
+        return self.model_weight == 1.0 and self.model_weight_travelled == 0.0 and not self.reads_cues
 
     def without_arrival(self) -> "CueWeights | None":
         """These weights serving no arrival; None (no pool) for :meth:`evidence_alone`'s, which
@@ -206,7 +208,7 @@ def pool(weights: CueWeights, track: "CueTrack", goals: np.ndarray, log_evidence
     rho = track.travelled(goals)
     w = weights.weight(rho)
     base = w * log_evidence if w > 0 else np.zeros(len(goals))
-    score = base + track.score(goals, weights.coefficients(rho))
+    score = base + track.score(goals, weights.coefficients(rho)) if weights.reads_cues else base
     if weights.arrival is not None:
         stop = track.arrival_log_likelihood(goals, weights.arrival)
         if stop is not None:
