@@ -20,6 +20,7 @@ Kind ``inverse-lqr`` (the continuous model of docs "Inverse LQR goal prediction"
 | `training`  | object: objective, dataset name and hash, steps, final losses, seed            |
 | `evidence`  | object (optional): evidence temperature, the horizon tail, `goal_spread` and `spread_hedge` (optional: `weight`, `spreads` in metres), and `cues` (optional: the kinematic cues' weights `model_weight`, `model_weight_travelled`, `features`, `coef`, `daemon/model/cues.py`) |
 | `forecast_spread` | object (optional): the forecast covariance's calibration (`daemon/model/spread.py`) |
+| `forecast_path` | object (optional): `kind`, the forecast's mean path, `closed_loop` (when absent) or `minimum_jerk` (`daemon/model/paths.py`) |
 
 Reading validates what makes the soft policy a distribution (docs, "Costs and the soft policy"):
 M and Mf symmetric to 1e-9 relative, M positive semi-definite with its action block

@@ -211,13 +211,19 @@ def test_model_forecast_at_a_cut_ignores_the_future(learnt) -> None:
 def test_eval_writes_a_forecast_block_report_and_plot(learnt, tmp_path) -> None:
     from intentd.tools import evaluate as ev
 
+    from intentd.daemon.model.paths import ForecastPath
+
     data, model = learnt
+    model = model.with_settings(forecast_path=ForecastPath("minimum_jerk"))
     registry = {"lqr": ev.Method("lqr", lambda *a, **k: model, "the small model"),
                 "direction": ev.METHODS["direction"]}
     result = ev.evaluate(data, data.split("train"), data, data.split("test"), ["lqr", "direction"],
                          valid_episodes=data.split("valid"), registry=registry)
     block = result.forecast
-    assert set(block["methods"]) == {"lqr"}  # the direction baseline makes no forecast
+    # the direction baseline makes no forecast; the model's closed loop is scored beside the
+    # quintic it serves
+    assert set(block["methods"]) == {"lqr", "lqr~closed_loop_path"}
+    assert block["methods"]["lqr"]["ade_m"]["0.5"] != block["methods"]["lqr~closed_loop_path"]["ade_m"]["0.5"]
     assert set(block["baselines"]) == set(fe.BASELINES)
     assert block["fractions"] == [0.2, 0.4, 0.6, 0.8] and block["calibration"]["source"] == "valid"
     lqr = block["methods"]["lqr"]

@@ -130,7 +130,9 @@ def test_forecast_follows_the_scale_of_each_goals_best_hypothesis(lqr, rng):
         for x in X:
             one.update(x)
         togo = post.steps_to_go()[g]
-        table = one.lqr.forecast_tables(10, k_max=max(int(togo), 1)).position[togo]
+        # past its hypothesis' time a path follows its scale's DARE policy (the stationary tail)
+        table = (one.lqr.forecast_tables(10, stationary=True).position[0] if togo == 0 else
+                 one.lqr.forecast_tables(10, k_max=max(int(togo), 1)).position[togo])
         z = X[-1].copy()
         z[:3] -= GOALS[g]
         np.testing.assert_allclose(fc.means[g], table @ z + GOALS[g], atol=1e-12)

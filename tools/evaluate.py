@@ -29,6 +29,7 @@ from typing import Callable
 
 import numpy as np
 
+from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.model.predictor import GoalPredictor, person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools import forecast_eval, metrics
@@ -598,8 +599,12 @@ def evaluate(
         if scores.causality_gap > 1e-9:
             log(f"eval: {name}: WARNING posterior rows depend on later samples (max diff {scores.causality_gap:.3g})")
     if forecast:
+        forecasters = dict(scored)
+        for name, predictor in scored.items():  # the model's own closed loop beside a quintic it serves
+            if isinstance(predictor, InverseLQRPredictor) and predictor.forecast_path.kind != "closed_loop":
+                forecasters[f"{name}~closed_loop_path"] = ablations(predictor)["closed_loop_path"]
         result.forecast = forecast_eval.evaluate_forecasts(
-            scored, train, valid_episodes or list(train_episodes), test, test_episodes,
+            forecasters, train, valid_episodes or list(train_episodes), test, test_episodes,
             fractions,
             calibration_source="valid" if valid_episodes else "train", log=log)
     return result
@@ -770,12 +775,15 @@ def ablations(predictor) -> dict:
     temperature, and the seed's tail (hypotheses die past their length), and the training time
     scale alone (no within-reach time-scale hypotheses; the same model when it has none), and the
     evidence without the kinematic cues pooled with it (when it has them; the arrival goes with
-    them), and without the goal spread and without its hedge (when it has them). Either kind:
+    them), and without the goal spread and without its hedge (when it has them), and with the
+    closed-loop forecast path (when it serves the minimum-jerk one: the same posterior, another
+    forecast). Either kind:
     the cue pool without its arrival (when it has one; the evidence alone when the pool is only
     there to serve it)."""
     from dataclasses import replace
 
     from intentd.daemon.model.grid_predictor import GridGoalModel
+    from intentd.daemon.model.paths import ForecastPath
 
     cues = getattr(predictor, "cues", None) if isinstance(predictor, GridGoalModel) else None
     if cues is not None and cues.arrival is not None:
@@ -797,6 +805,8 @@ def ablations(predictor) -> dict:
         out["no_goal_spread"] = predictor.with_settings(evidence=replace(ev, goal_spread=0.0))
     if ev.spread_hedge > 0:
         out["no_spread_hedge"] = predictor.with_settings(evidence=replace(ev, spread_hedge=0.0))
+    if predictor.forecast_path.kind != "closed_loop":
+        out["closed_loop_path"] = predictor.with_settings(forecast_path=ForecastPath("closed_loop"))
     return out
 
 
@@ -1001,7 +1011,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(predict each, then adapt on it): accuracy against reaches seen")
     parser.add_argument("--ablate", action="store_true",
                         help="also score each fitted model with one run-time lever undone (inverse LQR: "
-                        "NAME~no_temperature, NAME~hold_tail, NAME~one_time_scale, NAME~no_cues, NAME~no_arrival; "
+                        "NAME~no_temperature, NAME~hold_tail, NAME~one_time_scale, NAME~no_cues, NAME~no_arrival, "
+                        "NAME~closed_loop_path (its forecast); "
                         "grid and MEDIRL: NAME~no_arrival)")
     parser.add_argument("--json", metavar="OUT.json", help="write the measures as JSON")
     parser.add_argument("--report", metavar="OUT.md", help="write the Markdown report")

@@ -77,6 +77,7 @@ from scipy.special import logsumexp
 from scipy.stats import chi2
 
 from intentd.daemon.estimation import Smoothing, track_episode
+from intentd.daemon.model import paths
 from intentd.daemon.model.spread import COVARIANCE_FLOOR_M, SpreadCalibration, calibrated, reach_progress
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools import metrics
@@ -253,14 +254,8 @@ def heading_goal(p: np.ndarray, v: np.ndarray, goals: np.ndarray, min_speed: flo
 def minimum_jerk(p0, v0, a0, goal, T: float, taus: np.ndarray) -> np.ndarray:
     """Positions at ``taus`` (J,) of the quintic from ``(p0, v0, a0)`` to ``(goal, 0, 0)`` in time
     ``T`` (the minimum-jerk path with these boundary conditions; Flash & Hogan 1985), held at the
-    goal after T. Returns (J, 3)."""
-    p0, v0, a0, goal = (np.asarray(x, dtype=float) for x in (p0, v0, a0, goal))
-    c0, c1, c2 = p0, v0, a0 / 2.0
-    A = np.array([[T ** 3, T ** 4, T ** 5], [3 * T ** 2, 4 * T ** 3, 5 * T ** 4], [6 * T, 12 * T ** 2, 20 * T ** 3]])
-    rhs = np.stack([goal - (c0 + c1 * T + c2 * T ** 2), -(c1 + 2 * c2 * T), -2 * c2])  # (3, 3 axes)
-    c3, c4, c5 = np.linalg.solve(A, rhs)
-    s = np.minimum(np.asarray(taus, dtype=float), T)[:, None]
-    return c0 + c1 * s + c2 * s ** 2 + c3 * s ** 3 + c4 * s ** 4 + c5 * s ** 5
+    goal after T. Returns (J, 3). The model's own ``daemon.model.paths.minimum_jerk`` for one goal."""
+    return paths.minimum_jerk(p0, v0, a0, np.asarray(goal, dtype=float)[None], np.array([float(T)]), taus)[0]
 
 
 def baseline_paths(query: Query, dt: float, steps: int, duration: tuple[float, float]) -> dict[str, np.ndarray]:
@@ -499,6 +494,27 @@ def fit_model_spread(predictor, dataset: Dataset, episodes: list[Episode], fract
     steps = max(horizon_steps(float(model.dt)))
     queries = make_queries(dataset, episodes, fractions, float(model.dt), model.smoothing, steps)
     return fit_spread_calibration(queries, [model_prediction(predictor, q, steps) for q in queries], steps)
+
+
+def mixture_ade(predictor, dataset: Dataset, episodes: list[Episode], horizon_s: float = 0.5,
+                fractions=FORECAST_FRACTIONS) -> float:
+    """The mean, over ``fractions`` of the reach, of the forecast mixture mean's ADE (m) up to
+    ``horizon_s`` ahead on ``episodes`` (the measure the forecast path is chosen by, ``tools.train``)."""
+    model = forecaster_of(predictor)
+    if model is None:
+        raise ValueError(f"{getattr(predictor, 'kind', predictor)!r} makes no forecast")
+    n = horizon_steps(float(model.dt), (horizon_s,))[0]
+    queries = make_queries(dataset, episodes, fractions, float(model.dt), model.smoothing, n)
+    if not queries:
+        raise ValueError("no episode is long enough to score a forecast on")
+    per_fraction: dict[int, list[float]] = {}
+    for q in queries:
+        p = model_prediction(predictor, q, n)
+        ade, _ = _ade_fde(np.linalg.norm(np.einsum("g,gja->ja", p.weights, p.means) - q.truth, axis=-1),
+                          q.covered, n)
+        if not math.isnan(ade):
+            per_fraction.setdefault(q.fraction, []).append(ade)
+    return float(np.mean([np.mean(v) for v in per_fraction.values()]))
 
 
 def _maha_logdet(y: np.ndarray, means: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

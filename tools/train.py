@@ -32,6 +32,7 @@ from intentd.daemon.model.likelihood import (
 from intentd.daemon.model.lqr import N_ACTION, N_STATE, N_W, InverseLQR, dynamics, soft_riccati
 from intentd.daemon.model.posterior import Evidence, Horizon, Prior
 from intentd.daemon.model.cues import DEFAULT_ARRIVAL, Arrival
+from intentd.daemon.model.paths import PATH_KINDS, ForecastPath
 from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode
 from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink, with_arrival_alone
@@ -110,6 +111,9 @@ class TrainOptions:
     model_weight_shrink: float = ONE_PERSON_MODEL_WEIGHT_SHRINK
     # The reach's end at a goal that the cue pool serves (cues.Arrival); None = never
     arrival: Arrival | None = DEFAULT_ARRIVAL
+    # The forecast's mean path (daemon.model.paths.PATH_KINDS): None = the one of lower mixture ADE
+    # at 0.5 s on the validation episodes (a held-out person when there is one)
+    forecast_path: str | None = None
     progress: bool = True
 
     def __post_init__(self):
@@ -583,6 +587,7 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
     # pool nothing to learn there that carries to the next person: README, "The spread hedge")
     model, training["spread_hedge"] = choose_spread_hedge(model, dataset, valid_eps if held_out else [], opts,
                                                           speeds)
+    model, training["forecast_path"] = choose_forecast_path(model, dataset, valid_eps, opts)
     training["time_scales"] = {
         "value": n_scales, "speed_range": opts.speed_range,
         "how": ("chosen on held-out people" if held_out and len(choice) > 1 else
@@ -595,7 +600,8 @@ def train_inverse_lqr(dataset: Dataset, train_eps: list[Episode], valid_eps: lis
          + f"; evidence temperature {temperature:.3f} ({how}); goal spread "
          + f"{model.evidence.goal_spread:g} m ({training['goal_spread']['how']}); spread hedge "
          + f"{model.evidence.spread_hedge:g} ({training['spread_hedge']['how']}); time scales {n_scales} "
-         + f"({training['time_scales']['how']}); cues: {cue_report['how']}")
+         + f"({training['time_scales']['how']}); cues: {cue_report['how']}; forecast path "
+         + f"{model.forecast_path.kind} ({training['forecast_path']['how']})")
     return model
 
 
@@ -612,6 +618,41 @@ def split_for_training(dataset: Dataset, validate: str = "split") -> tuple[list[
             return fit, held
     valid = dataset.split("valid") or train
     return train, valid
+
+
+def choose_forecast_path(model: InverseLQRPredictor, dataset: Dataset, valid_eps: list[Episode],
+                         opts: TrainOptions) -> tuple[InverseLQRPredictor, dict]:
+    """The served forecast path (``daemon.model.paths``): ``opts.forecast_path`` when given; else
+    the kind whose forecast mixture has the lower ADE at 0.5 s, averaged over 20-80% of the
+    reach, on ``valid_eps`` (a held-out person when there is one; the training reaches
+    otherwise, where neither kind has anything fitted to them but the durations). A horizon
+    without lengths has no minimum-jerk timing: the closed loop. Returns the model and the
+    report."""
+    from intentd.tools.forecast_eval import mixture_ade
+
+    if opts.forecast_path is not None:
+        path = ForecastPath(opts.forecast_path)
+        return model.with_settings(forecast_path=path), {"value": path.kind, "how": "given"}
+    if model.horizon.mode == "stationary" or not valid_eps:
+        return model.with_settings(forecast_path=ForecastPath("closed_loop")), {
+            "value": "closed_loop", "how": "the only one (no horizon lengths)" if valid_eps else
+            "default (no validation episodes)"}
+    t0 = time.perf_counter()
+    ade = {}
+    for kind in PATH_KINDS:
+        try:
+            ade[kind] = mixture_ade(model.with_settings(forecast_path=ForecastPath(kind)), dataset, valid_eps)
+        except ValueError:  # no validation reach long enough to forecast on
+            break
+    if len(ade) < len(PATH_KINDS):
+        return model.with_settings(forecast_path=ForecastPath("closed_loop")), {
+            "value": "closed_loop", "how": "default (no validation reach long enough to score)"}
+    best = min(ade, key=ade.get)
+    how = "chosen on the validation episodes by the mixture's ADE at 0.5 s"
+    _log(opts.progress, "forecast path on the validation episodes, mixture ADE at 0.5 s: " + ", ".join(
+        f"{k} {100 * v:.2f} cm" for k, v in ade.items()) + f" -> {best} ({time.perf_counter() - t0:.1f} s)")
+    return model.with_settings(forecast_path=ForecastPath(best)), {
+        "value": best, "how": how, "validation_ade_m": ade, "validation_episodes": len(valid_eps)}
 
 
 def with_forecast_spread(model: InverseLQRPredictor, dataset: Dataset, train_eps: list[Episode],
@@ -696,6 +737,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="every kind: never hold the belief where the hand stopped at a goal (default: the "
                         "cue pool holds it from the first stop within 0.2 m of a goal, the stopping point "
                         "weighing the goals; README, \"Arrival\")")
+    lqr.add_argument("--forecast-path", choices=("closed_loop", "minimum_jerk"), default=None,
+                     help="the forecast's mean path to each goal (default: the one of lower mixture ADE at "
+                     "0.5 s on the validation episodes; daemon/model/paths.py, README \"The hand-path forecast\")")
     parser.add_argument("--no-forecast-spread", action="store_true",
                         help="serve the forecast's own covariance, uncalibrated (default: calibrated on "
                              "held-out reaches, daemon/model/spread.py: the validation episodes; for grid "
@@ -760,7 +804,8 @@ def run(args: argparse.Namespace) -> int:
                         spread_hedge=None if args.spread_hedge is None else
                         parse_share(args.spread_hedge, "--spread-hedge", False), cues=not args.no_cues,
                         stand_in_sizes=parse_sizes(args.stand_in_sizes), model_weight_shrink=args.model_weight_shrink,
-                        arrival=None if args.no_arrival else DEFAULT_ARRIVAL, progress=not args.quiet)
+                        arrival=None if args.no_arrival else DEFAULT_ARRIVAL, forecast_path=args.forecast_path,
+                        progress=not args.quiet)
     model = train_inverse_lqr(dataset, train_eps, valid_eps, opts)
     if not args.no_forecast_spread:
         model = with_forecast_spread(model, dataset, train_eps, valid_eps, progress=not args.quiet)

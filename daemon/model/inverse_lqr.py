@@ -14,6 +14,7 @@ import numpy as np
 from intentd.daemon.estimation import HandTrack, Smoothing, track_episode
 from intentd.daemon.model.lqr import InverseLQR, dynamics
 from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon, Prior
+from intentd.daemon.model.paths import ForecastPath
 from intentd.daemon.model.spread import SpreadCalibration
 from intentd.protocol.dataset import Episode, GoalSet
 
@@ -32,20 +33,27 @@ class InverseLQRPredictor:
     kind: str = KIND
     evidence: Evidence = Evidence()
     spread: SpreadCalibration | None = None  # the forecast covariance's calibration, when fitted
+    # the forecast's mean path (daemon.model.paths); a file without one: the closed loop
+    forecast_path: ForecastPath = ForecastPath()
+
+    def __post_init__(self):
+        self.forecast_path.check_horizon(self.horizon.mode)
 
     @property
     def dt(self) -> float:
         return self.lqr.dt
 
     def with_settings(self, *, horizon: Horizon | None = None, prior: Prior | None = None,
-                      smoothing: Smoothing | None = None, evidence: Evidence | None = None) -> "InverseLQRPredictor":
+                      smoothing: Smoothing | None = None, evidence: Evidence | None = None,
+                      forecast_path: ForecastPath | None = None) -> "InverseLQRPredictor":
         """A copy with other run-time settings (same parameters and cache)."""
         return replace(self, horizon=horizon or self.horizon, prior=prior or self.prior,
-                       smoothing=smoothing or self.smoothing, evidence=evidence or self.evidence)
+                       smoothing=smoothing or self.smoothing, evidence=evidence or self.evidence,
+                       forecast_path=forecast_path or self.forecast_path)
 
     def new_posterior(self, goal_positions: np.ndarray, length: int | None = None) -> GoalPosterior:
         return GoalPosterior(self.lqr, goal_positions, self.horizon, self.prior, length=length,
-                             evidence=self.evidence)
+                             evidence=self.evidence, path=self.forecast_path)
 
     def new_track(self) -> HandTrack:
         return HandTrack(self.dt, self.smoothing)
@@ -105,6 +113,7 @@ class InverseLQRPredictor:
             "smoothing": self.smoothing.to_dict(),
             "evidence": self.evidence.to_dict(),
             "training": self.training,
+            "forecast_path": self.forecast_path.to_dict(),
             **({} if self.spread is None else {"forecast_spread": self.spread.to_dict()}),
         }
 
@@ -125,4 +134,5 @@ class InverseLQRPredictor:
         return cls(lqr=lqr, horizon=horizon, prior=Prior.from_dict(d.get("prior", {})),
                    smoothing=Smoothing.from_dict(d.get("smoothing")), training=dict(d.get("training", {})),
                    evidence=Evidence.from_dict(d.get("evidence")),
-                   spread=SpreadCalibration.from_dict(d["forecast_spread"]) if d.get("forecast_spread") is not None else None)
+                   spread=SpreadCalibration.from_dict(d["forecast_spread"]) if d.get("forecast_spread") is not None else None,
+                   forecast_path=ForecastPath.from_dict(d.get("forecast_path")))

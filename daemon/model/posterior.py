@@ -77,6 +77,7 @@ from scipy.special import ndtr
 
 from intentd.daemon.model.cues import CueTrack, CueWeights, pool
 from intentd.daemon.model.lqr import LOG_PI, N_ACTION, N_STATE, InverseLQR
+from intentd.daemon.model.paths import ForecastPath, minimum_jerk, remaining_states
 
 HORIZON_MODES = ("known", "hypotheses", "stationary")
 MAX_TIME_SCALES = 9  # time-scale hypotheses multiply the per-update work (O(S H G))
@@ -375,9 +376,12 @@ class GoalPosterior:
     """P(goal | hand states so far), updated one model-grid state at a time."""
 
     def __init__(self, lqr: InverseLQR, goal_positions: np.ndarray, horizon: Horizon = Horizon("stationary"),
-                 prior: Prior = Prior(), length: int | None = None, evidence: Evidence = Evidence()):
+                 prior: Prior = Prior(), length: int | None = None, evidence: Evidence = Evidence(),
+                 path: ForecastPath = ForecastPath()):
+        path.check_horizon(horizon.mode)
         self.lqr = lqr
         self.horizon = horizon
+        self.path = path
         self.prior = prior
         self.evidence = evidence
         self._const = -0.5 * N_ACTION * LOG_PI
@@ -452,6 +456,7 @@ class GoalPosterior:
         self.steps = 0  # states seen
         self.exhausted = False  # the reach outlasted every horizon hypothesis (see Evidence.tail)
         self._position = None
+        self._start: np.ndarray | None = None  # the reach's first position (the minimum-jerk timing)
         if self._cue_track is not None:
             self._cue_track.reset()
         self._dirty = True
@@ -579,6 +584,8 @@ class GoalPosterior:
             self._log_h = (self._log_s[:, None, None] + lp).reshape(-1, len(d))
         if self._x_prev is not None and not (self.exhausted and self.evidence.tail == "hold"):
             self._add_step(self._x_prev, x[3:6])
+        if self._x_prev is None:
+            self._start = x[0:3].copy()
         self._x_prev = x
         self._position = x[0:3]
         self.steps += 1
@@ -821,21 +828,36 @@ class GoalPosterior:
         return self.goals + np.einsum("kg,kgi->gi", resp, shift)
 
     def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
-        """Mean future path per goal from the current state, ``z <- (A - B K_k) z`` down the
-        remaining time-to-go (stationary: the DARE gain), back in world coordinates by adding
-        ``x_g`` (the goal's expected end point, ``goal_targets``); covariance
-        ``S <- Acl S Acl^T + B Su B^T``. Paths hold still once time-to-go is 0.
-
-        Both are linear in the current state, so they come from per-model tables of the
-        closed-loop transitions (``ForecastTables``): one gather and one product per call.
-        The mixture weighs the paths by ``weights`` (G,), by default this posterior's probabilities."""
+        """Mean future path per goal from the current state (``steps + 1`` rows, row 0 the current
+        position), the kind of ``self.path`` (``daemon.model.paths``), with covariances
+        ``S <- Acl S Acl^T + B Su B^T`` of the closed loop; the mixture weighs the paths by
+        ``weights`` (G,), by default this posterior's probabilities."""
         if self._x_prev is None:
             raise ValueError("no state yet")
+        targets = self.goal_targets()
+        if self.path.kind == "minimum_jerk":
+            means, cov, togo = self._minimum_jerk_paths(targets, steps, with_cov)
+        else:
+            means, cov, togo = self._closed_loop_paths(targets, steps, with_cov)
+        G = len(self.goals)
+        weights = self.probabilities if weights is None else weights
+        mixture = (weights @ means.reshape(G, -1)).reshape(means.shape[1], 3)
+        return Forecast(means=means, mixture=mixture, cov=cov, steps_to_go=togo)
+
+    def _closed_loop_paths(self, targets: np.ndarray, steps: int, with_cov: bool) -> tuple:
+        """``z <- (A - B K_k) z`` down each goal's most probable remaining time-to-go (stationary:
+        the DARE gain), back in world coordinates by adding ``x_g``. Once time-to-go is 0 the path
+        holds still under the ``hold`` tail and follows the DARE policy under the ``stationary``
+        one, as the evidence scores those steps.
+
+        Both are linear in the current state, so they come from per-model tables of the
+        closed-loop transitions (``ForecastTables``): one gather and one product per call."""
         togo = self.steps_to_go()
         stationary = self.horizon.mode == "stationary"
         G = len(self.goals)
         k = np.zeros(G, dtype=int) if stationary else togo
-        targets = self.goal_targets()
+        # past its time, a hypothesis goes on with the DARE policy (Evidence.tail "stationary")
+        past = np.zeros(G, bool) if stationary or self.evidence.tail != "stationary" else togo == 0
         z = np.repeat(self._x_prev[None, :], G, axis=0)
         z[:, 0:3] -= targets
         scale = self._best_scale()
@@ -843,20 +865,47 @@ class GoalPosterior:
         cov = np.empty((G, steps + 1, 3, 3)) if with_cov else None
         for j in np.unique(scale):
             # each goal's path under the time scale of its most probable hypothesis
-            gi = np.nonzero(scale == j)[0]
-            tables = self._lqrs[j].forecast_tables(steps, stationary=stationary,
-                                                   k_max=int(togo.max()) if len(togo) else 1)
-            kj = k[gi]
-            if (kj == kj[0]).all():
-                # one time-to-go for these goals (one hypothesis leads them, or stationary): one
-                # (G x n)(n x 3S) product instead of a gather of G tables
-                table = tables.position[kj[0]]  # (S, 3, n)
-                means[gi] = (z[gi] @ table.reshape(-1, table.shape[-1]).T).reshape(len(gi), table.shape[0], 3)
-            else:
-                means[gi] = np.einsum("gsij,gj->gsi", tables.position[kj], z[gi])
-            if with_cov:
-                cov[gi] = tables.covariance[kj]
+            for on_dare in (False, True):
+                gi = np.nonzero((scale == j) & (past == on_dare))[0]
+                if len(gi) == 0:
+                    continue
+                if on_dare or stationary:
+                    tables, kj = self._lqrs[j].forecast_tables(steps, stationary=True), np.zeros(len(gi), int)
+                else:
+                    tables = self._lqrs[j].forecast_tables(steps, k_max=int(togo.max()) if len(togo) else 1)
+                    kj = k[gi]
+                if (kj == kj[0]).all():
+                    # one time-to-go for these goals (one hypothesis leads them, or stationary): one
+                    # (G x n)(n x 3S) product instead of a gather of G tables
+                    table = tables.position[kj[0]]  # (S, 3, n)
+                    means[gi] = (z[gi] @ table.reshape(-1, table.shape[-1]).T).reshape(len(gi), table.shape[0], 3)
+                else:
+                    means[gi] = np.einsum("gsij,gj->gsi", tables.position[kj], z[gi])
+                if with_cov:
+                    cov[gi] = tables.covariance[kj]
         means += targets[:, None, :]
-        weights = self.probabilities if weights is None else weights
-        mixture = (weights @ means.reshape(G, -1)).reshape(means.shape[1], 3)
-        return Forecast(means=means, mixture=mixture, cov=cov, steps_to_go=togo)
+        return means, cov, togo
+
+    def _remaining_states(self) -> np.ndarray:
+        """Per goal, the states still to come (G,), from the training durations alone
+        (``paths.remaining_states``; ``known``: the reach's own length), capped at the longest
+        horizon length (the tables' extent)."""
+        if self.horizon.mode == "known":
+            return np.full(len(self.goals), max(int(self._lengths[0]) - self.steps, 1))
+        h = self.horizon
+        left = remaining_states(np.asarray(h.lengths), np.asarray(h.log_prior), h.duration_model,
+                                np.linalg.norm(self.goals - self._start, axis=1), self.steps)
+        return np.minimum(left, int(self._lengths.max()))
+
+    def _minimum_jerk_paths(self, targets: np.ndarray, steps: int, with_cov: bool) -> tuple:
+        """The quintic to each goal's expected end point over its remaining time (module
+        ``paths``), covariances of the trained closed loop at that time-to-go."""
+        togo = self._remaining_states()
+        x = self._x_prev
+        dt = self.lqr.dt
+        means = minimum_jerk(x[0:3], x[3:6], x[6:9], targets, togo * dt, dt * np.arange(steps + 1))
+        cov = None
+        if with_cov:
+            tables = self.lqr.forecast_tables(steps, k_max=int(self._lengths.max()))
+            cov = tables.covariance[togo]
+        return means, cov, togo
