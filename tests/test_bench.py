@@ -107,3 +107,6 @@ def test_bench_update_checks_against_the_seed_recursion_and_times_the_served_set
         assert r["served_hedge"] == 0.0 and r["served_no_hedge_update_p50_us"] > 0
         # and without the arrival, which the shipped model serves
         assert r["served_arrival"] and r["served_no_arrival_update_p50_us"] > 0
+        # each forecast path timed side by side (a stationary horizon has the closed loop alone)
+        assert r["forecast_closed_loop_p50_us"] > 0
+        assert ("forecast_minimum_jerk_p50_us" in r) == (r["mode"] != "stationary")

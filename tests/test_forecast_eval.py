@@ -220,8 +220,8 @@ def test_eval_writes_a_forecast_block_report_and_plot(learnt, tmp_path) -> None:
     result = ev.evaluate(data, data.split("train"), data, data.split("test"), ["lqr", "direction"],
                          valid_episodes=data.split("valid"), registry=registry)
     block = result.forecast
-    # the direction baseline makes no forecast; the model's closed loop is scored beside the
-    # quintic it serves
+    # the direction baseline makes no forecast; the path the model does not serve (the closed loop)
+    # is scored beside the one it does
     assert set(block["methods"]) == {"lqr", "lqr~closed_loop_path"}
     assert block["methods"]["lqr"]["ade_m"]["0.5"] != block["methods"]["lqr~closed_loop_path"]["ade_m"]["0.5"]
     assert set(block["baselines"]) == set(fe.BASELINES)

@@ -19,6 +19,7 @@ import numpy as np
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
 from intentd.daemon.model.loader import default_model_path, load_model
 from intentd.daemon.model.lqr import log_policy
+from intentd.daemon.model.paths import PATH_KINDS, ForecastPath
 from intentd.daemon.model.posterior import Evidence, Horizon
 
 
@@ -94,9 +95,23 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
     # and without the goal spread's hedge (the same model when it has none)
     no_hedge = model.with_settings(horizon=horizon, evidence=replace(model.evidence, spread_hedge=0.0)).new_posterior(
         goals, length=known)
+    # the forecast (30 steps with covariances, as the daemon answers) of each path kind, served
+    # settings, at every state of the same reaches; a stationary horizon has the closed loop alone
+    paths = ("closed_loop",) if mode == "stationary" else PATH_KINDS
+    forecasters = {kind: model.with_settings(horizon=horizon, forecast_path=ForecastPath(kind)).new_posterior(
+        goals, length=known) for kind in paths}
+    forecast_ns: dict[str, list[int]] = {kind: [] for kind in paths}
     upd, rec, srv, one, bare, unhedged, unheld_t = [], [], [], [], [], [], []
     max_err = 0.0
     for X in reaches:
+        for kind, p_ in forecasters.items():
+            p_.reset(length=known)
+            for k, x in enumerate(X):
+                p_.observe(k * model.dt, x[0:3])
+                p_.update(x)
+                t0 = time.perf_counter_ns()
+                p_.forecast(30, with_cov=True)
+                forecast_ns[kind].append(time.perf_counter_ns() - t0)
         for p_, out in ((served, srv), (one_scale, one), (no_cues, bare), (no_hedge, unhedged), (no_arrival, unheld_t)):
             p_.reset(length=known)
             for k, x in enumerate(X):
@@ -139,7 +154,10 @@ def measure(model: InverseLQRPredictor, G: int, mode: str, reaches: list[np.ndar
             "served_no_arrival_update_p50_us": float(np.percentile(sva, 50)),
             "update_p99_us": float(np.percentile(u, 99)), "recompute_p50_us": float(np.percentile(r, 50)),
             "recompute_p99_us": float(np.percentile(r, 99)), "ratio_p50": float(np.percentile(r, 50) / np.percentile(u, 50)),
-            "max_abs_diff": max_err}
+            "max_abs_diff": max_err,
+            "served_forecast_path": model.forecast_path.kind,
+            **{f"forecast_{kind}_p50_us": float(np.percentile(np.array(v[len(v) // 10:]) / 1e3, 50))
+               for kind, v in forecast_ns.items()}}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -159,9 +177,12 @@ def run(args: argparse.Namespace) -> int:
     cues = model.evidence.cues
     print(f"arrival served: {cues is not None and cues.arrival is not None} ('no arrival': the served settings "
           f"without it, same reaches)")
+    print(f"forecast path served: {model.forecast_path.kind} (each path's 30-step forecast with covariances "
+          f"timed at every state, same reaches)")
     print(f"{'G':>5} {'mode':>11} {'H':>3} {'update p50':>11} {'p99':>9} {'served p50':>11} {'one scale':>10} "
           f"{'no cues':>10} {'no hedge':>10} {'no arrival':>11} "
-          f"{'recompute p50':>14} {'p99':>10} {'ratio':>7} {'max |dp|':>9}")
+          f"{'recompute p50':>14} {'p99':>10} {'ratio':>7} {'max |dp|':>9} {'forecast: closed loop':>22} "
+          f"{'min. jerk':>10}")
     for G in (int(x) for x in args.goals.split(",")):
         for mode in args.modes.split(","):
             row = measure(model, G, mode, reaches, rng)
@@ -171,7 +192,9 @@ def run(args: argparse.Namespace) -> int:
                   f"{row['served_no_cues_update_p50_us']:8.1f}us {row['served_no_hedge_update_p50_us']:8.1f}us "
                   f"{row['served_no_arrival_update_p50_us']:9.1f}us "
                   f"{row['recompute_p50_us']:12.1f}us {row['recompute_p99_us']:8.1f}us {row['ratio_p50']:6.1f}x "
-                  f"{row['max_abs_diff']:9.1e}", flush=True)
+                  f"{row['max_abs_diff']:9.1e} {row['forecast_closed_loop_p50_us']:20.1f}us "
+                  + (f"{row['forecast_minimum_jerk_p50_us']:8.1f}us" if "forecast_minimum_jerk_p50_us" in row
+                     else f"{'-':>10}"), flush=True)
     by = {(r["G"], r["mode"]): r for r in rows}
     for mode in args.modes.split(","):
         if (10, mode) in by and (1000, mode) in by:

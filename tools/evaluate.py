@@ -600,9 +600,9 @@ def evaluate(
             log(f"eval: {name}: WARNING posterior rows depend on later samples (max diff {scores.causality_gap:.3g})")
     if forecast:
         forecasters = dict(scored)
-        for name, predictor in scored.items():  # the model's own closed loop beside a quintic it serves
-            if isinstance(predictor, InverseLQRPredictor) and predictor.forecast_path.kind != "closed_loop":
-                forecasters[f"{name}~closed_loop_path"] = ablations(predictor)["closed_loop_path"]
+        for name, predictor in scored.items():  # the path the model does not serve, beside it
+            if isinstance(predictor, InverseLQRPredictor):
+                forecasters.update({f"{name}~{k}": v for k, v in ablations(predictor).items() if k.endswith("_path")})
         result.forecast = forecast_eval.evaluate_forecasts(
             forecasters, train, valid_episodes or list(train_episodes), test, test_episodes,
             fractions,
@@ -776,8 +776,9 @@ def ablations(predictor) -> dict:
     scale alone (no within-reach time-scale hypotheses; the same model when it has none), and the
     evidence without the kinematic cues pooled with it (when it has them; the arrival goes with
     them), and without the goal spread and without its hedge (when it has them), and with the
-    closed-loop forecast path (when it serves the minimum-jerk one: the same posterior, another
-    forecast). Either kind:
+    forecast path it does not serve (``closed_loop_path`` or ``minimum_jerk_path``: the same
+    posterior, another forecast; ``intentd eval`` scores its forecast beside the served one).
+    Either kind:
     the cue pool without its arrival (when it has one; the evidence alone when the pool is only
     there to serve it)."""
     from dataclasses import replace
@@ -805,8 +806,9 @@ def ablations(predictor) -> dict:
         out["no_goal_spread"] = predictor.with_settings(evidence=replace(ev, goal_spread=0.0))
     if ev.spread_hedge > 0:
         out["no_spread_hedge"] = predictor.with_settings(evidence=replace(ev, spread_hedge=0.0))
-    if predictor.forecast_path.kind != "closed_loop":
-        out["closed_loop_path"] = predictor.with_settings(forecast_path=ForecastPath("closed_loop"))
+    if predictor.horizon.mode != "stationary":  # the other forecast path (a stationary model has one)
+        other = "minimum_jerk" if predictor.forecast_path.kind == "closed_loop" else "closed_loop"
+        out[f"{other}_path"] = predictor.with_settings(forecast_path=ForecastPath(other))
     return out
 
 
@@ -1012,7 +1014,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ablate", action="store_true",
                         help="also score each fitted model with one run-time lever undone (inverse LQR: "
                         "NAME~no_temperature, NAME~hold_tail, NAME~one_time_scale, NAME~no_cues, NAME~no_arrival, "
-                        "NAME~closed_loop_path (its forecast); "
+                        "NAME~closed_loop_path or NAME~minimum_jerk_path (the forecast path it does not serve, "
+                        "whose forecast is scored beside the served one with or without --ablate); "
                         "grid and MEDIRL: NAME~no_arrival)")
     parser.add_argument("--json", metavar="OUT.json", help="write the measures as JSON")
     parser.add_argument("--report", metavar="OUT.md", help="write the Markdown report")
