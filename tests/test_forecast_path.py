@@ -6,28 +6,15 @@ import numpy as np
 import pytest
 from scipy.stats import lognorm
 
-from conftest import random_psd
-from intentd.daemon.estimation import states_from_positions
+from test_posterior import DT, lqr, reach  # noqa: F401 (the model fixture and the reach of those tests)
 from intentd.daemon.model.inverse_lqr import InverseLQRPredictor
-from intentd.daemon.model.lqr import InverseLQR, goal_states
+from intentd.daemon.model.lqr import goal_states
 from intentd.daemon.model.paths import ForecastPath, minimum_jerk, remaining_states
 from intentd.daemon.model.posterior import Evidence, GoalPosterior, Horizon
 from intentd.protocol.modelfile import read_model_file, write_model_file
 
-DT = 1 / 30
 GOALS = np.array([[0.3, 0.5, 0.0], [-0.2, 0.45, 0.05], [0.05, 0.6, -0.1]])
 LENGTHS, LOG_PRIOR = (12, 18, 25), tuple(np.log([0.3, 0.4, 0.3]))
-
-
-@pytest.fixture
-def lqr(rng):
-    return InverseLQR(random_psd(rng, 13, 0.5), random_psd(rng, 10, 2.0), DT, k_max=40)
-
-
-def reach(rng, T, goal):
-    s = np.linspace(0, 1, T)[:, None]
-    mj = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
-    return states_from_positions(mj * goal + rng.normal(scale=0.003, size=(T, 3)), DT)
 
 
 def test_the_quintic_meets_its_end_conditions_for_every_goal_at_once() -> None:

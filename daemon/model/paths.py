@@ -69,23 +69,33 @@ class ForecastPath:
 def minimum_jerk(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, targets: np.ndarray, T: np.ndarray,
                  taus: np.ndarray) -> np.ndarray:
     """Positions (G, J, 3) at times ``taus`` (J,) of the quintic from ``(p0, v0, a0)`` (3,) each
-    to ``(targets[g], 0, 0)`` (G, 3) in time ``T[g] > 0`` (G,), held at the target after it."""
+    to ``(targets[g], 0, 0)`` (G, 3) in time ``T[g] > 0`` (G,), held at the target after it.
+
+    With ``h = x_g - (c0 + c1 T + c2 T^2)``, ``dv = -(c1 + 2 c2 T)`` and ``da = -2 c2`` the end
+    conditions' residuals, the solution of ``[T^3 T^4 T^5; 3T^2 4T^3 5T^4; 6T 12T^2 20T^3] c = [h; dv; da]``
+    is ``c3 = (20 h - 8 T dv + T^2 da) / (2 T^3)``, ``c4 = (-30 h + 14 T dv - 2 T^2 da) / (2 T^4)``,
+    ``c5 = (12 h - 6 T dv + T^2 da) / (2 T^5)``, evaluated by Horner's rule."""
     p0, v0, a0 = (np.asarray(x, dtype=float) for x in (p0, v0, a0))
     targets = np.atleast_2d(np.asarray(targets, dtype=float))
-    T = np.broadcast_to(np.asarray(T, dtype=float), (len(targets),))
+    T = np.broadcast_to(np.asarray(T, dtype=float), (len(targets),))[:, None]  # (G, 1)
     if not np.all(T > 0):
         raise ValueError("minimum-jerk times must be positive")
-    c0, c1, c2 = p0, v0, a0 / 2.0
-    T1, T2, T3, T4, T5 = T, T ** 2, T ** 3, T ** 4, T ** 5
-    A = np.stack([np.stack([T3, T4, T5], -1), np.stack([3 * T2, 4 * T3, 5 * T4], -1),
-                  np.stack([6 * T1, 12 * T2, 20 * T3], -1)], axis=1)  # (G, 3 conditions, 3 coefficients)
-    rhs = np.stack([targets - (c0 + c1 * T1[:, None] + c2 * T2[:, None]),
-                    np.broadcast_to(-(c1 + 2 * c2 * T1[:, None]), targets.shape),
-                    np.broadcast_to(-2 * c2, targets.shape)], axis=1)  # (G, 3 conditions, 3 axes)
-    c3, c4, c5 = np.moveaxis(np.linalg.solve(A, rhs), 1, 0)  # each (G, 3)
-    s = np.minimum(np.asarray(taus, dtype=float)[None, :], T[:, None])[..., None]  # (G, J, 1)
-    return (c0 + c1 * s + c2 * s ** 2 + c3[:, None] * s ** 3 + c4[:, None] * s ** 4
-            + c5[:, None] * s ** 5)
+    c2 = a0 / 2.0
+    h = targets - (p0 + v0 * T + c2 * T ** 2)  # (G, 3)
+    dv = -(v0 + 2.0 * c2 * T)
+    da = -2.0 * c2
+    coef = np.empty((len(targets), 6, 3))  # (G, power, axis)
+    coef[:, 0], coef[:, 1], coef[:, 2] = p0, v0, c2
+    coef[:, 3] = (20.0 * h - 8.0 * T * dv + T ** 2 * da) / (2.0 * T ** 3)
+    coef[:, 4] = (-30.0 * h + 14.0 * T * dv - 2.0 * T ** 2 * da) / (2.0 * T ** 4)
+    coef[:, 5] = (12.0 * h - 6.0 * T * dv + T ** 2 * da) / (2.0 * T ** 5)
+    s = np.minimum(np.asarray(taus, dtype=float)[None, :], T)[..., None]  # (G, J, 1)
+    path = coef[:, None, 5] * s  # Horner's rule, (G, J, 3)
+    for k in (4, 3, 2, 1):
+        path += coef[:, None, k]
+        path *= s
+    path += coef[:, None, 0]
+    return path
 
 
 def remaining_states(lengths: np.ndarray, log_prior: np.ndarray | None, duration_model, distances: np.ndarray,
