@@ -142,6 +142,11 @@ def test_the_path_kind_is_a_model_file_field_and_a_file_without_it_serves_the_cl
         InverseLQRPredictor.from_dict(d)
     with pytest.raises(ValueError, match="needs horizon lengths"):
         InverseLQRPredictor(lqr=lqr, horizon=Horizon("stationary"), forecast_path=ForecastPath("minimum_jerk"))
+    # re-served without horizon lengths (intentd predict --horizon stationary), the closed loop
+    assert back.with_settings(horizon=Horizon("stationary")).forecast_path.kind == "closed_loop"
+    assert back.with_settings(horizon=Horizon("known")).forecast_path.kind == "minimum_jerk"
+    with pytest.raises(ValueError, match="needs horizon lengths"):
+        back.with_settings(horizon=Horizon("stationary"), forecast_path=ForecastPath("minimum_jerk"))
 
 
 def test_training_serves_the_path_of_lower_validation_ade(small_inverse_lqr):

@@ -46,10 +46,14 @@ class InverseLQRPredictor:
     def with_settings(self, *, horizon: Horizon | None = None, prior: Prior | None = None,
                       smoothing: Smoothing | None = None, evidence: Evidence | None = None,
                       forecast_path: ForecastPath | None = None) -> "InverseLQRPredictor":
-        """A copy with other run-time settings (same parameters and cache)."""
-        return replace(self, horizon=horizon or self.horizon, prior=prior or self.prior,
-                       smoothing=smoothing or self.smoothing, evidence=evidence or self.evidence,
-                       forecast_path=forecast_path or self.forecast_path)
+        """A copy with other run-time settings (same parameters and cache). A horizon without
+        lengths (``stationary``) serves the closed loop, the one path it has, unless another is
+        asked for (an error)."""
+        horizon = horizon or self.horizon
+        if forecast_path is None:
+            forecast_path = ForecastPath() if horizon.mode == "stationary" else self.forecast_path
+        return replace(self, horizon=horizon, prior=prior or self.prior, smoothing=smoothing or self.smoothing,
+                       evidence=evidence or self.evidence, forecast_path=forecast_path)
 
     def new_posterior(self, goal_positions: np.ndarray, length: int | None = None) -> GoalPosterior:
         return GoalPosterior(self.lqr, goal_positions, self.horizon, self.prior, length=length,
