@@ -188,6 +188,17 @@ def test_constant_velocity_is_exact_on_a_straight_constant_speed_reach() -> None
     paths = fe.baseline_paths(q, 1 / 30, 30, (0.0, 0.0))
     np.testing.assert_allclose(paths["constant_velocity"][q.covered], q.truth[q.covered], atol=1e-9)
     np.testing.assert_allclose(paths["constant_acceleration"][q.covered], q.truth[q.covered], atol=1e-6)
+    # the oracle reference stops where and when the reach does: held at its last position after
+    oracle = fe.reference_paths(q, 1 / 30, 30)["oracle_minimum_jerk"]
+    assert not q.covered.all()
+    np.testing.assert_allclose(oracle[~q.covered], np.broadcast_to(q.episode.hand[-1], oracle[~q.covered].shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(oracle[0], minimum_jerk_first_step(q), atol=1e-12)
+
+
+def minimum_jerk_first_step(q):
+    x, e = q.states[-1], q.episode
+    return fe.minimum_jerk(x[0:3], x[3:6], x[6:9], e.hand[-1], float(e.t[-1]) - q.t0, np.array([1 / 30]))[0]
 
 
 def test_model_forecast_at_a_cut_ignores_the_future(learnt) -> None:
@@ -224,7 +235,7 @@ def test_eval_writes_a_forecast_block_report_and_plot(learnt, tmp_path) -> None:
     # is scored beside the one it does
     assert set(block["methods"]) == {"lqr", "lqr~closed_loop_path"}
     assert block["methods"]["lqr"]["ade_m"]["0.5"] != block["methods"]["lqr~closed_loop_path"]["ade_m"]["0.5"]
-    assert set(block["baselines"]) == set(fe.BASELINES)
+    assert set(block["baselines"]) == set(fe.BASELINES) and set(block["references"]) == set(fe.REFERENCES)
     assert block["fractions"] == [0.2, 0.4, 0.6, 0.8] and block["calibration"]["source"] == "valid"
     lqr = block["methods"]["lqr"]
     for measure in ("ade_m", "fde_m", "min_ade_m", "map_ade_m", "nll_nats", "coverage_50", "coverage_90",

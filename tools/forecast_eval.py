@@ -47,6 +47,11 @@ and smoothing, so the same ``x = [p, v, a]``):
 - each with an isotropic spread ``sigma_j^2 I`` per step, ``sigma_j^2 = mean e_j^2 / 3`` on the
   calibration episodes (the Gaussian maximum-likelihood fit).
 
+And a reference no forecaster can be (``references``): **oracle minimum jerk**, the same quintic
+from the same state to the reach's own last hand position over its true remaining time. It knows
+where and when the hand will stop, so it shows how far below extrapolation a goal-directed smooth
+path can get on a set at all (with the same isotropic spread fit).
+
 The ``forecast`` block of ``intentd eval --json`` (:func:`evaluate_forecasts`)::
 
     {"fractions": [0.2, ...], "horizons_s": [0.25, 0.5, 1.0], "dt_s": ..., "coverage_levels": [0.5, 0.9],
@@ -55,7 +60,8 @@ The ``forecast`` block of ``intentd eval --json`` (:func:`evaluate_forecasts`)::
                           "n_queries": [per fraction], "ade_by_lookahead": {"lookahead_s": [...],
                           "ade_m": [[per step] per fraction]}, "spread_calibration": {...}}},
      "baselines": {"constant_velocity" | "constant_acceleration" | "minimum_jerk": {... the same,
-                   without min/MAP and raw measures, with "spread_sigma_m": [per step]}}}
+                   without min/MAP and raw measures, with "spread_sigma_m": [per step]}},
+     "references": {"oracle_minimum_jerk": {... as a baseline}}}
 
 MEASURE: ``ade_m``, ``fde_m``, ``min_ade_m``, ``min_fde_m``, ``map_ade_m``, ``map_fde_m`` (m),
 ``nll_nats``, ``coverage_50``, ``coverage_90`` (shares in [0, 1]) with the calibrated spread, and
@@ -91,6 +97,8 @@ COVERAGE_LEVELS = (0.5, 0.9)
 HPD_SAMPLES = 400
 HPD_SEED = 20190507
 BASELINES = ("constant_velocity", "constant_acceleration", "minimum_jerk")
+#: Paths that know the reach's future (module docstring): scored beside, never a forecaster.
+REFERENCES = ("oracle_minimum_jerk",)
 DEFAULT_DT = 1.0 / 30.0
 MIN_REMAINING_S = 0.2  # a minimum-jerk path never gets less time than this to reach its goal
 
@@ -273,6 +281,17 @@ def baseline_paths(query: Query, dt: float, steps: int, duration: tuple[float, f
         "constant_acceleration": p + v * taus + 0.5 * a * taus ** 2,
         "minimum_jerk": minimum_jerk(p, v, a, query.goal_positions[g], remaining, taus[:, 0]),
     }
+
+
+def reference_paths(query: Query, dt: float, steps: int) -> dict[str, np.ndarray]:
+    """(J, 3) mean path of each reference from the cut's newest state: the quintic to the
+    episode's last hand position over its true remaining time."""
+    x = query.states[-1]
+    taus = dt * np.arange(1, steps + 1)
+    e = query.episode
+    remaining = max(float(e.t[-1]) - query.t0, dt)  # the true time, however short
+    return {"oracle_minimum_jerk": minimum_jerk(x[0:3], x[3:6], x[6:9], np.asarray(e.hand[-1], dtype=float),
+                                                remaining, taus)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -743,15 +762,17 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
         block["methods"][name] = _scored(calib_q, test_q, lambda q, p=predictor: grid_prediction(p, q, steps, dt),
                                          grid_forecaster_of(predictor).spread, steps, len(fractions), dt)
     duration = duration_model(train, calibration_episodes)
-    calib_paths = [baseline_paths(q, dt, steps, duration) for q in calib_q]
-    test_paths = [baseline_paths(q, dt, steps, duration) for q in test_q]
-    for name in BASELINES:
-        var = isotropic_spread(calib_q, [p[name] for p in calib_paths], steps)
-        cov = var[:, None, None] * np.eye(3)
-        preds = [Prediction(np.ones(1), p[name][None], cov[None]) for p in test_paths]
-        summary = summarise(record(test_q, preds, None, dt), len(fractions), dt)
-        summary["spread_sigma_m"] = np.sqrt(var).tolist()
-        block["baselines"][name] = summary
+    calib_paths = [{**baseline_paths(q, dt, steps, duration), **reference_paths(q, dt, steps)} for q in calib_q]
+    test_paths = [{**baseline_paths(q, dt, steps, duration), **reference_paths(q, dt, steps)} for q in test_q]
+    block["references"] = {}
+    for kind, names in (("baselines", BASELINES), ("references", REFERENCES)):
+        for name in names:
+            var = isotropic_spread(calib_q, [p[name] for p in calib_paths], steps)
+            cov = var[:, None, None] * np.eye(3)
+            preds = [Prediction(np.ones(1), p[name][None], cov[None]) for p in test_paths]
+            summary = summarise(record(test_q, preds, None, dt), len(fractions), dt)
+            summary["spread_sigma_m"] = np.sqrt(var).tolist()
+            block[kind][name] = summary
     block["baselines"]["minimum_jerk"]["duration_model"] = {"a": duration[0], "b": duration[1]}
     return block
 
@@ -783,14 +804,15 @@ def markdown_section(block: dict | None) -> list[str]:
         "a scale per step and reach-progress quartile for the models (raw = the model's own covariance; served = "
         "the calibration its model file carries, fitted when it was trained), a fitted isotropic "
         "Gaussian for the baselines (constant velocity / acceleration from the same smoothed track; "
-        "minimum jerk to the goal nearest the heading).",
+        "minimum jerk to the goal nearest the heading; oracle_minimum_jerk, a reference and not a forecaster, "
+        "knows the reach's last position and remaining time).",
     ]
     rows = [("ade_m", "ADE (m)", False), ("fde_m", "FDE (m)", False), ("min_ade_m", "minADE (m)", False),
             ("map_ade_m", "MAP ADE (m)", False), ("nll_nats", "NLL (nats)", False),
             ("coverage_50", "Coverage 50 (%)", True), ("coverage_90", "Coverage 90 (%)", True),
             ("nll_raw_nats", "NLL, raw spread", False), ("coverage_90_raw", "Coverage 90, raw (%)", True),
             ("nll_served_nats", "NLL, served spread", False), ("coverage_90_served", "Coverage 90, served (%)", True)]
-    everyone = {**block["methods"], **block["baselines"]}
+    everyone = {**block["methods"], **block["baselines"], **block.get("references", {})}
     for h in block["horizons_s"]:
         key = f"{h:g}"
         lines += ["", f"**Look-ahead {key} s**", "", f"| Forecaster | Measure | {heads} |",
@@ -815,13 +837,14 @@ def write_plot(block: dict | None, directory: Path) -> dict[str, Path]:
 
     fractions = block["fractions"]
     fig = Figure(figsize=(3.2 * len(fractions), 3.4))
-    everyone = {**block["methods"], **block["baselines"]}
+    everyone = {**block["methods"], **block["baselines"], **block.get("references", {})}
     for f, frac in enumerate(fractions):
         ax = fig.add_subplot(1, len(fractions), f + 1)
         for i, (name, s) in enumerate(everyone.items()):
             curve = s["ade_by_lookahead"]
             ax.plot(curve["lookahead_s"], np.asarray(curve["ade_m"][f], dtype=float) * 100,
-                    "-" if name in block["methods"] else "--", color=f"C{i % 10}", label=name)
+                    "-" if name in block["methods"] else "--" if name in block["baselines"] else ":",
+                    color=f"C{i % 10}", label=name)
         ax.set_title(f"{round(100 * frac)}% of the reach seen", fontsize=9)
         ax.set_xlabel("look-ahead (s)")
         if f == 0:
