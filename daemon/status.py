@@ -26,6 +26,7 @@ def status_message(rt: "Runtime", seq: int) -> m.Status:
     c, model = rt.counters, rt.model
     model_info: dict = {"kind": model.kind, "dt": float(model.forecast_step_s), "tick_s": rt.tick_s,
                         "path": safe_text(rt.model_path), "horizon": model.horizon_mode,
+                        "forecast_path": model.forecast_path,
                         "budget_ms": rt.cfg.daemon.budget_ms,
                         "intent_switch_hazard": rt.cfg.posterior.intent_switch_hazard,
                         "receive": rt.cfg.daemon.receive}

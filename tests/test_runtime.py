@@ -135,8 +135,11 @@ def test_predictions_equal_the_offline_path(model, offline):
     assert rt.predictions == len(out.predictions) and rt.extra["reaches"] == 3
 
 
-def test_forecast_is_published_and_starts_at_the_hand(model):
-    rt, out = runtime(model, daemon={"budget_ms": 1000.0})
+@pytest.mark.parametrize("path", ["closed_loop", "minimum_jerk"])
+def test_forecast_is_published_and_starts_at_the_hand(model, path):
+    from intentd.daemon.model.paths import ForecastPath
+
+    rt, out = runtime(model.with_settings(forecast_path=ForecastPath(path)), daemon={"budget_ms": 1000.0})
     t, p = reach_episode(GOALS3[0])
     feed(rt, "a", t, p)
     last = [p for _, p in out.predictions if p.state == "reaching"][-1]
@@ -144,6 +147,7 @@ def test_forecast_is_published_and_starts_at_the_hand(model):
     assert fc is not None and fc.mean.shape == (3, 31, 3) and fc.dt == pytest.approx(DT)
     np.testing.assert_allclose(fc.mixture, np.einsum("g,gsi->si", last.prob, fc.mean), atol=1e-9)
     assert rt.extra["forecasts_skipped"] == 0 and rt.overruns == 0
+    assert rt.status().model["forecast_path"] == path  # what an integrator reads off the status
 
 
 def test_short_budget_skips_the_forecast_never_the_posterior(model, offline):

@@ -931,6 +931,10 @@ class ServedGridModel(ServedModel):
         return self._forecast_step_s
 
     @property
+    def forecast_path(self) -> str:
+        return "expected_cell_path"
+
+    @property
     def grid_cells(self) -> int:
         return int(self.model.spec.n_cells)
 

@@ -104,6 +104,11 @@ class ServedModel(ABC):
         return "?"
 
     @property
+    def forecast_path(self) -> str:
+        """What the forecast's mean paths are (the status reports it): the model's own kind of path."""
+        return "?"
+
+    @property
     def horizon_lengths(self) -> tuple[int, ...]:
         """The horizon hypotheses' lengths in states (serving limits bound them); () if none."""
         return ()
@@ -173,6 +178,10 @@ class ServedInverseLQR(ServedModel):
     @property
     def horizon_mode(self) -> str:
         return self.predictor.horizon.mode
+
+    @property
+    def forecast_path(self) -> str:
+        return self.predictor.forecast_path.kind
 
     @property
     def horizon_lengths(self) -> tuple[int, ...]:
