@@ -90,6 +90,11 @@ def test_bench_grid_checks_its_numbers_and_reports_forecast_and_training():
     # what a training spends after the reward's, by part, the forecast spread among them
     assert res["training"]["spread_fit_seconds"] > 0 and res["training"]["cross_fit_seconds"] > 0
     assert table.count("the forecast spread") == 3  # the training and both sweep rows
+    # the training timed again with the C heap at its defaults, in its own process: the same
+    # reward to the last bit, since keeping freed memory changes no arithmetic
+    defaults = res["training_heap_defaults"]
+    assert defaults["same_parameters"] and defaults["max_abs_parameter_difference"] == 0.0
+    assert defaults["seconds"] > 0 and defaults["ratio"] > 0 and "C heap at its defaults" in table
 
 
 def test_bench_update_checks_against_the_seed_recursion_and_times_the_served_settings(tmp_path):

@@ -12,7 +12,8 @@ expected walk computed; warm: a state seen before), the per-sample update at 10 
 with the kinematic cues pooled in beside the same update without them, with the speed term
 (each sample's speed over a chord, the default, beside over the last 0.1 s),
 and the time to train a MEDIRL model with the default options on ``--train-episodes`` synthetic
-handover reaches (progress on stderr).
+handover reaches (progress on stderr), twice in fresh processes: keeping freed memory as the
+training commands do (``intentd.tools.allocator``), and with the C heap at its defaults.
 """
 from __future__ import annotations
 
@@ -259,6 +260,11 @@ def training_time(episodes: int, seed: int, **options) -> dict:
     """Seconds of one MEDIRL training on synthetic handover reaches (85% train, 15% validation)
     at :data:`CELL_SIZE` cells and Mitra's forward moves unless ``options`` say otherwise: the
     default training's validation sweep trains one such model per candidate grid."""
+    return _timed_training(episodes, seed, **options)[0]
+
+
+def _timed_training(episodes: int, seed: int, **options) -> tuple[dict, list[np.ndarray]]:
+    """:func:`training_time`'s figures and the trained reward's parameters."""
     from intentd.tools.synth import synthesise
     from intentd.tools.train_grid import CELL_SIZE, GridOptions, fit_grid_model
 
@@ -271,12 +277,48 @@ def training_time(episodes: int, seed: int, **options) -> dict:
     model = fit_grid_model(data, "medirl", eps[n_valid:], eps[:n_valid], GridOptions(seed=seed, **options))
     seconds = time.perf_counter() - t0
     sweep = model.training.get("grid_sweep", {})
-    return {"episodes": episodes, "seconds": seconds, "grid": list(model.spec.shape), "horizon": model.horizon,
-            "steps": model.training["steps"], "candidates": len(sweep.get("candidates", [])),
-            "chosen": sweep.get("chosen"), "worker_processes": sweep.get("worker_processes", 0),
-            "cross_fit_seconds": model.training.get("cross_fitting", {}).get("seconds", 0.0),
-            "cue_fit_seconds": model.training.get("cues", {}).get("seconds", 0.0),
-            "spread_fit_seconds": model.training.get("forecast_spread", {}).get("seconds", 0.0)}
+    return ({"episodes": episodes, "seconds": seconds, "grid": list(model.spec.shape), "horizon": model.horizon,
+             "steps": model.training["steps"], "candidates": len(sweep.get("candidates", [])),
+             "chosen": sweep.get("chosen"), "worker_processes": sweep.get("worker_processes", 0),
+             "cross_fit_seconds": model.training.get("cross_fitting", {}).get("seconds", 0.0),
+             "cue_fit_seconds": model.training.get("cues", {}).get("seconds", 0.0),
+             "spread_fit_seconds": model.training.get("forecast_spread", {}).get("seconds", 0.0)},
+            [np.array(p) for p in model.reward.params])
+
+
+def _training_in_fresh_process(task) -> tuple[dict, list[np.ndarray], bool]:
+    """One :func:`_timed_training` in a worker process that keeps freed memory or not
+    (``intentd.tools.allocator``); whether it kept is the third item."""
+    from intentd.tools.allocator import is_kept, keep_freed_memory
+
+    episodes, seed, keep, options = task
+    if keep:
+        keep_freed_memory()
+    row, params = _timed_training(episodes, seed, **options)
+    return row, params, is_kept()
+
+
+def allocator_times(episodes: int, seed: int, **options) -> tuple[dict, dict]:
+    """The same training timed in two fresh processes, one after the other: the C heap at its
+    defaults, then keeping freed memory as the training commands do
+    (:func:`intentd.tools.allocator.keep_freed_memory`). Returns (kept, defaults) rows;
+    ``defaults["same_parameters"]`` says whether the two trained the same reward to the last
+    bit (the setting changes no arithmetic), ``defaults["ratio"]`` is its seconds over the
+    kept run's."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    out = []
+    for keep in (False, True):  # one process each, so neither inherits the other's heap
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context(method)) as pool:
+            out.append(pool.submit(_training_in_fresh_process, (episodes, seed, keep, options)).result())
+    (defaults, p_default, _), (kept, p_kept, was_kept) = out
+    diff = max(float(np.max(np.abs(a - b))) for a, b in zip(p_default, p_kept))
+    kept["heap_kept"] = was_kept
+    defaults.update(same_parameters=diff == 0.0, max_abs_parameter_difference=diff,
+                    ratio=defaults["seconds"] / kept["seconds"])
+    return kept, defaults
 
 
 def _after_training(row: dict) -> str:
@@ -337,7 +379,8 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
     rest_cell = model.spec.centres(model.spec.to_states(reach[:1]) + 1)[0]
     t_rest = _best_time(lambda: (model.clear_cache(), model.tables(goal_pos, rest_cell)), repeats)
     t_cold, t_warm = forecast_cost(model, goal_pos, reach, repeats)
-    train = training_time(train_episodes, seed, **(train_options or {})) if train_episodes > 0 else None
+    train, train_defaults = (allocator_times(train_episodes, seed, **(train_options or {})) if train_episodes > 0
+                             else (None, None))
     sweeps = sweep_times(train_episodes, seed, sweep_processes, **(train_options or {})) if train_episodes > 0 else []
     return {
         "size": list(size), "actions": model.spec.n_actions, "goals": goals, "horizon": horizon,
@@ -353,6 +396,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
         "new_rest_cell_tables_s": t_rest,
         "forecast": {"cold_ms": 1e3 * t_cold, "warm_ms": 1e3 * t_warm},
         "training": train,
+        "training_heap_defaults": train_defaults,
         "training_sweep": sweeps,
     }
 
@@ -395,6 +439,13 @@ def format_table(res: dict) -> str:
         lines.append(f"MEDIRL training, {tr['episodes']} synthetic handover episodes, grid {tr['grid'][0]}x{tr['grid'][1]}, "
                      f"horizon {tr['horizon']}, {tr['steps']['trajectory']} + {tr['steps']['goal']} Adam steps: "
                      f"{tr['seconds']:.1f} s, of which {_after_training(tr)}")
+        td = res.get("training_heap_defaults")
+        if td:
+            lines.append(f"  the same training with the C heap at its defaults (freed memory returned at once): "
+                         f"{td['seconds']:.1f} s ({td['ratio']:.2f}x the kept heap's, "
+                         + ("the same parameters to the last bit)" if td["same_parameters"] else
+                            f"parameters differ by up to {td['max_abs_parameter_difference']:.1e})")
+                         + ("" if tr.get("heap_kept") else "; this C library has no such setting, both ran the same"))
     for row in res.get("training_sweep", []):
         chosen = row["chosen"] or {}
         lines.append(f"  default training (sweep of {row['candidates']} grids, then the kept one), "
@@ -434,6 +485,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from intentd.tools.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as the training commands do; the default sweep's rows train here
     if args.goals < 1 or args.horizon < 1 or args.repeats < 1 or args.samples < 1:
         raise SystemExit("intentd bench grid: --goals, --horizon, --repeats and --samples must be positive")
     try:
@@ -457,5 +511,6 @@ def run(args: argparse.Namespace) -> int:
             fh.write("\n")
     ok = (res["value_iteration"]["max_abs_difference"] < 1e-9 and res["update"]["max_abs_difference"] < 1e-9
           and all(row["max_abs_difference"] < 1e-9 for row in res["update_by_goals"])
-          and all(row["same_choice"] for row in res["training_sweep"]))
+          and all(row["same_choice"] for row in res["training_sweep"])
+          and (res["training_heap_defaults"] is None or res["training_heap_defaults"]["same_parameters"]))
     return 0 if ok else 1

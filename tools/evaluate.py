@@ -1088,8 +1088,12 @@ def _method_names(raw: list[str] | None, extra: dict | None = None) -> list[str]
 
 
 def run(args) -> int:
+    from intentd.tools.allocator import keep_freed_memory
+
     def log(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
+
+    keep_freed_memory()  # the trainings of every fold reuse their freed temporaries' pages
 
     try:
         extra = model_file_methods(args.model) if args.model else None

@@ -783,6 +783,9 @@ def parse_share(value: float, option: str, lower_open: bool) -> float:
 def run(args: argparse.Namespace) -> int:
     from intentd.protocol.dataset import read_dataset
     from intentd.protocol.modelfile import write_model_file
+    from intentd.tools.allocator import keep_freed_memory
+
+    keep_freed_memory()  # a grid training reuses its freed temporaries' pages
 
     parse_share(args.model_weight_shrink, "--model-weight-shrink", True)
     dataset = read_dataset(args.data)

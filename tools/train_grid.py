@@ -95,6 +95,7 @@ from intentd.daemon.model.mitra_features import (
 )
 from intentd.daemon.model.reward import LinearReward, MLPReward
 from intentd.protocol.dataset import Dataset, Episode
+from intentd.tools import allocator
 from intentd.tools.cue_fit import ONE_PERSON_MODEL_WEIGHT_SHRINK, check_model_weight_shrink, with_arrival_alone
 from intentd.tools.optim import Adam
 
@@ -1005,7 +1006,10 @@ def run_jobs(fn, tasks: list, jobs: int) -> list:
     # a fresh interpreter per worker (forkserver, else spawn): nothing of this process's
     # threads (a Zenoh session, BLAS pools) is forked
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=multiprocessing.get_context(method)) as pool:
+    # the workers keep freed memory as this process does (intentd.tools.allocator)
+    init = allocator.keep_freed_memory if allocator.is_kept() else None
+    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=multiprocessing.get_context(method),
+                             initializer=init) as pool:
         return list(pool.map(fn, tasks))
 
 
