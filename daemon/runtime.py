@@ -276,6 +276,8 @@ class Runtime:
             subject.rest.clear()
         if subject.reaching:
             subject.absorb(msg.t, point, msg.seq)
+            if event is not None and event.kind == "end" and event.forced and subject.posterior is not None:
+                subject.posterior.end_reach()  # a marked end: the reach ended where the hand is
             self.answerer.answer(subject, arrived)
             if event is not None and event.kind == "end":
                 # a marked end: the answer to its sample carries the posterior it completes (state

@@ -90,6 +90,10 @@ class Episode:
     split: str = ""
     gaze_t: np.ndarray | None = None  # (Tg,) seconds
     gaze: np.ndarray | None = None  # (Tg, 3) metres; rows of NaN are invalid samples
+    # the last hand sample is known to be the reach's end, as a sample marked reach "end" is to
+    # the daemon: set where a whole reach is scored (intentd eval), never by the reader, so a
+    # training never sees it; a reach cut short is not ended
+    ended: bool = False
 
     @property
     def duration(self) -> float:

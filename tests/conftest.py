@@ -12,15 +12,18 @@ def rng():
     return np.random.default_rng(12345)
 
 
-def _offline(model, t, p, goals):
+def _offline(model, t, p, goals, ended=False):
     """The `intentd predict` loop: a fresh track and posterior, every sample pushed (the sample
-    itself, then its states), the posterior recorded after each (T, G)."""
+    itself, then its states), the posterior recorded after each (T, G); ``ended``: the last
+    sample is the reach's known end (a sample marked reach "end")."""
     track, post = model.new_track(), model.new_posterior(goals)
     rows = []
     for i in range(len(t)):
         post.observe(float(t[i]), p[i])
         for _, x in track.push(float(t[i]), p[i]):
             post.update(x)
+        if ended and i == len(t) - 1:
+            post.end_reach()
         rows.append(post.probabilities.copy())
     return np.array(rows)
 

@@ -175,3 +175,71 @@ def test_where_no_pool_is_kept_the_evidence_alone_serves_the_arrival(lqr, rng): 
     assert served == alone and report == {"how": "not kept; the arrival served over the evidence alone",
                                           "arrival": arrival.to_dict()}
     assert with_arrival_alone(None, {"how": "not kept"}, None) == (None, {"how": "not kept"})
+
+
+def test_a_known_end_waives_the_speed_rule_alone(rng):
+    """A reach cut while the hand still moves fast near A (a grasp on the move): no arrival by
+    the speed rule; at the known end (CueTrack.end) the stopping point names A, and the radius
+    and progress conditions still hold it back where they fail."""
+    t, hand = reach_then_leave(rng)
+    arrival = Arrival(radius_m=0.2, stop_spread_m=0.02)
+    cut = 11  # the reach's 12th of 14 samples: within 0.2 m of A, faster than 0.2 of the peak
+    moving = CueTrack()
+    for i in range(cut + 1):
+        moving.push(t[i], hand[i])
+    assert np.linalg.norm(moving.velocity) > arrival.speed_share * moving.peak_speed
+    assert moving.arrival_log_likelihood(GOALS, arrival) is None
+    moving.end()
+    got = moving.arrival_log_likelihood(GOALS, arrival)
+    np.testing.assert_allclose(got, -0.5 * np.sum((GOALS - hand[cut]) ** 2, axis=1) / 0.02 ** 2, rtol=1e-12)
+    assert np.argmax(got) == A
+    early = CueTrack()  # a third of the way: the progress condition still refuses
+    for i in range(5):
+        early.push(t[i], hand[i])
+    early.end()
+    assert early.arrival_log_likelihood(GOALS, replace(arrival, radius_m=10.0)) is None
+    moving.reset()
+    assert not moving.ended  # a new reach's end is not known
+
+
+def test_an_ended_episode_moves_only_its_last_row_and_the_served_path_agrees(lqr, rng):  # noqa: F811
+    """``Episode.ended`` (the last sample a known end): predict_proba's rows are the unended
+    episode's but the last, which is the pool's score there plus the stopping point; the
+    served posterior told ``end_reach`` gives the same row."""
+    from dataclasses import replace as with_fields
+
+    from intentd.protocol.dataset import Episode, GoalSet
+
+    t, hand = reach_then_leave(rng)
+    t, hand = t[:12], hand[:12]
+    arrival = Arrival(stop_spread_m=0.05)
+    model = InverseLQRPredictor(lqr=lqr, horizon=HORIZON, evidence=Evidence(0.6, "stationary", cues=heading_cues(arrival)))
+    goals = GoalSet("g", tuple(f"g{k}" for k in range(len(GOALS))), GOALS)
+    episode = Episode("e", "g", "g1", t, hand)
+    open_, ended = model.predict_proba(episode, goals), model.predict_proba(with_fields(episode, ended=True), goals)
+    np.testing.assert_array_equal(ended[:-1], open_[:-1])
+    stop = -0.5 * np.sum((GOALS - hand[-1]) ** 2, axis=1) / 0.05 ** 2
+    z = np.log(open_[-1]) + stop  # the pool's score at the end (its prior uniform) plus the stop
+    np.testing.assert_allclose(ended[-1], np.exp(z - log_sum_exp(z)), rtol=0, atol=1e-10)
+    assert np.argmax(ended[-1]) == A
+    post = model.new_posterior(GOALS)
+    track = model.new_track()
+    for i in range(len(t)):
+        post.observe(t[i], hand[i])
+        for _, x in track.push(t[i], hand[i]):
+            post.update(x)
+    post.end_reach()
+    np.testing.assert_allclose(post.probabilities, ended[-1], rtol=0, atol=1e-12)
+    # without an arrival a known end changes nothing
+    plain = with_fields(model, evidence=Evidence(0.6, "stationary", cues=heading_cues(None)))
+    np.testing.assert_array_equal(plain.predict_proba(with_fields(episode, ended=True), goals),
+                                  plain.predict_proba(episode, goals))
+
+
+def test_the_evaluation_ends_whole_reaches_only():
+    from intentd.protocol.dataset import Episode
+    from intentd.tools.evaluate import cut_episode
+
+    e = Episode("e", "g", "a", np.arange(5.0), np.zeros((5, 3)), ended=True)
+    assert cut_episode(e, 4.0).ended and not cut_episode(e, 3.5).ended
+    assert not cut_episode(Episode("e", "g", "a", np.arange(5.0), np.zeros((5, 3))), 4.0).ended

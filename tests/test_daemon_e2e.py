@@ -333,9 +333,10 @@ def test_zenoh_json5_file_replaces_the_session_settings(workdir, model_file):
         assert daemon.stop() == 0
 
 
-def served_by_the_packaged_model(workdir, subject: str, t, p) -> np.ndarray:
+def served_by_the_packaged_model(workdir, subject: str, t, p, end: bool = False) -> np.ndarray:
     """(T, G) what a daemon serving the packaged model (the default: no model in its config)
-    publishes for one marked reach of ``subject`` over the three goals."""
+    publishes for one marked reach of ``subject`` over the three goals (``end``: its last sample
+    marked reach "end" too)."""
     endpoint = f"unixsock-stream/{workdir}/{subject}.sock"
     config = workdir / f"{subject}.toml"
     config.write_text(f'[daemon]\nid = "d1"\nprefix = "{PREFIX}"\n'
@@ -345,7 +346,7 @@ def served_by_the_packaged_model(workdir, subject: str, t, p) -> np.ndarray:
     daemon.wait_ready()
     client = Client(endpoint)
     try:
-        client.send_reach(subject, t, p)
+        client.send_reach(subject, t, p, end=end)
         assert client.wait(lambda: len(client.of(subject)) >= len(t)), daemon.log()
         got = {x.seq: x.prob for x in client.of(subject)}
         return np.array([got[i] for i in range(len(t))])
@@ -386,6 +387,25 @@ def test_a_reach_that_stops_at_a_goal_and_leaves_is_held_over_zenoh_as_offline(w
     held = np.flatnonzero(np.all(want == want[-1], axis=1))
     assert len(held) > len(leave_t) and np.argmax(want[-1]) == 0  # held from the rest on, at the left goal
     np.testing.assert_allclose(served_by_the_packaged_model(workdir, "ida", t, p), want, atol=1e-9, rtol=0)
+
+
+def test_a_marked_end_reached_on_the_move_is_read_where_the_hand_is_as_offline(workdir, offline):
+    """A reach to the left goal whose marked end comes while the hand still moves (a grasp on the
+    move: 85% of a minimum-jerk reach, a quarter of the peak speed): the arrival's speed rule
+    has not fired, and the end marker alone tells the daemon the reach ended there. Its answer
+    to the marked sample is the offline path with the known end, and not the one without."""
+    model = packaged_model()
+    t, p = reach(GOALS[0], t0=980.0, seed=12)
+    n = int(0.85 * len(t))
+    t, p = t[:n], p[:n]
+    unmarked, marked = offline(model, t, p, GOALS), offline(model, t, p, GOALS, ended=True)
+    np.testing.assert_array_equal(marked[:-1], unmarked[:-1])  # only the end's answer moves
+    # the model is sure of the left goal either way; the stopping point, 2 cm from it and 25 cm
+    # or more from the others, makes the others' probabilities smaller by orders of magnitude
+    assert np.all(marked[-1, 1:] < 1e-6 * unmarked[-1, 1:])
+    served = served_by_the_packaged_model(workdir, "una", t, p, end=True)
+    np.testing.assert_allclose(served, marked, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(served[-1], marked[-1], rtol=1e-6, atol=0)  # the small ones too
 
 
 def test_interleaved_subjects_keep_separate_beliefs(running, model_file, offline):

@@ -236,3 +236,29 @@ def test_the_tempered_pool_softens_the_evidence_but_never_sharpens_it():
     assert tempered[0] == pytest.approx(1.0) and tempered[1] == 0.0
     assert set(GRID_POOL_FORMS) > set(POOL_FORMS) and any(f.tempered for f in GRID_POOL_FORMS.values())
     assert not any(f.tempered for f in POOL_FORMS.values())  # the inverse-LQR pool's forms are as they were
+
+
+def test_a_known_end_is_read_where_the_hand_is_batch_and_sample_by_sample(dataset, plain):
+    """``Episode.ended`` on a reach cut while the hand still moves: only the last row moves,
+    to the pool's score there plus the stopping point, and the served posterior told
+    ``end_reach`` agrees with the batch path."""
+    arrival = Arrival(stop_spread_m=0.03)
+    model = with_weights(plain, CueWeights(model_weight=0.7, coef=COEF, arrival=arrival))
+    moved = 0
+    for e in dataset.split("test")[:4]:
+        goals = dataset.goals_of(e)
+        cut = dataclasses.replace(e, t=e.t[: int(0.85 * len(e.t))], hand=e.hand[: int(0.85 * len(e.t))])
+        P = model.predict_proba(cut, goals)
+        Q = model.predict_proba(dataclasses.replace(cut, ended=True), goals)
+        np.testing.assert_array_equal(Q[:-1], P[:-1])
+        post = model.new_posterior(goals)
+        for p, t in zip(cut.hand, cut.t):
+            post.update(p, t)
+        post.end_reach()
+        np.testing.assert_allclose(post.probabilities, Q[-1], rtol=0, atol=1e-12)
+        if not np.array_equal(P[-1], Q[-1]):
+            moved += 1
+            stop = -0.5 * np.sum((goals.positions - cut.hand[-1]) ** 2, axis=1) / 0.03 ** 2
+            z = np.log(P[-1]) + stop
+            np.testing.assert_allclose(Q[-1], np.exp(z - logsumexp(z)), rtol=0, atol=1e-9)
+    assert moved >= 1

@@ -7,6 +7,9 @@ hand sample. The per-fraction scores are computed from a call on the episode cut
 no method can see the future even by accident; one more call on the whole episode gives the
 per-sample posterior for the lead time, the 1%-step accuracy curve and the plots, and the largest
 difference between the two at the fractions is reported as a causality check (it must be 0).
+An episode is a whole reach, so at 100% its last sample is the reach's known end
+(``Episode.ended``, what a sample marked ``reach: "end"`` tells the daemon); the cut at an
+earlier fraction is not ended.
 
 Methods are a registry of small factories ``fit(train_episodes, dataset, seed) -> GoalPredictor``
 (plus the validation episodes, by keyword, when ``--split`` provides them).
@@ -17,6 +20,7 @@ stops the others.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -427,7 +431,8 @@ def _json_safe(value):
 
 
 def cut_episode(episode: Episode, t_end: float) -> Episode:
-    """The episode as seen up to time ``t_end``: hand and gaze samples with t <= t_end."""
+    """The episode as seen up to time ``t_end``: hand and gaze samples with t <= t_end; ended only
+    if the episode is and nothing was cut."""
     n = int(np.searchsorted(episode.t, t_end, side="right"))
     gaze_t = gaze = None
     if episode.gaze_t is not None and episode.gaze is not None:
@@ -436,6 +441,7 @@ def cut_episode(episode: Episode, t_end: float) -> Episode:
     return Episode(
         episode.episode, episode.goal_set, episode.goal, episode.t[:n], episode.hand[:n],
         subject=episode.subject, split=episode.split, gaze_t=gaze_t, gaze=gaze,
+        ended=episode.ended and n == len(episode.t),
     )
 
 
@@ -468,7 +474,10 @@ def score_method(
     fractions: np.ndarray,
     keep_posteriors: tuple[str, ...] = (),
 ) -> MethodScores:
-    """Score one trained predictor on ``episodes`` at ``fractions`` (module docstring)."""
+    """Score one trained predictor on ``episodes`` at ``fractions`` (module docstring). Each is
+    a whole reach, so its last sample is its known end (``Episode.ended``), as a replay that
+    marks its reaches tells the daemon; a cut at an earlier fraction is not ended."""
+    episodes = [e if e.ended else dataclasses.replace(e, ended=True) for e in episodes]
     labels, columns = label_space(test, episodes)
     n, n_labels = len(episodes), len(labels)
     at_fraction = np.zeros((len(fractions), n, n_labels))

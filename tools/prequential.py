@@ -41,7 +41,8 @@ def warped(episode: Episode, scale: TimeScale) -> Episode:
     t0 = float(episode.t[0])
     gaze_t = None if episode.gaze_t is None else scale.warp(np.asarray(episode.gaze_t, dtype=float), t0)
     return Episode(episode.episode, episode.goal_set, episode.goal, scale.warp(np.asarray(episode.t, dtype=float), t0),
-                   episode.hand, subject=episode.subject, split=episode.split, gaze_t=gaze_t, gaze=episode.gaze)
+                   episode.hand, subject=episode.subject, split=episode.split, gaze_t=gaze_t, gaze=episode.gaze,
+                   ended=episode.ended)
 
 
 def prequential(model, dataset: Dataset, episodes: list[Episode], fractions,
@@ -57,6 +58,7 @@ def prequential(model, dataset: Dataset, episodes: list[Episode], fractions,
     for subject, own in by_subject.items():
         scale = TimeScale(settings)
         for e in sorted(own, key=lambda e: float(e.t[0])):
+            e = e if e.ended else replace(e, ended=True)  # a whole reach: its end is known (evaluate.score_method)
             goals = dataset.goals_of(e)
             true = goals.index(e.goal)
             rows = metrics.fraction_rows(e.t, fractions)

@@ -37,8 +37,12 @@ log-likelihood of the stopping point ``p_a`` under an isotropic normal around ea
 
 ``sigma_stop`` = ``stop_spread_m`` (the constant of the normal is the same for every goal). A
 hand that stops at a goal is then read as reaching it, whatever the model expected of its
-timing, and a later departure does not move the belief. Without ``arrival`` the pool is the one
-above, exactly.
+timing, and a later departure does not move the belief. A reach whose end is *known*
+(:meth:`CueTrack.end`: a hand sample marked ``reach: "end"`` in the daemon, the last sample of
+a whole episode offline) has ended where the hand is, moving or not: at that read-out the speed
+condition is waived and the radius and progress conditions alone decide. Some people grasp
+without coming to rest, and the marker is the only sign that their reach is over. Without
+``arrival`` the pool is the one above, exactly.
 
 Everything here is pure and O(G) per read-out; :class:`CueTrack` keeps the running quantities of
 the reach (start, path length, velocity, peak speed and its time) as the hand samples arrive
@@ -241,6 +245,12 @@ class CueTrack:
         self._for = None  # (goals, start-to-goal terms) of the last goal set asked about
         self._for_scalar = None  # the same as floats, per goal (score)
         self.held = None  # (goals, score): the pool's score held once the reach arrived (pool)
+        self.ended = False  # the reach's end is known to be the newest sample (end)
+
+    def end(self) -> None:
+        """The newest sample is the reach's known end (module docstring, Arrival): the arrival's
+        speed condition no longer applies. Until the next :meth:`reset`."""
+        self.ended = True
 
     def push(self, t: float, p) -> None:
         t = float(t)
@@ -282,12 +292,13 @@ class CueTrack:
 
     def arrival_log_likelihood(self, goals: np.ndarray, arrival: Arrival) -> np.ndarray | None:
         """``-||p - g||^2 / (2 sigma_stop^2)`` per goal (G,) if the reach has ended at a goal at
-        the newest sample (``arrival``'s rule, module docstring), else None. O(1) while the hand
-        is faster than the rule's share of its peak, O(G) otherwise."""
+        the newest sample (``arrival``'s rule, module docstring; at a known end, :meth:`end`,
+        whatever the speed), else None. O(1) while the hand is faster than the rule's share of
+        its peak and its end is not known, O(G) otherwise."""
         if self.start is None:
             return None
         vx, vy, vz = self.velocity
-        if not math.sqrt(vx * vx + vy * vy + vz * vz) < arrival.speed_share * self.peak_speed:
+        if not (self.ended or math.sqrt(vx * vx + vy * vy + vz * vz) < arrival.speed_share * self.peak_speed):
             return None
         goals = np.asarray(goals, dtype=float)
         to_goal = goals - np.asarray(self.position)

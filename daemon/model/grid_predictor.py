@@ -441,8 +441,11 @@ class GridGoalModel:
         if self.cues is not None:
             positions = _goal_positions(goals)
             track = CueTrack()
+            last = len(episode.t) - 1 if episode.ended else -1  # the known end (GridPosterior.end_reach)
             for i, (t, p) in enumerate(zip(episode.t, np.asarray(episode.hand, dtype=float))):
                 track.push(t, p)
+                if i == last:
+                    track.end()
                 evidence[i] = pool(self.cues, track, positions, evidence[i])
         return _posterior(evidence, _log_prior(prior, len(evidence), evidence.shape[1]))
 
@@ -801,6 +804,15 @@ class GridPosterior:
 
     def observe(self, t: float, p) -> None:
         """Nothing: every sample already enters through ``update`` (``ServedPosterior``)."""
+
+    def end_reach(self) -> None:
+        """The newest sample is the reach's known end (``cues.CueTrack.end``): the arrival's speed
+        condition waived, the read-out formed again. Nothing for a model without an arrival."""
+        cues = self.model.cues
+        if self._cue_track is not None and cues.arrival is not None and self._cue_track.start is not None:
+            self._cue_track.end()
+            self._evidence = pool(cues, self._cue_track, self._tables["positions"], self.log_likelihood)
+            self.probabilities = _posterior(self._evidence, self._log_prior)
 
     def update(self, position, t: float | None = None, *, prior: np.ndarray | None = None) -> np.ndarray:
         """Posterior (G,) after one more hand sample (3,) at time ``t`` (needed by speed-binned

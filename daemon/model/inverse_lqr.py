@@ -64,7 +64,9 @@ class InverseLQRPredictor:
 
     def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
         """Posterior after each hand sample (GoalPredictor protocol). With horizon ``known`` the
-        length is the episode's own number of grid states."""
+        length is the episode's own number of grid states. An ``ended`` episode's last row
+        knows the reach ended there (``GoalPosterior.end_reach``), as the daemon's answer to a
+        sample marked ``reach: "end"`` does."""
         _, states, due = track_episode(episode.t, episode.hand, self.dt, self.smoothing)
         length = max(2, len(states)) if self.horizon.mode == "known" else None
         post = self.new_posterior(goals.positions, length=length)
@@ -79,6 +81,8 @@ class InverseLQRPredictor:
             while fed < due[i]:
                 post.update(states[fed])
                 fed += 1
+            if episode.ended and i == len(episode.t) - 1:
+                post.end_reach()
             if prior is not None:
                 post.set_prior(prior[i] if per_sample else prior)
             out[i] = post.probabilities

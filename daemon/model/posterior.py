@@ -601,6 +601,14 @@ class GoalPosterior:
         if self._cue_track is not None:
             self._cue_track.push(t, p)
 
+    def end_reach(self) -> None:
+        """The newest sample is the reach's known end (a sample marked ``reach: "end"``; an
+        ended episode's last sample): the arrival's speed condition is waived at the next
+        read-out (``cues.CueTrack.end``). Nothing for a posterior without an arrival."""
+        if self._cue_track is not None and self.evidence.cues.arrival is not None:
+            self._cue_track.end()
+            self._dirty = True
+
     def _stationary_terms(self, x_prev: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``tau log pi_inf(u | z)`` per time scale and goal (S, G) under the DARE policy of each
         scale (Gaurav eq. 12, k -> inf)."""

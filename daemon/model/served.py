@@ -65,6 +65,11 @@ class ServedPosterior(Protocol):
         nothing for a model without them)."""
         ...
 
+    def end_reach(self) -> None:
+        """The newest sample is the reach's known end (a sample marked ``reach: "end"``): the
+        arrival reads where the hand is, whatever its speed (``cues``, Arrival)."""
+        ...
+
     def set_prior(self, prior: np.ndarray | None) -> None:
         """An external goal prior (the gaze prior, Mitra eq. 1), fused by Bayes (Mitra eq. 2);
         None returns to the model's own."""
