@@ -408,3 +408,33 @@ def test_the_reliability_block_is_computed_once_per_method():
                           (rng.uniform(size=(2, 40)) < confidence).astype(float))
     first = reliability_json(scores)
     assert len(first["ece"]) == 2 and reliability_json(scores) is first
+
+
+def test_cv_says_which_folds_scored_a_method_some_folds_cannot_make(tmp_path):
+    """A method one fold's model cannot make is averaged over the folds that scored it: the JSON
+    (folds.scored_folds) and the report say which, so its mean is not read as the others'."""
+    from intentd.protocol.dataset import read_dataset
+
+    calls = []
+
+    def sometimes(train, dataset, seed, valid_episodes=None):
+        calls.append(1)
+        if len(calls) % 2 == 0:  # the second and fourth folds cannot make it (reported as failed there)
+            raise RuntimeError("not in this fold")
+        return ev.BASELINES["nearest_goal"]().fit(train, dataset)
+
+    registry = {"always": ev.Method("always", lambda train, dataset, seed, valid_episodes=None:
+                                    ev.BASELINES["nearest_goal"]().fit(train, dataset), "every fold"),
+                "sometimes": ev.Method("sometimes", sometimes, "odd folds")}
+    dataset = read_dataset(four_subject_dataset(tmp_path))
+    result = ev.cross_validate(dataset, ["always", "sometimes"], (0.5, 1.0), registry=registry)
+    assert result.folds.scored_folds("always") == [1, 2, 3, 4]
+    assert result.folds.scored_folds("sometimes") == [1, 3]
+    doc = result.folds.to_json()
+    assert doc["scored_folds"] == {"sometimes": [1, 3]}
+    # the combined accuracy is the mean over folds 1 and 3 alone
+    per_fold = [result.folds.evaluations[k].scores["sometimes"].measures["accuracy"] for k in (0, 2)]
+    np.testing.assert_allclose(result.scores["sometimes"].measures["accuracy"], np.mean(per_fold, axis=0))
+    report = ev.markdown_report(result, {}, registry)
+    assert "| sometimes | odd folds (scored in folds 1, 3 of 4 only: its means are over those) |" in report
+    assert "| always | every fold |" in report

@@ -681,6 +681,11 @@ class CrossValidation:
     valid_subjects: list[tuple[str, ...]]
     evaluations: list[Evaluation]
 
+    def scored_folds(self, method: str) -> list[int]:
+        """The folds (numbered from 1) that scored ``method``: a method one fold's model cannot
+        make (an ablation of a lever that fold did not keep) is averaged over the others alone."""
+        return [k for k, ev in enumerate(self.evaluations, 1) if method in ev.scores]
+
     def interval(self, method: str, measure: str) -> list[tuple[float, float, float]]:
         """Per fraction, (mean, low, high) over the folds that scored ``method``."""
         per_fold = [ev.scores[method].measures[measure] for ev in self.evaluations if method in ev.scores]
@@ -706,6 +711,9 @@ class CrossValidation:
                 }
                 for test, valid, ev in zip(self.test_subjects, self.valid_subjects, self.evaluations)
             ],
+            # methods not scored in every fold: the folds whose mean the combined figures are
+            "scored_folds": {n: self.scored_folds(n) for n in methods
+                             if len(self.scored_folds(n)) < len(self.evaluations)},
             "ci95": {
                 n: {
                     measure: {"low": [lo for _, lo, _ in iv], "high": [hi for _, _, hi in iv]}
@@ -854,6 +862,17 @@ def _cell(measure: str, value: float) -> str:
     return f"{100 * value:.1f}" if measure in PERCENT else f"{value:.3f}"
 
 
+def _partial_folds(result: Evaluation, name: str) -> str:
+    """What the report says of a method that some folds did not score (else nothing)."""
+    if result.folds is None:
+        return ""
+    scored, k = result.folds.scored_folds(name), len(result.folds.evaluations)
+    if len(scored) == k:
+        return ""
+    return (f"(scored in fold{'s' if len(scored) > 1 else ''} "
+            f"{', '.join(map(str, scored))} of {k} only: its means are over {'those' if len(scored) > 1 else 'that'})")
+
+
 def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[str, Method] | None = None) -> str:
     """The seed-style table (methods x measures x fractions), lead times, checks and plot links."""
     registry = METHODS if registry is None else registry
@@ -871,7 +890,8 @@ def markdown_report(result: Evaluation, plots: dict[str, str], registry: dict[st
         "",
         "| Method | What it is |",
         "|---|---|",
-        *[f"| {n} | {registry[n].description if n in registry else ''} |" for n in result.scores],
+        *[f"| {n} | {' '.join(x for x in (registry[n].description if n in registry else '', _partial_folds(result, n)) if x)} |"
+          for n in result.scores],
         "",
         f"| Method | Measure | {heads} |",
         "|---|---|" + "---|" * len(result.fractions),
