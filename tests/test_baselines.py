@@ -15,10 +15,12 @@ BASELINES = [
     b.NearestGoalBaseline(temperature=None),
     b.DirectionBaseline(),
     b.DirectionBaseline(temperature=0.0),
+    b.HeadingRayBaseline(),
+    b.HeadingRayBaseline(temperature=0.0),
     b.LogisticRegressionBaseline(),
     b.MarkovBaseline(),
 ]
-IDS = ["nearest_hard", "nearest_soft", "direction_soft", "direction_hard", "logit", "markov"]
+IDS = ["nearest_hard", "nearest_soft", "direction_soft", "direction_hard", "ray_soft", "ray_hard", "logit", "markov"]
 
 
 def reach(rng, name, goal_set: GoalSet, goal_index, *, start=(0.0, 0.0, 0.0), rate=30.0, noise=0.003):
@@ -110,6 +112,33 @@ def test_the_hard_nearest_goal_shares_ties_and_the_first_row_is_uniform_for_dire
     d = b.DirectionBaseline().fit(train.episodes, train)
     np.testing.assert_allclose(d.predict_proba(e, goals)[0], [0.5, 0.5])
     assert 0 < d.temperature_ < 1e3
+
+
+def test_the_heading_ray_reads_where_the_hand_heads_now_and_a_still_hand_as_the_nearest_goal():
+    """Goals ahead score by their perpendicular distance from the ray, goals behind by their
+    distance from the hand; a hand that turned towards a goal reads as heading there although
+    its displacement since the start points elsewhere."""
+    from intentd.tools.forecast_eval import heading_goal
+
+    goals = GoalSet("three", ("ahead", "side", "behind"),
+                    np.array([[1.0, 0.1, 0.0], [0.3, 0.6, 0.0], [-0.2, 0.0, 0.0]]))
+    t = np.array([0.0, 0.05, 0.1, 0.15, 0.2])
+    hand = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.1, 0.0, 0.0], [0.15, 0.0, 0.0], [0.2, 0.0, 0.0]])
+    kin = b.Kinematics(Episode("x", "three", "ahead", t, hand), goals)
+    scale = kin.scale
+    np.testing.assert_allclose(kin.ray_distance[-1] * scale, [0.1, 0.6, 0.4], atol=1e-12)
+    np.testing.assert_allclose(kin.ray_distance[0], kin.distance[0])  # still: the distance to the hand
+    # the hand turns towards the side goal: the ray follows, the displacement's cosine lags
+    turn_t = np.concatenate([t, [0.25, 0.3, 0.35]])
+    turn = np.concatenate([hand, [[0.21, 0.05, 0.0], [0.22, 0.1, 0.0], [0.23, 0.15, 0.0]]])
+    e = Episode("turn", "three", "side", turn_t, turn)
+    ray = b.HeadingRayBaseline(temperature=0.0).fit([e], Dataset("d", {"three": goals}, [e]))
+    direction = b.DirectionBaseline(temperature=0.0).fit([e], Dataset("d", {"three": goals}, [e]))
+    assert np.argmax(ray.predict_proba(e, goals)[-1]) == 1
+    assert np.argmax(direction.predict_proba(e, goals)[-1]) == 0
+    # the hard rule is the forecast's heading goal wherever the hand moves faster than 5 cm/s
+    v = b.causal_velocity(turn_t, turn)[-1]
+    assert heading_goal(turn[-1], v, goals.positions) == 1
 
 
 def test_a_prior_is_fused_by_bayes(train, test_set):

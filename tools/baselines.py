@@ -9,6 +9,8 @@ sets of another size and to data recorded in other units.
 
 - ``NearestGoalBaseline``: the nearest goal (Gaurav section 4.6, "the simplest baseline").
 - ``DirectionBaseline``: cosine between the displacement so far and each goal's direction.
+- ``HeadingRayBaseline``: each goal's distance from the hand's heading ray (where it goes if it
+  keeps its direction).
 - ``LogisticRegressionBaseline``: a conditional logit on kinematic features (Gaurav ref. [8]).
 - ``MarkovBaseline``: the goal-conditioned Markov model with pseudo-counts (Gaurav section 2.2).
 
@@ -83,6 +85,11 @@ class Kinematics:
         vdot = np.einsum("td,tgd->tg", velocity, to_goal)
         vnorm = speed[:, None] * distance
         self.cos_velocity = np.divide(vdot, vnorm, out=np.zeros_like(vdot), where=vnorm > _TINY)
+        # each goal's distance from the heading ray {p_t + s v_t, s >= 0}: the perpendicular
+        # distance for a goal ahead, the distance to the hand for one behind or a still hand
+        along = np.divide(vdot, speed[:, None], out=np.zeros_like(vdot), where=speed[:, None] > _TINY)
+        perpendicular = np.sqrt(np.maximum(distance ** 2 - along ** 2, 0.0))
+        self.ray_distance = np.where(along > 0, perpendicular, distance) / self.scale
 
         self.peak_speed = np.maximum.accumulate(self.speed)
         steps = np.linalg.norm(np.diff(hand, axis=0), axis=1)
@@ -240,6 +247,24 @@ class DirectionBaseline(_TemperatureBaseline):
 
     def _score(self, kin: Kinematics) -> np.ndarray:
         return kin.cos_displacement
+
+
+class HeadingRayBaseline(_TemperatureBaseline):
+    """The goal nearest the hand's heading ray: where the hand goes if it keeps its direction.
+
+    score_g = -d(g, ray) / scale, with ray = {p_t + s v_t, s >= 0} and v_t the causal velocity
+    (:data:`VELOCITY_WINDOW_S`): the perpendicular distance of a goal ahead, the distance to the
+    hand of a goal behind (so a still hand reads as ``nearest_goal``). A softmax with the
+    temperature fitted on training data; ``temperature=0`` is the hard rule the forecast's
+    minimum-jerk baseline aims at (``tools.forecast_eval.heading_goal``, which also requires a
+    speed of 5 cm/s). Unlike ``direction`` it reads where the hand heads now, not where it has
+    gone since the start, and it needs no goal to lie on the start's bearing.
+    """
+
+    kind = "heading_ray"
+
+    def _score(self, kin: Kinematics) -> np.ndarray:
+        return -kin.ray_distance
 
 
 # ---------------------------------------------------------------------------------------------
@@ -419,6 +444,7 @@ class MarkovBaseline(BaseEstimator):
 BASELINES = {
     "nearest_goal": NearestGoalBaseline,
     "direction": DirectionBaseline,
+    "heading_ray": HeadingRayBaseline,
     "logistic_regression": LogisticRegressionBaseline,
     "markov": MarkovBaseline,
 }

@@ -209,6 +209,7 @@ METHODS: dict[str, Method] = {
     for m in (
         Method("nearest_goal", _baseline("nearest_goal"), "nearest goal, hard, ties shared (Gaurav 4.6)"),
         Method("direction", _baseline("direction"), "cosine of displacement to goal direction, fitted softmax"),
+        Method("heading_ray", _baseline("heading_ray"), "distance of each goal from the hand's heading ray, fitted softmax"),
         Method("logistic_regression", _baseline("logistic_regression"), "conditional logit on kinematics (Gaurav ref. [8])"),
         Method("markov", _baseline("markov"), "goal-conditioned Markov model, pseudo-counts (Gaurav 2.2)"),
         Method("trajectory_likelihood", _inverse_lqr("trajectory"), "inverse LQR, trajectory likelihood (Gaurav eq. 8)"),
