@@ -40,7 +40,7 @@ import json
 import os
 import re
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +98,10 @@ class Episode:
     @property
     def duration(self) -> float:
         return float(self.t[-1] - self.t[0])
+
+    def whole(self) -> "Episode":
+        """This episode as a whole reach: its last sample the known end (``ended``)."""
+        return self if self.ended else replace(self, ended=True)
 
 
 @dataclass

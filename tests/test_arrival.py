@@ -242,4 +242,5 @@ def test_the_evaluation_ends_whole_reaches_only():
 
     e = Episode("e", "g", "a", np.arange(5.0), np.zeros((5, 3)), ended=True)
     assert cut_episode(e, 4.0).ended and not cut_episode(e, 3.5).ended
+    assert e.whole() is e and cut_episode(e, 3.5).whole().ended  # whole(): marked once, as scored
     assert not cut_episode(Episode("e", "g", "a", np.arange(5.0), np.zeros((5, 3))), 4.0).ended

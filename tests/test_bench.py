@@ -4,6 +4,7 @@ prints numbers, a test checks that the machinery producing them works.)"""
 from __future__ import annotations
 
 import json
+import platform
 
 from intentd.tools.cli import main
 
@@ -93,6 +94,7 @@ def test_bench_grid_checks_its_numbers_and_reports_forecast_and_training():
     # the training timed again with the C heap at its defaults, in its own process: the same
     # reward to the last bit, since keeping freed memory changes no arithmetic
     defaults = res["training_heap_defaults"]
+    assert res["training"]["heap_kept"] == (platform.libc_ver()[0] == "glibc")  # the kept row did keep it
     assert defaults["same_parameters"] and defaults["max_abs_parameter_difference"] == 0.0
     assert defaults["seconds"] > 0 and defaults["ratio"] > 0 and "C heap at its defaults" in table
 

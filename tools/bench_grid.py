@@ -305,13 +305,11 @@ def allocator_times(episodes: int, seed: int, **options) -> tuple[dict, dict]:
     ``defaults["same_parameters"]`` says whether the two trained the same reward to the last
     bit (the setting changes no arithmetic), ``defaults["ratio"]`` is its seconds over the
     kept run's."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+    from intentd.tools.train_grid import fresh_process_pool
 
-    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
     out = []
     for keep in (False, True):  # one process each, so neither inherits the other's heap
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context(method)) as pool:
+        with fresh_process_pool(1) as pool:
             out.append(pool.submit(_training_in_fresh_process, (episodes, seed, keep, options)).result())
     (defaults, p_default, _), (kept, p_kept, was_kept) = out
     diff = max(float(np.max(np.abs(a - b))) for a, b in zip(p_default, p_kept))

@@ -20,7 +20,6 @@ stops the others.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -478,7 +477,7 @@ def score_method(
     """Score one trained predictor on ``episodes`` at ``fractions`` (module docstring). Each is
     a whole reach, so its last sample is its known end (``Episode.ended``), as a replay that
     marks its reaches tells the daemon; a cut at an earlier fraction is not ended."""
-    episodes = [e if e.ended else dataclasses.replace(e, ended=True) for e in episodes]
+    episodes = [e.whole() for e in episodes]
     labels, columns = label_space(test, episodes)
     n, n_labels = len(episodes), len(labels)
     at_fraction = np.zeros((len(fractions), n, n_labels))

@@ -58,7 +58,7 @@ def prequential(model, dataset: Dataset, episodes: list[Episode], fractions,
     for subject, own in by_subject.items():
         scale = TimeScale(settings)
         for e in sorted(own, key=lambda e: float(e.t[0])):
-            e = e if e.ended else replace(e, ended=True)  # a whole reach: its end is known (evaluate.score_method)
+            e = e.whole()  # a whole reach: its end is known, as evaluate.score_method scores it
             goals = dataset.goals_of(e)
             true = goals.index(e.goal)
             rows = metrics.fraction_rows(e.t, fractions)

@@ -635,8 +635,8 @@ def choose_forecast_path(model: InverseLQRPredictor, dataset: Dataset, valid_eps
         return model.with_settings(forecast_path=path), {"value": path.kind, "how": "given"}
     if model.horizon.mode == "stationary" or not valid_eps:
         return model.with_settings(forecast_path=ForecastPath("closed_loop")), {
-            "value": "closed_loop", "how": "the only one (no horizon lengths)" if valid_eps else
-            "default (no validation episodes)"}
+            "value": "closed_loop", "how": "the only one (no horizon lengths)" if model.horizon.mode == "stationary"
+            else "default (no validation episodes)"}
     t0 = time.perf_counter()
     ade = {}
     for kind in PATH_KINDS:
@@ -737,7 +737,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="every kind: never hold the belief where the hand stopped at a goal (default: the "
                         "cue pool holds it from the first stop within 0.2 m of a goal, the stopping point "
                         "weighing the goals; README, \"Arrival\")")
-    lqr.add_argument("--forecast-path", choices=("closed_loop", "minimum_jerk"), default=None,
+    lqr.add_argument("--forecast-path", choices=PATH_KINDS, default=None,
                      help="the forecast's mean path to each goal (default: the one of lower mixture ADE at "
                      "0.5 s on the validation episodes; daemon/model/paths.py, README \"The hand-path forecast\")")
     parser.add_argument("--no-forecast-spread", action="store_true",

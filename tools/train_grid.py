@@ -1000,17 +1000,21 @@ def run_jobs(fn, tasks: list, jobs: int) -> list:
     module-level function of picklable arguments); the results in the order of ``tasks``."""
     if jobs <= 1 or len(tasks) <= 1:
         return [fn(t) for t in tasks]
+    # the workers keep freed memory as this process does (intentd.tools.allocator)
+    init = allocator.keep_freed_memory if allocator.is_kept() else None
+    with fresh_process_pool(min(jobs, len(tasks)), initializer=init) as pool:
+        return list(pool.map(fn, tasks))
+
+
+def fresh_process_pool(workers: int, initializer=None):
+    """A process pool of ``workers`` fresh interpreters (forkserver, else spawn): nothing of this
+    process's threads (a Zenoh session, BLAS pools) or of its C heap's settings is inherited."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    # a fresh interpreter per worker (forkserver, else spawn): nothing of this process's
-    # threads (a Zenoh session, BLAS pools) is forked
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    # the workers keep freed memory as this process does (intentd.tools.allocator)
-    init = allocator.keep_freed_memory if allocator.is_kept() else None
-    with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=multiprocessing.get_context(method),
-                             initializer=init) as pool:
-        return list(pool.map(fn, tasks))
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method),
+                               initializer=initializer)
 
 
 def _fold_model(task) -> GridGoalModel:
