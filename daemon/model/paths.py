@@ -74,27 +74,30 @@ def minimum_jerk(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, targets: np.nda
     With ``h = x_g - (c0 + c1 T + c2 T^2)``, ``dv = -(c1 + 2 c2 T)`` and ``da = -2 c2`` the end
     conditions' residuals, the solution of ``[T^3 T^4 T^5; 3T^2 4T^3 5T^4; 6T 12T^2 20T^3] c = [h; dv; da]``
     is ``c3 = (20 h - 8 T dv + T^2 da) / (2 T^3)``, ``c4 = (-30 h + 14 T dv - 2 T^2 da) / (2 T^4)``,
-    ``c5 = (12 h - 6 T dv + T^2 da) / (2 T^5)``, evaluated by Horner's rule."""
+    ``c5 = (12 h - 6 T dv + T^2 da) / (2 T^5)``. The terms up to ``c2`` are the same for every goal
+    and the higher ones one (J, 3) x (3, 3G) product over the common times, so a forecast costs
+    a handful of array operations however many goals there are; past ``T[g]`` the path is the
+    target itself."""
     p0, v0, a0 = (np.asarray(x, dtype=float) for x in (p0, v0, a0))
     targets = np.atleast_2d(np.asarray(targets, dtype=float))
-    T = np.broadcast_to(np.asarray(T, dtype=float), (len(targets),))[:, None]  # (G, 1)
+    G = len(targets)
+    T = np.broadcast_to(np.asarray(T, dtype=float), (G,))[:, None]  # (G, 1)
     if not np.all(T > 0):
         raise ValueError("minimum-jerk times must be positive")
+    taus = np.asarray(taus, dtype=float)
     c2 = a0 / 2.0
-    h = targets - (p0 + v0 * T + c2 * T ** 2)  # (G, 3)
+    T2 = T * T
+    T3 = T2 * T
+    h = targets - (p0 + v0 * T + c2 * T2)  # (G, 3)
     dv = -(v0 + 2.0 * c2 * T)
     da = -2.0 * c2
-    coef = np.empty((len(targets), 6, 3))  # (G, power, axis)
-    coef[:, 0], coef[:, 1], coef[:, 2] = p0, v0, c2
-    coef[:, 3] = (20.0 * h - 8.0 * T * dv + T ** 2 * da) / (2.0 * T ** 3)
-    coef[:, 4] = (-30.0 * h + 14.0 * T * dv - 2.0 * T ** 2 * da) / (2.0 * T ** 4)
-    coef[:, 5] = (12.0 * h - 6.0 * T * dv + T ** 2 * da) / (2.0 * T ** 5)
-    s = np.minimum(np.asarray(taus, dtype=float)[None, :], T)[..., None]  # (G, J, 1)
-    path = coef[:, None, 5] * s  # Horner's rule, (G, J, 3)
-    for k in (4, 3, 2, 1):
-        path += coef[:, None, k]
-        path *= s
-    path += coef[:, None, 0]
+    high = np.stack([(20.0 * h - 8.0 * T * dv + T2 * da) / (2.0 * T3),  # c3, c4, c5: (3, G, 3)
+                     (-30.0 * h + 14.0 * T * dv - 2.0 * T2 * da) / (2.0 * T3 * T),
+                     (12.0 * h - 6.0 * T * dv + T2 * da) / (2.0 * T3 * T2)])
+    low = p0 + taus[:, None] * v0 + (taus * taus)[:, None] * c2  # (J, 3), every goal's
+    path = (taus[:, None] ** np.arange(3, 6)) @ high.reshape(3, G * 3)  # (J, 3G)
+    path = path.reshape(len(taus), G, 3).transpose(1, 0, 2) + low  # (G, J, 3), a new array
+    np.copyto(path, targets[:, None, :], where=(taus[None, :] > T)[:, :, None])
     return path
 
 
