@@ -66,18 +66,22 @@ class ForecastPath:
         return cls(kind=str(d.get("kind", "closed_loop")))
 
 
+# the end conditions' residuals [h; T dv; T^2 da] -> c_k T^k for k = 3, 4, 5 (minimum_jerk)
+_END_CONDITIONS = np.array([[20.0, -8.0, 1.0], [-30.0, 14.0, -2.0], [12.0, -6.0, 1.0]]) / 2.0
+
+
 def minimum_jerk(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, targets: np.ndarray, T: np.ndarray,
                  taus: np.ndarray) -> np.ndarray:
-    """Positions (G, J, 3) at times ``taus`` (J,) of the quintic from ``(p0, v0, a0)`` (3,) each
-    to ``(targets[g], 0, 0)`` (G, 3) in time ``T[g] > 0`` (G,), held at the target after it.
+    """Positions (G, J, 3), C-contiguous, at times ``taus`` (J,) of the quintic from ``(p0, v0, a0)``
+    (3,) each to ``(targets[g], 0, 0)`` (G, 3) in time ``T[g] > 0`` (G,), held at the target after it.
 
     With ``h = x_g - (c0 + c1 T + c2 T^2)``, ``dv = -(c1 + 2 c2 T)`` and ``da = -2 c2`` the end
     conditions' residuals, the solution of ``[T^3 T^4 T^5; 3T^2 4T^3 5T^4; 6T 12T^2 20T^3] c = [h; dv; da]``
     is ``c3 = (20 h - 8 T dv + T^2 da) / (2 T^3)``, ``c4 = (-30 h + 14 T dv - 2 T^2 da) / (2 T^4)``,
-    ``c5 = (12 h - 6 T dv + T^2 da) / (2 T^5)``. The terms up to ``c2`` are the same for every goal
-    and the higher ones one (J, 3) x (3, 3G) product over the common times, so a forecast costs
-    a handful of array operations however many goals there are; past ``T[g]`` the path is the
-    target itself."""
+    ``c5 = (12 h - 6 T dv + T^2 da) / (2 T^5)``. In the goal's normalised time ``u = tau / T`` the
+    path is ``p(u) = p0 + sum_{k=1..5} C_k u^k`` with ``C_k = c_k T^k`` (``C1 = v0 T``, ``C2 = a0 T^2 / 2``),
+    and ``p(1) = x_g`` by the end conditions, so the hold after ``T`` is ``u`` clipped at 1: no mask.
+    The cost is one (G, J, 5) x (G, 5, 3) batched product after a few (G, 3) operations."""
     p0, v0, a0 = (np.asarray(x, dtype=float) for x in (p0, v0, a0))
     targets = np.atleast_2d(np.asarray(targets, dtype=float))
     G = len(targets)
@@ -85,19 +89,20 @@ def minimum_jerk(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, targets: np.nda
     if not np.all(T > 0):
         raise ValueError("minimum-jerk times must be positive")
     taus = np.asarray(taus, dtype=float)
-    c2 = a0 / 2.0
-    T2 = T * T
-    T3 = T2 * T
-    h = targets - (p0 + v0 * T + c2 * T2)  # (G, 3)
-    dv = -(v0 + 2.0 * c2 * T)
-    da = -2.0 * c2
-    high = np.stack([(20.0 * h - 8.0 * T * dv + T2 * da) / (2.0 * T3),  # c3, c4, c5: (3, G, 3)
-                     (-30.0 * h + 14.0 * T * dv - 2.0 * T2 * da) / (2.0 * T3 * T),
-                     (12.0 * h - 6.0 * T * dv + T2 * da) / (2.0 * T3 * T2)])
-    low = p0 + taus[:, None] * v0 + (taus * taus)[:, None] * c2  # (J, 3), every goal's
-    path = (taus[:, None] ** np.arange(3, 6)) @ high.reshape(3, G * 3)  # (J, 3G)
-    path = path.reshape(len(taus), G, 3).transpose(1, 0, 2) + low  # (G, J, 3), a new array
-    np.copyto(path, targets[:, None, :], where=(taus[None, :] > T)[:, :, None])
+    vT = v0 * T  # (G, 3): C1
+    aT2 = a0 * (T * T)  # 2 C2
+    C = np.empty((5, G, 3))
+    C[0] = vT
+    C[1] = 0.5 * aT2
+    residuals = np.stack([targets - p0 - vT - 0.5 * aT2, -(vT + aT2), -aT2])  # h, T dv, T^2 da: (3, G, 3)
+    C[2:] = (_END_CONDITIONS @ residuals.reshape(3, G * 3)).reshape(3, G, 3)
+    u = np.minimum(taus[None, :] / T, 1.0)  # (G, J)
+    powers = np.empty(u.shape + (5,))  # u, u^2, ..., u^5
+    powers[..., 0] = u
+    for k in range(1, 5):
+        np.multiply(powers[..., k - 1], u, out=powers[..., k])
+    path = np.matmul(powers, C.transpose(1, 0, 2))  # (G, J, 3), a new array
+    path += p0
     return path
 
 
