@@ -360,3 +360,40 @@ def test_fitting_the_spread_bins_in_threads_gives_the_same_scales(learnt) -> Non
     assert len(one.scale) > 1  # several bins, so the threads had work to share
     np.testing.assert_array_equal(one.scale, two.scale)
     np.testing.assert_array_equal(one.edges, two.edges)
+
+
+def test_one_training_persons_spread_is_inflated_and_several_peoples_is_not(learnt) -> None:
+    """The scales fitted on the one training person's own reaches are served and evaluated times
+    ONE_PERSON_SPREAD_INFLATION (the next person deviates more); a held-out person, or several
+    training people, take none. The inflation multiplies the fitted scales exactly."""
+    from intentd.tools import evaluate as ev
+    from intentd.tools.train import with_forecast_spread
+
+    data, model = learnt
+    k = fe.ONE_PERSON_SPREAD_INFLATION
+    assert k > 1.0
+    person = data.split("valid")[0].subject
+    own = [e for e in data.episodes if e.subject == person and e.split != "test"]
+    train, valid = own[: len(own) // 2], own[len(own) // 2:]
+    other = [e for e in data.episodes if e.subject != person][:3]
+    assert fe.spread_inflation(train, valid) == k
+    assert fe.spread_inflation(train, other) == 1.0 and fe.spread_inflation(train + other, valid) == 1.0
+
+    plain = fe.fit_model_spread(model, data, valid)
+    inflated = fe.fit_model_spread(model, data, valid, inflation=k)
+    np.testing.assert_array_equal(inflated.edges, plain.edges)
+    np.testing.assert_allclose(inflated.scale, k * plain.scale, rtol=1e-15)
+    with pytest.raises(ValueError, match="inflation"):
+        fe.fit_model_spread(model, data, valid, inflation=0.0)
+
+    served = with_forecast_spread(model, data, train, valid, progress=False)
+    np.testing.assert_allclose(served.spread.scale, inflated.scale, rtol=1e-15)
+    assert served.training["forecast_spread"]["inflation"] == k
+    assert with_forecast_spread(model, data, train, other, progress=False).training["forecast_spread"]["inflation"] == 1.0
+
+    registry = {"lqr": ev.Method("lqr", lambda *a, **kw: model, "the small model")}
+    test = data.split("test")
+    for calibration, want in ((valid, k), (other, 1.0)):
+        block = ev.evaluate(data, train, data, test, ["lqr"], valid_episodes=calibration, registry=registry).forecast
+        assert block["calibration"]["inflation"] == want
+        assert block["methods"]["lqr"]["spread_calibration"]["inflation"] == want

@@ -612,10 +612,12 @@ def evaluate(
         for name, predictor in scored.items():  # the path the model does not serve, beside it
             if isinstance(predictor, InverseLQRPredictor):
                 forecasters.update({f"{name}~{k}": v for k, v in ablations(predictor).items() if k.endswith("_path")})
+        calibration = valid_episodes or list(train_episodes)
         result.forecast = forecast_eval.evaluate_forecasts(
-            forecasters, train, valid_episodes or list(train_episodes), test, test_episodes,
+            forecasters, train, calibration, test, test_episodes,
             fractions,
-            calibration_source="valid" if valid_episodes else "train", log=log)
+            calibration_source="valid" if valid_episodes else "train", log=log,
+            spread_inflation=forecast_eval.spread_inflation(list(train_episodes), calibration))
     return result
 
 

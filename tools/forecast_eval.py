@@ -33,8 +33,10 @@ covariance (time-to-go 0) a proper density. Each ``s`` is the smallest scale at 
 mixture's 90% highest-density region holds 90% of the calibration truths of its bin and step
 (:func:`fit_spread_coverage`, the evaluation's own coverage measure); the earlier fit, each ``s``
 maximising the calibration truths' mixture likelihood (:func:`fit_spread_scale`), under-covers
-the 90% region because people's deviations are heavier-tailed than a Gaussian. Both raw and
-calibrated figures are reported.
+the 90% region because people's deviations are heavier-tailed than a Gaussian. A model trained
+on one person and calibrated on that person's own reaches has its inverse-LQR scales inflated by
+:data:`ONE_PERSON_SPREAD_INFLATION` (:func:`spread_inflation`): the next person deviates from the
+mean path more than the one it learnt from. Both raw and calibrated figures are reported.
 
 Baselines, from the same smoothed track (``HandTrack`` with the first forecasting method's ``dt``
 and smoothing, so the same ``x = [p, v, a]``):
@@ -55,10 +57,11 @@ path can get on a set at all (with the same isotropic spread fit).
 The ``forecast`` block of ``intentd eval --json`` (:func:`evaluate_forecasts`)::
 
     {"fractions": [0.2, ...], "horizons_s": [0.25, 0.5, 1.0], "dt_s": ..., "coverage_levels": [0.5, 0.9],
-     "calibration": {"source": "valid" | "train", "episodes": N, "queries": Q},
+     "calibration": {"source": "valid" | "train", "episodes": N, "queries": Q, "inflation": k},
      "methods":   {name: {MEASURE: {"0.25": [one value per fraction], "0.5": [...], "1": [...]}, ...,
                           "n_queries": [per fraction], "ade_by_lookahead": {"lookahead_s": [...],
-                          "ade_m": [[per step] per fraction]}, "spread_calibration": {...}}},
+                          "ade_m": [[per step] per fraction]},
+                          "spread_calibration": {... SpreadCalibration.to_dict(), "inflation": k}}},
      "baselines": {"constant_velocity" | "constant_acceleration" | "minimum_jerk": {... the same,
                    without min/MAP and raw measures, with "spread_sigma_m": [per step]}},
      "references": {"oracle_minimum_jerk": {... as a baseline}}}
@@ -343,19 +346,32 @@ def hpd_level(y: np.ndarray, weights: np.ndarray, means: np.ndarray, cov: np.nda
 #: :func:`fit_spread_coverage`); ``"likelihood"`` is the earlier fit (:func:`fit_spread_scale`).
 SPREAD_FIT = "coverage"
 SPREAD_LEVEL = 0.9
+#: One training person: the factor on the scales fitted on that person's own held-out reaches.
+#: Their deviations from the mean path are a person's own; the next person's are larger, so the
+#: region fitted on them under-covers a new person (JoV participants and synthetic handover
+#: subjects, each trained on alone and scored on every other person of its set: 90% coverage at
+#: 0.5 s of 68-87% on average over 20-80% of the reach). Chosen among 1, 1.15, 1.3, 1.5, 1.75,
+#: 2 and 2.5 as the factor whose mean 90% coverage over those trainings is nearest 0.9 (README,
+#: "One training person's spread"); several training people calibrate on a held-out person or on
+#: their own spread of habits, and take none.
+ONE_PERSON_SPREAD_INFLATION = 1.3
 
 
 def fit_spread_calibration(queries: list[Query], predictions: list[Prediction], steps: int,
                            bins: int = 4, fit: str = SPREAD_FIT, level: float = SPREAD_LEVEL,
-                           iterations: int = 30, threads: int = 1) -> SpreadCalibration:
+                           iterations: int = 30, threads: int = 1, inflation: float = 1.0) -> SpreadCalibration:
     """A :class:`SpreadCalibration` fitted on ``queries``: bin edges at the quartiles of their
     reach progress, per-step scales per bin so that the mixture's ``level`` highest-density region
     covers that share of the calibration truths (``fit="coverage"``, :func:`fit_spread_coverage`
     with ``iterations`` bisection steps) or maximising their likelihood (``fit="likelihood"``,
-    :func:`fit_spread_scale`). The bins are independent: ``threads`` fit them at once (numpy's
-    array work runs outside the interpreter lock; 1.7x on two cores), with the same result."""
+    :func:`fit_spread_scale`), every scale then times ``inflation`` (> 0; 1 for none,
+    :data:`ONE_PERSON_SPREAD_INFLATION` when the queries are of the one training person). The bins
+    are independent: ``threads`` fit them at once (numpy's array work runs outside the
+    interpreter lock; 1.7x on two cores), with the same result."""
     if fit not in ("coverage", "likelihood"):
         raise ValueError(f"fit must be 'coverage' or 'likelihood', not {fit!r}")
+    if not (math.isfinite(inflation) and inflation > 0):
+        raise ValueError(f"a spread inflation must be finite and > 0, got {inflation!r}")
     progress = np.array([p.progress for p in predictions])
     finite = progress[np.isfinite(progress)]
     if finite.size < 4 * bins or bins < 2:
@@ -378,7 +394,7 @@ def fit_spread_calibration(queries: list[Query], predictions: list[Prediction], 
             scale = list(pool.map(one_bin, range(len(edges) - 1)))
     else:
         scale = [one_bin(b) for b in range(len(edges) - 1)]
-    return SpreadCalibration(edges, np.stack(scale), fit=fit, level=level if fit == "coverage" else None)
+    return SpreadCalibration(edges, inflation * np.stack(scale), fit=fit, level=level if fit == "coverage" else None)
 
 
 def fit_spread_scale(queries: list[Query], predictions: list[Prediction], steps: int) -> np.ndarray:
@@ -505,14 +521,24 @@ def _fill_nearest(values: np.ndarray, default: float) -> np.ndarray:
     return values[nearest]
 
 
-def fit_model_spread(predictor, dataset: Dataset, episodes: list[Episode], fractions=FORECAST_FRACTIONS) -> SpreadCalibration:
-    """The spread calibration of ``predictor``'s forecast fitted on ``episodes`` (1 s of steps)."""
+def fit_model_spread(predictor, dataset: Dataset, episodes: list[Episode], fractions=FORECAST_FRACTIONS,
+                     inflation: float = 1.0) -> SpreadCalibration:
+    """The spread calibration of ``predictor``'s forecast fitted on ``episodes`` (1 s of steps),
+    its scales times ``inflation`` (:func:`fit_spread_calibration`)."""
     model = forecaster_of(predictor)
     if model is None:
         raise ValueError(f"{getattr(predictor, 'kind', predictor)!r} makes no forecast")
     steps = max(horizon_steps(float(model.dt)))
     queries = make_queries(dataset, episodes, fractions, float(model.dt), model.smoothing, steps)
-    return fit_spread_calibration(queries, [model_prediction(predictor, q, steps) for q in queries], steps)
+    return fit_spread_calibration(queries, [model_prediction(predictor, q, steps) for q in queries], steps,
+                                  inflation=inflation)
+
+
+def spread_inflation(train_episodes: list[Episode], calibration_episodes: list[Episode]) -> float:
+    """The factor on an inverse-LQR forecast's fitted spread scales: :data:`ONE_PERSON_SPREAD_INFLATION`
+    when the model trained on one person and is calibrated on that person's own reaches, else 1."""
+    people = {e.subject for e in train_episodes} | {e.subject for e in calibration_episodes}
+    return ONE_PERSON_SPREAD_INFLATION if len(people) == 1 else 1.0
 
 
 def mixture_ade(predictor, dataset: Dataset, episodes: list[Episode], horizon_s: float = 0.5,
@@ -703,14 +729,14 @@ def served_measures(queries: list[Query], predictions: list[Prediction], spread:
 
 
 def _scored(calib_q: list[Query], test_q: list[Query], predict: Callable[[Query], Prediction],
-            served: SpreadCalibration | None, steps: int, n_fractions: int, dt: float) -> dict:
+            served: SpreadCalibration | None, steps: int, n_fractions: int, dt: float, inflation: float = 1.0) -> dict:
     """One model's forecast summary (``steps`` look-ahead steps of ``dt``): its spread calibrated
-    on ``calib_q``, scored on ``test_q``, with the measures of the spread its model file carries
-    (``served``) beside them."""
-    calibration = fit_spread_calibration(calib_q, [predict(q) for q in calib_q], steps)
+    on ``calib_q`` (the scales times ``inflation``), scored on ``test_q``, with the measures of the
+    spread its model file carries (``served``) beside them."""
+    calibration = fit_spread_calibration(calib_q, [predict(q) for q in calib_q], steps, inflation=inflation)
     preds = [predict(q) for q in test_q]
     summary = summarise(record(test_q, preds, calibration, dt), n_fractions, dt)
-    summary["spread_calibration"] = calibration.to_dict()
+    summary["spread_calibration"] = {**calibration.to_dict(), "inflation": float(inflation)}
     summary.update(served_measures(test_q, preds, served, n_fractions, dt))
     return summary
 
@@ -721,10 +747,12 @@ def _scored(calib_q: list[Query], test_q: list[Query], predict: Callable[[Query]
 
 def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: list[Episode], test: Dataset,
                        test_episodes: list[Episode], fractions=FORECAST_FRACTIONS, calibration_source: str = "valid",
-                       log: Callable[[str], None] = lambda line: None) -> dict | None:
+                       log: Callable[[str], None] = lambda line: None, spread_inflation: float = 1.0) -> dict | None:
     """The ``forecast`` block of ``intentd eval``'s JSON: every predictor that forecasts, and the
     three baselines, scored at ``fractions`` (only those below 1: at 1 nothing is left to forecast).
-    None when no predictor forecasts."""
+    ``spread_inflation``: the factor on the inverse-LQR forecasts' fitted scales
+    (:func:`spread_inflation`; the grid forecasts and the baselines take none). None when no
+    predictor forecasts."""
     forecasting = {n: p for n, p in predictors.items() if forecaster_of(p) is not None}
     grids = {n: p for n, p in predictors.items() if forecaster_of(p) is None and grid_forecaster_of(p) is not None}
     fractions = [float(f) for f in fractions if f < 1.0]
@@ -744,7 +772,7 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
         "fractions": fractions, "horizons_s": list(HORIZONS_S), "dt_s": dt,
         "coverage_levels": list(COVERAGE_LEVELS),
         "calibration": {"source": calibration_source, "episodes": len(calibration_episodes),
-                        "queries": len(calib_q)},
+                        "queries": len(calib_q), "inflation": float(spread_inflation)},
         "methods": {}, "baselines": {},
     }
     for name, predictor in forecasting.items():
@@ -756,7 +784,7 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
             cq, tq = calib_q, test_q
         log(f"eval: {name}: forecast on {len(cq)} calibration and {len(tq)} test cuts")
         block["methods"][name] = _scored(cq, tq, lambda q, p=predictor: model_prediction(p, q, steps),
-                                         model.spread, steps, len(fractions), float(model.dt))
+                                         model.spread, steps, len(fractions), float(model.dt), spread_inflation)
     for name, predictor in grids.items():  # the served grid forecast, on the same cuts
         log(f"eval: {name}: forecast on {len(calib_q)} calibration and {len(test_q)} test cuts")
         block["methods"][name] = _scored(calib_q, test_q, lambda q, p=predictor: grid_prediction(p, q, steps, dt),

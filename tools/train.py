@@ -661,15 +661,19 @@ def with_forecast_spread(model: InverseLQRPredictor, dataset: Dataset, train_eps
     step and reach-progress bin, fitted on the validation episodes -- a held-out person when
     there is one -- so that the mixture's 90% region covers 90% of their positions
     (``tools.forecast_eval.fit_spread_coverage``) and the daemon serves a spread that means what
-    it says."""
-    from intentd.tools.forecast_eval import fit_model_spread
+    it says. One training person, calibrated on their own reaches: the scales times
+    ``ONE_PERSON_SPREAD_INFLATION`` (``tools.forecast_eval.spread_inflation``), as the next person
+    deviates more than they do."""
+    from intentd.tools.forecast_eval import fit_model_spread, spread_inflation
 
     t0 = time.perf_counter()
-    spread = fit_model_spread(model, dataset, valid_eps)
+    inflation = spread_inflation(train_eps, valid_eps)
+    spread = fit_model_spread(model, dataset, valid_eps, inflation=inflation)
     new_people = {e.subject for e in valid_eps} - {e.subject for e in train_eps}
     training = {**model.training, "forecast_spread": {
-        "how": "fitted on held-out people" if new_people else "fitted on the validation split",
-        "fit": spread.fit, "level": spread.level,
+        "how": "fitted on held-out people" if new_people else (
+            "fitted on the validation split" + (", times the one-person inflation" if inflation != 1.0 else "")),
+        "fit": spread.fit, "level": spread.level, "inflation": inflation,
         "validation_subjects": sorted(new_people), "episodes": len(valid_eps),
         "seconds": round(time.perf_counter() - t0, 2)}}
     _log(progress, f"forecast spread calibrated on {len(valid_eps)} validation episodes in "
