@@ -31,6 +31,8 @@ def test_the_quintic_meets_its_end_conditions_for_every_goal_at_once() -> None:
         np.testing.assert_allclose((x[5] - x[4]) / h, 0.0, atol=1e-3)  # at rest at the target
         np.testing.assert_allclose((x[5] - 2 * x[4] + x[3]) / h ** 2, 0.0, atol=5e-3)
         np.testing.assert_allclose(x[6], GOALS[g], atol=1e-12)  # and held after T
+    # one contiguous block, as the forecast message encodes it without another copy
+    assert minimum_jerk(p0, v0, a0, GOALS, T, np.linspace(0.0, 1.5, 31)).flags.c_contiguous
     with pytest.raises(ValueError, match="positive"):
         minimum_jerk(p0, v0, a0, GOALS, np.array([0.5, 0.0, 0.5]), np.zeros(1))
 
