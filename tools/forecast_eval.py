@@ -536,7 +536,9 @@ def fit_model_spread(predictor, dataset: Dataset, episodes: list[Episode], fract
 
 def spread_inflation(train_episodes: list[Episode], calibration_episodes: list[Episode]) -> float:
     """The factor on an inverse-LQR forecast's fitted spread scales: :data:`ONE_PERSON_SPREAD_INFLATION`
-    when the model trained on one person and is calibrated on that person's own reaches, else 1."""
+    when the model trained on one person and is calibrated on that person's own reaches, else 1.
+    A set without subject labels counts as one person, as it does for the held-out person
+    (``tools.train.held_out_person``): wider rather than narrower where nothing says who is who."""
     people = {e.subject for e in train_episodes} | {e.subject for e in calibration_episodes}
     return ONE_PERSON_SPREAD_INFLATION if len(people) == 1 else 1.0
 
