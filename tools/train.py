@@ -677,7 +677,7 @@ def with_forecast_spread(model: InverseLQRPredictor, dataset: Dataset, train_eps
         "validation_subjects": sorted(new_people), "episodes": len(valid_eps),
         "seconds": round(time.perf_counter() - t0, 2)}}
     _log(progress, f"forecast spread calibrated on {len(valid_eps)} validation episodes in "
-         f"{time.perf_counter() - t0:.1f} s")
+         f"{time.perf_counter() - t0:.1f} s" + (f", widened {inflation:g}x (one training person)" if inflation != 1.0 else ""))
     return replace(model, spread=spread, training=training)
 
 
