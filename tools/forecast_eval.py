@@ -831,7 +831,10 @@ def markdown_section(block: dict | None) -> list[str]:
         "probable goal's mean; NLL: -log density of the truth under the mixture (nats, m^-3); "
         "coverage: % of points inside the 50% / 90% highest-density region (calibrated: 50 / 90). "
         f"Spreads calibrated on {cal['episodes']} `{cal['source']}` episodes ({cal['queries']} cuts): "
-        "a scale per step and reach-progress quartile for the models (raw = the model's own covariance; served = "
+        "a scale per step and reach-progress quartile for the models"
+        + (f", the inverse-LQR ones widened {cal['inflation']:g}x as the one training person's reaches"
+           if cal.get("inflation", 1.0) != 1.0 else "")
+        + " (raw = the model's own covariance; served = "
         "the calibration its model file carries, fitted when it was trained), a fitted isotropic "
         "Gaussian for the baselines (constant velocity / acceleration from the same smoothed track; "
         "minimum jerk to the goal nearest the heading; oracle_minimum_jerk, a reference and not a forecaster, "
