@@ -252,6 +252,9 @@ def test_eval_writes_a_forecast_block_report_and_plot(learnt, tmp_path) -> None:
     assert doc["forecast"]["methods"]["lqr"]["ade_m"]["0.5"] == pytest.approx(lqr["ade_m"]["0.5"], nan_ok=True)
     report = ev.markdown_report(result, {}, registry)
     assert "## Hand-path forecast" in report and "| constant_velocity | ADE (m) |" in report
+    # every forecasting method's goals, in the JSON and the report
+    assert set(doc["forecast"]["goals"]["methods"]) == {"lqr", "lqr~closed_loop_path"}
+    assert "**Goals at 0.5 s**" in report and "| lqr | ADE vs constant velocity |" in report
     written = fe.write_plot(block, tmp_path)
     (path,) = written.values()
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -398,3 +401,32 @@ def test_one_training_persons_spread_is_inflated_and_several_peoples_is_not(lear
         assert block["calibration"]["inflation"] == want
         assert block["methods"]["lqr"]["spread_calibration"]["inflation"] == want
         assert (f"widened {fe.ONE_PERSON_SPREAD_INFLATION:g}x" in "\n".join(fe.markdown_section(block))) == (want != 1.0)
+
+
+def test_the_forecast_goals_are_read_off_the_block_as_the_readme_states_them() -> None:
+    """ADE at least 30% below constant velocity's; the proposed goal asks that only where the
+    oracle is at least 50% below it (else no worse); 90% coverage within 85-95%; NLL below every
+    baseline's. Four fractions built to fall on each side of each rule, and one with no query."""
+    nan = math.nan
+
+    def forecaster(ade, cov=None, nll=None):
+        return {"ade_m": {"0.5": ade}, "coverage_90": {"0.5": cov or [0.9] * 5}, "nll_nats": {"0.5": nll or [-5.0] * 5}}
+
+    block = {
+        "methods": {"m": forecaster([0.069, 0.08, 0.095, 0.11, nan], cov=[0.84, 0.85, 0.95, 0.96, nan],
+                                    nll=[-5.0, -4.6, -6.1, -4.5, nan])},
+        "baselines": {"constant_velocity": forecaster([0.1] * 5, nll=[-4.9, -4.5, -6.0, -5.0, -5.0]),
+                      "minimum_jerk": forecaster([0.2] * 5, nll=[-4.0, -4.2, -6.2, -4.0, -4.0])},
+        "references": {"oracle_minimum_jerk": forecaster([0.04, 0.06, 0.05, 0.2, 0.1])},
+    }
+    goals = fe.forecast_goals(block)["methods"]["m"]
+    np.testing.assert_allclose(goals["ade_vs_constant_velocity"][:4], [-0.31, -0.2, -0.05, 0.1])
+    assert goals["ade"] == [True, False, False, False, None]
+    # oracle -60% (so -30% asked: met), -40% (no worse asked: met), -50% (-30% asked: missed), +100% (missed)
+    assert goals["proposed"] == [True, True, False, False, None]
+    assert goals["coverage"] == [False, True, True, False, None]
+    assert goals["nll"] == [True, True, False, False, None]
+    assert goals["best_baseline_nll"][:4] == [-4.9, -4.5, -6.2, -5.0]
+    lines = "\n".join(fe._goal_lines(fe.forecast_goals(block), "20% | 40% | 60% | 80% | 100%", 5))
+    assert "| m | ADE vs constant velocity | -31% | -20% | -5% | +10% | - |" in lines
+    assert "|  | proposed ADE goal | met | met | missed | missed | - |" in lines

@@ -64,7 +64,9 @@ The ``forecast`` block of ``intentd eval --json`` (:func:`evaluate_forecasts`)::
                           "spread_calibration": {... SpreadCalibration.to_dict(), "inflation": k}}},
      "baselines": {"constant_velocity" | "constant_acceleration" | "minimum_jerk": {... the same,
                    without min/MAP and raw measures, with "spread_sigma_m": [per step]}},
-     "references": {"oracle_minimum_jerk": {... as a baseline}}}
+     "references": {"oracle_minimum_jerk": {... as a baseline}},
+     "goals": {"horizon_s": 0.5, ..., "methods": {name: {"ade" | "proposed" | "coverage" | "nll":
+               [met (bool) or null per fraction], "ade_vs_constant_velocity": [...], ...}}}}
 
 MEASURE: ``ade_m``, ``fde_m``, ``min_ade_m``, ``min_fde_m``, ``map_ade_m``, ``map_fde_m`` (m),
 ``nll_nats``, ``coverage_50``, ``coverage_90`` (shares in [0, 1]) with the calibrated spread, and
@@ -804,7 +806,55 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
             summary["spread_sigma_m"] = np.sqrt(var).tolist()
             block[kind][name] = summary
     block["baselines"]["minimum_jerk"]["duration_model"] = {"a": duration[0], "b": duration[1]}
+    block["goals"] = forecast_goals(block)
     return block
+
+
+#: The forecast's goals (README, "The hand-path forecast"), at :data:`GOAL_HORIZON_S`: ADE at
+#: least 30% below constant velocity's; the 90% region's coverage within [0.85, 0.95]; NLL below
+#: every baseline's. And the goal proposed where the first is out of reach: at least 30% below
+#: constant velocity where the oracle reference is at least 50% below it, elsewhere no worse.
+GOAL_HORIZON_S = 0.5
+GOAL_ADE_GAIN = -0.30
+GOAL_ORACLE_GAIN = -0.50
+GOAL_COVERAGE_90 = (0.85, 0.95)
+
+
+def forecast_goals(block: dict, horizon_s: float = GOAL_HORIZON_S) -> dict:
+    """Per forecasting method, per fraction: which of the forecast's goals it meets at
+    ``horizon_s`` (the ``goals`` entry of the ``forecast`` block). ``ade_vs_constant_velocity``
+    and ``oracle_vs_constant_velocity`` are relative changes (``ade / ade_cv - 1``);
+    ``best_baseline_nll`` the lowest baseline NLL. A goal is None where a measure is missing (no
+    query reaches that far, or no oracle reference)."""
+    key = f"{horizon_s:g}"
+    cv = block["baselines"]["constant_velocity"]["ade_m"][key]
+    oracle = block.get("references", {}).get("oracle_minimum_jerk", {}).get("ade_m", {}).get(key)
+    baseline_nll = [[b["nll_nats"][key][f] for b in block["baselines"].values()] for f in range(len(cv))]
+
+    def finite(*xs) -> bool:
+        return all(x is not None and math.isfinite(x) for x in xs)
+
+    out = {"horizon_s": horizon_s, "ade_gain": GOAL_ADE_GAIN, "oracle_gain": GOAL_ORACLE_GAIN,
+           "coverage_90": list(GOAL_COVERAGE_90), "methods": {}}
+    for name, m in block["methods"].items():
+        rows = {k: [] for k in ("ade_vs_constant_velocity", "ade", "oracle_vs_constant_velocity", "proposed",
+                                "coverage_90", "coverage", "nll", "best_baseline_nll")}
+        for f in range(len(cv)):
+            ade, cov, nll = m["ade_m"][key][f], m["coverage_90"][key][f], m["nll_nats"][key][f]
+            gain = ade / cv[f] - 1.0 if finite(ade, cv[f]) and cv[f] > 0 else None
+            ref = oracle[f] / cv[f] - 1.0 if oracle is not None and finite(oracle[f], cv[f]) and cv[f] > 0 else None
+            best = min((b for b in baseline_nll[f] if finite(b)), default=None)
+            rows["ade_vs_constant_velocity"].append(gain)
+            rows["ade"].append(None if gain is None else bool(gain <= GOAL_ADE_GAIN))
+            rows["oracle_vs_constant_velocity"].append(ref)
+            rows["proposed"].append(None if gain is None or ref is None else
+                                    bool(gain <= (GOAL_ADE_GAIN if ref <= GOAL_ORACLE_GAIN else 0.0)))
+            rows["coverage_90"].append(cov if finite(cov) else None)
+            rows["coverage"].append(None if not finite(cov) else bool(GOAL_COVERAGE_90[0] <= cov <= GOAL_COVERAGE_90[1]))
+            rows["nll"].append(None if not finite(nll, best) else bool(nll < best))
+            rows["best_baseline_nll"].append(best)
+        out["methods"][name] = rows
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -858,6 +908,36 @@ def markdown_section(block: dict | None) -> list[str]:
                 cells = " | ".join(_fmt(v, percent) for v in s[measure][key])
                 lines.append(f"| {name if first else ''} | {title} | {cells} |")
                 first = False
+    return lines + _goal_lines(block.get("goals"), heads, len(block["fractions"]))
+
+
+def _goal_lines(goals: dict | None, heads: str, n: int) -> list[str]:
+    """The report's table of the forecast's goals (:func:`forecast_goals`)."""
+    if not goals or not goals["methods"]:
+        return []
+
+    def mark(v) -> str:
+        return "-" if v is None else "met" if v else "missed"
+
+    def pct(v) -> str:
+        return "-" if v is None else f"{100 * v:+.0f}%"
+
+    lo, hi = goals["coverage_90"]
+    lines = ["", f"**Goals at {goals['horizon_s']:g} s** (ADE at least {-100 * goals['ade_gain']:.0f}% below "
+             f"constant velocity's; proposed: that where the oracle reference is at least "
+             f"{-100 * goals['oracle_gain']:.0f}% below it, elsewhere no worse; 90% coverage within "
+             f"{100 * lo:.0f}-{100 * hi:.0f}%; NLL below every baseline's)", "",
+             f"| Forecaster | Goal | {heads} |", "|---|---|" + "---|" * n]
+    for name, g in goals["methods"].items():
+        rows = [("ADE vs constant velocity", [pct(v) for v in g["ade_vs_constant_velocity"]]),
+                ("ADE goal", [mark(v) for v in g["ade"]]),
+                ("oracle vs constant velocity", [pct(v) for v in g["oracle_vs_constant_velocity"]]),
+                ("proposed ADE goal", [mark(v) for v in g["proposed"]]),
+                ("coverage 90", [_fmt(v, True) for v in g["coverage_90"]]),
+                ("coverage goal", [mark(v) for v in g["coverage"]]),
+                ("NLL goal", [mark(v) for v in g["nll"]])]
+        for k, (title, cells) in enumerate(rows):
+            lines.append(f"| {name if k == 0 else ''} | {title} | {' | '.join(cells)} |")
     return lines
 
 
