@@ -398,7 +398,6 @@ def test_one_training_persons_spread_is_inflated_and_several_peoples_is_not(lear
     test = data.split("test")
     for calibration, want in ((valid, k), (other, 1.0)):
         block = ev.evaluate(data, train, data, test, ["lqr"], valid_episodes=calibration, registry=registry).forecast
-        assert block["calibration"]["inflation"] == want
         assert block["methods"]["lqr"]["spread_calibration"]["inflation"] == want
         assert (f"widened {fe.ONE_PERSON_SPREAD_INFLATION:g}x" in "\n".join(fe.markdown_section(block))) == (want != 1.0)
 

@@ -714,8 +714,8 @@ class CrossValidation:
                 for test, valid, ev in zip(self.test_subjects, self.valid_subjects, self.evaluations)
             ],
             # methods not scored in every fold: the folds whose mean the combined figures are
-            "scored_folds": {n: self.scored_folds(n) for n in methods
-                             if len(self.scored_folds(n)) < len(self.evaluations)},
+            "scored_folds": {n: folds for n in methods
+                             if len(folds := self.scored_folds(n)) < len(self.evaluations)},
             "ci95": {
                 n: {
                     measure: {"low": [lo for _, lo, _ in iv], "high": [hi for _, _, hi in iv]}

@@ -57,7 +57,7 @@ path can get on a set at all (with the same isotropic spread fit).
 The ``forecast`` block of ``intentd eval --json`` (:func:`evaluate_forecasts`)::
 
     {"fractions": [0.2, ...], "horizons_s": [0.25, 0.5, 1.0], "dt_s": ..., "coverage_levels": [0.5, 0.9],
-     "calibration": {"source": "valid" | "train", "episodes": N, "queries": Q, "inflation": k},
+     "calibration": {"source": "valid" | "train", "episodes": N, "queries": Q},
      "methods":   {name: {MEASURE: {"0.25": [one value per fraction], "0.5": [...], "1": [...]}, ...,
                           "n_queries": [per fraction], "ade_by_lookahead": {"lookahead_s": [...],
                           "ade_m": [[per step] per fraction]},
@@ -776,7 +776,7 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
         "fractions": fractions, "horizons_s": list(HORIZONS_S), "dt_s": dt,
         "coverage_levels": list(COVERAGE_LEVELS),
         "calibration": {"source": calibration_source, "episodes": len(calibration_episodes),
-                        "queries": len(calib_q), "inflation": float(spread_inflation)},
+                        "queries": len(calib_q)},
         "methods": {}, "baselines": {},
     }
     for name, predictor in forecasting.items():
@@ -873,6 +873,9 @@ def markdown_section(block: dict | None) -> list[str]:
         return []
     heads = " | ".join(f"{round(100 * f)}%" for f in block["fractions"])
     cal = block["calibration"]
+    # the factor the inverse-LQR methods' scales carry (each method's own record; grids take none)
+    widened = max((m.get("spread_calibration", {}).get("inflation", 1.0) for m in block["methods"].values()),
+                  default=1.0)
     lines = [
         "", "## Hand-path forecast", "",
         f"At each fraction the forecast from the newest grid state is compared with the recorded hand "
@@ -882,8 +885,8 @@ def markdown_section(block: dict | None) -> list[str]:
         "coverage: % of points inside the 50% / 90% highest-density region (calibrated: 50 / 90). "
         f"Spreads calibrated on {cal['episodes']} `{cal['source']}` episodes ({cal['queries']} cuts): "
         "a scale per step and reach-progress quartile for the models"
-        + (f", the inverse-LQR ones widened {cal['inflation']:g}x as the one training person's reaches"
-           if cal.get("inflation", 1.0) != 1.0 else "")
+        + (f", the inverse-LQR ones widened {widened:g}x as the one training person's reaches"
+           if widened != 1.0 else "")
         + " (raw = the model's own covariance; served = "
         "the calibration its model file carries, fitted when it was trained), a fitted isotropic "
         "Gaussian for the baselines (constant velocity / acceleration from the same smoothed track; "
