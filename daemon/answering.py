@@ -152,7 +152,7 @@ class Answerer:
                 else:
                     msg = self.prediction(m.Prediction, subject, prob, state)
                     cache.checked_goal_set = goal_set
-                template = cache.template = m.PredictionTemplate(msg)
+                template = cache.template = m.PredictionTemplate(msg, dtype=self.cfg.posterior.forecast_dtype)
                 cache.template_for = (goal_set, state, forecast, weights)
             else:
                 self.counters.extra["answers_reused"] += 1

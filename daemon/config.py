@@ -137,6 +137,9 @@ class PosteriorSettings:
     forecast: bool = True
     forecast_steps: int = 30
     forecast_covariance: bool = False
+    # the forecast arrays' wire dtype: "f8", or "f4" for half the bytes (at 100 goals a forecast
+    # is 77 kB as f8, 39 kB as f4; f4 keeps 7 significant digits, a tenth of a micrometre at 1 m)
+    forecast_dtype: str = "f8"
 
 
 @dataclass(frozen=True)
@@ -200,6 +203,7 @@ _CHECKS: dict[str, tuple[Any, str]] = {
     "reach.max_reach_s": (lambda v: 0 < v <= 60, "a number of seconds in (0, 60]"),
     "posterior.intent_switch_hazard": (lambda v: 0.0 <= v < 1.0, "a probability in [0, 1)"),
     "posterior.forecast_steps": (lambda v: 1 <= v <= 1000, "an integer in 1..1000 (model steps)"),
+    "posterior.forecast_dtype": (lambda v: v in ("f8", "f4"), "'f8' or 'f4'"),
     "posterior.gaze_viewpoint": (lambda v: len(v) in (0, 3), "empty, or [x, y, z] in metres"),
     "adaptation.prior_reaches": (_positive, "a positive number of pseudo-reaches"),
     "adaptation.max_factor": (lambda v: 1.0 < v <= 10.0, "a factor in (1, 10]"),

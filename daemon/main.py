@@ -51,6 +51,7 @@ FLAG_KEYS = {
     "zenoh_config": "zenoh.config_file",
     "intent_switch_hazard": "posterior.intent_switch_hazard",
     "forecast_covariance": "posterior.forecast_covariance",
+    "forecast_dtype": "posterior.forecast_dtype",
     "subjects": "daemon.subjects",
     "group": "daemon.group",
 }
@@ -78,6 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--forecast-covariance", action="store_const", const=True, default=None,
                         help="serve each forecast's covariance (calibrated when the model carries a spread "
                              "calibration; posterior.forecast_covariance)")
+    parser.add_argument("--forecast-dtype", choices=("f8", "f4"),
+                        help="the forecast arrays' wire dtype: f8, or f4 for half the bytes (posterior.forecast_dtype)")
     parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
     parser.add_argument("--subjects", metavar="CHUNK",
                         help="the subjects served, one key-expression chunk such as 'cell-a-$*' (daemon.subjects)")

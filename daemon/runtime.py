@@ -465,7 +465,7 @@ class Runtime:
         if belief is None:
             self.outbox.reply(query, key, None, error=b"unknown subject or no hand sample yet: " + key.encode()[:200])
             return
-        self.outbox.reply(query, keys.belief_key(self.prefix, name), m.encode_belief(belief))
+        self.outbox.reply(query, keys.belief_key(self.prefix, name), m.encode_belief(belief, dtype=self.cfg.posterior.forecast_dtype))
 
     def on_status_query(self, query) -> None:
         self.counters.extra["queries"] += 1

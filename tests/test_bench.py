@@ -32,7 +32,16 @@ def test_bench_load_sweeps_the_relays_and_the_daemon(tmp_path, capsys):
                  "--json", str(report)]) == 0
     out = json.loads(report.read_text())
     servers = {row["server"] for row in out["levels"]}
-    assert servers == {"relay", "queued relay", "daemon G=4"}
+    # after the daemon, the relay answering as many bytes as the daemon's median answer
+    sized = out["against_sized_relay"]["daemon G=4"]["relay"]
+    assert servers == {"relay", "queued relay", "daemon G=4", sized} and sized.endswith(" kB")
+    daemon_bytes = [r["answer_bytes_p50"] for r in out["levels"] if r["server"] == "daemon G=4"]
+    for row in out["levels"]:
+        if row["server"] == sized:  # it answered with as many bytes, the sample's seq readable
+            assert min(daemon_bytes) <= row["answer_bytes"] <= max(daemon_bytes)
+            assert abs(row["answer_bytes_p50"] - row["answer_bytes"]) < 100
+        elif row["server"].endswith("relay"):
+            assert row["answer_bytes_p50"] < 200  # the sample's own bytes
     for row in out["levels"]:
         assert row["samples"] == int(0.25 * 120) * row["subjects"]
         assert row["latency_us"]["n"] + row["lost"] == row["samples"]

@@ -150,6 +150,35 @@ def test_forecast_is_published_and_starts_at_the_hand(model, path):
     assert rt.status().model["forecast_path"] == path  # what an integrator reads off the status
 
 
+def test_f4_forecasts_carry_the_f8_paths_in_half_the_bytes(model):
+    """``posterior.forecast_dtype = "f4"``: the same posteriors, the forecast arrays as f4 array maps
+    (the paths equal the f8 ones to float32 rounding) and the forecast in half the bytes."""
+    import msgpack
+
+    answers = {}
+    for dtype in ("f8", "f4"):
+        rt, out = runtime(model, daemon={"budget_ms": 1000.0}, posterior={"forecast_dtype": dtype})
+        payloads = []
+        out.publish_prediction = lambda subject, payload, keep=out.publish_prediction: (
+            payloads.append(payload), keep(subject, payload))
+        t, p = reach_episode(GOALS3[0])
+        feed(rt, "a", t, p)
+        answers[dtype] = (out, payloads)
+    (out8, raw8), (out4, raw4) = answers["f8"], answers["f4"]
+    np.testing.assert_array_equal(out4.probs("a"), out8.probs("a"))
+    for (_, p8), (_, p4), b8, b4 in zip(out8.predictions, out4.predictions, raw8, raw4):
+        if p8.forecast is None:
+            assert p4.forecast is None
+            continue
+        wire = msgpack.unpackb(b4, raw=False)["forecast"]
+        assert wire["mean"]["dtype"] == wire["mixture"]["dtype"] == "f4"
+        np.testing.assert_array_equal(p4.forecast.mean, p8.forecast.mean.astype(np.float32))
+        np.testing.assert_allclose(p4.forecast.mean, p8.forecast.mean, rtol=1e-6, atol=1e-7)
+        forecast_bytes = 4 * (p8.forecast.mean.size + p8.forecast.mixture.size)
+        assert len(b8) - len(b4) == forecast_bytes  # each number of the forecast in 4 bytes instead of 8
+    assert any(p.forecast is not None for _, p in out4.predictions)
+
+
 def test_short_budget_skips_the_forecast_never_the_posterior(model, offline):
     rt, out = runtime(model, daemon={"budget_ms": 0.002, "forecast_reserve_ms": 0.001})
     t, p = reach_episode(GOALS3[1])

@@ -18,7 +18,11 @@ and the queued relay of ``bench e2e``, which do no model work at all. They have 
 overrun; an answer later than ``RELAY_LATE_US`` at the client counts as a relay's overrun, and its
 levels are judged by the daemon's rules. The most subjects a relay sustains is what the
 transport, the Python binding and the client leave on this machine for any server, the daemon
-included.
+included. A relay republishes the sample (some 100 bytes), while a prediction with its forecast
+grows with G (77 kB at G = 100); so after each daemon sweep the bare relay runs once more
+answering as many bytes as that daemon's median answer (``relay NN kB``), and the summary gives
+the daemon's figure against it: the transport's cost of carrying the answers, at the server and at
+the client on the same cores, is then in the baseline as well.
 
 ``--daemons 1,2,3``: the same question for K daemons sharing the subjects behind a router, against K
 relays, with several load-generator processes (``intentd.tools.bench_scale``).
@@ -60,6 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=2.0, help="duration of each level (default 2)")
     parser.add_argument("--max-subjects", type=int, default=64, help="largest level tried (default 64)")
     parser.add_argument("--no-forecast", action="store_true", help="serve posteriors only (posterior.forecast = false)")
+    parser.add_argument("--forecast-dtype", choices=("f8", "f4"), default="f8",
+                        help="the daemon's forecast arrays on the wire (posterior.forecast_dtype; default f8)")
     parser.add_argument("--receive", default="queue",
                         help="the daemon's ways of receiving to sweep, comma separated: queue (the default "
                              "configuration), direct (daemon.receive)")
@@ -133,8 +139,10 @@ def _level(session, prefix: str, subjects: int, rate: float, seconds: float, goa
     cpu_us = None
     if cpu_before is not None and cpu_after is not None:  # all of the server: Zenoh threads, loop, I/O
         cpu_us = (cpu_after - cpu_before) / len(payloads) * 1e6
+    answer_bytes = int(np.median(probe.answer_bytes)) if probe.answer_bytes else None
     row = {"subjects": subjects, "samples": len(payloads), "offered_hz": total_rate, "server_cpu_us_per_sample": cpu_us,
-           "achieved_send_hz": len(payloads) / send_s, "latency_us": lat, "lost": lost}
+           "achieved_send_hz": len(payloads) / send_s, "latency_us": lat, "lost": lost,
+           "answer_bytes_p50": answer_bytes}
     if after is None:  # a relay
         late = int((latencies > RELAY_LATE_US).sum())
         return row | {"overruns": late, "drops": None, "forecasts_skipped": None,
@@ -190,14 +198,41 @@ def _best(rows: list[dict], key: str) -> int:
     return best
 
 
+def _median_answer_bytes(rows: list[dict]) -> int:
+    """The median size of a sweep's answers, over its levels (0 when none was answered)."""
+    sizes = [row["answer_bytes_p50"] for row in rows if row.get("answer_bytes_p50")]
+    return int(np.median(sizes)) if sizes else 0
+
+
+def _relay_sweep(work: Path, label: str, args, t_base: float, queued: bool = False,
+                 answer_bytes: int = 0) -> tuple[list[dict], float]:
+    """One relay process, swept as the daemon is (``answer_bytes``: its answers' size, 0 = the sample)."""
+    import zenoh
+
+    from intentd.tools.bench_zenoh import RelayProcess
+
+    name = "queued" if queued else f"relay-{answer_bytes}"
+    endpoint = f"unixsock-stream/{work}/{name}.sock"
+    relay = RelayProcess(work, endpoint, prefix="relay", queued=queued, answer_bytes=answer_bytes)
+    session = None
+    try:
+        session = zenoh.open(client_config([endpoint]))
+        rows, t_base = _sweep(session, "relay", label, goal_ring(10), args, t_base, relay.proc.pid, None)
+    finally:
+        if session is not None:
+            session.close()
+        relay.stop()
+    for row in rows:
+        row["answer_bytes"] = answer_bytes or None
+    return rows, t_base
+
+
 def run(args: argparse.Namespace) -> int:
     if args.daemons:
         from intentd.tools.bench_scale import run as run_sharded
 
         return run_sharded(args)
     import zenoh
-
-    from intentd.tools.bench_zenoh import RelayProcess
 
     sizes = [int(g) for g in str(args.goals).split(",") if g.strip()]
     work = short_tempdir("intentd-load-")
@@ -207,26 +242,19 @@ def run(args: argparse.Namespace) -> int:
     # the transport's own limit on this machine: the same client against the bare relays
     baselines = [] if args.no_baseline else [("relay", False), ("queued relay", True)]
     for label, queued in baselines:
-        endpoint = f"unixsock-stream/{work}/{'queued' if queued else 'relay'}.sock"
-        relay = RelayProcess(work, endpoint, prefix="relay", queued=queued)
-        session = None
-        try:
-            session = zenoh.open(client_config([endpoint]))
-            rows, t_base = _sweep(session, "relay", label, goal_ring(10), args, t_base, relay.proc.pid, None)
-            results += rows
-        finally:
-            if session is not None:
-                session.close()
-            relay.stop()
+        rows, t_base = _relay_sweep(work, label, args, t_base, queued=queued)
+        results += rows
     receives = [r.strip() for r in str(args.receive).split(",") if r.strip()]
     labels = []
+    sized: dict[int, str] = {}  # answer bytes -> the label of the relay answering as many
+    sized_for: dict[str, str | None] = {}  # daemon label -> its sized relay's label
     for n_goals in sizes:
         for receive in receives:
             goals = goal_ring(n_goals)
             config = write_bench_config(work / f"load-{n_goals}.toml", goals, model)
-            if args.no_forecast:
-                with open(config, "a") as f:
-                    f.write("[posterior]\nforecast = false\n")
+            with open(config, "a") as f:
+                f.write(f'[posterior]\nforecast = {"false" if args.no_forecast else "true"}\n'
+                        f'forecast_dtype = "{args.forecast_dtype}"\n')
             endpoint = f"unixsock-stream/{work}/load-{n_goals}-{receive}.sock"
             daemon = DaemonProcess(["--config", str(config), "--listen", endpoint, "--prefix", "load",
                                     "--daemon-id", "bench", "--receive", receive], work, watchdog_usec=None)
@@ -246,22 +274,50 @@ def run(args: argparse.Namespace) -> int:
                 if session is not None:
                     session.close()
                 daemon.stop()
+            answer = _median_answer_bytes(rows)
+            if baselines and answer and receive == receives[0] and answer not in sized:
+                sized[answer] = f"relay {answer / 1e3:.1f} kB"
+                labels.append(sized[answer])
+                rows, t_base = _relay_sweep(work, sized[answer], args, t_base, answer_bytes=answer)
+                results += rows
+            if answer:
+                sized_for[label] = sized.get(answer)
     shutil.rmtree(work, ignore_errors=True)
     servers = [label for label, _ in baselines] + labels
     best = {name: _best([r for r in results if r["server"] == name], "sustained") for name in servers}
     best_1pct = {name: _best([r for r in results if r["server"] == name], "sustained_1pct") for name in servers}
     print()
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"most subjects at {args.rate:g} Hz each (goal: 50 at G=10){' [forecasts off]' if args.no_forecast else ''}:")
+    served = " [forecasts off]" if args.no_forecast else f" [forecasts as {args.forecast_dtype}]"
+    print(f"most subjects at {args.rate:g} Hz each (goal: 50 at G=10){served}:")
     print(f"  {'server':<14} {'zero overruns, zero drops':>26} {'<= 1% overruns, zero drops':>28}")
     for name in servers:
         print(f"  {name:<14} {best[name]:>26} {best_1pct[name]:>28}")
     if baselines:
         print(f"  (a relay's overrun: an answer later than {RELAY_LATE_US / 1e3:g} ms at the client)")
+    against_sized = {}
+    for name, relay_name in sized_for.items():
+        if relay_name is None:
+            continue
+        cpu = {r["subjects"]: r["server_cpu_us_per_sample"] for r in results if r["server"] == name}
+        relay_cpu = {r["subjects"]: r["server_cpu_us_per_sample"] for r in results if r["server"] == relay_name}
+        common = [s for s in cpu if s in relay_cpu and cpu[s] and relay_cpu[s]]
+        against_sized[name] = {"relay": relay_name, "subjects_1pct": best_1pct[name],
+                               "relay_subjects_1pct": best_1pct[relay_name],
+                               "server_cpu_us_per_sample": {str(s): [cpu[s], relay_cpu[s]] for s in common}}
+    if against_sized:
+        print("against a relay answering as many bytes as the daemon (<= 1% overruns; server CPU us/sample, "
+              "daemon / relay, by subjects):")
+        for name, row in against_sized.items():
+            cpu_text = "  ".join(f"S={s} {d:.0f}/{r:.0f}" for s, (d, r) in row["server_cpu_us_per_sample"].items())
+            print(f"  {name:<14} {row['subjects_1pct']:>3} against {row['relay_subjects_1pct']:>3} ({row['relay']})  "
+                  f"{cpu_text}")
     if args.json:
         Path(args.json).write_text(json.dumps({"rate_hz": args.rate, "seconds_per_level": args.seconds,
                                                "forecast": not args.no_forecast, "model": model,
+                                               "forecast_dtype": args.forecast_dtype,
                                                "levels": results, "max_sustained": best,
                                                "max_sustained_1pct_overruns": best_1pct,
+                                               "against_sized_relay": against_sized,
                                                "relay_late_us": RELAY_LATE_US}, indent=2))
     return 0

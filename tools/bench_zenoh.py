@@ -173,7 +173,13 @@ def relay_main(argv: list[str]) -> int:
     ``--queued``: the same, through the daemon's own receiving path -- the subscriber's callback
     puts the sample into an ``Inbox`` and a loop thread waits on it, pops, decodes and publishes --
     so the relay pays the daemon's hand-over from the Zenoh thread to its loop, and nothing else.
+
+    ``--answer-bytes N``: answer instead with a msgpack map of the sample's ``seq`` and ``N`` bytes
+    of padding, packed per sample: a relay whose answers are as large as the daemon's predictions
+    (a forecast at 100 goals is some 77 kB), so the transport's cost of carrying them, to the
+    server and to the client on the same cores, is in the baseline too.
     """
+    import msgpack
     import zenoh
 
     from intentd.daemon.inbox import HAND, Inbox
@@ -187,7 +193,11 @@ def relay_main(argv: list[str]) -> int:
     parser.add_argument("--prefix", default="relay")
     parser.add_argument("--ready-file", required=True)
     parser.add_argument("--queued", action="store_true", help="hand samples over to a loop thread first")
+    parser.add_argument("--answer-bytes", type=int, default=0,
+                        help="answer with a map of the sample's seq and this many bytes of padding (default 0: "
+                             "republish the sample's own bytes)")
     args = parser.parse_args(argv)
+    padding = bytes(max(0, args.answer_bytes))
     stop = threading.Event()
     inbox = Inbox(4096)
 
@@ -208,8 +218,12 @@ def relay_main(argv: list[str]) -> int:
 
         def relay(key: str, payload: bytes) -> None:
             subject = keys.parse_subject(args.prefix, key, "hand")
-            if subject is None or isinstance(decode_hand(payload), DecodeError):
+            sample = decode_hand(payload) if subject is not None else None
+            if sample is None or isinstance(sample, DecodeError):
                 return
+            if padding:
+                payload = msgpack.packb({"v": 1, "kind": "prediction", "seq": sample.seq, "state": "reaching",
+                                         "pad": padding})
             pub = publishers.get(subject)
             if pub is None:
                 pub = publishers[subject] = session.declare_publisher(
@@ -242,11 +256,12 @@ class RelayProcess:
     """The relay as a child process: listening on ``endpoint``, or (``connect``) a client of that router."""
 
     def __init__(self, workdir: Path, endpoint: str, prefix: str = "relay", queued: bool = False,
-                 connect: bool = False, subjects: str = "*"):
+                 connect: bool = False, subjects: str = "*", answer_bytes: int = 0):
         ready = Path(workdir) / f"{prefix}-{time.monotonic_ns()}.ready"
         self.proc = subprocess.Popen([sys.executable, "-m", "intentd.tools.bench_zenoh", "relay",
                                       "--connect" if connect else "--listen", endpoint, "--subjects", subjects,
-                                      "--prefix", prefix, "--ready-file", str(ready), *(["--queued"] if queued else [])],
+                                      "--prefix", prefix, "--ready-file", str(ready), *(["--queued"] if queued else []),
+                                      *(["--answer-bytes", str(answer_bytes)] if answer_bytes else [])],
                                      start_new_session=True)
         deadline = time.monotonic() + 30
         while not ready.exists():
@@ -327,6 +342,7 @@ class LatencyProbe:
         self.prefix = prefix
         self.sent: dict[tuple[str, int], float] = {}
         self.received: dict[tuple[str, int], float] = {}
+        self.answer_bytes: list[int] = []  # the size of every answer received
         self._lock = threading.Lock()
         self.publishers = {s: session.declare_publisher(keys.hand_key(prefix, s), encoding=MSGPACK,
                                                         congestion_control=zenoh.CongestionControl.BLOCK,
@@ -337,10 +353,12 @@ class LatencyProbe:
             now = time.perf_counter()
             key = str(sample.key_expr)
             subject = keys.parse_subject(prefix, key, "prediction")
-            seq = _seq_of(sample.payload.to_bytes())
+            payload = sample.payload.to_bytes()
+            seq = _seq_of(payload)
             if subject is not None and seq is not None:
                 with self._lock:
                     self.received.setdefault((subject, seq), now)
+                    self.answer_bytes.append(len(payload))
 
         self.subscriber = session.declare_subscriber(keys.prediction_selector(prefix),
                                                      zenoh.handlers.Callback(on_prediction, indirect=False))
