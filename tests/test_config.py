@@ -165,3 +165,18 @@ def test_check_config_refuses_a_missing_or_bad_zenoh_config_file(tmp_path, monke
     monkeypatch.delenv("ZENOH_CONFIG")
     cfg = apply_overrides(load_config(), {"zenoh.listen": ["tcp/127.0.0.1:9"], "zenoh.connect": ["tcp/127.0.0.1:10"]})
     assert endpoints_text(cfg.zenoh, {}) == "peer, listening on tcp/127.0.0.1:9, connecting to tcp/127.0.0.1:10"
+
+
+def test_forecast_dtype_is_set_by_its_flag_and_refuses_other_dtypes():
+    import argparse
+
+    from intentd.daemon.main import add_arguments, build_config
+    from intentd.daemon.config import ConfigError, parse_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert build_config(parser.parse_args([])).posterior.forecast_dtype == "f8"
+    assert build_config(parser.parse_args(["--forecast-dtype", "f4"])).posterior.forecast_dtype == "f4"
+    with pytest.raises(ConfigError) as info:
+        parse_config({"posterior": {"forecast_dtype": "f2"}})
+    assert "posterior.forecast_dtype" in str(info.value)
