@@ -58,12 +58,14 @@ class Collect:
 
     def __init__(self):
         self.predictions: list[tuple[str, m.Prediction]] = []
+        self.payloads: list[bytes] = []  # the encoded predictions, in the same order
         self.errors: list[m.ErrorReport] = []
         self.statuses: list[m.Status] = []
         self.replies: list = []
         self.forgotten: list[str] = []
 
     def publish_prediction(self, subject, payload):
+        self.payloads.append(payload)
         msg = m.decode_prediction(payload)
         assert not isinstance(msg, m.DecodeError), msg
         self.predictions.append((subject, msg))
@@ -157,16 +159,13 @@ def test_f4_forecasts_carry_the_f8_paths_in_half_the_bytes(model):
 
     answers = {}
     for dtype in ("f8", "f4"):
-        rt, out = runtime(model, daemon={"budget_ms": 1000.0}, posterior={"forecast_dtype": dtype})
-        payloads = []
-        out.publish_prediction = lambda subject, payload, keep=out.publish_prediction: (
-            payloads.append(payload), keep(subject, payload))
+        rt, answers[dtype] = runtime(model, daemon={"budget_ms": 1000.0}, posterior={"forecast_dtype": dtype})
         t, p = reach_episode(GOALS3[0])
         feed(rt, "a", t, p)
-        answers[dtype] = (out, payloads)
-    (out8, raw8), (out4, raw4) = answers["f8"], answers["f4"]
+    out8, out4 = answers["f8"], answers["f4"]
     np.testing.assert_array_equal(out4.probs("a"), out8.probs("a"))
-    for (_, p8), (_, p4), b8, b4 in zip(out8.predictions, out4.predictions, raw8, raw4):
+    assert len(out8.payloads) == len(out4.payloads) == len(out8.predictions) > 0
+    for (_, p8), (_, p4), b8, b4 in zip(out8.predictions, out4.predictions, out8.payloads, out4.payloads):
         if p8.forecast is None:
             assert p4.forecast is None
             continue

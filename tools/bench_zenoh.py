@@ -218,8 +218,10 @@ def relay_main(argv: list[str]) -> int:
 
         def relay(key: str, payload: bytes) -> None:
             subject = keys.parse_subject(args.prefix, key, "hand")
-            sample = decode_hand(payload) if subject is not None else None
-            if sample is None or isinstance(sample, DecodeError):
+            if subject is None:
+                return
+            sample = decode_hand(payload)
+            if isinstance(sample, DecodeError):
                 return
             if padding:
                 payload = msgpack.packb({"v": 1, "kind": "prediction", "seq": sample.seq, "state": "reaching",
