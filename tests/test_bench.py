@@ -96,6 +96,8 @@ def test_bench_grid_checks_its_numbers_and_reports_forecast_and_training():
     assert one["same_choice"] and two["same_choice"] and one["chosen"] == two["chosen"]
     table = format_table(res)
     assert "forecast" in table and "MEDIRL training, 24" in table
+    speed = res["update_with_speed"]  # the default speed estimate timed beside the two before it
+    assert min(speed["share_us"], speed["chord_us"], speed["window_us"]) > 0 and "a share of the reach" in table
     assert "1 process:" in table and "2 processes:" in table
     # what a training spends after the reward's, by part, the forecast spread among them
     assert res["training"]["spread_fit_seconds"] > 0 and res["training"]["cross_fit_seconds"] > 0

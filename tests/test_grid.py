@@ -444,6 +444,77 @@ def _chord_speeds_by_definition(uv: np.ndarray, t: np.ndarray, chord: float) -> 
     return speeds
 
 
+def _share_speeds_by_definition(uv: np.ndarray, t: np.ndarray, chord: float | None, share: float) -> np.ndarray:
+    """The share window read literally: every earlier sample of the last ``share`` of the time
+    since the first, back to the chord's reference if that is older, at least the previous sample
+    and at most SPEED_CHORD_SAMPLES back; the speed the norm of numpy's least-squares line slope."""
+    speeds = np.zeros(len(t))
+    for i in range(1, len(t)):
+        oldest = max(i - SPEED_CHORD_SAMPLES, 0)
+        start = next(j for j in range(i + 1) if t[j] >= t[i] - share * (t[i] - t[0]))
+        if chord is not None:
+            far = [r for r in range(oldest, i) if np.hypot(*(uv[i] - uv[r])) >= chord]
+            start = min(start, far[-1] if far else oldest)
+        start = max(min(start, i - 1), oldest)
+        slope = np.polyfit(t[start:i + 1], uv[start:i + 1], 1)[0]
+        speeds[i] = np.hypot(*slope)
+    return speeds
+
+
+def test_a_share_window_speed_follows_its_rule_batch_and_streaming_and_is_the_same_ratio_at_every_tempo():
+    """The least-squares slope over a share of the reach's time (and back to the chord): the
+    literal rule, the stream equal to the batch, every speed divided by s exactly when the reach
+    is played s times as slowly, uniform motion read exactly; and, its purpose, on a reach twice
+    as slow recorded at the same rate it averages the tracker's jitter where the chord's two-point
+    difference does not."""
+    rng = np.random.default_rng(8)
+    n = 90
+    t = np.cumsum(rng.uniform(0.025, 0.04, n))
+    tau = np.clip((t - t[10]) / (t[70] - t[10]), 0.0, 1.0)  # rest, a reach, rest
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    hand = np.column_stack([0.05 + 0.1 * s, 0.02 + 0.3 * s, np.zeros(n)]) + rng.normal(0, 0.002, (n, 3))
+    for chord in (0.04, None):
+        spec = GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4), "mitra5", (), chord, 0.25)
+        speeds = causal_speeds(spec, t, hand)
+        literal = _share_speeds_by_definition(spec.plane_coords(hand), t, chord, 0.25)
+        assert np.allclose(speeds, literal, rtol=1e-9, atol=1e-12)
+        tracker = CellTracker(spec, track_speed=True)
+        streamed = []
+        for p, ti in zip(hand, t):
+            tracker.push(p, ti)
+            streamed.append(tracker.speed)
+        assert np.allclose(streamed, speeds, rtol=1e-12, atol=0)
+        for slow in (0.5, 2.0):
+            played = t[0] + slow * (t - t[0])
+            assert np.allclose(causal_speeds(spec, played, hand), speeds / slow, rtol=1e-12, atol=0)
+        line = np.column_stack([0.3 * t, 0.4 * t, np.zeros(n)])
+        assert np.allclose(causal_speeds(spec, t, line)[1:], 0.5, rtol=1e-9)
+    # the share reaches back SPEED_CHORD_SAMPLES samples at most: a long reach's window is bounded
+    long_t = np.arange(200) / 120.0
+    whole = GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4), "mitra5", (), None, 1.0)
+    bent = np.column_stack([0.1 * long_t**2, np.zeros(200), np.zeros(200)])  # speed 0.2 t, exactly
+    assert np.allclose(causal_speeds(whole, long_t, bent)[-1], 0.2 * (long_t[-1] - SPEED_CHORD_SAMPLES / 240.0))
+    # jitter: one straight reach at 0.5 m/s twice as slow (0.25 m/s) at 30 Hz, 2 mm of noise
+    chord_spec = GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4), "mitra5", (), 0.04)
+    share_spec = GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4), "mitra5", (), 0.04, 0.25)
+    slow_t = np.arange(48) / 30.0
+    track = np.column_stack([0.25 * slow_t, np.zeros(48), np.zeros(48)])
+    errors = {"chord": [], "share": []}
+    for _ in range(20):
+        noisy = track + rng.normal(0, 0.002, track.shape)
+        for name, spec in (("chord", chord_spec), ("share", share_spec)):
+            errors[name].append(causal_speeds(spec, slow_t, noisy)[24:] - 0.25)
+    rms = {name: float(np.sqrt(np.mean(np.square(e)))) for name, e in errors.items()}
+    assert rms["share"] < 0.6 * rms["chord"], rms
+    assert GridSpec.from_dict(share_spec.to_dict()).speed_share == 0.25
+    assert "speed_share" not in chord_spec.to_dict() and GridSpec.from_dict(chord_spec.to_dict()).speed_share is None
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="speed share"):
+            GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4), "mitra5", (), 0.04, bad)
+    with pytest.raises(ValueError, match="grid.speed_share"):
+        GridSpec.from_dict({**share_spec.to_dict(), "speed_share": True})
+
+
 def test_a_chord_speed_follows_its_rule_batch_and_streaming_and_is_the_same_ratio_at_every_tempo():
     """Over a chord, a reach played s times as slowly has every speed divided by s exactly (the
     same reference samples), which a fixed time window does not give; a hand at rest never spans

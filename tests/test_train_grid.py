@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from intentd.daemon.model.grid import SPEED_CHORD
+from intentd.daemon.model.grid import SPEED_CHORD, SPEED_SHARE
 from intentd.daemon.model.grid_predictor import GridGoalModel
 from intentd.daemon.model.predictor import GoalPredictor
 from intentd.tools.train_grid import (
@@ -191,14 +191,21 @@ def test_from_dict_explains_what_is_wrong(trained):
         ({**good, "velocity_fit": {"coef": "os.system('true')"}}, "velocity_fit.coef"),
         ({**good, "speed": {**good["speed"], "lapse": 1.0}}, "speed.lapse"),
         ({**good, "grid": {**good["grid"], "speed_chord": 0.0}}, "speed chord"),
+        ({**good, "grid": {**good["grid"], "speed_share": 1.5}}, "speed share"),
+        ({**good, "grid": {**good["grid"], "speed_share": "a quarter"}}, "grid.speed_share"),
     ]
     assert good["speed"]["lapse"] == GridOptions().speed_lapse > 0
-    assert good["grid"]["speed_chord"] == SPEED_CHORD
+    assert good["grid"]["speed_chord"] == SPEED_CHORD and good["grid"]["speed_share"] == SPEED_SHARE
+    # a file written before the share window: the chord's two-point difference
+    chord_only = {**good, "grid": {k: v for k, v in good["grid"].items() if k != "speed_share"}}
+    older = GridGoalModel.from_dict(chord_only)
+    assert older.spec.speed_chord == SPEED_CHORD and older.spec.speed_share is None and older.to_dict() == chord_only
     # a file written before the chord and the lapse: the 0.1 s window and a normal emission
-    before = {**good, "grid": {k: v for k, v in good["grid"].items() if k != "speed_chord"},
+    before = {**good, "grid": {k: v for k, v in good["grid"].items() if k not in ("speed_chord", "speed_share")},
               "speed": {k: v for k, v in good["speed"].items() if k != "lapse"}}
     old = GridGoalModel.from_dict(before)
-    assert old.spec.speed_chord is None and old.speed["lapse"] == 0.0 and old.to_dict() == before
+    assert old.spec.speed_chord is None and old.spec.speed_share is None and old.speed["lapse"] == 0.0
+    assert old.to_dict() == before
     for bad, message in cases:
         with pytest.raises(ValueError, match=message):
             GridGoalModel.from_dict(bad)
@@ -385,6 +392,12 @@ def test_the_speed_profile_over_a_chord_is_the_same_at_every_tempo(dataset):
     assert GridOptions.from_args(parser.parse_args(["--grid-profile-tempos", "1,2"])).profile_tempos == (1.0, 2.0)
     assert GridOptions.from_args(parser.parse_args(["--grid-speed-chord", "window"])).speed_chord is None
     assert GridOptions.from_args(parser.parse_args(["--grid-speed-chord", "0.02"])).speed_chord == 0.02
+    assert GridOptions().speed_share == SPEED_SHARE and one.spec.speed_share == SPEED_SHARE
+    assert GridOptions.from_args(parser.parse_args([])).speed_share == SPEED_SHARE
+    assert GridOptions.from_args(parser.parse_args(["--grid-speed-share", "none"])).speed_share is None
+    assert GridOptions.from_args(parser.parse_args(["--grid-speed-share", "0.4"])).speed_share == 0.4
+    with pytest.raises(SystemExit, match="speed-share"):
+        GridOptions.from_args(parser.parse_args(["--grid-speed-share", "0"]))
     with pytest.raises(SystemExit, match="profile-tempos"):
         GridOptions.from_args(parser.parse_args(["--grid-profile-tempos", "0,x"]))
     with pytest.raises(SystemExit, match="speed-chord"):

@@ -10,7 +10,8 @@ It also reports the cost of a new goal set (features, rewards and one soft value
 a goal set changed at run time costs, never a refit), of the served hand-path forecast (cold: the
 expected walk computed; warm: a state seen before), the per-sample update at 10 and 100 goals
 with the kinematic cues pooled in beside the same update without them, with the speed term
-(each sample's speed over a chord, the default, beside over the last 0.1 s),
+(each sample's speed as the least-squares slope over a chord and a share of the reach's time,
+the default, beside the chord's two-point difference and over the last 0.1 s),
 and the time to train a MEDIRL model with the default options on ``--train-episodes`` synthetic
 handover reaches (progress on stderr), twice in fresh processes: keeping freed memory as the
 training commands do (``intentd.tools.allocator``), and with the C heap at its defaults.
@@ -24,7 +25,7 @@ import time
 
 import numpy as np
 
-from intentd.daemon.model.grid import SPEED_CHORD, GridSpec, soft_value_iteration
+from intentd.daemon.model.grid import SPEED_CHORD, SPEED_SHARE, GridSpec, soft_value_iteration
 from intentd.daemon.model.grid_predictor import GridGoalModel
 from intentd.daemon.model.mitra_features import FEATURE_NAMES, FeatureScaler, cell_moments, raw_features
 from intentd.daemon.model.reward import LinearReward
@@ -202,10 +203,11 @@ def cue_update_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarra
 
 
 def speed_update_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, repeats: int,
-                      samples: int) -> tuple[float, float]:
+                      samples: int) -> tuple[float, float, float]:
     """Per-sample update time (s) of the served posterior with the speed term (Mitra eq. 10-11),
-    each sample's speed over a chord (the default) and over the last 0.1 s, side by side on the
-    reach followed by as long a rest at its end (jitter only: where a chord looks back furthest)."""
+    each sample's speed the slope over a chord and a share of the reach's time (the default), the
+    chord's two-point difference, and over the last 0.1 s, side by side on the reach followed by
+    as long a rest at its end (jitter only: where a chord and a share look back furthest)."""
     rng = np.random.default_rng(1)
     still = reach[-1] + np.column_stack([rng.normal(0.0, 0.002, (len(reach), 2)), np.zeros(len(reach))])
     replay = np.vstack([reach, still])
@@ -213,10 +215,12 @@ def speed_update_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndar
     speed = {"knots": knots.tolist(), "mean": (1.5 * np.sin(np.pi * np.minimum(knots, 1.0)) + 0.1).tolist(),
              "sd": [0.2] * len(knots), "weight": 0.5, "lapse": 0.2}
     base = {**model.to_dict(), "speed": speed}
+    share = GridGoalModel.from_dict({**base, "grid": {**base["grid"], "speed_chord": SPEED_CHORD,
+                                                      "speed_share": SPEED_SHARE}})
     chord = GridGoalModel.from_dict({**base, "grid": {**base["grid"], "speed_chord": SPEED_CHORD}})
     window = GridGoalModel.from_dict(base)
-    chord_s, window_s = (_replay_cost(m, goal_pos, replay, repeats, samples) for m in (chord, window))
-    return chord_s, window_s
+    share_s, chord_s, window_s = (_replay_cost(m, goal_pos, replay, repeats, samples) for m in (share, chord, window))
+    return share_s, chord_s, window_s
 
 
 def _replay_cost(model: GridGoalModel, goal_pos: np.ndarray, reach: np.ndarray, repeats: int, samples: int) -> float:
@@ -363,7 +367,7 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
     # per-sample update: the reach replayed until `samples` updates are timed
     t_post, t_loop_post, diff, n_samples, n_steps = update_cost(model, goal_pos, reach, repeats, samples)
     t_plain, t_cues = cue_update_cost(model, goal_pos, reach, repeats, samples)
-    t_chord, t_window = speed_update_cost(model, goal_pos, reach, repeats, samples)
+    t_share, t_chord, t_window = speed_update_cost(model, goal_pos, reach, repeats, samples)
     by_goals = []
     for g in scaling:  # how the update cost grows with the number of goals
         m_g, pos_g, reach_g = bench_model(size, g, horizon, seed)
@@ -388,7 +392,8 @@ def run_bench(size=(30, 30), goals=4, horizon=60, repeats=3, samples=600, seed=0
         "update": {"vectorised_us": 1e6 * t_post, "loop_us": 1e6 * t_loop_post, "ratio": t_loop_post / t_post,
                    "max_abs_difference": diff, "samples": n_samples, "cell_steps": n_steps},
         "update_with_cues": {"without_us": 1e6 * t_plain, "with_us": 1e6 * t_cues, "ratio": t_cues / t_plain},
-        "update_with_speed": {"chord_us": 1e6 * t_chord, "window_us": 1e6 * t_window, "ratio": t_chord / t_window},
+        "update_with_speed": {"share_us": 1e6 * t_share, "chord_us": 1e6 * t_chord, "window_us": 1e6 * t_window,
+                              "share_ratio": t_share / t_chord, "ratio": t_chord / t_window},
         "update_by_goals": by_goals,
         "goal_set_tables_s": t_tables,
         "new_rest_cell_tables_s": t_rest,
@@ -423,8 +428,10 @@ def format_table(res: dict) -> str:
                      f"{cu['without_us']:.1f} us without, same run ({cu['ratio']:.2f}x)")
     sp = res.get("update_with_speed")
     if sp:
-        lines.append(f"per-sample update with the speed term, a reach and a rest: {sp['chord_us']:.1f} us with the "
-                     f"speed over a chord, {sp['window_us']:.1f} us over 0.1 s, same run ({sp['ratio']:.2f}x)")
+        lines.append(f"per-sample update with the speed term, a reach and a rest: {sp['share_us']:.1f} us with the "
+                     f"speed's slope over a chord and a share of the reach (the default), {sp['chord_us']:.1f} us "
+                     f"over the chord alone ({sp['share_ratio']:.2f}x), {sp['window_us']:.1f} us over 0.1 s, "
+                     f"same run")
     lines.append(f"\nnew goal set (features, rewards, value iteration): "
                  f"{1e3 * res['goal_set_tables_s']:.1f} ms")
     if "new_rest_cell_tables_s" in res:

@@ -258,9 +258,12 @@ METHODS: dict[str, Method] = {
         Method("medirl", _grid("medirl"), "deep MaxEnt IRL, MLP reward (Mitra 2.1)"),
         Method("medirl@pooled_anchor", _grid("medirl", anchor="pooled"),
                "MEDIRL before the person anchor: the detour (Mitra eq. 9) from one pooled training start"),
-        Method("medirl@time_window", _grid("medirl", speed_chord=None, profile_tempos=(0.5, 1.0, 2.0), speed_lapse=0.0),
+        Method("medirl@time_window", _grid("medirl", speed_chord=None, speed_share=None, profile_tempos=(0.5, 1.0, 2.0),
+                                           speed_lapse=0.0),
                "MEDIRL before the speed chord and lapse: speeds over the last 0.1 s, the eq. 10-11 profile "
                "fitted at three tempos, a normal speed emission"),
+        Method("medirl@two_point_chord", _grid("medirl", speed_share=None),
+               "MEDIRL before the share window: each sample's speed the two-point difference over the chord alone"),
         Method("medirl@no_speed_lapse", _grid("medirl", speed_lapse=0.0),
                "MEDIRL with a normal speed emission, without its lapse (one step's speed cost unbounded)"),
         Method("medirl@unshrunk", _grid("medirl", model_weight_shrink=1.0),

@@ -10,7 +10,8 @@ Pipeline (Mitra et al., sections 2.1-2.2; Gaurav & Ziebart 2019, 3.1 and 4.3):
    expectations, then the feature range for normalisation (:mod:`mitra_features`), and the
    goal-conditioned, pace-free speed profile of the served speed term, on the training reaches
    as recorded (``profile_tempos``: also played at other tempos), with every sample's speed
-   measured over a chord of ``speed_chord`` metres (:func:`~intentd.daemon.model.grid.causal_speeds`);
+   measured over a chord of ``speed_chord`` metres and at least ``speed_share`` of the time since
+   the reach's first sample, as a least-squares slope (:func:`~intentd.daemon.model.grid.causal_speeds`);
 3. turn every reach into a cell walk ending in its goal's absorbing region: the walk is cut at
    its first entry into that region, and a walk that stops short is completed to the goal cell by
    the fill rule of :func:`fill_steps`; a reach that still cannot end in its goal (it overshoots
@@ -74,6 +75,7 @@ from intentd.daemon.model.grid import (
     ACTION_SETS,
     SPEED_CHORD,
     SPEED_CHORD_SAMPLES,
+    SPEED_SHARE,
     SPEED_WINDOW,
     CellTracker,
     GridSpec,
@@ -143,6 +145,10 @@ class GridOptions:
     # metres of the chord a sample's speed is measured over; None: the fixed SPEED_WINDOW seconds
     # (chosen on the handover's validation person at three tempos: README, "Grid MaxEnt IRL and MEDIRL")
     speed_chord: float | None = SPEED_CHORD
+    # and the least-squares slope over at least this share of the time since the reach's first
+    # sample (chosen on twelve validation people at three tempos: README); None: the chord's
+    # two-point difference, as models trained before it
+    speed_share: float | None = SPEED_SHARE
     # uniform share of the speed emission (mitra_features.speed_log_density): bounds what one step
     # of a person unlike the training people costs a goal
     speed_lapse: float = 0.2
@@ -203,6 +209,7 @@ class GridOptions:
             speed_bins=int(get("grid_speed_bins", d.speed_bins)),
             speed_profile=get("grid_speed_profile", "on") == "on",
             speed_chord=_chord_option(get("grid_speed_chord", None), d.speed_chord),
+            speed_share=_share_option(get("grid_speed_share", None), d.speed_share),
             speed_lapse=_lapse_option(get("grid_speed_lapse", None), d.speed_lapse),
             profile_tempos=_tempos(get("grid_profile_tempos", None), d.profile_tempos),
             anchor=get("grid_anchor", d.anchor),
@@ -253,6 +260,14 @@ def _chord_option(value, default: float | None) -> float | None:
     if str(value) == "window":
         return None
     return _one_number(value, "--grid-speed-chord", "metres > 0 or 'window'", lambda x: x > 0)
+
+
+def _share_option(value, default: float | None) -> float | None:
+    if value is None:
+        return default
+    if str(value) == "none":
+        return None
+    return _one_number(value, "--grid-speed-share", "a share in (0, 1] or 'none'", lambda x: 0.0 < x <= 1.0)
 
 
 def _lapse_option(value, default: float) -> float:
@@ -321,6 +336,10 @@ def add_grid_arguments(parser) -> None:
         help=f"metres of the chord each sample's speed is measured over (default {d.speed_chord:g}: the latest "
              f"earlier sample that far, at most {SPEED_CHORD_SAMPLES} samples back); 'window': over the last "
              f"{SPEED_WINDOW:g} s instead, as models trained before the chord")
+    add("--grid-speed-share", default=None, metavar="H",
+        help=f"the speed is the least-squares slope over at least this share of the time since the reach's first "
+             f"sample as well as the chord (default {d.speed_share:g}; at most {SPEED_CHORD_SAMPLES} samples back); "
+             "'none': the chord's two-point difference alone, as models trained before it")
     add("--grid-speed-lapse", default=None, metavar="E",
         help=f"uniform share of the speed emission (default {d.speed_lapse:g}): one step of a person whose speed "
              "does not follow the training profile costs a goal at most -log(E / 4); 0 = a normal alone")
@@ -452,6 +471,7 @@ def lay_grid(dataset: Dataset, episodes: list[Episode], opts: GridOptions) -> Gr
         raise ValueError(f"at most {opts.max_side} cells a side: need at least 2")
     return GridSpec.from_data(points, displacement, resolution=resolution or (30, 30), extent=opts.extent,
                               plane=opts.plane, forward=opts.forward, action_set=opts.actions, speed_chord=opts.speed_chord,
+                              speed_share=opts.speed_share,
                               cell_size=cell if resolution is None else 0.0, margin=opts.margin,
                               plane_points=np.vstack([e.hand for e in episodes]), max_side=opts.max_side)
 

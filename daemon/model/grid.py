@@ -122,6 +122,9 @@ class GridSpec:
     # how a sample's causal speed is measured (:func:`causal_speeds`): over the last chord of at
     # least this many metres; None: over the last SPEED_WINDOW seconds (files written before chords)
     speed_chord: float | None = None
+    # and, when set, as the least-squares slope over at least this share of the time since the
+    # reach's first sample (files written before it: None, the chord's two-point difference)
+    speed_share: float | None = None
     actions: tuple[tuple[str, int, int], ...] = field(default=ACTION_SETS["mitra5"])
 
     def __post_init__(self) -> None:
@@ -150,6 +153,11 @@ class GridSpec:
             if not (math.isfinite(chord) and chord > 0):
                 raise ValueError(f"speed chord must be a positive length in metres, got {self.speed_chord!r}")
             object.__setattr__(self, "speed_chord", chord)
+        if self.speed_share is not None:
+            share = float(self.speed_share)
+            if not (math.isfinite(share) and 0 < share <= 1):
+                raise ValueError(f"speed share must be a share of the reach's time in (0, 1], got {self.speed_share!r}")
+            object.__setattr__(self, "speed_share", share)
         object.__setattr__(self, "_normal", np.cross(self.lateral, self.forward))
         object.__setattr__(self, "_scalars", (tuple(self.origin.tolist()), tuple(self.lateral.tolist()),
                                               tuple(self.forward.tolist())))
@@ -168,6 +176,7 @@ class GridSpec:
         action_set: str = "mitra5",
         speed_edges: tuple[float, ...] = (),
         speed_chord: float | None = None,
+        speed_share: float | None = None,
         cell_size: float = 0.0,
         margin: float = 0.05,
         plane_points: np.ndarray | None = None,
@@ -238,7 +247,8 @@ class GridSpec:
         corner = (lo + hi) / 2.0 - ext / 2.0
         mean_normal = float(np.mean(pts @ normal))
         origin = corner[0] * lateral + corner[1] * fwd + mean_normal * normal
-        return cls(origin, lateral, fwd, (nu, nv), (float(ext[0]), float(ext[1])), action_set, speed_edges, speed_chord)
+        return cls(origin, lateral, fwd, (nu, nv), (float(ext[0]), float(ext[1])), action_set, speed_edges, speed_chord,
+                   speed_share)
 
     def outside_fraction(self, positions: np.ndarray) -> float:
         """Share of ``positions`` whose projection falls outside the grid (and would be clamped)."""
@@ -255,6 +265,7 @@ class GridSpec:
             "actions": self.action_set,
             "speed_edges": list(self.speed_edges),
             **({} if self.speed_chord is None else {"speed_chord": self.speed_chord}),
+            **({} if self.speed_share is None else {"speed_share": self.speed_share}),
         }
 
     @classmethod
@@ -280,9 +291,12 @@ class GridSpec:
         chord = d.get("speed_chord")
         if chord is not None and (not isinstance(chord, (int, float)) or isinstance(chord, bool)):
             raise ValueError("grid.speed_chord: expected a length in metres")
+        share = d.get("speed_share")
+        if share is not None and (not isinstance(share, (int, float)) or isinstance(share, bool)):
+            raise ValueError("grid.speed_share: expected a share of the reach's time")
         try:
             return cls(np.array(d["origin"], float), np.array(d["lateral"], float), np.array(d["forward"], float),
-                       tuple(d["shape"]), tuple(d["extent"]), d["actions"], tuple(edges), chord)
+                       tuple(d["shape"]), tuple(d["extent"]), d["actions"], tuple(edges), chord, share)
         except ValueError as exc:
             raise ValueError(f"grid: {exc}") from None
 
@@ -462,8 +476,13 @@ SPEED_WINDOW = 0.1
 #: validation person of the synthetic handover scene, resampled at three tempos: README).
 SPEED_CHORD = 0.04
 #: Samples at most that a chord reaches back: a hand at rest never spans the chord, and its
-#: speed is then measured over this many samples instead of over its whole rest.
+#: speed is then measured over this many samples instead of over its whole rest. A share window
+#: (:data:`SPEED_SHARE`) is bounded by as many.
 SPEED_CHORD_SAMPLES = 32
+#: Share of the time since the reach's first sample that a grid's causal speed spans at least,
+#: as a least-squares slope, by default (chosen on twelve validation people of the synthetic
+#: handover at three tempos: README, "Grid MaxEnt IRL and MEDIRL").
+SPEED_SHARE = 0.25
 
 
 @dataclass
@@ -476,36 +495,76 @@ class CellPath:
     steps_at: np.ndarray
 
 
-def causal_speeds(spec: GridSpec, times: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    """(T,) in-plane speed of each sample: its displacement from a reference sample over the time
-    between them; 0 for the first. Uses only the past, so a streaming tracker computes exactly the
-    same values (:class:`CellTracker`).
+def slope_speed(times, us, vs) -> float:
+    """``|(du/dt, dv/dt)|`` of the least-squares line through plane samples (plain floats, at
+    least two, times increasing): with two samples, their difference quotient. The one
+    implementation the batch (:func:`causal_speeds`) and the stream (:class:`CellTracker`) share."""
+    m = len(times)
+    mt, mu, mv = sum(times) / m, sum(us) / m, sum(vs) / m
+    stt = stu = stv = 0.0
+    for t, u, v in zip(times, us, vs):
+        dt = t - mt
+        stt += dt * dt
+        stu += dt * (u - mu)
+        stv += dt * (v - mv)
+    return math.hypot(stu, stv) / stt if stt > 0 else 0.0
 
-    With ``spec.speed_chord`` = c the reference is the latest earlier sample at least c metres
-    away in the plane, looking back at most :data:`SPEED_CHORD_SAMPLES` samples (the oldest of
-    them when none is that far). A reach played s times as slowly then keeps its reference
-    samples and every speed divides by s, so the pace-free ratio of the speed term
-    (:func:`~.mitra_features.speed_ratios`) is the same at every tempo, while the chord averages
-    the tracker's jitter over a few centimetres. Without a chord the reference is the oldest
-    sample at most :data:`SPEED_WINDOW` seconds older (at least the previous one): a fixed time
-    covers a different share of a quick and of a slow reach."""
+
+def _chord_references(uv: np.ndarray, chord: float) -> np.ndarray:
+    """(T,) per sample the latest earlier sample at least ``chord`` metres away in the plane among
+    the :data:`SPEED_CHORD_SAMPLES` before it, else the oldest of them (0 for the first)."""
+    n = len(uv)
+    index = np.arange(n)
+    ref = index - SPEED_CHORD_SAMPLES  # no earlier sample a chord away: the oldest looked at
+    open_ = index > 0
+    for lag in range(1, SPEED_CHORD_SAMPLES + 1):  # nearest first: the latest sample wins
+        back = index - lag
+        far = open_ & (back >= 0)
+        far[far] = np.hypot(*(uv[far] - uv[back[far]]).T) >= chord
+        ref[far] = back[far]
+        open_ &= ~far
+        if not open_.any():
+            break
+    return np.maximum(ref, 0)
+
+
+def causal_speeds(spec: GridSpec, times: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """(T,) in-plane speed of each sample, from it and earlier samples only; 0 for the first.
+    A streaming tracker computes the same values (:class:`CellTracker`).
+
+    With ``spec.speed_chord`` = c the window reaches back to the latest earlier sample at least c
+    metres away in the plane, looking back at most :data:`SPEED_CHORD_SAMPLES` samples (the
+    oldest of them when none is that far), and the speed is the displacement from it over the
+    time between them. With ``spec.speed_share`` = h as well, the window also holds every sample
+    of the last h of the time since the reach's first sample, ``t_j >= t - h (t - t_0)``
+    (whichever of the two reaches further back, at most :data:`SPEED_CHORD_SAMPLES` samples), and
+    the speed is the magnitude of the least-squares slope of the plane positions against time
+    over the window (:func:`slope_speed`). Either way a reach played s times as slowly keeps its
+    windows' samples and every speed divides by s, so the pace-free ratio of the speed term
+    (:func:`~.mitra_features.speed_ratios`) is the same at every tempo; the chord averages the
+    tracker's jitter over a few centimetres, and the share over as many samples as a share of
+    the reach holds, which a slow reach has more of. Without a chord or share the reference is
+    the oldest sample at most :data:`SPEED_WINDOW` seconds older (at least the previous one): a
+    fixed time covers a different share of a quick and of a slow reach."""
     t = np.asarray(times, dtype=float)
     uv = spec.plane_coords(positions)
     n = len(t)
+    index = np.arange(n)
+    if spec.speed_share is not None:
+        start = np.searchsorted(t, t - spec.speed_share * (t - t[0]), side="left")
+        if spec.speed_chord is not None:
+            start = np.minimum(start, _chord_references(uv, spec.speed_chord))
+        start = np.maximum(np.minimum(start, index - 1), np.maximum(index - SPEED_CHORD_SAMPLES, 0))
+        tl, ul, vl = t.tolist(), uv[:, 0].tolist(), uv[:, 1].tolist()
+        speed = np.zeros(n)
+        for i in range(1, n):
+            a = int(start[i])
+            speed[i] = slope_speed(tl[a:i + 1], ul[a:i + 1], vl[a:i + 1])
+        return speed
     if spec.speed_chord is None:
-        ref = np.minimum(np.searchsorted(t, t - SPEED_WINDOW, side="left"), np.arange(n) - 1)
+        ref = np.minimum(np.searchsorted(t, t - SPEED_WINDOW, side="left"), index - 1)
     else:
-        index = np.arange(n)
-        ref = index - SPEED_CHORD_SAMPLES  # no earlier sample a chord away: the oldest looked at
-        open_ = index > 0
-        for lag in range(1, SPEED_CHORD_SAMPLES + 1):  # nearest first: the latest sample wins
-            back = index - lag
-            far = open_ & (back >= 0)
-            far[far] = np.hypot(*(uv[far] - uv[back[far]]).T) >= spec.speed_chord
-            ref[far] = back[far]
-            open_ &= ~far
-            if not open_.any():
-                break
+        ref = _chord_references(uv, spec.speed_chord)
     ref = np.maximum(ref, 0)
     du, dv = uv[:, 0] - uv[ref, 0], uv[:, 1] - uv[ref, 1]
     dt = t - t[ref]
@@ -530,6 +589,7 @@ class CellTracker:
     def __init__(self, spec: GridSpec, track_speed: bool = False):
         self.spec = spec
         self._chord = spec.speed_chord
+        self._share = spec.speed_share
         self.track_speed = track_speed  # keep ``speed`` (the last sample's causal speed) up to date
         self._forward_only = spec.forward_only
         self._offsets = spec.offset_list
@@ -543,9 +603,10 @@ class CellTracker:
         self.bin = 0
         self.speed = 0.0
         self.uv = (0.0, 0.0)
+        self._first_t = None  # the reach's first sample time (a share window's origin)
         # (t, u, v) of the samples the next speed may reach back to, newest last
         self._history: deque[tuple[float, float, float]] = deque(
-            maxlen=None if self._chord is None else SPEED_CHORD_SAMPLES)
+            maxlen=None if self._chord is None and self._share is None else SPEED_CHORD_SAMPLES)
 
     def _causal_speed(self, t, u: float, v: float) -> float:
         """:func:`causal_speeds` of one more sample, in plain floats."""
@@ -553,6 +614,8 @@ class CellTracker:
             raise ValueError("sample times are needed for the hand's speed")
         t = float(t)
         hist = self._history
+        if self._share is not None:
+            return self._share_speed(t, u, v)
         if self._chord is None:
             while len(hist) > 1 and hist[0][0] < t - SPEED_WINDOW:
                 hist.popleft()
@@ -568,6 +631,27 @@ class CellTracker:
             speed = math.sqrt(du * du + dv * dv) / (t - t0) if t > t0 else 0.0
         else:
             speed = 0.0
+        hist.append((t, u, v))
+        return speed
+
+    def _share_speed(self, t: float, u: float, v: float) -> float:
+        """:func:`causal_speeds` with a share window, of one more sample: the same window, the
+        same :func:`slope_speed`."""
+        hist = self._history
+        if self._first_t is None:
+            self._first_t = t
+        speed = 0.0
+        if hist:
+            threshold = t - self._share * (t - self._first_t)
+            start = next((k for k, old in enumerate(hist) if old[0] >= threshold), len(hist))
+            if self._chord is not None:  # the latest sample a chord away, else the oldest kept
+                chord_ref = next((k for k in range(len(hist) - 1, -1, -1)
+                                  if math.hypot(u - hist[k][1], v - hist[k][2]) >= self._chord), 0)
+                start = min(start, chord_ref)
+            window = list(hist)[min(start, len(hist) - 1):]
+            window.append((t, u, v))
+            times, us, vs = zip(*window)
+            speed = slope_speed(times, us, vs)
         hist.append((t, u, v))
         return speed
 

@@ -30,8 +30,9 @@ Time-to-go starts at the model's horizon ``K`` and is clamped at 1 for walks lon
 Timing (optional ``speed`` field): a cell walk alone cannot tell a near goal from a far one on
 the same bearing. Each cell step therefore also adds, per goal, ``weight * log p(v | xi_G)``:
 Mitra eq. 10-11 evaluated on the actual speed of the sample that caused the step, as the
-pace-free ratio ``v / v_bar`` (causal speed over a chord of the grid's ``speed_chord``,
-:func:`~.grid.causal_speeds`, over the reach's mean speed so far), against the
+pace-free ratio ``v / v_bar`` (causal speed over a chord of the grid's ``speed_chord`` and at
+least its ``speed_share`` of the reach's time, :func:`~.grid.causal_speeds`, over the reach's
+mean speed so far), against the
 desired-speed profile at ``xi_G = X_G / D_G`` (distance to goal G over G's distance from the
 reach's first sample), with the profile's own spread there
 (:func:`~.mitra_features.fit_speed_emission`), mixed with a uniform lapse so that one step
@@ -71,7 +72,7 @@ Model file (kinds ``grid`` and ``medirl``), beside the common header:
 
 | field          | content                                                                    |
 |----------------|----------------------------------------------------------------------------|
-| `grid`         | origin, lateral and forward unit vectors (3 each), shape [nu, nv], extent [m, m], action-set name, speed_edges (m/s; [] = cells only), optional speed_chord (m: each sample's speed over the latest earlier sample that far; absent: over the last 0.1 s) |
+| `grid`         | origin, lateral and forward unit vectors (3 each), shape [nu, nv], extent [m, m], action-set name, speed_edges (m/s; [] = cells only), optional speed_chord (m: each sample's speed over the latest earlier sample that far; absent: over the last 0.1 s), optional speed_share (with it the speed is the least-squares slope over that chord and at least this share of the time since the reach's first sample; absent: the chord's two-point difference) |
 | `horizon`      | steps of soft value iteration K (integer >= 1)                             |
 | `goal_radius`  | absorbing goal region radius, in cells                                     |
 | `lapse`        | uniform share mixed into the served policy, in [0, 1)                      |
