@@ -484,9 +484,9 @@ def test_a_share_window_speed_follows_its_rule_batch_and_streaming_and_is_the_sa
             tracker.push(p, ti)
             streamed.append(tracker.speed)
         assert np.allclose(streamed, speeds, rtol=1e-12, atol=0)
-        for slow in (0.5, 2.0):
+        for slow in (0.5, 2.0):  # the same windows; the running sums round differently, by ~1e-13
             played = t[0] + slow * (t - t[0])
-            assert np.allclose(causal_speeds(spec, played, hand), speeds / slow, rtol=1e-12, atol=0)
+            assert np.allclose(causal_speeds(spec, played, hand), speeds / slow, rtol=1e-10, atol=0)
         line = np.column_stack([0.3 * t, 0.4 * t, np.zeros(n)])
         assert np.allclose(causal_speeds(spec, t, line)[1:], 0.5, rtol=1e-9)
     # the share reaches back SPEED_CHORD_SAMPLES samples at most: a long reach's window is bounded

@@ -495,19 +495,23 @@ class CellPath:
     steps_at: np.ndarray
 
 
-def slope_speed(times, us, vs) -> float:
-    """``|(du/dt, dv/dt)|`` of the least-squares line through plane samples (plain floats, at
-    least two, times increasing): with two samples, their difference quotient. The one
-    implementation the batch (:func:`causal_speeds`) and the stream (:class:`CellTracker`) share."""
-    m = len(times)
-    mt, mu, mv = sum(times) / m, sum(us) / m, sum(vs) / m
-    stt = stu = stv = 0.0
-    for t, u, v in zip(times, us, vs):
-        dt = t - mt
-        stt += dt * dt
-        stu += dt * (u - mu)
-        stv += dt * (v - mv)
-    return math.hypot(stu, stv) / stt if stt > 0 else 0.0
+def slope_speed(m: int, st: float, stt: float, su: float, sv: float, stu: float, stv: float) -> float:
+    """``|(du/dt, dv/dt)|`` of the least-squares line through ``m`` plane samples, from their sums
+    ``sum t, sum t^2, sum u, sum v, sum t u, sum t v`` (times and positions measured from the
+    reach's first sample, so the sums stay small): ``|S_tu, S_tv| / S_tt`` with the centred
+    ``S_xy = sum x y - sum x sum y / m``; with two samples, their difference quotient. The one
+    formula the batch (:func:`causal_speeds`) and the stream (:class:`CellTracker`) share, over
+    sums both accumulate in the same order, so that they agree to the last bit."""
+    if m < 2:
+        return 0.0
+    var = stt - st * st / m
+    if not var > 0:
+        return 0.0
+    return math.hypot(stu - st * su / m, stv - st * sv / m) / var
+
+
+def _sample_time(entry: tuple) -> float:
+    return entry[0]
 
 
 def _chord_references(uv: np.ndarray, chord: float) -> np.ndarray:
@@ -555,11 +559,14 @@ def causal_speeds(spec: GridSpec, times: np.ndarray, positions: np.ndarray) -> n
         if spec.speed_chord is not None:
             start = np.minimum(start, _chord_references(uv, spec.speed_chord))
         start = np.maximum(np.minimum(start, index - 1), np.maximum(index - SPEED_CHORD_SAMPLES, 0))
-        tl, ul, vl = t.tolist(), uv[:, 0].tolist(), uv[:, 1].tolist()
+        # running sums from the reach's first sample, row k before sample k (the stream's order)
+        tau, du, dv = t - t[0], uv[:, 0] - uv[0, 0], uv[:, 1] - uv[0, 1]
+        terms = np.column_stack([tau, tau * tau, du, dv, tau * du, tau * dv])
+        before = np.vstack([np.zeros((1, 6)), np.cumsum(terms, axis=0)])
         speed = np.zeros(n)
         for i in range(1, n):
             a = int(start[i])
-            speed[i] = slope_speed(tl[a:i + 1], ul[a:i + 1], vl[a:i + 1])
+            speed[i] = slope_speed(i + 1 - a, *(before[i + 1] - before[a]).tolist())
         return speed
     if spec.speed_chord is None:
         ref = np.minimum(np.searchsorted(t, t - SPEED_WINDOW, side="left"), index - 1)
@@ -603,7 +610,8 @@ class CellTracker:
         self.bin = 0
         self.speed = 0.0
         self.uv = (0.0, 0.0)
-        self._first_t = None  # the reach's first sample time (a share window's origin)
+        self._first = None  # (t, u, v) of the reach's first sample: a share window's origin
+        self._sums = (0.0,) * 6  # a share window's running sums (slope_speed) up to the newest sample
         # (t, u, v) of the samples the next speed may reach back to, newest last
         self._history: deque[tuple[float, float, float]] = deque(
             maxlen=None if self._chord is None and self._share is None else SPEED_CHORD_SAMPLES)
@@ -636,23 +644,31 @@ class CellTracker:
 
     def _share_speed(self, t: float, u: float, v: float) -> float:
         """:func:`causal_speeds` with a share window, of one more sample: the same window, the
-        same :func:`slope_speed`."""
+        same running sums, the same :func:`slope_speed`. ``_history`` holds ``(t, u, v, sums
+        before that sample)``."""
         hist = self._history
-        if self._first_t is None:
-            self._first_t = t
+        if self._first is None:
+            self._first = (t, u, v)
+            self._sums = (0.0,) * 6
+        t0, u0, v0 = self._first
+        before = self._sums
+        tau, du, dv = t - t0, u - u0, v - v0  # the terms of causal_speeds' running sums, in its order
+        after = (before[0] + tau, before[1] + tau * tau, before[2] + du, before[3] + dv,
+                 before[4] + tau * du, before[5] + tau * dv)
         speed = 0.0
         if hist:
-            threshold = t - self._share * (t - self._first_t)
-            start = next((k for k, old in enumerate(hist) if old[0] >= threshold), len(hist))
+            threshold = t - self._share * (t - t0)
+            start = bisect.bisect_left(hist, threshold, key=_sample_time)  # the first that recent
             if self._chord is not None:  # the latest sample a chord away, else the oldest kept
                 chord_ref = next((k for k in range(len(hist) - 1, -1, -1)
                                   if math.hypot(u - hist[k][1], v - hist[k][2]) >= self._chord), 0)
                 start = min(start, chord_ref)
-            window = list(hist)[min(start, len(hist) - 1):]
-            window.append((t, u, v))
-            times, us, vs = zip(*window)
-            speed = slope_speed(times, us, vs)
-        hist.append((t, u, v))
+            start = min(start, len(hist) - 1)
+            b = hist[start][3]
+            speed = slope_speed(len(hist) + 1 - start, after[0] - b[0], after[1] - b[1], after[2] - b[2],
+                                after[3] - b[3], after[4] - b[4], after[5] - b[5])
+        hist.append((t, u, v, before))
+        self._sums = after
         return speed
 
     def push(self, position, t: float | None = None) -> list[tuple[int, int]]:
