@@ -444,6 +444,23 @@ def _chord_speeds_by_definition(uv: np.ndarray, t: np.ndarray, chord: float) -> 
     return speeds
 
 
+def _rest_reach_rest(rng: np.random.Generator, n: int = 90) -> tuple[np.ndarray, np.ndarray]:
+    """Irregular sample times (25-40 ms) and a hand at rest, a minimum-jerk reach, at rest, 2 mm jitter."""
+    t = np.cumsum(rng.uniform(0.025, 0.04, n))
+    tau = np.clip((t - t[10]) / (t[70] - t[10]), 0.0, 1.0)
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    return t, np.column_stack([0.05 + 0.1 * s, 0.02 + 0.3 * s, np.zeros(n)]) + rng.normal(0, 0.002, (n, 3))
+
+
+def _streamed_speeds(spec: GridSpec, t: np.ndarray, hand: np.ndarray) -> list[float]:
+    tracker = CellTracker(spec, track_speed=True)
+    streamed = []
+    for p, ti in zip(hand, t):
+        tracker.push(p, ti)
+        streamed.append(tracker.speed)
+    return streamed
+
+
 def _share_speeds_by_definition(uv: np.ndarray, t: np.ndarray, chord: float | None, share: float) -> np.ndarray:
     """The share window read literally: every earlier sample of the last ``share`` of the time
     since the first, back to the chord's reference if that is older, at least the previous sample
@@ -468,22 +485,14 @@ def test_a_share_window_speed_follows_its_rule_batch_and_streaming_and_is_the_sa
     as slow recorded at the same rate it averages the tracker's jitter where the chord's two-point
     difference does not."""
     rng = np.random.default_rng(8)
-    n = 90
-    t = np.cumsum(rng.uniform(0.025, 0.04, n))
-    tau = np.clip((t - t[10]) / (t[70] - t[10]), 0.0, 1.0)  # rest, a reach, rest
-    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-    hand = np.column_stack([0.05 + 0.1 * s, 0.02 + 0.3 * s, np.zeros(n)]) + rng.normal(0, 0.002, (n, 3))
+    t, hand = _rest_reach_rest(rng)
+    n = len(t)
     for chord in (0.04, None):
         spec = GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4), "mitra5", (), chord, 0.25)
         speeds = causal_speeds(spec, t, hand)
         literal = _share_speeds_by_definition(spec.plane_coords(hand), t, chord, 0.25)
         assert np.allclose(speeds, literal, rtol=1e-9, atol=1e-12)
-        tracker = CellTracker(spec, track_speed=True)
-        streamed = []
-        for p, ti in zip(hand, t):
-            tracker.push(p, ti)
-            streamed.append(tracker.speed)
-        assert np.allclose(streamed, speeds, rtol=1e-12, atol=0)
+        assert np.allclose(_streamed_speeds(spec, t, hand), speeds, rtol=1e-12, atol=0)
         for slow in (0.5, 2.0):  # the same windows; the running sums round differently, by ~1e-13
             played = t[0] + slow * (t - t[0])
             assert np.allclose(causal_speeds(spec, played, hand), speeds / slow, rtol=1e-10, atol=0)
@@ -521,20 +530,10 @@ def test_a_chord_speed_follows_its_rule_batch_and_streaming_and_is_the_same_rati
     the chord and is measured over the last SPEED_CHORD_SAMPLES samples."""
     chord = 0.04
     spec = GridSpec(np.zeros(3), [1, 0, 0], [0, 1, 0], (20, 20), (0.4, 0.4), "mitra5", (), chord)
-    rng = np.random.default_rng(7)
-    n = 90
-    t = np.cumsum(rng.uniform(0.025, 0.04, n))
-    tau = np.clip((t - t[10]) / (t[70] - t[10]), 0.0, 1.0)  # rest, a reach, rest
-    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-    hand = np.column_stack([0.05 + 0.1 * s, 0.02 + 0.3 * s, np.zeros(n)]) + rng.normal(0, 0.002, (n, 3))
+    t, hand = _rest_reach_rest(np.random.default_rng(7))
     speeds = causal_speeds(spec, t, hand)
     assert np.allclose(speeds, _chord_speeds_by_definition(spec.plane_coords(hand), t, chord), rtol=1e-12, atol=0)
-    tracker = CellTracker(spec, track_speed=True)
-    streamed = []
-    for p, ti in zip(hand, t):
-        tracker.push(p, ti)
-        streamed.append(tracker.speed)
-    assert np.allclose(streamed, speeds, rtol=1e-12, atol=0)
+    assert np.allclose(_streamed_speeds(spec, t, hand), speeds, rtol=1e-12, atol=0)
     for slow in (0.5, 2.0):
         played = t[0] + slow * (t - t[0])
         assert np.allclose(causal_speeds(spec, played, hand), speeds / slow, rtol=1e-12, atol=0)
