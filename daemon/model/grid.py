@@ -612,8 +612,9 @@ class CellTracker:
         self.uv = (0.0, 0.0)
         self._first = None  # (t, u, v) of the reach's first sample: a share window's origin
         self._sums = (0.0,) * 6  # a share window's running sums (slope_speed) up to the newest sample
-        # (t, u, v) of the samples the next speed may reach back to, newest last
-        self._history: deque[tuple[float, float, float]] = deque(
+        # (t, u, v) of the samples the next speed may reach back to, newest last; with a share
+        # window also the running sums before each (``_share_speed``)
+        self._history: deque[tuple] = deque(
             maxlen=None if self._chord is None and self._share is None else SPEED_CHORD_SAMPLES)
 
     def _causal_speed(self, t, u: float, v: float) -> float:
