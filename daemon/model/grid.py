@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import operator
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -510,8 +511,7 @@ def slope_speed(m: int, st: float, stt: float, su: float, sv: float, stu: float,
     return math.hypot(stu - st * su / m, stv - st * sv / m) / var
 
 
-def _sample_time(entry: tuple) -> float:
-    return entry[0]
+_SAMPLE_TIME = operator.itemgetter(0)  # a history entry's time, the key its bisection reads
 
 
 def _chord_references(uv: np.ndarray, chord: float) -> np.ndarray:
@@ -628,12 +628,9 @@ class CellTracker:
         if self._chord is None:
             while len(hist) > 1 and hist[0][0] < t - SPEED_WINDOW:
                 hist.popleft()
-        ref = hist[0] if hist else None  # the oldest kept (a chord's deque bounds how old)
-        if self._chord is not None:  # the latest sample a chord away, if any
-            for old in reversed(hist):
-                if math.hypot(u - old[1], v - old[2]) >= self._chord:
-                    ref = old
-                    break
+        ref = None
+        if hist:  # the oldest kept (a chord's deque bounds how old), or the latest a chord away
+            ref = hist[0 if self._chord is None else self._chord_index(u, v)]
         if ref is not None:
             t0, u0, v0 = ref
             du, dv = u - u0, v - v0
@@ -643,6 +640,14 @@ class CellTracker:
         hist.append((t, u, v))
         return speed
 
+    def _chord_index(self, u: float, v: float) -> int:
+        """Index in ``_history`` of the latest sample at least a chord away, else 0 (the oldest kept)."""
+        hist, chord = self._history, self._chord
+        for k in range(len(hist) - 1, -1, -1):
+            if math.hypot(u - hist[k][1], v - hist[k][2]) >= chord:
+                return k
+        return 0
+
     def _share_speed(self, t: float, u: float, v: float) -> float:
         """:func:`causal_speeds` with a share window, of one more sample: the same window, the
         same running sums, the same :func:`slope_speed`. ``_history`` holds ``(t, u, v, sums
@@ -650,7 +655,6 @@ class CellTracker:
         hist = self._history
         if self._first is None:
             self._first = (t, u, v)
-            self._sums = (0.0,) * 6
         t0, u0, v0 = self._first
         before = self._sums
         tau, du, dv = t - t0, u - u0, v - v0  # the terms of causal_speeds' running sums, in its order
@@ -659,11 +663,9 @@ class CellTracker:
         speed = 0.0
         if hist:
             threshold = t - self._share * (t - t0)
-            start = bisect.bisect_left(hist, threshold, key=_sample_time)  # the first that recent
-            if self._chord is not None:  # the latest sample a chord away, else the oldest kept
-                chord_ref = next((k for k in range(len(hist) - 1, -1, -1)
-                                  if math.hypot(u - hist[k][1], v - hist[k][2]) >= self._chord), 0)
-                start = min(start, chord_ref)
+            start = bisect.bisect_left(hist, threshold, key=_SAMPLE_TIME)  # the first that recent
+            if self._chord is not None:  # back to the chord's reference when that is older
+                start = min(start, self._chord_index(u, v))
             start = min(start, len(hist) - 1)
             b = hist[start][3]
             speed = slope_speed(len(hist) + 1 - start, after[0] - b[0], after[1] - b[1], after[2] - b[2],
