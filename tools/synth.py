@@ -92,6 +92,21 @@ HAND_RATE_HZ = 30.0
 GAZE_RATE_HZ = 120.0
 FINE_RATE_HZ = 500.0  # the simulated arm's clock, before the tracker samples it
 IPD_M = 0.063  # interpupillary distance
+# A reach's trial-to-trial spreads (standard deviations) around its person's habits; the
+# generator's own posterior (`intentd.tools.generator_oracle`) reads the same values.
+START_SD_M = 0.008  # rest position, each axis
+AIM_SD_M = (0.006, 0.006, 0.004)  # aim point around the goal, x / y / z
+DURATION_LOG_SD = 0.07  # log duration around Fitts' law
+CURVATURE_TRIAL_SD = 0.015  # lateral bump, fraction of the distance
+LIFT_TRIAL_SD_M = 0.01  # lift over the table
+MOTOR_NOISE_SMOOTH_S = 0.03  # Gaussian smoothing of the velocity noise (its sigma, seconds)
+# The population a person's hand habits are drawn from (`_subjects`): uniform ranges, and the
+# curvature's magnitude a normal (mean, sd) with its share of positive signs.
+HABITS = {
+    "fitts_a": (0.25, 0.40), "fitts_b": (0.12, 0.18), "bump_warp": (0.8, 1.25),
+    "curvature": (0.06, 0.025), "curvature_positive": 0.7,
+    "motor_noise": (0.02, 0.035), "track_jitter": (0.002, 0.004),
+}
 
 
 def _on_bearing(distance: float, degrees: float, z: float) -> tuple[float, float, float]:
@@ -168,17 +183,17 @@ def _subjects(rng: np.random.Generator, count: int, scene: Scene, speed: float =
     subjects = []
     for k in range(count):
         confused = rng.random() < 0.4  # Mitra section 4: far targets read as near ones
-        sign = 1.0 if rng.random() < 0.7 else -1.0
+        sign = 1.0 if rng.random() < HABITS["curvature_positive"] else -1.0
         subjects.append(Subject(
             name=f"s{k + 1:02d}",
-            fitts_a=rng.uniform(0.25, 0.40),
-            fitts_b=rng.uniform(0.12, 0.18),
+            fitts_a=rng.uniform(*HABITS["fitts_a"]),
+            fitts_b=rng.uniform(*HABITS["fitts_b"]),
             speed=speed * float(np.exp(rng.normal(0.0, speed_sd))),
-            curvature=sign * abs(rng.normal(0.06, 0.025)),
+            curvature=sign * abs(rng.normal(*HABITS["curvature"])),
             lift=rng.uniform(*scene.lift),
-            bump_warp=rng.uniform(0.8, 1.25),
-            motor_noise=rng.uniform(0.02, 0.035),
-            track_jitter=rng.uniform(0.002, 0.004),
+            bump_warp=rng.uniform(*HABITS["bump_warp"]),
+            motor_noise=rng.uniform(*HABITS["motor_noise"]),
+            track_jitter=rng.uniform(*HABITS["track_jitter"]),
             drop_rate=rng.uniform(0.02, 0.03),
             saccade_lead=rng.uniform(0.15, 0.25),
             distractor_rate=rng.uniform(0.1, 0.4),
@@ -188,6 +203,12 @@ def _subjects(rng: np.random.Generator, count: int, scene: Scene, speed: float =
             eye=np.asarray(scene.eye) + rng.normal(0.0, [0.02, 0.02, 0.03]),
         ))
     return subjects
+
+
+def population(scene: str, subjects: int, seed: int, speed: float = 1.0, speed_sd: float = 0.12) -> list[Subject]:
+    """The people of ``synthesise(scene, episodes, subjects, seed, speed=speed, speed_sd=speed_sd)``
+    for any ``episodes``: its generator's first draws, so a seed names its people too."""
+    return _subjects(np.random.default_rng(seed), subjects, SCENE_DEFINITIONS[scene], speed, speed_sd)
 
 
 # --------------------------------------------------------------------------------------
@@ -216,7 +237,7 @@ def _duration(rng: np.random.Generator, subject: Subject, distance: float, width
     index_of_difficulty = math.log2(max(2.0 * distance / width, 1.0))  # Fitts, bits
     nominal = subject.speed * (subject.fitts_a + subject.fitts_b * index_of_difficulty)
     # the plausible range moves with the population's speed factor
-    return float(np.clip(nominal * math.exp(rng.normal(0.0, 0.07)), 0.45 * population_speed, 1.9 * population_speed))
+    return float(np.clip(nominal * math.exp(rng.normal(0.0, DURATION_LOG_SD)), 0.45 * population_speed, 1.9 * population_speed))
 
 
 def _reach_path(rng: np.random.Generator, subject: Subject, start: np.ndarray, aim: np.ndarray,
@@ -231,13 +252,13 @@ def _reach_path(rng: np.random.Generator, subject: Subject, start: np.ndarray, a
     norm = np.linalg.norm(lateral)
     lateral = lateral / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
     bump = smooth_bump(tau ** subject.bump_warp)
-    curvature = subject.curvature + rng.normal(0.0, 0.015)
-    lift = max(0.0, subject.lift + rng.normal(0.0, 0.01))
+    curvature = subject.curvature + rng.normal(0.0, CURVATURE_TRIAL_SD)
+    lift = max(0.0, subject.lift + rng.normal(0.0, LIFT_TRIAL_SD_M))
     path = (start + np.outer(minimum_jerk(tau), chord)
             + np.outer(bump, curvature * distance * lateral + [0.0, 0.0, lift]))
     # Signal-dependent noise: velocity noise sd proportional to the planned speed, integrated.
     speed = np.linalg.norm(np.gradient(path, t, axis=0), axis=1)
-    velocity_noise = subject.motor_noise * speed[:, None] * _smooth_unit_noise(rng, n, 0.03 * FINE_RATE_HZ)
+    velocity_noise = subject.motor_noise * speed[:, None] * _smooth_unit_noise(rng, n, MOTOR_NOISE_SMOOTH_S * FINE_RATE_HZ)
     path = path + np.cumsum(velocity_noise, axis=0) / FINE_RATE_HZ
     return t, path
 
@@ -375,8 +396,8 @@ def synthesise(scene: str, episodes: int, subjects: int, seed: int,
         goal_set = goal_sets[test_set if split == "test" else train_set]
         g = int(goal_order[i])
         target = goal_set.positions[g]
-        start = rest + rng.normal(0.0, 0.008, 3)
-        aim = target + rng.normal(0.0, [0.006, 0.006, 0.004])
+        start = rest + rng.normal(0.0, START_SD_M, 3)
+        aim = target + rng.normal(0.0, AIM_SD_M)
         duration = _duration(rng, person, float(np.linalg.norm(aim - start)), definition.target_width, speed)
         t_fine, path = _reach_path(rng, person, start, aim, duration)
         t_hand, hand = _track_hand(rng, person, t_fine, path)
