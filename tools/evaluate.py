@@ -60,6 +60,7 @@ class Method:
     description: str
     needs_gaze: bool = False
     hand_method: str | None = None  # a "+gaze" method reuses this method's model when it was fitted
+    by_default: bool = True  # scored when no methods are named
 
 
 # ---------------------------------------------------------------------------------------------
@@ -190,6 +191,18 @@ def _grid(kind: str, objective: str = "both", **options):
     return fit
 
 
+def _generator_oracle(knows: str, tempo_factor: float = 1.0):
+    def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
+        from intentd.tools.generator_oracle import GeneratorOracle
+
+        if not isinstance(dataset.extra.get("synth"), dict):
+            raise MethodUnavailable("the generator's posterior needs a dataset written by `intentd synth`")
+        return GeneratorOracle(knows=knows, tempo_factor=tempo_factor).fit(list(train) + list(valid_episodes or []),
+                                                                            dataset)
+
+    return fit
+
+
 def _gaze_only(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
     return GazeOnlyPredictor().fit(list(train) + list(valid_episodes or []), dataset)
 
@@ -246,6 +259,17 @@ METHODS: dict[str, Method] = {
             _inverse_lqr("both", horizon_mode="stationary"),
             "goal likelihood served with the horizon-free DARE policy",
         ),
+        Method("generator_oracle", _generator_oracle("person"),
+               "the synthetic generator's own posterior, knowing each person's habits: the ceiling on an "
+               "`intentd synth` set for its own people (hand only; scored when named)", by_default=False),
+        Method("generator_oracle@new_person", _generator_oracle("population"),
+               "the synthetic generator's own posterior for a person it does not know (their habits "
+               "marginalised over its population): the ceiling on new people (hand only; scored when named)",
+               by_default=False),
+        Method("generator_oracle@any_tempo", _generator_oracle("population", tempo_factor=2.0),
+               "the generator's posterior for a new person of unknown tempo, from twice as fast to twice as "
+               "slow as its population: the ceiling of a model that must serve all of them (hand only; scored "
+               "when named)", by_default=False),
         Method("gaze_only", _gaze_only, "AFD gaze prior alone (Mitra eq. 1)", needs_gaze=True),
         Method(
             "goal_likelihood+gaze",
@@ -579,6 +603,11 @@ def evaluate(
                 predictor = method.fit(train_episodes, train, seed, valid_episodes=valid_episodes)
                 fitted[name] = predictor
             fit_seconds = time.perf_counter() - started
+            if hasattr(predictor, "for_test_set"):  # an oracle of the test set's generator
+                try:
+                    predictor = predictor.for_test_set(test)
+                except ValueError as exc:
+                    raise MethodUnavailable(str(exc)) from exc
             log(f"eval: {name}: fitted in {fit_seconds:.1f} s; scoring {len(test_episodes)} episodes")
             scores = score_method(name, predictor, test, test_episodes, fractions, keep_posteriors)
         except MethodUnavailable as exc:
@@ -1112,7 +1141,7 @@ def model_file_methods(path: str) -> dict[str, Method]:
 
 def _method_names(raw: list[str] | None, extra: dict | None = None) -> list[str]:
     if raw is None:
-        return list(BASELINES) + list(extra) if extra else list(METHODS)
+        return list(BASELINES) + list(extra) if extra else [n for n, m in METHODS.items() if m.by_default]
     names = [n.strip() for item in raw for n in item.split(",") if n.strip()]
     names += [n for n in (extra or {}) if n not in names]
     unknown = [n for n in names if n not in METHODS and n not in (extra or {})]

@@ -1,0 +1,329 @@
+"""The synthetic generator's own posterior over goals: the ceiling of any predictor on its data.
+
+`intentd synth` draws each reach from a known model (its module docstring): a person's habits,
+then a trial's draws around them, then motor and tracker noise. On its data the most accurate
+and best calibrated predictor there can be is the Bayes posterior of that model itself. This
+module computes it, for the hand alone, knowing each person's habits (the ``synth`` block of the
+dataset names the seed, and the seed names the people): the ceiling of a predictor trained on
+unlimited reaches of the people it is tested on, as an episode split is (the scene of Mitra et
+al. with their own participants). A predictor tested on new people has a lower ceiling still.
+
+The model of one reach to goal ``g`` with duration ``T``, at times ``t`` from its first sample
+(``tau = min(t / T, 1)``; `tools.synth`, ``_reach_path`` and ``_track_hand``):
+
+    x(t) = x_s + S(tau) (x_a - x_s) + B(tau^w) (c D l + h z) + e(t) + n_t
+
+- ``S`` the minimum-jerk profile, ``B`` the smooth bump, ``w`` the person's bump warp, ``l`` the
+  unit lateral of the chord, ``D`` its length, ``z`` up;
+- trial draws, Gaussian around the person's habits: the start ``x_s ~ N(rest, START_SD^2 I)``,
+  the aim ``x_a ~ N(goal, diag(AIM_SD^2))``, the curvature ``c ~ N(c_person, CURVATURE_TRIAL_SD^2)``,
+  the lift ``h ~ N(h_person, LIFT_TRIAL_SD^2)``; the position is linear in these eight numbers
+  (with ``l`` and ``D`` taken at the nominal chord from the rest to the goal), so they are
+  marginalised exactly: ``x ~ N(m, A P A^T + ...)``;
+- motor noise, the integral of a velocity noise whose standard deviation is the person's
+  ``motor_noise`` times the planned speed ``v(t)``, smoothed over ``MOTOR_NOISE_SMOOTH_S``:
+  ``e(t) = k int_0^t v(s) u(s) ds``, ``Cov(u(s), u(s')) = exp(-(s - s')^2 / (4 sigma^2))``,
+  per axis, independent across axes; evaluated on a 100 Hz grid and linearly interpolated to the
+  sample times (the generator interpolates its 500 Hz path the same way);
+- tracker jitter ``n_t ~ N(0, jitter^2 I)``, white;
+- the duration ``T = T_person(D) exp(eps)``, ``eps ~ N(0, DURATION_LOG_SD^2)``, integrated on
+  ``DURATION_NODES`` equally spaced nodes over +-4 standard deviations (trapezoid weights).
+
+Every prefix of a reach is scored by one Cholesky factor of its covariance per goal and node: the
+log density of the first ``k`` samples is the sum of the first ``3k`` whitened terms (the leading
+block of a Cholesky factor is the factor of the leading block). Then, for each sample ``i``,
+``log p(x_0:i | g) = logsumexp_nodes(log w_j + log N(x_0:i; m_gj, Sigma_gj))`` and the posterior
+is the normalised product with the prior (uniform: the generator deals goals in shuffled
+blocks), in log space throughout.
+
+What is approximate, and so makes the ceiling a little low, never high: the chord's direction
+and length at their nominal values (the start and aim move them by about 2%), the lift's floor at
+zero and the duration's clip ignored, the motor noise's speed read from the mean path, its
+smoothing on a 100 Hz grid. A known end (``Episode.ended``) is not used. The test
+``tests/test_generator_oracle.py`` checks the model's mean and covariance against reaches drawn by
+the generator itself.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from intentd.protocol.dataset import Dataset, Episode, GoalSet
+from intentd.tools import synth
+from intentd.tools.baselines import fuse_prior
+
+#: Nodes of the duration's log-normal factor, equally spaced over +-4 standard deviations.
+DURATION_NODES = 81
+#: The motor noise's time grid (seconds); the smoothing (0.03 s) spans several of its steps.
+NOISE_STEP_S = 0.01
+_LATENTS = 8  # start (3), aim (3), curvature, lift
+#: Nodes scored at once (bounds the memory of the covariance stacks).
+NODE_CHUNK = 256
+#: Spacing of the new person's log-duration nodes (a tenth of the trial's own spread).
+POPULATION_LOG_DURATION_STEP = 0.007
+POPULATION_WARP_NODES = 5
+#: Draws of a new person's pace (Fitts' a and b, the speed factor, the tempo) behind the density
+#: of their log duration; the density's mean is within about 0.003 of the generator's.
+POPULATION_DRAWS = 40000
+
+
+@dataclass(frozen=True)
+class HabitNodes:
+    """Quadrature nodes over what a reach's model depends on besides its goal, (J,) each:
+    the log weight, the duration ``T`` (s), the bump warp ``w``, the curvature's mean and variance,
+    the lift's mean and variance (m, m^2), the motor noise's squared gain and the jitter's variance."""
+
+    log_weight: np.ndarray
+    duration: np.ndarray
+    warp: np.ndarray
+    curvature: np.ndarray
+    curvature_var: np.ndarray
+    lift: np.ndarray
+    lift_var: np.ndarray
+    motor_gain_sq: np.ndarray
+    jitter_var: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.duration)
+
+    def chunk(self, lo: int, hi: int) -> "HabitNodes":
+        return HabitNodes(*(getattr(self, f.name)[lo:hi] for f in fields(self)))
+
+
+class GeneratorOracle:
+    """The posterior of `intentd synth`'s hand model (module docstring).
+
+    ``knows="person"``: each person's habits are known, the trial's draws marginalised.
+    ``knows="population"``: the person is new, so their habits are marginalised too, over the
+    generator's population (``_subjects``), each reach on its own; with ``tempo_factor`` f > 1
+    the population's pace is not known either: the person's speed factor is also spread
+    log-uniformly over f times faster to f times slower (the ceiling of a model that must serve
+    people of any such tempo without knowing theirs).
+
+    ``fit(episodes, dataset)`` reads the dataset's ``synth`` block (scene, seed, people, speed)
+    and rebuilds the people; it learns nothing from the episodes. ``predict_proba`` takes any
+    episode of those people, on any goal set of the scene."""
+
+    kind = "generator_oracle"
+
+    def __init__(self, knows: str = "person", duration_nodes: int = DURATION_NODES, tempo_factor: float = 1.0):
+        if knows not in ("person", "population"):
+            raise ValueError(f"knows must be 'person' or 'population', got {knows!r}")
+        if not (math.isfinite(tempo_factor) and tempo_factor >= 1.0) or (tempo_factor > 1.0 and knows != "population"):
+            raise ValueError(f"tempo_factor must be >= 1, and above 1 only for a new person, got {tempo_factor!r}")
+        self.knows = knows
+        self.duration_nodes = duration_nodes
+        self.tempo_factor = tempo_factor
+
+    def fit(self, episodes: list[Episode], dataset: Dataset):
+        block = dataset.extra.get("synth")
+        if not isinstance(block, dict) or block.get("scene") not in synth.SCENE_DEFINITIONS:
+            raise ValueError("the generator's posterior needs a dataset written by `intentd synth` "
+                             "(its dataset.json's synth block names the scene, seed and people)")
+        self.scene_ = synth.SCENE_DEFINITIONS[block["scene"]]
+        people = synth.population(block["scene"], int(block["subjects"]), int(block["seed"]),
+                                  float(block.get("speed", 1.0)), float(block.get("speed_sd", 0.12)))
+        self.people_ = {p.name: p for p in people}
+        self.population_speed_ = float(block.get("speed", 1.0))
+        self.speed_sd_ = float(block.get("speed_sd", 0.12))
+        self.generator_ = _generator_key(block)
+        self._cache: dict = {}
+        self._population_cache: dict = {}
+        return self
+
+    def for_test_set(self, dataset: Dataset) -> "GeneratorOracle":
+        """The posterior for the people of ``dataset``: an oracle knows the generator of the set it
+        scores (never its labels), which is another one than the training set's when they are two
+        `intentd synth` runs. ValueError when ``dataset`` was not written by `intentd synth`."""
+        block = dataset.extra.get("synth")
+        if isinstance(block, dict) and _generator_key(block) == self.generator_:
+            return self
+        return GeneratorOracle(self.knows, self.duration_nodes, self.tempo_factor).fit([], dataset)
+
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
+        """(T, G): row i is P(g | hand samples 0..i) under the generator's model."""
+        return fuse_prior(self.log_likelihood(episode, goals), prior)
+
+    def log_likelihood(self, episode: Episode, goals: GoalSet) -> np.ndarray:
+        """(T, G): ``log p(x_0:i | g)`` for every prefix ``0..i`` of the episode.
+
+        Row i depends on samples 0..i alone, so a prefix of an episode scored before is read from
+        it (an evaluation scores each reach whole and then cut at each fraction)."""
+        person = self.people_.get(episode.subject)
+        if person is None:
+            raise ValueError(f"episode {episode.episode!r}: subject {episode.subject!r} is not one of the "
+                             f"generator's people ({', '.join(sorted(self.people_))})")
+        t = np.asarray(episode.t, dtype=float)
+        x = np.asarray(episode.hand, dtype=float)
+        key = (episode.episode, episode.subject, goals.name, goals.positions.tobytes())
+        cached = self._cache.get(key)
+        if cached is not None:
+            t_seen, x_seen, rows = cached
+            n = len(t)
+            if n <= len(t_seen) and np.array_equal(t_seen[:n], t) and np.array_equal(x_seen[:n], x):
+                return rows[:n].copy()
+        rows = np.stack([self._goal_log_likelihood(self._nodes(person, g), t - t[0], x, g)
+                         for g in np.asarray(goals.positions, dtype=float)], axis=1)
+        self._cache = {key: (t, x, rows)}  # one reach: the evaluation cuts it before the next
+        return rows.copy()
+
+    # ---------------------------------------------------------------------------------------------
+
+    def _nominal_bits(self, goal: np.ndarray) -> float:
+        distance = float(np.linalg.norm(goal - np.asarray(self.scene_.rest, dtype=float)))
+        return math.log2(max(2.0 * distance / self.scene_.target_width, 1.0))
+
+    def _nodes(self, person, goal: np.ndarray) -> HabitNodes:
+        sd = synth.DURATION_LOG_SD
+        bits = self._nominal_bits(goal)
+        if self.knows == "person":
+            eps = np.linspace(-4.0, 4.0, self.duration_nodes) * sd
+            log_w = -0.5 * (eps / sd) ** 2 + np.log(_trapezoid(len(eps)))
+            j = len(eps)
+            return HabitNodes(
+                log_w - np.logaddexp.reduce(log_w),
+                person.speed * (person.fitts_a + person.fitts_b * bits) * np.exp(eps),
+                np.full(j, person.bump_warp), np.full(j, person.curvature),
+                np.full(j, synth.CURVATURE_TRIAL_SD**2), np.full(j, person.lift),
+                np.full(j, synth.LIFT_TRIAL_SD_M**2), np.full(j, person.motor_noise**2),
+                np.full(j, person.track_jitter**2))
+        nodes = self._population_cache.get(bits)
+        if nodes is None:
+            nodes = self._population_cache[bits] = self._population_nodes(bits)
+        return nodes
+
+    def _population_nodes(self, bits: float) -> HabitNodes:
+        """The generator's population (``synth._subjects``) as nodes: the curvature's sign (0.7 /
+        0.3) with its magnitude and the trial's draw as one normal, the bump warp on Gauss-Legendre
+        nodes of its uniform range, the log duration on equally spaced nodes with its exact
+        density (Fitts' a and b uniform, the person's speed log-normal, then the trial's log-normal
+        factor: a mean over ``POPULATION_DRAWS`` fixed draws of the first three, and of the tempo when it is not
+        known, of the trial's normal density),
+        the lift, the motor gain and the jitter at their population moments."""
+        rng = np.random.default_rng(0)  # fixed draws: the same nodes every call
+        draws = POPULATION_DRAWS
+        person_log = (np.log(self.population_speed_) + rng.normal(0.0, self.speed_sd_, draws)
+                      + np.log(rng.uniform(*synth.HABITS["fitts_a"], draws) + rng.uniform(*synth.HABITS["fitts_b"], draws) * bits))
+        if self.tempo_factor > 1.0:  # the population's pace unknown as well
+            person_log += rng.uniform(-1.0, 1.0, draws) * math.log(self.tempo_factor)
+        sd = synth.DURATION_LOG_SD
+        grid = np.arange(person_log.min() - 4.0 * sd, person_log.max() + 4.0 * sd, POPULATION_LOG_DURATION_STEP)
+        density = np.exp(-0.5 * ((grid[:, None] - person_log[None, :]) / sd) ** 2).mean(axis=1)
+        keep = density > density.max() * 1e-8
+        grid, log_dur = grid[keep], np.log(density[keep])
+        warp_u, warp_w = np.polynomial.legendre.leggauss(POPULATION_WARP_NODES)
+        lo, hi = synth.HABITS["bump_warp"]
+        warps, log_warp_w = lo + (hi - lo) * (warp_u + 1.0) / 2.0, np.log(warp_w / 2.0)
+        magnitude, magnitude_sd = synth.HABITS["curvature"]
+        signs, log_sign_w = np.array([1.0, -1.0]), np.log([synth.HABITS["curvature_positive"], 1.0 - synth.HABITS["curvature_positive"]])
+        lift_lo, lift_hi = self.scene_.lift
+        a = np.meshgrid(np.arange(len(grid)), np.arange(len(warps)), np.arange(2), indexing="ij")
+        d, w, c = (i.ravel() for i in a)
+        log_w = log_dur[d] + log_warp_w[w] + log_sign_w[c]
+        j = len(d)
+        k_lo, k_hi = synth.HABITS["motor_noise"]
+        n_lo, n_hi = synth.HABITS["track_jitter"]
+        return HabitNodes(
+            log_w - np.logaddexp.reduce(log_w), np.exp(grid[d]), warps[w], signs[c] * magnitude,
+            np.full(j, magnitude_sd**2 + synth.CURVATURE_TRIAL_SD**2),
+            np.full(j, (lift_lo + lift_hi) / 2.0), np.full(j, (lift_hi - lift_lo) ** 2 / 12.0 + synth.LIFT_TRIAL_SD_M**2),
+            np.full(j, _uniform_second_moment(k_lo, k_hi)), np.full(j, _uniform_second_moment(n_lo, n_hi)))
+
+    def _goal_log_likelihood(self, nodes: HabitNodes, t: np.ndarray, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """(n,): ``log p(x_0:i | goal)`` for every prefix, summed over the nodes."""
+        parts = [self._node_log_likelihood(nodes.chunk(lo, lo + NODE_CHUNK), t, x, goal)
+                 for lo in range(0, len(nodes), NODE_CHUNK)]
+        return np.logaddexp.reduce(np.concatenate(parts, axis=0), axis=0)
+
+    def _node_log_likelihood(self, nodes: HabitNodes, t: np.ndarray, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """(J, n): ``log w_j + log N(x_0:i; m_j, Sigma_j)`` for every node and prefix."""
+        mean, cov = self.moments(nodes, t, goal)
+        nj, n = mean.shape[:2]
+        factor = np.linalg.cholesky(cov)  # (J, 3n, 3n)
+        residual = (x[None, :, :] - mean).reshape(nj, 3 * n, 1)
+        white = np.linalg.solve(factor, residual)[..., 0]  # (J, 3n)
+        terms = -0.5 * white**2 - np.log(np.diagonal(factor, axis1=1, axis2=2)) - 0.5 * math.log(2.0 * math.pi)
+        return nodes.log_weight[:, None] + np.cumsum(terms.reshape(nj, n, 3).sum(axis=2), axis=1)
+
+    def moments(self, nodes: HabitNodes, t: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The hand's mean (J, n, 3) and covariance (J, 3n, 3n) at times ``t`` from a reach's first
+        sample, per node, samples in time order with their x, y, z adjacent."""
+        rest = np.asarray(self.scene_.rest, dtype=float)
+        chord = goal - rest
+        distance = float(np.linalg.norm(chord))
+        lateral = np.cross(chord, [0.0, 0.0, 1.0])
+        norm = float(np.linalg.norm(lateral))
+        lateral = lateral / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
+        up = np.array([0.0, 0.0, 1.0])
+        nj, n = len(nodes), len(t)
+
+        tau = np.minimum(t[None, :] / nodes.duration[:, None], 1.0)  # (J, n)
+        s = synth.minimum_jerk(tau)
+        bump = synth.smooth_bump(tau ** nodes.warp[:, None])
+        bump_vector = (nodes.curvature[:, None] * distance * lateral + nodes.lift[:, None] * up)  # (J, 3)
+        mean = rest + s[..., None] * chord + bump[..., None] * bump_vector[:, None, :]  # (J, n, 3)
+        # the position's linear map of the trial's draws (J, n, 3, 8) and their variances (J, 8)
+        a = np.zeros((nj, n, 3, _LATENTS))
+        eye = np.eye(3)
+        a[..., 0:3] = (1.0 - s)[..., None, None] * eye
+        a[..., 3:6] = s[..., None, None] * eye
+        a[..., 6] = bump[..., None] * (distance * lateral)
+        a[..., 7] = bump[..., None] * up
+        variances = np.column_stack([np.full((nj, 3), synth.START_SD_M**2), np.tile(np.square(synth.AIM_SD_M), (nj, 1)),
+                                     nodes.curvature_var, nodes.lift_var])
+        a = a.reshape(nj, 3 * n, _LATENTS)
+        cov = np.einsum("jpk,jk,jqk->jpq", a, variances, a)
+        motor = _motor_covariance(nodes, t, chord, distance * lateral, up)  # (J, n, n)
+        view = cov.reshape(nj, n, 3, n, 3)
+        for axis in range(3):
+            view[:, :, axis, :, axis] += motor
+        diagonal = np.arange(3 * n)
+        cov[:, diagonal, diagonal] += nodes.jitter_var[:, None]
+        return mean, cov
+
+
+def _motor_covariance(nodes: HabitNodes, t: np.ndarray, chord: np.ndarray, lateral_span: np.ndarray,
+                      up: np.ndarray) -> np.ndarray:
+    """(J, n, n): per axis, the covariance of the integrated motor noise at times ``t``."""
+    h = NOISE_STEP_S
+    grid = np.arange(int(math.ceil(min(t[-1], nodes.duration.max()) / h)) + 2) * h  # (m,)
+    tau = grid[None, :] / nodes.duration[:, None]
+    inside = tau < 1.0
+    tau = np.minimum(tau, 1.0)
+    warp = nodes.warp[:, None]
+    # the planned speed: d/dt of S(tau) chord + B(tau^w) (c D l + h z)
+    ds = 30.0 * tau**2 * (1.0 - tau) ** 2
+    y = tau**warp
+    db = 192.0 * y**2 * (1.0 - y) ** 2 * (1.0 - 2.0 * y) * warp * np.where(tau > 0, np.where(tau > 0, tau, 1.0) ** (warp - 1.0), 0.0)
+    bump_vector = nodes.curvature[:, None] * lateral_span + nodes.lift[:, None] * up  # (J, 3)
+    velocity = (ds[..., None] * chord + db[..., None] * bump_vector[:, None, :]) / nodes.duration[:, None, None]
+    speed = np.where(inside, np.linalg.norm(velocity, axis=2), 0.0)  # no noise once arrived
+    lag = grid[:, None] - grid[None, :]
+    rho = np.exp(-(lag**2) / (4.0 * synth.MOTOR_NOISE_SMOOTH_S**2))
+    # e_i = k h sum_{q <= i} v_q u_q; grid point 0 carries no step (the path starts exactly)
+    weights = h * speed
+    weights[:, 0] = 0.0
+    grid_cov = np.cumsum(np.cumsum(weights[:, :, None] * weights[:, None, :] * rho, axis=1), axis=2)
+    grid_cov *= nodes.motor_gain_sq[:, None, None]
+    # linear interpolation of e between grid points, as the tracker interpolates the path
+    position = np.minimum(t / h, len(grid) - 1.0)
+    low = np.minimum(np.floor(position).astype(int), len(grid) - 2)
+    frac = position - low
+    left = (1.0 - frac)[:, None] * grid_cov[:, low][:, :, low] + frac[:, None] * grid_cov[:, low + 1][:, :, low]
+    right = (1.0 - frac)[:, None] * grid_cov[:, low][:, :, low + 1] + frac[:, None] * grid_cov[:, low + 1][:, :, low + 1]
+    return (1.0 - frac)[None, None, :] * left + frac[None, None, :] * right
+
+
+def _trapezoid(n: int) -> np.ndarray:
+    return np.r_[0.5, np.ones(n - 2), 0.5]
+
+
+def _uniform_second_moment(lo: float, hi: float) -> float:
+    return (lo * lo + lo * hi + hi * hi) / 3.0
+
+
+def _generator_key(block: dict) -> tuple:
+    return (block.get("scene"), int(block.get("subjects", 0)), int(block.get("seed", -1)),
+            float(block.get("speed", 1.0)), float(block.get("speed_sd", 0.12)))
