@@ -438,3 +438,15 @@ def test_cv_says_which_folds_scored_a_method_some_folds_cannot_make(tmp_path):
     report = ev.markdown_report(result, {}, registry)
     assert "| sometimes | odd folds (scored in folds 1, 3 of 4 only: its means are over those) |" in report
     assert "| always | every fold |" in report
+
+
+def test_a_long_scoring_reports_its_progress(monkeypatch):
+    """Every PROGRESS_EVERY_S seconds a scoring says how many episodes it has scored (here every
+    episode, the interval set to zero), so a slow method is not a silent one."""
+    monkeypatch.setattr(ev, "PROGRESS_EVERY_S", 0.0)
+    train, test = toy_dataset(1, 8), toy_dataset(2, 3)
+    lines: list[str] = []
+    ev.evaluate(train, train.episodes, test, test.episodes, methods=["direction"],
+                      fractions=np.array([0.5, 1.0]), forecast=False, log=lines.append)
+    assert [line for line in lines if "scored 1 of 3" in line or "scored 3 of 3" in line] == [
+        "eval: direction: scored 1 of 3 episodes", "eval: direction: scored 3 of 3 episodes"]

@@ -41,6 +41,8 @@ from intentd.tools.baselines import BASELINES, fuse_prior
 DEFAULT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 #: The accuracy curve (Mitra's sensitivity) and the average accuracy use this grid of fractions.
 FINE_FRACTIONS = np.arange(101) / 100.0  # exact: 20 / 100 is the double nearest 0.2
+#: A scoring that runs longer says how far it is this often (seconds).
+PROGRESS_EVERY_S = 30.0
 
 
 class MethodUnavailable(RuntimeError):
@@ -500,10 +502,12 @@ def score_method(
     episodes: list[Episode],
     fractions: np.ndarray,
     keep_posteriors: tuple[str, ...] = (),
+    log: Callable[[str], None] | None = None,
 ) -> MethodScores:
     """Score one trained predictor on ``episodes`` at ``fractions`` (module docstring). Each is
     a whole reach, so its last sample is its known end (``Episode.ended``), as a replay that
-    marks its reaches tells the daemon; a cut at an earlier fraction is not ended."""
+    marks its reaches tells the daemon; a cut at an earlier fraction is not ended. ``log``
+    hears how many episodes are scored, every ``PROGRESS_EVERY_S`` seconds of a long scoring."""
     episodes = [e.whole() for e in episodes]
     labels, columns = label_space(test, episodes)
     n, n_labels = len(episodes), len(labels)
@@ -514,7 +518,7 @@ def score_method(
     lead_times = np.empty(n)
     gap = 0.0
     kept = {}
-    started = time.perf_counter()
+    started = reported = time.perf_counter()
     # a person-anchored grid model hears each person's rest as a daemon serving the test reaches
     # in order would (the mean first sample of their reaches so far); other methods nothing
     person = person_rest_kwargs(predictor, episodes)
@@ -534,6 +538,9 @@ def score_method(
         lead_times[k] = metrics.lead_time(e.t, full, true, metrics.LEAD_TIME_CONFIDENCE)
         if e.episode in keep_posteriors:
             kept[e.episode] = full
+        if log is not None and time.perf_counter() - reported > PROGRESS_EVERY_S:
+            reported = time.perf_counter()
+            log(f"eval: {name}: scored {k + 1} of {n} episodes")
     seconds = time.perf_counter() - started
 
     measures: dict[str, list[float]] = {m: [] for m in metrics.MEASURES}
@@ -609,7 +616,7 @@ def evaluate(
                 except ValueError as exc:
                     raise MethodUnavailable(str(exc)) from exc
             log(f"eval: {name}: fitted in {fit_seconds:.1f} s; scoring {len(test_episodes)} episodes")
-            scores = score_method(name, predictor, test, test_episodes, fractions, keep_posteriors)
+            scores = score_method(name, predictor, test, test_episodes, fractions, keep_posteriors, log=log)
         except MethodUnavailable as exc:
             result.unavailable[name] = str(exc)
             log(f"eval: {name}: unavailable: {exc}")
