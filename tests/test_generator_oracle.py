@@ -148,6 +148,11 @@ def test_it_refuses_what_it_was_not_built_for(oracle, handover):
         GeneratorOracle().fit(real.episodes, real)
     with pytest.raises(ValueError, match="written by `intentd synth`"):
         oracle.for_test_set(real)
+    for broken in ({"scene": "handover"}, {"scene": "kitchen", "subjects": 4, "seed": 1},
+                   {"scene": "handover", "subjects": "4", "seed": 1}):
+        with pytest.raises(ValueError, match="written by `intentd synth`"):
+            GeneratorOracle().fit([], Dataset(name="odd", goal_sets=handover.goal_sets, episodes=[],
+                                              extra={"synth": broken}))
     with pytest.raises(MethodUnavailable):
         METHODS["generator_oracle"].fit(real.episodes, real, 0)
     stranger = replace(handover.episodes[0], subject="s99")

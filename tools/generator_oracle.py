@@ -3,10 +3,15 @@
 `intentd synth` draws each reach from a known model (its module docstring): a person's habits,
 then a trial's draws around them, then motor and tracker noise. On its data the most accurate
 and best calibrated predictor there can be is the Bayes posterior of that model itself. This
-module computes it, for the hand alone, knowing each person's habits (the ``synth`` block of the
-dataset names the seed, and the seed names the people): the ceiling of a predictor trained on
-unlimited reaches of the people it is tested on, as an episode split is (the scene of Mitra et
-al. with their own participants). A predictor tested on new people has a lower ceiling still.
+module computes it, for the hand alone, at three levels of knowledge (:class:`GeneratorOracle`):
+
+- each person's habits known (the ``synth`` block of the dataset names the seed, and the seed
+  names the people): the ceiling of a predictor trained on unlimited reaches of the people it is
+  tested on, as an episode split is (Mitra et al.'s scene with their own participants);
+- a new person: their habits marginalised over the generator's population, each reach on its
+  own; the ceiling on people no training saw;
+- a new person of unknown tempo: their speed factor also spread from ``tempo_factor`` times
+  faster to as many times slower; the ceiling of a model that must serve all of them.
 
 The model of one reach to goal ``g`` with duration ``T``, at times ``t`` from its first sample
 (``tau = min(t / T, 1)``; `tools.synth`, ``_reach_path`` and ``_track_hand``):
@@ -36,10 +41,13 @@ block of a Cholesky factor is the factor of the leading block). Then, for each s
 is the normalised product with the prior (uniform: the generator deals goals in shuffled
 blocks), in log space throughout.
 
-What is approximate, and so makes the ceiling a little low, never high: the chord's direction
-and length at their nominal values (the start and aim move them by about 2%), the lift's floor at
-zero and the duration's clip ignored, the motor noise's speed read from the mean path, its
-smoothing on a 100 Hz grid. A known end (``Episode.ended``) is not used. The test
+What is approximate can only make this posterior a worse predictor than the exact one, so each
+figure it scores is a level some predictor reaches, and the true ceiling is at least as high: the
+chord's direction and length at their nominal values (the start and aim move them by about 2%),
+the lift's floor at zero and the duration's clip ignored, the motor noise's speed read from the
+mean path and its smoothing on a 100 Hz grid; for a new person, the lift, the motor gain and the
+jitter at their population moments and the curvature's magnitude a normal (its fold at zero, a
+1% tail, ignored). A known end (``Episode.ended``) is not used. The test
 ``tests/test_generator_oracle.py`` checks the model's mean and covariance against reaches drawn by
 the generator itself.
 """
@@ -119,7 +127,8 @@ class GeneratorOracle:
 
     def fit(self, episodes: list[Episode], dataset: Dataset):
         block = dataset.extra.get("synth")
-        if not isinstance(block, dict) or block.get("scene") not in synth.SCENE_DEFINITIONS:
+        if (not isinstance(block, dict) or block.get("scene") not in synth.SCENE_DEFINITIONS
+                or not all(isinstance(block.get(k), int) and block[k] >= 0 for k in ("subjects", "seed"))):
             raise ValueError("the generator's posterior needs a dataset written by `intentd synth` "
                              "(its dataset.json's synth block names the scene, seed and people)")
         self.scene_ = synth.SCENE_DEFINITIONS[block["scene"]]
