@@ -197,10 +197,11 @@ def _generator_oracle(knows: str, tempo_factor: float = 1.0):
     def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
         from intentd.tools.generator_oracle import GeneratorOracle
 
-        if not isinstance(dataset.extra.get("synth"), dict):
-            raise MethodUnavailable("the generator's posterior needs a dataset written by `intentd synth`")
-        return GeneratorOracle(knows=knows, tempo_factor=tempo_factor).fit(list(train) + list(valid_episodes or []),
-                                                                            dataset)
+        try:  # it refuses a dataset not written by `intentd synth`
+            return GeneratorOracle(knows=knows, tempo_factor=tempo_factor).fit(list(train) + list(valid_episodes or []),
+                                                                                dataset)
+        except ValueError as exc:
+            raise MethodUnavailable(str(exc)) from exc
 
     return fit
 

@@ -131,13 +131,10 @@ class GeneratorOracle:
                 or not all(isinstance(block.get(k), int) and block[k] >= 0 for k in ("subjects", "seed"))):
             raise ValueError("the generator's posterior needs a dataset written by `intentd synth` "
                              "(its dataset.json's synth block names the scene, seed and people)")
-        self.scene_ = synth.SCENE_DEFINITIONS[block["scene"]]
-        people = synth.population(block["scene"], int(block["subjects"]), int(block["seed"]),
-                                  float(block.get("speed", 1.0)), float(block.get("speed_sd", 0.12)))
-        self.people_ = {p.name: p for p in people}
-        self.population_speed_ = float(block.get("speed", 1.0))
-        self.speed_sd_ = float(block.get("speed_sd", 0.12))
         self.generator_ = _generator_key(block)
+        scene, subjects, seed, self.population_speed_, self.speed_sd_ = self.generator_
+        self.scene_ = synth.SCENE_DEFINITIONS[scene]
+        self.people_ = {p.name: p for p in synth.population(scene, subjects, seed, self.population_speed_, self.speed_sd_)}
         self._cache: dict = {}
         self._population_cache: dict = {}
         return self
@@ -204,13 +201,13 @@ class GeneratorOracle:
         return nodes
 
     def _population_nodes(self, bits: float) -> HabitNodes:
-        """The generator's population (``synth._subjects``) as nodes: the curvature's sign (0.7 /
-        0.3) with its magnitude and the trial's draw as one normal, the bump warp on Gauss-Legendre
-        nodes of its uniform range, the log duration on equally spaced nodes with its exact
-        density (Fitts' a and b uniform, the person's speed log-normal, then the trial's log-normal
-        factor: a mean over ``POPULATION_DRAWS`` fixed draws of the first three, and of the tempo when it is not
-        known, of the trial's normal density),
-        the lift, the motor gain and the jitter at their population moments."""
+        """The generator's population (``synth._subjects``, ``synth.HABITS``) as nodes: the
+        curvature's sign at its share, its magnitude and the trial's draw as one normal; the bump
+        warp on Gauss-Legendre nodes of its uniform range; the log duration on equally spaced
+        nodes with its density (Fitts' a and b uniform, the person's speed log-normal, the tempo
+        log-uniform when it is not known, then the trial's log-normal factor: the trial's normal
+        density averaged over ``POPULATION_DRAWS`` fixed draws of the rest); the lift, the motor
+        gain and the jitter at their population moments."""
         rng = np.random.default_rng(0)  # fixed draws: the same nodes every call
         draws = POPULATION_DRAWS
         person_log = (np.log(self.population_speed_) + rng.normal(0.0, self.speed_sd_, draws)
@@ -260,11 +257,7 @@ class GeneratorOracle:
         """The hand's mean (J, n, 3) and covariance (J, 3n, 3n) at times ``t`` from a reach's first
         sample, per node, samples in time order with their x, y, z adjacent."""
         rest = np.asarray(self.scene_.rest, dtype=float)
-        chord = goal - rest
-        distance = float(np.linalg.norm(chord))
-        lateral = np.cross(chord, [0.0, 0.0, 1.0])
-        norm = float(np.linalg.norm(lateral))
-        lateral = lateral / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
+        chord, distance, lateral = synth.reach_frame(rest, goal)
         up = np.array([0.0, 0.0, 1.0])
         nj, n = len(nodes), len(t)
 
@@ -305,7 +298,9 @@ def _motor_covariance(nodes: HabitNodes, t: np.ndarray, chord: np.ndarray, later
     # the planned speed: d/dt of S(tau) chord + B(tau^w) (c D l + h z)
     ds = 30.0 * tau**2 * (1.0 - tau) ** 2
     y = tau**warp
-    db = 192.0 * y**2 * (1.0 - y) ** 2 * (1.0 - 2.0 * y) * warp * np.where(tau > 0, np.where(tau > 0, tau, 1.0) ** (warp - 1.0), 0.0)
+    # d(tau^w)/dtau, taken as 0 at the start (the inner where keeps 0 ** (w - 1) from being evaluated)
+    dy = np.where(tau > 0, warp * np.where(tau > 0, tau, 1.0) ** (warp - 1.0), 0.0)
+    db = 192.0 * y**2 * (1.0 - y) ** 2 * (1.0 - 2.0 * y) * dy
     bump_vector = nodes.curvature[:, None] * lateral_span + nodes.lift[:, None] * up  # (J, 3)
     velocity = (ds[..., None] * chord + db[..., None] * bump_vector[:, None, :]) / nodes.duration[:, None, None]
     speed = np.where(inside, np.linalg.norm(velocity, axis=2), 0.0)  # no noise once arrived
@@ -334,5 +329,7 @@ def _uniform_second_moment(lo: float, hi: float) -> float:
 
 
 def _generator_key(block: dict) -> tuple:
+    """(scene, people, seed, speed, speed_sd) of a ``synth`` block; a block written before the
+    speed knobs existed had their defaults."""
     return (block.get("scene"), int(block.get("subjects", 0)), int(block.get("seed", -1)),
-            float(block.get("speed", 1.0)), float(block.get("speed_sd", 0.12)))
+            float(block.get("speed", 1.0)), float(block.get("speed_sd", synth.SPEED_SD)))

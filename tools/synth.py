@@ -100,6 +100,7 @@ DURATION_LOG_SD = 0.07  # log duration around Fitts' law
 CURVATURE_TRIAL_SD = 0.015  # lateral bump, fraction of the distance
 LIFT_TRIAL_SD_M = 0.01  # lift over the table
 MOTOR_NOISE_SMOOTH_S = 0.03  # Gaussian smoothing of the velocity noise (its sigma, seconds)
+SPEED_SD = 0.12  # default spread of a person's speed factor, in log space
 # The population a person's hand habits are drawn from (`_subjects`): uniform ranges, and the
 # curvature's magnitude a normal (mean, sd) with its share of positive signs.
 HABITS = {
@@ -179,7 +180,7 @@ class Subject:
 
 
 def _subjects(rng: np.random.Generator, count: int, scene: Scene, speed: float = 1.0,
-              speed_sd: float = 0.12) -> list[Subject]:
+              speed_sd: float = SPEED_SD) -> list[Subject]:
     subjects = []
     for k in range(count):
         confused = rng.random() < 0.4  # Mitra section 4: far targets read as near ones
@@ -205,7 +206,7 @@ def _subjects(rng: np.random.Generator, count: int, scene: Scene, speed: float =
     return subjects
 
 
-def population(scene: str, subjects: int, seed: int, speed: float = 1.0, speed_sd: float = 0.12) -> list[Subject]:
+def population(scene: str, subjects: int, seed: int, speed: float = 1.0, speed_sd: float = SPEED_SD) -> list[Subject]:
     """The people of ``synthesise(scene, episodes, subjects, seed, speed=speed, speed_sd=speed_sd)``
     for any ``episodes``: its generator's first draws, so a seed names its people too."""
     return _subjects(np.random.default_rng(seed), subjects, SCENE_DEFINITIONS[scene], speed, speed_sd)
@@ -240,17 +241,23 @@ def _duration(rng: np.random.Generator, subject: Subject, distance: float, width
     return float(np.clip(nominal * math.exp(rng.normal(0.0, DURATION_LOG_SD)), 0.45 * population_speed, 1.9 * population_speed))
 
 
+def reach_frame(start: np.ndarray, aim: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """A reach's chord ``aim - start`` (3,), its length, and the horizontal unit vector to the
+    right of the direction of motion (along x for a vertical chord), which the lateral bump takes."""
+    chord = aim - start
+    distance = float(np.linalg.norm(chord))
+    lateral = np.cross(chord, [0.0, 0.0, 1.0])
+    norm = np.linalg.norm(lateral)
+    return chord, distance, lateral / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
+
+
 def _reach_path(rng: np.random.Generator, subject: Subject, start: np.ndarray, aim: np.ndarray,
                 duration: float) -> tuple[np.ndarray, np.ndarray]:
     """Times (n,) from 0 to `duration` on the fine clock and hand positions (n, 3)."""
     n = int(math.ceil(duration * FINE_RATE_HZ)) + 1
     t = np.linspace(0.0, duration, n)
     tau = t / duration
-    chord = aim - start
-    distance = float(np.linalg.norm(chord))
-    lateral = np.cross(chord, [0.0, 0.0, 1.0])  # to the right of the direction of motion
-    norm = np.linalg.norm(lateral)
-    lateral = lateral / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
+    chord, distance, lateral = reach_frame(start, aim)
     bump = smooth_bump(tau ** subject.bump_warp)
     curvature = subject.curvature + rng.normal(0.0, CURVATURE_TRIAL_SD)
     lift = max(0.0, subject.lift + rng.normal(0.0, LIFT_TRIAL_SD_M))
@@ -359,7 +366,7 @@ def _splits(rng: np.random.Generator, count: int) -> np.ndarray:
 
 def synthesise(scene: str, episodes: int, subjects: int, seed: int,
                progress: Callable[[int, int], None] | None = None, *, speed: float = 1.0,
-               speed_sd: float = 0.12, gaze_depth_noise: float = 0.0) -> Dataset:
+               speed_sd: float = SPEED_SD, gaze_depth_noise: float = 0.0) -> Dataset:
     """A synthetic v1 dataset of `episodes` reaches by `subjects` people in `scene`.
 
     ``progress(done, total)`` is called every 100 episodes and at the end when given. ``speed``,
@@ -419,7 +426,7 @@ def synthesise(scene: str, episodes: int, subjects: int, seed: int,
         description=(f"Synthetic {scene} reaches: minimum-jerk paths with curvature habits and "
                      f"signal-dependent noise, 30 Hz hand tracker, 120 Hz vergence-based 3D gaze."),
         source=f"intentd synth --scene {scene} --episodes {episodes} --subjects {subjects} --seed {seed}"
-               + (f" --speed {speed:g}" if speed != 1.0 else "") + (f" --speed-sd {speed_sd:g}" if speed_sd != 0.12 else "")
+               + (f" --speed {speed:g}" if speed != 1.0 else "") + (f" --speed-sd {speed_sd:g}" if speed_sd != SPEED_SD else "")
                + (f" --gaze-depth-noise {gaze_depth_noise:g}" if gaze_depth_noise else ""),
         extra={"synth": {"scene": scene, "episodes": episodes, "subjects": subjects, "seed": seed,
                          "speed": speed, "speed_sd": speed_sd, "gaze_depth_noise": gaze_depth_noise,
