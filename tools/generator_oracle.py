@@ -13,33 +13,19 @@ module computes it, for the hand alone, at three levels of knowledge (:class:`Ge
 - a new person of unknown tempo: their speed factor also spread from ``tempo_factor`` times
   faster to as many times slower; the ceiling of a model that must serve all of them.
 
-The model of one reach to goal ``g`` with duration ``T``, at times ``t`` from its first sample
-(``tau = min(t / T, 1)``; `tools.synth`, ``_reach_path`` and ``_track_hand``):
+The model of one reach is ``intentd.daemon.model.reach_shape``'s (its docstring has the equation)
+with the generator's values: the start at the scene's rest scattered by ``START_SD_M``, the aim
+around the goal by ``AIM_SD_M``, up the scene's z, the motor noise smoothed over
+``MOTOR_NOISE_SMOOTH_S``, and per node the person's habits (`tools.synth`, ``_reach_path`` and
+``_track_hand``): the bump warp, the curvature around the person's habit with
+``CURVATURE_TRIAL_SD``, the lift with ``LIFT_TRIAL_SD_M``, the motor gain, the jitter; the
+duration ``T = T_person(D) exp(eps)``, ``eps ~ N(0, DURATION_LOG_SD^2)``, integrated on
+``DURATION_NODES`` equally spaced nodes over +-4 standard deviations (trapezoid weights).
 
-    x(t) = x_s + S(tau) (x_a - x_s) + B(tau^w) (c D l + h z) + e(t) + n_t
-
-- ``S`` the minimum-jerk profile, ``B`` the smooth bump, ``w`` the person's bump warp, ``l`` the
-  unit lateral of the chord, ``D`` its length, ``z`` up;
-- trial draws, Gaussian around the person's habits: the start ``x_s ~ N(rest, START_SD^2 I)``,
-  the aim ``x_a ~ N(goal, diag(AIM_SD^2))``, the curvature ``c ~ N(c_person, CURVATURE_TRIAL_SD^2)``,
-  the lift ``h ~ N(h_person, LIFT_TRIAL_SD^2)``; the position is linear in these eight numbers
-  (with ``l`` and ``D`` taken at the nominal chord from the rest to the goal), so they are
-  marginalised exactly: ``x ~ N(m, A P A^T + ...)``;
-- motor noise, the integral of a velocity noise whose standard deviation is the person's
-  ``motor_noise`` times the planned speed ``v(t)``, smoothed over ``MOTOR_NOISE_SMOOTH_S``:
-  ``e(t) = k int_0^t v(s) u(s) ds``, ``Cov(u(s), u(s')) = exp(-(s - s')^2 / (4 sigma^2))``,
-  per axis, independent across axes; evaluated on a 100 Hz grid and linearly interpolated to the
-  sample times (the generator interpolates its 500 Hz path the same way);
-- tracker jitter ``n_t ~ N(0, jitter^2 I)``, white;
-- the duration ``T = T_person(D) exp(eps)``, ``eps ~ N(0, DURATION_LOG_SD^2)``, integrated on
-  ``DURATION_NODES`` equally spaced nodes over +-4 standard deviations (trapezoid weights).
-
-Every prefix of a reach is scored by one Cholesky factor of its covariance per goal and node: the
-log density of the first ``k`` samples is the sum of the first ``3k`` whitened terms (the leading
-block of a Cholesky factor is the factor of the leading block). Then, for each sample ``i``,
-``log p(x_0:i | g) = logsumexp_nodes(log w_j + log N(x_0:i; m_gj, Sigma_gj))`` and the posterior
-is the normalised product with the prior (uniform: the generator deals goals in shuffled
-blocks), in log space throughout.
+Every prefix of a reach is scored at once by the reach model's per-axis Cholesky factors. Then,
+for each sample ``i``, ``log p(x_0:i | g) = logsumexp_nodes(log w_j + log N(x_0:i; m_gj,
+Sigma_gj))`` and the posterior is the normalised product with the prior (uniform: the generator
+deals goals in shuffled blocks), in log space throughout.
 
 What is approximate can only make this posterior a worse predictor than the exact one, so each
 figure it scores is a level some predictor reaches, and the true ceiling is at least as high: the
@@ -54,50 +40,26 @@ the generator itself.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
 
 import numpy as np
 
+from intentd.daemon.model import reach_shape
+from intentd.daemon.model.reach_shape import HabitNodes, TrialSpreads
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools import synth
 from intentd.tools.baselines import fuse_prior
 
 #: Nodes of the duration's log-normal factor, equally spaced over +-4 standard deviations.
 DURATION_NODES = 81
-#: The motor noise's time grid (seconds); the smoothing (0.03 s) spans several of its steps.
-NOISE_STEP_S = 0.01
-_LATENTS = 8  # start (3), aim (3), curvature, lift
-#: Nodes scored at once (bounds the memory of the covariance stacks).
-NODE_CHUNK = 256
 #: Spacing of the new person's log-duration nodes (a tenth of the trial's own spread).
 POPULATION_LOG_DURATION_STEP = 0.007
 POPULATION_WARP_NODES = 5
 #: Draws of a new person's pace (Fitts' a and b, the speed factor, the tempo) behind the density
 #: of their log duration; the density's mean is within about 0.003 of the generator's.
 POPULATION_DRAWS = 40000
-
-
-@dataclass(frozen=True)
-class HabitNodes:
-    """Quadrature nodes over what a reach's model depends on besides its goal, (J,) each:
-    the log weight, the duration ``T`` (s), the bump warp ``w``, the curvature's mean and variance,
-    the lift's mean and variance (m, m^2), the motor noise's squared gain and the jitter's variance."""
-
-    log_weight: np.ndarray
-    duration: np.ndarray
-    warp: np.ndarray
-    curvature: np.ndarray
-    curvature_var: np.ndarray
-    lift: np.ndarray
-    lift_var: np.ndarray
-    motor_gain_sq: np.ndarray
-    jitter_var: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.duration)
-
-    def chunk(self, lo: int, hi: int) -> "HabitNodes":
-        return HabitNodes(*(getattr(self, f.name)[lo:hi] for f in fields(self)))
+# The generator's aim spread is the same along x and y, so it is isotropic across z (the up).
+assert synth.AIM_SD_M[0] == synth.AIM_SD_M[1]
+_SPREADS = TrialSpreads(synth.START_SD_M, synth.AIM_SD_M[0], synth.AIM_SD_M[2], synth.MOTOR_NOISE_SMOOTH_S)
 
 
 class GeneratorOracle:
@@ -239,85 +201,13 @@ class GeneratorOracle:
 
     def _goal_log_likelihood(self, nodes: HabitNodes, t: np.ndarray, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """(n,): ``log p(x_0:i | goal)`` for every prefix, summed over the nodes."""
-        parts = [self._node_log_likelihood(nodes.chunk(lo, lo + NODE_CHUNK), t, x, goal)
-                 for lo in range(0, len(nodes), NODE_CHUNK)]
-        return np.logaddexp.reduce(np.concatenate(parts, axis=0), axis=0)
-
-    def _node_log_likelihood(self, nodes: HabitNodes, t: np.ndarray, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """(J, n): ``log w_j + log N(x_0:i; m_j, Sigma_j)`` for every node and prefix."""
-        mean, cov = self.moments(nodes, t, goal)
-        nj, n = mean.shape[:2]
-        factor = np.linalg.cholesky(cov)  # (J, 3n, 3n)
-        residual = (x[None, :, :] - mean).reshape(nj, 3 * n, 1)
-        white = np.linalg.solve(factor, residual)[..., 0]  # (J, 3n)
-        terms = -0.5 * white**2 - np.log(np.diagonal(factor, axis1=1, axis2=2)) - 0.5 * math.log(2.0 * math.pi)
-        return nodes.log_weight[:, None] + np.cumsum(terms.reshape(nj, n, 3).sum(axis=2), axis=1)
+        rest = np.asarray(self.scene_.rest, dtype=float)
+        return reach_shape.prefix_log_likelihood(nodes, t, x, rest, goal, _SPREADS)
 
     def moments(self, nodes: HabitNodes, t: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The hand's mean (J, n, 3) and covariance (J, 3n, 3n) at times ``t`` from a reach's first
-        sample, per node, samples in time order with their x, y, z adjacent."""
-        rest = np.asarray(self.scene_.rest, dtype=float)
-        chord, distance, lateral = synth.reach_frame(rest, goal)
-        up = np.array([0.0, 0.0, 1.0])
-        nj, n = len(nodes), len(t)
-
-        tau = np.minimum(t[None, :] / nodes.duration[:, None], 1.0)  # (J, n)
-        s = synth.minimum_jerk(tau)
-        bump = synth.smooth_bump(tau ** nodes.warp[:, None])
-        bump_vector = (nodes.curvature[:, None] * distance * lateral + nodes.lift[:, None] * up)  # (J, 3)
-        mean = rest + s[..., None] * chord + bump[..., None] * bump_vector[:, None, :]  # (J, n, 3)
-        # the position's linear map of the trial's draws (J, n, 3, 8) and their variances (J, 8)
-        a = np.zeros((nj, n, 3, _LATENTS))
-        eye = np.eye(3)
-        a[..., 0:3] = (1.0 - s)[..., None, None] * eye
-        a[..., 3:6] = s[..., None, None] * eye
-        a[..., 6] = bump[..., None] * (distance * lateral)
-        a[..., 7] = bump[..., None] * up
-        variances = np.column_stack([np.full((nj, 3), synth.START_SD_M**2), np.tile(np.square(synth.AIM_SD_M), (nj, 1)),
-                                     nodes.curvature_var, nodes.lift_var])
-        a = a.reshape(nj, 3 * n, _LATENTS)
-        cov = np.einsum("jpk,jk,jqk->jpq", a, variances, a)
-        motor = _motor_covariance(nodes, t, chord, distance * lateral, up)  # (J, n, n)
-        view = cov.reshape(nj, n, 3, n, 3)
-        for axis in range(3):
-            view[:, :, axis, :, axis] += motor
-        diagonal = np.arange(3 * n)
-        cov[:, diagonal, diagonal] += nodes.jitter_var[:, None]
-        return mean, cov
-
-
-def _motor_covariance(nodes: HabitNodes, t: np.ndarray, chord: np.ndarray, lateral_span: np.ndarray,
-                      up: np.ndarray) -> np.ndarray:
-    """(J, n, n): per axis, the covariance of the integrated motor noise at times ``t``."""
-    h = NOISE_STEP_S
-    grid = np.arange(int(math.ceil(min(t[-1], nodes.duration.max()) / h)) + 2) * h  # (m,)
-    tau = grid[None, :] / nodes.duration[:, None]
-    inside = tau < 1.0
-    tau = np.minimum(tau, 1.0)
-    warp = nodes.warp[:, None]
-    # the planned speed: d/dt of S(tau) chord + B(tau^w) (c D l + h z)
-    ds = 30.0 * tau**2 * (1.0 - tau) ** 2
-    y = tau**warp
-    # d(tau^w)/dtau, taken as 0 at the start (the inner where keeps 0 ** (w - 1) from being evaluated)
-    dy = np.where(tau > 0, warp * np.where(tau > 0, tau, 1.0) ** (warp - 1.0), 0.0)
-    db = 192.0 * y**2 * (1.0 - y) ** 2 * (1.0 - 2.0 * y) * dy
-    bump_vector = nodes.curvature[:, None] * lateral_span + nodes.lift[:, None] * up  # (J, 3)
-    velocity = (ds[..., None] * chord + db[..., None] * bump_vector[:, None, :]) / nodes.duration[:, None, None]
-    speed = np.where(inside, np.linalg.norm(velocity, axis=2), 0.0)  # no noise once arrived
-    lag = grid[:, None] - grid[None, :]
-    rho = np.exp(-(lag**2) / (4.0 * synth.MOTOR_NOISE_SMOOTH_S**2))
-    # e_i = k h sum_{q <= i} v_q u_q; grid point 0 carries no step (the path starts exactly)
-    weights = h * speed
-    weights[:, 0] = 0.0
-    grid_cov = np.cumsum(np.cumsum(weights[:, :, None] * weights[:, None, :] * rho, axis=1), axis=2)
-    grid_cov *= nodes.motor_gain_sq[:, None, None]
-    # linear interpolation of e between grid points, as the tracker interpolates the path
-    position = np.minimum(t / h, len(grid) - 1.0)
-    low = np.minimum(np.floor(position).astype(int), len(grid) - 2)
-    frac = position - low
-    left = (1.0 - frac)[:, None] * grid_cov[:, low][:, :, low] + frac[:, None] * grid_cov[:, low + 1][:, :, low]
-    right = (1.0 - frac)[:, None] * grid_cov[:, low][:, :, low + 1] + frac[:, None] * grid_cov[:, low + 1][:, :, low + 1]
-    return (1.0 - frac)[None, None, :] * left + frac[None, None, :] * right
+        """The hand's mean (J, n, 3) and dense covariance (J, 3n, 3n) at times ``t`` from a reach's
+        first sample, per node, samples in time order with their x, y, z adjacent."""
+        return reach_shape.reach_moments(nodes, t, np.asarray(self.scene_.rest, dtype=float), goal, _SPREADS)
 
 
 def _trapezoid(n: int) -> np.ndarray:

@@ -85,6 +85,7 @@ from typing import Callable
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from intentd.daemon.model.reach_shape import minimum_jerk_profile as minimum_jerk, reach_frame, smooth_bump
 from intentd.protocol.dataset import Dataset, Episode, GoalSet, dataset_hash, write_dataset
 
 SCENES = ("handover", "pointing")
@@ -216,16 +217,6 @@ def population(scene: str, subjects: int, seed: int, speed: float = 1.0, speed_s
 # Hand
 
 
-def minimum_jerk(tau: np.ndarray) -> np.ndarray:
-    """Flash & Hogan's normalised minimum-jerk position profile, 0 -> 1 over tau in [0, 1]."""
-    return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
-
-
-def smooth_bump(tau: np.ndarray) -> np.ndarray:
-    """64 tau^3 (1 - tau)^3: peak 1 at tau = 1/2, zero velocity and acceleration at both ends."""
-    return 64.0 * tau**3 * (1.0 - tau) ** 3
-
-
 def _smooth_unit_noise(rng: np.random.Generator, n: int, sigma_samples: float, dims: int = 3) -> np.ndarray:
     """Gaussian-smoothed white noise rescaled to unit standard deviation, shape (n, dims)."""
     white = rng.standard_normal((n, dims))
@@ -239,16 +230,6 @@ def _duration(rng: np.random.Generator, subject: Subject, distance: float, width
     nominal = subject.speed * (subject.fitts_a + subject.fitts_b * index_of_difficulty)
     # the plausible range moves with the population's speed factor
     return float(np.clip(nominal * math.exp(rng.normal(0.0, DURATION_LOG_SD)), 0.45 * population_speed, 1.9 * population_speed))
-
-
-def reach_frame(start: np.ndarray, aim: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-    """A reach's chord ``aim - start`` (3,), its length, and the horizontal unit vector to the
-    right of the direction of motion (along x for a vertical chord), which the lateral bump takes."""
-    chord = aim - start
-    distance = float(np.linalg.norm(chord))
-    lateral = np.cross(chord, [0.0, 0.0, 1.0])
-    norm = np.linalg.norm(lateral)
-    return chord, distance, lateral / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
 
 
 def _reach_path(rng: np.random.Generator, subject: Subject, start: np.ndarray, aim: np.ndarray,
