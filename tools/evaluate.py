@@ -206,6 +206,20 @@ def _generator_oracle(knows: str, tempo_factor: float = 1.0):
     return fit
 
 
+def _reach_shape(**options):
+    def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
+        from intentd.tools.reach_shape_predictor import ReachShapePredictor
+
+        return ReachShapePredictor(seed=seed, progress=_progress_line, **options).fit(
+            list(train) + list(valid_episodes or []), dataset)
+
+    return fit
+
+
+def _progress_line(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
 def _gaze_only(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
     return GazeOnlyPredictor().fit(list(train) + list(valid_episodes or []), dataset)
 
@@ -273,6 +287,13 @@ METHODS: dict[str, Method] = {
                "the generator's posterior for a new person of unknown tempo, from twice as fast to twice as "
                "slow as its population: the ceiling of a model that must serve all of them (hand only; scored "
                "when named)", by_default=False),
+        Method("reach_shape", _reach_shape(),
+               "the whole reach's shape: a minimum-jerk Gaussian process per goal, its population moments "
+               "learnt from the training people, the duration flat in log time (scored when named)",
+               by_default=False),
+        Method("reach_shape@no_aim_offset", _reach_shape(aim_offset=False),
+               "the reach-shape model with the aim centred on the goal's point (scored when named)",
+               by_default=False),
         Method("gaze_only", _gaze_only, "AFD gaze prior alone (Mitra eq. 1)", needs_gaze=True),
         Method(
             "goal_likelihood+gaze",

@@ -11,8 +11,9 @@ first sample (``tau = min(t / T, 1)``):
 - the reach's frame (:func:`reach_frame`): ``u`` the unit up, ``l = (chord x u) / |chord x u|``
   the lateral to the right of the chord ``x_a - x_s``, ``D`` the chord's length;
 - the trial's draws, Gaussian, marginalised exactly (the position is linear in them): the start
-  ``x_s ~ N(x_s0, start_sd^2 I)``, the aim ``x_a ~ N(g, diag)`` with ``aim_sd`` across ``u`` and
-  ``aim_up_sd`` along it, the curvature ``c ~ N(c_j, var_c_j)`` (a fraction of ``D``), the lift
+  ``x_s ~ N(x_s0, start_sd^2 I)``, the aim ``x_a ~ N(g + o, diag)`` with ``aim_sd`` across ``u``
+  and ``aim_up_sd`` along it (``o`` a mean offset in the reach's frame; zero in the generator),
+  the curvature ``c ~ N(c_j, var_c_j)`` (a fraction of ``D``), the lift
   ``h ~ N(h_j, var_h_j)`` (metres); ``l`` and ``D`` are taken at the nominal chord ``g - x_s0``;
 - motor noise (Harris & Wolpert's signal-dependent noise), per axis and independent across
   axes: ``e(t) = k int_0^t v(s) u(s) ds`` with ``v`` the planned speed and ``u`` a unit Gaussian
@@ -100,12 +101,16 @@ class HabitNodes:
 @dataclass(frozen=True)
 class TrialSpreads:
     """The trial's draws the nodes do not carry: the start's standard deviation (m, every axis),
-    the aim's across the up axis and along it (m), and the motor noise's smoothing (s)."""
+    the aim's across the up axis and along it (m), the motor noise's smoothing (s) and the step
+    of the grid its covariance is computed on (s; a third of the smoothing or less); and the aim's
+    mean offset from the goal (m) along the rows of the reach's frame ``(l, u, l x u)``."""
 
     start_sd: float
     aim_sd: float
     aim_up_sd: float
     motor_smooth_s: float
+    noise_step_s: float = NOISE_STEP_S
+    aim_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 def axis_moments(nodes: HabitNodes, t: np.ndarray, start: np.ndarray, goal: np.ndarray, spreads: TrialSpreads,
@@ -120,14 +125,15 @@ def axis_moments(nodes: HabitNodes, t: np.ndarray, start: np.ndarray, goal: np.n
     s = minimum_jerk_profile(tau)
     bump = smooth_bump(tau ** nodes.warp[:, None])
     bump_vector = nodes.curvature[:, None] * distance * lateral + nodes.lift[:, None] * up  # (J, 3)
-    mean = start + s[..., None] * chord + bump[..., None] * bump_vector[:, None, :]  # (J, n, 3)
+    aim_chord = chord + np.asarray(spreads.aim_offset, dtype=float) @ frame
+    mean = start + s[..., None] * aim_chord + bump[..., None] * bump_vector[:, None, :]  # (J, n, 3)
 
     def outer(v: np.ndarray, var) -> np.ndarray:
         return np.asarray(var, dtype=float).reshape(-1, 1, 1) * v[:, :, None] * v[:, None, :]
 
     n = len(t)
-    common = outer(1.0 - s, spreads.start_sd**2) + motor_covariance(nodes, t, chord, distance * lateral, up,
-                                                                     spreads.motor_smooth_s)
+    common = outer(1.0 - s, spreads.start_sd**2) + motor_covariance(nodes, t, aim_chord, distance * lateral, up,
+                                                                     spreads.motor_smooth_s, spreads.noise_step_s)
     common[:, np.arange(n), np.arange(n)] += nodes.jitter_var[:, None]
     across = outer(s, spreads.aim_sd**2)
     covs = np.stack([common + across + outer(bump, nodes.curvature_var * distance**2),
@@ -154,9 +160,19 @@ def node_log_likelihood(nodes: HabitNodes, t: np.ndarray, x: np.ndarray, start: 
     frame, mean, covs = axis_moments(nodes, t, start, goal, spreads, up)
     residual = np.einsum("jnp,ap->ajn", np.asarray(x, dtype=float)[None] - mean, frame)[..., None]  # (3, J, n, 1)
     factor = np.linalg.cholesky(covs)  # (3, J, n, n)
-    white = np.linalg.solve(factor, residual)[..., 0]
+    white = forward_substitute(factor, residual[..., 0])
     terms = (-0.5 * white**2 - np.log(np.diagonal(factor, axis1=2, axis2=3))).sum(axis=0) - 1.5 * math.log(2.0 * math.pi)
     return nodes.log_weight[:, None] + np.cumsum(terms, axis=1)
+
+
+def forward_substitute(factor: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``L^-1 b`` for a stack of lower-triangular ``factor`` (..., n, n) and ``b`` (..., n): row by
+    row, ``w_i = (b_i - L[i, :i] w[:i]) / L[i, i]``, O(n^2) per system where a general solve is
+    O(n^3)."""
+    white = np.empty_like(b)
+    for i in range(b.shape[-1]):
+        white[..., i] = (b[..., i] - np.einsum("...k,...k->...", factor[..., i, :i], white[..., :i])) / factor[..., i, i]
+    return white
 
 
 def prefix_log_likelihood(nodes: HabitNodes, t: np.ndarray, x: np.ndarray, start: np.ndarray, goal: np.ndarray,

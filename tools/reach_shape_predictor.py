@@ -1,0 +1,203 @@
+"""A goal predictor from the shape of the whole reach: a minimum-jerk Gaussian process per goal,
+its population moments learnt from training people, the duration not learnt at all.
+
+Each goal's likelihood of the prefix ``x_0:i`` is the reach model of
+``intentd.daemon.model.reach_shape`` (the equation is in its docstring), started at the reach's
+first sample:
+
+    p(x_0:i | g) = sum_j w_j N(x_0:i; m_gj, Sigma_gj)
+
+over nodes ``j`` of the duration ``T`` (log-spaced, equal weights: a flat prior on log T from half
+the shortest training reach to twice the longest, so a person twice as fast or twice as slow as
+anyone in training is inside it), the bump warp ``w`` (``WARPS``) and the curvature's sign. What
+is learnt (:meth:`ReachShapePredictor.fit`) are ten population moments (``THETA_NAMES``): the
+aim's spread and its mean offset from the goal in the reach's frame (where the hand stops
+relative to a goal's point: short of it, above it), the curvature's magnitude and spread, the
+lift's mean and spread, the motor-noise gain and the tracker's jitter (also the start's spread
+around the first sample), by maximum marginal
+likelihood of whole training reaches under their own goal (Nelder-Mead on their logarithms,
+``fit_evaluations`` evaluations on ``fit_reaches`` reaches). Then one temperature ``beta`` on the
+log-likelihood (``log p / beta``, the evidence tempering of issue 10), by log loss on the same
+reaches at 20-80% of their length. The posterior is the normalised product with the prior
+(Mitra eq. 2), in log space.
+
+The frame's up is the normal of the plane through the training goals (their least-variance
+direction), turned the way the training reaches rise mid-reach on average (the lift's sign is
+learnt, but the fit's path depends on it, and this way a rotated recording learns the same
+model). Samples are
+thinned causally to at most one per period (a sample is kept when it is at least a period
+after the last kept one; a row between kept samples repeats the last kept one), both because the
+jitter is modelled as white and for cost, ``O(J n^2)`` per goal and reach; the period is the
+median training reach's duration over ``samples_per_reach``, so a slow task is thinned more, and
+the motor noise's smoothing is one period.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy.optimize import minimize, minimize_scalar
+from scipy.special import log_softmax
+
+from intentd.daemon.model import reach_shape
+from intentd.daemon.model.reach_shape import HabitNodes, TrialSpreads
+from intentd.protocol.dataset import Dataset, Episode, GoalSet
+from intentd.tools.baselines import fuse_prior
+from intentd.tools.metrics import fraction_rows
+
+WARPS = (0.8, 1.0, 1.25)
+#: The spacing of the log-duration nodes (a twentieth of e, about 5% in duration).
+LOG_DURATION_STEP = 0.05
+#: The motor noise's smoothing in sample periods: fixed, not learnt (it trades off against the
+#: gain); its covariance is computed on a grid of a third of the period.
+MOTOR_SMOOTH_PERIODS = 1.0
+TEMPER_FRACTIONS = np.array([0.2, 0.4, 0.6, 0.8])
+#: Names of the learnt moments, in the order of ``theta``; all but the lift's mean are logarithms.
+THETA_NAMES = ("log_aim_sd", "log_curvature_sd", "lift", "log_lift_sd", "log_motor_gain", "log_jitter", "curvature",
+               "aim_offset_lateral", "aim_offset_up", "aim_offset_forward")
+
+
+class ReachShapePredictor:
+    """scikit-learn's estimator contract: ``fit(episodes, dataset)``, learnt attributes end in
+    ``_``, ``predict_proba(episode, goals, *, prior=None)`` the (T, G) causal posterior."""
+
+    kind = "reach_shape"
+
+    def __init__(self, samples_per_reach: float = 30.0, fit_reaches: int = 20, fit_evaluations: int = 300,
+                 log_duration_step: float = LOG_DURATION_STEP, warps: tuple[float, ...] = WARPS,
+                 aim_offset: bool = True, temper: bool = True, seed: int = 0, progress=None):
+        self.samples_per_reach = samples_per_reach
+        self.fit_reaches = fit_reaches
+        self.fit_evaluations = fit_evaluations
+        self.log_duration_step = log_duration_step
+        self.warps = tuple(warps)
+        self.aim_offset = aim_offset
+        self.temper = temper
+        self.seed = seed
+        self.progress = progress
+
+    # ------------------------------------------------------------------------------------ fit
+
+    def fit(self, episodes: list[Episode], dataset: Dataset) -> "ReachShapePredictor":
+        if not episodes:
+            raise ValueError("a reach-shape model needs training reaches")
+        started = time.monotonic()
+        self.up_ = goal_plane_normal([dataset.goals_of(e).positions for e in episodes])
+        durations = np.array([float(e.t[-1] - e.t[0]) for e in episodes])
+        if not np.all(durations > 0):
+            raise ValueError("every training reach needs at least two samples in time order")
+        self.duration_range_ = (0.5 * float(durations.min()), 2.0 * float(durations.max()))
+        self.sample_period_ = float(np.median(durations)) / self.samples_per_reach
+        rng = np.random.default_rng(self.seed)
+        picked = [episodes[i] for i in sorted(rng.choice(len(episodes), min(self.fit_reaches, len(episodes)), replace=False))]
+        fit_set = []  # (t, x, goal positions, the true goal's index) of each thinned reach
+        for e in picked:
+            goals = dataset.goals_of(e)
+            fit_set.append((*self._thin(e), np.asarray(goals.positions, dtype=float), goals.index(e.goal)))
+        scale = float(np.median([np.linalg.norm(g[true] - x[0]) for _, x, g, true in fit_set]))
+        # the normal's sign: the way the training reaches rise on average (a convention that turns
+        # with the data, so a rotated recording learns the same model)
+        rise = np.mean([(x[len(x) // 2] - 0.5 * (x[0] + g[true])) @ self.up_ for _, x, g, true in fit_set])
+        if rise < 0:
+            self.up_ = -self.up_
+        theta0 = np.array([math.log(0.02 * scale), math.log(0.05), 0.0, math.log(0.05 * scale),
+                           math.log(0.05), math.log(0.005 * scale), 0.05, 0.0, 0.0, 0.0])
+        # the first simplex's steps: a factor of e^0.5 for a spread, a twentieth of the reach for
+        # a distance (scipy's default of 0.00025 would leave a zero start where it is)
+        steps = np.array([0.5, 0.5, 0.05 * scale, 0.5, 0.5, 0.5, 0.05, 0.05 * scale, 0.05 * scale, 0.05 * scale])
+        free = np.arange(len(theta0) if self.aim_offset else 7)  # without the offset, it stays zero
+        calls = [0]
+
+        def mean_negative_log_likelihood(free_theta: np.ndarray) -> float:
+            """The marginal likelihood of whole reaches under their own goal, per reach."""
+            theta = theta0.copy()
+            theta[free] = free_theta
+            calls[0] += 1
+            value = -float(np.mean([self._goal_log_likelihood(theta, t, x, g[true])[-1] for t, x, g, true in fit_set]))
+            if self.progress is not None and calls[0] % 10 == 0:
+                self.progress(f"reach shape: {calls[0]} likelihood evaluations, {time.monotonic() - started:.0f} s")
+            return value if math.isfinite(value) else 1e12
+
+        start = theta0[free]
+        result = minimize(mean_negative_log_likelihood, start, method="Nelder-Mead",
+                          options={"maxfev": self.fit_evaluations, "xatol": 0.05, "fatol": 0.5,
+                                   "initial_simplex": np.vstack([start, start + np.diag(steps[free])])})
+        self.theta_ = theta0.copy()
+        self.theta_[free] = result.x
+        self.temperature_ = 1.0
+        if self.temper:
+            rows = [(self._log_likelihood_rows(t, x, g), true, fraction_rows(t, TEMPER_FRACTIONS)) for t, x, g, true in fit_set]
+
+            def log_loss(log_beta: float) -> float:
+                return float(np.mean(np.concatenate([-log_softmax(log_lik[r] / math.exp(log_beta), axis=1)[:, true]
+                                                     for log_lik, true, r in rows])))
+
+            self.temperature_ = float(math.exp(minimize_scalar(log_loss, bounds=(-3.0, 5.0), method="bounded").x))
+        self.fit_seconds_ = time.monotonic() - started
+        return self
+
+    # -------------------------------------------------------------------------------- predict
+
+    def log_likelihood(self, episode: Episode, goals: GoalSet) -> np.ndarray:
+        """(T, G): the tempered ``log p(x_0:i | g) / beta`` after every sample (causal)."""
+        t_all = np.asarray(episode.t, dtype=float)
+        kept = thinned_indices(t_all, self.sample_period_)
+        t, x = t_all[kept], np.asarray(episode.hand, dtype=float)[kept]
+        rows = self._log_likelihood_rows(t, x, np.asarray(goals.positions, dtype=float)) / self.temperature_
+        # every sample's row is the last kept sample's at or before it
+        return rows[np.searchsorted(kept, np.arange(len(t_all)), side="right") - 1]
+
+    def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
+        """(T, G): row i is P(g | hand samples 0..i)."""
+        return fuse_prior(self.log_likelihood(episode, goals), prior)
+
+    # ---------------------------------------------------------------------------------------
+
+    def _thin(self, episode: Episode) -> tuple[np.ndarray, np.ndarray]:
+        kept = thinned_indices(np.asarray(episode.t, dtype=float), self.sample_period_)
+        return np.asarray(episode.t, dtype=float)[kept], np.asarray(episode.hand, dtype=float)[kept]
+
+    def _log_likelihood_rows(self, t: np.ndarray, x: np.ndarray, goal_positions: np.ndarray) -> np.ndarray:
+        return np.stack([self._goal_log_likelihood(self.theta_, t, x, g) for g in goal_positions], axis=1)
+
+    def _goal_log_likelihood(self, theta: np.ndarray, t: np.ndarray, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        nodes, spreads = self._model(theta)
+        return reach_shape.prefix_log_likelihood(nodes, t - t[0], x, x[0], np.asarray(goal, dtype=float), spreads,
+                                                 self.up_)
+
+    def _model(self, theta: np.ndarray) -> tuple[HabitNodes, TrialSpreads]:
+        aim_sd, curvature_sd, lift, lift_sd, motor_gain, jitter = (
+            math.exp(theta[0]), math.exp(theta[1]), theta[2], math.exp(theta[3]), math.exp(theta[4]), math.exp(theta[5]))
+        curvature = abs(theta[6])
+        lo, hi = self.duration_range_
+        log_durations = np.arange(math.log(lo), math.log(hi) + 1e-9, self.log_duration_step)
+        d, w, c = (a.ravel() for a in np.meshgrid(log_durations, np.asarray(self.warps), np.array([1.0, -1.0]),
+                                                    indexing="ij"))
+        j = len(d)
+        nodes = HabitNodes(np.full(j, -math.log(j)), np.exp(d), w, c * curvature, np.full(j, curvature_sd**2),
+                           np.full(j, lift), np.full(j, lift_sd**2), np.full(j, motor_gain**2), np.full(j, jitter**2))
+        # the start is the first sample: it is off the true start by the tracker's jitter
+        period = self.sample_period_
+        return nodes, TrialSpreads(jitter, aim_sd, aim_sd, MOTOR_SMOOTH_PERIODS * period, period / 3.0,
+                                   (float(theta[7]), float(theta[8]), float(theta[9])))
+
+
+def thinned_indices(t: np.ndarray, period_s: float) -> np.ndarray:
+    """Indices of the samples kept at most every ``period_s``: the first, then each sample at least
+    ``period_s`` after the last kept one (minus 1 us for clock jitter). Causal: whether sample i is
+    kept depends on samples 0..i alone."""
+    period = period_s - 1e-6
+    kept = [0]
+    for i in range(1, len(t)):
+        if t[i] - t[kept[-1]] >= period:
+            kept.append(i)
+    return np.asarray(kept)
+
+
+def goal_plane_normal(goal_positions: list[np.ndarray]) -> np.ndarray:
+    """(3,): the unit normal of the least-squares plane through the goals of every listed goal set
+    (each set centred on its own mean), its least-variance direction."""
+    centred = np.concatenate([np.asarray(p, dtype=float) - np.asarray(p, dtype=float).mean(axis=0) for p in goal_positions])
+    _, vectors = np.linalg.eigh(centred.T @ centred)
+    return vectors[:, 0]
