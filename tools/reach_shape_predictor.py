@@ -55,7 +55,7 @@ MOTOR_SMOOTH_PERIODS = 1.0
 TEMPER_FRACTIONS = np.array([0.2, 0.4, 0.6, 0.8])
 #: Names of the learnt moments, in the order of ``theta``; all but the lift's mean are logarithms.
 THETA_NAMES = ("log_aim_sd", "log_curvature_sd", "lift", "log_lift_sd", "log_motor_gain", "log_jitter", "curvature",
-               "aim_offset_lateral", "aim_offset_up", "aim_offset_forward")
+               "aim_short", "aim_sideways", "aim_above")
 
 
 class ReachShapePredictor:
@@ -101,8 +101,10 @@ class ReachShapePredictor:
         rise = np.mean([(x[len(x) // 2] - 0.5 * (x[0] + g[true])) @ self.up_ for _, x, g, true in fit_set])
         if rise < 0:
             self.up_ = -self.up_
+        # where the hands stop short of the goals' points: the offset's start
+        short = float(np.median([(g[true] - x[-1]) @ (g[true] - x[0]) / np.linalg.norm(g[true] - x[0]) for _, x, g, true in fit_set]))
         theta0 = np.array([math.log(0.02 * scale), math.log(0.05), 0.0, math.log(0.05 * scale),
-                           math.log(0.05), math.log(0.005 * scale), 0.05, 0.0, 0.0, 0.0])
+                           math.log(0.05), math.log(0.005 * scale), 0.05, short if self.aim_offset else 0.0, 0.0, 0.0])
         # the first simplex's steps: a factor of e^0.5 for a spread, a twentieth of the reach for
         # a distance (scipy's default of 0.00025 would leave a zero start where it is)
         steps = np.array([0.5, 0.5, 0.05 * scale, 0.5, 0.5, 0.5, 0.05, 0.05 * scale, 0.05 * scale, 0.05 * scale])

@@ -12,7 +12,8 @@ first sample (``tau = min(t / T, 1)``):
   the lateral to the right of the chord ``x_a - x_s``, ``D`` the chord's length;
 - the trial's draws, Gaussian, marginalised exactly (the position is linear in them): the start
   ``x_s ~ N(x_s0, start_sd^2 I)``, the aim ``x_a ~ N(g + o, diag)`` with ``aim_sd`` across ``u``
-  and ``aim_up_sd`` along it (``o`` a mean offset in the reach's frame; zero in the generator),
+  and ``aim_up_sd`` along it (``o = -o_s chord / D + o_l l + o_u u`` a mean offset: short of the goal, to its side,
+  above it; zero in the generator),
   the curvature ``c ~ N(c_j, var_c_j)`` (a fraction of ``D``), the lift
   ``h ~ N(h_j, var_h_j)`` (metres); ``l`` and ``D`` are taken at the nominal chord ``g - x_s0``;
 - motor noise (Harris & Wolpert's signal-dependent noise), per axis and independent across
@@ -103,7 +104,7 @@ class TrialSpreads:
     """The trial's draws the nodes do not carry: the start's standard deviation (m, every axis),
     the aim's across the up axis and along it (m), the motor noise's smoothing (s) and the step
     of the grid its covariance is computed on (s; a third of the smoothing or less); and the aim's
-    mean offset from the goal (m) along the rows of the reach's frame ``(l, u, l x u)``."""
+    mean offset from the goal (m): short of it along the chord, along the lateral ``l``, along up."""
 
     start_sd: float
     aim_sd: float
@@ -125,7 +126,8 @@ def axis_moments(nodes: HabitNodes, t: np.ndarray, start: np.ndarray, goal: np.n
     s = minimum_jerk_profile(tau)
     bump = smooth_bump(tau ** nodes.warp[:, None])
     bump_vector = nodes.curvature[:, None] * distance * lateral + nodes.lift[:, None] * up  # (J, 3)
-    aim_chord = chord + np.asarray(spreads.aim_offset, dtype=float) @ frame
+    short, sideways, above = spreads.aim_offset
+    aim_chord = chord * (1.0 - short / distance if distance > 0 else 1.0) + sideways * lateral + above * up
     mean = start + s[..., None] * aim_chord + bump[..., None] * bump_vector[:, None, :]  # (J, n, 3)
 
     def outer(v: np.ndarray, var) -> np.ndarray:
