@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from scipy.linalg import solve_triangular
+from scipy.special import log_softmax
 from scipy.spatial.transform import Rotation
 from scipy.stats import multivariate_normal
 
@@ -85,7 +86,7 @@ def people():
 @pytest.fixture(scope="module")
 def fitted(people):
     data, train, _ = people
-    return ReachShapePredictor(fit_reaches=12, fit_evaluations=120).fit(train, data)
+    return ReachShapePredictor(fit_reaches=8, fit_evaluations=80).fit(train, data)
 
 
 def test_it_learns_the_generators_jitter_and_no_aim_offset(fitted) -> None:
@@ -139,3 +140,29 @@ def test_it_does_not_depend_on_the_frame_or_the_units(people) -> None:
 def test_goal_plane_normal_is_the_least_variance_direction() -> None:
     goals = np.array([[0, 0, 1.0], [1, 0, 1.0], [0, 1, 1.0], [1, 1, 1.0]])
     np.testing.assert_allclose(np.abs(goal_plane_normal([goals, goals + 3.0])), [0, 0, 1], atol=1e-12)
+
+
+def test_early_stopping_on_validation_people_keeps_what_scores_best_on_them(people) -> None:
+    """The moments and temperature kept score at least as well on the validation people as the
+    fit run to its end (the same Nelder-Mead path: the validation checks do not steer it), and
+    the kept temperature is the best one for them."""
+    data, train, test = people
+    valid = [e for e in test if e.subject == "s05"][:6]
+    options = dict(fit_reaches=6, fit_evaluations=40, check_every=10, valid_reaches=6)
+    stopped = ReachShapePredictor(**options).fit(train, data, valid_episodes=valid)
+    plain = ReachShapePredictor(**options).fit(train, data)
+    valid_set = stopped._labelled(valid, 6, data, np.random.default_rng(0))  # all six, as the fit took them
+    loss_stopped, best_temperature = stopped._tempered_log_loss(stopped.theta_, valid_set)
+    assert best_temperature == pytest.approx(stopped.temperature_, rel=1e-6)
+
+    def loss_at(model) -> float:
+        """The model as served (its moments, its temperature) on the validation reaches."""
+        losses = []
+        for t, x, g, true in valid_set:
+            rows = fraction_rows(t, np.array([0.2, 0.4, 0.6, 0.8]))
+            log_lik = np.stack([model._goal_log_likelihood(model.theta_, t, x, goal) for goal in g], axis=1)
+            losses.append(-log_softmax(log_lik[rows] / model.temperature_, axis=1)[:, true])
+        return float(np.mean(np.concatenate(losses)))
+
+    assert loss_at(stopped) == pytest.approx(stopped.valid_log_loss_, rel=1e-9)
+    assert loss_at(stopped) <= loss_at(plain) + 1e-12

@@ -210,8 +210,9 @@ def _reach_shape(**options):
     def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
         from intentd.tools.reach_shape_predictor import ReachShapePredictor
 
-        return ReachShapePredictor(seed=seed, progress=_progress_line, **options).fit(
-            list(train) + list(valid_episodes or []), dataset)
+        # the validation people stop the fit early and set the temperature
+        return ReachShapePredictor(seed=seed, progress=_progress_line, **options).fit(list(train), dataset,
+                                                                                      valid_episodes=valid_episodes)
 
     return fit
 
@@ -291,8 +292,8 @@ METHODS: dict[str, Method] = {
                "the whole reach's shape: a minimum-jerk Gaussian process per goal, its population moments "
                "learnt from the training people, the duration flat in log time (scored when named)",
                by_default=False),
-        Method("reach_shape@no_aim_offset", _reach_shape(aim_offset=False),
-               "the reach-shape model with the aim centred on the goal's point (scored when named)",
+        Method("reach_shape@aim_offset", _reach_shape(aim_offset=True),
+               "the reach-shape model with the aim's mean offset from the goal learnt too (scored when named)",
                by_default=False),
         Method("gaze_only", _gaze_only, "AFD gaze prior alone (Mitra eq. 1)", needs_gaze=True),
         Method(

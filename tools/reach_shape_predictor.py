@@ -10,15 +10,21 @@ first sample:
 over nodes ``j`` of the duration ``T`` (log-spaced, equal weights: a flat prior on log T from half
 the shortest training reach to twice the longest, so a person twice as fast or twice as slow as
 anyone in training is inside it), the bump warp ``w`` (``WARPS``) and the curvature's sign. What
-is learnt (:meth:`ReachShapePredictor.fit`) are ten population moments (``THETA_NAMES``): the
-aim's spread and its mean offset from the goal in the reach's frame (where the hand stops
-relative to a goal's point: short of it, above it), the curvature's magnitude and spread, the
+is learnt (:meth:`ReachShapePredictor.fit`) are up to ten population moments (``THETA_NAMES``):
+the aim's spread and, when asked for, its mean offset from the goal (where the hand stops
+relative to a goal's point: short of it, beside it, above it), the curvature's magnitude and spread, the
 lift's mean and spread, the motor-noise gain and the tracker's jitter (also the start's spread
 around the first sample), by maximum marginal
 likelihood of whole training reaches under their own goal (Nelder-Mead on their logarithms,
-``fit_evaluations`` evaluations on ``fit_reaches`` reaches). Then one temperature ``beta`` on the
-log-likelihood (``log p / beta``, the evidence tempering of issue 10), by log loss on the same
-reaches at 20-80% of their length. The posterior is the normalised product with the prior
+``fit_evaluations`` evaluations on ``fit_reaches`` reaches), and one temperature ``beta`` on the
+log-likelihood (``log p / beta``), by log loss at 20-80% of the reach. Given validation people,
+the fit stops early on them: every ``check_every`` evaluations the best moments so far are scored
+on their reaches at the temperature best for them, and the best-scoring moments and temperature
+are kept (the marginal likelihood of the training people alone learns them too well to transfer:
+on the JoV participants, without early stopping, the model is near chance even at the end of the
+reach). Without validation people, the temperature comes from the training reaches. The aim's
+offset (``aim_offset=True``) is off by default: it is where one person's hand stops, and on the
+JoV participants it transferred worse than none. The posterior is the normalised product with the prior
 (Mitra eq. 2), in log space.
 
 The frame's up is the normal of the plane through the training goals (their least-variance
@@ -66,7 +72,8 @@ class ReachShapePredictor:
 
     def __init__(self, samples_per_reach: float = 30.0, fit_reaches: int = 20, fit_evaluations: int = 300,
                  log_duration_step: float = LOG_DURATION_STEP, warps: tuple[float, ...] = WARPS,
-                 aim_offset: bool = True, temper: bool = True, seed: int = 0, progress=None):
+                 aim_offset: bool = False, temper: bool = True, valid_reaches: int = 10, check_every: int = 30,
+                 seed: int = 0, progress=None):
         self.samples_per_reach = samples_per_reach
         self.fit_reaches = fit_reaches
         self.fit_evaluations = fit_evaluations
@@ -74,12 +81,19 @@ class ReachShapePredictor:
         self.warps = tuple(warps)
         self.aim_offset = aim_offset
         self.temper = temper
+        self.valid_reaches = valid_reaches
+        self.check_every = check_every
         self.seed = seed
         self.progress = progress
 
     # ------------------------------------------------------------------------------------ fit
 
-    def fit(self, episodes: list[Episode], dataset: Dataset) -> "ReachShapePredictor":
+    def fit(self, episodes: list[Episode], dataset: Dataset,
+            valid_episodes: list[Episode] | None = None) -> "ReachShapePredictor":
+        """Learn the moments on ``episodes``; with ``valid_episodes`` (other people), stop early:
+        every ``check_every`` likelihood evaluations the best moments so far are scored on up to
+        ``valid_reaches`` of them (the log loss of the goal posterior at 20-80% of the reach, at its
+        best temperature), and the moments and temperature that score best there are kept."""
         if not episodes:
             raise ValueError("a reach-shape model needs training reaches")
         started = time.monotonic()
@@ -90,11 +104,8 @@ class ReachShapePredictor:
         self.duration_range_ = (0.5 * float(durations.min()), 2.0 * float(durations.max()))
         self.sample_period_ = float(np.median(durations)) / self.samples_per_reach
         rng = np.random.default_rng(self.seed)
-        picked = [episodes[i] for i in sorted(rng.choice(len(episodes), min(self.fit_reaches, len(episodes)), replace=False))]
-        fit_set = []  # (t, x, goal positions, the true goal's index) of each thinned reach
-        for e in picked:
-            goals = dataset.goals_of(e)
-            fit_set.append((*self._thin(e), np.asarray(goals.positions, dtype=float), goals.index(e.goal)))
+        fit_set = self._labelled(episodes, self.fit_reaches, dataset, rng)
+        valid_set = self._labelled(valid_episodes or [], self.valid_reaches, dataset, rng)
         scale = float(np.median([np.linalg.norm(g[true] - x[0]) for _, x, g, true in fit_set]))
         # the normal's sign: the way the training reaches rise on average (a convention that turns
         # with the data, so a rotated recording learns the same model)
@@ -110,6 +121,12 @@ class ReachShapePredictor:
         steps = np.array([0.5, 0.5, 0.05 * scale, 0.5, 0.5, 0.5, 0.05, 0.05 * scale, 0.05 * scale, 0.05 * scale])
         free = np.arange(len(theta0) if self.aim_offset else 7)  # without the offset, it stays zero
         calls = [0]
+        best = {"value": math.inf, "theta": theta0.copy()}
+        checked: list[tuple[float, float, np.ndarray]] = []  # (validation log loss, temperature, theta)
+
+        def check() -> None:
+            if not checked or not np.array_equal(checked[-1][2], best["theta"]):
+                checked.append((*self._tempered_log_loss(best["theta"], valid_set), best["theta"].copy()))
 
         def mean_negative_log_likelihood(free_theta: np.ndarray) -> float:
             """The marginal likelihood of whole reaches under their own goal, per reach."""
@@ -117,27 +134,57 @@ class ReachShapePredictor:
             theta[free] = free_theta
             calls[0] += 1
             value = -float(np.mean([self._goal_log_likelihood(theta, t, x, g[true])[-1] for t, x, g, true in fit_set]))
+            value = value if math.isfinite(value) else 1e12
+            if value < best["value"]:
+                best.update(value=value, theta=theta)
+            if valid_set and calls[0] % self.check_every == 0:
+                check()
             if self.progress is not None and calls[0] % 10 == 0:
                 self.progress(f"reach shape: {calls[0]} likelihood evaluations, {time.monotonic() - started:.0f} s")
-            return value if math.isfinite(value) else 1e12
+            return value
 
         start = theta0[free]
-        result = minimize(mean_negative_log_likelihood, start, method="Nelder-Mead",
-                          options={"maxfev": self.fit_evaluations, "xatol": 0.05, "fatol": 0.5,
-                                   "initial_simplex": np.vstack([start, start + np.diag(steps[free])])})
-        self.theta_ = theta0.copy()
-        self.theta_[free] = result.x
-        self.temperature_ = 1.0
-        if self.temper:
-            rows = [(self._log_likelihood_rows(t, x, g), true, fraction_rows(t, TEMPER_FRACTIONS)) for t, x, g, true in fit_set]
-
-            def log_loss(log_beta: float) -> float:
-                return float(np.mean(np.concatenate([-log_softmax(log_lik[r] / math.exp(log_beta), axis=1)[:, true]
-                                                     for log_lik, true, r in rows])))
-
-            self.temperature_ = float(math.exp(minimize_scalar(log_loss, bounds=(-3.0, 5.0), method="bounded").x))
+        minimize(mean_negative_log_likelihood, start, method="Nelder-Mead",
+                 options={"maxfev": self.fit_evaluations, "xatol": 0.05, "fatol": 0.5,
+                          "initial_simplex": np.vstack([start, start + np.diag(steps[free])])})
+        if valid_set:
+            check()
+            self.valid_log_loss_, self.temperature_, self.theta_ = min(checked, key=lambda c: c[0])
+            if not self.temper:
+                self.temperature_ = 1.0
+        else:
+            self.theta_ = best["theta"]
+            self.temperature_ = self._tempered_log_loss(self.theta_, fit_set)[1] if self.temper else 1.0
         self.fit_seconds_ = time.monotonic() - started
         return self
+
+    def _labelled(self, episodes: list[Episode], count: int, dataset: Dataset, rng: np.random.Generator) -> list:
+        """(t, x, goal positions, the true goal's index) of up to ``count`` thinned reaches."""
+        if not episodes:
+            return []
+        picked = [episodes[i] for i in sorted(rng.choice(len(episodes), min(count, len(episodes)), replace=False))]
+        out = []
+        for e in picked:
+            goals = dataset.goals_of(e)
+            out.append((*self._thin(e), np.asarray(goals.positions, dtype=float), goals.index(e.goal)))
+        return out
+
+    def _tempered_log_loss(self, theta: np.ndarray, labelled: list) -> tuple[float, float]:
+        """(log loss, temperature): the goal posterior's mean log loss on ``labelled`` at 20-80% of
+        each reach, at the temperature ``beta`` that minimises it."""
+        rows = []
+        for t, x, g, true in labelled:
+            cut = fraction_rows(t, TEMPER_FRACTIONS)
+            n = int(cut.max()) + 1  # causal: the rows up to 80% need the samples up to it alone
+            log_lik = np.stack([self._goal_log_likelihood(theta, t[:n], x[:n], goal) for goal in g], axis=1)
+            rows.append((log_lik[cut], true))
+
+        def log_loss(log_beta: float) -> float:
+            return float(np.mean(np.concatenate([-log_softmax(log_lik / math.exp(log_beta), axis=1)[:, true]
+                                                 for log_lik, true in rows])))
+
+        result = minimize_scalar(log_loss, bounds=(-3.0, 5.0), method="bounded")
+        return float(result.fun), float(math.exp(result.x))
 
     # -------------------------------------------------------------------------------- predict
 
