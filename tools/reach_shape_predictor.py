@@ -20,9 +20,7 @@ likelihood of whole training reaches under their own goal (Nelder-Mead on their 
 log-likelihood (``log p / beta``), by log loss at 20-80% of the reach. Given validation people,
 the fit stops early on them: every ``check_every`` evaluations the best moments so far are scored
 on their reaches at the temperature best for them, and the best-scoring moments and temperature
-are kept (the marginal likelihood of the training people alone learns them too well to transfer:
-on the JoV participants, without early stopping, the model is near chance even at the end of the
-reach). Without validation people, the temperature comes from the training reaches. The aim's
+are kept (how long to fit, chosen on held-out people). Without validation people, the temperature comes from the training reaches. The aim's
 offset (``aim_offset=True``) is off by default: it is where one person's hand stops, and on the
 JoV participants it transferred worse than none. The posterior is the normalised product with the prior
 (Mitra eq. 2), in log space.
