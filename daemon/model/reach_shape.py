@@ -12,10 +12,10 @@ first sample (``tau = min(t / T, 1)``):
   the lateral to the right of the chord ``x_a - x_s``, ``D`` the chord's length;
 - the trial's draws, Gaussian, marginalised exactly (the position is linear in them): the start
   ``x_s ~ N(x_s0, start_sd^2 I)``, the aim ``x_a ~ N(g + o, diag)`` with ``aim_sd`` across ``u``
-  and ``aim_up_sd`` along it (``o = -o_s chord / D + o_l l + o_u u`` a mean offset: short of the goal, to its side,
-  above it; zero in the generator),
-  the curvature ``c ~ N(c_j, var_c_j)`` (a fraction of ``D``), the lift
-  ``h ~ N(h_j, var_h_j)`` (metres); ``l`` and ``D`` are taken at the nominal chord ``g - x_s0``;
+  and ``aim_up_sd`` along it (``o = -o_s chord / D + o_l l + o_u u`` a mean offset: short of the
+  goal, to its side, above it; zero in the generator), the curvature ``c ~ N(c_j, var_c_j)`` (a
+  fraction of ``D``), the lift ``h ~ N(h_j, var_h_j)`` (metres); ``l`` and ``D`` are taken at the
+  nominal chord ``g - x_s0``;
 - motor noise (Harris & Wolpert's signal-dependent noise), per axis and independent across
   axes: ``e(t) = k int_0^t v(s) u(s) ds`` with ``v`` the planned speed and ``u`` a unit Gaussian
   process of covariance ``exp(-(s - s')^2 / (4 sigma^2))``, ``sigma = motor_smooth_s``; evaluated
@@ -25,8 +25,8 @@ first sample (``tau = min(t / T, 1)``):
 What the reach depends on besides its goal (duration, bump warp, curvature and lift moments,
 motor gain, jitter) is integrated on quadrature nodes (:class:`HabitNodes`) with log weights.
 
-Every term but the curvature's and the lift's is isotropic, the curvature's lies along ``l`` and
-the lift's along ``u``, and ``l`` is orthogonal to ``u``: in the orthonormal frame ``(l, u, l x u)``
+Every term is isotropic but the aim's (one spread across ``u``, another along it), the
+curvature's (along ``l``) and the lift's (along ``u``), and ``l`` is orthogonal to ``u``: in the orthonormal frame ``(l, u, l x u)``
 the covariance is block diagonal, one ``n x n`` block per axis (:func:`axis_moments`). So a
 reach's log density is the sum of three per-axis Gaussian log densities, and one Cholesky factor
 per axis and node scores every prefix at once: the leading block of a Cholesky factor is the
