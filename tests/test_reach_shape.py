@@ -66,6 +66,28 @@ def test_the_reach_frame_is_orthonormal_with_its_lateral_to_the_right() -> None:
     np.testing.assert_array_equal(reach_shape.reach_frame(np.zeros(3), np.array([0, 0, 0.3]))[2], [1.0, 0.0, 0.0])
 
 
+def test_prefix_rows_read_a_prefix_of_the_last_reach_and_score_anything_else() -> None:
+    calls = []
+
+    def score(t, x):
+        calls.append(len(t))
+        return np.column_stack([t, x[:, 0]])
+
+    cache = reach_shape.PrefixRows()
+    t, x = np.arange(6.0), np.arange(18.0).reshape(6, 3)
+    whole = cache.rows(("e1",), t, x, score)
+    np.testing.assert_array_equal(cache.rows(("e1",), t[:4], x[:4], score), whole[:4])
+    assert calls == [6]  # the prefix was read
+    cache.rows(("e2",), t[:4], x[:4], score)  # another reach, or the same one moved, is scored
+    moved = x.copy()
+    moved[2] += 1.0
+    cache.rows(("e2",), t[:4], moved[:4], score)
+    assert calls == [6, 4, 4]
+    returned = cache.rows(("e2",), t[:3], moved[:3], score)
+    returned[0, 0] = 99.0  # what it returns is a copy: the kept rows stay
+    assert cache.rows(("e2",), t[:3], moved[:3], score)[0, 0] == 0.0 and calls == [6, 4, 4]
+
+
 def test_thinning_is_causal_and_keeps_the_first_sample() -> None:
     t = np.cumsum(np.r_[0.0, np.full(40, 0.011)])
     kept = thinned_indices(t, 0.03)
@@ -104,11 +126,12 @@ def test_its_posterior_is_causal_sums_to_one_and_beats_direction_on_new_people(f
     direction = DirectionBaseline().fit(people[1], data)
     for e in test:
         goals = data.goals_of(e)
+        cut = replace(e, t=e.t[:9], hand=e.hand[:9])
+        p_cut = fitted.predict_proba(cut, goals)  # scored first, so neither is read from the other
         p = fitted.predict_proba(e, goals)
         np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-12)
         assert np.all(np.isfinite(fitted.log_likelihood(e, goals)))  # no goal is impossible
-        cut = replace(e, t=e.t[:9], hand=e.hand[:9])
-        np.testing.assert_allclose(fitted.predict_proba(cut, goals), p[:9], atol=1e-12)
+        np.testing.assert_allclose(p_cut, p[:9], atol=1e-12)
         rows, true = fraction_rows(e.t, fractions), goals.index(e.goal)
         loss["reach_shape"].append(-np.log(np.maximum(p[rows, true], 1e-15)))  # the evaluation's floor
         loss["direction"].append(-np.log(np.maximum(direction.predict_proba(e, goals)[rows, true], 1e-15)))

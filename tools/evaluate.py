@@ -211,14 +211,14 @@ def _reach_shape(**options):
         from intentd.tools.reach_shape_predictor import ReachShapePredictor
 
         # the validation people stop the fit early and set the temperature
-        return ReachShapePredictor(seed=seed, progress=_progress_line, **options).fit(list(train), dataset,
+        return ReachShapePredictor(seed=seed, progress=_print_to_stderr, **options).fit(list(train), dataset,
                                                                                       valid_episodes=valid_episodes)
 
     return fit
 
 
-def _progress_line(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
+def _print_to_stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 def _gaze_only(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
@@ -1183,9 +1183,7 @@ def _method_names(raw: list[str] | None, extra: dict | None = None) -> list[str]
 def run(args) -> int:
     from intentd.tools.allocator import keep_freed_memory
 
-    def log(line: str) -> None:
-        print(line, file=sys.stderr, flush=True)
-
+    log = _print_to_stderr
     keep_freed_memory()  # the trainings of every fold reuse their freed temporaries' pages
 
     try:

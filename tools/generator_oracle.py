@@ -97,7 +97,7 @@ class GeneratorOracle:
         scene, subjects, seed, self.population_speed_, self.speed_sd_ = self.generator_
         self.scene_ = synth.SCENE_DEFINITIONS[scene]
         self.people_ = {p.name: p for p in synth.population(scene, subjects, seed, self.population_speed_, self.speed_sd_)}
-        self._cache: dict = {}
+        self._prefix_rows = reach_shape.PrefixRows()
         self._population_cache: dict = {}
         return self
 
@@ -123,19 +123,14 @@ class GeneratorOracle:
         if person is None:
             raise ValueError(f"episode {episode.episode!r}: subject {episode.subject!r} is not one of the "
                              f"generator's people ({', '.join(sorted(self.people_))})")
-        t = np.asarray(episode.t, dtype=float)
-        x = np.asarray(episode.hand, dtype=float)
-        key = (episode.episode, episode.subject, goals.name, goals.positions.tobytes())
-        cached = self._cache.get(key)
-        if cached is not None:
-            t_seen, x_seen, rows = cached
-            n = len(t)
-            if n <= len(t_seen) and np.array_equal(t_seen[:n], t) and np.array_equal(x_seen[:n], x):
-                return rows[:n].copy()
-        rows = np.stack([self._goal_log_likelihood(self._nodes(person, g), t - t[0], x, g)
-                         for g in np.asarray(goals.positions, dtype=float)], axis=1)
-        self._cache = {key: (t, x, rows)}  # one reach: the evaluation cuts it before the next
-        return rows.copy()
+        positions = np.asarray(goals.positions, dtype=float)
+
+        def score(t: np.ndarray, x: np.ndarray) -> np.ndarray:
+            return np.stack([self._goal_log_likelihood(self._nodes(person, g), t - t[0], x, g) for g in positions],
+                            axis=1)
+
+        return self._prefix_rows.rows((episode.episode, episode.subject, goals.name, positions.tobytes()),
+                                      np.asarray(episode.t, dtype=float), np.asarray(episode.hand, dtype=float), score)
 
     # ---------------------------------------------------------------------------------------------
 

@@ -153,6 +153,7 @@ class ReachShapePredictor:
         else:
             self.theta_ = best["theta"]
             self.temperature_ = self._tempered_log_loss(self.theta_, fit_set)[1] if self.temper else 1.0
+        self._prefix_rows = reach_shape.PrefixRows()  # rows of the moments just learnt only
         self.fit_seconds_ = time.monotonic() - started
         return self
 
@@ -187,13 +188,19 @@ class ReachShapePredictor:
     # -------------------------------------------------------------------------------- predict
 
     def log_likelihood(self, episode: Episode, goals: GoalSet) -> np.ndarray:
-        """(T, G): the tempered ``log p(x_0:i | g) / beta`` after every sample (causal)."""
-        t_all = np.asarray(episode.t, dtype=float)
-        kept = thinned_indices(t_all, self.sample_period_)
-        t, x = t_all[kept], np.asarray(episode.hand, dtype=float)[kept]
-        rows = self._log_likelihood_rows(t, x, np.asarray(goals.positions, dtype=float)) / self.temperature_
-        # every sample's row is the last kept sample's at or before it
-        return rows[np.searchsorted(kept, np.arange(len(t_all)), side="right") - 1]
+        """(T, G): the tempered ``log p(x_0:i | g) / beta`` after every sample (causal). A prefix of
+        the reach scored last is read from its rows (an evaluation cuts each reach after scoring it
+        whole)."""
+        positions = np.asarray(goals.positions, dtype=float)
+
+        def score(t_all: np.ndarray, hand: np.ndarray) -> np.ndarray:
+            kept = thinned_indices(t_all, self.sample_period_)
+            rows = self._log_likelihood_rows(t_all[kept], hand[kept], positions) / self.temperature_
+            # every sample's row is the last kept sample's at or before it
+            return rows[np.searchsorted(kept, np.arange(len(t_all)), side="right") - 1]
+
+        return self._prefix_rows.rows((episode.episode, goals.name, positions.tobytes()),
+                                      np.asarray(episode.t, dtype=float), np.asarray(episode.hand, dtype=float), score)
 
     def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
         """(T, G): row i is P(g | hand samples 0..i)."""

@@ -186,6 +186,28 @@ def prefix_log_likelihood(nodes: HabitNodes, t: np.ndarray, x: np.ndarray, start
     return np.logaddexp.reduce(np.concatenate(parts, axis=0), axis=0)
 
 
+class PrefixRows:
+    """The (T, G) rows of a causal scorer (row i from samples 0..i alone) for the last reach
+    scored, so that a prefix of it is read, not scored again: an evaluation scores each reach
+    whole and then cut at each fraction, and every cut is a prefix. One reach is kept."""
+
+    def __init__(self):
+        self._seen: tuple | None = None
+
+    def rows(self, key: tuple, t: np.ndarray, x: np.ndarray, score) -> np.ndarray:
+        """``score(t, x)``'s rows, or the leading rows of the last reach's when ``key`` is the
+        same and ``t``, ``x`` are its prefix; a copy either way."""
+        if self._seen is not None:
+            seen_key, t_seen, x_seen, rows = self._seen
+            n = len(t)
+            if (seen_key == key and n <= len(t_seen) and np.array_equal(t_seen[:n], t)
+                    and np.array_equal(x_seen[:n], x)):
+                return rows[:n].copy()
+        rows = score(t, x)
+        self._seen = (key, np.array(t), np.array(x), rows)
+        return rows.copy()
+
+
 def motor_covariance(nodes: HabitNodes, t: np.ndarray, chord: np.ndarray, lateral_span: np.ndarray, up: np.ndarray,
                      smooth_s: float, step: float = NOISE_STEP_S) -> np.ndarray:
     """(J, n, n): per axis, the covariance of the integrated motor noise at times ``t``; the
