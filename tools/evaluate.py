@@ -217,6 +217,17 @@ def _reach_shape(**options):
     return fit
 
 
+def _pooled(*names: str):
+    def fit(train: list[Episode], dataset: Dataset, seed: int, valid_episodes: list[Episode] | None = None):
+        from intentd.tools.pooled_predictor import PooledPredictor
+
+        # the weights are learnt on the validation people, by components that did not train on them
+        return PooledPredictor({n: METHODS[n].fit for n in names}, seed=seed,
+                               progress=_print_to_stderr).fit(list(train), dataset, valid_episodes=valid_episodes)
+
+    return fit
+
+
 def _print_to_stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
@@ -295,6 +306,13 @@ METHODS: dict[str, Method] = {
         Method("reach_shape@aim_offset", _reach_shape(aim_offset=True),
                "the reach-shape model with the aim's mean offset from the goal learnt too (scored when named)",
                by_default=False),
+        Method("goal_likelihood+reach_shape", _pooled("goal_likelihood", "reach_shape"),
+               "the default model and the reach shape in one log-linear pool, its weights learnt on the "
+               "validation people by components that did not train on them (scored when named)",
+               by_default=False),
+        Method("medirl+reach_shape", _pooled("medirl", "reach_shape"),
+               "MEDIRL and the reach shape in one log-linear pool, its weights learnt on the validation "
+               "people by components that did not train on them (scored when named)", by_default=False),
         Method("gaze_only", _gaze_only, "AFD gaze prior alone (Mitra eq. 1)", needs_gaze=True),
         Method(
             "goal_likelihood+gaze",
