@@ -7,7 +7,7 @@ import pytest
 from intentd.tools import synth
 from intentd.tools.baselines import BASELINES
 from intentd.tools.evaluate import METHODS, cut_episode
-from intentd.tools.pooled_predictor import PooledPredictor, pool_weights, pooled_log_loss, progress_share
+from intentd.tools.pooled_predictor import LOG_WEIGHT_MIN, PooledPredictor, pool_weights, pooled_log_loss, progress_share
 
 
 def _rows(seed: int = 0, n: int = 40, k: int = 3, g: int = 5):
@@ -21,13 +21,14 @@ def _rows(seed: int = 0, n: int = 40, k: int = 3, g: int = 5):
     return log_p, rng.uniform(0, 1, size=n), mask, truth
 
 
-def test_the_weights_gradient_is_the_finite_difference() -> None:
+@pytest.mark.parametrize("knots", [(0.0, 1.0), (0.0, 0.2, 0.5, 1.0)])
+def test_the_weights_gradient_is_the_finite_difference(knots) -> None:
     log_p, share, mask, truth = _rows()
-    theta = np.random.default_rng(1).normal(scale=0.5, size=6)
-    loss, grad = pooled_log_loss(theta, log_p, share, mask, truth)
+    theta = np.random.default_rng(1).normal(scale=0.5, size=3 * len(knots))
+    loss, grad = pooled_log_loss(theta, log_p, share, mask, truth, knots)
     h = 1e-6
-    numeric = np.array([(pooled_log_loss(theta + h * e, log_p, share, mask, truth)[0]
-                         - pooled_log_loss(theta - h * e, log_p, share, mask, truth)[0]) / (2 * h)
+    numeric = np.array([(pooled_log_loss(theta + h * e, log_p, share, mask, truth, knots)[0]
+                         - pooled_log_loss(theta - h * e, log_p, share, mask, truth, knots)[0]) / (2 * h)
                         for e in np.eye(len(theta))])
     assert np.isfinite(loss)
     np.testing.assert_allclose(grad, numeric, rtol=1e-6, atol=1e-8)
@@ -37,6 +38,10 @@ def test_the_weights_move_linearly_from_the_start_to_rho_max() -> None:
     theta = np.log([1.0, 2.0, 3.0, 0.5])
     w = pool_weights(theta, np.array([0.0, 0.5, 1.0]))
     np.testing.assert_allclose(w, [[1.0, 2.0], [2.0, 1.25], [3.0, 0.5]])
+    # three knots: the middle one is reached exactly, the ends are held past their shares
+    theta3 = np.log([1.0, 2.0, 5.0, 4.0, 3.0, 0.5])
+    w3 = pool_weights(theta3, np.array([0.0, 0.25, 0.5, 1.0]), (0.0, 0.5, 1.0))
+    np.testing.assert_allclose(w3, [[1.0, 2.0], [3.0, 3.0], [5.0, 4.0], [3.0, 0.5]])
 
 
 @pytest.fixture(scope="module")
@@ -59,17 +64,16 @@ def test_the_weights_are_learnt_by_components_that_never_saw_the_validation_peop
     seen: list = []
     pool = PooledPredictor({n: _recording(n, seen) for n in ("direction", "heading_ray")}).fit(train, data, valid)
     valid_ids = {e.episode for e in valid}
-    first, second = seen[:2], seen[2:]
-    assert len(seen) == 4
-    for _, trained, validated in first:  # the fits whose posteriors the weights were learnt on
-        # ... chose on a training person, as the second fits choose on the validation person
+    assert len(seen) == 2  # the components served are the ones the weights were learnt with
+    for _, trained, validated in seen:
+        # ... which chose their own settings on a training person, never on the validation people
         assert validated and not trained & validated
         assert not trained & valid_ids and not validated & valid_ids
-    for _, trained, validated in second:  # then trained again as their own methods are
-        assert validated == valid_ids and not trained & valid_ids
     # the fitted weights score the validation rows at least as well as either component alone
     # (each alone is a corner of the weights' box)
-    assert np.isfinite(pool.valid_log_loss_)
+    rows = pool.validation_rows(pool.components_, valid, data)
+    for alone in (np.array([0.0, LOG_WEIGHT_MIN] * 2), np.array([LOG_WEIGHT_MIN, 0.0] * 2)):
+        assert pool.valid_log_loss_ <= pooled_log_loss(alone, *rows)[0] + 1e-9
     for e in test[:5]:
         goals = data.goals_of(e)
         proba = pool.predict_proba(e, goals)

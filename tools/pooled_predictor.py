@@ -2,29 +2,33 @@
 people none of the methods trained on.
 
     log P(g | s_0:i) = sum_k w_k(rho_i) log P_k(g | s_0:i) + log prior(g) - log Z_i          (1)
-    w_k(rho) = (1 - r) exp(u_k) + r exp(v_k),   r = min(rho, RHO_MAX) / RHO_MAX              (2)
+    w_k(rho) = sum_j b_j(r) exp(u_jk),           r = min(rho, RHO_MAX) / RHO_MAX             (2)
     rho_i = (distance travelled by sample i) / scale                                         (3)
 
 with ``P_k`` the k-th component's posterior under a uniform prior (the prior enters once, by Bayes:
 Mitra eq. 2), ``scale`` the mean distance from the reach's first sample to the goals and
 ``RHO_MAX`` the cue pool's (``intentd.daemon.model.cues``): the same progress measure that moves the
-cue pool's weights, known live. Each weight is positive and moves linearly from ``exp(u_k)`` at the
-reach's start to ``exp(v_k)`` once the hand has travelled ``RHO_MAX`` scales, so how much each
-component is trusted can change as the reach unfolds (the reach shape is weak in its first
+cue pool's weights, known live, and ``b_j`` the hat functions of linear interpolation over the knots ``r_j``
+(``KNOTS``). Each weight is positive and moves piecewise linearly from ``exp(u_0k)`` at the
+reach's start through the knots to ``exp(u_Jk)`` once the hand has travelled ``RHO_MAX`` scales,
+so how much each component is trusted can change as the reach unfolds (the reach shape is weak in its first
 centimetres and strong in its middle; the inverse-LQR model's arrival is strong at the end). It is a
-product of experts (Hinton 2002) whose weights are a conditional logit's; ``u_k = v_k = 0`` for one
-component alone is that component's posterior, exactly.
+product of experts (Hinton 2002) whose weights are a conditional logit's; ``u_jk = 0`` at every
+knot for one component alone is that component's posterior, exactly.
 
-The weights are fitted as scikit-learn's ``StackingClassifier`` fits its final estimator (stacked
-generalisation, Wolpert 1992): each component is trained on the training people without the
-validation people, choosing its own settings (early stopping, temperatures) on one of those
-training people as it will on the validation people when it is trained again, the weights
-minimise the log loss of the true goal on the validation people's reaches at ``POOL_FRACTIONS`` of
-each (the gradient is analytic, eq. 4), and then each component is trained again on everyone, as
-its own method is in the evaluation. The weights are thus learnt on people the components never
-saw, which is what a new person in front of the robot is.
+The weights are fitted as in stacked generalisation (Wolpert 1992; scikit-learn's
+``StackingClassifier`` fits its final estimator on held-out predictions the same way): each
+component is trained on the training people without the validation people, choosing its own
+settings (early stopping, temperatures) on one of those training people, and the weights minimise
+the log loss of the true goal on the validation people's reaches at ``POOL_FRACTIONS`` of each
+(the gradient is analytic, eq. 4). The weights are thus learnt on people the components never saw,
+which is what a new person in front of the robot is. Unlike ``StackingClassifier`` the components
+are not trained again on everyone afterwards: a component's temperature, chosen again on other
+people, would no longer be the one the weights were fitted on (they multiply its tempered
+log-likelihood), so the components served are the ones the weights were learnt with.
 
     d NLL / d w_k(rho_i) = -(log P_k(y_i | .) - sum_g P(g | .) log P_k(g | .))                   (4)
+    d NLL / d u_jk = exp(u_jk) sum_i b_j(r_i) d NLL / d w_k(rho_i)
 
 A component's probability of exactly zero is read as the smallest normal double's logarithm
 (about -708), so that one component's certainty cannot veto the others' evidence with an infinity.
@@ -45,10 +49,14 @@ from intentd.tools.baselines import Kinematics, fuse_prior
 from intentd.tools.metrics import fraction_rows
 from intentd.tools.train import held_out_person
 
-__all__ = ["POOL_FRACTIONS", "PooledPredictor", "pool_weights", "progress_share"]
+__all__ = ["KNOTS", "POOL_FRACTIONS", "PooledPredictor", "knot_basis", "pool_weights", "progress_share"]
 
 #: The cut points of each validation reach whose true goal the weights are fitted to predict.
 POOL_FRACTIONS = np.linspace(0.1, 1.0, 10)
+#: The progress shares at which the weights are free (eq. 2); linear between them.
+KNOTS = (0.0, 1.0)
+#: The bounds of each log weight: from about 0.0025 (a component all but left out) to about 20.
+LOG_WEIGHT_MIN, LOG_WEIGHT_MAX = -6.0, 3.0
 #: log of the smallest normal double: a component's zero probability, read as a finite evidence.
 _LOG_TINY = math.log(np.finfo(float).tiny)
 
@@ -62,20 +70,30 @@ def progress_share(episode: Episode, goals: GoalSet) -> np.ndarray:
     return np.minimum(Kinematics(episode, goals).path_length, RHO_MAX) / RHO_MAX
 
 
-def pool_weights(theta: np.ndarray, share: np.ndarray) -> np.ndarray:
-    """(N, K) weights of eq. 2 at progress shares (N,), from ``theta`` = (u_1..u_K, v_1..v_K)."""
-    u, v = np.split(np.asarray(theta, dtype=float), 2)
-    share = np.asarray(share, dtype=float)[:, None]
-    return (1.0 - share) * np.exp(u)[None, :] + share * np.exp(v)[None, :]
+def knot_basis(share: np.ndarray, knots: tuple[float, ...]) -> np.ndarray:
+    """(N, J) hat functions of the piecewise-linear interpolation over ``knots`` (increasing, from
+    0 to 1) at the progress shares (N,): row n holds the two weights that eq. 2 puts on the knots
+    around ``share[n]``."""
+    knots_ = np.asarray(knots, dtype=float)
+    return np.stack([np.interp(share, knots_, np.eye(len(knots_))[j]) for j in range(len(knots_))], axis=1)
+
+
+def pool_weights(theta: np.ndarray, share: np.ndarray, knots: tuple[float, ...] = (0.0, 1.0)) -> np.ndarray:
+    """(N, K) weights of eq. 2 at progress shares (N,), from ``theta`` = (J, K) log weights at the
+    knots, flattened knot by knot (two knots: u_1..u_K, then v_1..v_K)."""
+    log_w = np.asarray(theta, dtype=float).reshape(len(knots), -1)
+    return knot_basis(np.asarray(share, dtype=float), knots) @ np.exp(log_w)
 
 
 def pooled_log_loss(theta: np.ndarray, log_proba: np.ndarray, share: np.ndarray, mask: np.ndarray,
-                    truth: np.ndarray) -> tuple[float, np.ndarray]:
+                    truth: np.ndarray, knots: tuple[float, ...] = (0.0, 1.0)) -> tuple[float, np.ndarray]:
     """(mean negative log-likelihood of the true goals, its gradient in ``theta``) under eq. 1.
 
     ``log_proba`` (N, K, G): each component's log posterior per row (rows of different goal sets
     are padded to G, ``mask`` (N, G) False on the padding); ``share`` (N,) eq. 2's r; ``truth`` (N,)."""
-    weights = pool_weights(theta, share)  # (N, K)
+    basis = knot_basis(share, knots)  # (N, J)
+    log_w = np.asarray(theta, dtype=float).reshape(len(knots), -1)  # (J, K)
+    weights = basis @ np.exp(log_w)  # (N, K)
     score = np.einsum("nk,nkg->ng", weights, log_proba)
     log_post = log_softmax(np.where(mask, score, -np.inf), axis=1)
     rows = np.arange(len(truth))
@@ -84,10 +102,7 @@ def pooled_log_loss(theta: np.ndarray, log_proba: np.ndarray, share: np.ndarray,
     # eq. 4, then the chain rule through eq. 2
     d_weight = -(log_proba[rows, :, truth] - np.einsum("ng,nkg->nk", post, np.where(mask[:, None, :], log_proba, 0.0)))
     d_weight /= len(truth)
-    u, v = np.split(np.asarray(theta, dtype=float), 2)
-    grad = np.concatenate([np.exp(u) * (d_weight * (1.0 - share)[:, None]).sum(axis=0),
-                           np.exp(v) * (d_weight * share[:, None]).sum(axis=0)])
-    return loss, grad
+    return loss, (np.exp(log_w) * (basis.T @ d_weight)).ravel()
 
 
 class PooledPredictor:
@@ -98,18 +113,23 @@ class PooledPredictor:
 
     kind = "pooled"
 
-    def __init__(self, components: dict[str, ComponentFit], seed: int = 0, progress=None):
+    def __init__(self, components: dict[str, ComponentFit], knots: tuple[float, ...] = KNOTS,
+                 fractions: tuple[float, ...] = tuple(POOL_FRACTIONS), seed: int = 0, progress=None):
         if len(components) < 2:
             raise ValueError("a pool needs at least two components")
+        if len(knots) < 2 or knots[0] != 0.0 or knots[-1] != 1.0 or np.any(np.diff(knots) <= 0):
+            raise ValueError(f"knots must increase from 0 to 1, got {knots}")
         self.components = dict(components)
+        self.knots = tuple(float(k) for k in knots)
+        self.fractions = tuple(float(f) for f in fractions)
         self.seed = seed
         self.progress = progress
 
     def fit(self, episodes: list[Episode], dataset: Dataset, valid_episodes: list[Episode] | None = None
             ) -> "PooledPredictor":
-        """Weights on ``valid_episodes`` by components trained on ``episodes`` alone, then the
-        components trained again on both (module docstring). Without validation episodes a
-        stride of the training episodes stands in for them (one person: their own other reaches)."""
+        """Components trained on ``episodes`` alone, their weights learnt on ``valid_episodes``
+        (module docstring). Without validation episodes, one training person (or, with one, a
+        stride of their reaches) stands in for them."""
         episodes = list(episodes)
         valid = list(valid_episodes or [])
         if not valid:
@@ -118,11 +138,9 @@ class PooledPredictor:
             raise ValueError("a pool needs training episodes besides its validation ones")
         # trained as they will be trained again below: on some people, choosing on another
         inner_train, inner_valid = _split_off_validation(episodes)
-        held_out = {name: self._fit_component(name, fit, inner_train, dataset, inner_valid)
-                    for name, fit in self.components.items()}
-        self.theta_, self.valid_log_loss_ = self._fit_weights(held_out, valid, dataset)
-        self.components_ = {name: self._fit_component(name, fit, episodes, dataset, valid)
+        self.components_ = {name: self._fit_component(name, fit, inner_train, dataset, inner_valid)
                             for name, fit in self.components.items()}
+        self.theta_, self.valid_log_loss_ = self._fit_weights(self.components_, valid, dataset)
         # the evaluation (and a replay) hands a person's rest to the pool when a component takes it
         self.anchor = "person" if any(_takes_rest(c) for c in self.components_.values()) else None
         return self
@@ -132,13 +150,26 @@ class PooledPredictor:
         return fit(episodes, dataset, self.seed, valid_episodes=valid)
 
     def _fit_weights(self, fitted: dict, valid: list[Episode], dataset: Dataset) -> tuple[np.ndarray, float]:
+        data = self.validation_rows(fitted, valid, dataset)
+        size = len(self.knots) * len(fitted)
+        result = minimize(pooled_log_loss, np.zeros(size), args=(*data, self.knots), jac=True, method="L-BFGS-B",
+                          bounds=[(LOG_WEIGHT_MIN, LOG_WEIGHT_MAX)] * size)
+        theta = np.asarray(result.x, dtype=float)
+        at_knots = np.exp(theta.reshape(len(self.knots), -1))
+        self._say("pool: weights at the knots " + ", ".join(
+            f"{name} " + " / ".join(f"{w:.2f}" for w in at_knots[:, k]) for k, name in enumerate(fitted)))
+        return theta, float(result.fun)
+
+    def validation_rows(self, fitted: dict, valid: list[Episode], dataset: Dataset) -> tuple[np.ndarray, ...]:
+        """(log_proba, share, mask, truth) of :func:`pooled_log_loss`: the components' rows at
+        ``fractions`` of each validation reach (scored whole, so its last sample is its end)."""
         n_goals = max(len(dataset.goals_of(e).ids) for e in valid)
         blocks, shares, masks, truth = [], [], [], []
         valid = [e.whole() for e in valid]
         rests = {name: person_rest_kwargs(c, valid) for name, c in fitted.items()}  # in the reaches' order
         for i, e in enumerate(valid):
             goals = dataset.goals_of(e)
-            rows = fraction_rows(e.t, POOL_FRACTIONS)
+            rows = fraction_rows(e.t, np.asarray(self.fractions))
             log_p = np.stack([_log_rows(c.predict_proba(e, goals, **rests[name][i]))[rows]
                               for name, c in fitted.items()], axis=1)
             pad = n_goals - log_p.shape[2]
@@ -146,14 +177,7 @@ class PooledPredictor:
             masks.append(np.repeat(np.arange(n_goals)[None, :] < log_p.shape[2], len(rows), axis=0))
             shares.append(progress_share(e, goals)[rows])
             truth.append(np.full(len(rows), goals.index(e.goal)))
-        data = (np.concatenate(blocks), np.concatenate(shares), np.concatenate(masks), np.concatenate(truth))
-        k = len(fitted)
-        result = minimize(pooled_log_loss, np.zeros(2 * k), args=data, jac=True, method="L-BFGS-B",
-                          bounds=[(-6.0, 3.0)] * (2 * k))
-        theta = np.asarray(result.x, dtype=float)
-        self._say("pool: weights " + ", ".join(
-            f"{name} {a:.2f} -> {b:.2f}" for name, a, b in zip(fitted, *pool_weights(theta, np.array([0.0, 1.0])))))
-        return theta, float(result.fun)
+        return np.concatenate(blocks), np.concatenate(shares), np.concatenate(masks), np.concatenate(truth)
 
     def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None,
                       **person) -> np.ndarray:
@@ -161,7 +185,7 @@ class PooledPredictor:
         components that take it."""
         log_p = np.stack([_log_rows(c.predict_proba(episode, goals, **(person if _takes_rest(c) else {})))
                           for c in self.components_.values()], axis=1)  # (T, K, G)
-        weights = pool_weights(self.theta_, progress_share(episode, goals))
+        weights = pool_weights(self.theta_, progress_share(episode, goals), self.knots)
         return fuse_prior(np.einsum("tk,tkg->tg", weights, log_p), prior)
 
     def _say(self, line: str) -> None:
