@@ -92,3 +92,16 @@ def test_a_pool_of_one_model_with_weights_summing_to_one_is_that_model(people) -
         goals = data.goals_of(e)
         np.testing.assert_allclose(pool.predict_proba(e, goals), model.predict_proba(e, goals), atol=1e-12)
         assert np.all(np.diff(progress_share(e, goals)) >= 0)
+
+
+def test_the_evaluation_scores_a_pool_causally_on_new_people(people) -> None:
+    from intentd.tools import evaluate as ev
+
+    data, train, valid, test = people
+    registry = {"pool": ev.Method("pool", ev._pooled("direction", "heading_ray"), "two baselines pooled")}
+    result = ev.evaluate(data, train, data, test, ["pool"], (0.2, 0.5, 1.0), valid_episodes=valid,
+                         registry=registry, forecast=False)
+    assert not result.failed and "pool" in result.scores
+    scores = result.scores["pool"]
+    assert scores.causality_gap <= 1e-9
+    assert all(0.0 <= a <= 1.0 for a in scores.measures["accuracy"])
