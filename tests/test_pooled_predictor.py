@@ -105,3 +105,16 @@ def test_the_evaluation_scores_a_pool_causally_on_new_people(people) -> None:
     scores = result.scores["pool"]
     assert scores.causality_gap <= 1e-9
     assert all(0.0 <= a <= 1.0 for a in scores.measures["accuracy"])
+
+
+def test_one_training_person_gets_the_geometric_mean_of_the_components(people) -> None:
+    data, train, _, test = people
+    one = [e for e in train if e.subject == "s01"]
+    pool = PooledPredictor({n: METHODS[n].fit for n in ("direction", "heading_ray")}).fit(one, data)
+    assert "geometric mean" in pool.weights_source_
+    np.testing.assert_allclose(np.exp(pool.theta_), 0.5)
+    a, b = pool.components_.values()
+    for e in test[:3]:
+        goals = data.goals_of(e)
+        mean = np.sqrt(a.predict_proba(e, goals) * b.predict_proba(e, goals))
+        np.testing.assert_allclose(pool.predict_proba(e, goals), mean / mean.sum(axis=1, keepdims=True), atol=1e-12)

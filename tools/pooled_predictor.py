@@ -30,6 +30,16 @@ log-likelihood), so the components served are the ones the weights were learnt w
     d NLL / d w_k(rho_i) = -(log P_k(y_i | .) - sum_g P(g | .) log P_k(g | .))                   (4)
     d NLL / d u_jk = exp(u_jk) sum_i b_j(r_i) d NLL / d w_k(rho_i)
 
+**One training person.** With no validation person besides the people the components trained on
+(one training person, or no subject labels: every reach counts as one person's), the weights are
+not fitted: each is ``1 / K`` at every knot, the geometric mean of the components' posteriors.
+Weights fitted on a person's own other reaches learn how far the components hold within that
+person: on the synthetic handover (another set's people, ``intentd synth --scene handover
+--episodes 600 --subjects 8 --seed 1``; each of s01, s03 and s05 trained alone, scored on 200
+reaches of the others) they put all but nothing on one component late in the reach and sharpened
+the other 6-12 fold (which one, by person), with a log loss of 0.86-1.54 at 40% of the reach
+where the geometric mean had 0.57-0.88 (README, "The reach shape stacked with the model").
+
 A component's probability of exactly zero is read as the smallest normal double's logarithm
 (about -708), so that one component's certainty cannot veto the others' evidence with an infinity.
 """
@@ -129,18 +139,29 @@ class PooledPredictor:
             ) -> "PooledPredictor":
         """Components trained on ``episodes`` alone, their weights learnt on ``valid_episodes``
         (module docstring). Without validation episodes, one training person (or, with one, a
-        stride of their reaches) stands in for them."""
+        stride of their reaches) stands in for them; a validation set of the training people
+        themselves gives the geometric mean (module docstring, "One training person")."""
         episodes = list(episodes)
         valid = list(valid_episodes or [])
         if not valid:
             episodes, valid = _split_off_validation(episodes)
         if not episodes:
             raise ValueError("a pool needs training episodes besides its validation ones")
-        # trained as they will be trained again below: on some people, choosing on another
+        # on some people, choosing their own settings on another
         inner_train, inner_valid = _split_off_validation(episodes)
         self.components_ = {name: self._fit_component(name, fit, inner_train, dataset, inner_valid)
                             for name, fit in self.components.items()}
-        self.theta_, self.valid_log_loss_ = self._fit_weights(self.components_, valid, dataset)
+        if {e.subject for e in valid} <= {e.subject for e in episodes}:
+            # one person: weights fitted on their own other reaches learn how far the components
+            # hold within that person, not on the next one (module docstring, "One training person")
+            self.theta_ = np.full(len(self.knots) * len(self.components_), -math.log(len(self.components_)))
+            self.valid_log_loss_ = pooled_log_loss(self.theta_, *self.validation_rows(self.components_, valid, dataset),
+                                                   self.knots)[0]
+            self.weights_source_ = "the geometric mean: no validation person besides the training people"
+        else:
+            self.theta_, self.valid_log_loss_ = self._fit_weights(self.components_, valid, dataset)
+            self.weights_source_ = "fitted on the validation people"
+        self._say(f"pool: weights {self.weights_source_}")
         # the evaluation (and a replay) hands a person's rest to the pool when a component takes it
         self.anchor = "person" if any(_takes_rest(c) for c in self.components_.values()) else None
         return self
