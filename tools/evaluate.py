@@ -744,14 +744,11 @@ def validation_subjects(train_episodes: list[Episode], fold: int) -> tuple[list[
     subjects one of them (rotating with the fold) is held out whole, so early stopping and fitted
     settings are chosen on a person the model has not seen; with one subject, every eighth of its
     episodes (a fixed stride, so the split is reproducible and spans the session)."""
-    from intentd.tools.train import held_out_person
+    from intentd.tools.train import held_out_split
 
-    train, valid = held_out_person(train_episodes, index=fold)
-    if valid:
-        return train, valid, (valid[0].subject,)
-    valid = train_episodes[3::8] or train_episodes[:1]
-    ids = {e.episode for e in valid}
-    return [e for e in train_episodes if e.episode not in ids], valid, ()
+    train, valid = held_out_split(train_episodes, index=fold)
+    held = valid[0].subject not in {e.subject for e in train}  # a person, not a stride of one
+    return train, valid, (valid[0].subject,) if held else ()
 
 
 @dataclass

@@ -57,7 +57,7 @@ from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools.baselines import Kinematics, fuse_prior
 from intentd.tools.metrics import fraction_rows
-from intentd.tools.train import held_out_person
+from intentd.tools.train import held_out_split
 
 __all__ = ["KNOTS", "POOL_FRACTIONS", "PooledPredictor", "knot_basis", "pool_weights", "progress_share"]
 
@@ -89,8 +89,9 @@ def knot_basis(share: np.ndarray, knots: tuple[float, ...]) -> np.ndarray:
 
 
 def pool_weights(theta: np.ndarray, share: np.ndarray, knots: tuple[float, ...] = (0.0, 1.0)) -> np.ndarray:
-    """(N, K) weights of eq. 2 at progress shares (N,), from ``theta`` = (J, K) log weights at the
-    knots, flattened knot by knot (two knots: u_1..u_K, then v_1..v_K)."""
+    """(N, K) weights of eq. 2 at progress shares (N,), from ``theta`` = the (J, K) log weights
+    ``u_jk`` at the knots, flattened knot by knot (two knots: the K weights at the start, then the
+    K after ``RHO_MAX`` scales)."""
     log_w = np.asarray(theta, dtype=float).reshape(len(knots), -1)
     return knot_basis(np.asarray(share, dtype=float), knots) @ np.exp(log_w)
 
@@ -144,11 +145,11 @@ class PooledPredictor:
         episodes = list(episodes)
         valid = list(valid_episodes or [])
         if not valid:
-            episodes, valid = _split_off_validation(episodes)
+            episodes, valid = held_out_split(episodes)
         if not episodes:
             raise ValueError("a pool needs training episodes besides its validation ones")
         # on some people, choosing their own settings on another
-        inner_train, inner_valid = _split_off_validation(episodes)
+        inner_train, inner_valid = held_out_split(episodes)
         self.components_ = {name: self._fit_component(name, fit, inner_train, dataset, inner_valid)
                             for name, fit in self.components.items()}
         if {e.subject for e in valid} <= {e.subject for e in episodes}:
@@ -212,17 +213,6 @@ class PooledPredictor:
     def _say(self, line: str) -> None:
         if self.progress is not None:
             self.progress(line)
-
-
-def _split_off_validation(episodes: list[Episode]) -> tuple[list[Episode], list[Episode]]:
-    """(train, valid): one person held out whole when there are several (the one
-    ``held_out_person`` picks), else every eighth reach of the one person."""
-    train, valid = held_out_person(episodes)
-    if valid:
-        return train, valid
-    valid = episodes[3::8] or episodes[:1]
-    held = {e.episode for e in valid}
-    return [e for e in episodes if e.episode not in held], valid
 
 
 def _takes_rest(component) -> bool:

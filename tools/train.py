@@ -424,6 +424,18 @@ def held_out_person(episodes: list[Episode], index: int | None = None) -> tuple[
     return [e for e in episodes if e.subject != held], [e for e in episodes if e.subject == held]
 
 
+def held_out_split(episodes: list[Episode], index: int | None = None) -> tuple[list[Episode], list[Episode]]:
+    """(train, valid): one subject held out whole when there are two or more (``held_out_person``,
+    ``index`` as there), else every eighth of the episodes (a fixed stride, so the split is
+    reproducible and spans the session)."""
+    train, valid = held_out_person(episodes, index=index)
+    if valid:
+        return train, valid
+    valid = episodes[3::8] or episodes[:1]
+    ids = {e.episode for e in valid}
+    return [e for e in episodes if e.episode not in ids], valid
+
+
 def fit_inverse_lqr(train_episodes: list[Episode], dataset: Dataset, objective: str = "both", seed: int = 0,
                     valid_episodes: list[Episode] | None = None, **options) -> InverseLQRPredictor:
     """Train an inverse-LQR predictor (scikit-learn style factory used by ``intentd eval``). Without
