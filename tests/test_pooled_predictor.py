@@ -7,6 +7,7 @@ import pytest
 from intentd.tools import synth
 from intentd.tools.baselines import BASELINES
 from intentd.tools.evaluate import METHODS, cut_episode
+from intentd.tools.metrics import fraction_rows
 from intentd.tools.pooled_predictor import LOG_WEIGHT_MIN, PooledPredictor, pool_weights, pooled_log_loss, progress_share
 
 
@@ -104,7 +105,16 @@ def test_the_evaluation_scores_a_pool_causally_on_new_people(people) -> None:
     assert not result.failed and "pool" in result.scores
     scores = result.scores["pool"]
     assert scores.causality_gap <= 1e-9
-    assert all(0.0 <= a <= 1.0 for a in scores.measures["accuracy"])
+    # the evaluation scored the pool the registry names, fitted as the pool fits (both components
+    # are deterministic): its accuracy at each fraction is this pool's, reach by reach
+    pool = PooledPredictor({n: METHODS[n].fit for n in ("direction", "heading_ray")}).fit(train, data, valid)
+    for f, fraction in enumerate((0.2, 0.5, 1.0)):
+        right = []
+        for e in test:
+            goals = data.goals_of(e)
+            row = pool.predict_proba(e.whole(), goals)[fraction_rows(e.t, np.array([fraction]))[0]]
+            right.append(float(np.argmax(row) == goals.index(e.goal)))
+        assert scores.measures["accuracy"][f] == pytest.approx(np.mean(right), abs=1e-12)
 
 
 def test_one_training_person_gets_the_geometric_mean_of_the_components(people) -> None:

@@ -88,7 +88,7 @@ def knot_basis(share: np.ndarray, knots: tuple[float, ...]) -> np.ndarray:
     return np.stack([np.interp(share, knots_, np.eye(len(knots_))[j]) for j in range(len(knots_))], axis=1)
 
 
-def pool_weights(theta: np.ndarray, share: np.ndarray, knots: tuple[float, ...] = (0.0, 1.0)) -> np.ndarray:
+def pool_weights(theta: np.ndarray, share: np.ndarray, knots: tuple[float, ...] = KNOTS) -> np.ndarray:
     """(N, K) weights of eq. 2 at progress shares (N,), from ``theta`` = the (J, K) log weights
     ``u_jk`` at the knots, flattened knot by knot (two knots: the K weights at the start, then the
     K after ``RHO_MAX`` scales)."""
@@ -97,7 +97,7 @@ def pool_weights(theta: np.ndarray, share: np.ndarray, knots: tuple[float, ...] 
 
 
 def pooled_log_loss(theta: np.ndarray, log_proba: np.ndarray, share: np.ndarray, mask: np.ndarray,
-                    truth: np.ndarray, knots: tuple[float, ...] = (0.0, 1.0)) -> tuple[float, np.ndarray]:
+                    truth: np.ndarray, knots: tuple[float, ...] = KNOTS) -> tuple[float, np.ndarray]:
     """(mean negative log-likelihood of the true goals, its gradient in ``theta``) under eq. 1.
 
     ``log_proba`` (N, K, G): each component's log posterior per row (rows of different goal sets

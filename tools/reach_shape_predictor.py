@@ -175,8 +175,7 @@ class ReachShapePredictor:
         for t, x, g, true in labelled:
             cut = fraction_rows(t, TEMPER_FRACTIONS)
             n = int(cut.max()) + 1  # causal: the rows up to 80% need the samples up to it alone
-            log_lik = np.stack([self._goal_log_likelihood(theta, t[:n], x[:n], goal) for goal in g], axis=1)
-            rows.append((log_lik[cut], true))
+            rows.append((self._log_likelihood_rows(theta, t[:n], x[:n], g)[cut], true))
 
         def log_loss(log_beta: float) -> float:
             return float(np.mean(np.concatenate([-log_softmax(log_lik / math.exp(log_beta), axis=1)[:, true]
@@ -195,7 +194,7 @@ class ReachShapePredictor:
 
         def score(t_all: np.ndarray, hand: np.ndarray) -> np.ndarray:
             kept = thinned_indices(t_all, self.sample_period_)
-            rows = self._log_likelihood_rows(t_all[kept], hand[kept], positions) / self.temperature_
+            rows = self._log_likelihood_rows(self.theta_, t_all[kept], hand[kept], positions) / self.temperature_
             # every sample's row is the last kept sample's at or before it
             return rows[np.searchsorted(kept, np.arange(len(t_all)), side="right") - 1]
 
@@ -212,8 +211,10 @@ class ReachShapePredictor:
         kept = thinned_indices(np.asarray(episode.t, dtype=float), self.sample_period_)
         return np.asarray(episode.t, dtype=float)[kept], np.asarray(episode.hand, dtype=float)[kept]
 
-    def _log_likelihood_rows(self, t: np.ndarray, x: np.ndarray, goal_positions: np.ndarray) -> np.ndarray:
-        return np.stack([self._goal_log_likelihood(self.theta_, t, x, g) for g in goal_positions], axis=1)
+    def _log_likelihood_rows(self, theta: np.ndarray, t: np.ndarray, x: np.ndarray,
+                             goal_positions: np.ndarray) -> np.ndarray:
+        """(n, G): every goal's prefix log-likelihood under the moments ``theta``, untempered."""
+        return np.stack([self._goal_log_likelihood(theta, t, x, g) for g in goal_positions], axis=1)
 
     def _goal_log_likelihood(self, theta: np.ndarray, t: np.ndarray, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
         nodes, spreads = self._model(theta)
