@@ -189,3 +189,26 @@ def test_early_stopping_on_validation_people_keeps_what_scores_best_on_them(peop
 
     assert loss_at(stopped) == pytest.approx(stopped.valid_log_loss_, rel=1e-9)
     assert loss_at(stopped) <= loss_at(plain) + 1e-12
+
+
+def test_the_stream_equals_the_batch_on_every_prefix() -> None:
+    """Sample by sample, the stream's log-likelihoods equal the batch's on every prefix, for every
+    goal: an up that is not z, an aim offset, a goal straight above the start (the frame's fallback
+    lateral), irregular times, samples past the longest node's duration (the motor grid's end) and
+    more samples than the stream's first capacity (it grows)."""
+    rng = np.random.default_rng(5)
+    up = np.array([0.1, -0.2, 0.95]) / np.linalg.norm([0.1, -0.2, 0.95])
+    spreads = TrialSpreads(0.006, 0.008, 0.01, 0.04, 0.012, (0.01, 0.005, -0.01))
+    start = np.array([0.0, 0.1, 0.2])
+    goals = np.array([[0.4, 0.3, 0.1], [0.3, -0.2, 0.25], start + 0.3 * up])
+    nodes = _nodes(4)
+    t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.02, 0.07, 29))])
+    assert t[-1] > nodes.duration.max()
+    x = start + np.outer(reach_shape.minimum_jerk_profile(np.minimum(t / 0.9, 1.0)), goals[0] - start)
+    x += rng.normal(0, 0.004, x.shape)
+    batch = np.stack([reach_shape.prefix_log_likelihood(nodes, t, x, x[0], g, spreads, up) for g in goals], axis=1)
+    stream = reach_shape.PrefixStream(nodes, spreads, up, x[0], goals, capacity=4)
+    assert np.array_equal(stream.log_likelihood, np.zeros(3))
+    streamed = np.array([stream.push(ti, xi) for ti, xi in zip(t, x)])
+    np.testing.assert_allclose(streamed, batch, rtol=1e-12, atol=1e-9)
+    assert stream.n == len(t)

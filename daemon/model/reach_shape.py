@@ -214,6 +214,176 @@ def motor_covariance(nodes: HabitNodes, t: np.ndarray, chord: np.ndarray, latera
     planned speed read from the mean path ``S(tau) chord + B(tau^w) (c D l + h u)``."""
     h = step
     grid = np.arange(int(math.ceil(min(t[-1], nodes.duration.max()) / h)) + 2) * h  # (m,)
+    weights = motor_step_weights(nodes, grid, h, chord, lateral_span, up)
+    lag = grid[:, None] - grid[None, :]
+    rho = np.exp(-(lag**2) / (4.0 * smooth_s**2))
+    grid_cov = np.cumsum(np.cumsum(weights[:, :, None] * weights[:, None, :] * rho, axis=1), axis=2)
+    grid_cov *= nodes.motor_gain_sq[:, None, None]
+    # linear interpolation of e between grid points, as a tracker samples a continuous path
+    position = np.minimum(np.asarray(t, dtype=float) / h, len(grid) - 1.0)
+    low = np.minimum(np.floor(position).astype(int), len(grid) - 2)
+    frac = position - low
+    left = (1.0 - frac)[:, None] * grid_cov[:, low][:, :, low] + frac[:, None] * grid_cov[:, low + 1][:, :, low]
+    right = (1.0 - frac)[:, None] * grid_cov[:, low][:, :, low + 1] + frac[:, None] * grid_cov[:, low + 1][:, :, low + 1]
+    return (1.0 - frac)[None, None, :] * left + frac[None, None, :] * right
+
+
+class PrefixStream:
+    """:func:`prefix_log_likelihood` for every goal of a goal set, one sample at a time, exactly.
+
+    Per sample ``n`` (times from the reach's first sample, increasing), each node ``j``, goal and
+    axis ``a`` of the goal's frame, the covariance gains one row ``k = K_a[n, :n]``, ``kappa =
+    K_a[n, n]``, and the Cholesky factor ``L`` of the leading block one row (the leading block of
+    a Cholesky factor is the factor of the leading block)::
+
+        l = L^-1 k,   L[n, n] = d = sqrt(kappa - l.l),   z_n = (r_n - l.z_0:n) / d
+        log N(x_0:n) = log N(x_0:n-1) + sum_a (-z_n^2 / 2 - log d) - 3/2 log(2 pi)
+
+    with ``r`` the residual from the node's mean along the axis and ``z`` the whitened residuals.
+    ``L^-1`` is kept instead of ``L`` (its new row is ``[-(l^T L^-1) / d, 1 / d]``), so each
+    sample costs two matrix-vector products, O(n^2) per node, goal and axis, where a batch over
+    the whole prefix costs O(n^3). The motor noise's grid covariance ``C[p, q] = k^2 sum_{a <= p,
+    b <= q} w_a w_b rho(a - b)`` (:func:`motor_covariance`) is read row by row from the running
+    sums ``S_p[b] = sum_{a <= p} w_a rho(a - b)``: ``C[p, q] = k^2 sum_{b <= q} w_b S_p[b]``.
+
+    Memory: ``3 G J n^2`` doubles for ``n`` samples (grown by doubling). Pure: numpy only.
+    """
+
+    def __init__(self, nodes: HabitNodes, spreads: TrialSpreads, up: np.ndarray, start: np.ndarray,
+                 goals: np.ndarray, capacity: int = 16):
+        self.nodes, self.spreads = nodes, spreads
+        self.up = np.asarray(up, dtype=float)
+        self.start = np.asarray(start, dtype=float)
+        goals = np.asarray(goals, dtype=float).reshape(-1, 3)
+        n_goals, n_nodes = len(goals), len(nodes)
+        frames, aims, bump_vectors, spans = [], [], [], []
+        short, sideways, above = spreads.aim_offset
+        for g in goals:
+            chord, distance, lateral = reach_frame(self.start, g, self.up)
+            frames.append(np.stack([lateral, self.up, np.cross(lateral, self.up)]))
+            aims.append(chord * (1.0 - short / distance if distance > 0 else 1.0) + sideways * lateral + above * self.up)
+            bump_vectors.append(nodes.curvature[:, None] * distance * lateral + nodes.lift[:, None] * self.up)
+            spans.append(distance)
+        self.frames = np.stack(frames)  # (G, 3, 3)
+        self.aims = np.stack(aims)  # (G, 3)
+        self.bump_vectors = np.stack(bump_vectors)  # (G, J, 3)
+        self.distances = np.asarray(spans)  # (G,)
+        # the motor noise's step weights per grid point (motor_covariance), up to the longest node
+        h = spreads.noise_step_s
+        self.step = h
+        self.grid_size = int(math.ceil(nodes.duration.max() / h)) + 2
+        grid = np.arange(self.grid_size) * h
+        self.weights = np.stack([motor_step_weights(nodes, grid, h, self.aims[i], self.distances[i] * frames[i][0],
+                                                     self.up) for i in range(n_goals)])  # (G, J, m)
+        lag = grid[:, None] - grid[None, :]
+        self.rho = np.exp(-(lag**2) / (4.0 * spreads.motor_smooth_s**2))  # (m, m)
+        self.running = np.zeros((n_goals, n_nodes, self.grid_size))  # S_p[:width], p = self.row_index
+        self.row_index, self.width = -1, 0
+        self.rows: dict[int, np.ndarray] = {}  # grid rows C[p, :] (G, J, m) still needed
+        self.n = 0
+        self.inverse = np.zeros((3, n_goals, n_nodes, capacity, capacity))  # L^-1, leading n x n used
+        self.white = np.zeros((3, n_goals, n_nodes, capacity))
+        self.s = np.zeros((capacity, n_nodes))  # S(tau), B(tau^w) and the grid position per sample
+        self.bump = np.zeros((capacity, n_nodes))
+        self.low = np.zeros(capacity, dtype=int)
+        self.frac = np.zeros(capacity)
+        self.node_log_likelihood = np.broadcast_to(nodes.log_weight, (n_goals, n_nodes)).copy()  # (G, J)
+
+    @property
+    def log_likelihood(self) -> np.ndarray:
+        """(G,): ``log p(x_0:n | g)`` of the samples pushed so far (0 before the first)."""
+        if self.n == 0:
+            return np.zeros(len(self.aims))
+        return np.logaddexp.reduce(self.node_log_likelihood, axis=1)
+
+    def push(self, t: float, x: np.ndarray) -> np.ndarray:
+        """Absorb the sample ``x`` (3,) at ``t`` seconds from the reach's first sample; the (G,)
+        log-likelihoods of the prefix up to it."""
+        n = self.n
+        if n == self.s.shape[0]:
+            self._grow()
+        nodes, spreads = self.nodes, self.spreads
+        tau = np.minimum(t / nodes.duration, 1.0)
+        s, bump = minimum_jerk_profile(tau), smooth_bump(tau**nodes.warp)
+        position = min(t / self.step, self.grid_size - 1.0)
+        low = min(int(math.floor(position)), self.grid_size - 2)
+        self.s[n], self.bump[n], self.low[n], self.frac[n] = s, bump, low, position - low
+        # the new row of the motor covariance (G, J, n + 1): C interpolated as motor_covariance does
+        row_low, row_high = self._grid_row(low), self._grid_row(low + 1)
+        lows, fracs = self.low[: n + 1], self.frac[: n + 1]
+        f = position - low
+        left = (1.0 - f) * row_low[..., lows] + f * row_high[..., lows]
+        right = (1.0 - f) * row_low[..., lows + 1] + f * row_high[..., lows + 1]
+        motor = (1.0 - fracs) * left + fracs * right
+        s_all, bump_all = self.s[: n + 1].T, self.bump[: n + 1].T  # (J, n + 1)
+        common = motor + spreads.start_sd**2 * ((1.0 - s)[:, None] * (1.0 - s_all))
+        common[..., n] += nodes.jitter_var
+        across = spreads.aim_sd**2 * (s[:, None] * s_all)
+        bumps = bump[:, None] * bump_all
+        column = np.stack([common + across + (nodes.curvature_var[:, None] * bumps) * self.distances[:, None, None] ** 2,
+                           common + spreads.aim_up_sd**2 * (s[:, None] * s_all) + nodes.lift_var[:, None] * bumps,
+                           common + across])  # (3, G, J, n + 1)
+        mean = (self.start + s[None, :, None] * self.aims[:, None, :]
+                + bump[None, :, None] * self.bump_vectors)  # (G, J, 3)
+        residual = np.einsum("gjp,gap->agj", np.asarray(x, dtype=float)[None, None, :] - mean, self.frames)
+        inverse = self.inverse[..., :n, :n]
+        projected = np.matmul(inverse, column[..., :n, None])[..., 0]  # l = L^-1 k
+        pivot = column[..., n] - np.einsum("...i,...i->...", projected, projected)
+        if not np.all(pivot > 0):
+            raise np.linalg.LinAlgError("a reach covariance is not positive definite")
+        d = np.sqrt(pivot)
+        z = (residual - np.einsum("...i,...i->...", projected, self.white[..., :n])) / d
+        self.white[..., n] = z
+        self.inverse[..., n, :n] = -np.matmul(projected[..., None, :], inverse)[..., 0, :] / d[..., None]
+        self.inverse[..., n, n] = 1.0 / d
+        self.node_log_likelihood += (-0.5 * z**2 - np.log(d)).sum(axis=0) - 1.5 * math.log(2.0 * math.pi)
+        self.n = n + 1
+        return self.log_likelihood
+
+    def _grid_row(self, p: int) -> np.ndarray:
+        """(G, J, p + 2): the grid covariance's row ``C[p, :p + 2]`` (the columns a sample at grid
+        point ``p`` or before reads). Rows are asked for in increasing order; a row behind the
+        running sums is recomputed from the start."""
+        if p in self.rows:
+            return self.rows[p]
+        if p < self.row_index:
+            self.running[:] = 0.0
+            self.row_index, self.width = -1, 0
+        width = self.width
+        for a in range(self.row_index + 1, p + 1):
+            self.running[..., :width] += self.weights[..., a, None] * self.rho[a, :width]
+        self.row_index = p
+        wanted = min(p + 2, self.grid_size)
+        if wanted > width:  # new columns: S_p[b] = sum_{a <= p} w_a rho(a - b), b in [width, wanted)
+            self.running[..., width:wanted] = self.weights[..., : p + 1] @ self.rho[: p + 1, width:wanted]
+            self.width = wanted
+        row = np.cumsum(self.weights[..., :wanted] * self.running[..., :wanted], axis=-1)
+        row *= self.nodes.motor_gain_sq[:, None]
+        self.rows = {q: r for q, r in self.rows.items() if q >= p - 1}
+        self.rows[p] = row
+        return row
+
+    def _grow(self) -> None:
+        old = self.s.shape[0]
+        new = 2 * old
+
+        def padded(a: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
+            pad = [(0, 0)] * a.ndim
+            for axis in axes:
+                pad[axis] = (0, new - old)
+            return np.pad(a, pad)
+
+        self.inverse = padded(self.inverse, (3, 4))
+        self.white = padded(self.white, (3,))
+        self.s, self.bump = padded(self.s, (0,)), padded(self.bump, (0,))
+        self.low, self.frac = padded(self.low, (0,)), padded(self.frac, (0,))
+
+
+def motor_step_weights(nodes: HabitNodes, grid: np.ndarray, step: float, chord: np.ndarray,
+                       lateral_span: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(J, m): the motor noise's weight ``h v`` per point of the time grid (``step`` h apart), the
+    planned speed read from the mean path ``S(tau) chord + B(tau^w) (c D l + h u)``; zero at the
+    grid's first point (the path starts exactly) and once arrived (no noise then)."""
     tau = grid[None, :] / nodes.duration[:, None]
     inside = tau < 1.0
     tau = np.minimum(tau, 1.0)
@@ -225,18 +395,6 @@ def motor_covariance(nodes: HabitNodes, t: np.ndarray, chord: np.ndarray, latera
     db = 192.0 * y**2 * (1.0 - y) ** 2 * (1.0 - 2.0 * y) * dy
     bump_vector = nodes.curvature[:, None] * lateral_span + nodes.lift[:, None] * up  # (J, 3)
     velocity = (ds[..., None] * chord + db[..., None] * bump_vector[:, None, :]) / nodes.duration[:, None, None]
-    speed = np.where(inside, np.linalg.norm(velocity, axis=2), 0.0)  # no noise once arrived
-    lag = grid[:, None] - grid[None, :]
-    rho = np.exp(-(lag**2) / (4.0 * smooth_s**2))
-    # e_i = k h sum_{q <= i} v_q u_q; grid point 0 carries no step (the path starts exactly)
-    weights = h * speed
+    weights = step * np.where(inside, np.linalg.norm(velocity, axis=2), 0.0)
     weights[:, 0] = 0.0
-    grid_cov = np.cumsum(np.cumsum(weights[:, :, None] * weights[:, None, :] * rho, axis=1), axis=2)
-    grid_cov *= nodes.motor_gain_sq[:, None, None]
-    # linear interpolation of e between grid points, as a tracker samples a continuous path
-    position = np.minimum(np.asarray(t, dtype=float) / h, len(grid) - 1.0)
-    low = np.minimum(np.floor(position).astype(int), len(grid) - 2)
-    frac = position - low
-    left = (1.0 - frac)[:, None] * grid_cov[:, low][:, :, low] + frac[:, None] * grid_cov[:, low + 1][:, :, low]
-    right = (1.0 - frac)[:, None] * grid_cov[:, low][:, :, low + 1] + frac[:, None] * grid_cov[:, low + 1][:, :, low + 1]
-    return (1.0 - frac)[None, None, :] * left + frac[None, None, :] * right
+    return weights
