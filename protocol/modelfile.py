@@ -2,7 +2,7 @@
 
 Header, common to every kind::
 
-    {"format": "intentd-model", "version": 1, "kind": "inverse-lqr" | "grid" | "medirl", ...}
+    {"format": "intentd-model", "version": 1, "kind": "inverse-lqr" | "grid" | "medirl" | "pooled", ...}
 
 Kind ``inverse-lqr`` (the continuous model of docs "Inverse LQR goal prediction"; Gaurav eq. 1-3,
 13-15) stores, beside the header:
@@ -21,6 +21,11 @@ Kind ``inverse-lqr`` (the continuous model of docs "Inverse LQR goal prediction"
 | `evidence`  | object (optional): evidence temperature, the horizon tail, `goal_spread` and `spread_hedge` (optional: `weight`, `spreads` in metres), and `cues` (optional: the kinematic cues' weights `model_weight`, `model_weight_travelled`, `features`, `coef`, `daemon/model/cues.py`) |
 | `forecast_spread` | object (optional): the forecast covariance's calibration (`daemon/model/spread.py`) |
 | `forecast_path` | object (optional): `kind`, the forecast's mean path, `closed_loop` (when absent) or `minimum_jerk` (`daemon/model/paths.py`) |
+
+Kind ``pooled`` (a base model stacked with the learnt reach shape, ``daemon/model/pooled.py``)
+stores `base` (a whole model of kind inverse-lqr, grid or medirl, header included, validated as
+such), `reach_shape` (the moments, `daemon/model/reach_shape_model.py`), `pool` (`knots`,
+`log_weights`, `components`) and `training`.
 
 Reading validates what makes the soft policy a distribution (docs, "Costs and the soft policy"):
 M and Mf symmetric to 1e-9 relative, M positive semi-definite with its action block
@@ -47,7 +52,9 @@ import numpy as np
 
 FORMAT = "intentd-model"
 VERSION = 1
-KINDS = ("inverse-lqr", "grid", "medirl")
+KINDS = ("inverse-lqr", "grid", "medirl", "pooled")
+#: The kinds a pooled model's ``base`` may be (a pool is not nested in a pool).
+POOL_BASE_KINDS = ("inverse-lqr", "grid", "medirl")
 
 STATE_DIM = 10  # x = [p, v, a, 1]
 ACTION_DIM = 3  # u = next velocity
@@ -183,7 +190,28 @@ def validate_model(model: Any) -> dict:
         raise ModelFileError("kind", f"{found} (expected one of {', '.join(KINDS)})")
     if kind == "inverse-lqr":
         return validate_inverse_lqr(model)
+    if kind == "pooled":
+        return validate_pooled(model)
     return dict(model)
+
+
+def validate_pooled(model: dict) -> dict:
+    """A pooled model's sections checked to be objects, and its ``base`` validated as a model of
+    its own (one of :data:`POOL_BASE_KINDS`); the reach shape's and the pool's fields belong to
+    their own code (``daemon/model/reach_shape_model.py``, ``daemon/model/pooled.py``)."""
+    out = dict(model)
+    for name in ("base", "reach_shape", "pool"):
+        if name not in model:
+            raise ModelFileError(name, "missing field")
+        if not isinstance(model[name], dict):
+            raise ModelFileError(name, f"expected an object, found {type(model[name]).__name__}")
+    if model["base"].get("kind") not in POOL_BASE_KINDS:
+        raise ModelFileError("base.kind", f"expected one of {', '.join(POOL_BASE_KINDS)}, found {model['base'].get('kind')!r}")
+    try:
+        out["base"] = validate_model(model["base"])
+    except ModelFileError as error:
+        raise ModelFileError(f"base.{error.field}" if error.field else "base", error.reason) from None
+    return out
 
 
 # --------------------------------------------------------------------------------------

@@ -715,3 +715,36 @@ def test_a_person_s_end_point_offsets_are_learnt_live_as_offline(workdir, model_
     finally:
         client.close()
         assert daemon.stop() == 0
+
+
+def test_a_pooled_model_is_served_over_zenoh_as_offline(workdir, offline):
+    """``intentd run`` with a pooled model (the packaged model stacked with a reach shape): two
+    interleaved subjects' per-sample posteriors equal the offline pool's, and the status names
+    the kind."""
+    from intentd.daemon.model.pooled import PooledGoalModel
+    from intentd.daemon.model.served import served_model
+    from intentd.protocol.modelfile import write_model_file
+    from tests.test_pooled_serving import SHAPE
+
+    pooled = PooledGoalModel(packaged_model(), SHAPE, log_weights=(0.0, -0.7, -0.3, 0.4))
+    path = workdir / "pooled.json"
+    write_model_file(path, pooled.to_dict())
+    served = served_model(load_model(path))
+    daemon, endpoint, _ = start_daemon(workdir, path, "pooled")
+    client = Client(endpoint)
+    try:
+        (ta, pa), (tb, pb) = reach(GOALS[0], t0=3000.0, seed=21), reach(GOALS[2], t0=4000.0, seed=22)
+        for i in range(len(ta)):
+            for name, t, p in (("pia", ta, pa), ("pal", tb, pb)):
+                client.put(keys.hand_key(PREFIX, name), m.encode_hand(m.HandSample(
+                    t=float(t[i]), seq=i, p=tuple(map(float, p[i])), reach="start" if i == 0 else None)))
+        assert client.wait(lambda: len(client.of("pia")) >= len(ta) and len(client.of("pal")) >= len(tb)), daemon.log()
+        for name, t, p in (("pia", ta, pa), ("pal", tb, pb)):
+            got = {x.seq: x.prob for x in client.of(name)}
+            want = offline(served, t, p, GOALS)
+            np.testing.assert_allclose([got[i] for i in range(len(t))], want, atol=1e-9, rtol=0)
+            assert np.abs(want - offline(pooled.base, t, p, GOALS)).max() > 1e-3  # the shape moved it
+        assert client.status().model.get("kind") == "pooled", client.status().model
+    finally:
+        client.close()
+        daemon.stop()

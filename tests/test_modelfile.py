@@ -169,7 +169,7 @@ def test_wrong_version(tmp_path, version):
 
 def test_wrong_kind(tmp_path):
     error = rejected(tmp_path, with_field("kind", "lstm"))
-    assert "kind: unknown model kind 'lstm' (expected one of inverse-lqr, grid, medirl)" in str(error)
+    assert "kind: unknown model kind 'lstm' (expected one of inverse-lqr, grid, medirl, pooled)" in str(error)
 
 
 def test_error_names_the_file(tmp_path):

@@ -17,7 +17,8 @@ from intentd.protocol.dataset import Dataset, GoalSet
 from intentd.tools import synth
 from intentd.tools.baselines import DirectionBaseline
 from intentd.tools.metrics import fraction_rows
-from intentd.tools.reach_shape_predictor import ReachShapePredictor, goal_plane_normal, thinned_indices
+from intentd.daemon.model.reach_shape_model import thinned_indices
+from intentd.tools.reach_shape_predictor import ReachShapePredictor, goal_plane_normal
 
 
 def _nodes(count: int = 3) -> HabitNodes:
@@ -207,8 +208,30 @@ def test_the_stream_equals_the_batch_on_every_prefix() -> None:
     x = start + np.outer(reach_shape.minimum_jerk_profile(np.minimum(t / 0.9, 1.0)), goals[0] - start)
     x += rng.normal(0, 0.004, x.shape)
     batch = np.stack([reach_shape.prefix_log_likelihood(nodes, t, x, x[0], g, spreads, up) for g in goals], axis=1)
-    stream = reach_shape.PrefixStream(nodes, spreads, up, x[0], goals, capacity=4)
+    stream = reach_shape.PrefixStream(nodes, spreads, up, x[0], goals, capacity=4, prune_nats=None)
     assert np.array_equal(stream.log_likelihood, np.zeros(3))
     streamed = np.array([stream.push(ti, xi) for ti, xi in zip(t, x)])
     np.testing.assert_allclose(streamed, batch, rtol=1e-12, atol=1e-9)
     assert stream.n == len(t)
+
+
+def test_pruning_keeps_the_posterior_and_drops_most_pairs() -> None:
+    """The served stream drops (goal, node) pairs 40 nats below their goal's best: on synthetic
+    reaches the goal posterior equals the exact stream's to 1e-9 at every sample, while fewer than
+    a fifth of the pairs are still scored at the reach's end."""
+    from dataclasses import replace as replace_model
+
+    from intentd.daemon.model.reach_shape_model import ReachShapeModel
+
+    data = synth.synthesise("handover", 12, 2, seed=11)
+    model = ReachShapeModel(theta=(np.log(0.01), np.log(0.05), 0.02, np.log(0.02), np.log(0.05), np.log(0.003), 0.05,
+                                   0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), duration_range=(0.3, 2.0), sample_period=0.03,
+                            temperature=1.0)
+    exact = replace_model(model, prune_nats=None)
+    for e in data.episodes[:6]:
+        goals = np.asarray(data.goals_of(e).positions, dtype=float)
+        pruned_scorer, exact_scorer = model.new_scorer(goals), exact.new_scorer(goals)
+        pruned = pruned_scorer.rows(e.t, e.hand)
+        whole = exact_scorer.rows(e.t, e.hand)
+        np.testing.assert_allclose(np.exp(log_softmax(pruned, axis=1)), np.exp(log_softmax(whole, axis=1)), atol=1e-9)
+        assert pruned_scorer.pairs < 0.2 * exact_scorer.pairs

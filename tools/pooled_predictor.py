@@ -53,6 +53,7 @@ from scipy.optimize import minimize
 from scipy.special import log_softmax
 
 from intentd.daemon.model.cues import RHO_MAX
+from intentd.daemon.model.pooled import KNOTS, PooledGoalModel, knot_basis, log_floored, pool_weights
 from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools.baselines import Kinematics, fuse_prior
@@ -63,12 +64,8 @@ __all__ = ["KNOTS", "POOL_FRACTIONS", "PooledPredictor", "knot_basis", "pool_wei
 
 #: The cut points of each validation reach whose true goal the weights are fitted to predict.
 POOL_FRACTIONS = np.linspace(0.1, 1.0, 10)
-#: The progress shares at which the weights are free (eq. 2); linear between them.
-KNOTS = (0.0, 1.0)
 #: The bounds of each log weight: from about 0.0025 (a component all but left out) to about 20.
 LOG_WEIGHT_MIN, LOG_WEIGHT_MAX = -6.0, 3.0
-#: log of the smallest normal double: a component's zero probability, read as a finite evidence.
-_LOG_TINY = math.log(np.finfo(float).tiny)
 
 #: ``fit(train_episodes, dataset, seed, valid_episodes=None) -> predictor``, as ``intentd eval``'s
 #: methods are fitted.
@@ -78,22 +75,6 @@ ComponentFit = Callable[..., object]
 def progress_share(episode: Episode, goals: GoalSet) -> np.ndarray:
     """(T,) ``r`` of eq. 2: the distance travelled in scales (eq. 3), capped at ``RHO_MAX``, over it."""
     return np.minimum(Kinematics(episode, goals).path_length, RHO_MAX) / RHO_MAX
-
-
-def knot_basis(share: np.ndarray, knots: tuple[float, ...]) -> np.ndarray:
-    """(N, J) hat functions of the piecewise-linear interpolation over ``knots`` (increasing, from
-    0 to 1) at the progress shares (N,): row n holds the two weights that eq. 2 puts on the knots
-    around ``share[n]``."""
-    knots_ = np.asarray(knots, dtype=float)
-    return np.stack([np.interp(share, knots_, np.eye(len(knots_))[j]) for j in range(len(knots_))], axis=1)
-
-
-def pool_weights(theta: np.ndarray, share: np.ndarray, knots: tuple[float, ...] = KNOTS) -> np.ndarray:
-    """(N, K) weights of eq. 2 at progress shares (N,), from ``theta`` = the (J, K) log weights
-    ``u_jk`` at the knots, flattened knot by knot (two knots: the K weights at the start, then the
-    K after ``RHO_MAX`` scales)."""
-    log_w = np.asarray(theta, dtype=float).reshape(len(knots), -1)
-    return knot_basis(np.asarray(share, dtype=float), knots) @ np.exp(log_w)
 
 
 def pooled_log_loss(theta: np.ndarray, log_proba: np.ndarray, share: np.ndarray, mask: np.ndarray,
@@ -192,7 +173,7 @@ class PooledPredictor:
         for i, e in enumerate(valid):
             goals = dataset.goals_of(e)
             rows = fraction_rows(e.t, np.asarray(self.fractions))
-            log_p = np.stack([_log_rows(c.predict_proba(e, goals, **rests[name][i]))[rows]
+            log_p = np.stack([log_floored(c.predict_proba(e, goals, **rests[name][i]))[rows]
                               for name, c in fitted.items()], axis=1)
             pad = n_goals - log_p.shape[2]
             blocks.append(np.pad(log_p, ((0, 0), (0, 0), (0, pad))))
@@ -205,10 +186,28 @@ class PooledPredictor:
                       **person) -> np.ndarray:
         """(T, G): row i is eq. 1 after hand samples 0..i. ``person`` (a person's rest) reaches the
         components that take it."""
-        log_p = np.stack([_log_rows(c.predict_proba(episode, goals, **(person if _takes_rest(c) else {})))
+        log_p = np.stack([log_floored(c.predict_proba(episode, goals, **(person if _takes_rest(c) else {})))
                           for c in self.components_.values()], axis=1)  # (T, K, G)
         weights = pool_weights(self.theta_, progress_share(episode, goals), self.knots)
         return fuse_prior(np.einsum("tk,tkg->tg", weights, log_p), prior)
+
+    def to_model(self) -> PooledGoalModel:
+        """The fitted pool as a model file stores and the daemon serves it (``kind = "pooled"``):
+        a pool of a servable model (inverse LQR, grid, MEDIRL) and the reach shape."""
+        from intentd.tools.reach_shape_predictor import ReachShapePredictor
+
+        names = list(self.components_)
+        shapes = [n for n in names if isinstance(self.components_[n], ReachShapePredictor)]
+        bases = [n for n in names if n not in shapes and hasattr(self.components_[n], "to_dict")]
+        if len(names) != 2 or len(shapes) != 1 or len(bases) != 1:
+            raise ValueError(f"only a pool of one servable model and the reach shape is served, not of {names}")
+        order = [names.index(bases[0]), names.index(shapes[0])]
+        theta = np.asarray(self.theta_, dtype=float).reshape(len(self.knots), -1)[:, order].ravel()
+        training = {"components": [bases[0], shapes[0]], "weights": self.weights_source_,
+                    "valid_log_loss": float(self.valid_log_loss_), "fractions": list(self.fractions),
+                    "seed": self.seed}
+        return PooledGoalModel(self.components_[bases[0]], self.components_[shapes[0]].to_model(), self.knots,
+                               theta, training)
 
     def _say(self, line: str) -> None:
         if self.progress is not None:
@@ -219,6 +218,4 @@ def _takes_rest(component) -> bool:
     return getattr(component, "anchor", None) == "person"
 
 
-def _log_rows(proba) -> np.ndarray:
-    with np.errstate(divide="ignore"):
-        return np.maximum(np.log(np.asarray(proba, dtype=float)), _LOG_TINY)
+

@@ -46,20 +46,14 @@ from scipy.special import log_softmax
 
 from intentd.daemon.model import reach_shape
 from intentd.daemon.model.reach_shape import HabitNodes, TrialSpreads
+from intentd.daemon.model.reach_shape_model import (LOG_DURATION_STEP, WARPS, ReachShapeModel, habit_model,
+                                                    thinned_indices)
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools.baselines import fuse_prior
 from intentd.tools.metrics import fraction_rows
 
-WARPS = (0.8, 1.0, 1.25)
-#: The spacing of the log-duration nodes (a twentieth of e, about 5% in duration).
-LOG_DURATION_STEP = 0.05
-#: The motor noise's smoothing in sample periods: fixed, not learnt (it trades off against the
-#: gain); its covariance is computed on a grid of a third of the period.
-MOTOR_SMOOTH_PERIODS = 1.0
 TEMPER_FRACTIONS = np.array([0.2, 0.4, 0.6, 0.8])
 #: Names of the learnt moments, in the order of ``theta``; all but the lift's mean are logarithms.
-THETA_NAMES = ("log_aim_sd", "log_curvature_sd", "lift", "log_lift_sd", "log_motor_gain", "log_jitter", "curvature",
-               "aim_short", "aim_sideways", "aim_above")
 
 
 class ReachShapePredictor:
@@ -187,19 +181,23 @@ class ReachShapePredictor:
     # -------------------------------------------------------------------------------- predict
 
     def log_likelihood(self, episode: Episode, goals: GoalSet) -> np.ndarray:
-        """(T, G): the tempered ``log p(x_0:i | g) / beta`` after every sample (causal). A prefix of
-        the reach scored last is read from its rows (an evaluation cuts each reach after scoring it
-        whole)."""
+        """(T, G): the tempered ``log p(x_0:i | g) / beta`` after every sample (causal), as the
+        daemon serves it (:class:`~intentd.daemon.model.reach_shape_model.ReachShapeScorer`). A
+        prefix of the reach scored last is read from its rows (an evaluation cuts each reach after
+        scoring it whole)."""
         positions = np.asarray(goals.positions, dtype=float)
 
         def score(t_all: np.ndarray, hand: np.ndarray) -> np.ndarray:
-            kept = thinned_indices(t_all, self.sample_period_)
-            rows = self._log_likelihood_rows(self.theta_, t_all[kept], hand[kept], positions) / self.temperature_
-            # every sample's row is the last kept sample's at or before it
-            return rows[np.searchsorted(kept, np.arange(len(t_all)), side="right") - 1]
+            return self.to_model().new_scorer(positions).rows(t_all, hand)
 
         return self._prefix_rows.rows((episode.episode, goals.name, positions.tobytes()),
                                       np.asarray(episode.t, dtype=float), np.asarray(episode.hand, dtype=float), score)
+
+    def to_model(self) -> ReachShapeModel:
+        """The learnt reach shape as a model file stores and the daemon serves it."""
+        return ReachShapeModel(tuple(float(v) for v in self.theta_), tuple(float(v) for v in self.up_),
+                               tuple(float(v) for v in self.duration_range_), float(self.sample_period_),
+                               float(self.temperature_), self.warps, float(self.log_duration_step))
 
     def predict_proba(self, episode: Episode, goals: GoalSet, *, prior: np.ndarray | None = None) -> np.ndarray:
         """(T, G): row i is P(g | hand samples 0..i)."""
@@ -222,32 +220,7 @@ class ReachShapePredictor:
                                                  self.up_)
 
     def _model(self, theta: np.ndarray) -> tuple[HabitNodes, TrialSpreads]:
-        aim_sd, curvature_sd, lift, lift_sd, motor_gain, jitter = (
-            math.exp(theta[0]), math.exp(theta[1]), theta[2], math.exp(theta[3]), math.exp(theta[4]), math.exp(theta[5]))
-        curvature = abs(theta[6])
-        lo, hi = self.duration_range_
-        log_durations = np.arange(math.log(lo), math.log(hi) + 1e-9, self.log_duration_step)
-        d, w, c = (a.ravel() for a in np.meshgrid(log_durations, np.asarray(self.warps), np.array([1.0, -1.0]),
-                                                    indexing="ij"))
-        j = len(d)
-        nodes = HabitNodes(np.full(j, -math.log(j)), np.exp(d), w, c * curvature, np.full(j, curvature_sd**2),
-                           np.full(j, lift), np.full(j, lift_sd**2), np.full(j, motor_gain**2), np.full(j, jitter**2))
-        # the start is the first sample: it is off the true start by the tracker's jitter
-        period = self.sample_period_
-        return nodes, TrialSpreads(jitter, aim_sd, aim_sd, MOTOR_SMOOTH_PERIODS * period, period / 3.0,
-                                   (float(theta[7]), float(theta[8]), float(theta[9])))
-
-
-def thinned_indices(t: np.ndarray, period_s: float) -> np.ndarray:
-    """Indices of the samples kept at most every ``period_s``: the first, then each sample at least
-    ``period_s`` after the last kept one (minus 1 us for clock jitter). Causal: whether sample i is
-    kept depends on samples 0..i alone."""
-    period = period_s - 1e-6
-    kept = [0]
-    for i in range(1, len(t)):
-        if t[i] - t[kept[-1]] >= period:
-            kept.append(i)
-    return np.asarray(kept)
+        return habit_model(theta, self.duration_range_, self.sample_period_, self.warps, self.log_duration_step)
 
 
 def goal_plane_normal(goal_positions: list[np.ndarray]) -> np.ndarray:

@@ -29,6 +29,10 @@ def model_from_dict(d: dict):
             from intentd.daemon.model.grid_predictor import GridGoalModel
 
             return GridGoalModel.from_dict(d)
+        if kind == "pooled":
+            from intentd.daemon.model.pooled import PooledGoalModel
+
+            return PooledGoalModel.from_dict(d, model_from_dict(d["base"]))
     except (ValueError, KeyError, TypeError) as exc:
         raise ModelFileError(str(kind), str(exc)) from exc
     raise ModelFileError("kind", f"unknown model kind {kind!r}")

@@ -98,6 +98,10 @@ class HabitNodes:
     def chunk(self, lo: int, hi: int) -> "HabitNodes":
         return HabitNodes(*(getattr(self, f.name)[lo:hi] for f in fields(self)))
 
+    def take(self, index: np.ndarray) -> "HabitNodes":
+        """The nodes at ``index`` (repeats allowed), in its order."""
+        return HabitNodes(*(getattr(self, f.name)[index] for f in fields(self)))
+
 
 @dataclass(frozen=True)
 class TrialSpreads:
@@ -228,8 +232,15 @@ def motor_covariance(nodes: HabitNodes, t: np.ndarray, chord: np.ndarray, latera
     return (1.0 - frac)[None, None, :] * left + frac[None, None, :] * right
 
 
+#: Nats below its goal's best node at which a node is dropped from a stream (:class:`PrefixStream`):
+#: its share of the goal's likelihood is then below e^-40, about 4e-18.
+PRUNE_NATS = 40.0
+#: Grid points of motor step weights a stream computes at once.
+WEIGHT_CHUNK = 32
+
+
 class PrefixStream:
-    """:func:`prefix_log_likelihood` for every goal of a goal set, one sample at a time, exactly.
+    """:func:`prefix_log_likelihood` for every goal of a goal set, one sample at a time.
 
     Per sample ``n`` (times from the reach's first sample, increasing), each node ``j``, goal and
     axis ``a`` of the goal's frame, the covariance gains one row ``k = K_a[n, :n]``, ``kappa =
@@ -246,16 +257,26 @@ class PrefixStream:
     b <= q} w_a w_b rho(a - b)`` (:func:`motor_covariance`) is read row by row from the running
     sums ``S_p[b] = sum_{a <= p} w_a rho(a - b)``: ``C[p, q] = k^2 sum_{b <= q} w_b S_p[b]``.
 
-    Memory: ``3 G J n^2`` doubles for ``n`` samples (grown by doubling). Pure: numpy only.
+    What is kept is one system per (goal, node) pair. With ``prune_nats`` (by default
+    :data:`PRUNE_NATS`), a pair whose log-likelihood falls that far below its goal's best pair is
+    dropped for the rest of the reach (a goal's best pair never is): the reach's duration and
+    warp are soon pinned down, so a handful of pairs per goal carry the reach on, and memory,
+    ``3 n^2`` doubles per pair kept, stays small. ``prune_nats=None`` keeps every pair and is
+    :func:`prefix_log_likelihood` to rounding (a test). Pure: numpy only.
     """
 
     def __init__(self, nodes: HabitNodes, spreads: TrialSpreads, up: np.ndarray, start: np.ndarray,
-                 goals: np.ndarray, capacity: int = 16):
+                 goals: np.ndarray, capacity: int = 16, prune_nats: float | None = PRUNE_NATS):
         self.nodes, self.spreads = nodes, spreads
+        self.prune_nats = prune_nats
         self.up = np.asarray(up, dtype=float)
         self.start = np.asarray(start, dtype=float)
         goals = np.asarray(goals, dtype=float).reshape(-1, 3)
         n_goals, n_nodes = len(goals), len(nodes)
+        self.n_goals = n_goals
+        # the systems: every (goal, node) pair, goal-major (each goal's pairs stay contiguous)
+        self.goal_of = np.repeat(np.arange(n_goals), n_nodes)
+        self.node_of = np.tile(np.arange(n_nodes), n_goals)
         frames, aims, bump_vectors, spans = [], [], [], []
         short, sideways, above = spreads.aim_offset
         for g in goals:
@@ -264,37 +285,45 @@ class PrefixStream:
             aims.append(chord * (1.0 - short / distance if distance > 0 else 1.0) + sideways * lateral + above * self.up)
             bump_vectors.append(nodes.curvature[:, None] * distance * lateral + nodes.lift[:, None] * self.up)
             spans.append(distance)
-        self.frames = np.stack(frames)  # (G, 3, 3)
-        self.aims = np.stack(aims)  # (G, 3)
-        self.bump_vectors = np.stack(bump_vectors)  # (G, J, 3)
-        self.distances = np.asarray(spans)  # (G,)
-        # the motor noise's step weights per grid point (motor_covariance), up to the longest node
+        self.frames = np.stack(frames)[self.goal_of]  # (S, 3, 3)
+        self.aims = np.stack(aims)[self.goal_of]  # (S, 3)
+        self.bump_vectors = np.concatenate(bump_vectors)  # (S, 3)
+        self.distances = np.asarray(spans)[self.goal_of]  # (S,)
+        # the motor noise's step weights per grid point (motor_covariance), up to the longest node,
+        # computed as the reach reaches them (a reach's first sample stays cheap)
         h = spreads.noise_step_s
         self.step = h
         self.grid_size = int(math.ceil(nodes.duration.max() / h)) + 2
-        grid = np.arange(self.grid_size) * h
-        self.weights = np.stack([motor_step_weights(nodes, grid, h, self.aims[i], self.distances[i] * frames[i][0],
-                                                     self.up) for i in range(n_goals)])  # (G, J, m)
-        lag = grid[:, None] - grid[None, :]
-        self.rho = np.exp(-(lag**2) / (4.0 * spreads.motor_smooth_s**2))  # (m, m)
-        self.running = np.zeros((n_goals, n_nodes, self.grid_size))  # S_p[:width], p = self.row_index
+        self.lateral_spans = np.stack([spans[i] * frames[i][0] for i in range(n_goals)])[self.goal_of]  # (S, 3)
+        self.weights = np.zeros((len(self.goal_of), self.grid_size))  # (S, m), filled up to weight_width
+        self.weight_width = 0
+        # rho(a - b) on the grid, a function of |a - b| alone
+        self.kernel = np.exp(-((np.arange(self.grid_size) * h) ** 2) / (4.0 * spreads.motor_smooth_s**2))
+        self.running = np.zeros((len(self.goal_of), self.grid_size))  # S_p[:width], p = self.row_index
         self.row_index, self.width = -1, 0
-        self.rows: dict[int, np.ndarray] = {}  # grid rows C[p, :] (G, J, m) still needed
+        self.rows: dict[int, np.ndarray] = {}  # grid rows C[p, :] (S, .) still needed
         self.n = 0
-        self.inverse = np.zeros((3, n_goals, n_nodes, capacity, capacity))  # L^-1, leading n x n used
-        self.white = np.zeros((3, n_goals, n_nodes, capacity))
+        self.inverse = np.zeros((3, len(self.goal_of), capacity, capacity))  # L^-1, leading n x n used
+        self.white = np.zeros((3, len(self.goal_of), capacity))
         self.s = np.zeros((capacity, n_nodes))  # S(tau), B(tau^w) and the grid position per sample
         self.bump = np.zeros((capacity, n_nodes))
         self.low = np.zeros(capacity, dtype=int)
         self.frac = np.zeros(capacity)
-        self.node_log_likelihood = np.broadcast_to(nodes.log_weight, (n_goals, n_nodes)).copy()  # (G, J)
+        self.pair_log_likelihood = nodes.log_weight[self.node_of].copy()  # (S,)
+
+    @property
+    def pairs(self) -> int:
+        """(goal, node) pairs still scored."""
+        return len(self.goal_of)
 
     @property
     def log_likelihood(self) -> np.ndarray:
         """(G,): ``log p(x_0:n | g)`` of the samples pushed so far (0 before the first)."""
         if self.n == 0:
-            return np.zeros(len(self.aims))
-        return np.logaddexp.reduce(self.node_log_likelihood, axis=1)
+            return np.zeros(self.n_goals)
+        starts = np.flatnonzero(np.r_[True, self.goal_of[1:] != self.goal_of[:-1]])
+        best = np.maximum.reduceat(self.pair_log_likelihood, starts)
+        return best + np.log(np.add.reduceat(np.exp(self.pair_log_likelihood - best[self.goal_of]), starts))
 
     def push(self, t: float, x: np.ndarray) -> np.ndarray:
         """Absorb the sample ``x`` (3,) at ``t`` seconds from the reach's first sample; the (G,)
@@ -302,30 +331,29 @@ class PrefixStream:
         n = self.n
         if n == self.s.shape[0]:
             self._grow()
-        nodes, spreads = self.nodes, self.spreads
+        nodes, spreads, j = self.nodes, self.spreads, self.node_of
         tau = np.minimum(t / nodes.duration, 1.0)
         s, bump = minimum_jerk_profile(tau), smooth_bump(tau**nodes.warp)
         position = min(t / self.step, self.grid_size - 1.0)
         low = min(int(math.floor(position)), self.grid_size - 2)
         self.s[n], self.bump[n], self.low[n], self.frac[n] = s, bump, low, position - low
-        # the new row of the motor covariance (G, J, n + 1): C interpolated as motor_covariance does
+        # the new row of the motor covariance (S, n + 1): C interpolated as motor_covariance does
         row_low, row_high = self._grid_row(low), self._grid_row(low + 1)
         lows, fracs = self.low[: n + 1], self.frac[: n + 1]
         f = position - low
-        left = (1.0 - f) * row_low[..., lows] + f * row_high[..., lows]
-        right = (1.0 - f) * row_low[..., lows + 1] + f * row_high[..., lows + 1]
+        left = (1.0 - f) * row_low[:, lows] + f * row_high[:, lows]
+        right = (1.0 - f) * row_low[:, lows + 1] + f * row_high[:, lows + 1]
         motor = (1.0 - fracs) * left + fracs * right
-        s_all, bump_all = self.s[: n + 1].T, self.bump[: n + 1].T  # (J, n + 1)
-        common = motor + spreads.start_sd**2 * ((1.0 - s)[:, None] * (1.0 - s_all))
-        common[..., n] += nodes.jitter_var
-        across = spreads.aim_sd**2 * (s[:, None] * s_all)
-        bumps = bump[:, None] * bump_all
-        column = np.stack([common + across + (nodes.curvature_var[:, None] * bumps) * self.distances[:, None, None] ** 2,
-                           common + spreads.aim_up_sd**2 * (s[:, None] * s_all) + nodes.lift_var[:, None] * bumps,
-                           common + across])  # (3, G, J, n + 1)
-        mean = (self.start + s[None, :, None] * self.aims[:, None, :]
-                + bump[None, :, None] * self.bump_vectors)  # (G, J, 3)
-        residual = np.einsum("gjp,gap->agj", np.asarray(x, dtype=float)[None, None, :] - mean, self.frames)
+        s_now, s_all = s[j, None], self.s[: n + 1, j].T  # (S, 1), (S, n + 1)
+        bumps = bump[j, None] * self.bump[: n + 1, j].T
+        common = motor + spreads.start_sd**2 * ((1.0 - s_now) * (1.0 - s_all))
+        common[:, n] += nodes.jitter_var[j]
+        across = spreads.aim_sd**2 * (s_now * s_all)
+        column = np.stack([common + across + (nodes.curvature_var[j] * self.distances**2)[:, None] * bumps,
+                           common + spreads.aim_up_sd**2 * (s_now * s_all) + nodes.lift_var[j, None] * bumps,
+                           common + across])  # (3, S, n + 1)
+        mean = self.start + s_now * self.aims + bump[j, None] * self.bump_vectors  # (S, 3)
+        residual = np.einsum("sp,sap->as", np.asarray(x, dtype=float)[None, :] - mean, self.frames)  # (3, S)
         inverse = self.inverse[..., :n, :n]
         projected = np.matmul(inverse, column[..., :n, None])[..., 0]  # l = L^-1 k
         pivot = column[..., n] - np.einsum("...i,...i->...", projected, projected)
@@ -336,12 +364,28 @@ class PrefixStream:
         self.white[..., n] = z
         self.inverse[..., n, :n] = -np.matmul(projected[..., None, :], inverse)[..., 0, :] / d[..., None]
         self.inverse[..., n, n] = 1.0 / d
-        self.node_log_likelihood += (-0.5 * z**2 - np.log(d)).sum(axis=0) - 1.5 * math.log(2.0 * math.pi)
+        self.pair_log_likelihood += (-0.5 * z**2 - np.log(d)).sum(axis=0) - 1.5 * math.log(2.0 * math.pi)
         self.n = n + 1
+        if self.prune_nats is not None:
+            self._prune()
         return self.log_likelihood
 
+    def _prune(self) -> None:
+        """Drop the pairs ``prune_nats`` below their goal's best pair (never a goal's best)."""
+        ll = self.pair_log_likelihood
+        starts = np.flatnonzero(np.r_[True, self.goal_of[1:] != self.goal_of[:-1]])
+        best = np.maximum.reduceat(ll, starts)
+        keep = ll >= best[np.searchsorted(starts, np.arange(len(ll)), side="right") - 1] - self.prune_nats
+        if keep.all():
+            return
+        for name in ("goal_of", "node_of", "frames", "aims", "lateral_spans", "bump_vectors", "distances", "weights",
+                     "running", "pair_log_likelihood"):
+            setattr(self, name, getattr(self, name)[keep])
+        self.inverse, self.white = self.inverse[:, keep], self.white[:, keep]
+        self.rows = {p: row[keep] for p, row in self.rows.items()}
+
     def _grid_row(self, p: int) -> np.ndarray:
-        """(G, J, p + 2): the grid covariance's row ``C[p, :p + 2]`` (the columns a sample at grid
+        """(S, p + 2): the grid covariance's row ``C[p, :p + 2]`` (the columns a sample at grid
         point ``p`` or before reads). Rows are asked for in increasing order; a row behind the
         running sums is recomputed from the start."""
         if p in self.rows:
@@ -350,18 +394,32 @@ class PrefixStream:
             self.running[:] = 0.0
             self.row_index, self.width = -1, 0
         width = self.width
-        for a in range(self.row_index + 1, p + 1):
-            self.running[..., :width] += self.weights[..., a, None] * self.rho[a, :width]
-        self.row_index = p
         wanted = min(p + 2, self.grid_size)
+        self._fill_weights(wanted)
+        columns = np.arange(width)
+        for a in range(self.row_index + 1, p + 1):
+            self.running[:, :width] += self.weights[:, a, None] * self.kernel[np.abs(a - columns)]
+        self.row_index = p
         if wanted > width:  # new columns: S_p[b] = sum_{a <= p} w_a rho(a - b), b in [width, wanted)
-            self.running[..., width:wanted] = self.weights[..., : p + 1] @ self.rho[: p + 1, width:wanted]
+            block = self.kernel[np.abs(np.arange(p + 1)[:, None] - np.arange(width, wanted)[None, :])]
+            self.running[:, width:wanted] = self.weights[:, : p + 1] @ block
             self.width = wanted
-        row = np.cumsum(self.weights[..., :wanted] * self.running[..., :wanted], axis=-1)
-        row *= self.nodes.motor_gain_sq[:, None]
+        row = np.cumsum(self.weights[:, :wanted] * self.running[:, :wanted], axis=-1)
+        row *= self.nodes.motor_gain_sq[self.node_of, None]
         self.rows = {q: r for q, r in self.rows.items() if q >= p - 1}
         self.rows[p] = row
         return row
+
+    def _fill_weights(self, width: int) -> None:
+        """The motor step weights of grid points up to ``width`` at least (exclusive), filled a
+        chunk ahead so that most samples compute none."""
+        lo = self.weight_width
+        if width <= lo:
+            return
+        hi = min(max(width, lo + WEIGHT_CHUNK), self.grid_size)
+        self.weights[:, lo:hi] = motor_step_weights(self.nodes.take(self.node_of), np.arange(lo, hi) * self.step,
+                                                    self.step, self.aims, self.lateral_spans, self.up)
+        self.weight_width = hi
 
     def _grow(self) -> None:
         old = self.s.shape[0]
@@ -373,8 +431,8 @@ class PrefixStream:
                 pad[axis] = (0, new - old)
             return np.pad(a, pad)
 
-        self.inverse = padded(self.inverse, (3, 4))
-        self.white = padded(self.white, (3,))
+        self.inverse = padded(self.inverse, (2, 3))
+        self.white = padded(self.white, (2,))
         self.s, self.bump = padded(self.s, (0,)), padded(self.bump, (0,))
         self.low, self.frac = padded(self.low, (0,)), padded(self.frac, (0,))
 
@@ -383,7 +441,8 @@ def motor_step_weights(nodes: HabitNodes, grid: np.ndarray, step: float, chord: 
                        lateral_span: np.ndarray, up: np.ndarray) -> np.ndarray:
     """(J, m): the motor noise's weight ``h v`` per point of the time grid (``step`` h apart), the
     planned speed read from the mean path ``S(tau) chord + B(tau^w) (c D l + h u)``; zero at the
-    grid's first point (the path starts exactly) and once arrived (no noise then)."""
+    path's start (its planned speed is zero there: the path starts exactly) and once arrived (no
+    noise then). ``chord`` and ``lateral_span`` are (3,), or (J, 3) with one per node."""
     tau = grid[None, :] / nodes.duration[:, None]
     inside = tau < 1.0
     tau = np.minimum(tau, 1.0)
@@ -394,7 +453,6 @@ def motor_step_weights(nodes: HabitNodes, grid: np.ndarray, step: float, chord: 
     dy = np.where(tau > 0, warp * np.where(tau > 0, tau, 1.0) ** (warp - 1.0), 0.0)
     db = 192.0 * y**2 * (1.0 - y) ** 2 * (1.0 - 2.0 * y) * dy
     bump_vector = nodes.curvature[:, None] * lateral_span + nodes.lift[:, None] * up  # (J, 3)
+    chord = np.asarray(chord, dtype=float).reshape(-1, 1, 3)
     velocity = (ds[..., None] * chord + db[..., None] * bump_vector[:, None, :]) / nodes.duration[:, None, None]
-    weights = step * np.where(inside, np.linalg.norm(velocity, axis=2), 0.0)
-    weights[:, 0] = 0.0
-    return weights
+    return step * np.where(inside, np.linalg.norm(velocity, axis=2), 0.0)

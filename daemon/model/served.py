@@ -15,8 +15,9 @@ posterior.update(x)``, after ``posterior.observe(t, p)``; the answer to that sam
 The loop's tick (staleness, status, the watchdog) is the daemon's own (``[daemon] tick_hz``):
 a model's time step, where it has one, is the step of its states and forecasts only.
 
-Implementations: :class:`ServedInverseLQR` here (``kind = "inverse-lqr"``, Gaurav eq. 12-17) and
-:class:`~.grid_predictor.ServedGridModel` (``"grid"``, ``"medirl"``, Mitra eq. 2 and 8).
+Implementations: :class:`ServedInverseLQR` here (``kind = "inverse-lqr"``, Gaurav eq. 12-17),
+:class:`~.grid_predictor.ServedGridModel` (``"grid"``, ``"medirl"``, Mitra eq. 2 and 8) and
+:class:`~.pooled.ServedPooled` (``"pooled"``: one of those stacked with the reach shape).
 """
 from __future__ import annotations
 
@@ -245,4 +246,8 @@ def served_model(model, *, forecast_step_s: float | None = None) -> ServedModel:
         return ServedInverseLQR(model)
     if isinstance(model, GridGoalModel):
         return ServedGridModel(model, forecast_step_s=forecast_step_s)
+    from intentd.daemon.model.pooled import PooledGoalModel, ServedPooled
+
+    if isinstance(model, PooledGoalModel):
+        return ServedPooled(model)
     raise ValueError(f"a {type(model).__name__} cannot be served incrementally")
