@@ -128,3 +128,29 @@ def test_bench_update_checks_against_the_seed_recursion_and_times_the_served_set
         # each forecast path timed side by side (a stationary horizon has the closed loop alone)
         assert r["forecast_closed_loop_p50_us"] > 0
         assert ("forecast_minimum_jerk_p50_us" in r) == (r["mode"] != "stationary")
+
+
+def test_bench_pool_times_the_pool_beside_its_base(tmp_path, capsys):
+    from intentd.daemon.model.loader import load_model
+    from intentd.daemon.model.pooled import PooledGoalModel
+    from intentd.protocol.modelfile import write_model_file
+    from intentd.tools.bench_zenoh import write_random_model
+    from tests.test_pooled_serving import SHAPE
+
+    model = tmp_path / "pooled.json"
+    base = load_model(write_random_model(tmp_path / "base.json", dt=1 / 30))
+    write_model_file(model, PooledGoalModel(base, SHAPE).to_dict())
+    report = tmp_path / "pool.json"
+    assert main(["bench", "pool", "--model", str(model), "--goals", "3,5", "--reaches", "2", "--json", str(report)]) == 0
+    rows = json.loads(report.read_text())["rows"]
+    assert [r["G"] for r in rows] == [3, 5]
+    for r in rows:
+        assert r["samples"] == 2 * (int(0.9 * 120) - 1) and r["pooled_p50_us"] > 0 and r["base_p50_us"] > 0
+        # the stream kept fewer pairs than it started with, and its arrays are counted
+        assert 0 < r["pairs_at_end_median"] < r["pairs_start"] and r["stream_bytes_max"] > 0
+    assert "pairs end" in capsys.readouterr().out
+    # a model that is not a pool is refused with its kind named
+    import pytest
+
+    with pytest.raises(SystemExit, match="inverse-lqr model, not a pooled one"):
+        main(["bench", "pool", "--model", str(tmp_path / "base.json")])

@@ -129,3 +129,20 @@ def test_a_pooled_model_file_is_checked_field_by_field(pooled) -> None:
                             (lambda d: d["reach_shape"].update(duration_range=[1.0, 1e-9]), "reach_shape.duration_range")):
         with pytest.raises(ModelFileError, match=message):
             model_from_dict(validate_model(broken(change)))
+
+
+def test_a_pool_on_a_medirl_base_is_served_as_offline_with_the_person_s_rest(small_medirl) -> None:
+    """A MEDIRL base anchors its detour on the person: the pool hands the person's rest to it
+    offline (``rest=``), and served, one subject's posterior carries it across reaches, so the
+    served rows equal ``predict_proba`` with the running rests."""
+    import dataclasses
+
+    from intentd.daemon.model.predictor import person_rest_kwargs
+
+    dataset, goal_set, grid = small_medirl
+    pooled = PooledGoalModel(grid, SHAPE, log_weights=(0.2, -0.5, -0.1, 0.3))
+    assert pooled.anchor == "person"
+    episodes = [dataclasses.replace(e, subject="same") for e in dataset.episodes[:3]]
+    rests = person_rest_kwargs(pooled, episodes)
+    for rows, e, rest in zip(_served_rows(served_model(pooled), episodes, goal_set), episodes, rests):
+        np.testing.assert_allclose(rows, pooled.predict_proba(e, goal_set, **rest), rtol=0, atol=1e-9)

@@ -37,6 +37,7 @@ NESTED: dict[str, dict[str, tuple[str, str]]] = {
         "arm": ("intentd.tools.bench_arm", "handover, IK time and tracking per arm and IK solver"),
         "faults": ("intentd.tools.bench_faults", "the daemon under attack: one row per fault, survival and accounting"),
         "failover": ("intentd.tools.bench_failover", "a group of daemons losing and regaining a member: gaps and duplicates"),
+        "pool": ("intentd.tools.bench_pool", "a pooled model's per-sample cost beside its base alone, and the stream's memory"),
     },
     "import": {
         "intent-traj": ("intentd.tools.import_intent_traj", "import the Intent_Traj Kinect pickle"),

@@ -219,3 +219,32 @@ def _takes_rest(component) -> bool:
 
 
 
+
+
+#: The methods of ``intentd eval`` that ``intentd train --kind pooled`` can stack with the reach
+#: shape (``--pool-base``): the servable ones.
+POOL_BASES = ("goal_likelihood", "medirl")
+
+
+def train_pooled(dataset: Dataset, base: str = "goal_likelihood", validate: str = "subject", seed: int = 0,
+                 progress=None) -> PooledGoalModel:
+    """``intentd train --kind pooled``: ``base`` (one of :data:`POOL_BASES`, trained by ``intentd
+    eval``'s own recipe) stacked with the reach shape, exactly as ``intentd eval --methods
+    {base}+reach_shape`` fits it: the weights learnt on the validation person (``validate``, as
+    ``intentd train`` splits), by components that trained on the other people."""
+    from intentd.protocol.dataset import dataset_hash
+    from intentd.tools.evaluate import METHODS
+    from intentd.tools.train import split_for_training
+
+    if base not in POOL_BASES:
+        raise ValueError(f"a pool's base must be one of {', '.join(POOL_BASES)}, not {base!r}")
+    train, valid = split_for_training(dataset, validate)
+    if {e.episode for e in valid} <= {e.episode for e in train}:
+        valid = []  # no held-out reaches: the pool holds out a person (or a stride) itself
+    pool = PooledPredictor({base: METHODS[base].fit, "reach_shape": METHODS["reach_shape"].fit}, seed=seed,
+                           progress=progress).fit(train, dataset, valid or None)
+    model = pool.to_model()
+    model.training.update(method=f"{base}+reach_shape", dataset=dataset.name, dataset_hash=dataset_hash(dataset),
+                          train_episodes=len(train), valid_episodes=len(valid),
+                          valid_subjects=sorted({e.subject for e in valid}))
+    return model

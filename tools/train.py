@@ -696,8 +696,12 @@ def with_forecast_spread(model: InverseLQRPredictor, dataset: Dataset, train_eps
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="v1 dataset directory")
     parser.add_argument("--out", required=True, help="model file to write (JSON)")
-    parser.add_argument("--kind", choices=("inverse-lqr", "grid", "medirl"), default="inverse-lqr",
-                        help="model kind (default inverse-lqr)")
+    parser.add_argument("--kind", choices=("inverse-lqr", "grid", "medirl", "pooled"), default="inverse-lqr",
+                        help="model kind (default inverse-lqr); pooled: --pool-base stacked with the learnt "
+                        "reach shape, each trained by `intentd eval`'s recipe, the weights learnt on the "
+                        "validation person (README, \"The reach shape stacked with the model\")")
+    parser.add_argument("--pool-base", choices=("goal_likelihood", "medirl"), default="goal_likelihood",
+                        help="with --kind pooled: the method stacked with the reach shape (default %(default)s)")
     parser.add_argument("--objective", choices=("trajectory", "goal", "both"), default="both",
                         help="training objective; both = trajectory likelihood, then goal likelihood from it")
     parser.add_argument("--fractions", default=",".join(str(f) for f in DEFAULT_FRACTIONS),
@@ -805,6 +809,15 @@ def run(args: argparse.Namespace) -> int:
 
     parse_share(args.model_weight_shrink, "--model-weight-shrink", True)
     dataset = read_dataset(args.data)
+    if args.kind == "pooled":
+        from intentd.tools.pooled_predictor import train_pooled
+
+        model = train_pooled(dataset, args.pool_base, args.validate, args.seed,
+                             progress=None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True)))
+        write_model_file(args.out, model.to_dict())
+        print(json.dumps({"out": args.out, "kind": "pooled", **{k: model.training[k] for k in
+                                                               ("method", "weights", "valid_log_loss")}}))
+        return 0
     if args.kind in ("grid", "medirl"):
         from intentd.tools.train_grid import train_grid
 

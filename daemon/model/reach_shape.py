@@ -236,7 +236,7 @@ def motor_covariance(nodes: HabitNodes, t: np.ndarray, chord: np.ndarray, latera
 #: its share of the goal's likelihood is then below e^-40, about 4e-18.
 PRUNE_NATS = 40.0
 #: Grid points of motor step weights a stream computes at once.
-WEIGHT_CHUNK = 32
+WEIGHT_CHUNK = 8
 
 
 class PrefixStream:
@@ -295,11 +295,12 @@ class PrefixStream:
         self.step = h
         self.grid_size = int(math.ceil(nodes.duration.max() / h)) + 2
         self.lateral_spans = np.stack([spans[i] * frames[i][0] for i in range(n_goals)])[self.goal_of]  # (S, 3)
-        self.weights = np.zeros((len(self.goal_of), self.grid_size))  # (S, m), filled up to weight_width
+        # (S, .) grown a chunk of grid points at a time, as the reach reaches them: filled up to weight_width
+        self.weights = np.zeros((len(self.goal_of), 0))
         self.weight_width = 0
         # rho(a - b) on the grid, a function of |a - b| alone
         self.kernel = np.exp(-((np.arange(self.grid_size) * h) ** 2) / (4.0 * spreads.motor_smooth_s**2))
-        self.running = np.zeros((len(self.goal_of), self.grid_size))  # S_p[:width], p = self.row_index
+        self.running = np.zeros((len(self.goal_of), 0))  # S_p[:width], p = self.row_index, as wide as weights
         self.row_index, self.width = -1, 0
         self.rows: dict[int, np.ndarray] = {}  # grid rows C[p, :] (S, .) still needed
         self.n = 0
@@ -417,8 +418,16 @@ class PrefixStream:
         if width <= lo:
             return
         hi = min(max(width, lo + WEIGHT_CHUNK), self.grid_size)
-        self.weights[:, lo:hi] = motor_step_weights(self.nodes.take(self.node_of), np.arange(lo, hi) * self.step,
-                                                    self.step, self.aims, self.lateral_spans, self.up)
+        grown = np.zeros((len(self.goal_of), hi - lo))
+        self.weights = np.concatenate([self.weights[:, :lo], grown], axis=1)
+        self.running = np.concatenate([self.running[:, :lo], grown], axis=1)
+        grid = np.arange(lo, hi) * self.step
+        # the speed profiles of the nodes still scored, once per node
+        nodes = np.unique(self.node_of)
+        profiles = speed_profiles(self.nodes.take(nodes), grid)
+        where = np.searchsorted(nodes, self.node_of)
+        self.weights[:, lo:hi] = motor_step_weights(self.nodes.take(self.node_of), grid, self.step, self.aims,
+                                                    self.lateral_spans, self.up, tuple(a[where] for a in profiles))
         self.weight_width = hi
 
     def _grow(self) -> None:
@@ -437,12 +446,9 @@ class PrefixStream:
         self.low, self.frac = padded(self.low, (0,)), padded(self.frac, (0,))
 
 
-def motor_step_weights(nodes: HabitNodes, grid: np.ndarray, step: float, chord: np.ndarray,
-                       lateral_span: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """(J, m): the motor noise's weight ``h v`` per point of the time grid (``step`` h apart), the
-    planned speed read from the mean path ``S(tau) chord + B(tau^w) (c D l + h u)``; zero at the
-    path's start (its planned speed is zero there: the path starts exactly) and once arrived (no
-    noise then). ``chord`` and ``lateral_span`` are (3,), or (J, 3) with one per node."""
+def speed_profiles(nodes: HabitNodes, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(J, m) each, at the times ``grid``: ``dS/dtau`` of the minimum-jerk profile, ``dB(tau^w)/dtau``
+    of the bump, and whether the node's reach is still under way (``tau < 1``)."""
     tau = grid[None, :] / nodes.duration[:, None]
     inside = tau < 1.0
     tau = np.minimum(tau, 1.0)
@@ -451,8 +457,24 @@ def motor_step_weights(nodes: HabitNodes, grid: np.ndarray, step: float, chord: 
     y = tau**warp
     # d(tau^w)/dtau, taken as 0 at the start (the inner where keeps 0 ** (w - 1) from being evaluated)
     dy = np.where(tau > 0, warp * np.where(tau > 0, tau, 1.0) ** (warp - 1.0), 0.0)
-    db = 192.0 * y**2 * (1.0 - y) ** 2 * (1.0 - 2.0 * y) * dy
+    return ds, 192.0 * y**2 * (1.0 - y) ** 2 * (1.0 - 2.0 * y) * dy, inside
+
+
+def motor_step_weights(nodes: HabitNodes, grid: np.ndarray, step: float, chord: np.ndarray,
+                       lateral_span: np.ndarray, up: np.ndarray,
+                       profiles: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(J, m): the motor noise's weight ``h v`` per point of the time grid (``step`` h apart), the
+    planned speed ``v = |S'(tau) chord + B'(tau^w) (c D l + h u)| / T`` read from the mean path;
+    zero at the path's start (its planned speed is zero there: the path starts exactly) and once
+    arrived (no noise then). ``chord`` and ``lateral_span`` are (3,), or (J, 3) with one per node;
+    ``profiles`` are :func:`speed_profiles` of the nodes when already at hand. The norm is taken
+    as ``sqrt(S'^2 |a|^2 + 2 S' B' a.b + B'^2 |b|^2)`` so that the fractional powers are paid once
+    per node and time, not per axis."""
+    ds, db, inside = speed_profiles(nodes, grid) if profiles is None else profiles
     bump_vector = nodes.curvature[:, None] * lateral_span + nodes.lift[:, None] * up  # (J, 3)
-    chord = np.asarray(chord, dtype=float).reshape(-1, 1, 3)
-    velocity = (ds[..., None] * chord + db[..., None] * bump_vector[:, None, :]) / nodes.duration[:, None, None]
-    return step * np.where(inside, np.linalg.norm(velocity, axis=2), 0.0)
+    chord = np.broadcast_to(np.asarray(chord, dtype=float), bump_vector.shape)
+    aa = np.einsum("jp,jp->j", chord, chord)[:, None]
+    ab = np.einsum("jp,jp->j", chord, bump_vector)[:, None]
+    bb = np.einsum("jp,jp->j", bump_vector, bump_vector)[:, None]
+    squared = np.maximum(ds * ds * aa + 2.0 * ds * db * ab + db * db * bb, 0.0)
+    return step * np.where(inside, np.sqrt(squared) / nodes.duration[:, None], 0.0)

@@ -167,8 +167,8 @@ class ReachShapeScorer:
         self.nodes, self.spreads = model.habit()
         self.up = np.asarray(model.up, dtype=float)
         self.goals = np.asarray(goal_positions, dtype=float).reshape(-1, 3)
-        # the stream grows by doubling from a typical reach's length
-        self.capacity = max(8, int(math.ceil(0.5 * model.duration_range[1] / model.sample_period)))
+        # the stream grows by doubling: small at first, while every pair is still scored
+        self.capacity = 2
         self.reset()
 
     def reset(self, goal_positions: np.ndarray | None = None) -> None:
