@@ -376,7 +376,7 @@ class PrefixStream:
         ll = self.pair_log_likelihood
         starts = np.flatnonzero(np.r_[True, self.goal_of[1:] != self.goal_of[:-1]])
         best = np.maximum.reduceat(ll, starts)
-        keep = ll >= best[np.searchsorted(starts, np.arange(len(ll)), side="right") - 1] - self.prune_nats
+        keep = ll >= np.repeat(best, np.diff(np.r_[starts, len(ll)])) - self.prune_nats
         if keep.all():
             return
         for name in ("goal_of", "node_of", "frames", "aims", "lateral_spans", "bump_vectors", "distances", "weights",
@@ -397,9 +397,9 @@ class PrefixStream:
         width = self.width
         wanted = min(p + 2, self.grid_size)
         self._fill_weights(wanted)
-        columns = np.arange(width)
-        for a in range(self.row_index + 1, p + 1):
-            self.running[:, :width] += self.weights[:, a, None] * self.kernel[np.abs(a - columns)]
+        if p > self.row_index and width:  # S_p = S_(p') + sum_{p' < a <= p} w_a rho(a - b) on the columns kept
+            steps = np.arange(self.row_index + 1, p + 1)
+            self.running[:, :width] += self.weights[:, steps] @ self.kernel[np.abs(steps[:, None] - np.arange(width))]
         self.row_index = p
         if wanted > width:  # new columns: S_p[b] = sum_{a <= p} w_a rho(a - b), b in [width, wanted)
             block = self.kernel[np.abs(np.arange(p + 1)[:, None] - np.arange(width, wanted)[None, :])]
