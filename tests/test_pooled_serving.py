@@ -146,3 +146,19 @@ def test_a_pool_on_a_medirl_base_is_served_as_offline_with_the_person_s_rest(sma
     rests = person_rest_kwargs(pooled, episodes)
     for rows, e, rest in zip(_served_rows(served_model(pooled), episodes, goal_set), episodes, rests):
         np.testing.assert_allclose(rows, pooled.predict_proba(e, goal_set, **rest), rtol=0, atol=1e-9)
+
+
+def test_the_evaluation_scores_a_pool_s_forecast_as_served(pooled, data) -> None:
+    """``intentd eval`` scores a pooled model's forecast as the daemon serves it: the base's paths
+    (and spread) weighted by the pooled posterior at the cut."""
+    from intentd.tools.forecast_eval import forecaster_of, make_queries, model_prediction
+
+    assert forecaster_of(pooled) is pooled.base
+    e = data.episodes[0]
+    base = pooled.base
+    query = make_queries(data, [e], [0.5], float(base.dt), base.smoothing, 10)[0]
+    prediction = model_prediction(pooled, query, 10)
+    np.testing.assert_allclose(prediction.weights, pooled.predict_proba(query.cut, query.goalset)[-1], atol=1e-12)
+    alone = model_prediction(base, query, 10)
+    np.testing.assert_allclose(prediction.means, alone.means, atol=1e-12)
+    assert np.abs(np.log(prediction.weights) - np.log(alone.weights)).max() > 1e-3  # the pool weighted them

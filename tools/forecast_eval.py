@@ -168,12 +168,14 @@ class Prediction:
 
 
 def _inner_model(predictor, is_it):
-    """The model inside a predictor for which ``is_it`` holds (the predictor itself, or the hand
-    model a gaze fusion wraps), or None."""
+    """The model inside a predictor for which ``is_it`` holds (the predictor itself, the hand
+    model a gaze fusion wraps, or the base whose paths a pooled model serves), or None."""
+    from intentd.daemon.model.pooled import PooledGoalModel
+
     for _ in range(3):
         if predictor is None or is_it(predictor):
             return predictor
-        predictor = getattr(predictor, "hand_model", None)
+        predictor = predictor.base if isinstance(predictor, PooledGoalModel) else getattr(predictor, "hand_model", None)
     return None
 
 
