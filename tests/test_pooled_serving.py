@@ -162,3 +162,31 @@ def test_the_evaluation_scores_a_pool_s_forecast_as_served(pooled, data) -> None
     alone = model_prediction(base, query, 10)
     np.testing.assert_allclose(prediction.means, alone.means, atol=1e-12)
     assert np.abs(np.log(prediction.weights) - np.log(alone.weights)).max() > 1e-3  # the pool weighted them
+
+
+def test_a_pool_serves_the_spread_calibrated_for_its_own_weights(pooled, data, tmp_path) -> None:
+    """A spread calibration fitted with the pool's weights travels in its model file and is what
+    the daemon serves: the base's forecast covariances scaled by the bin of the pooled posterior's
+    progress; the evaluation reports it as the served spread."""
+    from intentd.daemon.model.spread import reach_progress
+    from intentd.tools.forecast_eval import fit_model_spread, served_spread
+
+    spread = fit_model_spread(pooled, data, data.episodes[4:10])
+    with_spread = PooledGoalModel(pooled.base, pooled.shape, pooled.knots, pooled.log_weights, spread=spread)
+    path = tmp_path / "pooled-spread.json"
+    write_model_file(path, with_spread.to_dict())
+    loaded = load_model(path)
+    np.testing.assert_array_equal(loaded.spread.scale, spread.scale)
+    assert served_spread(loaded) is loaded.spread and served_spread(pooled) is pooled.base.spread
+    served = served_model(loaded)
+    e = data.episodes[0]
+    goals = data.goals_of(e)
+    posterior, track = served.new_posterior(goals.positions), served.new_track()
+    for t, p in zip(e.t[: len(e.t) // 2], e.hand[: len(e.t) // 2]):
+        posterior.observe(t, p)
+        for _, state in track.push(t, p):
+            posterior.update(state)
+    forecast = posterior.forecast(8, with_cov=True)
+    progress = reach_progress(posterior.steps, forecast.steps_to_go, posterior.probabilities)
+    np.testing.assert_allclose(served.forecast_spread(posterior, forecast),
+                               spread.for_forecast(forecast.cov, progress), rtol=1e-12)

@@ -184,6 +184,18 @@ def forecaster_of(predictor):
     return _inner_model(predictor, lambda p: hasattr(p, "new_posterior") and hasattr(p, "lqr"))
 
 
+def served_spread(predictor):
+    """The forecast spread calibration a predictor's model file serves: a pooled model's own when
+    it carries one, else its forecasting model's (None: the raw covariance)."""
+    from intentd.daemon.model.pooled import PooledGoalModel
+
+    pool = _inner_model(predictor, lambda p: isinstance(p, PooledGoalModel))
+    if pool is not None and pool.spread is not None:
+        return pool.spread
+    model = forecaster_of(predictor)
+    return None if model is None else model.spread
+
+
 def grid_forecaster_of(predictor):
     """The grid or MEDIRL model inside a predictor, or None."""
     from intentd.daemon.model.grid_predictor import GridGoalModel
@@ -790,7 +802,8 @@ def evaluate_forecasts(predictors: dict, train: Dataset, calibration_episodes: l
             cq, tq = calib_q, test_q
         log(f"eval: {name}: forecast on {len(cq)} calibration and {len(tq)} test cuts")
         block["methods"][name] = _scored(cq, tq, lambda q, p=predictor: model_prediction(p, q, steps),
-                                         model.spread, steps, len(fractions), float(model.dt), spread_inflation)
+                                         served_spread(predictor), steps, len(fractions), float(model.dt),
+                                         spread_inflation)
     for name, predictor in grids.items():  # the served grid forecast, on the same cuts
         log(f"eval: {name}: forecast on {len(calib_q)} calibration and {len(test_q)} test cuts")
         block["methods"][name] = _scored(calib_q, test_q, lambda q, p=predictor: grid_prediction(p, q, steps, dt),

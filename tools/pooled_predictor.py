@@ -234,6 +234,7 @@ def train_pooled(dataset: Dataset, base: str = "goal_likelihood", validate: str 
     ``intentd train`` splits), by components that trained on the other people."""
     from intentd.protocol.dataset import dataset_hash
     from intentd.tools.evaluate import METHODS
+    from intentd.tools.forecast_eval import fit_model_spread, forecaster_of, spread_inflation
     from intentd.tools.train import split_for_training
 
     if base not in POOL_BASES:
@@ -247,4 +248,10 @@ def train_pooled(dataset: Dataset, base: str = "goal_likelihood", validate: str 
     model.training.update(method=f"{base}+reach_shape", dataset=dataset.name, dataset_hash=dataset_hash(dataset),
                           train_episodes=len(train), valid_episodes=len(valid),
                           valid_subjects=sorted({e.subject for e in valid}))
+    if forecaster_of(model) is not None and valid:
+        # the forecast's spread for the pool's own weights, on the person the weights were learnt on
+        # (the base's own calibration, if any, was for the base's weights)
+        model.spread = fit_model_spread(model, dataset, valid, inflation=spread_inflation(train, valid))
+        model.training["forecast_spread"] = {"how": "fitted on the validation person with the pool's weights",
+                                             "fit": model.spread.fit, "level": model.spread.level}
     return model

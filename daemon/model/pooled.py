@@ -15,7 +15,8 @@ people the components never saw) is ``intentd.tools.pooled_predictor``'s; this m
 pool as a model file stores it and the daemon serves it.
 
 The base model carries what the pool does not: its states, its forecast (mixed by the pooled
-posterior), its forecast spread and its serving limits. A pooled model does not adapt a
+posterior), its serving limits and, unless the pool carries a spread calibrated for its own
+weights (``forecast_spread``), its forecast spread. A pooled model does not adapt a
 person's time scale (the reach shape's durations are already integrated over).
 """
 from __future__ import annotations
@@ -29,6 +30,7 @@ from intentd.daemon.model.posterior import Forecast, Prior
 from intentd.daemon.model.predictor import normalise_log
 from intentd.daemon.model.reach_shape_model import ReachShapeModel, ReachShapeScorer
 from intentd.daemon.model.served import ServedModel, ServedPosterior, served_model
+from intentd.daemon.model.spread import SpreadCalibration
 
 __all__ = ["KNOTS", "PooledGoalModel", "PooledPosterior", "ServedPooled", "knot_basis", "log_floored",
            "pool_weights"]
@@ -83,10 +85,12 @@ class PooledGoalModel:
     kind = "pooled"
 
     def __init__(self, base, shape: ReachShapeModel, knots=KNOTS, log_weights=(0.0, 0.0, 0.0, 0.0),
-                 training: dict | None = None):
+                 training: dict | None = None, spread: SpreadCalibration | None = None):
         self.base, self.shape = base, shape
         self.knots, self.log_weights = check_pool(knots, log_weights, 2)
         self.training = dict(training or {})
+        # the forecast spread calibrated for the pool's own weights (None: the base's own is served)
+        self.spread = spread
         # a person's rest reaches the base when it anchors on the person (the grid models' detour)
         self.anchor = getattr(base, "anchor", None)
 
@@ -115,7 +119,8 @@ class PooledGoalModel:
                 "reach_shape": self.shape.to_dict(),
                 "pool": {"knots": list(self.knots), "log_weights": [float(v) for v in self.log_weights],
                          "components": ["base", "reach_shape"]},
-                "training": self.training}
+                "training": self.training,
+                **({} if self.spread is None else {"forecast_spread": self.spread.to_dict()})}
 
     @classmethod
     def from_dict(cls, d: dict, base) -> "PooledGoalModel":
@@ -128,8 +133,10 @@ class PooledGoalModel:
         for name in ("knots", "log_weights"):
             if not isinstance(pool[name], list) or not all(type(v) in (int, float) for v in pool[name]):
                 raise ValueError(f"pool.{name}: expected a list of numbers")
+        spread = d.get("forecast_spread")
         return cls(base, ReachShapeModel.from_dict(d.get("reach_shape")), pool["knots"], pool["log_weights"],
-                   d.get("training") if isinstance(d.get("training"), dict) else {})
+                   d.get("training") if isinstance(d.get("training"), dict) else {},
+                   None if spread is None else SpreadCalibration.from_dict(spread))
 
 
 class PooledPosterior:
@@ -255,6 +262,10 @@ class ServedPooled(ServedModel):
         return self.base.grid_cells
 
     def forecast_spread(self, posterior: PooledPosterior, forecast: Forecast) -> np.ndarray | None:
+        """The pool's own calibration when it has one, binned by the reach progress of the pooled
+        posterior; else the base's, as the base serves it."""
+        if self.model.spread is not None and forecast.cov is not None:
+            return self.model.spread.for_posterior(posterior, forecast)
         return self.base.forecast_spread(posterior.base, forecast)
 
     def warm_up(self, forecast_steps: int) -> None:
