@@ -216,6 +216,10 @@ class PooledPosterior:
         return self.base.forecast(steps, with_cov, self.probabilities if weights is None else weights)
 
 
+def _from_base(name: str) -> property:
+    return property(lambda self: getattr(self.base, name), doc=f"The base model's ``{name}``.")
+
+
 class ServedPooled(ServedModel):
     """A :class:`PooledGoalModel` served: the base model's track, states, forecasts and limits, the
     pooled posterior (:class:`PooledPosterior`)."""
@@ -233,33 +237,14 @@ class ServedPooled(ServedModel):
     def new_posterior(self, goal_positions: np.ndarray) -> PooledPosterior:
         return PooledPosterior(self.model, self.base.new_posterior(goal_positions), goal_positions)
 
-    @property
-    def forecast_step_s(self) -> float:
-        return self.base.forecast_step_s
-
-    @property
-    def state_step_s(self) -> float | None:
-        return self.base.state_step_s
-
-    @property
-    def horizon_mode(self) -> str:
-        return self.base.horizon_mode
-
-    @property
-    def forecast_path(self) -> str:
-        return self.base.forecast_path
-
-    @property
-    def horizon_lengths(self) -> tuple[int, ...]:
-        return self.base.horizon_lengths
-
-    @property
-    def hypotheses(self) -> int:
-        return self.base.hypotheses
-
-    @property
-    def grid_cells(self) -> int:
-        return self.base.grid_cells
+    # what the daemon's answer path and serving limits read is the base's own
+    forecast_step_s = _from_base("forecast_step_s")
+    state_step_s = _from_base("state_step_s")
+    horizon_mode = _from_base("horizon_mode")
+    forecast_path = _from_base("forecast_path")
+    horizon_lengths = _from_base("horizon_lengths")
+    hypotheses = _from_base("hypotheses")
+    grid_cells = _from_base("grid_cells")
 
     def forecast_spread(self, posterior: PooledPosterior, forecast: Forecast) -> np.ndarray | None:
         """The pool's own calibration when it has one, binned by the reach progress of the pooled
