@@ -34,6 +34,8 @@ from pathlib import Path
 from intentd.daemon.config import Config, ConfigError, apply_overrides, default_config_text, endpoints_text, load_config
 
 log = logging.getLogger("intentd.daemon")
+#: The per-sample budget (ms) under which a pooled model is warned about at load.
+POOLED_BUDGET_MS = 10.0
 
 # flag attribute -> dotted configuration key
 FLAG_KEYS = {
@@ -120,6 +122,11 @@ def load_daemon_model(cfg: Config):
         # nothing a file holds may stop the daemon: JSON nested thousands deep, sizes no memory
         # holds -- the model is refused like any invalid one
         raise ValueError(f"model {path}: cannot be loaded ({type(exc).__name__}: {str(exc)[:200]})") from None
+    if model.kind == "pooled" and cfg.daemon.budget_ms < POOLED_BUDGET_MS:
+        # measured (README, "Served"): under 2 ms most of a pooled model's forecasts are skipped
+        log.warning("model %s is pooled with the reach shape: its kept samples cost milliseconds, and under "
+                    "daemon.budget_ms = %g most forecasts will be skipped (--budget-ms %g keeps them)",
+                    path, cfg.daemon.budget_ms, POOLED_BUDGET_MS)
     return model, str(path)
 
 

@@ -745,6 +745,8 @@ def test_a_pooled_model_is_served_over_zenoh_as_offline(workdir, offline):
             np.testing.assert_allclose([got[i] for i in range(len(t))], want, atol=1e-9, rtol=0)
             assert np.abs(want - offline(pooled.base, t, p, GOALS)).max() > 1e-3  # the shape moved it
         assert client.status().model.get("kind") == "pooled", client.status().model
+        # at the default budget the daemon says that a pooled model needs a larger one
+        assert "is pooled with the reach shape" in daemon.log() and "--budget-ms 10" in daemon.log()
     finally:
         client.close()
         daemon.stop()
