@@ -10,7 +10,8 @@ first sample:
 over nodes ``j`` of the duration ``T`` (log-spaced, equal weights: a flat prior on log T from half
 the shortest training reach to twice the longest, so a person twice as fast or twice as slow as
 anyone in training is inside it), the bump warp ``w`` (``WARPS``) and the curvature's sign. What
-is learnt (:meth:`ReachShapePredictor.fit`) are up to ten population moments (``THETA_NAMES``):
+is learnt (:meth:`ReachShapePredictor.fit`) are up to ten population moments (``THETA_NAMES`` of
+``intentd.daemon.model.reach_shape_model``, which stores and serves them):
 the aim's spread and, when asked for, its mean offset from the goal (where the hand stops
 relative to a goal's point: short of it, beside it, above it), the curvature's magnitude and spread, the
 lift's mean and spread, the motor-noise gain and the tracker's jitter (also the start's spread
@@ -53,7 +54,6 @@ from intentd.tools.baselines import fuse_prior
 from intentd.tools.metrics import fraction_rows
 
 TEMPER_FRACTIONS = np.array([0.2, 0.4, 0.6, 0.8])
-#: Names of the learnt moments, in the order of ``theta``; all but the lift's mean are logarithms.
 
 
 class ReachShapePredictor:

@@ -232,8 +232,8 @@ def motor_covariance(nodes: HabitNodes, t: np.ndarray, chord: np.ndarray, latera
     return (1.0 - frac)[None, None, :] * left + frac[None, None, :] * right
 
 
-#: Nats below its goal's best node at which a node is dropped from a stream (:class:`PrefixStream`):
-#: its share of the goal's likelihood is then below e^-40, about 4e-18.
+#: Nats below its goal's best (goal, node) pair at which a pair is dropped from a stream
+#: (:class:`PrefixStream`): its share of the goal's likelihood is then below e^-40, about 4e-18.
 PRUNE_NATS = 40.0
 #: Grid points of motor step weights a stream computes at once.
 WEIGHT_CHUNK = 8
