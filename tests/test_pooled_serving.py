@@ -190,3 +190,6 @@ def test_a_pool_serves_the_spread_calibrated_for_its_own_weights(pooled, data, t
     progress = reach_progress(posterior.steps, forecast.steps_to_go, posterior.probabilities)
     np.testing.assert_allclose(served.forecast_spread(posterior, forecast),
                                spread.for_forecast(forecast.cov, progress), rtol=1e-12)
+    # not the base's (this base carries none: its raw covariance would be served)
+    assert pooled.base.spread is None
+    assert not np.allclose(served.forecast_spread(posterior, forecast), forecast.cov)

@@ -30,7 +30,7 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from intentd.daemon.model.predictor import normalise_log
+from intentd.daemon.model.predictor import fuse_prior, normalise_log  # fuse_prior: the tools import it here
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools.metrics import fraction_rows, map_weights
 
@@ -119,23 +119,6 @@ def _running_argmax(x: np.ndarray) -> np.ndarray:
     is_new_max = x >= running  # a sample that reaches the running maximum
     index = np.where(is_new_max, np.arange(len(x)), 0)
     return np.maximum.accumulate(index)
-
-
-def fuse_prior(log_likelihood: np.ndarray, prior: np.ndarray | None) -> np.ndarray:
-    """Posterior rows from (T, G) log-likelihoods and a prior (None, (G,) or (T, G)), Mitra eq. 2."""
-    if prior is None:
-        return normalise_log(log_likelihood)
-    prior = np.asarray(prior, dtype=float)
-    if prior.shape not in (log_likelihood.shape[1:], log_likelihood.shape):
-        raise ValueError(
-            f"prior must be None, ({log_likelihood.shape[1]},) or {log_likelihood.shape}, got {prior.shape}"
-        )
-    if not np.all(np.isfinite(prior)) or np.any(prior < 0):
-        raise ValueError("prior must be finite and non-negative")
-    if np.any(np.broadcast_to(prior, log_likelihood.shape).sum(axis=1) <= 0):
-        raise ValueError("every prior row needs some mass")
-    with np.errstate(divide="ignore"):
-        return normalise_log(log_likelihood + np.log(prior))
 
 
 def _training_rows(episodes: list[Episode], fractions: np.ndarray = TRAIN_FRACTIONS):

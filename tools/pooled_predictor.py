@@ -53,7 +53,7 @@ from scipy.optimize import minimize
 from scipy.special import log_softmax
 
 from intentd.daemon.model.cues import RHO_MAX
-from intentd.daemon.model.pooled import KNOTS, PooledGoalModel, knot_basis, log_floored, pool_weights
+from intentd.daemon.model.pooled import KNOTS, PooledGoalModel, check_knots, knot_basis, log_floored, pool_weights
 from intentd.daemon.model.predictor import person_rest_kwargs
 from intentd.protocol.dataset import Dataset, Episode, GoalSet
 from intentd.tools.baselines import Kinematics, fuse_prior
@@ -109,10 +109,8 @@ class PooledPredictor:
                  fractions: tuple[float, ...] = tuple(POOL_FRACTIONS), seed: int = 0, progress=None):
         if len(components) < 2:
             raise ValueError("a pool needs at least two components")
-        if len(knots) < 2 or knots[0] != 0.0 or knots[-1] != 1.0 or np.any(np.diff(knots) <= 0):
-            raise ValueError(f"knots must increase from 0 to 1, got {knots}")
         self.components = dict(components)
-        self.knots = tuple(float(k) for k in knots)
+        self.knots = check_knots(knots)
         self.fractions = tuple(float(f) for f in fractions)
         self.seed = seed
         self.progress = progress
@@ -216,9 +214,6 @@ class PooledPredictor:
 
 def _takes_rest(component) -> bool:
     return getattr(component, "anchor", None) == "person"
-
-
-
 
 
 #: The methods of ``intentd eval`` that ``intentd train --kind pooled`` can stack with the reach

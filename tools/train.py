@@ -700,7 +700,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="model kind (default inverse-lqr); pooled: --pool-base stacked with the learnt "
                         "reach shape, each trained by `intentd eval`'s recipe, the weights learnt on the "
                         "validation person (README, \"The reach shape stacked with the model\")")
-    parser.add_argument("--pool-base", choices=("goal_likelihood", "medirl"), default="goal_likelihood",
+    from intentd.tools.pooled_predictor import POOL_BASES
+
+    parser.add_argument("--pool-base", choices=POOL_BASES, default="goal_likelihood",
                         help="with --kind pooled: the method stacked with the reach shape (default %(default)s)")
     parser.add_argument("--objective", choices=("trajectory", "goal", "both"), default="both",
                         help="training objective; both = trajectory likelihood, then goal likelihood from it")

@@ -27,7 +27,7 @@ import numpy as np
 
 from intentd.daemon.model.cues import RHO_MAX, CueTrack
 from intentd.daemon.model.posterior import Forecast, Prior
-from intentd.daemon.model.predictor import normalise_log
+from intentd.daemon.model.predictor import fuse_prior, normalise_log
 from intentd.daemon.model.reach_shape_model import ReachShapeModel, ReachShapeScorer
 from intentd.daemon.model.served import ServedModel, ServedPosterior, served_model
 from intentd.daemon.model.spread import SpreadCalibration
@@ -63,12 +63,18 @@ def log_floored(proba) -> np.ndarray:
         return np.maximum(np.log(np.asarray(proba, dtype=float)), LOG_TINY)
 
 
-def check_pool(knots, log_weights, components: int) -> tuple[tuple[float, ...], np.ndarray]:
-    """The knots and log weights of eq. 2, validated: knots increasing from 0 to 1, one finite log
-    weight per knot and component."""
+def check_knots(knots) -> tuple[float, ...]:
+    """Eq. 2's knots, validated: increasing from 0 to 1."""
     knots = tuple(float(k) for k in knots)
     if len(knots) < 2 or knots[0] != 0.0 or knots[-1] != 1.0 or np.any(np.diff(knots) <= 0):
         raise ValueError(f"pool.knots: must increase from 0 to 1, got {list(knots)}")
+    return knots
+
+
+def check_pool(knots, log_weights, components: int) -> tuple[tuple[float, ...], np.ndarray]:
+    """The knots and log weights of eq. 2, validated: knots increasing from 0 to 1, one finite log
+    weight per knot and component."""
+    knots = check_knots(knots)
     theta = np.asarray(log_weights, dtype=float).ravel()
     if theta.size != len(knots) * components or not np.all(np.isfinite(theta)):
         raise ValueError(f"pool.log_weights: expected {len(knots) * components} finite numbers "
@@ -105,14 +111,7 @@ class PooledGoalModel:
             track.push(t[i], hand[i])
             travelled[i] = track.travelled(positions)
         weights = pool_weights(self.log_weights, np.minimum(travelled, RHO_MAX) / RHO_MAX, self.knots)
-        score = weights[:, :1] * base + weights[:, 1:] * shape
-        if prior is None:
-            return normalise_log(score)
-        prior = np.asarray(prior, dtype=float)
-        if prior.shape not in (score.shape[1:], score.shape) or not np.all(np.isfinite(prior)) or np.any(prior < 0):
-            raise ValueError(f"prior must be finite, non-negative, ({score.shape[1]},) or {score.shape}")
-        with np.errstate(divide="ignore"):
-            return normalise_log(score + np.log(prior))
+        return fuse_prior(weights[:, :1] * base + weights[:, 1:] * shape, prior)
 
     def to_dict(self) -> dict:
         return {"format": "intentd-model", "version": 1, "kind": "pooled", "base": self.base.to_dict(),
@@ -194,11 +193,7 @@ class PooledPosterior:
     @property
     def log_likelihood(self) -> np.ndarray:
         """(G,): eq. 1's pooled score before the prior (unnormalised)."""
-        if self._cached is None:
-            w = self.weights
-            shape = log_floored(normalise_log(self.shape.evidence))
-            self._cached = w[0] * log_floored(self.base.probabilities) + w[1] * shape
-        return self._cached
+        return self._pooled()[0]
 
     @property
     def log_prior(self) -> np.ndarray:
@@ -209,7 +204,17 @@ class PooledPosterior:
 
     @property
     def probabilities(self) -> np.ndarray:
-        return normalise_log(self.log_likelihood + self.log_prior)
+        return self._pooled()[1]
+
+    def _pooled(self) -> tuple[np.ndarray, np.ndarray]:
+        """(score, probabilities) of eq. 1, computed once per change (a sample, a state, a prior):
+        the runtime reads them more than once per sample."""
+        if self._cached is None:
+            w = self.weights
+            shape = log_floored(normalise_log(self.shape.evidence))
+            score = w[0] * log_floored(self.base.probabilities) + w[1] * shape
+            self._cached = (score, normalise_log(score + self.log_prior))
+        return self._cached
 
     def forecast(self, steps: int = 30, with_cov: bool = False, weights: np.ndarray | None = None) -> Forecast:
         """The base model's per-goal paths, mixed by the pooled posterior (or ``weights``)."""

@@ -61,3 +61,21 @@ def normalise_log(logp: np.ndarray, axis: int = -1) -> np.ndarray:
     m = np.where(np.isfinite(m), m, 0.0)
     p = np.exp(logp - m)
     return p / np.sum(p, axis=axis, keepdims=True)
+
+
+def fuse_prior(log_likelihood: np.ndarray, prior: np.ndarray | None) -> np.ndarray:
+    """Posterior rows from (T, G) log-likelihoods and a prior (None, (G,) or (T, G)), Mitra eq. 2,
+    in log space; the prior is checked (finite, non-negative, some mass in every row)."""
+    if prior is None:
+        return normalise_log(log_likelihood)
+    prior = np.asarray(prior, dtype=float)
+    if prior.shape not in (log_likelihood.shape[1:], log_likelihood.shape):
+        raise ValueError(
+            f"prior must be None, ({log_likelihood.shape[1]},) or {log_likelihood.shape}, got {prior.shape}"
+        )
+    if not np.all(np.isfinite(prior)) or np.any(prior < 0):
+        raise ValueError("prior must be finite and non-negative")
+    if np.any(np.broadcast_to(prior, log_likelihood.shape).sum(axis=1) <= 0):
+        raise ValueError("every prior row needs some mass")
+    with np.errstate(divide="ignore"):
+        return normalise_log(log_likelihood + np.log(prior))

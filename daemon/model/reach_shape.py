@@ -277,6 +277,7 @@ class PrefixStream:
         # the systems: every (goal, node) pair, goal-major (each goal's pairs stay contiguous)
         self.goal_of = np.repeat(np.arange(n_goals), n_nodes)
         self.node_of = np.tile(np.arange(n_nodes), n_goals)
+        self.goal_starts = np.arange(n_goals) * n_nodes  # where each goal's pairs begin
         frames, aims, bump_vectors, spans = [], [], [], []
         short, sideways, above = spreads.aim_offset
         for g in goals:
@@ -322,9 +323,8 @@ class PrefixStream:
         """(G,): ``log p(x_0:n | g)`` of the samples pushed so far (0 before the first)."""
         if self.n == 0:
             return np.zeros(self.n_goals)
-        starts = np.flatnonzero(np.r_[True, self.goal_of[1:] != self.goal_of[:-1]])
-        best = np.maximum.reduceat(self.pair_log_likelihood, starts)
-        return best + np.log(np.add.reduceat(np.exp(self.pair_log_likelihood - best[self.goal_of]), starts))
+        best = np.maximum.reduceat(self.pair_log_likelihood, self.goal_starts)  # each goal's best pair
+        return best + np.log(np.add.reduceat(np.exp(self.pair_log_likelihood - best[self.goal_of]), self.goal_starts))
 
     def push(self, t: float, x: np.ndarray) -> np.ndarray:
         """Absorb the sample ``x`` (3,) at ``t`` seconds from the reach's first sample; the (G,)
@@ -374,9 +374,8 @@ class PrefixStream:
     def _prune(self) -> None:
         """Drop the pairs ``prune_nats`` below their goal's best pair (never a goal's best)."""
         ll = self.pair_log_likelihood
-        starts = np.flatnonzero(np.r_[True, self.goal_of[1:] != self.goal_of[:-1]])
-        best = np.maximum.reduceat(ll, starts)
-        keep = ll >= np.repeat(best, np.diff(np.r_[starts, len(ll)])) - self.prune_nats
+        best = np.maximum.reduceat(ll, self.goal_starts)
+        keep = ll >= best[self.goal_of] - self.prune_nats
         if keep.all():
             return
         for name in ("goal_of", "node_of", "frames", "aims", "lateral_spans", "bump_vectors", "distances", "weights",
@@ -384,6 +383,7 @@ class PrefixStream:
             setattr(self, name, getattr(self, name)[keep])
         self.inverse, self.white = self.inverse[:, keep], self.white[:, keep]
         self.rows = {p: row[keep] for p, row in self.rows.items()}
+        self.goal_starts = np.searchsorted(self.goal_of, np.arange(self.n_goals))  # every goal keeps its best
 
     def _grid_row(self, p: int) -> np.ndarray:
         """(S, p + 2): the grid covariance's row ``C[p, :p + 2]`` (the columns a sample at grid
